@@ -7,7 +7,7 @@
   and the numpy reference in the same process, BLAS pinned to one thread
   (``*_NUM_THREADS=1`` set before numpy is imported), best of 20 (numba) and 3 (numpy);
 * a batch of 1000 runs (10 gains x 10 delays x 10 perturbation magnitudes) through
-  :func:`spinestab.sweep.sweep`: numba with 2 threads and 1 thread, and the numpy reference
+  :func:`spinestab.forward.sweep.sweep`: numba with 2 threads and 1 thread, and the numpy reference
   with 1 thread.
 
 Run: ``python benchmarks/bench_forward.py`` (``--no-numpy-batch`` skips the 20-s numpy
@@ -27,10 +27,10 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 import spinestab as ss  # noqa: E402
-from spinestab.perturbation import Perturbation  # noqa: E402
-from spinestab.reflex import reflex_gains  # noqa: E402
-from spinestab.simulate import simulate  # noqa: E402
-from spinestab.sweep import sweep  # noqa: E402
+from spinestab.forward.perturbation import Perturbation  # noqa: E402
+from spinestab.forward.reflex import reflex_gains  # noqa: E402
+from spinestab.forward.simulate import simulate  # noqa: E402
+from spinestab.forward.sweep import sweep  # noqa: E402
 
 
 def best(fn, repeat: int) -> float:

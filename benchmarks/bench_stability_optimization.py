@@ -30,11 +30,10 @@ from dataclasses import replace  # noqa: E402
 import numpy as np  # noqa: E402
 
 import spinestab as ss  # noqa: E402
-from spinestab import stability  # noqa: E402
+from spinestab.mechanics import stability  # noqa: E402
 from spinestab.optimize.lmi import solve_lmi_qp  # noqa: E402
 from spinestab.optimize.slsqp import solve_eigenvalue_slsqp  # noqa: E402
-from spinestab.static_optimization import (StabilityConstraint, StableStatus,  # noqa: E402
-                                           stable_static_optimization)
+from spinestab.optimize.static import StabilityConstraint, StableStatus, stable_static_optimization
 
 N_SLSQP = 30
 REPEATS = 5

@@ -10,7 +10,7 @@ Run ``python benchmarks/bench_static_optimization.py``. Prints, for the same fra
 
 Frames. The paper's movement (0 -> 60 deg flexion in 1 s, sinusoidal acceleration, 1001
 frames at 1 kHz). When the bundled model and
-:func:`spinestab.problem.frame_problems` are available, the real ``A_eq, b_eq`` are used.
+:func:`spinestab.mechanics.problem.frame_problems` are available, the real ``A_eq, b_eq`` are used.
 Otherwise the script builds synthetic but realistic frames from the reference muscle table
 (``trunk48_reference.csv``: straight lines, f_max = 0.55 MPa x PCSA, rigid trunk of
 40 kg with its centre of mass 0.25 m above L5-S1 and 5.3 kg·m^2 about Z, no passive
@@ -31,7 +31,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.optimize import minimize  # noqa: E402
 
-from spinestab.optimize import QPStatus, solve_box_qp  # noqa: E402
+from spinestab.optimize.qp import QPStatus, solve_box_qp  # noqa: E402
 
 try:
     from threadpoolctl import threadpool_limits
@@ -55,9 +55,9 @@ def real_frames():
     """``A (n, 3, m)``, ``b (n, 3)`` from the package's model and motion, or None."""
     try:
         from spinestab.conventions import from_clinical_deg
-        from spinestab.io import load_model
-        from spinestab.motion import point_to_point
-        from spinestab.problem import evaluate_motion, frame_problems
+        from spinestab.io.muscle_table import load_model
+        from spinestab.mechanics.motion import point_to_point
+        from spinestab.mechanics.problem import evaluate_motion, frame_problems
 
         model = load_model()
         motion = point_to_point(
@@ -67,7 +67,7 @@ def real_frames():
         problems = frame_problems(evaluate_motion(model, motion))
     except (ImportError, OSError, ValueError) as exc:
         return None, f"{type(exc).__name__}: {exc}"
-    return (problems.A_eq, problems.b_eq), "bundled model, spinestab.problem.frame_problems"
+    return (problems.A_eq, problems.b_eq), "bundled model, spinestab.mechanics.problem.frame_problems"
 
 
 def synthetic_frames():

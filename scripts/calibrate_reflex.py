@@ -1,6 +1,6 @@
 """Calibration of the reflex activation factor c on the paper's Case 2 (and Case 3 at g = 300).
 
-Prints, for c = 1 (SI, NOTES §1) and the default c (spinestab.reflex.ACTIVATION_PER_RATE),
+Prints, for c = 1 (SI, NOTES §1) and the default c (spinestab.forward.reflex.ACTIVATION_PER_RATE),
 the end and mean position/velocity errors and the overshoot at each gain of the paper, and
 Case 3 (stability-constrained feed-forward, Bergmark q = 10, margin 1 N·m/rad) next to
 Case 2 at g = 300. Run: ``python scripts/calibrate_reflex.py``.
@@ -11,12 +11,12 @@ from __future__ import annotations
 import numpy as np
 
 import spinestab as ss
-from spinestab.perturbation import Perturbation
-from spinestab.reflex import ACTIVATION_PER_RATE, reflex_gains
-from spinestab.simulate import simulate
-from spinestab.static_optimization import StabilityConstraint, stable_static_optimization
-from spinestab.stability import StiffnessModel
-from spinestab.sweep import sweep
+from spinestab.forward.perturbation import Perturbation
+from spinestab.forward.reflex import ACTIVATION_PER_RATE, reflex_gains
+from spinestab.forward.simulate import simulate
+from spinestab.optimize.static import StabilityConstraint, stable_static_optimization
+from spinestab.mechanics.stability import StiffnessModel
+from spinestab.forward.sweep import sweep
 
 GAINS = (0, 100, 200, 300, 450, 600, 1000, 2000)
 DEG = 180.0 / np.pi

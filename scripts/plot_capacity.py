@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-import spinestab.io as sio
-from spinestab import capacity, motion, problem
+import spinestab.io.muscle_table as sio
+from spinestab.mechanics import capacity, motion, problem
 from spinestab.conventions import DEG_TO_RAD, MOMENT_CLINICAL_SIGN
 
 

@@ -14,7 +14,7 @@ lat_r       (-0.02, 0, +0.08)       (-0.02, 0.25, +0.08)    (+0.08, 0, +0.02)
 ==========  ======================  ======================  =============================
 
 ``trunk48`` is the bundled 48-fascicle set (``spinestab/data/trunk48.csv``), loaded with
-:func:`spinestab.io.load_model`; nothing here reads files outside the package.
+:func:`spinestab.io.muscle_table.load_model`; nothing here reads files outside the package.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from spinestab.model import ModelSpec, MuscleSet, build_model
+from spinestab.mechanics.model import ModelSpec, MuscleSet, build_model
 
 TINY_NAMES = ("ext_mid", "flex_mid", "lat_l", "lat_r")
 TINY_ORIGIN_S = np.array([[-0.05, 0.0, 0.0], [0.10, 0.0, 0.0],
@@ -54,7 +54,7 @@ def tiny_model():
 @pytest.fixture(scope="session")
 def trunk48():
     """The bundled 48-muscle model with the default trunk body and muscle parameters."""
-    from spinestab.io import load_model
+    from spinestab.io.muscle_table import load_model
     return load_model()
 
 

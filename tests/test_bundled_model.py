@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import spinestab as ss
-from spinestab.capacity import static_postures
+from spinestab.mechanics.capacity import static_postures
 
 FLEXION_DEG = np.linspace(0.0, 60.0, 13)
 #: Groups and their sagittal action; IO is checked without IO56, the portion that the paper

@@ -15,6 +15,9 @@ import pytest
 
 import spinestab
 from spinestab import cli
+from spinestab.errors import InputError
+from spinestab.scenario.build import build
+from spinestab.scenario.document import load_scenario, scenario_to_toml, with_motion_rate
 from test_config import (
     MODEL_HEADER, SMALL_MOTION, needs_bundled, small_model_rows, write_model, write_scenario,
 )
@@ -232,9 +235,9 @@ def test_bad_scenario_exits_2(tmp_path, capsys):
 
 def test_debug_shows_the_traceback(tmp_path, capsys):
     scenario = write_scenario(tmp_path, SMALL_MOTION.replace("rate_hz = 20.0", "rate_hz = 0"))
-    with pytest.raises(spinestab.io.InputError, match="rate_hz"):
+    with pytest.raises(InputError, match="rate_hz"):
         cli.main(["--debug", "run", str(scenario)])
-    with pytest.raises(spinestab.io.InputError, match="rate_hz"):
+    with pytest.raises(InputError, match="rate_hz"):
         cli.main(["run", str(scenario), "--debug"])
 
 
@@ -316,7 +319,7 @@ def test_every_run_reports_stability_measures(tmp_path, capsys, scenario):
     assert _header(out / "stability.csv") == STABILITY_COLUMNS
     data = np.loadtxt(out / "stability.csv", delimiter=",", skiprows=1)
     # the default analysis (curve stiffness, all terms) computed directly
-    model, motion, ext = spinestab.config.build(spinestab.config.load_scenario(scenario))
+    model, motion, ext = build(load_scenario(scenario))
     so = spinestab.static_optimization(model, motion, external_moment=ext)
     lin = spinestab.linearize(model, so.frames, so.activation)
     np.testing.assert_allclose(data[:, 1], lin.max_real, rtol=1e-8, atol=1e-12)
@@ -415,9 +418,9 @@ def test_qstudy_command(tmp_path, capsys):
 
 @needs_bundled
 def test_bundled_case1_stable_runs(tmp_path, capsys):
-    scenario = spinestab.config.with_motion_rate(spinestab.config.load_scenario("case1-stable"), 100.0)
+    scenario = with_motion_rate(load_scenario("case1-stable"), 100.0)
     path = tmp_path / "case1-stable.toml"
-    path.write_text(spinestab.config.scenario_to_toml(scenario), encoding="utf-8")
+    path.write_text(scenario_to_toml(scenario), encoding="utf-8")
     out = tmp_path / "run"
     code, stdout, err = _run(capsys, "run", path, "--out", out, "--no-figures")
     assert code == 0, err

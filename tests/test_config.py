@@ -14,10 +14,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spinestab import config
 from spinestab.conventions import GRAVITY
-from spinestab.io import InputError, bundled_path, BUNDLED_MODEL
-from spinestab.stability import StiffnessModel
+from spinestab.errors import InputError
+from spinestab.io.bundled import bundled_path
+from spinestab.io.muscle_table import BUNDLED_MODEL
+from spinestab.mechanics.stability import StiffnessModel
+from spinestab.scenario.build import build, build_forward
+from spinestab.scenario.document import (
+    Scenario, bundled_scenarios, load_scenario, parse_scenario, scenario_to_toml, schema_keys,
+    with_motion_rate,
+)
+from spinestab.scenario.forward import ClinicalDirection
+from spinestab.scenario.sections import PostureDeg
 
 # name, group, side, origin in S [m], insertion in T [m], PCSA [cm^2]: flexors in front,
 # extensors behind, obliques for axial rotation; left rows mirror right rows (z -> -z).
@@ -74,8 +82,8 @@ def write_scenario(folder: Path, body: str = SMALL_MOTION, *, name: str = "small
     return path
 
 
-def _load(tmp_path: Path, body: str, **kw) -> config.Scenario:
-    return config.load_scenario(write_scenario(tmp_path, body, **kw))
+def _load(tmp_path: Path, body: str, **kw) -> Scenario:
+    return load_scenario(write_scenario(tmp_path, body, **kw))
 
 
 needs_bundled = pytest.mark.skipif(not bundled_path(BUNDLED_MODEL).is_file(),
@@ -91,7 +99,7 @@ def test_defaults_filled_from_core_dataclasses(tmp_path):
     assert (s.trunk.inertia_kgm2.lateral_bend, s.trunk.inertia_kgm2.axial_rotation,
             s.trunk.inertia_kgm2.flexion) == (5.5, 0.3, 5.3)
     assert s.muscle.specific_tension_MPa == 0.55 and s.muscle.flen == 1.4
-    assert s.motion.start_deg == config.PostureDeg()
+    assert s.motion.start_deg == PostureDeg()
     assert s.motion.target_deg.lateral_bend_right == 0.0        # missing component -> 0
     assert s.motion.hold_before_s == 0.0 and s.optimization.strict is False
     assert s.model.file == (tmp_path / "model.csv").resolve()   # relative -> scenario folder
@@ -101,16 +109,16 @@ def test_name_defaults_to_file_stem(tmp_path):
     write_model(tmp_path / "model.csv")
     path = tmp_path / "my-run.toml"
     path.write_text('[model]\nfile = "model.csv"\n' + SMALL_MOTION)
-    assert config.load_scenario(path).name == "my-run"
+    assert load_scenario(path).name == "my-run"
 
 
 def test_bundled_scenarios_load():
-    assert {"case1", "case1-stable", "combined3d"} <= set(config.bundled_scenarios())
-    case1 = config.load_scenario("case1")
+    assert {"case1", "case1-stable", "combined3d"} <= set(bundled_scenarios())
+    case1 = load_scenario("case1")
     assert case1.model.file is None
     assert case1.motion.target_deg.flexion == 60.0 and case1.motion.duration_s == 1.0
     assert case1.motion.rate_hz == 1000.0 and case1.external.moment_Nm.flexion == 0.0
-    combined = config.load_scenario("combined3d").motion.target_deg
+    combined = load_scenario("combined3d").motion.target_deg
     assert (combined.flexion, combined.lateral_bend_right, combined.axial_rotation_left) == (
         40.0, 15.0, 20.0)
 
@@ -213,24 +221,24 @@ def test_bad_scenario_is_rejected(tmp_path, label, body, match):
     name = '"../x"' if label == "unsafe name" else '"bad"'
     path.write_text(f"name = {name}\n{body}\n[model]\nfile = \"model.csv\"\n")
     with pytest.raises(InputError, match=match):
-        config.load_scenario(path)
+        load_scenario(path)
 
 
 def test_error_names_the_file(tmp_path):
     path = write_scenario(tmp_path, SMALL_MOTION.replace("rate_hz = 20.0", "rate_hz = 0"))
     with pytest.raises(InputError, match=rf"^{str(path)}: motion.rate_hz"):
-        config.load_scenario(path)
+        load_scenario(path)
 
 
 def test_missing_model_file(tmp_path):
     path = write_scenario(tmp_path, SMALL_MOTION, model="nowhere.csv")
     with pytest.raises(InputError, match=r"model.file = 'nowhere.csv': no such file .*nowhere.csv"):
-        config.load_scenario(path)
+        load_scenario(path)
 
 
 def test_unknown_scenario_name_lists_bundled():
     with pytest.raises(InputError, match=r"no scenario file 'nope' \(bundled scenarios: .*case1"):
-        config.load_scenario("nope")
+        load_scenario("nope")
 
 
 def test_muscle_of_zero_length_along_the_motion(tmp_path):
@@ -241,9 +249,9 @@ def test_muscle_of_zero_length_along_the_motion(tmp_path):
     origin = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ insertion
     rows = small_model_rows() + [["bad", "XX", "r", *origin, *insertion, 1.0, 0.02, 0.02]]
     write_model(tmp_path / "model.csv", rows)
-    scenario = config.load_scenario(write_scenario(tmp_path))
+    scenario = load_scenario(write_scenario(tmp_path))
     with pytest.raises(InputError, match=r"muscle 'bad' has length .* at t = 0.5 s; every muscle"):
-        config.build(scenario)
+        build(scenario)
 
 
 # --------------------------------------------------------------------------- samples
@@ -263,11 +271,11 @@ def _sample_rows(n=21, peak=20.0) -> str:
 def test_samples_motion_builds(tmp_path):
     _write_samples(tmp_path / "angles.csv", _sample_rows())
     s = _load(tmp_path, '[motion]\ntype = "samples"\nfile = "angles.csv"\nrate_hz = 50.0\n')
-    model, motion, _ = config.build(s)
+    model, motion, _ = build(s)
     assert motion.n_frames == 51
     np.testing.assert_allclose(np.degrees(-motion.q[-1, 0]), 20.0, atol=0.5)
     np.testing.assert_array_equal(motion.q[:, 1], 0.0)        # missing column -> 0
-    text = config.scenario_to_toml(s)
+    text = scenario_to_toml(s)
     assert f'file = "{(tmp_path / "angles.csv").resolve()}"' in text and "smoothing" not in text
 
 
@@ -284,7 +292,7 @@ def test_bad_samples_file(tmp_path, text, match):
     _write_samples(tmp_path / "angles.csv", text)
     s = _load(tmp_path, '[motion]\ntype = "samples"\nfile = "angles.csv"\n')
     with pytest.raises(InputError, match=match):
-        config.build(s)
+        build(s)
 
 
 def test_samples_outside_valid_range(tmp_path):
@@ -293,7 +301,7 @@ def test_samples_outside_valid_range(tmp_path):
     with pytest.raises(InputError, match=r"motion: at t = .* s flexion = .* deg is outside the "
                                          r"model's valid range \[-30, 90\] deg; the motion cannot "
                                          r"be reached"):
-        config.build(s)
+        build(s)
 
 
 # --------------------------------------------------------------------------- SI conversion
@@ -308,7 +316,7 @@ specific_tension_MPa = 0.5
 [external]
 moment_Nm = { flexion = 10.0, lateral_bend_right = 5.0, axial_rotation_left = 3.0 }
 """
-    model, motion, ext = config.build(_load(tmp_path, body))
+    model, motion, ext = build(_load(tmp_path, body))
     assert model.body.mass == 400.0 / GRAVITY
     np.testing.assert_array_equal(model.body.inertia_T, np.diag([1.0, 2.0, 3.0]))
     assert model.params.specific_tension == 0.5e6
@@ -323,9 +331,9 @@ def test_full_inertia_matrix(tmp_path):
     body = "[trunk]\ninertia_matrix_kgm2 = [[5.0, 0.1, 0.0], [0.1, 0.4, 0.0], [0.0, 0.0, 5.0]]\n"
     s = _load(tmp_path, body + SMALL_MOTION)
     assert s.trunk.inertia_kgm2 is None
-    model, _, _ = config.build(s)
+    model, _, _ = build(s)
     np.testing.assert_array_equal(model.body.inertia_T[0], [5.0, 0.1, 0.0])
-    assert "inertia_kgm2" not in config.scenario_to_toml(s).replace("inertia_matrix_kgm2", "")
+    assert "inertia_kgm2" not in scenario_to_toml(s).replace("inertia_matrix_kgm2", "")
 
 
 # --------------------------------------------------------------------------- round trip
@@ -338,33 +346,33 @@ start_deg = { flexion = -5.0, lateral_bend_right = 1e-5, axial_rotation_left = 0
 moment_Nm = { flexion = 0.30000000000000004 }
 """
     s = _load(tmp_path, 'description = "quote \\" and\\ttab"\n' + body)
-    text = config.scenario_to_toml(s)
+    text = scenario_to_toml(s)
     data = tomllib.loads(text)
     assert data["model"]["file"] == str((tmp_path / "model.csv").resolve())
     assert data["muscle"]["af"] == 0.25 and data["motion"]["rate_hz"] == 20.0
-    again = config.parse_scenario(data, base_dir="/")
+    again = parse_scenario(data, base_dir="/")
     assert again == s
-    assert config.scenario_to_toml(again) == text
+    assert scenario_to_toml(again) == text
 
 
 def test_resolved_bundled_scenario_omits_model_file():
-    s = config.load_scenario("case1")
-    text = config.scenario_to_toml(s)
+    s = load_scenario("case1")
+    text = scenario_to_toml(s)
     assert "file =" not in text
-    assert config.parse_scenario(tomllib.loads(text), base_dir="/") == s
+    assert parse_scenario(tomllib.loads(text), base_dir="/") == s
 
 
 @needs_bundled
 def test_bundled_scenarios_build():
     for name in ("case1", "combined3d"):
-        model, motion, ext = config.build(config.load_scenario(name))
+        model, motion, ext = build(load_scenario(name))
         assert model.n_muscles == 48 and motion.n_frames > 1000
         np.testing.assert_array_equal(ext, 0.0)
 
 
 def test_every_key_is_documented():
     doc = (Path(__file__).parents[1] / "docs" / "scenario.md").read_text(encoding="utf-8")
-    for key in config.schema_keys():
+    for key in schema_keys():
         leaf = key["path"].split(".")[-1]
         assert f"`{leaf}`" in doc or f"`[{key['path']}]`" in doc, (
             f"{key['path']} is not in docs/scenario.md")
@@ -373,7 +381,7 @@ def test_every_key_is_documented():
 
 # --------------------------------------------------------------------------- stability
 
-def _stability(tmp_path: Path, table: str) -> config.Scenario:
+def _stability(tmp_path: Path, table: str) -> Scenario:
     return _load(tmp_path, SMALL_MOTION + table)
 
 
@@ -410,9 +418,9 @@ def test_paper_preset_and_explicit_overrides(tmp_path):
 def test_damping_margin_false_means_none_and_round_trips(tmp_path):
     s = _stability(tmp_path, "[stability]\ndamping_margin_Nms_per_rad = false\n")
     assert s.stability.constraint().damping_margin is None
-    text = config.scenario_to_toml(s)
+    text = scenario_to_toml(s)
     assert "damping_margin_Nms_per_rad = false" in text
-    assert config.parse_scenario(tomllib.loads(text), base_dir="/") == s
+    assert parse_scenario(tomllib.loads(text), base_dir="/") == s
 
 
 def test_analysis_overrides_and_inherits(tmp_path):
@@ -428,12 +436,12 @@ def test_analysis_overrides_and_inherits(tmp_path):
 def test_stability_scenario_round_trips(tmp_path):
     s = _stability(tmp_path, '[stability]\nenabled = true\npreset = "paper"\nstiffness = "bergmark"\n'
                              '[analysis]\nstiffness = "curve"\n')
-    text = config.scenario_to_toml(s)
+    text = scenario_to_toml(s)
     data = tomllib.loads(text)
     assert data["stability"]["margin_per_s"] == 0.0 and "margin_Nm_per_rad" not in data["stability"]
     assert "q" not in data["analysis"] and data["analysis"]["geometric"] is False
-    again = config.parse_scenario(data, base_dir="/")
-    assert again == s and config.scenario_to_toml(again) == text
+    again = parse_scenario(data, base_dir="/")
+    assert again == s and scenario_to_toml(again) == text
 
 
 BAD_STABILITY = [
@@ -477,19 +485,19 @@ def test_bad_stability_table_is_rejected(tmp_path, label, table, match):
 
 
 def test_bundled_case1_stable():
-    s = config.load_scenario("case1-stable")
+    s = load_scenario("case1-stable")
     assert s.stability.enabled and s.stability.preset == "paper"
     c = s.stability.constraint()
     assert (c.criterion, c.margin, c.damping_margin) == ("eigenvalue", 0.0, 1e-3)
     assert c.stiffness == StiffnessModel.paper("bergmark", 10.0)
-    assert s.motion == config.load_scenario("case1").motion
+    assert s.motion == load_scenario("case1").motion
 
 
 def test_with_motion_rate(tmp_path):
-    s = config.with_motion_rate(config.load_scenario("case1"), 100.0)
+    s = with_motion_rate(load_scenario("case1"), 100.0)
     assert s.motion.rate_hz == 100.0
     with pytest.raises(InputError, match=r"motion.rate_hz = 0.0 Hz is outside the allowed range"):
-        config.with_motion_rate(s, 0.0)
+        with_motion_rate(s, 0.0)
 
 
 # --------------------------------------------------------------------------- feedback
@@ -505,11 +513,11 @@ def test_feedback_tables_default_off(tmp_path):
     assert s.reflex.activation_per_rate == 0.25 and s.reflex.groups == {} and s.reflex.muscles == {}
     p = s.perturbation
     assert (p.enabled, p.magnitude_Nm, p.onset_s, p.duration_s) == (False, 30.0, 0.15, 0.07)
-    assert p.direction == config.ClinicalDirection(flexion=1.0)
+    assert p.direction == ClinicalDirection(flexion=1.0)
     assert (p.frame, p.shape) == ("body", "rectangular")
     assert (s.simulation.substeps, s.simulation.interpolation) == (1, "linear")
-    model, motion, _ = config.build(s)
-    assert config.build_forward(s, model, motion) is None
+    model, motion, _ = build(s)
+    assert build_forward(s, model, motion) is None
 
 
 def test_build_forward_converts_to_si(tmp_path):
@@ -519,8 +527,8 @@ def test_build_forward_converts_to_si(tmp_path):
               "direction = { lateral_bend_right = -2.0 }\nframe = \"pelvis\"\n"
               "[simulation]\nsubsteps = 2\ninterpolation = \"zoh\"\n")
     assert s.forward_enabled
-    model, motion, _ = config.build(s)
-    f = config.build_forward(s, model, motion)
+    model, motion, _ = build(s)
+    f = build_forward(s, model, motion)
     names = model.muscles.names
     gain = dict(zip(names, f.reflex.gain))
     delay = dict(zip(names, f.reflex.delay))
@@ -540,8 +548,8 @@ def test_flexion_direction_is_minus_z(tmp_path):
 def test_sweep_keeps_the_ratio_of_gain_overrides(tmp_path):
     s = _load(tmp_path, FORWARD_MOTION + "[reflex]\nenabled = true\ngain = 200\n"
               "groups = { IL = { gain = 400.0 } }\n[sweep]\ngain = [0, 100]\ndelay_ms = [20, 40]\n")
-    model, motion, _ = config.build(s)
-    kw = config.build_forward(s, model, motion).sweep
+    model, motion, _ = build(s)
+    kw = build_forward(s, model, motion).sweep
     assert kw["gain"] == [0.0, 100.0] and kw["delay"] == pytest.approx([0.02, 0.04])
     pattern = dict(zip(model.muscles.names, kw["reflex"].gain))
     assert pattern["IL_r"] == 2.0 and pattern["RA_r"] == 1.0
@@ -554,9 +562,9 @@ def test_feedback_tables_round_trip(tmp_path):
               "muscles = { \"IL_r\" = { gain = 5.0 } }\n[perturbation]\nenabled = true\n"
               "shape = \"half_sine\"\n[simulation]\nsubsteps = 3\n"
               "[sweep]\nperturbation_magnitude_Nm = [10, 20]\ngain = [1, 2]\ngrid = false\n")
-    text = config.scenario_to_toml(s)
+    text = scenario_to_toml(s)
     assert "muscles = { IL_r = { gain = 5.0 } }" in text and "substeps = 3" in text
-    assert config.parse_scenario(tomllib.loads(text), base_dir="/") == s
+    assert parse_scenario(tomllib.loads(text), base_dir="/") == s
 
 
 BAD_FEEDBACK = [
@@ -634,16 +642,16 @@ BAD_FORWARD_BUILD = [
 @pytest.mark.parametrize("label, table, match", BAD_FORWARD_BUILD, ids=[b[0] for b in BAD_FORWARD_BUILD])
 def test_bad_forward_setup_is_rejected_at_build(tmp_path, label, table, match):
     s = _load(tmp_path, FORWARD_MOTION + table)
-    model, motion, _ = config.build(s)
+    model, motion, _ = build(s)
     with pytest.raises(InputError, match=match):
-        config.build_forward(s, model, motion)
+        build_forward(s, model, motion)
 
 
 def test_bundled_case2_and_case3():
-    c2, c3 = config.load_scenario("case2"), config.load_scenario("case3")
-    assert c2.motion == c3.motion == config.load_scenario("case1").motion
+    c2, c3 = load_scenario("case2"), load_scenario("case3")
+    assert c2.motion == c3.motion == load_scenario("case1").motion
     assert c2.sweep.gain == (0.0, 100.0, 200.0, 300.0, 450.0, 600.0, 1000.0, 2000.0)
-    assert not c2.stability.enabled and c3.stability == config.load_scenario("case1-stable").stability
+    assert not c2.stability.enabled and c3.stability == load_scenario("case1-stable").stability
     for s in (c2, c3):
         assert s.reflex.enabled and s.reflex.gain == 300.0 and s.reflex.delay_ms == 20.0
         p = s.perturbation.perturbation()

@@ -18,10 +18,10 @@ from scipy.integrate import solve_ivp
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
-from spinestab import dynamics, kinematics
+from spinestab.mechanics import dynamics, kinematics
 from spinestab.conventions import GRAVITY
-from spinestab.model import TrunkBody
-from spinestab.motion import point_to_point
+from spinestab.mechanics.model import TrunkBody
+from spinestab.mechanics.motion import point_to_point
 
 pytestmark = pytest.mark.usefixtures("strict_fp")
 

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from conftest import TINY_INSERTION_T, TINY_ORIGIN_S, random_muscles, random_postures
-from spinestab import kinematics
+from spinestab.mechanics import kinematics
 
 pytestmark = pytest.mark.usefixtures("strict_fp")
 

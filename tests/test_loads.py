@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from spinestab import dynamics, kinematics
+from spinestab.mechanics import dynamics, kinematics
 from spinestab.conventions import GRAVITY
-from spinestab.model import TrunkBody
+from spinestab.mechanics.model import TrunkBody
 
 pytestmark = pytest.mark.usefixtures("strict_fp")
 

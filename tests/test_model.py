@@ -9,7 +9,7 @@ import pytest
 
 from conftest import TINY_PCSA, TINY_UPRIGHT_LENGTH, tiny_muscle_set
 from spinestab.conventions import GRAVITY
-from spinestab.model import ModelSpec, MuscleParameters, TrunkBody, build_model
+from spinestab.mechanics.model import ModelSpec, MuscleParameters, TrunkBody, build_model
 
 
 def build(muscles=None, **kw):

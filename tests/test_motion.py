@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from spinestab.motion import Motion, from_samples, point_to_point
+from spinestab.mechanics.motion import Motion, from_samples, point_to_point
 
 pytestmark = pytest.mark.usefixtures("strict_fp")
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from spinestab.model import MuscleParameters
-from spinestab.muscle import force_length, force_velocity, muscle_state, passive_force
+from spinestab.mechanics.model import MuscleParameters
+from spinestab.mechanics.muscle import force_length, force_velocity, muscle_state, passive_force
 
 pytestmark = pytest.mark.usefixtures("strict_fp")
 

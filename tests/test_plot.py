@@ -8,11 +8,14 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
-from spinestab import config, plot, qstudy, results
-from spinestab.stability import StiffnessModel
-from spinestab.static_optimization import (
+from spinestab import plot
+from spinestab.study import qstudy, results
+from spinestab.mechanics.stability import StiffnessModel
+from spinestab.optimize.static import (
     StabilityConstraint, stable_static_optimization, static_optimization,
 )
+from spinestab.scenario.build import build
+from spinestab.scenario.document import load_scenario
 from test_config import SMALL_MOTION, write_scenario
 
 #: The share curve is computed in float64 from the same sums. [%]
@@ -22,7 +25,7 @@ ATOL_SHARE = 1e-9
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     folder = tmp_path_factory.mktemp("plot")
-    model, motion, ext = config.build(config.load_scenario(write_scenario(folder, SMALL_MOTION)))
+    model, motion, ext = build(load_scenario(write_scenario(folder, SMALL_MOTION)))
     return static_optimization(model, motion, external_moment=ext)
 
 
@@ -95,7 +98,7 @@ def test_save_figures_writes_png_files(result, tmp_path):
 @pytest.fixture(scope="module")
 def stable(tmp_path_factory):
     folder = tmp_path_factory.mktemp("plot_stable")
-    model, motion, ext = config.build(config.load_scenario(write_scenario(folder, SMALL_MOTION)))
+    model, motion, ext = build(load_scenario(write_scenario(folder, SMALL_MOTION)))
     constraint = StabilityConstraint(criterion="eigenvalue", margin=0.0,
                                      stiffness=StiffnessModel.paper("bergmark", 10.0))
     return stable_static_optimization(model, motion, constraint=constraint, external_moment=ext)
@@ -166,13 +169,13 @@ def test_qstudy_figures(result, tmp_path):
 @pytest.fixture(scope="module")
 def forward(tmp_path_factory):
     """A constrained small-model run with the reflex, a pulse and a three-gain sweep."""
-    from spinestab import reproduce
+    from spinestab.study import reproduce
     folder = tmp_path_factory.mktemp("plot_forward")
     body = (SMALL_MOTION.replace("rate_hz = 20.0", "rate_hz = 200.0")
             + '[stability]\nenabled = true\nstiffness = "bergmark"\nq = 10.0\n'
             "[reflex]\nenabled = true\ngain = 100.0\n[perturbation]\nenabled = true\n"
             "magnitude_Nm = 5.0\n[sweep]\ngain = [0.0, 100.0, 300.0]\n")
-    return reproduce.run_scenario(config.load_scenario(write_scenario(folder, body))).forward
+    return reproduce.run_scenario(load_scenario(write_scenario(folder, body))).forward
 
 
 @pytest.mark.parametrize("make", [plot.forward_figure, plot.fig5_figure, plot.fig6_figure,

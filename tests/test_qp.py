@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
-from spinestab.optimize import BoxQPResult, QPStatus, solve_box_qp
+from spinestab.optimize.qp import BoxQPResult, QPStatus, solve_box_qp
 
 N_MUSCLES = 48
 #: Stationarity 2a - A^T lam - mu_lo + mu_hi = 0 in activation units [-]: A^T lam is a sum

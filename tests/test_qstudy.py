@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 import spinestab as ss
-from spinestab import config, qstudy
-from spinestab.stability import StiffnessModel, linearize
-from spinestab.static_optimization import static_optimization
+from spinestab.study import qstudy
+from spinestab.mechanics.stability import StiffnessModel, linearize
+from spinestab.optimize.static import static_optimization
+from spinestab.scenario.document import load_scenario, with_motion_rate
 from test_config import needs_bundled
 
 #: Coarse sampling keeps the study fast; every frame is independent.
@@ -102,7 +103,7 @@ def test_bad_arguments():
 
 @needs_bundled
 def test_write_qstudy_files(study, tmp_path):
-    scenario = config.with_motion_rate(config.load_scenario("case1"), RATE_HZ)
+    scenario = with_motion_rate(load_scenario("case1"), RATE_HZ)
     out = qstudy.write_qstudy(study, scenario, tmp_path / "q")
     assert {p.name for p in out.iterdir()} == {
         "scenario.toml", "table2.csv", "table2.md", "sign_pattern.csv", "coactivation.csv",

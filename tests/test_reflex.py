@@ -8,10 +8,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import spinestab as ss
-from spinestab.perturbation import Perturbation
-from spinestab.reflex import (PAPER_DELAY, SPINDLE_EXPONENT, STATIC_BRANCH_FACTOR, delay_taps,
-                              reflex_gains, spindle_rate)
-from spinestab.simulate import simulate
+from spinestab.forward.perturbation import Perturbation
+from spinestab.forward.reflex import (
+    PAPER_DELAY, SPINDLE_EXPONENT, STATIC_BRANCH_FACTOR, delay_taps, reflex_gains, spindle_rate,
+)
+from spinestab.forward.simulate import simulate
 
 #: Branch meeting point of eq. 3: ldot^0.3 = 0.1. [m/s]
 BRANCH_MEETING_VELOCITY = STATIC_BRANCH_FACTOR ** (1.0 / SPINDLE_EXPONENT)

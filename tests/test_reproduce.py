@@ -10,8 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spinestab import cli, config, reproduce
-from spinestab.results import group_mean_activation
+from spinestab import cli
+from spinestab.study import paper, reproduce
+from spinestab.study.results import group_mean_activation
+from spinestab.scenario.document import load_scenario
 from test_config import SMALL_MOTION, needs_bundled, write_scenario
 
 #: Coarse rate of the end-to-end run: 10 ms steps, the 20 ms delay is 2 steps. [Hz]
@@ -131,7 +133,7 @@ def test_sweep_feedback_equals_the_integrators(tmp_path, row, gain):
     body = (SMALL_MOTION.replace("rate_hz = 20.0", "rate_hz = 200.0")
             + f"[reflex]\nenabled = true\ngain = {gain}\n[perturbation]\nenabled = true\n"
             "magnitude_Nm = 5.0\n[simulation]\nsubsteps = 2\n[sweep]\ngain = [50.0, 400.0]\n")
-    run = reproduce.run_scenario(config.load_scenario(write_scenario(tmp_path, body)))
+    run = reproduce.run_scenario(load_scenario(write_scenario(tmp_path, body)))
     sim = run.forward.run
     assert run.forward.sweep_labels == ("g50", "g400")
     assert np.abs(sim.feedback_activation).max() > 1e-3
@@ -142,14 +144,14 @@ def test_sweep_feedback_equals_the_integrators(tmp_path, row, gain):
 
 
 def test_quantity_difference():
-    q = reproduce.Quantity("k", "d", "N", 10.0, 12.5)
+    q = paper.Quantity("k", "d", "N", 10.0, 12.5)
     assert q.difference == 2.5
-    assert reproduce.Quantity("k", "d", "", "+--", "++-").difference == 1
-    assert reproduce.Quantity("k", "d", "-", None, 0.5).difference is None
+    assert paper.Quantity("k", "d", "", "+--", "++-").difference == 1
+    assert paper.Quantity("k", "d", "-", None, 0.5).difference is None
 
 
 def test_same_feedforward():
-    c1, c2, c3 = (config.load_scenario(n) for n in ("case1", "case2", "case3"))
+    c1, c2, c3 = (load_scenario(n) for n in ("case1", "case2", "case3"))
     assert reproduce.same_feedforward(c1, c2)
-    assert reproduce.same_feedforward(config.load_scenario("case1-stable"), c3)
+    assert reproduce.same_feedforward(load_scenario("case1-stable"), c3)
     assert not reproduce.same_feedforward(c1, c3)

@@ -13,14 +13,15 @@ import pytest
 from scipy.integrate import quad
 
 import spinestab as ss
-from spinestab import dynamics, kinematics
-from spinestab.muscle import muscle_state, passive_force
-from spinestab.perturbation import Perturbation, shape_value, step_average
-from spinestab.reflex import reflex_gains
-from spinestab._forward_engine import _forces, _geometry, _plant
-from spinestab.simulate import error_measures, simulate, simulate_moment
-from spinestab.static_optimization import StabilityConstraint, stable_static_optimization
-from spinestab.stability import StiffnessModel
+from spinestab.mechanics import dynamics, kinematics
+from spinestab.mechanics.muscle import muscle_state, passive_force
+from spinestab.forward.perturbation import Perturbation, shape_value, step_average
+from spinestab.forward.reflex import reflex_gains
+from spinestab.forward.engine import _forces, _geometry, _plant
+from spinestab.forward.measures import error_measures
+from spinestab.forward.simulate import simulate, simulate_moment
+from spinestab.optimize.static import StabilityConstraint, stable_static_optimization
+from spinestab.mechanics.stability import StiffnessModel
 
 RAD = np.pi / 180.0
 #: Kernel vs reference implementation: the same formulas in another order.
@@ -279,7 +280,7 @@ def test_engines_agree_on_a_3d_motion_with_per_muscle_gains_and_delays(trunk48):
 
 
 def test_missing_numba_falls_back_to_numpy_with_a_warning(trunk48, monkeypatch):
-    module = importlib.import_module("spinestab._forward_engine")
+    module = importlib.import_module("spinestab.forward.engine")
     so = ss.static_optimization(trunk48, paper_task(100))
     ref = simulate(trunk48, so, engine="numpy")
     monkeypatch.setattr(module, "_forward_kernels", None)
@@ -289,7 +290,7 @@ def test_missing_numba_falls_back_to_numpy_with_a_warning(trunk48, monkeypatch):
 
 
 def test_forward_kernels_import_only_numpy_and_numba():
-    path = Path(__file__).resolve().parents[1] / "src" / "spinestab" / "_forward_kernels.py"
+    path = Path(__file__).resolve().parents[1] / "src" / "spinestab" / "forward" / "kernels.py"
     tops = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
@@ -302,7 +303,7 @@ def test_forward_kernels_import_only_numpy_and_numba():
 def test_kernel_exp_and_spindle_power_agree_with_numpy():
     # The kernel's vectorised exp (f_L, f_P; within ~1 ulp) and Ldot^0.3 (spindle law; a
     # few ulp) against numpy's.
-    fk = pytest.importorskip("spinestab._forward_kernels")
+    fk = pytest.importorskip("spinestab.forward.kernels")
     rng = np.random.default_rng(7)
     x = np.concatenate([rng.uniform(-50.0, 50.0, 4000), rng.uniform(-1.0, 1.0, 4000),
                         [0.0, -0.0, 1e-300, -700.0, 700.0, np.log(2.0) / 2, -np.log(2.0) / 2]])
@@ -319,7 +320,7 @@ def test_kernel_exp_and_spindle_power_agree_with_numpy():
 
 
 def test_more_muscles_than_the_kernel_handles_use_the_numpy_engine(trunk48, monkeypatch):
-    fk = pytest.importorskip("spinestab._forward_kernels")
+    fk = pytest.importorskip("spinestab.forward.kernels")
     so = ss.static_optimization(trunk48, paper_task(100))
     kw = dict(reflex=reflex_gains(trunk48, gain=300.0), perturbation=Perturbation.paper())
     ref = simulate(trunk48, so, engine="numpy", **kw)

@@ -7,11 +7,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from spinestab import dynamics, kinematics, stability
-from spinestab.model import ModelSpec, MuscleSet, TrunkBody, build_model
-from spinestab.motion import Motion
-from spinestab.muscle import muscle_state
-from spinestab.problem import evaluate_motion
+from spinestab.mechanics import dynamics, kinematics, stability
+from spinestab.mechanics.model import ModelSpec, MuscleSet, TrunkBody, build_model
+from spinestab.mechanics.motion import Motion
+from spinestab.mechanics.muscle import muscle_state
+from spinestab.mechanics.problem import evaluate_motion
 
 H_FD = 1e-6            # central-difference step [rad, rad/s]
 ATOL_FD = 1e-5         # absolute error of central differences on O(100-1000) N·m/rad entries
@@ -218,7 +218,7 @@ def test_linearize_posture_matches_linearize_on_a_motion():
 def test_strong_symmetric_coactivation_stabilises_the_bundled_model_upright():
     """Paper §IV: co-activation stiffens the spine; with Bergmark stiffness (q = 10) full
     symmetric activation beats gravity at upright, zero activation does not."""
-    from spinestab.io import load_model
+    from spinestab.io.muscle_table import load_model
     model = load_model()
     st = stability.StiffnessModel(kind="bergmark", q=10.0)
     on = stability.linearize_posture(model, np.zeros(3), np.ones(model.n_muscles), stiffness=st)

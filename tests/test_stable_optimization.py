@@ -7,8 +7,8 @@ import pytest
 
 import spinestab as ss
 from spinestab.optimize.lmi import LMIQPStatus
-from spinestab.stability import StiffnessModel
-from spinestab.static_optimization import StabilityConstraint, StableStatus, stable_static_optimization
+from spinestab.mechanics.stability import StiffnessModel
+from spinestab.optimize.static import StabilityConstraint, StableStatus, stable_static_optimization
 
 RATE_HZ = 50.0            # coarse sampling keeps the test fast; each frame is independent
 MARGIN = 1.0              # [N·m/rad]
@@ -99,13 +99,13 @@ def test_eigenvalue_criterion_at_least_as_good_as_slsqp_with_eigenvalue_constrai
 
 
 def stability_terms(model, r, constraint):
-    from spinestab import stability
+    from spinestab.mechanics import stability
     body = stability.affine_terms(model, r.plain.frames, constraint.stiffness)
     return stability.state_matrix_terms(body, model.body.inertia_T)
 
 
 def test_energy_criterion_not_worse_than_slsqp_on_the_same_lmi(coarse_task):
-    from spinestab import stability
+    from spinestab.mechanics import stability
     from spinestab.optimize.slsqp import solve_eigenvalue_slsqp
 
     model, task = coarse_task

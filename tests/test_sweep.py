@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 import spinestab as ss
-from spinestab.perturbation import Perturbation
-from spinestab.reflex import reflex_gains
-from spinestab.simulate import simulate
-from spinestab.sweep import PARAMETERS, sweep
+from spinestab.forward.perturbation import Perturbation
+from spinestab.forward.reflex import reflex_gains
+from spinestab.forward.simulate import simulate
+from spinestab.forward.sweep import PARAMETERS, sweep
 
 #: Batched vs single runs: the same arithmetic on a batch axis (BLAS may group products
 #: differently), grown by the unstable open-loop trunk over 1 s.

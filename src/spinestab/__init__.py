@@ -8,20 +8,23 @@ The public API in a notebook::
     so = ss.static_optimization(model, task)
 """
 
-from spinestab.capacity import moment_capacity
+from spinestab.mechanics.capacity import moment_capacity
 from spinestab.conventions import from_clinical_deg, moment_to_clinical, to_clinical_deg
-from spinestab.dynamics import joint_load, required_muscle_moment
-from spinestab.io import InputError, load_model
-from spinestab.model import Model, ModelSpec, MuscleParameters, MuscleSet, TrunkBody, build_model
-from spinestab.motion import Motion, from_samples, point_to_point
-from spinestab.perturbation import Perturbation
-from spinestab.problem import evaluate_motion, frame_problems
-from spinestab.reflex import ReflexGains, reflex_gains
-from spinestab.simulate import SimulationResult, simulate
-from spinestab.stability import StiffnessModel, linearize, linearize_posture
-from spinestab.static_optimization import StaticOptimizationResult, static_optimization
+from spinestab.mechanics.dynamics import joint_load, required_muscle_moment
+from spinestab.errors import InputError
+from spinestab.io.muscle_table import load_model
+from spinestab.mechanics.model import (
+    Model, ModelSpec, MuscleParameters, MuscleSet, TrunkBody, build_model,
+)
+from spinestab.mechanics.motion import Motion, from_samples, point_to_point
+from spinestab.forward.perturbation import Perturbation
+from spinestab.mechanics.problem import evaluate_motion, frame_problems
+from spinestab.forward.reflex import ReflexGains, reflex_gains
+from spinestab.forward.simulate import SimulationResult, simulate
+from spinestab.mechanics.stability import StiffnessModel, linearize, linearize_posture
+from spinestab.optimize.static import StaticOptimizationResult, static_optimization
 
-__version__ = "0.1.0"
+from spinestab.version import __version__
 
 __all__ = [
     "InputError", "Model", "ModelSpec", "Motion", "MuscleParameters", "MuscleSet",

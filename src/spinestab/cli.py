@@ -24,12 +24,17 @@ from pathlib import Path
 
 import numpy as np
 
-import spinestab
-from spinestab import config, io, kinematics
+from spinestab.version import __version__
+from spinestab.mechanics import kinematics
 from spinestab.conventions import (
     CLINICAL_ANGLE_NAMES, CM2_TO_M2, MOMENT_CLINICAL_NAMES, moment_to_clinical,
 )
-from spinestab.muscle import muscle_state
+from spinestab.mechanics.muscle import muscle_state
+from spinestab.errors import InputError
+from spinestab.io.muscle_table import load_model
+from spinestab.scenario.build import build
+from spinestab.scenario.document import bundled_scenarios, load_scenario, with_motion_rate
+from spinestab.scenario.keys import MAX_RATE_HZ, MPA_TO_PA
 
 _PROG = "spinestab"
 _CM_PER_M = 100.0   # display only: moment arms are printed in cm
@@ -55,7 +60,7 @@ def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog=_PROG, parents=[debug],
                 description="3-D trunk movement about L5-S1 with Hill-type muscles: "
                             "feed-forward static optimisation of muscle activations.")
-    p.add_argument("--version", action="version", version=f"{_PROG} {spinestab.__version__}")
+    p.add_argument("--version", action="version", version=f"{_PROG} {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     run = sub.add_parser("run", parents=[debug], help="run a scenario and write a result folder",
                          description="Run a scenario (a TOML file or a bundled name such as "
@@ -130,14 +135,15 @@ class ProgressBar:
 
 
 def _run(args) -> int:
-    from spinestab import plot, reproduce, results
+    from spinestab import plot
+    from spinestab.study import reproduce, results
 
     started = _dt.datetime.now(_dt.timezone.utc)
     t0 = time.perf_counter()
-    scenario = config.load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario)
     out = args.out if args.out is not None else Path("out") / scenario.name
     if out.exists() and not args.overwrite:
-        raise io.InputError(f"output folder {str(out)!r} already exists (use --overwrite to "
+        raise InputError(f"output folder {str(out)!r} already exists (use --overwrite to "
                             "replace it)")
     run = reproduce.run_scenario(scenario, progress=ProgressBar("sweep") if sys.stderr.isatty() else None)
     result = run.result
@@ -174,10 +180,11 @@ def _run(args) -> int:
 
 
 def _reproduce(args) -> int:
-    from spinestab import plot, reproduce
+    from spinestab import plot
+    from spinestab.study import reproduce
 
-    if args.rate_hz is not None and not (np.isfinite(args.rate_hz) and 0 < args.rate_hz <= config.MAX_RATE_HZ):
-        raise io.InputError(f"--rate-hz: expected a rate in (0, {config.MAX_RATE_HZ:g}] Hz, got {args.rate_hz!r}")
+    if args.rate_hz is not None and not (np.isfinite(args.rate_hz) and 0 < args.rate_hz <= MAX_RATE_HZ):
+        raise InputError(f"--rate-hz: expected a rate in (0, {MAX_RATE_HZ:g}] Hz, got {args.rate_hz!r}")
     figures = {} if args.no_figures else {"run_figures": plot.save_figures,
                                           "qstudy_figures": plot.save_qstudy_figures,
                                           "forward_figures": plot.save_forward_figures}
@@ -193,20 +200,21 @@ def _reproduce(args) -> int:
 
 
 def _qstudy(args) -> int:
-    from spinestab import plot, qstudy
+    from spinestab import plot
+    from spinestab.study import qstudy
 
     started = _dt.datetime.now(_dt.timezone.utc)
     t0 = time.perf_counter()
-    scenario = config.load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario)
     if args.rate_hz is not None:
-        scenario = config.with_motion_rate(scenario, args.rate_hz)
+        scenario = with_motion_rate(scenario, args.rate_hz)
     if args.out.exists() and not args.overwrite:
-        raise io.InputError(f"output folder {str(args.out)!r} already exists (use --overwrite "
+        raise InputError(f"output folder {str(args.out)!r} already exists (use --overwrite "
                             "to replace it)")
     q_values = tuple(args.q) if args.q else qstudy.PAPER_Q
     if any(not (np.isfinite(q) and q > 0) for q in q_values):
-        raise io.InputError(f"--q: every Bergmark coefficient must be > 0, got {list(q_values)}")
-    model, motion, external = config.build(scenario)
+        raise InputError(f"--q: every Bergmark coefficient must be > 0, got {list(q_values)}")
+    model, motion, external = build(scenario)
     study = qstudy.qstudy(model, motion, q_values=q_values, external_moment=external)
     qstudy.write_qstudy(study, scenario, args.out, overwrite=args.overwrite,
                         figures=None if args.no_figures else plot.save_qstudy_figures,
@@ -223,7 +231,7 @@ def _qstudy(args) -> int:
 
 
 def _check_model(args) -> int:
-    model = io.load_model(args.file)
+    model = load_model(args.file)
     m = model.muscles
     geom = kinematics.muscle_geometry(m.origin_S, m.insertion_T, np.zeros((1, 3)),
                                       second_derivatives=False)
@@ -236,7 +244,7 @@ def _check_model(args) -> int:
                          optimal_length=m.optimal_length,
                          passive_slack_length=m.passive_slack_length, params=model.params)
     source = args.file or "bundled model"
-    print(f"{source}: {m.n} muscles, specific tension {model.params.specific_tension / config.MPA_TO_PA:g} MPa")
+    print(f"{source}: {m.n} muscles, specific tension {model.params.specific_tension / MPA_TO_PA:g} MPa")
     print(f"{'name':<12}{'group':<7}{'side':<5}{'PCSA_cm2':>9}{'f_max_N':>9}{'length_m':>10}"
           f"{'arm_flex_cm':>12}{'arm_latR_cm':>12}{'arm_axL_cm':>12}")
     for i, name in enumerate(m.names):
@@ -262,8 +270,8 @@ def _check_model(args) -> int:
 
 
 def _scenarios(args) -> int:
-    for name in config.bundled_scenarios():
-        print(f"{name:<14}{config.load_scenario(name).description}")
+    for name in bundled_scenarios():
+        print(f"{name:<14}{load_scenario(name).description}")
     return 0
 
 
@@ -284,10 +292,10 @@ def main(argv: list[str] | None = None) -> int:
     debug = getattr(args, "debug", False)
     try:
         return _COMMANDS[args.command](args)
-    except (io.InputError, OSError) as exc:
+    except (InputError, OSError) as exc:
         if debug:
             raise
-        _error(str(exc) if isinstance(exc, io.InputError) else f"{exc.strerror or exc}: {exc.filename}")
+        _error(str(exc) if isinstance(exc, InputError) else f"{exc.strerror or exc}: {exc.filename}")
         return 2
     except Exception as exc:  # anything else is a bug: one line, traceback under --debug
         if debug:

@@ -22,7 +22,7 @@ lumbar joints. By the right-hand rule:
 
 Moments and angular velocities are vectors with components on the X, Y, Z axes (in this
 order) of the frame that is named: "body frame" means T. A positive moment about Z is
-extensor. Body angular velocity ``W = E(q) @ qdot`` (see :func:`spinestab.kinematics`),
+extensor. Body angular velocity ``W = E(q) @ qdot`` (see :func:`spinestab.mechanics.kinematics`),
 and the paper's B is ``E^-1``.
 
 Clinical sign conventions (flexion positive, degrees) appear only at the edges (scenario

@@ -17,12 +17,12 @@ Figures
 ``stability``   stability measures over time: max Re eig(A) and lambda_min of the q-form
                 stiffness (the energy criterion), unconstrained next to constrained.
 
-For a stability-constrained run (:class:`~spinestab.static_optimization.StableOptimizationResult`)
+For a stability-constrained run (:class:`~spinestab.optimize.static.StableOptimizationResult`)
 ``activation``, ``force`` and ``joint_load`` show both solutions (paper Fig. 3 a-d,
 Fig. 4 a-d) and ``coactivation`` adds the activation the constraint added, by group.
-:func:`fig8_figure` and :func:`table2_figure` draw the q study (:mod:`spinestab.qstudy`).
+:func:`fig8_figure` and :func:`table2_figure` draw the q study (:mod:`spinestab.study.qstudy`).
 
-A run with a forward simulation (:class:`~spinestab.results.ForwardOutput`) adds
+A run with a forward simulation (:class:`~spinestab.study.results.ForwardOutput`) adds
 ``forward`` (errors and feedback activation of the run), with a sweep ``fig5_errors``
 (paper Fig. 5: errors over time for each run, mean and final errors against g) and
 ``fig6_feedback`` (Fig. 6: IL and RA feedback activation for each g), and in a constrained
@@ -42,15 +42,14 @@ from matplotlib.figure import Figure
 from spinestab.conventions import (
     CLINICAL_ANGLE_NAMES, MOMENT_CLINICAL_NAMES, moment_to_clinical, to_clinical_deg,
 )
-from spinestab.model import Model
-from spinestab.qstudy import QStudyResult
-from spinestab.conventions import RAD_TO_DEG
-from spinestab.results import (
+from spinestab.mechanics.model import Model
+from spinestab.study.qstudy import QStudyResult
+from spinestab.study.results import (
     ForwardOutput, RunResult, StabilityAnalysis, group_mean_activation, measures_to_report,
     stability_analysis,
 )
-from spinestab.simulate import SimulationResult
-from spinestab.static_optimization import StableOptimizationResult, StaticOptimizationResult
+from spinestab.forward.simulate import SimulationResult
+from spinestab.optimize.static import StableOptimizationResult, StaticOptimizationResult
 
 #: Flexor and extensor groups of paper Fig. 3; PL, QL and PS are added to the extensor
 #: panel when ``include_minor`` is true.
@@ -132,7 +131,7 @@ def group_activation(model: Model, activation: np.ndarray, group: str) -> np.nda
 
 def _upright_flexor(model: Model) -> np.ndarray:
     """(m,) bool: muscles whose upright moment arm is flexor (clinical flexion > 0)."""
-    from spinestab import kinematics
+    from spinestab.mechanics import kinematics
 
     q0 = np.zeros((1, 3))
     geom = kinematics.muscle_geometry(model.muscles.origin_S, model.muscles.insertion_T, q0,
@@ -392,7 +391,7 @@ def save_figures(result: RunResult, folder: str | os.PathLike, *,
 
     A plain result gets :data:`FIGURES`, a stability-constrained one ``kinematics`` and
     :data:`STABLE_FIGURES`; both get ``stability`` from ``analysis`` (default:
-    :func:`spinestab.results.stability_analysis` with curve stiffness and all terms), and
+    :func:`spinestab.study.results.stability_analysis` with curve stiffness and all terms), and
     with ``forward`` those of :func:`save_forward_figures`.
     """
     folder = Path(folder)

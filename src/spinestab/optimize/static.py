@@ -16,17 +16,14 @@ from enum import IntEnum
 
 import numpy as np
 
-from spinestab import dynamics
+from spinestab.mechanics import dynamics
 from spinestab.conventions import MOMENT_CLINICAL_NAMES, MOMENT_CLINICAL_SIGN
-from spinestab.model import Model
-from spinestab.motion import Motion
+from spinestab.errors import InfeasibleFramesError
+from spinestab.mechanics.model import Model
+from spinestab.mechanics.motion import Motion
 from spinestab.optimize.qp import BoxQPResult, QPStatus, solve_box_qp
-from spinestab.problem import FrameProblems, MotionFrames, evaluate_motion, frame_problems
-from spinestab.stability import StiffnessModel
-
-
-class InfeasibleFramesError(RuntimeError):
-    """Raised under ``strict=True`` when some frame has no feasible activation."""
+from spinestab.mechanics.problem import FrameProblems, MotionFrames, evaluate_motion, frame_problems
+from spinestab.mechanics.stability import StiffnessModel
 
 
 @dataclass(frozen=True)
@@ -36,12 +33,12 @@ class StaticOptimizationResult:
     Attributes
     ----------
     model : the model used.
-    frames : :class:`~spinestab.problem.MotionFrames` (motion, geometry, muscle terms).
-    problems : :class:`~spinestab.problem.FrameProblems` (A_eq, b_eq).
+    frames : :class:`~spinestab.mechanics.problem.MotionFrames` (motion, geometry, muscle terms).
+    problems : :class:`~spinestab.mechanics.problem.FrameProblems` (A_eq, b_eq).
     solution : :class:`~spinestab.optimize.qp.BoxQPResult` (status, residuals, multipliers).
     activation : (n, m) [-]
     active_force, passive_force, force : (n, m) [N]
-    joint_load : :class:`~spinestab.dynamics.JointLoad` at L5-S1.
+    joint_load : :class:`~spinestab.mechanics.dynamics.JointLoad` at L5-S1.
     """
 
     model: Model
@@ -160,7 +157,7 @@ class StabilityConstraint:
     damping_margin : required smallest eigenvalue of the q-form damping ``V'(a)``
         [N·m·s/rad]; with it positive the Kelvin-Tait-Chetaev theorem makes the energy
         criterion equivalent to the paper's ``max Re eig(A) < 0`` wherever ``E^T K`` is
-        symmetric (see :mod:`spinestab.stability`). None: no damping requirement.
+        symmetric (see :mod:`spinestab.mechanics.stability`). None: no damping requirement.
     stiffness : how muscle stiffness is computed (curves or Bergmark q F / L; geometric and
         velocity terms).
     """
@@ -214,7 +211,7 @@ class StableOptimizationResult:
     best_margin : (n,) where the energy LMI is infeasible, the largest stiffness margin reachable
         [N·m/rad] (NaN elsewhere).
     coactivation : (n, m) ``a_stable - a_plain``: what the constraint added per muscle.
-    plain_stability, stable_stability : :class:`~spinestab.stability.Linearization` of
+    plain_stability, stable_stability : :class:`~spinestab.mechanics.stability.Linearization` of
         each solution (eigenvalues of A, energy criterion).
     """
 
@@ -269,7 +266,7 @@ def stable_static_optimization(model: Model, motion: Motion, *,
     more damping) are refined by SLSQP on the eigenvalue constraint from the LMI solution
     and marked LOCAL when that succeeds.
     """
-    from spinestab import stability
+    from spinestab.mechanics import stability
     from spinestab.optimize.lmi import LMIQPStatus, solve_lmi_qp
 
     plain = static_optimization(model, motion, external_moment=external_moment)
@@ -323,7 +320,7 @@ def _eigenvalue_refinement(model, frames, problems, plain, body_terms, constrain
       to SLSQP on max Re eig(A) from the plain solution or the LMI point: LOCAL when it
       succeeds, NOT_CONVERGED (or INFEASIBLE where the criteria coincide) when not.
     """
-    from spinestab import stability
+    from spinestab.mechanics import stability
     from spinestab.optimize.slsqp import solve_eigenvalue_slsqp
 
     a, status = a.copy(), status.copy()

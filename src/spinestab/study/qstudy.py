@@ -43,18 +43,19 @@ from pathlib import Path
 
 import numpy as np
 
-import spinestab
-from spinestab import io, stability
-from spinestab.config import Scenario, scenario_to_toml
+from spinestab.version import __version__
+from spinestab.mechanics import stability
+from spinestab.scenario.document import Scenario, scenario_to_toml
 from spinestab.conventions import to_clinical_deg
-from spinestab.results import group_mean_activation
-from spinestab.model import Model
-from spinestab.motion import Motion
-from spinestab.stability import StiffnessModel
-from spinestab.static_optimization import (
+from spinestab.study.results import group_mean_activation
+from spinestab.mechanics.model import Model
+from spinestab.mechanics.motion import Motion
+from spinestab.mechanics.stability import StiffnessModel
+from spinestab.optimize.static import (
     StabilityConstraint, StableOptimizationResult, StableStatus, StaticOptimizationResult,
     stable_static_optimization, static_optimization,
 )
+from spinestab.io.folders import atomic_directory, write_table
 
 #: Bergmark coefficients of the paper's Table II. [-]
 PAPER_Q = (2.0, 4.0, 5.0, 6.0, 7.0, 8.0, 10.0)
@@ -98,11 +99,11 @@ class QStudyResult:
     ----------
     q_values : Bergmark coefficients of the tables. [-]
     percents : percents of the flexion of the tables.
-    plain : the unconstrained :class:`~spinestab.static_optimization.StaticOptimizationResult`.
+    plain : the unconstrained :class:`~spinestab.optimize.static.StaticOptimizationResult`.
     max_real : (n_q, n_frames) max Re eig(A) of ``plain``, printed eq. 5. [1/s]
     max_real_geometric : (n_q, n_frames) the same with the geometric term. [1/s]
     coactivation_q : the q of the constrained solutions.
-    stable : one :class:`~spinestab.static_optimization.StableOptimizationResult` per
+    stable : one :class:`~spinestab.optimize.static.StableOptimizationResult` per
         ``coactivation_q``.
     """
 
@@ -152,7 +153,7 @@ def qstudy(model: Model, motion: Motion, *, q_values=PAPER_Q, percents=PAPER_PER
     coactivation_q : Bergmark coefficients of the constrained solutions (default:
         ``q_values``); the constrained solve is the slow part, most of all for q values
         where some frames are infeasible.
-    external_moment : as in :func:`~spinestab.static_optimization.static_optimization`. [N·m]
+    external_moment : as in :func:`~spinestab.optimize.static.static_optimization`. [N·m]
     """
     q_values = tuple(float(q) for q in q_values)
     coactivation_q = q_values if coactivation_q is None else tuple(float(q) for q in coactivation_q)
@@ -346,17 +347,17 @@ def write_qstudy(study: QStudyResult, scenario: Scenario, out_dir: str | os.Path
     :func:`spinestab.plot.save_qstudy_figures`), or None.
     """
     started_utc = started_utc or _dt.datetime.now(_dt.timezone.utc)
-    with io.atomic_directory(out_dir, overwrite=overwrite) as tmp:
+    with atomic_directory(out_dir, overwrite=overwrite) as tmp:
         (tmp / "scenario.toml").write_text(scenario_to_toml(scenario), encoding="utf-8")
         _write_rows(tmp / "table2.csv", table_rows(study))
         (tmp / "table2.md").write_text(qstudy_markdown(study), encoding="utf-8")
         _write_rows(tmp / "sign_pattern.csv", sign_summary(study))
         _write_rows(tmp / "coactivation.csv", coactivation_summary(study))
         _write_rows(tmp / "status.csv", _status_rows(study))
-        io.write_table(tmp / "fig8_activation.csv", _fig8_columns(study))
+        write_table(tmp / "fig8_activation.csv", _fig8_columns(study))
         if figures is not None:
             figures(study, tmp / "figures")
-        meta = {"spinestab_version": spinestab.__version__, "numpy_version": np.__version__,
+        meta = {"spinestab_version": __version__, "numpy_version": np.__version__,
                 "started_utc": started_utc.astimezone(_dt.timezone.utc).isoformat(timespec="seconds"),
                 "wall_time_s": (_dt.datetime.now(_dt.timezone.utc) - started_utc).total_seconds(),
                 "scenario": scenario.name, "n_frames": int(study.plain.motion.n_frames),

@@ -1,6 +1,6 @@
 """Scenario tables of the feedback process: reflex, perturbation, simulation and sweep,
 and :func:`build_forward`, which turns them into the arguments of
-:func:`spinestab.simulate.simulate` and :func:`spinestab.sweep.sweep`."""
+:func:`spinestab.forward.simulate.simulate` and :func:`spinestab.forward.sweep.sweep`."""
 
 from __future__ import annotations
 
@@ -11,19 +11,16 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from spinestab import motion as motion_mod
-from spinestab import perturbation as perturbation_mod, reflex as reflex_mod
-from spinestab.conventions import (
-    MS_TO_S,
-)
-from spinestab.io import InputError
-from spinestab.model import Model
-from spinestab.simulate import INTERPOLATIONS
-from spinestab.scenario_keys import _NON_NEGATIVE, _POSITIVE, _Named, _Range, _items, _key
-from spinestab.scenario_sections import _clinical_to_axes
+from spinestab.forward import perturbation as perturbation_mod, reflex as reflex_mod
+from spinestab.conventions import MS_TO_S
+from spinestab.errors import InputError
+from spinestab.mechanics.model import Model
+from spinestab.forward.simulate import INTERPOLATIONS
+from spinestab.scenario.keys import _NON_NEGATIVE, _POSITIVE, _Named, _Range, _items, _key
+from spinestab.scenario.sections import _clinical_to_axes
 
 if TYPE_CHECKING:
-    from spinestab.config import Scenario
+    pass
 
 MAX_SWEEP_RUNS = 1000
 _SWEEP_DOC = "values; omitted: the single value of the scenario"
@@ -44,7 +41,7 @@ class ReflexOverride:
 
 @dataclass(frozen=True)
 class ReflexSection:
-    """``[reflex]``: delayed spindle feedback (paper eq. 3; :mod:`spinestab.reflex`)."""
+    """``[reflex]``: delayed spindle feedback (paper eq. 3; :mod:`spinestab.forward.reflex`)."""
 
     enabled: bool = _key(False, kind="bool", doc="add the spindle feedback to the forward run")
     gain: float = _key(reflex_mod.PAPER_GAIN, kind="float", unit="-", check=_NON_NEGATIVE,
@@ -62,7 +59,7 @@ class ReflexSection:
                          doc="overrides by muscle name, applied after the groups")
 
     def gains(self, model: Model, *, pattern: bool = False) -> reflex_mod.ReflexGains:
-        """Per-muscle :class:`~spinestab.reflex.ReflexGains` (SI), whether or not enabled.
+        """Per-muscle :class:`~spinestab.forward.reflex.ReflexGains` (SI), whether or not enabled.
 
         With ``pattern``, every gain is divided by the global ``gain`` (a sweep multiplies
         this pattern by its gain values, so group and muscle gains keep their ratio).
@@ -121,7 +118,7 @@ class ClinicalDirection:
 @dataclass(frozen=True)
 class PerturbationSection:
     """``[perturbation]``: a moment pulse on the trunk in the forward run only
-    (:class:`~spinestab.perturbation.Perturbation`; default the paper's Case 2 pulse)."""
+    (:class:`~spinestab.forward.perturbation.Perturbation`; default the paper's Case 2 pulse)."""
 
     enabled: bool = _key(False, kind="bool", doc="apply the pulse in the forward run")
     magnitude_Nm: float = _key(30.0, kind="float", unit="N·m", check=_NON_NEGATIVE,
@@ -145,7 +142,7 @@ class PerturbationSection:
         return self
 
     def perturbation(self, *, magnitude: float | None = None) -> perturbation_mod.Perturbation:
-        """The SI :class:`~spinestab.perturbation.Perturbation` (``magnitude`` [N·m] replaces
+        """The SI :class:`~spinestab.forward.perturbation.Perturbation` (``magnitude`` [N·m] replaces
         ``magnitude_Nm``)."""
         return perturbation_mod.Perturbation(
             magnitude=self.magnitude_Nm if magnitude is None else magnitude,
@@ -155,7 +152,7 @@ class PerturbationSection:
 
 @dataclass(frozen=True)
 class SimulationSection:
-    """``[simulation]``: the forward integrator (:func:`spinestab.simulate.simulate`)."""
+    """``[simulation]``: the forward integrator (:func:`spinestab.forward.simulate.simulate`)."""
 
     substeps: int = _key(1, kind="int", unit="-", check=_Range(1.0),
                          doc="RK4 steps per motion sample interval")
@@ -165,7 +162,7 @@ class SimulationSection:
 
 @dataclass(frozen=True)
 class SweepSection:
-    """``[sweep]``: forward runs over lists of values (:func:`spinestab.sweep.sweep`)."""
+    """``[sweep]``: forward runs over lists of values (:func:`spinestab.forward.sweep.sweep`)."""
 
     gain: tuple | None = _key(None, kind="float_list", unit="-", check=_NON_NEGATIVE,
                               doc=f"spindle gain g {_SWEEP_DOC}")
@@ -204,78 +201,3 @@ class SweepSection:
             raise InputError(f"{where}: {n} runs exceed the limit of {MAX_SWEEP_RUNS}; "
                              "shorten the lists")
         return self
-
-
-@dataclass(frozen=True)
-class ForwardSetup:
-    """SI inputs of a scenario's forward simulation (from :func:`build_forward`).
-
-    Attributes
-    ----------
-    reflex : :class:`~spinestab.reflex.ReflexGains` of the run, or None (``[reflex]``
-        disabled: open loop).
-    perturbation : :class:`~spinestab.perturbation.Perturbation`, or None.
-    substeps, interpolation : integrator options of ``[simulation]``.
-    sweep : keyword arguments of :func:`spinestab.sweep.sweep` (SI) when ``[sweep]`` has a
-        list, else None.
-    """
-
-    reflex: reflex_mod.ReflexGains | None
-    perturbation: perturbation_mod.Perturbation | None
-    substeps: int
-    interpolation: str
-    sweep: dict | None
-
-
-def _sweep_kwargs(scenario: "Scenario", model: Model) -> dict:
-    sw, rx, pt = scenario.sweep, scenario.reflex, scenario.perturbation
-    if sw.delay_ms is not None and rx.delay_overridden():
-        raise InputError("sweep.delay_ms: the sweep sets one delay for every muscle, so it "
-                         "cannot be combined with per-group or per-muscle delay_ms in [reflex]")
-    if sw.delay_ms is None and rx.delay_overridden():
-        raise InputError("sweep: per-group or per-muscle delay_ms in [reflex] cannot be used in "
-                         "a sweep (it sets one delay for every muscle); remove them")
-
-    def values(key, single, scale=1.0):
-        given = getattr(sw, key)
-        return [v * scale for v in (given if given is not None else (single,))]
-
-    return {"gain": values("gain", rx.gain if rx.enabled else 0.0),
-            "delay": values("delay_ms", rx.delay_ms, MS_TO_S),
-            "perturbation_magnitude": values("perturbation_magnitude_Nm",
-                                             pt.magnitude_Nm if pt.enabled else 0.0),
-            "perturbation_onset": values("perturbation_onset_s", pt.onset_s),
-            "perturbation_duration": values("perturbation_duration_s", pt.duration_s),
-            "perturbation": pt.perturbation(), "reflex": rx.gains(model, pattern=True),
-            "grid": sw.grid, "substeps": scenario.simulation.substeps,
-            "interpolation": scenario.simulation.interpolation}
-
-
-def build_forward(scenario: "Scenario", model: Model, motion: motion_mod.Motion) -> ForwardSetup | None:
-    """SI inputs of the forward simulation, or None when the scenario has none
-    (:attr:`Scenario.forward_enabled`).
-
-    Raises
-    ------
-    InputError
-        Unknown group or muscle names in ``[reflex]``, a delay shorter than one integration
-        step, or a sweep that cannot be built (see :class:`SweepSection`).
-    """
-    if not scenario.forward_enabled:
-        return None
-    rx = scenario.reflex
-    dt = float(motion.time[1] - motion.time[0]) if motion.n_frames > 1 else math.inf
-    step_ms = dt / scenario.simulation.substeps / MS_TO_S
-    gains = rx.gains(model)
-    delays_ms = list(gains.delay / MS_TO_S) + list(scenario.sweep.delay_ms or ())
-    if rx.enabled or scenario.sweep.active:
-        shortest = min(delays_ms)
-        if shortest < step_ms * (1.0 - 1e-9):
-            raise InputError(f"reflex: a delay of {shortest:g} ms is shorter than one integration "
-                             f"step ({step_ms:g} ms = 1 / motion.rate_hz / simulation.substeps); "
-                             "raise simulation.substeps or motion.rate_hz")
-    return ForwardSetup(
-        reflex=gains if rx.enabled else None,
-        perturbation=scenario.perturbation.perturbation() if scenario.perturbation.enabled else None,
-        substeps=scenario.simulation.substeps, interpolation=scenario.simulation.interpolation,
-        sweep=_sweep_kwargs(scenario, model) if scenario.sweep.active else None)

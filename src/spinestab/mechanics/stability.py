@@ -51,10 +51,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab import dynamics, kinematics
+from spinestab.mechanics import dynamics, kinematics
 from spinestab.conventions import GRAVITY, GRAVITY_DIRECTION_S
-from spinestab.model import Model
-from spinestab.problem import MotionFrames
+from spinestab.mechanics.model import Model
+from spinestab.mechanics.problem import MotionFrames
 
 
 @dataclass(frozen=True)
@@ -316,8 +316,8 @@ def linearize_posture(model: Model, q, activation, *, qd=None,
     q : (n, 3) or (3,)  postures [rad]; qd : same shape, angle rates [rad/s] (default rest).
     activation : (n, m) or (m,)  muscle activations [-].
     """
-    from spinestab.motion import Motion
-    from spinestab.problem import evaluate_motion
+    from spinestab.mechanics.motion import Motion
+    from spinestab.mechanics.problem import evaluate_motion
 
     q = np.atleast_2d(np.asarray(q, dtype=float))
     n = q.shape[0]

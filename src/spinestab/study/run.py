@@ -1,5 +1,5 @@
 """Running one scenario: its feed-forward solution and, when it asks for them, its forward
-runs and parameter sweep (used by ``spinestab run`` and :func:`spinestab.reproduce.reproduce`)."""
+runs and parameter sweep (used by ``spinestab run`` and :func:`spinestab.study.reproduce.reproduce`)."""
 
 from __future__ import annotations
 
@@ -8,18 +8,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab import config
-from spinestab.kinematics import muscle_geometry
-from spinestab.reflex import spindle_rate
-from spinestab.results import (
+from spinestab.mechanics.kinematics import muscle_geometry
+from spinestab.forward.reflex import spindle_rate
+from spinestab.study.results import (
     ForwardOutput, RunResult, group_mean_activation, main_solution, sweep_labels,
 )
-from spinestab.simulate import simulate
-from spinestab.static_optimization import (
+from spinestab.forward.simulate import simulate
+from spinestab.optimize.static import (
     StableOptimizationResult, StaticOptimizationResult, stable_static_optimization,
     static_optimization,
 )
-from spinestab.sweep import SweepResult, sweep
+from spinestab.forward.sweep import SweepResult, sweep
+from spinestab.scenario.build import build, build_forward
+from spinestab.scenario.document import Scenario
 
 _FEEDFORWARD_TABLES = ("model", "trunk", "muscle", "motion", "external", "optimization",
                        "stability")
@@ -31,7 +32,7 @@ _FEEDFORWARD_TABLES = ("model", "trunk", "muscle", "motion", "external", "optimi
 class ScenarioRun:
     """A scenario run: its feed-forward result and its forward simulations (or None)."""
 
-    scenario: config.Scenario
+    scenario: Scenario
     result: RunResult
     forward: ForwardOutput | None
 
@@ -41,7 +42,7 @@ class ScenarioRun:
         return self.result.feasible and (self.forward is None or self.forward.finite)
 
 
-def same_feedforward(a: config.Scenario, b: config.Scenario) -> bool:
+def same_feedforward(a: Scenario, b: Scenario) -> bool:
     """True when both scenarios pose the same feed-forward problem."""
     return all(getattr(a, k) == getattr(b, k) for k in _FEEDFORWARD_TABLES)
 
@@ -77,16 +78,16 @@ def sweep_feedback(model, feedforward: StaticOptimizationResult, res: SweepResul
     return out
 
 
-def run_scenario(scenario: config.Scenario, *, feedforward: RunResult | None = None,
+def run_scenario(scenario: Scenario, *, feedforward: RunResult | None = None,
                  progress: Callable[[int, int], None] | None = None) -> ScenarioRun:
     """Feed-forward solution of ``scenario`` and, when it asks for them, its forward runs.
 
     ``feedforward`` is a result of the same feed-forward problem to reuse (see
     :func:`same_feedforward`); otherwise it is solved here. ``progress(done, total)`` is
-    passed to :func:`spinestab.sweep.sweep` for a parameter sweep.
+    passed to :func:`spinestab.forward.sweep.sweep` for a parameter sweep.
     """
-    model, motion, external = config.build(scenario)
-    setup = config.build_forward(scenario, model, motion)
+    model, motion, external = build(scenario)
+    setup = build_forward(scenario, model, motion)
     if feedforward is None:
         if scenario.stability.enabled:
             feedforward = stable_static_optimization(

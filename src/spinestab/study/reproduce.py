@@ -19,9 +19,9 @@ Choices
 * Case 2 and Case 3 reuse the feed-forward solutions of Case 1 (plain) and Case 1 with
   the constraint when their scenarios describe the same feed-forward problem.
 * Numbers read off the paper's text (NOTES §8) are compared with the quantities of
-  :mod:`spinestab.paper_comparison` (e.g. the force of a muscle group is the summed
+  :mod:`spinestab.study.paper` (e.g. the force of a muscle group is the summed
   tension of its right-side fascicles, since the paper's groups are one muscle per side);
-  one scenario is run by :func:`spinestab.scenario_run.run_scenario`.
+  one scenario is run by :func:`spinestab.study.run.run_scenario`.
 """
 
 from __future__ import annotations
@@ -36,70 +36,35 @@ import sys
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 
-from spinestab import config, io, qstudy as qstudy_mod
-from spinestab.results import (
-    write_run,
-)
-from spinestab.static_optimization import (
-    StableOptimizationResult,
-)
-from spinestab.paper_comparison import (  # re-exported
-    Quantity, _quantities, report_markdown, summary_dict,
-)
-from spinestab.scenario_run import ScenarioRun, run_scenario, same_feedforward  # re-exported
+from spinestab.study import qstudy as qstudy_mod
+from spinestab.study.results import write_run
+from spinestab.optimize.static import StableOptimizationResult
+from spinestab.study.paper import ReproduceResult, StageOutcome, _quantities, report_markdown, summary_dict
+from spinestab.study.run import ScenarioRun, run_scenario, same_feedforward
+from spinestab.errors import InputError
+from spinestab.io.folders import atomic_directory
+from spinestab.scenario.build import build
+from spinestab.scenario.document import Scenario, load_scenario, with_motion_rate
 
-
-__all__ = ["Quantity", "ReproduceResult", "STAGES", "QSTUDY_RATE_HZ", "ScenarioRun", "StageOutcome", "report_markdown", "reproduce", "run_scenario", "same_feedforward", "summary_dict"]
 
 #: Rate of the q study's motion (see the module docstring). [Hz]
 QSTUDY_RATE_HZ = 100.0
 #: Stages of :func:`reproduce`, in order: (folder, bundled scenario).
 STAGES = (("case1", "case1"), ("case1-stable", "case1-stable"), ("qstudy", "case1"),
           ("case2", "case2"), ("case3", "case3"))
-#: An overshoot below this is not counted when finding where overshoot starts. [deg]
 
-
-# --------------------------------------------------------------------------- the paper
-
-@dataclass(frozen=True)
-class StageOutcome:
-    """How one stage of :func:`reproduce` went: ``ok`` is false when it raised or when its
-    result is not numerically sound (frames not solved, non-finite trajectories)."""
-
-    name: str
-    ok: bool
-    message: str
-    wall_time_s: float
-    rate_hz: float | None
-
-
-@dataclass(frozen=True)
-class ReproduceResult:
-    """What :func:`reproduce` wrote: the folder, the stages and the compared numbers."""
-
-    path: Path
-    stages: tuple[StageOutcome, ...]
-    quantities: tuple[Quantity, ...]
-    wall_time_s: float
-
-    @property
-    def ok(self) -> bool:
-        return all(s.ok for s in self.stages)
-
-
-def _scenarios(rate_hz: float | None) -> dict[str, config.Scenario]:
+def _scenarios(rate_hz: float | None) -> dict[str, Scenario]:
     out = {}
     for folder, name in STAGES:
-        s = config.load_scenario(name)
+        s = load_scenario(name)
         rate = rate_hz if rate_hz is not None else s.motion.rate_hz
         if folder == "qstudy":
             rate = min(rate, QSTUDY_RATE_HZ)
         if rate != s.motion.rate_hz:
-            s = config.with_motion_rate(s, rate)
+            s = with_motion_rate(s, rate)
         out[folder] = s
     return out
 
@@ -232,7 +197,7 @@ def _run_stages(tmp: Path, scenarios: dict, figures: dict, progress):
             t0 = time.perf_counter()
             try:
                 if folder == "qstudy":
-                    model, motion, external = config.build(scenario)
+                    model, motion, external = build(scenario)
                     study = qstudy_mod.qstudy(model, motion, external_moment=external)
                     qstudy_mod.write_qstudy(study, scenario, tmp / folder,
                                             figures=drawing.defer(figures["qstudy"]))
@@ -276,8 +241,8 @@ def reproduce(out_dir: str | os.PathLike, *, overwrite: bool = False, rate_hz: f
     rate_hz : sample every motion at this rate instead of the scenarios' own (quick checks;
         the q study runs at the smaller of this and :data:`QSTUDY_RATE_HZ`). [Hz]
     run_figures, qstudy_figures, forward_figures : figure writers of a run (passed to
-        :func:`spinestab.results.write_run`), of the q study (to
-        :func:`spinestab.qstudy.write_qstudy`) and of a forward run
+        :func:`spinestab.study.results.write_run`), of the q study (to
+        :func:`spinestab.study.qstudy.write_qstudy`) and of a forward run
         (``(forward, folder)``; Cases 2 and 3 get only these, their feed-forward figures
         being those of Case 1); the CLI passes those of :mod:`spinestab.plot`. None: no
         figures.
@@ -297,10 +262,10 @@ def reproduce(out_dir: str | os.PathLike, *, overwrite: bool = False, rate_hz: f
     t0 = time.perf_counter()
     out = Path(out_dir)
     if out.exists() and not overwrite:
-        raise io.InputError(f"output folder {str(out)!r} already exists (use --overwrite to "
+        raise InputError(f"output folder {str(out)!r} already exists (use --overwrite to "
                             "replace it)")
     scenarios = _scenarios(rate_hz)
-    with io.atomic_directory(out, overwrite=overwrite) as tmp:
+    with atomic_directory(out, overwrite=overwrite) as tmp:
         figures = {"run": run_figures, "qstudy": qstudy_figures,
                    "forward": _forward_only(forward_figures)}
         runs, study, stages = _run_stages(tmp, scenarios, figures, progress)

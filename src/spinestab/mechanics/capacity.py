@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab.model import Model
-from spinestab.motion import Motion
-from spinestab.problem import evaluate_motion
+from spinestab.mechanics.model import Model
+from spinestab.mechanics.motion import Motion
+from spinestab.mechanics.problem import evaluate_motion
 
 
 @dataclass(frozen=True)

@@ -6,11 +6,11 @@ The feedback process of the paper (§II.E, Fig. 1). From the feed-forward activa
 .. math::
     J \\dot W = -W \\times J W + \\tau_m(q, \\dot q, a) + \\tau_g(q) + \\tau_{ext}(t) + \\tau_p(t, q)
 
-(paper eq. 1; :func:`spinestab.dynamics.generalised_acceleration`) with the muscle moment
+(paper eq. 1; :func:`spinestab.mechanics.dynamics.generalised_acceleration`) with the muscle moment
 from the *actual* lengths and velocities (paper eqs. 2 and 4), the total activation
 ``a = clip(a_ff + c r(t - tau), 0, 1)`` and the spindle rate ``r`` of paper eq. 3
-(:mod:`spinestab.reflex`). ``tau_ext`` is the external moment the feed-forward was planned
-with and ``tau_p`` the perturbation (:mod:`spinestab.perturbation`), which the feed-forward
+(:mod:`spinestab.forward.reflex`). ``tau_ext`` is the external moment the feed-forward was planned
+with and ``tau_p`` the perturbation (:mod:`spinestab.forward.perturbation`), which the feed-forward
 does not know about.
 
 Discretisation
@@ -20,7 +20,7 @@ Discretisation
 * Spindle rates are computed at the step points ``t_k`` from the state there and stored in a
   ring buffer. The delayed rate needed at a stage time ``t_k + theta h`` (theta = 0, 1/2, 1)
   is read from the buffer by linear interpolation between step points
-  (:func:`spinestab.reflex.delay_taps`); when ``tau`` is a whole number of steps, the value
+  (:func:`spinestab.forward.reflex.delay_taps`); when ``tau`` is a whole number of steps, the value
   used at every step point is the stored rate ``tau`` earlier, bit for bit. Rates before
   the start are 0 (the trunk at rest on its desired posture). ``tau >= h`` is required.
 * Feed-forward activations and the planned external moment between motion samples: linear
@@ -28,7 +28,7 @@ Discretisation
   lengths ``l_d`` at sub-steps come from the desired posture interpolated by cubic Hermite
   polynomials on (q, qdot).
 * The perturbation is held constant over each step at its exact step average, so that its
-  impulse is exact for any step (:func:`spinestab.perturbation.step_average`).
+  impulse is exact for any step (:func:`spinestab.forward.perturbation.step_average`).
 
 With no perturbation and ``g = 0``, the forward run departs from the desired trajectory
 only through the discretisation of ``a_ff`` between samples and round-off; the open-loop
@@ -48,19 +48,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab import dynamics
-from spinestab.conventions import RAD_TO_DEG
-from spinestab.kinematics import muscle_geometry
-from spinestab.model import Model
-from spinestab.perturbation import Perturbation
-from spinestab.reflex import ReflexGains, no_reflex
-from spinestab.static_optimization import StaticOptimizationResult
-from spinestab._forward_engine import (  # ENGINES re-exported
+from spinestab.mechanics import dynamics
+from spinestab.mechanics.kinematics import muscle_geometry
+from spinestab.mechanics.model import Model
+from spinestab.forward.perturbation import Perturbation
+from spinestab.forward.reflex import ReflexGains, no_reflex
+from spinestab.optimize.static import StaticOptimizationResult
+from spinestab.forward.measures import error_measures, measures_in_degrees
+from spinestab.forward.engine import (
     ENGINES, _Batch, _Schedule, _engine, _integrate, _integrate_numba, _plant,
 )
 
-__all__ = ["ENGINES", "INTERPOLATIONS", "OVERSHOOT_REFERENCE", "SimulationResult", "error_measures",
-           "measures_in_degrees", "simulate", "simulate_moment"]
+__all__ = ["ENGINES", "INTERPOLATIONS", "SimulationResult", "simulate", "simulate_moment"]
 
 INTERPOLATIONS = ("linear", "zoh")
 
@@ -138,7 +137,7 @@ def _schedule(model: Model, feedforward: StaticOptimizationResult, substeps: int
 def _single_batch(model: Model, reflex: ReflexGains | None, perturbation: Perturbation | None) -> _Batch:
     reflex = no_reflex(model) if reflex is None else reflex
     if not isinstance(reflex, ReflexGains):
-        raise TypeError(f"reflex must be ReflexGains (see spinestab.reflex.reflex_gains), got "
+        raise TypeError(f"reflex must be ReflexGains (see spinestab.forward.reflex.reflex_gains), got "
                         f"{type(reflex).__name__}")
     if reflex.gain.shape != (model.n_muscles,):
         raise ValueError(f"reflex has {reflex.gain.shape[0]} muscles, the model {model.n_muscles}")
@@ -152,55 +151,6 @@ def _single_batch(model: Model, reflex: ReflexGains | None, perturbation: Pertur
                   pert_shape=p.shape, pert_frame=p.frame)
 
 
-def measures_in_degrees(measures: dict) -> dict:
-    """:func:`error_measures` (rad, rad/s) in degrees with unit-suffixed keys:
-    ``end_position_error_deg``, ``end_velocity_error_deg_per_s``, ``overshoot_deg``, ..."""
-    return {k + ("_deg_per_s" if "velocity" in k else "_deg"): v * RAD_TO_DEG
-            for k, v in measures.items()}
-
-
-#: Error norm that marks the first swing, the reference of the overshoot measure. [rad]
-OVERSHOOT_REFERENCE = np.deg2rad(0.5)
-
-
-def error_measures(time, position_error, velocity_error) -> dict[str, np.ndarray]:
-    """The paper's error measures (Fig. 5c-d) and an overshoot, batched over leading axes.
-
-    Parameters
-    ----------
-    time : (n,) [s]
-    position_error, velocity_error : (..., n, 3)  actual minus desired. [rad], [rad/s]
-
-    Returns
-    -------
-    dict of arrays of shape (...):
-    ``end_position_error`` [rad], ``end_velocity_error`` [rad/s] (norm at the last sample),
-    ``mean_position_error``, ``mean_velocity_error`` (mean over the samples of the norm),
-    ``peak_position_error`` [rad] (largest norm) and ``overshoot`` [rad]: the largest
-    excursion to the opposite side of the first swing after it,
-    ``max(0, -min_{t > t_1} e(t) . e_1/|e_1|)``, with ``t_1`` the first sample where the error
-    norm is at least ``OVERSHOOT_REFERENCE`` (0.5 deg) and stops growing, ``e_1 = e(t_1)``
-    (for a perturbation: the swing it causes); 0 when the error never reaches it.
-    """
-    eq = np.linalg.norm(position_error, axis=-1)
-    ev = np.linalg.norm(velocity_error, axis=-1)
-    # Reference excursion: the first swing above an absolute threshold (the one a perturbation
-    # causes), so that a growing oscillation is measured against that first swing.
-    big = eq >= OVERSHOOT_REFERENCE
-    stops = np.concatenate([eq[..., :-1] >= eq[..., 1:], np.ones(eq.shape[:-1] + (1,), bool)], axis=-1)
-    ipk = np.argmax(big & stops, axis=-1)
-    e_pk = np.take_along_axis(position_error, ipk[..., None, None], axis=-2)    # (..., 1, 3)
-    unit = e_pk / np.maximum(np.linalg.norm(e_pk, axis=-1, keepdims=True), 1e-300)
-    proj = np.einsum("...ni,...ni->...n", position_error, np.broadcast_to(unit, position_error.shape))
-    after = np.arange(np.shape(time)[0]) > ipk[..., None]
-    overshoot = np.maximum(0.0, -np.min(np.where(after, proj, np.inf), axis=-1))
-    overshoot = np.where(np.isfinite(overshoot), overshoot, 0.0)
-    return {"end_position_error": eq[..., -1], "end_velocity_error": ev[..., -1],
-            "mean_position_error": eq.mean(axis=-1), "mean_velocity_error": ev.mean(axis=-1),
-            "peak_position_error": eq.max(axis=-1),
-            "overshoot": overshoot}
-
-
 @dataclass(frozen=True)
 class SimulationResult:
     """One forward simulation, sampled at the motion's samples (n samples, m muscles).
@@ -208,8 +158,8 @@ class SimulationResult:
     Attributes
     ----------
     model : the model simulated.
-    reflex : :class:`~spinestab.reflex.ReflexGains` used.
-    perturbation : :class:`~spinestab.perturbation.Perturbation` or None.
+    reflex : :class:`~spinestab.forward.reflex.ReflexGains` used.
+    perturbation : :class:`~spinestab.forward.perturbation.Perturbation` or None.
     step : integration step h. [s]
     time : (n,) [s]
     q, qd, qdd : (n, 3)  actual coordinates [rad], rates [rad/s], accelerations [rad/s^2].
@@ -222,7 +172,7 @@ class SimulationResult:
     active_force, passive_force, force : (n, m)  tensions. [N]
     perturbation_moment : (n, 3)  perturbation applied over the step from each sample
         (its step average), T components. [N·m]
-    joint_load : :class:`~spinestab.dynamics.JointLoad` at L5-S1 along the actual motion.
+    joint_load : :class:`~spinestab.mechanics.dynamics.JointLoad` at L5-S1 along the actual motion.
     """
 
     model: Model
@@ -279,7 +229,7 @@ class SimulationResult:
 
 def _joint_load(model: Model, q, qd, qdd, rec: dict) -> dynamics.JointLoad:
     """The L5-S1 load of a run: the numba kernel records the reaction as it integrates (the
-    formula of :func:`spinestab.dynamics.joint_load`, which the numpy engine calls)."""
+    formula of :func:`spinestab.mechanics.dynamics.joint_load`, which the numpy engine calls)."""
     if "reaction_T" not in rec:
         return dynamics.joint_load(model.body, q, qd, qdd, rec["pull_T"])
     reaction = rec["reaction_T"]
@@ -296,12 +246,12 @@ def simulate(model: Model, feedforward: StaticOptimizationResult, *,
     Parameters
     ----------
     model : the trunk model (normally ``feedforward.model``).
-    feedforward : a :class:`~spinestab.static_optimization.StaticOptimizationResult` -- the
+    feedforward : a :class:`~spinestab.optimize.static.StaticOptimizationResult` -- the
         plain result, or the ``.stable`` of a stability-constrained one; its motion (uniformly
         sampled) is the desired trajectory and sets the time grid.
-    reflex : per-muscle gains, c and delays (:func:`spinestab.reflex.reflex_gains`); None for
+    reflex : per-muscle gains, c and delays (:func:`spinestab.forward.reflex.reflex_gains`); None for
         open loop (g = 0).
-    perturbation : external pulse (:class:`~spinestab.perturbation.Perturbation`), or None.
+    perturbation : external pulse (:class:`~spinestab.forward.perturbation.Perturbation`), or None.
     substeps : RK4 steps per motion sample interval (h = dt / substeps).
     interpolation : ``"linear"`` or ``"zoh"``, a_ff between motion samples.
     engine : ``"numba"`` (compiled kernel), ``"numpy"`` (the reference) or None: numba when
@@ -340,7 +290,7 @@ def simulate_moment(model: Model, motion, moment, *, substeps: int = 1):
     RK4 of paper eq. 1 with ``moment`` [N·m] (T components, gravity excluded; shape (n, 3)
     at the motion's samples, linearly interpolated between them), starting on the motion's
     first sample. Feeding the inverse-dynamics moment
-    (:func:`spinestab.dynamics.required_muscle_moment`) reproduces the motion up to the
+    (:func:`spinestab.mechanics.dynamics.required_muscle_moment`) reproduces the motion up to the
     discretisation error: the inverse-forward round trip.
 
     Returns

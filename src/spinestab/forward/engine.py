@@ -1,7 +1,7 @@
 """The forward integrator on plain arrays: RK4 with the delayed spindle reflex, batched over
 runs, in numpy (the reference) or through the compiled kernels of
-:mod:`spinestab._forward_kernels`. The public entry points are in :mod:`spinestab.simulate`
-(which documents the discretisation) and :mod:`spinestab.sweep`."""
+:mod:`spinestab.forward.kernels`. The public entry points are in :mod:`spinestab.forward.simulate`
+(which documents the discretisation) and :mod:`spinestab.forward.sweep`."""
 
 from __future__ import annotations
 
@@ -10,16 +10,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab import dynamics
+from spinestab.mechanics import dynamics
 from spinestab.conventions import GRAVITY, GRAVITY_DIRECTION_S
-from spinestab.model import Model
-from spinestab.muscle import force_length, force_velocity, passive_force
-from spinestab.perturbation import step_average
-from spinestab.reflex import delay_taps, spindle_rate
+from spinestab.mechanics.model import Model
+from spinestab.mechanics.muscle import force_length, force_velocity, passive_force
+from spinestab.forward.perturbation import step_average
+from spinestab.forward.reflex import delay_taps, spindle_rate
 
 
 try:
-    from spinestab import _forward_kernels
+    from spinestab.forward import kernels as _forward_kernels
 except ImportError:                     # numba not installed: the numpy engine only
     _forward_kernels = None
 
@@ -64,7 +64,7 @@ def _geometry(plant: _Plant, q: np.ndarray, qd: np.ndarray):
     ``Ldot = ((O x p) / L) . omega_S`` with ``omega_S = sum_k a_k qdot_k``, and the moment of
     a tension F about L5-S1 is ``F (p x O) / L`` in S (paper eq. 4 mapped to the body frame:
     ``-B^T (dL/dq)^T F = R^T sum F (p x O) / L``). Equal to
-    :func:`spinestab.kinematics.muscle_geometry` (tested).
+    :func:`spinestab.mechanics.kinematics.muscle_geometry` (tested).
 
     Returns R (B, 3, 3), L (B, m), Ldot (B, m), n_S = (p x O) / L (B, 3, m), p (B, 3, m).
     """
@@ -106,8 +106,8 @@ def _geometry(plant: _Plant, q: np.ndarray, qd: np.ndarray):
 def _forces(plant: _Plant, L, Ldot, activation):
     """Active and passive tension (B, m) at the actual lengths and velocities. [N]
 
-    Paper eq. 2, ``F = f_max (a f_L f_V + f_P)``, with the curves of :mod:`spinestab.muscle`
-    (the same as :func:`spinestab.muscle.muscle_state` without its derivatives; tested).
+    Paper eq. 2, ``F = f_max (a f_L f_V + f_P)``, with the curves of :mod:`spinestab.mechanics.muscle`
+    (the same as :func:`spinestab.mechanics.muscle.muscle_state` without its derivatives; tested).
     """
     p = plant.model.params
     l0 = plant.optimal_length
@@ -283,7 +283,7 @@ def _integrate(plant: _Plant, sched: _Schedule, batch: _Batch, *, record_muscles
 
 def _integrate_numba(plant: _Plant, sched: _Schedule, batch: _Batch, *, record_muscles: bool,
                      progress=None, threads: int = 1) -> _Trajectories:
-    """:func:`_integrate` by the compiled kernels of :mod:`spinestab._forward_kernels`.
+    """:func:`_integrate` by the compiled kernels of :mod:`spinestab.forward.kernels`.
 
     The same arithmetic in another order (see that module); ``threads > 1`` spreads the runs
     over that many numba threads. ``progress(k, K)`` is called after every block of steps.

@@ -39,7 +39,7 @@ Top level
     ``file`` (CSV with ``time_s`` and any of ``flexion_deg``, ``lateral_bend_right_deg``,
     ``axial_rotation_left_deg``; missing angle columns are 0; required), ``rate_hz``
     (optional, default: the mean input rate), ``smoothing`` (optional, >= 0; default:
-    generalised cross-validation; see :func:`spinestab.motion.from_samples`).
+    generalised cross-validation; see :func:`spinestab.mechanics.motion.from_samples`).
 ``[external]``
     ``moment_Nm`` (table ``{flexion, lateral_bend_right, axial_rotation_left}`` [N·m],
     constant in the body frame T, default all 0).
@@ -59,7 +59,7 @@ Top level
     it is enabled, else curve stiffness with both terms.
 ``[reflex]``
     ``enabled`` (bool, default false), ``gain`` (>= 0, default 300), ``activation_per_rate``
-    (>= 0, default :data:`spinestab.reflex.ACTIVATION_PER_RATE`), ``delay_ms`` (> 0, default
+    (>= 0, default :data:`spinestab.forward.reflex.ACTIVATION_PER_RATE`), ``delay_ms`` (> 0, default
     20), ``continuous`` (bool, default false), ``groups`` and ``muscles`` (tables of
     overrides ``{ IL = { gain = 500.0, delay_ms = 30.0 } }`` by group or muscle name).
 ``[perturbation]``
@@ -95,62 +95,15 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-import numpy as np
-
-from spinestab import kinematics, motion as motion_mod
-from spinestab.conventions import (
-    CLINICAL_ANGLE_NAMES, to_clinical_deg,
+from spinestab.errors import InputError
+from spinestab.scenario.forward import (
+    PerturbationSection, ReflexSection, SimulationSection, SweepSection,
 )
-from spinestab.io import InputError, load_model
-from spinestab.model import Model
-from spinestab.scenario_forward import (  # re-exported: the scenario schema
-    ForwardSetup, PerturbationSection, ReflexSection, SimulationSection, SweepSection,
-    ClinicalDirection, build_forward,
+from spinestab.scenario.keys import _NAME_PATTERN, _Named, _items, _key, _parse_table
+from spinestab.scenario.sections import (
+    AnalysisSection, ExternalSection, ModelSection, MuscleSection, OptimizationSection,
+    PointToPointMotion, SampledMotion, StabilitySection, TrunkSection,
 )
-from spinestab.scenario_keys import (
-    MAX_FRAMES, MAX_RATE_HZ, MIN_MUSCLE_LENGTH, MPA_TO_PA, POSTURE_RANGE_DEG, _NAME_PATTERN,
-    _Named, _items, _key, _parse_table, read_samples,
-)
-from spinestab.scenario_sections import (
-    AnalysisSection, ClinicalMoment, ExternalSection, ModelSection, MuscleSection,
-    OptimizationSection, PointToPointMotion, PostureDeg, SampledMotion, StabilitySection,
-    TrunkSection,
-)
-
-__all__ = [
-    "AnalysisSection",
-    "ClinicalDirection",
-    "ClinicalMoment",
-    "ExternalSection",
-    "ForwardSetup",
-    "MAX_FRAMES",
-    "MAX_RATE_HZ",
-    "MIN_MUSCLE_LENGTH",
-    "MPA_TO_PA",
-    "ModelSection",
-    "MuscleSection",
-    "OptimizationSection",
-    "POSTURE_RANGE_DEG",
-    "PerturbationSection",
-    "PointToPointMotion",
-    "PostureDeg",
-    "ReflexSection",
-    "SampledMotion",
-    "Scenario",
-    "SimulationSection",
-    "StabilitySection",
-    "SweepSection",
-    "TrunkSection",
-    "build",
-    "build_forward",
-    "bundled_scenarios",
-    "load_scenario",
-    "parse_scenario",
-    "read_samples",
-    "scenario_to_toml",
-    "schema_keys",
-    "with_motion_rate",
-]
 
 
 _MOTION_TYPES = {c.TYPE: c for c in (PointToPointMotion, SampledMotion)}
@@ -263,62 +216,6 @@ def load_scenario(path_or_name: str | os.PathLike) -> Scenario:
         return parse_scenario(data, base_dir=path.parent, default_name=path.stem)
     except InputError as exc:
         raise InputError(f"{path}: {exc}") from None
-
-
-# --------------------------------------------------------------------------- samples file
-
-# --------------------------------------------------------------------------- build
-
-def _check_postures(motion: motion_mod.Motion, where: str) -> None:
-    angles = to_clinical_deg(motion.q)
-    for k, name in enumerate(CLINICAL_ANGLE_NAMES):
-        lo, hi = POSTURE_RANGE_DEG[name]
-        bad = np.flatnonzero((angles[:, k] < lo) | (angles[:, k] > hi))
-        if bad.size:
-            i = int(bad[0])
-            raise InputError(f"{where}: at t = {motion.time[i]:.6g} s {name} = "
-                             f"{angles[i, k]:.6g} deg is outside the model's valid range "
-                             f"[{lo:g}, {hi:g}] deg; the motion cannot be reached with this model")
-
-
-def _check_lengths(model: Model, motion: motion_mod.Motion) -> None:
-    # Lengths only (no derivatives): the geometry kernel divides by L, and L = 0 is the
-    # case to report.
-    p_SI = np.einsum("nab,mb->nma", kinematics.rotation(motion.q), model.muscles.insertion_T)
-    length = np.linalg.norm(p_SI - model.muscles.origin_S[None], axis=-1)
-    k, i = np.unravel_index(np.argmin(length), length.shape)
-    if length[k, i] <= MIN_MUSCLE_LENGTH:
-        raise InputError(f"motion: muscle {model.muscles.names[i]!r} has length "
-                         f"{length[k, i]:.3g} m at t = {motion.time[k]:.6g} s; every "
-                         f"muscle must stay longer than {MIN_MUSCLE_LENGTH:g} m")
-
-
-def build(scenario: Scenario) -> tuple[Model, motion_mod.Motion, np.ndarray]:
-    """SI objects for the core: the model, the desired motion and the external moment.
-
-    Returns
-    -------
-    model : :class:`~spinestab.model.Model`
-    motion : :class:`~spinestab.motion.Motion`
-    external_moment_T : ndarray, shape (3,)
-        Constant external moment, T components (X, Y, Z). [N·m]
-
-    Raises
-    ------
-    InputError
-        Bad model file, postures outside the valid range, or a muscle path of zero length.
-    """
-    model = load_model(scenario.model.file, body=scenario.trunk.body(),
-                       params=scenario.muscle.params())
-    try:
-        motion = scenario.motion.motion("motion")
-    except ValueError as exc:
-        if isinstance(exc, InputError):
-            raise
-        raise InputError(f"motion: {exc}") from None
-    _check_postures(motion, "motion")
-    _check_lengths(model, motion)
-    return model, motion, scenario.external.moment_Nm.body_frame()
 
 
 # --------------------------------------------------------------------------- writing

@@ -1,16 +1,16 @@
 """Batches of forward simulations over reflex gain, delay and perturbation, in one call.
 
 :func:`sweep` runs every parameter set through the same integrator as
-:func:`spinestab.simulate.simulate`, with the runs on a leading batch axis of every array
+:func:`spinestab.forward.simulate.simulate`, with the runs on a leading batch axis of every array
 (no Python loop over runs; large batches are split into chunks of ``chunk_size`` runs to
 bound memory), and returns one labelled table: :class:`SweepResult`, whose
 :meth:`~SweepResult.table` is a dict of equal-length columns (parameters, then the error
-measures of :func:`spinestab.simulate.error_measures`, then peak feedback activations per
+measures of :func:`spinestab.forward.measures.error_measures`, then peak feedback activations per
 muscle group).
 
 Example: the paper's Case 2 gain study (Fig. 5c-d)::
 
-    from spinestab.sweep import sweep
+    from spinestab.forward.sweep import sweep
     res = sweep(model, so, gain=[0, 100, 200, 300, 450, 600, 1000, 2000])
     res.table()["end_position_error"]           # (8,) [rad]
 """
@@ -25,12 +25,15 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from spinestab.model import Model
-from spinestab.perturbation import Perturbation
-from spinestab.reflex import ACTIVATION_PER_RATE, PAPER_DELAY, PAPER_GAIN, ReflexGains, reflex_gains
-from spinestab._forward_engine import _Batch, _engine, _integrate, _integrate_numba, _plant
-from spinestab.simulate import _schedule, error_measures
-from spinestab.static_optimization import StaticOptimizationResult
+from spinestab.mechanics.model import Model
+from spinestab.forward.perturbation import Perturbation
+from spinestab.forward.reflex import (
+    ACTIVATION_PER_RATE, PAPER_DELAY, PAPER_GAIN, ReflexGains, reflex_gains,
+)
+from spinestab.forward.engine import _Batch, _engine, _integrate, _integrate_numba, _plant
+from spinestab.forward.simulate import _schedule
+from spinestab.forward.measures import error_measures
+from spinestab.optimize.static import StaticOptimizationResult
 
 #: Names of the swept parameter columns, in table order (all SI: -, s, N·m, s, s).
 PARAMETERS = ("gain", "delay", "perturbation_magnitude", "perturbation_onset",
@@ -45,7 +48,7 @@ class SweepResult:
     ----------
     parameters : dict name -> (B,)  the columns of :data:`PARAMETERS`: g [-], tau [s],
         perturbation magnitude [N·m], onset [s], duration [s].
-    measures : dict name -> (B,)  :func:`~spinestab.simulate.error_measures` (rad, rad/s).
+    measures : dict name -> (B,)  :func:`~spinestab.forward.measures.error_measures` (rad, rad/s).
     peak_feedback_activation : (B, m)  largest c r(t - tau) over the run, per muscle. [-]
     muscle_names, muscle_groups : tuple of str, length m.
     time : (n,) [s]
@@ -113,7 +116,7 @@ def sweep(model: Model, feedforward: StaticOptimizationResult, *,
 
     Parameters
     ----------
-    model, feedforward : as for :func:`spinestab.simulate.simulate`.
+    model, feedforward : as for :func:`spinestab.forward.simulate.simulate`.
     gain : values of g [-]. Each multiplies the per-muscle gains of ``reflex`` (default 1 for
         every muscle, so the value is g itself).
     delay : values of tau [s], applied to every muscle.
@@ -123,17 +126,17 @@ def sweep(model: Model, feedforward: StaticOptimizationResult, *,
         default :meth:`Perturbation.paper`. Use ``perturbation_magnitude=[0]`` for none.
     reflex : base per-muscle pattern: its gains are multiplied by ``gain``, its c and
         ``continuous`` flag are used, its delays are replaced by ``delay``. Default: gain 1
-        and :data:`~spinestab.reflex.ACTIVATION_PER_RATE` for every muscle.
+        and :data:`~spinestab.forward.reflex.ACTIVATION_PER_RATE` for every muscle.
     grid : True for the Cartesian product of the value lists, False to zip them (lists of
         one common length, or length 1).
-    substeps, interpolation : as for :func:`~spinestab.simulate.simulate`.
+    substeps, interpolation : as for :func:`~spinestab.forward.simulate.simulate`.
     chunk_size : runs integrated together (bounds memory; about 250 is fastest here).
     workers : threads (results do not depend on it): with numba, the runs of a chunk are
         spread over that many threads; with numpy, chunks are integrated concurrently.
     keep_trajectories : also return q and qd of every run.
     progress : called as ``progress(done, total)`` after every integration step (numpy) or
         block of steps (numba), counting run-steps over all chunks.
-    engine : ``"numba"``, ``"numpy"`` or None, as for :func:`~spinestab.simulate.simulate`.
+    engine : ``"numba"``, ``"numpy"`` or None, as for :func:`~spinestab.forward.simulate.simulate`.
 
     Returns
     -------

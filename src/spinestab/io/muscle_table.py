@@ -24,16 +24,16 @@ from __future__ import annotations
 import csv
 import math
 import os
-import shutil
-import tempfile
-from contextlib import contextmanager
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from spinestab.conventions import CM2_TO_M2
-from spinestab.model import Model, ModelSpec, MuscleParameters, MuscleSet, TrunkBody, build_model
+from spinestab.errors import InputError
+from spinestab.io.bundled import bundled_path
+from spinestab.mechanics.model import (
+    Model, ModelSpec, MuscleParameters, MuscleSet, TrunkBody, build_model,
+)
 
 REQUIRED_COLUMNS = (
     "name", "group", "side",
@@ -46,15 +46,6 @@ _NUMERIC = REQUIRED_COLUMNS[3:]
 _SIDES = ("l", "r")
 
 BUNDLED_MODEL = "trunk48.csv"
-
-
-class InputError(ValueError):
-    """Bad user input: a file, a row, a key or a value outside its allowed range."""
-
-
-def bundled_path(name: str) -> Path:
-    """Path of a file shipped in ``spinestab/data``."""
-    return Path(str(resources.files("spinestab") / "data" / name))
 
 
 def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
@@ -148,37 +139,3 @@ def write_muscle_table(model: Model, path: str | os.PathLike) -> None:
                         repr(float(m.passive_slack_length[i]))])
 
 
-def write_table(path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: str = "%.9g") -> None:
-    """Write equal-length 1-D arrays as a CSV with the dict keys as header."""
-    names = list(columns)
-    data = np.column_stack([np.asarray(columns[k], dtype=float) for k in names])
-    np.savetxt(path, data, delimiter=",", header=",".join(names), comments="", fmt=fmt)
-
-
-@contextmanager
-def atomic_directory(out_dir: str | os.PathLike, *, overwrite: bool = False):
-    """Yield a temporary folder next to ``out_dir``; move it into place only on success.
-
-    If the block raises, nothing is left behind, so a result folder is never half written.
-    An existing ``out_dir`` is replaced only when ``overwrite`` is true.
-    """
-    out = Path(out_dir)
-    if out.exists() and not overwrite:
-        raise InputError(f"output folder {str(out)!r} already exists (use --overwrite to replace it)")
-    if out.exists() and not out.is_dir():
-        raise InputError(f"output path {str(out)!r} exists and is not a folder")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out.exists():
-        old = out.with_name(f".{out.name}.old")
-        shutil.rmtree(old, ignore_errors=True)
-        out.rename(old)
-        tmp.rename(out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        tmp.rename(out)

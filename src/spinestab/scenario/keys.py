@@ -3,26 +3,21 @@
 Every scenario table is a frozen dataclass whose fields are declared with :func:`_key`
 (default, kind, unit, allowed range, documentation); :func:`_parse_table` checks a TOML
 table against it (unknown keys, missing keys, types, ranges) and builds the dataclass.
-Also the reader of motion-sample CSV files. Used by :mod:`spinestab.config`.
+Also the reader of motion-sample CSV files. Used by :mod:`spinestab.scenario.document`.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
-import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
-from spinestab.conventions import (
-    CLINICAL_ANGLE_NAMES,
-)
-from spinestab.io import InputError
+from spinestab.conventions import CLINICAL_ANGLE_NAMES
+from spinestab.errors import InputError
 
 
 #: MPa -> Pa. Only specific tension is given in MPa, and only in scenario files.
@@ -221,42 +216,6 @@ def _parse_table(cls, data, where: str, base: Path):
     obj = cls(**values)
     finish = getattr(cls, "_finish", None)
     return finish(obj, where or "scenario") if finish else obj
-
-
-def read_samples(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """Read a motion-samples CSV.
-
-    Returns
-    -------
-    time : (n,) [s]
-    angles : (n, 3) clinical angles (flexion, right bend, left rotation). [deg]
-    """
-    path = Path(path)
-    try:
-        rows = list(csv.reader(path.read_text(encoding="utf-8-sig").splitlines()))
-    except OSError as exc:
-        raise InputError(f"cannot read samples file {str(path)!r}: {exc.strerror}") from None
-    header = [h.strip() for h in rows[0]] if rows else []
-    allowed = (_SAMPLE_TIME, *_SAMPLE_ANGLES)
-    unknown = [h for h in header if h not in allowed]
-    if unknown or _SAMPLE_TIME not in header or len(set(header)) != len(header):
-        raise InputError(f"{path}: header {header!r} must be {_SAMPLE_TIME} plus any of "
-                         f"{', '.join(_SAMPLE_ANGLES)}, each once")
-    data = np.zeros((len(rows) - 1, 4))
-    for line_no, row in enumerate(rows[1:], start=2):
-        if len(row) != len(header):
-            raise InputError(f"{path}, line {line_no}: expected {len(header)} fields, got {len(row)}")
-        for col, raw in zip(header, row):
-            try:
-                value = float(raw)
-            except ValueError:
-                raise InputError(f"{path}, line {line_no}, column {col!r}: {raw.strip()!r} is "
-                                 "not a number") from None
-            if not math.isfinite(value):
-                raise InputError(f"{path}, line {line_no}, column {col!r}: {raw.strip()!r} is "
-                                 "not finite")
-            data[line_no - 2, allowed.index(col)] = value
-    return data[:, 0], data[:, 1:]
 
 
 def _items(obj) -> list[tuple[str, Any]]:

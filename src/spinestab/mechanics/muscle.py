@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab.model import MuscleParameters
+from spinestab.mechanics.model import MuscleParameters
 
 
 def force_length(l_norm, p: MuscleParameters):

@@ -1,6 +1,6 @@
 """Per-frame quantities of a prescribed motion: geometry, muscle terms, required moment.
 
-:func:`evaluate_motion` computes once, for every frame of a :class:`~spinestab.motion.Motion`,
+:func:`evaluate_motion` computes once, for every frame of a :class:`~spinestab.mechanics.motion.Motion`,
 everything the static optimisation, the loads and the stability analysis need, and
 :func:`frame_problems` turns it into the equality constraint of the static optimisation
 (paper eq. 10): with muscle lengths and velocities fixed by the desired kinematics, the
@@ -18,10 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab import dynamics, kinematics
-from spinestab.model import Model
-from spinestab.motion import Motion
-from spinestab.muscle import MuscleState, muscle_state
+from spinestab.mechanics import dynamics, kinematics
+from spinestab.mechanics.model import Model
+from spinestab.mechanics.motion import Motion
+from spinestab.mechanics.muscle import MuscleState, muscle_state
 
 
 @dataclass(frozen=True)
@@ -31,10 +31,10 @@ class MotionFrames:
     Attributes
     ----------
     motion : the desired kinematics.
-    geometry : :class:`~spinestab.kinematics.MuscleGeometry` at the desired postures.
+    geometry : :class:`~spinestab.mechanics.kinematics.MuscleGeometry` at the desired postures.
     velocity : (n, m)  lengthening velocity dL/dt = (dL/dq) qdot. [m/s]
     moment_arm_body : (n, m, 3)  body-frame moment per unit tension. [m]
-    muscle : :class:`~spinestab.muscle.MuscleState` at the desired lengths/velocities.
+    muscle : :class:`~spinestab.mechanics.muscle.MuscleState` at the desired lengths/velocities.
     required_moment : (n, 3)  muscle moment the motion needs, T components. [N·m]
     external_moment : (n, 3)  external moment applied, T components. [N·m]
     """

@@ -42,20 +42,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-import spinestab
-from spinestab import io, stability
-from spinestab.config import Scenario, scenario_to_toml
+from spinestab.version import __version__
+from spinestab.mechanics import stability
+from spinestab.scenario.document import Scenario, scenario_to_toml
 from spinestab.conventions import (
     CLINICAL_ANGLE_NAMES, MOMENT_CLINICAL_NAMES, MS_TO_S, RAD_TO_DEG, moment_to_clinical,
     to_clinical_deg,
 )
 from spinestab.optimize.qp import QPStatus
-from spinestab.stability import Linearization, StiffnessModel
-from spinestab.simulate import SimulationResult, measures_in_degrees
-from spinestab.static_optimization import (
+from spinestab.mechanics.stability import Linearization, StiffnessModel
+from spinestab.forward.simulate import SimulationResult
+from spinestab.forward.measures import measures_in_degrees
+from spinestab.optimize.static import (
     StableOptimizationResult, StableStatus, StaticOptimizationResult,
 )
-from spinestab.sweep import SweepResult
+from spinestab.forward.sweep import SweepResult
+from spinestab.io.bundled import bundled_path
+from spinestab.io.folders import atomic_directory, write_table
+from spinestab.io.muscle_table import BUNDLED_MODEL, write_muscle_table
 
 #: Activations are written with 17 significant digits so that the CSV is exact.
 _EXACT = "%.17g"
@@ -69,13 +73,13 @@ class StabilityAnalysis:
 
     Attributes
     ----------
-    stiffness : the :class:`~spinestab.stability.StiffnessModel` used.
+    stiffness : the :class:`~spinestab.mechanics.stability.StiffnessModel` used.
     time : (n,) frame times. [s]
-    solution : :class:`~spinestab.stability.Linearization` of the run's solution (the
+    solution : :class:`~spinestab.mechanics.stability.Linearization` of the run's solution (the
         constrained one for a stability-constrained run).
     equivalent : (n,) bool, frames where the Kelvin-Tait-Chetaev theorem makes the two
         criteria equivalent (symmetric q-form stiffness and positive definite damping; see
-        :func:`spinestab.stability.criteria_coincide`).
+        :func:`spinestab.mechanics.stability.criteria_coincide`).
     plain, plain_equivalent : the same for the unconstrained solution of a constrained
         run; None otherwise.
     """
@@ -146,7 +150,7 @@ def _clinical_columns(tau: np.ndarray, prefix: str, suffix: str) -> dict[str, np
 
 
 def _muscle_table(path: Path, time: np.ndarray, names, values: np.ndarray, fmt="%.9g") -> None:
-    io.write_table(path, {"time_s": time, **{n: values[:, i] for i, n in enumerate(names)}}, fmt=fmt)
+    write_table(path, {"time_s": time, **{n: values[:, i] for i, n in enumerate(names)}}, fmt=fmt)
 
 
 def _kinematics_columns(result: StaticOptimizationResult) -> dict[str, np.ndarray]:
@@ -205,7 +209,7 @@ def _write_stable_status(path: Path, result: StableOptimizationResult) -> None:
 
 
 def _write_joint_load(path: Path, time: np.ndarray, load) -> None:
-    io.write_table(path, {"time_s": time, "compression_N": load.compression,
+    write_table(path, {"time_s": time, "compression_N": load.compression,
                           "shear_anterior_N": load.shear_anterior,
                           "shear_lateral_right_N": load.shear_right})
 
@@ -249,9 +253,9 @@ def _meta(result: RunResult, scenario: Scenario, analysis: StabilityAnalysis,
     constrained = isinstance(result, StableOptimizationResult)
     plain = result.plain if constrained else result
     sol = plain.solution
-    model_file = scenario.model.file or io.bundled_path(io.BUNDLED_MODEL)
+    model_file = scenario.model.file or bundled_path(BUNDLED_MODEL)
     return {
-        "spinestab_version": spinestab.__version__,
+        "spinestab_version": __version__,
         "numpy_version": np.__version__,
         "scipy_version": metadata.version("scipy"),
         "matplotlib_version": metadata.version("matplotlib"),
@@ -315,11 +319,11 @@ def write_run(result: RunResult, scenario: Scenario, out_dir: str | os.PathLike,
     analysis = stability_analysis(result, scenario.analysis.stiffness_model())
     model, m, frames = main.model, main.motion, main.frames
     names, t = model.muscles.names, m.time
-    with io.atomic_directory(out_dir, overwrite=overwrite) as tmp:
+    with atomic_directory(out_dir, overwrite=overwrite) as tmp:
         (tmp / "scenario.toml").write_text(scenario_to_toml(scenario), encoding="utf-8")
-        io.write_muscle_table(model, tmp / "model.csv")
-        io.write_table(tmp / "kinematics.csv", _kinematics_columns(main))
-        io.write_table(tmp / "net_moment.csv",
+        write_muscle_table(model, tmp / "model.csv")
+        write_table(tmp / "kinematics.csv", _kinematics_columns(main))
+        write_table(tmp / "net_moment.csv",
                        {"time_s": t, **_clinical_columns(frames.required_moment, "moment_", "_Nm")})
         _write_solution(tmp, main)
         _muscle_table(tmp / "muscle_length_m.csv", t, names, frames.geometry.length)
@@ -328,7 +332,7 @@ def write_run(result: RunResult, scenario: Scenario, out_dir: str | os.PathLike,
         for name in CLINICAL_ANGLE_NAMES:
             _muscle_table(tmp / f"moment_arm_{name}_m.csv", t, names,
                           arms[..., MOMENT_CLINICAL_NAMES.index(name)])
-        io.write_table(tmp / "stability.csv",
+        write_table(tmp / "stability.csv",
                        _stability_columns(t, analysis.solution, analysis.equivalent))
         if isinstance(result, StableOptimizationResult):
             _write_stable_status(tmp / "status.csv", result)
@@ -336,7 +340,7 @@ def write_run(result: RunResult, scenario: Scenario, out_dir: str | os.PathLike,
             _write_solution(tmp / "plain", result.plain)
             _write_status(tmp / "plain" / "status.csv", result.plain)
             _muscle_table(tmp / "coactivation.csv", t, names, result.coactivation, fmt=_EXACT)
-            io.write_table(tmp / "stability_plain.csv",
+            write_table(tmp / "stability_plain.csv",
                            _stability_columns(t, analysis.plain, analysis.plain_equivalent))
         else:
             _write_status(tmp / "status.csv", main)
@@ -364,10 +368,10 @@ class ForwardOutput:
 
     Attributes
     ----------
-    run : :class:`~spinestab.simulate.SimulationResult` from the run's feed-forward solution
+    run : :class:`~spinestab.forward.simulate.SimulationResult` from the run's feed-forward solution
         (the constrained one in a stability-constrained run).
     plain : the same from the unconstrained solution of a constrained run, else None.
-    sweep : :class:`~spinestab.sweep.SweepResult` (with trajectories) or None.
+    sweep : :class:`~spinestab.forward.sweep.SweepResult` (with trajectories) or None.
     sweep_labels : one label per sweep row (``g300``, ``g300_delay40ms``, ...), or None.
     sweep_feedback : group name -> (n_runs, n) PCSA-weighted mean feedback activation of
         the group per sweep row [-], or None.
@@ -391,7 +395,7 @@ class ForwardOutput:
 
 
 def measures_to_report(measures: dict) -> dict[str, float]:
-    """Error measures in degrees with unit-suffixed keys (:func:`spinestab.simulate.measures_in_degrees`)."""
+    """Error measures in degrees with unit-suffixed keys (:func:`spinestab.forward.measures.measures_in_degrees`)."""
     return measures_in_degrees(measures)
 
 
@@ -430,15 +434,15 @@ def _write_forward(folder: Path, sim: SimulationResult, setup: dict) -> None:
         prefix = "desired_" if x is sim.desired_q or x is sim.desired_qd else ""
         clinical = to_clinical_deg(x) + 0.0
         cols.update({f"{prefix}{c}{suffix}": clinical[:, k] for k, c in enumerate(CLINICAL_ANGLE_NAMES)})
-    io.write_table(folder / "kinematics.csv", cols)
-    io.write_table(folder / "error.csv", _error_columns(t, sim.position_error, sim.velocity_error))
+    write_table(folder / "kinematics.csv", cols)
+    write_table(folder / "error.csv", _error_columns(t, sim.position_error, sim.velocity_error))
     _muscle_table(folder / "feedback_activation.csv", t, names, sim.feedback_activation)
     _muscle_table(folder / "activation.csv", t, names, sim.activation)
     for label, values in (("total", sim.force), ("active", sim.active_force),
                           ("passive", sim.passive_force)):
         _muscle_table(folder / f"force_{label}_N.csv", t, names, values)
     _write_joint_load(folder / "joint_load.csv", t, sim.joint_load)
-    io.write_table(folder / "perturbation.csv",
+    write_table(folder / "perturbation.csv",
                    {"time_s": t, **_clinical_columns(sim.perturbation_moment, "perturbation_", "_Nm")})
     summary = {**setup, "step_s": sim.step, **forward_summary(sim)}
     (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
@@ -490,7 +494,7 @@ def _write_sweep(folder: Path, forward: ForwardOutput) -> None:
     for i, label in enumerate(forward.sweep_labels):
         data = _error_columns(sw.time, sw.q[i] - motion_q, sw.qd[i] - motion_qd)
         data.update({f"feedback_activation_{g}": v[i] for g, v in forward.sweep_feedback.items()})
-        io.write_table(folder / "errors" / f"{label}.csv", data)
+        write_table(folder / "errors" / f"{label}.csv", data)
 
 
 def _forward_setup_meta(scenario: Scenario, feedforward: str) -> dict:

@@ -1,7 +1,7 @@
 """The paper's reported numbers next to ours: quantities, ``report.md`` and ``summary.json``.
 
 Numbers read off the paper's text (NOTES §8) are compared with quantities computed from the
-result objects of :func:`spinestab.reproduce.reproduce` (e.g. the force of a muscle group is
+result objects of :func:`spinestab.study.reproduce.reproduce` (e.g. the force of a muscle group is
 the summed tension of its right-side fascicles, since the paper's groups are one muscle per
 side).
 """
@@ -10,23 +10,17 @@ from __future__ import annotations
 
 import datetime as _dt
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from pathlib import Path
 
 import numpy as np
 
-import spinestab
-from spinestab import qstudy as qstudy_mod
+from spinestab.version import __version__
+from spinestab.study import qstudy as qstudy_mod
 from spinestab.conventions import moment_to_clinical
-from spinestab.results import (
-    group_mean_activation, measures_to_report,
-)
-from spinestab.static_optimization import (
-    StableOptimizationResult, StaticOptimizationResult,
-)
-from spinestab.scenario_run import ScenarioRun
+from spinestab.study.results import group_mean_activation, measures_to_report
+from spinestab.optimize.static import StableOptimizationResult, StaticOptimizationResult
+from spinestab.study.run import ScenarioRun
 
-if TYPE_CHECKING:
-    from spinestab.reproduce import ReproduceResult
 
 OVERSHOOT_THRESHOLD_DEG = 0.5
 #: Scenario tables that define the feed-forward problem (equal tables: same solution).
@@ -79,6 +73,32 @@ PAPER_CASE2 = {"end_position_error_g0_deg": 14.0, "end_velocity_error_g0_deg_per
                "end_position_error_g300_deg": 4.0, "end_velocity_error_g300_deg_per_s": 10.0,
                "best_gain": 300.0, "largest_gain_without_overshoot": 450.0}
 PAPER_CASE3 = {"end_position_error_deg": 3.0, "end_velocity_error_deg_per_s": 7.0}
+
+
+@dataclass(frozen=True)
+class StageOutcome:
+    """How one stage of :func:`reproduce` went: ``ok`` is false when it raised or when its
+    result is not numerically sound (frames not solved, non-finite trajectories)."""
+
+    name: str
+    ok: bool
+    message: str
+    wall_time_s: float
+    rate_hz: float | None
+
+
+@dataclass(frozen=True)
+class ReproduceResult:
+    """What :func:`reproduce` wrote: the folder, the stages and the compared numbers."""
+
+    path: Path
+    stages: tuple[StageOutcome, ...]
+    quantities: tuple[Quantity, ...]
+    wall_time_s: float
+
+    @property
+    def ok(self) -> bool:
+        return all(s.ok for s in self.stages)
 
 
 def _side_mask(model, group: str, side: str = "r") -> np.ndarray:
@@ -262,7 +282,7 @@ def _quantities(runs: dict, study) -> list[Quantity]:
 
 def summary_dict(result: ReproduceResult, started_utc: _dt.datetime) -> dict:
     """``summary.json``: versions, stages, and every compared number under its key."""
-    return {"spinestab_version": spinestab.__version__, "numpy_version": np.__version__,
+    return {"spinestab_version": __version__, "numpy_version": np.__version__,
             "started_utc": started_utc.astimezone(_dt.timezone.utc).isoformat(timespec="seconds"),
             "wall_time_s": result.wall_time_s, "ok": result.ok,
             "stages": {s.name: {"ok": s.ok, "message": s.message, "wall_time_s": s.wall_time_s,
@@ -305,7 +325,7 @@ _SECTIONS = (("case1.", "Case 1: feed-forward without and with the stability con
 def report_markdown(result: ReproduceResult, study=None) -> str:
     """``report.md``: stages, then each of the paper's numbers next to ours."""
     lines = ["# spinestab reproduction of Zeinali-Davarani et al. (2008)", "",
-             f"spinestab {spinestab.__version__}; wall time {result.wall_time_s:.1f} s; "
+             f"spinestab {__version__}; wall time {result.wall_time_s:.1f} s; "
              f"{'every stage ran' if result.ok else 'SOME STAGES FAILED'}.", "",
              "| stage | rate [Hz] | status | time [s] |", "|---|---|---|---|"]
     for s in result.stages:

@@ -60,7 +60,7 @@ from typing import Mapping
 
 import numpy as np
 
-from spinestab.model import Model
+from spinestab.mechanics.model import Model
 
 #: Velocity exponent of the dynamic branch (Houk, Rymer & Crago 1981; NOTES §1). [-]
 SPINDLE_EXPONENT = 0.3

@@ -5,7 +5,7 @@ Euler's equation in the body frame T, about the fixed joint centre J:
 .. math::
     J_1 \\dot W + W \\times J_1 W = \\tau_m + \\tau_g + \\tau_{ext}
 
-with ``W = E(q) qdot`` (:func:`spinestab.kinematics.angular_velocity_map`), so
+with ``W = E(q) qdot`` (:func:`spinestab.mechanics.kinematics.angular_velocity_map`), so
 ``Wdot = E qddot + Edot qdot``. ``tau_g = m c_T x (R_ST^T g_S)`` is the gravity moment
 (the paper's G is ``-tau_g``), ``tau_m`` the muscle moment and ``tau_ext`` any external
 moment, all with T components [N·m].
@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab import kinematics
+from spinestab.mechanics import kinematics
 from spinestab.conventions import GRAVITY, GRAVITY_DIRECTION_S
-from spinestab.model import TrunkBody
+from spinestab.mechanics.model import TrunkBody
 
 
 def gravity_moment(body: TrunkBody, q) -> np.ndarray:

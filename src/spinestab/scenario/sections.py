@@ -1,5 +1,5 @@
 """Scenario tables of the feed-forward run: model, trunk, muscle, motion, external,
-optimisation, stability and analysis (see :mod:`spinestab.config` for the schema)."""
+optimisation, stability and analysis (see :mod:`spinestab.scenario.document` for the schema)."""
 
 from __future__ import annotations
 
@@ -10,18 +10,18 @@ from typing import ClassVar
 
 import numpy as np
 
-from spinestab import motion as motion_mod
+from spinestab.mechanics import motion as motion_mod
 from spinestab.conventions import (
     CLINICAL_ANGLE_NAMES, GRAVITY, MOMENT_CLINICAL_NAMES, MOMENT_CLINICAL_SIGN, from_clinical_deg,
 )
-from spinestab.io import InputError
-from spinestab.model import MuscleParameters, TrunkBody
-from spinestab.stability import StiffnessModel
-from spinestab.static_optimization import StabilityConstraint
-from spinestab.scenario_keys import (
+from spinestab.errors import InputError
+from spinestab.mechanics.model import MuscleParameters, TrunkBody
+from spinestab.mechanics.stability import StiffnessModel
+from spinestab.optimize.static import StabilityConstraint
+from spinestab.scenario.keys import (
     MPA_TO_PA, POSTURE_RANGE_DEG, _NON_NEGATIVE, _POSITIVE, _RATE, _Range, _check_frames, _key,
-    read_samples,
 )
+from spinestab.io.samples import read_samples
 
 
 def _angle_key(name: str, unit: str = "deg"):
@@ -93,7 +93,7 @@ class ModelSection:
 
 @dataclass(frozen=True)
 class TrunkSection:
-    """``[trunk]``: the rigid trunk above L5-S1 (defaults: :class:`~spinestab.model.TrunkBody`)."""
+    """``[trunk]``: the rigid trunk above L5-S1 (defaults: :class:`~spinestab.mechanics.model.TrunkBody`)."""
 
     weight_N: float = _key(float(_BODY.mass * GRAVITY), kind="float", unit="N",
                            doc="trunk weight", check=_POSITIVE)
@@ -118,7 +118,7 @@ class TrunkSection:
         return self
 
     def body(self) -> TrunkBody:
-        """The SI :class:`~spinestab.model.TrunkBody`."""
+        """The SI :class:`~spinestab.mechanics.model.TrunkBody`."""
         if self.inertia_matrix_kgm2 is not None:
             inertia = np.array(self.inertia_matrix_kgm2, dtype=float)
         else:
@@ -129,7 +129,7 @@ class TrunkSection:
 
 @dataclass(frozen=True)
 class MuscleSection:
-    """``[muscle]``: Hill-model constants (defaults: :class:`~spinestab.model.MuscleParameters`)."""
+    """``[muscle]``: Hill-model constants (defaults: :class:`~spinestab.mechanics.model.MuscleParameters`)."""
 
     specific_tension_MPa: float = _key(_PARAMS.specific_tension / MPA_TO_PA, kind="float",
                                        unit="MPa", doc="maximum isometric stress", check=_POSITIVE)
@@ -149,7 +149,7 @@ class MuscleSection:
                        doc="maximum normalised eccentric force", check=_Range(1.0, lo_open=True))
 
     def params(self) -> MuscleParameters:
-        """The SI :class:`~spinestab.model.MuscleParameters`."""
+        """The SI :class:`~spinestab.mechanics.model.MuscleParameters`."""
         return MuscleParameters(
             specific_tension=self.specific_tension_MPa * MPA_TO_PA,
             active_shape=self.active_shape, passive_shape=self.passive_shape,
@@ -181,7 +181,7 @@ class PointToPointMotion:
         return self
 
     def motion(self, where: str = "motion") -> motion_mod.Motion:
-        """The sampled :class:`~spinestab.motion.Motion` (SI)."""
+        """The sampled :class:`~spinestab.mechanics.motion.Motion` (SI)."""
         return motion_mod.point_to_point(
             self.start_deg.q(), self.target_deg.q(), duration=self.duration_s,
             rate_hz=self.rate_hz, hold_before=self.hold_before_s, hold_after=self.hold_after_s)
@@ -202,7 +202,7 @@ class SampledMotion:
                                    doc="spline penalty; omitted: generalised cross-validation")
 
     def motion(self, where: str = "motion") -> motion_mod.Motion:
-        """Read the file and return the smoothed :class:`~spinestab.motion.Motion` (SI)."""
+        """Read the file and return the smoothed :class:`~spinestab.mechanics.motion.Motion` (SI)."""
         time, angles = read_samples(self.file)
         if self.rate_hz is not None:
             _check_frames(round((time[-1] - time[0]) * self.rate_hz) + 1, where)
@@ -230,9 +230,9 @@ class OptimizationSection:
     strict: bool = _key(False, kind="bool", doc="stop at the first failed frame")
 
 
-#: Stiffness models of :class:`~spinestab.stability.StiffnessModel`.
+#: Stiffness models of :class:`~spinestab.mechanics.stability.StiffnessModel`.
 STIFFNESS_KINDS = ("curve", "bergmark")
-#: Stability criteria of :class:`~spinestab.static_optimization.StabilityConstraint`.
+#: Stability criteria of :class:`~spinestab.optimize.static.StabilityConstraint`.
 CRITERIA = ("energy", "eigenvalue")
 #: The margin key of each criterion, with its unit in the name.
 MARGIN_KEYS = {"energy": "margin_Nm_per_rad", "eigenvalue": "margin_per_s"}
@@ -323,11 +323,11 @@ class StabilitySection:
         return getattr(self, MARGIN_KEYS[self.criterion])
 
     def stiffness_model(self) -> StiffnessModel:
-        """The :class:`~spinestab.stability.StiffnessModel` of the constraint."""
+        """The :class:`~spinestab.mechanics.stability.StiffnessModel` of the constraint."""
         return _stiffness_model(self)
 
     def constraint(self) -> StabilityConstraint:
-        """The :class:`~spinestab.static_optimization.StabilityConstraint` (SI)."""
+        """The :class:`~spinestab.optimize.static.StabilityConstraint` (SI)."""
         damping = self.damping_margin_Nms_per_rad
         return StabilityConstraint(criterion=self.criterion, margin=self.margin,
                                    damping_margin=None if damping is False else damping,
@@ -360,7 +360,7 @@ class AnalysisSection:
             velocity=self.velocity if self.velocity is not None else inherit["velocity"], **stiff)
 
     def stiffness_model(self) -> StiffnessModel:
-        """The :class:`~spinestab.stability.StiffnessModel` of the reported measures."""
+        """The :class:`~spinestab.mechanics.stability.StiffnessModel` of the reported measures."""
         return _stiffness_model(self)
 
 

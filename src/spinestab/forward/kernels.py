@@ -1,8 +1,8 @@
 """Compiled forward-simulation kernels (numba), the accelerated twin of the numpy integrator.
 
 :func:`integrate_serial` and :func:`integrate_parallel` take the same plain arrays and do
-the same arithmetic as :func:`spinestab._forward_engine._integrate` (``engine="numpy"``, the
-reference): the RK4 loop with the delayed spindle reflex of ``spinestab.simulate``, one run
+the same arithmetic as :func:`spinestab.forward.engine._integrate` (``engine="numpy"``, the
+reference): the RK4 loop with the delayed spindle reflex of ``spinestab.forward.simulate``, one run
 after another or with the runs spread over threads (``prange``). Each run is independent, so
 the results do not depend on the number of threads. Only the order of a few sums differs
 from the reference (the muscle moment is summed in vector lanes, 3x3 systems are solved by
@@ -41,7 +41,7 @@ out_q, out_qd, out_qdd, out_pert : (B, n, 3)  recorded samples (every ``stride``
 rec_r, rec_fb, rec_a, rec_active, rec_passive : (B, n or 0, m)  muscle records.
 rec_pull : (B, n or 0, 3)  sum of the muscle pulls on the trunk, T. [N]
 rec_load : (B, n or 0, 3)  reaction of the sacrum on the trunk, T,
-    ``m (Wdot x c + W x (W x c) - g_T) - pull`` (:func:`spinestab.dynamics.joint_load`). [N]
+    ``m (Wdot x c + W x (W x c) - g_T) - pull`` (:func:`spinestab.mechanics.dynamics.joint_load`). [N]
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ MAX_THREADS = config.NUMBA_NUM_THREADS
 __all__ = ["MAX_THREADS", "get_num_threads", "integrate_parallel", "integrate_serial",
            "set_num_threads"]
 
-#: Velocity exponent and static-branch factor of the spindle law (spinestab.reflex).
+#: Velocity exponent and static-branch factor of the spindle law (spinestab.forward.reflex).
 _EXPONENT = 0.3
 _STATIC = 0.1
 
@@ -276,7 +276,7 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
             qd0, qd1, qd2 = y[st, 3], y[st, 4], y[st, 5]
             c0, c1, c2 = np.cos(q0), np.cos(q1), np.cos(q2)
             s0, s1, s2 = np.sin(q0), np.sin(q1), np.sin(q2)
-            # R = Rz(q0) Rx(q1) Ry(q2), as in spinestab._forward_engine._geometry.
+            # R = Rz(q0) Rx(q1) Ry(q2), as in spinestab.forward.engine._geometry.
             R00 = c0 * c2 - s0 * s1 * s2
             R01 = -s0 * c1
             R02 = c0 * s2 + s0 * s1 * c2
@@ -289,7 +289,7 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
             w0 = c0 * qd1 - s0 * c1 * qd2                 # spatial angular velocity
             w1 = s0 * qd1 + c0 * c1 * qd2
             w2 = qd0 + s1 * qd2
-            # Muscle geometry and the curve arguments (spinestab._forward_engine._geometry, _forces;
+            # Muscle geometry and the curve arguments (spinestab.forward.engine._geometry, _forces;
             # divisions by constants as products with their reciprocals, a 1-ulp change).
             for j in range(m):
                 I0, I1, I2 = P[_I0 * _MP + j], P[_I1 * _MP + j], P[_I2 * _MP + j]
@@ -383,7 +383,7 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
             mom0 = (R00 * tau0 + R10 * tau1 + R20 * tau2) + (ext_src[a_row, 0] + pm0)
             mom1 = (R01 * tau0 + R11 * tau1 + R21 * tau2) + (ext_src[a_row, 1] + pm1)
             mom2 = (R02 * tau0 + R12 * tau1 + R22 * tau2) + (ext_src[a_row, 2] + pm2)
-            # Euler's equation (spinestab.dynamics.generalised_acceleration).
+            # Euler's equation (spinestab.mechanics.dynamics.generalised_acceleration).
             E00, E01 = -s2 * c1, c2                       # E(q): W = E qdot
             E10, E12 = s1, 1.0
             E20, E21 = c1 * c2, s2

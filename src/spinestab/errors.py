@@ -1,0 +1,11 @@
+"""The errors spinestab raises for bad input and for results it cannot deliver."""
+
+from __future__ import annotations
+
+
+class InputError(ValueError):
+    """Bad user input: a file, a row, a key or a value outside its allowed range."""
+
+
+class InfeasibleFramesError(RuntimeError):
+    """Raised under ``strict=True`` when some frame has no feasible activation."""

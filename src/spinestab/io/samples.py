@@ -1,0 +1,52 @@
+"""Motion-samples CSV files: time and clinical angles."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from spinestab.conventions import CLINICAL_ANGLE_NAMES
+from spinestab.errors import InputError
+
+_SAMPLE_TIME = "time_s"
+_SAMPLE_ANGLES = tuple(f"{c}_deg" for c in CLINICAL_ANGLE_NAMES)
+
+
+def read_samples(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Read a motion-samples CSV.
+
+    Returns
+    -------
+    time : (n,) [s]
+    angles : (n, 3) clinical angles (flexion, right bend, left rotation). [deg]
+    """
+    path = Path(path)
+    try:
+        rows = list(csv.reader(path.read_text(encoding="utf-8-sig").splitlines()))
+    except OSError as exc:
+        raise InputError(f"cannot read samples file {str(path)!r}: {exc.strerror}") from None
+    header = [h.strip() for h in rows[0]] if rows else []
+    allowed = (_SAMPLE_TIME, *_SAMPLE_ANGLES)
+    unknown = [h for h in header if h not in allowed]
+    if unknown or _SAMPLE_TIME not in header or len(set(header)) != len(header):
+        raise InputError(f"{path}: header {header!r} must be {_SAMPLE_TIME} plus any of "
+                         f"{', '.join(_SAMPLE_ANGLES)}, each once")
+    data = np.zeros((len(rows) - 1, 4))
+    for line_no, row in enumerate(rows[1:], start=2):
+        if len(row) != len(header):
+            raise InputError(f"{path}, line {line_no}: expected {len(header)} fields, got {len(row)}")
+        for col, raw in zip(header, row):
+            try:
+                value = float(raw)
+            except ValueError:
+                raise InputError(f"{path}, line {line_no}, column {col!r}: {raw.strip()!r} is "
+                                 "not a number") from None
+            if not math.isfinite(value):
+                raise InputError(f"{path}, line {line_no}, column {col!r}: {raw.strip()!r} is "
+                                 "not finite")
+            data[line_no - 2, allowed.index(col)] = value
+    return data[:, 0], data[:, 1:]
