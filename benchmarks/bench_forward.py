@@ -44,11 +44,16 @@ def best(fn, repeat: int) -> float:
 
 def main() -> None:
     model = ss.load_model()
-    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000)
+    task = ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000
+    )
     so = ss.static_optimization(model, task)
     reflex = reflex_gains(model, gain=300.0)
-    grid = dict(gain=np.linspace(0, 900, 10), delay=np.linspace(0.01, 0.055, 10),
-                perturbation_magnitude=np.linspace(5, 50, 10))
+    grid = dict(
+        gain=np.linspace(0, 900, 10),
+        delay=np.linspace(0.01, 0.055, 10),
+        perturbation_magnitude=np.linspace(5, 50, 10),
+    )
     small = dict(gain=[0.0, 300.0], delay=[0.02], perturbation_magnitude=[30.0])
 
     def single(engine):
@@ -56,24 +61,32 @@ def main() -> None:
 
     t_serial = best(lambda: single("numba"), 1)
     t_parallel = best(lambda: sweep(model, so, workers=2, **small), 1)
-    print(f"first call (compile, or load from the cache): serial kernel {t_serial:.2f} s, "
-          f"parallel kernel {t_parallel:.2f} s")
+    print(
+        f"first call (compile, or load from the cache): serial kernel {t_serial:.2f} s, "
+        f"parallel kernel {t_parallel:.2f} s"
+    )
 
     t_fast = best(lambda: single("numba"), 20)
     t_ref = best(lambda: single("numpy"), 3)
-    print(f"single run (1001 samples, 48 muscles, RK4 1 ms, 1 thread): numba {t_fast * 1e3:.1f} ms, "
-          f"numpy {t_ref * 1e3:.0f} ms, speed-up {t_ref / t_fast:.0f}x (target 5 ms)")
+    print(
+        f"single run (1001 samples, 48 muscles, RK4 1 ms, 1 thread): numba {t_fast * 1e3:.1f} ms, "
+        f"numpy {t_ref * 1e3:.0f} ms, speed-up {t_ref / t_fast:.0f}x (target 5 ms)"
+    )
 
     batch = {}
     for workers in (2, 1):
         batch[workers] = best(lambda: sweep(model, so, workers=workers, **grid), 2)
-        print(f"batch of 1000 runs, numba, {workers} thread(s): {batch[workers]:.2f} s "
-              f"({batch[workers] / 1000 * 1e3:.2f} ms per run; target 2 s)")
+        print(
+            f"batch of 1000 runs, numba, {workers} thread(s): {batch[workers]:.2f} s "
+            f"({batch[workers] / 1000 * 1e3:.2f} ms per run; target 2 s)"
+        )
     print(f"  2 threads vs 1: {batch[1] / batch[2]:.2f}x")
     if "--no-numpy-batch" not in sys.argv:
         t_np = best(lambda: sweep(model, so, workers=1, engine="numpy", **grid), 1)
-        print(f"batch of 1000 runs, numpy reference, 1 thread: {t_np:.1f} s; numba speed-up "
-              f"{t_np / batch[1]:.0f}x (1 thread), {t_np / batch[2]:.0f}x (2 threads)")
+        print(
+            f"batch of 1000 runs, numpy reference, 1 thread: {t_np:.1f} s; numba speed-up "
+            f"{t_np / batch[1]:.0f}x (1 thread), {t_np / batch[2]:.0f}x (2 threads)"
+        )
 
 
 if __name__ == "__main__":

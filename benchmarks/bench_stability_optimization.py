@@ -41,18 +41,27 @@ REPEATS = 5
 
 def main() -> None:
     model = ss.load_model()
-    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000)
-    constraint = StabilityConstraint(criterion="eigenvalue", margin=0.0,
-                                     stiffness=stability.StiffnessModel.paper("bergmark", 10.0))
-    stable_static_optimization(model, task, constraint=constraint)          # warm-up
+    task = ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000
+    )
+    constraint = StabilityConstraint(
+        criterion="eigenvalue",
+        margin=0.0,
+        stiffness=stability.StiffnessModel.paper("bergmark", 10.0),
+    )
+    stable_static_optimization(model, task, constraint=constraint)  # warm-up
     times = []
     for _ in range(REPEATS):
         t0 = time.perf_counter()
         res = stable_static_optimization(model, task, constraint=constraint)
         times.append(time.perf_counter() - t0)
     n = task.n_frames
-    print(f"frames: bundled model, paper Case 1 (0 -> 60 deg in 1 s), {n} frames x {model.n_muscles} muscles")
-    print("stiffness: Bergmark q = 10, paper eq. 5 terms; criterion max Re eig(A) <= 0; BLAS threads: 1")
+    print(
+        f"frames: bundled model, paper Case 1 (0 -> 60 deg in 1 s), {n} frames x {model.n_muscles} muscles"
+    )
+    print(
+        "stiffness: Bergmark q = 10, paper eq. 5 terms; criterion max Re eig(A) <= 0; BLAS threads: 1"
+    )
     counts = {s.name: int(np.sum(res.status == s)) for s in StableStatus}
     print(f"statuses: {counts}")
     print(f"whole constrained pipeline : {min(times) / n * 1e3:7.3f} ms/frame (best of {REPEATS})")
@@ -62,55 +71,91 @@ def main() -> None:
     sym = lambda X: 0.5 * (X + np.swapaxes(X, -1, -2))  # noqa: E731
     P = res.plain.problems
     t0 = time.perf_counter()
-    sol = solve_lmi_qp(P.A_eq, P.b_eq, sym(terms.K0), sym(terms.K), margin=constraint.lmi_margin,
-                       T0=np.zeros_like(terms.K0), T=sym(terms.V), damping_margin=constraint.damping_margin,
-                       tol=1e-7)
+    sol = solve_lmi_qp(
+        P.A_eq,
+        P.b_eq,
+        sym(terms.K0),
+        sym(terms.K),
+        margin=constraint.lmi_margin,
+        T0=np.zeros_like(terms.K0),
+        T=sym(terms.V),
+        damping_margin=constraint.damping_margin,
+        tol=1e-7,
+    )
     t_lmi = time.perf_counter() - t0
-    print(f"LMI solve alone            : {t_lmi / n * 1e3:7.3f} ms/frame; max duality gap "
-          f"{np.nanmax(np.abs(sol.duality_gap)):.2e}, max |A a - b| {np.abs(sol.equality_residual).max():.2e} N·m")
-    print(f"max Re eig(A) at our solution: {res.stable_stability.max_real.max():+.3e} 1/s (must be < 0)")
+    print(
+        f"LMI solve alone            : {t_lmi / n * 1e3:7.3f} ms/frame; max duality gap "
+        f"{np.nanmax(np.abs(sol.duality_gap)):.2e}, max |A a - b| {np.abs(sol.equality_residual).max():.2e} N·m"
+    )
+    print(
+        f"max Re eig(A) at our solution: {res.stable_stability.max_real.max():+.3e} 1/s (must be < 0)"
+    )
 
     # Generic competitor on a subset.
     idx = np.linspace(0, n - 1, N_SLSQP).round().astype(int)
     body = stability.affine_terms(model, res.plain.frames, constraint.stiffness)
     M0, M = stability.state_matrix_terms(body, model.body.inertia_T)
     t0 = time.perf_counter()
-    ref = solve_eigenvalue_slsqp(P.A_eq[idx], P.b_eq[idx], M0[idx], M[idx], criterion="spectral_abscissa",
-                                 threshold=constraint.eigenvalue_strictness, chain=True)
+    ref = solve_eigenvalue_slsqp(
+        P.A_eq[idx],
+        P.b_eq[idx],
+        M0[idx],
+        M[idx],
+        criterion="spectral_abscissa",
+        threshold=constraint.eigenvalue_strictness,
+        chain=True,
+    )
     t_slsqp = (time.perf_counter() - t0) / idx.size
     ours = np.sum(res.stable.activation[idx] ** 2, axis=1)
-    theirs = np.sum(ref.a ** 2, axis=1)
+    theirs = np.sum(ref.a**2, axis=1)
     feasible = np.asarray(ref.feasible, dtype=bool)
-    print(f"SLSQP + eigenvalue of A    : {t_slsqp * 1e3:7.3f} ms/frame on {idx.size} frames; "
-          f"feasible {int(feasible.sum())}/{idx.size}")
-    print(f"ratio                      : {t_slsqp / (min(times) / n):7.1f} x faster (whole pipeline vs SLSQP)")
+    print(
+        f"SLSQP + eigenvalue of A    : {t_slsqp * 1e3:7.3f} ms/frame on {idx.size} frames; "
+        f"feasible {int(feasible.sum())}/{idx.size}"
+    )
+    print(
+        f"ratio                      : {t_slsqp / (min(times) / n):7.1f} x faster (whole pipeline vs SLSQP)"
+    )
     if feasible.any():
         d = ours[feasible] - theirs[feasible]
-        print(f"objective ours - SLSQP on its feasible frames: max {d.max():+.3e}, min {d.min():+.3e} "
-              "(negative: ours lower)")
+        print(
+            f"objective ours - SLSQP on its feasible frames: max {d.max():+.3e}, min {d.min():+.3e} "
+            "(negative: ours lower)"
+        )
     # Same frames with our SLSQP refinement of the non-symmetric frames switched on.
     sub = ss.Motion(time=task.time[idx], q=task.q[idx], qd=task.qd[idx], qdd=task.qdd[idx])
     refined = replace(constraint, refine=True)
     t0 = time.perf_counter()
     res_ref = stable_static_optimization(model, sub, constraint=refined)
     t_ref = (time.perf_counter() - t0) / idx.size
-    ours_ref = np.sum(res_ref.stable.activation ** 2, axis=1)
+    ours_ref = np.sum(res_ref.stable.activation**2, axis=1)
     d = ours_ref[feasible] - theirs[feasible]
-    print(f"ours with refinement       : {t_ref * 1e3:7.3f} ms/frame on the subset; objective - SLSQP: "
-          f"max {d.max():+.3e}, min {d.min():+.3e}; max Re eig(A) {res_ref.stable_stability.max_real.max():+.2e}")
+    print(
+        f"ours with refinement       : {t_ref * 1e3:7.3f} ms/frame on the subset; objective - SLSQP: "
+        f"max {d.max():+.3e}, min {d.min():+.3e}; max Re eig(A) {res_ref.stable_stability.max_real.max():+.2e}"
+    )
 
     # Energy criterion (a convex problem for both): ours certified vs SLSQP on lambda_min.
     energy = StabilityConstraint(criterion="energy", margin=5.0, stiffness=constraint.stiffness)
     t0 = time.perf_counter()
     res_e = stable_static_optimization(model, task, constraint=energy)
     t_e = (time.perf_counter() - t0) / n
-    ref_e = solve_eigenvalue_slsqp(P.A_eq[idx], P.b_eq[idx], sym(terms.K0[idx]), sym(terms.K[idx]),
-                                   criterion="min_eigenvalue", threshold=energy.margin, chain=True)
+    ref_e = solve_eigenvalue_slsqp(
+        P.A_eq[idx],
+        P.b_eq[idx],
+        sym(terms.K0[idx]),
+        sym(terms.K[idx]),
+        criterion="min_eigenvalue",
+        threshold=energy.margin,
+        chain=True,
+    )
     ok = np.asarray(ref_e.feasible, dtype=bool)
     d = np.sum(res_e.stable.activation[idx][ok] ** 2, axis=1) - np.sum(ref_e.a[ok] ** 2, axis=1)
-    print(f"energy criterion (5 N·m/rad): ours {t_e * 1e3:.3f} ms/frame, statuses "
-          f"{ {s.name: int(np.sum(res_e.status == s)) for s in StableStatus if np.any(res_e.status == s)} }; "
-          f"objective - SLSQP(lambda_min) on {int(ok.sum())} feasible frames: max {d.max():+.3e}")
+    print(
+        f"energy criterion (5 N·m/rad): ours {t_e * 1e3:.3f} ms/frame, statuses "
+        f"{ {s.name: int(np.sum(res_e.status == s)) for s in StableStatus if np.any(res_e.status == s)} }; "
+        f"objective - SLSQP(lambda_min) on {int(ok.sum())} feasible frames: max {d.max():+.3e}"
+    )
 
 
 if __name__ == "__main__":

@@ -61,13 +61,18 @@ def real_frames():
 
         model = load_model()
         motion = point_to_point(
-            np.zeros(3), from_clinical_deg([60.0, 0.0, 0.0]), duration=DURATION,
+            np.zeros(3),
+            from_clinical_deg([60.0, 0.0, 0.0]),
+            duration=DURATION,
             rate_hz=(N_FRAMES - 1) / DURATION,
         )
         problems = frame_problems(evaluate_motion(model, motion))
     except (ImportError, OSError, ValueError) as exc:
         return None, f"{type(exc).__name__}: {exc}"
-    return (problems.A_eq, problems.b_eq), "bundled model, spinestab.mechanics.problem.frame_problems"
+    return (
+        problems.A_eq,
+        problems.b_eq,
+    ), "bundled model, spinestab.mechanics.problem.frame_problems"
 
 
 def synthetic_frames():
@@ -105,7 +110,10 @@ def slsqp(A_k, b_k):
     """One frame with SLSQP from a = 0, analytic gradients (the generic baseline)."""
     m = A_k.shape[1]
     out = minimize(
-        lambda a: a @ a, np.zeros(m), jac=lambda a: 2.0 * a, method="SLSQP",
+        lambda a: a @ a,
+        np.zeros(m),
+        jac=lambda a: 2.0 * a,
+        method="SLSQP",
         bounds=[(0.0, 1.0)] * m,
         constraints=[{"type": "eq", "fun": lambda a: A_k @ a - b_k, "jac": lambda a: A_k}],
         options={"ftol": 1e-12, "maxiter": 500},

@@ -113,16 +113,25 @@ LINES = (
         "QL_post",
         "QL",
         (
-            "QL_post_I.1-L3", "QL_post_I.2-L4", "QL_post_I.2-L3", "QL_post_I.2-L2",
-            "QL_post_I.3-L1", "QL_post_I.3-L2", "QL_post_I.3-L3",
+            "QL_post_I.1-L3",
+            "QL_post_I.2-L4",
+            "QL_post_I.2-L3",
+            "QL_post_I.2-L2",
+            "QL_post_I.3-L1",
+            "QL_post_I.3-L2",
+            "QL_post_I.3-L3",
         ),
     ),
     (
         "QL_ant",
         "QL",
         (
-            "QL_ant_I.2-T12", "QL_ant_I.3-T12", "QL_ant_I.2-12.1", "QL_ant_I.3-12.1",
-            "QL_ant_I.3-12.2", "QL_ant_I.3-12.3",
+            "QL_ant_I.2-T12",
+            "QL_ant_I.3-T12",
+            "QL_ant_I.2-12.1",
+            "QL_ant_I.3-12.1",
+            "QL_ant_I.3-12.2",
+            "QL_ant_I.3-12.3",
         ),
     ),
 )
@@ -160,11 +169,21 @@ FLEXION_TABLE_DEG = (0.0, 15.0, 30.0, 45.0, 60.0)
 MOMENT_ARM_STEP_RAD = 1e-5
 
 CSV_COLUMNS = (
-    "name", "group", "side",
-    "origin_x_m", "origin_y_m", "origin_z_m",
-    "insertion_x_m", "insertion_y_m", "insertion_z_m",
-    "pcsa_cm2", "optimal_length_m", "passive_slack_length_m",
-    "upright_length_m", "fibre_optimal_length_m", "tendon_slack_length_m",
+    "name",
+    "group",
+    "side",
+    "origin_x_m",
+    "origin_y_m",
+    "origin_z_m",
+    "insertion_x_m",
+    "insertion_y_m",
+    "insertion_z_m",
+    "pcsa_cm2",
+    "optimal_length_m",
+    "passive_slack_length_m",
+    "upright_length_m",
+    "fibre_optimal_length_m",
+    "tendon_slack_length_m",
 )
 
 
@@ -358,7 +377,9 @@ def crosses_l5s1(fascicle: Fascicle, origins: dict[str, np.ndarray]) -> bool:
     return (not flags[0]) and flags[-1] and flags == sorted(flags)
 
 
-def fascicle_line(fascicle: Fascicle, origins: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def fascicle_line(
+    fascicle: Fascicle, origins: dict[str, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
     """Straight line of a crossing fascicle: (pelvis-side end, trunk-side end) in S [m].
 
     Via points and wrap surfaces are dropped (the paper's lines are straight, §II-A).
@@ -398,7 +419,9 @@ def apply_errata(
             continue
         origin, insertion = fascicle_line(fas, origins)
         if name in MIRRORED_ERRATUM:
-            origin, insertion = (mirror_z(p) for p in fascicle_line(fascicles[MIRRORED_ERRATUM[name]], origins))
+            origin, insertion = (
+                mirror_z(p) for p in fascicle_line(fascicles[MIRRORED_ERRATUM[name]], origins)
+            )
         base, side = name.rsplit("_", 1)
         if name in RA_FASCICLES:
             side = "r" if origin[2] > 0 else "l"
@@ -410,7 +433,9 @@ def apply_errata(
     return out
 
 
-def lump(name: str, group: str, side: str, members: list[tuple[Fascicle, np.ndarray, np.ndarray]]) -> Line:
+def lump(
+    name: str, group: str, side: str, members: list[tuple[Fascicle, np.ndarray, np.ndarray]]
+) -> Line:
     """Lump fascicles into one line: PCSA summed; points and lengths PCSA-weighted."""
     w = np.array([f.pcsa_cm2 for f, _, _ in members])
     wn = w / w.sum()
@@ -455,7 +480,9 @@ def read_reference(path: Path = REFERENCE_CSV) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-def reference_deviations(lines: list[Line], reference: list[dict[str, str]]) -> dict[str, tuple[float, str]]:
+def reference_deviations(
+    lines: list[Line], reference: list[dict[str, str]]
+) -> dict[str, tuple[float, str]]:
     """Worst deviation of the reproduction from the reference, per quantity.
 
     Returns
@@ -464,7 +491,9 @@ def reference_deviations(lines: list[Line], reference: list[dict[str, str]]) -> 
         ``"point_m"``, ``"pcsa_rel"``, ``"optimal_length_m"`` -> (worst value, line name).
         Also raises ``ValueError`` if names, groups or sides differ.
     """
-    if [(l.name, l.group, l.side) for l in lines] != [(r["name"], r["group"], r["side"]) for r in reference]:
+    if [(l.name, l.group, l.side) for l in lines] != [
+        (r["name"], r["group"], r["side"]) for r in reference
+    ]:
         raise ValueError("line names, groups or sides differ from the reference")
     worst = {"point_m": (0.0, ""), "pcsa_rel": (0.0, ""), "optimal_length_m": (0.0, "")}
     for line, ref in zip(lines, reference):
@@ -481,7 +510,9 @@ def reference_deviations(lines: list[Line], reference: list[dict[str, str]]) -> 
     return worst
 
 
-def check_reproduction(lines: list[Line], reference: list[dict[str, str]]) -> dict[str, tuple[float, str]]:
+def check_reproduction(
+    lines: list[Line], reference: list[dict[str, str]]
+) -> dict[str, tuple[float, str]]:
     """Raise ``AssertionError`` unless the reproduction is within tolerance of the reference."""
     worst = reference_deviations(lines, reference)
     limits = {"point_m": POINT_TOL_M, "pcsa_rel": PCSA_REL_TOL, "optimal_length_m": LENGTH_TOL_M}
@@ -510,7 +541,9 @@ def line_length(line: Line, q: np.ndarray) -> float:
     return float(np.linalg.norm(rotation_st(q) @ line.insertion - line.origin))
 
 
-def clinical_moment_arms(line: Line, flexion_deg: float, bend_right_deg: float = 0.0, axial_left_deg: float = 0.0) -> np.ndarray:
+def clinical_moment_arms(
+    line: Line, flexion_deg: float, bend_right_deg: float = 0.0, axial_left_deg: float = 0.0
+) -> np.ndarray:
     """Moment arms [m] as (flexion, right lateral bending, left axial rotation), + = that action.
 
     A line that shortens when the posture moves in a clinical direction has a positive
@@ -530,7 +563,9 @@ def clinical_moment_arms(line: Line, flexion_deg: float, bend_right_deg: float =
 def flexion_table_cm(lines: list[Line], names: tuple[str, ...]) -> dict[str, list[float]]:
     """Flexion moment arms [cm] at :data:`FLEXION_TABLE_DEG` for the named lines."""
     by_name = {l.name: l for l in lines}
-    return {n: [100 * clinical_moment_arms(by_name[n], a)[0] for a in FLEXION_TABLE_DEG] for n in names}
+    return {
+        n: [100 * clinical_moment_arms(by_name[n], a)[0] for a in FLEXION_TABLE_DEG] for n in names
+    }
 
 
 # ----------------------------------------------------------------------------------------
@@ -700,7 +735,9 @@ def main(argv: list[str] | None = None) -> int:
     text = to_csv_text(bundled)
     if args.check:
         if not OUTPUT_CSV.exists() or OUTPUT_CSV.read_text() != text:
-            print(f"{OUTPUT_CSV.relative_to(REPO)} is not the output of this script", file=sys.stderr)
+            print(
+                f"{OUTPUT_CSV.relative_to(REPO)} is not the output of this script", file=sys.stderr
+            )
             return 1
         print(f"{OUTPUT_CSV.relative_to(REPO)} is up to date")
         return 0

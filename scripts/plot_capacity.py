@@ -18,17 +18,19 @@ import numpy as np
 from matplotlib.figure import Figure
 
 import spinestab.io.muscle_table as sio
-from spinestab.mechanics import capacity, motion, problem
 from spinestab.conventions import DEG_TO_RAD, MOMENT_CLINICAL_SIGN
+from spinestab.mechanics import capacity, motion, problem
 
 
 def main(argv: list[str]) -> int:
-    out = Path(argv[0]) if argv else Path(__file__).resolve().parents[1] / "docs/figures/capacity.png"
+    out = (
+        Path(argv[0]) if argv else Path(__file__).resolve().parents[1] / "docs/figures/capacity.png"
+    )
     model = sio.load_model()
     flexion_deg = np.linspace(0.0, 60.0, 61)
     q = np.zeros((flexion_deg.size, 3))
     q[:, 0] = -flexion_deg * DEG_TO_RAD
-    flexion_dir = np.array([0.0, 0.0, -1.0])            # body -Z is flexion
+    flexion_dir = np.array([0.0, 0.0, -1.0])  # body -Z is flexion
     cap = capacity.moment_capacity(model, capacity.static_postures(q), flexion_dir)
     task = motion.point_to_point([0, 0, 0], [-np.pi / 3, 0, 0], duration=1.0, rate_hz=1000)
     need = problem.evaluate_motion(model, task, second_derivatives=False).required_moment

@@ -25,20 +25,26 @@ import pytest
 from spinestab.mechanics.model import ModelSpec, MuscleSet, build_model
 
 TINY_NAMES = ("ext_mid", "flex_mid", "lat_l", "lat_r")
-TINY_ORIGIN_S = np.array([[-0.05, 0.0, 0.0], [0.10, 0.0, 0.0],
-                          [-0.02, 0.0, -0.08], [-0.02, 0.0, 0.08]])
-TINY_INSERTION_T = np.array([[-0.05, 0.30, 0.0], [0.10, 0.30, 0.0],
-                             [-0.02, 0.25, -0.08], [-0.02, 0.25, 0.08]])
+TINY_ORIGIN_S = np.array(
+    [[-0.05, 0.0, 0.0], [0.10, 0.0, 0.0], [-0.02, 0.0, -0.08], [-0.02, 0.0, 0.08]]
+)
+TINY_INSERTION_T = np.array(
+    [[-0.05, 0.30, 0.0], [0.10, 0.30, 0.0], [-0.02, 0.25, -0.08], [-0.02, 0.25, 0.08]]
+)
 TINY_UPRIGHT_LENGTH = np.array([0.30, 0.30, 0.25, 0.25])
-TINY_PCSA = np.array([10.0, 8.0, 6.0, 6.0]) * 1e-4          # m^2
+TINY_PCSA = np.array([10.0, 8.0, 6.0, 6.0]) * 1e-4  # m^2
 
 
 def tiny_muscle_set(**changes) -> MuscleSet:
     """The tiny model's muscles, with any field replaced (for validation tests)."""
     fields = dict(
-        names=TINY_NAMES, groups=("ES", "RA", "QL", "QL"), sides=("r", "r", "l", "r"),
-        origin_S=TINY_ORIGIN_S.copy(), insertion_T=TINY_INSERTION_T.copy(),
-        pcsa=TINY_PCSA.copy(), optimal_length=TINY_UPRIGHT_LENGTH.copy(),
+        names=TINY_NAMES,
+        groups=("ES", "RA", "QL", "QL"),
+        sides=("r", "r", "l", "r"),
+        origin_S=TINY_ORIGIN_S.copy(),
+        insertion_T=TINY_INSERTION_T.copy(),
+        pcsa=TINY_PCSA.copy(),
+        optimal_length=TINY_UPRIGHT_LENGTH.copy(),
         passive_slack_length=0.95 * TINY_UPRIGHT_LENGTH,
     )
     fields.update(changes)
@@ -55,6 +61,7 @@ def tiny_model():
 def trunk48():
     """The bundled 48-muscle model with the default trunk body and muscle parameters."""
     from spinestab.io.muscle_table import load_model
+
     return load_model()
 
 

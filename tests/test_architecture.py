@@ -48,8 +48,8 @@ EXCLUSIVE = {"matplotlib": "plot", "argparse": "cli", "numba": "forward.kernels"
 
 @dataclass(frozen=True)
 class Import:
-    importer: str       # dotted module name below spinestab ("" for the facade)
-    target: str         # the spinestab module it loads ("" for the facade)
+    importer: str  # dotted module name below spinestab ("" for the facade)
+    target: str  # the spinestab module it loads ("" for the facade)
     names: tuple[str, ...]
     line: int
 
@@ -108,8 +108,11 @@ def imports(name: str, path: Path, known: dict[str, Path]) -> tuple[list[Import]
         if isinstance(node, ast.Import):
             for alias in node.names:
                 if alias.name == "spinestab" or alias.name.startswith("spinestab."):
-                    add(alias.name[len("spinestab."):] if "." in alias.name else "", (),
-                        node.lineno)
+                    add(
+                        alias.name[len("spinestab.") :] if "." in alias.name else "",
+                        (),
+                        node.lineno,
+                    )
                 else:
                     external.add(alias.name.split(".")[0])
         elif isinstance(node, ast.ImportFrom):
@@ -118,24 +121,28 @@ def imports(name: str, path: Path, known: dict[str, Path]) -> tuple[list[Import]
                 base = base[: len(base) - (node.level - 1)] if node.level > 1 else base
                 module = ".".join(base + ([node.module] if node.module else []))
             elif node.module == "spinestab" or (node.module or "").startswith("spinestab."):
-                module = node.module[len("spinestab."):] if "." in node.module else ""
+                module = node.module[len("spinestab.") :] if "." in node.module else ""
             else:
                 external.add((node.module or "").split(".")[0])
                 continue
             for alias in node.names:
                 sub = f"{module}.{alias.name}" if module else alias.name
-                if sub in known:            # a module imported by name
+                if sub in known:  # a module imported by name
                     add(sub, (), node.lineno)
                 else:
                     add(module, (alias.name,), node.lineno)
-        elif (isinstance(node, ast.Call) and isinstance(node.func, (ast.Attribute, ast.Name))
-              and (getattr(node.func, "attr", None) or getattr(node.func, "id", None))
-              in ("import_module", "__import__")
-              and node.args and isinstance(node.args[0], ast.Constant)
-              and isinstance(node.args[0].value, str)):
+        elif (
+            isinstance(node, ast.Call)
+            and isinstance(node.func, (ast.Attribute, ast.Name))
+            and (getattr(node.func, "attr", None) or getattr(node.func, "id", None))
+            in ("import_module", "__import__")
+            and node.args
+            and isinstance(node.args[0], ast.Constant)
+            and isinstance(node.args[0].value, str)
+        ):
             target = node.args[0].value
             if target == "spinestab" or target.startswith("spinestab."):
-                add(target[len("spinestab."):] if "." in target else "", (), node.lineno)
+                add(target[len("spinestab.") :] if "." in target else "", (), node.lineno)
             else:
                 external.add(target.split(".")[0])
     return found, external
@@ -146,7 +153,7 @@ def _module_aliases(tree: ast.AST, name: str, known: dict[str, Path]) -> dict[st
     out = {}
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("spinestab"):
-            module = node.module[len("spinestab."):] if "." in node.module else ""
+            module = node.module[len("spinestab.") :] if "." in node.module else ""
             for alias in node.names:
                 sub = f"{module}.{alias.name}" if module else alias.name
                 if sub in known:
@@ -154,7 +161,7 @@ def _module_aliases(tree: ast.AST, name: str, known: dict[str, Path]) -> dict[st
         elif isinstance(node, ast.Import):
             for alias in node.names:
                 if alias.name.startswith("spinestab.") and alias.asname:
-                    out[alias.asname] = alias.name[len("spinestab."):]
+                    out[alias.asname] = alias.name[len("spinestab.") :]
     return out
 
 
@@ -174,27 +181,37 @@ def violations(root: Path) -> list[str]:
             graph[name].add(imp.target)
             target_layer = layer_of(imp.target)
             if target_layer is not None and target_layer > layer:
-                out.append(f"{where}:{imp.line}: layer {LAYERS[layer][0]!r} imports "
-                           f"{'spinestab.' + imp.target if imp.target else 'spinestab'} "
-                           f"(layer {LAYERS[target_layer][0]!r})")
+                out.append(
+                    f"{where}:{imp.line}: layer {LAYERS[layer][0]!r} imports "
+                    f"{'spinestab.' + imp.target if imp.target else 'spinestab'} "
+                    f"(layer {LAYERS[target_layer][0]!r})"
+                )
             own = package_of(name, known)
             theirs = package_of(imp.target, known)
             for n in imp.names:
                 if n.startswith("_") and not n.startswith("__") and own != theirs:
-                    out.append(f"{where}:{imp.line}: private name {n!r} of "
-                               f"spinestab.{imp.target} crosses packages")
+                    out.append(
+                        f"{where}:{imp.line}: private name {n!r} of "
+                        f"spinestab.{imp.target} crosses packages"
+                    )
         for package, owner in EXCLUSIVE.items():
             if package in external and name != owner:
                 out.append(f"{where}: imports {package} (only spinestab.{owner} may)")
         tree = ast.parse(path.read_text(encoding="utf-8"))
         aliases = _module_aliases(tree, name, known)
         for node in ast.walk(tree):
-            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
-                    and node.value.id in aliases and node.attr.startswith("_")
-                    and not node.attr.startswith("__")
-                    and package_of(aliases[node.value.id], known) != package_of(name, known)):
-                out.append(f"{where}:{node.lineno}: private name {node.attr!r} of "
-                           f"spinestab.{aliases[node.value.id]} crosses packages")
+            if (
+                isinstance(node, ast.Attribute)
+                and isinstance(node.value, ast.Name)
+                and node.value.id in aliases
+                and node.attr.startswith("_")
+                and not node.attr.startswith("__")
+                and package_of(aliases[node.value.id], known) != package_of(name, known)
+            ):
+                out.append(
+                    f"{where}:{node.lineno}: private name {node.attr!r} of "
+                    f"spinestab.{aliases[node.value.id]} crosses packages"
+                )
     out += [f"import cycle: {' -> '.join(c)}" for c in cycles(graph)]
     return out
 
@@ -237,6 +254,7 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 # ------------------------------------------------------------------------------ the tests
 
+
 def test_the_package_keeps_its_import_contract():
     assert violations(PACKAGE) == []
 
@@ -271,43 +289,74 @@ def _plant(path: Path, text: str, *, at_end: bool = False) -> None:
 
 PLANTED = {
     "facade module import upward": (
-        "mechanics/model.py", "from spinestab import cli, plot", "layer 'mechanics' imports"),
+        "mechanics/model.py",
+        "from spinestab import cli, plot",
+        "layer 'mechanics' imports",
+    ),
     "facade name": (
-        "mechanics/model.py", "from spinestab import load_model", "imports spinestab (layer 'facade')"),
+        "mechanics/model.py",
+        "from spinestab import load_model",
+        "imports spinestab (layer 'facade')",
+    ),
     "dotted module import": (
-        "forward/simulate.py", "import spinestab.study.results", "imports spinestab.study.results"),
+        "forward/simulate.py",
+        "import spinestab.study.results",
+        "imports spinestab.study.results",
+    ),
     "from-import of a name upward": (
-        "optimize/static.py", "from spinestab.forward.simulate import simulate",
-        "layer 'optimize' imports spinestab.forward.simulate"),
+        "optimize/static.py",
+        "from spinestab.forward.simulate import simulate",
+        "layer 'optimize' imports spinestab.forward.simulate",
+    ),
     "relative import": (
-        "mechanics/model.py", "from ..study import results", "imports spinestab.study.results"),
+        "mechanics/model.py",
+        "from ..study import results",
+        "imports spinestab.study.results",
+    ),
     "relative import of a name": (
-        "io/folders.py", "from ..scenario.document import Scenario",
-        "imports spinestab.scenario.document"),
+        "io/folders.py",
+        "from ..scenario.document import Scenario",
+        "imports spinestab.scenario.document",
+    ),
     "import inside a function": (
-        "mechanics/kinematics.py", "def _late():\n    from spinestab.plot import FIGURES\n",
-        "imports spinestab.plot"),
+        "mechanics/kinematics.py",
+        "def _late():\n    from spinestab.plot import FIGURES\n",
+        "imports spinestab.plot",
+    ),
     "type-only import": (
-        "errors.py", "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
-        "    from spinestab.mechanics.model import Model\n", "layer 'root' imports"),
+        "errors.py",
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+        "    from spinestab.mechanics.model import Model\n",
+        "layer 'root' imports",
+    ),
     "importlib with a literal": (
-        "mechanics/dynamics.py", "import importlib\n_cli = importlib.import_module('spinestab.cli')",
-        "imports spinestab.cli"),
+        "mechanics/dynamics.py",
+        "import importlib\n_cli = importlib.import_module('spinestab.cli')",
+        "imports spinestab.cli",
+    ),
     "private name across packages": (
-        "forward/simulate.py", "from spinestab.optimize.qp import _dual_newton",
-        "private name '_dual_newton'"),
+        "forward/simulate.py",
+        "from spinestab.optimize.qp import _dual_newton",
+        "private name '_dual_newton'",
+    ),
     "private attribute across packages": (
-        "forward/simulate.py", "from spinestab.optimize import qp as _qp\n_x = _qp._EPS",
-        "private name '_EPS'"),
-    "matplotlib outside plot": (
-        "study/results.py", "import matplotlib", "imports matplotlib"),
+        "forward/simulate.py",
+        "from spinestab.optimize import qp as _qp\n_x = _qp._EPS",
+        "private name '_EPS'",
+    ),
+    "matplotlib outside plot": ("study/results.py", "import matplotlib", "imports matplotlib"),
     "argparse outside cli": (
-        "scenario/keys.py", "from argparse import ArgumentParser", "imports argparse"),
-    "numba outside the kernels": (
-        "forward/engine.py", "import numba", "imports numba"),
+        "scenario/keys.py",
+        "from argparse import ArgumentParser",
+        "imports argparse",
+    ),
+    "numba outside the kernels": ("forward/engine.py", "import numba", "imports numba"),
     "a cycle inside a layer": (
-        "mechanics/muscle.py", "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
-        "    from spinestab.mechanics.stability import StiffnessModel\n", "import cycle"),
+        "mechanics/muscle.py",
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+        "    from spinestab.mechanics.stability import StiffnessModel\n",
+        "import cycle",
+    ),
 }
 
 

@@ -31,8 +31,12 @@ def arms():
 
 def _group_arm(model, arms, group, side, axis):
     names = model.muscles.names
-    mask = np.array([g == group and s == side and n.rsplit("_", 1)[0] not in EXTENSOR_PORTIONS
-                     for g, s, n in zip(model.muscles.groups, model.muscles.sides, names)])
+    mask = np.array(
+        [
+            g == group and s == side and n.rsplit("_", 1)[0] not in EXTENSOR_PORTIONS
+            for g, s, n in zip(model.muscles.groups, model.muscles.sides, names)
+        ]
+    )
     w = model.muscles.pcsa[mask]
     return arms[:, mask, axis] @ w / w.sum()
 

@@ -27,7 +27,9 @@ LATERAL_SHEAR_TOL_N = 1.0
 @pytest.fixture(scope="module")
 def case1():
     model = ss.load_model()
-    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=RATE_HZ)
+    task = ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=RATE_HZ
+    )
     return model, ss.static_optimization(model, task)
 
 
@@ -89,7 +91,9 @@ def test_left_and_right_activations_are_equal_in_the_symmetric_task(case1):
     for i, name in enumerate(names):
         if name.endswith("_r"):
             j = model.muscle_index(name[:-2] + "_l")
-            np.testing.assert_allclose(so.activation[:, i], so.activation[:, j], atol=MIRROR_ACTIVATION_TOL)
+            np.testing.assert_allclose(
+                so.activation[:, i], so.activation[:, j], atol=MIRROR_ACTIVATION_TOL
+            )
 
 
 #: Stationarity/complementarity of the box QP, max |a - clip(A^T lambda / 2, 0, 1)|.
@@ -110,7 +114,7 @@ def test_kkt_conditions_at_every_frame_of_the_paper_motion(case1):
     at_lower, at_upper = a <= 1e-12, a >= 1.0 - 1e-12
     free = ~(at_lower | at_upper)
     assert np.all(np.abs(g[free]) <= KKT_TOL * np.broadcast_to(scale, g.shape)[free])
-    assert np.all(g[at_lower] <= KKT_TOL * np.broadcast_to(scale, g.shape)[at_lower])      # mu_lo >= 0
-    assert np.all(g[at_upper] >= -KKT_TOL * np.broadcast_to(scale, g.shape)[at_upper])     # mu_hi >= 0
+    assert np.all(g[at_lower] <= KKT_TOL * np.broadcast_to(scale, g.shape)[at_lower])  # mu_lo >= 0
+    assert np.all(g[at_upper] >= -KKT_TOL * np.broadcast_to(scale, g.shape)[at_upper])  # mu_hi >= 0
     assert np.all((a >= 0) & (a <= 1))
     np.testing.assert_allclose(np.einsum("nkm,nm->nk", A, a), b, atol=1e-8)

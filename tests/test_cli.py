@@ -19,7 +19,12 @@ from spinestab.errors import InputError
 from spinestab.scenario.build import build
 from spinestab.scenario.document import load_scenario, scenario_to_toml, with_motion_rate
 from test_config import (
-    MODEL_HEADER, SMALL_MOTION, needs_bundled, small_model_rows, write_model, write_scenario,
+    MODEL_HEADER,
+    SMALL_MOTION,
+    needs_bundled,
+    small_model_rows,
+    write_model,
+    write_scenario,
 )
 
 #: The small model's weight moment at 20 deg of flexion, held still: the muscles must
@@ -28,10 +33,17 @@ HOLD_EXTENSION_NM = 350.0 * 0.35 * math.sin(math.radians(20.0))
 #: Inverse dynamics and the QP are exact to rounding. [N·m]
 ATOL_MOMENT = 1e-9
 
-MUSCLE_TABLES = ("activation.csv", "force_total_N.csv", "force_active_N.csv",
-                 "force_passive_N.csv", "muscle_length_m.csv", "muscle_velocity_m_per_s.csv",
-                 "moment_arm_flexion_m.csv", "moment_arm_lateral_bend_right_m.csv",
-                 "moment_arm_axial_rotation_left_m.csv")
+MUSCLE_TABLES = (
+    "activation.csv",
+    "force_total_N.csv",
+    "force_active_N.csv",
+    "force_passive_N.csv",
+    "muscle_length_m.csv",
+    "muscle_velocity_m_per_s.csv",
+    "moment_arm_flexion_m.csv",
+    "moment_arm_lateral_bend_right_m.csv",
+    "moment_arm_axial_rotation_left_m.csv",
+)
 UNIT_SUFFIXES = ("_s", "_deg", "_deg_per_s", "_deg_per_s2", "_Nm", "_N")
 
 
@@ -67,12 +79,27 @@ def test_run_writes_a_self_describing_folder(tmp_path, capsys, scenario):
     code, stdout, err = _run(capsys, "run", scenario, "--out", out)
     assert code == 0, err
     assert f"wrote {out}" in stdout and "all optimal" in stdout
-    expected = {"scenario.toml", "model.csv", "meta.json", "kinematics.csv", "net_moment.csv",
-                "joint_load.csv", "status.csv", "stability.csv", "figures", *MUSCLE_TABLES}
+    expected = {
+        "scenario.toml",
+        "model.csv",
+        "meta.json",
+        "kinematics.csv",
+        "net_moment.csv",
+        "joint_load.csv",
+        "status.csv",
+        "stability.csv",
+        "figures",
+        *MUSCLE_TABLES,
+    }
     assert expected == {p.name for p in out.iterdir()}
     assert {p.name for p in (out / "figures").iterdir()} == {
-        "kinematics.png", "activation.png", "force.png", "joint_load.png", "stability.png"}
-    assert not list(tmp_path.glob(".run*"))                   # no temporary folder left
+        "kinematics.png",
+        "activation.png",
+        "force.png",
+        "joint_load.png",
+        "stability.png",
+    }
+    assert not list(tmp_path.glob(".run*"))  # no temporary folder left
 
     meta = json.loads((out / "meta.json").read_text())
     assert meta["spinestab_version"] == spinestab.__version__
@@ -91,20 +118,45 @@ def test_column_headers_carry_units(tmp_path, capsys, scenario):
     assert _run(capsys, "run", scenario, "--out", out, "--no-figures")[0] == 0
     assert not (out / "figures").exists()
     assert _header(out / "kinematics.csv") == [
-        "time_s", "flexion_deg", "lateral_bend_right_deg", "axial_rotation_left_deg",
-        "flexion_deg_per_s", "lateral_bend_right_deg_per_s", "axial_rotation_left_deg_per_s",
-        "flexion_deg_per_s2", "lateral_bend_right_deg_per_s2", "axial_rotation_left_deg_per_s2"]
+        "time_s",
+        "flexion_deg",
+        "lateral_bend_right_deg",
+        "axial_rotation_left_deg",
+        "flexion_deg_per_s",
+        "lateral_bend_right_deg_per_s",
+        "axial_rotation_left_deg_per_s",
+        "flexion_deg_per_s2",
+        "lateral_bend_right_deg_per_s2",
+        "axial_rotation_left_deg_per_s2",
+    ]
     assert _header(out / "net_moment.csv") == [
-        "time_s", "moment_flexion_Nm", "moment_lateral_bend_right_Nm",
-        "moment_axial_rotation_left_Nm"]
+        "time_s",
+        "moment_flexion_Nm",
+        "moment_lateral_bend_right_Nm",
+        "moment_axial_rotation_left_Nm",
+    ]
     assert _header(out / "joint_load.csv") == [
-        "time_s", "compression_N", "shear_anterior_N", "shear_lateral_right_N"]
+        "time_s",
+        "compression_N",
+        "shear_anterior_N",
+        "shear_lateral_right_N",
+    ]
     names = [r[0] for r in small_model_rows()]
-    for table in MUSCLE_TABLES:                 # unit in the file name, muscle names as columns
+    for table in MUSCLE_TABLES:  # unit in the file name, muscle names as columns
         assert _header(out / table) == ["time_s", *names]
-    numeric = [h for h in _header(out / "status.csv")
-               if h not in ("frame", "status", "kkt_residual", "iterations", "saturated_upper",
-                            "n_saturated_lower")]
+    numeric = [
+        h
+        for h in _header(out / "status.csv")
+        if h
+        not in (
+            "frame",
+            "status",
+            "kkt_residual",
+            "iterations",
+            "saturated_upper",
+            "n_saturated_lower",
+        )
+    ]
     assert numeric and all(h.endswith(UNIT_SUFFIXES) for h in numeric)
 
 
@@ -112,15 +164,15 @@ def test_outputs_use_clinical_signs(tmp_path, capsys, scenario):
     out = tmp_path / "run"
     assert _run(capsys, "run", scenario, "--out", out, "--no-figures")[0] == 0
     kin = np.loadtxt(out / "kinematics.csv", delimiter=",", skiprows=1)
-    assert kin[-1, 1] == pytest.approx(20.0) and np.all(kin[:, 4] >= 0)   # flexion positive
+    assert kin[-1, 1] == pytest.approx(20.0) and np.all(kin[:, 4] >= 0)  # flexion positive
     moment = np.loadtxt(out / "net_moment.csv", delimiter=",", skiprows=1)
     # held at 20 deg flexion the net moment is extensor (negative flexion moment)
     np.testing.assert_allclose(moment[-1, 1:], [-HOLD_EXTENSION_NM, 0.0, 0.0], atol=ATOL_MOMENT)
     arm = np.loadtxt(out / "moment_arm_flexion_m.csv", delimiter=",", skiprows=1)
     names = _header(out / "moment_arm_flexion_m.csv")
-    assert arm[0, names.index("RA_r")] > 0 > arm[0, names.index("LT_r")]   # flexors positive
+    assert arm[0, names.index("RA_r")] > 0 > arm[0, names.index("LT_r")]  # flexors positive
     load = np.loadtxt(out / "joint_load.csv", delimiter=",", skiprows=1)
-    assert np.all(load[:, 1] > 0)                                         # compressive
+    assert np.all(load[:, 1] > 0)  # compressive
 
 
 def test_resolved_scenario_reruns_bit_for_bit(tmp_path, capsys, scenario):
@@ -146,7 +198,9 @@ def test_bundled_case1_runs_with_default_out_dir(tmp_path, capsys, monkeypatch):
     moment = np.loadtxt(out / "net_moment.csv", delimiter=",", skiprows=1)
     # NOTES §4 (J = 5.3 kg m^2): peak flexor ~27 N·m at ~0.19 s, extensor 106.1 N·m at 1 s
     k = int(np.argmax(moment[:, 1]))
-    assert moment[k, 1] == pytest.approx(27.0, abs=0.5) and moment[k, 0] == pytest.approx(0.19, abs=0.01)
+    assert moment[k, 1] == pytest.approx(27.0, abs=0.5) and moment[k, 0] == pytest.approx(
+        0.19, abs=0.01
+    )
     assert moment[-1, 1] == pytest.approx(-106.1, abs=0.1)
 
 
@@ -163,7 +217,7 @@ def test_existing_folder_needs_overwrite(tmp_path, capsys, scenario):
 
 
 def test_failed_frames_exit_1_and_still_write(tmp_path, capsys):
-    write_model(tmp_path / "model.csv", small_model_rows(pcsa_scale=0.01))   # far too weak
+    write_model(tmp_path / "model.csv", small_model_rows(pcsa_scale=0.01))  # far too weak
     scenario = write_scenario(tmp_path)
     out = tmp_path / "run"
     code, stdout, err = _run(capsys, "run", scenario, "--out", out, "--no-figures")
@@ -174,7 +228,9 @@ def test_failed_frames_exit_1_and_still_write(tmp_path, capsys):
     assert bad and any(float(r["missing_flexion_Nm"]) != 0 for r in bad)
     assert any(r["saturated_upper"] for r in bad)
     meta = json.loads((out / "meta.json").read_text())
-    assert meta["feasible"] is False and meta["solver"]["frames_per_status"]["INFEASIBLE"] == len(bad)
+    assert meta["feasible"] is False and meta["solver"]["frames_per_status"]["INFEASIBLE"] == len(
+        bad
+    )
 
 
 def test_strict_failure_writes_nothing(tmp_path, capsys):
@@ -193,20 +249,48 @@ def _bad_rows(change):
 
 
 BAD_MODELS = [
-    ("missing column", MODEL_HEADER[:-1], [r[:-1] for r in small_model_rows()],
-     "missing column(s) passive_slack_length_m"),
-    ("non-numeric", None, _bad_rows(lambda r: r[1].__setitem__(9, "big")),
-     "column 'pcsa_cm2': 'big' is not a number"),
-    ("NaN", None, _bad_rows(lambda r: r[2].__setitem__(4, "nan")),
-     "column 'origin_y_m': 'nan' is not finite"),
-    ("PCSA zero", None, _bad_rows(lambda r: r[0].__setitem__(9, 0.0)),
-     "column 'pcsa_cm2': must be > 0"),
-    ("PCSA negative", None, _bad_rows(lambda r: r[0].__setitem__(9, -1.0)),
-     "column 'pcsa_cm2': must be > 0"),
-    ("origin = insertion", None, _bad_rows(lambda r: r[3].__setitem__(slice(6, 9), r[3][3:6])),
-     "has its origin equal to its insertion"),
-    ("duplicate names", None, _bad_rows(lambda r: r[1].__setitem__(0, r[0][0])),
-     "duplicate muscle name 'RA_r'"),
+    (
+        "missing column",
+        MODEL_HEADER[:-1],
+        [r[:-1] for r in small_model_rows()],
+        "missing column(s) passive_slack_length_m",
+    ),
+    (
+        "non-numeric",
+        None,
+        _bad_rows(lambda r: r[1].__setitem__(9, "big")),
+        "column 'pcsa_cm2': 'big' is not a number",
+    ),
+    (
+        "NaN",
+        None,
+        _bad_rows(lambda r: r[2].__setitem__(4, "nan")),
+        "column 'origin_y_m': 'nan' is not finite",
+    ),
+    (
+        "PCSA zero",
+        None,
+        _bad_rows(lambda r: r[0].__setitem__(9, 0.0)),
+        "column 'pcsa_cm2': must be > 0",
+    ),
+    (
+        "PCSA negative",
+        None,
+        _bad_rows(lambda r: r[0].__setitem__(9, -1.0)),
+        "column 'pcsa_cm2': must be > 0",
+    ),
+    (
+        "origin = insertion",
+        None,
+        _bad_rows(lambda r: r[3].__setitem__(slice(6, 9), r[3][3:6])),
+        "has its origin equal to its insertion",
+    ),
+    (
+        "duplicate names",
+        None,
+        _bad_rows(lambda r: r[1].__setitem__(0, r[0][0])),
+        "duplicate muscle name 'RA_r'",
+    ),
 ]
 
 
@@ -241,13 +325,16 @@ def test_debug_shows_the_traceback(tmp_path, capsys):
         cli.main(["run", str(scenario), "--debug"])
 
 
-@pytest.mark.parametrize("argv, match", [
-    ([], "the following arguments are required: COMMAND"),
-    (["run"], "the following arguments are required: SCENARIO"),
-    (["fly"], "invalid choice: 'fly'"),
-    (["run", "x.toml", "--bogus"], "unrecognized arguments: --bogus"),
-    (["run", "no_such_scenario"], "no scenario file 'no_such_scenario'"),
-])
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        ([], "the following arguments are required: COMMAND"),
+        (["run"], "the following arguments are required: SCENARIO"),
+        (["fly"], "invalid choice: 'fly'"),
+        (["run", "x.toml", "--bogus"], "unrecognized arguments: --bogus"),
+        (["run", "no_such_scenario"], "no scenario file 'no_such_scenario'"),
+    ],
+)
 def test_usage_errors_exit_2(capsys, argv, match):
     code, _, err = _run(capsys, *argv)
     assert code == 2
@@ -270,8 +357,10 @@ def test_check_model_table(tmp_path, capsys):
     # One flexor 10 cm from the joint: 0.55 MPa * 10 cm^2 = 550 N, arm +10 cm, so the
     # maximum flexion moment is 55 N·m (f_L = 1 at the optimal length; no passive force
     # at the slack length).
-    rows = [["flex", "RA", "r", 0.10, -0.10, 0.0, 0.10, 0.20, 0.0, 10.0, 0.30, 0.30],
-            ["ext", "LT", "r", -0.05, -0.10, 0.0, -0.05, 0.20, 0.0, 20.0, 0.30, 0.30]]
+    rows = [
+        ["flex", "RA", "r", 0.10, -0.10, 0.0, 0.10, 0.20, 0.0, 10.0, 0.30, 0.30],
+        ["ext", "LT", "r", -0.05, -0.10, 0.0, -0.05, 0.20, 0.0, 20.0, 0.30, 0.30],
+    ]
     path = write_model(tmp_path / "two.csv", rows)
     code, out, _ = _run(capsys, "check-model", path)
     assert code == 0
@@ -282,7 +371,7 @@ def test_check_model_table(tmp_path, capsys):
     assert ext.split()[6] == "-5.00"
     moments = {line.split("  ")[1].strip(): line for line in lines if "N·m" in line}
     assert "55.0 N·m" in moments["flexion"] and "55.0 N·m" in moments["extension"]
-    assert any(line.startswith("RA") and "550.0" in line for line in lines)   # group totals
+    assert any(line.startswith("RA") and "550.0" in line for line in lines)  # group totals
 
 
 @needs_bundled
@@ -303,12 +392,20 @@ def test_help_subprocess():
 
 # --------------------------------------------------------------------------- stability
 
-STABILITY_COLUMNS = ["time_s", "max_real_eig_per_s", "energy_min_eig_Nm_per_rad",
-                     "energy_det_N3m3_per_rad3", "damping_min_eig_Nms_per_rad",
-                     "criteria_equivalent", "criteria_agree"]
+STABILITY_COLUMNS = [
+    "time_s",
+    "max_real_eig_per_s",
+    "energy_min_eig_Nm_per_rad",
+    "energy_det_N3m3_per_rad3",
+    "damping_min_eig_Nms_per_rad",
+    "criteria_equivalent",
+    "criteria_agree",
+]
 #: Energy criterion with Bergmark q = 10 on the small model: certified at every frame.
-STABLE_TABLE = ('[stability]\nenabled = true\nstiffness = "bergmark"\nq = 10.0\n'
-                "geometric = false\nvelocity = false\n")
+STABLE_TABLE = (
+    '[stability]\nenabled = true\nstiffness = "bergmark"\nq = 10.0\n'
+    "geometric = false\nvelocity = false\n"
+)
 #: The LMI solver keeps the constraint strictly feasible up to its tolerance. [N·m/rad]
 LMI_TOL = 1e-6
 
@@ -335,19 +432,31 @@ def test_constrained_run_writes_both_solutions(tmp_path, capsys):
     assert code == 0, err
     assert "stability-constrained optimisation" in stdout
     names = [r[0] for r in small_model_rows()]
-    assert {"plain", "coactivation.csv", "stability.csv", "stability_plain.csv"} <= {p.name for p in out.iterdir()}
+    assert {"plain", "coactivation.csv", "stability.csv", "stability_plain.csv"} <= {
+        p.name for p in out.iterdir()
+    }
     assert {p.name for p in (out / "plain").iterdir()} == {
-        "activation.csv", "force_total_N.csv", "force_active_N.csv", "force_passive_N.csv",
-        "joint_load.csv", "status.csv"}
+        "activation.csv",
+        "force_total_N.csv",
+        "force_active_N.csv",
+        "force_passive_N.csv",
+        "joint_load.csv",
+        "status.csv",
+    }
     assert {p.name for p in (out / "figures").iterdir()} == {
-        "kinematics.png", "activation.png", "force.png", "joint_load.png", "coactivation.png",
-        "stability.png"}
+        "kinematics.png",
+        "activation.png",
+        "force.png",
+        "joint_load.png",
+        "coactivation.png",
+        "stability.png",
+    }
     a = np.loadtxt(out / "activation.csv", delimiter=",", skiprows=1)
     a0 = np.loadtxt(out / "plain" / "activation.csv", delimiter=",", skiprows=1)
     co = np.loadtxt(out / "coactivation.csv", delimiter=",", skiprows=1)
     assert _header(out / "coactivation.csv") == ["time_s", *names]
     np.testing.assert_allclose(co[:, 1:], a[:, 1:] - a0[:, 1:], atol=1e-15)
-    assert co[:, 1:].max() > 0.01                  # the constraint adds activation
+    assert co[:, 1:].max() > 0.01  # the constraint adds activation
     stab = np.loadtxt(out / "stability.csv", delimiter=",", skiprows=1)
     plain = np.loadtxt(out / "stability_plain.csv", delimiter=",", skiprows=1)
     assert _header(out / "stability_plain.csv") == STABILITY_COLUMNS
@@ -359,9 +468,15 @@ def test_constrained_run_writes_both_solutions(tmp_path, capsys):
     assert all(abs(float(r["residual_flexion_Nm"])) < 1e-6 for r in status)
     meta = json.loads((out / "meta.json").read_text())
     assert meta["constrained"] and meta["feasible"]
-    assert meta["stability"]["criterion"] == "energy" and meta["stability"]["margin_unit"] == "N·m/rad"
-    assert meta["analysis_stiffness"] == {"kind": "bergmark", "q": 10.0, "geometric": False,
-                                          "velocity": False}
+    assert (
+        meta["stability"]["criterion"] == "energy" and meta["stability"]["margin_unit"] == "N·m/rad"
+    )
+    assert meta["analysis_stiffness"] == {
+        "kind": "bergmark",
+        "q": 10.0,
+        "geometric": False,
+        "velocity": False,
+    }
 
 
 def test_infeasible_constraint_exits_1_and_still_writes(tmp_path, capsys):
@@ -380,16 +495,18 @@ def test_infeasible_constraint_exits_1_and_still_writes(tmp_path, capsys):
 
 
 def test_strict_infeasible_constraint_writes_nothing(tmp_path, capsys):
-    scenario = write_scenario(tmp_path, SMALL_MOTION + "[optimization]\nstrict = true\n"
-                              "[stability]\nenabled = true\n")
+    scenario = write_scenario(
+        tmp_path, SMALL_MOTION + "[optimization]\nstrict = true\n[stability]\nenabled = true\n"
+    )
     out = tmp_path / "run"
     code, _, err = _run(capsys, "run", scenario, "--out", out)
     assert code == 1 and "strict run stopped" in err and not out.exists()
 
 
 def test_margin_unit_mismatch_exits_2(tmp_path, capsys):
-    scenario = write_scenario(tmp_path, SMALL_MOTION + '[stability]\npreset = "paper"\n'
-                              "margin_Nm_per_rad = 1.0\n")
+    scenario = write_scenario(
+        tmp_path, SMALL_MOTION + '[stability]\npreset = "paper"\nmargin_Nm_per_rad = 1.0\n'
+    )
     code, _, err = _run(capsys, "run", scenario, "--out", tmp_path / "run")
     assert code == 2
     _assert_one_error_line(err, "give margin_per_s instead")
@@ -398,8 +515,9 @@ def test_margin_unit_mismatch_exits_2(tmp_path, capsys):
 @needs_bundled
 def test_qstudy_command(tmp_path, capsys):
     out = tmp_path / "q"
-    code, stdout, err = _run(capsys, "qstudy", "--out", out, "--rate-hz", 100, "--q", 4, 10,
-                             "--no-figures")
+    code, stdout, err = _run(
+        capsys, "qstudy", "--out", out, "--rate-hz", 100, "--q", 4, 10, "--no-figures"
+    )
     assert code == 0, err
     assert "q = 10" in stdout and "paper -------" in stdout
     assert (out / "table2.md").is_file() and not (out / "figures").exists()
@@ -435,13 +553,24 @@ def test_bundled_case1_stable_runs(tmp_path, capsys):
 
 #: The small motion at 200 Hz (5 ms steps, the 20 ms delay is 4 steps), the reflex, a pulse
 #: and a two-gain sweep.
-FORWARD_SCENARIO = (SMALL_MOTION.replace("rate_hz = 20.0", "rate_hz = 200.0")
-                    + "[reflex]\nenabled = true\ngain = 100.0\n"
-                    "[perturbation]\nenabled = true\nmagnitude_Nm = 5.0\n"
-                    "[sweep]\ngain = [0.0, 100.0]\n")
-FORWARD_FILES = {"kinematics.csv", "error.csv", "feedback_activation.csv", "activation.csv",
-                 "force_total_N.csv", "force_active_N.csv", "force_passive_N.csv",
-                 "joint_load.csv", "perturbation.csv", "summary.json"}
+FORWARD_SCENARIO = (
+    SMALL_MOTION.replace("rate_hz = 20.0", "rate_hz = 200.0")
+    + "[reflex]\nenabled = true\ngain = 100.0\n"
+    "[perturbation]\nenabled = true\nmagnitude_Nm = 5.0\n"
+    "[sweep]\ngain = [0.0, 100.0]\n"
+)
+FORWARD_FILES = {
+    "kinematics.csv",
+    "error.csv",
+    "feedback_activation.csv",
+    "activation.csv",
+    "force_total_N.csv",
+    "force_active_N.csv",
+    "force_passive_N.csv",
+    "joint_load.csv",
+    "perturbation.csv",
+    "summary.json",
+}
 FORWARD_UNITS = ("_s", "_deg", "_deg_per_s", "_N", "_Nm")
 
 
@@ -456,7 +585,10 @@ def test_forward_run_writes_its_files_with_units(tmp_path, capsys):
     for name in ("kinematics.csv", "error.csv", "joint_load.csv", "perturbation.csv"):
         header = _header(out / "forward" / name)
         assert header[0] == "time_s" and all(h.endswith(FORWARD_UNITS) for h in header), header
-    assert _header(out / "forward" / "kinematics.csv")[1:3] == ["flexion_deg", "lateral_bend_right_deg"]
+    assert _header(out / "forward" / "kinematics.csv")[1:3] == [
+        "flexion_deg",
+        "lateral_bend_right_deg",
+    ]
     assert "desired_flexion_deg_per_s" in _header(out / "forward" / "kinematics.csv")
     for name in ("feedback_activation.csv", "activation.csv", "force_total_N.csv"):
         assert _header(out / "forward" / name) == ["time_s", *names]
@@ -468,10 +600,17 @@ def test_forward_run_writes_its_files_with_units(tmp_path, capsys):
     pert = _rows(out / "forward" / "perturbation.csv")
     assert max(float(r["perturbation_flexion_Nm"]) for r in pert) == pytest.approx(5.0)
     summary = json.loads((out / "forward" / "summary.json").read_text())
-    assert {"end_position_error_deg", "end_velocity_error_deg_per_s", "mean_position_error_deg",
-            "mean_velocity_error_deg_per_s", "peak_feedback_activation"} <= set(summary)
+    assert {
+        "end_position_error_deg",
+        "end_velocity_error_deg_per_s",
+        "mean_position_error_deg",
+        "mean_velocity_error_deg_per_s",
+        "peak_feedback_activation",
+    } <= set(summary)
     assert summary["feedforward"] == "plain" and summary["gain"] == 100.0
-    assert {"fig5_errors.png", "fig6_feedback.png", "forward.png"} <= {p.name for p in (out / "figures").iterdir()}
+    assert {"fig5_errors.png", "fig6_feedback.png", "forward.png"} <= {
+        p.name for p in (out / "figures").iterdir()
+    }
     assert json.loads((out / "meta.json").read_text())["forward"]["sweep_runs"] == 2
 
 
@@ -481,16 +620,28 @@ def test_sweep_table_has_one_labelled_row_per_run(tmp_path, capsys):
     assert _run(capsys, "run", scenario, "--out", out, "--no-figures")[0] == 0
     rows = _rows(out / "sweep" / "sweep.csv")
     assert [r["run"] for r in rows] == ["g0", "g100"]
-    assert {"gain", "delay_ms", "perturbation_magnitude_Nm", "perturbation_onset_s",
-            "perturbation_duration_s", "end_position_error_deg", "end_velocity_error_deg_per_s",
-            "mean_position_error_deg", "mean_velocity_error_deg_per_s", "overshoot_deg",
-            "peak_feedback_activation_IL", "peak_feedback_activation_RA"} <= set(rows[0])
+    assert {
+        "gain",
+        "delay_ms",
+        "perturbation_magnitude_Nm",
+        "perturbation_onset_s",
+        "perturbation_duration_s",
+        "end_position_error_deg",
+        "end_velocity_error_deg_per_s",
+        "mean_position_error_deg",
+        "mean_velocity_error_deg_per_s",
+        "overshoot_deg",
+        "peak_feedback_activation_IL",
+        "peak_feedback_activation_RA",
+    } <= set(rows[0])
     assert [float(r["gain"]) for r in rows] == [0.0, 100.0]
     assert float(rows[0]["peak_feedback_activation_IL"]) == 0.0
     assert float(rows[1]["peak_feedback_activation_IL"]) > 0.0
     # the sweep row at the run's gain is the forward run
     summary = json.loads((out / "forward" / "summary.json").read_text())
-    assert float(rows[1]["end_position_error_deg"]) == pytest.approx(summary["end_position_error_deg"], rel=1e-7)
+    assert float(rows[1]["end_position_error_deg"]) == pytest.approx(
+        summary["end_position_error_deg"], rel=1e-7
+    )
     assert {p.name for p in (out / "sweep" / "errors").iterdir()} == {"g0.csv", "g100.csv"}
     header = _header(out / "sweep" / "errors" / "g100.csv")
     assert header[:2] == ["time_s", "error_flexion_deg"] and "feedback_activation_IL" in header
@@ -508,14 +659,24 @@ def test_constrained_forward_run_simulates_both_solutions(tmp_path, capsys):
     out = tmp_path / "run"
     assert _run(capsys, "run", write_scenario(tmp_path, body), "--out", out, "--no-figures")[0] == 0
     assert FORWARD_FILES <= {p.name for p in (out / "forward" / "plain").iterdir()}
-    assert json.loads((out / "forward" / "summary.json").read_text())["feedforward"] == "constrained"
-    assert json.loads((out / "forward" / "plain" / "summary.json").read_text())["feedforward"] == "plain"
+    assert (
+        json.loads((out / "forward" / "summary.json").read_text())["feedforward"] == "constrained"
+    )
+    assert (
+        json.loads((out / "forward" / "plain" / "summary.json").read_text())["feedforward"]
+        == "plain"
+    )
     assert not (out / "sweep").exists()
 
 
 def test_forward_scenario_reruns_bit_for_bit(tmp_path, capsys):
     out = tmp_path / "a"
-    assert _run(capsys, "run", write_scenario(tmp_path, FORWARD_SCENARIO), "--out", out, "--no-figures")[0] == 0
+    assert (
+        _run(
+            capsys, "run", write_scenario(tmp_path, FORWARD_SCENARIO), "--out", out, "--no-figures"
+        )[0]
+        == 0
+    )
     again = tmp_path / "b"
     assert _run(capsys, "run", out / "scenario.toml", "--out", again, "--no-figures")[0] == 0
     for name in ("forward/error.csv", "sweep/sweep.csv"):
@@ -524,13 +685,14 @@ def test_forward_scenario_reruns_bit_for_bit(tmp_path, capsys):
 
 def test_progress_bar_draws_on_change_and_ends_with_a_newline():
     import io as _io
+
     from spinestab.cli import ProgressBar
 
     buf = _io.StringIO()
     bar = ProgressBar("sweep", width=10, stream=buf)
-    for done in range(0, 201):
+    for done in range(201):
         bar(done, 200)
     text = buf.getvalue()
-    assert text.count("\r") == 101          # 0 % ... 100 %, one redraw per percent
+    assert text.count("\r") == 101  # 0 % ... 100 %, one redraw per percent
     assert text.endswith("[##########] 100 %\n")
     assert "[#####     ]  50 %" in text

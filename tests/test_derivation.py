@@ -99,7 +99,9 @@ def _length(row: dict, q: np.ndarray) -> float:
     return float(np.linalg.norm(rot @ row["insertion"] - row["origin"]))
 
 
-def clinical_moment_arms(row: dict, flexion_deg: float, bend_right_deg: float, axial_left_deg: float) -> np.ndarray:
+def clinical_moment_arms(
+    row: dict, flexion_deg: float, bend_right_deg: float, axial_left_deg: float
+) -> np.ndarray:
     """(flexion, right bend, left axial) moment arms [m]: r = -dL/d(clinical angle)."""
     sign = np.array([-1.0, 1.0, 1.0])  # clinical angle = sign * q
     q = np.deg2rad([flexion_deg, bend_right_deg, axial_left_deg]) * sign
@@ -174,8 +176,11 @@ def test_csv_columns_in_order():
 
 def test_only_the_oblique_rule_changes_the_reproduction(derived):
     reproduction, bundled, _ = derived
-    changed = {a.name for a, b in zip(reproduction, bundled)
-               if not (np.array_equal(a.origin, b.origin) and np.array_equal(a.insertion, b.insertion))}
+    changed = {
+        a.name
+        for a, b in zip(reproduction, bundled)
+        if not (np.array_equal(a.origin, b.origin) and np.array_equal(a.insertion, b.insertion))
+    }
     rules = {**derive_trunk48.SHEATH_REATTACHMENT, **derive_trunk48.ILIAC_CREST_REATTACHMENT}
     expected = {f"{base}_{s}" for base in rules for s in "rl"}
     assert changed == expected
@@ -187,14 +192,33 @@ def test_left_line_is_mirror_of_right(name):
     mirror = np.array([1.0, 1.0, -1.0])
     assert left["group"] == right["group"]
     np.testing.assert_allclose(left["origin"], right["origin"] * mirror, atol=MIRROR_TOL_M, rtol=0)
-    np.testing.assert_allclose(left["insertion"], right["insertion"] * mirror, atol=MIRROR_TOL_M, rtol=0)
+    np.testing.assert_allclose(
+        left["insertion"], right["insertion"] * mirror, atol=MIRROR_TOL_M, rtol=0
+    )
 
 
-@pytest.mark.parametrize("name, three_d", [
-    pytest.param(n, d, id=f"{n}-{'3d' if d else 'flexion'}", marks=(
-        [pytest.mark.xfail(strict=True, reason=(FLEXION_3D_LIMITED if d else FLEXION_LIMITED)[_base(n)])]
-        if _base(n) in (FLEXION_3D_LIMITED if d else FLEXION_LIMITED) else []))
-    for n in RIGHT_LINES for d in (False, True) if _expected_flexion_sign(n, d) != 0])
+@pytest.mark.parametrize(
+    "name, three_d",
+    [
+        pytest.param(
+            n,
+            d,
+            id=f"{n}-{'3d' if d else 'flexion'}",
+            marks=(
+                [
+                    pytest.mark.xfail(
+                        strict=True, reason=(FLEXION_3D_LIMITED if d else FLEXION_LIMITED)[_base(n)]
+                    )
+                ]
+                if _base(n) in (FLEXION_3D_LIMITED if d else FLEXION_LIMITED)
+                else []
+            ),
+        )
+        for n in RIGHT_LINES
+        for d in (False, True)
+        if _expected_flexion_sign(n, d) != 0
+    ],
+)
 def test_sagittal_action_kept(name, three_d):
     """Flexors stay flexors and extensors stay extensors over 0-60 deg (and the 3-D range).
 

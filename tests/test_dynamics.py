@@ -18,8 +18,8 @@ from scipy.integrate import solve_ivp
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
-from spinestab.mechanics import dynamics, kinematics
 from spinestab.conventions import GRAVITY
+from spinestab.mechanics import dynamics
 from spinestab.mechanics.model import TrunkBody
 from spinestab.mechanics.motion import point_to_point
 
@@ -27,7 +27,7 @@ pytestmark = pytest.mark.usefixtures("strict_fp")
 
 M = 350.0 / GRAVITY
 D = 0.35
-MGD = 350.0 * D                  # 122.5 N m (NOTES §3)
+MGD = 350.0 * D  # 122.5 N m (NOTES §3)
 
 # Closed-form moments [N m]: round-off on O(100) N m values.
 ATOL_MOMENT = 1e-10
@@ -35,14 +35,14 @@ ATOL_MOMENT = 1e-10
 # (divergence rate sqrt(m g d / J) = 4.8 1/s multiplies local errors by ~e^4.8 ~ 120)
 # and a spline of the moment sampled at 1 kHz (error ~h^4 |tau''''| / 384 ~ 1e-11 N m).
 ODE_RTOL, ODE_ATOL = 1e-10, 1e-12
-ATOL_ROUNDTRIP_Q = 1e-7          # rad
-ATOL_ROUNDTRIP_QD = 1e-6         # rad/s
+ATOL_ROUNDTRIP_Q = 1e-7  # rad
+ATOL_ROUNDTRIP_QD = 1e-6  # rad/s
 # Energy of a conservative integration with rtol 1e-11 over 0.6 s; energies are O(100) J.
-ATOL_ENERGY = 1e-6               # J
+ATOL_ENERGY = 1e-6  # J
 # Body angular velocity from central differences of scipy rotations, h = 1e-6 s:
 # truncation ~h^2 |W|^3 ~ 1e-11, round-off ~eps/h ~ 2e-10 rad/s; times J |W| ~ 10 -> J.
 H_FD = 1e-6
-ATOL_ENERGY_FD = 1e-8            # J
+ATOL_ENERGY_FD = 1e-8  # J
 # Two independent integrators of the same rigid body (rtol 1e-11) compared on R (O(1)).
 ATOL_ROTATION = 1e-7
 # Published planar-task values (NOTES §4) are rounded to 0.1 N m, or to 1 N m for the
@@ -76,12 +76,11 @@ def gravity_moment_reference(body, q):
     return np.einsum("nba,nb->na", R, m_S)
 
 
-ANISO_INERTIA = np.array([[5.5, 0.4, -0.3],
-                          [0.4, 0.8, 0.2],
-                          [-0.3, 0.2, 5.0]])
+ANISO_INERTIA = np.array([[5.5, 0.4, -0.3], [0.4, 0.8, 0.2], [-0.3, 0.2, 5.0]])
 
 
 # ------------------------------------------------------------------ planar flexion
+
 
 @pytest.fixture
 def flexion_60():
@@ -101,8 +100,11 @@ def test_planar_flexion_moment_matches_pendulum_formula(flexion_60):
 # NOTES §4 table rows (J_zz, peak flexor, its time, peak extensor, its time). The row printed
 # for J = 5.32 (27.0 N m, 136 N m) is what J = 5.30 gives (5.32 gives 27.16 N m), so the
 # default J_zz = 5.3 is checked against it.
-PUBLISHED_PLANAR = [(4.37, 21.4, 0.18, 130.0, 0.80), (5.30, 27.0, 0.19, 136.0, 0.79),
-                    (6.0, 31.3, 0.20, 141.0, 0.79)]
+PUBLISHED_PLANAR = [
+    (4.37, 21.4, 0.18, 130.0, 0.80),
+    (5.30, 27.0, 0.19, 136.0, 0.79),
+    (6.0, 31.3, 0.20, 141.0, 0.79),
+]
 
 
 @pytest.mark.parametrize("J_zz, flex, t_flex, ext, t_ext", PUBLISHED_PLANAR)
@@ -111,7 +113,7 @@ def test_planar_flexion_reproduces_published_moment_profile(J_zz, flex, t_flex, 
     moment at 1 s from NOTES §4."""
     body = TrunkBody(inertia_T=np.diag([5.5, 0.3, J_zz]))
     m = point_to_point(np.zeros(3), np.deg2rad([-60.0, 0.0, 0.0]), duration=1.0, rate_hz=10000.0)
-    tau_z = dynamics.required_muscle_moment(body, m.q, m.qd, m.qdd)[:, 2]   # + = extensor
+    tau_z = dynamics.required_muscle_moment(body, m.q, m.qd, m.qdd)[:, 2]  # + = extensor
     i_flex, i_ext = np.argmin(tau_z), np.argmax(tau_z)
     assert -tau_z[i_flex] == pytest.approx(flex, abs=PUBLISHED_TOL_SMALL)
     assert m.time[i_flex] == pytest.approx(t_flex, abs=PUBLISHED_TOL_TIME)
@@ -122,10 +124,12 @@ def test_planar_flexion_reproduces_published_moment_profile(J_zz, flex, t_flex, 
 
 # ------------------------------------------------------------------ statics and gravity
 
+
 def test_upright_static_needs_no_moment():
     z = np.zeros((1, 3))
-    np.testing.assert_allclose(dynamics.required_muscle_moment(TrunkBody(), z, z, z), 0.0,
-                               atol=ATOL_MOMENT)
+    np.testing.assert_allclose(
+        dynamics.required_muscle_moment(TrunkBody(), z, z, z), 0.0, atol=ATOL_MOMENT
+    )
     np.testing.assert_allclose(dynamics.gravity_moment(TrunkBody(), z), 0.0, atol=ATOL_MOMENT)
 
 
@@ -154,15 +158,22 @@ def test_axial_rotation_alone_has_no_gravity_moment():
 def test_gravity_moment_at_3d_postures_with_offset_com(rng):
     body = TrunkBody(com_T=np.array([0.03, 0.33, -0.02]))
     q = np.deg2rad(rng.uniform(-60, 60, size=(10, 3)))
-    np.testing.assert_allclose(dynamics.gravity_moment(body, q), gravity_moment_reference(body, q),
-                               rtol=0, atol=ATOL_MOMENT)
+    np.testing.assert_allclose(
+        dynamics.gravity_moment(body, q),
+        gravity_moment_reference(body, q),
+        rtol=0,
+        atol=ATOL_MOMENT,
+    )
 
 
 def test_required_moment_static_3d_posture_balances_gravity(rng):
     q = np.deg2rad(rng.uniform(-60, 60, size=(5, 3)))
     z = np.zeros_like(q)
-    np.testing.assert_allclose(dynamics.required_muscle_moment(TrunkBody(), q, z, z),
-                               -gravity_moment_reference(TrunkBody(), q), atol=ATOL_MOMENT)
+    np.testing.assert_allclose(
+        dynamics.required_muscle_moment(TrunkBody(), q, z, z),
+        -gravity_moment_reference(TrunkBody(), q),
+        atol=ATOL_MOMENT,
+    )
 
 
 def test_body_velocity_matches_reference(rng):
@@ -175,8 +186,10 @@ def test_body_velocity_matches_reference(rng):
 
 # ------------------------------------------------------------------ inverse -> forward
 
-@pytest.mark.parametrize("inertia", [np.diag([5.5, 0.3, 5.3]), ANISO_INERTIA],
-                         ids=["default", "anisotropic"])
+
+@pytest.mark.parametrize(
+    "inertia", [np.diag([5.5, 0.3, 5.3]), ANISO_INERTIA], ids=["default", "anisotropic"]
+)
 def test_inverse_then_forward_dynamics_reproduces_3d_motion(inertia):
     body = TrunkBody(inertia_T=inertia)
     m = point_to_point(np.zeros(3), np.deg2rad([-40.0, 15.0, 20.0]), duration=1.0, rate_hz=1000.0)
@@ -184,11 +197,20 @@ def test_inverse_then_forward_dynamics_reproduces_3d_motion(inertia):
     tau_of_t = CubicSpline(m.time, tau, axis=0)
 
     def rhs(t, y):
-        qdd = dynamics.generalised_acceleration(body, y[None, :3], y[None, 3:], tau_of_t(t)[None])[0]
+        qdd = dynamics.generalised_acceleration(body, y[None, :3], y[None, 3:], tau_of_t(t)[None])[
+            0
+        ]
         return np.concatenate([y[3:], qdd])
 
-    sol = solve_ivp(rhs, (m.time[0], m.time[-1]), np.concatenate([m.q[0], m.qd[0]]),
-                    method="DOP853", t_eval=m.time, rtol=ODE_RTOL, atol=ODE_ATOL)
+    sol = solve_ivp(
+        rhs,
+        (m.time[0], m.time[-1]),
+        np.concatenate([m.q[0], m.qd[0]]),
+        method="DOP853",
+        t_eval=m.time,
+        rtol=ODE_RTOL,
+        atol=ODE_ATOL,
+    )
     assert sol.success
     np.testing.assert_allclose(sol.y[:3].T, m.q, rtol=0, atol=ATOL_ROUNDTRIP_Q)
     np.testing.assert_allclose(sol.y[3:].T, m.qd, rtol=0, atol=ATOL_ROUNDTRIP_QD)
@@ -201,11 +223,13 @@ def test_forward_dynamics_is_the_inverse_of_inverse_dynamics_pointwise(rng):
     q = np.deg2rad(rng.uniform(-60, 60, size=(8, 3)))
     qd, qdd = rng.normal(size=(8, 3)), rng.normal(size=(8, 3))
     tau = dynamics.required_muscle_moment(body, q, qd, qdd)
-    np.testing.assert_allclose(dynamics.generalised_acceleration(body, q, qd, tau), qdd,
-                               rtol=0, atol=1e-10)
+    np.testing.assert_allclose(
+        dynamics.generalised_acceleration(body, q, qd, tau), qdd, rtol=0, atol=1e-10
+    )
 
 
 # ------------------------------------------------------------------ energy
+
 
 def own_energy(body, q, qd):
     """KE from W = vee(R^T dR/dt) (central differences of scipy's R along qdot), PE from the
@@ -220,8 +244,9 @@ def own_energy(body, q, qd):
     return np.array(out)
 
 
-@pytest.mark.parametrize("inertia", [np.diag([5.5, 0.3, 5.3]), ANISO_INERTIA],
-                         ids=["default", "anisotropic"])
+@pytest.mark.parametrize(
+    "inertia", [np.diag([5.5, 0.3, 5.3]), ANISO_INERTIA], ids=["default", "anisotropic"]
+)
 def test_free_pendulum_conserves_energy(inertia):
     body = TrunkBody(inertia_T=inertia)
 
@@ -234,17 +259,21 @@ def test_free_pendulum_conserves_energy(inertia):
     sol = solve_ivp(rhs, (0.0, 0.6), y0, method="DOP853", t_eval=t, rtol=1e-11, atol=1e-13)
     assert sol.success
     q, qd = sol.y[:3].T, sol.y[3:].T
-    assert np.max(np.abs(q[:, 1])) < np.deg2rad(80.0)       # far from gimbal lock
+    assert np.max(np.abs(q[:, 1])) < np.deg2rad(80.0)  # far from gimbal lock
     mine = own_energy(body, q, qd)
-    np.testing.assert_allclose(dynamics.mechanical_energy(body, q, qd), mine, rtol=0, atol=ATOL_ENERGY_FD)
+    np.testing.assert_allclose(
+        dynamics.mechanical_energy(body, q, qd), mine, rtol=0, atol=ATOL_ENERGY_FD
+    )
     np.testing.assert_allclose(mine, np.full_like(mine, mine[0]), rtol=0, atol=ATOL_ENERGY)
     # Not trivially constant: gravity turns tens of joules into kinetic energy.
-    kinetic = 0.5 * np.einsum("na,ab,nb->n", dynamics.body_velocity(q, qd), inertia,
-                              dynamics.body_velocity(q, qd))
+    kinetic = 0.5 * np.einsum(
+        "na,ab,nb->n", dynamics.body_velocity(q, qd), inertia, dynamics.body_velocity(q, qd)
+    )
     assert np.ptp(kinetic) > 10.0
 
 
 # ------------------------------------------------------------------ gyroscopic terms
+
 
 def euler_reference(body, R0, W0, t_eval, external_moment):
     """Integrate R' = R [W]x, J W' = tau - W x J W with gravity m c x (R^T g_S) added."""
@@ -256,19 +285,35 @@ def euler_reference(body, R0, W0, t_eval, external_moment):
         tau = external_moment + body.mass * np.cross(body.com_T, R.T @ g_S)
         return np.concatenate([(R @ skew(W)).ravel(), Jinv @ (tau - np.cross(W, J @ W))])
 
-    sol = solve_ivp(rhs, (t_eval[0], t_eval[-1]), np.concatenate([R0.ravel(), W0]),
-                    method="DOP853", t_eval=t_eval, rtol=1e-11, atol=1e-13)
+    sol = solve_ivp(
+        rhs,
+        (t_eval[0], t_eval[-1]),
+        np.concatenate([R0.ravel(), W0]),
+        method="DOP853",
+        t_eval=t_eval,
+        rtol=1e-11,
+        atol=1e-13,
+    )
     assert sol.success
     return sol.y[:9].T.reshape(-1, 3, 3), sol.y[9:].T
 
 
 def cardan_forward(body, q0, qd0, t_eval, external_moment):
     def rhs(t, y):
-        qdd = dynamics.generalised_acceleration(body, y[None, :3], y[None, 3:], external_moment[None])[0]
+        qdd = dynamics.generalised_acceleration(
+            body, y[None, :3], y[None, 3:], external_moment[None]
+        )[0]
         return np.concatenate([y[3:], qdd])
 
-    sol = solve_ivp(rhs, (t_eval[0], t_eval[-1]), np.concatenate([q0, qd0]),
-                    method="DOP853", t_eval=t_eval, rtol=1e-11, atol=1e-13)
+    sol = solve_ivp(
+        rhs,
+        (t_eval[0], t_eval[-1]),
+        np.concatenate([q0, qd0]),
+        method="DOP853",
+        t_eval=t_eval,
+        rtol=1e-11,
+        atol=1e-13,
+    )
     assert sol.success
     return sol.y[:3].T, sol.y[3:].T
 
@@ -282,14 +327,16 @@ def test_cardan_forward_dynamics_matches_euler_equations(case):
         body = TrunkBody(com_T=np.array([0.02, 0.35, -0.01]), inertia_T=ANISO_INERTIA)
         tau_ext = np.array([30.0, -5.0, 60.0])
     q0 = np.array([0.1, -0.2, 0.3])
-    qd0 = np.array([0.8, 1.2, 2.5])                 # spins about all three Cardan axes
+    qd0 = np.array([0.8, 1.2, 2.5])  # spins about all three Cardan axes
     W0 = body_velocity_reference(q0, qd0)
     t = np.linspace(0.0, 0.8, 41)
     q, qd = cardan_forward(body, q0, qd0, t, tau_ext)
     assert np.max(np.abs(q[:, 1])) < np.deg2rad(80.0)
     R_ref, W_ref = euler_reference(body, scipy_R(q0)[0], W0, t, tau_ext)
     np.testing.assert_allclose(scipy_R(q), R_ref, rtol=0, atol=ATOL_ROTATION)
-    np.testing.assert_allclose(dynamics.body_velocity(q, qd), W_ref, rtol=0, atol=ATOL_ROTATION * 10)
+    np.testing.assert_allclose(
+        dynamics.body_velocity(q, qd), W_ref, rtol=0, atol=ATOL_ROTATION * 10
+    )
     # The gyroscopic term matters here: without it W would change only through tau.
     assert np.max(np.abs(W_ref - W0)) > 0.1
     if case == "torque_free":

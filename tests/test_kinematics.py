@@ -29,8 +29,8 @@ ATOL_FD1 = 1e-8
 H_FD2 = 1e-4
 ATOL_FD2 = 1e-6
 # Lengths are ~0.3 m, so length derivatives carry a factor ~0.3 on the errors above.
-ATOL_LEN_FD1 = 3e-9    # m/rad
-ATOL_LEN_FD2 = 3e-7    # m/rad^2
+ATOL_LEN_FD1 = 3e-9  # m/rad
+ATOL_LEN_FD2 = 3e-7  # m/rad^2
 
 N_POSTURES = 12
 N_RANDOM_MUSCLES = 10
@@ -63,6 +63,7 @@ def postures(rng):
 
 # ---------------------------------------------------------------- rotation matrices
 
+
 def test_rotation_is_identity_at_upright():
     np.testing.assert_array_equal(kinematics.rotation(np.zeros(3))[0], np.eye(3))
 
@@ -76,20 +77,21 @@ def test_rotation_is_proper_orthonormal(q):
 
 
 def test_rotation_matches_scipy_intrinsic_zxy(postures):
-    np.testing.assert_allclose(kinematics.rotation(postures), scipy_R(postures),
-                               rtol=0, atol=ATOL_EXACT)
+    np.testing.assert_allclose(
+        kinematics.rotation(postures), scipy_R(postures), rtol=0, atol=ATOL_EXACT
+    )
 
 
 def test_rotation_senses_match_conventions():
     """+q0 extension tips the trunk's long axis backwards, +q1 to the right, +q2 turns the
     front to the left (conventions.py), read off the columns of R_ST."""
     a = 0.3
-    up = kinematics.rotation([a, 0, 0])[0][:, 1]             # trunk Y axis in S
-    assert up[0] < 0 and up[1] > 0                             # posterior tilt = extension
+    up = kinematics.rotation([a, 0, 0])[0][:, 1]  # trunk Y axis in S
+    assert up[0] < 0 and up[1] > 0  # posterior tilt = extension
     up = kinematics.rotation([0, a, 0])[0][:, 1]
-    assert up[2] > 0                                           # towards +Z = right
-    front = kinematics.rotation([0, 0, a])[0][:, 0]            # trunk X axis in S
-    assert front[2] < 0                                        # towards -Z = left
+    assert up[2] > 0  # towards +Z = right
+    front = kinematics.rotation([0, 0, a])[0][:, 0]  # trunk X axis in S
+    assert front[2] < 0  # towards -Z = left
 
 
 def test_rotation_derivatives_match_central_differences(postures):
@@ -101,13 +103,19 @@ def test_rotation_derivatives_match_central_differences(postures):
         np.testing.assert_allclose(dR[:, k], fd, rtol=0, atol=ATOL_FD1, err_msg=f"dR/dq{k}")
         for j in range(3):
             hk, hj = H_FD2 * eye[k], H_FD2 * eye[j]
-            fd2 = (scipy_R(postures + hk + hj) - scipy_R(postures + hk - hj)
-                   - scipy_R(postures - hk + hj) + scipy_R(postures - hk - hj)) / (4 * H_FD2**2)
-            np.testing.assert_allclose(d2R[:, k, j], fd2, rtol=0, atol=ATOL_FD2,
-                                       err_msg=f"d2R/dq{k}dq{j}")
+            fd2 = (
+                scipy_R(postures + hk + hj)
+                - scipy_R(postures + hk - hj)
+                - scipy_R(postures - hk + hj)
+                + scipy_R(postures - hk - hj)
+            ) / (4 * H_FD2**2)
+            np.testing.assert_allclose(
+                d2R[:, k, j], fd2, rtol=0, atol=ATOL_FD2, err_msg=f"d2R/dq{k}dq{j}"
+            )
 
 
 # ---------------------------------------------------------------- angular velocity map
+
 
 def test_angular_velocity_map_matches_rotation_rate(rng, postures):
     """W = E qdot must equal vee(R^T dR/dt), dR/dt by central differences of scipy's R."""
@@ -117,14 +125,18 @@ def test_angular_velocity_map_matches_rotation_rate(rng, postures):
     R = scipy_R(postures)
     for i in range(len(postures)):
         S = R[i].T @ Rdot[i]
-        np.testing.assert_allclose(S + S.T, 0.0, atol=ATOL_FD1)   # skew within FD error
+        np.testing.assert_allclose(S + S.T, 0.0, atol=ATOL_FD1)  # skew within FD error
         np.testing.assert_allclose(E[i] @ qd[i], vee(S), rtol=0, atol=ATOL_FD1)
 
 
 def test_angular_velocity_map_determinant_is_cos_q1(postures):
     """Hand-derived: det E = cos(q1), so E is singular only at +-90 deg of lateral bending."""
-    np.testing.assert_allclose(np.linalg.det(kinematics.angular_velocity_map(postures)),
-                               np.cos(postures[:, 1]), rtol=0, atol=ATOL_EXACT)
+    np.testing.assert_allclose(
+        np.linalg.det(kinematics.angular_velocity_map(postures)),
+        np.cos(postures[:, 1]),
+        rtol=0,
+        atol=ATOL_EXACT,
+    )
 
 
 def test_angular_velocity_map_at_upright_is_a_permutation():
@@ -136,12 +148,15 @@ def test_angular_velocity_map_at_upright_is_a_permutation():
 def test_angular_velocity_map_rate_matches_central_differences(rng, postures):
     qd = rng.normal(size=postures.shape)
     Ed = kinematics.angular_velocity_map_rate(postures, qd)
-    fd = (kinematics.angular_velocity_map(postures + H_FD1 * qd)
-          - kinematics.angular_velocity_map(postures - H_FD1 * qd)) / (2 * H_FD1)
+    fd = (
+        kinematics.angular_velocity_map(postures + H_FD1 * qd)
+        - kinematics.angular_velocity_map(postures - H_FD1 * qd)
+    ) / (2 * H_FD1)
     np.testing.assert_allclose(Ed, fd, rtol=0, atol=ATOL_FD1)
 
 
 # ---------------------------------------------------------------- muscle geometry
+
 
 @pytest.fixture
 def random_set(rng):
@@ -151,10 +166,15 @@ def random_set(rng):
 def test_lengths_match_reference(random_set, postures):
     origin, insertion = random_set
     geom = kinematics.muscle_geometry(origin, insertion, postures)
-    np.testing.assert_allclose(geom.length, lengths_reference(origin, insertion, postures),
-                               rtol=0, atol=ATOL_EXACT)
-    np.testing.assert_allclose(geom.insertion_S, np.einsum("nab,mb->nma", scipy_R(postures), insertion),
-                               rtol=0, atol=ATOL_EXACT)
+    np.testing.assert_allclose(
+        geom.length, lengths_reference(origin, insertion, postures), rtol=0, atol=ATOL_EXACT
+    )
+    np.testing.assert_allclose(
+        geom.insertion_S,
+        np.einsum("nab,mb->nma", scipy_R(postures), insertion),
+        rtol=0,
+        atol=ATOL_EXACT,
+    )
 
 
 def test_moment_arms_match_central_differences_of_length(random_set, postures):
@@ -162,10 +182,13 @@ def test_moment_arms_match_central_differences_of_length(random_set, postures):
     geom = kinematics.muscle_geometry(origin, insertion, postures)
     eye = np.eye(3)
     for k in range(3):
-        fd = (lengths_reference(origin, insertion, postures + H_FD1 * eye[k])
-              - lengths_reference(origin, insertion, postures - H_FD1 * eye[k])) / (2 * H_FD1)
-        np.testing.assert_allclose(geom.moment_arm[..., k], fd, rtol=0, atol=ATOL_LEN_FD1,
-                                   err_msg=f"dL/dq{k}")
+        fd = (
+            lengths_reference(origin, insertion, postures + H_FD1 * eye[k])
+            - lengths_reference(origin, insertion, postures - H_FD1 * eye[k])
+        ) / (2 * H_FD1)
+        np.testing.assert_allclose(
+            geom.moment_arm[..., k], fd, rtol=0, atol=ATOL_LEN_FD1, err_msg=f"dL/dq{k}"
+        )
 
 
 def test_length_hessian_matches_central_differences_of_length(random_set, postures):
@@ -177,8 +200,9 @@ def test_length_hessian_matches_central_differences_of_length(random_set, postur
             hk, hj = H_FD2 * eye[k], H_FD2 * eye[j]
             L = lambda dq: lengths_reference(origin, insertion, postures + dq)  # noqa: E731
             fd2 = (L(hk + hj) - L(hk - hj) - L(-hk + hj) + L(-hk - hj)) / (4 * H_FD2**2)
-            np.testing.assert_allclose(geom.hessian[..., k, j], fd2, rtol=0, atol=ATOL_LEN_FD2,
-                                       err_msg=f"d2L/dq{k}dq{j}")
+            np.testing.assert_allclose(
+                geom.hessian[..., k, j], fd2, rtol=0, atol=ATOL_LEN_FD2, err_msg=f"d2L/dq{k}dq{j}"
+            )
 
 
 def test_hessian_can_be_skipped(random_set, postures):
@@ -226,7 +250,7 @@ def test_sagittal_muscle_length_at_finite_flexion_hand_case():
     expected = np.sqrt(2 * 0.05**2 + 0.3**2 - 2 * (0.05**2 * c - 0.05 * 0.3 * s))
     geom = kinematics.muscle_geometry(TINY_ORIGIN_S[:1], TINY_INSERTION_T[:1], [-theta, 0, 0])
     assert geom.length[0, 0] == pytest.approx(expected, abs=ATOL_EXACT)
-    assert geom.length[0, 0] > 0.30                            # flexion stretches an extensor
+    assert geom.length[0, 0] > 0.30  # flexion stretches an extensor
 
 
 def test_lateral_muscle_hand_case():
@@ -239,7 +263,7 @@ def test_lateral_muscle_hand_case():
     np.testing.assert_allclose(r[0, 0], [0.08, 0.0, 0.02], atol=ATOL_EXACT)
 
 
-MIRROR = np.diag([1.0, 1.0, -1.0])     # reflection through the sagittal plane (Z -> -Z)
+MIRROR = np.diag([1.0, 1.0, -1.0])  # reflection through the sagittal plane (Z -> -Z)
 MIRROR_Q = np.array([1.0, -1.0, -1.0])  # M Rz(a) Rx(b) Ry(c) M = Rz(a) Rx(-b) Ry(-c)
 
 
@@ -254,23 +278,28 @@ def test_mirrored_pair_has_equal_lengths_at_mirrored_postures(seed):
     right = kinematics.muscle_geometry(origin, insertion, q)
     left = kinematics.muscle_geometry(origin @ MIRROR, insertion @ MIRROR, q * MIRROR_Q)
     np.testing.assert_allclose(left.length, right.length, rtol=0, atol=ATOL_EXACT)
-    np.testing.assert_allclose(left.moment_arm, right.moment_arm * MIRROR_Q, rtol=0, atol=ATOL_EXACT)
+    np.testing.assert_allclose(
+        left.moment_arm, right.moment_arm * MIRROR_Q, rtol=0, atol=ATOL_EXACT
+    )
 
 
 def test_tiny_model_lateral_pair_is_mirror_symmetric(tiny_model):
     q = np.deg2rad([[-30.0, 10.0, 20.0]])
-    geom = kinematics.muscle_geometry(tiny_model.muscles.origin_S, tiny_model.muscles.insertion_T,
-                                      np.vstack([q, q * MIRROR_Q]))
+    geom = kinematics.muscle_geometry(
+        tiny_model.muscles.origin_S, tiny_model.muscles.insertion_T, np.vstack([q, q * MIRROR_Q])
+    )
     i_l, i_r = tiny_model.muscle_index("lat_l"), tiny_model.muscle_index("lat_r")
     assert geom.length[0, i_l] == pytest.approx(geom.length[1, i_r], abs=ATOL_EXACT)
-    assert geom.length[0, i_l] != pytest.approx(geom.length[0, i_r], abs=1e-3)  # not trivially equal
+    assert geom.length[0, i_l] != pytest.approx(
+        geom.length[0, i_r], abs=1e-3
+    )  # not trivially equal
 
 
 # ---------------------------------------------------------------- bundled 48-muscle set
 
 # The bundled coordinates are rounded to 10 um, and a few left/right pairs differ by that
 # rounding in one coordinate of each attachment: lengths may differ by up to 2e-5 m.
-ATOL_MIRROR_DATA = 2.5e-5      # m
+ATOL_MIRROR_DATA = 2.5e-5  # m
 
 
 def test_trunk48_moment_arms_and_hessian_match_central_differences(trunk48, rng):
@@ -295,15 +324,23 @@ def test_trunk48_left_right_pairs_are_mirror_images(trunk48, rng):
     assert len(right) == 24
     q = random_postures(rng, 6)
     g_r = kinematics.muscle_geometry(trunk48.muscles.origin_S, trunk48.muscles.insertion_T, q)
-    g_l = kinematics.muscle_geometry(trunk48.muscles.origin_S, trunk48.muscles.insertion_T, q * MIRROR_Q)
-    np.testing.assert_allclose(g_l.length[:, left], g_r.length[:, right], rtol=0, atol=ATOL_MIRROR_DATA)
+    g_l = kinematics.muscle_geometry(
+        trunk48.muscles.origin_S, trunk48.muscles.insertion_T, q * MIRROR_Q
+    )
+    np.testing.assert_allclose(
+        g_l.length[:, left], g_r.length[:, right], rtol=0, atol=ATOL_MIRROR_DATA
+    )
 
 
 def test_trunk48_upright_moment_arms_have_anatomical_signs(trunk48):
     """At upright: rectus abdominis and external obliques flex (-Z), longissimus and iliocostalis
     extend (+Z); every right-side muscle bends to the right (+X), every left one to the left."""
-    geom = kinematics.muscle_geometry(trunk48.muscles.origin_S, trunk48.muscles.insertion_T, np.zeros(3))
-    r = kinematics.body_moment_arms(geom.moment_arm, kinematics.angular_velocity_map(np.zeros(3)))[0]
+    geom = kinematics.muscle_geometry(
+        trunk48.muscles.origin_S, trunk48.muscles.insertion_T, np.zeros(3)
+    )
+    r = kinematics.body_moment_arms(geom.moment_arm, kinematics.angular_velocity_map(np.zeros(3)))[
+        0
+    ]
     for group, sign in (("RA", -1), ("EO", -1), ("LT", 1), ("IL", 1)):
         assert np.all(sign * r[trunk48.group_mask(group), 2] > 0), group
     sides = np.array(trunk48.muscles.sides)

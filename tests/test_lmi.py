@@ -58,7 +58,10 @@ def realistic_frames(rng, n, m=N_MUSCLES, passive=20.0):
     S = k[..., None, None] * r[..., :, None] * r[..., None, :] + f_max[..., None, None] * H
     A = np.swapaxes(f_max[..., None] * r, 1, 2)
     P = rng.normal(0.0, 1.0, (n, 3, 3))
-    S0 = -GRAVITY_STIFFNESS * np.diag([1.0, 1.0, 0.0]) + passive * np.einsum("nij,nkj->nik", P, P) / 3
+    S0 = (
+        -GRAVITY_STIFFNESS * np.diag([1.0, 1.0, 0.0])
+        + passive * np.einsum("nij,nkj->nik", P, P) / 3
+    )
     a_ref = rng.uniform(0.0, 0.3, (n, m)) * (rng.uniform(size=(n, m)) < 0.5)
     b = np.einsum("nim,nm->ni", A, a_ref)
     return A, b, S0, S
@@ -86,7 +89,9 @@ def cvxpy_max_margin(A, b, S0, S):
     m = A.shape[1]
     a, t = cp.Variable(m), cp.Variable()
     K = S0 + sum(a[i] * S[i] for i in range(m))
-    prob = cp.Problem(cp.Maximize(t), [A @ a == b, a >= 0, a <= 1, 0.5 * (K + K.T) >> t * np.eye(3)])
+    prob = cp.Problem(
+        cp.Maximize(t), [A @ a == b, a >= 0, a <= 1, 0.5 * (K + K.T) >> t * np.eye(3)]
+    )
     prob.solve(solver=cp.CLARABEL)
     return prob.value
 
@@ -132,7 +137,11 @@ def test_damping_lmi_agrees_with_clarabel():
     A, b, S0, S = realistic_frames(rng, 4)
     # Damping per unit activation ~ d_i r_i r_i^T (PSD), no passive damping.
     r = rng.uniform(0.01, 0.1, (4, N_MUSCLES, 3)) * rng.choice([-1.0, 1.0], (4, N_MUSCLES, 3))
-    T = rng.uniform(50.0, 300.0, (4, N_MUSCLES))[..., None, None] * r[..., :, None] * r[..., None, :]
+    T = (
+        rng.uniform(50.0, 300.0, (4, N_MUSCLES))[..., None, None]
+        * r[..., :, None]
+        * r[..., None, :]
+    )
     T0 = np.zeros((4, 3, 3))
     nu = 0.5  # [N·m·s/rad]
     res = solve_lmi_qp(A, b, S0, S, margin=20.0, T0=T0, T=T, damping_margin=nu, tol=TOL)
@@ -152,12 +161,21 @@ def test_never_worse_than_slsqp_min_eigenvalue():
     margin = 150.0
     res = solve_lmi_qp(A, b, S0, S, margin=margin, tol=TOL)
     sl = solve_eigenvalue_slsqp(
-        A, b, S0, S, criterion="min_eigenvalue", threshold=margin, chain=False, feas_tol=FEAS_TOL_SLSQP
+        A,
+        b,
+        S0,
+        S,
+        criterion="min_eigenvalue",
+        threshold=margin,
+        chain=False,
+        feas_tol=FEAS_TOL_SLSQP,
     )
     assert sl.feasible.sum() >= n // 2, "reference too weak to compare against"
     for f in range(n):
         if sl.feasible[f]:
-            assert res.objective[f] <= sl.objective[f] + RTOL_OBJ_SLSQP * (1 + sl.objective[f]), f"frame {f}"
+            assert res.objective[f] <= sl.objective[f] + RTOL_OBJ_SLSQP * (1 + sl.objective[f]), (
+                f"frame {f}"
+            )
         else:
             assert cvxpy_sdp(A[f], b[f], S0[f], S[f], margin)[0] != "optimal" or (
                 res.status[f] == LMIQPStatus.OPTIMAL
@@ -209,7 +227,9 @@ def test_infeasible_margin_reports_best_margin():
     res = solve_lmi_qp(A, b, S0, S, margin=margin, tol=TOL)
     s_scale = np.sqrt(np.sum(S**2, axis=(2, 3))).max(axis=1)
     assert np.all(res.status == LMIQPStatus.INFEASIBLE)
-    np.testing.assert_allclose(res.best_margin, t_ref, atol=0, rtol=0.0 + RTOL_MARGIN_REF * s_scale.max() / t_ref.min())
+    np.testing.assert_allclose(
+        res.best_margin, t_ref, atol=0, rtol=0.0 + RTOL_MARGIN_REF * s_scale.max() / t_ref.min()
+    )
     # The activations achieve it: A a = b, in the box, lambda_min(K(a)) = best_margin.
     np.testing.assert_allclose(res.lmi_min_eigenvalue, res.best_margin, rtol=1e-7)
     assert np.all(np.abs(res.equality_residual) <= 1e-6)
@@ -260,7 +280,11 @@ def test_multipliers_are_a_valid_dual_point():
     assert np.all(np.linalg.eigvalsh(Z)[:, 0] >= 0)
     c = np.einsum("nim,ni->nm", A, lam) + np.einsum("nmij,nij->nm", S, Z)
     a = np.clip(c / 2, 0, 1)
-    g = np.sum(a**2 - c * a, axis=1) + np.sum(lam * b, axis=1) - np.einsum("nij,nij->n", Z, S0 - mu * np.eye(3))
+    g = (
+        np.sum(a**2 - c * a, axis=1)
+        + np.sum(lam * b, axis=1)
+        - np.einsum("nij,nij->n", Z, S0 - mu * np.eye(3))
+    )
     np.testing.assert_allclose(g, res.dual_objective, rtol=1e-10)
     np.testing.assert_allclose(a, res.a, atol=1e-12)
 
@@ -290,11 +314,15 @@ def test_property_certificate_or_certified_infeasibility(seed, m, margin, upper)
         assert res.lmi_min_eigenvalue[f] >= margin - TOL * s_scale[f]
     for f in np.flatnonzero(res.status == LMIQPStatus.INFEASIBLE):
         assert res.best_margin[f] < margin
-        np.testing.assert_allclose(res.lmi_min_eigenvalue[f], res.best_margin[f], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(
+            res.lmi_min_eigenvalue[f], res.best_margin[f], rtol=1e-6, atol=1e-6
+        )
     # Raising the margin never lowers the optimum (nested feasible sets).
     harder = solve_lmi_qp(A, b, S0, S, margin=margin + 20.0, upper=upper, tol=TOL)
     both = (res.status == LMIQPStatus.OPTIMAL) & (harder.status == LMIQPStatus.OPTIMAL)
-    assert np.all(harder.objective[both] >= res.objective[both] - 2 * TOL * (1 + harder.objective[both]))
+    assert np.all(
+        harder.objective[both] >= res.objective[both] - 2 * TOL * (1 + harder.objective[both])
+    )
     assert np.all(harder.status[res.status == LMIQPStatus.INFEASIBLE] == LMIQPStatus.INFEASIBLE)
 
 
@@ -309,7 +337,10 @@ def test_eigenvalue_gradient_matches_central_differences(criterion):
     value_grad = _eigen_constraint(M0, M, criterion)
     a = rng.uniform(0.2, 0.8, m)
     fd = np.array(
-        [(value_grad(a + FD_STEP * e)[0] - value_grad(a - FD_STEP * e)[0]) / (2 * FD_STEP) for e in np.eye(m)]
+        [
+            (value_grad(a + FD_STEP * e)[0] - value_grad(a - FD_STEP * e)[0]) / (2 * FD_STEP)
+            for e in np.eye(m)
+        ]
     )
     np.testing.assert_allclose(value_grad(a)[1], fd, rtol=RTOL_FD, atol=RTOL_FD)
 
@@ -336,7 +367,10 @@ def test_slsqp_spectral_abscissa_meets_its_constraint():
     [
         ({"A": np.zeros((3, 48))}, "A must have shape"),
         ({"b": np.zeros((2, 4))}, "b must have shape"),
-        ({"S0": np.array([[[0.0, 1.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]] * 2)}, "S0 must be symmetric"),
+        (
+            {"S0": np.array([[[0.0, 1.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]] * 2)},
+            "S0 must be symmetric",
+        ),
         ({"lower": 0.5, "upper": 0.2}, "lower must be <= upper"),
         ({"T0": np.zeros((2, 3, 3))}, "must be given together"),
         ({"tol": -1.0}, "tol must be a positive"),

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from spinestab.mechanics import dynamics, kinematics
 from spinestab.conventions import GRAVITY
+from spinestab.mechanics import dynamics, kinematics
 from spinestab.mechanics.model import TrunkBody
 
 pytestmark = pytest.mark.usefixtures("strict_fp")
@@ -22,18 +22,19 @@ pytestmark = pytest.mark.usefixtures("strict_fp")
 BODY = TrunkBody()
 M, D = 350.0 / GRAVITY, 0.35
 # Closed-form loads of O(100-1000) N: round-off only.
-ATOL_FORCE = 1e-9                 # N
+ATOL_FORCE = 1e-9  # N
 # COM acceleration by a second central difference in time, h = 1e-4 s: truncation
 # ~h^2 |c''''| / 12 ~ 1e-8 |c''''| (|c''''| ~ d |W|^4 ~ 50 m/s^4), round-off
 # ~eps |c| / h^2 ~ 1e-8 m/s^2; times m ~ 36 kg.
 H_TIME = 1e-4
-ATOL_NEWTON = 1e-4                # N
+ATOL_NEWTON = 1e-4  # N
 ZERO = np.zeros((1, 3))
 
 
 def load(q, qd=ZERO, qdd=ZERO, muscle_force_T=ZERO, body=BODY):
-    return dynamics.joint_load(body, np.atleast_2d(q), np.atleast_2d(qd), np.atleast_2d(qdd),
-                               np.atleast_2d(muscle_force_T))
+    return dynamics.joint_load(
+        body, np.atleast_2d(q), np.atleast_2d(qd), np.atleast_2d(qdd), np.atleast_2d(muscle_force_T)
+    )
 
 
 def test_upright_static_without_muscles_carries_body_weight():
@@ -66,7 +67,9 @@ def test_vertical_muscle_pull_adds_to_compression(tiny_model):
     """A vertical muscle pulls the trunk straight down (unit pull (0, -1, 0) at upright), so
     its tension F adds F to the compression and nothing to the shear."""
     F = 800.0
-    geom = kinematics.muscle_geometry(tiny_model.muscles.origin_S, tiny_model.muscles.insertion_T, ZERO)
+    geom = kinematics.muscle_geometry(
+        tiny_model.muscles.origin_S, tiny_model.muscles.insertion_T, ZERO
+    )
     i = tiny_model.muscle_index("ext_mid")
     np.testing.assert_allclose(geom.direction_T[0, i], [0.0, -1.0, 0.0], atol=1e-15)
     jl = load(ZERO, muscle_force_T=F * geom.direction_T[:, i])

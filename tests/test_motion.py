@@ -11,7 +11,7 @@ pytestmark = pytest.mark.usefixtures("strict_fp")
 
 THETA_F = np.deg2rad(60.0)
 T = 1.0
-TARGET = np.array([-THETA_F, 0.5 * THETA_F, -0.25 * THETA_F])   # three coordinates at once
+TARGET = np.array([-THETA_F, 0.5 * THETA_F, -0.25 * THETA_F])  # three coordinates at once
 # Closed-form samples: round-off only.
 ATOL_EXACT = 1e-12
 # Peaks located on a 10 kHz grid, which contains t = T/4 and T/2 exactly.
@@ -19,17 +19,17 @@ RATE = 10000.0
 # Numerical differentiation of the samples by np.gradient (2nd-order central differences,
 # h = 1e-4 s): truncation h^2/6 |q'''| <= 1e-8/6 * (2 pi)^2 * 1.05 ~ 7e-8, and
 # h^2/6 |q''''| ~ 3e-7 for qdd.
-ATOL_GRADIENT_QD = 1e-6           # rad/s
-ATOL_GRADIENT_QDD = 3e-6          # rad/s^2
+ATOL_GRADIENT_QD = 1e-6  # rad/s
+ATOL_GRADIENT_QDD = 3e-6  # rad/s^2
 # Smoothing spline (penalty chosen by GCV) on noiseless 200 Hz samples of a 0.5 Hz
 # sinusoid of amplitude <= 0.5 rad. The penalty and the natural end conditions bend the fit
 # near the ends (observed 3e-5 rad, 2e-3 rad/s there), so the values are checked everywhere
 # with a loose bound and, with bounds ~5x the observed 1e-6 rad, 3e-6 rad/s and 1e-4
 # rad/s^2 error, on the central 80 % of the record.
-ATOL_SPLINE_Q_ALL = 1e-4          # rad
-ATOL_SPLINE_Q = 5e-6              # rad
-ATOL_SPLINE_QD = 2e-5             # rad/s
-ATOL_SPLINE_QDD = 5e-4            # rad/s^2
+ATOL_SPLINE_Q_ALL = 1e-4  # rad
+ATOL_SPLINE_Q = 5e-6  # rad
+ATOL_SPLINE_QD = 2e-5  # rad/s
+ATOL_SPLINE_QDD = 5e-4  # rad/s^2
 
 
 @pytest.fixture
@@ -48,7 +48,7 @@ def test_point_to_point_is_rest_to_rest(p2p):
 def test_point_to_point_peaks(p2p):
     """Peak rate 2 theta_f / T at T/2, peak acceleration 2 pi theta_f / T^2 at T/4 (and its
     negative at 3T/4): 120 deg/s and 377 deg/s^2 for 60 deg in 1 s."""
-    qd0, qdd0 = p2p.qd[:, 0], p2p.qdd[:, 0]          # coordinate 0 moves by -theta_f
+    qd0, qdd0 = p2p.qd[:, 0], p2p.qdd[:, 0]  # coordinate 0 moves by -theta_f
     i = np.argmax(np.abs(qd0))
     assert p2p.time[i] == pytest.approx(T / 2, abs=ATOL_EXACT)
     assert -qd0[i] == pytest.approx(2 * THETA_F / T, abs=ATOL_EXACT)
@@ -72,8 +72,14 @@ def test_point_to_point_derivatives_are_consistent(p2p):
 
 
 def test_point_to_point_holds_still_outside_the_movement():
-    m = point_to_point([0.1, 0.0, 0.0], [0.4, 0.0, 0.0], duration=0.5, rate_hz=100.0,
-                       hold_before=0.2, hold_after=0.3)
+    m = point_to_point(
+        [0.1, 0.0, 0.0],
+        [0.4, 0.0, 0.0],
+        duration=0.5,
+        rate_hz=100.0,
+        hold_before=0.2,
+        hold_after=0.3,
+    )
     assert m.n_frames == 101
     before, after = m.time < 0.2 - 1e-9, m.time > 0.7 + 1e-9
     np.testing.assert_allclose(m.q[before, 0], 0.1, atol=ATOL_EXACT)
@@ -82,9 +88,16 @@ def test_point_to_point_holds_still_outside_the_movement():
     np.testing.assert_allclose(m.qdd[before | after], 0.0, atol=ATOL_EXACT)
 
 
-@pytest.mark.parametrize("duration, rate_hz, n_expected", [
-    (0.5, 3.0, 2), (1.0, 2.5, 3), (0.29, 100.0, 30), (1.2, 1000.0, 1201), (1.0, 1000.0, 1001),
-])
+@pytest.mark.parametrize(
+    "duration, rate_hz, n_expected",
+    [
+        (0.5, 3.0, 2),
+        (1.0, 2.5, 3),
+        (0.29, 100.0, 30),
+        (1.2, 1000.0, 1201),
+        (1.0, 1000.0, 1001),
+    ],
+)
 def test_point_to_point_samples_stay_within_the_span(duration, rate_hz, n_expected):
     # Regression: the sample count was round(span * rate) + 1, so 0.5 s at 3 Hz was sampled
     # at 0, 1/3 and 2/3 s, past the end of the requested span.
@@ -94,12 +107,15 @@ def test_point_to_point_samples_stay_within_the_span(duration, rate_hz, n_expect
     assert duration - m.time[-1] < 1.0 / rate_hz
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(duration=0.0, rate_hz=100.0), "duration"),
-    (dict(duration=1.0, rate_hz=-5.0), "rate_hz"),
-    (dict(duration=1.0, rate_hz=100.0, hold_before=-0.1), "hold_before"),
-    (dict(duration=1.0, rate_hz=100.0, hold_after=np.nan), "hold_after"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(duration=0.0, rate_hz=100.0), "duration"),
+        (dict(duration=1.0, rate_hz=-5.0), "rate_hz"),
+        (dict(duration=1.0, rate_hz=100.0, hold_before=-0.1), "hold_before"),
+        (dict(duration=1.0, rate_hz=100.0, hold_after=np.nan), "hold_after"),
+    ],
+)
 def test_point_to_point_rejects_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         point_to_point(np.zeros(3), TARGET, **kwargs)
@@ -107,11 +123,15 @@ def test_point_to_point_rejects_bad_arguments(kwargs, match):
 
 # ------------------------------------------------------------------ from_samples
 
+
 def sinusoid(t):
     w = 2 * np.pi * 0.5
     amp = np.array([0.5, -0.2, 0.3])
-    return (amp * np.sin(w * t[:, None]), amp * w * np.cos(w * t[:, None]),
-            -amp * w**2 * np.sin(w * t[:, None]))
+    return (
+        amp * np.sin(w * t[:, None]),
+        amp * w * np.cos(w * t[:, None]),
+        -amp * w**2 * np.sin(w * t[:, None]),
+    )
 
 
 def test_from_samples_recovers_a_sinusoid_and_its_derivatives():
@@ -145,14 +165,21 @@ def test_from_samples_smooths_noise():
     assert np.sqrt(np.mean((m.q - q) ** 2)) < 0.5 * np.sqrt(np.mean((noisy - q) ** 2))
 
 
-@pytest.mark.parametrize("time, q, match", [
-    (np.array([0.0, 0.1, 0.1, 0.3, 0.4, 0.5]), np.zeros((6, 3)), "increase strictly"),
-    (np.array([0.0, 0.2, 0.1, 0.3, 0.4, 0.5]), np.zeros((6, 3)), "increase strictly"),
-    (np.linspace(0, 1, 6), np.where(np.arange(18).reshape(6, 3) == 7, np.nan, 0.0), "sample 2 is not finite"),
-    (np.array([0.0, np.nan, 0.2, 0.3, 0.4, 0.5]), np.zeros((6, 3)), "sample 1 is not finite"),
-    (np.linspace(0, 1, 4), np.zeros((4, 3)), "at least 5 samples"),
-    (np.linspace(0, 1, 6), np.zeros((6, 2)), "shape"),
-])
+@pytest.mark.parametrize(
+    "time, q, match",
+    [
+        (np.array([0.0, 0.1, 0.1, 0.3, 0.4, 0.5]), np.zeros((6, 3)), "increase strictly"),
+        (np.array([0.0, 0.2, 0.1, 0.3, 0.4, 0.5]), np.zeros((6, 3)), "increase strictly"),
+        (
+            np.linspace(0, 1, 6),
+            np.where(np.arange(18).reshape(6, 3) == 7, np.nan, 0.0),
+            "sample 2 is not finite",
+        ),
+        (np.array([0.0, np.nan, 0.2, 0.3, 0.4, 0.5]), np.zeros((6, 3)), "sample 1 is not finite"),
+        (np.linspace(0, 1, 4), np.zeros((4, 3)), "at least 5 samples"),
+        (np.linspace(0, 1, 6), np.zeros((6, 2)), "shape"),
+    ],
+)
 def test_from_samples_rejects_bad_series(time, q, match):
     with pytest.raises(ValueError, match=match):
         from_samples(time, q)

@@ -45,6 +45,7 @@ ATOL_CONTINUITY = 1e-10
 
 # ------------------------------------------------------------------- force-length
 
+
 def test_force_length_peaks_at_optimal_length():
     f, df = force_length(1.0, P)
     assert f == 1.0 and df == 0.0
@@ -72,6 +73,7 @@ def test_force_length_derivative_matches_central_difference():
 
 # ------------------------------------------------------------------- passive
 
+
 def test_passive_force_is_one_at_reference_strain():
     """Thelen eq. 3: f_P(eps0) = (e^k - 1)/(e^k - 1) = 1, the passive force equals f_max."""
     f, _ = passive_force(P.passive_strain, P)
@@ -87,20 +89,27 @@ def test_passive_force_is_zero_when_slack():
 def test_passive_force_reference_when_slack_equals_optimal():
     """With l_slack = l_opt, a muscle stretched to l_opt (1 + eps0) carries f_max passively."""
     l0 = np.array([0.2, 0.3])
-    st = muscle_state(l0 * (1 + P.passive_strain), np.zeros(2), f_max=np.array([100.0, 300.0]),
-                      optimal_length=l0, passive_slack_length=l0, params=P)
+    st = muscle_state(
+        l0 * (1 + P.passive_strain),
+        np.zeros(2),
+        f_max=np.array([100.0, 300.0]),
+        optimal_length=l0,
+        passive_slack_length=l0,
+        params=P,
+    )
     np.testing.assert_allclose(st.f_p, 1.0, rtol=RTOL_EXACT)
     np.testing.assert_allclose(st.passive, [100.0, 300.0], rtol=RTOL_EXACT)
 
 
 def test_passive_derivative_matches_central_difference():
-    eps = np.linspace(0.01, 0.8, 20)                     # away from the kink at eps = 0
+    eps = np.linspace(0.01, 0.8, 20)  # away from the kink at eps = 0
     _, df = passive_force(eps, P)
     fd = (passive_force(eps + H_CURVE, P)[0] - passive_force(eps - H_CURVE, P)[0]) / (2 * H_CURVE)
     np.testing.assert_allclose(df, fd, rtol=0, atol=ATOL_CURVE_FD)
 
 
 # ------------------------------------------------------------------- force-velocity
+
 
 def thelen_velocity_from_force(f, p: MuscleParameters):
     """Thelen (2003) eqs. 6-7 at a = 1 and f_L = 1, normalised by v_max: v~ = (f - 1) / b."""
@@ -113,7 +122,7 @@ def thelen_velocity_from_force(f, p: MuscleParameters):
 def test_force_velocity_isometric_and_maximum_shortening():
     assert force_velocity(0.0, P)[0] == 1.0
     assert force_velocity(-1.0, P)[0] == pytest.approx(0.0, abs=RTOL_EXACT)
-    f, df = force_velocity(np.array([-1.5, -3.0]), P)       # faster than v_max: no force
+    f, df = force_velocity(np.array([-1.5, -3.0]), P)  # faster than v_max: no force
     np.testing.assert_array_equal(f, 0.0)
     np.testing.assert_array_equal(df, 0.0)
 
@@ -128,14 +137,17 @@ def test_force_velocity_inverts_thelen_equations():
     """The code's f_V(v~) is the explicit inverse of Thelen's v~(f): going back must give v~."""
     v = np.concatenate([np.linspace(-0.99, -0.01, 30), np.linspace(0.01, 3.0, 30)])
     f, _ = force_velocity(v, P)
-    np.testing.assert_allclose(thelen_velocity_from_force(f, P), v, rtol=RTOL_EXACT * 100,
-                               atol=RTOL_EXACT)
+    np.testing.assert_allclose(
+        thelen_velocity_from_force(f, P), v, rtol=RTOL_EXACT * 100, atol=RTOL_EXACT
+    )
 
 
 def test_force_velocity_published_lengthening_form():
     """With A_f = 0.25 and F_len = 1.4, c = 25 and f_V = (1 + 35 v~)/(1 + 25 v~) (NOTES §2)."""
     v = np.array([0.01, 0.1, 0.5])
-    np.testing.assert_allclose(force_velocity(v, P)[0], (1 + 35 * v) / (1 + 25 * v), rtol=RTOL_EXACT)
+    np.testing.assert_allclose(
+        force_velocity(v, P)[0], (1 + 35 * v) / (1 + 25 * v), rtol=RTOL_EXACT
+    )
 
 
 def test_eccentric_slope_at_zero_is_twice_concentric_slope():
@@ -172,18 +184,26 @@ def reference_force(L, Ld, a, p=P):
     """F = f_max [a f_L f_V + f_P], written out from Thelen's formulas (not the module's)."""
     lt, eps = L / L_OPT, (L - L_SLACK) / L_OPT
     fl = np.exp(-((lt - 1.0) ** 2) / p.active_shape)
-    fp = np.where(eps > 0, (np.exp(p.passive_shape * np.maximum(eps, 0) / p.passive_strain) - 1.0)
-                  / (np.exp(p.passive_shape) - 1.0), 0.0)
+    fp = np.where(
+        eps > 0,
+        (np.exp(p.passive_shape * np.maximum(eps, 0) / p.passive_strain) - 1.0)
+        / (np.exp(p.passive_shape) - 1.0),
+        0.0,
+    )
     v = Ld / (p.max_velocity * L_OPT)
     c = (2.0 + 2.0 / p.af) / (p.flen - 1.0)
-    fv = np.where(v > 0, (1 + c * p.flen * v) / (1 + c * np.maximum(v, 0)),
-                  (1 + np.clip(v, -1, 0)) / (1 - np.clip(v, -1, 0) / p.af))
+    fv = np.where(
+        v > 0,
+        (1 + c * p.flen * v) / (1 + c * np.maximum(v, 0)),
+        (1 + np.clip(v, -1, 0)) / (1 - np.clip(v, -1, 0) / p.af),
+    )
     return F_MAX * (a * fl * fv + fp)
 
 
 def state(L, Ld):
-    return muscle_state(L, Ld, f_max=F_MAX, optimal_length=L_OPT,
-                        passive_slack_length=L_SLACK, params=P)
+    return muscle_state(
+        L, Ld, f_max=F_MAX, optimal_length=L_OPT, passive_slack_length=L_SLACK, params=P
+    )
 
 
 # (length [m], velocity [m/s]) rows chosen away from every kink: passive onset at L_SLACK,
@@ -198,21 +218,29 @@ CASES = [
 @pytest.mark.parametrize("L, Ld", CASES)
 @pytest.mark.parametrize("a", [0.0, 0.35, 1.0])
 def test_muscle_force_matches_reference(L, Ld, a):
-    np.testing.assert_allclose(state(L, Ld).force(a), reference_force(L, Ld, a), rtol=RTOL_EXACT * 10)
+    np.testing.assert_allclose(
+        state(L, Ld).force(a), reference_force(L, Ld, a), rtol=RTOL_EXACT * 10
+    )
 
 
 @pytest.mark.parametrize("L, Ld", CASES)
 @pytest.mark.parametrize("a", [0.0, 0.35, 1.0])
 def test_muscle_force_derivatives_match_central_differences(L, Ld, a):
     st = state(L, Ld)
-    dF_dL = (reference_force(L + H_LENGTH, Ld, a) - reference_force(L - H_LENGTH, Ld, a)) / (2 * H_LENGTH)
-    dF_dv = (reference_force(L, Ld + H_VELOCITY, a) - reference_force(L, Ld - H_VELOCITY, a)) / (2 * H_VELOCITY)
-    scale_L = np.abs(F_MAX / L_OPT)                  # N/m, a natural size for dF/dL
+    dF_dL = (reference_force(L + H_LENGTH, Ld, a) - reference_force(L - H_LENGTH, Ld, a)) / (
+        2 * H_LENGTH
+    )
+    dF_dv = (reference_force(L, Ld + H_VELOCITY, a) - reference_force(L, Ld - H_VELOCITY, a)) / (
+        2 * H_VELOCITY
+    )
+    scale_L = np.abs(F_MAX / L_OPT)  # N/m, a natural size for dF/dL
     scale_v = np.abs(F_MAX / (P.max_velocity * L_OPT))
-    np.testing.assert_allclose(st.dforce_dlength(a), dF_dL, rtol=RTOL_FORCE_FD,
-                               atol=RTOL_FORCE_FD * scale_L.max())
-    np.testing.assert_allclose(st.dforce_dvelocity(a), dF_dv, rtol=RTOL_FORCE_FD,
-                               atol=RTOL_FORCE_FD * scale_v.max())
+    np.testing.assert_allclose(
+        st.dforce_dlength(a), dF_dL, rtol=RTOL_FORCE_FD, atol=RTOL_FORCE_FD * scale_L.max()
+    )
+    np.testing.assert_allclose(
+        st.dforce_dvelocity(a), dF_dv, rtol=RTOL_FORCE_FD, atol=RTOL_FORCE_FD * scale_v.max()
+    )
 
 
 def test_no_active_stiffness_at_optimal_length():

@@ -111,10 +111,14 @@ def test_agrees_with_slsqp():
     res = solve_box_qp(A, b)
     for k in range(A.shape[0]):
         out = minimize(
-            lambda a: a @ a, np.full(N_MUSCLES, 0.5), jac=lambda a: 2 * a, method="SLSQP",
+            lambda a: a @ a,
+            np.full(N_MUSCLES, 0.5),
+            jac=lambda a: 2 * a,
+            method="SLSQP",
             bounds=[(0.0, 1.0)] * N_MUSCLES,
-            constraints=[{"type": "eq", "fun": lambda a, k=k: A[k] @ a - b[k],
-                          "jac": lambda a, k=k: A[k]}],
+            constraints=[
+                {"type": "eq", "fun": lambda a, k=k: A[k] @ a - b[k], "jac": lambda a, k=k: A[k]}
+            ],
             options={"ftol": 1e-12, "maxiter": 500},
         )
         assert out.success
@@ -134,8 +138,12 @@ def decoupled_instance():
 def test_infeasible_extension_is_flagged_with_axis_and_missing_moment():
     A_k = decoupled_instance()
     extensor_capacity = A_k[2, A_k[2] > 0].sum()  # 28 N·m
-    b = np.array([[5.0, -2.0, extensor_capacity + 40.0],   # 40 N·m short about Z
-                  [5.0, -2.0, 10.0]])                     # feasible
+    b = np.array(
+        [
+            [5.0, -2.0, extensor_capacity + 40.0],  # 40 N·m short about Z
+            [5.0, -2.0, 10.0],
+        ]
+    )  # feasible
     A = np.stack([A_k, A_k])
     res = solve_box_qp(A, b)
     assert list(res.status) == [QPStatus.INFEASIBLE, QPStatus.OPTIMAL]

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 import spinestab as ss
-from spinestab.study import qstudy
 from spinestab.mechanics.stability import StiffnessModel, linearize
 from spinestab.optimize.static import static_optimization
 from spinestab.scenario.document import load_scenario, with_motion_rate
+from spinestab.study import qstudy
 from test_config import needs_bundled
 
 #: Coarse sampling keeps the study fast; every frame is independent.
@@ -25,7 +25,9 @@ ATOL_EIG = 1e-12
 @pytest.fixture(scope="module")
 def study():
     model = ss.load_model()
-    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=RATE_HZ)
+    task = ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=RATE_HZ
+    )
     return qstudy.qstudy(model, task, coactivation_q=(4.0, 10.0))
 
 
@@ -52,8 +54,9 @@ def test_table_shape_and_frames(study):
 
 
 @needs_bundled
-@pytest.mark.parametrize("q, percent, geometric", [(2.0, 5.0, False), (8.0, 65.0, False),
-                                                   (5.0, 85.0, True)])
+@pytest.mark.parametrize(
+    "q, percent, geometric", [(2.0, 5.0, False), (8.0, 65.0, False), (5.0, 85.0, True)]
+)
 def test_cells_match_a_direct_linearisation(study, q, percent, geometric):
     model, motion = study.plain.model, study.plain.motion
     plain = static_optimization(model, motion)
@@ -76,7 +79,9 @@ def test_sign_summary_against_paper(study):
     # (gravity beats the stiffness of the few active flexors), late in flexion it is stable.
     assert np.all(study.table()[:, 0] > 0) and np.all(study.table()[2:, -1] < 0)
     # more stiffness, more stable frames
-    fractions = [r["stable_frame_fraction"] for r in rows if r["reading"] == "time" and not r["geometric"]]
+    fractions = [
+        r["stable_frame_fraction"] for r in rows if r["reading"] == "time" and not r["geometric"]
+    ]
     assert fractions == sorted(fractions)
 
 
@@ -89,12 +94,16 @@ def test_constrained_solutions_add_early_coactivation(study):
     lt = {r["q"]: r for r in rows if r["group"] == "LT"}
     # lower q needs more co-activation, and it is added in the first half
     assert lt[4.0]["peak_added_activation"] > lt[10.0]["peak_added_activation"] > 0.01
-    assert lt[10.0]["mean_added_activation_first_half"] > abs(lt[10.0]["mean_added_activation_second_half"])
+    assert lt[10.0]["mean_added_activation_first_half"] > abs(
+        lt[10.0]["mean_added_activation_second_half"]
+    )
 
 
 def test_bad_arguments():
     model = ss.load_model()
-    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([10, 0, 0]), duration=1.0, rate_hz=10.0)
+    task = ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([10, 0, 0]), duration=1.0, rate_hz=10.0
+    )
     with pytest.raises(ValueError, match="every q must be > 0"):
         qstudy.qstudy(model, task, q_values=(0.0,))
     with pytest.raises(ValueError, match=r"percents must lie in \[0, 100\]"):
@@ -106,18 +115,38 @@ def test_write_qstudy_files(study, tmp_path):
     scenario = with_motion_rate(load_scenario("case1"), RATE_HZ)
     out = qstudy.write_qstudy(study, scenario, tmp_path / "q")
     assert {p.name for p in out.iterdir()} == {
-        "scenario.toml", "table2.csv", "table2.md", "sign_pattern.csv", "coactivation.csv",
-        "status.csv", "fig8_activation.csv", "meta.json"}
+        "scenario.toml",
+        "table2.csv",
+        "table2.md",
+        "sign_pattern.csv",
+        "coactivation.csv",
+        "status.csv",
+        "fig8_activation.csv",
+        "meta.json",
+    }
     with open(out / "table2.csv", newline="", encoding="utf-8") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 2 * 2 * 7 * 7
-    cell = next(r for r in rows if r["q"] == "2" and r["percent"] == "5" and r["reading"] == "time"
-                and r["geometric"] == "false")
+    cell = next(
+        r
+        for r in rows
+        if r["q"] == "2"
+        and r["percent"] == "5"
+        and r["reading"] == "time"
+        and r["geometric"] == "false"
+    )
     assert float(cell["paper_max_real_eig_per_s"]) == 21.33 and cell["frame"] == "5"
     assert float(cell["max_real_eig_per_s"]) == pytest.approx(study.table()[0, 0], rel=1e-8)
     md = (out / "table2.md").read_text(encoding="utf-8")
     assert "(21.33)" in md and "with the geometric term" in md and "Sign pattern" in md
     header = (out / "fig8_activation.csv").read_text().splitlines()[0].split(",")
-    assert header == ["time_s", "without_flexors", "without_extensors", "q4_flexors", "q4_extensors",
-                      "q10_flexors", "q10_extensors"]
+    assert header == [
+        "time_s",
+        "without_flexors",
+        "without_extensors",
+        "q4_flexors",
+        "q4_extensors",
+        "q10_flexors",
+        "q10_extensors",
+    ]
     assert json.loads((out / "meta.json").read_text())["coactivation_q"] == [4.0, 10.0]

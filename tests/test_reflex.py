@@ -10,7 +10,12 @@ from hypothesis import strategies as st
 import spinestab as ss
 from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import (
-    PAPER_DELAY, SPINDLE_EXPONENT, STATIC_BRANCH_FACTOR, delay_taps, reflex_gains, spindle_rate,
+    PAPER_DELAY,
+    SPINDLE_EXPONENT,
+    STATIC_BRANCH_FACTOR,
+    delay_taps,
+    reflex_gains,
+    spindle_rate,
 )
 from spinestab.forward.simulate import simulate
 
@@ -21,7 +26,7 @@ BRANCH_MEETING_VELOCITY = STATIC_BRANCH_FACTOR ** (1.0 / SPINDLE_EXPONENT)
 def test_dynamic_branch_value():
     # g (l - l_d) ldot^0.3 with 2 mm of stretch at 10 mm/s and g = 300.
     r = spindle_rate(0.302, 0.01, 0.300, 300.0)
-    assert r == pytest.approx(300.0 * 0.002 * 0.01 ** 0.3, rel=1e-12)
+    assert r == pytest.approx(300.0 * 0.002 * 0.01**0.3, rel=1e-12)
 
 
 def test_static_branch_value_when_shortening_or_isometric():
@@ -45,16 +50,22 @@ def test_paper_law_jumps_at_zero_plus_velocity_and_branches_meet_at_0_46_mm_s():
     at_zero = spindle_rate(0.3 + stretch, 0.0, 0.3, g)
     just_above = spindle_rate(0.3 + stretch, 1e-15, 0.3, g)
     assert at_zero == pytest.approx(0.1 * g * stretch)
-    assert just_above < 0.001 * at_zero              # the documented jump at ldot = 0+
+    assert just_above < 0.001 * at_zero  # the documented jump at ldot = 0+
     assert BRANCH_MEETING_VELOCITY == pytest.approx(4.64e-4, rel=1e-3)
-    assert spindle_rate(0.3 + stretch, BRANCH_MEETING_VELOCITY, 0.3, g) == pytest.approx(at_zero, rel=1e-12)
+    assert spindle_rate(0.3 + stretch, BRANCH_MEETING_VELOCITY, 0.3, g) == pytest.approx(
+        at_zero, rel=1e-12
+    )
 
 
 def test_continuous_option_removes_the_jump_and_matches_above_the_meeting_velocity():
     l, ld, g = 0.303, 0.3, 200.0
-    assert spindle_rate(l, 1e-12, ld, g, continuous=True) == pytest.approx(spindle_rate(l, 0.0, ld, g))
+    assert spindle_rate(l, 1e-12, ld, g, continuous=True) == pytest.approx(
+        spindle_rate(l, 0.0, ld, g)
+    )
     v = np.linspace(1.01 * BRANCH_MEETING_VELOCITY, 0.5, 50)
-    np.testing.assert_array_equal(spindle_rate(l, v, ld, g, continuous=True), spindle_rate(l, v, ld, g))
+    np.testing.assert_array_equal(
+        spindle_rate(l, v, ld, g, continuous=True), spindle_rate(l, v, ld, g)
+    )
 
 
 @settings(max_examples=200, deadline=None)
@@ -68,9 +79,14 @@ def test_rate_is_nonnegative_linear_in_gain_and_zero_when_short(l, v, ld, g):
 
 
 def test_reflex_gains_global_then_group_then_muscle(trunk48):
-    rg = reflex_gains(trunk48, gain=300.0, activation_per_rate=0.5, delay=0.02,
-                      groups={"RA": {"gain": 0.0}, "IL": {"delay": 0.03}},
-                      muscles={"IL56_r": {"delay": 0.04, "gain": 10.0}})
+    rg = reflex_gains(
+        trunk48,
+        gain=300.0,
+        activation_per_rate=0.5,
+        delay=0.02,
+        groups={"RA": {"gain": 0.0}, "IL": {"delay": 0.03}},
+        muscles={"IL56_r": {"delay": 0.04, "gain": 10.0}},
+    )
     names = trunk48.muscles.names
     assert rg.gain[names.index("RA_l")] == 0.0
     assert rg.gain[names.index("LT78_r")] == 300.0
@@ -92,7 +108,7 @@ def test_reflex_gains_reject_bad_input(trunk48):
 
 
 def test_delay_taps_snap_whole_steps_and_interpolate_fractions():
-    taps = delay_taps(0.020, 0.001, 0.0)        # 0.02 / 0.001 = 20.000000000000004
+    taps = delay_taps(0.020, 0.001, 0.0)  # 0.02 / 0.001 = 20.000000000000004
     assert int(taps.offset) == -20 and float(taps.weight) == 0.0
     half = delay_taps(0.020, 0.001, 0.5)
     assert int(half.offset) == -20 and float(half.weight) == pytest.approx(0.5)
@@ -111,14 +127,18 @@ def coarse_case2(trunk48):
 
 def test_feedback_is_the_rate_exactly_one_delay_earlier(trunk48, coarse_case2):
     # Per-muscle delays: 20 ms (4 steps) for most, 35 ms (7 steps) for the IL group.
-    rg = reflex_gains(trunk48, gain=300.0, activation_per_rate=0.25, groups={"IL": {"delay": 0.035}})
+    rg = reflex_gains(
+        trunk48, gain=300.0, activation_per_rate=0.25, groups={"IL": {"delay": 0.035}}
+    )
     res = simulate(trunk48, coarse_case2, reflex=rg, perturbation=Perturbation.paper())
     lag = np.rint(rg.delay / 0.005).astype(int)
     assert res.spindle_rate.max() > 0
     for i in range(trunk48.n_muscles):
         n = lag[i]
         # Bit for bit: a_fb(t_k) = c r(t_k - tau) on the step grid ...
-        np.testing.assert_array_equal(res.feedback_activation[n:, i], 0.25 * res.spindle_rate[:-n, i])
+        np.testing.assert_array_equal(
+            res.feedback_activation[n:, i], 0.25 * res.spindle_rate[:-n, i]
+        )
         # ... and nothing before the first delay has elapsed (rest before the start).
         assert np.all(res.feedback_activation[:n, i] == 0.0)
     # A step in the rate (its first non-zero sample) reaches the activation tau later.

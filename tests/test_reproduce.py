@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from spinestab import cli
+from spinestab.scenario.document import load_scenario
 from spinestab.study import paper, reproduce
 from spinestab.study.results import group_mean_activation
-from spinestab.scenario.document import load_scenario
 from test_config import SMALL_MOTION, needs_bundled, write_scenario
 
 #: Coarse rate of the end-to-end run: 10 ms steps, the 20 ms delay is 2 steps. [Hz]
@@ -24,15 +24,26 @@ DOCS = Path(__file__).parents[1] / "docs" / "outputs.md"
 TABLE2_KEY = re.compile(r"^table2\.q[0-9.]+\.(p[0-9.]+|sign_pattern)$")
 #: Keys every full run reports (the paper's numbers, NOTES §8).
 REQUIRED_KEYS = (
-    "case1.peak_force_RA_N", "case1.peak_force_RA_time_s", "case1.peak_force_LT_N",
-    "case1.stable_added_force_LT_start_N", "case1.coactivation_IL_start_percent",
-    "case1.active_share_start_stable_percent", "case1.passive_share_end_percent",
-    "case1.compression_peak_acceleration_N", "case1.compression_peak_braking_N",
-    "case1.shear_peak_acceleration_N", "table2.q2.p5", "table2.q10.sign_pattern",
-    "case2.end_position_error_g0_deg", "case2.end_velocity_error_g300_deg_per_s",
-    "case2.best_gain", "case2.largest_gain_without_overshoot",
-    "case3.end_position_error_deg", "case3.end_velocity_error_deg_per_s",
-    "case3.peak_feedback_IL_ratio")
+    "case1.peak_force_RA_N",
+    "case1.peak_force_RA_time_s",
+    "case1.peak_force_LT_N",
+    "case1.stable_added_force_LT_start_N",
+    "case1.coactivation_IL_start_percent",
+    "case1.active_share_start_stable_percent",
+    "case1.passive_share_end_percent",
+    "case1.compression_peak_acceleration_N",
+    "case1.compression_peak_braking_N",
+    "case1.shear_peak_acceleration_N",
+    "table2.q2.p5",
+    "table2.q10.sign_pattern",
+    "case2.end_position_error_g0_deg",
+    "case2.end_velocity_error_g300_deg_per_s",
+    "case2.best_gain",
+    "case2.largest_gain_without_overshoot",
+    "case3.end_position_error_deg",
+    "case3.end_velocity_error_deg_per_s",
+    "case3.peak_feedback_IL_ratio",
+)
 
 
 def _run(capsys, *argv):
@@ -52,12 +63,18 @@ def coarse(tmp_path_factory):
 def test_reproduce_end_to_end_exits_0(coarse):
     code, out = coarse
     assert code == 0
-    assert {"case1", "case1-stable", "qstudy", "case2", "case3", "report.md",
-            "summary.json"} <= {p.name for p in out.iterdir()}
+    assert {"case1", "case1-stable", "qstudy", "case2", "case3", "report.md", "summary.json"} <= {
+        p.name for p in out.iterdir()
+    }
     assert (out / "case2" / "sweep" / "sweep.csv").is_file()
     assert (out / "case3" / "forward" / "plain" / "summary.json").is_file()
-    figures = {"case1": "force.png", "case1-stable": "coactivation.png", "qstudy": "fig8.png",
-               "case2": "fig5_errors.png", "case3": "fig7_case3.png"}
+    figures = {
+        "case1": "force.png",
+        "case1-stable": "coactivation.png",
+        "qstudy": "fig8.png",
+        "case2": "fig5_errors.png",
+        "case3": "fig7_case3.png",
+    }
     for folder, name in figures.items():
         assert (out / folder / "figures" / name).stat().st_size > 0
     assert (out / "case2" / "figures" / "fig6_feedback.png").is_file()
@@ -96,7 +113,7 @@ def test_report_puts_the_paper_next_to_ours(coarse):
     for key in REQUIRED_KEYS:
         if not key.startswith("table2.q2.p"):
             assert f"`{key}`" in report
-    assert "21.33" in report                      # the Table II grid, ours (paper)
+    assert "21.33" in report  # the Table II grid, ours (paper)
     ours = summary["values"]["case3.end_position_error_deg"]["ours"]
     assert f"{ours:.2f}" in report
 
@@ -105,6 +122,7 @@ def test_report_puts_the_paper_next_to_ours(coarse):
 def test_a_failed_stage_exits_1_and_is_reported(tmp_path, capsys, monkeypatch):
     def broken(*args, **kwargs):
         raise FloatingPointError("overflow in the q study")
+
     monkeypatch.setattr(reproduce.qstudy_mod, "qstudy", broken)
     out = tmp_path / "rep"
     code, _, err = _run(capsys, "reproduce", "--out", out, "--rate-hz", 50, "--no-figures")
@@ -130,17 +148,21 @@ def test_existing_folder_and_bad_rate_exit_2(tmp_path, capsys):
 def test_sweep_feedback_equals_the_integrators(tmp_path, row, gain):
     """The feedback recomputed from a sweep row's trajectory equals the one the integrator
     applied in the forward run at the same gain (substeps 2, delay of 2 samples)."""
-    body = (SMALL_MOTION.replace("rate_hz = 20.0", "rate_hz = 200.0")
-            + f"[reflex]\nenabled = true\ngain = {gain}\n[perturbation]\nenabled = true\n"
-            "magnitude_Nm = 5.0\n[simulation]\nsubsteps = 2\n[sweep]\ngain = [50.0, 400.0]\n")
+    body = (
+        SMALL_MOTION.replace("rate_hz = 20.0", "rate_hz = 200.0")
+        + f"[reflex]\nenabled = true\ngain = {gain}\n[perturbation]\nenabled = true\n"
+        "magnitude_Nm = 5.0\n[simulation]\nsubsteps = 2\n[sweep]\ngain = [50.0, 400.0]\n"
+    )
     run = reproduce.run_scenario(load_scenario(write_scenario(tmp_path, body)))
     sim = run.forward.run
     assert run.forward.sweep_labels == ("g50", "g400")
     assert np.abs(sim.feedback_activation).max() > 1e-3
     for g in sim.model.group_names:
-        np.testing.assert_allclose(run.forward.sweep_feedback[g][row],
-                                   group_mean_activation(sim.model, sim.feedback_activation, (g,)),
-                                   atol=ATOL_FEEDBACK)
+        np.testing.assert_allclose(
+            run.forward.sweep_feedback[g][row],
+            group_mean_activation(sim.model, sim.feedback_activation, (g,)),
+            atol=ATOL_FEEDBACK,
+        )
 
 
 def test_quantity_difference():

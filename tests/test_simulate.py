@@ -13,15 +13,15 @@ import pytest
 from scipy.integrate import quad
 
 import spinestab as ss
-from spinestab.mechanics import dynamics, kinematics
-from spinestab.mechanics.muscle import muscle_state, passive_force
-from spinestab.forward.perturbation import Perturbation, shape_value, step_average
-from spinestab.forward.reflex import reflex_gains
 from spinestab.forward.engine import _forces, _geometry, _plant
 from spinestab.forward.measures import error_measures
+from spinestab.forward.perturbation import Perturbation, shape_value, step_average
+from spinestab.forward.reflex import reflex_gains
 from spinestab.forward.simulate import simulate, simulate_moment
-from spinestab.optimize.static import StabilityConstraint, stable_static_optimization
+from spinestab.mechanics import dynamics, kinematics
+from spinestab.mechanics.muscle import muscle_state, passive_force
 from spinestab.mechanics.stability import StiffnessModel
+from spinestab.optimize.static import StabilityConstraint, stable_static_optimization
 
 RAD = np.pi / 180.0
 #: Kernel vs reference implementation: the same formulas in another order.
@@ -39,7 +39,9 @@ CONVERGENCE_TOL = 1e-3
 
 
 def paper_task(rate_hz):
-    return ss.point_to_point([0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=rate_hz)
+    return ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=rate_hz
+    )
 
 
 @pytest.fixture(scope="module")
@@ -58,11 +60,14 @@ def test_geometry_kernel_matches_kinematics(trunk48):
     qd = rng.uniform(-2.0, 2.0, (5, 3))
     plant = _plant(trunk48)
     R, L, Ldot, n_S, p = _geometry(plant, q, qd)
-    geom = kinematics.muscle_geometry(trunk48.muscles.origin_S, trunk48.muscles.insertion_T, q,
-                                      second_derivatives=False)
+    geom = kinematics.muscle_geometry(
+        trunk48.muscles.origin_S, trunk48.muscles.insertion_T, q, second_derivatives=False
+    )
     np.testing.assert_allclose(R, kinematics.rotation(q), rtol=RTOL_KERNEL, atol=1e-14)
     np.testing.assert_allclose(L, geom.length, rtol=RTOL_KERNEL)
-    np.testing.assert_allclose(Ldot, np.einsum("nmk,nk->nm", geom.moment_arm, qd), rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(
+        Ldot, np.einsum("nmk,nk->nm", geom.moment_arm, qd), rtol=1e-10, atol=1e-14
+    )
     F = rng.uniform(0, 500, (5, trunk48.n_muscles))
     tau_T = np.einsum("bji,bj->bi", R, (n_S @ F[:, :, None])[:, :, 0])
     r_body = kinematics.body_moment_arms(geom.moment_arm, kinematics.angular_velocity_map(q))
@@ -75,8 +80,14 @@ def test_force_kernel_matches_muscle_state(trunk48):
     Ld = rng.uniform(-0.3, 0.3, L.shape)
     a = rng.uniform(0, 1, L.shape)
     active, passive = _forces(_plant(trunk48), L, Ld, a)
-    st = muscle_state(L, Ld, f_max=trunk48.f_max, optimal_length=trunk48.muscles.optimal_length,
-                      passive_slack_length=trunk48.muscles.passive_slack_length, params=trunk48.params)
+    st = muscle_state(
+        L,
+        Ld,
+        f_max=trunk48.f_max,
+        optimal_length=trunk48.muscles.optimal_length,
+        passive_slack_length=trunk48.muscles.passive_slack_length,
+        params=trunk48.params,
+    )
     np.testing.assert_allclose(active + passive, st.force(a), rtol=RTOL_KERNEL)
 
 
@@ -84,8 +95,13 @@ def test_force_kernel_matches_muscle_state(trunk48):
 def test_zero_gain_is_open_loop(trunk48, so_500, engine):
     pert = Perturbation.paper()
     open_loop = simulate(trunk48, so_500, perturbation=pert, engine=engine)
-    zero = simulate(trunk48, so_500, perturbation=pert, engine=engine,
-                    reflex=reflex_gains(trunk48, gain=0.0, activation_per_rate=3.0, delay=0.04))
+    zero = simulate(
+        trunk48,
+        so_500,
+        perturbation=pert,
+        engine=engine,
+        reflex=reflex_gains(trunk48, gain=0.0, activation_per_rate=3.0, delay=0.04),
+    )
     np.testing.assert_array_equal(zero.q, open_loop.q)
     assert np.all(zero.feedback_activation == 0.0)
     np.testing.assert_array_equal(zero.activation, np.clip(so_500.activation, 0, 1))
@@ -105,7 +121,11 @@ def test_step_halving_changes_case2_end_errors_little(trunk48, so_500):
     kw = dict(reflex=reflex_gains(trunk48, gain=300.0), perturbation=Perturbation.paper())
     coarse = simulate(trunk48, so_500, **kw).measures_deg()
     fine = simulate(trunk48, so_500, substeps=2, **kw).measures_deg()
-    for key in ("end_position_error_deg", "end_velocity_error_deg_per_s", "mean_position_error_deg"):
+    for key in (
+        "end_position_error_deg",
+        "end_velocity_error_deg_per_s",
+        "mean_position_error_deg",
+    ):
         assert abs(coarse[key] - fine[key]) < CONVERGENCE_TOL, key
 
 
@@ -116,8 +136,8 @@ def test_inverse_forward_round_trip_with_the_ideal_moment(trunk48):
         tau = dynamics.required_muscle_moment(trunk48.body, task.q, task.qd, task.qdd)
         q, qd = simulate_moment(trunk48, task, tau)
         errors.append(np.abs(q - task.q).max())
-    assert errors[1] < 2e-4                       # rad (0.01 deg), at 2 ms steps
-    assert errors[0] / errors[1] > 3.0            # second order (linear moment between samples)
+    assert errors[1] < 2e-4  # rad (0.01 deg), at 2 ms steps
+    assert errors[0] / errors[1] > 3.0  # second order (linear moment between samples)
 
 
 @pytest.mark.parametrize("engine", ENGINES)
@@ -128,7 +148,9 @@ def test_energy_is_conserved_with_passive_muscles_only(trunk48, engine):
     t = np.arange(n) / rate
     q0 = ss.from_clinical_deg([25.0, 6.0, -8.0])
     qd0 = np.array([-0.8, 0.4, 0.6])
-    motion = ss.Motion(time=t, q=q0 + t[:, None] * qd0, qd=np.tile(qd0, (n, 1)), qdd=np.zeros((n, 3)))
+    motion = ss.Motion(
+        time=t, q=q0 + t[:, None] * qd0, qd=np.tile(qd0, (n, 1)), qdd=np.zeros((n, 3))
+    )
     so = ss.static_optimization(trunk48, motion)
     so = dataclasses.replace(so, activation=np.zeros_like(so.activation))
     res = simulate(trunk48, so, engine=engine)
@@ -136,15 +158,27 @@ def test_energy_is_conserved_with_passive_muscles_only(trunk48, engine):
 
     def elastic(length, i):
         def force(x):
-            return trunk48.f_max[i] * passive_force((x - mus.passive_slack_length[i]) / mus.optimal_length[i], p)[0]
-        return quad(force, mus.passive_slack_length[i], length, epsabs=1e-10)[0] if length > mus.passive_slack_length[i] else 0.0
+            return (
+                trunk48.f_max[i]
+                * passive_force((x - mus.passive_slack_length[i]) / mus.optimal_length[i], p)[0]
+            )
+
+        return (
+            quad(force, mus.passive_slack_length[i], length, epsabs=1e-10)[0]
+            if length > mus.passive_slack_length[i]
+            else 0.0
+        )
 
     samples = np.arange(0, n, 50)
-    L = kinematics.muscle_geometry(mus.origin_S, mus.insertion_T, res.q[samples], second_derivatives=False).length
+    L = kinematics.muscle_geometry(
+        mus.origin_S, mus.insertion_T, res.q[samples], second_derivatives=False
+    ).length
     energy = dynamics.mechanical_energy(trunk48.body, res.q[samples], res.qd[samples])
-    energy += np.array([sum(elastic(L[k, i], i) for i in range(mus.n)) for k in range(samples.size)])
+    energy += np.array(
+        [sum(elastic(L[k, i], i) for i in range(mus.n)) for k in range(samples.size)]
+    )
     swing = np.ptp(dynamics.mechanical_energy(trunk48.body, res.q, res.qd))
-    assert swing > 5.0                                      # energy really is exchanged
+    assert swing > 5.0  # energy really is exchanged
     assert np.ptp(energy) < 1e-6 * swing + 1e-6
 
 
@@ -152,7 +186,11 @@ def test_energy_is_conserved_with_passive_muscles_only(trunk48, engine):
 def test_step_averages_deliver_the_exact_impulse(shape):
     rng = np.random.default_rng(3)
     for _ in range(5):
-        onset, duration, h = rng.uniform(0.1, 0.2), rng.uniform(0.01, 0.1), rng.choice([1e-3, 3e-3, 7e-3])
+        onset, duration, h = (
+            rng.uniform(0.1, 0.2),
+            rng.uniform(0.01, 0.1),
+            rng.choice([1e-3, 3e-3, 7e-3]),
+        )
         grid = np.arange(0, 0.4, h)
         avg = step_average(shape, onset, duration, grid[:-1], grid[1:])
         p = Perturbation(magnitude=30.0, onset=onset, duration=duration, shape=shape)
@@ -180,7 +218,9 @@ def test_pelvis_frame_pulse_turns_in_the_body_frame(trunk48, engine):
     # -sin(flexion)-weighted Y component, R^T e_x = (cos q0, -sin q0, 0).
     task = paper_task(200)
     so = ss.static_optimization(trunk48, task)
-    pert = Perturbation(magnitude=10.0, direction=[1, 0, 0], frame="pelvis", onset=0.6, duration=0.2)
+    pert = Perturbation(
+        magnitude=10.0, direction=[1, 0, 0], frame="pelvis", onset=0.6, duration=0.2
+    )
     res = simulate(trunk48, so, perturbation=pert, engine=engine)
     k = int(np.flatnonzero(res.time >= 0.7)[0])
     expected = 10.0 * kinematics.rotation(res.q[k])[0].T @ np.array([1.0, 0, 0])
@@ -207,7 +247,7 @@ def test_bad_input_is_rejected(trunk48, so_500):
 def test_error_measures_on_a_hand_made_overshoot():
     t = np.linspace(0, 1, 101)
     e = np.zeros((101, 3))
-    e[:, 0] = np.sin(2 * np.pi * t) * np.exp(-t)       # swings +, then overshoots to -
+    e[:, 0] = np.sin(2 * np.pi * t) * np.exp(-t)  # swings +, then overshoots to -
     out = error_measures(t, e, np.zeros_like(e))
     assert out["overshoot"] == pytest.approx(-e[:, 0].min(), rel=1e-12)
     assert out["end_position_error"] == pytest.approx(abs(e[-1, 0]), abs=1e-15)
@@ -216,10 +256,16 @@ def test_error_measures_on_a_hand_made_overshoot():
 
 # ---- Case 3 vs Case 2 (paper Fig. 7): g = 300, the paper's 30 N·m flexion pulse. ---------
 
+
 def test_stability_constraint_lowers_reflex_activation_and_errors(trunk48, so_1k):
     task = so_1k.motion
-    st = stable_static_optimization(trunk48, task, constraint=StabilityConstraint(
-        margin=1.0, stiffness=StiffnessModel.paper("bergmark", 10.0)))
+    st = stable_static_optimization(
+        trunk48,
+        task,
+        constraint=StabilityConstraint(
+            margin=1.0, stiffness=StiffnessModel.paper("bergmark", 10.0)
+        ),
+    )
     kw = dict(reflex=reflex_gains(trunk48, gain=300.0), perturbation=Perturbation.paper())
     case2 = simulate(trunk48, so_1k, **kw)
     case3 = simulate(trunk48, st.stable, **kw)
@@ -232,16 +278,29 @@ def test_stability_constraint_lowers_reflex_activation_and_errors(trunk48, so_1k
 
 # ---- numba engine vs the numpy reference. ---------------------------------------------
 
-_OUTPUTS = ("q", "qd", "qdd", "position_error", "velocity_error", "feedforward_activation",
-            "spindle_rate", "feedback_activation", "activation", "active_force", "passive_force",
-            "force", "perturbation_moment")
+_OUTPUTS = (
+    "q",
+    "qd",
+    "qdd",
+    "position_error",
+    "velocity_error",
+    "feedforward_activation",
+    "spindle_rate",
+    "feedback_activation",
+    "activation",
+    "active_force",
+    "passive_force",
+    "force",
+    "perturbation_moment",
+)
 
 
 def assert_engines_agree(a, b):
     for name in _OUTPUTS:
         x, y = getattr(a, name), getattr(b, name)
-        np.testing.assert_allclose(y, x, rtol=RTOL_ENGINE, atol=RTOL_ENGINE * np.abs(x).max(),
-                                   err_msg=name)
+        np.testing.assert_allclose(
+            y, x, rtol=RTOL_ENGINE, atol=RTOL_ENGINE * np.abs(x).max(), err_msg=name
+        )
     # Joint load: relative to the largest component (a shear of a sagittal motion is ~0).
     load = ("compression", "shear_anterior", "shear_right")
     scale = max(np.abs(getattr(a.joint_load, name)).max() for name in load)
@@ -256,7 +315,7 @@ def test_engines_agree_on_case2(trunk48, so_1k):
     kw = dict(reflex=reflex_gains(trunk48, gain=300.0), perturbation=Perturbation.paper())
     ref = simulate(trunk48, so_1k, engine="numpy", **kw)
     fast = simulate(trunk48, so_1k, engine="numba", **kw)
-    assert ref.feedback_activation.max() > 0.1          # the reflex really acts
+    assert ref.feedback_activation.max() > 0.1  # the reflex really acts
     assert_engines_agree(ref, fast)
 
 
@@ -264,17 +323,30 @@ def test_engines_agree_on_a_3d_motion_with_per_muscle_gains_and_delays(trunk48):
     # Delays off the step grid (interpolated taps), per-group and per-muscle values, the
     # continuous spindle law, a half-sine pulse fixed in the pelvis, two RK4 steps per
     # sample and zero-order hold of a_ff.
-    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([30, 10, -15]), duration=0.4, rate_hz=250)
+    task = ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([30, 10, -15]), duration=0.4, rate_hz=250
+    )
     so = ss.static_optimization(trunk48, task)
-    reflex = reflex_gains(trunk48, gain=400.0, delay=0.0213, continuous=True,
-                          groups={"RA": {"gain": 150.0, "delay": 0.0305}},
-                          muscles={trunk48.muscles.names[0]: {"delay": 0.0351, "gain": 800.0}})
-    pert = Perturbation(magnitude=25.0, direction=[0.3, -0.2, -1.0], frame="pelvis", onset=0.1,
-                        duration=0.05, shape="half_sine")
+    reflex = reflex_gains(
+        trunk48,
+        gain=400.0,
+        delay=0.0213,
+        continuous=True,
+        groups={"RA": {"gain": 150.0, "delay": 0.0305}},
+        muscles={trunk48.muscles.names[0]: {"delay": 0.0351, "gain": 800.0}},
+    )
+    pert = Perturbation(
+        magnitude=25.0,
+        direction=[0.3, -0.2, -1.0],
+        frame="pelvis",
+        onset=0.1,
+        duration=0.05,
+        shape="half_sine",
+    )
     kw = dict(reflex=reflex, perturbation=pert, substeps=2, interpolation="zoh")
     ref = simulate(trunk48, so, engine="numpy", **kw)
     fast = simulate(trunk48, so, engine="numba", **kw)
-    assert np.ptp(ref.q, axis=0).min() > 0.05             # a 3-D motion
+    assert np.ptp(ref.q, axis=0).min() > 0.05  # a 3-D motion
     assert ref.feedback_activation.max() > 0.01
     assert_engines_agree(ref, fast)
 
@@ -305,8 +377,13 @@ def test_kernel_exp_and_spindle_power_agree_with_numpy():
     # few ulp) against numpy's.
     fk = pytest.importorskip("spinestab.forward.kernels")
     rng = np.random.default_rng(7)
-    x = np.concatenate([rng.uniform(-50.0, 50.0, 4000), rng.uniform(-1.0, 1.0, 4000),
-                        [0.0, -0.0, 1e-300, -700.0, 700.0, np.log(2.0) / 2, -np.log(2.0) / 2]])
+    x = np.concatenate(
+        [
+            rng.uniform(-50.0, 50.0, 4000),
+            rng.uniform(-1.0, 1.0, 4000),
+            [0.0, -0.0, 1e-300, -700.0, 700.0, np.log(2.0) / 2, -np.log(2.0) / 2],
+        ]
+    )
     got = x.copy()
     fk._exp(got, np.empty(x.size, np.int64))
     np.testing.assert_allclose(got, np.exp(x), rtol=3e-16, atol=0.0)
@@ -316,7 +393,7 @@ def test_kernel_exp_and_spindle_power_agree_with_numpy():
     v = np.concatenate([10.0 ** rng.uniform(-12.0, 1.0, 4000), [1.0, 2.0, np.sqrt(2.0), 1e-300]])
     out = np.empty_like(v)
     fk._pow(v, 0.3, out, np.empty(v.size, np.int64), np.empty(v.size, np.int64))
-    np.testing.assert_allclose(out, v ** 0.3, rtol=2e-15, atol=0.0)
+    np.testing.assert_allclose(out, v**0.3, rtol=2e-15, atol=0.0)
 
 
 def test_more_muscles_than_the_kernel_handles_use_the_numpy_engine(trunk48, monkeypatch):

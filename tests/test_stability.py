@@ -13,22 +13,39 @@ from spinestab.mechanics.motion import Motion
 from spinestab.mechanics.muscle import muscle_state
 from spinestab.mechanics.problem import evaluate_motion
 
-H_FD = 1e-6            # central-difference step [rad, rad/s]
-ATOL_FD = 1e-5         # absolute error of central differences on O(100-1000) N·m/rad entries
+H_FD = 1e-6  # central-difference step [rad, rad/s]
+ATOL_FD = 1e-5  # absolute error of central differences on O(100-1000) N·m/rad entries
 N_MUSCLES = 12
 
 
 def _random_model(seed: int):
     rng = np.random.default_rng(seed)
     side = rng.choice([-1.0, 1.0], N_MUSCLES)
-    origin = np.column_stack([rng.uniform(-0.08, 0.1, N_MUSCLES), rng.uniform(-0.1, 0.05, N_MUSCLES),
-                              side * rng.uniform(0.01, 0.12, N_MUSCLES)])
-    insertion = np.column_stack([rng.uniform(-0.09, 0.1, N_MUSCLES), rng.uniform(0.05, 0.35, N_MUSCLES),
-                                 side * rng.uniform(0.01, 0.12, N_MUSCLES)])
+    origin = np.column_stack(
+        [
+            rng.uniform(-0.08, 0.1, N_MUSCLES),
+            rng.uniform(-0.1, 0.05, N_MUSCLES),
+            side * rng.uniform(0.01, 0.12, N_MUSCLES),
+        ]
+    )
+    insertion = np.column_stack(
+        [
+            rng.uniform(-0.09, 0.1, N_MUSCLES),
+            rng.uniform(0.05, 0.35, N_MUSCLES),
+            side * rng.uniform(0.01, 0.12, N_MUSCLES),
+        ]
+    )
     upright = np.linalg.norm(insertion - origin, axis=1)
-    muscles = MuscleSet(tuple(f"m{i}" for i in range(N_MUSCLES)), ("G",) * N_MUSCLES,
-                        tuple("r" if s > 0 else "l" for s in side), origin, insertion,
-                        rng.uniform(1e-4, 6e-4, N_MUSCLES), upright, 0.85 * upright)
+    muscles = MuscleSet(
+        tuple(f"m{i}" for i in range(N_MUSCLES)),
+        ("G",) * N_MUSCLES,
+        tuple("r" if s > 0 else "l" for s in side),
+        origin,
+        insertion,
+        rng.uniform(1e-4, 6e-4, N_MUSCLES),
+        upright,
+        0.85 * upright,
+    )
     body = TrunkBody(inertia_T=np.array([[5.5, 0.2, 0.1], [0.2, 0.4, -0.05], [0.1, -0.05, 5.3]]))
     return build_model(ModelSpec(muscles=muscles, body=body))
 
@@ -37,11 +54,17 @@ def _moment(model, a, q, W):
     """Nonlinear body-frame moment of muscles + gravity at posture q, body velocity W."""
     E = kinematics.angular_velocity_map(q[None])[0]
     qd = np.linalg.solve(E, W)
-    g = kinematics.muscle_geometry(model.muscles.origin_S, model.muscles.insertion_T, q[None],
-                                   second_derivatives=False)
-    ms = muscle_state(g.length[0], g.moment_arm[0] @ qd, f_max=model.f_max,
-                      optimal_length=model.muscles.optimal_length,
-                      passive_slack_length=model.muscles.passive_slack_length, params=model.params)
+    g = kinematics.muscle_geometry(
+        model.muscles.origin_S, model.muscles.insertion_T, q[None], second_derivatives=False
+    )
+    ms = muscle_state(
+        g.length[0],
+        g.moment_arm[0] @ qd,
+        f_max=model.f_max,
+        optimal_length=model.muscles.optimal_length,
+        passive_slack_length=model.muscles.passive_slack_length,
+        params=model.params,
+    )
     tau_m = -np.linalg.solve(E.T, g.moment_arm[0].T @ ms.force(a))
     return tau_m + dynamics.gravity_moment(model.body, q[None])[0]
 
@@ -56,14 +79,23 @@ def test_full_stiffness_and_damping_match_finite_differences(seed, kind):
     model = _random_model(seed)
     rng = np.random.default_rng(100 + seed)
     q, qd, a = rng.uniform(-0.5, 0.5, 3), rng.uniform(-1.0, 1.0, 3), rng.uniform(0, 1, N_MUSCLES)
-    lin = stability.linearize(model, _frames(model, q, qd), a[None],
-                              stiffness=stability.StiffnessModel(kind=kind, q=4.0))
+    lin = stability.linearize(
+        model, _frames(model, q, qd), a[None], stiffness=stability.StiffnessModel(kind=kind, q=4.0)
+    )
     W = kinematics.angular_velocity_map(q[None])[0] @ qd
     eye = np.eye(3)
-    K_fd = np.column_stack([-(_moment(model, a, q + H_FD * e, W) - _moment(model, a, q - H_FD * e, W))
-                            / (2 * H_FD) for e in eye])
-    V_fd = np.column_stack([-(_moment(model, a, q, W + H_FD * e) - _moment(model, a, q, W - H_FD * e))
-                            / (2 * H_FD) for e in eye])
+    K_fd = np.column_stack(
+        [
+            -(_moment(model, a, q + H_FD * e, W) - _moment(model, a, q - H_FD * e, W)) / (2 * H_FD)
+            for e in eye
+        ]
+    )
+    V_fd = np.column_stack(
+        [
+            -(_moment(model, a, q, W + H_FD * e) - _moment(model, a, q, W - H_FD * e)) / (2 * H_FD)
+            for e in eye
+        ]
+    )
     if kind == "curve":
         np.testing.assert_allclose(lin.K[0], K_fd, atol=ATOL_FD)
     np.testing.assert_allclose(lin.V[0], V_fd, atol=ATOL_FD)
@@ -80,13 +112,17 @@ def test_state_matrix_matches_finite_difference_of_state_equations_at_rest(seed)
     def f(x):
         qq, W = x[:3], x[3:]
         B = np.linalg.inv(kinematics.angular_velocity_map(qq[None])[0])
-        return np.concatenate([B @ W, np.linalg.solve(J, _moment(model, a, qq, W) - np.cross(W, J @ W))])
+        return np.concatenate(
+            [B @ W, np.linalg.solve(J, _moment(model, a, qq, W) - np.cross(W, J @ W))]
+        )
 
     x0 = np.concatenate([q, np.zeros(3)])
     # Posture columns only: the force-velocity curve has a kink at zero velocity (eccentric
     # slope twice the concentric one), so a central difference in W straddles it; the
     # damping block is checked away from rest in the test above.
-    A_fd = np.column_stack([(f(x0 + H_FD * e) - f(x0 - H_FD * e)) / (2 * H_FD) for e in np.eye(6)[:3]])
+    A_fd = np.column_stack(
+        [(f(x0 + H_FD * e) - f(x0 - H_FD * e)) / (2 * H_FD) for e in np.eye(6)[:3]]
+    )
     lin = stability.linearize(model, _frames(model, q, np.zeros(3)), a[None])
     np.testing.assert_allclose(lin.A[0][:, :3], A_fd, atol=ATOL_FD)
     B = np.linalg.inv(kinematics.angular_velocity_map(q[None])[0])
@@ -107,14 +143,20 @@ def test_geometric_term_matches_finite_difference_of_moment_at_fixed_force():
 
     def tau(qq):
         E = kinematics.angular_velocity_map(qq[None])[0]
-        g = kinematics.muscle_geometry(model.muscles.origin_S, model.muscles.insertion_T, qq[None],
-                                       second_derivatives=False)
+        g = kinematics.muscle_geometry(
+            model.muscles.origin_S, model.muscles.insertion_T, qq[None], second_derivatives=False
+        )
         return -np.linalg.solve(E.T, g.moment_arm[0].T @ F)
 
-    K_geo_fd = np.column_stack([-(tau(q + H_FD * e) - tau(q - H_FD * e)) / (2 * H_FD) for e in np.eye(3)])
-    full = stability.linearize(model, frames, a[None], stiffness=stability.StiffnessModel(velocity=False))
-    material = stability.linearize(model, frames, a[None],
-                                   stiffness=stability.StiffnessModel(geometric=False, velocity=False))
+    K_geo_fd = np.column_stack(
+        [-(tau(q + H_FD * e) - tau(q - H_FD * e)) / (2 * H_FD) for e in np.eye(3)]
+    )
+    full = stability.linearize(
+        model, frames, a[None], stiffness=stability.StiffnessModel(velocity=False)
+    )
+    material = stability.linearize(
+        model, frames, a[None], stiffness=stability.StiffnessModel(geometric=False, velocity=False)
+    )
     np.testing.assert_allclose(full.K[0] - material.K[0], K_geo_fd, atol=ATOL_FD)
 
 
@@ -145,8 +187,11 @@ def test_affine_decomposition_is_exact():
     terms = stability.affine_terms(model, frames, stability.StiffnessModel(kind="bergmark", q=5.0))
     a1, a2 = rng.uniform(0, 1, (2, 1, N_MUSCLES))
     # Affine: K(a1) + K(a2) = K(a1 + a2) + K(0).
-    np.testing.assert_allclose(terms.stiffness(a1) + terms.stiffness(a2),
-                               terms.stiffness(a1 + a2) + terms.stiffness(0 * a1), atol=1e-9)
+    np.testing.assert_allclose(
+        terms.stiffness(a1) + terms.stiffness(a2),
+        terms.stiffness(a1 + a2) + terms.stiffness(0 * a1),
+        atol=1e-9,
+    )
 
 
 def test_q_form_eigenvalues_equal_body_form():
@@ -159,9 +204,12 @@ def test_q_form_eigenvalues_equal_body_form():
     E = kinematics.angular_velocity_map(frames.motion.q)[0]
     M = E.T @ model.body.inertia_T @ E
     Kq, Vq = E.T @ lin.K[0], E.T @ lin.V[0] @ E
-    Aq = np.block([[np.zeros((3, 3)), np.eye(3)], [-np.linalg.solve(M, Kq), -np.linalg.solve(M, Vq)]])
-    np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(Aq)), np.sort_complex(lin.eigenvalues[0]),
-                               atol=1e-8)
+    Aq = np.block(
+        [[np.zeros((3, 3)), np.eye(3)], [-np.linalg.solve(M, Kq), -np.linalg.solve(M, Vq)]]
+    )
+    np.testing.assert_allclose(
+        np.sort_complex(np.linalg.eigvals(Aq)), np.sort_complex(lin.eigenvalues[0]), atol=1e-8
+    )
 
 
 @settings(max_examples=60, deadline=None)
@@ -176,7 +224,7 @@ def test_sign_of_max_real_eigenvalue_matches_definiteness_of_symmetric_stiffness
     Z = rng.normal(size=(3, 3))
     K = 0.5 * (Z + Z.T)
     lam = np.linalg.eigvalsh(K)
-    if np.min(np.abs(lam)) < 1e-3:      # too close to the boundary to decide numerically
+    if np.min(np.abs(lam)) < 1e-3:  # too close to the boundary to decide numerically
         return
     A = stability.state_matrix(K[None], V[None], np.eye(3)[None], M)
     max_real = np.linalg.eigvals(A[0]).real.max()
@@ -189,7 +237,7 @@ def test_q_form_stiffness_is_symmetric_once_the_net_moment_term_is_removed():
     So the eigenvalue and energy criteria coincide at a static equilibrium (net moment 0),
     and in a moving 3-D frame they can differ.
     """
-    model = _random_model(4).replace(body={"mass": 1e-9})      # muscles only: conservative
+    model = _random_model(4).replace(body={"mass": 1e-9})  # muscles only: conservative
     rng = np.random.default_rng(4)
     a = rng.uniform(0.2, 1, (1, N_MUSCLES))
     q = np.array([-0.5, 0.2, 0.1])
@@ -219,6 +267,7 @@ def test_strong_symmetric_coactivation_stabilises_the_bundled_model_upright():
     """Paper §IV: co-activation stiffens the spine; with Bergmark stiffness (q = 10) full
     symmetric activation beats gravity at upright, zero activation does not."""
     from spinestab.io.muscle_table import load_model
+
     model = load_model()
     st = stability.StiffnessModel(kind="bergmark", q=10.0)
     on = stability.linearize_posture(model, np.zeros(3), np.ones(model.n_muscles), stiffness=st)
@@ -250,8 +299,12 @@ def test_paper_stiffness_is_symmetric_in_q_form():
     model = _random_model(8)
     rng = np.random.default_rng(8)
     q, a = rng.uniform(-0.5, 0.5, 3), rng.uniform(0, 1, (1, N_MUSCLES))
-    lin = stability.linearize(model, _frames(model, q, np.zeros(3)), a,
-                              stiffness=stability.StiffnessModel.paper("bergmark", 5.0))
+    lin = stability.linearize(
+        model,
+        _frames(model, q, np.zeros(3)),
+        a,
+        stiffness=stability.StiffnessModel.paper("bergmark", 5.0),
+    )
     E = kinematics.angular_velocity_map(q[None])[0]
     Kq = E.T @ lin.K[0]
     np.testing.assert_allclose(Kq, Kq.T, atol=1e-9)

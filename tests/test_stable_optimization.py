@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 import spinestab as ss
-from spinestab.optimize.lmi import LMIQPStatus
 from spinestab.mechanics.stability import StiffnessModel
+from spinestab.optimize.lmi import LMIQPStatus
 from spinestab.optimize.static import StabilityConstraint, StableStatus, stable_static_optimization
 
-RATE_HZ = 50.0            # coarse sampling keeps the test fast; each frame is independent
-MARGIN = 1.0              # [N·m/rad]
+RATE_HZ = 50.0  # coarse sampling keeps the test fast; each frame is independent
+MARGIN = 1.0  # [N·m/rad]
 #: The solver's barrier keeps the LMI strictly feasible; allow its stopping tolerance.
 LMI_TOL = 1e-6
 #: Moment-equation residual of the LMI solver at tol = 1e-7 [N·m].
@@ -21,8 +21,12 @@ MOMENT_TOL = 1e-6
 @pytest.fixture(scope="module")
 def bergmark10():
     model = ss.load_model()
-    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=RATE_HZ)
-    constraint = StabilityConstraint(margin=MARGIN, stiffness=StiffnessModel.paper("bergmark", q=10.0))
+    task = ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=RATE_HZ
+    )
+    constraint = StabilityConstraint(
+        margin=MARGIN, stiffness=StiffnessModel.paper("bergmark", q=10.0)
+    )
     return model, stable_static_optimization(model, task, constraint=constraint)
 
 
@@ -41,7 +45,9 @@ def test_constraint_costs_activation_only_where_plain_solution_is_unstable(bergm
     cost_plain = np.sum(r.plain.activation**2, axis=1)
     cost_stable = np.sum(r.stable.activation**2, axis=1)
     assert np.all(cost_stable >= cost_plain - 1e-7)
-    np.testing.assert_allclose(r.stable.activation[plain_ok], r.plain.activation[plain_ok], atol=1e-5)
+    np.testing.assert_allclose(
+        r.stable.activation[plain_ok], r.plain.activation[plain_ok], atol=1e-5
+    )
     assert np.all(cost_stable[~plain_ok] > cost_plain[~plain_ok])
     # Near upright the plain solution is unstable (gravity beats the small muscle forces).
     assert not plain_ok[0]
@@ -66,8 +72,9 @@ def test_sagittal_frames_stable_by_eigenvalues_once_energy_criterion_holds(bergm
 
 @pytest.fixture(scope="module")
 def coarse_task():
-    return ss.load_model(), ss.point_to_point([0, 0, 0], ss.from_clinical_deg([60, 0, 0]),
-                                              duration=1.0, rate_hz=20.0)
+    return ss.load_model(), ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=20.0
+    )
 
 
 #: Objective tolerance against SLSQP: its ftol 1e-10 and our duality gap ~1e-7.
@@ -79,8 +86,12 @@ def test_eigenvalue_criterion_at_least_as_good_as_slsqp_with_eigenvalue_constrai
     from spinestab.optimize.slsqp import solve_eigenvalue_slsqp
 
     model, task = coarse_task
-    constraint = StabilityConstraint(criterion="eigenvalue", margin=0.0, refine=True,
-                                     stiffness=StiffnessModel.paper("bergmark", 10.0))
+    constraint = StabilityConstraint(
+        criterion="eigenvalue",
+        margin=0.0,
+        refine=True,
+        stiffness=StiffnessModel.paper("bergmark", 10.0),
+    )
     r = stable_static_optimization(model, task, constraint=constraint)
     assert r.feasible, r.report()
     delta = constraint.eigenvalue_strictness
@@ -89,8 +100,9 @@ def test_eigenvalue_criterion_at_least_as_good_as_slsqp_with_eigenvalue_constrai
     body = stability_terms(model, r, constraint)
     M0, M = body
     P = r.plain.problems
-    ref = solve_eigenvalue_slsqp(P.A_eq, P.b_eq, M0, M, criterion="spectral_abscissa", threshold=delta,
-                                 chain=True)
+    ref = solve_eigenvalue_slsqp(
+        P.A_eq, P.b_eq, M0, M, criterion="spectral_abscissa", threshold=delta, chain=True
+    )
     ours = np.sum(r.stable.activation**2, axis=1)
     theirs = np.sum(ref.a**2, axis=1)
     ok = np.asarray(ref.feasible, dtype=bool)
@@ -100,6 +112,7 @@ def test_eigenvalue_criterion_at_least_as_good_as_slsqp_with_eigenvalue_constrai
 
 def stability_terms(model, r, constraint):
     from spinestab.mechanics import stability
+
     body = stability.affine_terms(model, r.plain.frames, constraint.stiffness)
     return stability.state_matrix_terms(body, model.body.inertia_T)
 
@@ -115,8 +128,14 @@ def test_energy_criterion_not_worse_than_slsqp_on_the_same_lmi(coarse_task):
     energy = stability.energy_terms(model, r.plain.frames, constraint.stiffness)
     sym = lambda X: 0.5 * (X + np.swapaxes(X, -1, -2))  # noqa: E731
     P = r.plain.problems
-    ref = solve_eigenvalue_slsqp(P.A_eq, P.b_eq, sym(energy.H0), sym(energy.H), criterion="min_eigenvalue",
-                                 threshold=constraint.margin)
+    ref = solve_eigenvalue_slsqp(
+        P.A_eq,
+        P.b_eq,
+        sym(energy.H0),
+        sym(energy.H),
+        criterion="min_eigenvalue",
+        threshold=constraint.margin,
+    )
     ours = np.sum(r.stable.activation**2, axis=1)
     ok = np.asarray(ref.feasible, dtype=bool)
     assert np.all(ours[ok] <= np.sum(ref.a[ok] ** 2, axis=1) + OBJECTIVE_TOL)

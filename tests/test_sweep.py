@@ -14,7 +14,7 @@ from spinestab.forward.sweep import PARAMETERS, sweep
 #: Batched vs single runs: the same arithmetic on a batch axis (BLAS may group products
 #: differently), grown by the unstable open-loop trunk over 1 s.
 RTOL_BATCH = 1e-8
-ATOL_BATCH = 1e-10            # rad
+ATOL_BATCH = 1e-10  # rad
 #: Case 2 gains of the paper (Fig. 5c-d).
 CASE2_GAINS = (0.0, 100.0, 200.0, 300.0, 450.0, 600.0, 1000.0, 2000.0)
 DEG = 180.0 / np.pi
@@ -29,10 +29,19 @@ def coarse_so(trunk48):
 @pytest.mark.parametrize("engine, workers", [("numpy", 1), ("numba", 1), ("numba", 2)])
 def test_vectorised_sweep_equals_one_by_one_runs(trunk48, coarse_so, engine, workers):
     calls = []
-    res = sweep(trunk48, coarse_so, gain=[0.0, 300.0], delay=[0.02, 0.035],
-                perturbation_magnitude=[15.0, 30.0], perturbation_onset=[0.15, 0.3],
-                keep_trajectories=True, chunk_size=5, progress=lambda d, t: calls.append((d, t)),
-                engine=engine, workers=workers)
+    res = sweep(
+        trunk48,
+        coarse_so,
+        gain=[0.0, 300.0],
+        delay=[0.02, 0.035],
+        perturbation_magnitude=[15.0, 30.0],
+        perturbation_onset=[0.15, 0.3],
+        keep_trajectories=True,
+        chunk_size=5,
+        progress=lambda d, t: calls.append((d, t)),
+        engine=engine,
+        workers=workers,
+    )
     assert len(res) == 16
     assert calls[-1][0] == calls[-1][1] == 16 * 200
     assert all(b[0] > a[0] for a, b in zip(calls, calls[1:]))
@@ -40,20 +49,37 @@ def test_vectorised_sweep_equals_one_by_one_runs(trunk48, coarse_so, engine, wor
     assert set(PARAMETERS) <= set(table) and all(v.shape == (16,) for v in table.values())
     for i in range(len(res)):
         row = res.row(i)
-        single = simulate(trunk48, coarse_so, engine="numpy",
-                          reflex=reflex_gains(trunk48, gain=row["gain"], delay=row["delay"]),
-                          perturbation=Perturbation(magnitude=row["perturbation_magnitude"],
-                                                    onset=row["perturbation_onset"]))
+        single = simulate(
+            trunk48,
+            coarse_so,
+            engine="numpy",
+            reflex=reflex_gains(trunk48, gain=row["gain"], delay=row["delay"]),
+            perturbation=Perturbation(
+                magnitude=row["perturbation_magnitude"], onset=row["perturbation_onset"]
+            ),
+        )
         np.testing.assert_allclose(res.q[i], single.q, rtol=RTOL_BATCH, atol=ATOL_BATCH)
-        assert row["end_position_error"] == pytest.approx(single.end_position_error, rel=1e-6, abs=1e-9)
-        np.testing.assert_allclose(res.peak_feedback_activation[i], single.feedback_activation.max(axis=0),
-                                   rtol=1e-6, atol=1e-12)
+        assert row["end_position_error"] == pytest.approx(
+            single.end_position_error, rel=1e-6, abs=1e-9
+        )
+        np.testing.assert_allclose(
+            res.peak_feedback_activation[i],
+            single.feedback_activation.max(axis=0),
+            rtol=1e-6,
+            atol=1e-12,
+        )
 
 
 def test_zipped_columns_and_validation(trunk48, coarse_so):
-    res = sweep(trunk48, coarse_so, gain=[0.0, 100.0, 300.0], perturbation_magnitude=[0.0, 10.0, 30.0], grid=False)
+    res = sweep(
+        trunk48,
+        coarse_so,
+        gain=[0.0, 100.0, 300.0],
+        perturbation_magnitude=[0.0, 10.0, 30.0],
+        grid=False,
+    )
     np.testing.assert_array_equal(res.parameters["perturbation_magnitude"], [0.0, 10.0, 30.0])
-    assert res.measures["end_position_error"][0] < 1e-3          # no perturbation, open loop
+    assert res.measures["end_position_error"][0] < 1e-3  # no perturbation, open loop
     with pytest.raises(ValueError, match="one common length"):
         sweep(trunk48, coarse_so, gain=[0.0, 1.0], delay=[0.02, 0.03, 0.04], grid=False)
     with pytest.raises(ValueError, match="delay must be >"):
@@ -65,7 +91,9 @@ def test_zipped_columns_and_validation(trunk48, coarse_so):
 @pytest.fixture(scope="module")
 def case2(trunk48):
     """Case 2 at the paper's 1 kHz: plain feed-forward, 30 N·m flexion pulse, all gains."""
-    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000)
+    task = ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000
+    )
     so = ss.static_optimization(trunk48, task)
     res = sweep(trunk48, so, gain=CASE2_GAINS)
     return {k: v for k, v in res.table().items()}
@@ -73,19 +101,19 @@ def case2(trunk48):
 
 def test_case2_reflex_cuts_the_end_error(case2):
     end = case2["end_position_error"]
-    assert end[3] <= 0.4 * end[0]                                # g = 300 vs g = 0
+    assert end[3] <= 0.4 * end[0]  # g = 300 vs g = 0
 
 
 def test_case2_errors_fall_from_zero_to_300(case2):
     for key in ("mean_position_error", "peak_position_error"):
-        v = case2[key][:4]                                        # g = 0, 100, 200, 300
+        v = case2[key][:4]  # g = 0, 100, 200, 300
         assert np.all(np.diff(v) < 0), (key, v * DEG)
 
 
 def test_case2_overshoot_appears_above_about_450(case2):
     over = case2["overshoot"] * DEG
     g = np.array(CASE2_GAINS)
-    assert np.all(over[g <= 300] < 0.1)                           # deg
+    assert np.all(over[g <= 300] < 0.1)  # deg
     assert np.all(over[(g >= 450) & (g <= 1000)] > 1.0)
     # High gain recruits the flexors (RA) through their own spindles (paper Fig. 6b).
     ra = case2["peak_feedback_RA"]
@@ -95,13 +123,18 @@ def test_case2_overshoot_appears_above_about_450(case2):
 
 
 def test_numba_and_numpy_sweeps_agree(trunk48, coarse_so):
-    kw = dict(gain=[0.0, 250.0, 700.0], delay=[0.015, 0.0275], perturbation_magnitude=[10.0, 40.0],
-              keep_trajectories=True)
+    kw = dict(
+        gain=[0.0, 250.0, 700.0],
+        delay=[0.015, 0.0275],
+        perturbation_magnitude=[10.0, 40.0],
+        keep_trajectories=True,
+    )
     ref = sweep(trunk48, coarse_so, engine="numpy", **kw)
     fast = sweep(trunk48, coarse_so, engine="numba", workers=2, **kw)
     np.testing.assert_allclose(fast.q, ref.q, rtol=1e-12, atol=1e-12 * np.abs(ref.q).max())
     np.testing.assert_allclose(fast.qd, ref.qd, rtol=1e-12, atol=1e-12 * np.abs(ref.qd).max())
-    np.testing.assert_allclose(fast.peak_feedback_activation, ref.peak_feedback_activation,
-                               rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(
+        fast.peak_feedback_activation, ref.peak_feedback_activation, rtol=1e-12, atol=1e-15
+    )
     for key, v in ref.measures.items():
         np.testing.assert_allclose(fast.measures[key], v, rtol=1e-9, atol=1e-13, err_msg=key)

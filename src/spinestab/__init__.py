@@ -8,29 +8,56 @@ The public API in a notebook::
     so = ss.static_optimization(model, task)
 """
 
-from spinestab.mechanics.capacity import moment_capacity
 from spinestab.conventions import from_clinical_deg, moment_to_clinical, to_clinical_deg
-from spinestab.mechanics.dynamics import joint_load, required_muscle_moment
 from spinestab.errors import InputError
-from spinestab.io.muscle_table import load_model
-from spinestab.mechanics.model import (
-    Model, ModelSpec, MuscleParameters, MuscleSet, TrunkBody, build_model,
-)
-from spinestab.mechanics.motion import Motion, from_samples, point_to_point
 from spinestab.forward.perturbation import Perturbation
-from spinestab.mechanics.problem import evaluate_motion, frame_problems
 from spinestab.forward.reflex import ReflexGains, reflex_gains
 from spinestab.forward.simulate import SimulationResult, simulate
+from spinestab.io.muscle_table import load_model
+from spinestab.mechanics.capacity import moment_capacity
+from spinestab.mechanics.dynamics import joint_load, required_muscle_moment
+from spinestab.mechanics.model import (
+    Model,
+    ModelSpec,
+    MuscleParameters,
+    MuscleSet,
+    TrunkBody,
+    build_model,
+)
+from spinestab.mechanics.motion import Motion, from_samples, point_to_point
+from spinestab.mechanics.problem import evaluate_motion, frame_problems
 from spinestab.mechanics.stability import StiffnessModel, linearize, linearize_posture
 from spinestab.optimize.static import StaticOptimizationResult, static_optimization
-
 from spinestab.version import __version__
 
 __all__ = [
-    "InputError", "Model", "ModelSpec", "Motion", "MuscleParameters", "MuscleSet",
-    "Perturbation", "ReflexGains", "SimulationResult", "reflex_gains", "simulate",
-    "StaticOptimizationResult", "StiffnessModel", "TrunkBody", "build_model",
-    "evaluate_motion", "frame_problems", "from_clinical_deg", "from_samples", "joint_load",
-    "linearize", "linearize_posture", "load_model", "moment_capacity", "moment_to_clinical", "point_to_point",
-    "required_muscle_moment", "static_optimization", "to_clinical_deg",
+    "InputError",
+    "Model",
+    "ModelSpec",
+    "Motion",
+    "MuscleParameters",
+    "MuscleSet",
+    "Perturbation",
+    "ReflexGains",
+    "SimulationResult",
+    "reflex_gains",
+    "simulate",
+    "StaticOptimizationResult",
+    "StiffnessModel",
+    "TrunkBody",
+    "build_model",
+    "evaluate_motion",
+    "frame_problems",
+    "from_clinical_deg",
+    "from_samples",
+    "joint_load",
+    "linearize",
+    "linearize_posture",
+    "load_model",
+    "moment_capacity",
+    "moment_to_clinical",
+    "point_to_point",
+    "required_muscle_moment",
+    "static_optimization",
+    "to_clinical_deg",
 ]

@@ -24,20 +24,23 @@ from pathlib import Path
 
 import numpy as np
 
-from spinestab.version import __version__
-from spinestab.mechanics import kinematics
 from spinestab.conventions import (
-    CLINICAL_ANGLE_NAMES, CM2_TO_M2, MOMENT_CLINICAL_NAMES, moment_to_clinical,
+    CLINICAL_ANGLE_NAMES,
+    CM2_TO_M2,
+    MOMENT_CLINICAL_NAMES,
+    moment_to_clinical,
 )
-from spinestab.mechanics.muscle import muscle_state
 from spinestab.errors import InputError
 from spinestab.io.muscle_table import load_model
+from spinestab.mechanics import kinematics
+from spinestab.mechanics.muscle import muscle_state
 from spinestab.scenario.build import build
 from spinestab.scenario.document import bundled_scenarios, load_scenario, with_motion_rate
 from spinestab.scenario.keys import MAX_RATE_HZ, MPA_TO_PA
+from spinestab.version import __version__
 
 _PROG = "spinestab"
-_CM_PER_M = 100.0   # display only: moment arms are printed in cm
+_CM_PER_M = 100.0  # display only: moment arms are printed in cm
 
 
 class _UsageError(Exception):
@@ -55,57 +58,118 @@ def _error(message: str) -> None:
 
 def _parser() -> argparse.ArgumentParser:
     debug = argparse.ArgumentParser(add_help=False)
-    debug.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                       help="show the full traceback on errors")
-    p = _Parser(prog=_PROG, parents=[debug],
-                description="3-D trunk movement about L5-S1 with Hill-type muscles: "
-                            "feed-forward static optimisation of muscle activations.")
+    debug.add_argument(
+        "--debug",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="show the full traceback on errors",
+    )
+    p = _Parser(
+        prog=_PROG,
+        parents=[debug],
+        description="3-D trunk movement about L5-S1 with Hill-type muscles: "
+        "feed-forward static optimisation of muscle activations.",
+    )
     p.add_argument("--version", action="version", version=f"{_PROG} {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    run = sub.add_parser("run", parents=[debug], help="run a scenario and write a result folder",
-                         description="Run a scenario (a TOML file or a bundled name such as "
-                                     "'case1') and write a self-describing result folder.")
+    run = sub.add_parser(
+        "run",
+        parents=[debug],
+        help="run a scenario and write a result folder",
+        description="Run a scenario (a TOML file or a bundled name such as "
+        "'case1') and write a self-describing result folder.",
+    )
     run.add_argument("scenario", metavar="SCENARIO", help="scenario file or bundled name")
-    run.add_argument("--out", metavar="DIR", type=Path, default=None,
-                     help="output folder (default: out/<scenario name>)")
+    run.add_argument(
+        "--out",
+        metavar="DIR",
+        type=Path,
+        default=None,
+        help="output folder (default: out/<scenario name>)",
+    )
     run.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     run.add_argument("--no-figures", action="store_true", help="do not write figures/*.png")
-    check = sub.add_parser("check-model", parents=[debug],
-                           help="validate a muscle table and print a summary",
-                           description="Validate a muscle CSV (default: the bundled model) and "
-                                       "print per-muscle data, group totals and the maximum "
-                                       "moments at upright.")
-    check.add_argument("file", metavar="FILE", nargs="?", default=None,
-                       help="muscle CSV (default: the bundled model)")
+    check = sub.add_parser(
+        "check-model",
+        parents=[debug],
+        help="validate a muscle table and print a summary",
+        description="Validate a muscle CSV (default: the bundled model) and "
+        "print per-muscle data, group totals and the maximum "
+        "moments at upright.",
+    )
+    check.add_argument(
+        "file",
+        metavar="FILE",
+        nargs="?",
+        default=None,
+        help="muscle CSV (default: the bundled model)",
+    )
     sub.add_parser("scenarios", parents=[debug], help="list the bundled scenarios")
-    rep = sub.add_parser("reproduce", parents=[debug],
-                         help="run the whole paper and write a report next to its numbers",
-                         description="Run Case 1 without and with the stability constraint, "
-                                     "the q study (Table II, Fig. 8), Case 2 (gain sweep, "
-                                     "Figs. 5-6) and Case 3 (Fig. 7); write every result "
-                                     "folder, figure and table, report.md (the paper's numbers "
-                                     "next to ours) and summary.json.")
-    rep.add_argument("--out", metavar="DIR", type=Path, default=Path("out") / "reproduce",
-                     help="output folder (default: out/reproduce)")
+    rep = sub.add_parser(
+        "reproduce",
+        parents=[debug],
+        help="run the whole paper and write a report next to its numbers",
+        description="Run Case 1 without and with the stability constraint, "
+        "the q study (Table II, Fig. 8), Case 2 (gain sweep, "
+        "Figs. 5-6) and Case 3 (Fig. 7); write every result "
+        "folder, figure and table, report.md (the paper's numbers "
+        "next to ours) and summary.json.",
+    )
+    rep.add_argument(
+        "--out",
+        metavar="DIR",
+        type=Path,
+        default=Path("out") / "reproduce",
+        help="output folder (default: out/reproduce)",
+    )
     rep.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
-    rep.add_argument("--rate-hz", metavar="HZ", type=float, default=None,
-                     help="sample every motion at this rate instead of the scenarios' own "
-                          "(quick checks; the numbers then differ from the full run)")
+    rep.add_argument(
+        "--rate-hz",
+        metavar="HZ",
+        type=float,
+        default=None,
+        help="sample every motion at this rate instead of the scenarios' own "
+        "(quick checks; the numbers then differ from the full run)",
+    )
     rep.add_argument("--no-figures", action="store_true", help="do not write figures")
-    qs = sub.add_parser("qstudy", parents=[debug], help="recompute the paper's q study (Table II, Fig. 8)",
-                        description="Recompute Table II (max Re eig(A) of the unconstrained "
-                                    "solution with k = q F / L) and the Fig. 8 co-activation "
-                                    "with the stability constraint, for each q, on a scenario's "
-                                    "motion (default: case1). Writes CSV, Markdown and figures.")
-    qs.add_argument("scenario", metavar="SCENARIO", nargs="?", default="case1",
-                    help="scenario file or bundled name (default: case1); its [stability] "
-                         "table is not used")
-    qs.add_argument("--out", metavar="DIR", type=Path, default=Path("out") / "qstudy",
-                    help="output folder (default: out/qstudy)")
-    qs.add_argument("--q", metavar="Q", type=float, nargs="+", default=None,
-                    help="Bergmark coefficients (default: the paper's 2 4 5 6 7 8 10)")
-    qs.add_argument("--rate-hz", metavar="HZ", type=float, default=None,
-                    help="resample the scenario's motion at this rate (default: its own)")
+    qs = sub.add_parser(
+        "qstudy",
+        parents=[debug],
+        help="recompute the paper's q study (Table II, Fig. 8)",
+        description="Recompute Table II (max Re eig(A) of the unconstrained "
+        "solution with k = q F / L) and the Fig. 8 co-activation "
+        "with the stability constraint, for each q, on a scenario's "
+        "motion (default: case1). Writes CSV, Markdown and figures.",
+    )
+    qs.add_argument(
+        "scenario",
+        metavar="SCENARIO",
+        nargs="?",
+        default="case1",
+        help="scenario file or bundled name (default: case1); its [stability] table is not used",
+    )
+    qs.add_argument(
+        "--out",
+        metavar="DIR",
+        type=Path,
+        default=Path("out") / "qstudy",
+        help="output folder (default: out/qstudy)",
+    )
+    qs.add_argument(
+        "--q",
+        metavar="Q",
+        type=float,
+        nargs="+",
+        default=None,
+        help="Bergmark coefficients (default: the paper's 2 4 5 6 7 8 10)",
+    )
+    qs.add_argument(
+        "--rate-hz",
+        metavar="HZ",
+        type=float,
+        default=None,
+        help="resample the scenario's motion at this rate (default: its own)",
+    )
     qs.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     qs.add_argument("--no-figures", action="store_true", help="do not write figures/*.png")
     return p
@@ -138,41 +202,57 @@ def _run(args) -> int:
     from spinestab import plot
     from spinestab.study import reproduce, results
 
-    started = _dt.datetime.now(_dt.timezone.utc)
+    started = _dt.datetime.now(_dt.UTC)
     t0 = time.perf_counter()
     scenario = load_scenario(args.scenario)
     out = args.out if args.out is not None else Path("out") / scenario.name
     if out.exists() and not args.overwrite:
-        raise InputError(f"output folder {str(out)!r} already exists (use --overwrite to "
-                            "replace it)")
-    run = reproduce.run_scenario(scenario, progress=ProgressBar("sweep") if sys.stderr.isatty() else None)
+        raise InputError(
+            f"output folder {str(out)!r} already exists (use --overwrite to replace it)"
+        )
+    run = reproduce.run_scenario(
+        scenario, progress=ProgressBar("sweep") if sys.stderr.isatty() else None
+    )
     result = run.result
     n = results.main_solution(result).motion.n_frames
     constrained = scenario.stability.enabled
     if scenario.optimization.strict and not result.feasible:
         print(result.report(), file=sys.stderr)
-        _error("strict run stopped: some frames have no feasible activation"
-               f"{' under the stability constraint' if constrained else ''}; nothing written")
+        _error(
+            "strict run stopped: some frames have no feasible activation"
+            f"{' under the stability constraint' if constrained else ''}; nothing written"
+        )
         return 1
-    results.write_run(result, scenario, out, overwrite=args.overwrite,
-                      figures=None if args.no_figures else plot.save_figures,
-                      forward=run.forward, started_utc=started)
+    results.write_run(
+        result,
+        scenario,
+        out,
+        overwrite=args.overwrite,
+        figures=None if args.no_figures else plot.save_figures,
+        forward=run.forward,
+        started_utc=started,
+    )
     forward = ""
     if run.forward is not None:
         m = results.measures_to_report(run.forward.run.measures())
-        forward = (f"; forward run: end error {m['end_position_error_deg']:.2f} deg, "
-                   f"{m['end_velocity_error_deg_per_s']:.2f} deg/s"
-                   + (f", sweep of {len(run.forward.sweep)} runs" if run.forward.sweep is not None else ""))
+        forward = (
+            f"; forward run: end error {m['end_position_error_deg']:.2f} deg, "
+            f"{m['end_velocity_error_deg_per_s']:.2f} deg/s"
+            + (f", sweep of {len(run.forward.sweep)} runs" if run.forward.sweep is not None else "")
+        )
     if not result.feasible:
         print(result.report(), file=sys.stderr)
-        bad = (int(np.sum(~result.meets_constraint)) if constrained
-               else result.failed_frames().size)
-        print(f"wrote {out} ({n} frames, {bad} "
-              f"{'not stabilised' if constrained else 'not optimal'}; see {out / 'status.csv'})")
+        bad = int(np.sum(~result.meets_constraint)) if constrained else result.failed_frames().size
+        print(
+            f"wrote {out} ({n} frames, {bad} "
+            f"{'not stabilised' if constrained else 'not optimal'}; see {out / 'status.csv'})"
+        )
         return 1
     if run.forward is not None and not run.forward.finite:
-        _error(f"the forward simulation left the finite range (see {out / 'forward'}); "
-               "lower the gain or refine the step ([simulation] substeps)")
+        _error(
+            f"the forward simulation left the finite range (see {out / 'forward'}); "
+            "lower the gain or refine the step ([simulation] substeps)"
+        )
         return 1
     what = result.report().splitlines()[0] if constrained else "all optimal"
     print(f"wrote {out} ({n} frames, {what}{forward}, {time.perf_counter() - t0:.2f} s)")
@@ -183,19 +263,36 @@ def _reproduce(args) -> int:
     from spinestab import plot
     from spinestab.study import reproduce
 
-    if args.rate_hz is not None and not (np.isfinite(args.rate_hz) and 0 < args.rate_hz <= MAX_RATE_HZ):
-        raise InputError(f"--rate-hz: expected a rate in (0, {MAX_RATE_HZ:g}] Hz, got {args.rate_hz!r}")
-    figures = {} if args.no_figures else {"run_figures": plot.save_figures,
-                                          "qstudy_figures": plot.save_qstudy_figures,
-                                          "forward_figures": plot.save_forward_figures}
-    res = reproduce.reproduce(args.out, overwrite=args.overwrite, rate_hz=args.rate_hz,
-                              progress=lambda msg: print(f"  {msg}", flush=True), **figures)
+    if args.rate_hz is not None and not (
+        np.isfinite(args.rate_hz) and 0 < args.rate_hz <= MAX_RATE_HZ
+    ):
+        raise InputError(
+            f"--rate-hz: expected a rate in (0, {MAX_RATE_HZ:g}] Hz, got {args.rate_hz!r}"
+        )
+    figures = (
+        {}
+        if args.no_figures
+        else {
+            "run_figures": plot.save_figures,
+            "qstudy_figures": plot.save_qstudy_figures,
+            "forward_figures": plot.save_forward_figures,
+        }
+    )
+    res = reproduce.reproduce(
+        args.out,
+        overwrite=args.overwrite,
+        rate_hz=args.rate_hz,
+        progress=lambda msg: print(f"  {msg}", flush=True),
+        **figures,
+    )
     for s in res.stages:
         if not s.ok:
             _error(f"stage {s.name} failed: {s.message}")
-    print(f"wrote {args.out} ({len(res.stages)} stages, "
-          f"{sum(s.ok for s in res.stages)} ok, {len(res.quantities)} numbers compared, "
-          f"{res.wall_time_s:.1f} s; see {args.out / 'report.md'})")
+    print(
+        f"wrote {args.out} ({len(res.stages)} stages, "
+        f"{sum(s.ok for s in res.stages)} ok, {len(res.quantities)} numbers compared, "
+        f"{res.wall_time_s:.1f} s; see {args.out / 'report.md'})"
+    )
     return 0 if res.ok else 1
 
 
@@ -203,66 +300,98 @@ def _qstudy(args) -> int:
     from spinestab import plot
     from spinestab.study import qstudy
 
-    started = _dt.datetime.now(_dt.timezone.utc)
+    started = _dt.datetime.now(_dt.UTC)
     t0 = time.perf_counter()
     scenario = load_scenario(args.scenario)
     if args.rate_hz is not None:
         scenario = with_motion_rate(scenario, args.rate_hz)
     if args.out.exists() and not args.overwrite:
-        raise InputError(f"output folder {str(args.out)!r} already exists (use --overwrite "
-                            "to replace it)")
+        raise InputError(
+            f"output folder {str(args.out)!r} already exists (use --overwrite to replace it)"
+        )
     q_values = tuple(args.q) if args.q else qstudy.PAPER_Q
     if any(not (np.isfinite(q) and q > 0) for q in q_values):
         raise InputError(f"--q: every Bergmark coefficient must be > 0, got {list(q_values)}")
     model, motion, external = build(scenario)
     study = qstudy.qstudy(model, motion, q_values=q_values, external_moment=external)
-    qstudy.write_qstudy(study, scenario, args.out, overwrite=args.overwrite,
-                        figures=None if args.no_figures else plot.save_qstudy_figures,
-                        started_utc=started)
-    print("max Re eig(A) [1/s] of the unconstrained solution, percent of the movement time; "
-          "sign patterns (- stable), ours vs paper:")
+    qstudy.write_qstudy(
+        study,
+        scenario,
+        args.out,
+        overwrite=args.overwrite,
+        figures=None if args.no_figures else plot.save_qstudy_figures,
+        started_utc=started,
+    )
+    print(
+        "max Re eig(A) [1/s] of the unconstrained solution, percent of the movement time; "
+        "sign patterns (- stable), ours vs paper:"
+    )
     for r in qstudy.sign_summary(study):
         if r["reading"] == "time":
-            print(f"  q = {r['q']:<4g} {'with' if r['geometric'] else 'without'} geometric term: "
-                  f"{r['pattern']}  paper {r['paper_pattern'] or '-'}")
-    print(f"wrote {args.out} ({motion.n_frames} frames, {len(q_values)} q values, "
-          f"{time.perf_counter() - t0:.1f} s; see {args.out / 'table2.md'})")
+            print(
+                f"  q = {r['q']:<4g} {'with' if r['geometric'] else 'without'} geometric term: "
+                f"{r['pattern']}  paper {r['paper_pattern'] or '-'}"
+            )
+    print(
+        f"wrote {args.out} ({motion.n_frames} frames, {len(q_values)} q values, "
+        f"{time.perf_counter() - t0:.1f} s; see {args.out / 'table2.md'})"
+    )
     return 0
 
 
 def _check_model(args) -> int:
     model = load_model(args.file)
     m = model.muscles
-    geom = kinematics.muscle_geometry(m.origin_S, m.insertion_T, np.zeros((1, 3)),
-                                      second_derivatives=False)
+    geom = kinematics.muscle_geometry(
+        m.origin_S, m.insertion_T, np.zeros((1, 3)), second_derivatives=False
+    )
     E = kinematics.angular_velocity_map(np.zeros((1, 3)))
-    arms = moment_to_clinical(kinematics.body_moment_arms(geom.moment_arm, E)[0])   # (m, 3)
+    arms = moment_to_clinical(kinematics.body_moment_arms(geom.moment_arm, E)[0])  # (m, 3)
     order = [MOMENT_CLINICAL_NAMES.index(c) for c in CLINICAL_ANGLE_NAMES]
-    arms = arms[:, order] + 0.0                   # flexion, right bend, left rotation [m]
+    arms = arms[:, order] + 0.0  # flexion, right bend, left rotation [m]
     length = geom.length[0]
-    state = muscle_state(length, np.zeros_like(length), f_max=model.f_max,
-                         optimal_length=m.optimal_length,
-                         passive_slack_length=m.passive_slack_length, params=model.params)
+    state = muscle_state(
+        length,
+        np.zeros_like(length),
+        f_max=model.f_max,
+        optimal_length=m.optimal_length,
+        passive_slack_length=m.passive_slack_length,
+        params=model.params,
+    )
     source = args.file or "bundled model"
-    print(f"{source}: {m.n} muscles, specific tension {model.params.specific_tension / MPA_TO_PA:g} MPa")
-    print(f"{'name':<12}{'group':<7}{'side':<5}{'PCSA_cm2':>9}{'f_max_N':>9}{'length_m':>10}"
-          f"{'arm_flex_cm':>12}{'arm_latR_cm':>12}{'arm_axL_cm':>12}")
+    print(
+        f"{source}: {m.n} muscles, specific tension {model.params.specific_tension / MPA_TO_PA:g} MPa"
+    )
+    print(
+        f"{'name':<12}{'group':<7}{'side':<5}{'PCSA_cm2':>9}{'f_max_N':>9}{'length_m':>10}"
+        f"{'arm_flex_cm':>12}{'arm_latR_cm':>12}{'arm_axL_cm':>12}"
+    )
     for i, name in enumerate(m.names):
-        print(f"{name:<12}{m.groups[i]:<7}{m.sides[i]:<5}{m.pcsa[i] / CM2_TO_M2:>9.3f}"
-              f"{model.f_max[i]:>9.1f}{length[i]:>10.4f}"
-              + "".join(f"{arms[i, k] * _CM_PER_M:>12.2f}" for k in range(3)))
+        print(
+            f"{name:<12}{m.groups[i]:<7}{m.sides[i]:<5}{m.pcsa[i] / CM2_TO_M2:>9.3f}"
+            f"{model.f_max[i]:>9.1f}{length[i]:>10.4f}"
+            + "".join(f"{arms[i, k] * _CM_PER_M:>12.2f}" for k in range(3))
+        )
     print()
     print(f"{'group':<7}{'n':>4}{'PCSA_cm2':>10}{'f_max_N':>10}")
     for g in model.group_names:
         mask = model.group_mask(g)
-        print(f"{g:<7}{int(mask.sum()):>4}{m.pcsa[mask].sum() / CM2_TO_M2:>10.2f}"
-              f"{model.f_max[mask].sum():>10.1f}")
+        print(
+            f"{g:<7}{int(mask.sum()):>4}{m.pcsa[mask].sum() / CM2_TO_M2:>10.2f}"
+            f"{model.f_max[mask].sum():>10.1f}"
+        )
     print()
-    print("maximum moments at upright (agonists at full activation with f_L at upright "
-          "length and f_V = 1, plus the passive moment of all muscles):")
+    print(
+        "maximum moments at upright (agonists at full activation with f_L at upright "
+        "length and f_V = 1, plus the passive moment of all muscles):"
+    )
     active, passive = state.active_per_activation, state.passive
-    for label, k, sign in (("flexion", 0, 1.0), ("extension", 0, -1.0),
-                           ("lateral bending (right)", 1, 1.0), ("axial rotation (left)", 2, 1.0)):
+    for label, k, sign in (
+        ("flexion", 0, 1.0),
+        ("extension", 0, -1.0),
+        ("lateral bending (right)", 1, 1.0),
+        ("axial rotation (left)", 2, 1.0),
+    ):
         r = sign * arms[:, k]
         moment = float(np.sum(np.where(r > 0, r * active, 0.0)) + np.sum(r * passive))
         print(f"  {label:<25}{moment:>9.1f} N·m  ({int(np.sum(r > 0))} muscles)")
@@ -275,8 +404,13 @@ def _scenarios(args) -> int:
     return 0
 
 
-_COMMANDS = {"run": _run, "reproduce": _reproduce, "qstudy": _qstudy, "check-model": _check_model,
-             "scenarios": _scenarios}
+_COMMANDS = {
+    "run": _run,
+    "reproduce": _reproduce,
+    "qstudy": _qstudy,
+    "check-model": _check_model,
+    "scenarios": _scenarios,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -287,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
     except _UsageError as exc:
         _error(str(exc))
         return 2
-    except SystemExit as exc:                   # --help and --version
+    except SystemExit as exc:  # --help and --version
         return int(exc.code or 0)
     debug = getattr(args, "debug", False)
     try:
@@ -295,12 +429,16 @@ def main(argv: list[str] | None = None) -> int:
     except (InputError, OSError) as exc:
         if debug:
             raise
-        _error(str(exc) if isinstance(exc, InputError) else f"{exc.strerror or exc}: {exc.filename}")
+        _error(
+            str(exc) if isinstance(exc, InputError) else f"{exc.strerror or exc}: {exc.filename}"
+        )
         return 2
     except Exception as exc:  # anything else is a bug: one line, traceback under --debug
         if debug:
             raise
-        _error(f"internal error ({type(exc).__name__}: {exc}); rerun with --debug for the traceback")
+        _error(
+            f"internal error ({type(exc).__name__}: {exc}); rerun with --debug for the traceback"
+        )
         return 1
 
 

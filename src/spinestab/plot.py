@@ -40,16 +40,23 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from spinestab.conventions import (
-    CLINICAL_ANGLE_NAMES, MOMENT_CLINICAL_NAMES, moment_to_clinical, to_clinical_deg,
-)
-from spinestab.mechanics.model import Model
-from spinestab.study.qstudy import QStudyResult
-from spinestab.study.results import (
-    ForwardOutput, RunResult, StabilityAnalysis, group_mean_activation, measures_to_report,
-    stability_analysis,
+    CLINICAL_ANGLE_NAMES,
+    MOMENT_CLINICAL_NAMES,
+    moment_to_clinical,
+    to_clinical_deg,
 )
 from spinestab.forward.simulate import SimulationResult
+from spinestab.mechanics.model import Model
 from spinestab.optimize.static import StableOptimizationResult, StaticOptimizationResult
+from spinestab.study.qstudy import QStudyResult
+from spinestab.study.results import (
+    ForwardOutput,
+    RunResult,
+    StabilityAnalysis,
+    group_mean_activation,
+    measures_to_report,
+    stability_analysis,
+)
 
 #: Flexor and extensor groups of paper Fig. 3; PL, QL and PS are added to the extensor
 #: panel when ``include_minor`` is true.
@@ -57,9 +64,12 @@ FLEXOR_GROUPS = ("RA", "EO", "IO")
 EXTENSOR_GROUPS = ("LT", "IL", "LD")
 MINOR_GROUPS = ("PL", "QL", "PS")
 
-_LABELS = {"flexion": "flexion", "lateral_bend_right": "lateral bending (right)",
-           "axial_rotation_left": "axial rotation (left)"}
-_SIZE = (7.0, 6.0)   # inches; two stacked panels read well at this size
+_LABELS = {
+    "flexion": "flexion",
+    "lateral_bend_right": "lateral bending (right)",
+    "axial_rotation_left": "axial rotation (left)",
+}
+_SIZE = (7.0, 6.0)  # inches; two stacked panels read well at this size
 _DPI = 120
 
 
@@ -73,12 +83,14 @@ def _figure(n_rows: int) -> tuple[Figure, list]:
     return fig, list(axes)
 
 
-def _grid(n_rows: int, n_cols: int, *, sharey: str | bool = "row",
-          sharex: str | bool = True) -> tuple[Figure, np.ndarray]:
+def _grid(
+    n_rows: int, n_cols: int, *, sharey: str | bool = "row", sharex: str | bool = True
+) -> tuple[Figure, np.ndarray]:
     """A figure of ``n_rows x n_cols`` panels sharing the time axis (``sharex = "col"``: per
     column); axes (n_rows, n_cols)."""
-    fig = Figure(figsize=(_SIZE[0] * (1.0 + 0.5 * (n_cols - 1)), _SIZE[1]), dpi=_DPI,
-                 layout="constrained")
+    fig = Figure(
+        figsize=(_SIZE[0] * (1.0 + 0.5 * (n_cols - 1)), _SIZE[1]), dpi=_DPI, layout="constrained"
+    )
     FigureCanvasAgg(fig)
     axes = fig.subplots(n_rows, n_cols, sharex=sharex, sharey=sharey, squeeze=False)
     for ax in axes.flat:
@@ -104,8 +116,9 @@ def kinematics_figure(result: StaticOptimizationResult) -> Figure:
     q, qd, qdd = (to_clinical_deg(x) for x in (m.q, m.qd, m.qdd))
     fig, axes = _figure(4)
     moving = _moving(q)
-    for ax, data, label in zip(axes[:3], (q, qd, qdd),
-                               ("angle [deg]", "rate [deg/s]", "accel. [deg/s²]")):
+    for ax, data, label in zip(
+        axes[:3], (q, qd, qdd), ("angle [deg]", "rate [deg/s]", "accel. [deg/s²]")
+    ):
         for k in moving:
             ax.plot(m.time, data[:, k], label=_LABELS[CLINICAL_ANGLE_NAMES[k]])
         ax.set_ylabel(label)
@@ -134,8 +147,9 @@ def _upright_flexor(model: Model) -> np.ndarray:
     from spinestab.mechanics import kinematics
 
     q0 = np.zeros((1, 3))
-    geom = kinematics.muscle_geometry(model.muscles.origin_S, model.muscles.insertion_T, q0,
-                                      second_derivatives=False)
+    geom = kinematics.muscle_geometry(
+        model.muscles.origin_S, model.muscles.insertion_T, q0, second_derivatives=False
+    )
     arms = kinematics.body_moment_arms(geom.moment_arm, kinematics.angular_velocity_map(q0))
     return moment_to_clinical(arms[0])[:, 2] > 0
 
@@ -146,8 +160,9 @@ def _portion_mean(model: Model, activation, group: str, mask) -> np.ndarray:
     return np.asarray(activation)[:, sel] @ w / w.sum()
 
 
-def _activation_panels(top, bottom, model: Model, t, activation, *, include_minor: bool,
-                       letters: str, suffix: str = "") -> None:
+def _activation_panels(
+    top, bottom, model: Model, t, activation, *, include_minor: bool, letters: str, suffix: str = ""
+) -> None:
     """Flexor groups on top, extensor groups below. A portion of a flexor group whose upright
     moment arm is extensor (the IO portion the paper also reports, §III) is drawn with the
     extensors, labelled "<group> ext."."""
@@ -162,15 +177,25 @@ def _activation_panels(top, bottom, model: Model, t, activation, *, include_mino
             top.plot(t, 100.0 * _portion_mean(model, activation, g, flexor), label=g)
     for g in EXTENSOR_GROUPS + minor:
         in_group = np.array([x == g for x in model.muscles.groups])
-        if g in present and (g in EXTENSOR_GROUPS or np.sum(flexor & in_group) * 2 <= in_group.sum()):
-            bottom.plot(t, 100.0 * group_activation(model, activation, g), label=g,
-                        ls="--" if g in MINOR_GROUPS else "-")
+        if g in present and (
+            g in EXTENSOR_GROUPS or np.sum(flexor & in_group) * 2 <= in_group.sum()
+        ):
+            bottom.plot(
+                t,
+                100.0 * group_activation(model, activation, g),
+                label=g,
+                ls="--" if g in MINOR_GROUPS else "-",
+            )
     for g in FLEXOR_GROUPS:
         ext = ~flexor & np.array([x == g for x in model.muscles.groups])
         if g in present and ext.any():
-            bottom.plot(t, 100.0 * _portion_mean(model, activation, g, ~flexor), label=f"{g} ext.",
-                        ls=":")
-    for ax, title in ((top, f"({letters[0]}) flexors{suffix}"), (bottom, f"({letters[1]}) extensors{suffix}")):
+            bottom.plot(
+                t, 100.0 * _portion_mean(model, activation, g, ~flexor), label=f"{g} ext.", ls=":"
+            )
+    for ax, title in (
+        (top, f"({letters[0]}) flexors{suffix}"),
+        (bottom, f"({letters[1]}) extensors{suffix}"),
+    ):
         ax.set_ylabel("activation [%]")
         ax.set_title(title, fontsize="medium")
         if ax.get_lines():
@@ -187,21 +212,37 @@ def activation_figure(result: StaticOptimizationResult, *, include_minor: bool =
     (PS with the flexors).
     """
     fig, (top, bottom) = _figure(2)
-    _activation_panels(top, bottom, result.model, result.motion.time, result.activation,
-                       include_minor=include_minor, letters="ac",
-                       suffix=": PCSA-weighted mean activation, both sides")
+    _activation_panels(
+        top,
+        bottom,
+        result.model,
+        result.motion.time,
+        result.activation,
+        include_minor=include_minor,
+        letters="ac",
+        suffix=": PCSA-weighted mean activation, both sides",
+    )
     return fig
 
 
-def activation_comparison_figure(result: StableOptimizationResult, *,
-                                 include_minor: bool = True) -> Figure:
+def activation_comparison_figure(
+    result: StableOptimizationResult, *, include_minor: bool = True
+) -> Figure:
     """Paper Fig. 3 a-d: group activations without (a, c) and with (b, d) the constraint."""
     fig, axes = _grid(2, 2)
-    for col, (so, letters, label) in enumerate(((result.plain, "ac", "without"),
-                                                (result.stable, "bd", "with"))):
-        _activation_panels(axes[0, col], axes[1, col], so.model, so.motion.time, so.activation,
-                           include_minor=include_minor, letters=letters,
-                           suffix=f", {label} the stability constraint")
+    for col, (so, letters, label) in enumerate(
+        ((result.plain, "ac", "without"), (result.stable, "bd", "with"))
+    ):
+        _activation_panels(
+            axes[0, col],
+            axes[1, col],
+            so.model,
+            so.motion.time,
+            so.activation,
+            include_minor=include_minor,
+            letters=letters,
+            suffix=f", {label} the stability constraint",
+        )
     return fig
 
 
@@ -240,19 +281,26 @@ def force_comparison_figure(result: StableOptimizationResult) -> Figure:
     """Paper Fig. 4 a-d: summed forces and active share without (a, c) and with (b, d) the
     constraint."""
     fig, axes = _grid(2, 2)
-    for col, (so, letters, label) in enumerate(((result.plain, "ac", "without"),
-                                                (result.stable, "bd", "with"))):
-        _force_panels(axes[0, col], axes[1, col], so, letters, f",\n{label} the stability constraint")
+    for col, (so, letters, label) in enumerate(
+        ((result.plain, "ac", "without"), (result.stable, "bd", "with"))
+    ):
+        _force_panels(
+            axes[0, col], axes[1, col], so, letters, f",\n{label} the stability constraint"
+        )
     return fig
 
 
-def _joint_load_panels(top, bottom, so: StaticOptimizationResult, *, ls: str = "-",
-                       label: str = "") -> None:
+def _joint_load_panels(
+    top, bottom, so: StaticOptimizationResult, *, ls: str = "-", label: str = ""
+) -> None:
     t, load = so.motion.time, so.joint_load
     top.plot(t, load.compression, color="k", ls=ls, label=label or None)
-    bottom.plot(t, load.shear_anterior, ls=ls, color="C0", label=f"anterior{label and ', ' + label}")
-    bottom.plot(t, load.shear_right, ls=ls, color="C1",
-                label=f"lateral (right){label and ', ' + label}")
+    bottom.plot(
+        t, load.shear_anterior, ls=ls, color="C0", label=f"anterior{label and ', ' + label}"
+    )
+    bottom.plot(
+        t, load.shear_right, ls=ls, color="C1", label=f"lateral (right){label and ', ' + label}"
+    )
 
 
 def _joint_load_labels(top, bottom) -> None:
@@ -292,13 +340,18 @@ def coactivation_figure(result: StableOptimizationResult) -> Figure:
     fig, (top, bottom) = _figure(2)
     for g in model.group_names:
         ax = top if g in FLEXOR_GROUPS else bottom
-        ax.plot(t, 100.0 * group_activation(model, result.coactivation, g), label=g,
-                ls="--" if g in MINOR_GROUPS else "-")
+        ax.plot(
+            t,
+            100.0 * group_activation(model, result.coactivation, g),
+            label=g,
+            ls="--" if g in MINOR_GROUPS else "-",
+        )
     for ax, what in ((top, "flexors"), (bottom, "extensors and others")):
         ax.axhline(0.0, color="k", lw=0.5)
         ax.set_ylabel("added activation [%]")
-        ax.set_title(f"co-activation (with minus without the constraint): {what}",
-                     fontsize="medium")
+        ax.set_title(
+            f"co-activation (with minus without the constraint): {what}", fontsize="medium"
+        )
         if ax.get_lines():
             ax.legend(loc="best", fontsize="small", ncol=2)
     return fig
@@ -316,10 +369,15 @@ def stability_figure(analysis: StabilityAnalysis) -> Figure:
         top.plot(t, lin.max_real, ls=ls, color="C3", label=label)
         bottom.plot(t, lin.energy_min_eigenvalue, ls=ls, color="C0", label=label)
     s = analysis.stiffness
-    model = f"{s.kind}{f' q = {s.q:g}' if s.kind == 'bergmark' else ''}" + (
-        ", geometric" if s.geometric else "") + (", velocity" if s.velocity else "")
-    for ax, ylabel, title in ((top, "max Re eig(A) [1/s]", "eigenvalue criterion (stable < 0)"),
-                              (bottom, "λ_min [N·m/rad]", "energy criterion (stable > 0)")):
+    model = (
+        f"{s.kind}{f' q = {s.q:g}' if s.kind == 'bergmark' else ''}"
+        + (", geometric" if s.geometric else "")
+        + (", velocity" if s.velocity else "")
+    )
+    for ax, ylabel, title in (
+        (top, "max Re eig(A) [1/s]", "eigenvalue criterion (stable < 0)"),
+        (bottom, "λ_min [N·m/rad]", "energy criterion (stable > 0)"),
+    ):
         ax.axhline(0.0, color="k", lw=0.5)
         ax.set_ylabel(ylabel)
         ax.set_title(f"{title}; stiffness: {model}", fontsize="medium")
@@ -338,12 +396,23 @@ def fig8_figure(study: QStudyResult) -> Figure:
     plain = study.plain
     t, model = plain.motion.time, plain.model
     fig, (top, bottom) = _figure(2)
-    for ax, groups, what in ((top, FLEXOR_GROUPS, "flexors"), (bottom, EXTENSOR_GROUPS, "extensors")):
-        ax.plot(t, 100.0 * group_mean_activation(model, plain.activation, groups), color="k",
-                lw=2.0, label="without constraint")
+    for ax, groups, what in (
+        (top, FLEXOR_GROUPS, "flexors"),
+        (bottom, EXTENSOR_GROUPS, "extensors"),
+    ):
+        ax.plot(
+            t,
+            100.0 * group_mean_activation(model, plain.activation, groups),
+            color="k",
+            lw=2.0,
+            label="without constraint",
+        )
         for q, res in zip(study.coactivation_q, study.stable):
-            ax.plot(t, 100.0 * group_mean_activation(model, res.stable.activation, groups),
-                    label=f"with, q = {q:g}")
+            ax.plot(
+                t,
+                100.0 * group_mean_activation(model, res.stable.activation, groups),
+                label=f"with, q = {q:g}",
+            )
         ax.set_ylabel("activation [%]")
         ax.set_title(f"{what} ({', '.join(groups)}), PCSA-weighted mean", fontsize="medium")
         ax.legend(loc="best", fontsize="small", ncol=2)
@@ -358,25 +427,35 @@ def table2_figure(study: QStudyResult) -> Figure:
     for ax, geometric in zip(axes, (False, True)):
         values = study.max_real_geometric if geometric else study.max_real
         for i, q in enumerate(study.q_values):
-            line, = ax.plot(t, values[i], label=f"q = {q:g}")
+            (line,) = ax.plot(t, values[i], label=f"q = {q:g}")
             paper = study.paper_row(q)
             if paper is not None and not geometric:
                 ax.plot(t[study.frames("time")], paper, "o", color=line.get_color(), ms=4)
         ax.axhline(0.0, color="k", lw=0.5)
         ax.set_ylabel("max Re eig(A) [1/s]")
-        ax.set_title(f"unconstrained solution, k = q F / L, {'with' if geometric else 'without'} "
-                     "the geometric term" + ("" if geometric else " (dots: paper Table II)"),
-                     fontsize="medium")
+        ax.set_title(
+            f"unconstrained solution, k = q F / L, {'with' if geometric else 'without'} "
+            "the geometric term" + ("" if geometric else " (dots: paper Table II)"),
+            fontsize="medium",
+        )
         ax.legend(loc="best", fontsize="small", ncol=4)
     return fig
 
 
 #: File stem -> figure function of a single solution, in the order they are written.
-FIGURES = {"kinematics": kinematics_figure, "activation": activation_figure,
-           "force": force_figure, "joint_load": joint_load_figure}
+FIGURES = {
+    "kinematics": kinematics_figure,
+    "activation": activation_figure,
+    "force": force_figure,
+    "joint_load": joint_load_figure,
+}
 #: The same for a stability-constrained result (both solutions in one figure).
-STABLE_FIGURES = {"activation": activation_comparison_figure, "force": force_comparison_figure,
-                  "joint_load": joint_load_comparison_figure, "coactivation": coactivation_figure}
+STABLE_FIGURES = {
+    "activation": activation_comparison_figure,
+    "force": force_comparison_figure,
+    "joint_load": joint_load_comparison_figure,
+    "coactivation": coactivation_figure,
+}
 
 
 def _save(fig: Figure, path: Path) -> Path:
@@ -384,9 +463,13 @@ def _save(fig: Figure, path: Path) -> Path:
     return path
 
 
-def save_figures(result: RunResult, folder: str | os.PathLike, *,
-                 analysis: StabilityAnalysis | None = None,
-                 forward: ForwardOutput | None = None) -> list[Path]:
+def save_figures(
+    result: RunResult,
+    folder: str | os.PathLike,
+    *,
+    analysis: StabilityAnalysis | None = None,
+    forward: ForwardOutput | None = None,
+) -> list[Path]:
     """Write the figures of a run as ``folder/<name>.png``; return the paths.
 
     A plain result gets :data:`FIGURES`, a stability-constrained one ``kinematics`` and
@@ -456,8 +539,14 @@ def forward_figure(sim: SimulationResult) -> Figure:
         ax.set_ylabel(f"error [{unit}]")
         ax.set_title(f"({letter}) actual minus desired", fontsize="medium")
         ax.legend(loc="best", fontsize="small")
-    _feedback_panel(axes[2], sim.model, sim.time, sim.feedback_activation, sim.model.group_names,
-                    "(c) feedback activation, PCSA-weighted group mean")
+    _feedback_panel(
+        axes[2],
+        sim.model,
+        sim.time,
+        sim.feedback_activation,
+        sim.model.group_names,
+        "(c) feedback activation, PCSA-weighted group mean",
+    )
     return fig
 
 
@@ -479,15 +568,21 @@ def fig5_figure(forward: ForwardOutput) -> Figure:
     e_q = sw.q - forward.run.desired_q
     e_qd = sw.qd - forward.run.desired_qd
     k = _main_component(*e_q)
-    _error_panels(axes[0, 0], axes[1, 0], sw.time,
-                  [(lab, e_q[i], e_qd[i], "-") for i, lab in enumerate(forward.sweep_labels)],
-                  component=k)
+    _error_panels(
+        axes[0, 0],
+        axes[1, 0],
+        sw.time,
+        [(lab, e_q[i], e_qd[i], "-") for i, lab in enumerate(forward.sweep_labels)],
+        component=k,
+    )
     axes[0, 0].set_title("(a) position error", fontsize="medium")
     axes[1, 0].set_title("(b) velocity error", fontsize="medium")
     x, xlabel = _sweep_x(forward)
     m = measures_to_report(sw.measures)
-    for ax, what, unit, letter in ((axes[0, 1], "position", "deg", "c"),
-                                   (axes[1, 1], "velocity", "deg/s", "d")):
+    for ax, what, unit, letter in (
+        (axes[0, 1], "position", "deg", "c"),
+        (axes[1, 1], "velocity", "deg/s", "d"),
+    ):
         suffix = "deg" if unit == "deg" else "deg_per_s"
         ax.plot(x, m[f"mean_{what}_error_{suffix}"], "o-", label="mean")
         ax.plot(x, m[f"end_{what}_error_{suffix}"], "s--", label="final")
@@ -510,8 +605,10 @@ def fig6_figure(forward: ForwardOutput) -> Figure:
                 ax.plot(time, 100.0 * values[i], label=lab)
             ax.legend(loc="best", fontsize="small", ncol=2)
         ax.set_ylabel("feedback activation [%]")
-        ax.set_title(f"({letter}) {g}{'' if values is not None else ' (not in the model)'}",
-                     fontsize="medium")
+        ax.set_title(
+            f"({letter}) {g}{'' if values is not None else ' (not in the model)'}",
+            fontsize="medium",
+        )
     return fig
 
 
@@ -520,15 +617,34 @@ def fig7_figure(forward: ForwardOutput) -> Figure:
     constraint, per group [%], and the position (c) and velocity (d) errors of both."""
     run, plain = forward.run, forward.plain
     fig, axes = _grid(2, 2, sharey=False)
-    _feedback_panel(axes[0, 0], run.model, run.time, run.feedback_activation, FIG7_GROUPS,
-                    "(a) feedback activation, with the constraint")
-    _feedback_panel(axes[0, 1], plain.model, plain.time, plain.feedback_activation, FIG7_GROUPS,
-                    "(b) feedback activation, without the constraint")
+    _feedback_panel(
+        axes[0, 0],
+        run.model,
+        run.time,
+        run.feedback_activation,
+        FIG7_GROUPS,
+        "(a) feedback activation, with the constraint",
+    )
+    _feedback_panel(
+        axes[0, 1],
+        plain.model,
+        plain.time,
+        plain.feedback_activation,
+        FIG7_GROUPS,
+        "(b) feedback activation, without the constraint",
+    )
     axes[0, 1].sharey(axes[0, 0])
     k = _main_component(run.position_error, plain.position_error)
-    _error_panels(axes[1, 0], axes[1, 1], run.time,
-                  [("with constraint", run.position_error, run.velocity_error, "-"),
-                   ("without", plain.position_error, plain.velocity_error, "--")], component=k)
+    _error_panels(
+        axes[1, 0],
+        axes[1, 1],
+        run.time,
+        [
+            ("with constraint", run.position_error, run.velocity_error, "-"),
+            ("without", plain.position_error, plain.velocity_error, "--"),
+        ],
+        component=k,
+    )
     axes[1, 0].set_title("(c) position error", fontsize="medium")
     axes[1, 1].set_title("(d) velocity error", fontsize="medium")
     return fig
@@ -541,8 +657,10 @@ def save_forward_figures(forward: ForwardOutput, folder: str | os.PathLike) -> l
     folder.mkdir(parents=True, exist_ok=True)
     paths = [_save(forward_figure(forward.run), folder / "forward.png")]
     if forward.sweep is not None:
-        paths += [_save(fig5_figure(forward), folder / "fig5_errors.png"),
-                  _save(fig6_figure(forward), folder / "fig6_feedback.png")]
+        paths += [
+            _save(fig5_figure(forward), folder / "fig5_errors.png"),
+            _save(fig6_figure(forward), folder / "fig6_feedback.png"),
+        ]
     if forward.plain is not None:
         paths.append(_save(fig7_figure(forward), folder / "fig7_case3.png"))
     return paths
@@ -552,5 +670,7 @@ def save_qstudy_figures(study: QStudyResult, folder: str | os.PathLike) -> list[
     """Write ``fig8.png`` and ``table2.png`` of a q study into ``folder``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    return [_save(fig8_figure(study), folder / "fig8.png"),
-            _save(table2_figure(study), folder / "table2.png")]
+    return [
+        _save(fig8_figure(study), folder / "fig8.png"),
+        _save(table2_figure(study), folder / "table2.png"),
+    ]

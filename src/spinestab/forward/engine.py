@@ -10,17 +10,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab.mechanics import dynamics
 from spinestab.conventions import GRAVITY, GRAVITY_DIRECTION_S
-from spinestab.mechanics.model import Model
-from spinestab.mechanics.muscle import force_length, force_velocity, passive_force
 from spinestab.forward.perturbation import step_average
 from spinestab.forward.reflex import delay_taps, spindle_rate
-
+from spinestab.mechanics import dynamics
+from spinestab.mechanics.model import Model
+from spinestab.mechanics.muscle import force_length, force_velocity, passive_force
 
 try:
     from spinestab.forward import kernels as _forward_kernels
-except ImportError:                     # numba not installed: the numpy engine only
+except ImportError:  # numba not installed: the numpy engine only
     _forward_kernels = None
 
 
@@ -35,25 +34,33 @@ _PROGRESS_BLOCK = 50
 # Kernels on plain arrays, batched over runs (leading axis B) and muscles.
 # --------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class _Plant:
     """State-independent constants of the model, prepared once."""
 
-    origin_S: np.ndarray        # (m, 3) [m]
-    origin_S_rows: np.ndarray   # (3, m) the same, transposed [m]
-    insertion_T: np.ndarray     # (m, 3) [m]
+    origin_S: np.ndarray  # (m, 3) [m]
+    origin_S_rows: np.ndarray  # (3, m) the same, transposed [m]
+    insertion_T: np.ndarray  # (m, 3) [m]
     insertion_T_rows: np.ndarray  # (3, m) the same, transposed [m]
-    f_max: np.ndarray           # (m,) [N]
+    f_max: np.ndarray  # (m,) [N]
     optimal_length: np.ndarray  # (m,) [m]
-    slack_length: np.ndarray    # (m,) [m]
+    slack_length: np.ndarray  # (m,) [m]
     model: Model
 
 
 def _plant(model: Model) -> _Plant:
     m = model.muscles
-    return _Plant(m.origin_S, np.ascontiguousarray(m.origin_S.T), m.insertion_T,
-                  np.ascontiguousarray(m.insertion_T.T), model.f_max, m.optimal_length,
-                  m.passive_slack_length, model)
+    return _Plant(
+        m.origin_S,
+        np.ascontiguousarray(m.origin_S.T),
+        m.insertion_T,
+        np.ascontiguousarray(m.insertion_T.T),
+        model.f_max,
+        m.optimal_length,
+        m.passive_slack_length,
+        model,
+    )
 
 
 def _geometry(plant: _Plant, q: np.ndarray, qd: np.ndarray):
@@ -83,23 +90,31 @@ def _geometry(plant: _Plant, q: np.ndarray, qd: np.ndarray):
     R[:, 2, 1] = s1
     R[:, 2, 2] = c1 * c2
     # Spatial angular velocity: a0 = e_z, a1 = Rz e_x, a2 = Rz Rx e_y.
-    omega = np.stack([c0 * qd[:, 1] - s0 * c1 * qd[:, 2],
-                      s0 * qd[:, 1] + c0 * c1 * qd[:, 2],
-                      qd[:, 0] + s1 * qd[:, 2]], axis=1)
+    omega = np.stack(
+        [
+            c0 * qd[:, 1] - s0 * c1 * qd[:, 2],
+            s0 * qd[:, 1] + c0 * c1 * qd[:, 2],
+            qd[:, 0] + s1 * qd[:, 2],
+        ],
+        axis=1,
+    )
     # Components on the middle axis, (B, 3, m): each component is one contiguous row, so the
     # cross product and norms below are a few passes over (B, m) arrays.
     B = q.shape[0]
-    p = (R.reshape(3 * B, 3) @ plant.insertion_T_rows).reshape(B, 3, -1)   # one GEMM
+    p = (R.reshape(3 * B, 3) @ plant.insertion_T_rows).reshape(B, 3, -1)  # one GEMM
     O = plant.origin_S_rows
     d = p - O
     L = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2 + d[:, 2] ** 2)
     inv_L = 1.0 / L
-    n_S = np.empty_like(p)                                       # (p x O) / L
+    n_S = np.empty_like(p)  # (p x O) / L
     n_S[:, 0] = (p[:, 1] * O[2] - p[:, 2] * O[1]) * inv_L
     n_S[:, 1] = (p[:, 2] * O[0] - p[:, 0] * O[2]) * inv_L
     n_S[:, 2] = (p[:, 0] * O[1] - p[:, 1] * O[0]) * inv_L
-    Ldot = -(n_S[:, 0] * omega[:, 0, None] + n_S[:, 1] * omega[:, 1, None]
-             + n_S[:, 2] * omega[:, 2, None])
+    Ldot = -(
+        n_S[:, 0] * omega[:, 0, None]
+        + n_S[:, 1] * omega[:, 1, None]
+        + n_S[:, 2] * omega[:, 2, None]
+    )
     return R, L, Ldot, n_S, p
 
 
@@ -120,7 +135,7 @@ def _forces(plant: _Plant, L, Ldot, activation):
 def _acceleration(plant: _Plant, q, qd, R, n_S, force, moment_T):
     """qddot (B, 3) from tensions (B, m) and other applied body-frame moments (B, 3)."""
     tau_S = (n_S @ force[:, :, None])[:, :, 0]
-    tau_T = np.einsum("bji,bj->bi", R, tau_S)                    # R^T tau_S
+    tau_T = np.einsum("bji,bj->bi", R, tau_S)  # R^T tau_S
     return dynamics.generalised_acceleration(plant.model.body, q, qd, tau_T + moment_T)
 
 
@@ -130,25 +145,25 @@ class _Schedule:
 
     h: float
     record_stride: int
-    a_ff: np.ndarray           # (K + 1, m) at step points
-    a_ff_half: np.ndarray      # (K, m) at mid-steps
-    ext: np.ndarray            # (K + 1, 3) planned external moment, T [N·m]
-    ext_half: np.ndarray       # (K, 3)
-    l_d: np.ndarray            # (K + 1, m) desired lengths [m]
-    q0: np.ndarray             # (3,)
-    qd0: np.ndarray            # (3,)
+    a_ff: np.ndarray  # (K + 1, m) at step points
+    a_ff_half: np.ndarray  # (K, m) at mid-steps
+    ext: np.ndarray  # (K + 1, 3) planned external moment, T [N·m]
+    ext_half: np.ndarray  # (K, 3)
+    l_d: np.ndarray  # (K + 1, m) desired lengths [m]
+    q0: np.ndarray  # (3,)
+    qd0: np.ndarray  # (3,)
 
 
 @dataclass(frozen=True)
 class _Batch:
     """Per-run parameters, leading axis B."""
 
-    gain: np.ndarray           # (B, m)
+    gain: np.ndarray  # (B, m)
     activation_per_rate: np.ndarray  # (B, m)
-    delay: np.ndarray          # (B, m) [s]
+    delay: np.ndarray  # (B, m) [s]
     continuous: bool
     pert_magnitude: np.ndarray  # (B,) [N·m]
-    pert_onset: np.ndarray     # (B,) [s]
+    pert_onset: np.ndarray  # (B,) [s]
     pert_duration: np.ndarray  # (B,) [s]
     pert_direction: np.ndarray  # (B, 3) unit
     pert_shape: str
@@ -157,12 +172,14 @@ class _Batch:
 
 @dataclass(frozen=True)
 class _Trajectories:
-    q: np.ndarray              # (B, n, 3)
+    q: np.ndarray  # (B, n, 3)
     qd: np.ndarray
     qdd: np.ndarray
-    pert_moment_T: np.ndarray  # (B, n, 3) perturbation moment applied over the step from each sample
+    pert_moment_T: (
+        np.ndarray
+    )  # (B, n, 3) perturbation moment applied over the step from each sample
     peak_feedback: np.ndarray  # (B, m)
-    muscles: dict | None       # (B, n, m) arrays when recorded, plus pull_T (B, n, 3) and,
+    muscles: dict | None  # (B, n, m) arrays when recorded, plus pull_T (B, n, 3) and,
     #                            from the numba engine, the L5-S1 reaction reaction_T (B, n, 3)
 
 
@@ -184,6 +201,7 @@ def _tap_reader(taps, B: int, m: int, N: int):
         i0 = ((k + jj) % N) * (B * m) + base
         i1 = ((k + jj + 1) % N) * (B * m) + base
         return (1.0 - ww) * flat[i0] + ww * flat[i1]
+
     return read
 
 
@@ -200,13 +218,15 @@ def _step_inputs(sched: _Schedule, batch: _Batch):
     N = int(np.max(-taps[0].offset)) + 2
     # Exact step averages of the perturbation pulses, (K, B), times the magnitude.
     t_grid = np.arange(K + 1) * h
-    pulse = batch.pert_magnitude * step_average(batch.pert_shape, batch.pert_onset, batch.pert_duration,
-                                                t_grid[:-1, None], t_grid[1:, None])
+    pulse = batch.pert_magnitude * step_average(
+        batch.pert_shape, batch.pert_onset, batch.pert_duration, t_grid[:-1, None], t_grid[1:, None]
+    )
     return K, B, m, n_rec, taps, N, pulse
 
 
-def _integrate(plant: _Plant, sched: _Schedule, batch: _Batch, *, record_muscles: bool,
-               progress=None) -> _Trajectories:
+def _integrate(
+    plant: _Plant, sched: _Schedule, batch: _Batch, *, record_muscles: bool, progress=None
+) -> _Trajectories:
     """RK4 with the delayed reflex for B runs at once (see the module docstring)."""
     h = sched.h
     stride = sched.record_stride
@@ -225,8 +245,16 @@ def _integrate(plant: _Plant, sched: _Schedule, batch: _Batch, *, record_muscles
     peak = np.zeros((B, m))
     rec = None
     if record_muscles:
-        rec = {name: np.empty((B, n_rec, m)) for name in
-               ("spindle_rate", "feedback_activation", "activation", "active_force", "passive_force")}
+        rec = {
+            name: np.empty((B, n_rec, m))
+            for name in (
+                "spindle_rate",
+                "feedback_activation",
+                "activation",
+                "active_force",
+                "passive_force",
+            )
+        }
         rec["pull_T"] = np.empty((B, n_rec, 3))
 
     def pert_T(k, R):
@@ -277,12 +305,20 @@ def _integrate(plant: _Plant, sched: _Schedule, batch: _Batch, *, record_muscles
             progress(k + 1, K)
     # The last sample: record the state and its accelerations (no step follows it).
     stage(K, 0, q, qd, sched.a_ff[K], sched.ext[K], first=True)
-    return _Trajectories(q=out_q, qd=out_qd, qdd=out_qdd, pert_moment_T=out_pert,
-                         peak_feedback=peak, muscles=rec)
+    return _Trajectories(
+        q=out_q, qd=out_qd, qdd=out_qdd, pert_moment_T=out_pert, peak_feedback=peak, muscles=rec
+    )
 
 
-def _integrate_numba(plant: _Plant, sched: _Schedule, batch: _Batch, *, record_muscles: bool,
-                     progress=None, threads: int = 1) -> _Trajectories:
+def _integrate_numba(
+    plant: _Plant,
+    sched: _Schedule,
+    batch: _Batch,
+    *,
+    record_muscles: bool,
+    progress=None,
+    threads: int = 1,
+) -> _Trajectories:
     """:func:`_integrate` by the compiled kernels of :mod:`spinestab.forward.kernels`.
 
     The same arithmetic in another order (see that module); ``threads > 1`` spreads the runs
@@ -290,38 +326,79 @@ def _integrate_numba(plant: _Plant, sched: _Schedule, batch: _Batch, *, record_m
     """
     fk = _forward_kernels
     if batch.gain.shape[1] > fk.MAX_MUSCLES:
-        warnings.warn(f"the numba kernel handles up to {fk.MAX_MUSCLES} muscles: this model's "
-                      f"{batch.gain.shape[1]} use the numpy engine", RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            f"the numba kernel handles up to {fk.MAX_MUSCLES} muscles: this model's "
+            f"{batch.gain.shape[1]} use the numpy engine",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return _integrate(plant, sched, batch, record_muscles=record_muscles, progress=progress)
     h = sched.h
     stride = sched.record_stride
     K, B, m, n_rec, taps, N, pulse = _step_inputs(sched, batch)
-    offset = np.ascontiguousarray(np.stack([np.broadcast_to(t.offset, (B, m)) for t in taps]),
-                                  dtype=np.int64)
-    weight = np.ascontiguousarray(np.stack([np.broadcast_to(t.weight, (B, m)) for t in taps]),
-                                  dtype=np.float64)
+    offset = np.ascontiguousarray(
+        np.stack([np.broadcast_to(t.offset, (B, m)) for t in taps]), dtype=np.int64
+    )
+    weight = np.ascontiguousarray(
+        np.stack([np.broadcast_to(t.weight, (B, m)) for t in taps]), dtype=np.float64
+    )
     model = plant.model
     p, body = model.params, model.body
 
-    def arr(x, dtype=np.float64):        # writable C arrays: one compiled signature
+    def arr(x, dtype=np.float64):  # writable C arrays: one compiled signature
         return np.array(x, dtype=dtype, order="C")
-    curve = arr([p.active_shape, p.passive_shape, p.passive_strain, p.max_velocity, p.af, p.flen,
-                 np.expm1(p.passive_shape)])
+
+    curve = arr(
+        [
+            p.active_shape,
+            p.passive_shape,
+            p.passive_strain,
+            p.max_velocity,
+            p.af,
+            p.flen,
+            np.expm1(p.passive_shape),
+        ]
+    )
     n_m = n_rec if record_muscles else 0
     q = arr(np.broadcast_to(sched.q0, (B, 3)))
     qd = arr(np.broadcast_to(sched.qd0, (B, 3)))
     buf = np.zeros((B, N, m))
     peak = np.zeros((B, m))
-    out = [np.zeros((B, n_rec, 3)) for _ in range(4)]        # q, qd, qdd, perturbation
+    out = [np.zeros((B, n_rec, 3)) for _ in range(4)]  # q, qd, qdd, perturbation
     rec = [np.zeros((B, n_m, m)) for _ in range(5)] + [np.zeros((B, n_m, 3)) for _ in range(2)]
-    args = (h, stride, arr(plant.origin_S), arr(plant.insertion_T), arr(plant.f_max),
-            arr(plant.optimal_length), arr(plant.slack_length), curve,
-            arr(np.concatenate([[body.mass], body.com_T])), arr(body.inertia_T),
-            arr(GRAVITY * GRAVITY_DIRECTION_S), arr(sched.a_ff), arr(sched.a_ff_half),
-            arr(sched.ext), arr(sched.ext_half), arr(sched.l_d), arr(np.broadcast_to(batch.gain, (B, m))),
-            arr(np.broadcast_to(batch.activation_per_rate, (B, m))), offset, weight,
-            bool(batch.continuous), arr(pulse.T), arr(np.broadcast_to(batch.pert_direction, (B, 3))),
-            batch.pert_frame == "body", q, qd, buf, peak, bool(record_muscles), *out, *rec)
+    args = (
+        h,
+        stride,
+        arr(plant.origin_S),
+        arr(plant.insertion_T),
+        arr(plant.f_max),
+        arr(plant.optimal_length),
+        arr(plant.slack_length),
+        curve,
+        arr(np.concatenate([[body.mass], body.com_T])),
+        arr(body.inertia_T),
+        arr(GRAVITY * GRAVITY_DIRECTION_S),
+        arr(sched.a_ff),
+        arr(sched.a_ff_half),
+        arr(sched.ext),
+        arr(sched.ext_half),
+        arr(sched.l_d),
+        arr(np.broadcast_to(batch.gain, (B, m))),
+        arr(np.broadcast_to(batch.activation_per_rate, (B, m))),
+        offset,
+        weight,
+        bool(batch.continuous),
+        arr(pulse.T),
+        arr(np.broadcast_to(batch.pert_direction, (B, 3))),
+        batch.pert_frame == "body",
+        q,
+        qd,
+        buf,
+        peak,
+        bool(record_muscles),
+        *out,
+        *rec,
+    )
     if threads > 1:
         kernel = fk.integrate_parallel
         before = fk.get_num_threads()
@@ -340,10 +417,23 @@ def _integrate_numba(plant: _Plant, sched: _Schedule, batch: _Batch, *, record_m
             fk.set_num_threads(before)
     muscles = None
     if record_muscles:
-        muscles = dict(zip(("spindle_rate", "feedback_activation", "activation", "active_force",
-                            "passive_force", "pull_T", "reaction_T"), rec))
-    return _Trajectories(q=out[0], qd=out[1], qdd=out[2], pert_moment_T=out[3],
-                         peak_feedback=peak, muscles=muscles)
+        muscles = dict(
+            zip(
+                (
+                    "spindle_rate",
+                    "feedback_activation",
+                    "activation",
+                    "active_force",
+                    "passive_force",
+                    "pull_T",
+                    "reaction_T",
+                ),
+                rec,
+            )
+        )
+    return _Trajectories(
+        q=out[0], qd=out[1], qdd=out[2], pert_moment_T=out[3], peak_feedback=peak, muscles=muscles
+    )
 
 
 def _engine(engine: str | None) -> str:
@@ -353,7 +443,11 @@ def _engine(engine: str | None) -> str:
     if engine == "numpy":
         return engine
     if _forward_kernels is None:
-        warnings.warn("numba is not installed: the forward simulation uses the numpy engine, "
-                      "about 100 times slower (pip install numba)", RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            "numba is not installed: the forward simulation uses the numpy engine, "
+            "about 100 times slower (pip install numba)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return "numpy"
     return "numba"

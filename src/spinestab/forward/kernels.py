@@ -51,8 +51,13 @@ from numba import config, get_num_threads, njit, prange, set_num_threads
 
 #: Threads numba may use (``NUMBA_NUM_THREADS``, by default the number of cores).
 MAX_THREADS = config.NUMBA_NUM_THREADS
-__all__ = ["MAX_THREADS", "get_num_threads", "integrate_parallel", "integrate_serial",
-           "set_num_threads"]
+__all__ = [
+    "MAX_THREADS",
+    "get_num_threads",
+    "integrate_parallel",
+    "integrate_serial",
+    "set_num_threads",
+]
 
 #: Velocity exponent and static-branch factor of the spindle law (spinestab.forward.reflex).
 _EXPONENT = 0.3
@@ -68,14 +73,18 @@ _ROUND = 6755399441055744.0
 #: Arguments beyond these would leave the normal range of 2^k (exp is 0 or inf there anyway).
 _EXP_MIN, _EXP_MAX = -708.0, 709.0
 # fdlibm's log: log(1 + f) = f - f^2/2 + s (f^2/2 + R(s^2)), s = f / (2 + f).
-_LG1, _LG2, _LG3, _LG4 = (6.666666666666735130e-01, 3.999999999940941908e-01,
-                          2.857142874366239149e-01, 2.222219843214978396e-01)
+_LG1, _LG2, _LG3, _LG4 = (
+    6.666666666666735130e-01,
+    3.999999999940941908e-01,
+    2.857142874366239149e-01,
+    2.222219843214978396e-01,
+)
 _LG5, _LG6, _LG7 = 1.818357216161805012e-01, 1.531383769920937332e-01, 1.479819860511658591e-01
 _MANTISSA = 0x000FFFFFFFFFFFFF
-_ONE_BITS = 0x3FF0000000000000          # 1.0
-_HALF_BITS = 0x3FE0000000000000         # 0.5
-_SQRT2_MANTISSA = 0x6A09E667F3BCD       # mantissa bits of sqrt(2)
-_TINY = 2.2250738585072014e-308         # smallest normal double
+_ONE_BITS = 0x3FF0000000000000  # 1.0
+_HALF_BITS = 0x3FE0000000000000  # 0.5
+_SQRT2_MANTISSA = 0x6A09E667F3BCD  # mantissa bits of sqrt(2)
+_TINY = 2.2250738585072014e-308  # smallest normal double
 
 
 #: Muscles a kernel handles (m <= MAX_MUSCLES): the row stride of the per-muscle scratch. A
@@ -90,8 +99,26 @@ _NP = 10
 # Rows of the per-stage scratch S: moment directions n_S, insertions p in S, L, Ldot, f_V,
 # f_L (its exponent first), exp of the passive law (its exponent first), strained past slack
 # (1 or 0), feedback activation, activation, active, passive and total tension, Ldot^0.3.
-(_NX, _NY, _NZ, _PX, _PY, _PZ, _L, _LD, _FV, _FL, _EP, _ON, _FB, _ACT, _ACTIVE, _PASSIVE, _F,
- _POW) = range(18)
+(
+    _NX,
+    _NY,
+    _NZ,
+    _PX,
+    _PY,
+    _PZ,
+    _L,
+    _LD,
+    _FV,
+    _FL,
+    _EP,
+    _ON,
+    _FB,
+    _ACT,
+    _ACTIVE,
+    _PASSIVE,
+    _F,
+    _POW,
+) = range(18)
 _NS = 18
 
 
@@ -127,7 +154,7 @@ def _exp(x, bits):
         p = p * r + 1.0
         x[j] = p if xj == xj else xj
         scale[j] = t
-    for j in range(n):                  # low bits of t hold k: 2^k = (k + 1023) << 52
+    for j in range(n):  # low bits of t hold k: 2^k = (k + 1023) << 52
         bits[j] = (bits[j] + 1023) << 52
     for j in range(n):
         x[j] = x[j] * scale[j]
@@ -150,7 +177,7 @@ def _pow(x, e, out, bits, mbits):
         b = mbits[j]
         mant = b & _MANTISSA
         big = mant > _SQRT2_MANTISSA
-        bits[j] = (b >> 52) - (1022 if big else 1023)      # k
+        bits[j] = (b >> 52) - (1022 if big else 1023)  # k
         mbits[j] = mant | (_HALF_BITS if big else _ONE_BITS)
     for j in range(n):
         dk = float(bits[j])
@@ -214,10 +241,48 @@ def _uniform_taps(tap_offset, tap_weight, t, i, m):
 
 
 @njit(cache=True, error_model="numpy")
-def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, a_ff_half,
-         ext, ext_half, l_d, gain, rate_to_act, tap_offset, tap_weight, continuous, pulse,
-         direction, body_frame, q, qd, buf, peak, record, out_q, out_qd, out_qdd, out_pert,
-         rec_r, rec_fb, rec_a, rec_active, rec_passive, rec_pull, rec_load):
+def _run(
+    i,
+    k0,
+    k1,
+    h,
+    stride,
+    P,
+    m,
+    curve,
+    mass_com,
+    inertia,
+    gravity_S,
+    a_ff,
+    a_ff_half,
+    ext,
+    ext_half,
+    l_d,
+    gain,
+    rate_to_act,
+    tap_offset,
+    tap_weight,
+    continuous,
+    pulse,
+    direction,
+    body_frame,
+    q,
+    qd,
+    buf,
+    peak,
+    record,
+    out_q,
+    out_qd,
+    out_qdd,
+    out_pert,
+    rec_r,
+    rec_fb,
+    rec_a,
+    rec_active,
+    rec_passive,
+    rec_pull,
+    rec_load,
+):
     """Steps k0 <= k < k1 of run i (and the last sample when k1 = K).
 
     P: the per-muscle constants (rows _I0.._FMAX of stride _MP, see :func:`_table`).
@@ -227,8 +292,14 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
     K = a_ff_half.shape[0]
     N = buf.shape[1]
     mass, cx, cy, cz = mass_com[0], mass_com[1], mass_com[2], mass_com[3]
-    gamma, k_pe, eps0, a_f, f_len, pe_denom = (curve[0], curve[1], curve[2], curve[4],
-                                               curve[5], curve[6])
+    gamma, k_pe, eps0, a_f, f_len, pe_denom = (
+        curve[0],
+        curve[1],
+        curve[2],
+        curve[4],
+        curve[5],
+        curve[6],
+    )
     pe_scale = k_pe / eps0
     fv_c = (2.0 + 2.0 / a_f) / (f_len - 1.0)
     fv_cf = fv_c * f_len
@@ -240,9 +311,9 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
     Wd = np.empty(3)
     M = np.empty((3, 4))
     acc = np.empty(3)
-    y = np.empty((4, 6))          # stage states (q, qd)
-    ka = np.empty((4, 3))         # stage accelerations
-    S = np.empty(_NS * _MP)       # per-muscle values of the stage, row r at r * _MP
+    y = np.empty((4, 6))  # stage states (q, qd)
+    ka = np.empty((4, 3))  # stage accelerations
+    S = np.empty(_NS * _MP)  # per-muscle values of the stage, row r at r * _MP
     ibits = np.empty(m, np.int64)
     mbits = np.empty(m, np.int64)
     uniform = np.empty(3, np.bool_)
@@ -255,7 +326,7 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
     h6 = h / 6.0
     k_end = k1 + 1 if k1 == K else k1
     for k in range(k0, k_end):
-        now = k % N                                       # history slot of step k
+        now = k % N  # history slot of step k
         n_stages = 4 if k < K else 1
         for st in range(n_stages):
             if st == 0:
@@ -264,7 +335,7 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
                 t, a_src, a_row, ext_src = 2, a_ff, k + 1, ext
             else:
                 t, a_src, a_row, ext_src = 1, a_ff_half, k, ext_half
-            if st > 0:                                    # RK4 stage state
+            if st > 0:  # RK4 stage state
                 c = h if st == 3 else hh
                 for a_ in range(3):
                     y[st, a_] = y[0, a_] + c * (y[0, 3 + a_] if st == 1 else y[st - 1, 3 + a_])
@@ -286,7 +357,7 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
             R20 = -c1 * s2
             R21 = s1
             R22 = c1 * c2
-            w0 = c0 * qd1 - s0 * c1 * qd2                 # spatial angular velocity
+            w0 = c0 * qd1 - s0 * c1 * qd2  # spatial angular velocity
             w1 = s0 * qd1 + c0 * c1 * qd2
             w2 = qd0 + s1 * qd2
             # Muscle geometry and the curve arguments (spinestab.forward.engine._geometry, _forces;
@@ -299,7 +370,7 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
                 p1 = R10 * I0 + R11 * I1 + R12 * I2
                 p2 = R20 * I0 + R21 * I1 + R22 * I2
                 d0, d1, d2 = p0 - O0, p1 - O1, p2 - O2
-                Lj = np.sqrt(d0 ** 2 + d1 ** 2 + d2 ** 2)
+                Lj = np.sqrt(d0**2 + d1**2 + d2**2)
                 inv_L = 1.0 / Lj
                 n0 = (p1 * O2 - p2 * O1) * inv_L
                 n1 = (p2 * O0 - p0 * O2) * inv_L
@@ -308,7 +379,7 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
                 x = Lj * inv_l0 - 1.0
                 v = Ldot * P[_INV_VS * _MP + j]
                 vs = min(max(v, -1.0), 0.0)
-                lengthening = v > 0.0                     # one division for either branch
+                lengthening = v > 0.0  # one division for either branch
                 num = 1.0 + fv_cf * v if lengthening else 1.0 + vs
                 den = 1.0 + fv_c * v if lengthening else 1.0 - vs * inv_af
                 strain = (Lj - P[_SLACK * _MP + j]) * inv_l0
@@ -319,21 +390,26 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
                 S[_FL * _MP + j] = -x * x * inv_gamma
                 S[_EP * _MP + j] = pe_scale * max(strain, 0.0)
                 S[_ON * _MP + j] = 1.0 if strain > 0.0 else 0.0
-            _exp(S[_FL * _MP:_FL * _MP + m], ibits)       # f_L
-            _exp(S[_EP * _MP:_EP * _MP + m], ibits)       # exp(k_PE eps / eps0)
-            if first:                                     # spindle rate, paper eq. 3
-                _pow(S[_LD * _MP:_LD * _MP + m], _EXPONENT, S[_POW * _MP:_POW * _MP + m],
-                     ibits, mbits)
+            _exp(S[_FL * _MP : _FL * _MP + m], ibits)  # f_L
+            _exp(S[_EP * _MP : _EP * _MP + m], ibits)  # exp(k_PE eps / eps0)
+            if first:  # spindle rate, paper eq. 3
+                _pow(
+                    S[_LD * _MP : _LD * _MP + m],
+                    _EXPONENT,
+                    S[_POW * _MP : _POW * _MP + m],
+                    ibits,
+                    mbits,
+                )
                 for j in range(m):
                     stretch = S[_L * _MP + j] - l_d[k, j]
                     Ldot = S[_LD * _MP + j]
-                    f = S[_POW * _MP + j] if Ldot >= _TINY else 0.0   # below: < 1e-92
+                    f = S[_POW * _MP + j] if Ldot >= _TINY else 0.0  # below: < 1e-92
                     f = max(f, _STATIC) if continuous else f
                     f = f if Ldot > 0.0 else _STATIC
                     buf[i, now, j] = gain[i, j] * stretch * f if stretch > 0.0 else 0.0
-            if st != 2:                                   # delayed feedback (stage 2 = stage 1)
-                if uniform[t]:                            # one tap: rows of the history
-                    slot = now + tap_offset[t, i, 0]      # (k + j) mod N, as 0 >= j > -N
+            if st != 2:  # delayed feedback (stage 2 = stage 1)
+                if uniform[t]:  # one tap: rows of the history
+                    slot = now + tap_offset[t, i, 0]  # (k + j) mod N, as 0 >= j > -N
                     slot = slot + N if slot < 0 else slot
                     nxt = slot + 1 if slot + 1 < N else 0
                     wt = tap_weight[t, i, 0]
@@ -354,7 +430,7 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
                         a_fb = rate_to_act[i, j] * delayed
                         S[_FB * _MP + j] = a_fb
                         S[_ACT * _MP + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
-            for j in range(m):                            # tensions, paper eq. 2
+            for j in range(m):  # tensions, paper eq. 2
                 f_max = P[_FMAX * _MP + j]
                 fp = (S[_EP * _MP + j] - 1.0) / pe_denom
                 fp = fp if S[_ON * _MP + j] != 0.0 else 0.0
@@ -363,17 +439,20 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
                 S[_ACTIVE * _MP + j] = a_j
                 S[_PASSIVE * _MP + j] = p_j
                 S[_F * _MP + j] = a_j + p_j
-            tau0, tau1, tau2 = _moment(S, m)              # muscle moment, S
+            tau0, tau1, tau2 = _moment(S, m)  # muscle moment, S
             if first:
-                for j in range(m):                        # as np.maximum: NaN propagates
+                for j in range(m):  # as np.maximum: NaN propagates
                     pk = peak[i, j]
                     a_fb = S[_FB * _MP + j]
                     peak[i, j] = pk if (pk >= a_fb or pk != pk) else a_fb
             # Applied moment in T: muscles (R^T tau_S), planned external, perturbation.
             pm0 = pm1 = pm2 = 0.0
             if k < K:
-                v0, v1, v2 = (pulse[i, k] * direction[i, 0], pulse[i, k] * direction[i, 1],
-                              pulse[i, k] * direction[i, 2])
+                v0, v1, v2 = (
+                    pulse[i, k] * direction[i, 0],
+                    pulse[i, k] * direction[i, 1],
+                    pulse[i, k] * direction[i, 2],
+                )
                 if body_frame:
                     pm0, pm1, pm2 = v0, v1, v2
                 else:
@@ -384,7 +463,7 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
             mom1 = (R01 * tau0 + R11 * tau1 + R21 * tau2) + (ext_src[a_row, 1] + pm1)
             mom2 = (R02 * tau0 + R12 * tau1 + R22 * tau2) + (ext_src[a_row, 2] + pm2)
             # Euler's equation (spinestab.mechanics.dynamics.generalised_acceleration).
-            E00, E01 = -s2 * c1, c2                       # E(q): W = E qdot
+            E00, E01 = -s2 * c1, c2  # E(q): W = E qdot
             E10, E12 = s1, 1.0
             E20, E21 = c1 * c2, s2
             W0 = E00 * qd0 + E01 * qd1
@@ -416,7 +495,7 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
                     out_qdd[i, rec_i, a_] = acc[a_]
                 out_pert[i, rec_i, 0], out_pert[i, rec_i, 1], out_pert[i, rec_i, 2] = pm0, pm1, pm2
             if do_rec:
-                pull0 = pull1 = pull2 = 0.0               # muscle pull, S
+                pull0 = pull1 = pull2 = 0.0  # muscle pull, S
                 for j in range(m):
                     rec_r[i, rec_i, j] = buf[i, now, j]
                     rec_fb[i, rec_i, j] = S[_FB * _MP + j]
@@ -441,7 +520,7 @@ def _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, 
                 rec_load[i, rec_i, 0] = mass * (ac0 - g0) - u0
                 rec_load[i, rec_i, 1] = mass * (ac1 - g1) - u1
                 rec_load[i, rec_i, 2] = mass * (ac2 - g2) - u2
-        if k < K:                                         # RK4 update
+        if k < K:  # RK4 update
             for a_ in range(3):
                 dq = y[0, 3 + a_] + 2.0 * y[1, 3 + a_] + 2.0 * y[2, 3 + a_] + y[3, 3 + a_]
                 dqd = ka[0, a_] + 2.0 * ka[1, a_] + 2.0 * ka[2, a_] + ka[3, a_]
@@ -471,32 +550,186 @@ def _table(origin, insertion, f_max, l_opt, l_slack, v_max):
 
 
 @njit(cache=True, error_model="numpy")
-def integrate_serial(k0, k1, h, stride, origin, insertion, f_max, l_opt, l_slack, curve,
-                     mass_com, inertia, gravity_S, a_ff, a_ff_half, ext, ext_half, l_d, gain,
-                     rate_to_act, tap_offset, tap_weight, continuous, pulse, direction,
-                     body_frame, q, qd, buf, peak, record, out_q, out_qd, out_qdd, out_pert,
-                     rec_r, rec_fb, rec_a, rec_active, rec_passive, rec_pull, rec_load):
+def integrate_serial(
+    k0,
+    k1,
+    h,
+    stride,
+    origin,
+    insertion,
+    f_max,
+    l_opt,
+    l_slack,
+    curve,
+    mass_com,
+    inertia,
+    gravity_S,
+    a_ff,
+    a_ff_half,
+    ext,
+    ext_half,
+    l_d,
+    gain,
+    rate_to_act,
+    tap_offset,
+    tap_weight,
+    continuous,
+    pulse,
+    direction,
+    body_frame,
+    q,
+    qd,
+    buf,
+    peak,
+    record,
+    out_q,
+    out_qd,
+    out_qdd,
+    out_pert,
+    rec_r,
+    rec_fb,
+    rec_a,
+    rec_active,
+    rec_passive,
+    rec_pull,
+    rec_load,
+):
     """Steps ``[k0, k1)`` of every run, one run after another (arguments: module docstring)."""
-    P = _table(origin, insertion, f_max, l_opt, l_slack, curve[3])   # shared by the runs
+    P = _table(origin, insertion, f_max, l_opt, l_slack, curve[3])  # shared by the runs
     m = l_opt.shape[0]
     for i in range(gain.shape[0]):
-        _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, a_ff_half,
-             ext, ext_half, l_d, gain, rate_to_act, tap_offset, tap_weight, continuous, pulse,
-             direction, body_frame, q, qd, buf, peak, record, out_q, out_qd, out_qdd, out_pert,
-             rec_r, rec_fb, rec_a, rec_active, rec_passive, rec_pull, rec_load)
+        _run(
+            i,
+            k0,
+            k1,
+            h,
+            stride,
+            P,
+            m,
+            curve,
+            mass_com,
+            inertia,
+            gravity_S,
+            a_ff,
+            a_ff_half,
+            ext,
+            ext_half,
+            l_d,
+            gain,
+            rate_to_act,
+            tap_offset,
+            tap_weight,
+            continuous,
+            pulse,
+            direction,
+            body_frame,
+            q,
+            qd,
+            buf,
+            peak,
+            record,
+            out_q,
+            out_qd,
+            out_qdd,
+            out_pert,
+            rec_r,
+            rec_fb,
+            rec_a,
+            rec_active,
+            rec_passive,
+            rec_pull,
+            rec_load,
+        )
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def integrate_parallel(k0, k1, h, stride, origin, insertion, f_max, l_opt, l_slack, curve,
-                       mass_com, inertia, gravity_S, a_ff, a_ff_half, ext, ext_half, l_d, gain,
-                       rate_to_act, tap_offset, tap_weight, continuous, pulse, direction,
-                       body_frame, q, qd, buf, peak, record, out_q, out_qd, out_qdd, out_pert,
-                       rec_r, rec_fb, rec_a, rec_active, rec_passive, rec_pull, rec_load):
+def integrate_parallel(
+    k0,
+    k1,
+    h,
+    stride,
+    origin,
+    insertion,
+    f_max,
+    l_opt,
+    l_slack,
+    curve,
+    mass_com,
+    inertia,
+    gravity_S,
+    a_ff,
+    a_ff_half,
+    ext,
+    ext_half,
+    l_d,
+    gain,
+    rate_to_act,
+    tap_offset,
+    tap_weight,
+    continuous,
+    pulse,
+    direction,
+    body_frame,
+    q,
+    qd,
+    buf,
+    peak,
+    record,
+    out_q,
+    out_qd,
+    out_qdd,
+    out_pert,
+    rec_r,
+    rec_fb,
+    rec_a,
+    rec_active,
+    rec_passive,
+    rec_pull,
+    rec_load,
+):
     """:func:`integrate_serial` with the runs spread over numba's threads."""
     P = _table(origin, insertion, f_max, l_opt, l_slack, curve[3])
     m = l_opt.shape[0]
     for i in prange(gain.shape[0]):
-        _run(i, k0, k1, h, stride, P, m, curve, mass_com, inertia, gravity_S, a_ff, a_ff_half,
-             ext, ext_half, l_d, gain, rate_to_act, tap_offset, tap_weight, continuous, pulse,
-             direction, body_frame, q, qd, buf, peak, record, out_q, out_qd, out_qdd, out_pert,
-             rec_r, rec_fb, rec_a, rec_active, rec_passive, rec_pull, rec_load)
+        _run(
+            i,
+            k0,
+            k1,
+            h,
+            stride,
+            P,
+            m,
+            curve,
+            mass_com,
+            inertia,
+            gravity_S,
+            a_ff,
+            a_ff_half,
+            ext,
+            ext_half,
+            l_d,
+            gain,
+            rate_to_act,
+            tap_offset,
+            tap_weight,
+            continuous,
+            pulse,
+            direction,
+            body_frame,
+            q,
+            qd,
+            buf,
+            peak,
+            record,
+            out_q,
+            out_qd,
+            out_qdd,
+            out_pert,
+            rec_r,
+            rec_fb,
+            rec_a,
+            rec_active,
+            rec_passive,
+            rec_pull,
+            rec_load,
+        )

@@ -58,7 +58,9 @@ class Perturbation:
     def __post_init__(self):
         d = np.array(self.direction, dtype=float).reshape(-1)
         if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) == 0:
-            raise ValueError(f"perturbation direction must be a non-zero 3-vector, got {self.direction!r}")
+            raise ValueError(
+                f"perturbation direction must be a non-zero 3-vector, got {self.direction!r}"
+            )
         d = d / np.linalg.norm(d)
         d.setflags(write=False)
         object.__setattr__(self, "direction", d)
@@ -74,21 +76,30 @@ class Perturbation:
             raise ValueError(f"perturbation duration must be > 0 s, got {self.duration!r}")
 
     @classmethod
-    def paper(cls) -> "Perturbation":
+    def paper(cls) -> Perturbation:
         """The paper's 30 N·m flexion pulse at 0.15 s for 0.07 s (rectangular, body frame)."""
         return cls(magnitude=30.0)
 
     @property
     def impulse(self) -> float:
         """Time integral of the moment magnitude. [N·m·s]"""
-        return float(self.magnitude * step_average(self.shape, self.onset, self.duration,
-                                                   self.onset, self.onset + self.duration)
-                     * self.duration)
+        return float(
+            self.magnitude
+            * step_average(
+                self.shape, self.onset, self.duration, self.onset, self.onset + self.duration
+            )
+            * self.duration
+        )
 
     def moment(self, t) -> np.ndarray:
         """Moment at times ``t`` (shape (n,)), components in ``frame``, shape (n, 3). [N·m]"""
-        return self.magnitude * shape_value(self.shape, self.onset, self.duration,
-                                            np.asarray(t, dtype=float))[:, None] * self.direction
+        return (
+            self.magnitude
+            * shape_value(self.shape, self.onset, self.duration, np.asarray(t, dtype=float))[
+                :, None
+            ]
+            * self.direction
+        )
 
 
 def shape_value(shape: str, onset, duration, t) -> np.ndarray:

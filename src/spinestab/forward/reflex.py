@@ -55,8 +55,8 @@ overshoot from ``g`` of about 400 (paper: above 450). Only ``g c`` matters, so t
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 
@@ -144,11 +144,16 @@ class ReflexGains:
         return self.gain * self.activation_per_rate
 
 
-def reflex_gains(model: Model, *, gain: float = 0.0,
-                 activation_per_rate: float = ACTIVATION_PER_RATE, delay: float = PAPER_DELAY,
-                 groups: Mapping[str, Mapping[str, float]] | None = None,
-                 muscles: Mapping[str, Mapping[str, float]] | None = None,
-                 continuous: bool = False) -> ReflexGains:
+def reflex_gains(
+    model: Model,
+    *,
+    gain: float = 0.0,
+    activation_per_rate: float = ACTIVATION_PER_RATE,
+    delay: float = PAPER_DELAY,
+    groups: Mapping[str, Mapping[str, float]] | None = None,
+    muscles: Mapping[str, Mapping[str, float]] | None = None,
+    continuous: bool = False,
+) -> ReflexGains:
     """Reflex parameters for every muscle: global values, then group, then muscle overrides.
 
     Parameters
@@ -166,15 +171,19 @@ def reflex_gains(model: Model, *, gain: float = 0.0,
     >>> reflex_gains(model, gain=300.0, groups={"RA": {"gain": 0.0}})  # doctest: +SKIP
     """
     n = model.n_muscles
-    values = {"gain": np.full(n, float(gain)),
-              "activation_per_rate": np.full(n, float(activation_per_rate)),
-              "delay": np.full(n, float(delay))}
+    values = {
+        "gain": np.full(n, float(gain)),
+        "activation_per_rate": np.full(n, float(activation_per_rate)),
+        "delay": np.full(n, float(delay)),
+    }
     for kind, table in (("group", groups or {}), ("muscle", muscles or {})):
         for key, overrides in table.items():
             unknown = set(overrides) - set(_FIELDS)
             if unknown:
-                raise ValueError(f"reflex {kind} {key!r}: unknown keys {sorted(unknown)}; "
-                                 f"allowed: {', '.join(_FIELDS)}")
+                raise ValueError(
+                    f"reflex {kind} {key!r}: unknown keys {sorted(unknown)}; "
+                    f"allowed: {', '.join(_FIELDS)}"
+                )
             if kind == "group":
                 mask = model.group_mask(key)
             else:
@@ -227,8 +236,10 @@ def delay_taps(delay, step: float, theta: float) -> DelayTaps:
     # snapped, so that the exact-delay path (w = 0) is taken.
     lag = np.where(np.abs(lag - whole) < 1e-9, whole, lag)
     if np.any(lag < theta - 1e-12):
-        raise ValueError(f"reflex delay must be at least one integration step ({step:g} s), "
-                         f"got min {float(np.min(delay)):g} s")
+        raise ValueError(
+            f"reflex delay must be at least one integration step ({step:g} s), "
+            f"got min {float(np.min(delay)):g} s"
+        )
     s = theta - lag
     j = np.floor(s)
     w = s - j

@@ -48,16 +48,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from spinestab.forward.engine import (
+    ENGINES,
+    _Batch,
+    _engine,
+    _integrate,
+    _integrate_numba,
+    _plant,
+    _Schedule,
+)
+from spinestab.forward.measures import error_measures, measures_in_degrees
+from spinestab.forward.perturbation import Perturbation
+from spinestab.forward.reflex import ReflexGains, no_reflex
 from spinestab.mechanics import dynamics
 from spinestab.mechanics.kinematics import muscle_geometry
 from spinestab.mechanics.model import Model
-from spinestab.forward.perturbation import Perturbation
-from spinestab.forward.reflex import ReflexGains, no_reflex
 from spinestab.optimize.static import StaticOptimizationResult
-from spinestab.forward.measures import error_measures, measures_in_degrees
-from spinestab.forward.engine import (
-    ENGINES, _Batch, _Schedule, _engine, _integrate, _integrate_numba, _plant,
-)
 
 __all__ = ["ENGINES", "INTERPOLATIONS", "SimulationResult", "simulate", "simulate_moment"]
 
@@ -67,21 +73,24 @@ INTERPOLATIONS = ("linear", "zoh")
 # Schedules (inputs on the fine time grid) and the public entry points.
 # --------------------------------------------------------------------------------------
 
+
 def _uniform_step(time: np.ndarray) -> float:
     if time.size < 2:
         raise ValueError(f"the motion needs at least 2 samples, got {time.size}")
     dt = np.diff(time)
     if not np.allclose(dt, dt[0], rtol=1e-9, atol=1e-12):
         k = int(np.argmax(np.abs(dt - dt[0])))
-        raise ValueError(f"forward simulation needs uniformly sampled motion; interval {k} is "
-                         f"{dt[k]!r} s, the first {dt[0]!r} s")
+        raise ValueError(
+            f"forward simulation needs uniformly sampled motion; interval {k} is "
+            f"{dt[k]!r} s, the first {dt[0]!r} s"
+        )
     return float(dt[0])
 
 
 def _resample(samples: np.ndarray, substeps: int, interpolation: str):
     """Values at the fine step points (K + 1) and mid-steps (K) from samples (n, ...)."""
     n = samples.shape[0]
-    x_pts = np.arange((n - 1) * substeps + 1) / substeps       # sample units
+    x_pts = np.arange((n - 1) * substeps + 1) / substeps  # sample units
     x_mid = (np.arange((n - 1) * substeps) + 0.5) / substeps
 
     def at(x):
@@ -91,6 +100,7 @@ def _resample(samples: np.ndarray, substeps: int, interpolation: str):
         i = np.minimum(i, n - 2)
         w = (x - i).reshape((-1,) + (1,) * (samples.ndim - 1))
         return (1.0 - w) * samples[i] + w * samples[i + 1]
+
     return at(x_pts), at(x_mid)
 
 
@@ -105,16 +115,24 @@ def _hermite_positions(q, qd, dt: float, substeps: int) -> np.ndarray:
     return h00 * q[i] + h10 * dt * qd[i] + h01 * q[i + 1] + h11 * dt * qd[i + 1]
 
 
-def _schedule(model: Model, feedforward: StaticOptimizationResult, substeps: int,
-              interpolation: str) -> _Schedule:
+def _schedule(
+    model: Model, feedforward: StaticOptimizationResult, substeps: int, interpolation: str
+) -> _Schedule:
     if not isinstance(feedforward, StaticOptimizationResult):
-        hint = (" (for a stability-constrained result pass its .stable or .plain)"
-                if hasattr(feedforward, "stable") else "")
-        raise TypeError(f"feedforward must be a StaticOptimizationResult, got "
-                        f"{type(feedforward).__name__}{hint}")
+        hint = (
+            " (for a stability-constrained result pass its .stable or .plain)"
+            if hasattr(feedforward, "stable")
+            else ""
+        )
+        raise TypeError(
+            f"feedforward must be a StaticOptimizationResult, got "
+            f"{type(feedforward).__name__}{hint}"
+        )
     if feedforward.activation.shape[1] != model.n_muscles:
-        raise ValueError(f"feedforward has {feedforward.activation.shape[1]} muscles, the model "
-                         f"{model.n_muscles}")
+        raise ValueError(
+            f"feedforward has {feedforward.activation.shape[1]} muscles, the model "
+            f"{model.n_muscles}"
+        )
     if not (isinstance(substeps, (int, np.integer)) and substeps >= 1):
         raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
     if interpolation not in INTERPOLATIONS:
@@ -127,28 +145,48 @@ def _schedule(model: Model, feedforward: StaticOptimizationResult, substeps: int
         l_d = np.asarray(feedforward.frames.geometry.length)
     else:
         q_fine = _hermite_positions(motion.q, motion.qd, dt, substeps)
-        l_d = muscle_geometry(model.muscles.origin_S, model.muscles.insertion_T, q_fine,
-                              second_derivatives=False).length
-    return _Schedule(h=dt / substeps, record_stride=substeps, a_ff=a_pts, a_ff_half=a_mid,
-                     ext=e_pts, ext_half=e_mid, l_d=l_d, q0=motion.q[0].copy(),
-                     qd0=motion.qd[0].copy())
+        l_d = muscle_geometry(
+            model.muscles.origin_S, model.muscles.insertion_T, q_fine, second_derivatives=False
+        ).length
+    return _Schedule(
+        h=dt / substeps,
+        record_stride=substeps,
+        a_ff=a_pts,
+        a_ff_half=a_mid,
+        ext=e_pts,
+        ext_half=e_mid,
+        l_d=l_d,
+        q0=motion.q[0].copy(),
+        qd0=motion.qd[0].copy(),
+    )
 
 
-def _single_batch(model: Model, reflex: ReflexGains | None, perturbation: Perturbation | None) -> _Batch:
+def _single_batch(
+    model: Model, reflex: ReflexGains | None, perturbation: Perturbation | None
+) -> _Batch:
     reflex = no_reflex(model) if reflex is None else reflex
     if not isinstance(reflex, ReflexGains):
-        raise TypeError(f"reflex must be ReflexGains (see spinestab.forward.reflex.reflex_gains), got "
-                        f"{type(reflex).__name__}")
+        raise TypeError(
+            f"reflex must be ReflexGains (see spinestab.forward.reflex.reflex_gains), got "
+            f"{type(reflex).__name__}"
+        )
     if reflex.gain.shape != (model.n_muscles,):
         raise ValueError(f"reflex has {reflex.gain.shape[0]} muscles, the model {model.n_muscles}")
     p = Perturbation(magnitude=0.0) if perturbation is None else perturbation
     if not isinstance(p, Perturbation):
         raise TypeError(f"perturbation must be a Perturbation, got {type(p).__name__}")
-    return _Batch(gain=reflex.gain[None], activation_per_rate=reflex.activation_per_rate[None],
-                  delay=reflex.delay[None], continuous=reflex.continuous,
-                  pert_magnitude=np.array([p.magnitude]), pert_onset=np.array([p.onset]),
-                  pert_duration=np.array([p.duration]), pert_direction=p.direction[None],
-                  pert_shape=p.shape, pert_frame=p.frame)
+    return _Batch(
+        gain=reflex.gain[None],
+        activation_per_rate=reflex.activation_per_rate[None],
+        delay=reflex.delay[None],
+        continuous=reflex.continuous,
+        pert_magnitude=np.array([p.magnitude]),
+        pert_onset=np.array([p.onset]),
+        pert_duration=np.array([p.duration]),
+        pert_direction=p.direction[None],
+        pert_shape=p.shape,
+        pert_frame=p.frame,
+    )
 
 
 @dataclass(frozen=True)
@@ -199,8 +237,10 @@ class SimulationResult:
 
     def measures(self) -> dict[str, float]:
         """:func:`error_measures` of this run, SI (rad, rad/s)."""
-        return {k: float(v) for k, v in
-                error_measures(self.time, self.position_error, self.velocity_error).items()}
+        return {
+            k: float(v)
+            for k, v in error_measures(self.time, self.position_error, self.velocity_error).items()
+        }
 
     def measures_deg(self) -> dict[str, float]:
         """The same measures in degrees and degrees per second (for reports)."""
@@ -233,14 +273,21 @@ def _joint_load(model: Model, q, qd, qdd, rec: dict) -> dynamics.JointLoad:
     if "reaction_T" not in rec:
         return dynamics.joint_load(model.body, q, qd, qdd, rec["pull_T"])
     reaction = rec["reaction_T"]
-    return dynamics.JointLoad(compression=reaction[:, 1], shear_anterior=-reaction[:, 0],
-                              shear_right=-reaction[:, 2])
+    return dynamics.JointLoad(
+        compression=reaction[:, 1], shear_anterior=-reaction[:, 0], shear_right=-reaction[:, 2]
+    )
 
 
-def simulate(model: Model, feedforward: StaticOptimizationResult, *,
-             reflex: ReflexGains | None = None, perturbation: Perturbation | None = None,
-             substeps: int = 1, interpolation: str = "linear",
-             engine: str | None = None) -> SimulationResult:
+def simulate(
+    model: Model,
+    feedforward: StaticOptimizationResult,
+    *,
+    reflex: ReflexGains | None = None,
+    perturbation: Perturbation | None = None,
+    substeps: int = 1,
+    interpolation: str = "linear",
+    engine: str | None = None,
+) -> SimulationResult:
     """Forward-simulate the feed-forward activations with delayed spindle feedback.
 
     Parameters
@@ -272,16 +319,28 @@ def simulate(model: Model, feedforward: StaticOptimizationResult, *,
     q, qd, qdd = traj.q[0], traj.qd[0], traj.qdd[0]
     force = rec["active_force"] + rec["passive_force"]
     return SimulationResult(
-        model=model, reflex=no_reflex(model) if reflex is None else reflex,
-        perturbation=perturbation, step=sched.h, time=np.array(motion.time), q=q, qd=qd, qdd=qdd,
-        desired_q=np.array(motion.q), desired_qd=np.array(motion.qd),
-        position_error=q - motion.q, velocity_error=qd - motion.qd,
+        model=model,
+        reflex=no_reflex(model) if reflex is None else reflex,
+        perturbation=perturbation,
+        step=sched.h,
+        time=np.array(motion.time),
+        q=q,
+        qd=qd,
+        qdd=qdd,
+        desired_q=np.array(motion.q),
+        desired_qd=np.array(motion.qd),
+        position_error=q - motion.q,
+        velocity_error=qd - motion.qd,
         feedforward_activation=np.array(feedforward.activation),
-        spindle_rate=rec["spindle_rate"], feedback_activation=rec["feedback_activation"],
-        activation=rec["activation"], active_force=rec["active_force"],
-        passive_force=rec["passive_force"], force=force,
+        spindle_rate=rec["spindle_rate"],
+        feedback_activation=rec["feedback_activation"],
+        activation=rec["activation"],
+        active_force=rec["active_force"],
+        passive_force=rec["passive_force"],
+        force=force,
         perturbation_moment=traj.pert_moment_T[0],
-        joint_load=_joint_load(model, q, qd, qdd, rec))
+        joint_load=_joint_load(model, q, qd, qdd, rec),
+    )
 
 
 def simulate_moment(model: Model, motion, moment, *, substeps: int = 1):
@@ -307,16 +366,17 @@ def simulate_moment(model: Model, motion, moment, *, substeps: int = 1):
 
     def f(q, qd, tau):
         return dynamics.generalised_acceleration(body, q, qd, tau)
+
     q, qd = motion.q[:1].copy(), motion.qd[:1].copy()
     out_q, out_qd = [q[0]], [qd[0]]
     for k in range(m_mid.shape[0]):
-        a1 = f(q, qd, m_pts[k:k + 1])
+        a1 = f(q, qd, m_pts[k : k + 1])
         q2, qd2 = q + 0.5 * h * qd, qd + 0.5 * h * a1
-        a2 = f(q2, qd2, m_mid[k:k + 1])
+        a2 = f(q2, qd2, m_mid[k : k + 1])
         q3, qd3 = q + 0.5 * h * qd2, qd + 0.5 * h * a2
-        a3 = f(q3, qd3, m_mid[k:k + 1])
+        a3 = f(q3, qd3, m_mid[k : k + 1])
         q4, qd4 = q + h * qd3, qd + h * a3
-        a4 = f(q4, qd4, m_pts[k + 1:k + 2])
+        a4 = f(q4, qd4, m_pts[k + 1 : k + 2])
         q = q + (h / 6.0) * (qd + 2.0 * qd2 + 2.0 * qd3 + qd4)
         qd = qd + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
         if (k + 1) % substeps == 0:

@@ -19,25 +19,34 @@ from __future__ import annotations
 
 import itertools
 import threading
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 
-from spinestab.mechanics.model import Model
+from spinestab.forward.engine import _Batch, _engine, _integrate, _integrate_numba, _plant
+from spinestab.forward.measures import error_measures
 from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import (
-    ACTIVATION_PER_RATE, PAPER_DELAY, PAPER_GAIN, ReflexGains, reflex_gains,
+    ACTIVATION_PER_RATE,
+    PAPER_DELAY,
+    PAPER_GAIN,
+    ReflexGains,
+    reflex_gains,
 )
-from spinestab.forward.engine import _Batch, _engine, _integrate, _integrate_numba, _plant
 from spinestab.forward.simulate import _schedule
-from spinestab.forward.measures import error_measures
+from spinestab.mechanics.model import Model
 from spinestab.optimize.static import StaticOptimizationResult
 
 #: Names of the swept parameter columns, in table order (all SI: -, s, N·m, s, s).
-PARAMETERS = ("gain", "delay", "perturbation_magnitude", "perturbation_onset",
-              "perturbation_duration")
+PARAMETERS = (
+    "gain",
+    "delay",
+    "perturbation_magnitude",
+    "perturbation_onset",
+    "perturbation_duration",
+)
 
 
 @dataclass(frozen=True)
@@ -70,8 +79,10 @@ class SweepResult:
     def group_peak_feedback(self) -> dict[str, np.ndarray]:
         """Largest peak feedback activation over the muscles of each group, (B,) per group."""
         groups = np.array(self.muscle_groups)
-        return {g: self.peak_feedback_activation[:, groups == g].max(axis=1)
-                for g in dict.fromkeys(self.muscle_groups)}
+        return {
+            g: self.peak_feedback_activation[:, groups == g].max(axis=1)
+            for g in dict.fromkeys(self.muscle_groups)
+        }
 
     def table(self) -> dict[str, np.ndarray]:
         """All columns: parameters, measures, ``peak_feedback_<group>``; each (B,)."""
@@ -90,28 +101,42 @@ def _columns(values: dict[str, Sequence[float]], grid: bool) -> dict[str, np.nda
     for name, v in values.items():
         arr = np.atleast_1d(np.asarray(v, dtype=float))
         if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)):
-            raise ValueError(f"sweep {name}: give a non-empty 1-D list of finite numbers, got {v!r}")
+            raise ValueError(
+                f"sweep {name}: give a non-empty 1-D list of finite numbers, got {v!r}"
+            )
         arrays[name] = arr
     if grid:
         rows = list(itertools.product(*arrays.values()))
         return {name: np.array([r[i] for r in rows]) for i, name in enumerate(arrays)}
     sizes = {name: a.size for name, a in arrays.items() if a.size != 1}
     if len(set(sizes.values())) > 1:
-        raise ValueError(f"sweep with grid=False: columns must have one common length (or 1), got {sizes}")
+        raise ValueError(
+            f"sweep with grid=False: columns must have one common length (or 1), got {sizes}"
+        )
     n = max([a.size for a in arrays.values()])
     return {name: np.broadcast_to(a, (n,)).copy() for name, a in arrays.items()}
 
 
-def sweep(model: Model, feedforward: StaticOptimizationResult, *,
-          gain: Sequence[float] = (PAPER_GAIN,), delay: Sequence[float] = (PAPER_DELAY,),
-          perturbation_magnitude: Sequence[float] | None = None,
-          perturbation_onset: Sequence[float] | None = None,
-          perturbation_duration: Sequence[float] | None = None,
-          perturbation: Perturbation | None = None, reflex: ReflexGains | None = None,
-          grid: bool = True, substeps: int = 1, interpolation: str = "linear",
-          chunk_size: int = 250, workers: int = 1, keep_trajectories: bool = False,
-          progress: Callable[[int, int], None] | None = None,
-          engine: str | None = None) -> SweepResult:
+def sweep(
+    model: Model,
+    feedforward: StaticOptimizationResult,
+    *,
+    gain: Sequence[float] = (PAPER_GAIN,),
+    delay: Sequence[float] = (PAPER_DELAY,),
+    perturbation_magnitude: Sequence[float] | None = None,
+    perturbation_onset: Sequence[float] | None = None,
+    perturbation_duration: Sequence[float] | None = None,
+    perturbation: Perturbation | None = None,
+    reflex: ReflexGains | None = None,
+    grid: bool = True,
+    substeps: int = 1,
+    interpolation: str = "linear",
+    chunk_size: int = 250,
+    workers: int = 1,
+    keep_trajectories: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+    engine: str | None = None,
+) -> SweepResult:
     """Forward simulations for many reflex and perturbation parameter sets at once.
 
     Parameters
@@ -143,21 +168,41 @@ def sweep(model: Model, feedforward: StaticOptimizationResult, *,
     SweepResult
     """
     template = Perturbation.paper() if perturbation is None else perturbation
-    base = reflex_gains(model, gain=1.0, activation_per_rate=ACTIVATION_PER_RATE) if reflex is None else reflex
+    base = (
+        reflex_gains(model, gain=1.0, activation_per_rate=ACTIVATION_PER_RATE)
+        if reflex is None
+        else reflex
+    )
     for name, val in (("chunk_size", chunk_size), ("workers", workers)):
         if not (isinstance(val, (int, np.integer)) and val >= 1):
             raise ValueError(f"{name} must be an integer >= 1, got {val!r}")
-    cols = _columns({
-        "gain": gain, "delay": delay,
-        "perturbation_magnitude": [template.magnitude] if perturbation_magnitude is None else perturbation_magnitude,
-        "perturbation_onset": [template.onset] if perturbation_onset is None else perturbation_onset,
-        "perturbation_duration": [template.duration] if perturbation_duration is None else perturbation_duration,
-    }, grid)
-    for name, lo, strict in (("gain", 0.0, False), ("delay", 0.0, True),
-                             ("perturbation_magnitude", 0.0, False), ("perturbation_duration", 0.0, True)):
+    cols = _columns(
+        {
+            "gain": gain,
+            "delay": delay,
+            "perturbation_magnitude": [template.magnitude]
+            if perturbation_magnitude is None
+            else perturbation_magnitude,
+            "perturbation_onset": [template.onset]
+            if perturbation_onset is None
+            else perturbation_onset,
+            "perturbation_duration": [template.duration]
+            if perturbation_duration is None
+            else perturbation_duration,
+        },
+        grid,
+    )
+    for name, lo, strict in (
+        ("gain", 0.0, False),
+        ("delay", 0.0, True),
+        ("perturbation_magnitude", 0.0, False),
+        ("perturbation_duration", 0.0, True),
+    ):
         bad = (cols[name] <= lo) if strict else (cols[name] < lo)
         if np.any(bad):
-            raise ValueError(f"sweep {name} must be {'>' if strict else '>='} {lo}, got {cols[name][bad][0]!r}")
+            raise ValueError(
+                f"sweep {name} must be {'>' if strict else '>='} {lo}, got {cols[name][bad][0]!r}"
+            )
     engine = _engine(engine)
     sched = _schedule(model, feedforward, substeps, interpolation)
     plant = _plant(model)
@@ -172,12 +217,17 @@ def sweep(model: Model, feedforward: StaticOptimizationResult, *,
         sl = slice(start, min(start + chunk_size, total_runs))
         b = sl.stop - sl.start
         batch = _Batch(
-            gain=cols["gain"][sl, None] * base.gain, activation_per_rate=np.broadcast_to(base.activation_per_rate, (b, m)),
-            delay=np.broadcast_to(cols["delay"][sl, None], (b, m)), continuous=base.continuous,
-            pert_magnitude=cols["perturbation_magnitude"][sl], pert_onset=cols["perturbation_onset"][sl],
+            gain=cols["gain"][sl, None] * base.gain,
+            activation_per_rate=np.broadcast_to(base.activation_per_rate, (b, m)),
+            delay=np.broadcast_to(cols["delay"][sl, None], (b, m)),
+            continuous=base.continuous,
+            pert_magnitude=cols["perturbation_magnitude"][sl],
+            pert_onset=cols["perturbation_onset"][sl],
             pert_duration=cols["perturbation_duration"][sl],
-            pert_direction=np.broadcast_to(template.direction, (b, 3)), pert_shape=template.shape,
-            pert_frame=template.frame)
+            pert_direction=np.broadcast_to(template.direction, (b, 3)),
+            pert_shape=template.shape,
+            pert_frame=template.frame,
+        )
         step_cb = None
         if progress is not None:
             last = [0]
@@ -187,9 +237,11 @@ def sweep(model: Model, feedforward: StaticOptimizationResult, *,
                     done[0] += b * (k - last[0])
                     last[0] = k
                     progress(done[0], total_runs * K)
+
         if engine == "numba":
-            traj = _integrate_numba(plant, sched, batch, record_muscles=False, progress=step_cb,
-                                    threads=workers)
+            traj = _integrate_numba(
+                plant, sched, batch, record_muscles=False, progress=step_cb, threads=workers
+            )
         else:
             traj = _integrate(plant, sched, batch, record_muscles=False, progress=step_cb)
         # Measures per chunk (row by row, so the same numbers): no (B, n, 3) temporaries
@@ -209,7 +261,13 @@ def sweep(model: Model, feedforward: StaticOptimizationResult, *,
     if keep_trajectories:
         q = np.concatenate([p[2][0] for p in parts])
         qd = np.concatenate([p[2][1] for p in parts])
-    return SweepResult(parameters=cols, measures=measures,
-                       peak_feedback_activation=np.concatenate([p[1] for p in parts]),
-                       muscle_names=model.muscles.names, muscle_groups=model.muscles.groups,
-                       time=np.array(motion.time), q=q, qd=qd)
+    return SweepResult(
+        parameters=cols,
+        measures=measures,
+        peak_feedback_activation=np.concatenate([p[1] for p in parts]),
+        muscle_names=model.muscles.names,
+        muscle_groups=model.muscles.groups,
+        time=np.array(motion.time),
+        q=q,
+        qd=qd,
+    )

@@ -29,7 +29,9 @@ def atomic_directory(out_dir: str | os.PathLike, *, overwrite: bool = False):
     """
     out = Path(out_dir)
     if out.exists() and not overwrite:
-        raise InputError(f"output folder {str(out)!r} already exists (use --overwrite to replace it)")
+        raise InputError(
+            f"output folder {str(out)!r} already exists (use --overwrite to replace it)"
+        )
     if out.exists() and not out.is_dir():
         raise InputError(f"output path {str(out)!r} exists and is not a folder")
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -32,14 +32,27 @@ from spinestab.conventions import CM2_TO_M2
 from spinestab.errors import InputError
 from spinestab.io.bundled import bundled_path
 from spinestab.mechanics.model import (
-    Model, ModelSpec, MuscleParameters, MuscleSet, TrunkBody, build_model,
+    Model,
+    ModelSpec,
+    MuscleParameters,
+    MuscleSet,
+    TrunkBody,
+    build_model,
 )
 
 REQUIRED_COLUMNS = (
-    "name", "group", "side",
-    "origin_x_m", "origin_y_m", "origin_z_m",
-    "insertion_x_m", "insertion_y_m", "insertion_z_m",
-    "pcsa_cm2", "optimal_length_m", "passive_slack_length_m",
+    "name",
+    "group",
+    "side",
+    "origin_x_m",
+    "origin_y_m",
+    "origin_z_m",
+    "insertion_x_m",
+    "insertion_y_m",
+    "insertion_z_m",
+    "pcsa_cm2",
+    "optimal_length_m",
+    "passive_slack_length_m",
 )
 INFO_COLUMNS = ("upright_length_m", "fibre_optimal_length_m", "tendon_slack_length_m")
 _NUMERIC = REQUIRED_COLUMNS[3:]
@@ -65,12 +78,16 @@ def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
     header = reader.fieldnames or []
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:
-        raise InputError(f"{path}: missing column(s) {', '.join(missing)}; required: "
-                         f"{', '.join(REQUIRED_COLUMNS)}")
+        raise InputError(
+            f"{path}: missing column(s) {', '.join(missing)}; required: "
+            f"{', '.join(REQUIRED_COLUMNS)}"
+        )
     unknown = [c for c in header if c not in REQUIRED_COLUMNS + INFO_COLUMNS]
     if unknown:
-        raise InputError(f"{path}: unknown column(s) {', '.join(unknown)}; allowed: "
-                         f"{', '.join(REQUIRED_COLUMNS + INFO_COLUMNS)}")
+        raise InputError(
+            f"{path}: unknown column(s) {', '.join(unknown)}; allowed: "
+            f"{', '.join(REQUIRED_COLUMNS + INFO_COLUMNS)}"
+        )
     names, groups, sides, numbers = [], [], [], []
     for line_no, row in enumerate(reader, start=2):
         where = f"{path}, line {line_no}"
@@ -80,8 +97,10 @@ def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
         if not name:
             raise InputError(f"{where}, column 'name': empty name")
         if name in names:
-            raise InputError(f"{where}, column 'name': duplicate muscle name {name!r} "
-                             f"(first on line {names.index(name) + 2})")
+            raise InputError(
+                f"{where}, column 'name': duplicate muscle name {name!r} "
+                f"(first on line {names.index(name) + 2})"
+            )
         side = row["side"].strip()
         if side not in _SIDES:
             raise InputError(f"{where}, column 'side': {side!r} is not one of l, r")
@@ -98,8 +117,9 @@ def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
                 raise InputError(f"{where}, column {col!r}: must be > 0, got {raw!r}")
             values.append(value)
         if np.allclose(values[0:3], values[3:6], atol=1e-6, rtol=0):
-            raise InputError(f"{where}: muscle {name!r} has its origin equal to its insertion "
-                             f"({values[0:3]} m)")
+            raise InputError(
+                f"{where}: muscle {name!r} has its origin equal to its insertion ({values[0:3]} m)"
+            )
         names.append(name)
         groups.append(row["group"].strip())
         sides.append(side)
@@ -107,18 +127,32 @@ def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
     if not names:
         raise InputError(f"{path}: no muscle rows")
     arr = np.array(numbers)
-    return MuscleSet(names=tuple(names), groups=tuple(groups), sides=tuple(sides),
-                     origin_S=arr[:, 0:3], insertion_T=arr[:, 3:6], pcsa=arr[:, 6] * CM2_TO_M2,
-                     optimal_length=arr[:, 7], passive_slack_length=arr[:, 8])
+    return MuscleSet(
+        names=tuple(names),
+        groups=tuple(groups),
+        sides=tuple(sides),
+        origin_S=arr[:, 0:3],
+        insertion_T=arr[:, 3:6],
+        pcsa=arr[:, 6] * CM2_TO_M2,
+        optimal_length=arr[:, 7],
+        passive_slack_length=arr[:, 8],
+    )
 
 
-def load_model(path: str | os.PathLike | None = None, *, body: TrunkBody | None = None,
-               params: MuscleParameters | None = None) -> Model:
+def load_model(
+    path: str | os.PathLike | None = None,
+    *,
+    body: TrunkBody | None = None,
+    params: MuscleParameters | None = None,
+) -> Model:
     """Load a muscle table (default: the bundled 48-fascicle set) into a validated Model."""
     muscles = read_muscle_table(bundled_path(BUNDLED_MODEL) if path is None else path)
     try:
-        return build_model(ModelSpec(muscles=muscles, body=body or TrunkBody(),
-                                     params=params or MuscleParameters()))
+        return build_model(
+            ModelSpec(
+                muscles=muscles, body=body or TrunkBody(), params=params or MuscleParameters()
+            )
+        )
     except ValueError as exc:
         if isinstance(exc, InputError):
             raise
@@ -132,10 +166,15 @@ def write_muscle_table(model: Model, path: str | os.PathLike) -> None:
         w = csv.writer(fh)
         w.writerow(REQUIRED_COLUMNS)
         for i, name in enumerate(m.names):
-            w.writerow([name, m.groups[i], m.sides[i],
-                        *(repr(float(v)) for v in m.origin_S[i]),
-                        *(repr(float(v)) for v in m.insertion_T[i]),
-                        repr(float(m.pcsa[i] / CM2_TO_M2)), repr(float(m.optimal_length[i])),
-                        repr(float(m.passive_slack_length[i]))])
-
-
+            w.writerow(
+                [
+                    name,
+                    m.groups[i],
+                    m.sides[i],
+                    *(repr(float(v)) for v in m.origin_S[i]),
+                    *(repr(float(v)) for v in m.insertion_T[i]),
+                    repr(float(m.pcsa[i] / CM2_TO_M2)),
+                    repr(float(m.optimal_length[i])),
+                    repr(float(m.passive_slack_length[i])),
+                ]
+            )

@@ -33,20 +33,26 @@ def read_samples(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     allowed = (_SAMPLE_TIME, *_SAMPLE_ANGLES)
     unknown = [h for h in header if h not in allowed]
     if unknown or _SAMPLE_TIME not in header or len(set(header)) != len(header):
-        raise InputError(f"{path}: header {header!r} must be {_SAMPLE_TIME} plus any of "
-                         f"{', '.join(_SAMPLE_ANGLES)}, each once")
+        raise InputError(
+            f"{path}: header {header!r} must be {_SAMPLE_TIME} plus any of "
+            f"{', '.join(_SAMPLE_ANGLES)}, each once"
+        )
     data = np.zeros((len(rows) - 1, 4))
     for line_no, row in enumerate(rows[1:], start=2):
         if len(row) != len(header):
-            raise InputError(f"{path}, line {line_no}: expected {len(header)} fields, got {len(row)}")
+            raise InputError(
+                f"{path}, line {line_no}: expected {len(header)} fields, got {len(row)}"
+            )
         for col, raw in zip(header, row):
             try:
                 value = float(raw)
             except ValueError:
-                raise InputError(f"{path}, line {line_no}, column {col!r}: {raw.strip()!r} is "
-                                 "not a number") from None
+                raise InputError(
+                    f"{path}, line {line_no}, column {col!r}: {raw.strip()!r} is not a number"
+                ) from None
             if not math.isfinite(value):
-                raise InputError(f"{path}, line {line_no}, column {col!r}: {raw.strip()!r} is "
-                                 "not finite")
+                raise InputError(
+                    f"{path}, line {line_no}, column {col!r}: {raw.strip()!r} is not finite"
+                )
             data[line_no - 2, allowed.index(col)] = value
     return data[:, 0], data[:, 1:]

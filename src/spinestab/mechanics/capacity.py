@@ -52,11 +52,13 @@ def moment_capacity(model: Model, motion: Motion, direction_T) -> MomentCapacity
     e = np.asarray(direction_T, dtype=float)
     e = e / np.linalg.norm(e)
     frames = evaluate_motion(model, motion, second_derivatives=False)
-    arm = frames.moment_arm_body @ e                              # (n, m)
+    arm = frames.moment_arm_body @ e  # (n, m)
     active = frames.muscle.active_per_activation * arm
-    return MomentCapacity(active_max=np.clip(active, 0, None).sum(axis=1),
-                          active_min=np.clip(active, None, 0).sum(axis=1),
-                          passive=(frames.muscle.passive * arm).sum(axis=1))
+    return MomentCapacity(
+        active_max=np.clip(active, 0, None).sum(axis=1),
+        active_min=np.clip(active, None, 0).sum(axis=1),
+        passive=(frames.muscle.passive * arm).sum(axis=1),
+    )
 
 
 def static_postures(q) -> Motion:

@@ -17,15 +17,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab.mechanics import kinematics
 from spinestab.conventions import GRAVITY, GRAVITY_DIRECTION_S
+from spinestab.mechanics import kinematics
 from spinestab.mechanics.model import TrunkBody
 
 
 def gravity_moment(body: TrunkBody, q) -> np.ndarray:
     """Moment of gravity about L5-S1 in T, shape (n, 3). [N·m]"""
     R = kinematics.rotation(q)
-    g_T = np.einsum("nba,b->na", R, GRAVITY * GRAVITY_DIRECTION_S)   # R^T g_S
+    g_T = np.einsum("nba,b->na", R, GRAVITY * GRAVITY_DIRECTION_S)  # R^T g_S
     return body.mass * np.cross(body.com_T, g_T)
 
 
@@ -38,8 +38,9 @@ def body_acceleration(q, qd, qdd) -> np.ndarray:
     """Body angular acceleration Wdot = E qddot + Edot qdot, shape (n, 3). [rad/s^2]"""
     E = kinematics.angular_velocity_map(q)
     Ed = kinematics.angular_velocity_map_rate(q, qd)
-    return (np.einsum("nab,nb->na", E, np.atleast_2d(qdd))
-            + np.einsum("nab,nb->na", Ed, np.atleast_2d(qd)))
+    return np.einsum("nab,nb->na", E, np.atleast_2d(qdd)) + np.einsum(
+        "nab,nb->na", Ed, np.atleast_2d(qd)
+    )
 
 
 def required_muscle_moment(body: TrunkBody, q, qd, qdd, external_moment=0.0) -> np.ndarray:
@@ -50,8 +51,12 @@ def required_muscle_moment(body: TrunkBody, q, qd, qdd, external_moment=0.0) -> 
     W = body_velocity(q, qd)
     Wd = body_acceleration(q, qd, qdd)
     J = body.inertia_T
-    return (Wd @ J.T + np.cross(W, W @ J.T) - gravity_moment(body, q)
-            - np.broadcast_to(external_moment, W.shape))
+    return (
+        Wd @ J.T
+        + np.cross(W, W @ J.T)
+        - gravity_moment(body, q)
+        - np.broadcast_to(external_moment, W.shape)
+    )
 
 
 def generalised_acceleration(body: TrunkBody, q, qd, moment) -> np.ndarray:
@@ -109,5 +114,6 @@ def joint_load(body: TrunkBody, q, qd, qdd, muscle_force_T) -> JointLoad:
     R = kinematics.rotation(q)
     g_T = np.einsum("nba,b->na", R, GRAVITY * GRAVITY_DIRECTION_S)
     reaction = body.mass * (a_c - g_T) - muscle_force_T
-    return JointLoad(compression=reaction[:, 1], shear_anterior=-reaction[:, 0],
-                     shear_right=-reaction[:, 2])
+    return JointLoad(
+        compression=reaction[:, 1], shear_anterior=-reaction[:, 0], shear_right=-reaction[:, 2]
+    )

@@ -154,8 +154,9 @@ class MuscleGeometry:
     insertion_S: np.ndarray
 
 
-def muscle_geometry(origin_S: np.ndarray, insertion_T: np.ndarray, q, *,
-                    second_derivatives: bool = True) -> MuscleGeometry:
+def muscle_geometry(
+    origin_S: np.ndarray, insertion_T: np.ndarray, q, *, second_derivatives: bool = True
+) -> MuscleGeometry:
     """Lengths, moment arms and (optionally) second derivatives of straight-line muscles.
 
     Parameters
@@ -166,20 +167,22 @@ def muscle_geometry(origin_S: np.ndarray, insertion_T: np.ndarray, q, *,
     """
     q = _as_frames(q)
     R, dR, d2R = rotation_derivatives(q)
-    p = np.einsum("nab,mb->nma", R, insertion_T)                  # R p_TI  (n, m, 3)
+    p = np.einsum("nab,mb->nma", R, insertion_T)  # R p_TI  (n, m, 3)
     d = p - origin_S[None]
     L = np.linalg.norm(d, axis=-1)
     u = d / L[..., None]
-    dp = np.einsum("nkab,mb->nmka", dR, insertion_T)              # (n, m, 3k, 3)
+    dp = np.einsum("nkab,mb->nmka", dR, insertion_T)  # (n, m, 3k, 3)
     J = np.einsum("nma,nmka->nmk", u, dp)
     H = None
     if second_derivatives:
         d2p = np.einsum("nkjab,mb->nmkja", d2R, insertion_T)
-        H = (np.einsum("nmka,nmja->nmkj", dp, dp) + np.einsum("nma,nmkja->nmkj", d, d2p)
-             - J[..., :, None] * J[..., None, :]) / L[..., None, None]
-    direction_T = -np.einsum("nba,nmb->nma", R, u)                # R^T (O - I)/L
-    return MuscleGeometry(length=L, moment_arm=J, hessian=H, direction_T=direction_T,
-                          insertion_S=p)
+        H = (
+            np.einsum("nmka,nmja->nmkj", dp, dp)
+            + np.einsum("nma,nmkja->nmkj", d, d2p)
+            - J[..., :, None] * J[..., None, :]
+        ) / L[..., None, None]
+    direction_T = -np.einsum("nba,nmb->nma", R, u)  # R^T (O - I)/L
+    return MuscleGeometry(length=L, moment_arm=J, hessian=H, direction_T=direction_T, insertion_S=p)
 
 
 def body_moment_arms(moment_arm: np.ndarray, E: np.ndarray) -> np.ndarray:

@@ -141,7 +141,9 @@ class Model:
         try:
             return self.muscles.names.index(name)
         except ValueError:
-            raise KeyError(f"no muscle named {name!r}; known: {', '.join(self.muscles.names)}") from None
+            raise KeyError(
+                f"no muscle named {name!r}; known: {', '.join(self.muscles.names)}"
+            ) from None
 
     def group_mask(self, group: str) -> np.ndarray:
         """Boolean mask (n_muscles,) of the muscles in ``group``."""
@@ -155,7 +157,7 @@ class Model:
         """Group names in order of first appearance."""
         return tuple(dict.fromkeys(self.muscles.groups))
 
-    def replace(self, **changes) -> "Model":
+    def replace(self, **changes) -> Model:
         """A new validated model with ``body``, ``params`` or ``muscles`` replaced.
 
         Nested fields can be given as dicts, e.g. ``model.replace(body={"mass": 30.0})``.
@@ -167,7 +169,9 @@ class Model:
                 value = dataclasses.replace(getattr(self, name), **value)
             kwargs[name] = value
         if changes:
-            raise TypeError(f"unknown Model fields {sorted(changes)}; allowed: muscles, body, params")
+            raise TypeError(
+                f"unknown Model fields {sorted(changes)}; allowed: muscles, body, params"
+            )
         return build_model(ModelSpec(**kwargs))
 
 
@@ -201,8 +205,11 @@ def _validate_muscles(m: MuscleSet) -> MuscleSet:
         seen[name] = i
     origin = _frozen(m.origin_S, (n, 3))
     insertion = _frozen(m.insertion_T, (n, 3))
-    vectors = {"pcsa": m.pcsa, "optimal_length": m.optimal_length,
-               "passive_slack_length": m.passive_slack_length}
+    vectors = {
+        "pcsa": m.pcsa,
+        "optimal_length": m.optimal_length,
+        "passive_slack_length": m.passive_slack_length,
+    }
     frozen_vectors = {k: _frozen(v, (n,)) for k, v in vectors.items()}
     for i, name in enumerate(m.names):
         for label, arr in (("origin_S", origin[i]), ("insertion_T", insertion[i])):
@@ -211,13 +218,23 @@ def _validate_muscles(m: MuscleSet) -> MuscleSet:
         for label, arr in frozen_vectors.items():
             _check_positive(label, float(arr[i]), f"muscle {name!r}")
         if np.linalg.norm(origin[i] - insertion[i]) < 1e-6:
-            raise ValueError(f"muscle {name!r}: origin equals insertion at upright "
-                             f"({origin[i].tolist()} m); a muscle needs a non-zero length")
+            raise ValueError(
+                f"muscle {name!r}: origin equals insertion at upright "
+                f"({origin[i].tolist()} m); a muscle needs a non-zero length"
+            )
         if np.linalg.norm(np.cross(insertion[i], origin[i] - insertion[i])) < 1e-9:
-            raise ValueError(f"muscle {name!r}: its line passes through the L5-S1 joint centre "
-                             "at upright, so it has no moment arm about any axis")
-    return MuscleSet(tuple(map(str, m.names)), tuple(map(str, m.groups)), tuple(map(str, m.sides)),
-                     origin, insertion, **frozen_vectors)
+            raise ValueError(
+                f"muscle {name!r}: its line passes through the L5-S1 joint centre "
+                "at upright, so it has no moment arm about any axis"
+            )
+    return MuscleSet(
+        tuple(map(str, m.names)),
+        tuple(map(str, m.groups)),
+        tuple(map(str, m.sides)),
+        origin,
+        insertion,
+        **frozen_vectors,
+    )
 
 
 def _validate_body(b: TrunkBody) -> TrunkBody:
@@ -230,7 +247,9 @@ def _validate_body(b: TrunkBody) -> TrunkBody:
         raise ValueError(f"trunk body: inertia_T must be symmetric, got {inertia.tolist()}")
     eig = np.linalg.eigvalsh(inertia)
     if eig.min() <= 0:
-        raise ValueError(f"trunk body: inertia_T must be positive definite, eigenvalues {eig.tolist()} kg m^2")
+        raise ValueError(
+            f"trunk body: inertia_T must be positive definite, eigenvalues {eig.tolist()} kg m^2"
+        )
     return TrunkBody(mass=float(b.mass), com_T=com, inertia_T=inertia)
 
 
@@ -250,5 +269,8 @@ def build_model(spec: ModelSpec) -> Model:
     ValueError
         Naming the muscle or body field, the value received and the allowed range.
     """
-    return Model(muscles=_validate_muscles(spec.muscles), body=_validate_body(spec.body),
-                 params=_validate_params(spec.params))
+    return Model(
+        muscles=_validate_muscles(spec.muscles),
+        body=_validate_body(spec.body),
+        params=_validate_params(spec.params),
+    )

@@ -45,7 +45,9 @@ class Motion:
         n = self.time.shape[0]
         for name in ("q", "qd", "qdd"):
             if getattr(self, name).shape != (n, 3):
-                raise ValueError(f"motion: {name} must have shape ({n}, 3), got {getattr(self, name).shape}")
+                raise ValueError(
+                    f"motion: {name} must have shape ({n}, 3), got {getattr(self, name).shape}"
+                )
 
 
 def sinusoidal_profile(tau):
@@ -65,8 +67,15 @@ def sinusoidal_profile(tau):
     return s, ds, dds
 
 
-def point_to_point(start_q, target_q, *, duration: float, rate_hz: float,
-                   hold_before: float = 0.0, hold_after: float = 0.0) -> Motion:
+def point_to_point(
+    start_q,
+    target_q,
+    *,
+    duration: float,
+    rate_hz: float,
+    hold_before: float = 0.0,
+    hold_after: float = 0.0,
+) -> Motion:
     """Rest-to-rest movement from ``start_q`` to ``target_q`` [rad] in ``duration`` [s].
 
     Sampled at ``rate_hz`` from 0 to ``hold_before + duration + hold_after`` inclusive;
@@ -89,11 +98,17 @@ def point_to_point(start_q, target_q, *, duration: float, rate_hz: float,
     n = int(np.floor(total * rate_hz + 1e-6)) + 1
     time = np.arange(n) / rate_hz
     s, ds, dds = sinusoidal_profile((time - hold_before) / duration)
-    return Motion(time=time, q=q0 + s[:, None] * dq, qd=ds[:, None] * dq / duration,
-                  qdd=dds[:, None] * dq / duration**2)
+    return Motion(
+        time=time,
+        q=q0 + s[:, None] * dq,
+        qd=ds[:, None] * dq / duration,
+        qdd=dds[:, None] * dq / duration**2,
+    )
 
 
-def from_samples(time, q, *, rate_hz: float | None = None, smoothing: float | None = None) -> Motion:
+def from_samples(
+    time, q, *, rate_hz: float | None = None, smoothing: float | None = None
+) -> Motion:
     """Motion from sampled angles [rad], smoothed and differentiated.
 
     Each coordinate is fitted by a cubic smoothing spline
@@ -115,7 +130,9 @@ def from_samples(time, q, *, rate_hz: float | None = None, smoothing: float | No
         raise ValueError(f"time series: sample {bad} is not finite")
     if np.any(np.diff(time) <= 0):
         bad = int(np.flatnonzero(np.diff(time) <= 0)[0]) + 1
-        raise ValueError(f"time series: time must increase strictly, sample {bad} at {time[bad]!r} s")
+        raise ValueError(
+            f"time series: time must increase strictly, sample {bad} at {time[bad]!r} s"
+        )
     if smoothing is not None and not (np.isfinite(smoothing) and smoothing >= 0):
         raise ValueError(f"smoothing must be >= 0, got {smoothing!r}")
     if rate_hz is not None and not (np.isfinite(rate_hz) and rate_hz > 0):

@@ -55,7 +55,7 @@ def force_velocity(v_norm, p: MuscleParameters):
     """Force-velocity factor f_V(v~) and d f_V / d v~ (lengthening positive)."""
     v = np.asarray(v_norm, dtype=float)
     c = (2.0 + 2.0 / p.af) / (p.flen - 1.0)
-    vs = np.clip(v, -1.0, 0.0)                       # shortening branch, 0 below -1
+    vs = np.clip(v, -1.0, 0.0)  # shortening branch, 0 below -1
     den_s = 1.0 - vs / p.af
     f_short = (1.0 + vs) / den_s
     df_short = np.where(v > -1.0, (1.0 + 1.0 / p.af) / den_s**2, 0.0)
@@ -103,8 +103,9 @@ class MuscleState:
         return activation * self.dactive_dvelocity
 
 
-def muscle_state(length, velocity, *, f_max, optimal_length, passive_slack_length,
-                 params: MuscleParameters) -> MuscleState:
+def muscle_state(
+    length, velocity, *, f_max, optimal_length, passive_slack_length, params: MuscleParameters
+) -> MuscleState:
     """Evaluate the force terms at musculotendon ``length`` [m] and ``velocity`` [m/s].
 
     ``length`` and ``velocity`` have shape (..., n_muscles); the per-muscle arrays
@@ -122,5 +123,7 @@ def muscle_state(length, velocity, *, f_max, optimal_length, passive_slack_lengt
         dactive_dlength=f_max * fv * dfl / l0,
         dpassive_dlength=f_max * dfp / l0,
         dactive_dvelocity=f_max * fl * dfv / vscale,
-        f_l=fl, f_v=fv, f_p=fp,
+        f_l=fl,
+        f_v=fv,
+        f_p=fp,
     )

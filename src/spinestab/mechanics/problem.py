@@ -48,28 +48,46 @@ class MotionFrames:
     external_moment: np.ndarray
 
 
-def evaluate_motion(model: Model, motion: Motion, *, external_moment=None,
-                    second_derivatives: bool = True) -> MotionFrames:
+def evaluate_motion(
+    model: Model, motion: Motion, *, external_moment=None, second_derivatives: bool = True
+) -> MotionFrames:
     """Geometry, muscle force terms and inverse dynamics along ``motion``.
 
     ``external_moment`` [N·m], T components, broadcastable to (n, 3) (e.g. a load held in
     the hands); default none.
     """
     n = motion.n_frames
-    ext = np.zeros((n, 3)) if external_moment is None else np.broadcast_to(
-        np.asarray(external_moment, dtype=float), (n, 3)).copy()
-    geom = kinematics.muscle_geometry(model.muscles.origin_S, model.muscles.insertion_T,
-                                      motion.q, second_derivatives=second_derivatives)
+    ext = (
+        np.zeros((n, 3))
+        if external_moment is None
+        else np.broadcast_to(np.asarray(external_moment, dtype=float), (n, 3)).copy()
+    )
+    geom = kinematics.muscle_geometry(
+        model.muscles.origin_S,
+        model.muscles.insertion_T,
+        motion.q,
+        second_derivatives=second_derivatives,
+    )
     velocity = np.einsum("nmk,nk->nm", geom.moment_arm, motion.qd)
     E = kinematics.angular_velocity_map(motion.q)
-    state = muscle_state(geom.length, velocity, f_max=model.f_max,
-                         optimal_length=model.muscles.optimal_length,
-                         passive_slack_length=model.muscles.passive_slack_length,
-                         params=model.params)
+    state = muscle_state(
+        geom.length,
+        velocity,
+        f_max=model.f_max,
+        optimal_length=model.muscles.optimal_length,
+        passive_slack_length=model.muscles.passive_slack_length,
+        params=model.params,
+    )
     required = dynamics.required_muscle_moment(model.body, motion.q, motion.qd, motion.qdd, ext)
-    return MotionFrames(motion=motion, geometry=geom, velocity=velocity,
-                        moment_arm_body=kinematics.body_moment_arms(geom.moment_arm, E),
-                        muscle=state, required_moment=required, external_moment=ext)
+    return MotionFrames(
+        motion=motion,
+        geometry=geom,
+        velocity=velocity,
+        moment_arm_body=kinematics.body_moment_arms(geom.moment_arm, E),
+        muscle=state,
+        required_moment=required,
+        external_moment=ext,
+    )
 
 
 @dataclass(frozen=True)

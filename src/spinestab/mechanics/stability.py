@@ -51,8 +51,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab.mechanics import dynamics, kinematics
 from spinestab.conventions import GRAVITY, GRAVITY_DIRECTION_S
+from spinestab.mechanics import dynamics, kinematics
 from spinestab.mechanics.model import Model
 from spinestab.mechanics.problem import MotionFrames
 
@@ -83,7 +83,7 @@ class StiffnessModel:
             raise ValueError(f"Bergmark q must be > 0, got {self.q!r}")
 
     @classmethod
-    def paper(cls, kind: str = "curve", q: float = 10.0) -> "StiffnessModel":
+    def paper(cls, kind: str = "curve", q: float = 10.0) -> StiffnessModel:
         """The printed eq. 5: material stiffness and gravity only."""
         return cls(kind=kind, q=q, geometric=False, velocity=False)
 
@@ -108,18 +108,23 @@ class AffineTerms:
     def damping(self, activation) -> np.ndarray:
         return np.einsum("nm,nmab->nab", activation, self.V)
 
-    def q_form(self) -> "AffineTerms":
+    def q_form(self) -> AffineTerms:
         """The same terms premultiplied by ``E^T`` (K') and congruent for V (V' = E^T V E)."""
         Et = np.swapaxes(self.E, 1, 2)
-        return AffineTerms(K0=Et @ self.K0, K=Et[:, None] @ self.K,
-                           V=Et[:, None] @ self.V @ self.E[:, None], E=self.E, B=self.B)
+        return AffineTerms(
+            K0=Et @ self.K0,
+            K=Et[:, None] @ self.K,
+            V=Et[:, None] @ self.V @ self.E[:, None],
+            E=self.E,
+            B=self.B,
+        )
 
 
 def gravity_stiffness(model: Model, q) -> np.ndarray:
     """``-d tau_g / dq`` (n, 3, 3); at upright ``-m g d`` for flexion and lateral bending."""
     _, dR, _ = kinematics.rotation_derivatives(q)
     g = GRAVITY * GRAVITY_DIRECTION_S
-    dg_T = np.einsum("njba,b->nja", dR, g)                       # dR_j^T g_S
+    dg_T = np.einsum("njba,b->nja", dR, g)  # dR_j^T g_S
     return -model.body.mass * np.swapaxes(np.cross(model.body.com_T, dg_T), 1, 2)
 
 
@@ -138,14 +143,16 @@ def affine_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) 
     """Per-frame affine decomposition of K and V in the activations."""
     geom, ms = frames.geometry, frames.muscle
     if geom.hessian is None and (stiffness.geometric or stiffness.velocity):
-        raise ValueError("geometric/velocity stiffness terms need second derivatives of the "
-                         "muscle lengths; evaluate the motion with second_derivatives=True")
+        raise ValueError(
+            "geometric/velocity stiffness terms need second derivatives of the "
+            "muscle lengths; evaluate the motion with second_derivatives=True"
+        )
     q, qd = frames.motion.q, frames.motion.qd
     E = kinematics.angular_velocity_map(q)
     B = np.linalg.inv(E)
     Bt = np.swapaxes(B, 1, 2)
-    R = geom.moment_arm                                          # (n, m, 3)
-    G = Bt[:, None] @ (R[..., :, None] * R[..., None, :])        # B^T R_i R_i^T
+    R = geom.moment_arm  # (n, m, 3)
+    G = Bt[:, None] @ (R[..., :, None] * R[..., None, :])  # B^T R_i R_i^T
     u, p = ms.active_per_activation, ms.passive
     if stiffness.kind == "curve":
         ku, kp = ms.dactive_dlength, ms.dpassive_dlength
@@ -156,11 +163,14 @@ def affine_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) 
     # Without the geometric term every posture dependence of the lines of action and of the
     # frame is dropped, for gravity too (B^T times its potential Hessian), so that the
     # q-form stiffness is symmetric as in the printed eq. 5; with it, gravity is exact.
-    K_g = (gravity_stiffness(model, q) if stiffness.geometric
-           else Bt @ gravity_potential_hessian(model, q))
+    K_g = (
+        gravity_stiffness(model, q)
+        if stiffness.geometric
+        else Bt @ gravity_potential_hessian(model, q)
+    )
     K0 = K_g + np.einsum("nm,nmab->nab", kp, G)
     if stiffness.geometric:
-        dE = kinematics.angular_velocity_map_derivatives(q)      # (n, j, 3, 3)
+        dE = kinematics.angular_velocity_map_derivatives(q)  # (n, j, 3, 3)
         # Column j of the B-derivative term per unit tension: -B^T dE_j^T B^T R_i.
         BtR = np.einsum("nab,nmb->nma", Bt, R)
         dB_term = -np.einsum("nab,njcb,nmc->nmaj", Bt, dE, BtR)
@@ -169,7 +179,7 @@ def affine_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) 
         K0 = K0 + np.einsum("nm,nmab->nab", p, P)
     if stiffness.velocity:
         dE = kinematics.angular_velocity_map_derivatives(q)
-        Bdq = np.einsum("nab,njbc,nc->nja", B, dE, qd)           # B dE_j qdot, (n, j, 3)
+        Bdq = np.einsum("nab,njbc,nc->nja", B, dE, qd)  # B dE_j qdot, (n, j, 3)
         dLdot = np.einsum("nmjk,nk->nmj", geom.hessian, qd) - np.einsum("nmk,njk->nmj", R, Bdq)
         C = np.einsum("nab,nmb,nmj->nmaj", Bt, R, dLdot)
         K_unit = K_unit + cu[..., None, None] * C
@@ -203,10 +213,11 @@ def energy_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) 
     t = affine_terms(model, frames, replace(stiffness, velocity=False)).q_form()
     if not stiffness.geometric:
         return EnergyTerms(H0=t.K0, H=t.K)
-    dE = kinematics.angular_velocity_map_derivatives(frames.motion.q)      # (n, j, 3, 3)
-    r = frames.moment_arm_body                                            # (n, m, 3)
-    tau0 = (np.einsum("nm,nmk->nk", frames.muscle.passive, r)
-            + dynamics.gravity_moment(model.body, frames.motion.q))
+    dE = kinematics.angular_velocity_map_derivatives(frames.motion.q)  # (n, j, 3, 3)
+    r = frames.moment_arm_body  # (n, m, 3)
+    tau0 = np.einsum("nm,nmk->nk", frames.muscle.passive, r) + dynamics.gravity_moment(
+        model.body, frames.motion.q
+    )
     C0 = np.einsum("njba,nb->naj", dE, tau0)
     C = np.einsum("njba,nmb->nmaj", dE, frames.muscle.active_per_activation[..., None] * r)
     return EnergyTerms(H0=t.K0 - C0, H=t.K - C)
@@ -246,10 +257,15 @@ def state_matrix(K, V, B, inertia) -> np.ndarray:
     return A
 
 
-def linearize(model: Model, frames: MotionFrames, activation, *,
-              stiffness: StiffnessModel = StiffnessModel(),
-              terms: AffineTerms | None = None,
-              energy: EnergyTerms | None = None) -> Linearization:
+def linearize(
+    model: Model,
+    frames: MotionFrames,
+    activation,
+    *,
+    stiffness: StiffnessModel = StiffnessModel(),
+    terms: AffineTerms | None = None,
+    energy: EnergyTerms | None = None,
+) -> Linearization:
     """Stiffness, damping, state matrix and stability measures at every frame.
 
     ``activation`` (n, m) is the muscle activation at each frame [-]. ``terms`` and
@@ -268,13 +284,23 @@ def linearize(model: Model, frames: MotionFrames, activation, *,
     Ks = energy.matrix(a)
     Vq = Et @ V @ terms.E
     ev = np.linalg.eigvalsh(Ks)
-    return Linearization(K=K, V=V, A=A, eigenvalues=w, eigenvectors=vec, max_real=w[:, 0].real,
-                         K_energy=Ks, energy_min_eigenvalue=ev[:, 0],
-                         energy_determinant=np.prod(ev, axis=1),
-                         damping_min_eigenvalue=np.linalg.eigvalsh(0.5 * (Vq + np.swapaxes(Vq, 1, 2)))[:, 0])
+    return Linearization(
+        K=K,
+        V=V,
+        A=A,
+        eigenvalues=w,
+        eigenvectors=vec,
+        max_real=w[:, 0].real,
+        K_energy=Ks,
+        energy_min_eigenvalue=ev[:, 0],
+        energy_determinant=np.prod(ev, axis=1),
+        damping_min_eigenvalue=np.linalg.eigvalsh(0.5 * (Vq + np.swapaxes(Vq, 1, 2)))[:, 0],
+    )
 
 
-def criteria_coincide(lin: Linearization, *, sym_tol: float = 1e-9, damping_tol: float = 0.0) -> np.ndarray:
+def criteria_coincide(
+    lin: Linearization, *, sym_tol: float = 1e-9, damping_tol: float = 0.0
+) -> np.ndarray:
     """Frames where Kelvin-Tait-Chetaev makes the two criteria equivalent.
 
     ``max Re eig(A) < 0  <=>  H > 0`` holds where the q-form stiffness ``E^T K`` of the
@@ -307,8 +333,9 @@ def state_matrix_terms(terms: AffineTerms, inertia) -> tuple[np.ndarray, np.ndar
     return M0, M
 
 
-def linearize_posture(model: Model, q, activation, *, qd=None,
-                      stiffness: StiffnessModel = StiffnessModel()) -> Linearization:
+def linearize_posture(
+    model: Model, q, activation, *, qd=None, stiffness: StiffnessModel = StiffnessModel()
+) -> Linearization:
     """Linearise at given postures and activations (no motion needed).
 
     Parameters
@@ -323,6 +350,7 @@ def linearize_posture(model: Model, q, activation, *, qd=None,
     n = q.shape[0]
     qd = np.zeros_like(q) if qd is None else np.broadcast_to(np.asarray(qd, dtype=float), q.shape)
     a = np.broadcast_to(np.asarray(activation, dtype=float), (n, model.n_muscles))
-    frames = evaluate_motion(model, Motion(time=np.arange(n, dtype=float), q=q, qd=qd,
-                                           qdd=np.zeros_like(q)))
+    frames = evaluate_motion(
+        model, Motion(time=np.arange(n, dtype=float), q=q, qd=qd, qdd=np.zeros_like(q))
+    )
     return linearize(model, frames, a, stiffness=stiffness)

@@ -96,8 +96,6 @@ def _smat(v: np.ndarray) -> np.ndarray:
     return X
 
 
-
-
 class LMIQPStatus(enum.IntEnum):
     """Per-frame outcome of :func:`solve_lmi_qp`."""
 
@@ -195,14 +193,18 @@ _KR_W = 0.5 * np.outer(_SV_W, _SV_W)
 
 def _skron(Zi):
     """Matrix of X -> Zi X Zi in svec coordinates, (n, 6, 6): the log-det Hessian."""
-    return _KR_W * (Zi[:, _KR_I, _KR_K] * Zi[:, _KR_J, _KR_L] + Zi[:, _KR_I, _KR_L] * Zi[:, _KR_J, _KR_K])
+    return _KR_W * (
+        Zi[:, _KR_I, _KR_K] * Zi[:, _KR_J, _KR_L] + Zi[:, _KR_I, _KR_L] * Zi[:, _KR_J, _KR_K]
+    )
 
 
 def _det3(v):
     """Determinant of smat(v) for v (n, 6); cheap log-det once Z is known to stay PD."""
     x00, x11, x22 = v[:, 0], v[:, 1], v[:, 2]
     x01, x02, x12 = v[:, 3] / _SV_W[3], v[:, 4] / _SV_W[4], v[:, 5] / _SV_W[5]
-    return x00 * (x11 * x22 - x12**2) - x01 * (x01 * x22 - x12 * x02) + x02 * (x01 * x12 - x11 * x02)
+    return (
+        x00 * (x11 * x22 - x12**2) - x01 * (x01 * x22 - x12 * x02) + x02 * (x01 * x12 - x11 * x02)
+    )
 
 
 def _barrier_value(g, y, tau, n_blocks):
@@ -519,7 +521,9 @@ def solve_lmi_qp(
         sB = np.maximum(np.sqrt(np.sum(B**2, axis=(2, 3))).max(axis=1), 1e-300)
         scales.append(sB)
         G[:, :, 3 + 6 * k : 9 + 6 * k] = _svec(B) / sB[:, None, None]
-        h[:, 3 + 6 * k : 9 + 6 * k] = -_svec((B0 - req[:, None, None] * np.eye(3)) / sB[:, None, None])
+        h[:, 3 + 6 * k : 9 + 6 * k] = -_svec(
+            (B0 - req[:, None, None] * np.eye(3)) / sB[:, None, None]
+        )
     tol_eq = tol * (1.0 + np.abs(b).max(axis=1) / sA)
     # Any feasible a has sum(a^2) <= p_ub, so a dual value above it certifies infeasibility.
     p_ub = np.sum(np.maximum(lo**2, hi**2), axis=1) * (1 + 1e-9) + 1e-12
@@ -540,7 +544,9 @@ def solve_lmi_qp(
     y[:, :3] = yq
     a = np.clip(0.5 * np.einsum("nmp,np->nm", G, y), lo, hi)
     status = np.select(
-        [st_q == 1, st_q == 3], [LMIQPStatus.EQUALITY_INFEASIBLE, LMIQPStatus.MAX_ITER], LMIQPStatus.OPTIMAL
+        [st_q == 1, st_q == 3],
+        [LMIQPStatus.EQUALITY_INFEASIBLE, LMIQPStatus.MAX_ITER],
+        LMIQPStatus.OPTIMAL,
     )
     stable = np.ones(n, dtype=bool)
     for B0, B, req in blocks:
@@ -563,19 +569,32 @@ def solve_lmi_qp(
         if warm_start is not None:
             tau0 *= 1e-2
         yb, st_b, it_b = _dual_newton(
-            G[need], h[need], lo[need], hi[need], yb, nb, tau0, tol_eq=tol_eq[need], p_ub=p_ub[need], **opts
+            G[need],
+            h[need],
+            lo[need],
+            hi[need],
+            yb,
+            nb,
+            tau0,
+            tol_eq=tol_eq[need],
+            p_ub=p_ub[need],
+            **opts,
         )
         y[need] = yb
         iters[need] += it_b
         status[need] = np.select(
-            [st_b == 1, st_b == 3], [LMIQPStatus.INFEASIBLE, LMIQPStatus.MAX_ITER], LMIQPStatus.OPTIMAL
+            [st_b == 1, st_b == 3],
+            [LMIQPStatus.INFEASIBLE, LMIQPStatus.MAX_ITER],
+            LMIQPStatus.OPTIMAL,
         )
 
     _, a, dual = _dual_eval(G, h, lo, hi, y)
     dual = dual.copy()
     best = [np.full(n, np.nan) for _ in blocks]
     # Frames that failed in phase 2 get the max-margin SDP: it certifies (or rules out) infeasibility.
-    for f in np.flatnonzero((status == LMIQPStatus.INFEASIBLE) | ((status == LMIQPStatus.MAX_ITER) & ~stable)):
+    for f in np.flatnonzero(
+        (status == LMIQPStatus.INFEASIBLE) | ((status == LMIQPStatus.MAX_ITER) & ~stable)
+    ):
         a_best = None
         for k, (B0, B, req) in enumerate(blocks):
             sB = scales[k][f]

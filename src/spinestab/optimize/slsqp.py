@@ -15,6 +15,7 @@ import scipy.linalg
 import scipy.optimize
 
 from spinestab.optimize.lmi import _as_frames
+
 __all__ = ["SLSQPResult", "solve_eigenvalue_slsqp"]
 
 
@@ -133,7 +134,9 @@ def solve_eigenvalue_slsqp(
     SLSQPResult
     """
     if criterion not in ("spectral_abscissa", "min_eigenvalue"):
-        raise ValueError(f"criterion must be 'spectral_abscissa' or 'min_eigenvalue', got {criterion!r}")
+        raise ValueError(
+            f"criterion must be 'spectral_abscissa' or 'min_eigenvalue', got {criterion!r}"
+        )
     A = np.asarray(A, dtype=float)
     if A.ndim != 3 or A.shape[1] != 3:
         raise ValueError(f"A must have shape (n_frames, 3, n_muscles), got {A.shape}")
@@ -142,7 +145,9 @@ def solve_eigenvalue_slsqp(
     M0 = np.asarray(M0, dtype=float)
     M = np.asarray(M, dtype=float)
     if M0.ndim != 3 or M0.shape[0] != n or M.shape != (n, m) + M0.shape[1:]:
-        raise ValueError(f"M0 must be (n_frames, k, k) and M (n_frames, n_muscles, k, k); got {M0.shape}, {M.shape}")
+        raise ValueError(
+            f"M0 must be (n_frames, k, k) and M (n_frames, n_muscles, k, k); got {M0.shape}, {M.shape}"
+        )
     lo = np.broadcast_to(np.asarray(lower, dtype=float), (m,))
     hi = np.broadcast_to(np.asarray(upper, dtype=float), (m,))
     x0_all = None if warm_start is None else np.asarray(warm_start, dtype=float)
@@ -189,7 +194,10 @@ def solve_eigenvalue_slsqp(
         messages.append(str(res.message))
         prev = out_a[f]
     resid = np.einsum("nim,nm->ni", A, out_a) - b
-    eq_ok = np.all(np.abs(resid) <= feas_tol * (np.abs(A).max(axis=(1, 2)) + np.abs(b).max(axis=1))[:, None], axis=1)
+    eq_ok = np.all(
+        np.abs(resid) <= feas_tol * (np.abs(A).max(axis=(1, 2)) + np.abs(b).max(axis=1))[:, None],
+        axis=1,
+    )
     scale = 1.0 + np.abs(M).max(axis=(1, 2, 3)) if criterion == "min_eigenvalue" else 1.0
     feasible = eq_ok & (sign * eig - threshold >= -feas_tol * scale)
     return SLSQPResult(

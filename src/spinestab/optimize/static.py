@@ -16,14 +16,14 @@ from enum import IntEnum
 
 import numpy as np
 
-from spinestab.mechanics import dynamics
 from spinestab.conventions import MOMENT_CLINICAL_NAMES, MOMENT_CLINICAL_SIGN
 from spinestab.errors import InfeasibleFramesError
+from spinestab.mechanics import dynamics
 from spinestab.mechanics.model import Model
 from spinestab.mechanics.motion import Motion
-from spinestab.optimize.qp import BoxQPResult, QPStatus, solve_box_qp
 from spinestab.mechanics.problem import FrameProblems, MotionFrames, evaluate_motion, frame_problems
 from spinestab.mechanics.stability import StiffnessModel
+from spinestab.optimize.qp import BoxQPResult, QPStatus, solve_box_qp
 
 
 @dataclass(frozen=True)
@@ -79,24 +79,33 @@ class StaticOptimizationResult:
         n = self.motion.n_frames
         if bad.size == 0:
             worst = float(np.abs(self.solution.residual).max())
-            return (f"all {n} frames optimal; largest moment residual {worst:.3g} N·m")
+            return f"all {n} frames optimal; largest moment residual {worst:.3g} N·m"
         lines = [f"{bad.size} of {n} frames not solved to optimality:"]
         names = self.model.muscles.names
         for k in bad[:max_frames]:
             status = QPStatus(int(self.solution.status[k])).name
             miss = self.solution.missing_moment[k] * MOMENT_CLINICAL_SIGN
-            axes = ", ".join(f"{name} {val:+.3g} N·m" for name, val in zip(MOMENT_CLINICAL_NAMES, miss)
-                             if abs(val) > 1e-6) or "none"
+            axes = (
+                ", ".join(
+                    f"{name} {val:+.3g} N·m"
+                    for name, val in zip(MOMENT_CLINICAL_NAMES, miss)
+                    if abs(val) > 1e-6
+                )
+                or "none"
+            )
             sat = [names[i] for i in np.flatnonzero(self.solution.saturated_upper[k])]
-            lines.append(f"  frame {k} (t = {self.motion.time[k]:.4g} s): {status}; missing moment: "
-                         f"{axes}; muscles at full activation: {', '.join(sat) or 'none'}")
+            lines.append(
+                f"  frame {k} (t = {self.motion.time[k]:.4g} s): {status}; missing moment: "
+                f"{axes}; muscles at full activation: {', '.join(sat) or 'none'}"
+            )
         if bad.size > max_frames:
             lines.append(f"  ... and {bad.size - max_frames} more")
         return "\n".join(lines)
 
 
-def static_optimization(model: Model, motion: Motion, *, external_moment=None,
-                        strict: bool = False, tol: float = 1e-9) -> StaticOptimizationResult:
+def static_optimization(
+    model: Model, motion: Motion, *, external_moment=None, strict: bool = False, tol: float = 1e-9
+) -> StaticOptimizationResult:
     """Minimum sum-of-squared-activation muscle recruitment along ``motion``.
 
     Parameters
@@ -118,18 +127,28 @@ def static_optimization(model: Model, motion: Motion, *, external_moment=None,
     return result
 
 
-def _assemble(model: Model, frames: MotionFrames, problems: FrameProblems,
-              solution, activation=None) -> StaticOptimizationResult:
+def _assemble(
+    model: Model, frames: MotionFrames, problems: FrameProblems, solution, activation=None
+) -> StaticOptimizationResult:
     a = np.clip(solution.a if activation is None else activation, 0.0, 1.0)
     active = a * frames.muscle.active_per_activation
     passive = np.asarray(frames.muscle.passive)
     force = active + passive
     m = frames.motion
-    load = dynamics.joint_load(model.body, m.q, m.qd, m.qdd,
-                               np.einsum("nm,nma->na", force, frames.geometry.direction_T))
-    return StaticOptimizationResult(model=model, frames=frames, problems=problems,
-                                    solution=solution, activation=a, active_force=active,
-                                    passive_force=passive, force=force, joint_load=load)
+    load = dynamics.joint_load(
+        model.body, m.q, m.qd, m.qdd, np.einsum("nm,nma->na", force, frames.geometry.direction_T)
+    )
+    return StaticOptimizationResult(
+        model=model,
+        frames=frames,
+        problems=problems,
+        solution=solution,
+        activation=a,
+        active_force=active,
+        passive_force=passive,
+        force=force,
+        joint_load=load,
+    )
 
 
 @dataclass(frozen=True)
@@ -172,27 +191,30 @@ class StabilityConstraint:
 
     def __post_init__(self):
         if self.criterion not in ("energy", "eigenvalue"):
-            raise ValueError(f"stability criterion must be 'energy' or 'eigenvalue', got {self.criterion!r}")
+            raise ValueError(
+                f"stability criterion must be 'energy' or 'eigenvalue', got {self.criterion!r}"
+            )
         if self.stiffness is None:
             object.__setattr__(self, "stiffness", StiffnessModel())
         if self.margin is None:
             object.__setattr__(self, "margin", 1.0 if self.criterion == "energy" else 0.0)
         if not np.isfinite(self.margin):
             raise ValueError(f"stability margin must be finite, got {self.margin!r} N·m/rad")
-        if self.damping_margin is not None and not (np.isfinite(self.damping_margin)
-                                                    and self.damping_margin >= 0):
+        if self.damping_margin is not None and not (
+            np.isfinite(self.damping_margin) and self.damping_margin >= 0
+        ):
             raise ValueError(f"damping margin must be >= 0, got {self.damping_margin!r} N·m·s/rad")
 
 
 class StableStatus(IntEnum):
     """Per-frame outcome of the stability-constrained optimisation."""
 
-    OPTIMAL = 0            # global optimum of the convex (LMI) problem, duality-gap certificate
-    LOCAL = 1              # eigenvalue criterion met after SLSQP refinement (local, uncertified)
-    INFEASIBLE = 2         # the margin cannot be reached within 0 <= a <= 1 (see best_margin)
+    OPTIMAL = 0  # global optimum of the convex (LMI) problem, duality-gap certificate
+    LOCAL = 1  # eigenvalue criterion met after SLSQP refinement (local, uncertified)
+    INFEASIBLE = 2  # the margin cannot be reached within 0 <= a <= 1 (see best_margin)
     EQUALITY_INFEASIBLE = 3  # not even the moment equations can be met within the bounds
-    NOT_CONVERGED = 4      # solver stopped early; see the duality gap / eigenvalue
-    FEASIBLE = 5           # eigenvalue criterion met by the LMI point; optimality not certified
+    NOT_CONVERGED = 4  # solver stopped early; see the duality gap / eigenvalue
+    FEASIBLE = 5  # eigenvalue criterion met by the LMI point; optimality not certified
 
 
 _MEETS_CONSTRAINT = (StableStatus.OPTIMAL, StableStatus.LOCAL, StableStatus.FEASIBLE)
@@ -237,23 +259,36 @@ class StableOptimizationResult:
     def report(self, max_frames: int = 10) -> str:
         """Summary of the frames that did not meet the stability constraint."""
         n = self.status.size
-        counts = ", ".join(f"{s.name} {int(np.sum(self.status == s))}" for s in StableStatus
-                           if np.any(self.status == s))
+        counts = ", ".join(
+            f"{s.name} {int(np.sum(self.status == s))}"
+            for s in StableStatus
+            if np.any(self.status == s)
+        )
         lines = [f"stability-constrained optimisation, {n} frames: {counts}"]
         bad = np.flatnonzero(~self.meets_constraint)
         t = self.plain.motion.time
         for k in bad[:max_frames]:
-            extra = (f"; best reachable stiffness margin {self.best_margin[k]:+.4g} N·m/rad"
-                     if np.isfinite(self.best_margin[k]) else "")
-            lines.append(f"  frame {k} (t = {t[k]:.4g} s): {StableStatus(int(self.status[k])).name}{extra}")
+            extra = (
+                f"; best reachable stiffness margin {self.best_margin[k]:+.4g} N·m/rad"
+                if np.isfinite(self.best_margin[k])
+                else ""
+            )
+            lines.append(
+                f"  frame {k} (t = {t[k]:.4g} s): {StableStatus(int(self.status[k])).name}{extra}"
+            )
         if bad.size > max_frames:
             lines.append(f"  ... and {bad.size - max_frames} more")
         return "\n".join(lines)
 
 
-def stable_static_optimization(model: Model, motion: Motion, *,
-                               constraint: StabilityConstraint = StabilityConstraint(),
-                               external_moment=None, tol: float = 1e-7) -> StableOptimizationResult:
+def stable_static_optimization(
+    model: Model,
+    motion: Motion,
+    *,
+    constraint: StabilityConstraint = StabilityConstraint(),
+    external_moment=None,
+    tol: float = 1e-7,
+) -> StableOptimizationResult:
     """Minimum sum-of-squared-activation recruitment under a stability constraint.
 
     Per frame: ``min sum(a^2)`` s.t. the moment equations, ``0 <= a <= 1``,
@@ -276,29 +311,55 @@ def stable_static_optimization(model: Model, motion: Motion, *,
     damping = {}
     if constraint.damping_margin is not None:
         V = body_terms.q_form().V
-        damping = dict(T0=np.zeros_like(energy.H0), T=0.5 * (V + np.swapaxes(V, -1, -2)),
-                       damping_margin=constraint.damping_margin)
+        damping = dict(
+            T0=np.zeros_like(energy.H0),
+            T=0.5 * (V + np.swapaxes(V, -1, -2)),
+            damping_margin=constraint.damping_margin,
+        )
     mu = constraint.margin if constraint.criterion == "energy" else constraint.lmi_margin
     H = 0.5 * (energy.H + np.swapaxes(energy.H, -1, -2))
     H0 = 0.5 * (energy.H0 + np.swapaxes(energy.H0, -1, -2))
     sol = solve_lmi_qp(problems.A_eq, problems.b_eq, H0, H, margin=mu, tol=tol, **damping)
     status = np.select(
-        [sol.status == LMIQPStatus.OPTIMAL, sol.status == LMIQPStatus.INFEASIBLE,
-         sol.status == LMIQPStatus.EQUALITY_INFEASIBLE],
+        [
+            sol.status == LMIQPStatus.OPTIMAL,
+            sol.status == LMIQPStatus.INFEASIBLE,
+            sol.status == LMIQPStatus.EQUALITY_INFEASIBLE,
+        ],
         [StableStatus.OPTIMAL, StableStatus.INFEASIBLE, StableStatus.EQUALITY_INFEASIBLE],
-        StableStatus.NOT_CONVERGED).astype(int)
+        StableStatus.NOT_CONVERGED,
+    ).astype(int)
     a = np.array(sol.a)
     if constraint.criterion == "eigenvalue":
-        a, status = _eigenvalue_refinement(model, frames, problems, plain, body_terms, constraint, a, status)
+        a, status = _eigenvalue_refinement(
+            model, frames, problems, plain, body_terms, constraint, a, status
+        )
     stable = _assemble(model, frames, problems, sol, activation=a)
     best = np.where(sol.status == LMIQPStatus.INFEASIBLE, sol.best_margin, np.nan)
     return StableOptimizationResult(
-        plain=plain, stable=stable, constraint=constraint, status=status, best_margin=best,
+        plain=plain,
+        stable=stable,
+        constraint=constraint,
+        status=status,
+        best_margin=best,
         coactivation=stable.activation - plain.activation,
-        plain_stability=stability.linearize(model, frames, plain.activation, stiffness=constraint.stiffness,
-                                            terms=body_terms, energy=energy),
-        stable_stability=stability.linearize(model, frames, stable.activation, stiffness=constraint.stiffness,
-                                             terms=body_terms, energy=energy))
+        plain_stability=stability.linearize(
+            model,
+            frames,
+            plain.activation,
+            stiffness=constraint.stiffness,
+            terms=body_terms,
+            energy=energy,
+        ),
+        stable_stability=stability.linearize(
+            model,
+            frames,
+            stable.activation,
+            stiffness=constraint.stiffness,
+            terms=body_terms,
+            energy=energy,
+        ),
+    )
 
 
 def _meets_eigenvalue_criterion(max_real, margin):
@@ -340,9 +401,16 @@ def _eigenvalue_refinement(model, frames, problems, plain, body_terms, constrain
     M0, M = stability.state_matrix_terms(body_terms, model.body.inertia_T)
     threshold = max(constraint.margin, constraint.eigenvalue_strictness)
     start = np.where(undecided[todo, None], plain.activation[todo], a[todo])
-    ref = solve_eigenvalue_slsqp(problems.A_eq[todo], problems.b_eq[todo], M0[todo], M[todo],
-                                 criterion="spectral_abscissa", threshold=threshold,
-                                 warm_start=start, chain=False)
+    ref = solve_eigenvalue_slsqp(
+        problems.A_eq[todo],
+        problems.b_eq[todo],
+        M0[todo],
+        M[todo],
+        criterion="spectral_abscissa",
+        threshold=threshold,
+        warm_start=start,
+        chain=False,
+    )
     ok = np.asarray(ref.feasible, dtype=bool)
     better = ok & ((np.sum(ref.a**2, axis=1) < np.sum(a[todo] ** 2, axis=1)) | must[todo])
     a[todo[better]] = ref.a[better]

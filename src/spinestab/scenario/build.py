@@ -19,6 +19,7 @@ from spinestab.mechanics.motion import Motion
 from spinestab.scenario.document import Scenario
 from spinestab.scenario.keys import MIN_MUSCLE_LENGTH, POSTURE_RANGE_DEG
 
+
 def _check_postures(motion: Motion, where: str) -> None:
     angles = to_clinical_deg(motion.q)
     for k, name in enumerate(CLINICAL_ANGLE_NAMES):
@@ -26,9 +27,11 @@ def _check_postures(motion: Motion, where: str) -> None:
         bad = np.flatnonzero((angles[:, k] < lo) | (angles[:, k] > hi))
         if bad.size:
             i = int(bad[0])
-            raise InputError(f"{where}: at t = {motion.time[i]:.6g} s {name} = "
-                             f"{angles[i, k]:.6g} deg is outside the model's valid range "
-                             f"[{lo:g}, {hi:g}] deg; the motion cannot be reached with this model")
+            raise InputError(
+                f"{where}: at t = {motion.time[i]:.6g} s {name} = "
+                f"{angles[i, k]:.6g} deg is outside the model's valid range "
+                f"[{lo:g}, {hi:g}] deg; the motion cannot be reached with this model"
+            )
 
 
 def _check_lengths(model: Model, motion: Motion) -> None:
@@ -38,9 +41,11 @@ def _check_lengths(model: Model, motion: Motion) -> None:
     length = np.linalg.norm(p_SI - model.muscles.origin_S[None], axis=-1)
     k, i = np.unravel_index(np.argmin(length), length.shape)
     if length[k, i] <= MIN_MUSCLE_LENGTH:
-        raise InputError(f"motion: muscle {model.muscles.names[i]!r} has length "
-                         f"{length[k, i]:.3g} m at t = {motion.time[k]:.6g} s; every "
-                         f"muscle must stay longer than {MIN_MUSCLE_LENGTH:g} m")
+        raise InputError(
+            f"motion: muscle {model.muscles.names[i]!r} has length "
+            f"{length[k, i]:.3g} m at t = {motion.time[k]:.6g} s; every "
+            f"muscle must stay longer than {MIN_MUSCLE_LENGTH:g} m"
+        )
 
 
 def build(scenario: Scenario) -> tuple[Model, Motion, np.ndarray]:
@@ -58,8 +63,9 @@ def build(scenario: Scenario) -> tuple[Model, Motion, np.ndarray]:
     InputError
         Bad model file, postures outside the valid range, or a muscle path of zero length.
     """
-    model = load_model(scenario.model.file, body=scenario.trunk.body(),
-                       params=scenario.muscle.params())
+    model = load_model(
+        scenario.model.file, body=scenario.trunk.body(), params=scenario.muscle.params()
+    )
     try:
         motion = scenario.motion.motion("motion")
     except ValueError as exc:
@@ -95,25 +101,34 @@ class ForwardSetup:
 def _sweep_kwargs(scenario: Scenario, model: Model) -> dict:
     sw, rx, pt = scenario.sweep, scenario.reflex, scenario.perturbation
     if sw.delay_ms is not None and rx.delay_overridden():
-        raise InputError("sweep.delay_ms: the sweep sets one delay for every muscle, so it "
-                         "cannot be combined with per-group or per-muscle delay_ms in [reflex]")
+        raise InputError(
+            "sweep.delay_ms: the sweep sets one delay for every muscle, so it "
+            "cannot be combined with per-group or per-muscle delay_ms in [reflex]"
+        )
     if sw.delay_ms is None and rx.delay_overridden():
-        raise InputError("sweep: per-group or per-muscle delay_ms in [reflex] cannot be used in "
-                         "a sweep (it sets one delay for every muscle); remove them")
+        raise InputError(
+            "sweep: per-group or per-muscle delay_ms in [reflex] cannot be used in "
+            "a sweep (it sets one delay for every muscle); remove them"
+        )
 
     def values(key, single, scale=1.0):
         given = getattr(sw, key)
         return [v * scale for v in (given if given is not None else (single,))]
 
-    return {"gain": values("gain", rx.gain if rx.enabled else 0.0),
-            "delay": values("delay_ms", rx.delay_ms, MS_TO_S),
-            "perturbation_magnitude": values("perturbation_magnitude_Nm",
-                                             pt.magnitude_Nm if pt.enabled else 0.0),
-            "perturbation_onset": values("perturbation_onset_s", pt.onset_s),
-            "perturbation_duration": values("perturbation_duration_s", pt.duration_s),
-            "perturbation": pt.perturbation(), "reflex": rx.gains(model, pattern=True),
-            "grid": sw.grid, "substeps": scenario.simulation.substeps,
-            "interpolation": scenario.simulation.interpolation}
+    return {
+        "gain": values("gain", rx.gain if rx.enabled else 0.0),
+        "delay": values("delay_ms", rx.delay_ms, MS_TO_S),
+        "perturbation_magnitude": values(
+            "perturbation_magnitude_Nm", pt.magnitude_Nm if pt.enabled else 0.0
+        ),
+        "perturbation_onset": values("perturbation_onset_s", pt.onset_s),
+        "perturbation_duration": values("perturbation_duration_s", pt.duration_s),
+        "perturbation": pt.perturbation(),
+        "reflex": rx.gains(model, pattern=True),
+        "grid": sw.grid,
+        "substeps": scenario.simulation.substeps,
+        "interpolation": scenario.simulation.interpolation,
+    }
 
 
 def build_forward(scenario: Scenario, model: Model, motion: Motion) -> ForwardSetup | None:
@@ -136,11 +151,17 @@ def build_forward(scenario: Scenario, model: Model, motion: Motion) -> ForwardSe
     if rx.enabled or scenario.sweep.active:
         shortest = min(delays_ms)
         if shortest < step_ms * (1.0 - 1e-9):
-            raise InputError(f"reflex: a delay of {shortest:g} ms is shorter than one integration "
-                             f"step ({step_ms:g} ms = 1 / motion.rate_hz / simulation.substeps); "
-                             "raise simulation.substeps or motion.rate_hz")
+            raise InputError(
+                f"reflex: a delay of {shortest:g} ms is shorter than one integration "
+                f"step ({step_ms:g} ms = 1 / motion.rate_hz / simulation.substeps); "
+                "raise simulation.substeps or motion.rate_hz"
+            )
     return ForwardSetup(
         reflex=gains if rx.enabled else None,
-        perturbation=scenario.perturbation.perturbation() if scenario.perturbation.enabled else None,
-        substeps=scenario.simulation.substeps, interpolation=scenario.simulation.interpolation,
-        sweep=_sweep_kwargs(scenario, model) if scenario.sweep.active else None)
+        perturbation=scenario.perturbation.perturbation()
+        if scenario.perturbation.enabled
+        else None,
+        substeps=scenario.simulation.substeps,
+        interpolation=scenario.simulation.interpolation,
+        sweep=_sweep_kwargs(scenario, model) if scenario.sweep.active else None,
+    )

@@ -97,14 +97,23 @@ from pathlib import Path
 
 from spinestab.errors import InputError
 from spinestab.scenario.forward import (
-    PerturbationSection, ReflexSection, SimulationSection, SweepSection,
+    PerturbationSection,
+    ReflexSection,
+    SimulationSection,
+    SweepSection,
 )
-from spinestab.scenario.keys import _NAME_PATTERN, _Named, _items, _key, _parse_table
+from spinestab.scenario.keys import _NAME_PATTERN, _items, _key, _Named, _parse_table
 from spinestab.scenario.sections import (
-    AnalysisSection, ExternalSection, ModelSection, MuscleSection, OptimizationSection,
-    PointToPointMotion, SampledMotion, StabilitySection, TrunkSection,
+    AnalysisSection,
+    ExternalSection,
+    ModelSection,
+    MuscleSection,
+    OptimizationSection,
+    PointToPointMotion,
+    SampledMotion,
+    StabilitySection,
+    TrunkSection,
 )
-
 
 _MOTION_TYPES = {c.TYPE: c for c in (PointToPointMotion, SampledMotion)}
 
@@ -117,28 +126,38 @@ class Scenario:
     description: str = _key("", kind="str", doc="free text")
     model: ModelSection = _key(kind=ModelSection, factory=ModelSection, doc="muscle table")
     trunk: TrunkSection = _key(kind=TrunkSection, factory=TrunkSection, doc="rigid trunk")
-    muscle: MuscleSection = _key(kind=MuscleSection, factory=MuscleSection,
-                                 doc="Hill-model constants")
+    muscle: MuscleSection = _key(
+        kind=MuscleSection, factory=MuscleSection, doc="Hill-model constants"
+    )
     motion: PointToPointMotion | SampledMotion = _key(
-        None, kind=_MOTION_TYPES, required=True, doc="desired kinematics")
-    external: ExternalSection = _key(kind=ExternalSection, factory=ExternalSection,
-                                     doc="external loads")
-    optimization: OptimizationSection = _key(kind=OptimizationSection,
-                                             factory=OptimizationSection,
-                                             doc="static-optimisation options")
-    stability: StabilitySection = _key(kind=StabilitySection, factory=StabilitySection,
-                                       doc="stability constraint")
-    analysis: AnalysisSection = _key(kind=AnalysisSection, factory=AnalysisSection,
-                                     doc="stiffness model of the reported stability measures")
-    reflex: ReflexSection = _key(kind=ReflexSection, factory=ReflexSection,
-                                 doc="spindle feedback of the forward run")
-    perturbation: PerturbationSection = _key(kind=PerturbationSection,
-                                             factory=PerturbationSection,
-                                             doc="moment pulse of the forward run")
-    simulation: SimulationSection = _key(kind=SimulationSection, factory=SimulationSection,
-                                         doc="forward integrator")
-    sweep: SweepSection = _key(kind=SweepSection, factory=SweepSection,
-                               doc="forward runs over lists of values")
+        None, kind=_MOTION_TYPES, required=True, doc="desired kinematics"
+    )
+    external: ExternalSection = _key(
+        kind=ExternalSection, factory=ExternalSection, doc="external loads"
+    )
+    optimization: OptimizationSection = _key(
+        kind=OptimizationSection, factory=OptimizationSection, doc="static-optimisation options"
+    )
+    stability: StabilitySection = _key(
+        kind=StabilitySection, factory=StabilitySection, doc="stability constraint"
+    )
+    analysis: AnalysisSection = _key(
+        kind=AnalysisSection,
+        factory=AnalysisSection,
+        doc="stiffness model of the reported stability measures",
+    )
+    reflex: ReflexSection = _key(
+        kind=ReflexSection, factory=ReflexSection, doc="spindle feedback of the forward run"
+    )
+    perturbation: PerturbationSection = _key(
+        kind=PerturbationSection, factory=PerturbationSection, doc="moment pulse of the forward run"
+    )
+    simulation: SimulationSection = _key(
+        kind=SimulationSection, factory=SimulationSection, doc="forward integrator"
+    )
+    sweep: SweepSection = _key(
+        kind=SweepSection, factory=SweepSection, doc="forward runs over lists of values"
+    )
 
     @property
     def forward_enabled(self) -> bool:
@@ -146,14 +165,17 @@ class Scenario:
         ``[perturbation]`` enabled, or a ``[sweep]`` list given."""
         return self.reflex.enabled or self.perturbation.enabled or self.sweep.active
 
-    def _finish(self, where: str) -> "Scenario":
+    def _finish(self, where: str) -> Scenario:
         if not _NAME_PATTERN.match(self.name):
-            raise InputError(f"name = {self.name!r}: use letters, digits, '_', '-' and '.' only "
-                             "(it names the output folder)")
+            raise InputError(
+                f"name = {self.name!r}: use letters, digits, '_', '-' and '.' only "
+                "(it names the output folder)"
+            )
         return dataclasses.replace(self, analysis=self.analysis.resolve("analysis", self.stability))
 
 
 # --------------------------------------------------------------------------- parsing
+
 
 def bundled_scenarios() -> list[str]:
     """Names of the scenarios shipped in ``spinestab/data/scenarios``."""
@@ -172,12 +194,14 @@ def _scenario_path(path_or_name: str | os.PathLike) -> Path:
         bundled = Path(str(resources.files("spinestab") / "data" / "scenarios" / f"{name}.toml"))
         if bundled.is_file():
             return bundled
-    raise InputError(f"no scenario file {name!r} (bundled scenarios: "
-                     f"{', '.join(bundled_scenarios()) or 'none'})")
+    raise InputError(
+        f"no scenario file {name!r} (bundled scenarios: {', '.join(bundled_scenarios()) or 'none'})"
+    )
 
 
-def parse_scenario(data: dict, *, base_dir: str | os.PathLike, default_name: str = "scenario"
-                   ) -> Scenario:
+def parse_scenario(
+    data: dict, *, base_dir: str | os.PathLike, default_name: str = "scenario"
+) -> Scenario:
     """Validate a scenario given as a dict (as from :func:`tomllib.loads`).
 
     Relative paths are resolved against ``base_dir``; a missing ``name`` becomes
@@ -220,22 +244,28 @@ def load_scenario(path_or_name: str | os.PathLike) -> Scenario:
 
 # --------------------------------------------------------------------------- writing
 
+
 def _toml_value(value) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, float):
-        return repr(value)          # repr round-trips exactly and is valid TOML
+        return repr(value)  # repr round-trips exactly and is valid TOML
     if isinstance(value, int):
         return str(value)
     if isinstance(value, dict):
         if not value:
             return "{}"
-        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items()) + " }"
+        return (
+            "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items()) + " }"
+        )
     if isinstance(value, (str, Path)):
         s = str(value)
         escaped = "".join(
             {'"': '\\"', "\\": "\\\\", "\n": "\\n", "\t": "\\t", "\r": "\\r"}.get(
-                ch, ch if ch >= " " and ch != "\x7f" else f"\\u{ord(ch):04x}") for ch in s)
+                ch, ch if ch >= " " and ch != "\x7f" else f"\\u{ord(ch):04x}"
+            )
+            for ch in s
+        )
         return f'"{escaped}"'
     if isinstance(value, tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
@@ -263,8 +293,9 @@ def scenario_to_toml(scenario: Scenario) -> str:
         else:
             lines.append(f"{key} = {_toml_value(value)}")
     for key, table in tables:
-        doc = dataclasses.fields(Scenario)[[f.name for f in dataclasses.fields(Scenario)]
-                                           .index(key)].metadata["doc"]
+        doc = dataclasses.fields(Scenario)[
+            [f.name for f in dataclasses.fields(Scenario)].index(key)
+        ].metadata["doc"]
         lines += ["", f"[{key}]  # {doc}"]
         lines += [f"{k} = {_toml_value(v)}" for k, v in _items(table)]
         if key == "model" and table.file is None:
@@ -281,12 +312,25 @@ def schema_keys() -> list[dict]:
             meta = f.metadata
             path = f"{prefix}.{f.name}" if prefix else f.name
             kind = meta["kind"]
-            kinds = (kind.values() if isinstance(kind, dict) else [kind] if isinstance(kind, type)
-                     else [kind.cls] if isinstance(kind, _Named) else [])
-            out.append({"path": path, "unit": meta["unit"], "doc": meta["doc"],
-                        "required": meta["required"],
-                        "range": str(meta["check"]) if meta["check"] else "",
-                        "default": (None if f.default is dataclasses.MISSING else f.default)})
+            kinds = (
+                kind.values()
+                if isinstance(kind, dict)
+                else [kind]
+                if isinstance(kind, type)
+                else [kind.cls]
+                if isinstance(kind, _Named)
+                else []
+            )
+            out.append(
+                {
+                    "path": path,
+                    "unit": meta["unit"],
+                    "doc": meta["doc"],
+                    "required": meta["required"],
+                    "range": str(meta["check"]) if meta["check"] else "",
+                    "default": (None if f.default is dataclasses.MISSING else f.default),
+                }
+            )
             for sub in kinds:
                 walk(sub, f"{path}.<name>" if isinstance(kind, _Named) else path)
 

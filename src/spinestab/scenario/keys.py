@@ -15,10 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-
 from spinestab.conventions import CLINICAL_ANGLE_NAMES
 from spinestab.errors import InputError
-
 
 #: MPa -> Pa. Only specific tension is given in MPa, and only in scenario files.
 MPA_TO_PA = 1e6
@@ -31,8 +29,11 @@ MAX_FRAMES = 200_001
 MIN_MUSCLE_LENGTH = 1e-6
 #: Valid posture range per clinical angle [deg]: beyond it the straight-line muscle paths
 #: are not trusted, and the Z-X-Y Cardan map nears its singularity at 90 deg bending.
-POSTURE_RANGE_DEG = {"flexion": (-30.0, 90.0), "lateral_bend_right": (-45.0, 45.0),
-                     "axial_rotation_left": (-45.0, 45.0)}
+POSTURE_RANGE_DEG = {
+    "flexion": (-30.0, 90.0),
+    "lateral_bend_right": (-45.0, 45.0),
+    "axial_rotation_left": (-45.0, 45.0),
+}
 
 _NAME_PATTERN = re.compile(r"^[A-Za-z0-9_.-]+$")
 _SAMPLE_TIME = "time_s"
@@ -40,6 +41,7 @@ _SAMPLE_ANGLES = tuple(f"{c}_deg" for c in CLINICAL_ANGLE_NAMES)
 
 
 # --------------------------------------------------------------------------- key specs
+
 
 @dataclass(frozen=True)
 class _Range:
@@ -59,8 +61,9 @@ class _Range:
     def __str__(self) -> str:
         if math.isinf(self.hi) and not math.isinf(self.lo):
             return f"{'>' if self.lo_open else '>='} {self.lo:g}"
-        return (f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}"
-                f"{')' if self.hi_open else ']'}")
+        return (
+            f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
+        )
 
 
 _POSITIVE = _Range(0.0, lo_open=True)
@@ -68,15 +71,29 @@ _NON_NEGATIVE = _Range(0.0)
 _RATE = _Range(0.0, MAX_RATE_HZ, lo_open=True)
 
 
-def _key(default: Any = dataclasses.MISSING, *, kind: Any, doc: str, unit: str = "",
-         check: _Range | None = None, required: bool = False, factory=None,
-         choices: tuple[str, ...] | None = None):
+def _key(
+    default: Any = dataclasses.MISSING,
+    *,
+    kind: Any,
+    doc: str,
+    unit: str = "",
+    check: _Range | None = None,
+    required: bool = False,
+    factory=None,
+    choices: tuple[str, ...] | None = None,
+):
     """A scenario key: its kind (``"float"``, ``"float_or_false"``, ``"int"``,
     ``"float_list"``, ``"str"``, ``"bool"``, ``"path"``, ``"vec3"``, ``"mat3"``, a nested
     table class, a ``dict`` of variant classes or :class:`_Named` tables), unit, allowed
     range (of each element, for lists) or string choices, and description."""
-    meta = {"kind": kind, "doc": doc, "unit": unit, "check": check, "required": required,
-            "choices": choices}
+    meta = {
+        "kind": kind,
+        "doc": doc,
+        "unit": unit,
+        "check": check,
+        "required": required,
+        "choices": choices,
+    }
     if factory is not None:
         return field(default_factory=factory, metadata=meta)
     return field(default=default, metadata=meta)
@@ -92,19 +109,29 @@ class _Named:
 
 def _check_frames(n: int, where: str) -> None:
     if n > MAX_FRAMES:
-        raise InputError(f"{where}: {n} frames exceed the limit of {MAX_FRAMES}; lower rate_hz "
-                         "or shorten the motion")
+        raise InputError(
+            f"{where}: {n} frames exceed the limit of {MAX_FRAMES}; lower rate_hz "
+            "or shorten the motion"
+        )
 
 
 def _type_name(value) -> str:
-    return {bool: "boolean", int: "integer", float: "float", str: "string", list: "array",
-            dict: "table"}.get(type(value), type(value).__name__)
+    return {
+        bool: "boolean",
+        int: "integer",
+        float: "float",
+        str: "string",
+        list: "array",
+        dict: "table",
+    }.get(type(value), type(value).__name__)
 
 
 def _number(value, path: str, unit: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InputError(f"{path}: expected a number{f' [{unit}]' if unit else ''}, got "
-                         f"{_type_name(value)} {value!r}")
+        raise InputError(
+            f"{path}: expected a number{f' [{unit}]' if unit else ''}, got "
+            f"{_type_name(value)} {value!r}"
+        )
     value = float(value)
     if not math.isfinite(value):
         raise InputError(f"{path}: expected a finite number, got {value!r}")
@@ -113,8 +140,10 @@ def _number(value, path: str, unit: str) -> float:
 
 def _matrix(value, path: str, shape: tuple[int, ...], unit: str) -> tuple:
     if not isinstance(value, list) or len(value) != shape[0]:
-        raise InputError(f"{path}: expected an array of {shape[0]} "
-                         f"{'numbers' if len(shape) == 1 else 'arrays'} [{unit}], got {value!r}")
+        raise InputError(
+            f"{path}: expected an array of {shape[0]} "
+            f"{'numbers' if len(shape) == 1 else 'arrays'} [{unit}], got {value!r}"
+        )
     if len(shape) == 1:
         return tuple(_number(v, f"{path}[{i}]", unit) for i, v in enumerate(value))
     return tuple(_matrix(v, f"{path}[{i}]", shape[1:], unit) for i, v in enumerate(value))
@@ -127,26 +156,36 @@ def _convert(meta: dict, value, path: str, base: Path):
             raise InputError(f"{path}: expected a table, got {_type_name(value)} {value!r}")
         tag = value.get("type")
         if tag is None:
-            raise InputError(f"{path}.type: missing; allowed types: "
-                             f"{', '.join(repr(t) for t in kind)}")
+            raise InputError(
+                f"{path}.type: missing; allowed types: {', '.join(repr(t) for t in kind)}"
+            )
         if tag not in kind:
-            raise InputError(f"{path}.type = {tag!r}: allowed types: "
-                             f"{', '.join(repr(t) for t in kind)}")
+            raise InputError(
+                f"{path}.type = {tag!r}: allowed types: {', '.join(repr(t) for t in kind)}"
+            )
         return _parse_table(kind[tag], value, path, base)
     if isinstance(kind, type):
         return _parse_table(kind, value, path, base)
     if isinstance(kind, _Named):
         if not isinstance(value, dict):
-            raise InputError(f"{path}: expected a table of names, got {_type_name(value)} {value!r}")
-        return {name: _parse_table(kind.cls, entry, f"{path}.{name}", base)
-                for name, entry in value.items()}
+            raise InputError(
+                f"{path}: expected a table of names, got {_type_name(value)} {value!r}"
+            )
+        return {
+            name: _parse_table(kind.cls, entry, f"{path}.{name}", base)
+            for name, entry in value.items()
+        }
     if kind == "float_list":
         if not isinstance(value, list) or not value:
-            raise InputError(f"{path}: expected a non-empty array of numbers"
-                             f"{f' [{unit}]' if unit not in ('', '-') else ''}, got "
-                             f"{_type_name(value)} {value!r}")
-        return tuple(_convert({**meta, "kind": "float"}, v, f"{path}[{i}]", base)
-                     for i, v in enumerate(value))
+            raise InputError(
+                f"{path}: expected a non-empty array of numbers"
+                f"{f' [{unit}]' if unit not in ('', '-') else ''}, got "
+                f"{_type_name(value)} {value!r}"
+            )
+        return tuple(
+            _convert({**meta, "kind": "float"}, v, f"{path}[{i}]", base)
+            for i, v in enumerate(value)
+        )
     if kind == "int":
         if isinstance(value, bool) or not isinstance(value, int):
             raise InputError(f"{path}: expected an integer, got {_type_name(value)} {value!r}")
@@ -164,17 +203,21 @@ def _convert(meta: dict, value, path: str, base: Path):
         value = _number(value, path, unit)
         check = meta["check"]
         if check is not None and not check.contains(value):
-            raise InputError(f"{path} = {value!r}{f' {unit}' if unit not in ('', '-') else ''} is "
-                             f"outside the allowed range {check}"
-                             f"{f'; {check.why}' if check.why else ''}")
+            raise InputError(
+                f"{path} = {value!r}{f' {unit}' if unit not in ('', '-') else ''} is "
+                f"outside the allowed range {check}"
+                f"{f'; {check.why}' if check.why else ''}"
+            )
         return value
     if kind in ("str", "path"):
         if not isinstance(value, str):
             raise InputError(f"{path}: expected a string, got {_type_name(value)} {value!r}")
         if kind == "str":
             if meta["choices"] is not None and value not in meta["choices"]:
-                raise InputError(f"{path} = {value!r}: allowed values: "
-                                 f"{', '.join(repr(c) for c in meta['choices'])}")
+                raise InputError(
+                    f"{path} = {value!r}: allowed values: "
+                    f"{', '.join(repr(c) for c in meta['choices'])}"
+                )
             return value
         p = Path(value).expanduser()
         p = (p if p.is_absolute() else base / p).resolve()
@@ -200,8 +243,10 @@ def _parse_table(cls, data, where: str, base: Path):
     unknown = [k for k in data if k not in allowed]
     if unknown:
         label = f"[{where}]" if where else "top level"
-        raise InputError(f"{label}: unknown key(s) {', '.join(map(repr, unknown))}; "
-                         f"allowed keys: {', '.join(allowed)}")
+        raise InputError(
+            f"{label}: unknown key(s) {', '.join(map(repr, unknown))}; "
+            f"allowed keys: {', '.join(allowed)}"
+        )
     values = {}
     for f in specs:
         path = f"{where}.{f.name}" if where else f.name
@@ -219,5 +264,8 @@ def _parse_table(cls, data, where: str, base: Path):
 
 
 def _items(obj) -> list[tuple[str, Any]]:
-    return [(f.name, getattr(obj, f.name)) for f in dataclasses.fields(obj)
-            if getattr(obj, f.name) is not None]
+    return [
+        (f.name, getattr(obj, f.name))
+        for f in dataclasses.fields(obj)
+        if getattr(obj, f.name) is not None
+    ]

@@ -10,29 +10,48 @@ from typing import ClassVar
 
 import numpy as np
 
-from spinestab.mechanics import motion as motion_mod
 from spinestab.conventions import (
-    CLINICAL_ANGLE_NAMES, GRAVITY, MOMENT_CLINICAL_NAMES, MOMENT_CLINICAL_SIGN, from_clinical_deg,
+    CLINICAL_ANGLE_NAMES,
+    GRAVITY,
+    MOMENT_CLINICAL_NAMES,
+    MOMENT_CLINICAL_SIGN,
+    from_clinical_deg,
 )
 from spinestab.errors import InputError
+from spinestab.io.samples import read_samples
+from spinestab.mechanics import motion as motion_mod
 from spinestab.mechanics.model import MuscleParameters, TrunkBody
 from spinestab.mechanics.stability import StiffnessModel
 from spinestab.optimize.static import StabilityConstraint
 from spinestab.scenario.keys import (
-    MPA_TO_PA, POSTURE_RANGE_DEG, _NON_NEGATIVE, _POSITIVE, _RATE, _Range, _check_frames, _key,
+    _NON_NEGATIVE,
+    _POSITIVE,
+    _RATE,
+    MPA_TO_PA,
+    POSTURE_RANGE_DEG,
+    _check_frames,
+    _key,
+    _Range,
 )
-from spinestab.io.samples import read_samples
 
 
 def _angle_key(name: str, unit: str = "deg"):
     lo, hi = POSTURE_RANGE_DEG[name]
-    why = ("the posture cannot be reached: it is outside the model's valid range, where "
-           "the straight-line muscle paths and the Cardan map are trusted")
-    return _key(0.0, kind="float", unit=unit, doc=f"{name.replace('_', ' ')} angle",
-                check=_Range(lo, hi, why=why))
+    why = (
+        "the posture cannot be reached: it is outside the model's valid range, where "
+        "the straight-line muscle paths and the Cardan map are trusted"
+    )
+    return _key(
+        0.0,
+        kind="float",
+        unit=unit,
+        doc=f"{name.replace('_', ' ')} angle",
+        check=_Range(lo, hi, why=why),
+    )
 
 
 # --------------------------------------------------------------------------- sections
+
 
 @dataclass(frozen=True)
 class PostureDeg:
@@ -57,10 +76,12 @@ class ClinicalMoment:
     """A moment in clinical directions [N·m]."""
 
     flexion: float = _key(0.0, kind="float", unit="N·m", doc="flexor moment")
-    lateral_bend_right: float = _key(0.0, kind="float", unit="N·m",
-                                     doc="moment bending the trunk to the right")
-    axial_rotation_left: float = _key(0.0, kind="float", unit="N·m",
-                                      doc="moment turning the trunk to the left")
+    lateral_bend_right: float = _key(
+        0.0, kind="float", unit="N·m", doc="moment bending the trunk to the right"
+    )
+    axial_rotation_left: float = _key(
+        0.0, kind="float", unit="N·m", doc="moment turning the trunk to the left"
+    )
 
     def body_frame(self) -> np.ndarray:
         """T components (X, Y, Z), shape (3,). [N·m]"""
@@ -75,36 +96,56 @@ _PARAMS = MuscleParameters()
 class PrincipalInertia:
     """Principal moments of inertia about L5-S1 along T's X, Y, Z. [kg m^2]"""
 
-    lateral_bend: float = _key(float(_BODY.inertia_T[0, 0]), kind="float", unit="kg m^2",
-                               doc="about X (anterior)", check=_POSITIVE)
-    axial_rotation: float = _key(float(_BODY.inertia_T[1, 1]), kind="float", unit="kg m^2",
-                                 doc="about Y (superior)", check=_POSITIVE)
-    flexion: float = _key(float(_BODY.inertia_T[2, 2]), kind="float", unit="kg m^2",
-                          doc="about Z (right)", check=_POSITIVE)
+    lateral_bend: float = _key(
+        float(_BODY.inertia_T[0, 0]),
+        kind="float",
+        unit="kg m^2",
+        doc="about X (anterior)",
+        check=_POSITIVE,
+    )
+    axial_rotation: float = _key(
+        float(_BODY.inertia_T[1, 1]),
+        kind="float",
+        unit="kg m^2",
+        doc="about Y (superior)",
+        check=_POSITIVE,
+    )
+    flexion: float = _key(
+        float(_BODY.inertia_T[2, 2]),
+        kind="float",
+        unit="kg m^2",
+        doc="about Z (right)",
+        check=_POSITIVE,
+    )
 
 
 @dataclass(frozen=True)
 class ModelSection:
     """``[model]``: the muscle table."""
 
-    file: Path | None = _key(None, kind="path",
-                             doc="muscle CSV, relative to the scenario file; omitted: bundled model")
+    file: Path | None = _key(
+        None, kind="path", doc="muscle CSV, relative to the scenario file; omitted: bundled model"
+    )
 
 
 @dataclass(frozen=True)
 class TrunkSection:
     """``[trunk]``: the rigid trunk above L5-S1 (defaults: :class:`~spinestab.mechanics.model.TrunkBody`)."""
 
-    weight_N: float = _key(float(_BODY.mass * GRAVITY), kind="float", unit="N",
-                           doc="trunk weight", check=_POSITIVE)
-    com_m: tuple[float, float, float] = _key(tuple(map(float, _BODY.com_T)), kind="vec3",
-                                             unit="m", doc="centre of mass in T (X, Y, Z)")
-    inertia_kgm2: PrincipalInertia | None = _key(None, kind=PrincipalInertia, unit="kg m^2",
-                                                 doc="principal moments about T's axes")
-    inertia_matrix_kgm2: tuple | None = _key(None, kind="mat3", unit="kg m^2",
-                                             doc="full inertia tensor about L5-S1, T axes")
+    weight_N: float = _key(
+        float(_BODY.mass * GRAVITY), kind="float", unit="N", doc="trunk weight", check=_POSITIVE
+    )
+    com_m: tuple[float, float, float] = _key(
+        tuple(map(float, _BODY.com_T)), kind="vec3", unit="m", doc="centre of mass in T (X, Y, Z)"
+    )
+    inertia_kgm2: PrincipalInertia | None = _key(
+        None, kind=PrincipalInertia, unit="kg m^2", doc="principal moments about T's axes"
+    )
+    inertia_matrix_kgm2: tuple | None = _key(
+        None, kind="mat3", unit="kg m^2", doc="full inertia tensor about L5-S1, T axes"
+    )
 
-    def _finish(self, where: str) -> "TrunkSection":
+    def _finish(self, where: str) -> TrunkSection:
         if self.inertia_kgm2 is not None and self.inertia_matrix_kgm2 is not None:
             raise InputError(f"{where}: give inertia_kgm2 or inertia_matrix_kgm2, not both")
         if self.inertia_matrix_kgm2 is None:
@@ -113,8 +154,10 @@ class TrunkSection:
             return self
         J = np.array(self.inertia_matrix_kgm2)
         if not np.allclose(J, J.T, rtol=0, atol=1e-12) or np.linalg.eigvalsh(J).min() <= 0:
-            raise InputError(f"{where}.inertia_matrix_kgm2 = {J.tolist()} kg m^2: must be "
-                             "symmetric positive definite")
+            raise InputError(
+                f"{where}.inertia_matrix_kgm2 = {J.tolist()} kg m^2: must be "
+                "symmetric positive definite"
+            )
         return self
 
     def body(self) -> TrunkBody:
@@ -124,37 +167,76 @@ class TrunkSection:
         else:
             p = self.inertia_kgm2
             inertia = np.diag([p.lateral_bend, p.axial_rotation, p.flexion])
-        return TrunkBody(mass=self.weight_N / GRAVITY, com_T=np.array(self.com_m), inertia_T=inertia)
+        return TrunkBody(
+            mass=self.weight_N / GRAVITY, com_T=np.array(self.com_m), inertia_T=inertia
+        )
 
 
 @dataclass(frozen=True)
 class MuscleSection:
     """``[muscle]``: Hill-model constants (defaults: :class:`~spinestab.mechanics.model.MuscleParameters`)."""
 
-    specific_tension_MPa: float = _key(_PARAMS.specific_tension / MPA_TO_PA, kind="float",
-                                       unit="MPa", doc="maximum isometric stress", check=_POSITIVE)
-    active_shape: float = _key(_PARAMS.active_shape, kind="float", unit="-",
-                               doc="width of the active force-length Gaussian", check=_POSITIVE)
-    passive_shape: float = _key(_PARAMS.passive_shape, kind="float", unit="-",
-                                doc="exponential shape of the passive curve", check=_POSITIVE)
-    passive_strain: float = _key(_PARAMS.passive_strain, kind="float", unit="-",
-                                 doc="passive strain at which passive force reaches f_max",
-                                 check=_POSITIVE)
-    max_velocity_per_s: float = _key(_PARAMS.max_velocity, kind="float", unit="1/s",
-                                     doc="maximum shortening velocity, optimal lengths per second",
-                                     check=_POSITIVE)
-    af: float = _key(_PARAMS.af, kind="float", unit="-",
-                     doc="concentric force-velocity shape factor", check=_POSITIVE)
-    flen: float = _key(_PARAMS.flen, kind="float", unit="-",
-                       doc="maximum normalised eccentric force", check=_Range(1.0, lo_open=True))
+    specific_tension_MPa: float = _key(
+        _PARAMS.specific_tension / MPA_TO_PA,
+        kind="float",
+        unit="MPa",
+        doc="maximum isometric stress",
+        check=_POSITIVE,
+    )
+    active_shape: float = _key(
+        _PARAMS.active_shape,
+        kind="float",
+        unit="-",
+        doc="width of the active force-length Gaussian",
+        check=_POSITIVE,
+    )
+    passive_shape: float = _key(
+        _PARAMS.passive_shape,
+        kind="float",
+        unit="-",
+        doc="exponential shape of the passive curve",
+        check=_POSITIVE,
+    )
+    passive_strain: float = _key(
+        _PARAMS.passive_strain,
+        kind="float",
+        unit="-",
+        doc="passive strain at which passive force reaches f_max",
+        check=_POSITIVE,
+    )
+    max_velocity_per_s: float = _key(
+        _PARAMS.max_velocity,
+        kind="float",
+        unit="1/s",
+        doc="maximum shortening velocity, optimal lengths per second",
+        check=_POSITIVE,
+    )
+    af: float = _key(
+        _PARAMS.af,
+        kind="float",
+        unit="-",
+        doc="concentric force-velocity shape factor",
+        check=_POSITIVE,
+    )
+    flen: float = _key(
+        _PARAMS.flen,
+        kind="float",
+        unit="-",
+        doc="maximum normalised eccentric force",
+        check=_Range(1.0, lo_open=True),
+    )
 
     def params(self) -> MuscleParameters:
         """The SI :class:`~spinestab.mechanics.model.MuscleParameters`."""
         return MuscleParameters(
             specific_tension=self.specific_tension_MPa * MPA_TO_PA,
-            active_shape=self.active_shape, passive_shape=self.passive_shape,
-            passive_strain=self.passive_strain, max_velocity=self.max_velocity_per_s,
-            af=self.af, flen=self.flen)
+            active_shape=self.active_shape,
+            passive_shape=self.passive_shape,
+            passive_strain=self.passive_strain,
+            max_velocity=self.max_velocity_per_s,
+            af=self.af,
+            flen=self.flen,
+        )
 
 
 @dataclass(frozen=True)
@@ -163,19 +245,24 @@ class PointToPointMotion:
 
     TYPE: ClassVar[str] = "point_to_point"
     type: str = _key(TYPE, kind="str", doc='"point_to_point"')
-    start_deg: PostureDeg = _key(kind=PostureDeg, unit="deg", factory=PostureDeg,
-                                 doc="start posture")
-    target_deg: PostureDeg = _key(kind=PostureDeg, unit="deg", factory=PostureDeg,
-                                  required=True, doc="target posture")
-    duration_s: float = _key(1.0, kind="float", unit="s", doc="movement time",
-                             check=_POSITIVE, required=True)
+    start_deg: PostureDeg = _key(
+        kind=PostureDeg, unit="deg", factory=PostureDeg, doc="start posture"
+    )
+    target_deg: PostureDeg = _key(
+        kind=PostureDeg, unit="deg", factory=PostureDeg, required=True, doc="target posture"
+    )
+    duration_s: float = _key(
+        1.0, kind="float", unit="s", doc="movement time", check=_POSITIVE, required=True
+    )
     rate_hz: float = _key(1000.0, kind="float", unit="Hz", doc="sampling rate", check=_RATE)
-    hold_before_s: float = _key(0.0, kind="float", unit="s", doc="rest at the start posture",
-                                check=_NON_NEGATIVE)
-    hold_after_s: float = _key(0.0, kind="float", unit="s", doc="rest at the target",
-                               check=_NON_NEGATIVE)
+    hold_before_s: float = _key(
+        0.0, kind="float", unit="s", doc="rest at the start posture", check=_NON_NEGATIVE
+    )
+    hold_after_s: float = _key(
+        0.0, kind="float", unit="s", doc="rest at the target", check=_NON_NEGATIVE
+    )
 
-    def _finish(self, where: str) -> "PointToPointMotion":
+    def _finish(self, where: str) -> PointToPointMotion:
         total = self.hold_before_s + self.duration_s + self.hold_after_s
         _check_frames(round(total * self.rate_hz) + 1, where)
         return self
@@ -183,8 +270,13 @@ class PointToPointMotion:
     def motion(self, where: str = "motion") -> motion_mod.Motion:
         """The sampled :class:`~spinestab.mechanics.motion.Motion` (SI)."""
         return motion_mod.point_to_point(
-            self.start_deg.q(), self.target_deg.q(), duration=self.duration_s,
-            rate_hz=self.rate_hz, hold_before=self.hold_before_s, hold_after=self.hold_after_s)
+            self.start_deg.q(),
+            self.target_deg.q(),
+            duration=self.duration_s,
+            rate_hz=self.rate_hz,
+            hold_before=self.hold_before_s,
+            hold_after=self.hold_after_s,
+        )
 
 
 @dataclass(frozen=True)
@@ -193,13 +285,23 @@ class SampledMotion:
 
     TYPE: ClassVar[str] = "samples"
     type: str = _key(TYPE, kind="str", doc='"samples"')
-    file: Path | None = _key(None, kind="path", required=True,
-                             doc="CSV: time_s and flexion_deg, lateral_bend_right_deg, "
-                                 "axial_rotation_left_deg (missing angle columns are 0)")
-    rate_hz: float | None = _key(None, kind="float", unit="Hz", check=_RATE,
-                                 doc="output rate; omitted: the mean input rate")
-    smoothing: float | None = _key(None, kind="float", unit="rad^2 s^3", check=_NON_NEGATIVE,
-                                   doc="spline penalty; omitted: generalised cross-validation")
+    file: Path | None = _key(
+        None,
+        kind="path",
+        required=True,
+        doc="CSV: time_s and flexion_deg, lateral_bend_right_deg, "
+        "axial_rotation_left_deg (missing angle columns are 0)",
+    )
+    rate_hz: float | None = _key(
+        None, kind="float", unit="Hz", check=_RATE, doc="output rate; omitted: the mean input rate"
+    )
+    smoothing: float | None = _key(
+        None,
+        kind="float",
+        unit="rad^2 s^3",
+        check=_NON_NEGATIVE,
+        doc="spline penalty; omitted: generalised cross-validation",
+    )
 
     def motion(self, where: str = "motion") -> motion_mod.Motion:
         """Read the file and return the smoothed :class:`~spinestab.mechanics.motion.Motion` (SI)."""
@@ -207,8 +309,9 @@ class SampledMotion:
         if self.rate_hz is not None:
             _check_frames(round((time[-1] - time[0]) * self.rate_hz) + 1, where)
         try:
-            m = motion_mod.from_samples(time, from_clinical_deg(angles), rate_hz=self.rate_hz,
-                                        smoothing=self.smoothing)
+            m = motion_mod.from_samples(
+                time, from_clinical_deg(angles), rate_hz=self.rate_hz, smoothing=self.smoothing
+            )
         except ValueError as exc:
             raise InputError(f"{where}.file {str(self.file)!r}: {exc}") from None
         _check_frames(m.n_frames, where)
@@ -219,8 +322,12 @@ class SampledMotion:
 class ExternalSection:
     """``[external]``: loads other than gravity."""
 
-    moment_Nm: ClinicalMoment = _key(kind=ClinicalMoment, unit="N·m", factory=ClinicalMoment,
-                                     doc="constant external moment in the body frame")
+    moment_Nm: ClinicalMoment = _key(
+        kind=ClinicalMoment,
+        unit="N·m",
+        factory=ClinicalMoment,
+        doc="constant external moment in the body frame",
+    )
 
 
 @dataclass(frozen=True)
@@ -238,15 +345,22 @@ CRITERIA = ("energy", "eigenvalue")
 MARGIN_KEYS = {"energy": "margin_Nm_per_rad", "eigenvalue": "margin_per_s"}
 #: ``preset = "paper"``: the printed eq. 5 (material stiffness and gravity only) and the
 #: paper's eq. 9 with margin 0 (``max Re eig(A) < 0``). Explicit keys override these.
-PRESETS = {"paper": {"criterion": "eigenvalue", "margin_per_s": 0.0, "geometric": False,
-                     "velocity": False}}
+PRESETS = {
+    "paper": {"criterion": "eigenvalue", "margin_per_s": 0.0, "geometric": False, "velocity": False}
+}
 #: Defaults of the stability keys without a preset (those of the core dataclasses).
 _CONSTRAINT = StabilityConstraint()
 _STIFFNESS = StiffnessModel()
-_STABILITY_DEFAULTS = {"criterion": _CONSTRAINT.criterion, "margin_Nm_per_rad": _CONSTRAINT.margin,
-                       "margin_per_s": 0.0, "damping_margin_Nms_per_rad": _CONSTRAINT.damping_margin,
-                       "stiffness": _STIFFNESS.kind, "q": _STIFFNESS.q,
-                       "geometric": _STIFFNESS.geometric, "velocity": _STIFFNESS.velocity}
+_STABILITY_DEFAULTS = {
+    "criterion": _CONSTRAINT.criterion,
+    "margin_Nm_per_rad": _CONSTRAINT.margin,
+    "margin_per_s": 0.0,
+    "damping_margin_Nms_per_rad": _CONSTRAINT.damping_margin,
+    "stiffness": _STIFFNESS.kind,
+    "q": _STIFFNESS.q,
+    "geometric": _STIFFNESS.geometric,
+    "velocity": _STIFFNESS.velocity,
+}
 
 
 def _stiffness_keys(where: str, kind: str | None, q: float | None, *, inherit: dict) -> dict:
@@ -254,17 +368,22 @@ def _stiffness_keys(where: str, kind: str | None, q: float | None, *, inherit: d
     kind = kind if kind is not None else inherit["stiffness"]
     if kind != "bergmark":
         if q is not None:
-            raise InputError(f"{where}.q = {q!r}: q is the Bergmark coefficient (k = q F / L) and "
-                             f"applies only with stiffness = 'bergmark' (got stiffness = {kind!r})")
+            raise InputError(
+                f"{where}.q = {q!r}: q is the Bergmark coefficient (k = q F / L) and "
+                f"applies only with stiffness = 'bergmark' (got stiffness = {kind!r})"
+            )
         return {"stiffness": kind, "q": None}
     inherited_q = inherit["q"] if inherit["stiffness"] == "bergmark" else _STIFFNESS.q
     return {"stiffness": kind, "q": q if q is not None else inherited_q}
 
 
 def _stiffness_model(section) -> StiffnessModel:
-    return StiffnessModel(kind=section.stiffness,
-                          q=section.q if section.q is not None else _STIFFNESS.q,
-                          geometric=section.geometric, velocity=section.velocity)
+    return StiffnessModel(
+        kind=section.stiffness,
+        q=section.q if section.q is not None else _STIFFNESS.q,
+        geometric=section.geometric,
+        velocity=section.velocity,
+    )
 
 
 _STIFFNESS_DOC = '"curve" (dF/dL of the muscle curves) or "bergmark" (k = q F / L)'
@@ -280,42 +399,76 @@ class StabilitySection:
     """
 
     enabled: bool = _key(False, kind="bool", doc="add the stability constraint")
-    preset: str | None = _key(None, kind="str", choices=tuple(PRESETS),
-                              doc='"paper": the printed eq. 5 and eq. 9 with margin 0')
-    criterion: str | None = _key(None, kind="str", choices=CRITERIA,
-                                 doc='"energy" (lambda_min of the q-form stiffness) or '
-                                     '"eigenvalue" (max Re eig A, paper eq. 9)')
-    margin_Nm_per_rad: float | None = _key(None, kind="float", unit="N·m/rad",
-                                           doc="energy criterion: lambda_min >= margin")
-    margin_per_s: float | None = _key(None, kind="float", unit="1/s",
-                                      doc="eigenvalue criterion: max Re eig(A) <= -margin")
+    preset: str | None = _key(
+        None,
+        kind="str",
+        choices=tuple(PRESETS),
+        doc='"paper": the printed eq. 5 and eq. 9 with margin 0',
+    )
+    criterion: str | None = _key(
+        None,
+        kind="str",
+        choices=CRITERIA,
+        doc='"energy" (lambda_min of the q-form stiffness) or '
+        '"eigenvalue" (max Re eig A, paper eq. 9)',
+    )
+    margin_Nm_per_rad: float | None = _key(
+        None, kind="float", unit="N·m/rad", doc="energy criterion: lambda_min >= margin"
+    )
+    margin_per_s: float | None = _key(
+        None, kind="float", unit="1/s", doc="eigenvalue criterion: max Re eig(A) <= -margin"
+    )
     damping_margin_Nms_per_rad: float | bool | None = _key(
-        None, kind="float_or_false", unit="N·m·s/rad", check=_NON_NEGATIVE,
-        doc="required lambda_min of the damping V'; false: no damping requirement")
+        None,
+        kind="float_or_false",
+        unit="N·m·s/rad",
+        check=_NON_NEGATIVE,
+        doc="required lambda_min of the damping V'; false: no damping requirement",
+    )
     stiffness: str | None = _key(None, kind="str", choices=STIFFNESS_KINDS, doc=_STIFFNESS_DOC)
-    q: float | None = _key(None, kind="float", unit="-", check=_POSITIVE,
-                           doc="Bergmark coefficient (stiffness = 'bergmark' only)")
+    q: float | None = _key(
+        None,
+        kind="float",
+        unit="-",
+        check=_POSITIVE,
+        doc="Bergmark coefficient (stiffness = 'bergmark' only)",
+    )
     geometric: bool | None = _key(None, kind="bool", doc="include the geometric term F d2L/dq2")
-    velocity: bool | None = _key(None, kind="bool", doc="include the velocity term dF/dLdot dLdot/dq")
+    velocity: bool | None = _key(
+        None, kind="bool", doc="include the velocity term dF/dLdot dLdot/dq"
+    )
 
-    def _finish(self, where: str) -> "StabilitySection":
+    def _finish(self, where: str) -> StabilitySection:
         given = {k: getattr(self, k) for k in _STABILITY_DEFAULTS if getattr(self, k) is not None}
         preset = PRESETS.get(self.preset, {})
         pick = {k: given.get(k, preset.get(k, d)) for k, d in _STABILITY_DEFAULTS.items()}
         criterion = pick["criterion"]
         wanted, other = MARGIN_KEYS[criterion], MARGIN_KEYS[CRITERIA[1 - CRITERIA.index(criterion)]]
         if other in given:
-            source = "" if "criterion" in given else (
-                f" (from preset {self.preset!r})" if "criterion" in preset else " (the default)")
+            source = (
+                ""
+                if "criterion" in given
+                else (
+                    f" (from preset {self.preset!r})" if "criterion" in preset else " (the default)"
+                )
+            )
             unit = "1/s" if other == "margin_per_s" else "N·m/rad"
-            raise InputError(f"{where}.{other}: this is the margin of the "
-                             f"{'eigenvalue' if criterion == 'energy' else 'energy'} criterion "
-                             f"[{unit}], but criterion = {criterion!r}{source}; give {wanted} "
-                             "instead, or change criterion")
+            raise InputError(
+                f"{where}.{other}: this is the margin of the "
+                f"{'eigenvalue' if criterion == 'energy' else 'energy'} criterion "
+                f"[{unit}], but criterion = {criterion!r}{source}; give {wanted} "
+                "instead, or change criterion"
+            )
         stiff = _stiffness_keys(where, given.get("stiffness"), given.get("q"), inherit=pick)
-        return dataclasses.replace(self, criterion=criterion, **{wanted: pick[wanted]},
-                                   damping_margin_Nms_per_rad=pick["damping_margin_Nms_per_rad"],
-                                   geometric=pick["geometric"], velocity=pick["velocity"], **stiff)
+        return dataclasses.replace(
+            self,
+            criterion=criterion,
+            **{wanted: pick[wanted]},
+            damping_margin_Nms_per_rad=pick["damping_margin_Nms_per_rad"],
+            geometric=pick["geometric"],
+            velocity=pick["velocity"],
+            **stiff,
+        )
 
     @property
     def margin(self) -> float:
@@ -329,9 +482,12 @@ class StabilitySection:
     def constraint(self) -> StabilityConstraint:
         """The :class:`~spinestab.optimize.static.StabilityConstraint` (SI)."""
         damping = self.damping_margin_Nms_per_rad
-        return StabilityConstraint(criterion=self.criterion, margin=self.margin,
-                                   damping_margin=None if damping is False else damping,
-                                   stiffness=self.stiffness_model())
+        return StabilityConstraint(
+            criterion=self.criterion,
+            margin=self.margin,
+            damping_margin=None if damping is False else damping,
+            stiffness=self.stiffness_model(),
+        )
 
 
 @dataclass(frozen=True)
@@ -343,21 +499,34 @@ class AnalysisSection:
     """
 
     stiffness: str | None = _key(None, kind="str", choices=STIFFNESS_KINDS, doc=_STIFFNESS_DOC)
-    q: float | None = _key(None, kind="float", unit="-", check=_POSITIVE,
-                           doc="Bergmark coefficient (stiffness = 'bergmark' only)")
+    q: float | None = _key(
+        None,
+        kind="float",
+        unit="-",
+        check=_POSITIVE,
+        doc="Bergmark coefficient (stiffness = 'bergmark' only)",
+    )
     geometric: bool | None = _key(None, kind="bool", doc="include the geometric term")
     velocity: bool | None = _key(None, kind="bool", doc="include the velocity term")
 
-    def resolve(self, where: str, stability: StabilitySection) -> "AnalysisSection":
+    def resolve(self, where: str, stability: StabilitySection) -> AnalysisSection:
         """Fill omitted keys from ``stability`` (if enabled) or the curve-stiffness defaults."""
-        inherit = ({k: getattr(stability, k) for k in ("stiffness", "q", "geometric", "velocity")}
-                   if stability.enabled else
-                   {"stiffness": _STIFFNESS.kind, "q": None, "geometric": _STIFFNESS.geometric,
-                    "velocity": _STIFFNESS.velocity})
+        inherit = (
+            {k: getattr(stability, k) for k in ("stiffness", "q", "geometric", "velocity")}
+            if stability.enabled
+            else {
+                "stiffness": _STIFFNESS.kind,
+                "q": None,
+                "geometric": _STIFFNESS.geometric,
+                "velocity": _STIFFNESS.velocity,
+            }
+        )
         stiff = _stiffness_keys(where, self.stiffness, self.q, inherit=inherit)
         return AnalysisSection(
             geometric=self.geometric if self.geometric is not None else inherit["geometric"],
-            velocity=self.velocity if self.velocity is not None else inherit["velocity"], **stiff)
+            velocity=self.velocity if self.velocity is not None else inherit["velocity"],
+            **stiff,
+        )
 
     def stiffness_model(self) -> StiffnessModel:
         """The :class:`~spinestab.mechanics.stability.StiffnessModel` of the reported measures."""

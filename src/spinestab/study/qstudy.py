@@ -43,19 +43,23 @@ from pathlib import Path
 
 import numpy as np
 
-from spinestab.version import __version__
-from spinestab.mechanics import stability
-from spinestab.scenario.document import Scenario, scenario_to_toml
 from spinestab.conventions import to_clinical_deg
-from spinestab.study.results import group_mean_activation
+from spinestab.io.folders import atomic_directory, write_table
+from spinestab.mechanics import stability
 from spinestab.mechanics.model import Model
 from spinestab.mechanics.motion import Motion
 from spinestab.mechanics.stability import StiffnessModel
 from spinestab.optimize.static import (
-    StabilityConstraint, StableOptimizationResult, StableStatus, StaticOptimizationResult,
-    stable_static_optimization, static_optimization,
+    StabilityConstraint,
+    StableOptimizationResult,
+    StableStatus,
+    StaticOptimizationResult,
+    stable_static_optimization,
+    static_optimization,
 )
-from spinestab.io.folders import atomic_directory, write_table
+from spinestab.scenario.document import Scenario, scenario_to_toml
+from spinestab.study.results import group_mean_activation
+from spinestab.version import __version__
 
 #: Bergmark coefficients of the paper's Table II. [-]
 PAPER_Q = (2.0, 4.0, 5.0, 6.0, 7.0, 8.0, 10.0)
@@ -87,8 +91,9 @@ def table_stiffness(q: float, *, geometric: bool) -> StiffnessModel:
 
 def paper_constraint(q: float) -> StabilityConstraint:
     """The paper's constraint for the q study: eq. 9 with margin 0 on the printed eq. 5."""
-    return StabilityConstraint(criterion="eigenvalue", margin=0.0,
-                               stiffness=StiffnessModel.paper("bergmark", float(q)))
+    return StabilityConstraint(
+        criterion="eigenvalue", margin=0.0, stiffness=StiffnessModel.paper("bergmark", float(q))
+    )
 
 
 @dataclass(frozen=True)
@@ -141,8 +146,15 @@ class QStudyResult:
         return PAPER_TABLE_II.get(float(q))
 
 
-def qstudy(model: Model, motion: Motion, *, q_values=PAPER_Q, percents=PAPER_PERCENTS,
-           coactivation_q=None, external_moment=None) -> QStudyResult:
+def qstudy(
+    model: Model,
+    motion: Motion,
+    *,
+    q_values=PAPER_Q,
+    percents=PAPER_PERCENTS,
+    coactivation_q=None,
+    external_moment=None,
+) -> QStudyResult:
     """Recompute Table II and the Fig. 8 co-activation on ``motion``.
 
     Parameters
@@ -166,19 +178,37 @@ def qstudy(model: Model, motion: Motion, *, q_values=PAPER_Q, percents=PAPER_PER
     plain = static_optimization(model, motion, external_moment=external_moment)
 
     def max_real(geometric):
-        return np.array([stability.linearize(model, plain.frames, plain.activation,
-                                             stiffness=table_stiffness(q, geometric=geometric)).max_real
-                         for q in q_values]).reshape(len(q_values), motion.n_frames)
+        return np.array(
+            [
+                stability.linearize(
+                    model,
+                    plain.frames,
+                    plain.activation,
+                    stiffness=table_stiffness(q, geometric=geometric),
+                ).max_real
+                for q in q_values
+            ]
+        ).reshape(len(q_values), motion.n_frames)
 
-    stable = tuple(stable_static_optimization(model, motion, constraint=paper_constraint(q),
-                                              external_moment=external_moment)
-                   for q in coactivation_q)
-    return QStudyResult(q_values=q_values, percents=percents, plain=plain,
-                        max_real=max_real(False), max_real_geometric=max_real(True),
-                        coactivation_q=coactivation_q, stable=stable)
+    stable = tuple(
+        stable_static_optimization(
+            model, motion, constraint=paper_constraint(q), external_moment=external_moment
+        )
+        for q in coactivation_q
+    )
+    return QStudyResult(
+        q_values=q_values,
+        percents=percents,
+        plain=plain,
+        max_real=max_real(False),
+        max_real_geometric=max_real(True),
+        coactivation_q=coactivation_q,
+        stable=stable,
+    )
 
 
 # --------------------------------------------------------------------------- summaries
+
 
 def sign_pattern(values) -> str:
     """``-`` for a stable cell (max Re eig < 0), ``+`` otherwise, one character per cell."""
@@ -196,14 +226,23 @@ def sign_summary(study: QStudyResult) -> list[dict]:
             for i, q in enumerate(study.q_values):
                 paper = study.paper_row(q)
                 ours = sign_pattern(table[i])
-                rows.append({
-                    "q": q, "reading": reading, "geometric": geometric, "pattern": ours,
-                    "paper_pattern": sign_pattern(paper) if paper else "",
-                    "stable_cells": ours.count("-"),
-                    "paper_stable_cells": sign_pattern(paper).count("-") if paper else None,
-                    "agreeing_cells": (sum(a == b for a, b in zip(ours, sign_pattern(paper)))
-                                       if paper else None),
-                    "stable_frame_fraction": float(np.mean(whole[i] < 0))})
+                rows.append(
+                    {
+                        "q": q,
+                        "reading": reading,
+                        "geometric": geometric,
+                        "pattern": ours,
+                        "paper_pattern": sign_pattern(paper) if paper else "",
+                        "stable_cells": ours.count("-"),
+                        "paper_stable_cells": sign_pattern(paper).count("-") if paper else None,
+                        "agreeing_cells": (
+                            sum(a == b for a, b in zip(ours, sign_pattern(paper)))
+                            if paper
+                            else None
+                        ),
+                        "stable_frame_fraction": float(np.mean(whole[i] < 0)),
+                    }
+                )
     return rows
 
 
@@ -218,23 +257,33 @@ def coactivation_summary(study: QStudyResult) -> list[dict]:
         for g in model.group_names:
             added = group_mean_activation(model, res.coactivation, (g,))
             k = int(np.argmax(added))
-            rows.append({"q": q, "group": g, "peak_added_activation": float(added[k]),
-                         "peak_time_s": float(t[k]),
-                         "mean_added_activation_first_half": float(added[half].mean()),
-                         "mean_added_activation_second_half": float(added[~half].mean())})
+            rows.append(
+                {
+                    "q": q,
+                    "group": g,
+                    "peak_added_activation": float(added[k]),
+                    "peak_time_s": float(t[k]),
+                    "mean_added_activation_first_half": float(added[half].mean()),
+                    "mean_added_activation_second_half": float(added[~half].mean()),
+                }
+            )
     return rows
 
 
 def _status_rows(study: QStudyResult) -> list[dict]:
-    return [{"q": q, **{s.name: int(np.sum(res.status == s)) for s in StableStatus}}
-            for q, res in zip(study.coactivation_q, study.stable)]
+    return [
+        {"q": q, **{s.name: int(np.sum(res.status == s)) for s in StableStatus}}
+        for q, res in zip(study.coactivation_q, study.stable)
+    ]
 
 
 def _fig8_columns(study: QStudyResult) -> dict[str, np.ndarray]:
     model = study.plain.model
-    cols = {"time_s": study.plain.motion.time,
-            "without_flexors": group_mean_activation(model, study.plain.activation, FLEXORS),
-            "without_extensors": group_mean_activation(model, study.plain.activation, EXTENSORS)}
+    cols = {
+        "time_s": study.plain.motion.time,
+        "without_flexors": group_mean_activation(model, study.plain.activation, FLEXORS),
+        "without_extensors": group_mean_activation(model, study.plain.activation, EXTENSORS),
+    }
     for q, res in zip(study.coactivation_q, study.stable):
         cols[f"q{q:g}_flexors"] = group_mean_activation(model, res.stable.activation, FLEXORS)
         cols[f"q{q:g}_extensors"] = group_mean_activation(model, res.stable.activation, EXTENSORS)
@@ -250,10 +299,12 @@ def _markdown_table(study: QStudyResult, reading: str, geometric: bool) -> list[
     frames = study.frames(reading)
     m = study.plain.motion
     flexion = to_clinical_deg(m.q[frames])[:, 0]
-    lines = ["| q | " + " | ".join(f"{p:g}%" for p in study.percents) + " |",
-             "|---|" + "---|" * len(study.percents),
-             "| t [s] | " + " | ".join(f"{m.time[k]:.3f}" for k in frames) + " |",
-             "| flexion [deg] | " + " | ".join(f"{a:.1f}" for a in flexion) + " |"]
+    lines = [
+        "| q | " + " | ".join(f"{p:g}%" for p in study.percents) + " |",
+        "|---|" + "---|" * len(study.percents),
+        "| t [s] | " + " | ".join(f"{m.time[k]:.3f}" for k in frames) + " |",
+        "| flexion [deg] | " + " | ".join(f"{a:.1f}" for a in flexion) + " |",
+    ]
     for i, q in enumerate(study.q_values):
         paper = study.paper_row(q)
         cells = [_cell(v, paper[j] if paper else None) for j, v in enumerate(table[i])]
@@ -263,43 +314,68 @@ def _markdown_table(study: QStudyResult, reading: str, geometric: bool) -> list[
 
 def qstudy_markdown(study: QStudyResult) -> str:
     """Table II recomputed, next to the paper's values, as Markdown."""
-    out = ["# q study: Table II recomputed", "",
-           "Maximum real part of the eigenvalues of the state matrix A [1/s] of the "
-           "*unconstrained* solution, muscle stiffness k = q F / L (Bergmark), damping from "
-           "the muscle curves, no velocity term. Cells: ours (paper, Zeinali-Davarani et al. "
-           "2008 Table II). Negative is stable.", ""]
-    titles = {False: "printed eq. 5 (no geometric term, as in the paper)",
-              True: "with the geometric term F d²L/dq²"}
+    out = [
+        "# q study: Table II recomputed",
+        "",
+        "Maximum real part of the eigenvalues of the state matrix A [1/s] of the "
+        "*unconstrained* solution, muscle stiffness k = q F / L (Bergmark), damping from "
+        "the muscle curves, no velocity term. Cells: ours (paper, Zeinali-Davarani et al. "
+        "2008 Table II). Negative is stable.",
+        "",
+    ]
+    titles = {
+        False: "printed eq. 5 (no geometric term, as in the paper)",
+        True: "with the geometric term F d²L/dq²",
+    }
     for reading in READINGS:
-        what = ("movement time" if reading == "time" else "flexion angle")
+        what = "movement time" if reading == "time" else "flexion angle"
         for geometric in (False, True):
             out += [f"## Percent of the {what}, {titles[geometric]}", ""]
             out += _markdown_table(study, reading, geometric) + [""]
-    out += ["## Sign pattern (- stable, + unstable), cells in the order of the columns", "",
-            "| q | reading | geometric term | ours | paper | agreeing cells | stable frames of the motion |",
-            "|---|---|---|---|---|---|---|"]
+    out += [
+        "## Sign pattern (- stable, + unstable), cells in the order of the columns",
+        "",
+        "| q | reading | geometric term | ours | paper | agreeing cells | stable frames of the motion |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in sign_summary(study):
         agree = "" if r["agreeing_cells"] is None else f"{r['agreeing_cells']}/{len(r['pattern'])}"
-        out.append(f"| {r['q']:g} | {r['reading']} | {'yes' if r['geometric'] else 'no'} | "
-                   f"`{r['pattern']}` | `{r['paper_pattern']}` | {agree} | "
-                   f"{100 * r['stable_frame_fraction']:.1f}% |")
-    out += ["", "## Co-activation with the stability constraint (Fig. 8)", "",
-            "Eq. 9 with margin 0 on the printed eq. 5. Added activation = constrained minus "
-            "unconstrained, PCSA-weighted mean over the group, in percent.", "",
-            "| q | group | peak added [%] | at t [s] | mean, first half [%] | mean, second half [%] |",
-            "|---|---|---|---|---|---|"]
+        out.append(
+            f"| {r['q']:g} | {r['reading']} | {'yes' if r['geometric'] else 'no'} | "
+            f"`{r['pattern']}` | `{r['paper_pattern']}` | {agree} | "
+            f"{100 * r['stable_frame_fraction']:.1f}% |"
+        )
+    out += [
+        "",
+        "## Co-activation with the stability constraint (Fig. 8)",
+        "",
+        "Eq. 9 with margin 0 on the printed eq. 5. Added activation = constrained minus "
+        "unconstrained, PCSA-weighted mean over the group, in percent.",
+        "",
+        "| q | group | peak added [%] | at t [s] | mean, first half [%] | mean, second half [%] |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in coactivation_summary(study):
         if r["peak_added_activation"] > 1e-4:
-            out.append(f"| {r['q']:g} | {r['group']} | {100 * r['peak_added_activation']:.2f} | "
-                       f"{r['peak_time_s']:.3f} | {100 * r['mean_added_activation_first_half']:.2f} | "
-                       f"{100 * r['mean_added_activation_second_half']:.2f} |")
-    out += ["", "Frames per status of the constrained solutions: " + "; ".join(
-        f"q = {r['q']:g}: " + ", ".join(f"{k} {v}" for k, v in r.items() if k != "q" and v)
-        for r in _status_rows(study)), ""]
+            out.append(
+                f"| {r['q']:g} | {r['group']} | {100 * r['peak_added_activation']:.2f} | "
+                f"{r['peak_time_s']:.3f} | {100 * r['mean_added_activation_first_half']:.2f} | "
+                f"{100 * r['mean_added_activation_second_half']:.2f} |"
+            )
+    out += [
+        "",
+        "Frames per status of the constrained solutions: "
+        + "; ".join(
+            f"q = {r['q']:g}: " + ", ".join(f"{k} {v}" for k, v in r.items() if k != "q" and v)
+            for r in _status_rows(study)
+        ),
+        "",
+    ]
     return "\n".join(out)
 
 
 # --------------------------------------------------------------------------- writing
+
 
 def _write_rows(path: Path, rows: list[dict]) -> None:
     def fmt(v):
@@ -328,25 +404,40 @@ def table_rows(study: QStudyResult) -> list[dict]:
                 paper = study.paper_row(q)
                 for j, p in enumerate(study.percents):
                     ref = paper[j] if paper else None
-                    rows.append({"q": q, "percent": p, "reading": reading, "geometric": geometric,
-                                 "frame": int(frames[j]), "time_s": float(m.time[frames[j]]),
-                                 "flexion_deg": float(flexion[j]),
-                                 "max_real_eig_per_s": float(table[i, j]),
-                                 "paper_max_real_eig_per_s": ref,
-                                 "same_sign": None if ref is None else bool((table[i, j] < 0) == (ref < 0))})
+                    rows.append(
+                        {
+                            "q": q,
+                            "percent": p,
+                            "reading": reading,
+                            "geometric": geometric,
+                            "frame": int(frames[j]),
+                            "time_s": float(m.time[frames[j]]),
+                            "flexion_deg": float(flexion[j]),
+                            "max_real_eig_per_s": float(table[i, j]),
+                            "paper_max_real_eig_per_s": ref,
+                            "same_sign": None
+                            if ref is None
+                            else bool((table[i, j] < 0) == (ref < 0)),
+                        }
+                    )
     return rows
 
 
-def write_qstudy(study: QStudyResult, scenario: Scenario, out_dir: str | os.PathLike, *,
-                 overwrite: bool = False,
-                 figures: Callable[[QStudyResult, Path], object] | None = None,
-                 started_utc: _dt.datetime | None = None) -> Path:
+def write_qstudy(
+    study: QStudyResult,
+    scenario: Scenario,
+    out_dir: str | os.PathLike,
+    *,
+    overwrite: bool = False,
+    figures: Callable[[QStudyResult, Path], object] | None = None,
+    started_utc: _dt.datetime | None = None,
+) -> Path:
     """Write the q study's folder atomically (files: docs/outputs.md).
 
     ``figures`` is a callable ``(study, folder)`` writing PNGs (the CLI passes
     :func:`spinestab.plot.save_qstudy_figures`), or None.
     """
-    started_utc = started_utc or _dt.datetime.now(_dt.timezone.utc)
+    started_utc = started_utc or _dt.datetime.now(_dt.UTC)
     with atomic_directory(out_dir, overwrite=overwrite) as tmp:
         (tmp / "scenario.toml").write_text(scenario_to_toml(scenario), encoding="utf-8")
         _write_rows(tmp / "table2.csv", table_rows(study))
@@ -357,14 +448,20 @@ def write_qstudy(study: QStudyResult, scenario: Scenario, out_dir: str | os.Path
         write_table(tmp / "fig8_activation.csv", _fig8_columns(study))
         if figures is not None:
             figures(study, tmp / "figures")
-        meta = {"spinestab_version": __version__, "numpy_version": np.__version__,
-                "started_utc": started_utc.astimezone(_dt.timezone.utc).isoformat(timespec="seconds"),
-                "wall_time_s": (_dt.datetime.now(_dt.timezone.utc) - started_utc).total_seconds(),
-                "scenario": scenario.name, "n_frames": int(study.plain.motion.n_frames),
-                "q_values": list(study.q_values), "percents": list(study.percents),
-                "coactivation_q": list(study.coactivation_q),
-                "plain_feasible": study.plain.feasible,
-                "constrained_feasible": {f"{q:g}": r.feasible
-                                         for q, r in zip(study.coactivation_q, study.stable)}}
+        meta = {
+            "spinestab_version": __version__,
+            "numpy_version": np.__version__,
+            "started_utc": started_utc.astimezone(_dt.UTC).isoformat(timespec="seconds"),
+            "wall_time_s": (_dt.datetime.now(_dt.UTC) - started_utc).total_seconds(),
+            "scenario": scenario.name,
+            "n_frames": int(study.plain.motion.n_frames),
+            "q_values": list(study.q_values),
+            "percents": list(study.percents),
+            "coactivation_q": list(study.coactivation_q),
+            "plain_feasible": study.plain.feasible,
+            "constrained_feasible": {
+                f"{q:g}": r.feasible for q, r in zip(study.coactivation_q, study.stable)
+            },
+        }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
     return Path(out_dir)

@@ -38,23 +38,33 @@ import traceback
 from collections.abc import Callable
 from pathlib import Path
 
-
-from spinestab.study import qstudy as qstudy_mod
-from spinestab.study.results import write_run
-from spinestab.optimize.static import StableOptimizationResult
-from spinestab.study.paper import ReproduceResult, StageOutcome, _quantities, report_markdown, summary_dict
-from spinestab.study.run import ScenarioRun, run_scenario, same_feedforward
 from spinestab.errors import InputError
 from spinestab.io.folders import atomic_directory
+from spinestab.optimize.static import StableOptimizationResult
 from spinestab.scenario.build import build
 from spinestab.scenario.document import Scenario, load_scenario, with_motion_rate
-
+from spinestab.study import qstudy as qstudy_mod
+from spinestab.study.paper import (
+    ReproduceResult,
+    StageOutcome,
+    _quantities,
+    report_markdown,
+    summary_dict,
+)
+from spinestab.study.results import write_run
+from spinestab.study.run import ScenarioRun, run_scenario, same_feedforward
 
 #: Rate of the q study's motion (see the module docstring). [Hz]
 QSTUDY_RATE_HZ = 100.0
 #: Stages of :func:`reproduce`, in order: (folder, bundled scenario).
-STAGES = (("case1", "case1"), ("case1-stable", "case1-stable"), ("qstudy", "case1"),
-          ("case2", "case2"), ("case3", "case3"))
+STAGES = (
+    ("case1", "case1"),
+    ("case1-stable", "case1-stable"),
+    ("qstudy", "case1"),
+    ("case2", "case2"),
+    ("case3", "case3"),
+)
+
 
 def _scenarios(rate_hz: float | None) -> dict[str, Scenario]:
     out = {}
@@ -71,8 +81,11 @@ def _scenarios(rate_hz: float | None) -> dict[str, Scenario]:
 
 def _problem(run: ScenarioRun) -> str:
     if not run.result.feasible:
-        return ("some frames do not meet the stability constraint"
-                if isinstance(run.result, StableOptimizationResult) else "some frames are not optimal")
+        return (
+            "some frames do not meet the stability constraint"
+            if isinstance(run.result, StableOptimizationResult)
+            else "some frames are not optimal"
+        )
     if run.forward is not None and not run.forward.finite:
         return "a forward simulation left the finite range"
     return ""
@@ -86,6 +99,7 @@ def _forward_only(forward_figures):
 
     def write(result, folder, *, analysis=None, forward=None):
         return forward_figures(forward, folder) if forward is not None else []
+
     return write
 
 
@@ -102,7 +116,7 @@ def _draw(conn, writer, args, kwargs) -> None:
     try:
         writer(*args, **kwargs)
         conn.send("")
-    except BaseException as exc:   # reported as the stage's failure by the parent
+    except BaseException as exc:  # reported as the stage's failure by the parent
         conn.send(_failure(exc))
     finally:
         conn.close()
@@ -123,7 +137,7 @@ class _Figures:
         self._ctx = multiprocessing.get_context("fork") if "fork" in methods else None
         self._slots = max(1, os.cpu_count() or 1)
         self._pending = None
-        self._jobs = []                 # (stage, process, connection)
+        self._jobs = []  # (stage, process, connection)
         self.failures: dict[str, str] = {}
 
     def defer(self, writer):
@@ -133,6 +147,7 @@ class _Figures:
 
         def record(target, folder, *args, **kwargs):
             self._pending = (writer, target, args, kwargs)
+
         return record
 
     def start(self, stage: str, folder: Path) -> None:
@@ -150,7 +165,7 @@ class _Figures:
             return
         while sum(p.is_alive() for _, p, _ in self._jobs) >= self._slots:
             multiprocessing.connection.wait([p.sentinel for _, p, _ in self._jobs if p.is_alive()])
-        sys.stdout.flush()              # the child must not write the parent's buffers again
+        sys.stdout.flush()  # the child must not write the parent's buffers again
         sys.stderr.flush()
         recv, send = self._ctx.Pipe(duplex=False)
         proc = self._ctx.Process(target=_draw, args=(send, writer, args, kwargs), daemon=True)
@@ -199,37 +214,69 @@ def _run_stages(tmp: Path, scenarios: dict, figures: dict, progress):
                 if folder == "qstudy":
                     model, motion, external = build(scenario)
                     study = qstudy_mod.qstudy(model, motion, external_moment=external)
-                    qstudy_mod.write_qstudy(study, scenario, tmp / folder,
-                                            figures=drawing.defer(figures["qstudy"]))
-                    problem = "" if study.plain.feasible else "some unconstrained frames are not optimal"
+                    qstudy_mod.write_qstudy(
+                        study, scenario, tmp / folder, figures=drawing.defer(figures["qstudy"])
+                    )
+                    problem = (
+                        "" if study.plain.feasible else "some unconstrained frames are not optimal"
+                    )
                 else:
                     source = runs.get(reuse.get(folder, ""))
-                    ff = (source.result if source is not None
-                          and same_feedforward(source.scenario, scenario) else None)
+                    ff = (
+                        source.result
+                        if source is not None and same_feedforward(source.scenario, scenario)
+                        else None
+                    )
                     run = run_scenario(scenario, feedforward=ff)
                     runs[folder] = run
-                    writer = figures["run"] if folder in ("case1", "case1-stable") else figures["forward"]
-                    write_run(run.result, scenario, tmp / folder, figures=drawing.defer(writer),
-                              forward=run.forward)
+                    writer = (
+                        figures["run"]
+                        if folder in ("case1", "case1-stable")
+                        else figures["forward"]
+                    )
+                    write_run(
+                        run.result,
+                        scenario,
+                        tmp / folder,
+                        figures=drawing.defer(writer),
+                        forward=run.forward,
+                    )
                     problem = _problem(run)
                 drawing.start(folder, tmp / folder / "figures")
-            except Exception as exc:     # a failed stage is reported; the others still run
+            except Exception as exc:  # a failed stage is reported; the others still run
                 drawing.discard()
                 problem = _failure(exc)
-            stages.append(StageOutcome(folder, not problem, problem or "ok",
-                                       time.perf_counter() - t0, scenario.motion.rate_hz))
+            stages.append(
+                StageOutcome(
+                    folder,
+                    not problem,
+                    problem or "ok",
+                    time.perf_counter() - t0,
+                    scenario.motion.rate_hz,
+                )
+            )
         drawing.finish()
     finally:
         drawing.stop()
-    stages = [dataclasses.replace(s, ok=False, message=drawing.failures[s.name])
-              if s.name in drawing.failures and s.ok else s for s in stages]
+    stages = [
+        dataclasses.replace(s, ok=False, message=drawing.failures[s.name])
+        if s.name in drawing.failures and s.ok
+        else s
+        for s in stages
+    ]
     return runs, study, tuple(stages)
 
 
-def reproduce(out_dir: str | os.PathLike, *, overwrite: bool = False, rate_hz: float | None = None,
-              run_figures: Callable | None = None, qstudy_figures: Callable | None = None,
-              forward_figures: Callable | None = None,
-              progress: Callable[[str], None] | None = None) -> ReproduceResult:
+def reproduce(
+    out_dir: str | os.PathLike,
+    *,
+    overwrite: bool = False,
+    rate_hz: float | None = None,
+    run_figures: Callable | None = None,
+    qstudy_figures: Callable | None = None,
+    forward_figures: Callable | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> ReproduceResult:
     """Run every stage of the paper and write ``out_dir`` atomically.
 
     Parameters
@@ -258,16 +305,20 @@ def reproduce(out_dir: str | os.PathLike, *, overwrite: bool = False, rate_hz: f
     InputError
         ``out_dir`` exists and ``overwrite`` is false, or ``rate_hz`` is out of range.
     """
-    started = _dt.datetime.now(_dt.timezone.utc)
+    started = _dt.datetime.now(_dt.UTC)
     t0 = time.perf_counter()
     out = Path(out_dir)
     if out.exists() and not overwrite:
-        raise InputError(f"output folder {str(out)!r} already exists (use --overwrite to "
-                            "replace it)")
+        raise InputError(
+            f"output folder {str(out)!r} already exists (use --overwrite to replace it)"
+        )
     scenarios = _scenarios(rate_hz)
     with atomic_directory(out, overwrite=overwrite) as tmp:
-        figures = {"run": run_figures, "qstudy": qstudy_figures,
-                   "forward": _forward_only(forward_figures)}
+        figures = {
+            "run": run_figures,
+            "qstudy": qstudy_figures,
+            "forward": _forward_only(forward_figures),
+        }
         runs, study, stages = _run_stages(tmp, scenarios, figures, progress)
         quantities = tuple(_quantities(runs, study))
         wall = time.perf_counter() - t0

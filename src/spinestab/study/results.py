@@ -35,31 +35,36 @@ import json
 import os
 import platform
 from collections.abc import Callable
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from spinestab.version import __version__
-from spinestab.mechanics import stability
-from spinestab.scenario.document import Scenario, scenario_to_toml
 from spinestab.conventions import (
-    CLINICAL_ANGLE_NAMES, MOMENT_CLINICAL_NAMES, MS_TO_S, RAD_TO_DEG, moment_to_clinical,
+    CLINICAL_ANGLE_NAMES,
+    MOMENT_CLINICAL_NAMES,
+    MS_TO_S,
+    RAD_TO_DEG,
+    moment_to_clinical,
     to_clinical_deg,
 )
-from spinestab.optimize.qp import QPStatus
-from spinestab.mechanics.stability import Linearization, StiffnessModel
-from spinestab.forward.simulate import SimulationResult
 from spinestab.forward.measures import measures_in_degrees
-from spinestab.optimize.static import (
-    StableOptimizationResult, StableStatus, StaticOptimizationResult,
-)
+from spinestab.forward.simulate import SimulationResult
 from spinestab.forward.sweep import SweepResult
 from spinestab.io.bundled import bundled_path
 from spinestab.io.folders import atomic_directory, write_table
 from spinestab.io.muscle_table import BUNDLED_MODEL, write_muscle_table
+from spinestab.mechanics import stability
+from spinestab.mechanics.stability import Linearization, StiffnessModel
+from spinestab.optimize.qp import QPStatus
+from spinestab.optimize.static import (
+    StableOptimizationResult,
+    StableStatus,
+    StaticOptimizationResult,
+)
+from spinestab.scenario.document import Scenario, scenario_to_toml
+from spinestab.version import __version__
 
 #: Activations are written with 17 significant digits so that the CSV is exact.
 _EXACT = "%.17g"
@@ -110,8 +115,9 @@ def main_solution(result: RunResult) -> StaticOptimizationResult:
     return result.stable if isinstance(result, StableOptimizationResult) else result
 
 
-def stability_analysis(result: RunResult, stiffness: StiffnessModel = StiffnessModel()
-                       ) -> StabilityAnalysis:
+def stability_analysis(
+    result: RunResult, stiffness: StiffnessModel = StiffnessModel()
+) -> StabilityAnalysis:
     """Linearise the run's solution (and, if constrained, the unconstrained one) at every
     frame with ``stiffness`` (default: curve stiffness with all terms)."""
     main = main_solution(result)
@@ -120,23 +126,33 @@ def stability_analysis(result: RunResult, stiffness: StiffnessModel = StiffnessM
     else:
         terms = stability.affine_terms(main.model, main.frames, stiffness)
         lin = stability.linearize(main.model, main.frames, main.activation, terms=terms)
-        plain = (stability.linearize(main.model, main.frames, result.plain.activation, terms=terms)
-                 if isinstance(result, StableOptimizationResult) else None)
+        plain = (
+            stability.linearize(main.model, main.frames, result.plain.activation, terms=terms)
+            if isinstance(result, StableOptimizationResult)
+            else None
+        )
     return StabilityAnalysis(
-        stiffness=stiffness, time=main.motion.time, solution=lin,
-        equivalent=stability.criteria_coincide(lin), plain=plain,
-        plain_equivalent=None if plain is None else stability.criteria_coincide(plain))
+        stiffness=stiffness,
+        time=main.motion.time,
+        solution=lin,
+        equivalent=stability.criteria_coincide(lin),
+        plain=plain,
+        plain_equivalent=None if plain is None else stability.criteria_coincide(plain),
+    )
 
 
 def _stability_columns(time: np.ndarray, lin: Linearization, equivalent: np.ndarray) -> dict:
     stable_eig = lin.max_real < 0
     stable_energy = lin.energy_min_eigenvalue > 0
-    return {"time_s": time, "max_real_eig_per_s": lin.max_real,
-            "energy_min_eig_Nm_per_rad": lin.energy_min_eigenvalue,
-            "energy_det_N3m3_per_rad3": lin.energy_determinant,
-            "damping_min_eig_Nms_per_rad": lin.damping_min_eigenvalue,
-            "criteria_equivalent": equivalent.astype(float),
-            "criteria_agree": (stable_eig == stable_energy).astype(float)}
+    return {
+        "time_s": time,
+        "max_real_eig_per_s": lin.max_real,
+        "energy_min_eig_Nm_per_rad": lin.energy_min_eigenvalue,
+        "energy_det_N3m3_per_rad3": lin.energy_determinant,
+        "damping_min_eig_Nms_per_rad": lin.damping_min_eigenvalue,
+        "criteria_equivalent": equivalent.astype(float),
+        "criteria_agree": (stable_eig == stable_energy).astype(float),
+    }
 
 
 FigureWriter = Callable[..., object]
@@ -144,9 +160,11 @@ FigureWriter = Callable[..., object]
 
 def _clinical_columns(tau: np.ndarray, prefix: str, suffix: str) -> dict[str, np.ndarray]:
     """Body-frame moments (n, 3) -> columns in the order flexion, right bend, left rotation."""
-    clinical = moment_to_clinical(tau) + 0.0          # + 0.0 turns -0.0 into 0.0
-    return {f"{prefix}{name}{suffix}": clinical[..., MOMENT_CLINICAL_NAMES.index(name)]
-            for name in CLINICAL_ANGLE_NAMES}
+    clinical = moment_to_clinical(tau) + 0.0  # + 0.0 turns -0.0 into 0.0
+    return {
+        f"{prefix}{name}{suffix}": clinical[..., MOMENT_CLINICAL_NAMES.index(name)]
+        for name in CLINICAL_ANGLE_NAMES
+    }
 
 
 def _muscle_table(path: Path, time: np.ndarray, names, values: np.ndarray, fmt="%.9g") -> None:
@@ -158,7 +176,9 @@ def _kinematics_columns(result: StaticOptimizationResult) -> dict[str, np.ndarra
     cols = {"time_s": m.time}
     for x, suffix in ((m.q, "_deg"), (m.qd, "_deg_per_s"), (m.qdd, "_deg_per_s2")):
         clinical = to_clinical_deg(x) + 0.0
-        cols.update({f"{name}{suffix}": clinical[:, k] for k, name in enumerate(CLINICAL_ANGLE_NAMES)})
+        cols.update(
+            {f"{name}{suffix}": clinical[:, k] for k, name in enumerate(CLINICAL_ANGLE_NAMES)}
+        )
     return cols
 
 
@@ -167,14 +187,35 @@ def _write_status(path: Path, result: StaticOptimizationResult) -> None:
     names = np.array(result.model.muscles.names)
     residual = _clinical_columns(sol.residual, "residual_", "_Nm")
     missing = _clinical_columns(sol.missing_moment, "missing_", "_Nm")
-    header = ["time_s", "frame", "status", *residual, "kkt_residual", "iterations", *missing,
-              "saturated_upper", "n_saturated_lower"]
-    _write_csv(path, header, ([f"{t[k]:.9g}", k, QPStatus(int(sol.status[k])).name,
-                               *(f"{c[k]:.6g}" for c in residual.values()),
-                               f"{sol.kkt_residual[k]:.6g}", int(sol.iterations[k]),
-                               *(f"{c[k]:.6g}" for c in missing.values()),
-                               ";".join(names[sol.saturated_upper[k]]),
-                               int(sol.saturated_lower[k].sum())] for k in range(t.size)))
+    header = [
+        "time_s",
+        "frame",
+        "status",
+        *residual,
+        "kkt_residual",
+        "iterations",
+        *missing,
+        "saturated_upper",
+        "n_saturated_lower",
+    ]
+    _write_csv(
+        path,
+        header,
+        (
+            [
+                f"{t[k]:.9g}",
+                k,
+                QPStatus(int(sol.status[k])).name,
+                *(f"{c[k]:.6g}" for c in residual.values()),
+                f"{sol.kkt_residual[k]:.6g}",
+                int(sol.iterations[k]),
+                *(f"{c[k]:.6g}" for c in missing.values()),
+                ";".join(names[sol.saturated_upper[k]]),
+                int(sol.saturated_lower[k].sum()),
+            ]
+            for k in range(t.size)
+        ),
+    )
 
 
 def _write_csv(path: Path, header: list[str], rows) -> None:
@@ -196,46 +237,85 @@ def _write_stable_status(path: Path, result: StableOptimizationResult) -> None:
     # The duality gap belongs to the LMI solution; frames refined by SLSQP (LOCAL) have none.
     lmi_point = np.isin(result.status, (StableStatus.OPTIMAL, StableStatus.FEASIBLE))
     gap = np.where(lmi_point, sol.duality_gap, np.nan)
-    header = ["time_s", "frame", "status", *residual, "duality_gap", "best_margin_Nm_per_rad",
-              "iterations", *missing, "plain_status", "saturated_upper", "n_saturated_lower"]
+    header = [
+        "time_s",
+        "frame",
+        "status",
+        *residual,
+        "duality_gap",
+        "best_margin_Nm_per_rad",
+        "iterations",
+        *missing,
+        "plain_status",
+        "saturated_upper",
+        "n_saturated_lower",
+    ]
     upper, lower = stable.activation >= 1.0, stable.activation <= 0.0
-    _write_csv(path, header, ([f"{t[k]:.9g}", k, StableStatus(int(result.status[k])).name,
-                               *(f"{c[k]:.6g}" for c in residual.values()), f"{gap[k]:.6g}",
-                               f"{result.best_margin[k]:.6g}", int(sol.iterations[k]),
-                               *(f"{c[k]:.6g}" for c in missing.values()),
-                               QPStatus(int(result.plain.status[k])).name,
-                               ";".join(names[upper[k]]), int(lower[k].sum())]
-                              for k in range(t.size)))
+    _write_csv(
+        path,
+        header,
+        (
+            [
+                f"{t[k]:.9g}",
+                k,
+                StableStatus(int(result.status[k])).name,
+                *(f"{c[k]:.6g}" for c in residual.values()),
+                f"{gap[k]:.6g}",
+                f"{result.best_margin[k]:.6g}",
+                int(sol.iterations[k]),
+                *(f"{c[k]:.6g}" for c in missing.values()),
+                QPStatus(int(result.plain.status[k])).name,
+                ";".join(names[upper[k]]),
+                int(lower[k].sum()),
+            ]
+            for k in range(t.size)
+        ),
+    )
 
 
 def _write_joint_load(path: Path, time: np.ndarray, load) -> None:
-    write_table(path, {"time_s": time, "compression_N": load.compression,
-                          "shear_anterior_N": load.shear_anterior,
-                          "shear_lateral_right_N": load.shear_right})
+    write_table(
+        path,
+        {
+            "time_s": time,
+            "compression_N": load.compression,
+            "shear_anterior_N": load.shear_anterior,
+            "shear_lateral_right_N": load.shear_right,
+        },
+    )
 
 
 def _write_solution(folder: Path, so: StaticOptimizationResult) -> None:
     """The files that differ between two solutions of the same motion."""
     names, t = so.model.muscles.names, so.motion.time
     _muscle_table(folder / "activation.csv", t, names, so.activation, fmt=_EXACT)
-    for label, values in (("total", so.force), ("active", so.active_force),
-                          ("passive", so.passive_force)):
+    for label, values in (
+        ("total", so.force),
+        ("active", so.active_force),
+        ("passive", so.passive_force),
+    ):
         _muscle_table(folder / f"force_{label}_N.csv", t, names, values)
     _write_joint_load(folder / "joint_load.csv", t, so.joint_load)
 
 
 def _stiffness_meta(stiffness: StiffnessModel) -> dict:
-    return {"kind": stiffness.kind, "q": stiffness.q if stiffness.kind == "bergmark" else None,
-            "geometric": stiffness.geometric, "velocity": stiffness.velocity}
+    return {
+        "kind": stiffness.kind,
+        "q": stiffness.q if stiffness.kind == "bergmark" else None,
+        "geometric": stiffness.geometric,
+        "velocity": stiffness.velocity,
+    }
 
 
 def _stability_meta(result: StableOptimizationResult) -> dict:
     c, sol = result.constraint, result.stable.solution
     gap = sol.duality_gap[np.isin(result.status, (StableStatus.OPTIMAL, StableStatus.FEASIBLE))]
     return {
-        "criterion": c.criterion, "margin": c.margin,
+        "criterion": c.criterion,
+        "margin": c.margin,
         "margin_unit": "N·m/rad" if c.criterion == "energy" else "1/s",
-        "damping_margin_Nms_per_rad": c.damping_margin, "stiffness": _stiffness_meta(c.stiffness),
+        "damping_margin_Nms_per_rad": c.damping_margin,
+        "stiffness": _stiffness_meta(c.stiffness),
         "solver": "spinestab.optimize.lmi.solve_lmi_qp",
         "frames_per_status": {s.name: int(np.sum(result.status == s)) for s in StableStatus},
         "iterations_total": int(sol.iterations.sum()),
@@ -248,8 +328,13 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _meta(result: RunResult, scenario: Scenario, analysis: StabilityAnalysis,
-          started_utc: _dt.datetime, wall_time_s: float | None) -> dict:
+def _meta(
+    result: RunResult,
+    scenario: Scenario,
+    analysis: StabilityAnalysis,
+    started_utc: _dt.datetime,
+    wall_time_s: float | None,
+) -> dict:
     constrained = isinstance(result, StableOptimizationResult)
     plain = result.plain if constrained else result
     sol = plain.solution
@@ -260,11 +345,14 @@ def _meta(result: RunResult, scenario: Scenario, analysis: StabilityAnalysis,
         "scipy_version": metadata.version("scipy"),
         "matplotlib_version": metadata.version("matplotlib"),
         "python_version": platform.python_version(),
-        "started_utc": started_utc.astimezone(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "started_utc": started_utc.astimezone(_dt.UTC).isoformat(timespec="seconds"),
         "wall_time_s": wall_time_s,
         "scenario": scenario.name,
-        "model": {"source": "bundled" if scenario.model.file is None else str(model_file),
-                  "sha256": _sha256(Path(model_file)), "n_muscles": plain.model.n_muscles},
+        "model": {
+            "source": "bundled" if scenario.model.file is None else str(model_file),
+            "sha256": _sha256(Path(model_file)),
+            "n_muscles": plain.model.n_muscles,
+        },
         "n_frames": int(plain.motion.n_frames),
         "feasible": result.feasible,
         "constrained": constrained,
@@ -282,10 +370,17 @@ def _meta(result: RunResult, scenario: Scenario, analysis: StabilityAnalysis,
     }
 
 
-def write_run(result: RunResult, scenario: Scenario, out_dir: str | os.PathLike,
-              *, overwrite: bool = False, figures: FigureWriter | None = None,
-              forward: "ForwardOutput | None" = None,
-              started_utc: _dt.datetime | None = None, wall_time_s: float | None = None) -> Path:
+def write_run(
+    result: RunResult,
+    scenario: Scenario,
+    out_dir: str | os.PathLike,
+    *,
+    overwrite: bool = False,
+    figures: FigureWriter | None = None,
+    forward: ForwardOutput | None = None,
+    started_utc: _dt.datetime | None = None,
+    wall_time_s: float | None = None,
+) -> Path:
     """Write a run's result folder atomically (see the module docstring and docs/outputs.md).
 
     Parameters
@@ -314,7 +409,7 @@ def write_run(result: RunResult, scenario: Scenario, out_dir: str | os.PathLike,
     InputError
         When ``out_dir`` exists and ``overwrite`` is false.
     """
-    started_utc = started_utc or _dt.datetime.now(_dt.timezone.utc)
+    started_utc = started_utc or _dt.datetime.now(_dt.UTC)
     main = main_solution(result)
     analysis = stability_analysis(result, scenario.analysis.stiffness_model())
     model, m, frames = main.model, main.motion, main.frames
@@ -323,44 +418,64 @@ def write_run(result: RunResult, scenario: Scenario, out_dir: str | os.PathLike,
         (tmp / "scenario.toml").write_text(scenario_to_toml(scenario), encoding="utf-8")
         write_muscle_table(model, tmp / "model.csv")
         write_table(tmp / "kinematics.csv", _kinematics_columns(main))
-        write_table(tmp / "net_moment.csv",
-                       {"time_s": t, **_clinical_columns(frames.required_moment, "moment_", "_Nm")})
+        write_table(
+            tmp / "net_moment.csv",
+            {"time_s": t, **_clinical_columns(frames.required_moment, "moment_", "_Nm")},
+        )
         _write_solution(tmp, main)
         _muscle_table(tmp / "muscle_length_m.csv", t, names, frames.geometry.length)
         _muscle_table(tmp / "muscle_velocity_m_per_s.csv", t, names, frames.velocity)
-        arms = moment_to_clinical(frames.moment_arm_body)           # (n, m, 3)
+        arms = moment_to_clinical(frames.moment_arm_body)  # (n, m, 3)
         for name in CLINICAL_ANGLE_NAMES:
-            _muscle_table(tmp / f"moment_arm_{name}_m.csv", t, names,
-                          arms[..., MOMENT_CLINICAL_NAMES.index(name)])
-        write_table(tmp / "stability.csv",
-                       _stability_columns(t, analysis.solution, analysis.equivalent))
+            _muscle_table(
+                tmp / f"moment_arm_{name}_m.csv",
+                t,
+                names,
+                arms[..., MOMENT_CLINICAL_NAMES.index(name)],
+            )
+        write_table(
+            tmp / "stability.csv", _stability_columns(t, analysis.solution, analysis.equivalent)
+        )
         if isinstance(result, StableOptimizationResult):
             _write_stable_status(tmp / "status.csv", result)
             (tmp / "plain").mkdir()
             _write_solution(tmp / "plain", result.plain)
             _write_status(tmp / "plain" / "status.csv", result.plain)
             _muscle_table(tmp / "coactivation.csv", t, names, result.coactivation, fmt=_EXACT)
-            write_table(tmp / "stability_plain.csv",
-                           _stability_columns(t, analysis.plain, analysis.plain_equivalent))
+            write_table(
+                tmp / "stability_plain.csv",
+                _stability_columns(t, analysis.plain, analysis.plain_equivalent),
+            )
         else:
             _write_status(tmp / "status.csv", main)
         if forward is not None:
             write_forward_output(tmp, forward, scenario)
         if figures is not None:
-            figures(result, tmp / "figures", analysis=analysis,
-                    **({"forward": forward} if forward is not None else {}))
-        wall = wall_time_s if wall_time_s is not None else (
-            _dt.datetime.now(_dt.timezone.utc) - started_utc).total_seconds()
+            figures(
+                result,
+                tmp / "figures",
+                analysis=analysis,
+                **({"forward": forward} if forward is not None else {}),
+            )
+        wall = (
+            wall_time_s
+            if wall_time_s is not None
+            else (_dt.datetime.now(_dt.UTC) - started_utc).total_seconds()
+        )
         meta = _meta(result, scenario, analysis, started_utc, wall)
         if forward is not None:
-            meta["forward"] = {"finite": forward.finite, "step_s": forward.run.step,
-                               "plain_run": forward.plain is not None,
-                               "sweep_runs": 0 if forward.sweep is None else len(forward.sweep)}
+            meta["forward"] = {
+                "finite": forward.finite,
+                "step_s": forward.run.step,
+                "plain_run": forward.plain is not None,
+                "sweep_runs": 0 if forward.sweep is None else len(forward.sweep),
+            }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
     return Path(out_dir)
 
 
 # --------------------------------------------------------------------------- forward runs
+
 
 @dataclass(frozen=True)
 class ForwardOutput:
@@ -403,7 +518,9 @@ def _error_columns(time, position_error, velocity_error) -> dict[str, np.ndarray
     cols = {"time_s": time}
     for x, suffix in ((position_error, "_deg"), (velocity_error, "_deg_per_s")):
         clinical = to_clinical_deg(x) + 0.0
-        cols.update({f"error_{c}{suffix}": clinical[:, k] for k, c in enumerate(CLINICAL_ANGLE_NAMES)})
+        cols.update(
+            {f"error_{c}{suffix}": clinical[:, k] for k, c in enumerate(CLINICAL_ANGLE_NAMES)}
+        )
     cols["position_error_deg"] = np.linalg.norm(position_error, axis=1) * RAD_TO_DEG
     cols["velocity_error_deg_per_s"] = np.linalg.norm(velocity_error, axis=1) * RAD_TO_DEG
     return cols
@@ -412,58 +529,84 @@ def _error_columns(time, position_error, velocity_error) -> dict[str, np.ndarray
 def peak_group_feedback(model, feedback_activation: np.ndarray) -> dict[str, float]:
     """Largest feedback activation over time and over the muscles of each group. [-]"""
     groups = np.array(model.muscles.groups)
-    return {g: float(feedback_activation[:, groups == g].max(initial=0.0)) for g in model.group_names}
+    return {
+        g: float(feedback_activation[:, groups == g].max(initial=0.0)) for g in model.group_names
+    }
 
 
 def forward_summary(sim: SimulationResult) -> dict:
     """End, mean and peak errors (deg, deg/s), overshoot, peak feedback activation per
     group and the time integral of the feedback activation summed over the muscles."""
     dt = float(sim.time[1] - sim.time[0]) if sim.time.size > 1 else 0.0
-    return {**measures_to_report(sim.measures()),
-            "peak_feedback_activation": peak_group_feedback(sim.model, sim.feedback_activation),
-            "feedback_activation_integral_s": float(sim.feedback_activation.sum() * dt),
-            "finite": bool(np.all(np.isfinite(sim.q)) and np.all(np.isfinite(sim.qd)))}
+    return {
+        **measures_to_report(sim.measures()),
+        "peak_feedback_activation": peak_group_feedback(sim.model, sim.feedback_activation),
+        "feedback_activation_integral_s": float(sim.feedback_activation.sum() * dt),
+        "finite": bool(np.all(np.isfinite(sim.q)) and np.all(np.isfinite(sim.qd))),
+    }
 
 
 def _write_forward(folder: Path, sim: SimulationResult, setup: dict) -> None:
     folder.mkdir(parents=True)
     names, t = sim.model.muscles.names, sim.time
     cols = {"time_s": t}
-    for x, suffix in ((sim.q, "_deg"), (sim.desired_q, "_deg"), (sim.qd, "_deg_per_s"),
-                      (sim.desired_qd, "_deg_per_s")):
+    for x, suffix in (
+        (sim.q, "_deg"),
+        (sim.desired_q, "_deg"),
+        (sim.qd, "_deg_per_s"),
+        (sim.desired_qd, "_deg_per_s"),
+    ):
         prefix = "desired_" if x is sim.desired_q or x is sim.desired_qd else ""
         clinical = to_clinical_deg(x) + 0.0
-        cols.update({f"{prefix}{c}{suffix}": clinical[:, k] for k, c in enumerate(CLINICAL_ANGLE_NAMES)})
+        cols.update(
+            {f"{prefix}{c}{suffix}": clinical[:, k] for k, c in enumerate(CLINICAL_ANGLE_NAMES)}
+        )
     write_table(folder / "kinematics.csv", cols)
     write_table(folder / "error.csv", _error_columns(t, sim.position_error, sim.velocity_error))
     _muscle_table(folder / "feedback_activation.csv", t, names, sim.feedback_activation)
     _muscle_table(folder / "activation.csv", t, names, sim.activation)
-    for label, values in (("total", sim.force), ("active", sim.active_force),
-                          ("passive", sim.passive_force)):
+    for label, values in (
+        ("total", sim.force),
+        ("active", sim.active_force),
+        ("passive", sim.passive_force),
+    ):
         _muscle_table(folder / f"force_{label}_N.csv", t, names, values)
     _write_joint_load(folder / "joint_load.csv", t, sim.joint_load)
-    write_table(folder / "perturbation.csv",
-                   {"time_s": t, **_clinical_columns(sim.perturbation_moment, "perturbation_", "_Nm")})
+    write_table(
+        folder / "perturbation.csv",
+        {"time_s": t, **_clinical_columns(sim.perturbation_moment, "perturbation_", "_Nm")},
+    )
     summary = {**setup, "step_s": sim.step, **forward_summary(sim)}
     (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
 
 
-_SWEEP_COLUMNS = {"gain": ("gain", 1.0), "delay": ("delay_ms", 1.0 / MS_TO_S),
-                  "perturbation_magnitude": ("perturbation_magnitude_Nm", 1.0),
-                  "perturbation_onset": ("perturbation_onset_s", 1.0),
-                  "perturbation_duration": ("perturbation_duration_s", 1.0)}
+_SWEEP_COLUMNS = {
+    "gain": ("gain", 1.0),
+    "delay": ("delay_ms", 1.0 / MS_TO_S),
+    "perturbation_magnitude": ("perturbation_magnitude_Nm", 1.0),
+    "perturbation_onset": ("perturbation_onset_s", 1.0),
+    "perturbation_duration": ("perturbation_duration_s", 1.0),
+}
 
 
 def sweep_labels(sweep: SweepResult) -> tuple[str, ...]:
     """A short label per row from the parameters that vary (``g300_delay40ms``); ``run<i>``
     when none varies; made unique with the row index where values repeat."""
-    short = {"gain": ("g", 1.0, ""), "delay": ("delay", 1.0 / MS_TO_S, "ms"),
-             "perturbation_magnitude": ("p", 1.0, "Nm"),
-             "perturbation_onset": ("onset", 1.0 / MS_TO_S, "ms"),
-             "perturbation_duration": ("dur", 1.0 / MS_TO_S, "ms")}
+    short = {
+        "gain": ("g", 1.0, ""),
+        "delay": ("delay", 1.0 / MS_TO_S, "ms"),
+        "perturbation_magnitude": ("p", 1.0, "Nm"),
+        "perturbation_onset": ("onset", 1.0 / MS_TO_S, "ms"),
+        "perturbation_duration": ("dur", 1.0 / MS_TO_S, "ms"),
+    }
     varying = [k for k, v in sweep.parameters.items() if np.unique(v).size > 1]
-    labels = ["_".join(f"{short[k][0]}{sweep.parameters[k][i] * short[k][1]:g}{short[k][2]}"
-                       for k in varying) or f"run{i}" for i in range(len(sweep))]
+    labels = [
+        "_".join(
+            f"{short[k][0]}{sweep.parameters[k][i] * short[k][1]:g}{short[k][2]}" for k in varying
+        )
+        or f"run{i}"
+        for i in range(len(sweep))
+    ]
     if len(set(labels)) < len(labels):
         labels = [f"{lab}_{i}" for i, lab in enumerate(labels)]
     return tuple(labels)
@@ -486,8 +629,11 @@ def _write_sweep(folder: Path, forward: ForwardOutput) -> None:
     sw = forward.sweep
     folder.mkdir(parents=True)
     cols = sweep_table(forward)
-    _write_csv(folder / "sweep.csv", list(cols),
-               ([v if isinstance(v, str) else f"{v:.9g}" for v in row] for row in zip(*cols.values())))
+    _write_csv(
+        folder / "sweep.csv",
+        list(cols),
+        ([v if isinstance(v, str) else f"{v:.9g}" for v in row] for row in zip(*cols.values())),
+    )
     (folder / "errors").mkdir()
     motion_q = forward.run.desired_q
     motion_qd = forward.run.desired_qd
@@ -499,22 +645,31 @@ def _write_sweep(folder: Path, forward: ForwardOutput) -> None:
 
 def _forward_setup_meta(scenario: Scenario, feedforward: str) -> dict:
     rx, pt = scenario.reflex, scenario.perturbation
-    return {"feedforward": feedforward, "reflex_enabled": rx.enabled, "gain": rx.gain,
-            "activation_per_rate": rx.activation_per_rate, "delay_ms": rx.delay_ms,
-            "perturbation_enabled": pt.enabled,
-            "perturbation_magnitude_Nm": pt.magnitude_Nm if pt.enabled else 0.0,
-            "substeps": scenario.simulation.substeps,
-            "interpolation": scenario.simulation.interpolation}
+    return {
+        "feedforward": feedforward,
+        "reflex_enabled": rx.enabled,
+        "gain": rx.gain,
+        "activation_per_rate": rx.activation_per_rate,
+        "delay_ms": rx.delay_ms,
+        "perturbation_enabled": pt.enabled,
+        "perturbation_magnitude_Nm": pt.magnitude_Nm if pt.enabled else 0.0,
+        "substeps": scenario.simulation.substeps,
+        "interpolation": scenario.simulation.interpolation,
+    }
 
 
 def write_forward_output(folder: Path, forward: ForwardOutput, scenario: Scenario) -> None:
     """Write ``forward/`` (and ``forward/plain/``, ``sweep/``) into a result folder being
     written (see docs/outputs.md)."""
     constrained = forward.plain is not None or scenario.stability.enabled
-    _write_forward(folder / "forward", forward.run,
-                   _forward_setup_meta(scenario, "constrained" if constrained else "plain"))
+    _write_forward(
+        folder / "forward",
+        forward.run,
+        _forward_setup_meta(scenario, "constrained" if constrained else "plain"),
+    )
     if forward.plain is not None:
-        _write_forward(folder / "forward" / "plain", forward.plain,
-                       _forward_setup_meta(scenario, "plain"))
+        _write_forward(
+            folder / "forward" / "plain", forward.plain, _forward_setup_meta(scenario, "plain")
+        )
     if forward.sweep is not None:
         _write_sweep(folder / "sweep", forward)

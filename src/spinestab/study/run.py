@@ -8,25 +8,39 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab.mechanics.kinematics import muscle_geometry
 from spinestab.forward.reflex import spindle_rate
-from spinestab.study.results import (
-    ForwardOutput, RunResult, group_mean_activation, main_solution, sweep_labels,
-)
 from spinestab.forward.simulate import simulate
+from spinestab.forward.sweep import SweepResult, sweep
+from spinestab.mechanics.kinematics import muscle_geometry
 from spinestab.optimize.static import (
-    StableOptimizationResult, StaticOptimizationResult, stable_static_optimization,
+    StableOptimizationResult,
+    StaticOptimizationResult,
+    stable_static_optimization,
     static_optimization,
 )
-from spinestab.forward.sweep import SweepResult, sweep
 from spinestab.scenario.build import build, build_forward
 from spinestab.scenario.document import Scenario
+from spinestab.study.results import (
+    ForwardOutput,
+    RunResult,
+    group_mean_activation,
+    main_solution,
+    sweep_labels,
+)
 
-_FEEDFORWARD_TABLES = ("model", "trunk", "muscle", "motion", "external", "optimization",
-                       "stability")
+_FEEDFORWARD_TABLES = (
+    "model",
+    "trunk",
+    "muscle",
+    "motion",
+    "external",
+    "optimization",
+    "stability",
+)
 
 
 # --------------------------------------------------------------------------- one scenario
+
 
 @dataclass(frozen=True)
 class ScenarioRun:
@@ -47,8 +61,9 @@ def same_feedforward(a: Scenario, b: Scenario) -> bool:
     return all(getattr(a, k) == getattr(b, k) for k in _FEEDFORWARD_TABLES)
 
 
-def sweep_feedback(model, feedforward: StaticOptimizationResult, res: SweepResult,
-                   kwargs: dict) -> dict[str, np.ndarray]:
+def sweep_feedback(
+    model, feedforward: StaticOptimizationResult, res: SweepResult, kwargs: dict
+) -> dict[str, np.ndarray]:
     """PCSA-weighted mean feedback activation per group and sweep row, (n_runs, n) each. [-]
 
     Recomputed from the sampled trajectories: ``c r(t - tau)`` with the spindle rate of the
@@ -64,8 +79,13 @@ def sweep_feedback(model, feedforward: StaticOptimizationResult, res: SweepResul
     for i in range(len(res)):
         geom = muscle_geometry(m.origin_S, m.insertion_T, res.q[i], second_derivatives=False)
         ldot = np.einsum("nmk,nk->nm", geom.moment_arm, res.qd[i])
-        r = spindle_rate(geom.length, ldot, l_d, res.parameters["gain"][i] * base.gain,
-                         continuous=base.continuous)
+        r = spindle_rate(
+            geom.length,
+            ldot,
+            l_d,
+            res.parameters["gain"][i] * base.gain,
+            continuous=base.continuous,
+        )
         lag = res.parameters["delay"][i] / dt
         r_pad = np.vstack([np.zeros((int(np.ceil(lag)) + 1, r.shape[1])), r])
         x = np.arange(r.shape[0]) + (r_pad.shape[0] - r.shape[0]) - lag
@@ -78,8 +98,12 @@ def sweep_feedback(model, feedforward: StaticOptimizationResult, res: SweepResul
     return out
 
 
-def run_scenario(scenario: Scenario, *, feedforward: RunResult | None = None,
-                 progress: Callable[[int, int], None] | None = None) -> ScenarioRun:
+def run_scenario(
+    scenario: Scenario,
+    *,
+    feedforward: RunResult | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> ScenarioRun:
     """Feed-forward solution of ``scenario`` and, when it asks for them, its forward runs.
 
     ``feedforward`` is a result of the same feed-forward problem to reuse (see
@@ -91,23 +115,35 @@ def run_scenario(scenario: Scenario, *, feedforward: RunResult | None = None,
     if feedforward is None:
         if scenario.stability.enabled:
             feedforward = stable_static_optimization(
-                model, motion, constraint=scenario.stability.constraint(), external_moment=external)
+                model, motion, constraint=scenario.stability.constraint(), external_moment=external
+            )
         else:
             feedforward = static_optimization(model, motion, external_moment=external)
     if setup is None:
         return ScenarioRun(scenario, feedforward, None)
     model = main_solution(feedforward).model
-    kw = dict(reflex=setup.reflex, perturbation=setup.perturbation, substeps=setup.substeps,
-              interpolation=setup.interpolation)
+    kw = dict(
+        reflex=setup.reflex,
+        perturbation=setup.perturbation,
+        substeps=setup.substeps,
+        interpolation=setup.interpolation,
+    )
     main = main_solution(feedforward)
     run = simulate(model, main, **kw)
-    plain = (simulate(model, feedforward.plain, **kw)
-             if isinstance(feedforward, StableOptimizationResult) else None)
+    plain = (
+        simulate(model, feedforward.plain, **kw)
+        if isinstance(feedforward, StableOptimizationResult)
+        else None
+    )
     res = labels = feedback = None
     if setup.sweep is not None:
         res = sweep(model, main, keep_trajectories=True, progress=progress, **setup.sweep)
         labels = sweep_labels(res)
         feedback = sweep_feedback(model, main, res, setup.sweep)
-    return ScenarioRun(scenario, feedforward, ForwardOutput(run=run, plain=plain, sweep=res,
-                                                            sweep_labels=labels,
-                                                            sweep_feedback=feedback))
+    return ScenarioRun(
+        scenario,
+        feedforward,
+        ForwardOutput(
+            run=run, plain=plain, sweep=res, sweep_labels=labels, sweep_feedback=feedback
+        ),
+    )
