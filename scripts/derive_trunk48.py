@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from spinestab.conventions import CLINICAL_SIGN, from_clinical_deg
+
 REPO = Path(__file__).resolve().parents[1]
 SOURCE_DIR = REPO / "data" / "source"
 MUSCLE_FILE = SOURCE_DIR / "christophy2012" / "ChristophyMuscle.txt"
@@ -549,8 +551,8 @@ def clinical_moment_arms(
     A line that shortens when the posture moves in a clinical direction has a positive
     moment arm in that direction: ``r = -dL/d(clinical angle)``, by central differences.
     """
-    q0 = np.deg2rad([-flexion_deg, bend_right_deg, axial_left_deg])  # q0 = -flexion
-    sign = np.array([-1.0, 1.0, 1.0])  # clinical angle = sign * q
+    q0 = from_clinical_deg([flexion_deg, bend_right_deg, axial_left_deg])
+    sign = CLINICAL_SIGN  # clinical angle = sign * q
     h = MOMENT_ARM_STEP_RAD
     out = np.empty(3)
     for k in range(3):

@@ -18,7 +18,12 @@ import numpy as np
 from matplotlib.figure import Figure
 
 import spinestab.io.muscle_table as sio
-from spinestab.conventions import DEG_TO_RAD, MOMENT_CLINICAL_SIGN
+from spinestab.conventions import (
+    from_clinical_deg,
+    moment_from_clinical,
+    moment_to_clinical,
+    to_clinical_deg,
+)
 from spinestab.mechanics import capacity, motion, problem
 
 
@@ -28,14 +33,16 @@ def main(argv: list[str]) -> int:
     )
     model = sio.load_model()
     flexion_deg = np.linspace(0.0, 60.0, 61)
-    q = np.zeros((flexion_deg.size, 3))
-    q[:, 0] = -flexion_deg * DEG_TO_RAD
-    flexion_dir = np.array([0.0, 0.0, -1.0])  # body -Z is flexion
+    zero = np.zeros_like(flexion_deg)
+    q = from_clinical_deg(np.column_stack([flexion_deg, zero, zero]))
+    flexion_dir = moment_from_clinical([0.0, 0.0, 1.0])  # a unit flexion moment, T
     cap = capacity.moment_capacity(model, capacity.static_postures(q), flexion_dir)
-    task = motion.point_to_point([0, 0, 0], [-np.pi / 3, 0, 0], duration=1.0, rate_hz=1000)
+    task = motion.point_to_point(
+        [0, 0, 0], from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000
+    )
     need = problem.evaluate_motion(model, task, second_derivatives=False).required_moment
-    need_flexion = need[:, 2] * MOMENT_CLINICAL_SIGN[2]
-    task_deg = -task.q[:, 0] / DEG_TO_RAD
+    need_flexion = moment_to_clinical(need)[:, 2]
+    task_deg = to_clinical_deg(task.q)[:, 0]
 
     fig = Figure(figsize=(7, 4.5))
     ax = fig.add_subplot()

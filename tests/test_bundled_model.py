@@ -22,8 +22,8 @@ LATERAL_GROUPS = ("RA", "EO", "IO", "LT", "IL", "LD", "PL", "PS", "QL")
 @pytest.fixture(scope="module")
 def arms():
     model = ss.load_model()
-    q = np.zeros((FLEXION_DEG.size, 3))
-    q[:, 0] = -np.deg2rad(FLEXION_DEG)
+    zero = np.zeros_like(FLEXION_DEG)
+    q = ss.from_clinical_deg(np.column_stack([FLEXION_DEG, zero, zero]))
     frames = ss.evaluate_motion(model, static_postures(q), second_derivatives=False)
     # Clinical moment arms: (lateral bend right, axial left, flexion) per unit tension.
     return model, ss.moment_to_clinical(frames.moment_arm_body)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from spinestab.conventions import GRAVITY
+from spinestab.conventions import GRAVITY, to_clinical_deg
 from spinestab.errors import InputError
 from spinestab.io.bundled import bundled_path
 from spinestab.io.muscle_table import BUNDLED_MODEL
@@ -406,7 +406,7 @@ def test_samples_motion_builds(tmp_path):
     s = _load(tmp_path, '[motion]\ntype = "samples"\nfile = "angles.csv"\nrate_hz = 50.0\n')
     model, motion, _ = build(s)
     assert motion.n_frames == 51
-    np.testing.assert_allclose(np.degrees(-motion.q[-1, 0]), 20.0, atol=0.5)
+    np.testing.assert_allclose(to_clinical_deg(motion.q)[-1, 0], 20.0, atol=0.5)
     np.testing.assert_array_equal(motion.q[:, 1], 0.0)  # missing column -> 0
     text = scenario_to_toml(s)
     assert f'file = "{(tmp_path / "angles.csv").resolve()}"' in text and "smoothing" not in text

@@ -18,7 +18,7 @@ from scipy.integrate import solve_ivp
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
-from spinestab.conventions import GRAVITY
+from spinestab.conventions import GRAVITY, moment_to_clinical, to_clinical
 from spinestab.mechanics import dynamics
 from spinestab.mechanics.model import TrunkBody
 from spinestab.mechanics.motion import point_to_point
@@ -91,9 +91,9 @@ def test_planar_flexion_moment_matches_pendulum_formula(flexion_60):
     body = TrunkBody()
     m = flexion_60
     tau = dynamics.required_muscle_moment(body, m.q, m.qd, m.qdd)
-    theta, alpha = -m.q[:, 0], -m.qdd[:, 0]
+    theta, alpha = to_clinical(m.q)[:, 0], to_clinical(m.qdd)[:, 0]  # flexion angle, accel.
     flexor = body.inertia_T[2, 2] * alpha - MGD * np.sin(theta)
-    np.testing.assert_allclose(tau[:, 2], -flexor, rtol=0, atol=ATOL_MOMENT)
+    np.testing.assert_allclose(moment_to_clinical(tau)[:, 2], flexor, rtol=0, atol=ATOL_MOMENT)
     np.testing.assert_allclose(tau[:, :2], 0.0, rtol=0, atol=ATOL_MOMENT)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from spinestab.conventions import to_clinical, to_clinical_deg
 from spinestab.mechanics.motion import Motion, from_samples, point_to_point
 
 pytestmark = pytest.mark.usefixtures("strict_fp")
@@ -49,14 +50,15 @@ def test_point_to_point_peaks(p2p):
     """Peak rate 2 theta_f / T at T/2, peak acceleration 2 pi theta_f / T^2 at T/4 (and its
     negative at 3T/4): 120 deg/s and 377 deg/s^2 for 60 deg in 1 s."""
     qd0, qdd0 = p2p.qd[:, 0], p2p.qdd[:, 0]  # coordinate 0 moves by -theta_f
+    rate, accel = to_clinical(p2p.qd)[:, 0], to_clinical(p2p.qdd)[:, 0]  # flexion +
     i = np.argmax(np.abs(qd0))
     assert p2p.time[i] == pytest.approx(T / 2, abs=ATOL_EXACT)
-    assert -qd0[i] == pytest.approx(2 * THETA_F / T, abs=ATOL_EXACT)
-    assert np.rad2deg(-qd0[i]) == pytest.approx(120.0, abs=1e-9)
+    assert rate[i] == pytest.approx(2 * THETA_F / T, abs=ATOL_EXACT)
+    assert to_clinical_deg(p2p.qd)[i, 0] == pytest.approx(120.0, abs=1e-9)
     i = np.argmin(qdd0)
     assert p2p.time[i] == pytest.approx(T / 4, abs=ATOL_EXACT)
-    assert -qdd0[i] == pytest.approx(2 * np.pi * THETA_F / T**2, abs=ATOL_EXACT)
-    assert np.rad2deg(-qdd0[i]) == pytest.approx(377.0, abs=0.5)
+    assert accel[i] == pytest.approx(2 * np.pi * THETA_F / T**2, abs=ATOL_EXACT)
+    assert to_clinical_deg(p2p.qdd)[i, 0] == pytest.approx(377.0, abs=0.5)
     i = np.argmax(qdd0)
     assert p2p.time[i] == pytest.approx(3 * T / 4, abs=ATOL_EXACT)
     # Every coordinate follows the same profile scaled by its excursion.

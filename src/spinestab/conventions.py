@@ -76,6 +76,17 @@ MOMENT_CLINICAL_NAMES = ("lateral_bend_right", "axial_rotation_left", "flexion")
 MOMENT_CLINICAL_SIGN = np.array([1.0, 1.0, -1.0])
 
 
+def to_clinical(q: np.ndarray) -> np.ndarray:
+    """Generalised coordinates [rad] -> clinical angles [rad] (flexion, right bend, left
+    rotation), same shape ``(..., 3)``; rates and accelerations too."""
+    return np.asarray(q, dtype=float) * CLINICAL_SIGN
+
+
+def from_clinical(angles: np.ndarray) -> np.ndarray:
+    """Clinical angles [rad] (flexion, right bend, left rotation) -> q [rad]."""
+    return np.asarray(angles, dtype=float) * CLINICAL_SIGN
+
+
 def to_clinical_deg(q: np.ndarray) -> np.ndarray:
     """Generalised coordinates [rad] -> clinical angles [deg], same shape ``(..., 3)``.
 
@@ -93,3 +104,8 @@ def from_clinical_deg(angles_deg: np.ndarray) -> np.ndarray:
 def moment_to_clinical(tau: np.ndarray) -> np.ndarray:
     """Body-frame moment (X, Y, Z) [N·m] -> (lateral bend right, axial left, flexion) [N·m]."""
     return np.asarray(tau, dtype=float) * MOMENT_CLINICAL_SIGN
+
+
+def moment_from_clinical(moment: np.ndarray) -> np.ndarray:
+    """(lateral bend right, axial left, flexion) [N·m] -> body-frame moment (X, Y, Z) [N·m]."""
+    return np.asarray(moment, dtype=float) * MOMENT_CLINICAL_SIGN

@@ -14,8 +14,8 @@ from spinestab.conventions import (
     CLINICAL_ANGLE_NAMES,
     GRAVITY,
     MOMENT_CLINICAL_NAMES,
-    MOMENT_CLINICAL_SIGN,
     from_clinical_deg,
+    moment_from_clinical,
 )
 from spinestab.errors import InputError
 from spinestab.io.samples import read_samples
@@ -68,7 +68,7 @@ class PostureDeg:
 
 def _clinical_to_axes(obj) -> np.ndarray:
     """(X, Y, Z) components (3,) of a table with clinical components (moment sign rules)."""
-    return np.array([getattr(obj, c) for c in MOMENT_CLINICAL_NAMES]) * MOMENT_CLINICAL_SIGN
+    return moment_from_clinical([getattr(obj, c) for c in MOMENT_CLINICAL_NAMES])
 
 
 @dataclass(frozen=True)
