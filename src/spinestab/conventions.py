@@ -45,6 +45,7 @@ Non-SI values carry their unit in the name (``pcsa_cm2``, ``flexion_deg``).
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 #: Standard gravity [m/s^2].
 GRAVITY = 9.81
@@ -76,18 +77,18 @@ MOMENT_CLINICAL_NAMES = ("lateral_bend_right", "axial_rotation_left", "flexion")
 MOMENT_CLINICAL_SIGN = np.array([1.0, 1.0, -1.0])
 
 
-def to_clinical(q: np.ndarray) -> np.ndarray:
+def to_clinical(q: ArrayLike) -> np.ndarray:
     """Generalised coordinates [rad] -> clinical angles [rad] (flexion, right bend, left
     rotation), same shape ``(..., 3)``; rates and accelerations too."""
     return np.asarray(q, dtype=float) * CLINICAL_SIGN
 
 
-def from_clinical(angles: np.ndarray) -> np.ndarray:
+def from_clinical(angles: ArrayLike) -> np.ndarray:
     """Clinical angles [rad] (flexion, right bend, left rotation) -> q [rad]."""
     return np.asarray(angles, dtype=float) * CLINICAL_SIGN
 
 
-def to_clinical_deg(q: np.ndarray) -> np.ndarray:
+def to_clinical_deg(q: ArrayLike) -> np.ndarray:
     """Generalised coordinates [rad] -> clinical angles [deg], same shape ``(..., 3)``.
 
     Columns: flexion (+ forward), lateral bending to the right, axial rotation to the left.
@@ -96,16 +97,16 @@ def to_clinical_deg(q: np.ndarray) -> np.ndarray:
     return np.asarray(q, dtype=float) * CLINICAL_SIGN * RAD_TO_DEG
 
 
-def from_clinical_deg(angles_deg: np.ndarray) -> np.ndarray:
+def from_clinical_deg(angles_deg: ArrayLike) -> np.ndarray:
     """Clinical angles [deg] (flexion, right bend, left rotation) -> q [rad]."""
     return np.asarray(angles_deg, dtype=float) * CLINICAL_SIGN * DEG_TO_RAD
 
 
-def moment_to_clinical(tau: np.ndarray) -> np.ndarray:
+def moment_to_clinical(tau: ArrayLike) -> np.ndarray:
     """Body-frame moment (X, Y, Z) [N·m] -> (lateral bend right, axial left, flexion) [N·m]."""
     return np.asarray(tau, dtype=float) * MOMENT_CLINICAL_SIGN
 
 
-def moment_from_clinical(moment: np.ndarray) -> np.ndarray:
+def moment_from_clinical(moment: ArrayLike) -> np.ndarray:
     """(lateral bend right, axial left, flexion) [N·m] -> body-frame moment (X, Y, Z) [N·m]."""
     return np.asarray(moment, dtype=float) * MOMENT_CLINICAL_SIGN

@@ -88,7 +88,10 @@ def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
             f"{path}: unknown column(s) {', '.join(unknown)}; allowed: "
             f"{', '.join(REQUIRED_COLUMNS + INFO_COLUMNS)}"
         )
-    names, groups, sides, numbers = [], [], [], []
+    names: list[str] = []
+    groups: list[str] = []
+    sides: list[str] = []
+    numbers: list[list[float]] = []
     for line_no, row in enumerate(reader, start=2):
         where = f"{path}, line {line_no}"
         if None in row or any(row[c] is None for c in header):

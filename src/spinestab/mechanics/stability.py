@@ -148,6 +148,7 @@ def affine_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) 
             "muscle lengths; evaluate the motion with second_derivatives=True"
         )
     q, qd = frames.motion.q, frames.motion.qd
+    hessian = geom.hessian
     E = kinematics.angular_velocity_map(q)
     B = np.linalg.inv(E)
     Bt = np.swapaxes(B, 1, 2)
@@ -174,13 +175,15 @@ def affine_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) 
         # Column j of the B-derivative term per unit tension: -B^T dE_j^T B^T R_i.
         BtR = np.einsum("nab,nmb->nma", Bt, R)
         dB_term = -np.einsum("nab,njcb,nmc->nmaj", Bt, dE, BtR)
-        P = Bt[:, None] @ geom.hessian + dB_term
+        assert hessian is not None
+        P = Bt[:, None] @ hessian + dB_term
         K_unit = K_unit + u[..., None, None] * P
         K0 = K0 + np.einsum("nm,nmab->nab", p, P)
     if stiffness.velocity:
         dE = kinematics.angular_velocity_map_derivatives(q)
         Bdq = np.einsum("nab,njbc,nc->nja", B, dE, qd)  # B dE_j qdot, (n, j, 3)
-        dLdot = np.einsum("nmjk,nk->nmj", geom.hessian, qd) - np.einsum("nmk,njk->nmj", R, Bdq)
+        assert hessian is not None
+        dLdot = np.einsum("nmjk,nk->nmj", hessian, qd) - np.einsum("nmk,njk->nmj", R, Bdq)
         C = np.einsum("nab,nmb,nmj->nmaj", Bt, R, dLdot)
         K_unit = K_unit + cu[..., None, None] * C
     V_unit = cu[..., None, None] * (G @ B[:, None])

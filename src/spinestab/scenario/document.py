@@ -298,7 +298,7 @@ def scenario_to_toml(scenario: Scenario) -> str:
         ].metadata["doc"]
         lines += ["", f"[{key}]  # {doc}"]
         lines += [f"{k} = {_toml_value(v)}" for k, v in _items(table)]
-        if key == "model" and table.file is None:
+        if isinstance(table, ModelSection) and table.file is None:
             lines.append("# file omitted: the bundled model")
     return "\n".join(lines) + "\n"
 

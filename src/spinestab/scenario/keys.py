@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -149,7 +150,7 @@ def _matrix(value, path: str, shape: tuple[int, ...], unit: str) -> tuple:
     return tuple(_matrix(v, f"{path}[{i}]", shape[1:], unit) for i, v in enumerate(value))
 
 
-def _convert(meta: dict, value, path: str, base: Path):
+def _convert(meta: Mapping[str, Any], value, path: str, base: Path):
     kind, unit = meta["kind"], meta["unit"]
     if isinstance(kind, dict):
         if not isinstance(value, dict):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -166,6 +166,7 @@ class TrunkSection:
             inertia = np.array(self.inertia_matrix_kgm2, dtype=float)
         else:
             p = self.inertia_kgm2
+            assert p is not None  # resolved by _finish
             inertia = np.diag([p.lateral_bend, p.axial_rotation, p.flexion])
         return TrunkBody(
             mass=self.weight_N / GRAVITY, com_T=np.array(self.com_m), inertia_T=inertia
@@ -305,6 +306,7 @@ class SampledMotion:
 
     def motion(self, where: str = "motion") -> motion_mod.Motion:
         """Read the file and return the smoothed :class:`~spinestab.mechanics.motion.Motion` (SI)."""
+        assert self.file is not None  # a required key
         time, angles = read_samples(self.file)
         if self.rate_hz is not None:
             _check_frames(round((time[-1] - time[0]) * self.rate_hz) + 1, where)
@@ -440,9 +442,11 @@ class StabilitySection:
 
     def _finish(self, where: str) -> StabilitySection:
         given = {k: getattr(self, k) for k in _STABILITY_DEFAULTS if getattr(self, k) is not None}
-        preset = PRESETS.get(self.preset, {})
-        pick = {k: given.get(k, preset.get(k, d)) for k, d in _STABILITY_DEFAULTS.items()}
-        criterion = pick["criterion"]
+        preset = PRESETS.get(self.preset, {}) if self.preset is not None else {}
+        pick: dict[str, Any] = {
+            k: given.get(k, preset.get(k, d)) for k, d in _STABILITY_DEFAULTS.items()
+        }
+        criterion: str = pick["criterion"]
         wanted, other = MARGIN_KEYS[criterion], MARGIN_KEYS[CRITERIA[1 - CRITERIA.index(criterion)]]
         if other in given:
             source = (
@@ -473,6 +477,7 @@ class StabilitySection:
     @property
     def margin(self) -> float:
         """The margin of the chosen criterion, SI (N·m/rad or 1/s)."""
+        assert self.criterion is not None  # resolved by _finish
         return getattr(self, MARGIN_KEYS[self.criterion])
 
     def stiffness_model(self) -> StiffnessModel:
@@ -482,6 +487,7 @@ class StabilitySection:
     def constraint(self) -> StabilityConstraint:
         """The :class:`~spinestab.optimize.static.StabilityConstraint` (SI)."""
         damping = self.damping_margin_Nms_per_rad
+        assert self.criterion is not None  # resolved by _finish
         return StabilityConstraint(
             criterion=self.criterion,
             margin=self.margin,
@@ -511,7 +517,7 @@ class AnalysisSection:
 
     def resolve(self, where: str, stability: StabilitySection) -> AnalysisSection:
         """Fill omitted keys from ``stability`` (if enabled) or the curve-stiffness defaults."""
-        inherit = (
+        inherit: dict[str, Any] = (
             {k: getattr(stability, k) for k in ("stiffness", "q", "geometric", "velocity")}
             if stability.enabled
             else {
