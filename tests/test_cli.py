@@ -89,6 +89,7 @@ def test_run_writes_a_self_describing_folder(tmp_path, capsys, scenario):
         "status.csv",
         "stability.csv",
         "figures",
+        ".spinestab-result.json",  # the marker that lets --overwrite replace it
         *MUSCLE_TABLES,
     }
     assert expected == {p.name for p in out.iterdir()}
@@ -206,14 +207,25 @@ def test_bundled_case1_runs_with_default_out_dir(tmp_path, capsys, monkeypatch):
 
 def test_existing_folder_needs_overwrite(tmp_path, capsys, scenario):
     out = tmp_path / "run"
-    out.mkdir()
-    (out / "keep.txt").write_text("x")
+    assert _run(capsys, "run", scenario, "--out", out, "--no-figures")[0] == 0
+    first = (out / "activation.csv").read_bytes()
     code, _, err = _run(capsys, "run", scenario, "--out", out, "--no-figures")
     assert code == 2
     _assert_one_error_line(err, "already exists (use --overwrite")
-    assert (out / "keep.txt").exists()
     assert _run(capsys, "run", scenario, "--out", out, "--no-figures", "--overwrite")[0] == 0
-    assert not (out / "keep.txt").exists() and (out / "activation.csv").exists()
+    assert (out / "activation.csv").read_bytes() == first
+
+
+def test_overwrite_never_replaces_a_folder_spinestab_did_not_write(tmp_path, capsys, scenario):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    for extra in ((), ("--overwrite",)):
+        code, _, err = _run(capsys, "run", scenario, "--out", out, "--no-figures", *extra)
+        assert code == 2
+        _assert_one_error_line(err, "was not written by spinestab")
+        assert "keep.txt" in err
+        assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]
 
 
 def test_failed_frames_exit_1_and_still_write(tmp_path, capsys):

@@ -115,6 +115,7 @@ def test_write_qstudy_files(study, tmp_path):
     scenario = with_motion_rate(load_scenario("case1"), RATE_HZ)
     out = qstudy.write_qstudy(study, scenario, tmp_path / "q")
     assert {p.name for p in out.iterdir()} == {
+        ".spinestab-result.json",
         "scenario.toml",
         "table2.csv",
         "table2.md",

@@ -137,8 +137,10 @@ def test_a_failed_stage_exits_1_and_is_reported(tmp_path, capsys, monkeypatch):
 
 def test_existing_folder_and_bad_rate_exit_2(tmp_path, capsys):
     (tmp_path / "rep").mkdir()
-    code, _, err = _run(capsys, "reproduce", "--out", tmp_path / "rep")
-    assert code == 2 and "already exists (use --overwrite" in err
+    (tmp_path / "rep" / "notes.txt").write_text("mine")
+    code, _, err = _run(capsys, "reproduce", "--out", tmp_path / "rep", "--overwrite")
+    assert code == 2 and "was not written by spinestab" in err
+    assert (tmp_path / "rep" / "notes.txt").read_text() == "mine"
     code, _, err = _run(capsys, "reproduce", "--out", tmp_path / "new", "--rate-hz", 0)
     assert code == 2 and "--rate-hz: expected a rate in (0, 100000] Hz" in err
     assert not (tmp_path / "new").exists()

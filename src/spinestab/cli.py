@@ -31,6 +31,7 @@ from spinestab.conventions import (
     moment_to_clinical,
 )
 from spinestab.errors import InputError
+from spinestab.io.folders import check_output
 from spinestab.io.muscle_table import load_model
 from spinestab.mechanics import kinematics
 from spinestab.mechanics.muscle import muscle_state
@@ -206,10 +207,7 @@ def _run(args) -> int:
     t0 = time.perf_counter()
     scenario = load_scenario(args.scenario)
     out = args.out if args.out is not None else Path("out") / scenario.name
-    if out.exists() and not args.overwrite:
-        raise InputError(
-            f"output folder {str(out)!r} already exists (use --overwrite to replace it)"
-        )
+    check_output(out, overwrite=args.overwrite)
     run = reproduce.run_scenario(
         scenario, progress=ProgressBar("sweep") if sys.stderr.isatty() else None
     )
@@ -305,10 +303,7 @@ def _qstudy(args) -> int:
     scenario = load_scenario(args.scenario)
     if args.rate_hz is not None:
         scenario = with_motion_rate(scenario, args.rate_hz)
-    if args.out.exists() and not args.overwrite:
-        raise InputError(
-            f"output folder {str(args.out)!r} already exists (use --overwrite to replace it)"
-        )
+    check_output(args.out, overwrite=args.overwrite)
     q_values = tuple(args.q) if args.q else qstudy.PAPER_Q
     if any(not (np.isfinite(q) and q > 0) for q in q_values):
         raise InputError(f"--q: every Bergmark coefficient must be > 0, got {list(q_values)}")

@@ -9,3 +9,9 @@ class InputError(ValueError):
 
 class InfeasibleFramesError(RuntimeError):
     """Raised under ``strict=True`` when some frame has no feasible activation."""
+
+
+class OutputError(InputError):
+    """The output location cannot take the results: not writable, too little space, a
+    write that failed, or another run that published the same folder first. Like bad
+    input, the user can fix it; nothing half-written is left behind."""

@@ -1,51 +1,392 @@
-"""Result files: CSV tables and result folders published atomically."""
+"""Result files: CSV tables, and result folders that never put a user's files at risk.
+
+A result folder is claimed before anything is computed, written in a private temporary
+folder next to it, and published under its final name only when complete:
+
+* **Claim** (:func:`atomic_directory` on entry): the name is checked (not ``.``, ``..``,
+  the current folder or one of its parents); an existing folder may be replaced only with
+  ``overwrite`` and only if spinestab wrote it (its marker :data:`MARKER` lists every file
+  spinestab put there, and the folder holds nothing else); the temporary folder is created
+  at once, so an unwritable location or too little free space fails before any work.
+* **Write**: the caller fills the temporary folder. If the block raises (an error, Ctrl-C,
+  SIGTERM turned into an exception), the temporary folder is removed and nothing is
+  published.
+* **Publish** (on exit): under an exclusive lock on the parent folder, the final name must
+  still be what it was at the claim (absent, empty, or the same spinestab folder);
+  otherwise another run got there first and this one fails without touching it. The
+  temporary folder is renamed into place (a replaced folder is renamed aside first and
+  removed after), so a reader sees either the old folder or the new one, never a mixture.
+* **Leftovers**: each temporary folder carries its owner (host, process id, process start,
+  start time). A run killed outright (SIGKILL, power loss) leaves its temporary folder;
+  the next run into the same parent removes those whose owner process on this host is
+  gone.
+
+Folders and files are created with the process umask, like any file the user creates.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import datetime as _dt
+import errno
+import fcntl
+import json
 import os
 import shutil
-import tempfile
+import socket
+import uuid
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from spinestab.errors import InputError
+from spinestab.errors import InputError, OutputError
+
+#: Marker file of a spinestab result folder: tool, format version, run id, files written.
+MARKER = ".spinestab-result.json"
+#: Version of the marker's format.
+FORMAT_VERSION = 1
+#: Suffix of temporary folders (``.<name>.spinestab-<run id>.tmp``).
+_TMP_SUFFIX = ".tmp"
+_TMP_TAG = ".spinestab-"
+#: At most this many offending entries are named in a message.
+_NAMED = 5
 
 
-def write_table(path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: str = "%.9g") -> None:
+def write_table(
+    path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: str = "%.9g"
+) -> None:
     """Write equal-length 1-D arrays as a CSV with the dict keys as header."""
     names = list(columns)
     data = np.column_stack([np.asarray(columns[k], dtype=float) for k in names])
     np.savetxt(path, data, delimiter=",", header=",".join(names), comments="", fmt=fmt)
 
 
-@contextmanager
-def atomic_directory(out_dir: str | os.PathLike, *, overwrite: bool = False):
-    """Yield a temporary folder next to ``out_dir``; move it into place only on success.
+# ---------------------------------------------------------------------------- owners
 
-    If the block raises, nothing is left behind, so a result folder is never half written.
-    An existing ``out_dir`` is replaced only when ``overwrite`` is true.
-    """
-    out = Path(out_dir)
-    if out.exists() and not overwrite:
+def _process_start(pid: int) -> str | None:
+    """Start time of a process in clock ticks since boot (Linux), to tell a reused pid."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return stat.rsplit(")", 1)[1].split()[19]
+
+
+def _owner() -> dict:
+    pid = os.getpid()
+    return {
+        "host": socket.gethostname(),
+        "pid": pid,
+        "process_start": _process_start(pid),
+        "started_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+    }
+
+
+def _owner_gone(owner: dict) -> bool:
+    """True when the owner ran on this host and its process no longer exists."""
+    if owner.get("host") != socket.gethostname() or not isinstance(owner.get("pid"), int):
+        return False
+    pid = owner["pid"]
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        pass  # a process of another user: alive
+    start = owner.get("process_start")
+    return start is not None and _process_start(pid) not in (None, start)
+
+
+def _read_marker(folder: Path) -> dict | None:
+    try:
+        data = json.loads((folder / MARKER).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or data.get("tool") != "spinestab":
+        return None
+    return data
+
+
+def _write_marker(folder: Path, data: dict) -> None:
+    (folder / MARKER).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+
+
+def remove_stale_temporaries(parent: Path) -> list[Path]:
+    """Remove the temporary folders in ``parent`` left by spinestab runs that were killed
+    (owner process on this host gone); returns what was removed."""
+    removed = []
+    try:
+        entries = list(parent.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        name = entry.name
+        if not (name.startswith(".") and _TMP_TAG in name and name.endswith(_TMP_SUFFIX)):
+            continue
+        if not entry.is_dir() or entry.is_symlink():
+            continue
+        marker = _read_marker(entry)
+        if marker is None or marker.get("state") != "writing":
+            continue
+        if _owner_gone(marker.get("owner", {})):
+            shutil.rmtree(entry, ignore_errors=True)
+            removed.append(entry)
+    return removed
+
+
+# ---------------------------------------------------------------------------- checks
+
+def _listing(folder: Path) -> set[str]:
+    """Every file and folder below ``folder``, as relative POSIX paths."""
+    out = set()
+    for root, dirs, files in os.walk(folder):
+        rel = Path(root).relative_to(folder)
+        for name in dirs + files:
+            out.add((rel / name).as_posix())
+    return out
+
+
+def _named(paths) -> str:
+    paths = sorted(paths)
+    more = f" and {len(paths) - _NAMED} more" if len(paths) > _NAMED else ""
+    return ", ".join(paths[:_NAMED]) + more
+
+
+def _identity(out: Path, *, overwrite: bool) -> str | None:
+    """What ``out`` is now: None when absent or an empty folder, else the run id of the
+    spinestab result folder there. Raises :class:`InputError` when it cannot be replaced."""
+    if not out.exists() and not out.is_symlink():
+        return None
+    if out.is_symlink() or not out.is_dir():
+        raise InputError(
+            f"output path {str(out)!r} exists and is not a folder; spinestab writes a "
+            "folder of results there: choose another --out"
+        )
+    try:
+        content = _listing(out)
+    except OSError as exc:
+        raise InputError(f"cannot read the output folder {str(out)!r}: {exc.strerror}") from None
+    if not content:
+        return None
+    marker = _read_marker(out)
+    if marker is None:
+        raise InputError(
+            f"output folder {str(out)!r} exists and was not written by spinestab (it holds "
+            f"{_named(content)}); spinestab never replaces it: choose another --out"
+        )
+    if not overwrite:
         raise InputError(
             f"output folder {str(out)!r} already exists (use --overwrite to replace it)"
         )
-    if out.exists() and not out.is_dir():
-        raise InputError(f"output path {str(out)!r} exists and is not a folder")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    written = set(marker.get("files", ())) | {MARKER}
+    foreign = content - written
+    if foreign:
+        raise InputError(
+            f"output folder {str(out)!r} holds files spinestab did not write "
+            f"({_named(foreign)}); nothing was changed: move them, or choose another --out"
+        )
+    return str(marker.get("run_id"))
+
+
+def check_output_name(out: Path) -> None:
+    """Reject names that resolve to the current folder, one of its parents, or a root."""
+    if out.name in ("", ".", ".."):
+        raise InputError(
+            f"output folder {str(out)!r}: the name must name a new folder, not "
+            f"{out.name or str(out)!r}"
+        )
+    resolved = out.resolve()
+    cwd = Path.cwd().resolve()
+    if resolved == cwd or resolved in cwd.parents or resolved == Path(resolved.anchor):
+        raise InputError(
+            f"output folder {str(out)!r} is the current folder or one of its parents; "
+            "choose a new folder"
+        )
+
+
+@contextlib.contextmanager
+def _locked(folder: Path) -> Iterator[None]:
+    """An exclusive advisory lock on a folder (every spinestab run publishing into it)."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def _make_parents(parent: Path) -> list[Path]:
+    """Create the missing parents of the output folder; returns those created, deepest last."""
+    missing = []
+    p = parent
+    while not p.exists():
+        missing.append(p)
+        p = p.parent
+    created = []
+    for p in reversed(missing):
+        try:
+            p.mkdir()
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            _remove_empty(created)
+            raise OutputError(
+                f"cannot create the output folder's parent {str(p)!r}: "
+                f"{exc.strerror or exc}"
+            ) from None
+        created.append(p)
+    return created
+
+
+def _remove_empty(created: list[Path]) -> None:
+    for p in reversed(created):
+        with contextlib.suppress(OSError):
+            p.rmdir()
+
+
+def _mb(n: float) -> str:
+    return f"{n / 1e6:.1f} MB"
+
+
+def check_output(out_dir: str | os.PathLike, *, overwrite: bool = False, need_bytes: int = 0
+                 ) -> None:
+    """Everything :func:`atomic_directory` checks at its claim, without creating anything:
+    call it before a long computation so that a bad output location fails first.
+
+    Raises the same errors as :func:`atomic_directory`.
+    """
+    out = Path(out_dir)
+    check_output_name(out)
+    _identity(out, overwrite=overwrite)
+    existing = out.parent
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise InputError(
+            f"output folder {str(out)!r}: {str(existing)!r} is a file, not a folder"
+        )
+    if not os.access(existing, os.W_OK | os.X_OK):
+        reason = "read-only file system" if _read_only(existing) else "permission denied"
+        raise OutputError(
+            f"cannot write the output folder {str(out)!r}: {reason} (in "
+            f"{str(existing.resolve())!r})"
+        )
+    free = shutil.disk_usage(existing).free
+    if need_bytes > free:
+        raise OutputError(
+            f"not enough free space for the output folder {str(out)!r}: about "
+            f"{_mb(need_bytes)} needed, {_mb(free)} free"
+        )
+
+
+def _read_only(folder: Path) -> bool:
+    try:
+        return bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+    except OSError:
+        return False
+
+
+# ---------------------------------------------------------------------------- the folder
+
+@contextmanager
+def atomic_directory(
+    out_dir: str | os.PathLike, *, overwrite: bool = False, need_bytes: int = 0
+) -> Iterator[Path]:
+    """Claim ``out_dir``, yield a private temporary folder to write into, publish it on
+    success (see the module docstring).
+
+    Parameters
+    ----------
+    out_dir : the result folder to create.
+    overwrite : replace an existing result folder that spinestab wrote (and that holds
+        nothing else); any other existing folder is never replaced.
+    need_bytes : free space the results need [bytes]; less free space fails at once.
+
+    Raises
+    ------
+    InputError
+        A name that resolves to the current folder or a parent, a file in the way, an
+        existing folder without ``overwrite``, or one spinestab did not write.
+    OutputError
+        The location is not writable, has too little space, writing failed, or another run
+        published ``out_dir`` first. Nothing is left behind in any of these cases.
+    """
+    out = Path(out_dir)
+    check_output_name(out)
+    expected = _identity(out, overwrite=overwrite)
+    parent = out.parent
+    created = _make_parents(parent)
+    remove_stale_temporaries(parent)
+    run_id = f"{os.getpid()}-{uuid.uuid4().hex[:12]}"
+    tmp = parent / f".{out.name}{_TMP_TAG}{run_id}{_TMP_SUFFIX}"
+    try:
+        tmp.mkdir()  # mode 0o777 less the umask
+        marker = {
+            "tool": "spinestab",
+            "format_version": FORMAT_VERSION,
+            "run_id": run_id,
+            "state": "writing",
+            "owner": _owner(),
+        }
+        _write_marker(tmp, marker)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        _remove_empty(created)
+        raise OutputError(
+            f"cannot write the output folder {str(out)!r}: {exc.strerror or exc} "
+            f"(in {str(parent.resolve())!r})"
+        ) from None
+    free = shutil.disk_usage(parent).free
+    if need_bytes > free:
+        shutil.rmtree(tmp, ignore_errors=True)
+        _remove_empty(created)
+        raise OutputError(
+            f"not enough free space for the output folder {str(out)!r}: about "
+            f"{_mb(need_bytes)} needed, {_mb(free)} free"
+        )
     try:
         yield tmp
+        marker.update(state="complete", files=sorted(_listing(tmp) - {MARKER}))
+        _write_marker(tmp, marker)
+        _publish(tmp, out, expected, overwrite=overwrite)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        _remove_empty(created)
+        inside = exc.filename is not None and str(exc.filename).startswith(str(tmp))
+        if not inside and exc.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+            raise
+        raise OutputError(
+            f"writing the output folder {str(out)!r} failed: {exc.strerror or exc}; "
+            "nothing was written"
+        ) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        _remove_empty(created)
         raise
-    if out.exists():
-        old = out.with_name(f".{out.name}.old")
-        shutil.rmtree(old, ignore_errors=True)
-        out.rename(old)
-        tmp.rename(out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        tmp.rename(out)
+
+
+def _publish(tmp: Path, out: Path, expected: str | None, *, overwrite: bool) -> None:
+    with _locked(out.parent):
+        try:
+            now = _identity(out, overwrite=overwrite)
+        except InputError as exc:
+            raise OutputError(
+                f"{exc}; it changed while this run was computing (another run?): this "
+                "run's results were not written"
+            ) from None
+        if now != expected:
+            raise OutputError(
+                f"output folder {str(out)!r} was written by another run while this one was "
+                "computing; this run's results were not written"
+            )
+        if now is None:
+            if out.is_dir():
+                out.rmdir()  # empty: nothing of anyone's is lost
+            os.rename(tmp, out)
+            return
+        aside = out.parent / f".{out.name}{_TMP_TAG}{now}.old"
+        os.rename(out, aside)
+        os.rename(tmp, out)
+        shutil.rmtree(aside, ignore_errors=True)

@@ -38,7 +38,6 @@ import traceback
 from collections.abc import Callable
 from pathlib import Path
 
-from spinestab.errors import InputError
 from spinestab.io.folders import atomic_directory
 from spinestab.optimize.static import StableOptimizationResult
 from spinestab.scenario.build import build
@@ -308,10 +307,6 @@ def reproduce(
     started = _dt.datetime.now(_dt.UTC)
     t0 = time.perf_counter()
     out = Path(out_dir)
-    if out.exists() and not overwrite:
-        raise InputError(
-            f"output folder {str(out)!r} already exists (use --overwrite to replace it)"
-        )
     scenarios = _scenarios(rate_hz)
     with atomic_directory(out, overwrite=overwrite) as tmp:
         figures = {
