@@ -12,13 +12,17 @@ NOT_CONVERGED (the result folder is still written, ``status.csv`` says which; wi
 traceback only with ``--debug``). A run whose forward simulation leaves the finite range
 also exits with 1 (folder written). ``spinestab reproduce`` exits with 0 when every stage
 ran (whatever the numbers), 1 when a stage failed numerically (the report says which).
+Ctrl-C (SIGINT) and SIGTERM remove the run's temporary folder and exit with 130 and 143
+after one line on stderr; nothing is published.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -42,6 +46,15 @@ from spinestab.version import __version__
 
 _PROG = "spinestab"
 _CM_PER_M = 100.0  # display only: moment arms are printed in cm
+
+
+class _Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that every ``finally`` and context manager on
+    the way out runs (temporary folders are removed)."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated
 
 
 class _UsageError(Exception):
@@ -68,8 +81,10 @@ def _parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog=_PROG,
         parents=[debug],
-        description="3-D trunk movement about L5-S1 with Hill-type muscles: "
-        "feed-forward static optimisation of muscle activations.",
+        description="3-D trunk movement about L5-S1 with 48 Hill-type muscles and its "
+        "stability: inverse dynamics, static optimisation with or without a stability "
+        "constraint, the linearised stability analysis, and forward simulation with delayed "
+        "spindle reflexes under perturbations; reproduces the paper end to end.",
     )
     p.add_argument("--version", action="version", version=f"{_PROG} {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -419,8 +434,20 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # --help and --version
         return int(exc.code or 0)
     debug = getattr(args, "debug", False)
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
     try:
         return _COMMANDS[args.command](args)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        _error("interrupted (SIGINT); no results were published")
+        return 130
+    except _Terminated:
+        if debug:
+            raise
+        _error("terminated (SIGTERM); no results were published")
+        return 143
     except (InputError, OSError) as exc:
         if debug:
             raise
@@ -435,6 +462,9 @@ def main(argv: list[str] | None = None) -> int:
             f"internal error ({type(exc).__name__}: {exc}); rerun with --debug for the traceback"
         )
         return 1
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":
