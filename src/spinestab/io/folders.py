@@ -350,7 +350,7 @@ def atomic_directory(
         yield tmp
         marker.update(state="complete", files=sorted(_listing(tmp) - {MARKER}))
         _write_marker(tmp, marker)
-        _publish(tmp, out, expected, overwrite=overwrite)
+        _publish(tmp, out, expected)
     except OSError as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         _remove_empty(created)
@@ -367,20 +367,18 @@ def atomic_directory(
         raise
 
 
-def _publish(tmp: Path, out: Path, expected: str | None, *, overwrite: bool) -> None:
+def _publish(tmp: Path, out: Path, expected: str | None) -> None:
     with _locked(out.parent):
+        taken = OutputError(
+            f"output folder {str(out)!r} was written by another run while this one was "
+            "computing; this run's results were not written"
+        )
         try:
-            now = _identity(out, overwrite=overwrite)
-        except InputError as exc:
-            raise OutputError(
-                f"{exc}; it changed while this run was computing (another run?): this "
-                "run's results were not written"
-            ) from None
+            now = _identity(out, overwrite=True)
+        except InputError:
+            raise taken from None
         if now != expected:
-            raise OutputError(
-                f"output folder {str(out)!r} was written by another run while this one was "
-                "computing; this run's results were not written"
-            )
+            raise taken
         if now is None:
             if out.is_dir():
                 out.rmdir()  # empty: nothing of anyone's is lost

@@ -1,0 +1,230 @@
+"""Result folders: claimed before work, published atomically and exclusively, never replacing
+what spinestab did not write (spinestab.io.folders)."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from spinestab.errors import InputError, OutputError
+from spinestab.io.folders import (
+    MARKER,
+    atomic_directory,
+    check_output,
+    remove_stale_temporaries,
+)
+
+
+def tree(folder: Path) -> dict[str, bytes]:
+    """Every file below ``folder`` with its bytes (folders as empty markers)."""
+    out = {}
+    for root, dirs, files in os.walk(folder):
+        for d in dirs:
+            out[str(Path(root, d).relative_to(folder)) + "/"] = b""
+        for f in files:
+            out[str(Path(root, f).relative_to(folder))] = Path(root, f).read_bytes()
+    return out
+
+
+def publish(out: Path, files=("a.csv",), **kw) -> Path:
+    with atomic_directory(out, **kw) as tmp:
+        for name in files:
+            (tmp / name).parent.mkdir(parents=True, exist_ok=True)
+            (tmp / name).write_text(f"{name} of run\n")
+    return out
+
+
+def user_folder(parent: Path) -> Path:
+    out = parent / "results"
+    (out / "thesis").mkdir(parents=True)
+    (out / "notes.txt").write_text("my notes")
+    (out / "thesis" / "chapter1.tex").write_text("\\chapter{One}")
+    return out
+
+
+def test_a_published_folder_carries_its_marker_and_nothing_hidden(tmp_path):
+    out = publish(tmp_path / "run", files=("a.csv", "sub/b.csv"))
+    marker = json.loads((out / MARKER).read_text())
+    assert marker["tool"] == "spinestab" and marker["state"] == "complete"
+    assert marker["files"] == ["a.csv", "sub", "sub/b.csv"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_overwrite_replaces_a_folder_spinestab_wrote(tmp_path):
+    out = publish(tmp_path / "run", files=("old.csv",))
+    with pytest.raises(InputError, match="already exists \\(use --overwrite"):
+        publish(out)
+    publish(out, files=("new.csv",), overwrite=True)
+    assert sorted(tree(out)) == [MARKER, "new.csv"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_a_users_folder_is_never_replaced(tmp_path, overwrite):
+    out = user_folder(tmp_path)
+    before = tree(out)
+    with pytest.raises(InputError, match="was not written by spinestab.*notes.txt"):
+        publish(out, overwrite=overwrite)
+    assert tree(out) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results"]
+
+
+def test_a_user_file_added_to_a_result_folder_blocks_overwrite(tmp_path):
+    out = publish(tmp_path / "run")
+    (out / "my-analysis.ipynb").write_text("{}")
+    before = tree(out)
+    with pytest.raises(InputError, match="did not write \\(my-analysis.ipynb\\)"):
+        publish(out, overwrite=True)
+    assert tree(out) == before
+
+
+def test_a_fake_marker_does_not_cover_other_files(tmp_path):
+    out = user_folder(tmp_path)
+    (out / MARKER).write_text(json.dumps({"tool": "spinestab", "files": ["notes.txt"]}))
+    before = tree(out)
+    with pytest.raises(InputError, match="thesis"):
+        publish(out, overwrite=True)
+    assert tree(out) == before
+
+
+def test_fixed_backup_names_of_users_are_untouched(tmp_path):
+    out = publish(tmp_path / "run")
+    for name in (".run.old", ".run.tmp", ".run.spinestab-old"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "keep").write_text(name)
+    publish(out, overwrite=True)
+    for name in (".run.old", ".run.tmp", ".run.spinestab-old"):
+        assert (tmp_path / name / "keep").read_text() == name
+
+
+def test_an_empty_folder_is_free(tmp_path):
+    (tmp_path / "run").mkdir()
+    publish(tmp_path / "run")
+    assert (tmp_path / "run" / "a.csv").is_file()
+
+
+@pytest.mark.parametrize("name", [".", "..", "sub/..", ""])
+def test_names_that_resolve_to_here_or_a_parent_are_rejected(tmp_path, monkeypatch, name):
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "here.txt").write_text("mine")
+    monkeypatch.chdir(tmp_path)
+    before = tree(tmp_path)
+    with pytest.raises(InputError, match="output folder"):
+        publish(Path(name), overwrite=True)
+    assert tree(tmp_path) == before
+
+
+def test_the_current_folder_by_its_full_path_is_rejected(tmp_path, monkeypatch):
+    (tmp_path / "work").mkdir()
+    monkeypatch.chdir(tmp_path / "work")
+    with pytest.raises(InputError, match="current folder or one of its parents"):
+        publish(tmp_path / "work", overwrite=True)
+    with pytest.raises(InputError, match="current folder or one of its parents"):
+        publish(tmp_path, overwrite=True)
+
+
+def test_a_file_in_the_way_is_named_without_suggesting_overwrite(tmp_path):
+    (tmp_path / "run").write_text("a file")
+    with pytest.raises(InputError, match="exists and is not a folder") as err:
+        publish(tmp_path / "run", overwrite=True)
+    assert "--overwrite" not in str(err.value)
+    assert (tmp_path / "run").read_text() == "a file"
+
+
+def test_a_failure_inside_leaves_nothing(tmp_path):
+    with pytest.raises(RuntimeError), atomic_directory(tmp_path / "a" / "b" / "run") as tmp:
+        (tmp / "half.csv").write_text("1,2")
+        raise RuntimeError("solver blew up")
+    assert list(tmp_path.iterdir()) == []  # the parents it created are gone too
+
+
+def test_a_failure_inside_keeps_the_old_result(tmp_path):
+    out = publish(tmp_path / "run", files=("old.csv",))
+    before = tree(out)
+    with pytest.raises(KeyboardInterrupt), atomic_directory(out, overwrite=True) as tmp:
+        (tmp / "new.csv").write_text("x")
+        raise KeyboardInterrupt
+    assert tree(out) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_of_two_runs_into_one_folder_exactly_one_wins(tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(OutputError, match="written by another run"):
+        with atomic_directory(out) as first:
+            (first / "first.csv").write_text("1")
+            with atomic_directory(out) as second:  # starts while the first computes
+                (second / "second.csv").write_text("2")
+    assert sorted(tree(out)) == [MARKER, "second.csv"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_an_overwrite_loses_to_a_run_that_published_meanwhile(tmp_path):
+    out = publish(tmp_path / "run", files=("old.csv",))
+    with pytest.raises(OutputError, match="another run"):
+        with atomic_directory(out, overwrite=True) as slow:
+            (slow / "slow.csv").write_text("1")
+            publish(out, files=("fast.csv",), overwrite=True)
+    assert sorted(tree(out)) == [MARKER, "fast.csv"]
+
+
+def test_permissions_follow_the_umask(tmp_path):
+    old = os.umask(0o022)
+    try:
+        out = publish(tmp_path / "run")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o755
+    assert stat.S_IMODE((out / "a.csv").stat().st_mode) == 0o644
+
+
+def test_not_enough_space_fails_before_work(tmp_path):
+    with pytest.raises(OutputError, match="not enough free space"):
+        check_output(tmp_path / "run", need_bytes=10**18)
+    with pytest.raises(OutputError, match="not enough free space"):
+        with atomic_directory(tmp_path / "run", need_bytes=10**18):
+            pytest.fail("the block must not run")
+    assert list(tmp_path.iterdir()) == []
+
+
+KILLED = textwrap.dedent(
+    """
+    import os, sys
+    from spinestab.io.folders import atomic_directory
+    with atomic_directory(sys.argv[1]) as tmp:
+        (tmp / "half.csv").write_text("1")
+        print(tmp, flush=True)
+        os.kill(os.getpid(), 9)
+    """
+)
+
+
+def test_the_temporary_folder_of_a_killed_run_is_removed_by_the_next(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-c", KILLED, str(out)], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == -9
+    left = Path(proc.stdout.strip())
+    assert left.is_dir() and left.parent == tmp_path and left.name.startswith(".run.")
+    owner = json.loads((left / MARKER).read_text())["owner"]
+    assert {"host", "pid", "process_start", "started_utc"} <= set(owner)
+    assert not out.exists()
+    publish(out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_a_live_runs_temporary_folder_is_left_alone(tmp_path):
+    out = tmp_path / "run"
+    with atomic_directory(out) as tmp:
+        assert remove_stale_temporaries(tmp_path) == []
+        assert tmp.is_dir()
+        publish(tmp_path / "other")  # a second run into the same parent
+        assert tmp.is_dir()
