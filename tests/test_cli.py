@@ -283,19 +283,19 @@ BAD_MODELS = [
         "PCSA zero",
         None,
         _bad_rows(lambda r: r[0].__setitem__(9, 0.0)),
-        "column 'pcsa_cm2': must be > 0",
+        "column 'pcsa_cm2': 0.0 is outside the physical range (0, 200] cm^2",
     ),
     (
         "PCSA negative",
         None,
         _bad_rows(lambda r: r[0].__setitem__(9, -1.0)),
-        "column 'pcsa_cm2': must be > 0",
+        "column 'pcsa_cm2': -1.0 is outside the physical range (0, 200] cm^2",
     ),
     (
         "origin = insertion",
         None,
         _bad_rows(lambda r: r[3].__setitem__(slice(6, 9), r[3][3:6])),
-        "has its origin equal to its insertion",
+        "less than 1 mm apart",
     ),
     (
         "duplicate names",

@@ -54,9 +54,7 @@ _TMP_TAG = ".spinestab-"
 _NAMED = 5
 
 
-def write_table(
-    path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: str = "%.9g"
-) -> None:
+def write_table(path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: str = "%.9g") -> None:
     """Write equal-length 1-D arrays as a CSV with the dict keys as header."""
     names = list(columns)
     data = np.column_stack([np.asarray(columns[k], dtype=float) for k in names])
@@ -64,6 +62,7 @@ def write_table(
 
 
 # ---------------------------------------------------------------------------- owners
+
 
 def _process_start(pid: int) -> str | None:
     """Start time of a process in clock ticks since boot (Linux), to tell a reused pid."""
@@ -137,6 +136,7 @@ def remove_stale_temporaries(parent: Path) -> list[Path]:
 
 
 # ---------------------------------------------------------------------------- checks
+
 
 def _listing(folder: Path) -> set[str]:
     """Every file and folder below ``folder``, as relative POSIX paths."""
@@ -233,8 +233,7 @@ def _make_parents(parent: Path) -> list[Path]:
         except OSError as exc:
             _remove_empty(created)
             raise OutputError(
-                f"cannot create the output folder's parent {str(p)!r}: "
-                f"{exc.strerror or exc}"
+                f"cannot create the output folder's parent {str(p)!r}: {exc.strerror or exc}"
             ) from None
         created.append(p)
     return created
@@ -250,8 +249,9 @@ def _mb(n: float) -> str:
     return f"{n / 1e6:.1f} MB"
 
 
-def check_output(out_dir: str | os.PathLike, *, overwrite: bool = False, need_bytes: int = 0
-                 ) -> None:
+def check_output(
+    out_dir: str | os.PathLike, *, overwrite: bool = False, need_bytes: int = 0
+) -> None:
     """Everything :func:`atomic_directory` checks at its claim, without creating anything:
     call it before a long computation so that a bad output location fails first.
 
@@ -264,9 +264,7 @@ def check_output(out_dir: str | os.PathLike, *, overwrite: bool = False, need_by
     while not existing.exists():
         existing = existing.parent
     if not existing.is_dir():
-        raise InputError(
-            f"output folder {str(out)!r}: {str(existing)!r} is a file, not a folder"
-        )
+        raise InputError(f"output folder {str(out)!r}: {str(existing)!r} is a file, not a folder")
     if not os.access(existing, os.W_OK | os.X_OK):
         reason = "read-only file system" if _read_only(existing) else "permission denied"
         raise OutputError(
@@ -289,6 +287,7 @@ def _read_only(folder: Path) -> bool:
 
 
 # ---------------------------------------------------------------------------- the folder
+
 
 @contextmanager
 def atomic_directory(

@@ -17,6 +17,12 @@ passive_slack_length_m     musculotendon length where passive force starts [m]
 
 Optional informational columns (read and ignored): ``upright_length_m``,
 ``fibre_optimal_length_m``, ``tendon_slack_length_m``.
+
+Physical ranges (checked; a value outside is a typing or unit error, not anatomy): every
+coordinate within ``COORDINATE_LIMIT_M`` (1 m) of L5-S1, PCSA in (0, ``PCSA_LIMIT_CM2``]
+(200 cm^2, above any single human muscle), optimal and passive-slack lengths in
+[``LENGTH_RANGE_M``] (5 mm to 1.5 m), origin and insertion at least 1 mm apart. Names and
+groups are non-empty, printable text (no control characters), names unique.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ import numpy as np
 from spinestab.conventions import CM2_TO_M2
 from spinestab.errors import InputError
 from spinestab.io.bundled import bundled_path
+from spinestab.io.text import read_text
 from spinestab.mechanics.model import (
     Model,
     ModelSpec,
@@ -60,6 +67,34 @@ _SIDES = ("l", "r")
 
 BUNDLED_MODEL = "trunk48.csv"
 
+#: Largest distance of an attachment point from L5-S1 [m].
+COORDINATE_LIMIT_M = 1.0
+#: Largest PCSA of one muscle line [cm^2].
+PCSA_LIMIT_CM2 = 200.0
+#: Allowed optimal and passive-slack lengths [m].
+LENGTH_RANGE_M = (0.005, 1.5)
+#: Shortest origin-insertion distance at the reference posture [m].
+MIN_LINE_LENGTH_M = 1e-3
+_RANGES = {
+    **dict.fromkeys(REQUIRED_COLUMNS[3:9], (-COORDINATE_LIMIT_M, COORDINATE_LIMIT_M, "[-1, 1] m")),
+    "pcsa_cm2": (0.0, PCSA_LIMIT_CM2, f"(0, {PCSA_LIMIT_CM2:g}] cm^2"),
+    "optimal_length_m": (*LENGTH_RANGE_M, "[0.005, 1.5] m"),
+    "passive_slack_length_m": (*LENGTH_RANGE_M, "[0.005, 1.5] m"),
+}
+
+
+def _check_text(value: str, where: str, column: str) -> str:
+    value = value.strip()
+    if not value:
+        raise InputError(f"{where}, column {column!r}: empty {column}")
+    bad = next((ch for ch in value if ord(ch) < 32 or ord(ch) == 127), None)
+    if bad is not None:
+        raise InputError(
+            f"{where}, column {column!r}: {value!r} contains the control character "
+            f"U+{ord(bad):04X}; use printable text"
+        )
+    return value
+
 
 def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
     """Read and validate a muscle-table CSV (see the module docstring).
@@ -70,10 +105,7 @@ def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
         Naming the file, line, column and value.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except OSError as exc:
-        raise InputError(f"cannot read model file {str(path)!r}: {exc.strerror}") from None
+    text = read_text(path, "model file")
     reader = csv.DictReader(text.splitlines())
     header = reader.fieldnames or []
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
@@ -89,6 +121,7 @@ def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
             f"{', '.join(REQUIRED_COLUMNS + INFO_COLUMNS)}"
         )
     names: list[str] = []
+    first_line: dict[str, int] = {}  # name -> line: duplicates in linear time
     groups: list[str] = []
     sides: list[str] = []
     numbers: list[list[float]] = []
@@ -96,14 +129,14 @@ def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
         where = f"{path}, line {line_no}"
         if None in row or any(row[c] is None for c in header):
             raise InputError(f"{where}: expected {len(header)} fields")
-        name = row["name"].strip()
-        if not name:
-            raise InputError(f"{where}, column 'name': empty name")
-        if name in names:
+        name = _check_text(row["name"], where, "name")
+        if name in first_line:
             raise InputError(
                 f"{where}, column 'name': duplicate muscle name {name!r} "
-                f"(first on line {names.index(name) + 2})"
+                f"(first on line {first_line[name]})"
             )
+        first_line[name] = line_no
+        group = _check_text(row["group"], where, "group")
         side = row["side"].strip()
         if side not in _SIDES:
             raise InputError(f"{where}, column 'side': {side!r} is not one of l, r")
@@ -116,15 +149,19 @@ def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
                 raise InputError(f"{where}, column {col!r}: {raw!r} is not a number") from None
             if not math.isfinite(value):
                 raise InputError(f"{where}, column {col!r}: {raw!r} is not finite")
-            if col in ("pcsa_cm2", "optimal_length_m", "passive_slack_length_m") and value <= 0:
-                raise InputError(f"{where}, column {col!r}: must be > 0, got {raw!r}")
+            lo, hi, allowed = _RANGES[col]
+            if not (lo < value <= hi if col == "pcsa_cm2" else lo <= value <= hi):
+                raise InputError(
+                    f"{where}, column {col!r}: {raw} is outside the physical range {allowed}"
+                )
             values.append(value)
-        if np.allclose(values[0:3], values[3:6], atol=1e-6, rtol=0):
+        if math.dist(values[0:3], values[3:6]) < MIN_LINE_LENGTH_M:
             raise InputError(
-                f"{where}: muscle {name!r} has its origin equal to its insertion ({values[0:3]} m)"
+                f"{where}: muscle {name!r} has its origin {values[0:3]} m and insertion "
+                f"{values[3:6]} m less than {MIN_LINE_LENGTH_M * 1e3:g} mm apart"
             )
         names.append(name)
-        groups.append(row["group"].strip())
+        groups.append(group)
         sides.append(side)
         numbers.append(values)
     if not names:

@@ -11,6 +11,7 @@ import numpy as np
 
 from spinestab.conventions import CLINICAL_ANGLE_NAMES
 from spinestab.errors import InputError
+from spinestab.io.text import read_text
 
 _SAMPLE_TIME = "time_s"
 _SAMPLE_ANGLES = tuple(f"{c}_deg" for c in CLINICAL_ANGLE_NAMES)
@@ -25,10 +26,7 @@ def read_samples(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     angles : (n, 3) clinical angles (flexion, right bend, left rotation). [deg]
     """
     path = Path(path)
-    try:
-        rows = list(csv.reader(path.read_text(encoding="utf-8-sig").splitlines()))
-    except OSError as exc:
-        raise InputError(f"cannot read samples file {str(path)!r}: {exc.strerror}") from None
+    rows = list(csv.reader(read_text(path, "samples file").splitlines()))
     header = [h.strip() for h in rows[0]] if rows else []
     allowed = (_SAMPLE_TIME, *_SAMPLE_ANGLES)
     unknown = [h for h in header if h not in allowed]

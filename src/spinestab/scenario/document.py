@@ -96,6 +96,7 @@ from importlib import resources
 from pathlib import Path
 
 from spinestab.errors import InputError
+from spinestab.io.text import read_text
 from spinestab.scenario.forward import (
     PerturbationSection,
     ReflexSection,
@@ -230,11 +231,10 @@ def load_scenario(path_or_name: str | os.PathLike) -> Scenario:
         wrong types and out-of-range values (naming the key path, value and range).
     """
     path = _scenario_path(path_or_name)
+    text = read_text(path, "scenario file")
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InputError(f"cannot read scenario {str(path)!r}: {exc.strerror}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: not valid TOML: {exc}") from None
     try:
         return parse_scenario(data, base_dir=path.parent, default_name=path.stem)
