@@ -33,7 +33,8 @@ import spinestab as ss  # noqa: E402
 from spinestab.mechanics import stability  # noqa: E402
 from spinestab.optimize.lmi import solve_lmi_qp  # noqa: E402
 from spinestab.optimize.slsqp import solve_eigenvalue_slsqp  # noqa: E402
-from spinestab.optimize.static import StabilityConstraint, StableStatus, stable_static_optimization
+from spinestab.optimize.static import StabilityConstraint, stable_static_optimization  # noqa: E402
+from spinestab.status import Status  # noqa: E402
 
 N_SLSQP = 30
 REPEATS = 5
@@ -62,7 +63,7 @@ def main() -> None:
     print(
         "stiffness: Bergmark q = 10, paper eq. 5 terms; criterion max Re eig(A) <= 0; BLAS threads: 1"
     )
-    counts = {s.name: int(np.sum(res.status == s)) for s in StableStatus}
+    counts = {k: v for k, v in Status.counts(res.status).items() if v}
     print(f"statuses: {counts}")
     print(f"whole constrained pipeline : {min(times) / n * 1e3:7.3f} ms/frame (best of {REPEATS})")
 
@@ -153,7 +154,7 @@ def main() -> None:
     d = np.sum(res_e.stable.activation[idx][ok] ** 2, axis=1) - np.sum(ref_e.a[ok] ** 2, axis=1)
     print(
         f"energy criterion (5 N·m/rad): ours {t_e * 1e3:.3f} ms/frame, statuses "
-        f"{ {s.name: int(np.sum(res_e.status == s)) for s in StableStatus if np.any(res_e.status == s)} }; "
+        f"{ {k: v for k, v in Status.counts(res_e.status).items() if v} }; "
         f"objective - SLSQP(lambda_min) on {int(ok.sum())} feasible frames: max {d.max():+.3e}"
     )
 

@@ -31,7 +31,8 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.optimize import minimize  # noqa: E402
 
-from spinestab.optimize.qp import QPStatus, solve_box_qp  # noqa: E402
+from spinestab.optimize.qp import solve_box_qp  # noqa: E402
+from spinestab.status import Status  # noqa: E402
 
 try:
     from threadpoolctl import threadpool_limits
@@ -147,11 +148,10 @@ def main():
     a_ref = np.array([slsqp(A[k], b[k]) for k in subset])
     t_slsqp = (time.perf_counter() - t0) / subset.size
 
-    status = np.bincount(result.status, minlength=len(QPStatus))
     print(f"frames: {source}")
     print(f"size: {n} frames x {m} muscles; max |b| = {np.abs(b).max():.1f} N·m")
     print(f"BLAS threads: pinned to 1 ({'threadpoolctl' if threadpool_limits else 'env vars'})")
-    print("status: " + ", ".join(f"{s.name} {status[s]}" for s in QPStatus))
+    print("status: " + ", ".join(f"{k} {v}" for k, v in Status.counts(result.status).items() if v))
     print(f"iterations: mean {result.iterations.mean():.2f}, max {result.iterations.max()}")
     print(f"max |A a - b|: {np.abs(result.residual).max():.2e} N·m")
     print(f"dual Newton : {t_ours * 1e6:9.2f} us/frame (best of {REPEATS}, all {n} frames)")

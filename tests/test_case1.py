@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import spinestab as ss
-from spinestab.optimize.qp import QPStatus
+from spinestab.status import Status
 
 RATE_HZ = 1000.0
 #: One sample at 1 kHz: peak times are read off the sampled curve.
@@ -35,7 +35,7 @@ def case1():
 
 def test_feasible_at_every_frame(case1):
     _, so = case1
-    assert np.all(so.status == QPStatus.OPTIMAL), so.report()
+    assert np.all(so.status == Status.OPTIMAL), so.report()
     assert np.abs(so.muscle_moment - so.frames.required_moment).max() < 1e-8
 
 

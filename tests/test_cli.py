@@ -18,6 +18,7 @@ from spinestab import cli
 from spinestab.errors import InputError
 from spinestab.scenario.build import build
 from spinestab.scenario.document import load_scenario, scenario_to_toml, with_motion_rate
+from spinestab.status import Status
 from test_config import (
     MODEL_HEADER,
     SMALL_MOTION,
@@ -106,6 +107,8 @@ def test_run_writes_a_self_describing_folder(tmp_path, capsys, scenario):
     assert meta["numpy_version"] == np.__version__ and meta["scipy_version"]
     assert meta["started_utc"].endswith("+00:00") and meta["wall_time_s"] > 0
     assert meta["n_frames"] == 26 and meta["solver"]["frames_per_status"]["OPTIMAL"] == 26
+    # Every status by name, zero counts included.
+    assert list(meta["solver"]["frames_per_status"]) == [s.name for s in Status]
     assert meta["solver"]["iterations_total"] > 0
 
     status = _rows(out / "status.csv")
@@ -465,6 +468,7 @@ def test_constrained_run_writes_both_solutions(tmp_path, capsys):
     assert {r["status"] for r in status} == {"OPTIMAL"}
     assert all(math.isfinite(float(r["duality_gap"])) for r in status)
     assert {"duality_gap", "best_margin_Nm_per_rad", "plain_status"} <= set(status[0])
+    assert {r["plain_status"] for r in status} <= {s.name for s in Status}
     assert all(abs(float(r["residual_flexion_Nm"])) < 1e-6 for r in status)
     meta = json.loads((out / "meta.json").read_text())
     assert meta["constrained"] and meta["feasible"]
@@ -491,7 +495,12 @@ def test_infeasible_constraint_exits_1_and_still_writes(tmp_path, capsys):
     bad = [r for r in _rows(out / "status.csv") if r["status"] == "INFEASIBLE"]
     assert bad and all(math.isfinite(float(r["best_margin_Nm_per_rad"])) for r in bad)
     assert all(float(r["best_margin_Nm_per_rad"]) < 1.0 for r in bad)
-    assert json.loads((out / "meta.json").read_text())["feasible"] is False
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["feasible"] is False
+    assert meta["stability"]["frames_per_status"]["INFEASIBLE"] == len(bad)
+    # The plain and the constrained status files speak the same vocabulary, by name.
+    plain_bad = [r for r in _rows(out / "plain" / "status.csv") if r["status"] != "OPTIMAL"]
+    assert {r["status"] for r in plain_bad} <= {s.name for s in Status}
 
 
 def test_strict_infeasible_constraint_writes_nothing(tmp_path, capsys):

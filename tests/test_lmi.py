@@ -12,8 +12,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from spinestab.optimize.lmi import LMIQPStatus, solve_lmi_qp
+from spinestab.optimize.lmi import solve_lmi_qp
 from spinestab.optimize.slsqp import _eigen_constraint, solve_eigenvalue_slsqp
+from spinestab.status import Status
 
 N_MUSCLES = 48
 GRAVITY_STIFFNESS = 122.5  # m g d of the trunk [N·m/rad], destabilising in flexion and lateral bend
@@ -29,7 +30,7 @@ FEAS_TOL_SLSQP = 1e-6  # what counts as a feasible SLSQP point (relative equalit
 RTOL_OBJ_SLSQP = 1e-5
 ATOL_QP = 1e-7  # plain-QP activations vs Clarabel run at tight tolerances (CLARABEL_TIGHT)
 CLARABEL_TIGHT = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12}
-RTOL_GAP_MAX_ITER = 1e-5  # near-degenerate frames stall at gaps of ~1e-7 relative (see docs)
+RTOL_GAP_NOT_CONVERGED = 1e-5  # near-degenerate frames stall at gaps of ~1e-7 relative (see docs)
 FD_STEP = 1e-6  # central differences on the eigenvalue gradient
 RTOL_FD = 1e-5
 
@@ -101,7 +102,7 @@ def assert_certificate(res, A, b, S, margin, frames):
     eq_scale = np.abs(A).max(axis=(1, 2)) + np.abs(b).max(axis=1)
     margin = np.broadcast_to(margin, (A.shape[0],))
     for f in frames:
-        assert res.status[f] == LMIQPStatus.OPTIMAL, f"frame {f}: status {res.status[f]}"
+        assert res.status[f] == Status.OPTIMAL, f"frame {f}: status {res.status[f]}"
         assert res.duality_gap[f] <= TOL * (1 + res.objective[f]), f"frame {f}"
         assert res.duality_gap[f] >= -TOL * (1 + res.objective[f]), f"frame {f}: weak duality"
         assert np.all(np.abs(res.equality_residual[f]) <= TOL * eq_scale[f]), f"frame {f}"
@@ -178,7 +179,7 @@ def test_never_worse_than_slsqp_min_eigenvalue():
             )
         else:
             assert cvxpy_sdp(A[f], b[f], S0[f], S[f], margin)[0] != "optimal" or (
-                res.status[f] == LMIQPStatus.OPTIMAL
+                res.status[f] == Status.OPTIMAL
             ), f"frame {f}: SLSQP failed and so did solve_lmi_qp"
     assert_certificate(res, A, b, S, margin, range(n))
 
@@ -213,7 +214,7 @@ def test_plain_qp_solution_returned_unchanged():
     margin = lmin_qp - 1.0  # the QP optimum satisfies the LMI strictly
     res = solve_lmi_qp(A, b, S0, S, margin=margin, tol=TOL)
     np.testing.assert_allclose(res.a, a_qp, atol=ATOL_QP)
-    assert np.all(res.status == LMIQPStatus.OPTIMAL)
+    assert np.all(res.status == Status.OPTIMAL)
     assert np.all(res.multipliers.stiffness == 0.0)  # LMI inactive: no barrier phase at all
     assert np.all(np.abs(res.duality_gap) <= TOL * (1 + res.objective))
 
@@ -226,7 +227,7 @@ def test_infeasible_margin_reports_best_margin():
     margin = t_ref + 25.0  # beyond reach in every frame
     res = solve_lmi_qp(A, b, S0, S, margin=margin, tol=TOL)
     s_scale = np.sqrt(np.sum(S**2, axis=(2, 3))).max(axis=1)
-    assert np.all(res.status == LMIQPStatus.INFEASIBLE)
+    assert np.all(res.status == Status.INFEASIBLE)
     np.testing.assert_allclose(
         res.best_margin, t_ref, atol=0, rtol=0.0 + RTOL_MARGIN_REF * s_scale.max() / t_ref.min()
     )
@@ -251,8 +252,8 @@ def test_equality_infeasible_is_distinct():
     A, b, S0, S = realistic_frames(rng, 3)
     b[1] *= 100.0  # far beyond the moment capacity
     res = solve_lmi_qp(A, b, S0, S, margin=10.0, tol=TOL)
-    assert res.status[1] == LMIQPStatus.EQUALITY_INFEASIBLE
-    assert res.status[0] == res.status[2] == LMIQPStatus.OPTIMAL
+    assert res.status[1] == Status.EQUALITY_INFEASIBLE
+    assert res.status[0] == res.status[2] == Status.OPTIMAL
     a = cp.Variable(N_MUSCLES)
     prob = cp.Problem(cp.Minimize(cp.norm(A[1] @ a - b[1])), [a >= 0, a <= 1])
     prob.solve(solver=cp.CLARABEL)
@@ -301,29 +302,29 @@ def test_property_certificate_or_certified_infeasibility(seed, m, margin, upper)
     A, b, S0, S = realistic_frames(rng, 3, m=m)
     b *= upper  # keeps a_ref * upper inside the shrunken box
     res = solve_lmi_qp(A, b, S0, S, margin=margin, upper=upper, tol=TOL)
-    assert np.all(res.status != LMIQPStatus.EQUALITY_INFEASIBLE)
-    # MAX_ITER is allowed only on near-degenerate frames (margin within reach, nearly optimal).
-    for f in np.flatnonzero(res.status == LMIQPStatus.MAX_ITER):
+    assert np.all(res.status != Status.EQUALITY_INFEASIBLE)
+    # NOT_CONVERGED is allowed only on near-degenerate frames (margin within reach, nearly optimal).
+    for f in np.flatnonzero(res.status == Status.NOT_CONVERGED):
         assert res.best_margin[f] >= margin - 1e-6 * (1 + abs(margin))
-        assert res.duality_gap[f] <= RTOL_GAP_MAX_ITER * (1 + res.objective[f])
+        assert res.duality_gap[f] <= RTOL_GAP_NOT_CONVERGED * (1 + res.objective[f])
     assert np.all((res.a >= 0) & (res.a <= upper))
-    opt = np.flatnonzero(res.status == LMIQPStatus.OPTIMAL)
+    opt = np.flatnonzero(res.status == Status.OPTIMAL)
     s_scale = np.sqrt(np.sum(S**2, axis=(2, 3))).max(axis=1)
     for f in opt:
         assert res.duality_gap[f] <= TOL * (1 + res.objective[f])
         assert res.lmi_min_eigenvalue[f] >= margin - TOL * s_scale[f]
-    for f in np.flatnonzero(res.status == LMIQPStatus.INFEASIBLE):
+    for f in np.flatnonzero(res.status == Status.INFEASIBLE):
         assert res.best_margin[f] < margin
         np.testing.assert_allclose(
             res.lmi_min_eigenvalue[f], res.best_margin[f], rtol=1e-6, atol=1e-6
         )
     # Raising the margin never lowers the optimum (nested feasible sets).
     harder = solve_lmi_qp(A, b, S0, S, margin=margin + 20.0, upper=upper, tol=TOL)
-    both = (res.status == LMIQPStatus.OPTIMAL) & (harder.status == LMIQPStatus.OPTIMAL)
+    both = (res.status == Status.OPTIMAL) & (harder.status == Status.OPTIMAL)
     assert np.all(
         harder.objective[both] >= res.objective[both] - 2 * TOL * (1 + harder.objective[both])
     )
-    assert np.all(harder.status[res.status == LMIQPStatus.INFEASIBLE] == LMIQPStatus.INFEASIBLE)
+    assert np.all(harder.status[res.status == Status.INFEASIBLE] == Status.INFEASIBLE)
 
 
 @pytest.mark.parametrize("criterion", ["spectral_abscissa", "min_eigenvalue"])

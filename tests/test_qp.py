@@ -7,7 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
-from spinestab.optimize.qp import BoxQPResult, QPStatus, solve_box_qp
+from spinestab.optimize.qp import BoxQPResult, solve_box_qp
+from spinestab.status import Status
 
 N_MUSCLES = 48
 #: Stationarity 2a - A^T lam - mu_lo + mu_hi = 0 in activation units [-]: A^T lam is a sum
@@ -91,7 +92,7 @@ def test_kkt_conditions_hold_on_random_instances():
     A, b, _ = feasible_instance(seed=1, n=200)
     with np.errstate(all="raise"):
         res = solve_box_qp(A, b)
-    assert np.all(res.status == QPStatus.OPTIMAL)
+    assert np.all(res.status == Status.OPTIMAL)
     assert_kkt(A, b, res)
     # Some bounds must be active, or the test would not exercise complementarity.
     assert res.saturated_lower.mean() > 0.2
@@ -146,7 +147,7 @@ def test_infeasible_extension_is_flagged_with_axis_and_missing_moment():
     )  # feasible
     A = np.stack([A_k, A_k])
     res = solve_box_qp(A, b)
-    assert list(res.status) == [QPStatus.INFEASIBLE, QPStatus.OPTIMAL]
+    assert list(res.status) == [Status.INFEASIBLE, Status.OPTIMAL]
     np.testing.assert_allclose(res.missing_moment[0], [0.0, 0.0, 40.0], atol=ATOL_MOMENT_NM)
     np.testing.assert_allclose(res.missing_moment[1], 0.0)
     np.testing.assert_allclose(res.missing_moment[0], -res.residual[0])
@@ -169,8 +170,8 @@ def test_infeasible_realistic_frames_give_the_closest_moment():
     h = np.maximum(np.einsum("kjm,kj->km", A, u), 0.0).sum(axis=1)
     b[beyond] = 1.3 * h[beyond, None] * u[beyond]
     res = solve_box_qp(A, b)
-    np.testing.assert_array_equal(res.status == QPStatus.INFEASIBLE, beyond)
-    assert np.all(res.status[~beyond] == QPStatus.OPTIMAL)
+    np.testing.assert_array_equal(res.status == Status.INFEASIBLE, beyond)
+    assert np.all(res.status[~beyond] == Status.OPTIMAL)
     assert np.all(res.iterations[beyond] < 50)
     for k in np.flatnonzero(beyond):
         achieved = A[k] @ res.a[k]
@@ -193,7 +194,7 @@ def test_zero_moment_arms_about_one_axis():
     ]
     with np.errstate(all="raise"):
         res = solve_box_qp(A, b)
-    assert np.all(res.status == QPStatus.OPTIMAL)
+    assert np.all(res.status == Status.OPTIMAL)
     assert_kkt(A, b, res)
     for k in range(3):
         np.testing.assert_allclose(
@@ -209,7 +210,7 @@ def test_dependent_rows_and_zero_matrix():
     b[5] = 0.0
     with np.errstate(all="raise"):
         res = solve_box_qp(A, b)
-    assert np.all(res.status == QPStatus.OPTIMAL)
+    assert np.all(res.status == Status.OPTIMAL)
     np.testing.assert_array_equal(res.a[5], 0.0)
     for k in range(2):
         np.testing.assert_allclose(
@@ -224,7 +225,7 @@ def test_moment_about_an_axis_no_muscle_acts_on_is_infeasible():
     b[1, 1] = 12.5
     with np.errstate(all="raise"):
         res = solve_box_qp(A, b)
-    assert list(res.status) == [QPStatus.OPTIMAL, QPStatus.INFEASIBLE, QPStatus.OPTIMAL]
+    assert list(res.status) == [Status.OPTIMAL, Status.INFEASIBLE, Status.OPTIMAL]
     np.testing.assert_allclose(res.missing_moment[1], [0.0, 12.5, 0.0], atol=ATOL_MOMENT_NM)
 
 
@@ -241,7 +242,7 @@ def test_bounds_per_muscle_and_per_frame(per_frame):
     b = np.einsum("kjm,km->kj", A, a_true)
     with np.errstate(all="raise"):
         res = solve_box_qp(A, b, lower=lo, upper=hi)
-    assert np.all(res.status == QPStatus.OPTIMAL)
+    assert np.all(res.status == Status.OPTIMAL)
     assert_kkt(A, b, res, lo, hi)
     lo_n, hi_n = np.broadcast_to(lo, (n, N_MUSCLES)), np.broadcast_to(hi, (n, N_MUSCLES))
     for k in range(3):
@@ -250,17 +251,17 @@ def test_bounds_per_muscle_and_per_frame(per_frame):
         )
     # The same frames beyond capacity, with a fixed muscle, are reported infeasible.
     res_bad = solve_box_qp(A, 1e3 * b, lower=lo, upper=hi)
-    assert np.all(res_bad.status == QPStatus.INFEASIBLE)
+    assert np.all(res_bad.status == Status.INFEASIBLE)
     assert np.all((res_bad.a >= lo_n) & (res_bad.a <= hi_n))
     np.testing.assert_allclose(res_bad.a[:, 0], lo_n[:, 0])
 
 
-def test_iteration_cap_is_reported_as_max_iter_not_infeasible():
+def test_iteration_cap_is_reported_as_not_converged_not_infeasible():
     A, b, _ = feasible_instance(seed=11, n=50)
     res = solve_box_qp(A, b, max_iter=1)
-    capped = res.status == QPStatus.MAX_ITER
+    capped = res.status == Status.NOT_CONVERGED
     assert capped.any()
-    assert not np.any(res.status == QPStatus.INFEASIBLE)
+    assert not np.any(res.status == Status.INFEASIBLE)
     assert np.all((res.a >= 0.0) & (res.a <= 1.0))
     np.testing.assert_allclose(res.residual, np.einsum("kjm,km->kj", A, res.a) - b, atol=1e-9)
 
@@ -268,7 +269,7 @@ def test_iteration_cap_is_reported_as_max_iter_not_infeasible():
 def test_zero_demand_gives_zero_activation():
     A, _, _ = feasible_instance(seed=12, n=3)
     res = solve_box_qp(A, np.zeros((3, 3)))
-    assert np.all(res.status == QPStatus.OPTIMAL)
+    assert np.all(res.status == Status.OPTIMAL)
     np.testing.assert_array_equal(res.a, 0.0)
 
 
@@ -290,7 +291,7 @@ def test_property_feasible_by_construction_is_solved(seed, m, fraction, saturate
         res = solve_box_qp(A, b)
     # A feasible point exists, so the dual maximiser exists too (linear constraints need no
     # Slater point), even when b lies on the boundary of the achievable moments.
-    assert np.all(res.status == QPStatus.OPTIMAL)
+    assert np.all(res.status == Status.OPTIMAL)
     # a_true is feasible, so the minimum cannot exceed its cost; the allowance is the
     # cost of the residual (<= 1e-11 of capacity) spread over the activations.
     assert np.all(res.objective <= (a_true**2).sum(axis=1) + 1e-9)

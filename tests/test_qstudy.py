@@ -13,6 +13,7 @@ import spinestab as ss
 from spinestab.mechanics.stability import StiffnessModel, linearize
 from spinestab.optimize.static import static_optimization
 from spinestab.scenario.document import load_scenario, with_motion_rate
+from spinestab.status import Status
 from spinestab.study import qstudy
 from test_config import needs_bundled
 
@@ -150,3 +151,9 @@ def test_write_qstudy_files(study, tmp_path):
         "q10_extensors",
     ]
     assert json.loads((out / "meta.json").read_text())["coactivation_q"] == [4.0, 10.0]
+    with open(out / "status.csv", newline="", encoding="utf-8") as fh:
+        status = list(csv.DictReader(fh))
+    # One row per constrained q, one column per status name, the frames add up.
+    assert [r["q"] for r in status] == ["4", "10"]
+    assert list(status[0]) == ["q", *(s.name for s in Status)]
+    assert all(sum(int(r[s.name]) for s in Status) == study.plain.motion.n_frames for r in status)

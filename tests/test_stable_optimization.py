@@ -7,8 +7,8 @@ import pytest
 
 import spinestab as ss
 from spinestab.mechanics.stability import StiffnessModel
-from spinestab.optimize.lmi import LMIQPStatus
-from spinestab.optimize.static import StabilityConstraint, StableStatus, stable_static_optimization
+from spinestab.optimize.static import StabilityConstraint, stable_static_optimization
+from spinestab.status import Status
 
 RATE_HZ = 50.0  # coarse sampling keeps the test fast; each frame is independent
 MARGIN = 1.0  # [N·m/rad]
@@ -33,7 +33,7 @@ def bergmark10():
 def test_every_frame_certified_and_constraint_met(bergmark10):
     _, r = bergmark10
     sol = r.stable.solution
-    assert np.all(sol.status == LMIQPStatus.OPTIMAL)
+    assert np.all(sol.status == Status.OPTIMAL)
     assert np.all(r.stable_stability.energy_min_eigenvalue >= MARGIN - LMI_TOL)
     assert np.all(np.abs(sol.duality_gap) <= 1e-5 * np.maximum(1.0, sol.objective))
     assert np.abs(r.stable.muscle_moment - r.stable.frames.required_moment).max() < MOMENT_TOL
@@ -146,7 +146,7 @@ def test_curve_stiffness_cannot_stabilise_upright_and_says_so(coarse_task):
     """NOTES §2: with Thelen curves active stiffness vanishes at optimal length."""
     model, task = coarse_task
     r = stable_static_optimization(model, task, constraint=StabilityConstraint(margin=1.0))
-    assert r.status[0] == StableStatus.INFEASIBLE
+    assert r.status[0] == Status.INFEASIBLE
     assert r.best_margin[0] < 1.0
     assert not r.feasible
     assert "best reachable stiffness margin" in r.report()

@@ -28,6 +28,7 @@ from spinestab.mechanics.motion import Motion, from_samples, point_to_point
 from spinestab.mechanics.problem import evaluate_motion, frame_problems
 from spinestab.mechanics.stability import StiffnessModel, linearize, linearize_posture
 from spinestab.optimize.static import StaticOptimizationResult, static_optimization
+from spinestab.status import Status
 from spinestab.version import __version__
 
 __all__ = [
@@ -40,6 +41,7 @@ __all__ = [
     "Perturbation",
     "ReflexGains",
     "SimulationResult",
+    "Status",
     "reflex_gains",
     "simulate",
     "StaticOptimizationResult",

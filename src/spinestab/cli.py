@@ -37,6 +37,7 @@ from spinestab.mechanics.muscle import muscle_state
 from spinestab.scenario.build import build
 from spinestab.scenario.document import bundled_scenarios, load_scenario, with_motion_rate
 from spinestab.scenario.keys import MAX_RATE_HZ, MPA_TO_PA
+from spinestab.status import Status
 from spinestab.version import __version__
 
 _PROG = "spinestab"
@@ -242,7 +243,7 @@ def _run(args) -> int:
         )
     if not result.feasible:
         print(result.report(), file=sys.stderr)
-        bad = int(np.sum(~result.meets_constraint)) if constrained else result.failed_frames().size
+        bad = int(np.count_nonzero(~Status.ok_mask(result.status)))
         print(
             f"wrote {out} ({n} frames, {bad} "
             f"{'not stabilised' if constrained else 'not optimal'}; see {out / 'status.csv'})"

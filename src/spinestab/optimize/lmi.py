@@ -66,16 +66,16 @@ The generic reference, SLSQP (Kraft 1988) on the eigenvalue constraint of the pa
 from __future__ import annotations
 
 import dataclasses
-import enum
 
 import numpy as np
 import scipy.linalg
 import scipy.optimize
 
+from spinestab.status import STATUS_DTYPE, Status
+
 __all__ = [
     "LMIMultipliers",
     "LMIQPResult",
-    "LMIQPStatus",
     "solve_lmi_qp",
 ]
 
@@ -94,15 +94,6 @@ def _smat(v: np.ndarray) -> np.ndarray:
     X[..., _SV_I, _SV_J] = v / _SV_W
     X[..., _SV_J, _SV_I] = v / _SV_W
     return X
-
-
-class LMIQPStatus(enum.IntEnum):
-    """Per-frame outcome of :func:`solve_lmi_qp`."""
-
-    OPTIMAL = 0  #: certificate met: gap, equality residual and LMI within tolerance
-    INFEASIBLE = 1  #: A a = b is attainable in the box, but not with the required margin(s)
-    EQUALITY_INFEASIBLE = 2  #: no activation in the box produces the required moment
-    MAX_ITER = 3  #: iteration limit reached before the certificate was met
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,7 +125,11 @@ class LMIQPResult:
         Activations [-]. For ``INFEASIBLE`` frames: the activations that achieve
         ``best_margin``; for ``EQUALITY_INFEASIBLE`` frames: the box-constrained
         least-squares activations (smallest moment error).
-    status : ndarray of LMIQPStatus values, shape (n_frames,)
+    status : ndarray of :class:`~spinestab.status.Status` values, shape (n_frames,)
+        OPTIMAL: certificate met (duality gap, equality residual and LMI within ``tol``).
+        INFEASIBLE: ``A a = b`` is attainable in the box, but not with the required
+        margin(s). EQUALITY_INFEASIBLE: no activation in the box produces the required
+        moment. NOT_CONVERGED: iteration limit reached before the certificate was met.
     objective : ndarray, shape (n_frames,)
         ``sum(a**2)`` at the returned ``a`` [-].
     dual_objective : ndarray, shape (n_frames,)
@@ -545,8 +540,8 @@ def solve_lmi_qp(
     a = np.clip(0.5 * np.einsum("nmp,np->nm", G, y), lo, hi)
     status = np.select(
         [st_q == 1, st_q == 3],
-        [LMIQPStatus.EQUALITY_INFEASIBLE, LMIQPStatus.MAX_ITER],
-        LMIQPStatus.OPTIMAL,
+        [Status.EQUALITY_INFEASIBLE, Status.NOT_CONVERGED],
+        Status.OPTIMAL,
     )
     stable = np.ones(n, dtype=bool)
     for B0, B, req in blocks:
@@ -584,8 +579,8 @@ def solve_lmi_qp(
         iters[need] += it_b
         status[need] = np.select(
             [st_b == 1, st_b == 3],
-            [LMIQPStatus.INFEASIBLE, LMIQPStatus.MAX_ITER],
-            LMIQPStatus.OPTIMAL,
+            [Status.INFEASIBLE, Status.NOT_CONVERGED],
+            Status.OPTIMAL,
         )
 
     _, a, dual = _dual_eval(G, h, lo, hi, y)
@@ -593,7 +588,7 @@ def solve_lmi_qp(
     best = [np.full(n, np.nan) for _ in blocks]
     # Frames that failed in phase 2 get the max-margin SDP: it certifies (or rules out) infeasibility.
     for f in np.flatnonzero(
-        (status == LMIQPStatus.INFEASIBLE) | ((status == LMIQPStatus.MAX_ITER) & ~stable)
+        (status == Status.INFEASIBLE) | ((status == Status.NOT_CONVERGED) & ~stable)
     ):
         a_best = None
         for k, (B0, B, req) in enumerate(blocks):
@@ -606,21 +601,21 @@ def solve_lmi_qp(
             t = np.linalg.eigvalsh(B0[f] + np.tensordot(a_k, B[f], axes=1))[0] / sB
             best[k][f] = t * sB
             if t * sB < req[f] - tol * sB:
-                status[f] = LMIQPStatus.INFEASIBLE
+                status[f] = Status.INFEASIBLE
             if k == 0:
                 a_best = a_k
-        if status[f] == LMIQPStatus.INFEASIBLE:
+        if status[f] == Status.INFEASIBLE:
             a[f] = a_best
-    for f in np.flatnonzero(status == LMIQPStatus.EQUALITY_INFEASIBLE):
+    for f in np.flatnonzero(status == Status.EQUALITY_INFEASIBLE):
         a[f] = scipy.optimize.lsq_linear(A[f], b[f], bounds=(lo[f], hi[f]), method="bvls").x
-    feasible_frames = (status == LMIQPStatus.OPTIMAL) | (status == LMIQPStatus.MAX_ITER)
+    feasible_frames = (status == Status.OPTIMAL) | (status == Status.NOT_CONVERGED)
     dual[~feasible_frames] = np.nan
     objective = np.sum(a**2, axis=1)
     lmin = [np.linalg.eigvalsh(B0 + np.einsum("nm,nmij->nij", a, B))[:, 0] for B0, B, _ in blocks]
     Z = [_smat(y[:, 3 + 6 * k : 9 + 6 * k]) / scales[k][:, None, None] for k in range(nb)]
     return LMIQPResult(
         a=a,
-        status=status.astype(int),
+        status=status.astype(STATUS_DTYPE),
         objective=objective,
         dual_objective=dual,
         duality_gap=objective - dual,

@@ -94,13 +94,14 @@ References
 
 from __future__ import annotations
 
-import enum
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import lsq_linear
 
-__all__ = ["BoxQPResult", "QPStatus", "solve_box_qp"]
+from spinestab.status import STATUS_DTYPE, Status
+
+__all__ = ["BoxQPResult", "solve_box_qp"]
 
 #: Armijo sufficient-increase constant (Nocedal & Wright 2006, sec. 3.1: "quite small").
 _ARMIJO = 1e-4
@@ -127,17 +128,6 @@ _SATURATION_RTOL = 1e-9
 _CONVERGED, _CERTIFIED_INFEASIBLE, _NOT_CONVERGED = 0, 1, 2
 
 
-class QPStatus(enum.IntEnum):
-    """Outcome of one frame's QP."""
-
-    #: KKT conditions hold to ``tol``.
-    OPTIMAL = 0
-    #: No activation within the bounds produces ``b``; ``a`` is the closest achievable.
-    INFEASIBLE = 1
-    #: Feasible to within ``infeasibility_tol`` but not solved to ``tol`` in ``max_iter``.
-    MAX_ITER = 2
-
-
 @dataclass(frozen=True)
 class BoxQPResult:
     """Per-frame solution of the static-optimisation QP (arrays are read-only).
@@ -147,11 +137,14 @@ class BoxQPResult:
     a : ndarray, shape (n_frames, n_muscles)
         Activations [-], always within the bounds. OPTIMAL: the minimiser. INFEASIBLE: a
         minimiser of ``||A a - b||`` within the bounds (closest achievable moment).
-        MAX_ITER: the last dual iterate ``clip(A^T lambda / 2)``.
+        NOT_CONVERGED: the last dual iterate ``clip(A^T lambda / 2)``.
     multipliers : ndarray, shape (n_frames, 3)
         Lagrange multipliers ``lambda`` of ``A a = b`` [1/(N·m)], sign convention
         ``2 a - A^T lambda - mu_lo + mu_hi = 0``. NaN for INFEASIBLE frames.
-    status : ndarray of QPStatus codes, shape (n_frames,)
+    status : ndarray of :class:`~spinestab.status.Status` values, shape (n_frames,)
+        OPTIMAL: the KKT conditions hold to ``tol``. INFEASIBLE: no activation within the
+        bounds produces ``b``. NOT_CONVERGED: feasible to within ``infeasibility_tol`` but
+        not solved to ``tol`` in ``max_iter`` iterations.
     residual : ndarray, shape (n_frames, 3)
         ``A a - b`` [N·m].
     kkt_residual : ndarray, shape (n_frames,)
@@ -193,7 +186,7 @@ class BoxQPResult:
     @property
     def infeasible_frames(self) -> np.ndarray:
         """Indices of the INFEASIBLE frames, shape (n_infeasible,)."""
-        return np.flatnonzero(self.status == QPStatus.INFEASIBLE)
+        return np.flatnonzero(self.status == Status.INFEASIBLE)
 
 
 def solve_box_qp(
@@ -247,7 +240,7 @@ def solve_box_qp(
     lam, a, grad, code, iterations = _dual_newton(
         A, b, lo, hi, capacity, tol=tol, feas_tol=infeasibility_tol, max_iter=int(max_iter)
     )
-    status = np.where(code == _CONVERGED, QPStatus.OPTIMAL, QPStatus.MAX_ITER).astype(np.int8)
+    status = np.where(code == _CONVERGED, Status.OPTIMAL, Status.NOT_CONVERGED).astype(STATUS_DTYPE)
     residual = -grad
     lo_full = np.broadcast_to(lo, a.shape)
     hi_full = np.broadcast_to(hi, a.shape)
@@ -257,14 +250,14 @@ def solve_box_qp(
         a_ls = _closest_achievable(A[k], b[k], lo_full[k], hi_full[k])
         r_ls = A[k] @ a_ls - b[k]
         if np.linalg.norm(r_ls) > infeasibility_tol * capacity[k]:
-            status[k] = QPStatus.INFEASIBLE
+            status[k] = Status.INFEASIBLE
             a[k], residual[k], lam[k] = a_ls, r_ls, np.nan
 
     # Recomputed from lambda rather than reusing the iterate's A^T lambda, so that the
     # measure also sees the drift of the incremental updates.
     t = np.einsum("kjm,kj->km", A, lam)
     kkt = np.abs(a - np.clip(0.5 * t, lo, hi)).max(axis=1)
-    infeasible = status == QPStatus.INFEASIBLE
+    infeasible = status == Status.INFEASIBLE
     span = _SATURATION_RTOL * (hi_full - lo_full)
     return BoxQPResult(
         a=a,

@@ -12,7 +12,6 @@ the missing moment per axis and the saturated muscles; it is never silently wron
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import IntEnum
 
 import numpy as np
 
@@ -23,7 +22,8 @@ from spinestab.mechanics.model import Model
 from spinestab.mechanics.motion import Motion
 from spinestab.mechanics.problem import FrameProblems, MotionFrames, evaluate_motion, frame_problems
 from spinestab.mechanics.stability import StiffnessModel
-from spinestab.optimize.qp import BoxQPResult, QPStatus, solve_box_qp
+from spinestab.optimize.qp import BoxQPResult, solve_box_qp
+from spinestab.status import STATUS_DTYPE, Status
 
 
 @dataclass(frozen=True)
@@ -57,12 +57,14 @@ class StaticOptimizationResult:
 
     @property
     def status(self) -> np.ndarray:
+        """(n,) :class:`~spinestab.status.Status` per frame: OPTIMAL, INFEASIBLE or
+        NOT_CONVERGED."""
         return self.solution.status
 
     @property
     def feasible(self) -> bool:
-        """True when every frame was solved to optimality."""
-        return bool(np.all(self.solution.status == QPStatus.OPTIMAL))
+        """True when every frame is ok, i.e. (for this problem) solved to optimality."""
+        return bool(np.all(Status.ok_mask(self.solution.status)))
 
     @property
     def muscle_moment(self) -> np.ndarray:
@@ -70,8 +72,8 @@ class StaticOptimizationResult:
         return np.einsum("nm,nmk->nk", self.force, self.frames.moment_arm_body)
 
     def failed_frames(self) -> np.ndarray:
-        """Indices of the frames that are not OPTIMAL."""
-        return np.flatnonzero(self.solution.status != QPStatus.OPTIMAL)
+        """Indices of the frames that are not ok (not OPTIMAL)."""
+        return np.flatnonzero(~Status.ok_mask(self.solution.status))
 
     def report(self, max_frames: int = 10) -> str:
         """Human-readable summary of failed frames (missing moment, saturated muscles)."""
@@ -83,7 +85,7 @@ class StaticOptimizationResult:
         lines = [f"{bad.size} of {n} frames not solved to optimality:"]
         names = self.model.muscles.names
         for k in bad[:max_frames]:
-            status = QPStatus(int(self.solution.status[k])).name
+            status = Status(int(self.solution.status[k])).name
             miss = self.solution.missing_moment[k] * MOMENT_CLINICAL_SIGN
             axes = (
                 ", ".join(
@@ -206,20 +208,6 @@ class StabilityConstraint:
             raise ValueError(f"damping margin must be >= 0, got {self.damping_margin!r} N·m·s/rad")
 
 
-class StableStatus(IntEnum):
-    """Per-frame outcome of the stability-constrained optimisation."""
-
-    OPTIMAL = 0  # global optimum of the convex (LMI) problem, duality-gap certificate
-    LOCAL = 1  # eigenvalue criterion met after SLSQP refinement (local, uncertified)
-    INFEASIBLE = 2  # the margin cannot be reached within 0 <= a <= 1 (see best_margin)
-    EQUALITY_INFEASIBLE = 3  # not even the moment equations can be met within the bounds
-    NOT_CONVERGED = 4  # solver stopped early; see the duality gap / eigenvalue
-    FEASIBLE = 5  # eigenvalue criterion met by the LMI point; optimality not certified
-
-
-_MEETS_CONSTRAINT = (StableStatus.OPTIMAL, StableStatus.LOCAL, StableStatus.FEASIBLE)
-
-
 @dataclass(frozen=True)
 class StableOptimizationResult:
     """Stability-constrained static optimisation next to the plain one.
@@ -229,7 +217,9 @@ class StableOptimizationResult:
     plain : the unconstrained (plain) :class:`StaticOptimizationResult`.
     stable : the constrained result (its ``solution`` is the LMI solver's result).
     constraint : the :class:`StabilityConstraint` used.
-    status : (n,) :class:`StableStatus` per frame.
+    status : (n,) :class:`~spinestab.status.Status` per frame: OPTIMAL (global optimum of the
+        convex LMI problem, duality-gap certificate), FEASIBLE, LOCAL, INFEASIBLE (see
+        ``best_margin``), EQUALITY_INFEASIBLE or NOT_CONVERGED.
     best_margin : (n,) where the energy LMI is infeasible, the largest stiffness margin reachable
         [N·m/rad] (NaN elsewhere).
     coactivation : (n, m) ``a_stable - a_plain``: what the constraint added per muscle.
@@ -248,9 +238,9 @@ class StableOptimizationResult:
 
     @property
     def meets_constraint(self) -> np.ndarray:
-        """(n,) bool: frames whose activations meet the stability constraint
-        (OPTIMAL, FEASIBLE or LOCAL)."""
-        return np.isin(self.status, _MEETS_CONSTRAINT)
+        """(n,) bool: frames whose activations meet the stability constraint, the ok
+        statuses (OPTIMAL, FEASIBLE or LOCAL)."""
+        return Status.ok_mask(self.status)
 
     @property
     def feasible(self) -> bool:
@@ -259,11 +249,7 @@ class StableOptimizationResult:
     def report(self, max_frames: int = 10) -> str:
         """Summary of the frames that did not meet the stability constraint."""
         n = self.status.size
-        counts = ", ".join(
-            f"{s.name} {int(np.sum(self.status == s))}"
-            for s in StableStatus
-            if np.any(self.status == s)
-        )
+        counts = ", ".join(f"{name} {c}" for name, c in Status.counts(self.status).items() if c)
         lines = [f"stability-constrained optimisation, {n} frames: {counts}"]
         bad = np.flatnonzero(~self.meets_constraint)
         t = self.plain.motion.time
@@ -274,7 +260,7 @@ class StableOptimizationResult:
                 else ""
             )
             lines.append(
-                f"  frame {k} (t = {t[k]:.4g} s): {StableStatus(int(self.status[k])).name}{extra}"
+                f"  frame {k} (t = {t[k]:.4g} s): {Status(int(self.status[k])).name}{extra}"
             )
         if bad.size > max_frames:
             lines.append(f"  ... and {bad.size - max_frames} more")
@@ -302,7 +288,7 @@ def stable_static_optimization(
     and marked LOCAL when that succeeds.
     """
     from spinestab.mechanics import stability
-    from spinestab.optimize.lmi import LMIQPStatus, solve_lmi_qp
+    from spinestab.optimize.lmi import solve_lmi_qp
 
     plain = static_optimization(model, motion, external_moment=external_moment)
     frames, problems = plain.frames, plain.problems
@@ -320,22 +306,16 @@ def stable_static_optimization(
     H = 0.5 * (energy.H + np.swapaxes(energy.H, -1, -2))
     H0 = 0.5 * (energy.H0 + np.swapaxes(energy.H0, -1, -2))
     sol = solve_lmi_qp(problems.A_eq, problems.b_eq, H0, H, margin=mu, tol=tol, **damping)
-    status = np.select(
-        [
-            sol.status == LMIQPStatus.OPTIMAL,
-            sol.status == LMIQPStatus.INFEASIBLE,
-            sol.status == LMIQPStatus.EQUALITY_INFEASIBLE,
-        ],
-        [StableStatus.OPTIMAL, StableStatus.INFEASIBLE, StableStatus.EQUALITY_INFEASIBLE],
-        StableStatus.NOT_CONVERGED,
-    ).astype(int)
+    # The LMI solver speaks the same vocabulary: its statuses are the frames' statuses until
+    # the eigenvalue criterion (if asked) revises them.
+    status = np.array(sol.status, dtype=STATUS_DTYPE)
     a = np.array(sol.a)
     if constraint.criterion == "eigenvalue":
         a, status = _eigenvalue_refinement(
             model, frames, problems, plain, body_terms, constraint, a, status
         )
     stable = _assemble(model, frames, problems, sol, activation=a)
-    best = np.where(sol.status == LMIQPStatus.INFEASIBLE, sol.best_margin, np.nan)
+    best = np.where(sol.status == Status.INFEASIBLE, sol.best_margin, np.nan)
     return StableOptimizationResult(
         plain=plain,
         stable=stable,
@@ -388,14 +368,14 @@ def _eigenvalue_refinement(model, frames, problems, plain, body_terms, constrain
     lin = stability.linearize(model, frames, a, stiffness=constraint.stiffness, terms=body_terms)
     exact = stability.criteria_coincide(lin, sym_tol=1e-9, damping_tol=0.0)
     meets = _meets_eigenvalue_criterion(lin.max_real, constraint.margin)
-    solved = status == StableStatus.OPTIMAL
+    solved = status == Status.OPTIMAL
     active = np.sum(a**2, axis=1) > np.sum(plain.activation**2, axis=1) + 1e-9
-    undecided = (status == StableStatus.INFEASIBLE) & ~exact
+    undecided = (status == Status.INFEASIBLE) & ~exact
     misses = solved & ~meets
-    status[solved & meets & ~exact & active] = StableStatus.FEASIBLE
-    status[misses | undecided] = StableStatus.NOT_CONVERGED
+    status[solved & meets & ~exact & active] = Status.FEASIBLE
+    status[misses | undecided] = Status.NOT_CONVERGED
     must = misses | undecided
-    todo = np.flatnonzero(must | (constraint.refine & (status == StableStatus.FEASIBLE)))
+    todo = np.flatnonzero(must | (constraint.refine & (status == Status.FEASIBLE)))
     if todo.size == 0:
         return a, status
     M0, M = stability.state_matrix_terms(body_terms, model.body.inertia_T)
@@ -414,5 +394,5 @@ def _eigenvalue_refinement(model, frames, problems, plain, body_terms, constrain
     ok = np.asarray(ref.feasible, dtype=bool)
     better = ok & ((np.sum(ref.a**2, axis=1) < np.sum(a[todo] ** 2, axis=1)) | must[todo])
     a[todo[better]] = ref.a[better]
-    status[todo[better]] = StableStatus.LOCAL
+    status[todo[better]] = Status.LOCAL
     return a, status

@@ -52,12 +52,12 @@ from spinestab.mechanics.stability import StiffnessModel
 from spinestab.optimize.static import (
     StabilityConstraint,
     StableOptimizationResult,
-    StableStatus,
     StaticOptimizationResult,
     stable_static_optimization,
     static_optimization,
 )
 from spinestab.scenario.document import Scenario, scenario_to_toml
+from spinestab.status import Status
 from spinestab.study.results import group_mean_activation
 from spinestab.version import __version__
 
@@ -272,8 +272,7 @@ def coactivation_summary(study: QStudyResult) -> list[dict]:
 
 def _status_rows(study: QStudyResult) -> list[dict]:
     return [
-        {"q": q, **{s.name: int(np.sum(res.status == s)) for s in StableStatus}}
-        for q, res in zip(study.coactivation_q, study.stable)
+        {"q": q, **Status.counts(res.status)} for q, res in zip(study.coactivation_q, study.stable)
     ]
 
 

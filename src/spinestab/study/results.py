@@ -57,13 +57,9 @@ from spinestab.io.folders import atomic_directory, write_table
 from spinestab.io.muscle_table import BUNDLED_MODEL, write_muscle_table
 from spinestab.mechanics import stability
 from spinestab.mechanics.stability import Linearization, StiffnessModel
-from spinestab.optimize.qp import QPStatus
-from spinestab.optimize.static import (
-    StableOptimizationResult,
-    StableStatus,
-    StaticOptimizationResult,
-)
+from spinestab.optimize.static import StableOptimizationResult, StaticOptimizationResult
 from spinestab.scenario.document import Scenario, scenario_to_toml
+from spinestab.status import Status
 from spinestab.version import __version__
 
 #: Activations are written with 17 significant digits so that the CSV is exact.
@@ -205,7 +201,7 @@ def _write_status(path: Path, result: StaticOptimizationResult) -> None:
             [
                 f"{t[k]:.9g}",
                 k,
-                QPStatus(int(sol.status[k])).name,
+                Status(int(sol.status[k])).name,
                 *(f"{c[k]:.6g}" for c in residual.values()),
                 f"{sol.kkt_residual[k]:.6g}",
                 int(sol.iterations[k]),
@@ -230,12 +226,12 @@ def _write_stable_status(path: Path, result: StableOptimizationResult) -> None:
     names = np.array(stable.model.muscles.names)
     p = stable.problems
     r = np.einsum("nkm,nm->nk", p.A_eq, stable.activation) - p.b_eq
-    unmet = (result.status == StableStatus.EQUALITY_INFEASIBLE)[:, None]
+    unmet = (result.status == Status.EQUALITY_INFEASIBLE)[:, None]
     residual = _clinical_columns(r, "residual_", "_Nm")
     missing = _clinical_columns(np.where(unmet, -r, 0.0), "missing_", "_Nm")
     sol = stable.solution
     # The duality gap belongs to the LMI solution; frames refined by SLSQP (LOCAL) have none.
-    lmi_point = np.isin(result.status, (StableStatus.OPTIMAL, StableStatus.FEASIBLE))
+    lmi_point = np.isin(result.status, (Status.OPTIMAL, Status.FEASIBLE))
     gap = np.where(lmi_point, sol.duality_gap, np.nan)
     header = [
         "time_s",
@@ -258,13 +254,13 @@ def _write_stable_status(path: Path, result: StableOptimizationResult) -> None:
             [
                 f"{t[k]:.9g}",
                 k,
-                StableStatus(int(result.status[k])).name,
+                Status(int(result.status[k])).name,
                 *(f"{c[k]:.6g}" for c in residual.values()),
                 f"{gap[k]:.6g}",
                 f"{result.best_margin[k]:.6g}",
                 int(sol.iterations[k]),
                 *(f"{c[k]:.6g}" for c in missing.values()),
-                QPStatus(int(result.plain.status[k])).name,
+                Status(int(result.plain.status[k])).name,
                 ";".join(names[upper[k]]),
                 int(lower[k].sum()),
             ]
@@ -309,7 +305,7 @@ def _stiffness_meta(stiffness: StiffnessModel) -> dict:
 
 def _stability_meta(result: StableOptimizationResult) -> dict:
     c, sol = result.constraint, result.stable.solution
-    gap = sol.duality_gap[np.isin(result.status, (StableStatus.OPTIMAL, StableStatus.FEASIBLE))]
+    gap = sol.duality_gap[np.isin(result.status, (Status.OPTIMAL, Status.FEASIBLE))]
     return {
         "criterion": c.criterion,
         "margin": c.margin,
@@ -317,7 +313,7 @@ def _stability_meta(result: StableOptimizationResult) -> dict:
         "damping_margin_Nms_per_rad": c.damping_margin,
         "stiffness": _stiffness_meta(c.stiffness),
         "solver": "spinestab.optimize.lmi.solve_lmi_qp",
-        "frames_per_status": {s.name: int(np.sum(result.status == s)) for s in StableStatus},
+        "frames_per_status": Status.counts(result.status),
         "iterations_total": int(sol.iterations.sum()),
         "max_duality_gap": float(np.nanmax(np.abs(gap), initial=0.0)),
         "plain_feasible": result.plain.feasible,
@@ -363,7 +359,7 @@ def _meta(
             "iterations_total": int(sol.iterations.sum()),
             "iterations_max": int(sol.iterations.max()),
             "iterations_mean": float(sol.iterations.mean()),
-            "frames_per_status": {s.name: int(np.sum(sol.status == s)) for s in QPStatus},
+            "frames_per_status": Status.counts(sol.status),
             "max_abs_residual_Nm": float(np.abs(sol.residual).max()),
             "max_kkt_residual": float(np.nanmax(sol.kkt_residual, initial=0.0)),
         },
