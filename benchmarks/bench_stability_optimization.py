@@ -58,10 +58,12 @@ def main() -> None:
         times.append(time.perf_counter() - t0)
     n = task.n_frames
     print(
-        f"frames: bundled model, paper Case 1 (0 -> 60 deg in 1 s), {n} frames x {model.n_muscles} muscles"
+        f"frames: bundled model, paper Case 1 (0 -> 60 deg in 1 s), {n} frames x "
+        f"{model.n_muscles} muscles"
     )
     print(
-        "stiffness: Bergmark q = 10, paper eq. 5 terms; criterion max Re eig(A) <= 0; BLAS threads: 1"
+        "stiffness: Bergmark q = 10, paper eq. 5 terms; criterion max Re eig(A) <= 0; "
+        "BLAS threads: 1"
     )
     counts = {k: v for k, v in Status.counts(res.status).items() if v}
     print(f"statuses: {counts}")
@@ -86,10 +88,12 @@ def main() -> None:
     t_lmi = time.perf_counter() - t0
     print(
         f"LMI solve alone            : {t_lmi / n * 1e3:7.3f} ms/frame; max duality gap "
-        f"{np.nanmax(np.abs(sol.duality_gap)):.2e}, max |A a - b| {np.abs(sol.equality_residual).max():.2e} N·m"
+        f"{np.nanmax(np.abs(sol.duality_gap)):.2e}, "
+        f"max |A a - b| {np.abs(sol.equality_residual).max():.2e} N·m"
     )
     print(
-        f"max Re eig(A) at our solution: {res.stable_stability.max_real.max():+.3e} 1/s (must be < 0)"
+        "max Re eig(A) at our solution: "
+        f"{res.stable_stability.max_real.max():+.3e} 1/s (must be < 0)"
     )
 
     # Generic competitor on a subset.
@@ -115,13 +119,14 @@ def main() -> None:
         f"feasible {int(feasible.sum())}/{idx.size}"
     )
     print(
-        f"ratio                      : {t_slsqp / (min(times) / n):7.1f} x faster (whole pipeline vs SLSQP)"
+        f"ratio                      : {t_slsqp / (min(times) / n):7.1f} x faster "
+        "(whole pipeline vs SLSQP)"
     )
     if feasible.any():
         d = ours[feasible] - theirs[feasible]
         print(
-            f"objective ours - SLSQP on its feasible frames: max {d.max():+.3e}, min {d.min():+.3e} "
-            "(negative: ours lower)"
+            "objective ours - SLSQP on its feasible frames: "
+            f"max {d.max():+.3e}, min {d.min():+.3e} (negative: ours lower)"
         )
     # Same frames with our SLSQP refinement of the non-symmetric frames switched on.
     sub = ss.Motion(time=task.time[idx], q=task.q[idx], qd=task.qd[idx], qdd=task.qdd[idx])
@@ -132,8 +137,9 @@ def main() -> None:
     ours_ref = np.sum(res_ref.stable.activation**2, axis=1)
     d = ours_ref[feasible] - theirs[feasible]
     print(
-        f"ours with refinement       : {t_ref * 1e3:7.3f} ms/frame on the subset; objective - SLSQP: "
-        f"max {d.max():+.3e}, min {d.min():+.3e}; max Re eig(A) {res_ref.stable_stability.max_real.max():+.2e}"
+        f"ours with refinement       : {t_ref * 1e3:7.3f} ms/frame on the subset; "
+        f"objective - SLSQP: max {d.max():+.3e}, min {d.min():+.3e}; "
+        f"max Re eig(A) {res_ref.stable_stability.max_real.max():+.2e}"
     )
 
     # Energy criterion (a convex problem for both): ours certified vs SLSQP on lambda_min.

@@ -19,7 +19,8 @@ the Lagrangian is separable in the muscles, so its minimiser over the box is exp
 
 .. math::
 
-    a_i(\lambda, Z) = \operatorname{clip}\big((A^T\lambda)_i + \langle S_i, Z\rangle, 2l_i, 2u_i\big)/2,
+    a_i(\lambda, Z) = \operatorname{clip}\big((A^T\lambda)_i + \langle S_i, Z\rangle,
+    2l_i, 2u_i\big)/2,
 
 and the dual function :math:`g(\lambda, Z) = L(a(\lambda,Z), \lambda, Z)` is concave,
 continuously differentiable and piecewise quadratic in only 9 variables (15 with damping),
@@ -347,7 +348,7 @@ def _max_margin(A, b, S0, S, lo, hi, *, tol, max_iter=200):
         return pr, np.sqrt(rd @ rd + np.sum((Abar @ x - b_f) ** 2))
 
     pr, rnorm = residual(x, nu, tau)
-    for it in range(max_iter):
+    for _ in range(max_iter):
         _phi, gphi, Hphi = pr
         rp = Abar @ x - b_f
         KKT = np.block([[tau * Hphi, Abar.T], [Abar, np.zeros((3, 3))]])
@@ -586,7 +587,8 @@ def solve_lmi_qp(
     _, a, dual = _dual_eval(G, h, lo, hi, y)
     dual = dual.copy()
     best = [np.full(n, np.nan) for _ in blocks]
-    # Frames that failed in phase 2 get the max-margin SDP: it certifies (or rules out) infeasibility.
+    # Frames that failed in phase 2 get the max-margin SDP: it certifies (or rules out)
+    # infeasibility.
     for f in np.flatnonzero(
         (status == Status.INFEASIBLE) | ((status == Status.NOT_CONVERGED) & ~stable)
     ):

@@ -30,10 +30,10 @@ muscles, or a rank-deficient ``A`` -- it is regularised by ``mu I`` with ``mu`` 
 to the gradient norm (Li, Fukushima, Qi & Yamashita 2004), which keeps the direction an
 ascent direction and the local rate superlinear; since the length of such a step is set by
 the regulariser, not by curvature, the line search may also double it (the bracketing
-phase of Nocedal & Wright 2006, Alg. 3.5) to cross linear pieces of the dual. Otherwise the plain Newton step is taken,
-and it lands exactly on the maximiser of the quadratic piece: once the free set is the
-optimal one, the method terminates in one step (finite termination, as in the dual Newton
-strategy of Frasch, Sager & Diehl 2015).
+phase of Nocedal & Wright 2006, Alg. 3.5) to cross linear pieces of the dual. Otherwise the
+plain Newton step is taken, and it lands exactly on the maximiser of the quadratic piece:
+once the free set is the optimal one, the method terminates in one step (finite
+termination, as in the dual Newton strategy of Frasch, Sager & Diehl 2015).
 
 For every iterate, ``a(lambda)`` satisfies stationarity and complementarity exactly, with
 :math:`\mu_l = \max(0, 2a - A^T\lambda)` and :math:`\mu_u = \max(0, A^T\lambda - 2a)`; the
@@ -307,9 +307,9 @@ def _validated(A, b, lower, upper):
     crossed = np.broadcast_to(lo > hi, (n, m))
     if crossed.any():
         k, i = np.argwhere(crossed)[0]
+        lo_ki, hi_ki = np.broadcast_to(lo, (n, m))[k, i], np.broadcast_to(hi, (n, m))[k, i]
         raise ValueError(
-            f"lower must be <= upper: frame {k}, muscle {i} has "
-            f"lower={np.broadcast_to(lo, (n, m))[k, i]!r} > upper={np.broadcast_to(hi, (n, m))[k, i]!r}"
+            f"lower must be <= upper: frame {k}, muscle {i} has lower={lo_ki!r} > upper={hi_ki!r}"
         )
     return A, b, lo, hi
 

@@ -146,7 +146,8 @@ def solve_eigenvalue_slsqp(
     M = np.asarray(M, dtype=float)
     if M0.ndim != 3 or M0.shape[0] != n or M.shape != (n, m) + M0.shape[1:]:
         raise ValueError(
-            f"M0 must be (n_frames, k, k) and M (n_frames, n_muscles, k, k); got {M0.shape}, {M.shape}"
+            "M0 must be (n_frames, k, k) and M (n_frames, n_muscles, k, k); "
+            f"got {M0.shape}, {M.shape}"
         )
     lo = np.broadcast_to(np.asarray(lower, dtype=float), (m,))
     hi = np.broadcast_to(np.asarray(upper, dtype=float), (m,))

@@ -334,7 +334,8 @@ def qstudy_markdown(study: QStudyResult) -> str:
     out += [
         "## Sign pattern (- stable, + unstable), cells in the order of the columns",
         "",
-        "| q | reading | geometric term | ours | paper | agreeing cells | stable frames of the motion |",
+        "| q | reading | geometric term | ours | paper | agreeing cells "
+        "| stable frames of the motion |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in sign_summary(study):
