@@ -33,7 +33,8 @@ import spinestab as ss  # noqa: E402
 from spinestab.mechanics import stability  # noqa: E402
 from spinestab.optimize.lmi import solve_lmi_qp  # noqa: E402
 from spinestab.optimize.slsqp import solve_eigenvalue_slsqp  # noqa: E402
-from spinestab.optimize.static import StabilityConstraint, StableStatus, stable_static_optimization
+from spinestab.optimize.static import StabilityConstraint, stable_static_optimization  # noqa: E402
+from spinestab.status import Status  # noqa: E402
 
 N_SLSQP = 30
 REPEATS = 5
@@ -57,12 +58,14 @@ def main() -> None:
         times.append(time.perf_counter() - t0)
     n = task.n_frames
     print(
-        f"frames: bundled model, paper Case 1 (0 -> 60 deg in 1 s), {n} frames x {model.n_muscles} muscles"
+        f"frames: bundled model, paper Case 1 (0 -> 60 deg in 1 s), {n} frames x "
+        f"{model.n_muscles} muscles"
     )
     print(
-        "stiffness: Bergmark q = 10, paper eq. 5 terms; criterion max Re eig(A) <= 0; BLAS threads: 1"
+        "stiffness: Bergmark q = 10, paper eq. 5 terms; criterion max Re eig(A) <= 0; "
+        "BLAS threads: 1"
     )
-    counts = {s.name: int(np.sum(res.status == s)) for s in StableStatus}
+    counts = {k: v for k, v in Status.counts(res.status).items() if v}
     print(f"statuses: {counts}")
     print(f"whole constrained pipeline : {min(times) / n * 1e3:7.3f} ms/frame (best of {REPEATS})")
 
@@ -85,10 +88,12 @@ def main() -> None:
     t_lmi = time.perf_counter() - t0
     print(
         f"LMI solve alone            : {t_lmi / n * 1e3:7.3f} ms/frame; max duality gap "
-        f"{np.nanmax(np.abs(sol.duality_gap)):.2e}, max |A a - b| {np.abs(sol.equality_residual).max():.2e} N·m"
+        f"{np.nanmax(np.abs(sol.duality_gap)):.2e}, "
+        f"max |A a - b| {np.abs(sol.equality_residual).max():.2e} N·m"
     )
     print(
-        f"max Re eig(A) at our solution: {res.stable_stability.max_real.max():+.3e} 1/s (must be < 0)"
+        "max Re eig(A) at our solution: "
+        f"{res.stable_stability.max_real.max():+.3e} 1/s (must be < 0)"
     )
 
     # Generic competitor on a subset.
@@ -114,13 +119,14 @@ def main() -> None:
         f"feasible {int(feasible.sum())}/{idx.size}"
     )
     print(
-        f"ratio                      : {t_slsqp / (min(times) / n):7.1f} x faster (whole pipeline vs SLSQP)"
+        f"ratio                      : {t_slsqp / (min(times) / n):7.1f} x faster "
+        "(whole pipeline vs SLSQP)"
     )
     if feasible.any():
         d = ours[feasible] - theirs[feasible]
         print(
-            f"objective ours - SLSQP on its feasible frames: max {d.max():+.3e}, min {d.min():+.3e} "
-            "(negative: ours lower)"
+            "objective ours - SLSQP on its feasible frames: "
+            f"max {d.max():+.3e}, min {d.min():+.3e} (negative: ours lower)"
         )
     # Same frames with our SLSQP refinement of the non-symmetric frames switched on.
     sub = ss.Motion(time=task.time[idx], q=task.q[idx], qd=task.qd[idx], qdd=task.qdd[idx])
@@ -131,8 +137,9 @@ def main() -> None:
     ours_ref = np.sum(res_ref.stable.activation**2, axis=1)
     d = ours_ref[feasible] - theirs[feasible]
     print(
-        f"ours with refinement       : {t_ref * 1e3:7.3f} ms/frame on the subset; objective - SLSQP: "
-        f"max {d.max():+.3e}, min {d.min():+.3e}; max Re eig(A) {res_ref.stable_stability.max_real.max():+.2e}"
+        f"ours with refinement       : {t_ref * 1e3:7.3f} ms/frame on the subset; "
+        f"objective - SLSQP: max {d.max():+.3e}, min {d.min():+.3e}; "
+        f"max Re eig(A) {res_ref.stable_stability.max_real.max():+.2e}"
     )
 
     # Energy criterion (a convex problem for both): ours certified vs SLSQP on lambda_min.
@@ -153,7 +160,7 @@ def main() -> None:
     d = np.sum(res_e.stable.activation[idx][ok] ** 2, axis=1) - np.sum(ref_e.a[ok] ** 2, axis=1)
     print(
         f"energy criterion (5 N·m/rad): ours {t_e * 1e3:.3f} ms/frame, statuses "
-        f"{ {s.name: int(np.sum(res_e.status == s)) for s in StableStatus if np.any(res_e.status == s)} }; "
+        f"{ {k: v for k, v in Status.counts(res_e.status).items() if v} }; "
         f"objective - SLSQP(lambda_min) on {int(ok.sum())} feasible frames: max {d.max():+.3e}"
     )
 
