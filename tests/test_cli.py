@@ -286,13 +286,13 @@ BAD_MODELS = [
         "PCSA zero",
         None,
         _bad_rows(lambda r: r[0].__setitem__(9, 0.0)),
-        "column 'pcsa_cm2': 0.0 is outside the physical range (0, 200] cm^2",
+        "column 'pcsa_cm2': '0.0' is outside the physical range (0, 200] cm^2",
     ),
     (
         "PCSA negative",
         None,
         _bad_rows(lambda r: r[0].__setitem__(9, -1.0)),
-        "column 'pcsa_cm2': -1.0 is outside the physical range (0, 200] cm^2",
+        "column 'pcsa_cm2': '-1.0' is outside the physical range (0, 200] cm^2",
     ),
     (
         "origin = insertion",

@@ -377,10 +377,11 @@ def _check_model(args) -> int:
         f"{'name':<12}{'group':<7}{'side':<5}{'PCSA_cm2':>9}{'f_max_N':>9}{'length_m':>10}"
         f"{'arm_flex_cm':>12}{'arm_latR_cm':>12}{'arm_axL_cm':>12}"
     )
+    f_max = model.f_max  # computed once: a property over every muscle
     for i, name in enumerate(m.names):
         print(
             f"{name:<12}{m.groups[i]:<7}{m.sides[i]:<5}{m.pcsa[i] / CM2_TO_M2:>9.3f}"
-            f"{model.f_max[i]:>9.1f}{length[i]:>10.4f}"
+            f"{f_max[i]:>9.1f}{length[i]:>10.4f}"
             + "".join(f"{arms[i, k] * _CM_PER_M:>12.2f}" for k in range(3))
         )
     print()
@@ -389,7 +390,7 @@ def _check_model(args) -> int:
         mask = model.group_mask(g)
         print(
             f"{g:<7}{int(mask.sum()):>4}{m.pcsa[mask].sum() / CM2_TO_M2:>10.2f}"
-            f"{model.f_max[mask].sum():>10.1f}"
+            f"{f_max[mask].sum():>10.1f}"
         )
     print()
     print(

@@ -28,8 +28,8 @@ groups are non-empty, printable text (no control characters), names unique.
 from __future__ import annotations
 
 import csv
-import math
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -83,17 +83,38 @@ _RANGES = {
 }
 
 
-def _check_text(value: str, where: str, column: str) -> str:
-    value = value.strip()
-    if not value:
-        raise InputError(f"{where}, column {column!r}: empty {column}")
-    bad = next((ch for ch in value if ord(ch) < 32 or ord(ch) == 127), None)
-    if bad is not None:
-        raise InputError(
-            f"{where}, column {column!r}: {value!r} contains the control character "
-            f"U+{ord(bad):04X}; use printable text"
-        )
-    return value
+#: Control characters (tab, CR and LF are field and line separators of the file itself).
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+
+
+def _check_text(values: list[str], lines: list[int], path: Path, column: str) -> None:
+    for value, line in zip(values, lines):
+        where = f"{path}, line {line}, column {column!r}"
+        if not value:
+            raise InputError(f"{where}: empty {column}")
+        bad = _CONTROL.search(value)
+        if bad is not None:
+            raise InputError(
+                f"{where}: {value!r} contains the control character "
+                f"U+{ord(bad.group()):04X}; use printable text"
+            )
+
+
+def _numbers(raw: list[tuple[str, ...]], lines: list[int], path: Path) -> np.ndarray:
+    """The numeric columns (n, 9), converted at once; a bad cell is then located and named."""
+    try:
+        return np.array(raw, dtype=float).T.reshape(len(lines), len(_NUMERIC))
+    except ValueError:
+        pass
+    for col, cells in zip(_NUMERIC, raw):
+        for cell, line in zip(cells, lines):
+            try:
+                float(cell)
+            except ValueError:
+                raise InputError(
+                    f"{path}, line {line}, column {col!r}: {cell.strip()!r} is not a number"
+                ) from None
+    raise AssertionError("unreachable: numpy rejected a column that float() accepts")
 
 
 def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
@@ -106,8 +127,8 @@ def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
     """
     path = Path(path)
     text = read_text(path, "model file")
-    reader = csv.DictReader(text.splitlines())
-    header = reader.fieldnames or []
+    rows = list(csv.reader(text.splitlines()))
+    header = rows[0] if rows else []
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:
         raise InputError(
@@ -120,53 +141,55 @@ def read_muscle_table(path: str | os.PathLike) -> MuscleSet:
             f"{path}: unknown column(s) {', '.join(unknown)}; allowed: "
             f"{', '.join(REQUIRED_COLUMNS + INFO_COLUMNS)}"
         )
-    names: list[str] = []
+    # Blank lines are skipped, as the csv module's readers do.
+    body = [(k + 1, row) for k, row in enumerate(rows) if k > 0 and row]
+    if not body:
+        raise InputError(f"{path}: no muscle rows")
+    for line, row in body:
+        if len(row) != len(header):
+            raise InputError(f"{path}, line {line}: expected {len(header)} fields, got {len(row)}")
+    lines = [line for line, _ in body]
+    columns = list(zip(*(row for _, row in body)))
+    cell = {c: columns[header.index(c)] for c in REQUIRED_COLUMNS}
+    names = [v.strip() for v in cell["name"]]
+    groups = [v.strip() for v in cell["group"]]
+    sides = [v.strip() for v in cell["side"]]
+    _check_text(names, lines, path, "name")
+    _check_text(groups, lines, path, "group")
     first_line: dict[str, int] = {}  # name -> line: duplicates in linear time
-    groups: list[str] = []
-    sides: list[str] = []
-    numbers: list[list[float]] = []
-    for line_no, row in enumerate(reader, start=2):
-        where = f"{path}, line {line_no}"
-        if None in row or any(row[c] is None for c in header):
-            raise InputError(f"{where}: expected {len(header)} fields")
-        name = _check_text(row["name"], where, "name")
+    for name, line in zip(names, lines):
         if name in first_line:
             raise InputError(
-                f"{where}, column 'name': duplicate muscle name {name!r} "
+                f"{path}, line {line}, column 'name': duplicate muscle name {name!r} "
                 f"(first on line {first_line[name]})"
             )
-        first_line[name] = line_no
-        group = _check_text(row["group"], where, "group")
-        side = row["side"].strip()
+        first_line[name] = line
+    for side, line in zip(sides, lines):
         if side not in _SIDES:
-            raise InputError(f"{where}, column 'side': {side!r} is not one of l, r")
-        values = []
-        for col in _NUMERIC:
-            raw = row[col].strip()
-            try:
-                value = float(raw)
-            except ValueError:
-                raise InputError(f"{where}, column {col!r}: {raw!r} is not a number") from None
-            if not math.isfinite(value):
-                raise InputError(f"{where}, column {col!r}: {raw!r} is not finite")
-            lo, hi, allowed = _RANGES[col]
-            if not (lo < value <= hi if col == "pcsa_cm2" else lo <= value <= hi):
-                raise InputError(
-                    f"{where}, column {col!r}: {raw} is outside the physical range {allowed}"
-                )
-            values.append(value)
-        if math.dist(values[0:3], values[3:6]) < MIN_LINE_LENGTH_M:
-            raise InputError(
-                f"{where}: muscle {name!r} has its origin {values[0:3]} m and insertion "
-                f"{values[3:6]} m less than {MIN_LINE_LENGTH_M * 1e3:g} mm apart"
+            raise InputError(f"{path}, line {line}, column 'side': {side!r} is not one of l, r")
+    arr = _numbers([cell[c] for c in _NUMERIC], lines, path)
+    for j, col in enumerate(_NUMERIC):
+        values = arr[:, j]
+        lo, hi, allowed = _RANGES[col]
+        inside = (lo < values) if col == "pcsa_cm2" else (lo <= values)
+        bad = np.flatnonzero(~np.isfinite(values) | ~(inside & (values <= hi)))
+        if bad.size:
+            i = int(bad[0])
+            raw = cell[col][i].strip()
+            what = (
+                "is not finite"
+                if not np.isfinite(values[i])
+                else (f"is outside the physical range {allowed}")
             )
-        names.append(name)
-        groups.append(group)
-        sides.append(side)
-        numbers.append(values)
-    if not names:
-        raise InputError(f"{path}: no muscle rows")
-    arr = np.array(numbers)
+            raise InputError(f"{path}, line {lines[i]}, column {col!r}: {raw!r} {what}")
+    short = np.flatnonzero(np.linalg.norm(arr[:, 0:3] - arr[:, 3:6], axis=1) < MIN_LINE_LENGTH_M)
+    if short.size:
+        i = int(short[0])
+        raise InputError(
+            f"{path}, line {lines[i]}: muscle {names[i]!r} has its origin "
+            f"{arr[i, 0:3].tolist()} m and insertion {arr[i, 3:6].tolist()} m less than "
+            f"{MIN_LINE_LENGTH_M * 1e3:g} mm apart"
+        )
     return MuscleSet(
         names=tuple(names),
         groups=tuple(groups),

@@ -211,22 +211,31 @@ def _validate_muscles(m: MuscleSet) -> MuscleSet:
         "passive_slack_length": m.passive_slack_length,
     }
     frozen_vectors = {k: _frozen(v, (n,)) for k, v in vectors.items()}
-    for i, name in enumerate(m.names):
-        for label, arr in (("origin_S", origin[i]), ("insertion_T", insertion[i])):
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"muscle {name!r}: {label} must be finite, got {arr.tolist()}")
-        for label, arr in frozen_vectors.items():
-            _check_positive(label, float(arr[i]), f"muscle {name!r}")
-        if np.linalg.norm(origin[i] - insertion[i]) < 1e-6:
+    # Vectorised checks; the first offending muscle is named (in row order per check).
+    for label, arr in (("origin_S", origin), ("insertion_T", insertion)):
+        bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
+        if bad.size:
+            i = int(bad[0])
             raise ValueError(
-                f"muscle {name!r}: origin equals insertion at upright "
-                f"({origin[i].tolist()} m); a muscle needs a non-zero length"
+                f"muscle {m.names[i]!r}: {label} must be finite, got {arr[i].tolist()}"
             )
-        if np.linalg.norm(np.cross(insertion[i], origin[i] - insertion[i])) < 1e-9:
-            raise ValueError(
-                f"muscle {name!r}: its line passes through the L5-S1 joint centre "
-                "at upright, so it has no moment arm about any axis"
-            )
+    for label, arr in frozen_vectors.items():
+        bad = np.flatnonzero(~(np.isfinite(arr) & (arr > 0)))
+        if bad.size:
+            _check_positive(label, float(arr[bad[0]]), f"muscle {m.names[int(bad[0])]!r}")
+    bad = np.flatnonzero(np.linalg.norm(origin - insertion, axis=1) < 1e-6)
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(
+            f"muscle {m.names[i]!r}: origin equals insertion at upright "
+            f"({origin[i].tolist()} m); a muscle needs a non-zero length"
+        )
+    bad = np.flatnonzero(np.linalg.norm(np.cross(insertion, origin - insertion), axis=1) < 1e-9)
+    if bad.size:
+        raise ValueError(
+            f"muscle {m.names[int(bad[0])]!r}: its line passes through the L5-S1 joint centre "
+            "at upright, so it has no moment arm about any axis"
+        )
     return MuscleSet(
         tuple(map(str, m.names)),
         tuple(map(str, m.groups)),
