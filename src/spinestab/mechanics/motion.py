@@ -131,7 +131,8 @@ def from_samples(
     if np.any(np.diff(time) <= 0):
         bad = int(np.flatnonzero(np.diff(time) <= 0)[0]) + 1
         raise ValueError(
-            f"time series: time must increase strictly, sample {bad} at {time[bad]!r} s"
+            f"time series: time must increase strictly, sample {bad} at {float(time[bad]):g} s "
+            f"follows {float(time[bad - 1]):g} s"
         )
     if smoothing is not None and not (np.isfinite(smoothing) and smoothing >= 0):
         raise ValueError(f"smoothing must be >= 0, got {smoothing!r}")

@@ -167,10 +167,10 @@ class Scenario:
         return self.reflex.enabled or self.perturbation.enabled or self.sweep.active
 
     def _finish(self, where: str) -> Scenario:
-        if not _NAME_PATTERN.match(self.name):
+        if not _NAME_PATTERN.match(self.name) or not any(ch.isalnum() for ch in self.name):
             raise InputError(
                 f"name = {self.name!r}: use letters, digits, '_', '-' and '.' only "
-                "(it names the output folder)"
+                "and at least one letter or digit (it names the output folder)"
             )
         return dataclasses.replace(self, analysis=self.analysis.resolve("analysis", self.stability))
 
