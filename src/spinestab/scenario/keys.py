@@ -222,6 +222,8 @@ def _convert(meta: Mapping[str, Any], value, path: str, base: Path):
             return value
         p = Path(value).expanduser()
         p = (p if p.is_absolute() else base / p).resolve()
+        if p.is_dir():
+            raise InputError(f"{path} = {value!r}: {str(p)!r} is a folder, not a file")
         if not p.is_file():
             raise InputError(f"{path} = {value!r}: no such file {str(p)!r}")
         return p

@@ -1,0 +1,353 @@
+"""Hostile input and faults against the command line, as a user could produce them.
+
+Every case asserts: the exit code; one error line naming the field, row, value or the
+user's path; no traceback; nothing left behind; and every file that was there before
+intact byte for byte. Real subprocesses and signals are used where a signal or a second
+process is the fault.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from spinestab import cli
+from spinestab.io.folders import MARKER
+from test_config import MODEL_HEADER, SMALL_MOTION, small_model_rows, write_scenario
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    out = {}
+    for root, dirs, files in os.walk(folder):
+        for d in dirs:
+            out[str(Path(root, d).relative_to(folder)) + "/"] = b""
+        for f in files:
+            out[str(Path(root, f).relative_to(folder))] = Path(root, f).read_bytes()
+    return out
+
+
+def model_text(rows=None, header=MODEL_HEADER) -> str:
+    rows = small_model_rows() if rows is None else rows
+    lines = [",".join(header)] + [",".join(str(v) for v in r) for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def changed_row(i: int, col: int, value) -> str:
+    rows = small_model_rows()
+    rows[i][col] = value
+    return model_text(rows)
+
+
+# Columns of MODEL_HEADER: name, group, side, origin xyz, insertion xyz, pcsa, l_opt, l_slack
+NAME, GROUP, SIDE, OX, OY, OZ, IX, IY, IZ, PCSA, LOPT, LSLACK = range(12)
+
+#: (id, files to write {relative path: text or bytes}, argv, exit code, message fragment)
+MODEL_CASES = [
+    ("binary model", {"m.csv": b"\x89PNG\r\n\x1a\n\0\0\0"}, "NUL byte at byte 8"),
+    (
+        "latin-1 model",
+        {"m.csv": model_text().replace("EO_l", "EO_\xe9").encode("latin-1")},
+        "byte 0xe9 at byte",
+    ),
+    ("NUL in a name", {"m.csv": changed_row(0, NAME, "ES\0r")}, "NUL byte"),
+    ("empty group", {"m.csv": changed_row(1, GROUP, "")}, "line 3, column 'group': empty group"),
+    (
+        "control character in a group",
+        {"m.csv": changed_row(1, GROUP, "R\x07A")},
+        "control character U+0007",
+    ),
+    ("empty name", {"m.csv": changed_row(2, NAME, " ")}, "line 4, column 'name': empty name"),
+    (
+        "duplicate name",
+        {"m.csv": changed_row(3, NAME, small_model_rows()[0][NAME])},
+        "duplicate muscle name",
+    ),
+    ("bad side", {"m.csv": changed_row(0, SIDE, "x")}, "column 'side': 'x' is not one of l, r"),
+    (
+        "not a number",
+        {"m.csv": changed_row(2, OX, "abc")},
+        "line 4, column 'origin_x_m': 'abc' is not a number",
+    ),
+    ("NaN", {"m.csv": changed_row(2, OY, "nan")}, "column 'origin_y_m': 'nan' is not finite"),
+    ("infinite", {"m.csv": changed_row(2, IZ, "inf")}, "'inf' is not finite"),
+    (
+        "PCSA 1e300",
+        {"m.csv": changed_row(0, PCSA, "1e300")},
+        "column 'pcsa_cm2': '1e300' is outside the physical range (0, 200] cm^2",
+    ),
+    ("PCSA zero", {"m.csv": changed_row(0, PCSA, 0)}, "physical range (0, 200] cm^2"),
+    (
+        "coordinate 1e200",
+        {"m.csv": changed_row(1, IY, "1e200")},
+        "column 'insertion_y_m': '1e200' is outside the physical range [-1, 1] m",
+    ),
+    (
+        "optimal length zero",
+        {"m.csv": changed_row(1, LOPT, 0)},
+        "column 'optimal_length_m': '0' is outside the physical range [0.005, 1.5] m",
+    ),
+    ("slack length 5 m", {"m.csv": changed_row(1, LSLACK, 5)}, "passive_slack_length_m"),
+    ("origin at the insertion", {"m.csv": "ORIGIN_AT_INSERTION"}, "less than 1 mm apart"),
+    ("missing column", {"m.csv": "name,group,side\nA,B,l\n"}, "missing column(s)"),
+    ("unknown column", {"m.csv": "EXTRA_COLUMN"}, "unknown column(s) colour"),
+    ("short row", {"m.csv": model_text() + "A,B,l,1,2\n"}, "expected 12 fields, got 5"),
+    ("header only", {"m.csv": ",".join(MODEL_HEADER) + "\n"}, "no muscle rows"),
+    ("empty file", {"m.csv": ""}, "missing column(s)"),
+    ("a folder as the model file", {"m.csv/x": "inside"}, "is a folder, not a file"),
+    ("no such model file", {}, "no such file"),
+]
+
+
+@pytest.mark.parametrize(
+    ("label", "files", "fragment"), MODEL_CASES, ids=[c[0] for c in MODEL_CASES]
+)
+def test_bad_model_file(tmp_path, capsys, monkeypatch, label, files, fragment):
+    if files.get("m.csv") == "ORIGIN_AT_INSERTION":
+        rows = small_model_rows()
+        rows[0][IX : IZ + 1] = rows[0][OX : OZ + 1]
+        files = {"m.csv": model_text(rows)}
+    elif files.get("m.csv") == "EXTRA_COLUMN":
+        rows = [[*r, "blue"] for r in small_model_rows()]
+        files = {"m.csv": model_text(rows, header=(*MODEL_HEADER, "colour"))}
+    files = {**files, "s.toml": scenario_text().replace("model.csv", "m.csv")}
+    for argv in (["check-model", "m.csv"], ["run", "s.toml", "--out", "o"]):
+        expect_exit(tmp_path, capsys, monkeypatch, files, argv, 2, fragment)
+
+
+def expect_exit(
+    tmp_path: Path,
+    capsys,
+    monkeypatch,
+    files: dict,
+    argv,
+    code: int,
+    fragment: str | None,
+    *,
+    names_user_path: str | None = None,
+) -> str:
+    """Write ``files`` under tmp_path, run the CLI there, check the contract; returns stderr."""
+    for rel, content in files.items():
+        path = tmp_path / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        (path.write_bytes if isinstance(content, bytes) else path.write_text)(content)
+    monkeypatch.chdir(tmp_path)
+    before = snapshot(tmp_path)
+    got = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    assert got == code, (argv, out, err)
+    assert "Traceback" not in err and "Traceback" not in out
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("spinestab: error: "), err
+    if fragment is not None:
+        assert fragment in lines[0], lines[0]
+    if names_user_path is not None:
+        assert names_user_path in lines[0] and ".spinestab-" not in lines[0], lines[0]
+    assert snapshot(tmp_path) == before  # nothing written, nothing changed
+    return lines[0]
+
+
+def scenario_text(extra: str = "", motion: str = SMALL_MOTION) -> str:
+    return 'name = "small"\n[model]\nfile = "model.csv"\n' + motion + extra
+
+
+SCENARIO_CASES = [
+    ("TOML syntax", "name = \n", "not valid TOML"),
+    ("unknown key", scenario_text("colour = 1\n"), "unknown key(s) 'colour'"),
+    (
+        "wrong type",
+        scenario_text().replace("duration_s = 1.0", 'duration_s = "long"'),
+        "motion.duration_s",
+    ),
+    (
+        "negative duration",
+        scenario_text().replace("duration_s = 1.0", "duration_s = -1.0"),
+        "motion.duration_s",
+    ),
+    ("zero rate", scenario_text().replace("rate_hz = 20.0", "rate_hz = 0.0"), "motion.rate_hz"),
+    (
+        "name '.'",
+        scenario_text().replace('name = "small"', 'name = "."'),
+        "at least one letter or digit",
+    ),
+    (
+        "name '..'",
+        scenario_text().replace('name = "small"', 'name = ".."'),
+        "at least one letter or digit",
+    ),
+    (
+        "name with a slash",
+        scenario_text().replace('name = "small"', 'name = "a/b"'),
+        "name = 'a/b'",
+    ),
+    (
+        "posture out of range",
+        scenario_text().replace("flexion = 20.0", "flexion = 95.0"),
+        "motion.target_deg.flexion = 95.0 deg is outside",
+    ),
+    (
+        "unknown criterion",
+        scenario_text('[stability]\nenabled = true\ncriterion = "vibes"\n'),
+        "stability.criterion",
+    ),
+    (
+        "sweep too large",
+        scenario_text("[sweep]\ngain = [" + ", ".join(str(g) for g in range(1001)) + "]\n"),
+        "runs exceed the limit",
+    ),
+    (
+        "missing model file",
+        scenario_text().replace("model.csv", "nowhere.csv"),
+        "nowhere.csv': no such file",
+    ),
+    (
+        "latin-1 scenario",
+        scenario_text('description = "caf\xe9"\n').encode("latin-1"),
+        "is not UTF-8",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("label", "text", "fragment"), SCENARIO_CASES, ids=[c[0] for c in SCENARIO_CASES]
+)
+def test_bad_scenario(tmp_path, capsys, monkeypatch, label, text, fragment):
+    files = {"model.csv": model_text(), "s.toml": text}
+    expect_exit(tmp_path, capsys, monkeypatch, files, ["run", "s.toml"], 2, fragment)
+
+
+def samples_text(times=None, header="time_s,flexion_deg") -> str:
+    times = list(times) if times is not None else [0.1 * k for k in range(11)]
+    return header + "\n" + "".join(f"{t},{2.0 * k}\n" for k, t in enumerate(times))
+
+
+SAMPLE_MOTION = '[motion]\ntype = "samples"\nfile = "angles.csv"\nrate_hz = 50.0\n'
+SAMPLES_CASES = [
+    (
+        "time not increasing",
+        samples_text([0, 0.1, 0.2, 0.2, 0.4, 0.5]),
+        "time must increase strictly, sample 3 at 0.2 s follows 0.2 s",
+    ),
+    ("unknown column", samples_text(header="time_s,flex_deg"), "header ['time_s', 'flex_deg']"),
+    ("NaN sample", samples_text().replace("0.5,10.0", "0.5,nan"), "not finite"),
+    ("latin-1 samples", (samples_text() + "# caf\xe9\n").encode("latin-1"), "is not UTF-8"),
+    ("binary samples", b"time_s\0\x01\x02", "NUL byte"),
+]
+
+
+@pytest.mark.parametrize(
+    ("label", "text", "fragment"), SAMPLES_CASES, ids=[c[0] for c in SAMPLES_CASES]
+)
+def test_bad_samples_file(tmp_path, capsys, monkeypatch, label, text, fragment):
+    files = {
+        "model.csv": model_text(),
+        "angles.csv": text,
+        "s.toml": scenario_text(motion=SAMPLE_MOTION),
+    }
+    expect_exit(tmp_path, capsys, monkeypatch, files, ["run", "s.toml"], 2, fragment)
+
+
+def good(tmp_path: Path) -> dict:
+    return {"model.csv": model_text(), "s.toml": scenario_text()}
+
+
+CLI_CASES: list[tuple[str, Callable[[Path], dict], list, str]] = [
+    ("unknown command", lambda p: {}, ["fly"], "invalid choice: 'fly'"),
+    ("missing scenario", lambda p: {}, ["run", "nothing.toml"], "no scenario file 'nothing.toml'"),
+    ("bundled name typo", lambda p: {}, ["run", "case9"], "bundled scenarios: "),
+    (
+        "rate 0 for reproduce",
+        lambda p: {},
+        ["reproduce", "--out", "r", "--rate-hz", "0"],
+        "--rate-hz: expected a rate in (0, 100000] Hz",
+    ),
+    (
+        "rate nan for reproduce",
+        lambda p: {},
+        ["reproduce", "--out", "r", "--rate-hz", "nan"],
+        "--rate-hz",
+    ),
+    (
+        "negative q",
+        good,
+        ["qstudy", "s.toml", "--out", "q", "--q", "-1"],
+        "--q: every Bergmark coefficient must be > 0",
+    ),
+    (
+        "--out names a file",
+        lambda p: {**good(p), "o": "my file"},
+        ["run", "s.toml", "--out", "o", "--overwrite"],
+        "'o' exists and is not a folder",
+    ),
+    ("--out .", good, ["run", "s.toml", "--out", ".", "--overwrite"], "output folder '.'"),
+    ("--out ..", good, ["run", "s.toml", "--out", "..", "--overwrite"], "output folder '..'"),
+    (
+        "--out the current folder",
+        good,
+        ["run", "s.toml", "--out", "CWD", "--overwrite"],
+        "current folder or one of its parents",
+    ),
+    (
+        "--out a user's folder",
+        lambda p: {**good(p), "res/notes.txt": "mine", "res/thesis/chapter1.tex": "\\chapter{1}"},
+        ["run", "s.toml", "--out", "res", "--overwrite"],
+        "was not written by spinestab",
+    ),
+    (
+        "--out an existing result without --overwrite",
+        None,
+        ["run", "s.toml", "--out", "res"],
+        "already exists (use --overwrite",
+    ),
+    (
+        "a user's file in a result folder",
+        None,
+        ["run", "s.toml", "--out", "res", "--overwrite"],
+        "did not write (mine.txt)",
+    ),
+    (
+        "reproduce into a user's folder",
+        lambda p: {"rep/data.csv": "1,2"},
+        ["reproduce", "--out", "rep", "--overwrite"],
+        "was not written by spinestab",
+    ),
+    (
+        "qstudy into a user's folder",
+        lambda p: {**good(p), "q/keep": "x"},
+        ["qstudy", "s.toml", "--out", "q", "--overwrite"],
+        "was not written by spinestab",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("label", "files", "argv", "fragment"), CLI_CASES, ids=[c[0] for c in CLI_CASES]
+)
+def test_bad_command_line(tmp_path, capsys, monkeypatch, label, files, argv, fragment):
+    if files is None:  # an existing spinestab result folder first
+        for rel, text in good(tmp_path).items():
+            (tmp_path / rel).write_text(text)
+        monkeypatch.chdir(tmp_path)
+        assert cli.main(["run", "s.toml", "--out", "res", "--no-figures"]) == 0
+        capsys.readouterr()
+        files = {"res/mine.txt": "notes"} if "user's file" in label else {}
+    else:
+        files = files(tmp_path)
+    argv = [str(tmp_path) if a == "CWD" else a for a in argv]
+    expect_exit(tmp_path, capsys, monkeypatch, files, argv, 2, fragment)
+
+
+def test_a_users_backup_name_next_to_the_output_survives(tmp_path, capsys, monkeypatch):
+    for rel, text in good(tmp_path).items():
+        (tmp_path / rel).write_text(text)
+    (tmp_path / ".res.old").mkdir()
+    (tmp_path / ".res.old" / "precious.txt").write_text("keep me")
+    monkeypatch.chdir(tmp_path)
+    for _ in range(2):
+        assert cli.main(["run", "s.toml", "--out", "res", "--no-figures", "--overwrite"]) == 0
+    assert (tmp_path / ".res.old" / "precious.txt").read_text() == "keep me"
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == [".res.old", "model.csv", "res", "s.toml"]
+    assert (tmp_path / "res" / MARKER).is_file()
