@@ -9,6 +9,10 @@ process is the fault.
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -16,7 +20,7 @@ import pytest
 
 from spinestab import cli
 from spinestab.io.folders import MARKER
-from test_config import MODEL_HEADER, SMALL_MOTION, small_model_rows, write_scenario
+from test_config import MODEL_HEADER, SMALL_MOTION, small_model_rows
 
 
 def snapshot(folder: Path) -> dict[str, bytes]:
@@ -351,3 +355,73 @@ def test_a_users_backup_name_next_to_the_output_survives(tmp_path, capsys, monke
     names = sorted(p.name for p in tmp_path.iterdir())
     assert names == [".res.old", "model.csv", "res", "s.toml"]
     assert (tmp_path / "res" / MARKER).is_file()
+
+
+# ------------------------------------------------------------------ signals, real processes
+
+
+def spinestab_command() -> list[str]:
+    exe = Path(sys.executable).with_name("spinestab")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab.cli"]
+
+
+def start_reproduce(folder: Path) -> subprocess.Popen:
+    (folder / "notes.txt").write_text("the user's own file")
+    return subprocess.Popen(
+        [*spinestab_command(), "reproduce", "--out", "rep", "--rate-hz", "100", "--no-figures"],
+        cwd=folder,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def wait_for_temporary(folder: Path, proc: subprocess.Popen, timeout: float = 120.0) -> Path:
+    """The run's temporary folder, once it holds a finished stage (work under way)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        assert proc.poll() is None, proc.communicate()
+        for entry in folder.glob(".rep.spinestab-*.tmp"):
+            if (entry / "case1" / MARKER).is_file():
+                return entry
+        time.sleep(0.05)
+    proc.kill()
+    pytest.fail("the run never started writing")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("sig", "code", "word"),
+    [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")],
+)
+def test_interrupting_a_run_removes_its_temporary_folder(tmp_path, sig, code, word):
+    proc = start_reproduce(tmp_path)
+    wait_for_temporary(tmp_path, proc)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == code, err
+    lines = err.strip().splitlines()
+    assert lines == [f"spinestab: error: {word} ({sig.name}); no results were published"]
+    assert "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+    assert (tmp_path / "notes.txt").read_text() == "the user's own file"
+
+
+@pytest.mark.slow
+def test_a_killed_runs_leftovers_are_removed_by_the_next_run(tmp_path, capsys, monkeypatch):
+    proc = start_reproduce(tmp_path)
+    left = wait_for_temporary(tmp_path, proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    assert left.is_dir() and not (tmp_path / "rep").exists()
+    for rel, text in good(tmp_path).items():
+        (tmp_path / rel).write_text(text)
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["run", "s.toml", "--out", "next", "--no-figures"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "model.csv",
+        "next",
+        "notes.txt",
+        "s.toml",
+    ]
