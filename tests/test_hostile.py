@@ -8,6 +8,7 @@ process is the fault.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -425,3 +426,93 @@ def test_a_killed_runs_leftovers_are_removed_by_the_next_run(tmp_path, capsys, m
         "notes.txt",
         "s.toml",
     ]
+
+
+# ------------------------------------------------------------------ file systems
+
+
+@contextlib.contextmanager
+def mounted(point: Path, options: str):
+    """A tmpfs mounted at ``point`` (root only; skipped where the machine does not allow)."""
+    point.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small file system needs root")
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(point)], capture_output=True, text=True
+    )
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+    try:
+        yield point
+    finally:
+        subprocess.run(["umount", "-l", str(point)], check=False)
+
+
+def test_a_read_only_output_location_fails_before_computing(tmp_path, capsys, monkeypatch):
+    with mounted(tmp_path / "ro", "ro,size=64k"):
+        line = expect_exit(
+            tmp_path,
+            capsys,
+            monkeypatch,
+            good(tmp_path),
+            ["run", "s.toml", "--out", "ro/res"],
+            2,
+            "read-only file system",
+            names_user_path="'ro/res'",
+        )
+        assert "cannot write the output folder" in line
+
+
+def test_a_full_output_location_fails_before_computing(tmp_path, capsys, monkeypatch):
+    with mounted(tmp_path / "small", "size=32k"):
+        line = expect_exit(
+            tmp_path,
+            capsys,
+            monkeypatch,
+            good(tmp_path),
+            ["run", "s.toml", "--out", "small/res"],
+            2,
+            "not enough free space",
+            names_user_path="'small/res'",
+        )
+        assert "MB needed" in line
+
+
+def test_a_disk_that_fills_while_writing_leaves_nothing(tmp_path):
+    from spinestab.errors import OutputError
+    from spinestab.io.folders import atomic_directory
+
+    with mounted(tmp_path / "small", "size=64k") as point:
+        (point / "mine.txt").write_text("the user's own file")
+        with (
+            pytest.raises(OutputError, match="No space left on device; nothing was written") as err,
+            atomic_directory(point / "res") as tmp,
+        ):
+            (tmp / "big.bin").write_bytes(b"\0" * 200_000)
+        assert str(point / "res") in str(err.value) and ".spinestab-" not in str(err.value)
+        assert sorted(p.name for p in point.iterdir()) == ["mine.txt"]
+
+
+# ------------------------------------------------------------------ two runs at once
+
+
+@pytest.mark.slow
+def test_of_two_concurrent_runs_into_one_folder_exactly_one_wins(tmp_path):
+    for rel, text in good(tmp_path).items():
+        (tmp_path / rel).write_text(text)
+    cmd = [*spinestab_command(), "run", "s.toml", "--out", "res"]  # figures: a second or two
+    procs = [
+        subprocess.Popen(
+            cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for _ in range(2)
+    ]
+    results = [(p.wait(timeout=300), *p.communicate()) for p in procs]
+    codes = sorted(code for code, _, _ in results)
+    assert codes == [0, 2], results
+    loser = next(err for code, _, err in results if code == 2)
+    lines = loser.strip().splitlines()
+    assert len(lines) == 1 and ("another run" in lines[0] or "already exists" in lines[0])
+    winner = next(out for code, out, _ in results if code == 0)
+    assert winner.startswith("wrote res")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.csv", "res", "s.toml"]

@@ -46,6 +46,9 @@ from spinestab.status import Status
 from spinestab.version import __version__
 
 _PROG = "spinestab"
+#: Free space a q study and a reproduction need at most (measured: 1.5 MB and 14 MB). [bytes]
+_QSTUDY_BYTES = 5_000_000
+_REPRODUCE_BYTES = 40_000_000
 _CM_PER_M = 100.0  # display only: moment arms are printed in cm
 
 
@@ -223,7 +226,14 @@ def _run(args) -> int:
     t0 = time.perf_counter()
     scenario = load_scenario(args.scenario)
     out = args.out if args.out is not None else Path("out") / scenario.name
-    check_output(out, overwrite=args.overwrite)
+    model, motion, _ = build(scenario)  # also validates the scenario before any work
+    check_output(
+        out,
+        overwrite=args.overwrite,
+        need_bytes=results.estimate_run_bytes(
+            scenario, motion.n_frames, model.n_muscles, figures=not args.no_figures
+        ),
+    )
     run = reproduce.run_scenario(
         scenario, progress=ProgressBar("sweep") if sys.stderr.isatty() else None
     )
@@ -297,6 +307,7 @@ def _reproduce(args) -> int:
         overwrite=args.overwrite,
         rate_hz=args.rate_hz,
         progress=lambda msg: print(f"  {msg}", flush=True),
+        need_bytes=_REPRODUCE_BYTES,
         **figures,
     )
     for s in res.stages:
@@ -319,7 +330,7 @@ def _qstudy(args) -> int:
     scenario = load_scenario(args.scenario)
     if args.rate_hz is not None:
         scenario = with_motion_rate(scenario, args.rate_hz)
-    check_output(args.out, overwrite=args.overwrite)
+    check_output(args.out, overwrite=args.overwrite, need_bytes=_QSTUDY_BYTES)
     q_values = tuple(args.q) if args.q else qstudy.PAPER_Q
     if any(not (np.isfinite(q) and q > 0) for q in q_values):
         raise InputError(f"--q: every Bergmark coefficient must be > 0, got {list(q_values)}")

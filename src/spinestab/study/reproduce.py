@@ -275,6 +275,7 @@ def reproduce(
     qstudy_figures: Callable | None = None,
     forward_figures: Callable | None = None,
     progress: Callable[[str], None] | None = None,
+    need_bytes: int = 0,
 ) -> ReproduceResult:
     """Run every stage of the paper and write ``out_dir`` atomically.
 
@@ -293,6 +294,7 @@ def reproduce(
         being those of Case 1); the CLI passes those of :mod:`spinestab.plot`. None: no
         figures.
     progress : called with a one-line message when a stage starts.
+    need_bytes : free space the results need [bytes]; less fails before any stage runs.
 
     Returns
     -------
@@ -308,7 +310,7 @@ def reproduce(
     t0 = time.perf_counter()
     out = Path(out_dir)
     scenarios = _scenarios(rate_hz)
-    with atomic_directory(out, overwrite=overwrite) as tmp:
+    with atomic_directory(out, overwrite=overwrite, need_bytes=need_bytes) as tmp:
         figures = {
             "run": run_figures,
             "qstudy": qstudy_figures,

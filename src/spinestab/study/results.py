@@ -32,6 +32,7 @@ import csv
 import datetime as _dt
 import hashlib
 import json
+import math
 import os
 import platform
 from collections.abc import Callable
@@ -364,6 +365,33 @@ def _meta(
             "max_kkt_residual": float(np.nanmax(sol.kkt_residual, initial=0.0)),
         },
     }
+
+
+#: Bytes per number in a result CSV (``%.9g`` and a separator), and per file (file-system
+#: blocks), and for a run's figures; used to check the free space before a run.
+_BYTES_PER_VALUE = 16
+_BYTES_PER_FILE = 4096
+_FIGURE_BYTES = 400_000
+
+
+def estimate_run_bytes(
+    scenario: Scenario, n_frames: int, n_muscles: int, *, figures: bool = True
+) -> int:
+    """About how many bytes :func:`write_run` writes for ``scenario`` (an upper estimate,
+    checked against the free space before computing)."""
+    constrained = scenario.stability.enabled
+    forward = scenario.forward_enabled
+    sw = scenario.sweep
+    sizes = [len(getattr(sw, k)) for k in sw.LISTS if getattr(sw, k) is not None]
+    sweep_runs = (math.prod(sizes) if sw.grid else max(sizes)) if sizes else 0
+    tables = 9 * (2 if constrained else 1) + (6 if forward else 0) * (2 if constrained else 1)
+    values = n_frames * (n_muscles * tables + 64) + sweep_runs * n_frames * 8
+    files = 40 + 2 * sweep_runs
+    return (
+        _BYTES_PER_VALUE * values
+        + _BYTES_PER_FILE * files
+        + (_FIGURE_BYTES * (3 if constrained else 1) if figures else 0)
+    )
 
 
 def write_run(
