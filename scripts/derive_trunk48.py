@@ -334,7 +334,7 @@ def read_fascicles(path: Path = MUSCLE_FILE) -> dict[str, Fascicle]:
             )
         )
 
-        def number(key: str) -> float:
+        def number(key: str, body: str = body) -> float:  # this muscle's block
             return float(re.search(rf"^{key}\s+(\S+)", body, re.M).group(1))
 
         fascicles[name] = Fascicle(

@@ -307,12 +307,14 @@ BAD_SCENARIOS = [
     (
         "unreachable bending",
         SMALL_MOTION.replace("flexion = 20.0", "lateral_bend_right = -50"),
-        r"motion.target_deg.lateral_bend_right = -50.0 deg is outside the allowed range \[-45, 45\]",
+        r"motion.target_deg.lateral_bend_right = -50.0 deg is outside the allowed range "
+        r"\[-45, 45\]",
     ),
     (
         "unreachable rotation",
         SMALL_MOTION.replace("flexion = 20.0", "axial_rotation_left = 46"),
-        r"motion.target_deg.axial_rotation_left = 46.0 deg is outside the allowed range \[-45, 45\]",
+        r"motion.target_deg.axial_rotation_left = 46.0 deg is outside the allowed range "
+        r"\[-45, 45\]",
     ),
     ("missing motion", "", r"motion: missing required table"),
     (
@@ -673,7 +675,8 @@ BAD_STABILITY = [
         "unknown stability key",
         "[stability]\nmargin = 1.0\n",
         r"\[stability\]: unknown key\(s\) 'margin'; allowed keys: enabled, preset, criterion, "
-        r"margin_Nm_per_rad, margin_per_s, damping_margin_Nms_per_rad, stiffness, q, geometric, velocity",
+        r"margin_Nm_per_rad, margin_per_s, damping_margin_Nms_per_rad, stiffness, q, "
+        r"geometric, velocity",
     ),
     (
         "analysis q with inherited curve stiffness",
@@ -683,7 +686,8 @@ BAD_STABILITY = [
     (
         "unknown analysis key",
         "[analysis]\nenabled = true\n",
-        r"\[analysis\]: unknown key\(s\) 'enabled'; allowed keys: stiffness, q, geometric, velocity",
+        r"\[analysis\]: unknown key\(s\) 'enabled'; allowed keys: stiffness, q, geometric, "
+        r"velocity",
     ),
 ]
 
@@ -806,7 +810,8 @@ BAD_FEEDBACK = [
     (
         "unknown override key",
         "[reflex]\ngroups = { IL = { tau = 1 } }\n",
-        r"\[reflex.groups.IL\]: unknown key\(s\) 'tau'; allowed keys: gain, activation_per_rate, delay_ms",
+        r"\[reflex.groups.IL\]: unknown key\(s\) 'tau'; allowed keys: gain, "
+        r"activation_per_rate, delay_ms",
     ),
     (
         "override not a table",
@@ -902,7 +907,8 @@ BAD_FEEDBACK = [
     (
         "unknown sweep key",
         "[sweep]\ngains = [1]\n",
-        r"\[sweep\]: unknown key\(s\) 'gains'; allowed keys: gain, delay_ms, perturbation_magnitude_Nm, "
+        r"\[sweep\]: unknown key\(s\) 'gains'; allowed keys: gain, delay_ms, "
+        r"perturbation_magnitude_Nm, "
         r"perturbation_onset_s, perturbation_duration_s, grid$",
     ),
 ]

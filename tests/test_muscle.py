@@ -151,7 +151,8 @@ def test_force_velocity_published_lengthening_form():
 
 
 def test_eccentric_slope_at_zero_is_twice_concentric_slope():
-    """One-sided difference quotients at v~ = 0: 1 + 1/A_f = 5 shortening, twice that lengthening."""
+    """One-sided difference quotients at v~ = 0: 1 + 1/A_f = 5 shortening, twice that
+    lengthening."""
     slope_conc = (1.0 - force_velocity(-H_SLOPE, P)[0]) / H_SLOPE
     slope_ecc = (force_velocity(H_SLOPE, P)[0] - 1.0) / H_SLOPE
     assert slope_conc == pytest.approx(1.0 + 1.0 / P.af, rel=RTOL_SLOPE)

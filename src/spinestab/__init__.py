@@ -4,7 +4,8 @@ The public API in a notebook::
 
     import spinestab as ss
     model = ss.load_model()
-    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000)
+    target = ss.from_clinical_deg([60, 0, 0])
+    task = ss.point_to_point([0, 0, 0], target, duration=1.0, rate_hz=1000)
     so = ss.static_optimization(model, task)
 """
 
@@ -32,6 +33,7 @@ from spinestab.status import Status
 from spinestab.version import __version__
 
 __all__ = [
+    "__version__",
     "InputError",
     "Model",
     "ModelSpec",

@@ -382,7 +382,8 @@ def _check_model(args) -> int:
     )
     source = args.file or "bundled model"
     print(
-        f"{source}: {m.n} muscles, specific tension {model.params.specific_tension / MPA_TO_PA:g} MPa"
+        f"{source}: {m.n} muscles, specific tension "
+        f"{model.params.specific_tension / MPA_TO_PA:g} MPa"
     )
     print(
         f"{'name':<12}{'group':<7}{'side':<5}{'PCSA_cm2':>9}{'f_max_N':>9}{'length_m':>10}"

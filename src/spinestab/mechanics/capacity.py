@@ -5,7 +5,8 @@ produce with ``0 <= a <= 1`` is reached by fully activating every muscle whose a
 moment along ``e`` is positive (the problem is a linear programme separable by muscle):
 
 .. math::
-    M_{max}(e) = \\sum_i \\max(0, f_{max,i} f_L f_V\\, r_i \\cdot e) + \\sum_i f_{max,i} f_P\\, r_i \\cdot e
+    M_{max}(e) = \\sum_i \\max(0, f_{max,i} f_L f_V\\, r_i \\cdot e)
+                 + \\sum_i f_{max,i} f_P\\, r_i \\cdot e
 
 where ``r_i`` is the body-frame moment per unit tension. The passive part is not
 optional: it acts whatever the activations.

@@ -130,7 +130,8 @@ class ModelSection:
 
 @dataclass(frozen=True)
 class TrunkSection:
-    """``[trunk]``: the rigid trunk above L5-S1 (defaults: :class:`~spinestab.mechanics.model.TrunkBody`)."""
+    """``[trunk]``: the rigid trunk above L5-S1 (defaults:
+    :class:`~spinestab.mechanics.model.TrunkBody`)."""
 
     weight_N: float = _key(
         float(_BODY.mass * GRAVITY), kind="float", unit="N", doc="trunk weight", check=_POSITIVE
@@ -175,7 +176,8 @@ class TrunkSection:
 
 @dataclass(frozen=True)
 class MuscleSection:
-    """``[muscle]``: Hill-model constants (defaults: :class:`~spinestab.mechanics.model.MuscleParameters`)."""
+    """``[muscle]``: Hill-model constants (defaults:
+    :class:`~spinestab.mechanics.model.MuscleParameters`)."""
 
     specific_tension_MPa: float = _key(
         _PARAMS.specific_tension / MPA_TO_PA,
@@ -305,7 +307,7 @@ class SampledMotion:
     )
 
     def motion(self, where: str = "motion") -> motion_mod.Motion:
-        """Read the file and return the smoothed :class:`~spinestab.mechanics.motion.Motion` (SI)."""
+        """Read the file; the smoothed :class:`~spinestab.mechanics.motion.Motion` (SI)."""
         assert self.file is not None  # a required key
         time, angles = read_samples(self.file)
         if self.rate_hz is not None:
