@@ -24,7 +24,9 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -75,7 +77,7 @@ def _error(message: str) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    debug = argparse.ArgumentParser(add_help=False)
+    debug = _Parser(add_help=False)
     debug.add_argument(
         "--debug",
         action="store_true",
@@ -293,7 +295,7 @@ def _reproduce(args) -> int:
         raise InputError(
             f"--rate-hz: expected a rate in (0, {MAX_RATE_HZ:g}] Hz, got {args.rate_hz!r}"
         )
-    figures = (
+    figures: dict[str, Callable[..., Any]] = (
         {}
         if args.no_figures
         else {

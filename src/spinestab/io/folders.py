@@ -115,7 +115,7 @@ def _write_marker(folder: Path, data: dict) -> None:
 def remove_stale_temporaries(parent: Path) -> list[Path]:
     """Remove the temporary folders in ``parent`` left by spinestab runs that were killed
     (owner process on this host gone); returns what was removed."""
-    removed = []
+    removed: list[Path] = []
     try:
         entries = list(parent.iterdir())
     except OSError:
@@ -224,7 +224,7 @@ def _make_parents(parent: Path) -> list[Path]:
     while not p.exists():
         missing.append(p)
         p = p.parent
-    created = []
+    created: list[Path] = []
     for p in reversed(missing):
         try:
             p.mkdir()

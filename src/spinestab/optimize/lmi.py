@@ -559,8 +559,9 @@ def solve_lmi_qp(
         )  # fmt: skip
         for k in range(nb):
             Zk = zeta * np.eye(3)
-            if ws[k] is not None:
-                Zk = ws[k][need] * scales[k][need, None, None] + 1e-3 * Zk
+            warm = ws[k]
+            if warm is not None:
+                Zk = warm[need] * scales[k][need, None, None] + 1e-3 * Zk
             yb[:, 3 + 6 * k : 9 + 6 * k] = _svec(Zk)
         if warm_start is not None:
             tau0 *= 1e-2

@@ -11,7 +11,7 @@ the missing moment per axis and the saturated muscles; it is never silently wron
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -186,7 +186,7 @@ class StabilityConstraint:
     criterion: str = "energy"
     margin: float | None = None
     damping_margin: float | None = 1e-3
-    stiffness: StiffnessModel | None = None
+    stiffness: StiffnessModel = field(default_factory=StiffnessModel)
     lmi_margin: float = 1e-3
     refine: bool = False
     eigenvalue_strictness: float = 1e-3
@@ -198,9 +198,11 @@ class StabilityConstraint:
             )
         if self.stiffness is None:
             object.__setattr__(self, "stiffness", StiffnessModel())
-        if self.margin is None:
-            object.__setattr__(self, "margin", 1.0 if self.criterion == "energy" else 0.0)
-        if not np.isfinite(self.margin):
+        margin = self.margin
+        if margin is None:
+            margin = 1.0 if self.criterion == "energy" else 0.0
+            object.__setattr__(self, "margin", margin)
+        if not np.isfinite(margin):
             raise ValueError(f"stability margin must be finite, got {self.margin!r} N·m/rad")
         if self.damping_margin is not None and not (
             np.isfinite(self.damping_margin) and self.damping_margin >= 0

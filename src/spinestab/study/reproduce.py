@@ -70,6 +70,8 @@ def _scenarios(rate_hz: float | None) -> dict[str, Scenario]:
     for folder, name in STAGES:
         s = load_scenario(name)
         rate = rate_hz if rate_hz is not None else s.motion.rate_hz
+        if rate is None:
+            raise ValueError(f"bundled scenario {name!r} has no motion.rate_hz")
         if folder == "qstudy":
             rate = min(rate, QSTUDY_RATE_HZ)
         if rate != s.motion.rate_hz:
