@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from spinestab.mechanics.model import ModelSpec, MuscleSet, build_model
 
@@ -94,3 +95,9 @@ def random_postures(rng: np.random.Generator, n: int, max_deg: float = 60.0) -> 
 @pytest.fixture
 def rng():
     return np.random.default_rng(20080101)
+
+
+# Property tests draw the same examples on every run, so the suite is reproducible (a
+# failure found once is found again); new examples come from changing the settings here.
+settings.register_profile("spinestab", derandomize=True)
+settings.load_profile("spinestab")

@@ -384,3 +384,19 @@ def test_bad_input_raises(kwargs, match):
     args = {"A": A, "b": b, "S0": S0, "S": S, "margin": 1.0} | kwargs
     with pytest.raises(ValueError, match=match):
         solve_lmi_qp(args.pop("A"), args.pop("b"), args.pop("S0"), args.pop("S"), **args)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known stall: the dual barrier Newton method stops at "
+    "the iteration limit with a relative gap of 3e-4 on this synthetic frame; "
+    "it is reported as NOT_CONVERGED with its gap, never as OPTIMAL",
+)
+def test_known_stall_on_a_synthetic_frame_is_reported_not_hidden():
+    rng = np.random.default_rng(122758245)
+    A, b, S0, S = realistic_frames(rng, 3, m=16)
+    res = solve_lmi_qp(A, b, S0, S, margin=0.0, upper=1.0, tol=TOL)
+    assert res.status[2] == Status.NOT_CONVERGED  # reported, with its gap
+    assert res.duality_gap[2] > TOL * (1 + res.objective[2])
+    # The property the solver aims for (and misses here): near-optimal when it stops.
+    assert res.duality_gap[2] <= RTOL_GAP_NOT_CONVERGED * (1 + res.objective[2])

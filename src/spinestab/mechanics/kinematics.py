@@ -18,6 +18,7 @@ with ``u = d / L`` and ``p = R_ST p_TI``.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -145,6 +146,8 @@ class MuscleGeometry:
     hessian : (n, m, 3, 3)     d2L/dq2. [m/rad^2]  (None when not requested)
     direction_T : (n, m, 3)    unit vector of the pull on the trunk, from I towards O, in T.
     insertion_S : (n, m, 3)    insertion point in S. [m]
+    moment_arm_T : (n, m, 3)   body-frame moment about L5-S1 per unit tension,
+        ``R^T (p x O) / L`` (equal to :func:`body_moment_arms` of ``moment_arm``). [m]
     """
 
     length: np.ndarray
@@ -152,12 +155,32 @@ class MuscleGeometry:
     hessian: np.ndarray | None
     direction_T: np.ndarray
     insertion_S: np.ndarray
+    moment_arm_T: np.ndarray
+
+
+def _spatial_axes(q: np.ndarray) -> np.ndarray:
+    """Rotation axes ``a_k`` of the Cardan angles in S, ``dR/dq_k = [a_k]x R``, (n, 3 k, 3).
+
+    For R = Rz(q0) Rx(q1) Ry(q2): a0 = e_z, a1 = Rz e_x, a2 = Rz Rx e_y.
+    """
+    c0, s0 = np.cos(q[:, 0]), np.sin(q[:, 0])
+    c1, s1 = np.cos(q[:, 1]), np.sin(q[:, 1])
+    a = np.zeros((q.shape[0], 3, 3))
+    a[:, 0, 2] = 1.0
+    a[:, 1, 0], a[:, 1, 1] = c0, s0
+    a[:, 2, 0], a[:, 2, 1], a[:, 2, 2] = -s0 * c1, c0 * c1, s1
+    return a
 
 
 def muscle_geometry(
     origin_S: np.ndarray, insertion_T: np.ndarray, q, *, second_derivatives: bool = True
 ) -> MuscleGeometry:
     """Lengths, moment arms and (optionally) second derivatives of straight-line muscles.
+
+    First derivatives by the rotation axes (``dp/dq_k = a_k x p``, so
+    ``dL/dq_k = a_k . (O x p) / L``), evaluated for all frames and muscles in one pass on
+    component rows; the second derivatives (the stability analysis needs them) by the
+    formula of the module docstring.
 
     Parameters
     ----------
@@ -166,23 +189,78 @@ def muscle_geometry(
     q : (n, 3)  postures. [rad]
     """
     q = _as_frames(q)
-    R, dR, d2R = rotation_derivatives(q)
-    p = np.einsum("nab,mb->nma", R, insertion_T)  # R p_TI  (n, m, 3)
-    d = p - origin_S[None]
-    L = np.linalg.norm(d, axis=-1)
-    u = d / L[..., None]
-    dp = np.einsum("nkab,mb->nmka", dR, insertion_T)  # (n, m, 3k, 3)
-    J = np.einsum("nma,nmka->nmk", u, dp)
+    n = q.shape[0]
+    origin_S = np.asarray(origin_S, dtype=float)
+    insertion_T = np.asarray(insertion_T, dtype=float)
+    R = rotation(q)
+    # Component rows (n, 3, m): p = R p_TI for every frame in one matrix product.
+    p = (R.reshape(3 * n, 3) @ insertion_T.T).reshape(n, 3, -1)
+    O = origin_S.T
+    d = p - O
+    L = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2 + d[:, 2] ** 2)
+    inv_L = 1.0 / L
+    # c = (O x p) / L: dL/dq_k = a_k . c.
+    c = np.empty_like(p)
+    c[:, 0] = (O[1] * p[:, 2] - O[2] * p[:, 1]) * inv_L
+    c[:, 1] = (O[2] * p[:, 0] - O[0] * p[:, 2]) * inv_L
+    c[:, 2] = (O[0] * p[:, 1] - O[1] * p[:, 0]) * inv_L
+    a = _spatial_axes(q)[..., None]  # (n, 3k, 3, 1)
+    J = np.empty((n, L.shape[1], 3))
+    for k in range(3):
+        J[:, :, k] = a[:, k, 0] * c[:, 0] + a[:, k, 1] * c[:, 1] + a[:, k, 2] * c[:, 2]
+    Rc = R[..., None]  # (n, 3, 3, 1)
+    u = d * inv_L[:, None, :]
+    direction_T = np.empty_like(J)  # R^T (O - I) / L
+    moment_arm_T = np.empty_like(J)  # R^T (p x O) / L = -R^T c
+    for i in range(3):
+        direction_T[:, :, i] = -(
+            Rc[:, 0, i] * u[:, 0] + Rc[:, 1, i] * u[:, 1] + Rc[:, 2, i] * u[:, 2]
+        )
+        moment_arm_T[:, :, i] = -(
+            Rc[:, 0, i] * c[:, 0] + Rc[:, 1, i] * c[:, 1] + Rc[:, 2, i] * c[:, 2]
+        )
+    p_nm = p.transpose(0, 2, 1)
     H = None
     if second_derivatives:
-        d2p = np.einsum("nkjab,mb->nmkja", d2R, insertion_T)
-        H = (
-            np.einsum("nmka,nmja->nmkj", dp, dp)
-            + np.einsum("nma,nmkja->nmkj", d, d2p)
-            - J[..., :, None] * J[..., None, :]
-        ) / L[..., None, None]
-    direction_T = -np.einsum("nba,nmb->nma", R, u)  # R^T (O - I)/L
-    return MuscleGeometry(length=L, moment_arm=J, hessian=H, direction_T=direction_T, insertion_S=p)
+        H = _length_hessian(origin_S, insertion_T, q, p_nm, J, L)
+    return MuscleGeometry(
+        length=L,
+        moment_arm=J,
+        hessian=H,
+        direction_T=direction_T,
+        insertion_S=p_nm,
+        moment_arm_T=moment_arm_T,
+    )
+
+
+def _length_hessian(origin_S, insertion_T, q, p, J, L) -> np.ndarray:
+    """d2L/dq2 (n, m, 3, 3) from the module docstring's formula. [m/rad^2]"""
+    _, dR, d2R = rotation_derivatives(q)
+    d = p - origin_S[None]
+    dp = np.einsum("nkab,mb->nmka", dR, insertion_T)  # (n, m, 3k, 3)
+    d2p = np.einsum("nkjab,mb->nmkja", d2R, insertion_T)
+    return (
+        np.einsum("nmka,nmja->nmkj", dp, dp)
+        + np.einsum("nma,nmkja->nmkj", d, d2p)
+        - J[..., :, None] * J[..., None, :]
+    ) / L[..., None, None]
+
+
+def with_hessian(
+    geometry: MuscleGeometry, origin_S: np.ndarray, insertion_T: np.ndarray, q
+) -> MuscleGeometry:
+    """``geometry`` with its second derivatives (computed only if missing)."""
+    if geometry.hessian is not None:
+        return geometry
+    H = _length_hessian(
+        np.asarray(origin_S, dtype=float),
+        np.asarray(insertion_T, dtype=float),
+        _as_frames(q),
+        geometry.insertion_S,
+        geometry.moment_arm,
+        geometry.length,
+    )
+    return dataclasses.replace(geometry, hessian=H)
 
 
 def body_moment_arms(moment_arm: np.ndarray, E: np.ndarray) -> np.ndarray:

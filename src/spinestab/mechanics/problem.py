@@ -14,6 +14,7 @@ so ``A_eq a = b_eq`` with ``b_eq = tau_required - tau_passive`` (T components).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,7 +70,6 @@ def evaluate_motion(
         second_derivatives=second_derivatives,
     )
     velocity = np.einsum("nmk,nk->nm", geom.moment_arm, motion.qd)
-    E = kinematics.angular_velocity_map(motion.q)
     state = muscle_state(
         geom.length,
         velocity,
@@ -83,11 +83,22 @@ def evaluate_motion(
         motion=motion,
         geometry=geom,
         velocity=velocity,
-        moment_arm_body=kinematics.body_moment_arms(geom.moment_arm, E),
+        moment_arm_body=geom.moment_arm_T,
         muscle=state,
         required_moment=required,
         external_moment=ext,
     )
+
+
+def with_second_derivatives(model: Model, frames: MotionFrames) -> MotionFrames:
+    """``frames`` with the second derivatives of the muscle lengths (the stability analysis
+    needs them; the static optimisation does not), computed only when missing."""
+    if frames.geometry.hessian is not None:
+        return frames
+    geometry = kinematics.with_hessian(
+        frames.geometry, model.muscles.origin_S, model.muscles.insertion_T, frames.motion.q
+    )
+    return dataclasses.replace(frames, geometry=geometry)
 
 
 @dataclass(frozen=True)

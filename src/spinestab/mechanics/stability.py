@@ -54,7 +54,7 @@ import numpy as np
 from spinestab.conventions import GRAVITY, GRAVITY_DIRECTION_S
 from spinestab.mechanics import dynamics, kinematics
 from spinestab.mechanics.model import Model
-from spinestab.mechanics.problem import MotionFrames
+from spinestab.mechanics.problem import MotionFrames, with_second_derivatives
 
 
 @dataclass(frozen=True)
@@ -141,12 +141,9 @@ def gravity_potential_hessian(model: Model, q) -> np.ndarray:
 
 def affine_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) -> AffineTerms:
     """Per-frame affine decomposition of K and V in the activations."""
+    if stiffness.geometric or stiffness.velocity:
+        frames = with_second_derivatives(model, frames)
     geom, ms = frames.geometry, frames.muscle
-    if geom.hessian is None and (stiffness.geometric or stiffness.velocity):
-        raise ValueError(
-            "geometric/velocity stiffness terms need second derivatives of the "
-            "muscle lengths; evaluate the motion with second_derivatives=True"
-        )
     q, qd = frames.motion.q, frames.motion.qd
     hessian = geom.hessian
     E = kinematics.angular_velocity_map(q)

@@ -120,7 +120,10 @@ def static_optimization(
     tol : float
         Solver tolerance on the moment residual, relative to the moment scale.
     """
-    frames = evaluate_motion(model, motion, external_moment=external_moment)
+    # First derivatives only: the stability analysis adds the second ones when it needs them.
+    frames = evaluate_motion(
+        model, motion, external_moment=external_moment, second_derivatives=False
+    )
     problems = frame_problems(frames)
     solution = solve_box_qp(problems.A_eq, problems.b_eq, lower=0.0, upper=1.0, tol=tol)
     result = _assemble(model, frames, problems, solution)
