@@ -7,8 +7,8 @@
   and the numpy reference in the same process, BLAS pinned to one thread
   (``*_NUM_THREADS=1`` set before numpy is imported), best of 20 (numba) and 3 (numpy);
 * a batch of 1000 runs (10 gains x 10 delays x 10 perturbation magnitudes) through
-  :func:`spinestab.forward.sweep.sweep`: numba with 2 threads and 1 thread, and the numpy reference
-  with 1 thread.
+  :func:`spinestab.forward.sweep.sweep`: numba with 2 threads and 1 thread, and the numpy
+  reference with 1 thread.
 
 Run: ``python benchmarks/bench_forward.py`` (``--no-numpy-batch`` skips the 20-s numpy
 batch). Prints the figures; not part of the tests.
@@ -30,7 +30,7 @@ import spinestab as ss  # noqa: E402
 from spinestab.forward.perturbation import Perturbation  # noqa: E402
 from spinestab.forward.reflex import reflex_gains  # noqa: E402
 from spinestab.forward.simulate import simulate  # noqa: E402
-from spinestab.forward.sweep import sweep  # noqa: E402
+from spinestab.forward.sweep import SweepSpec, sweep  # noqa: E402
 
 
 def best(fn, repeat: int) -> float:
@@ -49,18 +49,18 @@ def main() -> None:
     )
     so = ss.static_optimization(model, task)
     reflex = reflex_gains(model, gain=300.0)
-    grid = dict(
+    grid = SweepSpec(
         gain=np.linspace(0, 900, 10),
         delay=np.linspace(0.01, 0.055, 10),
         perturbation_magnitude=np.linspace(5, 50, 10),
     )
-    small = dict(gain=[0.0, 300.0], delay=[0.02], perturbation_magnitude=[30.0])
+    small = SweepSpec(gain=[0.0, 300.0], delay=[0.02], perturbation_magnitude=[30.0])
 
     def single(engine):
         return simulate(model, so, reflex=reflex, perturbation=Perturbation.paper(), engine=engine)
 
     t_serial = best(lambda: single("numba"), 1)
-    t_parallel = best(lambda: sweep(model, so, workers=2, **small), 1)
+    t_parallel = best(lambda: sweep(model, so, small, threads=2), 1)
     print(
         f"first call (compile, or load from the cache): serial kernel {t_serial:.2f} s, "
         f"parallel kernel {t_parallel:.2f} s"
@@ -74,15 +74,15 @@ def main() -> None:
     )
 
     batch = {}
-    for workers in (2, 1):
-        batch[workers] = best(lambda: sweep(model, so, workers=workers, **grid), 2)
+    for threads in (2, 1):
+        batch[threads] = best(lambda n=threads: sweep(model, so, grid, threads=n), 2)
         print(
-            f"batch of 1000 runs, numba, {workers} thread(s): {batch[workers]:.2f} s "
-            f"({batch[workers] / 1000 * 1e3:.2f} ms per run; target 2 s)"
+            f"batch of 1000 runs, numba, {threads} thread(s): {batch[threads]:.2f} s "
+            f"({batch[threads] / 1000 * 1e3:.2f} ms per run; target 2 s)"
         )
     print(f"  2 threads vs 1: {batch[1] / batch[2]:.2f}x")
     if "--no-numpy-batch" not in sys.argv:
-        t_np = best(lambda: sweep(model, so, workers=1, engine="numpy", **grid), 1)
+        t_np = best(lambda: sweep(model, so, grid, threads=1, engine="numpy"), 1)
         print(
             f"batch of 1000 runs, numpy reference, 1 thread: {t_np:.1f} s; numba speed-up "
             f"{t_np / batch[1]:.0f}x (1 thread), {t_np / batch[2]:.0f}x (2 threads)"

@@ -8,18 +8,15 @@ Case 2 at g = 300. Run: ``python scripts/calibrate_reflex.py``.
 
 from __future__ import annotations
 
-import numpy as np
-
 import spinestab as ss
 from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import ACTIVATION_PER_RATE, reflex_gains
 from spinestab.forward.simulate import simulate
-from spinestab.forward.sweep import sweep
+from spinestab.forward.sweep import SweepSpec, sweep
 from spinestab.mechanics.stability import StiffnessModel
 from spinestab.optimize.static import StabilityConstraint, stable_static_optimization
 
 GAINS = (0, 100, 200, 300, 450, 600, 1000, 2000)
-DEG = 180.0 / np.pi
 
 
 def main() -> None:
@@ -29,19 +26,20 @@ def main() -> None:
     )
     so = ss.static_optimization(model, task)
     for c in (1.0, ACTIVATION_PER_RATE):
-        res = sweep(
-            model, so, gain=GAINS, reflex=reflex_gains(model, gain=1.0, activation_per_rate=c)
-        )
+        spec = SweepSpec(gain=GAINS, reflex=reflex_gains(model, gain=1.0, activation_per_rate=c))
+        res = sweep(model, so, spec)
         t = res.table()
+        e = res.measures.in_degrees()
         print(f"\nCase 2, c = {c:g}")
         print(
             "   g | end deg | end deg/s | mean deg | mean deg/s | overshoot deg | peak a_fb IL | RA"
         )
         for i in range(len(res)):
             print(
-                f"{t['gain'][i]:4.0f} | {t['end_position_error'][i] * DEG:7.2f} | "
-                f"{t['end_velocity_error'][i] * DEG:9.2f} | {t['mean_position_error'][i] * DEG:8.2f} | "
-                f"{t['mean_velocity_error'][i] * DEG:10.2f} | {t['overshoot'][i] * DEG:13.2f} | "
+                f"{t['gain'][i]:4.0f} | {e['end_position_error_deg'][i]:7.2f} | "
+                f"{e['end_velocity_error_deg_per_s'][i]:9.2f} | "
+                f"{e['mean_position_error_deg'][i]:8.2f} | "
+                f"{e['mean_velocity_error_deg_per_s'][i]:10.2f} | {e['overshoot_deg'][i]:13.2f} | "
                 f"{t['peak_feedback_IL'][i]:12.3f} | {t['peak_feedback_RA'][i]:.3f}"
             )
     # The feed-forward of the bundled case3 / case1-stable scenarios (preset "paper").
@@ -59,9 +57,12 @@ def main() -> None:
         m = r.measures_deg()
         fb = r.feedback_activation
         print(
-            f"{name}: end {m['end_position_error_deg']:.2f} deg, {m['end_velocity_error_deg_per_s']:.2f} deg/s; "
-            f"mean {m['mean_position_error_deg']:.2f} deg, {m['mean_velocity_error_deg_per_s']:.2f} deg/s; "
-            f"peak a_fb IL {fb[:, model.group_mask('IL')].max():.4f}, RA {fb[:, model.group_mask('RA')].max():.2e}; "
+            f"{name}: end {m['end_position_error_deg']:.2f} deg, "
+            f"{m['end_velocity_error_deg_per_s']:.2f} deg/s; "
+            f"mean {m['mean_position_error_deg']:.2f} deg, "
+            f"{m['mean_velocity_error_deg_per_s']:.2f} deg/s; "
+            f"peak a_fb IL {fb[:, model.group_mask('IL')].max():.4f}, "
+            f"RA {fb[:, model.group_mask('RA')].max():.2e}; "
             f"integral of a_fb over muscles {fb.sum() * 1e-3:.3f} s"
         )
     drift = simulate(model, so).measures_deg()

@@ -15,6 +15,10 @@ lat_r       (-0.02, 0, +0.08)       (-0.02, 0.25, +0.08)    (+0.08, 0, +0.02)
 
 ``trunk48`` is the bundled 48-fascicle set (``spinestab/data/trunk48.csv``), loaded with
 :func:`spinestab.io.muscle_table.load_model`; nothing here reads files outside the package.
+
+The numba kernels of the forward engine are compiled (or loaded from numba's cache) once,
+at the start of the session (:func:`compiled_kernels`), and the session fails if any test
+made them compile a second signature.
 """
 
 from __future__ import annotations
@@ -63,6 +67,31 @@ def trunk48():
     from spinestab.io.muscle_table import load_model
 
     return load_model()
+
+
+def kernel_signatures() -> dict[str, list]:
+    """The compiled signatures of each driver of the forward kernels ({} without numba)."""
+    try:
+        from spinestab.forward import kernels
+    except ImportError:
+        return {}
+    return {
+        kernel.__name__: list(kernel.signatures)
+        for kernel in (kernels.integrate_serial, kernels.integrate_parallel)
+    }
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels(trunk48):
+    """Compile both forward kernels once, before the first test, instead of in whichever
+    test simulates first; after the last test, check that each still has one signature
+    (every run goes through the one signature the engine's records give)."""
+    from spinestab.forward.engine import compile_kernels
+
+    compile_kernels(trunk48)
+    yield kernel_signatures()
+    for name, signatures in kernel_signatures().items():
+        assert len(signatures) == 1, f"{name} was compiled for {len(signatures)} signatures"
 
 
 @pytest.fixture

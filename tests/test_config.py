@@ -16,6 +16,7 @@ import pytest
 
 from spinestab.conventions import GRAVITY
 from spinestab.errors import InputError
+from spinestab.forward.engine import IntegratorOptions
 from spinestab.io.bundled import bundled_path
 from spinestab.io.muscle_table import BUNDLED_MODEL
 from spinestab.mechanics.stability import StiffnessModel
@@ -307,12 +308,14 @@ BAD_SCENARIOS = [
     (
         "unreachable bending",
         SMALL_MOTION.replace("flexion = 20.0", "lateral_bend_right = -50"),
-        r"motion.target_deg.lateral_bend_right = -50.0 deg is outside the allowed range \[-45, 45\]",
+        r"motion.target_deg.lateral_bend_right = -50.0 deg is outside the allowed range "
+        r"\[-45, 45\]",
     ),
     (
         "unreachable rotation",
         SMALL_MOTION.replace("flexion = 20.0", "axial_rotation_left = 46"),
-        r"motion.target_deg.axial_rotation_left = 46.0 deg is outside the allowed range \[-45, 45\]",
+        r"motion.target_deg.axial_rotation_left = 46.0 deg is outside the allowed range "
+        r"\[-45, 45\]",
     ),
     ("missing motion", "", r"motion: missing required table"),
     (
@@ -673,7 +676,8 @@ BAD_STABILITY = [
         "unknown stability key",
         "[stability]\nmargin = 1.0\n",
         r"\[stability\]: unknown key\(s\) 'margin'; allowed keys: enabled, preset, criterion, "
-        r"margin_Nm_per_rad, margin_per_s, damping_margin_Nms_per_rad, stiffness, q, geometric, velocity",
+        r"margin_Nm_per_rad, margin_per_s, damping_margin_Nms_per_rad, stiffness, q, geometric, "
+        r"velocity",
     ),
     (
         "analysis q with inherited curve stiffness",
@@ -683,7 +687,8 @@ BAD_STABILITY = [
     (
         "unknown analysis key",
         "[analysis]\nenabled = true\n",
-        r"\[analysis\]: unknown key\(s\) 'enabled'; allowed keys: stiffness, q, geometric, velocity",
+        r"\[analysis\]: unknown key\(s\) 'enabled'; allowed keys: stiffness, q, geometric, "
+        r"velocity",
     ),
 ]
 
@@ -750,7 +755,7 @@ def test_build_forward_converts_to_si(tmp_path):
     # clinical right bending is +X of the frame; -2 normalises to -1
     np.testing.assert_allclose(f.perturbation.direction, [-1.0, 0.0, 0.0])
     assert (f.perturbation.magnitude, f.perturbation.frame) == (10.0, "pelvis")
-    assert (f.substeps, f.interpolation, f.sweep) == (2, "zoh", None)
+    assert (f.options, f.sweep) == (IntegratorOptions(substeps=2, interpolation="zoh"), None)
 
 
 def test_flexion_direction_is_minus_z(tmp_path):
@@ -765,12 +770,12 @@ def test_sweep_keeps_the_ratio_of_gain_overrides(tmp_path):
         "groups = { IL = { gain = 400.0 } }\n[sweep]\ngain = [0, 100]\ndelay_ms = [20, 40]\n",
     )
     model, motion, _ = build(s)
-    kw = build_forward(s, model, motion).sweep
-    assert kw["gain"] == [0.0, 100.0] and kw["delay"] == pytest.approx([0.02, 0.04])
-    pattern = dict(zip(model.muscles.names, kw["reflex"].gain))
+    spec = build_forward(s, model, motion).sweep
+    assert spec.gain == (0.0, 100.0) and spec.delay == pytest.approx([0.02, 0.04])
+    pattern = dict(zip(model.muscles.names, spec.reflex.gain))
     assert pattern["IL_r"] == 2.0 and pattern["RA_r"] == 1.0
     # perturbation disabled: magnitude 0 unless swept
-    assert kw["perturbation_magnitude"] == [0.0] and kw["grid"] is True
+    assert spec.perturbation_magnitude == (0.0,) and spec.grid is True
 
 
 def test_feedback_tables_round_trip(tmp_path):
@@ -806,7 +811,8 @@ BAD_FEEDBACK = [
     (
         "unknown override key",
         "[reflex]\ngroups = { IL = { tau = 1 } }\n",
-        r"\[reflex.groups.IL\]: unknown key\(s\) 'tau'; allowed keys: gain, activation_per_rate, delay_ms",
+        r"\[reflex.groups.IL\]: unknown key\(s\) 'tau'; allowed keys: gain, "
+        r"activation_per_rate, delay_ms",
     ),
     (
         "override not a table",
@@ -902,8 +908,8 @@ BAD_FEEDBACK = [
     (
         "unknown sweep key",
         "[sweep]\ngains = [1]\n",
-        r"\[sweep\]: unknown key\(s\) 'gains'; allowed keys: gain, delay_ms, perturbation_magnitude_Nm, "
-        r"perturbation_onset_s, perturbation_duration_s, grid$",
+        r"\[sweep\]: unknown key\(s\) 'gains'; allowed keys: gain, delay_ms, "
+        r"perturbation_magnitude_Nm, perturbation_onset_s, perturbation_duration_s, grid$",
     ),
 ]
 

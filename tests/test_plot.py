@@ -227,7 +227,7 @@ def test_fig5_plots_the_sweep_errors_against_g(forward):
     final = next(line for line in c.get_lines() if line.get_label() == "final")
     np.testing.assert_allclose(final.get_xdata(), [0.0, 100.0, 300.0])
     np.testing.assert_allclose(
-        final.get_ydata(), np.degrees(forward.sweep.measures["end_position_error"])
+        final.get_ydata(), np.degrees(forward.sweep.measures.end_position_error)
     )
     np.testing.assert_allclose(
         a.get_lines()[1].get_ydata(),

@@ -13,11 +13,13 @@ import pytest
 from scipy.integrate import quad
 
 import spinestab as ss
-from spinestab.forward.engine import _forces, _geometry, _plant
-from spinestab.forward.measures import error_measures
+from conftest import kernel_signatures
+from spinestab.forward.engine import IntegratorOptions, Plant, _forces, _geometry
+from spinestab.forward.measures import ErrorMeasures, error_measures
 from spinestab.forward.perturbation import Perturbation, shape_value, step_average
 from spinestab.forward.reflex import reflex_gains
 from spinestab.forward.simulate import simulate, simulate_moment
+from spinestab.forward.sweep import SweepSpec, sweep
 from spinestab.mechanics import dynamics, kinematics
 from spinestab.mechanics.muscle import muscle_state, passive_force
 from spinestab.mechanics.stability import StiffnessModel
@@ -58,7 +60,7 @@ def test_geometry_kernel_matches_kinematics(trunk48):
     rng = np.random.default_rng(1)
     q = rng.uniform(-0.6, 0.6, (5, 3))
     qd = rng.uniform(-2.0, 2.0, (5, 3))
-    plant = _plant(trunk48)
+    plant = Plant.from_model(trunk48)
     R, L, Ldot, n_S, p = _geometry(plant, q, qd)
     geom = kinematics.muscle_geometry(
         trunk48.muscles.origin_S, trunk48.muscles.insertion_T, q, second_derivatives=False
@@ -79,7 +81,7 @@ def test_force_kernel_matches_muscle_state(trunk48):
     L = trunk48.muscles.optimal_length * rng.uniform(0.7, 1.4, (4, trunk48.n_muscles))
     Ld = rng.uniform(-0.3, 0.3, L.shape)
     a = rng.uniform(0, 1, L.shape)
-    active, passive = _forces(_plant(trunk48), L, Ld, a)
+    active, passive = _forces(Plant.from_model(trunk48), L, Ld, a)
     st = muscle_state(
         L,
         Ld,
@@ -120,7 +122,7 @@ def test_drift_without_perturbation_is_small_and_loads_match_the_feedforward(tru
 def test_step_halving_changes_case2_end_errors_little(trunk48, so_500):
     kw = dict(reflex=reflex_gains(trunk48, gain=300.0), perturbation=Perturbation.paper())
     coarse = simulate(trunk48, so_500, **kw).measures_deg()
-    fine = simulate(trunk48, so_500, substeps=2, **kw).measures_deg()
+    fine = simulate(trunk48, so_500, options=IntegratorOptions(substeps=2), **kw).measures_deg()
     for key in (
         "end_position_error_deg",
         "end_velocity_error_deg_per_s",
@@ -233,9 +235,11 @@ def test_bad_input_is_rejected(trunk48, so_500):
     with pytest.raises(TypeError, match=r"\.stable or \.plain"):
         simulate(trunk48, st)
     with pytest.raises(ValueError, match="substeps"):
-        simulate(trunk48, so_500, substeps=0)
+        IntegratorOptions(substeps=0)
     with pytest.raises(ValueError, match="interpolation"):
-        simulate(trunk48, so_500, interpolation="cubic")
+        IntegratorOptions(interpolation="cubic")
+    with pytest.raises(TypeError, match="IntegratorOptions"):
+        simulate(trunk48, so_500, options={"substeps": 2})
     with pytest.raises(ValueError, match="engine"):
         simulate(trunk48, so_500, engine="fortran")
     t = np.array([0.0, 0.1, 0.3, 0.4, 0.5])
@@ -249,9 +253,28 @@ def test_error_measures_on_a_hand_made_overshoot():
     e = np.zeros((101, 3))
     e[:, 0] = np.sin(2 * np.pi * t) * np.exp(-t)  # swings +, then overshoots to -
     out = error_measures(t, e, np.zeros_like(e))
-    assert out["overshoot"] == pytest.approx(-e[:, 0].min(), rel=1e-12)
-    assert out["end_position_error"] == pytest.approx(abs(e[-1, 0]), abs=1e-15)
-    assert out["mean_position_error"] == pytest.approx(np.abs(e[:, 0]).mean())
+    assert out.overshoot == pytest.approx(-e[:, 0].min(), rel=1e-12)
+    assert out.end_position_error == pytest.approx(abs(e[-1, 0]), abs=1e-15)
+    assert out.mean_position_error == pytest.approx(np.abs(e[:, 0]).mean())
+
+
+def test_error_measures_convert_to_degrees_by_field():
+    # Positions in rad -> deg, velocities in rad/s -> deg/s, with the result files' names.
+    m = ErrorMeasures(*(np.array([k + 1.0]) for k in range(6)))
+    deg = m.in_degrees()
+    assert list(deg) == [
+        "end_position_error_deg",
+        "end_velocity_error_deg_per_s",
+        "mean_position_error_deg",
+        "mean_velocity_error_deg_per_s",
+        "peak_position_error_deg",
+        "overshoot_deg",
+    ]
+    np.testing.assert_array_equal(list(deg.values()), np.degrees([[1.0], [2], [3], [4], [5], [6]]))
+    assert list(m.as_dict()) == [name.rsplit("_deg", 1)[0] for name in deg]
+    one = ErrorMeasures.concatenate([m, m])
+    assert one.overshoot.shape == (2,)
+    assert ErrorMeasures(*(np.float64(k) for k in range(6))).item().overshoot == 5.0
 
 
 # ---- Case 3 vs Case 2 (paper Fig. 7): g = 300, the paper's 30 N·m flexion pulse. ---------
@@ -343,7 +366,11 @@ def test_engines_agree_on_a_3d_motion_with_per_muscle_gains_and_delays(trunk48):
         duration=0.05,
         shape="half_sine",
     )
-    kw = dict(reflex=reflex, perturbation=pert, substeps=2, interpolation="zoh")
+    kw = dict(
+        reflex=reflex,
+        perturbation=pert,
+        options=IntegratorOptions(substeps=2, interpolation="zoh"),
+    )
     ref = simulate(trunk48, so, engine="numpy", **kw)
     fast = simulate(trunk48, so, engine="numba", **kw)
     assert np.ptp(ref.q, axis=0).min() > 0.05  # a 3-D motion
@@ -361,15 +388,32 @@ def test_missing_numba_falls_back_to_numpy_with_a_warning(trunk48, monkeypatch):
     np.testing.assert_array_equal(res.q, ref.q)
 
 
-def test_forward_kernels_import_only_numpy_and_numba():
-    path = Path(__file__).resolve().parents[1] / "src" / "spinestab" / "forward" / "kernels.py"
-    tops = set()
+def _imported_modules(path: Path) -> set[str]:
+    names = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
-            tops |= {a.name.split(".")[0] for a in node.names}
+            names |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom):
-            tops.add((node.module or "").split(".")[0])
-    assert tops <= {"__future__", "numpy", "numba"}, tops
+            names.add(node.module or "")
+    return names
+
+
+def test_forward_kernels_import_only_numpy_numba_and_modules_without_numba():
+    # The kernels module may import numpy, numba, typing and spinestab modules that do not
+    # import numba themselves (so that numba stays confined to the kernels).
+    src = Path(__file__).resolve().parents[1] / "src"
+    names = _imported_modules(src / "spinestab" / "forward" / "kernels.py")
+    assert {n.split(".")[0] for n in names} <= {
+        "__future__",
+        "typing",
+        "numpy",
+        "numba",
+        "spinestab",
+    }, names
+    for name in (n for n in names if n.startswith("spinestab")):
+        module = src / Path(*name.split("."))
+        path = module / "__init__.py" if module.is_dir() else module.with_suffix(".py")
+        assert not any(n.split(".")[0] == "numba" for n in _imported_modules(path)), name
 
 
 def test_kernel_exp_and_spindle_power_agree_with_numpy():
@@ -405,3 +449,19 @@ def test_more_muscles_than_the_kernel_handles_use_the_numpy_engine(trunk48, monk
     with pytest.warns(RuntimeWarning, match="numpy engine"):
         res = simulate(trunk48, so, engine="numba", **kw)
     np.testing.assert_array_equal(res.q, ref.q)
+
+
+def test_each_kernel_has_one_signature_after_simulations_and_sweeps(trunk48, compiled_kernels):
+    # The session fixture compiled both kernels; a single run, sweeps on 1 and 2 threads
+    # with and without progress blocks and muscle records reuse that one signature.
+    pytest.importorskip("spinestab.forward.kernels")
+    so = ss.static_optimization(trunk48, paper_task(100))
+    kw = dict(reflex=reflex_gains(trunk48, gain=300.0), perturbation=Perturbation.paper())
+    simulate(trunk48, so, engine="numba", **kw)
+    simulate(trunk48, so, engine="numba", options=IntegratorOptions(2, "zoh"))
+    spec = SweepSpec(gain=[0.0, 300.0], delay=[0.02, 0.0213], grid=True)
+    for threads in (1, 2):
+        sweep(trunk48, so, spec, engine="numba", threads=threads, progress=lambda d, t: None)
+    after = kernel_signatures()
+    assert after == compiled_kernels
+    assert [len(s) for s in after.values()] == [1, 1]

@@ -9,7 +9,7 @@ import spinestab as ss
 from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import reflex_gains
 from spinestab.forward.simulate import simulate
-from spinestab.forward.sweep import PARAMETERS, sweep
+from spinestab.forward.sweep import PARAMETERS, SweepSpec, sweep
 
 #: Batched vs single runs: the same arithmetic on a batch axis (BLAS may group products
 #: differently), grown by the unstable open-loop trunk over 1 s.
@@ -26,21 +26,25 @@ def coarse_so(trunk48):
     return ss.static_optimization(trunk48, task)
 
 
-@pytest.mark.parametrize("engine, workers", [("numpy", 1), ("numba", 1), ("numba", 2)])
-def test_vectorised_sweep_equals_one_by_one_runs(trunk48, coarse_so, engine, workers):
+@pytest.mark.parametrize("engine, threads", [("numpy", 1), ("numba", 1), ("numba", 2)])
+def test_vectorised_sweep_equals_one_by_one_runs(trunk48, coarse_so, engine, threads):
     calls = []
-    res = sweep(
-        trunk48,
-        coarse_so,
+    spec = SweepSpec(
         gain=[0.0, 300.0],
         delay=[0.02, 0.035],
         perturbation_magnitude=[15.0, 30.0],
         perturbation_onset=[0.15, 0.3],
+    )
+    assert len(spec) == 16
+    res = sweep(
+        trunk48,
+        coarse_so,
+        spec,
         keep_trajectories=True,
         chunk_size=5,
         progress=lambda d, t: calls.append((d, t)),
         engine=engine,
-        workers=workers,
+        threads=threads,
     )
     assert len(res) == 16
     assert calls[-1][0] == calls[-1][1] == 16 * 200
@@ -71,21 +75,19 @@ def test_vectorised_sweep_equals_one_by_one_runs(trunk48, coarse_so, engine, wor
 
 
 def test_zipped_columns_and_validation(trunk48, coarse_so):
-    res = sweep(
-        trunk48,
-        coarse_so,
-        gain=[0.0, 100.0, 300.0],
-        perturbation_magnitude=[0.0, 10.0, 30.0],
-        grid=False,
-    )
+    spec = SweepSpec(gain=[0.0, 100.0, 300.0], perturbation_magnitude=[0.0, 10.0, 30.0], grid=False)
+    assert len(spec) == 3 and spec.gain == (0.0, 100.0, 300.0)
+    res = sweep(trunk48, coarse_so, spec)
     np.testing.assert_array_equal(res.parameters["perturbation_magnitude"], [0.0, 10.0, 30.0])
-    assert res.measures["end_position_error"][0] < 1e-3  # no perturbation, open loop
+    assert res.measures.end_position_error[0] < 1e-3  # no perturbation, open loop
     with pytest.raises(ValueError, match="one common length"):
-        sweep(trunk48, coarse_so, gain=[0.0, 1.0], delay=[0.02, 0.03, 0.04], grid=False)
+        SweepSpec(gain=[0.0, 1.0], delay=[0.02, 0.03, 0.04], grid=False)
     with pytest.raises(ValueError, match="delay must be >"):
-        sweep(trunk48, coarse_so, delay=[0.0])
+        SweepSpec(delay=[0.0])
     with pytest.raises(ValueError, match="non-empty"):
-        sweep(trunk48, coarse_so, gain=[])
+        SweepSpec(gain=[])
+    with pytest.raises(ValueError, match="threads"):
+        sweep(trunk48, coarse_so, spec, threads=0)
 
 
 @pytest.fixture(scope="module")
@@ -95,8 +97,7 @@ def case2(trunk48):
         [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000
     )
     so = ss.static_optimization(trunk48, task)
-    res = sweep(trunk48, so, gain=CASE2_GAINS)
-    return {k: v for k, v in res.table().items()}
+    return sweep(trunk48, so, SweepSpec(gain=CASE2_GAINS)).table()
 
 
 def test_case2_reflex_cuts_the_end_error(case2):
@@ -123,18 +124,17 @@ def test_case2_overshoot_appears_above_about_450(case2):
 
 
 def test_numba_and_numpy_sweeps_agree(trunk48, coarse_so):
-    kw = dict(
-        gain=[0.0, 250.0, 700.0],
-        delay=[0.015, 0.0275],
-        perturbation_magnitude=[10.0, 40.0],
-        keep_trajectories=True,
+    spec = SweepSpec(
+        gain=[0.0, 250.0, 700.0], delay=[0.015, 0.0275], perturbation_magnitude=[10.0, 40.0]
     )
-    ref = sweep(trunk48, coarse_so, engine="numpy", **kw)
-    fast = sweep(trunk48, coarse_so, engine="numba", workers=2, **kw)
+    ref = sweep(trunk48, coarse_so, spec, engine="numpy", keep_trajectories=True)
+    fast = sweep(trunk48, coarse_so, spec, engine="numba", threads=2, keep_trajectories=True)
     np.testing.assert_allclose(fast.q, ref.q, rtol=1e-12, atol=1e-12 * np.abs(ref.q).max())
     np.testing.assert_allclose(fast.qd, ref.qd, rtol=1e-12, atol=1e-12 * np.abs(ref.qd).max())
     np.testing.assert_allclose(
         fast.peak_feedback_activation, ref.peak_feedback_activation, rtol=1e-12, atol=1e-15
     )
-    for key, v in ref.measures.items():
-        np.testing.assert_allclose(fast.measures[key], v, rtol=1e-9, atol=1e-13, err_msg=key)
+    for key, v in ref.measures.as_dict().items():
+        np.testing.assert_allclose(
+            getattr(fast.measures, key), v, rtol=1e-9, atol=1e-13, err_msg=key
+        )

@@ -4,12 +4,16 @@ The public API in a notebook::
 
     import spinestab as ss
     model = ss.load_model()
-    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000)
+    task = ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000
+    )
     so = ss.static_optimization(model, task)
 """
 
 from spinestab.conventions import from_clinical_deg, moment_to_clinical, to_clinical_deg
 from spinestab.errors import InputError
+from spinestab.forward.engine import IntegratorOptions
+from spinestab.forward.measures import ErrorMeasures
 from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import ReflexGains, reflex_gains
 from spinestab.forward.simulate import SimulationResult, simulate
@@ -37,6 +41,8 @@ __all__ = [
     "Motion",
     "MuscleParameters",
     "MuscleSet",
+    "ErrorMeasures",
+    "IntegratorOptions",
     "Perturbation",
     "ReflexGains",
     "SimulationResult",
@@ -60,4 +66,5 @@ __all__ = [
     "required_muscle_moment",
     "static_optimization",
     "to_clinical_deg",
+    "__version__",
 ]

@@ -1,7 +1,19 @@
 """The forward integrator on plain arrays: RK4 with the delayed spindle reflex, batched over
 runs, in numpy (the reference) or through the compiled kernels of
-:mod:`spinestab.forward.kernels`. The public entry points are in :mod:`spinestab.forward.simulate`
-(which documents the discretisation) and :mod:`spinestab.forward.sweep`."""
+:mod:`spinestab.forward.kernels`.
+
+The contract of the engine with its callers (:mod:`spinestab.forward.simulate`, which
+documents the discretisation, and :mod:`spinestab.forward.sweep`):
+
+* :class:`IntegratorOptions`: RK4 steps per motion sample interval and the interpolation of
+  the feed-forward between samples (validated here, for every caller);
+* :class:`Plant` (the model's constants), :class:`Schedule` (the inputs on the fine time grid,
+  from :func:`schedule`) and :class:`Batch` (per-run reflex and perturbation parameters);
+* :func:`integrate`, the one dispatcher to either engine, which returns
+  :class:`Trajectories`;
+* :func:`resolve_engine` (the engine an ``engine=None`` call uses) and
+  :func:`compile_kernels` (compile the kernels, or load them from numba's cache, up front).
+"""
 
 from __future__ import annotations
 
@@ -12,32 +24,94 @@ import numpy as np
 
 from spinestab.conventions import GRAVITY, GRAVITY_DIRECTION_S
 from spinestab.forward.perturbation import step_average
-from spinestab.forward.reflex import delay_taps, spindle_rate
+from spinestab.forward.reflex import (
+    SPINDLE_EXPONENT,
+    STATIC_BRANCH_FACTOR,
+    delay_taps,
+    spindle_rate,
+)
 from spinestab.mechanics import dynamics
+from spinestab.mechanics.kinematics import muscle_geometry
 from spinestab.mechanics.model import Model
 from spinestab.mechanics.muscle import force_length, force_velocity, passive_force
+from spinestab.optimize.static import StaticOptimizationResult
 
 try:
     from spinestab.forward import kernels as _forward_kernels
 except ImportError:  # numba not installed: the numpy engine only
     _forward_kernels = None
 
+__all__ = [
+    "ENGINES",
+    "INTERPOLATIONS",
+    "Batch",
+    "IntegratorOptions",
+    "Plant",
+    "Schedule",
+    "Trajectories",
+    "compile_kernels",
+    "integrate",
+    "resample",
+    "resolve_engine",
+    "schedule",
+    "uniform_step",
+]
 
 #: Integration engines: the compiled kernel and the numpy reference (same results to ~1e-12).
 ENGINES = ("numba", "numpy")
+#: Feed-forward between motion samples: linear interpolation or zero-order hold.
+INTERPOLATIONS = ("linear", "zoh")
 #: RK4 stage positions within a step.
 _THETAS = (0.0, 0.5, 1.0)
 #: Steps per kernel call when progress is reported (numba engine).
 _PROGRESS_BLOCK = 50
+#: The (B, n, m) records of :attr:`Trajectories.muscles`.
+_MUSCLE_RECORDS = (
+    "spindle_rate",
+    "feedback_activation",
+    "activation",
+    "active_force",
+    "passive_force",
+)
+
+
+@dataclass(frozen=True)
+class IntegratorOptions:
+    """How the forward integrator steps (:func:`~spinestab.forward.simulate.simulate`,
+    :func:`~spinestab.forward.sweep.sweep`; a scenario's ``[simulation]`` table).
+
+    Attributes
+    ----------
+    substeps : RK4 steps per motion sample interval (``h = dt / substeps``), an integer >= 1.
+    interpolation : ``"linear"`` or ``"zoh"`` (zero-order hold): the feed-forward activations
+        and the planned external moment between motion samples.
+    """
+
+    substeps: int = 1
+    interpolation: str = "linear"
+
+    def __post_init__(self):
+        if not (isinstance(self.substeps, (int, np.integer)) and self.substeps >= 1):
+            raise ValueError(f"substeps must be an integer >= 1, got {self.substeps!r}")
+        if self.interpolation not in INTERPOLATIONS:
+            raise ValueError(
+                f"interpolation must be one of {INTERPOLATIONS}, got {self.interpolation!r}"
+            )
+        object.__setattr__(self, "substeps", int(self.substeps))
+
+    def step(self, dt: float) -> float:
+        """The integration step h for motion samples ``dt`` apart. [s]"""
+        return dt / self.substeps
+
 
 # --------------------------------------------------------------------------------------
-# Kernels on plain arrays, batched over runs (leading axis B) and muscles.
+# The records of the contract.
 # --------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
-class _Plant:
-    """State-independent constants of the model, prepared once."""
+class Plant:
+    """State-independent constants of the model, prepared once (:meth:`from_model`)."""
 
     origin_S: np.ndarray  # (m, 3) [m]
     origin_S_rows: np.ndarray  # (3, m) the same, transposed [m]
@@ -48,22 +122,166 @@ class _Plant:
     slack_length: np.ndarray  # (m,) [m]
     model: Model
 
+    @classmethod
+    def from_model(cls, model: Model) -> Plant:
+        m = model.muscles
+        return cls(
+            m.origin_S,
+            np.ascontiguousarray(m.origin_S.T),
+            m.insertion_T,
+            np.ascontiguousarray(m.insertion_T.T),
+            model.f_max,
+            m.optimal_length,
+            m.passive_slack_length,
+            model,
+        )
 
-def _plant(model: Model) -> _Plant:
-    m = model.muscles
-    return _Plant(
-        m.origin_S,
-        np.ascontiguousarray(m.origin_S.T),
-        m.insertion_T,
-        np.ascontiguousarray(m.insertion_T.T),
-        model.f_max,
-        m.optimal_length,
-        m.passive_slack_length,
-        model,
+
+@dataclass(frozen=True)
+class Schedule:
+    """Everything the integrator reads by time index (fine grid of K steps, size K + 1)."""
+
+    h: float
+    record_stride: int
+    a_ff: np.ndarray  # (K + 1, m) at step points
+    a_ff_half: np.ndarray  # (K, m) at mid-steps
+    ext: np.ndarray  # (K + 1, 3) planned external moment, T [N·m]
+    ext_half: np.ndarray  # (K, 3)
+    l_d: np.ndarray  # (K + 1, m) desired lengths [m]
+    q0: np.ndarray  # (3,)
+    qd0: np.ndarray  # (3,)
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Per-run parameters, leading axis B."""
+
+    gain: np.ndarray  # (B, m)
+    activation_per_rate: np.ndarray  # (B, m)
+    delay: np.ndarray  # (B, m) [s]
+    continuous: bool
+    pert_magnitude: np.ndarray  # (B,) [N·m]
+    pert_onset: np.ndarray  # (B,) [s]
+    pert_duration: np.ndarray  # (B,) [s]
+    pert_direction: np.ndarray  # (B, 3) unit
+    pert_shape: str
+    pert_frame: str
+
+
+@dataclass(frozen=True)
+class Trajectories:
+    """What :func:`integrate` returns, sampled every ``record_stride`` steps (n samples)."""
+
+    q: np.ndarray  # (B, n, 3)
+    qd: np.ndarray
+    qdd: np.ndarray
+    pert_moment_T: np.ndarray  # (B, n, 3) perturbation applied over the step from each sample
+    peak_feedback: np.ndarray  # (B, m)
+    muscles: dict | None  # (B, n, m) arrays when recorded, plus pull_T (B, n, 3) and,
+    #                            from the numba engine, the L5-S1 reaction reaction_T (B, n, 3)
+
+
+# --------------------------------------------------------------------------------------
+# Schedules: the inputs on the fine time grid.
+# --------------------------------------------------------------------------------------
+
+
+def uniform_step(time: np.ndarray) -> float:
+    """The sampling interval of uniformly sampled times (ValueError otherwise). [s]"""
+    if time.size < 2:
+        raise ValueError(f"the motion needs at least 2 samples, got {time.size}")
+    dt = np.diff(time)
+    if not np.allclose(dt, dt[0], rtol=1e-9, atol=1e-12):
+        k = int(np.argmax(np.abs(dt - dt[0])))
+        raise ValueError(
+            f"forward simulation needs uniformly sampled motion; interval {k} is "
+            f"{dt[k]!r} s, the first {dt[0]!r} s"
+        )
+    return float(dt[0])
+
+
+def resample(samples: np.ndarray, substeps: int, interpolation: str):
+    """Values at the fine step points (K + 1) and mid-steps (K) from samples (n, ...)."""
+    n = samples.shape[0]
+    x_pts = np.arange((n - 1) * substeps + 1) / substeps  # sample units
+    x_mid = (np.arange((n - 1) * substeps) + 0.5) / substeps
+
+    def at(x):
+        i = np.minimum(np.floor(x + 1e-12).astype(int), n - 1)
+        if interpolation == "zoh":
+            return samples[i]
+        i = np.minimum(i, n - 2)
+        w = (x - i).reshape((-1,) + (1,) * (samples.ndim - 1))
+        return (1.0 - w) * samples[i] + w * samples[i + 1]
+
+    return at(x_pts), at(x_mid)
+
+
+def _hermite_positions(q, qd, dt: float, substeps: int) -> np.ndarray:
+    """Cubic Hermite interpolation of q on (q, qdot) samples at the fine step points (K+1, 3)."""
+    n = q.shape[0]
+    x = np.arange((n - 1) * substeps + 1) / substeps
+    i = np.minimum(np.floor(x + 1e-12).astype(int), n - 2)
+    u = (x - i)[:, None]
+    h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
+    h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
+    return h00 * q[i] + h10 * dt * qd[i] + h01 * q[i + 1] + h11 * dt * qd[i + 1]
+
+
+def schedule(
+    model: Model, feedforward: StaticOptimizationResult, options: IntegratorOptions
+) -> Schedule:
+    """The inputs of a forward run on the fine time grid of ``options``: feed-forward
+    activations and planned external moment at step points and mid-steps, desired lengths
+    at step points, and the initial state (the motion's first sample)."""
+    if not isinstance(feedforward, StaticOptimizationResult):
+        hint = (
+            " (for a stability-constrained result pass its .stable or .plain)"
+            if hasattr(feedforward, "stable")
+            else ""
+        )
+        raise TypeError(
+            f"feedforward must be a StaticOptimizationResult, got "
+            f"{type(feedforward).__name__}{hint}"
+        )
+    if not isinstance(options, IntegratorOptions):
+        raise TypeError(f"options must be IntegratorOptions, got {type(options).__name__}")
+    if feedforward.activation.shape[1] != model.n_muscles:
+        raise ValueError(
+            f"feedforward has {feedforward.activation.shape[1]} muscles, the model "
+            f"{model.n_muscles}"
+        )
+    substeps, interpolation = options.substeps, options.interpolation
+    motion = feedforward.motion
+    dt = uniform_step(motion.time)
+    a_pts, a_mid = resample(feedforward.activation, substeps, interpolation)
+    e_pts, e_mid = resample(feedforward.frames.external_moment, substeps, interpolation)
+    if substeps == 1 and model is feedforward.model:
+        l_d = np.asarray(feedforward.frames.geometry.length)
+    else:
+        q_fine = _hermite_positions(motion.q, motion.qd, dt, substeps)
+        l_d = muscle_geometry(
+            model.muscles.origin_S, model.muscles.insertion_T, q_fine, second_derivatives=False
+        ).length
+    return Schedule(
+        h=options.step(dt),
+        record_stride=substeps,
+        a_ff=a_pts,
+        a_ff_half=a_mid,
+        ext=e_pts,
+        ext_half=e_mid,
+        l_d=l_d,
+        q0=motion.q[0].copy(),
+        qd0=motion.qd[0].copy(),
     )
 
 
-def _geometry(plant: _Plant, q: np.ndarray, qd: np.ndarray):
+# --------------------------------------------------------------------------------------
+# The numpy reference, batched over runs (leading axis B) and muscles.
+# --------------------------------------------------------------------------------------
+
+
+def _geometry(plant: Plant, q: np.ndarray, qd: np.ndarray):
     """Rotation, lengths, lengthening velocities and moment directions, batched (B, ...).
 
     With spatial (S-frame) rotation axes ``a_k`` of the Cardan angles (``dR/dq_k = [a_k]x R``)
@@ -118,11 +336,12 @@ def _geometry(plant: _Plant, q: np.ndarray, qd: np.ndarray):
     return R, L, Ldot, n_S, p
 
 
-def _forces(plant: _Plant, L, Ldot, activation):
+def _forces(plant: Plant, L, Ldot, activation):
     """Active and passive tension (B, m) at the actual lengths and velocities. [N]
 
-    Paper eq. 2, ``F = f_max (a f_L f_V + f_P)``, with the curves of :mod:`spinestab.mechanics.muscle`
-    (the same as :func:`spinestab.mechanics.muscle.muscle_state` without its derivatives; tested).
+    Paper eq. 2, ``F = f_max (a f_L f_V + f_P)``, with the curves of
+    :mod:`spinestab.mechanics.muscle` (the same as
+    :func:`spinestab.mechanics.muscle.muscle_state` without its derivatives; tested).
     """
     p = plant.model.params
     l0 = plant.optimal_length
@@ -132,55 +351,11 @@ def _forces(plant: _Plant, L, Ldot, activation):
     return activation * (plant.f_max * fl * fv), plant.f_max * fp
 
 
-def _acceleration(plant: _Plant, q, qd, R, n_S, force, moment_T):
+def _acceleration(plant: Plant, q, qd, R, n_S, force, moment_T):
     """qddot (B, 3) from tensions (B, m) and other applied body-frame moments (B, 3)."""
     tau_S = (n_S @ force[:, :, None])[:, :, 0]
     tau_T = np.einsum("bji,bj->bi", R, tau_S)  # R^T tau_S
     return dynamics.generalised_acceleration(plant.model.body, q, qd, tau_T + moment_T)
-
-
-@dataclass(frozen=True)
-class _Schedule:
-    """Everything the integrator reads by time index (fine grid of K steps, size K + 1)."""
-
-    h: float
-    record_stride: int
-    a_ff: np.ndarray  # (K + 1, m) at step points
-    a_ff_half: np.ndarray  # (K, m) at mid-steps
-    ext: np.ndarray  # (K + 1, 3) planned external moment, T [N·m]
-    ext_half: np.ndarray  # (K, 3)
-    l_d: np.ndarray  # (K + 1, m) desired lengths [m]
-    q0: np.ndarray  # (3,)
-    qd0: np.ndarray  # (3,)
-
-
-@dataclass(frozen=True)
-class _Batch:
-    """Per-run parameters, leading axis B."""
-
-    gain: np.ndarray  # (B, m)
-    activation_per_rate: np.ndarray  # (B, m)
-    delay: np.ndarray  # (B, m) [s]
-    continuous: bool
-    pert_magnitude: np.ndarray  # (B,) [N·m]
-    pert_onset: np.ndarray  # (B,) [s]
-    pert_duration: np.ndarray  # (B,) [s]
-    pert_direction: np.ndarray  # (B, 3) unit
-    pert_shape: str
-    pert_frame: str
-
-
-@dataclass(frozen=True)
-class _Trajectories:
-    q: np.ndarray  # (B, n, 3)
-    qd: np.ndarray
-    qdd: np.ndarray
-    pert_moment_T: (
-        np.ndarray
-    )  # (B, n, 3) perturbation moment applied over the step from each sample
-    peak_feedback: np.ndarray  # (B, m)
-    muscles: dict | None  # (B, n, m) arrays when recorded, plus pull_T (B, n, 3) and,
-    #                            from the numba engine, the L5-S1 reaction reaction_T (B, n, 3)
 
 
 def _tap_reader(taps, B: int, m: int, N: int):
@@ -205,7 +380,7 @@ def _tap_reader(taps, B: int, m: int, N: int):
     return read
 
 
-def _step_inputs(sched: _Schedule, batch: _Batch):
+def _step_inputs(sched: Schedule, batch: Batch):
     """Sizes, delay taps, history length and perturbation step averages of a batch.
 
     Returns K, B, m, n_rec, taps (one per stage position), N and pulse (K, B) [N·m].
@@ -224,10 +399,11 @@ def _step_inputs(sched: _Schedule, batch: _Batch):
     return K, B, m, n_rec, taps, N, pulse
 
 
-def _integrate(
-    plant: _Plant, sched: _Schedule, batch: _Batch, *, record_muscles: bool, progress=None
-) -> _Trajectories:
-    """RK4 with the delayed reflex for B runs at once (see the module docstring)."""
+def _integrate_numpy(
+    plant: Plant, sched: Schedule, batch: Batch, *, record_muscles: bool, progress=None
+) -> Trajectories:
+    """The numpy reference: RK4 with the delayed reflex for B runs at once, each step on
+    (B, ...) arrays (see :func:`integrate`)."""
     h = sched.h
     stride = sched.record_stride
     K, B, m, n_rec, taps, N, pulse = _step_inputs(sched, batch)
@@ -245,16 +421,7 @@ def _integrate(
     peak = np.zeros((B, m))
     rec = None
     if record_muscles:
-        rec = {
-            name: np.empty((B, n_rec, m))
-            for name in (
-                "spindle_rate",
-                "feedback_activation",
-                "activation",
-                "active_force",
-                "passive_force",
-            )
-        }
+        rec = {name: np.empty((B, n_rec, m)) for name in _MUSCLE_RECORDS}
         rec["pull_T"] = np.empty((B, n_rec, 3))
 
     def pert_T(k, R):
@@ -305,100 +472,102 @@ def _integrate(
             progress(k + 1, K)
     # The last sample: record the state and its accelerations (no step follows it).
     stage(K, 0, q, qd, sched.a_ff[K], sched.ext[K], first=True)
-    return _Trajectories(
+    return Trajectories(
         q=out_q, qd=out_qd, qdd=out_qdd, pert_moment_T=out_pert, peak_feedback=peak, muscles=rec
     )
 
 
+# --------------------------------------------------------------------------------------
+# The compiled engine: the kernels' records, built here and only here.
+# --------------------------------------------------------------------------------------
+
+
+def _records(plant: Plant, sched: Schedule, batch: Batch, *, record_muscles: bool):
+    """The :mod:`~spinestab.forward.kernels` records of a batch: Constants, Inputs, State and
+    Outputs, every array C-contiguous and writable and every scalar a Python bool, int or
+    float, so that every call has the kernels' one compiled signature."""
+    fk = _forward_kernels
+    K, B, m, n_rec, taps, N, pulse = _step_inputs(sched, batch)
+    model = plant.model
+    p, body = model.params, model.body
+
+    def arr(x, dtype=np.float64):
+        return np.array(x, dtype=dtype, order="C")
+
+    const = fk.Constants(
+        table=fk.muscle_table(
+            arr(plant.origin_S),
+            arr(plant.insertion_T),
+            arr(plant.f_max),
+            arr(plant.optimal_length),
+            arr(plant.slack_length),
+            float(p.max_velocity),
+        ),
+        n_muscles=int(m),
+        curve=arr(
+            [
+                p.active_shape,
+                p.passive_shape,
+                p.passive_strain,
+                p.max_velocity,
+                p.af,
+                p.flen,
+                np.expm1(p.passive_shape),
+            ]
+        ),
+        mass_com=arr(np.concatenate([[body.mass], body.com_T])),
+        inertia=arr(body.inertia_T),
+        gravity_S=arr(GRAVITY * GRAVITY_DIRECTION_S),
+        spindle_exponent=float(SPINDLE_EXPONENT),
+        static_branch_factor=float(STATIC_BRANCH_FACTOR),
+    )
+    inputs = fk.Inputs(
+        h=float(sched.h),
+        stride=int(sched.record_stride),
+        a_ff=arr(sched.a_ff),
+        a_ff_half=arr(sched.a_ff_half),
+        ext=arr(sched.ext),
+        ext_half=arr(sched.ext_half),
+        l_d=arr(sched.l_d),
+        gain=arr(np.broadcast_to(batch.gain, (B, m))),
+        rate_to_act=arr(np.broadcast_to(batch.activation_per_rate, (B, m))),
+        tap_offset=arr(np.stack([np.broadcast_to(t.offset, (B, m)) for t in taps]), np.int64),
+        tap_weight=arr(np.stack([np.broadcast_to(t.weight, (B, m)) for t in taps])),
+        continuous=bool(batch.continuous),
+        pulse=arr(pulse.T),
+        direction=arr(np.broadcast_to(batch.pert_direction, (B, 3))),
+        body_frame=batch.pert_frame == "body",
+        record=bool(record_muscles),
+    )
+    state = fk.State(
+        q=arr(np.broadcast_to(sched.q0, (B, 3))),
+        qd=arr(np.broadcast_to(sched.qd0, (B, 3))),
+        buf=np.zeros((B, N, m)),
+        peak=np.zeros((B, m)),
+    )
+    n_m = n_rec if record_muscles else 0
+    outputs = fk.Outputs(
+        *(np.zeros((B, n_rec, 3)) for _ in range(4)),  # q, qd, qdd, perturbation
+        *(np.zeros((B, n_m, m)) for _ in range(5)),  # the muscle records
+        *(np.zeros((B, n_m, 3)) for _ in range(2)),  # pull_T, reaction_T
+    )
+    return const, inputs, state, outputs
+
+
 def _integrate_numba(
-    plant: _Plant,
-    sched: _Schedule,
-    batch: _Batch,
+    plant: Plant,
+    sched: Schedule,
+    batch: Batch,
     *,
     record_muscles: bool,
     progress=None,
     threads: int = 1,
-) -> _Trajectories:
-    """:func:`_integrate` by the compiled kernels of :mod:`spinestab.forward.kernels`.
-
-    The same arithmetic in another order (see that module); ``threads > 1`` spreads the runs
-    over that many numba threads. ``progress(k, K)`` is called after every block of steps.
-    """
+) -> Trajectories:
+    """:func:`_integrate_numpy` by the compiled kernels: the same arithmetic in another order
+    (see :mod:`spinestab.forward.kernels`)."""
     fk = _forward_kernels
-    if batch.gain.shape[1] > fk.MAX_MUSCLES:
-        warnings.warn(
-            f"the numba kernel handles up to {fk.MAX_MUSCLES} muscles: this model's "
-            f"{batch.gain.shape[1]} use the numpy engine",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-        return _integrate(plant, sched, batch, record_muscles=record_muscles, progress=progress)
-    h = sched.h
-    stride = sched.record_stride
-    K, B, m, n_rec, taps, N, pulse = _step_inputs(sched, batch)
-    offset = np.ascontiguousarray(
-        np.stack([np.broadcast_to(t.offset, (B, m)) for t in taps]), dtype=np.int64
-    )
-    weight = np.ascontiguousarray(
-        np.stack([np.broadcast_to(t.weight, (B, m)) for t in taps]), dtype=np.float64
-    )
-    model = plant.model
-    p, body = model.params, model.body
-
-    def arr(x, dtype=np.float64):  # writable C arrays: one compiled signature
-        return np.array(x, dtype=dtype, order="C")
-
-    curve = arr(
-        [
-            p.active_shape,
-            p.passive_shape,
-            p.passive_strain,
-            p.max_velocity,
-            p.af,
-            p.flen,
-            np.expm1(p.passive_shape),
-        ]
-    )
-    n_m = n_rec if record_muscles else 0
-    q = arr(np.broadcast_to(sched.q0, (B, 3)))
-    qd = arr(np.broadcast_to(sched.qd0, (B, 3)))
-    buf = np.zeros((B, N, m))
-    peak = np.zeros((B, m))
-    out = [np.zeros((B, n_rec, 3)) for _ in range(4)]  # q, qd, qdd, perturbation
-    rec = [np.zeros((B, n_m, m)) for _ in range(5)] + [np.zeros((B, n_m, 3)) for _ in range(2)]
-    args = (
-        h,
-        stride,
-        arr(plant.origin_S),
-        arr(plant.insertion_T),
-        arr(plant.f_max),
-        arr(plant.optimal_length),
-        arr(plant.slack_length),
-        curve,
-        arr(np.concatenate([[body.mass], body.com_T])),
-        arr(body.inertia_T),
-        arr(GRAVITY * GRAVITY_DIRECTION_S),
-        arr(sched.a_ff),
-        arr(sched.a_ff_half),
-        arr(sched.ext),
-        arr(sched.ext_half),
-        arr(sched.l_d),
-        arr(np.broadcast_to(batch.gain, (B, m))),
-        arr(np.broadcast_to(batch.activation_per_rate, (B, m))),
-        offset,
-        weight,
-        bool(batch.continuous),
-        arr(pulse.T),
-        arr(np.broadcast_to(batch.pert_direction, (B, 3))),
-        batch.pert_frame == "body",
-        q,
-        qd,
-        buf,
-        peak,
-        bool(record_muscles),
-        *out,
-        *rec,
-    )
+    const, inputs, state, out = _records(plant, sched, batch, record_muscles=record_muscles)
+    K = inputs.a_ff_half.shape[0]
     if threads > 1:
         kernel = fk.integrate_parallel
         before = fk.get_num_threads()
@@ -409,7 +578,7 @@ def _integrate_numba(
         block = K if progress is None else max(1, min(K, _PROGRESS_BLOCK))
         for k0 in range(0, K, block):
             k1 = min(K, k0 + block)
-            kernel(int(k0), int(k1), *args)
+            kernel(int(k0), int(k1), const, inputs, state, out)
             if progress is not None:
                 progress(k1, K)
     finally:
@@ -417,26 +586,23 @@ def _integrate_numba(
             fk.set_num_threads(before)
     muscles = None
     if record_muscles:
-        muscles = dict(
-            zip(
-                (
-                    "spindle_rate",
-                    "feedback_activation",
-                    "activation",
-                    "active_force",
-                    "passive_force",
-                    "pull_T",
-                    "reaction_T",
-                ),
-                rec,
-            )
-        )
-    return _Trajectories(
-        q=out[0], qd=out[1], qdd=out[2], pert_moment_T=out[3], peak_feedback=peak, muscles=muscles
+        muscles = {name: getattr(out, name) for name in (*_MUSCLE_RECORDS, "pull_T", "reaction_T")}
+    return Trajectories(
+        q=out.q,
+        qd=out.qd,
+        qdd=out.qdd,
+        pert_moment_T=out.perturbation,
+        peak_feedback=state.peak,
+        muscles=muscles,
     )
 
 
-def _engine(engine: str | None) -> str:
+# --------------------------------------------------------------------------------------
+# The dispatcher.
+# --------------------------------------------------------------------------------------
+
+
+def resolve_engine(engine: str | None) -> str:
     """The engine to use: ``engine``, or numba when it imports (numpy with a warning if not)."""
     if engine is not None and engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES} or None, got {engine!r}")
@@ -451,3 +617,80 @@ def _engine(engine: str | None) -> str:
         )
         return "numpy"
     return "numba"
+
+
+def integrate(
+    plant: Plant,
+    schedule: Schedule,
+    batch: Batch,
+    *,
+    engine: str | None = None,
+    record_muscles: bool = False,
+    progress=None,
+    threads: int = 1,
+) -> Trajectories:
+    """RK4 with the delayed reflex for the B runs of ``batch`` (see
+    :mod:`spinestab.forward.simulate` for the discretisation).
+
+    Parameters
+    ----------
+    plant, schedule, batch : the model's constants, the inputs on the fine time grid
+        (:func:`schedule`) and the per-run parameters.
+    engine : ``"numba"`` (compiled kernel), ``"numpy"`` (the reference) or None
+        (:func:`resolve_engine`). A model with more muscles than
+        :data:`spinestab.forward.kernels.MAX_MUSCLES` uses numpy, with a warning.
+    record_muscles : also record the muscle quantities (:attr:`Trajectories.muscles`).
+    progress : ``progress(k, K)`` after every step (numpy) or block of steps (numba).
+    threads : numba threads to spread the runs over (results do not depend on it); the
+        numpy engine integrates the batch in one thread.
+    """
+    kw = dict(record_muscles=record_muscles, progress=progress)
+    if resolve_engine(engine) == "numba":
+        fk = _forward_kernels
+        if batch.gain.shape[1] <= fk.MAX_MUSCLES:
+            return _integrate_numba(plant, schedule, batch, threads=threads, **kw)
+        warnings.warn(
+            f"the numba kernel handles up to {fk.MAX_MUSCLES} muscles: this model's "
+            f"{batch.gain.shape[1]} use the numpy engine",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    return _integrate_numpy(plant, schedule, batch, **kw)
+
+
+def compile_kernels(model: Model) -> None:
+    """Compile both kernels (or load them from numba's cache) with the one signature every
+    run uses, by integrating one step of one run at rest; nothing without numba or for a
+    model with more muscles than the kernels handle."""
+    fk = _forward_kernels
+    m = model.n_muscles
+    if fk is None or m > fk.MAX_MUSCLES:
+        return
+    h = 1e-3
+    zeros = np.zeros(3)
+    sched = Schedule(
+        h=h,
+        record_stride=1,
+        a_ff=np.zeros((2, m)),
+        a_ff_half=np.zeros((1, m)),
+        ext=np.zeros((2, 3)),
+        ext_half=np.zeros((1, 3)),
+        l_d=np.zeros((2, m)),
+        q0=zeros,
+        qd0=zeros,
+    )
+    batch = Batch(
+        gain=np.zeros((1, m)),
+        activation_per_rate=np.zeros((1, m)),
+        delay=np.full((1, m), h),
+        continuous=False,
+        pert_magnitude=np.zeros(1),
+        pert_onset=np.zeros(1),
+        pert_duration=np.ones(1),
+        pert_direction=np.array([[0.0, 0.0, -1.0]]),
+        pert_shape="rectangular",
+        pert_frame="body",
+    )
+    plant = Plant.from_model(model)
+    for threads in (1, 2):
+        _integrate_numba(plant, sched, batch, record_muscles=True, threads=threads)

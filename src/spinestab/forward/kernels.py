@@ -1,50 +1,57 @@
 """Compiled forward-simulation kernels (numba), the accelerated twin of the numpy integrator.
 
-:func:`integrate_serial` and :func:`integrate_parallel` take the same plain arrays and do
-the same arithmetic as :func:`spinestab.forward.engine._integrate` (``engine="numpy"``, the
-reference): the RK4 loop with the delayed spindle reflex of ``spinestab.forward.simulate``, one run
-after another or with the runs spread over threads (``prange``). Each run is independent, so
-the results do not depend on the number of threads. Only the order of a few sums differs
-from the reference (the muscle moment is summed in vector lanes, 3x3 systems are solved by
-elimination), and the exponentials and the spindle power are this module's own (within
-about 1 ulp of libm's, a few ulp for the power): a relative difference of about 1e-15 per
-step.
+:func:`integrate_serial` and :func:`integrate_parallel` do the same arithmetic as the
+reference, ``spinestab.forward.engine._integrate_numpy`` (``engine="numpy"``): the RK4 loop
+with the delayed spindle reflex of :mod:`spinestab.forward.simulate`, one run after another
+or with the runs spread over threads (``prange``). Both drivers call :func:`_run` for each
+run; each run is independent, so the results do not depend on the number of threads.
+
+A stage of :func:`_run` takes the steps of the reference's stage in its order, each a
+block headed by the reference function it mirrors, so that the two read side by side:
+geometry (``engine._geometry``), spindle (:func:`spinestab.forward.reflex.spindle_rate`, at
+step points), feedback (the delayed rate read from the history, ``c r(t - tau)`` and the
+clipped total activation), forces (``engine._forces``), perturbation, acceleration
+(``engine._acceleration``), then the record at the recorded samples. The blocks are not
+helper functions because helpers cost a fifth of the run (see :func:`_run`). Only the order
+of a few sums differs from the reference (the muscle moment is summed in vector lanes, 3x3
+systems are solved by elimination), and the exponentials and the spindle power are this
+module's own (within about 1 ulp of libm's, a few ulp for the power): a relative
+difference of about 1e-15 per step.
 
 Speed: the per-muscle work of a stage is a few loops over structure-of-arrays scratch
 (one array per quantity) without calls or branches, which the compiler vectorises; this
 is why :func:`_exp` and :func:`_pow` exist (libm's exp and pow are scalar calls, and no
 vector math library is assumed).
 
-The state (``q``, ``qd``, the rate history ``buf`` and the running peak ``peak``) lives in
-arrays updated in place, so that a run can be integrated in segments of steps
-``[k0, k1)``; the segment that ends at ``k1 = K`` also records the last sample.
+Records
+-------
+The drivers take the step range ``[k0, k1)`` and four records, which
+:mod:`spinestab.forward.engine` builds (B runs, m muscles, K steps, N history slots,
+n recorded samples; every array C-contiguous and writable, so that one compiled signature
+serves every call):
 
-Array arguments (B runs, m muscles, K steps, N history slots, n recorded samples)
----------------------------------------------------------------------------------
-origin, insertion : (m, 3)  O in S and I in T. [m]
-f_max, l_opt, l_slack : (m,)  [N], [m], [m]
-curve : (7,)  gamma, k_PE, eps0, v_max, A_f, F_len, expm1(k_PE) of the Thelen curves.
-mass_com : (4,)  trunk mass [kg] and centre of mass c_T [m].
-inertia : (3, 3)  J about L5-S1, T. [kg m^2]
-gravity_S : (3,)  g in S. [m/s^2]
-a_ff, a_ff_half : (K + 1, m), (K, m)  feed-forward at step points and mid-steps.
-ext, ext_half : (K + 1, 3), (K, 3)  planned external moment, T. [N·m]
-l_d : (K + 1, m)  desired lengths at step points. [m]
-gain, rate_to_act : (B, m)  g and c.
-tap_offset, tap_weight : (3, B, m)  delay taps for theta = 0, 1/2, 1 (int64, float64).
-pulse : (B, K)  step averages of the perturbation times its magnitude. [N·m]
-direction : (B, 3)  unit direction of the perturbation.
-q, qd : (B, 3)  state, updated in place. [rad], [rad/s]
-buf : (B, N, m)  spindle rates at the last N step points, slot k % N.
-peak : (B, m)  running maximum of the feedback activation.
-out_q, out_qd, out_qdd, out_pert : (B, n, 3)  recorded samples (every ``stride`` steps).
-rec_r, rec_fb, rec_a, rec_active, rec_passive : (B, n or 0, m)  muscle records.
-rec_pull : (B, n or 0, 3)  sum of the muscle pulls on the trunk, T. [N]
-rec_load : (B, n or 0, 3)  reaction of the sacrum on the trunk, T,
-    ``m (Wdot x c + W x (W x c) - g_T) - pull`` (:func:`spinestab.mechanics.dynamics.joint_load`). [N]
+:class:`Constants`
+    the per-muscle table (:func:`muscle_table`), the Thelen curve parameters, the trunk's
+    mass, centre of mass and inertia, gravity, and the spindle law's exponent and
+    static-branch factor. The spindle constants are values of the record, not module
+    globals: numba freezes globals into the cached machine code and does not notice a
+    change in another file, so :mod:`spinestab.forward.reflex` stays their one definition.
+:class:`Inputs`
+    what the integrator reads by time index or run: feed-forward schedules, planned
+    external moment, desired lengths, gains, c, delay taps, perturbation pulses and
+    directions, and flags.
+:class:`State`
+    ``q``, ``qd``, the rate history ``buf`` and the running peak ``peak``, updated in place,
+    so that a run can be integrated in segments of steps ``[k0, k1)``; the segment that
+    ends at ``k1 = K`` also records the last sample.
+:class:`Outputs`
+    the recorded samples (every ``stride`` steps; the muscle records have ``n = 0`` samples
+    when not recorded).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 from numba import config, get_num_threads, njit, prange, set_num_threads
@@ -52,16 +59,18 @@ from numba import config, get_num_threads, njit, prange, set_num_threads
 #: Threads numba may use (``NUMBA_NUM_THREADS``, by default the number of cores).
 MAX_THREADS = config.NUMBA_NUM_THREADS
 __all__ = [
+    "MAX_MUSCLES",
     "MAX_THREADS",
+    "Constants",
+    "Inputs",
+    "Outputs",
+    "State",
     "get_num_threads",
     "integrate_parallel",
     "integrate_serial",
+    "muscle_table",
     "set_num_threads",
 ]
-
-#: Velocity exponent and static-branch factor of the spindle law (spinestab.forward.reflex).
-_EXPONENT = 0.3
-_STATIC = 0.1
 
 # exp(x) = 2^k e^r, k = round(x / ln 2), r = x - k ln 2 (Cody-Waite: ln 2 = hi + lo, hi with
 # trailing zero bits so that k hi is exact), |r| <= ln(2)/2.
@@ -240,58 +249,168 @@ def _uniform_taps(tap_offset, tap_weight, t, i, m):
     return True
 
 
+# --------------------------------------------------------------------------------------
+# The records the drivers take.
+# --------------------------------------------------------------------------------------
+
+
+class Constants(NamedTuple):
+    """State-independent constants of the model and of the spindle law."""
+
+    table: np.ndarray  # (10 * MAX_MUSCLES,)  per-muscle constants, from muscle_table
+    n_muscles: int  # m
+    curve: np.ndarray  # (7,)  gamma, k_PE, eps0, v_max, A_f, F_len, expm1(k_PE) (Thelen)
+    mass_com: np.ndarray  # (4,)  trunk mass [kg] and centre of mass c_T [m]
+    inertia: np.ndarray  # (3, 3)  J about L5-S1, T [kg m^2]
+    gravity_S: np.ndarray  # (3,)  g in S [m/s^2]
+    spindle_exponent: float  # velocity exponent of eq. 3 (0.3)
+    static_branch_factor: float  # factor of its static branch (0.1)
+
+
+class Inputs(NamedTuple):
+    """What the integrator reads by time index (step k) or by run (i)."""
+
+    h: float  # step [s]
+    stride: int  # steps per recorded sample
+    a_ff: np.ndarray  # (K + 1, m)  feed-forward at step points
+    a_ff_half: np.ndarray  # (K, m)  and at mid-steps
+    ext: np.ndarray  # (K + 1, 3)  planned external moment, T [N·m]
+    ext_half: np.ndarray  # (K, 3)
+    l_d: np.ndarray  # (K + 1, m)  desired lengths at step points [m]
+    gain: np.ndarray  # (B, m)  g
+    rate_to_act: np.ndarray  # (B, m)  c
+    tap_offset: np.ndarray  # (3, B, m) int64  delay taps for theta = 0, 1/2, 1
+    tap_weight: np.ndarray  # (3, B, m)
+    continuous: bool  # max(ldot^0.3, 0.1) in the dynamic branch
+    pulse: np.ndarray  # (B, K)  step averages of the perturbation times its magnitude [N·m]
+    direction: np.ndarray  # (B, 3)  unit direction of the perturbation
+    body_frame: bool  # direction in T (else in S)
+    record: bool  # record the muscle quantities
+
+
+class State(NamedTuple):
+    """The integration state, updated in place."""
+
+    q: np.ndarray  # (B, 3) [rad]
+    qd: np.ndarray  # (B, 3) [rad/s]
+    buf: np.ndarray  # (B, N, m)  spindle rates at the last N step points, slot k % N
+    peak: np.ndarray  # (B, m)  running maximum of the feedback activation
+
+
+class Outputs(NamedTuple):
+    """The recorded samples (n of them, or 0 for the muscle records when not recorded)."""
+
+    q: np.ndarray  # (B, n, 3)
+    qd: np.ndarray  # (B, n, 3)
+    qdd: np.ndarray  # (B, n, 3)
+    perturbation: np.ndarray  # (B, n, 3)  moment over the step from each sample, T [N·m]
+    spindle_rate: np.ndarray  # (B, n, m)
+    feedback_activation: np.ndarray  # (B, n, m)
+    activation: np.ndarray  # (B, n, m)
+    active_force: np.ndarray  # (B, n, m) [N]
+    passive_force: np.ndarray  # (B, n, m) [N]
+    pull_T: np.ndarray  # (B, n, 3)  sum of the muscle pulls on the trunk, T [N]
+    reaction_T: np.ndarray  # (B, n, 3)  reaction of the sacrum on the trunk, T [N]:
+    #     m (Wdot x c + W x (W x c) - g_T) - pull (spinestab.mechanics.dynamics.joint_load)
+
+
+def muscle_table(origin, insertion, f_max, l_opt, l_slack, v_max) -> np.ndarray:
+    """The per-muscle constants of :class:`Constants`: rows of stride MAX_MUSCLES.
+
+    origin (m, 3) O in S, insertion (m, 3) I in T [m]; f_max, l_opt, l_slack (m,) [N], [m],
+    [m]; v_max the maximum shortening velocity [optimal lengths / s].
+    """
+    m = l_opt.shape[0]
+    if m > _MP:
+        raise ValueError(f"{m} muscles: more than the compiled kernel's {_MP}")
+    P = np.zeros((_NP, _MP))
+    P[_I0 : _I2 + 1, :m] = insertion.T
+    P[_O0 : _O2 + 1, :m] = origin.T
+    P[_INV_L0, :m] = 1.0 / l_opt
+    P[_INV_VS, :m] = 1.0 / (v_max * l_opt)
+    P[_SLACK, :m] = l_slack
+    P[_FMAX, :m] = f_max
+    return P.reshape(-1)
+
+
+# --------------------------------------------------------------------------------------
+# One run, and the drivers.
+# --------------------------------------------------------------------------------------
+
+
+@njit(inline="always")
+def _to_T(R, v0, v1, v2):
+    """R^T v: T components of a vector given in S (R row-major, 9 values)."""
+    R00, R01, R02, R10, R11, R12, R20, R21, R22 = R
+    return (
+        R00 * v0 + R10 * v1 + R20 * v2,
+        R01 * v0 + R11 * v1 + R21 * v2,
+        R02 * v0 + R12 * v1 + R22 * v2,
+    )
+
+
+@njit(inline="always")
+def _body_rates(c1, c2, s1, s2, qd0, qd1, qd2):
+    """Body-frame angular velocity W = E(q) qdot."""
+    return -s2 * c1 * qd0 + c2 * qd1, s1 * qd0 + 1.0 * qd2, c1 * c2 * qd0 + s2 * qd1
+
+
 @njit(cache=True, error_model="numpy")
-def _run(
-    i,
-    k0,
-    k1,
-    h,
-    stride,
-    P,
-    m,
-    curve,
-    mass_com,
-    inertia,
-    gravity_S,
-    a_ff,
-    a_ff_half,
-    ext,
-    ext_half,
-    l_d,
-    gain,
-    rate_to_act,
-    tap_offset,
-    tap_weight,
-    continuous,
-    pulse,
-    direction,
-    body_frame,
-    q,
-    qd,
-    buf,
-    peak,
-    record,
-    out_q,
-    out_qd,
-    out_qdd,
-    out_pert,
-    rec_r,
-    rec_fb,
-    rec_a,
-    rec_active,
-    rec_passive,
-    rec_pull,
-    rec_load,
-):
+def _run(i, k0, k1, const, inp, state, out):
     """Steps k0 <= k < k1 of run i (and the last sample when k1 = K).
 
-    P: the per-muscle constants (rows _I0.._FMAX of stride _MP, see :func:`_table`).
     The four RK4 stages of a step are one loop (``st`` = 0..3 at theta = 0, 1/2, 1/2, 1);
-    the last sample is a step of stage 0 only.
+    the last sample is a step of stage 0 only. A stage takes the steps of the reference's
+    ``stage`` in its order, each a block headed by the reference function it mirrors:
+    geometry, spindle (step points only), feedback, forces, perturbation, acceleration,
+    record.
+
+    Why one function: written as helper functions, the steps cost about a fifth of the run
+    (2.9 instead of 2.4 ms per run on the 1-s Case 2 task, measured both ways). As separate
+    compiled functions LLVM does not inline them (five calls per stage, each passing some
+    twenty array structs, and the muscle loops can no longer rely on the scratch ``S``
+    being a fresh local array); inlined by numba (``inline="always"``), every array bound
+    to a helper's parameter takes a reference count per stage. The records are unpacked
+    here, once per call, for the same reason (an array taken from a record inside the loop
+    is counted too). Helpers on scalars (:func:`_to_T`, :func:`_body_rates`) cost nothing.
     """
+    P, m, curve, mass_com, inertia, gravity_S, exponent, static = const
+    (
+        h,
+        stride,
+        a_ff,
+        a_ff_half,
+        ext,
+        ext_half,
+        l_d,
+        gain,
+        rate_to_act,
+        tap_offset,
+        tap_weight,
+        continuous,
+        pulse,
+        direction,
+        body_frame,
+        record,
+    ) = inp
+    q, qd, buf, peak = state
+    (
+        out_q,
+        out_qd,
+        out_qdd,
+        out_pert,
+        rec_r,
+        rec_fb,
+        rec_a,
+        rec_active,
+        rec_passive,
+        rec_pull,
+        rec_load,
+    ) = out
     K = a_ff_half.shape[0]
     N = buf.shape[1]
     mass, cx, cy, cz = mass_com[0], mass_com[1], mass_com[2], mass_com[3]
+    gx, gy, gz = gravity_S[0], gravity_S[1], gravity_S[2]
     gamma, k_pe, eps0, a_f, f_len, pe_denom = (
         curve[0],
         curve[1],
@@ -305,7 +424,6 @@ def _run(
     fv_cf = fv_c * f_len
     inv_gamma = 1.0 / gamma
     inv_af = 1.0 / a_f
-    gx, gy, gz = gravity_S[0], gravity_S[1], gravity_S[2]
     E = np.empty((3, 3))
     rhs = np.empty(3)
     Wd = np.empty(3)
@@ -341,14 +459,14 @@ def _run(
                     y[st, a_] = y[0, a_] + c * (y[0, 3 + a_] if st == 1 else y[st - 1, 3 + a_])
                     y[st, 3 + a_] = y[0, 3 + a_] + c * ka[st - 1, a_]
             first = st == 0
-            rec_i = k // stride if first and k % stride == 0 else -1
-            do_rec = record and rec_i >= 0
             q0, q1, q2 = y[st, 0], y[st, 1], y[st, 2]
             qd0, qd1, qd2 = y[st, 3], y[st, 4], y[st, 5]
+
+            # -- geometry (engine._geometry): rotation, muscle lengths, lengthening
+            #    velocities and moment directions n_S = (p x O) / L.
             c0, c1, c2 = np.cos(q0), np.cos(q1), np.cos(q2)
             s0, s1, s2 = np.sin(q0), np.sin(q1), np.sin(q2)
-            # R = Rz(q0) Rx(q1) Ry(q2), as in spinestab.forward.engine._geometry.
-            R00 = c0 * c2 - s0 * s1 * s2
+            R00 = c0 * c2 - s0 * s1 * s2  # R = Rz(q0) Rx(q1) Ry(q2), written out
             R01 = -s0 * c1
             R02 = c0 * s2 + s0 * s1 * c2
             R10 = s0 * c2 + c0 * s1 * s2
@@ -357,15 +475,13 @@ def _run(
             R20 = -c1 * s2
             R21 = s1
             R22 = c1 * c2
+            R = (R00, R01, R02, R10, R11, R12, R20, R21, R22)
             w0 = c0 * qd1 - s0 * c1 * qd2  # spatial angular velocity
             w1 = s0 * qd1 + c0 * c1 * qd2
             w2 = qd0 + s1 * qd2
-            # Muscle geometry and the curve arguments (spinestab.forward.engine._geometry, _forces;
-            # divisions by constants as products with their reciprocals, a 1-ulp change).
             for j in range(m):
                 I0, I1, I2 = P[_I0 * _MP + j], P[_I1 * _MP + j], P[_I2 * _MP + j]
                 O0, O1, O2 = P[_O0 * _MP + j], P[_O1 * _MP + j], P[_O2 * _MP + j]
-                inv_l0 = P[_INV_L0 * _MP + j]
                 p0 = R00 * I0 + R01 * I1 + R02 * I2
                 p1 = R10 * I0 + R11 * I1 + R12 * I2
                 p2 = R20 * I0 + R21 * I1 + R22 * I2
@@ -375,27 +491,17 @@ def _run(
                 n0 = (p1 * O2 - p2 * O1) * inv_L
                 n1 = (p2 * O0 - p0 * O2) * inv_L
                 n2 = (p0 * O1 - p1 * O0) * inv_L
-                Ldot = -(n0 * w0 + n1 * w1 + n2 * w2)
-                x = Lj * inv_l0 - 1.0
-                v = Ldot * P[_INV_VS * _MP + j]
-                vs = min(max(v, -1.0), 0.0)
-                lengthening = v > 0.0  # one division for either branch
-                num = 1.0 + fv_cf * v if lengthening else 1.0 + vs
-                den = 1.0 + fv_c * v if lengthening else 1.0 - vs * inv_af
-                strain = (Lj - P[_SLACK * _MP + j]) * inv_l0
                 S[_NX * _MP + j], S[_NY * _MP + j], S[_NZ * _MP + j] = n0, n1, n2
                 S[_PX * _MP + j], S[_PY * _MP + j], S[_PZ * _MP + j] = p0, p1, p2
-                S[_L * _MP + j], S[_LD * _MP + j] = Lj, Ldot
-                S[_FV * _MP + j] = num / den
-                S[_FL * _MP + j] = -x * x * inv_gamma
-                S[_EP * _MP + j] = pe_scale * max(strain, 0.0)
-                S[_ON * _MP + j] = 1.0 if strain > 0.0 else 0.0
-            _exp(S[_FL * _MP : _FL * _MP + m], ibits)  # f_L
-            _exp(S[_EP * _MP : _EP * _MP + m], ibits)  # exp(k_PE eps / eps0)
-            if first:  # spindle rate, paper eq. 3
+                S[_L * _MP + j] = Lj
+                S[_LD * _MP + j] = -(n0 * w0 + n1 * w1 + n2 * w2)
+
+            # -- spindle (reflex.spindle_rate, paper eq. 3), at step points: the rate of
+            #    every muscle into the history slot of step k.
+            if first:
                 _pow(
                     S[_LD * _MP : _LD * _MP + m],
-                    _EXPONENT,
+                    exponent,
                     S[_POW * _MP : _POW * _MP + m],
                     ibits,
                     mbits,
@@ -404,10 +510,13 @@ def _run(
                     stretch = S[_L * _MP + j] - l_d[k, j]
                     Ldot = S[_LD * _MP + j]
                     f = S[_POW * _MP + j] if Ldot >= _TINY else 0.0  # below: < 1e-92
-                    f = max(f, _STATIC) if continuous else f
-                    f = f if Ldot > 0.0 else _STATIC
+                    f = max(f, static) if continuous else f
+                    f = f if Ldot > 0.0 else static
                     buf[i, now, j] = gain[i, j] * stretch * f if stretch > 0.0 else 0.0
-            if st != 2:  # delayed feedback (stage 2 = stage 1)
+
+            # -- feedback (the reference's tap readers): c r(t - tau) from the history and
+            #    the activation clip(a_ff + a_fb, 0, 1). Stage 2 is at the time of stage 1.
+            if st != 2:
                 if uniform[t]:  # one tap: rows of the history
                     slot = now + tap_offset[t, i, 0]  # (k + j) mod N, as 0 >= j > -N
                     slot = slot + N if slot < 0 else slot
@@ -430,7 +539,33 @@ def _run(
                         a_fb = rate_to_act[i, j] * delayed
                         S[_FB * _MP + j] = a_fb
                         S[_ACT * _MP + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
-            for j in range(m):  # tensions, paper eq. 2
+            if first:  # running peak of the feedback, as np.maximum: NaN propagates
+                for j in range(m):
+                    pk = peak[i, j]
+                    a_fb = S[_FB * _MP + j]
+                    peak[i, j] = pk if (pk >= a_fb or pk != pk) else a_fb
+
+            # -- forces (engine._forces, paper eq. 2): the curves of
+            #    spinestab.mechanics.muscle (divisions by constants as products with their
+            #    reciprocals, a 1-ulp change), their exponentials in two vector passes, and
+            #    the active, passive and total tensions.
+            for j in range(m):
+                inv_l0 = P[_INV_L0 * _MP + j]
+                Lj = S[_L * _MP + j]
+                x = Lj * inv_l0 - 1.0
+                v = S[_LD * _MP + j] * P[_INV_VS * _MP + j]
+                vs = min(max(v, -1.0), 0.0)
+                lengthening = v > 0.0  # one division for either branch
+                num = 1.0 + fv_cf * v if lengthening else 1.0 + vs
+                den = 1.0 + fv_c * v if lengthening else 1.0 - vs * inv_af
+                strain = (Lj - P[_SLACK * _MP + j]) * inv_l0
+                S[_FV * _MP + j] = num / den
+                S[_FL * _MP + j] = -x * x * inv_gamma
+                S[_EP * _MP + j] = pe_scale * max(strain, 0.0)
+                S[_ON * _MP + j] = 1.0 if strain > 0.0 else 0.0
+            _exp(S[_FL * _MP : _FL * _MP + m], ibits)  # f_L
+            _exp(S[_EP * _MP : _EP * _MP + m], ibits)  # exp(k_PE eps / eps0)
+            for j in range(m):
                 f_max = P[_FMAX * _MP + j]
                 fp = (S[_EP * _MP + j] - 1.0) / pe_denom
                 fp = fp if S[_ON * _MP + j] != 0.0 else 0.0
@@ -439,87 +574,79 @@ def _run(
                 S[_ACTIVE * _MP + j] = a_j
                 S[_PASSIVE * _MP + j] = p_j
                 S[_F * _MP + j] = a_j + p_j
-            tau0, tau1, tau2 = _moment(S, m)  # muscle moment, S
-            if first:
-                for j in range(m):  # as np.maximum: NaN propagates
-                    pk = peak[i, j]
-                    a_fb = S[_FB * _MP + j]
-                    peak[i, j] = pk if (pk >= a_fb or pk != pk) else a_fb
-            # Applied moment in T: muscles (R^T tau_S), planned external, perturbation.
+
+            # -- perturbation (the reference's pert_T): the moment over step k, T.
             pm0 = pm1 = pm2 = 0.0
             if k < K:
-                v0, v1, v2 = (
-                    pulse[i, k] * direction[i, 0],
-                    pulse[i, k] * direction[i, 1],
-                    pulse[i, k] * direction[i, 2],
-                )
-                if body_frame:
-                    pm0, pm1, pm2 = v0, v1, v2
-                else:
-                    pm0 = R00 * v0 + R10 * v1 + R20 * v2
-                    pm1 = R01 * v0 + R11 * v1 + R21 * v2
-                    pm2 = R02 * v0 + R12 * v1 + R22 * v2
-            mom0 = (R00 * tau0 + R10 * tau1 + R20 * tau2) + (ext_src[a_row, 0] + pm0)
-            mom1 = (R01 * tau0 + R11 * tau1 + R21 * tau2) + (ext_src[a_row, 1] + pm1)
-            mom2 = (R02 * tau0 + R12 * tau1 + R22 * tau2) + (ext_src[a_row, 2] + pm2)
-            # Euler's equation (spinestab.mechanics.dynamics.generalised_acceleration).
-            E00, E01 = -s2 * c1, c2  # E(q): W = E qdot
-            E10, E12 = s1, 1.0
-            E20, E21 = c1 * c2, s2
-            W0 = E00 * qd0 + E01 * qd1
-            W1 = E10 * qd0 + E12 * qd2
-            W2 = E20 * qd0 + E21 * qd1
+                v0 = pulse[i, k] * direction[i, 0]
+                v1 = pulse[i, k] * direction[i, 1]
+                v2 = pulse[i, k] * direction[i, 2]
+                pm0, pm1, pm2 = (v0, v1, v2) if body_frame else _to_T(R, v0, v1, v2)
+
+            # -- acceleration (engine._acceleration): the applied moment in T (muscles,
+            #    R^T tau_S; planned external; perturbation) and Euler's equation
+            #    (spinestab.mechanics.dynamics.generalised_acceleration).
+            tau0, tau1, tau2 = _moment(S, m)  # S
+            tau0, tau1, tau2 = _to_T(R, tau0, tau1, tau2)
+            mom0 = tau0 + (ext_src[a_row, 0] + pm0)
+            mom1 = tau1 + (ext_src[a_row, 1] + pm1)
+            mom2 = tau2 + (ext_src[a_row, 2] + pm2)
+            W0, W1, W2 = _body_rates(c1, c2, s1, s2, qd0, qd1, qd2)
             JW0 = W0 * inertia[0, 0] + W1 * inertia[0, 1] + W2 * inertia[0, 2]
             JW1 = W0 * inertia[1, 0] + W1 * inertia[1, 1] + W2 * inertia[1, 2]
             JW2 = W0 * inertia[2, 0] + W1 * inertia[2, 1] + W2 * inertia[2, 2]
-            g0 = R00 * gx + R10 * gy + R20 * gz
-            g1 = R01 * gx + R11 * gy + R21 * gz
-            g2 = R02 * gx + R12 * gy + R22 * gz
+            g0, g1, g2 = _to_T(R, gx, gy, gz)
             rhs[0] = mom0 + mass * (cy * g2 - cz * g1) - (W1 * JW2 - W2 * JW1)
             rhs[1] = mom1 + mass * (cz * g0 - cx * g2) - (W2 * JW0 - W0 * JW2)
             rhs[2] = mom2 + mass * (cx * g1 - cy * g0) - (W0 * JW1 - W1 * JW0)
             _solve3(inertia, rhs, Wd, M)
+            # qddot = E^-1 (Wdot - Edot qdot), E(q) the map W = E qdot.
             rhs[0] = Wd[0] - ((s2 * s1 * qd1 - c2 * c1 * qd2) * qd0 + (-s2 * qd2) * qd1)
             rhs[1] = Wd[1] - (c1 * qd1) * qd0
             rhs[2] = Wd[2] - ((-s1 * c2 * qd1 - c1 * s2 * qd2) * qd0 + (c2 * qd2) * qd1)
-            E[0, 0], E[0, 1], E[0, 2] = E00, E01, 0.0
-            E[1, 0], E[1, 1], E[1, 2] = E10, 0.0, E12
-            E[2, 0], E[2, 1], E[2, 2] = E20, E21, 0.0
+            E[0, 0], E[0, 1], E[0, 2] = -s2 * c1, c2, 0.0
+            E[1, 0], E[1, 1], E[1, 2] = s1, 0.0, 1.0
+            E[2, 0], E[2, 1], E[2, 2] = c1 * c2, s2, 0.0
             _solve3(E, rhs, acc, M)
             for a_ in range(3):
                 ka[st, a_] = acc[a_]
-            if rec_i >= 0:
-                out_q[i, rec_i, 0], out_q[i, rec_i, 1], out_q[i, rec_i, 2] = q0, q1, q2
-                out_qd[i, rec_i, 0], out_qd[i, rec_i, 1], out_qd[i, rec_i, 2] = qd0, qd1, qd2
-                for a_ in range(3):
-                    out_qdd[i, rec_i, a_] = acc[a_]
-                out_pert[i, rec_i, 0], out_pert[i, rec_i, 1], out_pert[i, rec_i, 2] = pm0, pm1, pm2
-            if do_rec:
-                pull0 = pull1 = pull2 = 0.0  # muscle pull, S
-                for j in range(m):
-                    rec_r[i, rec_i, j] = buf[i, now, j]
-                    rec_fb[i, rec_i, j] = S[_FB * _MP + j]
-                    rec_a[i, rec_i, j] = S[_ACT * _MP + j]
-                    rec_active[i, rec_i, j] = S[_ACTIVE * _MP + j]
-                    rec_passive[i, rec_i, j] = S[_PASSIVE * _MP + j]
-                    Lj, F = S[_L * _MP + j], S[_F * _MP + j]
-                    pull0 += (P[_O0 * _MP + j] - S[_PX * _MP + j]) / Lj * F
-                    pull1 += (P[_O1 * _MP + j] - S[_PY * _MP + j]) / Lj * F
-                    pull2 += (P[_O2 * _MP + j] - S[_PZ * _MP + j]) / Lj * F
-                u0 = R00 * pull0 + R10 * pull1 + R20 * pull2
-                u1 = R01 * pull0 + R11 * pull1 + R21 * pull2
-                u2 = R02 * pull0 + R12 * pull1 + R22 * pull2
-                rec_pull[i, rec_i, 0], rec_pull[i, rec_i, 1], rec_pull[i, rec_i, 2] = u0, u1, u2
-                # Joint reaction: a_c = Wdot x c + W x (W x c), body frame.
-                wc0 = W1 * cz - W2 * cy
-                wc1 = W2 * cx - W0 * cz
-                wc2 = W0 * cy - W1 * cx
-                ac0 = (Wd[1] * cz - Wd[2] * cy) + (W1 * wc2 - W2 * wc1)
-                ac1 = (Wd[2] * cx - Wd[0] * cz) + (W2 * wc0 - W0 * wc2)
-                ac2 = (Wd[0] * cy - Wd[1] * cx) + (W0 * wc1 - W1 * wc0)
-                rec_load[i, rec_i, 0] = mass * (ac0 - g0) - u0
-                rec_load[i, rec_i, 1] = mass * (ac1 - g1) - u1
-                rec_load[i, rec_i, 2] = mass * (ac2 - g2) - u2
+
+            # -- record: the sample's state, acceleration and perturbation and, when
+            #    recorded, the muscle quantities, the muscle pull on the trunk and the
+            #    reaction of the sacrum (spinestab.mechanics.dynamics.joint_load).
+            if not (first and k % stride == 0):
+                continue
+            r = k // stride
+            out_q[i, r, 0], out_q[i, r, 1], out_q[i, r, 2] = q0, q1, q2
+            out_qd[i, r, 0], out_qd[i, r, 1], out_qd[i, r, 2] = qd0, qd1, qd2
+            for a_ in range(3):
+                out_qdd[i, r, a_] = acc[a_]
+            out_pert[i, r, 0], out_pert[i, r, 1], out_pert[i, r, 2] = pm0, pm1, pm2
+            if not record:
+                continue
+            pull0 = pull1 = pull2 = 0.0  # muscle pull, S
+            for j in range(m):
+                rec_r[i, r, j] = buf[i, now, j]
+                rec_fb[i, r, j] = S[_FB * _MP + j]
+                rec_a[i, r, j] = S[_ACT * _MP + j]
+                rec_active[i, r, j] = S[_ACTIVE * _MP + j]
+                rec_passive[i, r, j] = S[_PASSIVE * _MP + j]
+                Lj, F = S[_L * _MP + j], S[_F * _MP + j]
+                pull0 += (P[_O0 * _MP + j] - S[_PX * _MP + j]) / Lj * F
+                pull1 += (P[_O1 * _MP + j] - S[_PY * _MP + j]) / Lj * F
+                pull2 += (P[_O2 * _MP + j] - S[_PZ * _MP + j]) / Lj * F
+            u0, u1, u2 = _to_T(R, pull0, pull1, pull2)
+            rec_pull[i, r, 0], rec_pull[i, r, 1], rec_pull[i, r, 2] = u0, u1, u2
+            # Joint reaction: a_c = Wdot x c + W x (W x c), body frame.
+            wc0 = W1 * cz - W2 * cy
+            wc1 = W2 * cx - W0 * cz
+            wc2 = W0 * cy - W1 * cx
+            ac0 = (Wd[1] * cz - Wd[2] * cy) + (W1 * wc2 - W2 * wc1)
+            ac1 = (Wd[2] * cx - Wd[0] * cz) + (W2 * wc0 - W0 * wc2)
+            ac2 = (Wd[0] * cy - Wd[1] * cx) + (W0 * wc1 - W1 * wc0)
+            rec_load[i, r, 0] = mass * (ac0 - g0) - u0
+            rec_load[i, r, 1] = mass * (ac1 - g1) - u1
+            rec_load[i, r, 2] = mass * (ac2 - g2) - u2
         if k < K:  # RK4 update
             for a_ in range(3):
                 dq = y[0, 3 + a_] + 2.0 * y[1, 3 + a_] + 2.0 * y[2, 3 + a_] + y[3, 3 + a_]
@@ -532,204 +659,14 @@ def _run(
 
 
 @njit(cache=True, error_model="numpy")
-def _table(origin, insertion, f_max, l_opt, l_slack, v_max):
-    """The per-muscle constants P of :func:`_run`: rows of stride _MP (m <= MAX_MUSCLES)."""
-    m = l_opt.shape[0]
-    if m > _MP:
-        raise ValueError("more muscles than the compiled kernel's MAX_MUSCLES")
-    P = np.zeros(_NP * _MP)
-    for j in range(m):
-        for a_ in range(3):
-            P[(_I0 + a_) * _MP + j] = insertion[j, a_]
-            P[(_O0 + a_) * _MP + j] = origin[j, a_]
-        P[_INV_L0 * _MP + j] = 1.0 / l_opt[j]
-        P[_INV_VS * _MP + j] = 1.0 / (v_max * l_opt[j])
-        P[_SLACK * _MP + j] = l_slack[j]
-        P[_FMAX * _MP + j] = f_max[j]
-    return P
-
-
-@njit(cache=True, error_model="numpy")
-def integrate_serial(
-    k0,
-    k1,
-    h,
-    stride,
-    origin,
-    insertion,
-    f_max,
-    l_opt,
-    l_slack,
-    curve,
-    mass_com,
-    inertia,
-    gravity_S,
-    a_ff,
-    a_ff_half,
-    ext,
-    ext_half,
-    l_d,
-    gain,
-    rate_to_act,
-    tap_offset,
-    tap_weight,
-    continuous,
-    pulse,
-    direction,
-    body_frame,
-    q,
-    qd,
-    buf,
-    peak,
-    record,
-    out_q,
-    out_qd,
-    out_qdd,
-    out_pert,
-    rec_r,
-    rec_fb,
-    rec_a,
-    rec_active,
-    rec_passive,
-    rec_pull,
-    rec_load,
-):
-    """Steps ``[k0, k1)`` of every run, one run after another (arguments: module docstring)."""
-    P = _table(origin, insertion, f_max, l_opt, l_slack, curve[3])  # shared by the runs
-    m = l_opt.shape[0]
-    for i in range(gain.shape[0]):
-        _run(
-            i,
-            k0,
-            k1,
-            h,
-            stride,
-            P,
-            m,
-            curve,
-            mass_com,
-            inertia,
-            gravity_S,
-            a_ff,
-            a_ff_half,
-            ext,
-            ext_half,
-            l_d,
-            gain,
-            rate_to_act,
-            tap_offset,
-            tap_weight,
-            continuous,
-            pulse,
-            direction,
-            body_frame,
-            q,
-            qd,
-            buf,
-            peak,
-            record,
-            out_q,
-            out_qd,
-            out_qdd,
-            out_pert,
-            rec_r,
-            rec_fb,
-            rec_a,
-            rec_active,
-            rec_passive,
-            rec_pull,
-            rec_load,
-        )
+def integrate_serial(k0, k1, const, inp, state, out):
+    """Steps ``[k0, k1)`` of every run, one run after another (records: module docstring)."""
+    for i in range(inp.gain.shape[0]):
+        _run(i, k0, k1, const, inp, state, out)
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def integrate_parallel(
-    k0,
-    k1,
-    h,
-    stride,
-    origin,
-    insertion,
-    f_max,
-    l_opt,
-    l_slack,
-    curve,
-    mass_com,
-    inertia,
-    gravity_S,
-    a_ff,
-    a_ff_half,
-    ext,
-    ext_half,
-    l_d,
-    gain,
-    rate_to_act,
-    tap_offset,
-    tap_weight,
-    continuous,
-    pulse,
-    direction,
-    body_frame,
-    q,
-    qd,
-    buf,
-    peak,
-    record,
-    out_q,
-    out_qd,
-    out_qdd,
-    out_pert,
-    rec_r,
-    rec_fb,
-    rec_a,
-    rec_active,
-    rec_passive,
-    rec_pull,
-    rec_load,
-):
+def integrate_parallel(k0, k1, const, inp, state, out):
     """:func:`integrate_serial` with the runs spread over numba's threads."""
-    P = _table(origin, insertion, f_max, l_opt, l_slack, curve[3])
-    m = l_opt.shape[0]
-    for i in prange(gain.shape[0]):
-        _run(
-            i,
-            k0,
-            k1,
-            h,
-            stride,
-            P,
-            m,
-            curve,
-            mass_com,
-            inertia,
-            gravity_S,
-            a_ff,
-            a_ff_half,
-            ext,
-            ext_half,
-            l_d,
-            gain,
-            rate_to_act,
-            tap_offset,
-            tap_weight,
-            continuous,
-            pulse,
-            direction,
-            body_frame,
-            q,
-            qd,
-            buf,
-            peak,
-            record,
-            out_q,
-            out_qd,
-            out_qdd,
-            out_pert,
-            rec_r,
-            rec_fb,
-            rec_a,
-            rec_active,
-            rec_passive,
-            rec_pull,
-            rec_load,
-        )
+    for i in prange(inp.gain.shape[0]):
+        _run(i, k0, k1, const, inp, state, out)

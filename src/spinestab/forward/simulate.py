@@ -4,7 +4,8 @@ The feedback process of the paper (§II.E, Fig. 1). From the feed-forward activa
 ``a_ff(t)`` of a static optimisation, integrate Euler's equation in the body frame
 
 .. math::
-    J \\dot W = -W \\times J W + \\tau_m(q, \\dot q, a) + \\tau_g(q) + \\tau_{ext}(t) + \\tau_p(t, q)
+    J \\dot W = -W \\times J W + \\tau_m(q, \\dot q, a) + \\tau_g(q)
+    + \\tau_{ext}(t) + \\tau_p(t, q)
 
 (paper eq. 1; :func:`spinestab.mechanics.dynamics.generalised_acceleration`) with the muscle moment
 from the *actual* lengths and velocities (paper eqs. 2 and 4), the total activation
@@ -16,7 +17,8 @@ does not know about.
 Discretisation
 --------------
 * Classical fourth-order Runge-Kutta with fixed step ``h = dt / substeps``, ``dt`` the
-  motion's sampling interval. The state starts on the desired one at the first sample.
+  motion's sampling interval (:class:`~spinestab.forward.engine.IntegratorOptions`). The
+  state starts on the desired one at the first sample.
 * Spindle rates are computed at the step points ``t_k`` from the state there and stored in a
   ring buffer. The delayed rate needed at a stage time ``t_k + theta h`` (theta = 0, 1/2, 1)
   is read from the buffer by linear interpolation between step points
@@ -24,9 +26,9 @@ Discretisation
   used at every step point is the stored rate ``tau`` earlier, bit for bit. Rates before
   the start are 0 (the trunk at rest on its desired posture). ``tau >= h`` is required.
 * Feed-forward activations and the planned external moment between motion samples: linear
-  interpolation (default) or zero-order hold (``interpolation="zoh"``). The desired
-  lengths ``l_d`` at sub-steps come from the desired posture interpolated by cubic Hermite
-  polynomials on (q, qdot).
+  interpolation (default) or zero-order hold (``IntegratorOptions(interpolation="zoh")``).
+  The desired lengths ``l_d`` at sub-steps come from the desired posture interpolated by
+  cubic Hermite polynomials on (q, qdot).
 * The perturbation is held constant over each step at its exact step average, so that its
   impulse is exact for any step (:func:`spinestab.forward.perturbation.step_average`).
 
@@ -36,7 +38,8 @@ trunk is unstable near upright (gravity beats the intrinsic muscle stiffness), s
 small errors grow: this is the drift the paper attributes to the ill-posed inverse-forward
 pipeline (its ref. [36]) and that the spindles correct. ``docs/feedback.md`` gives figures.
 
-Error measures (:class:`SimulationResult`): the position error ``e_q = q - q_d`` [rad] and
+Error measures (:meth:`SimulationResult.measures`, an
+:class:`~spinestab.forward.measures.ErrorMeasures`): the position error ``e_q = q - q_d`` [rad] and
 velocity error ``e_qd = qdot - qdot_d`` [rad/s] per coordinate; the *end* error is the
 Euclidean norm of the error vector at the last sample; the *mean* error is the mean over all
 samples of the movement of that norm (the mean absolute error, for a sagittal movement).
@@ -50,120 +53,36 @@ import numpy as np
 
 from spinestab.forward.engine import (
     ENGINES,
-    _Batch,
-    _engine,
-    _integrate,
-    _integrate_numba,
-    _plant,
-    _Schedule,
+    INTERPOLATIONS,
+    Batch,
+    IntegratorOptions,
+    Plant,
+    integrate,
+    resample,
+    resolve_engine,
+    schedule,
+    uniform_step,
 )
-from spinestab.forward.measures import error_measures, measures_in_degrees
+from spinestab.forward.measures import ErrorMeasures, error_measures
 from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import ReflexGains, no_reflex
 from spinestab.mechanics import dynamics
-from spinestab.mechanics.kinematics import muscle_geometry
 from spinestab.mechanics.model import Model
 from spinestab.optimize.static import StaticOptimizationResult
 
-__all__ = ["ENGINES", "INTERPOLATIONS", "SimulationResult", "simulate", "simulate_moment"]
-
-INTERPOLATIONS = ("linear", "zoh")
-
-# --------------------------------------------------------------------------------------
-# Schedules (inputs on the fine time grid) and the public entry points.
-# --------------------------------------------------------------------------------------
-
-
-def _uniform_step(time: np.ndarray) -> float:
-    if time.size < 2:
-        raise ValueError(f"the motion needs at least 2 samples, got {time.size}")
-    dt = np.diff(time)
-    if not np.allclose(dt, dt[0], rtol=1e-9, atol=1e-12):
-        k = int(np.argmax(np.abs(dt - dt[0])))
-        raise ValueError(
-            f"forward simulation needs uniformly sampled motion; interval {k} is "
-            f"{dt[k]!r} s, the first {dt[0]!r} s"
-        )
-    return float(dt[0])
-
-
-def _resample(samples: np.ndarray, substeps: int, interpolation: str):
-    """Values at the fine step points (K + 1) and mid-steps (K) from samples (n, ...)."""
-    n = samples.shape[0]
-    x_pts = np.arange((n - 1) * substeps + 1) / substeps  # sample units
-    x_mid = (np.arange((n - 1) * substeps) + 0.5) / substeps
-
-    def at(x):
-        i = np.minimum(np.floor(x + 1e-12).astype(int), n - 1)
-        if interpolation == "zoh":
-            return samples[i]
-        i = np.minimum(i, n - 2)
-        w = (x - i).reshape((-1,) + (1,) * (samples.ndim - 1))
-        return (1.0 - w) * samples[i] + w * samples[i + 1]
-
-    return at(x_pts), at(x_mid)
-
-
-def _hermite_positions(q, qd, dt: float, substeps: int) -> np.ndarray:
-    """Cubic Hermite interpolation of q on (q, qdot) samples at the fine step points (K+1, 3)."""
-    n = q.shape[0]
-    x = np.arange((n - 1) * substeps + 1) / substeps
-    i = np.minimum(np.floor(x + 1e-12).astype(int), n - 2)
-    u = (x - i)[:, None]
-    h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
-    h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
-    return h00 * q[i] + h10 * dt * qd[i] + h01 * q[i + 1] + h11 * dt * qd[i + 1]
-
-
-def _schedule(
-    model: Model, feedforward: StaticOptimizationResult, substeps: int, interpolation: str
-) -> _Schedule:
-    if not isinstance(feedforward, StaticOptimizationResult):
-        hint = (
-            " (for a stability-constrained result pass its .stable or .plain)"
-            if hasattr(feedforward, "stable")
-            else ""
-        )
-        raise TypeError(
-            f"feedforward must be a StaticOptimizationResult, got "
-            f"{type(feedforward).__name__}{hint}"
-        )
-    if feedforward.activation.shape[1] != model.n_muscles:
-        raise ValueError(
-            f"feedforward has {feedforward.activation.shape[1]} muscles, the model "
-            f"{model.n_muscles}"
-        )
-    if not (isinstance(substeps, (int, np.integer)) and substeps >= 1):
-        raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
-    if interpolation not in INTERPOLATIONS:
-        raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
-    motion = feedforward.motion
-    dt = _uniform_step(motion.time)
-    a_pts, a_mid = _resample(feedforward.activation, substeps, interpolation)
-    e_pts, e_mid = _resample(feedforward.frames.external_moment, substeps, interpolation)
-    if substeps == 1 and model is feedforward.model:
-        l_d = np.asarray(feedforward.frames.geometry.length)
-    else:
-        q_fine = _hermite_positions(motion.q, motion.qd, dt, substeps)
-        l_d = muscle_geometry(
-            model.muscles.origin_S, model.muscles.insertion_T, q_fine, second_derivatives=False
-        ).length
-    return _Schedule(
-        h=dt / substeps,
-        record_stride=substeps,
-        a_ff=a_pts,
-        a_ff_half=a_mid,
-        ext=e_pts,
-        ext_half=e_mid,
-        l_d=l_d,
-        q0=motion.q[0].copy(),
-        qd0=motion.qd[0].copy(),
-    )
+__all__ = [
+    "ENGINES",
+    "INTERPOLATIONS",
+    "IntegratorOptions",
+    "SimulationResult",
+    "simulate",
+    "simulate_moment",
+]
 
 
 def _single_batch(
     model: Model, reflex: ReflexGains | None, perturbation: Perturbation | None
-) -> _Batch:
+) -> Batch:
     reflex = no_reflex(model) if reflex is None else reflex
     if not isinstance(reflex, ReflexGains):
         raise TypeError(
@@ -175,7 +94,7 @@ def _single_batch(
     p = Perturbation(magnitude=0.0) if perturbation is None else perturbation
     if not isinstance(p, Perturbation):
         raise TypeError(f"perturbation must be a Perturbation, got {type(p).__name__}")
-    return _Batch(
+    return Batch(
         gain=reflex.gain[None],
         activation_per_rate=reflex.activation_per_rate[None],
         delay=reflex.delay[None],
@@ -235,36 +154,35 @@ class SimulationResult:
     perturbation_moment: np.ndarray
     joint_load: dynamics.JointLoad
 
-    def measures(self) -> dict[str, float]:
-        """:func:`error_measures` of this run, SI (rad, rad/s)."""
-        return {
-            k: float(v)
-            for k, v in error_measures(self.time, self.position_error, self.velocity_error).items()
-        }
+    def measures(self) -> ErrorMeasures:
+        """:func:`~spinestab.forward.measures.error_measures` of this run, SI (rad, rad/s),
+        as floats."""
+        return error_measures(self.time, self.position_error, self.velocity_error).item()
 
     def measures_deg(self) -> dict[str, float]:
-        """The same measures in degrees and degrees per second (for reports)."""
-        return measures_in_degrees(self.measures())
+        """The same measures in degrees and degrees per second, by their unit-suffixed names
+        (:meth:`~spinestab.forward.measures.ErrorMeasures.in_degrees`; for reports)."""
+        return self.measures().in_degrees()
 
     @property
     def end_position_error(self) -> float:
         """Norm of the position error at the last sample. [rad]"""
-        return self.measures()["end_position_error"]
+        return self.measures().end_position_error
 
     @property
     def end_velocity_error(self) -> float:
         """Norm of the velocity error at the last sample. [rad/s]"""
-        return self.measures()["end_velocity_error"]
+        return self.measures().end_velocity_error
 
     @property
     def mean_position_error(self) -> float:
         """Mean over the samples of the norm of the position error. [rad]"""
-        return self.measures()["mean_position_error"]
+        return self.measures().mean_position_error
 
     @property
     def mean_velocity_error(self) -> float:
         """Mean over the samples of the norm of the velocity error. [rad/s]"""
-        return self.measures()["mean_velocity_error"]
+        return self.measures().mean_velocity_error
 
 
 def _joint_load(model: Model, q, qd, qdd, rec: dict) -> dynamics.JointLoad:
@@ -284,8 +202,7 @@ def simulate(
     *,
     reflex: ReflexGains | None = None,
     perturbation: Perturbation | None = None,
-    substeps: int = 1,
-    interpolation: str = "linear",
+    options: IntegratorOptions | None = None,
     engine: str | None = None,
 ) -> SimulationResult:
     """Forward-simulate the feed-forward activations with delayed spindle feedback.
@@ -296,11 +213,12 @@ def simulate(
     feedforward : a :class:`~spinestab.optimize.static.StaticOptimizationResult` -- the
         plain result, or the ``.stable`` of a stability-constrained one; its motion (uniformly
         sampled) is the desired trajectory and sets the time grid.
-    reflex : per-muscle gains, c and delays (:func:`spinestab.forward.reflex.reflex_gains`); None for
-        open loop (g = 0).
+    reflex : per-muscle gains, c and delays (:func:`spinestab.forward.reflex.reflex_gains`);
+        None for open loop (g = 0).
     perturbation : external pulse (:class:`~spinestab.forward.perturbation.Perturbation`), or None.
-    substeps : RK4 steps per motion sample interval (h = dt / substeps).
-    interpolation : ``"linear"`` or ``"zoh"``, a_ff between motion samples.
+    options : :class:`~spinestab.forward.engine.IntegratorOptions` (RK4 substeps per motion
+        sample interval, interpolation of a_ff between samples); default: one step per
+        sample, linear.
     engine : ``"numba"`` (compiled kernel), ``"numpy"`` (the reference) or None: numba when
         it is installed, else numpy with a warning. Both give the same results to about
         1e-12 (relative); the compiled kernel is about 200 times faster.
@@ -309,11 +227,11 @@ def simulate(
     -------
     SimulationResult
     """
-    engine = _engine(engine)
-    sched = _schedule(model, feedforward, substeps, interpolation)
+    engine = resolve_engine(engine)
+    options = IntegratorOptions() if options is None else options
+    sched = schedule(model, feedforward, options)
     batch = _single_batch(model, reflex, perturbation)
-    integrate = _integrate_numba if engine == "numba" else _integrate
-    traj = integrate(_plant(model), sched, batch, record_muscles=True)
+    traj = integrate(Plant.from_model(model), sched, batch, engine=engine, record_muscles=True)
     motion = feedforward.motion
     rec = {k: v[0] for k, v in traj.muscles.items()}
     q, qd, qdd = traj.q[0], traj.qd[0], traj.qdd[0]
@@ -356,11 +274,11 @@ def simulate_moment(model: Model, motion, moment, *, substeps: int = 1):
     -------
     q, qd : ndarray, shape (n, 3)  at the motion's samples. [rad], [rad/s]
     """
-    dt = _uniform_step(motion.time)
+    dt = uniform_step(motion.time)
     moment = np.asarray(moment, dtype=float)
     if moment.shape != (motion.n_frames, 3):
         raise ValueError(f"moment must have shape ({motion.n_frames}, 3), got {moment.shape}")
-    m_pts, m_mid = _resample(moment, substeps, "linear")
+    m_pts, m_mid = resample(moment, substeps, "linear")
     h = dt / substeps
     body = model.body
 

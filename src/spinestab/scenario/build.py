@@ -10,8 +10,10 @@ import numpy as np
 
 from spinestab.conventions import CLINICAL_ANGLE_NAMES, MS_TO_S, to_clinical_deg
 from spinestab.errors import InputError
+from spinestab.forward.engine import IntegratorOptions
 from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import ReflexGains
+from spinestab.forward.sweep import SweepSpec
 from spinestab.io.muscle_table import load_model
 from spinestab.mechanics import kinematics
 from spinestab.mechanics.model import Model
@@ -86,19 +88,18 @@ class ForwardSetup:
     reflex : :class:`~spinestab.forward.reflex.ReflexGains` of the run, or None (``[reflex]``
         disabled: open loop).
     perturbation : :class:`~spinestab.forward.perturbation.Perturbation`, or None.
-    substeps, interpolation : integrator options of ``[simulation]``.
-    sweep : keyword arguments of :func:`spinestab.forward.sweep.sweep` (SI) when ``[sweep]`` has a
-        list, else None.
+    options : :class:`~spinestab.forward.engine.IntegratorOptions` of ``[simulation]``.
+    sweep : :class:`~spinestab.forward.sweep.SweepSpec` (SI) when ``[sweep]`` has a list,
+        else None.
     """
 
     reflex: ReflexGains | None
     perturbation: Perturbation | None
-    substeps: int
-    interpolation: str
-    sweep: dict | None
+    options: IntegratorOptions
+    sweep: SweepSpec | None
 
 
-def _sweep_kwargs(scenario: Scenario, model: Model) -> dict:
+def _sweep_spec(scenario: Scenario, model: Model) -> SweepSpec:
     sw, rx, pt = scenario.sweep, scenario.reflex, scenario.perturbation
     if sw.delay_ms is not None and rx.delay_overridden():
         raise InputError(
@@ -115,20 +116,18 @@ def _sweep_kwargs(scenario: Scenario, model: Model) -> dict:
         given = getattr(sw, key)
         return [v * scale for v in (given if given is not None else (single,))]
 
-    return {
-        "gain": values("gain", rx.gain if rx.enabled else 0.0),
-        "delay": values("delay_ms", rx.delay_ms, MS_TO_S),
-        "perturbation_magnitude": values(
+    return SweepSpec(
+        gain=values("gain", rx.gain if rx.enabled else 0.0),
+        delay=values("delay_ms", rx.delay_ms, MS_TO_S),
+        perturbation_magnitude=values(
             "perturbation_magnitude_Nm", pt.magnitude_Nm if pt.enabled else 0.0
         ),
-        "perturbation_onset": values("perturbation_onset_s", pt.onset_s),
-        "perturbation_duration": values("perturbation_duration_s", pt.duration_s),
-        "perturbation": pt.perturbation(),
-        "reflex": rx.gains(model, pattern=True),
-        "grid": sw.grid,
-        "substeps": scenario.simulation.substeps,
-        "interpolation": scenario.simulation.interpolation,
-    }
+        perturbation_onset=values("perturbation_onset_s", pt.onset_s),
+        perturbation_duration=values("perturbation_duration_s", pt.duration_s),
+        perturbation=pt.perturbation(),
+        reflex=rx.gains(model, pattern=True),
+        grid=sw.grid,
+    )
 
 
 def build_forward(scenario: Scenario, model: Model, motion: Motion) -> ForwardSetup | None:
@@ -144,8 +143,9 @@ def build_forward(scenario: Scenario, model: Model, motion: Motion) -> ForwardSe
     if not scenario.forward_enabled:
         return None
     rx = scenario.reflex
+    options = scenario.simulation.options()
     dt = float(motion.time[1] - motion.time[0]) if motion.n_frames > 1 else math.inf
-    step_ms = dt / scenario.simulation.substeps / MS_TO_S
+    step_ms = options.step(dt) / MS_TO_S
     gains = rx.gains(model)
     delays_ms = list(gains.delay / MS_TO_S) + list(scenario.sweep.delay_ms or ())
     if rx.enabled or scenario.sweep.active:
@@ -161,7 +161,6 @@ def build_forward(scenario: Scenario, model: Model, motion: Motion) -> ForwardSe
         perturbation=scenario.perturbation.perturbation()
         if scenario.perturbation.enabled
         else None,
-        substeps=scenario.simulation.substeps,
-        interpolation=scenario.simulation.interpolation,
-        sweep=_sweep_kwargs(scenario, model) if scenario.sweep.active else None,
+        options=options,
+        sweep=_sweep_spec(scenario, model) if scenario.sweep.active else None,
     )

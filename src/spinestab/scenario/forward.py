@@ -1,5 +1,5 @@
 """Scenario tables of the feedback process: reflex, perturbation, simulation and sweep,
-and :func:`build_forward`, which turns them into the arguments of
+which :func:`spinestab.scenario.build.build_forward` turns into the arguments of
 :func:`spinestab.forward.simulate.simulate` and :func:`spinestab.forward.sweep.sweep`."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from spinestab.conventions import MS_TO_S
 from spinestab.errors import InputError
 from spinestab.forward import perturbation as perturbation_mod
 from spinestab.forward import reflex as reflex_mod
-from spinestab.forward.simulate import INTERPOLATIONS
+from spinestab.forward.engine import INTERPOLATIONS, IntegratorOptions
 from spinestab.mechanics.model import Model
 from spinestab.scenario.keys import _NON_NEGATIVE, _POSITIVE, _items, _key, _Named, _Range
 from spinestab.scenario.sections import _clinical_to_axes
@@ -199,8 +199,8 @@ class PerturbationSection:
         return self
 
     def perturbation(self, *, magnitude: float | None = None) -> perturbation_mod.Perturbation:
-        """The SI :class:`~spinestab.forward.perturbation.Perturbation` (``magnitude`` [N·m] replaces
-        ``magnitude_Nm``)."""
+        """The SI :class:`~spinestab.forward.perturbation.Perturbation` (``magnitude`` [N·m]
+        replaces ``magnitude_Nm``)."""
         return perturbation_mod.Perturbation(
             magnitude=self.magnitude_Nm if magnitude is None else magnitude,
             direction=self.direction.axes(),
@@ -213,7 +213,8 @@ class PerturbationSection:
 
 @dataclass(frozen=True)
 class SimulationSection:
-    """``[simulation]``: the forward integrator (:func:`spinestab.forward.simulate.simulate`)."""
+    """``[simulation]``: the forward integrator
+    (:class:`~spinestab.forward.engine.IntegratorOptions`)."""
 
     substeps: int = _key(
         1, kind="int", unit="-", check=_Range(1.0), doc="RK4 steps per motion sample interval"
@@ -221,6 +222,10 @@ class SimulationSection:
     interpolation: str = _key(
         "linear", kind="str", choices=INTERPOLATIONS, doc="feed-forward activation between samples"
     )
+
+    def options(self) -> IntegratorOptions:
+        """The :class:`~spinestab.forward.engine.IntegratorOptions` of this table."""
+        return IntegratorOptions(substeps=self.substeps, interpolation=self.interpolation)
 
 
 @dataclass(frozen=True)

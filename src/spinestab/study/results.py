@@ -49,7 +49,7 @@ from spinestab.conventions import (
     moment_to_clinical,
     to_clinical_deg,
 )
-from spinestab.forward.measures import measures_in_degrees
+from spinestab.forward.measures import ErrorMeasures
 from spinestab.forward.simulate import SimulationResult
 from spinestab.forward.sweep import SweepResult
 from spinestab.io.bundled import bundled_path
@@ -509,9 +509,10 @@ class ForwardOutput:
         return all(bool(np.all(np.isfinite(x))) for x in trajectories)
 
 
-def measures_to_report(measures: dict) -> dict[str, float]:
-    """Error measures in degrees with unit-suffixed keys (:func:`spinestab.forward.measures.measures_in_degrees`)."""
-    return measures_in_degrees(measures)
+def measures_to_report(measures: ErrorMeasures) -> dict:
+    """Error measures in degrees with unit-suffixed keys
+    (:meth:`spinestab.forward.measures.ErrorMeasures.in_degrees`)."""
+    return measures.in_degrees()
 
 
 def _error_columns(time, position_error, velocity_error) -> dict[str, np.ndarray]:

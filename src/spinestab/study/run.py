@@ -1,5 +1,6 @@
 """Running one scenario: its feed-forward solution and, when it asks for them, its forward
-runs and parameter sweep (used by ``spinestab run`` and :func:`spinestab.study.reproduce.reproduce`)."""
+runs and parameter sweep (used by ``spinestab run`` and
+:func:`spinestab.study.reproduce.reproduce`)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import numpy as np
 
 from spinestab.forward.reflex import spindle_rate
 from spinestab.forward.simulate import simulate
-from spinestab.forward.sweep import SweepResult, sweep
+from spinestab.forward.sweep import SweepResult, SweepSpec, sweep
 from spinestab.mechanics.kinematics import muscle_geometry
 from spinestab.optimize.static import (
     StableOptimizationResult,
@@ -62,16 +63,17 @@ def same_feedforward(a: Scenario, b: Scenario) -> bool:
 
 
 def sweep_feedback(
-    model, feedforward: StaticOptimizationResult, res: SweepResult, kwargs: dict
+    model, feedforward: StaticOptimizationResult, res: SweepResult, spec: SweepSpec
 ) -> dict[str, np.ndarray]:
     """PCSA-weighted mean feedback activation per group and sweep row, (n_runs, n) each. [-]
 
     Recomputed from the sampled trajectories: ``c r(t - tau)`` with the spindle rate of the
     actual lengths and velocities at the samples (rates before the start are 0). This is
     the integrator's feedback at the samples when ``tau`` is a whole number of sample
-    intervals (linear interpolation between samples otherwise).
+    intervals (linear interpolation between samples otherwise). ``spec`` is the sweep's
+    :class:`~spinestab.forward.sweep.SweepSpec` (its base reflex pattern).
     """
-    base = kwargs["reflex"]
+    base = spec.base_reflex(model)
     m = model.muscles
     l_d = feedforward.frames.geometry.length
     dt = float(res.time[1] - res.time[0])
@@ -122,12 +124,7 @@ def run_scenario(
     if setup is None:
         return ScenarioRun(scenario, feedforward, None)
     model = main_solution(feedforward).model
-    kw = dict(
-        reflex=setup.reflex,
-        perturbation=setup.perturbation,
-        substeps=setup.substeps,
-        interpolation=setup.interpolation,
-    )
+    kw = dict(reflex=setup.reflex, perturbation=setup.perturbation, options=setup.options)
     main = main_solution(feedforward)
     run = simulate(model, main, **kw)
     plain = (
@@ -137,7 +134,14 @@ def run_scenario(
     )
     res = labels = feedback = None
     if setup.sweep is not None:
-        res = sweep(model, main, keep_trajectories=True, progress=progress, **setup.sweep)
+        res = sweep(
+            model,
+            main,
+            setup.sweep,
+            options=setup.options,
+            keep_trajectories=True,
+            progress=progress,
+        )
         labels = sweep_labels(res)
         feedback = sweep_feedback(model, main, res, setup.sweep)
     return ScenarioRun(
