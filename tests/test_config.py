@@ -16,6 +16,7 @@ import pytest
 
 from spinestab.conventions import GRAVITY, to_clinical_deg
 from spinestab.errors import InputError
+from spinestab.forward.engine import IntegratorOptions
 from spinestab.io.bundled import bundled_path
 from spinestab.io.muscle_table import BUNDLED_MODEL
 from spinestab.mechanics.stability import StiffnessModel
@@ -675,8 +676,8 @@ BAD_STABILITY = [
         "unknown stability key",
         "[stability]\nmargin = 1.0\n",
         r"\[stability\]: unknown key\(s\) 'margin'; allowed keys: enabled, preset, criterion, "
-        r"margin_Nm_per_rad, margin_per_s, damping_margin_Nms_per_rad, stiffness, q, "
-        r"geometric, velocity",
+        r"margin_Nm_per_rad, margin_per_s, damping_margin_Nms_per_rad, stiffness, q, geometric, "
+        r"velocity",
     ),
     (
         "analysis q with inherited curve stiffness",
@@ -754,7 +755,7 @@ def test_build_forward_converts_to_si(tmp_path):
     # clinical right bending is +X of the frame; -2 normalises to -1
     np.testing.assert_allclose(f.perturbation.direction, [-1.0, 0.0, 0.0])
     assert (f.perturbation.magnitude, f.perturbation.frame) == (10.0, "pelvis")
-    assert (f.substeps, f.interpolation, f.sweep) == (2, "zoh", None)
+    assert (f.options, f.sweep) == (IntegratorOptions(substeps=2, interpolation="zoh"), None)
 
 
 def test_flexion_direction_is_minus_z(tmp_path):
@@ -769,12 +770,12 @@ def test_sweep_keeps_the_ratio_of_gain_overrides(tmp_path):
         "groups = { IL = { gain = 400.0 } }\n[sweep]\ngain = [0, 100]\ndelay_ms = [20, 40]\n",
     )
     model, motion, _ = build(s)
-    kw = build_forward(s, model, motion).sweep
-    assert kw["gain"] == [0.0, 100.0] and kw["delay"] == pytest.approx([0.02, 0.04])
-    pattern = dict(zip(model.muscles.names, kw["reflex"].gain))
+    spec = build_forward(s, model, motion).sweep
+    assert spec.gain == (0.0, 100.0) and spec.delay == pytest.approx([0.02, 0.04])
+    pattern = dict(zip(model.muscles.names, spec.reflex.gain))
     assert pattern["IL_r"] == 2.0 and pattern["RA_r"] == 1.0
     # perturbation disabled: magnitude 0 unless swept
-    assert kw["perturbation_magnitude"] == [0.0] and kw["grid"] is True
+    assert spec.perturbation_magnitude == (0.0,) and spec.grid is True
 
 
 def test_feedback_tables_round_trip(tmp_path):
@@ -908,8 +909,7 @@ BAD_FEEDBACK = [
         "unknown sweep key",
         "[sweep]\ngains = [1]\n",
         r"\[sweep\]: unknown key\(s\) 'gains'; allowed keys: gain, delay_ms, "
-        r"perturbation_magnitude_Nm, "
-        r"perturbation_onset_s, perturbation_duration_s, grid$",
+        r"perturbation_magnitude_Nm, perturbation_onset_s, perturbation_duration_s, grid$",
     ),
 ]
 

@@ -11,6 +11,8 @@ The public API in a notebook::
 
 from spinestab.conventions import from_clinical_deg, moment_to_clinical, to_clinical_deg
 from spinestab.errors import InputError
+from spinestab.forward.engine import IntegratorOptions
+from spinestab.forward.measures import ErrorMeasures
 from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import ReflexGains, reflex_gains
 from spinestab.forward.simulate import SimulationResult, simulate
@@ -40,6 +42,8 @@ __all__ = [
     "Motion",
     "MuscleParameters",
     "MuscleSet",
+    "ErrorMeasures",
+    "IntegratorOptions",
     "Perturbation",
     "ReflexGains",
     "SimulationResult",
