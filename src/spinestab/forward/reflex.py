@@ -9,8 +9,8 @@ velocity [m/s] and ``l_d`` the *desired* (feed-forward) length at the same insta
 
 .. math::
     r = \\begin{cases}
-        g\\,(l - l_d)\\,\\dot l^{\\,0.3}  & l > l_d,\\ \\dot l > 0 \\quad\\text{(dynamic branch)}\\\\
-        0.1\\,g\\,(l - l_d)             & l \\ge l_d,\\ \\dot l \\le 0 \\quad\\text{(static branch)}\\\\
+        g\\,(l - l_d)\\,\\dot l^{\\,0.3} & l > l_d,\\ \\dot l > 0 \\quad\\text{(dynamic)}\\\\
+        0.1\\,g\\,(l - l_d)           & l \\ge l_d,\\ \\dot l \\le 0 \\quad\\text{(static)}\\\\
         0                             & l < l_d
     \\end{cases}
 

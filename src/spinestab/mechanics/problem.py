@@ -2,9 +2,9 @@
 
 :func:`evaluate_motion` computes once, for every frame of a
 :class:`~spinestab.mechanics.motion.Motion`, everything the static optimisation, the loads
-and the stability analysis need, and :func:`frame_problems` turns it into the equality constraint of the static optimisation
-(paper eq. 10): with muscle lengths and velocities fixed by the desired kinematics, the
-muscle moment is affine in the activations,
+and the stability analysis need, and :func:`frame_problems` turns it into the equality
+constraint of the static optimisation (paper eq. 10): with muscle lengths and velocities
+fixed by the desired kinematics, the muscle moment is affine in the activations,
 
 .. math::
     \\tau_m(a) = -B^T (\\partial L/\\partial q)^T F(a) = A_{eq}\\, a + \\tau_{passive},

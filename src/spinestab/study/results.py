@@ -112,8 +112,12 @@ def main_solution(result: RunResult) -> StaticOptimizationResult:
     return result.stable if isinstance(result, StableOptimizationResult) else result
 
 
+#: The stiffness model of the reported stability measures unless a scenario says otherwise.
+DEFAULT_STIFFNESS = StiffnessModel()
+
+
 def stability_analysis(
-    result: RunResult, stiffness: StiffnessModel = StiffnessModel()
+    result: RunResult, stiffness: StiffnessModel = DEFAULT_STIFFNESS
 ) -> StabilityAnalysis:
     """Linearise the run's solution (and, if constrained, the unconstrained one) at every
     frame with ``stiffness`` (default: curve stiffness with all terms)."""
