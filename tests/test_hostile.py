@@ -516,3 +516,24 @@ def test_of_two_concurrent_runs_into_one_folder_exactly_one_wins(tmp_path):
     winner = next(out for code, out, _ in results if code == 0)
     assert winner.startswith("wrote res")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.csv", "res", "s.toml"]
+
+
+def test_a_pulse_cut_by_the_end_of_the_motion_is_a_one_line_warning(tmp_path):
+    for rel, text in good(tmp_path).items():
+        (tmp_path / rel).write_text(text)
+    scenario = tmp_path / "s.toml"
+    scenario.write_text(
+        scenario.read_text() + "[perturbation]\nenabled = true\nonset_s = 0.95\nduration_s = 0.2\n"
+    )
+    done = subprocess.run(
+        [*spinestab_command(), "run", "s.toml", "--out", "res", "--no-figures"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.strip().splitlines() == [
+        "spinestab: warning: perturbation: the pulse from 0.95 s for 0.2 s ends after the "
+        "motion (1 s); only its first 0.05 s act"
+    ]

@@ -465,3 +465,22 @@ def test_each_kernel_has_one_signature_after_simulations_and_sweeps(trunk48, com
     after = kernel_signatures()
     assert after == compiled_kernels
     assert [len(s) for s in after.values()] == [1, 1]
+
+
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_open_loop_at_steps_longer_than_the_paper_delay(trunk48, engine):
+    # g = 0 has no delay to honour: a 50 ms step (20 Hz) must not trip the delay check,
+    # and the run is the same whatever the (irrelevant) delay of the zero-gain reflex.
+    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([20, 0, 0]), duration=1.0, rate_hz=20)
+    so = ss.static_optimization(trunk48, task)
+    pulse = Perturbation(magnitude=10.0, onset=0.3, duration=0.2)
+    open_loop = simulate(trunk48, so, perturbation=pulse, engine=engine)
+    zero_gain = simulate(
+        trunk48,
+        so,
+        perturbation=pulse,
+        engine=engine,
+        reflex=reflex_gains(trunk48, gain=0.0, delay=0.2),
+    )
+    assert np.all(np.isfinite(open_loop.q)) and np.all(open_loop.feedback_activation == 0.0)
+    np.testing.assert_array_equal(open_loop.q, zero_gain.q)

@@ -24,6 +24,7 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -36,7 +37,7 @@ from spinestab.conventions import (
     MOMENT_CLINICAL_NAMES,
     moment_to_clinical,
 )
-from spinestab.errors import InputError
+from spinestab.errors import InputError, SpinestabWarning
 from spinestab.io.folders import check_output
 from spinestab.io.muscle_table import load_model
 from spinestab.mechanics import kinematics
@@ -52,6 +53,9 @@ _PROG = "spinestab"
 _QSTUDY_BYTES = 5_000_000
 _REPRODUCE_BYTES = 40_000_000
 _CM_PER_M = 100.0  # display only: moment arms are printed in cm
+
+
+_python_showwarning = warnings.showwarning
 
 
 class _Terminated(BaseException):
@@ -74,6 +78,14 @@ class _Parser(argparse.ArgumentParser):
 
 def _error(message: str) -> None:
     print(f"{_PROG}: error: {' '.join(str(message).split())}", file=sys.stderr)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """spinestab's own warnings as one line; others in Python's format."""
+    if issubclass(category, SpinestabWarning):
+        print(f"{_PROG}: warning: {' '.join(str(message).split())}", file=sys.stderr)
+    else:
+        _python_showwarning(message, category, filename, lineno, file, line)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -452,6 +464,7 @@ def main(argv: list[str] | None = None) -> int:
     debug = getattr(args, "debug", False)
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
+    shown, warnings.showwarning = warnings.showwarning, _show_warning
     try:
         return _COMMANDS[args.command](args)
     except KeyboardInterrupt:
@@ -479,6 +492,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 1
     finally:
+        warnings.showwarning = shown
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
 

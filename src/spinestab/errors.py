@@ -15,3 +15,8 @@ class OutputError(InputError):
     """The output location cannot take the results: not writable, too little space, a
     write that failed, or another run that published the same folder first. Like bad
     input, the user can fix it; nothing half-written is left behind."""
+
+
+class SpinestabWarning(UserWarning):
+    """Something the user should know that does not stop the run (the command line prints
+    it as one line ``spinestab: warning: ...``)."""

@@ -389,7 +389,12 @@ def _step_inputs(sched: Schedule, batch: Batch):
     K = sched.a_ff_half.shape[0]
     B, m = batch.gain.shape
     n_rec = K // sched.record_stride + 1
-    taps = [delay_taps(batch.delay, h, th) for th in _THETAS]
+    # A muscle without feedback (g = 0) has no delay to honour: one step keeps its taps valid
+    # at any step size (its delayed rate is zero whatever the delay).
+    delay = np.where(
+        np.broadcast_to(batch.gain, (B, m)) == 0.0, np.maximum(batch.delay, h), batch.delay
+    )
+    taps = [delay_taps(delay, h, th) for th in _THETAS]
     N = int(np.max(-taps[0].offset)) + 2
     # Exact step averages of the perturbation pulses, (K, B), times the magnitude.
     t_grid = np.arange(K + 1) * h

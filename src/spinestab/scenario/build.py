@@ -4,12 +4,13 @@ moment and the inputs of the forward simulation."""
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
 from spinestab.conventions import CLINICAL_ANGLE_NAMES, MS_TO_S, to_clinical_deg
-from spinestab.errors import InputError
+from spinestab.errors import InputError, SpinestabWarning
 from spinestab.forward.engine import IntegratorOptions
 from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import ReflexGains
@@ -130,6 +131,40 @@ def _sweep_spec(scenario: Scenario, model: Model) -> SweepSpec:
     )
 
 
+def _check_timing(scenario: Scenario, motion: Motion, delays_ms: list[float]) -> None:
+    """Reject a reflex delay or a pulse onset that the motion never reaches (the run would
+    silently be open loop or unperturbed); warn when a pulse is cut by the end."""
+    start, end = float(motion.time[0]), float(motion.time[-1])
+    rx, pt, sw = scenario.reflex, scenario.perturbation, scenario.sweep
+    if rx.enabled or sw.active:
+        longest = max(delays_ms)
+        if longest * MS_TO_S >= end - start:
+            raise InputError(
+                f"reflex: a delay of {longest:g} ms is not shorter than the motion "
+                f"({end - start:g} s): the reflex would never act; shorten delay_ms or "
+                "lengthen the motion"
+            )
+    if not (pt.enabled or sw.perturbation_magnitude_Nm is not None):
+        return
+    onsets = sw.perturbation_onset_s or (pt.onset_s,)
+    durations = sw.perturbation_duration_s or (pt.duration_s,)
+    for onset in onsets:
+        if not start <= onset < end:
+            raise InputError(
+                f"perturbation: an onset of {onset:g} s is outside the motion "
+                f"[{start:g}, {end:g}) s: the pulse would never act"
+            )
+    cut = [(o, d) for o in onsets for d in durations if o + d > end]
+    if cut:
+        onset, duration = cut[0]
+        warnings.warn(
+            f"perturbation: the pulse from {onset:g} s for {duration:g} s ends after the "
+            f"motion ({end:g} s); only its first {end - onset:g} s act",
+            SpinestabWarning,
+            stacklevel=3,
+        )
+
+
 def build_forward(scenario: Scenario, model: Model, motion: Motion) -> ForwardSetup | None:
     """SI inputs of the forward simulation, or None when the scenario has none
     (:attr:`Scenario.forward_enabled`).
@@ -156,6 +191,7 @@ def build_forward(scenario: Scenario, model: Model, motion: Motion) -> ForwardSe
                 f"step ({step_ms:g} ms = 1 / motion.rate_hz / simulation.substeps); "
                 "raise simulation.substeps or motion.rate_hz"
             )
+    _check_timing(scenario, motion, delays_ms)
     return ForwardSetup(
         reflex=gains if rx.enabled else None,
         perturbation=scenario.perturbation.perturbation()
