@@ -537,3 +537,46 @@ def test_a_pulse_cut_by_the_end_of_the_motion_is_a_one_line_warning(tmp_path):
         "spinestab: warning: perturbation: the pulse from 0.95 s for 0.2 s ends after the "
         "motion (1 s); only its first 0.05 s act"
     ]
+
+
+@pytest.mark.slow
+def test_a_read_only_install_without_a_cache_folder_compiles_uncached(tmp_path):
+    import shutil
+
+    import spinestab
+
+    package = Path(spinestab.__file__).parent
+    with mounted(tmp_path / "install", "size=64m") as root:
+        shutil.copytree(package, root / "spinestab", ignore=shutil.ignore_patterns("__pycache__"))
+        for rel, text in good(tmp_path).items():
+            (tmp_path / rel).write_text(text)
+        scenario = tmp_path / "s.toml"
+        scenario.write_text(scenario.read_text() + "[reflex]\nenabled = true\ndelay_ms = 50.0\n")
+        (root / "home").mkdir()
+        remount = subprocess.run(["mount", "-o", "remount,ro", str(root)], capture_output=True)
+        if remount.returncode != 0:
+            pytest.skip("cannot remount read-only here")
+        env = {
+            k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "XDG_CACHE_HOME")
+        }
+        env.update(HOME=str(root / "home"), PYTHONPATH=str(root), PYTHONDONTWRITEBYTECODE="1")
+        command = [sys.executable, "-m", "spinestab.cli"]
+        version = subprocess.run(
+            [*command, "--version"], env=env, capture_output=True, text=True, timeout=120
+        )
+        assert version.returncode == 0 and version.stdout.startswith("spinestab "), version
+        run = subprocess.run(
+            [*command, "run", "s.toml", "--out", "res", "--no-figures"],
+            cwd=tmp_path,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert run.returncode == 0, run.stderr
+        assert run.stderr.strip().splitlines() == [
+            "spinestab: warning: no writable cache folder for the compiled kernels: they are "
+            "compiled in every process (about 10 s); set NUMBA_CACHE_DIR to a writable folder "
+            "to keep them"
+        ]
+        assert (tmp_path / "res" / "forward").is_dir()

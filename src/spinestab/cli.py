@@ -232,8 +232,15 @@ class ProgressBar:
         stream.flush()
 
 
-def _run(args) -> int:
+def _plot():
+    """The figure module, imported only when figures are drawn (matplotlib is heavy and
+    wants a writable configuration folder)."""
     from spinestab import plot
+
+    return plot
+
+
+def _run(args) -> int:
     from spinestab.study import reproduce, results
 
     started = _dt.datetime.now(_dt.UTC)
@@ -266,7 +273,7 @@ def _run(args) -> int:
         scenario,
         out,
         overwrite=args.overwrite,
-        figures=None if args.no_figures else plot.save_figures,
+        figures=None if args.no_figures else _plot().save_figures,
         forward=run.forward,
         started_utc=started,
     )
@@ -298,7 +305,6 @@ def _run(args) -> int:
 
 
 def _reproduce(args) -> int:
-    from spinestab import plot
     from spinestab.study import reproduce
 
     if args.rate_hz is not None and not (
@@ -311,9 +317,9 @@ def _reproduce(args) -> int:
         {}
         if args.no_figures
         else {
-            "run_figures": plot.save_figures,
-            "qstudy_figures": plot.save_qstudy_figures,
-            "forward_figures": plot.save_forward_figures,
+            "run_figures": _plot().save_figures,
+            "qstudy_figures": _plot().save_qstudy_figures,
+            "forward_figures": _plot().save_forward_figures,
         }
     )
     res = reproduce.reproduce(
@@ -336,7 +342,6 @@ def _reproduce(args) -> int:
 
 
 def _qstudy(args) -> int:
-    from spinestab import plot
     from spinestab.study import qstudy
 
     started = _dt.datetime.now(_dt.UTC)
@@ -355,7 +360,7 @@ def _qstudy(args) -> int:
         scenario,
         args.out,
         overwrite=args.overwrite,
-        figures=None if args.no_figures else plot.save_qstudy_figures,
+        figures=None if args.no_figures else _plot().save_qstudy_figures,
         started_utc=started,
     )
     print(

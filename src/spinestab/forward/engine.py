@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from spinestab.conventions import GRAVITY, GRAVITY_DIRECTION_S
+from spinestab.errors import SpinestabWarning
 from spinestab.forward.perturbation import step_average
 from spinestab.forward.reflex import (
     SPINDLE_EXPONENT,
@@ -621,6 +622,14 @@ def resolve_engine(engine: str | None) -> str:
             stacklevel=3,
         )
         return "numpy"
+    if _forward_kernels.CACHE_PROBLEM is not None:
+        # Shown once per process (the default filter): one line from the CLI.
+        warnings.warn(
+            "no writable cache folder for the compiled kernels: they are compiled in every "
+            "process (about 10 s); set NUMBA_CACHE_DIR to a writable folder to keep them",
+            SpinestabWarning,
+            stacklevel=1,  # one location: shown once whoever asks
+        )
     return "numba"
 
 

@@ -131,7 +131,7 @@ _NP = 10
 _NS = 18
 
 
-@njit(cache=True, error_model="numpy")
+@njit(error_model="numpy")
 def _exp(x, bits):
     """x = exp(x) in place (a 1-D view), within about 1 ulp of libm.
 
@@ -169,7 +169,7 @@ def _exp(x, bits):
         x[j] = x[j] * scale[j]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(error_model="numpy")
 def _pow(x, e, out, bits, mbits):
     """out = x ** e where x is at least the smallest normal double (else 1), as
     exp(e log x): a few ulp. x and out: 1-D views of one size.
@@ -202,7 +202,7 @@ def _pow(x, e, out, bits, mbits):
     _exp(out, bits)
 
 
-@njit(cache=True, error_model="numpy", fastmath={"reassoc", "nsz"})
+@njit(error_model="numpy", fastmath={"reassoc", "nsz"})
 def _moment(S, n):
     """sum_j n_j F_j, (3,): reassociation lets the compiler sum in vector lanes."""
     t0 = t1 = t2 = 0.0
@@ -214,7 +214,7 @@ def _moment(S, n):
     return t0, t1, t2
 
 
-@njit(cache=True, error_model="numpy")
+@njit(error_model="numpy")
 def _solve3(A, b, x, M):
     """x = A^-1 b for a 3x3 A by Gaussian elimination with partial pivoting (M: (3, 4) scratch)."""
     for i in range(3):
@@ -240,7 +240,7 @@ def _solve3(A, b, x, M):
         x[i] = s / M[i, i]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(error_model="numpy")
 def _uniform_taps(tap_offset, tap_weight, t, i, m):
     """True when every muscle of run i has the same tap at stage position t."""
     for j in range(1, m):
@@ -355,7 +355,7 @@ def _body_rates(c1, c2, s1, s2, qd0, qd1, qd2):
     return -s2 * c1 * qd0 + c2 * qd1, s1 * qd0 + 1.0 * qd2, c1 * c2 * qd0 + s2 * qd1
 
 
-@njit(cache=True, error_model="numpy")
+@njit(error_model="numpy")
 def _run(i, k0, k1, const, inp, state, out):
     """Steps k0 <= k < k1 of run i (and the last sample when k1 = K).
 
@@ -658,15 +658,45 @@ def _run(i, k0, k1, const, inp, state, out):
         qd[i, a_] = y[0, 3 + a_]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(error_model="numpy")
 def integrate_serial(k0, k1, const, inp, state, out):
     """Steps ``[k0, k1)`` of every run, one run after another (records: module docstring)."""
     for i in range(inp.gain.shape[0]):
         _run(i, k0, k1, const, inp, state, out)
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+@njit(parallel=True, error_model="numpy")
 def integrate_parallel(k0, k1, const, inp, state, out):
     """:func:`integrate_serial` with the runs spread over numba's threads."""
     for i in prange(inp.gain.shape[0]):
         _run(i, k0, k1, const, inp, state, out)
+
+
+def _enable_disk_cache() -> str | None:
+    """Cache the compiled kernels on disk (next to this file, in ``NUMBA_CACHE_DIR`` or in
+    the user's cache folder, whichever numba finds writable); None on success, else why not.
+
+    Decided here rather than by ``cache=True`` in the decorators, which raises at import when
+    no location is writable (a read-only install, a service account without a home): the
+    kernels are then compiled in every process instead, and :mod:`spinestab.forward.engine`
+    says so once when they are first used.
+    """
+    for kernel in (
+        _exp,
+        _pow,
+        _moment,
+        _solve3,
+        _uniform_taps,
+        _run,
+        integrate_serial,
+        integrate_parallel,
+    ):
+        try:
+            kernel.enable_caching()
+        except RuntimeError as exc:
+            return str(exc)
+    return None
+
+
+#: Why the compiled kernels are not cached on disk, or None when they are.
+CACHE_PROBLEM = _enable_disk_cache()
