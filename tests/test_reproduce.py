@@ -119,6 +119,22 @@ def test_report_puts_the_paper_next_to_ours(coarse):
 
 
 @needs_bundled
+@needs_bundled
+def test_every_markdown_table_row_has_its_headers_cells(coarse):
+    # An unescaped "|" in a cell (e.g. "peak |anterior shear|") would split it in two.
+    _, out = coarse
+    for name in ("report.md", "qstudy/table2.md"):
+        width = None
+        for line in (out / name).read_text(encoding="utf-8").splitlines():
+            if not line.startswith("|"):
+                width = None
+                continue
+            cells = len(re.split(r"(?<!\\)\|", line.strip())) - 2
+            width = cells if width is None else width
+            assert cells == width, (name, line)
+    assert "peak \\|anterior shear\\|" in (out / "report.md").read_text(encoding="utf-8")
+
+
 def test_a_failed_stage_exits_1_and_is_reported(tmp_path, capsys, monkeypatch):
     def broken(*args, **kwargs):
         raise FloatingPointError("overflow in the q study")

@@ -494,6 +494,11 @@ def _fmt(v) -> str:
     )
 
 
+def _cell(text) -> str:
+    """Text for a Markdown table cell: a literal ``|`` would end the cell."""
+    return str(text).replace("|", "\\|")
+
+
 def _table(quantities) -> list[str]:
     lines = [
         "| quantity | unit | paper | ours | ours − paper | note |",
@@ -503,8 +508,8 @@ def _table(quantities) -> list[str]:
         d = q.difference
         diff = "–" if d is None else (f"{d} cells" if isinstance(q.paper, str) else _fmt(d))
         lines.append(
-            f"| {q.description} (`{q.key}`) | {q.unit} | {_fmt(q.paper)} | {_fmt(q.ours)} "
-            f"| {diff} | {q.note} |"
+            f"| {_cell(q.description)} (`{q.key}`) | {_cell(q.unit)} | {_cell(_fmt(q.paper))} "
+            f"| {_cell(_fmt(q.ours))} | {_cell(diff)} | {_cell(q.note)} |"
         )
     return lines
 
