@@ -39,6 +39,11 @@ def test_every_frame_certified_and_constraint_met(bergmark10):
     assert np.abs(r.stable.muscle_moment - r.stable.frames.required_moment).max() < MOMENT_TOL
 
 
+def test_the_constrained_solution_reports_its_frames(bergmark10):
+    _, r = bergmark10
+    assert r.stable.report().startswith(f"all {r.status.size} frames optimal")
+
+
 def test_constraint_costs_activation_only_where_plain_solution_is_unstable(bergmark10):
     _, r = bergmark10
     plain_ok = r.plain_stability.energy_min_eigenvalue >= MARGIN
@@ -150,3 +155,5 @@ def test_curve_stiffness_cannot_stabilise_upright_and_says_so(coarse_task):
     assert r.best_margin[0] < 1.0
     assert not r.feasible
     assert "best reachable stiffness margin" in r.report()
+    # The constrained solution (an LMI result behind it) reports its frames as a plain one.
+    assert "frame 0 (t = 0 s): INFEASIBLE; missing moment: none" in r.stable.report()

@@ -21,7 +21,8 @@ from spinestab.mechanics import dynamics
 from spinestab.mechanics.model import Model
 from spinestab.mechanics.motion import Motion
 from spinestab.mechanics.problem import FrameProblems, MotionFrames, evaluate_motion, frame_problems
-from spinestab.mechanics.stability import StiffnessModel
+from spinestab.mechanics.stability import Linearization, StiffnessModel
+from spinestab.optimize.lmi import LMIQPResult
 from spinestab.optimize.qp import BoxQPResult, solve_box_qp
 from spinestab.status import STATUS_DTYPE, Status
 
@@ -35,7 +36,9 @@ class StaticOptimizationResult:
     model : the model used.
     frames : :class:`~spinestab.mechanics.problem.MotionFrames` (motion, geometry, muscle terms).
     problems : :class:`~spinestab.mechanics.problem.FrameProblems` (A_eq, b_eq).
-    solution : :class:`~spinestab.optimize.qp.BoxQPResult` (status, residuals, multipliers).
+    solution : :class:`~spinestab.optimize.qp.BoxQPResult` (status, residuals, multipliers); for
+        the constrained solution of :func:`stable_static_optimization`, the
+        :class:`~spinestab.optimize.lmi.LMIQPResult` of the LMI solver.
     activation : (n, m) [-]
     active_force, passive_force, force : (n, m) [N]
     joint_load : :class:`~spinestab.mechanics.dynamics.JointLoad` at L5-S1.
@@ -44,7 +47,7 @@ class StaticOptimizationResult:
     model: Model
     frames: MotionFrames
     problems: FrameProblems
-    solution: BoxQPResult
+    solution: BoxQPResult | LMIQPResult
     activation: np.ndarray
     active_force: np.ndarray
     passive_force: np.ndarray
@@ -77,16 +80,28 @@ class StaticOptimizationResult:
 
     def report(self, max_frames: int = 10) -> str:
         """Human-readable summary of failed frames (missing moment, saturated muscles)."""
+        sol = self.solution
+        if isinstance(sol, BoxQPResult):
+            residual, missing, saturated = sol.residual, sol.missing_moment, sol.saturated_upper
+        else:
+            # The LMI result behind a constrained solution has neither the missing moment nor
+            # the saturated muscles, and its residual is that of its own activations (before
+            # any eigenvalue refinement): all three from this result's activations.
+            p = self.problems
+            residual = np.einsum("nkm,nm->nk", p.A_eq, self.activation) - p.b_eq
+            unmet = (sol.status == Status.EQUALITY_INFEASIBLE)[:, None]
+            missing = np.where(unmet, -residual, 0.0)
+            saturated = self.activation >= 1.0
         bad = self.failed_frames()
         n = self.motion.n_frames
         if bad.size == 0:
-            worst = float(np.abs(self.solution.residual).max())
+            worst = float(np.abs(residual).max())
             return f"all {n} frames optimal; largest moment residual {worst:.3g} N·m"
         lines = [f"{bad.size} of {n} frames not solved to optimality:"]
         names = self.model.muscles.names
         for k in bad[:max_frames]:
-            status = Status(int(self.solution.status[k])).name
-            miss = self.solution.missing_moment[k] * MOMENT_CLINICAL_SIGN
+            status = Status(int(sol.status[k])).name
+            miss = missing[k] * MOMENT_CLINICAL_SIGN
             axes = (
                 ", ".join(
                     f"{name} {val:+.3g} N·m"
@@ -95,7 +110,7 @@ class StaticOptimizationResult:
                 )
                 or "none"
             )
-            sat = [names[i] for i in np.flatnonzero(self.solution.saturated_upper[k])]
+            sat = [names[i] for i in np.flatnonzero(saturated[k])]
             lines.append(
                 f"  frame {k} (t = {self.motion.time[k]:.4g} s): {status}; missing moment: "
                 f"{axes}; muscles at full activation: {', '.join(sat) or 'none'}"
@@ -238,8 +253,8 @@ class StableOptimizationResult:
     status: np.ndarray
     best_margin: np.ndarray
     coactivation: np.ndarray
-    plain_stability: object
-    stable_stability: object
+    plain_stability: Linearization
+    stable_stability: Linearization
 
     @property
     def meets_constraint(self) -> np.ndarray:
