@@ -33,7 +33,9 @@ constraint).
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Literal, TypeVar
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -46,6 +48,7 @@ from spinestab.conventions import (
     to_clinical_deg,
 )
 from spinestab.forward.simulate import SimulationResult
+from spinestab.forward.sweep import SweepResult
 from spinestab.mechanics.model import Model
 from spinestab.optimize.static import StableOptimizationResult, StaticOptimizationResult
 from spinestab.study.qstudy import QStudyResult
@@ -72,6 +75,9 @@ _LABELS = {
 _SIZE = (7.0, 6.0)  # inches; two stacked panels read well at this size
 _DPI = 120
 
+#: How panels share an axis (matplotlib's ``sharex``/``sharey`` of ``Figure.subplots``).
+_Share = bool | Literal["none", "all", "row", "col"]
+
 
 def _figure(n_rows: int) -> tuple[Figure, list]:
     fig = Figure(figsize=_SIZE, dpi=_DPI, layout="constrained")
@@ -84,7 +90,7 @@ def _figure(n_rows: int) -> tuple[Figure, list]:
 
 
 def _grid(
-    n_rows: int, n_cols: int, *, sharey: str | bool = "row", sharex: str | bool = True
+    n_rows: int, n_cols: int, *, sharey: _Share = "row", sharex: _Share = True
 ) -> tuple[Figure, np.ndarray]:
     """A figure of ``n_rows x n_cols`` panels sharing the time axis (``sharex = "col"``: per
     column); axes (n_rows, n_cols)."""
@@ -443,14 +449,14 @@ def table2_figure(study: QStudyResult) -> Figure:
 
 
 #: File stem -> figure function of a single solution, in the order they are written.
-FIGURES = {
+FIGURES: dict[str, Callable[[StaticOptimizationResult], Figure]] = {
     "kinematics": kinematics_figure,
     "activation": activation_figure,
     "force": force_figure,
     "joint_load": joint_load_figure,
 }
 #: The same for a stability-constrained result (both solutions in one figure).
-STABLE_FIGURES = {
+STABLE_FIGURES: dict[str, Callable[[StableOptimizationResult], Figure]] = {
     "activation": activation_comparison_figure,
     "force": force_comparison_figure,
     "joint_load": joint_load_comparison_figure,
@@ -461,6 +467,17 @@ STABLE_FIGURES = {
 def _save(fig: Figure, path: Path) -> Path:
     fig.savefig(path)
     return path
+
+
+_R = TypeVar("_R")
+
+
+def _save_each(
+    makers: Mapping[str, Callable[[_R], Figure]], result: _R, folder: Path
+) -> list[Path]:
+    """``folder/<name>.png`` of each figure ``make(result)`` of ``makers``, made and saved one
+    after another."""
+    return [_save(make(result), folder / f"{name}.png") for name, make in makers.items()]
 
 
 def save_figures(
@@ -481,10 +498,13 @@ def save_figures(
     folder.mkdir(parents=True, exist_ok=True)
     analysis = stability_analysis(result) if analysis is None else analysis
     if isinstance(result, StableOptimizationResult):
-        makers = {"kinematics": lambda r: kinematics_figure(r.stable), **STABLE_FIGURES}
+        stable_makers: dict[str, Callable[[StableOptimizationResult], Figure]] = {
+            "kinematics": lambda r: kinematics_figure(r.stable),
+            **STABLE_FIGURES,
+        }
+        paths = _save_each(stable_makers, result, folder)
     else:
-        makers = FIGURES
-    paths = [_save(make(result), folder / f"{name}.png") for name, make in makers.items()]
+        paths = _save_each(FIGURES, result, folder)
     paths.append(_save(stability_figure(analysis), folder / "stability.png"))
     return paths + (save_forward_figures(forward, folder) if forward is not None else [])
 
@@ -550,8 +570,8 @@ def forward_figure(sim: SimulationResult) -> Figure:
     return fig
 
 
-def _sweep_x(forward: ForwardOutput) -> tuple[np.ndarray, str]:
-    gain = forward.sweep.parameters["gain"]
+def _sweep_x(sweep: SweepResult) -> tuple[np.ndarray, str]:
+    gain = sweep.parameters["gain"]
     if np.unique(gain).size == len(gain):
         return gain, "spindle gain g"
     return np.arange(len(gain), dtype=float), "run (see sweep.csv)"
@@ -563,7 +583,9 @@ def fig5_figure(forward: ForwardOutput) -> Figure:
 
     (a, b) show the clinical component with the largest error, signed; (c, d) the norm of
     the error vector (mean over the samples, and at the last sample)."""
-    sw = forward.sweep
+    sw, labels = forward.sweep, forward.sweep_labels
+    if sw is None or labels is None or sw.q is None or sw.qd is None:
+        raise ValueError("fig5 needs a sweep with its labels and trajectories")
     fig, axes = _grid(2, 2, sharey=False, sharex="col")
     e_q = sw.q - forward.run.desired_q
     e_qd = sw.qd - forward.run.desired_qd
@@ -572,12 +594,12 @@ def fig5_figure(forward: ForwardOutput) -> Figure:
         axes[0, 0],
         axes[1, 0],
         sw.time,
-        [(lab, e_q[i], e_qd[i], "-") for i, lab in enumerate(forward.sweep_labels)],
+        [(lab, e_q[i], e_qd[i], "-") for i, lab in enumerate(labels)],
         component=k,
     )
     axes[0, 0].set_title("(a) position error", fontsize="medium")
     axes[1, 0].set_title("(b) velocity error", fontsize="medium")
-    x, xlabel = _sweep_x(forward)
+    x, xlabel = _sweep_x(sw)
     m = measures_to_report(sw.measures)
     for ax, what, unit, letter in (
         (axes[0, 1], "position", "deg", "c"),
@@ -596,12 +618,15 @@ def fig5_figure(forward: ForwardOutput) -> Figure:
 def fig6_figure(forward: ForwardOutput) -> Figure:
     """Paper Fig. 6: feedback activation of IL (a) and RA (b), PCSA-weighted group mean,
     for each sweep run [%]."""
+    sw, labels, feedback = forward.sweep, forward.sweep_labels, forward.sweep_feedback
+    if sw is None or labels is None or feedback is None:
+        raise ValueError("fig6 needs a sweep with its labels and feedback activation")
     fig, axes = _figure(2)
-    time = forward.sweep.time
+    time = sw.time
     for ax, g, letter in zip(axes, FIG6_GROUPS, "ab"):
-        values = forward.sweep_feedback.get(g)
+        values = feedback.get(g)
         if values is not None:
-            for i, lab in enumerate(forward.sweep_labels):
+            for i, lab in enumerate(labels):
                 ax.plot(time, 100.0 * values[i], label=lab)
             ax.legend(loc="best", fontsize="small", ncol=2)
         ax.set_ylabel("feedback activation [%]")
@@ -616,6 +641,8 @@ def fig7_figure(forward: ForwardOutput) -> Figure:
     """Paper Fig. 7: feedback activation with (a) and without (b) the stability
     constraint, per group [%], and the position (c) and velocity (d) errors of both."""
     run, plain = forward.run, forward.plain
+    if plain is None:
+        raise ValueError("fig7 needs the forward run without the constraint (a constrained run)")
     fig, axes = _grid(2, 2, sharey=False)
     _feedback_panel(
         axes[0, 0],

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
@@ -36,6 +37,8 @@ from spinestab.mechanics.model import Model
 from spinestab.mechanics.muscle import force_length, force_velocity, passive_force
 from spinestab.optimize.static import StaticOptimizationResult
 
+#: The compiled kernels' module, or None.
+_forward_kernels: ModuleType | None
 try:
     from spinestab.forward import kernels as _forward_kernels
 except ImportError:  # numba not installed: the numpy engine only
@@ -487,6 +490,7 @@ def _records(plant: Plant, sched: Schedule, batch: Batch, *, record_muscles: boo
     Outputs, every array C-contiguous and writable and every scalar a Python bool, int or
     float, so that every call has the kernels' one compiled signature."""
     fk = _forward_kernels
+    assert fk is not None  # the numba engine runs only when the kernels imported
     K, B, m, n_rec, taps, N, pulse = _step_inputs(sched, batch)
     model = plant.model
     p, body = model.params, model.body
@@ -566,6 +570,7 @@ def _integrate_numba(
     """:func:`_integrate_numpy` by the compiled kernels: the same arithmetic in another order
     (see :mod:`spinestab.forward.kernels`)."""
     fk = _forward_kernels
+    assert fk is not None  # the numba engine runs only when the kernels imported
     const, inputs, state, out = _records(plant, sched, batch, record_muscles=record_muscles)
     K = inputs.a_ff_half.shape[0]
     if threads > 1:
@@ -647,6 +652,7 @@ def integrate(
     kw = dict(record_muscles=record_muscles, progress=progress)
     if resolve_engine(engine) == "numba":
         fk = _forward_kernels
+        assert fk is not None  # resolve_engine chooses numba only when it imports
         if batch.gain.shape[1] <= fk.MAX_MUSCLES:
             return _integrate_numba(plant, schedule, batch, threads=threads, **kw)
         warnings.warn(

@@ -56,8 +56,10 @@ from typing import NamedTuple
 import numpy as np
 from numba import config, get_num_threads, njit, prange, set_num_threads
 
-#: Threads numba may use (``NUMBA_NUM_THREADS``, by default the number of cores).
-MAX_THREADS = config.NUMBA_NUM_THREADS
+#: Threads numba may use (``NUMBA_NUM_THREADS``, by default the number of cores). numba's
+#: config module puts its settings into its namespace at import time (``globals()[name]``),
+#: so they are not attributes a type checker can see; read the namespace.
+MAX_THREADS: int = vars(config)["NUMBA_NUM_THREADS"]
 __all__ = [
     "MAX_MUSCLES",
     "MAX_THREADS",

@@ -167,22 +167,22 @@ class SimulationResult:
     @property
     def end_position_error(self) -> float:
         """Norm of the position error at the last sample. [rad]"""
-        return self.measures().end_position_error
+        return float(self.measures().end_position_error)
 
     @property
     def end_velocity_error(self) -> float:
         """Norm of the velocity error at the last sample. [rad/s]"""
-        return self.measures().end_velocity_error
+        return float(self.measures().end_velocity_error)
 
     @property
     def mean_position_error(self) -> float:
         """Mean over the samples of the norm of the position error. [rad]"""
-        return self.measures().mean_position_error
+        return float(self.measures().mean_position_error)
 
     @property
     def mean_velocity_error(self) -> float:
         """Mean over the samples of the norm of the velocity error. [rad/s]"""
-        return self.measures().mean_velocity_error
+        return float(self.measures().mean_velocity_error)
 
 
 def _joint_load(model: Model, q, qd, qdd, rec: dict) -> dynamics.JointLoad:
@@ -233,6 +233,7 @@ def simulate(
     batch = _single_batch(model, reflex, perturbation)
     traj = integrate(Plant.from_model(model), sched, batch, engine=engine, record_muscles=True)
     motion = feedforward.motion
+    assert traj.muscles is not None  # integrate(record_muscles=True) records them
     rec = {k: v[0] for k, v in traj.muscles.items()}
     q, qd, qdd = traj.q[0], traj.qd[0], traj.qdd[0]
     force = rec["active_force"] + rec["passive_force"]

@@ -201,6 +201,7 @@ class PerturbationSection:
     def perturbation(self, *, magnitude: float | None = None) -> perturbation_mod.Perturbation:
         """The SI :class:`~spinestab.forward.perturbation.Perturbation` (``magnitude`` [N·m]
         replaces ``magnitude_Nm``)."""
+        assert self.direction is not None  # resolved by _finish
         return perturbation_mod.Perturbation(
             magnitude=self.magnitude_Nm if magnitude is None else magnitude,
             direction=self.direction.axes(),

@@ -335,9 +335,9 @@ def case2_quantities(run: ScenarioRun) -> list[Quantity]:
     over = table["overshoot_deg"][order] > OVERSHOOT_THRESHOLD_DEG
     first = int(np.argmax(over)) if over.any() else None
     last_ok = (
-        float(gains[order][first - 1])
-        if first not in (None, 0)
-        else (float(gains[order][-1]) if first is None else None)
+        float(gains[order][-1])
+        if first is None
+        else (float(gains[order][first - 1]) if first > 0 else None)
     )
     q.append(
         Quantity(

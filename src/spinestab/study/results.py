@@ -58,6 +58,8 @@ from spinestab.io.folders import atomic_directory, write_table
 from spinestab.io.muscle_table import BUNDLED_MODEL, write_muscle_table
 from spinestab.mechanics import stability
 from spinestab.mechanics.stability import Linearization, StiffnessModel
+from spinestab.optimize.lmi import LMIQPResult
+from spinestab.optimize.qp import BoxQPResult
 from spinestab.optimize.static import StableOptimizationResult, StaticOptimizationResult
 from spinestab.scenario.document import Scenario, scenario_to_toml
 from spinestab.status import Status
@@ -112,6 +114,21 @@ def main_solution(result: RunResult) -> StaticOptimizationResult:
     return result.stable if isinstance(result, StableOptimizationResult) else result
 
 
+def _qp_solution(result: StaticOptimizationResult) -> BoxQPResult:
+    """The QP solution of an unconstrained static optimisation (a plain run, or the ``plain``
+    of a constrained one)."""
+    sol = result.solution
+    assert isinstance(sol, BoxQPResult)  # only a constrained solution holds an LMI result
+    return sol
+
+
+def _lmi_solution(result: StableOptimizationResult) -> LMIQPResult:
+    """The LMI solver's result behind the constrained solution of a constrained run."""
+    sol = result.stable.solution
+    assert isinstance(sol, LMIQPResult)  # as stable_static_optimization assembles it
+    return sol
+
+
 #: The stiffness model of the reported stability measures unless a scenario says otherwise.
 DEFAULT_STIFFNESS = StiffnessModel()
 
@@ -122,6 +139,7 @@ def stability_analysis(
     """Linearise the run's solution (and, if constrained, the unconstrained one) at every
     frame with ``stiffness`` (default: curve stiffness with all terms)."""
     main = main_solution(result)
+    plain: Linearization | None
     if isinstance(result, StableOptimizationResult) and stiffness == result.constraint.stiffness:
         lin, plain = result.stable_stability, result.plain_stability
     else:
@@ -184,7 +202,7 @@ def _kinematics_columns(result: StaticOptimizationResult) -> dict[str, np.ndarra
 
 
 def _write_status(path: Path, result: StaticOptimizationResult) -> None:
-    sol, t = result.solution, result.motion.time
+    sol, t = _qp_solution(result), result.motion.time
     names = np.array(result.model.muscles.names)
     residual = _clinical_columns(sol.residual, "residual_", "_Nm")
     missing = _clinical_columns(sol.missing_moment, "missing_", "_Nm")
@@ -234,7 +252,7 @@ def _write_stable_status(path: Path, result: StableOptimizationResult) -> None:
     unmet = (result.status == Status.EQUALITY_INFEASIBLE)[:, None]
     residual = _clinical_columns(r, "residual_", "_Nm")
     missing = _clinical_columns(np.where(unmet, -r, 0.0), "missing_", "_Nm")
-    sol = stable.solution
+    sol = _lmi_solution(result)
     # The duality gap belongs to the LMI solution; frames refined by SLSQP (LOCAL) have none.
     lmi_point = np.isin(result.status, (Status.OPTIMAL, Status.FEASIBLE))
     gap = np.where(lmi_point, sol.duality_gap, np.nan)
@@ -309,7 +327,7 @@ def _stiffness_meta(stiffness: StiffnessModel) -> dict:
 
 
 def _stability_meta(result: StableOptimizationResult) -> dict:
-    c, sol = result.constraint, result.stable.solution
+    c, sol = result.constraint, _lmi_solution(result)
     gap = sol.duality_gap[np.isin(result.status, (Status.OPTIMAL, Status.FEASIBLE))]
     return {
         "criterion": c.criterion,
@@ -336,9 +354,12 @@ def _meta(
     started_utc: _dt.datetime,
     wall_time_s: float | None,
 ) -> dict:
-    constrained = isinstance(result, StableOptimizationResult)
-    plain = result.plain if constrained else result
-    sol = plain.solution
+    if isinstance(result, StableOptimizationResult):
+        constrained, plain = True, result.plain
+        stability_meta = {"stability": _stability_meta(result)}
+    else:
+        constrained, plain, stability_meta = False, result, {}
+    sol = _qp_solution(plain)
     model_file = scenario.model.file or bundled_path(BUNDLED_MODEL)
     return {
         "spinestab_version": __version__,
@@ -358,7 +379,7 @@ def _meta(
         "feasible": result.feasible,
         "constrained": constrained,
         "analysis_stiffness": _stiffness_meta(analysis.stiffness),
-        **({"stability": _stability_meta(result)} if constrained else {}),
+        **stability_meta,
         "solver": {
             "name": "spinestab.optimize.qp.solve_box_qp",
             "iterations_total": int(sol.iterations.sum()),
@@ -465,6 +486,9 @@ def write_run(
             tmp / "stability.csv", _stability_columns(t, analysis.solution, analysis.equivalent)
         )
         if isinstance(result, StableOptimizationResult):
+            # The analysis of a constrained result has the plain solution's measures too.
+            plain_lin, plain_equivalent = analysis.plain, analysis.plain_equivalent
+            assert plain_lin is not None and plain_equivalent is not None
             _write_stable_status(tmp / "status.csv", result)
             (tmp / "plain").mkdir()
             _write_solution(tmp / "plain", result.plain)
@@ -472,7 +496,7 @@ def write_run(
             _muscle_table(tmp / "coactivation.csv", t, names, result.coactivation, fmt=_EXACT)
             write_table(
                 tmp / "stability_plain.csv",
-                _stability_columns(t, analysis.plain, analysis.plain_equivalent),
+                _stability_columns(t, plain_lin, plain_equivalent),
             )
         else:
             _write_status(tmp / "status.csv", main)
@@ -524,7 +548,7 @@ class ForwardOutput:
     plain: SimulationResult | None = None
     sweep: SweepResult | None = None
     sweep_labels: tuple[str, ...] | None = None
-    sweep_feedback: dict | None = None
+    sweep_feedback: dict[str, np.ndarray] | None = None
 
     @property
     def finite(self) -> bool:
@@ -532,8 +556,9 @@ class ForwardOutput:
         trajectories = [self.run.q, self.run.qd]
         if self.plain is not None:
             trajectories += [self.plain.q, self.plain.qd]
-        if self.sweep is not None and self.sweep.q is not None:
-            trajectories += [self.sweep.q, self.sweep.qd]
+        sw = self.sweep
+        if sw is not None and sw.q is not None and sw.qd is not None:
+            trajectories += [sw.q, sw.qd]
         return all(bool(np.all(np.isfinite(x))) for x in trajectories)
 
 
@@ -643,8 +668,10 @@ def sweep_labels(sweep: SweepResult) -> tuple[str, ...]:
 
 def sweep_table(forward: ForwardOutput) -> dict[str, list]:
     """The sweep as columns with units in the names (``sweep/sweep.csv``)."""
-    sw = forward.sweep
-    cols: dict[str, list] = {"run": list(forward.sweep_labels)}
+    sw, labels = forward.sweep, forward.sweep_labels
+    if sw is None or labels is None:
+        raise ValueError("the forward output has no sweep")
+    cols: dict[str, list] = {"run": list(labels)}
     for key, (name, scale) in _SWEEP_COLUMNS.items():
         cols[name] = [float(v) * scale for v in sw.parameters[key]]
     for key, values in measures_to_report(sw.measures).items():
@@ -655,7 +682,12 @@ def sweep_table(forward: ForwardOutput) -> dict[str, list]:
 
 
 def _write_sweep(folder: Path, forward: ForwardOutput) -> None:
-    sw = forward.sweep
+    sw, labels, feedback = forward.sweep, forward.sweep_labels, forward.sweep_feedback
+    if sw is None or labels is None or feedback is None or sw.q is None or sw.qd is None:
+        raise ValueError(
+            "a sweep is written with its labels, feedback activation and trajectories "
+            "(as run_scenario gives them)"
+        )
     folder.mkdir(parents=True)
     cols = sweep_table(forward)
     _write_csv(
@@ -666,9 +698,9 @@ def _write_sweep(folder: Path, forward: ForwardOutput) -> None:
     (folder / "errors").mkdir()
     motion_q = forward.run.desired_q
     motion_qd = forward.run.desired_qd
-    for i, label in enumerate(forward.sweep_labels):
+    for i, label in enumerate(labels):
         data = _error_columns(sw.time, sw.q[i] - motion_q, sw.qd[i] - motion_qd)
-        data.update({f"feedback_activation_{g}": v[i] for g, v in forward.sweep_feedback.items()})
+        data.update({f"feedback_activation_{g}": v[i] for g, v in feedback.items()})
         write_table(folder / "errors" / f"{label}.csv", data)
 
 

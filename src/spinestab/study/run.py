@@ -76,11 +76,14 @@ def sweep_feedback(
     base = spec.base_reflex(model)
     m = model.muscles
     l_d = feedforward.frames.geometry.length
+    q, qd = res.q, res.qd
+    if q is None or qd is None:
+        raise ValueError("sweep_feedback needs the sweep's trajectories (keep_trajectories=True)")
     dt = float(res.time[1] - res.time[0])
     out = {g: np.zeros((len(res), res.time.size)) for g in model.group_names}
     for i in range(len(res)):
-        geom = muscle_geometry(m.origin_S, m.insertion_T, res.q[i], second_derivatives=False)
-        ldot = np.einsum("nmk,nk->nm", geom.moment_arm, res.qd[i])
+        geom = muscle_geometry(m.origin_S, m.insertion_T, q[i], second_derivatives=False)
+        ldot = np.einsum("nmk,nk->nm", geom.moment_arm, qd[i])
         r = spindle_rate(
             geom.length,
             ldot,
@@ -124,11 +127,13 @@ def run_scenario(
     if setup is None:
         return ScenarioRun(scenario, feedforward, None)
     model = main_solution(feedforward).model
-    kw = dict(reflex=setup.reflex, perturbation=setup.perturbation, options=setup.options)
     main = main_solution(feedforward)
-    run = simulate(model, main, **kw)
+    reflex, perturbation, options = setup.reflex, setup.perturbation, setup.options
+    run = simulate(model, main, reflex=reflex, perturbation=perturbation, options=options)
     plain = (
-        simulate(model, feedforward.plain, **kw)
+        simulate(
+            model, feedforward.plain, reflex=reflex, perturbation=perturbation, options=options
+        )
         if isinstance(feedforward, StableOptimizationResult)
         else None
     )
