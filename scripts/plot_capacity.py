@@ -40,7 +40,7 @@ def main(argv: list[str]) -> int:
     task = motion.point_to_point(
         [0, 0, 0], from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000
     )
-    need = problem.evaluate_motion(model, task, second_derivatives=False).required_moment
+    need = problem.evaluate_motion(model, task, second_derivatives=False).required_moment_T
     need_flexion = moment_to_clinical(need)[:, 2]
     task_deg = to_clinical_deg(task.q)[:, 0]
 

@@ -26,7 +26,7 @@ def arms():
     q = ss.from_clinical_deg(np.column_stack([FLEXION_DEG, zero, zero]))
     frames = ss.evaluate_motion(model, static_postures(q), second_derivatives=False)
     # Clinical moment arms: (lateral bend right, axial left, flexion) per unit tension.
-    return model, ss.moment_to_clinical(frames.moment_arm_body)
+    return model, ss.moment_to_clinical(frames.moment_arm_T)
 
 
 def _group_arm(model, arms, group, side, axis):

@@ -36,13 +36,13 @@ def case1():
 def test_feasible_at_every_frame(case1):
     _, so = case1
     assert np.all(so.status == Status.OPTIMAL), so.report()
-    assert np.abs(so.muscle_moment - so.frames.required_moment).max() < 1e-8
+    assert np.abs(so.muscle_moment - so.frames.required_moment_T).max() < 1e-8
 
 
 def test_net_moment_peaks_match_the_task(case1):
     _, so = case1
     t = so.motion.time
-    flexion = ss.moment_to_clinical(so.frames.required_moment)[:, 2]
+    flexion = ss.moment_to_clinical(so.frames.required_moment_T)[:, 2]
     assert flexion.max() == pytest.approx(27.0, abs=MOMENT_TOL_NM)
     assert t[flexion.argmax()] == pytest.approx(0.19, abs=TIME_TOL_S)
     assert -flexion.min() == pytest.approx(136.0, abs=MOMENT_TOL_NM)

@@ -432,7 +432,7 @@ def test_every_run_reports_stability_measures(tmp_path, capsys, scenario):
     data = np.loadtxt(out / "stability.csv", delimiter=",", skiprows=1)
     # the default analysis (curve stiffness, all terms) computed directly
     model, motion, ext = build(load_scenario(scenario))
-    so = spinestab.static_optimization(model, motion, external_moment=ext)
+    so = spinestab.static_optimization(model, motion, external_moment_T=ext)
     lin = spinestab.linearize(model, so.frames, so.activation)
     np.testing.assert_allclose(data[:, 1], lin.max_real, rtol=1e-8, atol=1e-12)
     np.testing.assert_allclose(data[:, 2], lin.energy_min_eigenvalue, rtol=1e-8, atol=1e-9)

@@ -275,14 +275,14 @@ def test_free_pendulum_conserves_energy(inertia):
 # ------------------------------------------------------------------ gyroscopic terms
 
 
-def euler_reference(body, R0, W0, t_eval, external_moment):
+def euler_reference(body, R0, W0, t_eval, external_moment_T):
     """Integrate R' = R [W]x, J W' = tau - W x J W with gravity m c x (R^T g_S) added."""
     J, Jinv = body.inertia_T, np.linalg.inv(body.inertia_T)
     g_S = GRAVITY * np.array([0.0, -1.0, 0.0])
 
     def rhs(t, y):
         R, W = y[:9].reshape(3, 3), y[9:]
-        tau = external_moment + body.mass * np.cross(body.com_T, R.T @ g_S)
+        tau = external_moment_T + body.mass * np.cross(body.com_T, R.T @ g_S)
         return np.concatenate([(R @ skew(W)).ravel(), Jinv @ (tau - np.cross(W, J @ W))])
 
     sol = solve_ivp(
@@ -298,10 +298,10 @@ def euler_reference(body, R0, W0, t_eval, external_moment):
     return sol.y[:9].T.reshape(-1, 3, 3), sol.y[9:].T
 
 
-def cardan_forward(body, q0, qd0, t_eval, external_moment):
+def cardan_forward(body, q0, qd0, t_eval, external_moment_T):
     def rhs(t, y):
         qdd = dynamics.generalised_acceleration(
-            body, y[None, :3], y[None, 3:], external_moment[None]
+            body, y[None, :3], y[None, 3:], external_moment_T[None]
         )[0]
         return np.concatenate([y[3:], qdd])
 

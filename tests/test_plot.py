@@ -28,7 +28,7 @@ ATOL_SHARE = 1e-9
 def result(tmp_path_factory):
     folder = tmp_path_factory.mktemp("plot")
     model, motion, ext = build(load_scenario(write_scenario(folder, SMALL_MOTION)))
-    return static_optimization(model, motion, external_moment=ext)
+    return static_optimization(model, motion, external_moment_T=ext)
 
 
 @pytest.mark.parametrize("make", list(plot.FIGURES.values()), ids=list(plot.FIGURES))
@@ -111,7 +111,7 @@ def stable(tmp_path_factory):
     constraint = StabilityConstraint(
         criterion="eigenvalue", margin=0.0, stiffness=StiffnessModel.paper("bergmark", 10.0)
     )
-    return stable_static_optimization(model, motion, constraint=constraint, external_moment=ext)
+    return stable_static_optimization(model, motion, constraint=constraint, external_moment_T=ext)
 
 
 @pytest.mark.parametrize("make", list(plot.STABLE_FIGURES.values()), ids=list(plot.STABLE_FIGURES))

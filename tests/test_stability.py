@@ -245,7 +245,7 @@ def test_q_form_stiffness_is_symmetric_once_the_net_moment_term_is_removed():
     lin = stability.linearize(model, frames, a, stiffness=stability.StiffnessModel(velocity=False))
     E = kinematics.angular_velocity_map(q[None])[0]
     dE = kinematics.angular_velocity_map_derivatives(q[None])[0]
-    tau = np.einsum("nm,nmk->nk", frames.muscle.force(a), frames.moment_arm_body)[0]
+    tau = np.einsum("nm,nmk->nk", frames.muscle.force(a), frames.moment_arm_T)[0]
     Kq = E.T @ lin.K[0]
     hessian_like = Kq - np.column_stack([dE[j].T @ tau for j in range(3)])
     # Material stiffness k R R^T is symmetric, F d2L/dq2 is symmetric: the rest is the tau term.

@@ -36,7 +36,7 @@ def test_every_frame_certified_and_constraint_met(bergmark10):
     assert np.all(sol.status == Status.OPTIMAL)
     assert np.all(r.stable_stability.energy_min_eigenvalue >= MARGIN - LMI_TOL)
     assert np.all(np.abs(sol.duality_gap) <= 1e-5 * np.maximum(1.0, sol.objective))
-    assert np.abs(r.stable.muscle_moment - r.stable.frames.required_moment).max() < MOMENT_TOL
+    assert np.abs(r.stable.muscle_moment - r.stable.frames.required_moment_T).max() < MOMENT_TOL
 
 
 def test_the_constrained_solution_reports_its_frames(bergmark10):

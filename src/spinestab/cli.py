@@ -354,7 +354,7 @@ def _qstudy(args) -> int:
     if any(not (np.isfinite(q) and q > 0) for q in q_values):
         raise InputError(f"--q: every Bergmark coefficient must be > 0, got {list(q_values)}")
     model, motion, external = build(scenario)
-    study = qstudy.qstudy(model, motion, q_values=q_values, external_moment=external)
+    study = qstudy.qstudy(model, motion, q_values=q_values, external_moment_T=external)
     qstudy.write_qstudy(
         study,
         scenario,

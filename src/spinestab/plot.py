@@ -130,7 +130,7 @@ def kinematics_figure(result: StaticOptimizationResult) -> Figure:
         ax.set_ylabel(label)
     axes[0].set_title("(a) desired position, velocity and acceleration")
     axes[0].legend(loc="best", fontsize="small")
-    moment = moment_to_clinical(result.frames.required_moment)
+    moment = moment_to_clinical(result.frames.required_moment_T)
     for k in _moving(moment):
         axes[3].plot(m.time, moment[:, k], label=_LABELS[MOMENT_CLINICAL_NAMES[k]])
     axes[3].axhline(0.0, color="k", lw=0.5)

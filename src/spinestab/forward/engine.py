@@ -149,8 +149,8 @@ class Schedule:
     record_stride: int
     a_ff: np.ndarray  # (K + 1, m) at step points
     a_ff_half: np.ndarray  # (K, m) at mid-steps
-    ext: np.ndarray  # (K + 1, 3) planned external moment, T [N·m]
-    ext_half: np.ndarray  # (K, 3)
+    ext_T: np.ndarray  # (K + 1, 3) planned external moment, T [N·m]
+    ext_half_T: np.ndarray  # (K, 3)
     l_d: np.ndarray  # (K + 1, m) desired lengths [m]
     q0: np.ndarray  # (3,)
     qd0: np.ndarray  # (3,)
@@ -259,7 +259,7 @@ def schedule(
     motion = feedforward.motion
     dt = uniform_step(motion.time)
     a_pts, a_mid = resample(feedforward.activation, substeps, interpolation)
-    e_pts, e_mid = resample(feedforward.frames.external_moment, substeps, interpolation)
+    e_pts, e_mid = resample(feedforward.frames.external_moment_T, substeps, interpolation)
     if substeps == 1 and model is feedforward.model:
         l_d = np.asarray(feedforward.frames.geometry.length)
     else:
@@ -272,8 +272,8 @@ def schedule(
         record_stride=substeps,
         a_ff=a_pts,
         a_ff_half=a_mid,
-        ext=e_pts,
-        ext_half=e_mid,
+        ext_T=e_pts,
+        ext_half_T=e_mid,
         l_d=l_d,
         q0=motion.q[0].copy(),
         qd0=motion.qd[0].copy(),
@@ -439,7 +439,7 @@ def _integrate_numpy(
         v = pulse[k][:, None] * batch.pert_direction
         return v if body_frame else np.einsum("bji,bj->bi", R, v)
 
-    def stage(k, theta_i, qs, qds, a_ff, ext, first=False):
+    def stage(k, theta_i, qs, qds, a_ff, ext_T, first=False):
         R, L, Ldot, n_S, p = _geometry(plant, qs, qds)
         if first:
             r = spindle_rate(L, Ldot, sched.l_d[k], batch.gain, continuous=batch.continuous)
@@ -448,7 +448,7 @@ def _integrate_numpy(
         a = np.clip(a_ff + a_fb, 0.0, 1.0)
         active, passive = _forces(plant, L, Ldot, a)
         pm = pert_T(k, R)
-        acc = _acceleration(plant, qs, qds, R, n_S, active + passive, ext + pm)
+        acc = _acceleration(plant, qs, qds, R, n_S, active + passive, ext_T + pm)
         if first:
             np.maximum(peak, a_fb, out=peak)
             if k % stride == 0:
@@ -467,20 +467,20 @@ def _integrate_numpy(
         return acc
 
     for k in range(K):
-        k1a = stage(k, 0, q, qd, sched.a_ff[k], sched.ext[k], first=True)
+        k1a = stage(k, 0, q, qd, sched.a_ff[k], sched.ext_T[k], first=True)
         k1v = qd
         q2, qd2 = q + 0.5 * h * k1v, qd + 0.5 * h * k1a
-        k2a = stage(k, 1, q2, qd2, sched.a_ff_half[k], sched.ext_half[k])
+        k2a = stage(k, 1, q2, qd2, sched.a_ff_half[k], sched.ext_half_T[k])
         q3, qd3 = q + 0.5 * h * qd2, qd + 0.5 * h * k2a
-        k3a = stage(k, 1, q3, qd3, sched.a_ff_half[k], sched.ext_half[k])
+        k3a = stage(k, 1, q3, qd3, sched.a_ff_half[k], sched.ext_half_T[k])
         q4, qd4 = q + h * qd3, qd + h * k3a
-        k4a = stage(k, 2, q4, qd4, sched.a_ff[k + 1], sched.ext[k + 1])
+        k4a = stage(k, 2, q4, qd4, sched.a_ff[k + 1], sched.ext_T[k + 1])
         q = q + (h / 6.0) * (k1v + 2.0 * qd2 + 2.0 * qd3 + qd4)
         qd = qd + (h / 6.0) * (k1a + 2.0 * k2a + 2.0 * k3a + k4a)
         if progress is not None:
             progress(k + 1, K)
     # The last sample: record the state and its accelerations (no step follows it).
-    stage(K, 0, q, qd, sched.a_ff[K], sched.ext[K], first=True)
+    stage(K, 0, q, qd, sched.a_ff[K], sched.ext_T[K], first=True)
     return Trajectories(
         q=out_q, qd=out_qd, qdd=out_qdd, pert_moment_T=out_pert, peak_feedback=peak, muscles=rec
     )
@@ -536,8 +536,8 @@ def _records(plant: Plant, sched: Schedule, batch: Batch, *, record_muscles: boo
         stride=int(sched.record_stride),
         a_ff=arr(sched.a_ff),
         a_ff_half=arr(sched.a_ff_half),
-        ext=arr(sched.ext),
-        ext_half=arr(sched.ext_half),
+        ext_T=arr(sched.ext_T),
+        ext_half_T=arr(sched.ext_half_T),
         l_d=arr(sched.l_d),
         gain=arr(np.broadcast_to(batch.gain, (B, m))),
         rate_to_act=arr(np.broadcast_to(batch.activation_per_rate, (B, m))),
@@ -693,8 +693,8 @@ def compile_kernels(model: Model) -> None:
         record_stride=1,
         a_ff=np.zeros((2, m)),
         a_ff_half=np.zeros((1, m)),
-        ext=np.zeros((2, 3)),
-        ext_half=np.zeros((1, 3)),
+        ext_T=np.zeros((2, 3)),
+        ext_half_T=np.zeros((1, 3)),
         l_d=np.zeros((2, m)),
         q0=zeros,
         qd0=zeros,

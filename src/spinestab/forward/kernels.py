@@ -276,8 +276,8 @@ class Inputs(NamedTuple):
     stride: int  # steps per recorded sample
     a_ff: np.ndarray  # (K + 1, m)  feed-forward at step points
     a_ff_half: np.ndarray  # (K, m)  and at mid-steps
-    ext: np.ndarray  # (K + 1, 3)  planned external moment, T [N·m]
-    ext_half: np.ndarray  # (K, 3)
+    ext_T: np.ndarray  # (K + 1, 3)  planned external moment, T [N·m]
+    ext_half_T: np.ndarray  # (K, 3)
     l_d: np.ndarray  # (K + 1, m)  desired lengths at step points [m]
     gain: np.ndarray  # (B, m)  g
     rate_to_act: np.ndarray  # (B, m)  c
@@ -382,8 +382,8 @@ def _run(i, k0, k1, const, inp, state, out):
         stride,
         a_ff,
         a_ff_half,
-        ext,
-        ext_half,
+        ext_T,
+        ext_half_T,
         l_d,
         gain,
         rate_to_act,
@@ -450,11 +450,11 @@ def _run(i, k0, k1, const, inp, state, out):
         n_stages = 4 if k < K else 1
         for st in range(n_stages):
             if st == 0:
-                t, a_src, a_row, ext_src = 0, a_ff, k, ext
+                t, a_src, a_row, ext_src = 0, a_ff, k, ext_T
             elif st == 3:
-                t, a_src, a_row, ext_src = 2, a_ff, k + 1, ext
+                t, a_src, a_row, ext_src = 2, a_ff, k + 1, ext_T
             else:
-                t, a_src, a_row, ext_src = 1, a_ff_half, k, ext_half
+                t, a_src, a_row, ext_src = 1, a_ff_half, k, ext_half_T
             if st > 0:  # RK4 stage state
                 c = h if st == 3 else hh
                 for a_ in range(3):

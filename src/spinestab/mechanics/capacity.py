@@ -53,7 +53,7 @@ def moment_capacity(model: Model, motion: Motion, direction_T) -> MomentCapacity
     e = np.asarray(direction_T, dtype=float)
     e = e / np.linalg.norm(e)
     frames = evaluate_motion(model, motion, second_derivatives=False)
-    arm = frames.moment_arm_body @ e  # (n, m)
+    arm = frames.moment_arm_T @ e  # (n, m)
     active = frames.muscle.active_per_activation * arm
     return MomentCapacity(
         active_max=np.clip(active, 0, None).sum(axis=1),

@@ -43,7 +43,7 @@ def body_acceleration(q, qd, qdd) -> np.ndarray:
     )
 
 
-def required_muscle_moment(body: TrunkBody, q, qd, qdd, external_moment=0.0) -> np.ndarray:
+def required_muscle_moment(body: TrunkBody, q, qd, qdd, external_moment_T=0.0) -> np.ndarray:
     """Inverse dynamics: the muscle moment that produces the motion, T components (n, 3). [N·m]
 
     ``tau_m = J Wdot + W x J W - tau_g - tau_ext`` (paper eq. 1 solved for N_input).
@@ -55,7 +55,7 @@ def required_muscle_moment(body: TrunkBody, q, qd, qdd, external_moment=0.0) -> 
         Wd @ J.T
         + np.cross(W, W @ J.T)
         - gravity_moment(body, q)
-        - np.broadcast_to(external_moment, W.shape)
+        - np.broadcast_to(external_moment_T, W.shape)
     )
 
 

@@ -34,34 +34,34 @@ class MotionFrames:
     motion : the desired kinematics.
     geometry : :class:`~spinestab.mechanics.kinematics.MuscleGeometry` at the desired postures.
     velocity : (n, m)  lengthening velocity dL/dt = (dL/dq) qdot. [m/s]
-    moment_arm_body : (n, m, 3)  body-frame moment per unit tension. [m]
+    moment_arm_T : (n, m, 3)  body-frame moment per unit tension. [m]
     muscle : :class:`~spinestab.mechanics.muscle.MuscleState` at the desired lengths/velocities.
-    required_moment : (n, 3)  muscle moment the motion needs, T components. [N·m]
-    external_moment : (n, 3)  external moment applied, T components. [N·m]
+    required_moment_T : (n, 3)  muscle moment the motion needs, T components. [N·m]
+    external_moment_T : (n, 3)  external moment applied, T components. [N·m]
     """
 
     motion: Motion
     geometry: kinematics.MuscleGeometry
     velocity: np.ndarray
-    moment_arm_body: np.ndarray
+    moment_arm_T: np.ndarray
     muscle: MuscleState
-    required_moment: np.ndarray
-    external_moment: np.ndarray
+    required_moment_T: np.ndarray
+    external_moment_T: np.ndarray
 
 
 def evaluate_motion(
-    model: Model, motion: Motion, *, external_moment=None, second_derivatives: bool = True
+    model: Model, motion: Motion, *, external_moment_T=None, second_derivatives: bool = True
 ) -> MotionFrames:
     """Geometry, muscle force terms and inverse dynamics along ``motion``.
 
-    ``external_moment`` [N·m], T components, broadcastable to (n, 3) (e.g. a load held in
+    ``external_moment_T`` [N·m], T components, broadcastable to (n, 3) (e.g. a load held in
     the hands); default none.
     """
     n = motion.n_frames
     ext = (
         np.zeros((n, 3))
-        if external_moment is None
-        else np.broadcast_to(np.asarray(external_moment, dtype=float), (n, 3)).copy()
+        if external_moment_T is None
+        else np.broadcast_to(np.asarray(external_moment_T, dtype=float), (n, 3)).copy()
     )
     geom = kinematics.muscle_geometry(
         model.muscles.origin_S,
@@ -83,10 +83,10 @@ def evaluate_motion(
         motion=motion,
         geometry=geom,
         velocity=velocity,
-        moment_arm_body=geom.moment_arm_T,
+        moment_arm_T=geom.moment_arm_T,
         muscle=state,
-        required_moment=required,
-        external_moment=ext,
+        required_moment_T=required,
+        external_moment_T=ext,
     )
 
 
@@ -109,17 +109,17 @@ class FrameProblems:
     ----------
     A_eq : (n, 3, m)  body-frame moment per unit activation. [N·m]
     b_eq : (n, 3)     required moment minus the passive muscle moment. [N·m]
-    passive_moment : (n, 3)  moment of the passive muscle forces. [N·m]
+    passive_moment_T : (n, 3)  moment of the passive muscle forces. [N·m]
     """
 
     A_eq: np.ndarray
     b_eq: np.ndarray
-    passive_moment: np.ndarray
+    passive_moment_T: np.ndarray
 
 
 def frame_problems(frames: MotionFrames) -> FrameProblems:
     """Build ``A_eq a = b_eq`` for every frame from :func:`evaluate_motion` output."""
-    r = frames.moment_arm_body
+    r = frames.moment_arm_T
     A = np.swapaxes(r * frames.muscle.active_per_activation[..., None], 1, 2)
     passive = np.einsum("nm,nmk->nk", frames.muscle.passive, r)
-    return FrameProblems(A_eq=A, b_eq=frames.required_moment - passive, passive_moment=passive)
+    return FrameProblems(A_eq=A, b_eq=frames.required_moment_T - passive, passive_moment_T=passive)

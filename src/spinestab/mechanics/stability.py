@@ -214,7 +214,7 @@ def energy_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) 
     if not stiffness.geometric:
         return EnergyTerms(H0=t.K0, H=t.K)
     dE = kinematics.angular_velocity_map_derivatives(frames.motion.q)  # (n, j, 3, 3)
-    r = frames.moment_arm_body  # (n, m, 3)
+    r = frames.moment_arm_T  # (n, m, 3)
     tau0 = np.einsum("nm,nmk->nk", frames.muscle.passive, r) + dynamics.gravity_moment(
         model.body, frames.motion.q
     )

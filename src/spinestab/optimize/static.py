@@ -72,7 +72,7 @@ class StaticOptimizationResult:
     @property
     def muscle_moment(self) -> np.ndarray:
         """Moment produced by the solution's muscle forces, T components (n, 3). [N·m]"""
-        return np.einsum("nm,nmk->nk", self.force, self.frames.moment_arm_body)
+        return np.einsum("nm,nmk->nk", self.force, self.frames.moment_arm_T)
 
     def failed_frames(self) -> np.ndarray:
         """Indices of the frames that are not ok (not OPTIMAL)."""
@@ -121,14 +121,14 @@ class StaticOptimizationResult:
 
 
 def static_optimization(
-    model: Model, motion: Motion, *, external_moment=None, strict: bool = False, tol: float = 1e-9
+    model: Model, motion: Motion, *, external_moment_T=None, strict: bool = False, tol: float = 1e-9
 ) -> StaticOptimizationResult:
     """Minimum sum-of-squared-activation muscle recruitment along ``motion``.
 
     Parameters
     ----------
     model, motion : the trunk model and the desired kinematics.
-    external_moment : broadcastable to (n, 3), optional
+    external_moment_T : broadcastable to (n, 3), optional
         External moment on the trunk, T components. [N·m]
     strict : bool
         Raise :class:`InfeasibleFramesError` if any frame is not optimal.
@@ -137,7 +137,7 @@ def static_optimization(
     """
     # First derivatives only: the stability analysis adds the second ones when it needs them.
     frames = evaluate_motion(
-        model, motion, external_moment=external_moment, second_derivatives=False
+        model, motion, external_moment_T=external_moment_T, second_derivatives=False
     )
     problems = frame_problems(frames)
     solution = solve_box_qp(problems.A_eq, problems.b_eq, lower=0.0, upper=1.0, tol=tol)
@@ -292,7 +292,7 @@ def stable_static_optimization(
     motion: Motion,
     *,
     constraint: StabilityConstraint = StabilityConstraint(),
-    external_moment=None,
+    external_moment_T=None,
     tol: float = 1e-7,
 ) -> StableOptimizationResult:
     """Minimum sum-of-squared-activation recruitment under a stability constraint.
@@ -310,7 +310,7 @@ def stable_static_optimization(
     from spinestab.mechanics import stability
     from spinestab.optimize.lmi import solve_lmi_qp
 
-    plain = static_optimization(model, motion, external_moment=external_moment)
+    plain = static_optimization(model, motion, external_moment_T=external_moment_T)
     frames, problems = plain.frames, plain.problems
     body_terms = stability.affine_terms(model, frames, constraint.stiffness)
     energy = stability.energy_terms(model, frames, constraint.stiffness)

@@ -211,7 +211,7 @@ def case1_quantities(
     )
     # Phases of the movement: acceleration while the muscles must flex the trunk, braking
     # once the required moment turns extensor (about 0.36 s), as in the paper's Fig. 2b.
-    flexor = moment_to_clinical(plain.frames.required_moment)[:, 2]
+    flexor = moment_to_clinical(plain.frames.required_moment_T)[:, 2]
     turn = np.flatnonzero((flexor[:-1] > 0) & (flexor[1:] <= 0))
     accel = np.arange(t.size) <= (turn[0] if turn.size else t.size // 2)
     c = plain.joint_load.compression

@@ -153,7 +153,7 @@ def qstudy(
     q_values=PAPER_Q,
     percents=PAPER_PERCENTS,
     coactivation_q=None,
-    external_moment=None,
+    external_moment_T=None,
 ) -> QStudyResult:
     """Recompute Table II and the Fig. 8 co-activation on ``motion``.
 
@@ -165,7 +165,7 @@ def qstudy(
     coactivation_q : Bergmark coefficients of the constrained solutions (default:
         ``q_values``); the constrained solve is the slow part, most of all for q values
         where some frames are infeasible.
-    external_moment : as in :func:`~spinestab.optimize.static.static_optimization`. [N·m]
+    external_moment_T : as in :func:`~spinestab.optimize.static.static_optimization`. [N·m]
     """
     q_values = tuple(float(q) for q in q_values)
     coactivation_q = q_values if coactivation_q is None else tuple(float(q) for q in coactivation_q)
@@ -175,7 +175,7 @@ def qstudy(
     percents = tuple(float(p) for p in percents)
     if any(not 0.0 <= p <= 100.0 for p in percents):
         raise ValueError(f"q study: percents must lie in [0, 100], got {percents}")
-    plain = static_optimization(model, motion, external_moment=external_moment)
+    plain = static_optimization(model, motion, external_moment_T=external_moment_T)
 
     def max_real(geometric):
         return np.array(
@@ -192,7 +192,7 @@ def qstudy(
 
     stable = tuple(
         stable_static_optimization(
-            model, motion, constraint=paper_constraint(q), external_moment=external_moment
+            model, motion, constraint=paper_constraint(q), external_moment_T=external_moment_T
         )
         for q in coactivation_q
     )

@@ -214,7 +214,7 @@ def _run_stages(tmp: Path, scenarios: dict, figures: dict, progress):
             try:
                 if folder == "qstudy":
                     model, motion, external = build(scenario)
-                    study = qstudy_mod.qstudy(model, motion, external_moment=external)
+                    study = qstudy_mod.qstudy(model, motion, external_moment_T=external)
                     qstudy_mod.write_qstudy(
                         study, scenario, tmp / folder, figures=drawing.defer(figures["qstudy"])
                     )

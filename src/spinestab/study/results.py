@@ -469,12 +469,12 @@ def write_run(
         write_table(tmp / "kinematics.csv", _kinematics_columns(main))
         write_table(
             tmp / "net_moment.csv",
-            {"time_s": t, **_clinical_columns(frames.required_moment, "moment_", "_Nm")},
+            {"time_s": t, **_clinical_columns(frames.required_moment_T, "moment_", "_Nm")},
         )
         _write_solution(tmp, main)
         _muscle_table(tmp / "muscle_length_m.csv", t, names, frames.geometry.length)
         _muscle_table(tmp / "muscle_velocity_m_per_s.csv", t, names, frames.velocity)
-        arms = moment_to_clinical(frames.moment_arm_body)  # (n, m, 3)
+        arms = moment_to_clinical(frames.moment_arm_T)  # (n, m, 3)
         for name in CLINICAL_ANGLE_NAMES:
             _muscle_table(
                 tmp / f"moment_arm_{name}_m.csv",

@@ -120,10 +120,13 @@ def run_scenario(
     if feedforward is None:
         if scenario.stability.enabled:
             feedforward = stable_static_optimization(
-                model, motion, constraint=scenario.stability.constraint(), external_moment=external
+                model,
+                motion,
+                constraint=scenario.stability.constraint(),
+                external_moment_T=external,
             )
         else:
-            feedforward = static_optimization(model, motion, external_moment=external)
+            feedforward = static_optimization(model, motion, external_moment_T=external)
     if setup is None:
         return ScenarioRun(scenario, feedforward, None)
     model = main_solution(feedforward).model
