@@ -226,8 +226,8 @@ def test_pelvis_frame_pulse_turns_in_the_body_frame(trunk48, engine):
     res = simulate(trunk48, so, perturbation=pert, engine=engine)
     k = int(np.flatnonzero(res.time >= 0.7)[0])
     expected = 10.0 * kinematics.rotation(res.q[k])[0].T @ np.array([1.0, 0, 0])
-    np.testing.assert_allclose(res.perturbation_moment[k], expected, atol=1e-9)
-    assert abs(res.perturbation_moment[k, 1]) > 5.0
+    np.testing.assert_allclose(res.perturbation_moment_T[k], expected, atol=1e-9)
+    assert abs(res.perturbation_moment_T[k, 1]) > 5.0
 
 
 def test_bad_input_is_rejected(trunk48, so_500):
@@ -314,7 +314,7 @@ _OUTPUTS = (
     "active_force",
     "passive_force",
     "force",
-    "perturbation_moment",
+    "perturbation_moment_T",
 )
 
 

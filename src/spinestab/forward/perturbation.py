@@ -29,7 +29,7 @@ SHAPES = ("rectangular", "half_sine")
 FRAMES = ("body", "pelvis")
 
 #: Body-frame unit direction of a flexion moment (-Z; see conventions).
-FLEXION_DIRECTION = np.array([0.0, 0.0, -1.0])
+FLEXION_DIRECTION_T = np.array([0.0, 0.0, -1.0])
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,8 @@ class Perturbation:
     Attributes
     ----------
     magnitude : float  peak moment, >= 0. [N·m]
-    direction : ndarray, shape (3,)  unit direction (X, Y, Z components); normalised here.
+    direction : ndarray, shape (3,)  unit direction (X, Y, Z components) in the frame named by
+        ``frame`` (hence no frame suffix in its name); normalised here.
     frame : ``"body"`` (components in T, the direction turns with the trunk) or
         ``"pelvis"`` (components in S, fixed in space, e.g. a load pulled in a fixed
         direction).
@@ -49,7 +50,7 @@ class Perturbation:
     """
 
     magnitude: float
-    direction: np.ndarray = field(default_factory=lambda: FLEXION_DIRECTION.copy())
+    direction: np.ndarray = field(default_factory=lambda: FLEXION_DIRECTION_T.copy())
     frame: str = "body"
     onset: float = 0.15
     duration: float = 0.07

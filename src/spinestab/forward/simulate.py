@@ -127,7 +127,7 @@ class SimulationResult:
     feedback_activation : (n, m)  c r(t - tau). [-]
     activation : (n, m)  clip(a_ff + a_fb, 0, 1). [-]
     active_force, passive_force, force : (n, m)  tensions. [N]
-    perturbation_moment : (n, 3)  perturbation applied over the step from each sample
+    perturbation_moment_T : (n, 3)  perturbation applied over the step from each sample
         (its step average), T components. [N·m]
     joint_load : :class:`~spinestab.mechanics.dynamics.JointLoad` at L5-S1 along the actual motion.
     """
@@ -151,7 +151,7 @@ class SimulationResult:
     active_force: np.ndarray
     passive_force: np.ndarray
     force: np.ndarray
-    perturbation_moment: np.ndarray
+    perturbation_moment_T: np.ndarray
     joint_load: dynamics.JointLoad
 
     def measures(self) -> ErrorMeasures:
@@ -257,7 +257,7 @@ def simulate(
         active_force=rec["active_force"],
         passive_force=rec["passive_force"],
         force=force,
-        perturbation_moment=traj.pert_moment_T[0],
+        perturbation_moment_T=traj.pert_moment_T[0],
         joint_load=_joint_load(model, q, qd, qdd, rec),
     )
 

@@ -628,7 +628,7 @@ def _write_forward(folder: Path, sim: SimulationResult, setup: dict) -> None:
     _write_joint_load(folder / "joint_load.csv", t, sim.joint_load)
     write_table(
         folder / "perturbation.csv",
-        {"time_s": t, **_clinical_columns(sim.perturbation_moment, "perturbation_", "_Nm")},
+        {"time_s": t, **_clinical_columns(sim.perturbation_moment_T, "perturbation_", "_Nm")},
     )
     summary = {**setup, "step_s": sim.step, **forward_summary(sim)}
     (folder / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
