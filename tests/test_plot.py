@@ -6,9 +6,11 @@ import sys
 
 import numpy as np
 import pytest
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from spinestab import plot
+from spinestab.conventions import to_clinical_deg
 from spinestab.mechanics.stability import StiffnessModel
 from spinestab.optimize.static import (
     StabilityConstraint,
@@ -231,7 +233,7 @@ def test_fig5_plots_the_sweep_errors_against_g(forward):
     )
     np.testing.assert_allclose(
         a.get_lines()[1].get_ydata(),
-        -np.degrees(forward.sweep.q[1][:, 0] - forward.run.desired_q[:, 0]),
+        to_clinical_deg(forward.sweep.q[1] - forward.run.desired_q)[:, 0],
     )
 
 
@@ -252,6 +254,45 @@ def test_fig7_compares_with_and_without_the_constraint(forward):
         100.0 * plot.group_activation(forward.run.model, forward.run.feedback_activation, "IL"),
     )
     assert [line.get_label() for line in c.get_lines()[:2]] == ["with constraint", "without"]
+
+
+def _legend_hides(ax) -> list[str]:
+    box = ax.get_legend().get_window_extent()
+    hidden = []
+    for line in ax.get_lines():
+        xy = ax.transData.transform(np.column_stack([line.get_xdata(), line.get_ydata()]))
+        if any(box.contains(x, y) for x, y in xy):
+            hidden.append(line.get_label())
+    return hidden
+
+
+def test_feedback_legends_never_hide_a_curve(trunk48):
+    # Curves everywhere in the panel (flat at the top and bottom, rising, falling): a legend
+    # placed "best" inside the data would cover one (it hid the LT peak of Fig. 7a).
+    t = np.linspace(0.0, 1.0, 201)
+    shapes = {
+        "LT": 0.10 + 0 * t,
+        "IL": 0 * t,
+        "LD": 0.10 * t,
+        "EO": 0.10 * (1 - t),
+        "RA": 0.05 + 0 * t,
+        "IO": 0.05 + 0.05 * np.sin(6 * t),
+    }
+    feedback = np.zeros((t.size, trunk48.n_muscles))
+    for g, y in shapes.items():
+        feedback[:, trunk48.group_mask(g)] = y[:, None]
+    fig = Figure(figsize=(6, 3.5))
+    ax = fig.add_subplot()
+    plot._feedback_panel(ax, trunk48, t, feedback, tuple(shapes), "feedback")
+    FigureCanvasAgg(fig).draw()
+    assert _legend_hides(ax) == []
+
+
+def test_fig7_legends_leave_the_curves_visible(forward):
+    fig = plot.fig7_figure(forward)
+    FigureCanvasAgg(fig).draw()
+    for ax in fig.axes[:2]:
+        assert _legend_hides(ax) == [], ax.get_title()
 
 
 def test_save_forward_figures(forward, tmp_path):

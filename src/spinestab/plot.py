@@ -541,7 +541,10 @@ def _feedback_panel(ax, model, time, feedback, groups, title, ls="-") -> None:
     ax.set_ylabel("feedback activation [%]")
     ax.set_title(title, fontsize="medium")
     if ax.get_lines():
-        ax.legend(loc="best", fontsize="small", ncol=3)
+        # Headroom above the curves for the legend, so it never hides a peak.
+        peak = max(float(np.nanmax(line.get_ydata(), initial=0.0)) for line in ax.get_lines())
+        ax.set_ylim(bottom=min(0.0, ax.get_ylim()[0]), top=1.45 * peak if peak > 0 else 1.0)
+        ax.legend(loc="upper left", fontsize="small", ncol=6, columnspacing=1.0)
 
 
 def forward_figure(sim: SimulationResult) -> Figure:
