@@ -717,3 +717,80 @@ def test_progress_bar_draws_on_change_and_ends_with_a_newline():
     assert text.count("\r") == 101  # 0 % ... 100 %, one redraw per percent
     assert text.endswith("[##########] 100 %\n")
     assert "[#####     ]  50 %" in text
+
+
+def test_a_long_phase_is_announced_in_one_line_and_a_short_one_not_at_all():
+    import io as _io
+    import time as _time
+
+    from spinestab.cli import PhaseReporter
+    from spinestab.progress import phase
+
+    buf = _io.StringIO()
+    report = PhaseReporter(buf, tty=False, after_s=0.2)
+    with phase(report, "quick") as step:
+        step(1, 1)
+    with phase(report, "writing"):
+        _time.sleep(0.5)
+    _time.sleep(0.3)  # a closed phase's timer never fires
+    assert buf.getvalue() == "  writing ...\n"
+
+
+def test_a_counted_phase_draws_a_bar_on_a_terminal():
+    import io as _io
+    import time as _time
+
+    from spinestab.cli import PhaseReporter
+    from spinestab.progress import phase
+
+    buf = _io.StringIO()
+    with phase(PhaseReporter(buf, tty=True, after_s=0.1), "sweep") as step:
+        for done in range(5):
+            step(done, 4)
+            _time.sleep(0.05)
+    assert buf.getvalue().endswith("  sweep [" + "#" * 30 + "] 100 %\n")
+    assert "sweep ..." not in buf.getvalue()  # the bar already says it
+
+
+def test_every_phase_of_a_run_is_reported(tmp_path, capsys, monkeypatch):
+    import spinestab.cli as cli_module
+
+    seen = []
+
+    class Recorder:
+        def __call__(self, name):
+            seen.append(name)
+
+            class _Phase:
+                def __call__(self, done, total):
+                    pass
+
+                def close(self):
+                    seen.append(f"/{name}")
+
+            return _Phase()
+
+    monkeypatch.setattr(cli_module, "PhaseReporter", lambda: Recorder())
+    body = SMALL_MOTION + (
+        "[reflex]\nenabled = true\ndelay_ms = 100.0\n[sweep]\ngain = [0.0, 100.0]\n"
+    )
+    code, _, err = _run(capsys, "run", write_scenario(tmp_path, body), "--out", tmp_path / "o")
+    assert code == 0, err
+    assert seen == [
+        "static optimisation",
+        "/static optimisation",
+        "compiling the forward kernels (once after installation)",
+        "/compiling the forward kernels (once after installation)",
+        "forward run",
+        "/forward run",
+        "sweep",
+        "/sweep",
+        "sweep feedback",
+        "/sweep feedback",
+        "stability analysis",
+        "/stability analysis",
+        "writing",
+        "figures",
+        "/figures",
+        "/writing",
+    ]

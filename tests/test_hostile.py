@@ -379,6 +379,11 @@ def test_a_users_backup_name_next_to_the_output_survives(tmp_path, capsys, monke
 # ------------------------------------------------------------------ signals, real processes
 
 
+def messages(stderr: str) -> list[str]:
+    """The error and warning lines of stderr, without the progress lines ("  <phase> ...")."""
+    return [line for line in stderr.splitlines() if line.strip() and not line.startswith("  ")]
+
+
 def spinestab_command() -> list[str]:
     exe = Path(sys.executable).with_name("spinestab")
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab.cli"]
@@ -529,7 +534,7 @@ def test_of_two_concurrent_runs_into_one_folder_exactly_one_wins(tmp_path):
     codes = sorted(code for code, _, _ in results)
     assert codes == [0, 2], results
     loser = next(err for code, _, err in results if code == 2)
-    lines = loser.strip().splitlines()
+    lines = messages(loser)
     assert len(lines) == 1 and ("another run" in lines[0] or "already exists" in lines[0])
     winner = next(out for code, out, _ in results if code == 0)
     assert winner.startswith("wrote res")
@@ -551,7 +556,7 @@ def test_a_pulse_cut_by_the_end_of_the_motion_is_a_one_line_warning(tmp_path):
         timeout=300,
     )
     assert done.returncode == 0, done.stderr
-    assert done.stderr.strip().splitlines() == [
+    assert messages(done.stderr) == [
         "spinestab: warning: perturbation: the pulse from 0.95 s for 0.2 s ends after the "
         "motion (1 s); only its first 0.05 s act"
     ]
@@ -592,7 +597,9 @@ def test_a_read_only_install_without_a_cache_folder_compiles_uncached(tmp_path):
             timeout=600,
         )
         assert run.returncode == 0, run.stderr
-        assert run.stderr.strip().splitlines() == [
+        # Compiling uncached takes seconds: the phase is announced while it runs.
+        assert "  compiling the forward kernels (once after installation) ..." in run.stderr
+        assert messages(run.stderr) == [
             "spinestab: warning: no writable cache folder for the compiled kernels: they are "
             "compiled in every process (about 10 s); set NUMBA_CACHE_DIR to a writable folder "
             "to keep them"

@@ -232,6 +232,46 @@ class ProgressBar:
         stream.flush()
 
 
+class PhaseReporter:
+    """Progress of a command's phases on stderr (a :data:`spinestab.progress.Reporter`).
+
+    A phase that counts its steps (the sweep) draws a :class:`ProgressBar` on a terminal.
+    Any phase still running after ``after_s`` seconds is announced with one line, on a
+    terminal or in a log, so that a long silence always has a name; short phases print
+    nothing.
+    """
+
+    def __init__(self, stream=None, *, tty: bool | None = None, after_s: float = 1.0):
+        self.stream = stream
+        self.tty = (stream or sys.stderr).isatty() if tty is None else tty
+        self.after_s = after_s
+
+    def __call__(self, name: str) -> _PhaseLine:
+        return _PhaseLine(self, name)
+
+
+class _PhaseLine:
+    def __init__(self, reporter: PhaseReporter, name: str):
+        self.name, self.stream = name, reporter.stream or sys.stderr
+        self.bar = ProgressBar(name, stream=self.stream) if reporter.tty else None
+        self.counting = False
+        self.timer = threading.Timer(reporter.after_s, self._announce)
+        self.timer.daemon = True
+        self.timer.start()
+
+    def _announce(self) -> None:
+        if not self.counting:  # a bar already says what is running
+            print(f"  {self.name} ...", file=self.stream, flush=True)
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.bar is not None:
+            self.counting = True
+            self.bar(done, total)
+
+    def close(self) -> None:
+        self.timer.cancel()
+
+
 def _plot():
     """The figure module, imported only when figures are drawn (matplotlib is heavy and
     wants a writable configuration folder)."""
@@ -255,9 +295,8 @@ def _run(args) -> int:
             scenario, motion.n_frames, model.n_muscles, figures=not args.no_figures
         ),
     )
-    run = reproduce.run_scenario(
-        scenario, progress=ProgressBar("sweep") if sys.stderr.isatty() else None
-    )
+    report = PhaseReporter()
+    run = reproduce.run_scenario(scenario, report=report)
     result = run.result
     n = results.main_solution(result).motion.n_frames
     constrained = scenario.stability.enabled
@@ -276,6 +315,7 @@ def _run(args) -> int:
         figures=None if args.no_figures else _plot().save_figures,
         forward=run.forward,
         started_utc=started,
+        report=report,
     )
     forward = ""
     if run.forward is not None:

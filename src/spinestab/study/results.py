@@ -61,6 +61,7 @@ from spinestab.mechanics.stability import Linearization, StiffnessModel
 from spinestab.optimize.lmi import LMIQPResult
 from spinestab.optimize.qp import BoxQPResult
 from spinestab.optimize.static import StableOptimizationResult, StaticOptimizationResult
+from spinestab.progress import Reporter, phase
 from spinestab.scenario.document import Scenario, scenario_to_toml
 from spinestab.status import Status
 from spinestab.version import __version__
@@ -429,6 +430,7 @@ def write_run(
     forward: ForwardOutput | None = None,
     started_utc: _dt.datetime | None = None,
     wall_time_s: float | None = None,
+    report: Reporter | None = None,
 ) -> Path:
     """Write a run's result folder atomically (see the module docstring and docs/outputs.md).
 
@@ -448,6 +450,8 @@ def write_run(
     started_utc : start of the run, recorded in ``meta.json`` (default: now).
     wall_time_s : wall time recorded in ``meta.json`` [s] (default: from ``started_utc``
         to the end of writing).
+    report : reporter of the phases (stability analysis, writing, figures), or None
+        (:mod:`spinestab.progress`).
 
     Returns
     -------
@@ -460,10 +464,11 @@ def write_run(
     """
     started_utc = started_utc or _dt.datetime.now(_dt.UTC)
     main = main_solution(result)
-    analysis = stability_analysis(result, scenario.analysis.stiffness_model())
+    with phase(report, "stability analysis"):
+        analysis = stability_analysis(result, scenario.analysis.stiffness_model())
     model, m, frames = main.model, main.motion, main.frames
     names, t = model.muscles.names, m.time
-    with atomic_directory(out_dir, overwrite=overwrite) as tmp:
+    with atomic_directory(out_dir, overwrite=overwrite) as tmp, phase(report, "writing"):
         (tmp / "scenario.toml").write_text(scenario_to_toml(scenario), encoding="utf-8")
         write_muscle_table(model, tmp / "model.csv")
         write_table(tmp / "kinematics.csv", _kinematics_columns(main))
@@ -503,12 +508,13 @@ def write_run(
         if forward is not None:
             write_forward_output(tmp, forward, scenario)
         if figures is not None:
-            figures(
-                result,
-                tmp / "figures",
-                analysis=analysis,
-                **({"forward": forward} if forward is not None else {}),
-            )
+            with phase(report, "figures"):
+                figures(
+                    result,
+                    tmp / "figures",
+                    analysis=analysis,
+                    **({"forward": forward} if forward is not None else {}),
+                )
         wall = (
             wall_time_s
             if wall_time_s is not None

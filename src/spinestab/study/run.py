@@ -4,11 +4,11 @@ runs and parameter sweep (used by ``spinestab run`` and
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
+from spinestab.forward.engine import compile_kernels
 from spinestab.forward.reflex import spindle_rate
 from spinestab.forward.simulate import simulate
 from spinestab.forward.sweep import SweepResult, SweepSpec, sweep
@@ -19,6 +19,7 @@ from spinestab.optimize.static import (
     stable_static_optimization,
     static_optimization,
 )
+from spinestab.progress import Reporter, phase
 from spinestab.scenario.build import build, build_forward
 from spinestab.scenario.document import Scenario
 from spinestab.study.results import (
@@ -107,51 +108,58 @@ def run_scenario(
     scenario: Scenario,
     *,
     feedforward: RunResult | None = None,
-    progress: Callable[[int, int], None] | None = None,
+    report: Reporter | None = None,
 ) -> ScenarioRun:
     """Feed-forward solution of ``scenario`` and, when it asks for them, its forward runs.
 
     ``feedforward`` is a result of the same feed-forward problem to reuse (see
-    :func:`same_feedforward`); otherwise it is solved here. ``progress(done, total)`` is
-    passed to :func:`spinestab.forward.sweep.sweep` for a parameter sweep.
+    :func:`same_feedforward`); otherwise it is solved here. ``report`` is told the
+    phases (static optimisation, forward runs, the sweep run by run), see
+    :mod:`spinestab.progress`.
     """
     model, motion, external = build(scenario)
     setup = build_forward(scenario, model, motion)
     if feedforward is None:
-        if scenario.stability.enabled:
-            feedforward = stable_static_optimization(
-                model,
-                motion,
-                constraint=scenario.stability.constraint(),
-                external_moment_T=external,
-            )
-        else:
-            feedforward = static_optimization(model, motion, external_moment_T=external)
+        with phase(report, "static optimisation"):
+            if scenario.stability.enabled:
+                feedforward = stable_static_optimization(
+                    model,
+                    motion,
+                    constraint=scenario.stability.constraint(),
+                    external_moment_T=external,
+                )
+            else:
+                feedforward = static_optimization(model, motion, external_moment_T=external)
     if setup is None:
         return ScenarioRun(scenario, feedforward, None)
     model = main_solution(feedforward).model
     main = main_solution(feedforward)
     reflex, perturbation, options = setup.reflex, setup.perturbation, setup.options
-    run = simulate(model, main, reflex=reflex, perturbation=perturbation, options=options)
-    plain = (
-        simulate(
-            model, feedforward.plain, reflex=reflex, perturbation=perturbation, options=options
+    with phase(report, "compiling the forward kernels (once after installation)"):
+        compile_kernels(model)  # from numba's cache when it is there: quick, no message
+    with phase(report, "forward run"):
+        run = simulate(model, main, reflex=reflex, perturbation=perturbation, options=options)
+        plain = (
+            simulate(
+                model, feedforward.plain, reflex=reflex, perturbation=perturbation, options=options
+            )
+            if isinstance(feedforward, StableOptimizationResult)
+            else None
         )
-        if isinstance(feedforward, StableOptimizationResult)
-        else None
-    )
     res = labels = feedback = None
     if setup.sweep is not None:
-        res = sweep(
-            model,
-            main,
-            setup.sweep,
-            options=setup.options,
-            keep_trajectories=True,
-            progress=progress,
-        )
+        with phase(report, "sweep") as step:
+            res = sweep(
+                model,
+                main,
+                setup.sweep,
+                options=setup.options,
+                keep_trajectories=True,
+                progress=step,
+            )
         labels = sweep_labels(res)
-        feedback = sweep_feedback(model, main, res, setup.sweep)
+        with phase(report, "sweep feedback"):
+            feedback = sweep_feedback(model, main, res, setup.sweep)
     return ScenarioRun(
         scenario,
         feedforward,
