@@ -304,3 +304,40 @@ def test_save_forward_figures(forward, tmp_path):
         "fig7_case3.png",
     ]
     _assert_png(paths)
+
+
+@pytest.fixture(scope="module")
+def large_sweep(tmp_path_factory):
+    """The small model with a 40-run gain sweep (more runs than are drawn one by one)."""
+    from spinestab.study import reproduce
+
+    folder = tmp_path_factory.mktemp("plot_large_sweep")
+    gains = ", ".join(str(10.0 * k) for k in range(40))
+    body = (
+        SMALL_MOTION.replace("rate_hz = 20.0", "rate_hz = 100.0")
+        + "[reflex]\nenabled = true\n[perturbation]\nenabled = true\nmagnitude_Nm = 5.0\n"
+        f"[sweep]\ngain = [{gains}]\n"
+    )
+    return reproduce.run_scenario(load_scenario(write_scenario(folder, body))).forward
+
+
+@pytest.mark.parametrize("make", [plot.fig5_figure, plot.fig6_figure], ids=["fig5", "fig6"])
+def test_large_sweeps_draw_bands_and_a_few_labelled_runs(large_sweep, make):
+    fig = make(large_sweep)
+    panel = fig.axes[0]
+    labels = [line.get_label() for line in panel.get_lines()]
+    runs = [lab for lab in labels if lab.startswith("g")]
+    assert len(runs) == plot.EXAMPLE_RUNS and runs[0] == "g0" and runs[-1] == "g390"
+    assert "median" in labels
+    assert len(panel.collections) >= 2  # the range and 10-90 % bands
+    legend = [t.get_text() for t in panel.get_legend().get_texts()]
+    assert "all 40 runs" in legend and len(legend) <= plot.EXAMPLE_RUNS + 3
+    FigureCanvasAgg(fig).draw()
+
+
+def test_a_band_spans_every_run(large_sweep):
+    fig = plot.fig6_figure(large_sweep)
+    panel = fig.axes[0]
+    il = 100.0 * large_sweep.sweep_feedback["IL"]
+    band = panel.collections[0].get_paths()[0].vertices[:, 1]
+    assert band.max() == pytest.approx(il.max()) and band.min() == pytest.approx(il.min())

@@ -522,6 +522,35 @@ def _main_component(*errors: np.ndarray) -> int:
     return int(np.argmax(np.max([np.abs(e).max(axis=0) for e in errors], axis=0)))
 
 
+#: A sweep with more runs draws their time courses as quantile bands plus a few labelled
+#: runs, so that its figures stay readable (and quick) for any number of runs.
+MAX_DRAWN_RUNS = 12
+#: Labelled runs drawn over the bands of a large sweep (evenly spread over the sweep).
+EXAMPLE_RUNS = 5
+#: Above this many runs the error-measure panels show markers without connecting lines.
+MAX_JOINED_POINTS = 50
+
+
+def _shown_runs(n: int) -> np.ndarray:
+    """Indices of the runs drawn one by one: all of a small sweep, a few of a large one."""
+    if n <= MAX_DRAWN_RUNS:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, EXAMPLE_RUNS).round().astype(int))
+
+
+def _runs_panel(ax, time, values: np.ndarray, labels) -> None:
+    """Time courses (runs, n) of a sweep: each run, or bands (range, 10-90 %, median) of
+    all runs with a few labelled ones."""
+    n = values.shape[0]
+    if n > MAX_DRAWN_RUNS:
+        lo, p10, med, p90, hi = np.nanquantile(values, [0.0, 0.1, 0.5, 0.9, 1.0], axis=0)
+        ax.fill_between(time, lo, hi, color="0.85", lw=0, label=f"all {n} runs")
+        ax.fill_between(time, p10, p90, color="0.65", lw=0, label="10-90 %")
+        ax.plot(time, med, color="k", lw=1.0, label="median")
+    for i in _shown_runs(n):
+        ax.plot(time, values[i], lw=1.0 if n > MAX_DRAWN_RUNS else 1.5, label=labels[i])
+
+
 def _error_panels(pos_ax, vel_ax, time, runs, *, component: int) -> None:
     """Signed error of one clinical component [deg, deg/s] for each (label, e_q, e_qd, ls)."""
     name = _LABELS[CLINICAL_ANGLE_NAMES[component]]
@@ -593,13 +622,12 @@ def fig5_figure(forward: ForwardOutput) -> Figure:
     e_q = sw.q - forward.run.desired_q
     e_qd = sw.qd - forward.run.desired_qd
     k = _main_component(*e_q)
-    _error_panels(
-        axes[0, 0],
-        axes[1, 0],
-        sw.time,
-        [(lab, e_q[i], e_qd[i], "-") for i, lab in enumerate(labels)],
-        component=k,
-    )
+    name = _LABELS[CLINICAL_ANGLE_NAMES[k]]
+    for ax, err, unit in ((axes[0, 0], e_q, "deg"), (axes[1, 0], e_qd, "deg/s")):
+        _runs_panel(ax, sw.time, to_clinical_deg(err)[..., k], labels)
+        ax.axhline(0.0, color="k", lw=0.5)
+        ax.set_ylabel(f"{name} error [{unit}]")
+        ax.legend(loc="best", fontsize="small", ncol=2)
     axes[0, 0].set_title("(a) position error", fontsize="medium")
     axes[1, 0].set_title("(b) velocity error", fontsize="medium")
     x, xlabel = _sweep_x(sw)
@@ -609,8 +637,21 @@ def fig5_figure(forward: ForwardOutput) -> Figure:
         (axes[1, 1], "velocity", "deg/s", "d"),
     ):
         suffix = "deg" if unit == "deg" else "deg_per_s"
-        ax.plot(x, m[f"mean_{what}_error_{suffix}"], "o-", label="mean")
-        ax.plot(x, m[f"end_{what}_error_{suffix}"], "s--", label="final")
+        many = len(x) > MAX_JOINED_POINTS
+        ax.plot(
+            x,
+            m[f"mean_{what}_error_{suffix}"],
+            "o" if many else "o-",
+            ms=3 if many else 6,
+            label="mean",
+        )
+        ax.plot(
+            x,
+            m[f"end_{what}_error_{suffix}"],
+            "s" if many else "s--",
+            ms=3 if many else 6,
+            label="final",
+        )
         ax.set_ylabel(f"{what} error [{unit}]")
         ax.set_title(f"({letter}) mean and final {what} error", fontsize="medium")
         ax.legend(loc="best", fontsize="small")
@@ -629,8 +670,7 @@ def fig6_figure(forward: ForwardOutput) -> Figure:
     for ax, g, letter in zip(axes, FIG6_GROUPS, "ab"):
         values = feedback.get(g)
         if values is not None:
-            for i, lab in enumerate(labels):
-                ax.plot(time, 100.0 * values[i], label=lab)
+            _runs_panel(ax, time, 100.0 * values, labels)
             ax.legend(loc="best", fontsize="small", ncol=2)
         ax.set_ylabel("feedback activation [%]")
         ax.set_title(
