@@ -138,3 +138,39 @@ def test_numba_and_numpy_sweeps_agree(trunk48, coarse_so):
         np.testing.assert_allclose(
             getattr(fast.measures, key), v, rtol=1e-9, atol=1e-13, err_msg=key
         )
+
+
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_group_feedback_is_the_pcsa_weighted_mean_the_integrator_applied(
+    trunk48, coarse_so, engine
+):
+    # Off-grid delays (not a whole number of samples) included: the record is what was
+    # applied, so it equals the group mean of a single run's per-muscle record exactly.
+    spec = SweepSpec(gain=[100.0, 400.0], delay=[0.02, 0.0275])
+    res = sweep(trunk48, coarse_so, spec, keep_group_feedback=True, engine=engine)
+    assert set(res.group_feedback) == set(trunk48.group_names)
+    weights = trunk48.group_weights()
+    for i in range(len(res)):
+        row = res.row(i)
+        single = simulate(
+            trunk48,
+            coarse_so,
+            reflex=reflex_gains(trunk48, gain=row["gain"], delay=row["delay"]),
+            perturbation=Perturbation.paper(),
+            engine=engine,
+        )
+        expected = single.feedback_activation @ weights
+        for k, g in enumerate(trunk48.group_names):
+            np.testing.assert_allclose(res.group_feedback[g][i], expected[:, k], rtol=0, atol=1e-13)
+    assert sweep(trunk48, coarse_so, spec, engine=engine).group_feedback is None
+
+
+def test_group_weights_give_the_pcsa_weighted_group_means(trunk48):
+    w = trunk48.group_weights()
+    assert w.shape == (trunk48.n_muscles, len(trunk48.group_names))
+    np.testing.assert_allclose(w.sum(axis=0), 1.0)
+    a = np.random.default_rng(3).uniform(size=(5, trunk48.n_muscles))
+    for k, g in enumerate(trunk48.group_names):
+        mask = trunk48.group_mask(g)
+        pcsa = trunk48.muscles.pcsa[mask]
+        np.testing.assert_allclose((a @ w)[:, k], a[:, mask] @ pcsa / pcsa.sum(), rtol=1e-14)

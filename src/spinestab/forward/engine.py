@@ -183,6 +183,8 @@ class Trajectories:
     peak_feedback: np.ndarray  # (B, m)
     muscles: dict | None  # (B, n, m) arrays when recorded, plus pull_T (B, n, 3) and,
     #                            from the numba engine, the L5-S1 reaction reaction_T (B, n, 3)
+    group_feedback: np.ndarray | None = None  # (B, n, G) group means of the feedback
+    #                            activation, when group weights were given
 
 
 # --------------------------------------------------------------------------------------
@@ -409,7 +411,13 @@ def _step_inputs(sched: Schedule, batch: Batch):
 
 
 def _integrate_numpy(
-    plant: Plant, sched: Schedule, batch: Batch, *, record_muscles: bool, progress=None
+    plant: Plant,
+    sched: Schedule,
+    batch: Batch,
+    *,
+    record_muscles: bool,
+    progress=None,
+    group_weights: np.ndarray | None = None,
 ) -> Trajectories:
     """The numpy reference: RK4 with the delayed reflex for B runs at once, each step on
     (B, ...) arrays (see :func:`integrate`)."""
@@ -432,6 +440,7 @@ def _integrate_numpy(
     if record_muscles:
         rec = {name: np.empty((B, n_rec, m)) for name in _MUSCLE_RECORDS}
         rec["pull_T"] = np.empty((B, n_rec, 3))
+    groups = None if group_weights is None else np.empty((B, n_rec, group_weights.shape[1]))
 
     def pert_T(k, R):
         if k >= K:
@@ -454,6 +463,8 @@ def _integrate_numpy(
             if k % stride == 0:
                 i = k // stride
                 out_q[:, i], out_qd[:, i], out_qdd[:, i], out_pert[:, i] = qs, qds, acc, pm
+                if groups is not None:
+                    groups[:, i] = a_fb @ group_weights
                 if rec is not None:
                     rec["spindle_rate"][:, i] = r
                     rec["feedback_activation"][:, i] = a_fb
@@ -482,7 +493,13 @@ def _integrate_numpy(
     # The last sample: record the state and its accelerations (no step follows it).
     stage(K, 0, q, qd, sched.a_ff[K], sched.ext_T[K], first=True)
     return Trajectories(
-        q=out_q, qd=out_qd, qdd=out_qdd, pert_moment_T=out_pert, peak_feedback=peak, muscles=rec
+        q=out_q,
+        qd=out_qd,
+        qdd=out_qdd,
+        pert_moment_T=out_pert,
+        peak_feedback=peak,
+        muscles=rec,
+        group_feedback=groups,
     )
 
 
@@ -491,7 +508,14 @@ def _integrate_numpy(
 # --------------------------------------------------------------------------------------
 
 
-def _records(plant: Plant, sched: Schedule, batch: Batch, *, record_muscles: bool):
+def _records(
+    plant: Plant,
+    sched: Schedule,
+    batch: Batch,
+    *,
+    record_muscles: bool,
+    group_weights: np.ndarray | None = None,
+):
     """The :mod:`~spinestab.forward.kernels` records of a batch: Constants, Inputs, State and
     Outputs, every array C-contiguous and writable and every scalar a Python bool, int or
     float, so that every call has the kernels' one compiled signature."""
@@ -530,6 +554,7 @@ def _records(plant: Plant, sched: Schedule, batch: Batch, *, record_muscles: boo
         gravity_S=arr(GRAVITY * GRAVITY_DIRECTION_S),
         spindle_exponent=float(SPINDLE_EXPONENT),
         static_branch_factor=float(STATIC_BRANCH_FACTOR),
+        group_weights=arr(np.zeros((m, 0)) if group_weights is None else group_weights),
     )
     inputs = fk.Inputs(
         h=float(sched.h),
@@ -560,6 +585,9 @@ def _records(plant: Plant, sched: Schedule, batch: Batch, *, record_muscles: boo
         *(np.zeros((B, n_rec, 3)) for _ in range(4)),  # q, qd, qdd, perturbation
         *(np.zeros((B, n_m, m)) for _ in range(5)),  # the muscle records
         *(np.zeros((B, n_m, 3)) for _ in range(2)),  # pull_T, reaction_T
+        np.zeros(
+            (B, n_rec, const.group_weights.shape[1]) if group_weights is not None else (B, 0, 0)
+        ),
     )
     return const, inputs, state, outputs
 
@@ -572,12 +600,15 @@ def _integrate_numba(
     record_muscles: bool,
     progress=None,
     threads: int = 1,
+    group_weights: np.ndarray | None = None,
 ) -> Trajectories:
     """:func:`_integrate_numpy` by the compiled kernels: the same arithmetic in another order
     (see :mod:`spinestab.forward.kernels`)."""
     fk = _forward_kernels
     assert fk is not None  # the numba engine runs only when the kernels imported
-    const, inputs, state, out = _records(plant, sched, batch, record_muscles=record_muscles)
+    const, inputs, state, out = _records(
+        plant, sched, batch, record_muscles=record_muscles, group_weights=group_weights
+    )
     K = inputs.a_ff_half.shape[0]
     if threads > 1:
         kernel = fk.integrate_parallel
@@ -605,6 +636,7 @@ def _integrate_numba(
         pert_moment_T=out.perturbation,
         peak_feedback=state.peak,
         muscles=muscles,
+        group_feedback=out.group_feedback if group_weights is not None else None,
     )
 
 
@@ -647,6 +679,7 @@ def integrate(
     record_muscles: bool = False,
     progress=None,
     threads: int = 1,
+    group_weights: np.ndarray | None = None,
 ) -> Trajectories:
     """RK4 with the delayed reflex for the B runs of ``batch`` (see
     :mod:`spinestab.forward.simulate` for the discretisation).
@@ -662,8 +695,11 @@ def integrate(
     progress : ``progress(k, K)`` after every step (numpy) or block of steps (numba).
     threads : numba threads to spread the runs over (results do not depend on it); the
         numpy engine integrates the batch in one thread.
+    group_weights : (m, G) weights (:meth:`~spinestab.mechanics.model.Model.group_weights`)
+        to record the group means of the feedback activation at the samples
+        (:attr:`Trajectories.group_feedback`), without the per-muscle records; or None.
     """
-    kw = dict(record_muscles=record_muscles, progress=progress)
+    kw = dict(record_muscles=record_muscles, progress=progress, group_weights=group_weights)
     if resolve_engine(engine) == "numba":
         fk = _forward_kernels
         assert fk is not None  # resolve_engine chooses numba only when it imports

@@ -267,6 +267,7 @@ class Constants(NamedTuple):
     gravity_S: np.ndarray  # (3,)  g in S [m/s^2]
     spindle_exponent: float  # velocity exponent of eq. 3 (0.3)
     static_branch_factor: float  # factor of its static branch (0.1)
+    group_weights: np.ndarray  # (m, G)  PCSA weights of the group means (G = 0: none)
 
 
 class Inputs(NamedTuple):
@@ -314,6 +315,7 @@ class Outputs(NamedTuple):
     pull_T: np.ndarray  # (B, n, 3)  sum of the muscle pulls on the trunk, T [N]
     reaction_T: np.ndarray  # (B, n, 3)  reaction of the sacrum on the trunk, T [N]:
     #     m (Wdot x c + W x (W x c) - g_T) - pull (spinestab.mechanics.dynamics.joint_load)
+    group_feedback: np.ndarray  # (B, n or 0, G)  group means of the feedback activation
 
 
 def muscle_table(origin, insertion, f_max, l_opt, l_slack, v_max) -> np.ndarray:
@@ -376,7 +378,7 @@ def _run(i, k0, k1, const, inp, state, out):
     here, once per call, for the same reason (an array taken from a record inside the loop
     is counted too). Helpers on scalars (:func:`_to_T`, :func:`_body_rates`) cost nothing.
     """
-    P, m, curve, mass_com, inertia, gravity_S, exponent, static = const
+    P, m, curve, mass_com, inertia, gravity_S, exponent, static, group_weights = const
     (
         h,
         stride,
@@ -408,7 +410,9 @@ def _run(i, k0, k1, const, inp, state, out):
         rec_passive,
         rec_pull,
         rec_load,
+        rec_group,
     ) = out
+    n_groups = group_weights.shape[1] if rec_group.shape[1] > 0 else 0
     K = a_ff_half.shape[0]
     N = buf.shape[1]
     mass, cx, cy, cz = mass_com[0], mass_com[1], mass_com[2], mass_com[3]
@@ -624,6 +628,11 @@ def _run(i, k0, k1, const, inp, state, out):
             for a_ in range(3):
                 out_qdd[i, r, a_] = acc[a_]
             out_pert[i, r, 0], out_pert[i, r, 1], out_pert[i, r, 2] = pm0, pm1, pm2
+            for g in range(n_groups):  # group means of the feedback activation
+                mean = 0.0
+                for j in range(m):
+                    mean += group_weights[j, g] * S[_FB * _MP + j]
+                rec_group[i, r, g] = mean
             if not record:
                 continue
             pull0 = pull1 = pull2 = 0.0  # muscle pull, S

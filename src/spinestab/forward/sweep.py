@@ -71,6 +71,9 @@ class SweepResult:
     muscle_names, muscle_groups : tuple of str, length m.
     time : (n,) [s]
     q, qd : (B, n, 3) or None  trajectories, when ``keep_trajectories``. [rad], [rad/s]
+    group_feedback : dict group -> (B, n), or None  PCSA-weighted group mean of the feedback
+        activation ``c r(t - tau)`` the integrator applied, at the samples, when
+        ``keep_group_feedback``. [-]
     """
 
     parameters: dict
@@ -81,6 +84,7 @@ class SweepResult:
     time: np.ndarray
     q: np.ndarray | None = None
     qd: np.ndarray | None = None
+    group_feedback: dict[str, np.ndarray] | None = None
 
     def __len__(self) -> int:
         return int(self.parameters["gain"].shape[0])
@@ -230,6 +234,7 @@ def sweep(
     chunk_size: int = 250,
     threads: int = 1,
     keep_trajectories: bool = False,
+    keep_group_feedback: bool = False,
     progress: Callable[[int, int], None] | None = None,
     engine: str | None = None,
 ) -> SweepResult:
@@ -246,6 +251,8 @@ def sweep(
     threads : threads (results do not depend on it): with numba, the runs of a chunk are
         spread over that many threads; with numpy, chunks are integrated concurrently.
     keep_trajectories : also return q and qd of every run.
+    keep_group_feedback : also return the group means of the feedback activation of every
+        run at the samples (recorded by the integrator; no per-muscle records are kept).
     progress : called as ``progress(done, total)`` after every integration step (numpy) or
         block of steps (numba), counting run-steps over all chunks.
     engine : ``"numba"``, ``"numpy"`` or None, as for :func:`~spinestab.forward.simulate.simulate`.
@@ -273,6 +280,7 @@ def sweep(
     motion = feedforward.motion
     lock = threading.Lock()
     done = [0]
+    weights = model.group_weights() if keep_group_feedback else None
 
     def run(start):
         sl = slice(start, min(start + chunk_size, total_runs))
@@ -299,11 +307,20 @@ def sweep(
                     last[0] = k
                     progress(done[0], total_runs * K)
 
-        traj = integrate(plant, sched, batch, engine=engine, progress=step_cb, threads=threads)
+        traj = integrate(
+            plant,
+            sched,
+            batch,
+            engine=engine,
+            progress=step_cb,
+            threads=threads,
+            group_weights=weights,
+        )
         # Measures per chunk (row by row, so the same numbers): no (B, n, 3) temporaries
         # over the whole sweep unless the trajectories are kept.
         measures = error_measures(motion.time, traj.q - motion.q, traj.qd - motion.qd)
-        return measures, traj.peak_feedback, (traj.q, traj.qd) if keep_trajectories else None
+        kept = (traj.q, traj.qd) if keep_trajectories else None
+        return measures, traj.peak_feedback, kept, traj.group_feedback
 
     starts = range(0, total_runs, chunk_size)
     if engine == "numpy" and threads > 1 and len(starts) > 1:
@@ -313,6 +330,10 @@ def sweep(
     else:
         parts = [run(start) for start in starts]
     q = qd = None
+    groups = None
+    if keep_group_feedback:
+        means = np.concatenate([p[3] for p in parts])
+        groups = {g: means[:, :, k] for k, g in enumerate(model.group_names)}
     if keep_trajectories:
         q = np.concatenate([p[2][0] for p in parts])
         qd = np.concatenate([p[2][1] for p in parts])
@@ -325,4 +346,5 @@ def sweep(
         time=np.array(motion.time),
         q=q,
         qd=qd,
+        group_feedback=groups,
     )

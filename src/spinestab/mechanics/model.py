@@ -145,6 +145,13 @@ class Model:
                 f"no muscle named {name!r}; known: {', '.join(self.muscles.names)}"
             ) from None
 
+    def group_weights(self) -> np.ndarray:
+        """PCSA weights of the group means, (n_muscles, n_groups) in :attr:`group_names`
+        order: ``activation @ weights`` is each group's PCSA-weighted mean activation."""
+        groups = np.array(self.muscles.groups)
+        w = np.stack([np.where(groups == g, self.muscles.pcsa, 0.0) for g in self.group_names], 1)
+        return w / w.sum(axis=0)
+
     def group_mask(self, group: str) -> np.ndarray:
         """Boolean mask (n_muscles,) of the muscles in ``group``."""
         mask = np.array([g == group for g in self.muscles.groups])

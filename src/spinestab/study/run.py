@@ -68,12 +68,16 @@ def sweep_feedback(
 ) -> dict[str, np.ndarray]:
     """PCSA-weighted mean feedback activation per group and sweep row, (n_runs, n) each. [-]
 
-    Recomputed from the sampled trajectories: ``c r(t - tau)`` with the spindle rate of the
-    actual lengths and velocities at the samples (rates before the start are 0). This is
-    the integrator's feedback at the samples when ``tau`` is a whole number of sample
-    intervals (linear interpolation between samples otherwise). ``spec`` is the sweep's
-    :class:`~spinestab.forward.sweep.SweepSpec` (its base reflex pattern).
+    The integrator's record when the sweep kept it (``keep_group_feedback``, as
+    :func:`run_scenario` asks); otherwise recomputed from the sampled trajectories:
+    ``c r(t - tau)`` with the spindle rate of the actual lengths and velocities at the
+    samples (rates before the start are 0), equal to the integrator's when ``tau`` is a
+    whole number of sample intervals (linear interpolation between samples otherwise).
+    ``spec`` is the sweep's :class:`~spinestab.forward.sweep.SweepSpec` (its base reflex
+    pattern).
     """
+    if res.group_feedback is not None:  # recorded by the integrator: nothing to recompute
+        return res.group_feedback
     base = spec.base_reflex(model)
     m = model.muscles
     l_d = feedforward.frames.geometry.length
@@ -155,6 +159,7 @@ def run_scenario(
                 setup.sweep,
                 options=setup.options,
                 keep_trajectories=True,
+                keep_group_feedback=True,
                 progress=step,
             )
         labels = sweep_labels(res)
