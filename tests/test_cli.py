@@ -636,7 +636,7 @@ def test_forward_run_writes_its_files_with_units(tmp_path, capsys):
 
 
 def test_sweep_table_has_one_labelled_row_per_run(tmp_path, capsys):
-    scenario = write_scenario(tmp_path, FORWARD_SCENARIO)
+    scenario = write_scenario(tmp_path, FORWARD_SCENARIO + "run_files = true\n")
     out = tmp_path / "run"
     assert _run(capsys, "run", scenario, "--out", out, "--no-figures")[0] == 0
     rows = _rows(out / "sweep" / "sweep.csv")
@@ -666,6 +666,13 @@ def test_sweep_table_has_one_labelled_row_per_run(tmp_path, capsys):
     assert {p.name for p in (out / "sweep" / "errors").iterdir()} == {"g0.csv", "g100.csv"}
     header = _header(out / "sweep" / "errors" / "g100.csv")
     assert header[:2] == ["time_s", "error_flexion_deg"] and "feedback_activation_IL" in header
+
+
+def test_per_run_files_of_a_sweep_only_when_asked_for(tmp_path, capsys):
+    scenario = write_scenario(tmp_path, FORWARD_SCENARIO)
+    out = tmp_path / "run"
+    assert _run(capsys, "run", scenario, "--out", out, "--no-figures")[0] == 0
+    assert sorted(p.name for p in (out / "sweep").iterdir()) == ["sweep.csv"]
 
 
 def test_forward_run_with_an_unknown_group_exits_2(tmp_path, capsys):

@@ -909,7 +909,8 @@ BAD_FEEDBACK = [
         "unknown sweep key",
         "[sweep]\ngains = [1]\n",
         r"\[sweep\]: unknown key\(s\) 'gains'; allowed keys: gain, delay_ms, "
-        r"perturbation_magnitude_Nm, perturbation_onset_s, perturbation_duration_s, grid$",
+        r"perturbation_magnitude_Nm, perturbation_onset_s, perturbation_duration_s, grid, "
+        r"run_files$",
     ),
 ]
 

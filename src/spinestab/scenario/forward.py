@@ -255,6 +255,11 @@ class SweepSection:
     grid: bool = _key(
         True, kind="bool", doc="true: every combination of the lists; false: zip them"
     )
+    run_files: bool = _key(
+        False,
+        kind="bool",
+        doc="also write each run's error and feedback time courses (sweep/errors/<run>.csv)",
+    )
 
     LISTS: ClassVar[tuple[str, ...]] = (
         "gain",

@@ -687,7 +687,7 @@ def sweep_table(forward: ForwardOutput) -> dict[str, list]:
     return cols
 
 
-def _write_sweep(folder: Path, forward: ForwardOutput) -> None:
+def _write_sweep(folder: Path, forward: ForwardOutput, *, run_files: bool) -> None:
     sw, labels, feedback = forward.sweep, forward.sweep_labels, forward.sweep_feedback
     if sw is None or labels is None or feedback is None or sw.q is None or sw.qd is None:
         raise ValueError(
@@ -701,6 +701,8 @@ def _write_sweep(folder: Path, forward: ForwardOutput) -> None:
         list(cols),
         ([v if isinstance(v, str) else f"{v:.9g}" for v in row] for row in zip(*cols.values())),
     )
+    if not run_files:  # the table holds every run's measures; time courses on request
+        return
     (folder / "errors").mkdir()
     motion_q = forward.run.desired_q
     motion_qd = forward.run.desired_qd
@@ -739,4 +741,4 @@ def write_forward_output(folder: Path, forward: ForwardOutput, scenario: Scenari
             folder / "forward" / "plain", forward.plain, _forward_setup_meta(scenario, "plain")
         )
     if forward.sweep is not None:
-        _write_sweep(folder / "sweep", forward)
+        _write_sweep(folder / "sweep", forward, run_files=scenario.sweep.run_files)
