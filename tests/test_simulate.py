@@ -440,15 +440,44 @@ def test_kernel_exp_and_spindle_power_agree_with_numpy():
     np.testing.assert_allclose(out, v**0.3, rtol=2e-15, atol=0.0)
 
 
-def test_more_muscles_than_the_kernel_handles_use_the_numpy_engine(trunk48, monkeypatch):
+@pytest.mark.slow
+def test_a_model_larger_than_the_shared_layout_runs_compiled(trunk48):
+    # 12 copies of the 48 lines (576 muscles, each with a twelfth of the PCSA): more than
+    # the shared row stride, so the kernel of the next stride is compiled; same numbers as
+    # the numpy reference, and the moments of the original model.
     fk = pytest.importorskip("spinestab.forward.kernels")
-    so = ss.static_optimization(trunk48, paper_task(100))
-    kw = dict(reflex=reflex_gains(trunk48, gain=300.0), perturbation=Perturbation.paper())
-    ref = simulate(trunk48, so, engine="numpy", **kw)
-    monkeypatch.setattr(fk, "MAX_MUSCLES", trunk48.n_muscles - 1)
-    with pytest.warns(RuntimeWarning, match="numpy engine"):
-        res = simulate(trunk48, so, engine="numba", **kw)
-    np.testing.assert_array_equal(res.q, ref.q)
+    m = trunk48.muscles
+    copies = 12
+    big = ss.build_model(
+        ss.ModelSpec(
+            ss.MuscleSet(
+                names=tuple(f"{n}_{k}" for k in range(copies) for n in m.names),
+                groups=m.groups * copies,
+                sides=m.sides * copies,
+                origin_S=np.tile(m.origin_S, (copies, 1)),
+                insertion_T=np.tile(m.insertion_T, (copies, 1)),
+                pcsa=np.tile(m.pcsa / copies, copies),
+                optimal_length=np.tile(m.optimal_length, copies),
+                passive_slack_length=np.tile(m.passive_slack_length, copies),
+            ),
+            body=trunk48.body,
+            params=trunk48.params,
+        )
+    )
+    assert big.n_muscles > fk.MIN_ROW_STRIDE
+    so = ss.static_optimization(big, paper_task(100))
+    kw = dict(reflex=reflex_gains(big, gain=300.0), perturbation=Perturbation.paper())
+    fast = simulate(big, so, engine="numba", **kw)
+    assert fk.kernels_for(big.n_muscles).serial.signatures  # its own compiled kernel
+    assert_engines_agree(simulate(big, so, engine="numpy", **kw), fast)
+    small = simulate(
+        trunk48,
+        ss.static_optimization(trunk48, paper_task(100)),
+        engine="numba",
+        reflex=reflex_gains(trunk48, gain=300.0),
+        perturbation=Perturbation.paper(),
+    )
+    np.testing.assert_allclose(fast.q, small.q, rtol=0, atol=1e-9)
 
 
 def test_each_kernel_has_one_signature_after_simulations_and_sweeps(trunk48, compiled_kernels):

@@ -610,12 +610,13 @@ def _integrate_numba(
         plant, sched, batch, record_muscles=record_muscles, group_weights=group_weights
     )
     K = inputs.a_ff_half.shape[0]
+    drivers = fk.kernels_for(const.n_muscles)
     if threads > 1:
-        kernel = fk.integrate_parallel
+        kernel = drivers.parallel
         before = fk.get_num_threads()
         fk.set_num_threads(min(int(threads), fk.MAX_THREADS))
     else:
-        kernel, before = fk.integrate_serial, None
+        kernel, before = drivers.serial, None
     try:
         block = K if progress is None else max(1, min(K, _PROGRESS_BLOCK))
         for k0 in range(0, K, block):
@@ -689,8 +690,8 @@ def integrate(
     plant, schedule, batch : the model's constants, the inputs on the fine time grid
         (:func:`schedule`) and the per-run parameters.
     engine : ``"numba"`` (compiled kernel), ``"numpy"`` (the reference) or None
-        (:func:`resolve_engine`). A model with more muscles than
-        :data:`spinestab.forward.kernels.MAX_MUSCLES` uses numpy, with a warning.
+        (:func:`resolve_engine`); the kernel handles any number of muscles (a model of
+        more than :data:`spinestab.forward.kernels.MIN_ROW_STRIDE` compiles its own).
     record_muscles : also record the muscle quantities (:attr:`Trajectories.muscles`).
     progress : ``progress(k, K)`` after every step (numpy) or block of steps (numba).
     threads : numba threads to spread the runs over (results do not depend on it); the
@@ -703,14 +704,7 @@ def integrate(
     if resolve_engine(engine) == "numba":
         fk = _forward_kernels
         assert fk is not None  # resolve_engine chooses numba only when it imports
-        if batch.gain.shape[1] <= fk.MAX_MUSCLES:
-            return _integrate_numba(plant, schedule, batch, threads=threads, **kw)
-        warnings.warn(
-            f"the numba kernel handles up to {fk.MAX_MUSCLES} muscles: this model's "
-            f"{batch.gain.shape[1]} use the numpy engine",
-            RuntimeWarning,
-            stacklevel=3,
-        )
+        return _integrate_numba(plant, schedule, batch, threads=threads, **kw)
     return _integrate_numpy(plant, schedule, batch, **kw)
 
 
@@ -720,7 +714,7 @@ def compile_kernels(model: Model) -> None:
     model with more muscles than the kernels handle."""
     fk = _forward_kernels
     m = model.n_muscles
-    if fk is None or m > fk.MAX_MUSCLES:
+    if fk is None:
         return
     h = 1e-3
     zeros = np.zeros(3)
