@@ -399,12 +399,14 @@ def _imported_modules(path: Path) -> set[str]:
 
 
 def test_forward_kernels_import_only_numpy_numba_and_modules_without_numba():
-    # The kernels module may import numpy, numba, typing and spinestab modules that do not
-    # import numba themselves (so that numba stays confined to the kernels).
+    # The kernels module may import numpy, numba, a few standard modules and spinestab
+    # modules that do not import numba themselves (so that numba stays confined there).
     src = Path(__file__).resolve().parents[1] / "src"
     names = _imported_modules(src / "spinestab" / "forward" / "kernels.py")
     assert {n.split(".")[0] for n in names} <= {
         "__future__",
+        "inspect",
+        "textwrap",
         "typing",
         "numpy",
         "numba",
@@ -513,3 +515,28 @@ def test_open_loop_at_steps_longer_than_the_paper_delay(trunk48, engine):
     )
     assert np.all(np.isfinite(open_loop.q)) and np.all(open_loop.feedback_activation == 0.0)
     np.testing.assert_array_equal(open_loop.q, zero_gain.q)
+
+
+@pytest.mark.slow
+def test_a_second_process_loads_the_kernels_from_the_disk_cache():
+    # Compiling takes seconds; a new process must find both kernels in numba's cache (a
+    # change that made the cache key differ per process would compile on every run).
+    pytest.importorskip("spinestab.forward.kernels")
+    probe = (
+        "import spinestab as ss\n"
+        "from spinestab.forward import kernels as k\n"
+        "from spinestab.forward.engine import compile_kernels\n"
+        "compile_kernels(ss.load_model())\n"
+        "print(sum(k.integrate_serial.stats.cache_hits.values()),"
+        " sum(k.integrate_parallel.stats.cache_hits.values()))\n"
+    )
+    import subprocess
+    import sys
+
+    runs = [
+        subprocess.run(
+            [sys.executable, "-c", probe], capture_output=True, text=True, timeout=600, check=True
+        )
+        for _ in range(2)
+    ]
+    assert runs[1].stdout.split() == ["1", "1"], [r.stdout for r in runs]

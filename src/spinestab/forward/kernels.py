@@ -51,7 +51,9 @@ serves every call):
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import inspect
+import textwrap
+from typing import Any, NamedTuple
 
 import numpy as np
 from numba import config, get_num_threads, njit, prange, set_num_threads
@@ -100,12 +102,14 @@ _SQRT2_MANTISSA = 0x6A09E667F3BCD  # mantissa bits of sqrt(2)
 _TINY = 2.2250738585072014e-308  # smallest normal double
 
 
-#: The smallest row stride of the per-muscle table and scratch: every model of up to this
-#: many muscles shares one layout and one compiled kernel; a larger model gets the next
-#: stride (:func:`row_stride`) and its own kernel, so any number of muscles is handled.
-#: Rows are an odd number of cache lines apart, so that they do not compete for the same
-#: cache sets.
+#: The row stride of the per-muscle table and scratch of every model of up to this many
+#: muscles (one layout, one compiled and cached kernel). A compile-time stride lets the
+#: compiler prove that rows do not overlap and vectorise the muscle loops without run-time
+#: alias checks (a run-time stride costs about 6 %); rows are an odd number of cache lines
+#: apart, so that they do not compete for the same cache sets. A larger model gets the next
+#: such stride and its own kernel (:func:`kernels_for`).
 MIN_ROW_STRIDE = 520
+_MP = MIN_ROW_STRIDE
 #: Doubles per cache line (64 bytes).
 _LINE = 8
 
@@ -215,6 +219,18 @@ def _pow(x, e, out, bits, mbits):
         hfsq = 0.5 * f * f
         out[j] = e * (dk * _LN2_HI - ((hfsq - (s * (hfsq + R) + dk * _LN2_LO)) - f))
     _exp(out, bits)
+
+
+@njit(error_model="numpy", fastmath={"reassoc", "nsz"})
+def _moment(S, n):
+    """sum_j n_j F_j, (3,): reassociation lets the compiler sum in vector lanes."""
+    t0 = t1 = t2 = 0.0
+    for j in range(n):
+        F = S[_F * _MP + j]
+        t0 += S[_NX * _MP + j] * F
+        t1 += S[_NY * _MP + j] * F
+        t2 += S[_NZ * _MP + j] * F
+    return t0, t1, t2
 
 
 @njit(error_model="numpy")
@@ -358,377 +374,349 @@ def _body_rates(c1, c2, s1, s2, qd0, qd1, qd2):
     return -s2 * c1 * qd0 + c2 * qd1, s1 * qd0 + 1.0 * qd2, c1 * c2 * qd0 + s2 * qd1
 
 
-# --------------------------------------------------------------------------------------
-# The kernels of one row stride.
-# --------------------------------------------------------------------------------------
+@njit(error_model="numpy")
+def _run(i, k0, k1, const, inp, state, out):
+    """Steps k0 <= k < k1 of run i (and the last sample when k1 = K).
 
+    The four RK4 stages of a step are one loop (``st`` = 0..3 at theta = 0, 1/2, 1/2, 1);
+    the last sample is a step of stage 0 only. A stage takes the steps of the reference's
+    ``stage`` in its order, each a block headed by the reference function it mirrors:
+    geometry, spindle (step points only), feedback, forces, perturbation, acceleration,
+    record.
 
-class Kernels(NamedTuple):
-    """The compiled drivers for one row stride of the per-muscle arrays."""
-
-    serial: object  # integrate_serial(k0, k1, const, inp, state, out)
-    parallel: object  # integrate_parallel(...): the runs spread over numba's threads
-    dispatchers: tuple  # every compiled function of the stride (for disk caching)
-
-
-def _compile(stride: int) -> Kernels:
-    """The drivers with ``stride`` as a compile-time constant of the muscle loops.
-
-    A constant stride lets the compiler prove that the rows of the scratch do not overlap
-    and vectorise the muscle loops without run-time alias checks (a run-time stride costs
-    about 6 %). Closures over the constant are compiled, and cached, per stride.
+    Why one function: written as helper functions, the steps cost about a fifth of the run
+    (2.9 instead of 2.4 ms per run on the 1-s Case 2 task, measured both ways). As separate
+    compiled functions LLVM does not inline them (five calls per stage, each passing some
+    twenty array structs, and the muscle loops can no longer rely on the scratch ``S``
+    being a fresh local array); inlined by numba (``inline="always"``), every array bound
+    to a helper's parameter takes a reference count per stage. The records are unpacked
+    here, once per call, for the same reason (an array taken from a record inside the loop
+    is counted too). Helpers on scalars (:func:`_to_T`, :func:`_body_rates`) cost nothing.
     """
-    _MP = stride
+    P, m, curve, mass_com, inertia, gravity_S, exponent, static, group_weights = const
+    (
+        h,
+        stride,
+        a_ff,
+        a_ff_half,
+        ext_T,
+        ext_half_T,
+        l_d,
+        gain,
+        rate_to_act,
+        tap_offset,
+        tap_weight,
+        continuous,
+        pulse,
+        direction,
+        body_frame,
+        record,
+    ) = inp
+    q, qd, buf, peak = state
+    (
+        out_q,
+        out_qd,
+        out_qdd,
+        out_pert,
+        rec_r,
+        rec_fb,
+        rec_a,
+        rec_active,
+        rec_passive,
+        rec_pull,
+        rec_load,
+        rec_group,
+    ) = out
+    n_groups = group_weights.shape[1] if rec_group.shape[1] > 0 else 0
+    K = a_ff_half.shape[0]
+    N = buf.shape[1]
+    mass, cx, cy, cz = mass_com[0], mass_com[1], mass_com[2], mass_com[3]
+    gx, gy, gz = gravity_S[0], gravity_S[1], gravity_S[2]
+    gamma, k_pe, eps0, a_f, f_len, pe_denom = (
+        curve[0],
+        curve[1],
+        curve[2],
+        curve[4],
+        curve[5],
+        curve[6],
+    )
+    pe_scale = k_pe / eps0
+    fv_c = (2.0 + 2.0 / a_f) / (f_len - 1.0)
+    fv_cf = fv_c * f_len
+    inv_gamma = 1.0 / gamma
+    inv_af = 1.0 / a_f
+    E = np.empty((3, 3))
+    rhs = np.empty(3)
+    Wd = np.empty(3)
+    M = np.empty((3, 4))
+    acc = np.empty(3)
+    y = np.empty((4, 6))  # stage states (q, qd)
+    ka = np.empty((4, 3))  # stage accelerations
+    S = np.empty(_NS * _MP)  # per-muscle values of the stage, row r at r * _MP
+    ibits = np.empty(m, np.int64)
+    mbits = np.empty(m, np.int64)
+    uniform = np.empty(3, np.bool_)
+    for t in range(3):
+        uniform[t] = _uniform_taps(tap_offset, tap_weight, t, i, m)
+    for a_ in range(3):
+        y[0, a_] = q[i, a_]
+        y[0, 3 + a_] = qd[i, a_]
+    hh = 0.5 * h
+    h6 = h / 6.0
+    k_end = k1 + 1 if k1 == K else k1
+    for k in range(k0, k_end):
+        now = k % N  # history slot of step k
+        n_stages = 4 if k < K else 1
+        for st in range(n_stages):
+            if st == 0:
+                t, a_src, a_row, ext_src = 0, a_ff, k, ext_T
+            elif st == 3:
+                t, a_src, a_row, ext_src = 2, a_ff, k + 1, ext_T
+            else:
+                t, a_src, a_row, ext_src = 1, a_ff_half, k, ext_half_T
+            if st > 0:  # RK4 stage state
+                c = h if st == 3 else hh
+                for a_ in range(3):
+                    y[st, a_] = y[0, a_] + c * (y[0, 3 + a_] if st == 1 else y[st - 1, 3 + a_])
+                    y[st, 3 + a_] = y[0, 3 + a_] + c * ka[st - 1, a_]
+            first = st == 0
+            q0, q1, q2 = y[st, 0], y[st, 1], y[st, 2]
+            qd0, qd1, qd2 = y[st, 3], y[st, 4], y[st, 5]
 
-    @njit(error_model="numpy", fastmath={"reassoc", "nsz"})
-    def _moment(S, n):
-        """sum_j n_j F_j, (3,): reassociation lets the compiler sum in vector lanes."""
-        t0 = t1 = t2 = 0.0
-        for j in range(n):
-            F = S[_F * _MP + j]
-            t0 += S[_NX * _MP + j] * F
-            t1 += S[_NY * _MP + j] * F
-            t2 += S[_NZ * _MP + j] * F
-        return t0, t1, t2
+            # -- geometry (engine._geometry): rotation, muscle lengths, lengthening
+            #    velocities and moment directions n_S = (p x O) / L.
+            c0, c1, c2 = np.cos(q0), np.cos(q1), np.cos(q2)
+            s0, s1, s2 = np.sin(q0), np.sin(q1), np.sin(q2)
+            R00 = c0 * c2 - s0 * s1 * s2  # R = Rz(q0) Rx(q1) Ry(q2), written out
+            R01 = -s0 * c1
+            R02 = c0 * s2 + s0 * s1 * c2
+            R10 = s0 * c2 + c0 * s1 * s2
+            R11 = c0 * c1
+            R12 = s0 * s2 - c0 * s1 * c2
+            R20 = -c1 * s2
+            R21 = s1
+            R22 = c1 * c2
+            R = (R00, R01, R02, R10, R11, R12, R20, R21, R22)
+            w0 = c0 * qd1 - s0 * c1 * qd2  # spatial angular velocity
+            w1 = s0 * qd1 + c0 * c1 * qd2
+            w2 = qd0 + s1 * qd2
+            for j in range(m):
+                I0, I1, I2 = P[_I0 * _MP + j], P[_I1 * _MP + j], P[_I2 * _MP + j]
+                O0, O1, O2 = P[_O0 * _MP + j], P[_O1 * _MP + j], P[_O2 * _MP + j]
+                p0 = R00 * I0 + R01 * I1 + R02 * I2
+                p1 = R10 * I0 + R11 * I1 + R12 * I2
+                p2 = R20 * I0 + R21 * I1 + R22 * I2
+                d0, d1, d2 = p0 - O0, p1 - O1, p2 - O2
+                Lj = np.sqrt(d0**2 + d1**2 + d2**2)
+                inv_L = 1.0 / Lj
+                n0 = (p1 * O2 - p2 * O1) * inv_L
+                n1 = (p2 * O0 - p0 * O2) * inv_L
+                n2 = (p0 * O1 - p1 * O0) * inv_L
+                S[_NX * _MP + j], S[_NY * _MP + j], S[_NZ * _MP + j] = n0, n1, n2
+                S[_PX * _MP + j], S[_PY * _MP + j], S[_PZ * _MP + j] = p0, p1, p2
+                S[_L * _MP + j] = Lj
+                S[_LD * _MP + j] = -(n0 * w0 + n1 * w1 + n2 * w2)
 
-    @njit(error_model="numpy")
-    def _run(i, k0, k1, const, inp, state, out):
-        """Steps k0 <= k < k1 of run i (and the last sample when k1 = K).
-
-        The four RK4 stages of a step are one loop (``st`` = 0..3 at theta = 0, 1/2, 1/2, 1);
-        the last sample is a step of stage 0 only. A stage takes the steps of the reference's
-        ``stage`` in its order, each a block headed by the reference function it mirrors:
-        geometry, spindle (step points only), feedback, forces, perturbation, acceleration,
-        record.
-
-        Why one function: written as helper functions, the steps cost about a fifth of the run
-        (2.9 instead of 2.4 ms per run on the 1-s Case 2 task, measured both ways). As separate
-        compiled functions LLVM does not inline them (five calls per stage, each passing some
-        twenty array structs, and the muscle loops can no longer rely on the scratch ``S``
-        being a fresh local array); inlined by numba (``inline="always"``), every array bound
-        to a helper's parameter takes a reference count per stage. The records are unpacked
-        here, once per call, for the same reason (an array taken from a record inside the loop
-        is counted too). Helpers on scalars (:func:`_to_T`, :func:`_body_rates`) cost nothing.
-        """
-        P, m, curve, mass_com, inertia, gravity_S, exponent, static, group_weights = const
-        (
-            h,
-            stride,
-            a_ff,
-            a_ff_half,
-            ext_T,
-            ext_half_T,
-            l_d,
-            gain,
-            rate_to_act,
-            tap_offset,
-            tap_weight,
-            continuous,
-            pulse,
-            direction,
-            body_frame,
-            record,
-        ) = inp
-        q, qd, buf, peak = state
-        (
-            out_q,
-            out_qd,
-            out_qdd,
-            out_pert,
-            rec_r,
-            rec_fb,
-            rec_a,
-            rec_active,
-            rec_passive,
-            rec_pull,
-            rec_load,
-            rec_group,
-        ) = out
-        n_groups = group_weights.shape[1] if rec_group.shape[1] > 0 else 0
-        K = a_ff_half.shape[0]
-        N = buf.shape[1]
-        mass, cx, cy, cz = mass_com[0], mass_com[1], mass_com[2], mass_com[3]
-        gx, gy, gz = gravity_S[0], gravity_S[1], gravity_S[2]
-        gamma, k_pe, eps0, a_f, f_len, pe_denom = (
-            curve[0],
-            curve[1],
-            curve[2],
-            curve[4],
-            curve[5],
-            curve[6],
-        )
-        pe_scale = k_pe / eps0
-        fv_c = (2.0 + 2.0 / a_f) / (f_len - 1.0)
-        fv_cf = fv_c * f_len
-        inv_gamma = 1.0 / gamma
-        inv_af = 1.0 / a_f
-        E = np.empty((3, 3))
-        rhs = np.empty(3)
-        Wd = np.empty(3)
-        M = np.empty((3, 4))
-        acc = np.empty(3)
-        y = np.empty((4, 6))  # stage states (q, qd)
-        ka = np.empty((4, 3))  # stage accelerations
-        S = np.empty(_NS * _MP)  # per-muscle values of the stage, row r at r * _MP
-        ibits = np.empty(m, np.int64)
-        mbits = np.empty(m, np.int64)
-        uniform = np.empty(3, np.bool_)
-        for t in range(3):
-            uniform[t] = _uniform_taps(tap_offset, tap_weight, t, i, m)
-        for a_ in range(3):
-            y[0, a_] = q[i, a_]
-            y[0, 3 + a_] = qd[i, a_]
-        hh = 0.5 * h
-        h6 = h / 6.0
-        k_end = k1 + 1 if k1 == K else k1
-        for k in range(k0, k_end):
-            now = k % N  # history slot of step k
-            n_stages = 4 if k < K else 1
-            for st in range(n_stages):
-                if st == 0:
-                    t, a_src, a_row, ext_src = 0, a_ff, k, ext_T
-                elif st == 3:
-                    t, a_src, a_row, ext_src = 2, a_ff, k + 1, ext_T
-                else:
-                    t, a_src, a_row, ext_src = 1, a_ff_half, k, ext_half_T
-                if st > 0:  # RK4 stage state
-                    c = h if st == 3 else hh
-                    for a_ in range(3):
-                        y[st, a_] = y[0, a_] + c * (y[0, 3 + a_] if st == 1 else y[st - 1, 3 + a_])
-                        y[st, 3 + a_] = y[0, 3 + a_] + c * ka[st - 1, a_]
-                first = st == 0
-                q0, q1, q2 = y[st, 0], y[st, 1], y[st, 2]
-                qd0, qd1, qd2 = y[st, 3], y[st, 4], y[st, 5]
-
-                # -- geometry (engine._geometry): rotation, muscle lengths, lengthening
-                #    velocities and moment directions n_S = (p x O) / L.
-                c0, c1, c2 = np.cos(q0), np.cos(q1), np.cos(q2)
-                s0, s1, s2 = np.sin(q0), np.sin(q1), np.sin(q2)
-                R00 = c0 * c2 - s0 * s1 * s2  # R = Rz(q0) Rx(q1) Ry(q2), written out
-                R01 = -s0 * c1
-                R02 = c0 * s2 + s0 * s1 * c2
-                R10 = s0 * c2 + c0 * s1 * s2
-                R11 = c0 * c1
-                R12 = s0 * s2 - c0 * s1 * c2
-                R20 = -c1 * s2
-                R21 = s1
-                R22 = c1 * c2
-                R = (R00, R01, R02, R10, R11, R12, R20, R21, R22)
-                w0 = c0 * qd1 - s0 * c1 * qd2  # spatial angular velocity
-                w1 = s0 * qd1 + c0 * c1 * qd2
-                w2 = qd0 + s1 * qd2
+            # -- spindle (reflex.spindle_rate, paper eq. 3), at step points: the rate of
+            #    every muscle into the history slot of step k.
+            if first:
+                _pow(
+                    S[_LD * _MP : _LD * _MP + m],
+                    exponent,
+                    S[_POW * _MP : _POW * _MP + m],
+                    ibits,
+                    mbits,
+                )
                 for j in range(m):
-                    I0, I1, I2 = P[_I0 * _MP + j], P[_I1 * _MP + j], P[_I2 * _MP + j]
-                    O0, O1, O2 = P[_O0 * _MP + j], P[_O1 * _MP + j], P[_O2 * _MP + j]
-                    p0 = R00 * I0 + R01 * I1 + R02 * I2
-                    p1 = R10 * I0 + R11 * I1 + R12 * I2
-                    p2 = R20 * I0 + R21 * I1 + R22 * I2
-                    d0, d1, d2 = p0 - O0, p1 - O1, p2 - O2
-                    Lj = np.sqrt(d0**2 + d1**2 + d2**2)
-                    inv_L = 1.0 / Lj
-                    n0 = (p1 * O2 - p2 * O1) * inv_L
-                    n1 = (p2 * O0 - p0 * O2) * inv_L
-                    n2 = (p0 * O1 - p1 * O0) * inv_L
-                    S[_NX * _MP + j], S[_NY * _MP + j], S[_NZ * _MP + j] = n0, n1, n2
-                    S[_PX * _MP + j], S[_PY * _MP + j], S[_PZ * _MP + j] = p0, p1, p2
-                    S[_L * _MP + j] = Lj
-                    S[_LD * _MP + j] = -(n0 * w0 + n1 * w1 + n2 * w2)
+                    stretch = S[_L * _MP + j] - l_d[k, j]
+                    Ldot = S[_LD * _MP + j]
+                    f = S[_POW * _MP + j] if Ldot >= _TINY else 0.0  # below: < 1e-92
+                    f = max(f, static) if continuous else f
+                    f = f if Ldot > 0.0 else static
+                    buf[i, now, j] = gain[i, j] * stretch * f if stretch > 0.0 else 0.0
 
-                # -- spindle (reflex.spindle_rate, paper eq. 3), at step points: the rate of
-                #    every muscle into the history slot of step k.
-                if first:
-                    _pow(
-                        S[_LD * _MP : _LD * _MP + m],
-                        exponent,
-                        S[_POW * _MP : _POW * _MP + m],
-                        ibits,
-                        mbits,
-                    )
+            # -- feedback (the reference's tap readers): c r(t - tau) from the history and
+            #    the activation clip(a_ff + a_fb, 0, 1). Stage 2 is at the time of stage 1.
+            if st != 2:
+                if uniform[t]:  # one tap: rows of the history
+                    slot = now + tap_offset[t, i, 0]  # (k + j) mod N, as 0 >= j > -N
+                    slot = slot + N if slot < 0 else slot
+                    nxt = slot + 1 if slot + 1 < N else 0
+                    wt = tap_weight[t, i, 0]
                     for j in range(m):
-                        stretch = S[_L * _MP + j] - l_d[k, j]
-                        Ldot = S[_LD * _MP + j]
-                        f = S[_POW * _MP + j] if Ldot >= _TINY else 0.0  # below: < 1e-92
-                        f = max(f, static) if continuous else f
-                        f = f if Ldot > 0.0 else static
-                        buf[i, now, j] = gain[i, j] * stretch * f if stretch > 0.0 else 0.0
-
-                # -- feedback (the reference's tap readers): c r(t - tau) from the history and
-                #    the activation clip(a_ff + a_fb, 0, 1). Stage 2 is at the time of stage 1.
-                if st != 2:
-                    if uniform[t]:  # one tap: rows of the history
-                        slot = now + tap_offset[t, i, 0]  # (k + j) mod N, as 0 >= j > -N
+                        b0 = buf[i, slot, j]
+                        delayed = b0 if wt == 0.0 else (1.0 - wt) * b0 + wt * buf[i, nxt, j]
+                        a_fb = rate_to_act[i, j] * delayed
+                        S[_FB * _MP + j] = a_fb
+                        S[_ACT * _MP + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
+                else:
+                    for j in range(m):
+                        slot = now + tap_offset[t, i, j]
                         slot = slot + N if slot < 0 else slot
                         nxt = slot + 1 if slot + 1 < N else 0
-                        wt = tap_weight[t, i, 0]
-                        for j in range(m):
-                            b0 = buf[i, slot, j]
-                            delayed = b0 if wt == 0.0 else (1.0 - wt) * b0 + wt * buf[i, nxt, j]
-                            a_fb = rate_to_act[i, j] * delayed
-                            S[_FB * _MP + j] = a_fb
-                            S[_ACT * _MP + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
-                    else:
-                        for j in range(m):
-                            slot = now + tap_offset[t, i, j]
-                            slot = slot + N if slot < 0 else slot
-                            nxt = slot + 1 if slot + 1 < N else 0
-                            wt = tap_weight[t, i, j]
-                            b0 = buf[i, slot, j]
-                            delayed = b0 if wt == 0.0 else (1.0 - wt) * b0 + wt * buf[i, nxt, j]
-                            a_fb = rate_to_act[i, j] * delayed
-                            S[_FB * _MP + j] = a_fb
-                            S[_ACT * _MP + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
-                if first:  # running peak of the feedback, as np.maximum: NaN propagates
-                    for j in range(m):
-                        pk = peak[i, j]
-                        a_fb = S[_FB * _MP + j]
-                        peak[i, j] = pk if (pk >= a_fb or pk != pk) else a_fb
-
-                # -- forces (engine._forces, paper eq. 2): the curves of
-                #    spinestab.mechanics.muscle (divisions by constants as products with their
-                #    reciprocals, a 1-ulp change), their exponentials in two vector passes, and
-                #    the active, passive and total tensions.
+                        wt = tap_weight[t, i, j]
+                        b0 = buf[i, slot, j]
+                        delayed = b0 if wt == 0.0 else (1.0 - wt) * b0 + wt * buf[i, nxt, j]
+                        a_fb = rate_to_act[i, j] * delayed
+                        S[_FB * _MP + j] = a_fb
+                        S[_ACT * _MP + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
+            if first:  # running peak of the feedback, as np.maximum: NaN propagates
                 for j in range(m):
-                    inv_l0 = P[_INV_L0 * _MP + j]
-                    Lj = S[_L * _MP + j]
-                    x = Lj * inv_l0 - 1.0
-                    v = S[_LD * _MP + j] * P[_INV_VS * _MP + j]
-                    vs = min(max(v, -1.0), 0.0)
-                    lengthening = v > 0.0  # one division for either branch
-                    num = 1.0 + fv_cf * v if lengthening else 1.0 + vs
-                    den = 1.0 + fv_c * v if lengthening else 1.0 - vs * inv_af
-                    strain = (Lj - P[_SLACK * _MP + j]) * inv_l0
-                    S[_FV * _MP + j] = num / den
-                    S[_FL * _MP + j] = -x * x * inv_gamma
-                    S[_EP * _MP + j] = pe_scale * max(strain, 0.0)
-                    S[_ON * _MP + j] = 1.0 if strain > 0.0 else 0.0
-                _exp(S[_FL * _MP : _FL * _MP + m], ibits)  # f_L
-                _exp(S[_EP * _MP : _EP * _MP + m], ibits)  # exp(k_PE eps / eps0)
+                    pk = peak[i, j]
+                    a_fb = S[_FB * _MP + j]
+                    peak[i, j] = pk if (pk >= a_fb or pk != pk) else a_fb
+
+            # -- forces (engine._forces, paper eq. 2): the curves of
+            #    spinestab.mechanics.muscle (divisions by constants as products with their
+            #    reciprocals, a 1-ulp change), their exponentials in two vector passes, and
+            #    the active, passive and total tensions.
+            for j in range(m):
+                inv_l0 = P[_INV_L0 * _MP + j]
+                Lj = S[_L * _MP + j]
+                x = Lj * inv_l0 - 1.0
+                v = S[_LD * _MP + j] * P[_INV_VS * _MP + j]
+                vs = min(max(v, -1.0), 0.0)
+                lengthening = v > 0.0  # one division for either branch
+                num = 1.0 + fv_cf * v if lengthening else 1.0 + vs
+                den = 1.0 + fv_c * v if lengthening else 1.0 - vs * inv_af
+                strain = (Lj - P[_SLACK * _MP + j]) * inv_l0
+                S[_FV * _MP + j] = num / den
+                S[_FL * _MP + j] = -x * x * inv_gamma
+                S[_EP * _MP + j] = pe_scale * max(strain, 0.0)
+                S[_ON * _MP + j] = 1.0 if strain > 0.0 else 0.0
+            _exp(S[_FL * _MP : _FL * _MP + m], ibits)  # f_L
+            _exp(S[_EP * _MP : _EP * _MP + m], ibits)  # exp(k_PE eps / eps0)
+            for j in range(m):
+                f_max = P[_FMAX * _MP + j]
+                fp = (S[_EP * _MP + j] - 1.0) / pe_denom
+                fp = fp if S[_ON * _MP + j] != 0.0 else 0.0
+                a_j = S[_ACT * _MP + j] * (f_max * S[_FL * _MP + j] * S[_FV * _MP + j])
+                p_j = f_max * fp
+                S[_ACTIVE * _MP + j] = a_j
+                S[_PASSIVE * _MP + j] = p_j
+                S[_F * _MP + j] = a_j + p_j
+
+            # -- perturbation (the reference's pert_T): the moment over step k, T.
+            pm0 = pm1 = pm2 = 0.0
+            if k < K:
+                v0 = pulse[i, k] * direction[i, 0]
+                v1 = pulse[i, k] * direction[i, 1]
+                v2 = pulse[i, k] * direction[i, 2]
+                pm0, pm1, pm2 = (v0, v1, v2) if body_frame else _to_T(R, v0, v1, v2)
+
+            # -- acceleration (engine._acceleration): the applied moment in T (muscles,
+            #    R^T tau_S; planned external; perturbation) and Euler's equation
+            #    (spinestab.mechanics.dynamics.generalised_acceleration).
+            tau0, tau1, tau2 = _moment(S, m)  # S
+            tau0, tau1, tau2 = _to_T(R, tau0, tau1, tau2)
+            mom0 = tau0 + (ext_src[a_row, 0] + pm0)
+            mom1 = tau1 + (ext_src[a_row, 1] + pm1)
+            mom2 = tau2 + (ext_src[a_row, 2] + pm2)
+            W0, W1, W2 = _body_rates(c1, c2, s1, s2, qd0, qd1, qd2)
+            JW0 = W0 * inertia[0, 0] + W1 * inertia[0, 1] + W2 * inertia[0, 2]
+            JW1 = W0 * inertia[1, 0] + W1 * inertia[1, 1] + W2 * inertia[1, 2]
+            JW2 = W0 * inertia[2, 0] + W1 * inertia[2, 1] + W2 * inertia[2, 2]
+            g0, g1, g2 = _to_T(R, gx, gy, gz)
+            rhs[0] = mom0 + mass * (cy * g2 - cz * g1) - (W1 * JW2 - W2 * JW1)
+            rhs[1] = mom1 + mass * (cz * g0 - cx * g2) - (W2 * JW0 - W0 * JW2)
+            rhs[2] = mom2 + mass * (cx * g1 - cy * g0) - (W0 * JW1 - W1 * JW0)
+            _solve3(inertia, rhs, Wd, M)
+            # qddot = E^-1 (Wdot - Edot qdot), E(q) the map W = E qdot.
+            rhs[0] = Wd[0] - ((s2 * s1 * qd1 - c2 * c1 * qd2) * qd0 + (-s2 * qd2) * qd1)
+            rhs[1] = Wd[1] - (c1 * qd1) * qd0
+            rhs[2] = Wd[2] - ((-s1 * c2 * qd1 - c1 * s2 * qd2) * qd0 + (c2 * qd2) * qd1)
+            E[0, 0], E[0, 1], E[0, 2] = -s2 * c1, c2, 0.0
+            E[1, 0], E[1, 1], E[1, 2] = s1, 0.0, 1.0
+            E[2, 0], E[2, 1], E[2, 2] = c1 * c2, s2, 0.0
+            _solve3(E, rhs, acc, M)
+            for a_ in range(3):
+                ka[st, a_] = acc[a_]
+
+            # -- record: the sample's state, acceleration and perturbation and, when
+            #    recorded, the muscle quantities, the muscle pull on the trunk and the
+            #    reaction of the sacrum (spinestab.mechanics.dynamics.joint_load).
+            if not (first and k % stride == 0):
+                continue
+            r = k // stride
+            out_q[i, r, 0], out_q[i, r, 1], out_q[i, r, 2] = q0, q1, q2
+            out_qd[i, r, 0], out_qd[i, r, 1], out_qd[i, r, 2] = qd0, qd1, qd2
+            for a_ in range(3):
+                out_qdd[i, r, a_] = acc[a_]
+            out_pert[i, r, 0], out_pert[i, r, 1], out_pert[i, r, 2] = pm0, pm1, pm2
+            for g in range(n_groups):  # group means of the feedback activation
+                mean = 0.0
                 for j in range(m):
-                    f_max = P[_FMAX * _MP + j]
-                    fp = (S[_EP * _MP + j] - 1.0) / pe_denom
-                    fp = fp if S[_ON * _MP + j] != 0.0 else 0.0
-                    a_j = S[_ACT * _MP + j] * (f_max * S[_FL * _MP + j] * S[_FV * _MP + j])
-                    p_j = f_max * fp
-                    S[_ACTIVE * _MP + j] = a_j
-                    S[_PASSIVE * _MP + j] = p_j
-                    S[_F * _MP + j] = a_j + p_j
-
-                # -- perturbation (the reference's pert_T): the moment over step k, T.
-                pm0 = pm1 = pm2 = 0.0
-                if k < K:
-                    v0 = pulse[i, k] * direction[i, 0]
-                    v1 = pulse[i, k] * direction[i, 1]
-                    v2 = pulse[i, k] * direction[i, 2]
-                    pm0, pm1, pm2 = (v0, v1, v2) if body_frame else _to_T(R, v0, v1, v2)
-
-                # -- acceleration (engine._acceleration): the applied moment in T (muscles,
-                #    R^T tau_S; planned external; perturbation) and Euler's equation
-                #    (spinestab.mechanics.dynamics.generalised_acceleration).
-                tau0, tau1, tau2 = _moment(S, m)  # S
-                tau0, tau1, tau2 = _to_T(R, tau0, tau1, tau2)
-                mom0 = tau0 + (ext_src[a_row, 0] + pm0)
-                mom1 = tau1 + (ext_src[a_row, 1] + pm1)
-                mom2 = tau2 + (ext_src[a_row, 2] + pm2)
-                W0, W1, W2 = _body_rates(c1, c2, s1, s2, qd0, qd1, qd2)
-                JW0 = W0 * inertia[0, 0] + W1 * inertia[0, 1] + W2 * inertia[0, 2]
-                JW1 = W0 * inertia[1, 0] + W1 * inertia[1, 1] + W2 * inertia[1, 2]
-                JW2 = W0 * inertia[2, 0] + W1 * inertia[2, 1] + W2 * inertia[2, 2]
-                g0, g1, g2 = _to_T(R, gx, gy, gz)
-                rhs[0] = mom0 + mass * (cy * g2 - cz * g1) - (W1 * JW2 - W2 * JW1)
-                rhs[1] = mom1 + mass * (cz * g0 - cx * g2) - (W2 * JW0 - W0 * JW2)
-                rhs[2] = mom2 + mass * (cx * g1 - cy * g0) - (W0 * JW1 - W1 * JW0)
-                _solve3(inertia, rhs, Wd, M)
-                # qddot = E^-1 (Wdot - Edot qdot), E(q) the map W = E qdot.
-                rhs[0] = Wd[0] - ((s2 * s1 * qd1 - c2 * c1 * qd2) * qd0 + (-s2 * qd2) * qd1)
-                rhs[1] = Wd[1] - (c1 * qd1) * qd0
-                rhs[2] = Wd[2] - ((-s1 * c2 * qd1 - c1 * s2 * qd2) * qd0 + (c2 * qd2) * qd1)
-                E[0, 0], E[0, 1], E[0, 2] = -s2 * c1, c2, 0.0
-                E[1, 0], E[1, 1], E[1, 2] = s1, 0.0, 1.0
-                E[2, 0], E[2, 1], E[2, 2] = c1 * c2, s2, 0.0
-                _solve3(E, rhs, acc, M)
-                for a_ in range(3):
-                    ka[st, a_] = acc[a_]
-
-                # -- record: the sample's state, acceleration and perturbation and, when
-                #    recorded, the muscle quantities, the muscle pull on the trunk and the
-                #    reaction of the sacrum (spinestab.mechanics.dynamics.joint_load).
-                if not (first and k % stride == 0):
-                    continue
-                r = k // stride
-                out_q[i, r, 0], out_q[i, r, 1], out_q[i, r, 2] = q0, q1, q2
-                out_qd[i, r, 0], out_qd[i, r, 1], out_qd[i, r, 2] = qd0, qd1, qd2
-                for a_ in range(3):
-                    out_qdd[i, r, a_] = acc[a_]
-                out_pert[i, r, 0], out_pert[i, r, 1], out_pert[i, r, 2] = pm0, pm1, pm2
-                for g in range(n_groups):  # group means of the feedback activation
-                    mean = 0.0
-                    for j in range(m):
-                        mean += group_weights[j, g] * S[_FB * _MP + j]
-                    rec_group[i, r, g] = mean
-                if not record:
-                    continue
-                pull0 = pull1 = pull2 = 0.0  # muscle pull, S
-                for j in range(m):
-                    rec_r[i, r, j] = buf[i, now, j]
-                    rec_fb[i, r, j] = S[_FB * _MP + j]
-                    rec_a[i, r, j] = S[_ACT * _MP + j]
-                    rec_active[i, r, j] = S[_ACTIVE * _MP + j]
-                    rec_passive[i, r, j] = S[_PASSIVE * _MP + j]
-                    Lj, F = S[_L * _MP + j], S[_F * _MP + j]
-                    pull0 += (P[_O0 * _MP + j] - S[_PX * _MP + j]) / Lj * F
-                    pull1 += (P[_O1 * _MP + j] - S[_PY * _MP + j]) / Lj * F
-                    pull2 += (P[_O2 * _MP + j] - S[_PZ * _MP + j]) / Lj * F
-                u0, u1, u2 = _to_T(R, pull0, pull1, pull2)
-                rec_pull[i, r, 0], rec_pull[i, r, 1], rec_pull[i, r, 2] = u0, u1, u2
-                # Joint reaction: a_c = Wdot x c + W x (W x c), body frame.
-                wc0 = W1 * cz - W2 * cy
-                wc1 = W2 * cx - W0 * cz
-                wc2 = W0 * cy - W1 * cx
-                ac0 = (Wd[1] * cz - Wd[2] * cy) + (W1 * wc2 - W2 * wc1)
-                ac1 = (Wd[2] * cx - Wd[0] * cz) + (W2 * wc0 - W0 * wc2)
-                ac2 = (Wd[0] * cy - Wd[1] * cx) + (W0 * wc1 - W1 * wc0)
-                rec_load[i, r, 0] = mass * (ac0 - g0) - u0
-                rec_load[i, r, 1] = mass * (ac1 - g1) - u1
-                rec_load[i, r, 2] = mass * (ac2 - g2) - u2
-            if k < K:  # RK4 update
-                for a_ in range(3):
-                    dq = y[0, 3 + a_] + 2.0 * y[1, 3 + a_] + 2.0 * y[2, 3 + a_] + y[3, 3 + a_]
-                    dqd = ka[0, a_] + 2.0 * ka[1, a_] + 2.0 * ka[2, a_] + ka[3, a_]
-                    y[0, a_] = y[0, a_] + h6 * dq
-                    y[0, 3 + a_] = y[0, 3 + a_] + h6 * dqd
-        for a_ in range(3):
-            q[i, a_] = y[0, a_]
-            qd[i, a_] = y[0, 3 + a_]
-
-    @njit(error_model="numpy")
-    def integrate_serial(k0, k1, const, inp, state, out):
-        """Steps ``[k0, k1)`` of every run, one run after another (records: module docstring)."""
-        for i in range(inp.gain.shape[0]):
-            _run(i, k0, k1, const, inp, state, out)
-
-    @njit(parallel=True, error_model="numpy")
-    def integrate_parallel(k0, k1, const, inp, state, out):
-        """:func:`integrate_serial` with the runs spread over numba's threads."""
-        for i in prange(inp.gain.shape[0]):
-            _run(i, k0, k1, const, inp, state, out)
-
-    return Kernels(
-        serial=integrate_serial,
-        parallel=integrate_parallel,
-        dispatchers=(_moment, _run, integrate_serial, integrate_parallel),
-    )
+                    mean += group_weights[j, g] * S[_FB * _MP + j]
+                rec_group[i, r, g] = mean
+            if not record:
+                continue
+            pull0 = pull1 = pull2 = 0.0  # muscle pull, S
+            for j in range(m):
+                rec_r[i, r, j] = buf[i, now, j]
+                rec_fb[i, r, j] = S[_FB * _MP + j]
+                rec_a[i, r, j] = S[_ACT * _MP + j]
+                rec_active[i, r, j] = S[_ACTIVE * _MP + j]
+                rec_passive[i, r, j] = S[_PASSIVE * _MP + j]
+                Lj, F = S[_L * _MP + j], S[_F * _MP + j]
+                pull0 += (P[_O0 * _MP + j] - S[_PX * _MP + j]) / Lj * F
+                pull1 += (P[_O1 * _MP + j] - S[_PY * _MP + j]) / Lj * F
+                pull2 += (P[_O2 * _MP + j] - S[_PZ * _MP + j]) / Lj * F
+            u0, u1, u2 = _to_T(R, pull0, pull1, pull2)
+            rec_pull[i, r, 0], rec_pull[i, r, 1], rec_pull[i, r, 2] = u0, u1, u2
+            # Joint reaction: a_c = Wdot x c + W x (W x c), body frame.
+            wc0 = W1 * cz - W2 * cy
+            wc1 = W2 * cx - W0 * cz
+            wc2 = W0 * cy - W1 * cx
+            ac0 = (Wd[1] * cz - Wd[2] * cy) + (W1 * wc2 - W2 * wc1)
+            ac1 = (Wd[2] * cx - Wd[0] * cz) + (W2 * wc0 - W0 * wc2)
+            ac2 = (Wd[0] * cy - Wd[1] * cx) + (W0 * wc1 - W1 * wc0)
+            rec_load[i, r, 0] = mass * (ac0 - g0) - u0
+            rec_load[i, r, 1] = mass * (ac1 - g1) - u1
+            rec_load[i, r, 2] = mass * (ac2 - g2) - u2
+        if k < K:  # RK4 update
+            for a_ in range(3):
+                dq = y[0, 3 + a_] + 2.0 * y[1, 3 + a_] + 2.0 * y[2, 3 + a_] + y[3, 3 + a_]
+                dqd = ka[0, a_] + 2.0 * ka[1, a_] + 2.0 * ka[2, a_] + ka[3, a_]
+                y[0, a_] = y[0, a_] + h6 * dq
+                y[0, 3 + a_] = y[0, 3 + a_] + h6 * dqd
+    for a_ in range(3):
+        q[i, a_] = y[0, a_]
+        qd[i, a_] = y[0, 3 + a_]
 
 
-def _enable_disk_cache(dispatchers) -> str | None:
-    """Cache compiled code on disk (next to this file, in ``NUMBA_CACHE_DIR`` or in the
-    user's cache folder, whichever numba finds writable); None on success, else why not.
+@njit(error_model="numpy")
+def integrate_serial(k0, k1, const, inp, state, out):
+    """Steps ``[k0, k1)`` of every run, one run after another (records: module docstring)."""
+    for i in range(inp.gain.shape[0]):
+        _run(i, k0, k1, const, inp, state, out)
+
+
+@njit(parallel=True, error_model="numpy")
+def integrate_parallel(k0, k1, const, inp, state, out):
+    """:func:`integrate_serial` with the runs spread over numba's threads."""
+    for i in prange(inp.gain.shape[0]):
+        _run(i, k0, k1, const, inp, state, out)
+
+
+def _enable_disk_cache() -> str | None:
+    """Cache the compiled kernels on disk (next to this file, in ``NUMBA_CACHE_DIR`` or in
+    the user's cache folder, whichever numba finds writable); None on success, else why not.
 
     Decided here rather than by ``cache=True`` in the decorators, which raises at import when
     no location is writable (a read-only install, a service account without a home): the
     kernels are then compiled in every process instead, and :mod:`spinestab.forward.engine`
     says so once when they are first used.
     """
-    for kernel in dispatchers:
+    for kernel in (
+        _exp,
+        _pow,
+        _moment,
+        _solve3,
+        _uniform_taps,
+        _run,
+        integrate_serial,
+        integrate_parallel,
+    ):
         try:
             kernel.enable_caching()
         except RuntimeError as exc:
@@ -737,22 +725,42 @@ def _enable_disk_cache(dispatchers) -> str | None:
 
 
 #: Why the compiled kernels are not cached on disk, or None when they are.
-CACHE_PROBLEM = _enable_disk_cache((_exp, _pow, _solve3, _uniform_taps))
+CACHE_PROBLEM = _enable_disk_cache()
+
+
+class Kernels(NamedTuple):
+    """The compiled drivers for one row stride of the per-muscle arrays."""
+
+    serial: Any  # integrate_serial(k0, k1, const, inp, state, out)
+    parallel: Any  # integrate_parallel(...): the runs spread over numba's threads
+
+
 _BY_STRIDE: dict[int, Kernels] = {}
 
 
 def kernels_for(n_muscles: int) -> Kernels:
-    """The drivers for a model of ``n_muscles`` muscles (compiled, or loaded from the disk
-    cache, on first use of their stride; every model of up to :data:`MIN_ROW_STRIDE`
-    muscles shares one)."""
+    """The drivers for a model of ``n_muscles`` muscles.
+
+    Every model of up to :data:`MIN_ROW_STRIDE` muscles uses this module's drivers
+    (compiled once and cached on disk). A larger model gets drivers compiled for its own row
+    stride on first use in the process: this module's source of the stride-dependent
+    functions, run again with that stride as the constant (not cached on disk, since numba
+    caches only functions defined in a file; about 10 s per process for such a model).
+    """
     stride = row_stride(n_muscles)
+    if stride == MIN_ROW_STRIDE:
+        return Kernels(integrate_serial, integrate_parallel)
     if stride not in _BY_STRIDE:
-        kernels = _compile(stride)
-        if CACHE_PROBLEM is None:
-            _enable_disk_cache(kernels.dispatchers)
-        _BY_STRIDE[stride] = kernels
+        namespace = dict(globals(), _MP=stride)
+        source = "\n\n".join(
+            textwrap.dedent(inspect.getsource(f))
+            for f in (
+                _moment.py_func,
+                _run.py_func,
+                integrate_serial.py_func,
+                integrate_parallel.py_func,
+            )
+        )
+        exec(compile(source, f"<spinestab kernels, row stride {stride}>", "exec"), namespace)
+        _BY_STRIDE[stride] = Kernels(namespace["integrate_serial"], namespace["integrate_parallel"])
     return _BY_STRIDE[stride]
-
-
-#: The drivers of every model of up to MIN_ROW_STRIDE muscles.
-integrate_serial, integrate_parallel, _ = kernels_for(MIN_ROW_STRIDE)
