@@ -89,7 +89,7 @@ def compiled_kernels(trunk48):
     (every run goes through the one signature the engine's records give)."""
     from spinestab.forward.engine import compile_kernels
 
-    compile_kernels(trunk48)
+    compile_kernels(trunk48, parallel=True)
     yield kernel_signatures()
     for name, signatures in kernel_signatures().items():
         assert len(signatures) == 1, f"{name} was compiled for {len(signatures)} signatures"

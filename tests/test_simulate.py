@@ -526,7 +526,7 @@ def test_a_second_process_loads_the_kernels_from_the_disk_cache():
         "import spinestab as ss\n"
         "from spinestab.forward import kernels as k\n"
         "from spinestab.forward.engine import compile_kernels\n"
-        "compile_kernels(ss.load_model())\n"
+        "compile_kernels(ss.load_model(), parallel=True)\n"
         "print(sum(k.integrate_serial.stats.cache_hits.values()),"
         " sum(k.integrate_parallel.stats.cache_hits.values()))\n"
     )

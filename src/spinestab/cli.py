@@ -368,6 +368,7 @@ def _reproduce(args) -> int:
         rate_hz=args.rate_hz,
         progress=lambda msg: print(f"  {msg}", flush=True),
         need_bytes=_REPRODUCE_BYTES,
+        report=PhaseReporter(),
         **figures,
     )
     for s in res.stages:

@@ -708,10 +708,11 @@ def integrate(
     return _integrate_numpy(plant, schedule, batch, **kw)
 
 
-def compile_kernels(model: Model) -> None:
-    """Compile both kernels (or load them from numba's cache) with the one signature every
-    run uses, by integrating one step of one run at rest; nothing without numba or for a
-    model with more muscles than the kernels handle."""
+def compile_kernels(model: Model, *, parallel: bool = False) -> None:
+    """Compile the serial kernel (and, with ``parallel``, the threaded one) for ``model``, or
+    load it from numba's cache, with the one signature every run uses, by integrating one
+    step of one run at rest; nothing without numba. Only what runs is compiled: a single
+    forward run or a one-thread sweep never uses the threaded kernel."""
     fk = _forward_kernels
     m = model.n_muscles
     if fk is None:
@@ -742,5 +743,5 @@ def compile_kernels(model: Model) -> None:
         pert_frame="body",
     )
     plant = Plant.from_model(model)
-    for threads in (1, 2):
+    for threads in (1, 2) if parallel else (1,):
         _integrate_numba(plant, sched, batch, record_muscles=True, threads=threads)

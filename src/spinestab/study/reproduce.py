@@ -40,6 +40,7 @@ from pathlib import Path
 
 from spinestab.io.folders import atomic_directory
 from spinestab.optimize.static import StableOptimizationResult
+from spinestab.progress import Reporter
 from spinestab.scenario.build import build
 from spinestab.scenario.document import Scenario, load_scenario, with_motion_rate
 from spinestab.study import qstudy as qstudy_mod
@@ -199,7 +200,7 @@ class _Figures:
         self._jobs = []
 
 
-def _run_stages(tmp: Path, scenarios: dict, figures: dict, progress):
+def _run_stages(tmp: Path, scenarios: dict, figures: dict, progress, report):
     runs: dict[str, ScenarioRun] = {}
     study = None
     stages = []
@@ -228,7 +229,7 @@ def _run_stages(tmp: Path, scenarios: dict, figures: dict, progress):
                         if source is not None and same_feedforward(source.scenario, scenario)
                         else None
                     )
-                    run = run_scenario(scenario, feedforward=ff)
+                    run = run_scenario(scenario, feedforward=ff, report=report)
                     runs[folder] = run
                     writer = (
                         figures["run"]
@@ -278,6 +279,7 @@ def reproduce(
     forward_figures: Callable | None = None,
     progress: Callable[[str], None] | None = None,
     need_bytes: int = 0,
+    report: Reporter | None = None,
 ) -> ReproduceResult:
     """Run every stage of the paper and write ``out_dir`` atomically.
 
@@ -297,6 +299,7 @@ def reproduce(
         figures.
     progress : called with a one-line message when a stage starts.
     need_bytes : free space the results need [bytes]; less fails before any stage runs.
+    report : reporter of the long phases inside the stages (:mod:`spinestab.progress`).
 
     Returns
     -------
@@ -318,7 +321,7 @@ def reproduce(
             "qstudy": qstudy_figures,
             "forward": _forward_only(forward_figures),
         }
-        runs, study, stages = _run_stages(tmp, scenarios, figures, progress)
+        runs, study, stages = _run_stages(tmp, scenarios, figures, progress, report)
         quantities = tuple(_quantities(runs, study))
         wall = time.perf_counter() - t0
         result = ReproduceResult(out, stages, quantities, wall)
