@@ -23,6 +23,8 @@ made them compile a second signature.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from hypothesis import settings
@@ -130,3 +132,17 @@ def rng():
 # failure found once is found again); new examples come from changing the settings here.
 settings.register_profile("spinestab", derandomize=True)
 settings.load_profile("spinestab")
+
+
+def tree(folder) -> dict[str, bytes]:
+    """Every file below ``folder`` with its bytes (folders as empty markers): compare two
+    calls to see that nothing was written, removed or changed."""
+    from pathlib import Path
+
+    out = {}
+    for root, dirs, files in os.walk(folder):
+        for d in dirs:
+            out[str(Path(root, d).relative_to(folder)) + "/"] = b""
+        for f in files:
+            out[str(Path(root, f).relative_to(folder))] = Path(root, f).read_bytes()
+    return out

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import tree
 from spinestab.errors import InputError, OutputError
 from spinestab.io.folders import (
     MARKER,
@@ -20,17 +21,6 @@ from spinestab.io.folders import (
     check_output,
     remove_stale_temporaries,
 )
-
-
-def tree(folder: Path) -> dict[str, bytes]:
-    """Every file below ``folder`` with its bytes (folders as empty markers)."""
-    out = {}
-    for root, dirs, files in os.walk(folder):
-        for d in dirs:
-            out[str(Path(root, d).relative_to(folder)) + "/"] = b""
-        for f in files:
-            out[str(Path(root, f).relative_to(folder))] = Path(root, f).read_bytes()
-    return out
 
 
 def publish(out: Path, files=("a.csv",), **kw) -> Path:

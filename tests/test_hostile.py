@@ -19,19 +19,10 @@ from pathlib import Path
 
 import pytest
 
+from conftest import tree
 from spinestab import cli
 from spinestab.io.folders import MARKER
 from test_config import MODEL_HEADER, SMALL_MOTION, small_model_rows
-
-
-def snapshot(folder: Path) -> dict[str, bytes]:
-    out = {}
-    for root, dirs, files in os.walk(folder):
-        for d in dirs:
-            out[str(Path(root, d).relative_to(folder)) + "/"] = b""
-        for f in files:
-            out[str(Path(root, f).relative_to(folder))] = Path(root, f).read_bytes()
-    return out
 
 
 def model_text(rows=None, header=MODEL_HEADER) -> str:
@@ -139,7 +130,7 @@ def expect_exit(
         path.parent.mkdir(parents=True, exist_ok=True)
         (path.write_bytes if isinstance(content, bytes) else path.write_text)(content)
     monkeypatch.chdir(tmp_path)
-    before = snapshot(tmp_path)
+    before = tree(tmp_path)
     got = cli.main([str(a) for a in argv])
     out, err = capsys.readouterr()
     assert got == code, (argv, out, err)
@@ -150,7 +141,7 @@ def expect_exit(
         assert fragment in lines[0], lines[0]
     if names_user_path is not None:
         assert names_user_path in lines[0] and ".spinestab-" not in lines[0], lines[0]
-    assert snapshot(tmp_path) == before  # nothing written, nothing changed
+    assert tree(tmp_path) == before  # nothing written, nothing changed
     return lines[0]
 
 
