@@ -24,6 +24,7 @@ made them compile a second signature.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -137,8 +138,6 @@ settings.load_profile("spinestab")
 def tree(folder) -> dict[str, bytes]:
     """Every file below ``folder`` with its bytes (folders as empty markers): compare two
     calls to see that nothing was written, removed or changed."""
-    from pathlib import Path
-
     out = {}
     for root, dirs, files in os.walk(folder):
         for d in dirs:
