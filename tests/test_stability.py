@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import spinestab as ss
 from spinestab.mechanics import dynamics, kinematics, stability
 from spinestab.mechanics.model import ModelSpec, MuscleSet, TrunkBody, build_model
 from spinestab.mechanics.motion import Motion
@@ -310,3 +313,34 @@ def test_paper_stiffness_is_symmetric_in_q_form():
     np.testing.assert_allclose(Kq, Kq.T, atol=1e-9)
     np.testing.assert_allclose(Kq, lin.K_energy[0], atol=1e-9)
     assert stability.criteria_coincide(lin, sym_tol=1e-12, damping_tol=-np.inf)[0]
+
+
+def test_a_runs_stability_analysis_uses_its_stiffness_model_for_every_measure(trunk48):
+    # The energy criterion of stability.csv once used the default curve stiffness whatever
+    # the [analysis] stiffness (only the state matrix used the one asked for).
+    from spinestab.study.results import stability_analysis
+
+    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=50)
+    so = ss.static_optimization(trunk48, task)
+    bergmark = stability.StiffnessModel.paper(kind="bergmark", q=10.0)
+    got = stability_analysis(so, bergmark).solution
+    want = stability.linearize(trunk48, so.frames, so.activation, stiffness=bergmark)
+    for name in (
+        "max_real",
+        "energy_min_eigenvalue",
+        "energy_determinant",
+        "damping_min_eigenvalue",
+    ):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+
+
+def test_linearising_in_chunks_of_frames_changes_nothing(trunk48, monkeypatch):
+    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=100)
+    so = ss.static_optimization(trunk48, task)
+    whole = stability.linearize(trunk48, so.frames, so.activation)
+    monkeypatch.setattr(stability, "FRAMES_PER_CHUNK", 17)  # 101 frames: 6 chunks, ragged
+    chunked = stability.linearize(trunk48, so.frames, so.activation)
+    for f in dataclasses.fields(whole):
+        np.testing.assert_array_equal(
+            getattr(chunked, f.name), getattr(whole, f.name), err_msg=f.name
+        )

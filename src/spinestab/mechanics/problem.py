@@ -90,6 +90,28 @@ def evaluate_motion(
     )
 
 
+def _frames_slice(obj, start: int, stop: int, n: int):
+    """``obj`` with every per-frame array (leading axis n) cut to frames [start, stop),
+    nested records included."""
+    if isinstance(obj, np.ndarray):
+        return obj[start:stop] if obj.ndim and obj.shape[0] == n else obj
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        changes = {
+            f.name: _frames_slice(getattr(obj, f.name), start, stop, n)
+            for f in dataclasses.fields(obj)
+            if isinstance(getattr(obj, f.name), np.ndarray)
+            or (dataclasses.is_dataclass(getattr(obj, f.name)) and f.name != "model")
+        }
+        return dataclasses.replace(obj, **changes)
+    return obj
+
+
+def frames_slice(frames: MotionFrames, start: int, stop: int) -> MotionFrames:
+    """Frames [start, stop) of ``frames`` (views, no copies): to work on a long motion in
+    chunks of frames."""
+    return _frames_slice(frames, start, stop, frames.motion.n_frames)
+
+
 def with_second_derivatives(model: Model, frames: MotionFrames) -> MotionFrames:
     """``frames`` with the second derivatives of the muscle lengths (the stability analysis
     needs them; the static optimisation does not), computed only when missing."""

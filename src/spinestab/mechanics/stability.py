@@ -47,6 +47,7 @@ the stability-constrained optimisation uses these.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,7 +55,7 @@ import numpy as np
 from spinestab.conventions import GRAVITY, GRAVITY_DIRECTION_S
 from spinestab.mechanics import dynamics, kinematics
 from spinestab.mechanics.model import Model
-from spinestab.mechanics.problem import MotionFrames, with_second_derivatives
+from spinestab.mechanics.problem import MotionFrames, frames_slice, with_second_derivatives
 
 
 @dataclass(frozen=True)
@@ -246,6 +247,10 @@ class Linearization:
     damping_min_eigenvalue: np.ndarray
 
 
+#: Frames linearised at once by :func:`linearize` (memory: about 20 KB per frame each).
+FRAMES_PER_CHUNK = 1000
+
+
 def state_matrix(K, V, B, inertia) -> np.ndarray:
     """``A = [[0, B], [-J^-1 K, -J^-1 V]]`` per frame, shape (n, 6, 6)."""
     n = K.shape[0]
@@ -269,8 +274,28 @@ def linearize(
     """Stiffness, damping, state matrix and stability measures at every frame.
 
     ``activation`` (n, m) is the muscle activation at each frame [-]. ``terms`` and
-    ``energy`` may be passed to reuse :func:`affine_terms` / :func:`energy_terms`.
+    ``energy`` may be passed to reuse :func:`affine_terms` / :func:`energy_terms`; without
+    them a long motion is linearised in chunks of :data:`FRAMES_PER_CHUNK` frames, so that
+    the per-muscle terms ((n, m, 3, 3) arrays) never exist for all frames at once.
     """
+    n = frames.motion.n_frames
+    if terms is None and energy is None and n > FRAMES_PER_CHUNK:
+        a = np.broadcast_to(np.asarray(activation, dtype=float), (n, model.n_muscles))
+        parts = [
+            linearize(
+                model,
+                frames_slice(frames, s, min(n, s + FRAMES_PER_CHUNK)),
+                a[s : s + FRAMES_PER_CHUNK],
+                stiffness=stiffness,
+            )
+            for s in range(0, n, FRAMES_PER_CHUNK)
+        ]
+        return Linearization(
+            *(
+                np.concatenate([getattr(p, f.name) for p in parts])
+                for f in dataclasses.fields(Linearization)
+            )
+        )
     terms = affine_terms(model, frames, stiffness) if terms is None else terms
     energy = energy_terms(model, frames, stiffness) if energy is None else energy
     a = np.asarray(activation, dtype=float)

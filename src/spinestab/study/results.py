@@ -144,10 +144,12 @@ def stability_analysis(
     if isinstance(result, StableOptimizationResult) and stiffness == result.constraint.stiffness:
         lin, plain = result.stable_stability, result.plain_stability
     else:
-        terms = stability.affine_terms(main.model, main.frames, stiffness)
-        lin = stability.linearize(main.model, main.frames, main.activation, terms=terms)
+        # Both with ``stiffness`` (the energy criterion too), in chunks of frames.
+        lin = stability.linearize(main.model, main.frames, main.activation, stiffness=stiffness)
         plain = (
-            stability.linearize(main.model, main.frames, result.plain.activation, terms=terms)
+            stability.linearize(
+                main.model, main.frames, result.plain.activation, stiffness=stiffness
+            )
             if isinstance(result, StableOptimizationResult)
             else None
         )
