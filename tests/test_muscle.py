@@ -97,7 +97,6 @@ def test_passive_force_reference_when_slack_equals_optimal():
         passive_slack_length=l0,
         params=P,
     )
-    np.testing.assert_allclose(st.f_p, 1.0, rtol=RTOL_EXACT)
     np.testing.assert_allclose(st.passive, [100.0, 300.0], rtol=RTOL_EXACT)
 
 

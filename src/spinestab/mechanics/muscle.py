@@ -78,7 +78,9 @@ class MuscleState:
     dactive_dlength : f_max f_V f_L' / l_opt, d(active force)/dL per unit activation. [N/m]
     dpassive_dlength : f_max f_P' / l_opt. [N/m]
     dactive_dvelocity : f_max f_L f_V' / (v_max l_opt), per unit activation. [N s/m]
-    f_l, f_v, f_p : the normalised curve values. [-]
+
+    (The normalised curve values are :func:`force_length`, :func:`force_velocity` and
+    :func:`passive_force`; they are not kept per frame, which a long motion would pay for.)
     """
 
     active_per_activation: np.ndarray
@@ -86,9 +88,6 @@ class MuscleState:
     dactive_dlength: np.ndarray
     dpassive_dlength: np.ndarray
     dactive_dvelocity: np.ndarray
-    f_l: np.ndarray
-    f_v: np.ndarray
-    f_p: np.ndarray
 
     def force(self, activation) -> np.ndarray:
         """Total tension F = a f_max f_L f_V + f_max f_P. [N]"""
@@ -123,7 +122,4 @@ def muscle_state(
         dactive_dlength=f_max * fv * dfl / l0,
         dpassive_dlength=f_max * dfp / l0,
         dactive_dvelocity=f_max * fl * dfv / vscale,
-        f_l=fl,
-        f_v=fv,
-        f_p=fp,
     )
