@@ -218,3 +218,41 @@ def test_a_live_runs_temporary_folder_is_left_alone(tmp_path):
         assert tmp.is_dir()
         publish(tmp_path / "other")  # a second run into the same parent
         assert tmp.is_dir()
+
+
+def test_a_failed_swap_puts_the_old_result_back(tmp_path, monkeypatch):
+    import spinestab.io.folders as folders
+
+    out = publish(tmp_path / "run", files=("old.csv",))
+    before = tree(out)
+    real_rename = os.rename
+    calls = []
+
+    def rename(src, dst):
+        calls.append((Path(src).name, Path(dst).name))
+        if len(calls) == 2:  # the new folder into place
+            raise OSError(5, "Input/output error", str(src))
+        real_rename(src, dst)
+
+    monkeypatch.setattr(folders.os, "rename", rename)
+    with pytest.raises(OutputError, match="Input/output error; nothing was written"):
+        publish(out, files=("new.csv",), overwrite=True)
+    monkeypatch.setattr(folders.os, "rename", real_rename)
+    assert tree(out) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_signals_wait_for_the_swap(tmp_path):
+    import signal
+
+    import spinestab.io.folders as folders
+
+    got = []
+    previous = signal.signal(signal.SIGTERM, lambda *_: got.append("delivered"))
+    try:
+        with folders._signals_deferred():
+            os.kill(os.getpid(), signal.SIGTERM)
+            got.append("still swapping")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert got == ["still swapping", "delivered"]

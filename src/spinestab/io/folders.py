@@ -33,7 +33,9 @@ import fcntl
 import json
 import os
 import shutil
+import signal
 import socket
+import threading
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -204,6 +206,27 @@ def check_output_name(out: Path) -> None:
             f"output folder {str(out)!r} is the current folder or one of its parents; "
             "choose a new folder"
         )
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM that arrive during the block are held and raised again when it
+    ends (to their own handlers, as if they had come then)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # only the main thread can set handlers (and receives the signals)
+        return
+    held: list[int] = []
+    previous = {
+        sig: signal.signal(sig, lambda signum, frame: held.append(signum))
+        for sig in (signal.SIGINT, signal.SIGTERM)
+    }
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for signum in held:
+            signal.raise_signal(signum)
 
 
 @contextlib.contextmanager
@@ -384,6 +407,14 @@ def _publish(tmp: Path, out: Path, expected: str | None) -> None:
             os.rename(tmp, out)
             return
         aside = out.parent / f".{out.name}{_TMP_TAG}{now}.old"
-        os.rename(out, aside)
-        os.rename(tmp, out)
+        # The swap is two renames: Ctrl-C or SIGTERM between them would leave the old folder
+        # aside and no result in place, so they wait until it is done; a failed second
+        # rename puts the old folder back.
+        with _signals_deferred():
+            os.rename(out, aside)
+            try:
+                os.rename(tmp, out)
+            except BaseException:
+                os.rename(aside, out)
+                raise
         shutil.rmtree(aside, ignore_errors=True)
