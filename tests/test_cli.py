@@ -792,8 +792,6 @@ def test_every_phase_of_a_run_is_reported(tmp_path, capsys, monkeypatch):
         "/forward run",
         "sweep",
         "/sweep",
-        "sweep feedback",
-        "/sweep feedback",
         "stability analysis",
         "/stability analysis",
         "writing",

@@ -164,8 +164,8 @@ def test_existing_folder_and_bad_rate_exit_2(tmp_path, capsys):
 
 @pytest.mark.parametrize("row, gain", [(0, 50.0), (1, 400.0)])
 def test_sweep_feedback_equals_the_integrators(tmp_path, row, gain):
-    """The feedback recomputed from a sweep row's trajectory equals the one the integrator
-    applied in the forward run at the same gain (substeps 2, delay of 2 samples)."""
+    """The group feedback a sweep row records equals the one the forward run applied at the
+    same gain (substeps 2, delay of 2 samples)."""
     body = (
         SMALL_MOTION.replace("rate_hz = 20.0", "rate_hz = 200.0")
         + f"[reflex]\nenabled = true\ngain = {gain}\n[perturbation]\nenabled = true\n"

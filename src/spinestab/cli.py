@@ -287,7 +287,8 @@ def _run(args) -> int:
     t0 = time.perf_counter()
     scenario = load_scenario(args.scenario)
     out = args.out if args.out is not None else Path("out") / scenario.name
-    model, motion, _ = build(scenario)  # also validates the scenario before any work
+    built = build(scenario)  # validates the scenario before any work; reused by the run
+    model, motion, _ = built
     check_output(
         out,
         overwrite=args.overwrite,
@@ -296,7 +297,7 @@ def _run(args) -> int:
         ),
     )
     report = PhaseReporter()
-    run = reproduce.run_scenario(scenario, report=report)
+    run = reproduce.run_scenario(scenario, report=report, built=built)
     result = run.result
     n = results.main_solution(result).motion.n_frames
     constrained = scenario.stability.enabled

@@ -548,15 +548,18 @@ class ForwardOutput:
     plain : the same from the unconstrained solution of a constrained run, else None.
     sweep : :class:`~spinestab.forward.sweep.SweepResult` (with trajectories) or None.
     sweep_labels : one label per sweep row (``g300``, ``g300_delay40ms``, ...), or None.
-    sweep_feedback : group name -> (n_runs, n) PCSA-weighted mean feedback activation of
-        the group per sweep row [-], or None.
     """
 
     run: SimulationResult
     plain: SimulationResult | None = None
     sweep: SweepResult | None = None
     sweep_labels: tuple[str, ...] | None = None
-    sweep_feedback: dict[str, np.ndarray] | None = None
+
+    @property
+    def sweep_feedback(self) -> dict[str, np.ndarray] | None:
+        """Group name -> (n_runs, n) PCSA-weighted mean feedback activation of the group per
+        sweep row [-], as the integrator recorded it; None without it."""
+        return None if self.sweep is None else self.sweep.group_feedback
 
     @property
     def finite(self) -> bool:
