@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from spinestab.conventions import CLINICAL_SIGN, from_clinical_deg
+from spinestab.io.muscle_table import INFO_COLUMNS, REQUIRED_COLUMNS
 
 REPO = Path(__file__).resolve().parents[1]
 SOURCE_DIR = REPO / "data" / "source"
@@ -170,23 +171,7 @@ FLEXION_TABLE_DEG = (0.0, 15.0, 30.0, 45.0, 60.0)
 #: Central-difference step for moment arms [rad]; the error is O(h^2 * L''') << 0.1 mm.
 MOMENT_ARM_STEP_RAD = 1e-5
 
-CSV_COLUMNS = (
-    "name",
-    "group",
-    "side",
-    "origin_x_m",
-    "origin_y_m",
-    "origin_z_m",
-    "insertion_x_m",
-    "insertion_y_m",
-    "insertion_z_m",
-    "pcsa_cm2",
-    "optimal_length_m",
-    "passive_slack_length_m",
-    "upright_length_m",
-    "fibre_optimal_length_m",
-    "tendon_slack_length_m",
-)
+CSV_COLUMNS = REQUIRED_COLUMNS + INFO_COLUMNS  # the package's muscle-table format
 
 
 @dataclass(frozen=True)

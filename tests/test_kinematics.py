@@ -350,3 +350,30 @@ def test_trunk48_upright_moment_arms_have_anatomical_signs(trunk48):
 def test_bad_posture_shape_is_rejected():
     with pytest.raises(ValueError, match="shape"):
         kinematics.rotation(np.zeros((2, 4)))
+
+
+def test_body_frame_moment_arms_two_ways(rng):
+    # R^T (p x O) / L (the moment of 1 N pulling the trunk towards O) against the
+    # generalised force -dL/dq mapped to the body frame by E^-T (paper eq. 4): derived
+    # independently, equal at random 3-D postures.
+    origin, insertion = random_muscles(rng, 30)
+    q = random_postures(rng, 40)
+    geom = kinematics.muscle_geometry(origin, insertion, q, second_derivatives=False)
+    via_q = kinematics.body_moment_arms(geom.moment_arm, kinematics.angular_velocity_map(q))
+    np.testing.assert_allclose(geom.moment_arm_T, via_q, rtol=0, atol=1e-15)
+    # The pull direction R^T (O - p) / L, from the points themselves.
+    R = kinematics.rotation(q)
+    p = np.einsum("nab,mb->nma", R, insertion)
+    u = (origin[None] - p) / np.linalg.norm(origin[None] - p, axis=-1, keepdims=True)
+    np.testing.assert_allclose(geom.direction_T, np.einsum("nba,nmb->nma", R, u), atol=1e-15)
+
+
+def test_second_derivatives_added_later_equal_those_computed_at_once(rng):
+    origin, insertion = random_muscles(rng, 12)
+    q = random_postures(rng, 25)
+    first = kinematics.muscle_geometry(origin, insertion, q, second_derivatives=False)
+    assert first.hessian is None
+    later = kinematics.with_hessian(first, origin, insertion, q)
+    at_once = kinematics.muscle_geometry(origin, insertion, q, second_derivatives=True)
+    np.testing.assert_array_equal(later.hessian, at_once.hessian)
+    assert kinematics.with_hessian(later, origin, insertion, q) is later

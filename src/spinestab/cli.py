@@ -428,8 +428,7 @@ def _check_model(args) -> int:
     geom = kinematics.muscle_geometry(
         m.origin_S, m.insertion_T, np.zeros((1, 3)), second_derivatives=False
     )
-    E = kinematics.angular_velocity_map(np.zeros((1, 3)))
-    arms = moment_to_clinical(kinematics.body_moment_arms(geom.moment_arm, E)[0])  # (m, 3)
+    arms = moment_to_clinical(geom.moment_arm_T[0])  # (m, 3)
     order = [MOMENT_CLINICAL_NAMES.index(c) for c in CLINICAL_ANGLE_NAMES]
     arms = arms[:, order] + 0.0  # flexion, right bend, left rotation [m]
     length = geom.length[0]

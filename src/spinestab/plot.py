@@ -156,8 +156,7 @@ def _upright_flexor(model: Model) -> np.ndarray:
     geom = kinematics.muscle_geometry(
         model.muscles.origin_S, model.muscles.insertion_T, q0, second_derivatives=False
     )
-    arms = kinematics.body_moment_arms(geom.moment_arm, kinematics.angular_velocity_map(q0))
-    return moment_to_clinical(arms[0])[:, 2] > 0
+    return moment_to_clinical(geom.moment_arm_T[0])[:, 2] > 0
 
 
 def _portion_mean(model: Model, activation, group: str, mask) -> np.ndarray:

@@ -100,7 +100,7 @@ def _frames_slice(obj, start: int, stop: int, n: int):
             f.name: _frames_slice(getattr(obj, f.name), start, stop, n)
             for f in dataclasses.fields(obj)
             if isinstance(getattr(obj, f.name), np.ndarray)
-            or (dataclasses.is_dataclass(getattr(obj, f.name)) and f.name != "model")
+            or dataclasses.is_dataclass(getattr(obj, f.name))
         }
         return dataclasses.replace(obj, **changes)
     return obj

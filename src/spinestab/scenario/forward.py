@@ -274,18 +274,22 @@ class SweepSection:
         """True when some list is given."""
         return any(getattr(self, k) is not None for k in self.LISTS)
 
+    @property
+    def n_runs(self) -> int:
+        """Runs of the sweep (0 when no list is given)."""
+        sizes = [len(getattr(self, k)) for k in self.LISTS if getattr(self, k) is not None]
+        if not sizes:
+            return 0
+        return math.prod(sizes) if self.grid else max(sizes)
+
     def _finish(self, where: str) -> SweepSection:
         sizes = {k: len(getattr(self, k)) for k in self.LISTS if getattr(self, k) is not None}
-        if self.grid:
-            n = math.prod(sizes.values())
-        else:
-            lengths = {v for v in sizes.values() if v != 1}
-            if len(lengths) > 1:
-                raise InputError(
-                    f"{where}: with grid = false every list needs the same length "
-                    f"(or length 1), got {sizes}"
-                )
-            n = max(sizes.values(), default=1)
+        if not self.grid and len({v for v in sizes.values() if v != 1}) > 1:
+            raise InputError(
+                f"{where}: with grid = false every list needs the same length "
+                f"(or length 1), got {sizes}"
+            )
+        n = self.n_runs
         if n > MAX_SWEEP_RUNS:
             raise InputError(
                 f"{where}: {n} runs exceed the limit of {MAX_SWEEP_RUNS}; shorten the lists"

@@ -32,7 +32,6 @@ import csv
 import datetime as _dt
 import hashlib
 import json
-import math
 import os
 import platform
 from collections.abc import Callable
@@ -409,9 +408,7 @@ def estimate_run_bytes(
     checked against the free space before computing)."""
     constrained = scenario.stability.enabled
     forward = scenario.forward_enabled
-    sw = scenario.sweep
-    sizes = [len(getattr(sw, k)) for k in sw.LISTS if getattr(sw, k) is not None]
-    sweep_runs = (math.prod(sizes) if sw.grid else max(sizes)) if sizes else 0
+    sweep_runs = scenario.sweep.n_runs
     tables = 9 * (2 if constrained else 1) + (6 if forward else 0) * (2 if constrained else 1)
     values = n_frames * (n_muscles * tables + 64) + sweep_runs * n_frames * 8
     files = 40 + 2 * sweep_runs
