@@ -5,7 +5,7 @@ Bergmark stiffness k = 10 F / L with the paper's eq. 5 terms, the paper's criter
 max Re eig(A) < 0 (margin 0) handled through the energy LMI (spinestab's
 ``stable_static_optimization``). Printed, in one run:
 
-* ours: wall time per frame of the whole constrained pipeline (plain QP, affine stiffness and
+* ours: CPU time per frame of the whole constrained pipeline (plain QP, affine stiffness and
   damping terms, LMI solve with certificate, eigenvalue check of A), and of the LMI solve
   alone; statuses; largest duality gap;
 * the generic competitor: SLSQP with the eigenvalue constraint max Re eig(A(a)) <= 0 on the
@@ -13,7 +13,9 @@ max Re eig(A) < 0 (margin 0) handled through the energy LMI (spinestab's
   on a subset of 30 frames spread over the movement: time per frame and objective next to
   ours, the largest objective difference, and its feasibility.
 
-BLAS threads are pinned to 1 before numpy is imported.
+BLAS threads are pinned to 1 before numpy is imported, and every figure is CPU time
+(``time.process_time``) of this one-threaded process, ours and SLSQP's alike: on a shared
+machine it is what the computation costs, whatever else runs.
 Run: ``python benchmarks/bench_stability_optimization.py``
 """
 
@@ -53,9 +55,9 @@ def main() -> None:
     stable_static_optimization(model, task, constraint=constraint)  # warm-up
     times = []
     for _ in range(REPEATS):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         res = stable_static_optimization(model, task, constraint=constraint)
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     n = task.n_frames
     print(
         f"frames: bundled model, paper Case 1 (0 -> 60 deg in 1 s), {n} frames x "
@@ -75,7 +77,7 @@ def main() -> None:
     P = res.plain.problems
     t_lmi = np.inf
     for _ in range(REPEATS):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         sol = solve_lmi_qp(
             P.A_eq,
             P.b_eq,
@@ -90,7 +92,7 @@ def main() -> None:
             check=False,
             tol=1e-7,
         )
-        t_lmi = min(t_lmi, time.perf_counter() - t0)
+        t_lmi = min(t_lmi, time.process_time() - t0)
     print(
         f"LMI solve alone            : {t_lmi / n * 1e3:7.3f} ms/frame (best of {REPEATS}); "
         f"{int(np.sum(sol.iterations > 4))} frames need the LMI phase; max duality gap "
@@ -106,7 +108,7 @@ def main() -> None:
     idx = np.linspace(0, n - 1, N_SLSQP).round().astype(int)
     body = stability.affine_terms(model, res.plain.frames, constraint.stiffness)
     M0, M = stability.state_matrix_terms(body, model.body.inertia_T)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     ref = solve_eigenvalue_slsqp(
         P.A_eq[idx],
         P.b_eq[idx],
@@ -116,7 +118,7 @@ def main() -> None:
         threshold=constraint.eigenvalue_strictness,
         chain=True,
     )
-    t_slsqp = (time.perf_counter() - t0) / idx.size
+    t_slsqp = (time.process_time() - t0) / idx.size
     ours = np.sum(res.stable.activation[idx] ** 2, axis=1)
     theirs = np.sum(ref.a**2, axis=1)
     feasible = np.asarray(ref.feasible, dtype=bool)
@@ -137,9 +139,9 @@ def main() -> None:
     # Same frames with our SLSQP refinement of the non-symmetric frames switched on.
     sub = ss.Motion(time=task.time[idx], q=task.q[idx], qd=task.qd[idx], qdd=task.qdd[idx])
     refined = replace(constraint, refine=True)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     res_ref = stable_static_optimization(model, sub, constraint=refined)
-    t_ref = (time.perf_counter() - t0) / idx.size
+    t_ref = (time.process_time() - t0) / idx.size
     ours_ref = np.sum(res_ref.stable.activation**2, axis=1)
     d = ours_ref[feasible] - theirs[feasible]
     print(
@@ -150,9 +152,9 @@ def main() -> None:
 
     # Energy criterion (a convex problem for both): ours certified vs SLSQP on lambda_min.
     energy_c = StabilityConstraint(criterion="energy", margin=5.0, stiffness=constraint.stiffness)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     res_e = stable_static_optimization(model, task, constraint=energy_c)
-    t_e = (time.perf_counter() - t0) / n
+    t_e = (time.process_time() - t0) / n
     ref_e = solve_eigenvalue_slsqp(
         P.A_eq[idx],
         P.b_eq[idx],

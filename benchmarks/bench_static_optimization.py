@@ -23,7 +23,9 @@ Otherwise the script builds synthetic but realistic frames from the reference mu
 force) with a few lines of geometry below. The output says which frames were used.
 
 BLAS threads are pinned to one through environment variables set before numpy is imported
-(threadpoolctl is used instead when it is installed), so the figures are for one core.
+(threadpoolctl is used instead when it is installed), so the figures are for one core; all
+of them, ours and SLSQP's, are CPU time (``time.process_time``): on a shared machine that is
+what the computation costs, whatever else runs.
 """
 
 import os
@@ -142,7 +144,7 @@ def slsqp(A_k, b_k):
 
 
 def best_time(fn, repeats):
-    """Smallest wall time of ``repeats`` calls [s].
+    """Smallest CPU time (``time.process_time``) of ``repeats`` calls [s].
 
     Each result is kept until the next one exists, as a caller that holds its result does
     (dropping it first lets the allocator hand the pages back to the system, and the next
@@ -151,9 +153,9 @@ def best_time(fn, repeats):
     times = []
     out = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         new = fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
         out = new
     del out
     return min(times)
@@ -178,9 +180,9 @@ def main():
         static_optimization(*task)  # first call: imports and caches out of the timing
         t_whole = best_time(lambda: static_optimization(*task), REPEATS) / n
     subset = np.linspace(0, n - 1, N_SLSQP).round().astype(int)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     a_ref = np.array([slsqp(A[k], b[k]) for k in subset])
-    t_slsqp = (time.perf_counter() - t0) / subset.size
+    t_slsqp = (time.process_time() - t0) / subset.size
 
     print(f"frames: {source}")
     print(f"size: {n} frames x {m} muscles; max |b| = {np.abs(b).max():.1f} N·m")

@@ -346,6 +346,31 @@ def test_linearising_in_chunks_of_frames_changes_nothing(trunk48, monkeypatch):
         )
 
 
+def test_a_known_linearisation_is_reused_only_where_the_activations_are_equal(trunk48):
+    """Frames with the known activations take its spectra, the others are solved: the result
+    equals a fresh linearisation bit for bit, and a wrong reuse would show on every changed
+    frame (the known spectra there belong to other activations)."""
+    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=100)
+    so = ss.static_optimization(trunk48, task)
+    stiff = stability.StiffnessModel.paper("bergmark", 10.0)
+    terms = stability.affine_terms(trunk48, so.frames, stiff)
+    energy = stability.energy_terms(trunk48, so.frames, stiff)
+    kw = dict(stiffness=stiff, terms=terms, energy=energy)
+    base = stability.linearize(trunk48, so.frames, so.activation, **kw)
+    a = so.activation.copy()
+    changed = np.arange(0, a.shape[0], 3)
+    a[changed] = np.minimum(a[changed] + 0.05, 1.0)
+    reused = stability.linearize(trunk48, so.frames, a, **kw, known=(base, so.activation))
+    fresh = stability.linearize(trunk48, so.frames, a, **kw)
+    for f in dataclasses.fields(fresh):
+        np.testing.assert_array_equal(
+            getattr(reused, f.name), getattr(fresh, f.name), err_msg=f.name
+        )
+    assert np.all(fresh.max_real[changed] != base.max_real[changed])
+    with pytest.raises(ValueError, match="known needs"):
+        stability.linearize(trunk48, so.frames, a, stiffness=stiff, known=(base, so.activation))
+
+
 def test_eigenvectors_are_the_modes_of_the_listed_eigenvalues(trunk48):
     """Eigenvalues come from the eigenvalue-only routine, the modes on first use: each column
     must satisfy A v = lambda v for the eigenvalue in the same position, and the eigenvalues

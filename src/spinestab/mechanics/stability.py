@@ -329,6 +329,7 @@ def linearize(
     stiffness: StiffnessModel = StiffnessModel(),
     terms: AffineTerms | None = None,
     energy: EnergyTerms | None = None,
+    known: tuple[Linearization, np.ndarray] | None = None,
 ) -> Linearization:
     """Stiffness, damping, state matrix and stability measures at every frame.
 
@@ -336,8 +337,15 @@ def linearize(
     ``energy`` may be passed to reuse :func:`affine_terms` / :func:`energy_terms`; without
     them a long motion is linearised in chunks of :data:`FRAMES_PER_CHUNK` frames, so that
     the per-muscle terms ((n, m, 3, 3) arrays) never exist for all frames at once.
+
+    ``known = (lin, activation_known)``: a linearisation of the same frames with the same
+    ``terms`` and ``energy`` at ``activation_known`` (n, m); frames whose activations equal
+    it exactly take its eigenvalues instead of solving again (the eigenvalue solves are
+    per matrix, so the result is the same to the bit).
     """
     n = frames.motion.n_frames
+    if known is not None and (terms is None or energy is None):
+        raise ValueError("known needs the terms and energy its linearisation was made with")
     if terms is None and energy is None and n > FRAMES_PER_CHUNK:
         a = np.broadcast_to(np.asarray(activation, dtype=float), (n, model.n_muscles))
         parts = [
@@ -360,13 +368,22 @@ def linearize(
     a = np.asarray(activation, dtype=float)
     K, V = terms.stiffness(a), terms.damping(a)
     A = state_matrix(K, V, terms.B, model.body.inertia_T)
-    w = np.linalg.eigvals(A)
-    order = np.argsort(-w.real, axis=1)
-    w = np.take_along_axis(w, order, axis=1)
     Et = np.swapaxes(terms.E, 1, 2)
     Ks = energy.matrix(a)
     Vq = Et @ V @ terms.E
-    ev = np.linalg.eigvalsh(Ks)
+    Vs = 0.5 * (Vq + np.swapaxes(Vq, 1, 2))
+    if known is None:
+        w, ev, evd = _spectra(A, Ks, Vs)
+        ev_min, det = ev[:, 0], np.prod(ev, axis=1)
+    else:
+        ref, a_ref = known
+        w, ev_min = ref.eigenvalues.copy(), ref.energy_min_eigenvalue.copy()
+        det, evd = ref.energy_determinant.copy(), ref.damping_min_eigenvalue.copy()
+        changed = np.broadcast_to(a, (n, model.n_muscles)) != a_ref
+        new = np.flatnonzero(np.any(changed, axis=1))
+        if new.size:
+            w[new], ev, evd[new] = _spectra(A[new], Ks[new], Vs[new])
+            ev_min[new], det[new] = ev[:, 0], np.prod(ev, axis=1)
     return Linearization(
         K=K,
         V=V,
@@ -374,10 +391,18 @@ def linearize(
         eigenvalues=w,
         max_real=w[:, 0].real,
         K_energy=Ks,
-        energy_min_eigenvalue=ev[:, 0],
-        energy_determinant=np.prod(ev, axis=1),
-        damping_min_eigenvalue=np.linalg.eigvalsh(0.5 * (Vq + np.swapaxes(Vq, 1, 2)))[:, 0],
+        energy_min_eigenvalue=ev_min,
+        energy_determinant=det,
+        damping_min_eigenvalue=evd,
     )
+
+
+def _spectra(A, Ks, Vs):
+    """Eigenvalues of the state matrices by decreasing real part (n, 6), of the energy
+    stiffnesses (n, 3, ascending) and the smallest of the damping matrices (n,)."""
+    w = np.linalg.eigvals(A)
+    w = np.take_along_axis(w, np.argsort(-w.real, axis=1), axis=1)
+    return w, np.linalg.eigvalsh(Ks), np.linalg.eigvalsh(Vs)[:, 0]
 
 
 def criteria_coincide(

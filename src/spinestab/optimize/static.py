@@ -544,10 +544,20 @@ def stable_static_optimization(
     # the eigenvalue criterion (if asked) revises them.
     status = np.array(sol.status, dtype=STATUS_DTYPE)
     a = np.array(sol.a)
-    lin_stable = None
+    lin_plain = stability.linearize(
+        model,
+        frames,
+        plain.activation,
+        stiffness=constraint.stiffness,
+        terms=body_terms,
+        energy=energy,
+    )
+    # Frames where the constraint is not binding keep the plain activations: their
+    # linearisation is the plain one (same terms, same activations) and is not solved again.
+    known = (lin_plain, plain.activation)
     if constraint.criterion == "eigenvalue":
-        a, status, lin_stable = _eigenvalue_refinement(
-            model, frames, problems, plain, body_terms, energy, constraint, a, status
+        a, status, known = _eigenvalue_refinement(
+            model, frames, problems, plain, body_terms, energy, constraint, a, status, known
         )
     stable = _assemble(model, frames, problems, sol, activation=a)
     best = np.where(sol.status == Status.INFEASIBLE, sol.best_margin, np.nan)
@@ -558,23 +568,15 @@ def stable_static_optimization(
         status=status,
         best_margin=best,
         coactivation=stable.activation - plain.activation,
-        plain_stability=stability.linearize(
-            model,
-            frames,
-            plain.activation,
-            stiffness=constraint.stiffness,
-            terms=body_terms,
-            energy=energy,
-        ),
-        stable_stability=lin_stable
-        if lin_stable is not None
-        else stability.linearize(
+        plain_stability=lin_plain,
+        stable_stability=stability.linearize(
             model,
             frames,
             stable.activation,
             stiffness=constraint.stiffness,
             terms=body_terms,
             energy=energy,
+            known=known,
         ),
     )
 
@@ -585,9 +587,12 @@ def _meets_eigenvalue_criterion(max_real, margin):
 
 
 def _eigenvalue_refinement(
-    model, frames, problems, plain, body_terms, energy, constraint, a, status
+    model, frames, problems, plain, body_terms, energy, constraint, a, status, known
 ):
     """Check the paper's criterion on A at the LMI solution; go further where it is not exact.
+
+    Returns the activations, the statuses and ``(linearisation, activations)`` at the LMI
+    solution (the ``known`` of :func:`stability.linearize` for the returned activations).
 
     Where the criteria coincide (Kelvin-Tait-Chetaev; :func:`stability.criteria_coincide`) the
     LMI result stands: OPTIMAL, or INFEASIBLE with its best margin. Elsewhere the LMI point is
@@ -603,9 +608,15 @@ def _eigenvalue_refinement(
     from spinestab.mechanics import stability
     from spinestab.optimize.slsqp import solve_eigenvalue_slsqp
 
-    a, status = a.copy(), status.copy()
+    a_lmi, a, status = a, a.copy(), status.copy()
     lin = stability.linearize(
-        model, frames, a, stiffness=constraint.stiffness, terms=body_terms, energy=energy
+        model,
+        frames,
+        a,
+        stiffness=constraint.stiffness,
+        terms=body_terms,
+        energy=energy,
+        known=known,
     )
     exact = stability.criteria_coincide(lin, sym_tol=1e-9, damping_tol=0.0)
     meets = _meets_eigenvalue_criterion(lin.max_real, constraint.margin)
@@ -618,7 +629,7 @@ def _eigenvalue_refinement(
     must = misses | undecided
     todo = np.flatnonzero(must | (constraint.refine & (status == Status.FEASIBLE)))
     if todo.size == 0:
-        return a, status, lin  # the linearisation at the returned activations
+        return a, status, (lin, a)
     M0, M = stability.state_matrix_terms(body_terms, model.body.inertia_T)
     threshold = max(constraint.margin, constraint.eigenvalue_strictness)
     start = np.where(undecided[todo, None], plain.activation[todo], a[todo])
@@ -636,4 +647,4 @@ def _eigenvalue_refinement(
     better = ok & ((np.sum(ref.a**2, axis=1) < np.sum(a[todo] ** 2, axis=1)) | must[todo])
     a[todo[better]] = ref.a[better]
     status[todo[better]] = Status.LOCAL
-    return a, status, (lin if not better.any() else None)
+    return a, status, (lin, a_lmi)
