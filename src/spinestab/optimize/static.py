@@ -12,6 +12,7 @@ the missing moment per axis and the saturated muscles; it is never silently wron
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -544,14 +545,15 @@ def stable_static_optimization(
     # the eigenvalue criterion (if asked) revises them.
     status = np.array(sol.status, dtype=STATUS_DTYPE)
     a = np.array(sol.a)
-    lin_plain = stability.linearize(
+    lin_at = functools.partial(
+        stability.linearize,
         model,
         frames,
-        plain.activation,
         stiffness=constraint.stiffness,
         terms=body_terms,
         energy=energy,
     )
+    lin_plain = lin_at(plain.activation)
     # Frames where the constraint is not binding keep the plain activations: their
     # linearisation is the plain one (same terms, same activations) and is not solved again.
     known = (lin_plain, plain.activation)
@@ -569,15 +571,7 @@ def stable_static_optimization(
         best_margin=best,
         coactivation=stable.activation - plain.activation,
         plain_stability=lin_plain,
-        stable_stability=stability.linearize(
-            model,
-            frames,
-            stable.activation,
-            stiffness=constraint.stiffness,
-            terms=body_terms,
-            energy=energy,
-            known=known,
-        ),
+        stable_stability=lin_at(stable.activation, known=known),
     )
 
 
