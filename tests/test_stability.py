@@ -371,6 +371,31 @@ def test_a_known_linearisation_is_reused_only_where_the_activations_are_equal(tr
         stability.linearize(trunk48, so.frames, a, stiffness=stiff, known=(base, so.activation))
 
 
+@pytest.mark.parametrize("geometric", [False, True])
+def test_factored_terms_combine_as_their_dense_stacks(trunk48, geometric):
+    """The per-muscle terms kept as outer-product factors give the stiffness and damping of
+    their dense (n, m, 3, 3) stacks to rounding, and the dense stacks are the outer products
+    themselves (moment arm times B^T moment arm, scaled by the muscle's coefficient)."""
+    task = ss.point_to_point([0, 0, 0], ss.from_clinical_deg([40, 10, 5]), duration=0.5, rate_hz=40)
+    so = ss.static_optimization(trunk48, task)
+    st = stability.StiffnessModel(kind="bergmark", q=10.0, geometric=geometric, velocity=False)
+    terms = stability.affine_terms(trunk48, so.frames, st)
+    a = np.random.default_rng(3).uniform(0, 1, so.activation.shape)
+    for name, got in (("K", terms.stiffness(a)), ("V", terms.damping(a))):
+        dense = getattr(terms, name)
+        want = np.einsum("nm,nmab->nab", a, dense) + (terms.K0 if name == "K" else 0.0)
+        scale = np.abs(want).max()
+        assert np.abs(got - want).max() <= 1e-14 * scale, name
+    R = so.frames.geometry.moment_arm  # the rows dL/dq that affine_terms uses
+    BtR = np.einsum("nba,nmb->nma", terms.B, R)
+    assert isinstance(terms.per_muscle_V, stability.OuterTerms)
+    c = terms.per_muscle_V.coefficient
+    np.testing.assert_allclose(
+        terms.V, c[..., None, None] * BtR[..., :, None] * BtR[..., None, :], rtol=1e-13, atol=0
+    )
+    assert isinstance(terms.per_muscle_K, stability.OuterTerms) != geometric
+
+
 def test_eigenvectors_are_the_modes_of_the_listed_eigenvalues(trunk48):
     """Eigenvalues come from the eigenvalue-only routine, the modes on first use: each column
     must satisfy A v = lambda v for the eigenvalue in the same position, and the eigenvalues

@@ -97,26 +97,71 @@ class StiffnessModel:
 
 
 @dataclass(frozen=True)
+class OuterTerms:
+    """Per-muscle matrices ``c_i u_i v_i^T`` (n, m, 3, 3) kept as their factors.
+
+    coefficient : (n, m); left, right : (n, m, 3). The stiffness and damping of the paper's
+    eq. 5 are of this form (``k_i B^T r_i r_i^T``, ``c_i B^T r_i r_i^T B``): combining them
+    with the activations needs the factors only, and the dense (n, m, 3, 3) stack, 3.5 KB per
+    frame and muscle set, is built for the callers that ask for it.
+    """
+
+    coefficient: np.ndarray
+    left: np.ndarray
+    right: np.ndarray
+
+    def dense(self) -> np.ndarray:
+        return self.coefficient[..., None, None] * (
+            self.left[..., :, None] * self.right[..., None, :]
+        )
+
+    def combine(self, activation) -> np.ndarray:
+        """``sum_i a_i c_i u_i v_i^T`` per frame, (n, 3, 3)."""
+        w = np.asarray(activation) * self.coefficient
+        return np.einsum("nm,nma,nmb->nab", w, self.left, self.right, optimize=True)
+
+
+def _dense(x: np.ndarray | OuterTerms) -> np.ndarray:
+    return x.dense() if isinstance(x, OuterTerms) else x
+
+
+def _combine(x: np.ndarray | OuterTerms, activation) -> np.ndarray:
+    if isinstance(x, OuterTerms):
+        return x.combine(activation)
+    return np.einsum("nm,nmab->nab", activation, x)
+
+
+@dataclass(frozen=True)
 class AffineTerms:
     """``K(a) = K0 + sum_i a_i K[:, i]``, ``V(a) = sum_i a_i V[:, i]`` per frame.
 
     K0 : (n, 3, 3); K : (n, m, 3, 3) [N·m/rad]; V : (n, m, 3, 3) [N·m·s/rad]; body-frame
-    moment rows, q columns. E : (n, 3, 3), B : (n, 3, 3) the velocity maps.
+    moment rows, q columns. E : (n, 3, 3), B : (n, 3, 3) the velocity maps. The per-muscle
+    terms are given dense or as :class:`OuterTerms` (``per_muscle_K``, ``per_muscle_V``);
+    ``K`` and ``V`` are the dense stacks, built on first use.
     """
 
     K0: np.ndarray
-    K: np.ndarray
-    V: np.ndarray
+    per_muscle_K: np.ndarray | OuterTerms = field(repr=False)
+    per_muscle_V: np.ndarray | OuterTerms = field(repr=False)
     E: np.ndarray
     B: np.ndarray
     #: The q-form when :func:`affine_terms` could build it more cheaply than :meth:`q_form`.
     known_q_form: AffineTerms | None = field(default=None, repr=False, compare=False)
 
+    @functools.cached_property
+    def K(self) -> np.ndarray:
+        return _dense(self.per_muscle_K)
+
+    @functools.cached_property
+    def V(self) -> np.ndarray:
+        return _dense(self.per_muscle_V)
+
     def stiffness(self, activation) -> np.ndarray:
-        return self.K0 + np.einsum("nm,nmab->nab", activation, self.K)
+        return self.K0 + _combine(self.per_muscle_K, activation)
 
     def damping(self, activation) -> np.ndarray:
-        return np.einsum("nm,nmab->nab", activation, self.V)
+        return _combine(self.per_muscle_V, activation)
 
     def q_form(self) -> AffineTerms:
         """The same terms premultiplied by ``E^T`` (K') and congruent for V (V' = E^T V E)."""
@@ -125,8 +170,8 @@ class AffineTerms:
         Et = np.swapaxes(self.E, 1, 2)
         return AffineTerms(
             K0=Et @ self.K0,
-            K=Et[:, None] @ self.K,
-            V=Et[:, None] @ self.V @ self.E[:, None],
+            per_muscle_K=Et[:, None] @ self.K,
+            per_muscle_V=Et[:, None] @ self.V @ self.E[:, None],
             E=self.E,
             B=self.B,
         )
@@ -174,7 +219,8 @@ def affine_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) 
     else:
         ku, kp = stiffness.q * u / geom.length, stiffness.q * p / geom.length
     cu = ms.dactive_dvelocity
-    K_unit = ku[..., None, None] * G
+    # Dense on first use only: the paper's terms combine from their factors.
+    K_unit: np.ndarray | OuterTerms = OuterTerms(ku, BtR, R)
     # Without the geometric term every posture dependence of the lines of action and of the
     # frame is dropped, for gravity too (B^T times its potential Hessian), so that the
     # q-form stiffness is symmetric as in the printed eq. 5; with it, gravity is exact.
@@ -193,7 +239,7 @@ def affine_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) 
         dB_term = -np.einsum("nab,njcb,nmc->nmaj", Bt, dE, BtR)
         assert hessian is not None
         P = Bt[:, None] @ hessian + dB_term
-        K_unit = K_unit + u[..., None, None] * P
+        K_unit = ku[..., None, None] * G + u[..., None, None] * P
         K0 = K0 + np.einsum("nm,nmab->nab", p, P)
     if stiffness.velocity:
         dE = kinematics.angular_velocity_map_derivatives(q)
@@ -201,21 +247,22 @@ def affine_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) 
         assert hessian is not None
         dLdot = np.einsum("nmjk,nk->nmj", hessian, qd) - np.einsum("nmk,njk->nmj", R, Bdq)
         C = np.einsum("nab,nmb,nmj->nmaj", Bt, R, dLdot)
-        K_unit = K_unit + cu[..., None, None] * C
-    V_unit = cu[..., None, None] * (BtR[..., :, None] * BtR[..., None, :])  # G B
+        K_unit = _dense(K_unit) + cu[..., None, None] * C
+    V_unit = OuterTerms(cu, BtR, BtR)  # G B
     known = None
     if not (stiffness.geometric or stiffness.velocity):
         # E^T B^T = I: the q-forms of k B^T R R^T and c B^T R R^T B are k R R^T and c R R^T,
         # outer products instead of stacked 3x3 products (equal to rounding).
-        RR = R[..., :, None] * R[..., None, :]
         known = AffineTerms(
             K0=np.swapaxes(E, 1, 2) @ K0,
-            K=ku[..., None, None] * RR,
-            V=cu[..., None, None] * RR,
+            per_muscle_K=OuterTerms(ku, R, R),
+            per_muscle_V=OuterTerms(cu, R, R),
             E=E,
             B=B,
         )
-    return AffineTerms(K0=K0, K=K_unit, V=V_unit, E=E, B=B, known_q_form=known)
+    return AffineTerms(
+        K0=K0, per_muscle_K=K_unit, per_muscle_V=V_unit, E=E, B=B, known_q_form=known
+    )
 
 
 @dataclass(frozen=True)
@@ -232,8 +279,9 @@ class EnergyTerms:
     H0: np.ndarray
     H: np.ndarray
 
-    def matrix(self, activation) -> np.ndarray:
-        Hm = self.H0 + np.einsum("nm,nmab->nab", activation, self.H)
+    def matrix(self, activation, frames=slice(None)) -> np.ndarray:
+        """H at ``activation`` (n, m) symmetrised; of the ``frames`` (index) when given."""
+        Hm = self.H0[frames] + np.einsum("nm,nmab->nab", activation, self.H[frames])
         return 0.5 * (Hm + np.swapaxes(Hm, 1, 2))
 
 

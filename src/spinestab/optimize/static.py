@@ -544,7 +544,7 @@ def stable_static_optimization(
     # The LMI solver speaks the same vocabulary: its statuses are the frames' statuses until
     # the eigenvalue criterion (if asked) revises them.
     status = np.array(sol.status, dtype=STATUS_DTYPE)
-    a = np.array(sol.a)
+    a = _plain_where_not_binding(np.array(sol.a), sol, plain, energy, damping, mu)
     lin_at = functools.partial(
         stability.linearize,
         model,
@@ -573,6 +573,32 @@ def stable_static_optimization(
         plain_stability=lin_plain,
         stable_stability=lin_at(stable.activation, known=known),
     )
+
+
+def _plain_where_not_binding(a, sol, plain, energy, damping, mu):
+    """The plain optimum on the frames where the LMI solver found the constraint inactive.
+
+    There the solver returns its own solution of the plain QP (multipliers Z = 0), equal to
+    ``plain.activation`` to rounding (about 1e-13). Where the plain optimum itself meets the
+    LMI(s) it is the optimum of the constrained problem, so it is returned as it is: the
+    co-activation is exactly zero and the plain linearisation serves for the frame.
+    """
+    Z = sol.multipliers
+    inactive = (sol.status == Status.OPTIMAL) & (plain.solution.status == Status.OPTIMAL)
+    inactive &= ~np.any(Z.stiffness != 0.0, axis=(1, 2))
+    if Z.damping is not None:
+        inactive &= ~np.any(Z.damping != 0.0, axis=(1, 2))
+    rows = np.flatnonzero(inactive)
+    if rows.size == 0:
+        return a
+    a_plain = plain.activation[rows]
+    meets = np.linalg.eigvalsh(energy.matrix(a_plain, rows))[:, 0] >= mu
+    if damping:
+        Vd = np.einsum("nm,nmab->nab", a_plain, damping["T"][rows])
+        Vd = 0.5 * (Vd + np.swapaxes(Vd, 1, 2))
+        meets &= np.linalg.eigvalsh(Vd)[:, 0] >= damping["damping_margin"]
+    a[rows[meets]] = a_plain[meets]
+    return a
 
 
 def _meets_eigenvalue_criterion(max_real, margin):
