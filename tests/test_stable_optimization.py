@@ -58,6 +58,20 @@ def test_constraint_costs_activation_only_where_plain_solution_is_unstable(bergm
     assert not plain_ok[0]
 
 
+def test_frames_the_constraint_leaves_alone_keep_the_plain_optimum_exactly(bergmark10):
+    """Where the LMI is inactive (zero multiplier) and the plain optimum meets it, the result
+    is that optimum itself: no co-activation at all, and the same linearisation."""
+    _, r = bergmark10
+    Z = r.stable.solution.multipliers.stiffness
+    inactive = ~np.any(Z != 0.0, axis=(1, 2))
+    assert 0 < inactive.sum() < inactive.size
+    assert np.all(r.coactivation[inactive] == 0.0)
+    assert np.all(np.any(r.coactivation[~inactive] != 0.0, axis=1))
+    for name in ("eigenvalues", "energy_min_eigenvalue", "damping_min_eigenvalue"):
+        got, plain = getattr(r.stable_stability, name), getattr(r.plain_stability, name)
+        np.testing.assert_array_equal(got[inactive], plain[inactive], err_msg=name)
+
+
 def test_coactivation_is_antagonist_extensor_activity_early_in_flexion(bergmark10):
     """Paper §III: the constraint raises LT and IL activity in the first phase."""
     model, r = bergmark10
