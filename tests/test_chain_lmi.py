@@ -77,6 +77,33 @@ def test_reduced_length_hessian_is_the_projected_one(chain, mode):
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * (1 + np.abs(ref).max()))
 
 
+@pytest.mark.parametrize("mode", ["rhythm", "independent", "random"])
+def test_mode_gravity_hessian_is_the_projected_one(chain, mode):
+    """The gravity Hessian from the per-body maps against the 15 x 15 one, projected."""
+    from spinestab.mechanics.chain_stability import _mode_hessians, gravity_hessian
+
+    rng = np.random.default_rng(6)
+    C = rng.normal(size=(15, 4)) if mode == "random" else mode_matrix(chain, mode)
+    q = rng.normal(0.0, 0.15, (3, 15))
+    ref = np.einsum("pd,npq,qe->nde", C, gravity_hessian(chain, q), C)
+    _, got = _mode_hessians(chain, q, C)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("mode", ["rhythm", "independent"])
+def test_terms_of_chosen_frames_are_those_of_every_frame(chain, mode):
+    q = np.stack([rhythm_posture(chain, x, 0.2 * x) for x in np.linspace(0.0, 50.0, 40)])
+    muscle = chain_problems(chain, q, mode=mode).muscle
+    args = (chain, q, muscle.active_per_activation, muscle.passive)
+    C = mode_matrix(chain, mode)
+    every = chain_stiffness_terms(*args, bergmark_q=7.0, C=C)
+    rows = [37, 2, 20]  # beyond one chunk of frames, out of order
+    some = chain_stiffness_terms(*args, bergmark_q=7.0, C=C, frames=rows)
+    for name in ("H0", "H", "per_tension"):
+        ref = getattr(every, name)[rows]
+        np.testing.assert_allclose(getattr(some, name), ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+
+
 def test_affine_hessian_matches_second_differences_of_the_potential(chain):
     from test_chain_stability import second_differences
 

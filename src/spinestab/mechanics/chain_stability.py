@@ -152,6 +152,8 @@ def length_hessian(model: ChainModel, q) -> np.ndarray:
     return out
 
 
+_CHUNK = 16  # frames per pass of length_hessian
+
 _FRAME_CHUNK = 64  # frames per pass of tension_hessian (bounds its (frames, points, 15, 3))
 
 
@@ -208,52 +210,143 @@ def reduced_length_hessian(
     """``C^T (d2L/dq2) C`` of every fascicle, shape (n, m, d, d), for a mode ``q = C r``
     (C (15, d)), without forming the 15 x 15 Hessians. [m/rad^2]
 
-    With the point derivatives of the module docstring, ``d2x/dq_p dq_s = a_p x (a_s x r_s)``
-    for p not after s (the fill is symmetric), so along the mode
-    ``sum_{p,s} C_pd C_se d2x_ps = T_de + T_ed - D_de`` with
-    ``T_de = sum_s C_se (sum_{p<=s} C_pd a_p) x d1x_s`` and the diagonal
-    ``D_de = sum_s C_sd C_se a_s x d1x_s`` (a coordinate that moves a point moves it with every
-    coordinate below it, so the masks of d1x suffice): d crosses per point and coordinate
-    instead of 15. ``pose``: the chain's pose at ``q``, if known.
+    The derivatives of a point along the mode are affine in the point, one map per body
+    (:func:`_body_maps`), so a segment's stretch and curvature terms (module docstring) are
+    products of its endpoints' homogeneous coordinates with the maps of their bodies.
+    ``pose``: the chain's pose at ``q``, if known.
     """
-    q = as_chain_frames(q)
-    C = np.asarray(C, dtype=float)
+    return _mode_hessians(model, as_chain_frames(q), np.asarray(C, dtype=float), pose)[0]
+
+
+_MODE_CHUNK = 32  # frames per pass of _mode_hessians (bounds its (frames, segments, d*d))
+
+
+def _mode_layout(model: ChainModel):
+    """Flat gather indices of :func:`_mode_hessians`: for every segment and moving body
+    b = 1..5 the homogeneous coordinates ``(x, 1)`` of its upper point if that point is on b,
+    minus those of its lower point if it is, from a (P + 1, 4) array whose last row is zero."""
+    s0, s1, _ = _segments(model)
+    body = model.point_body
+    slot = np.arange(1, N_LEVELS + 1)
+    hi = np.where(body[s1][:, None] == slot, s1[:, None], body.size)
+    lo = np.where(body[s0][:, None] == slot, s0[:, None], body.size)
+    four = np.arange(4)
+    return (hi[..., None] * 4 + four).ravel(), (lo[..., None] * 4 + four).ravel()
+
+
+def _body_maps(a, c, C):
+    r"""Per moving body b = 1..5, the derivatives along the mode ``q = C r`` of a point x
+    fixed in b (moved by the coordinates s < 3b), for k frames with axes ``a`` and centres
+    ``c`` (k, 15, 3) of the coordinates.
+
+    First derivatives (the point derivatives of the module docstring, summed with C):
+    ``D_d(x) = sum_{s<3b} C_sd a_s x (x - c_s) = alpha_bd x x - beta_bd``. Second: with
+    ``cum_sd = sum_{p<=s} C_pd a_p``, ``Q_de(x) = sum_{p,s} C_pd C_se d2x_ps
+    = T_de + T_ed - D_de``, ``T_de = sum_s C_se cum_sd x (a_s x (x - c_s))`` and
+    ``D_de = sum_s C_sd C_se a_s x (a_s x (x - c_s))``; with
+    ``u x (v x r) = v (u . r) - r (u . v)`` both are affine in x,
+    ``Q_de(x) = M_bde x + v_bde``, and all the sums over s are prefix sums over the levels
+    of products of per-coordinate rows: one small matrix product per frame and level.
+
+    Returns ``Dmap`` (k, 20, 3d): ``D_seg = f_seg Dmap`` with ``f_seg`` the segment's
+    homogeneous coordinates per body (:func:`_mode_layout`), and ``coef`` (k, 20, 3 d^2):
+    ``w . Q_seg = sum_i w_i (f_seg coef)_i``.
+    """
+    k, d = a.shape[0], C.shape[1]
+    L, t = N_LEVELS, 3 * d
+    Ca = C[None, :, :, None] * a[:, :, None, :]  # C_sd a_s (k, 15, d, 3)
+    cum = np.cumsum(Ca, axis=1)
+    aa = np.einsum("ksi,ksi->ks", a, a)
+    ac = np.einsum("ksi,ksi->ks", a, c)
+    ca = np.einsum("ksdi,ksi->ksd", cum, a)  # cum_sd . a_s
+    cc = np.einsum("ksdi,ksi->ksd", cum, c)  # cum_sd . c_s
+    Cc = C[None, :, :, None] * c[:, :, None, :]
+    Cz = C[None, :, :, None] * (aa[..., None] * c - ac[..., None] * a)[:, :, None, :]
+    Cb = np.broadcast_to(C, (k,) + C.shape)
+    # Every sum over s is sum_s left_s^T right_s, by blocks of these rows.
+    left = np.concatenate([cum.reshape(k, 15, t), Ca.reshape(k, 15, t), ca, cc, Cb], axis=2)
+    right = np.concatenate(
+        [Ca.reshape(k, 15, t), Cc.reshape(k, 15, t), Cz.reshape(k, 15, t), Cb, Cb * aa[..., None]],
+        axis=2,
+    )
+    lw, rw = left.shape[2], right.shape[2]
+    P = np.matmul(np.swapaxes(left.reshape(k, L, 3, lw), 2, 3), right.reshape(k, L, 3, rw))
+    for lv in range(1, L):  # body b = lv + 1 is moved by the levels 0..lv
+        P[:, lv] += P[:, lv - 1]
+    MT = P[:, :, :t, :t].reshape(k, L, d, 3, d, 3).transpose(0, 1, 2, 4, 5, 3)  # (d, e, i, j)
+    MD = P[:, :, t : 2 * t, :t].reshape(k, L, d, 3, d, 3).transpose(0, 1, 2, 4, 3, 5)
+    sT = P[:, :, 2 * t : 2 * t + d, 3 * t : 3 * t + d]  # identity parts (d, e)
+    sD = P[:, :, 2 * t + 2 * d :, 3 * t + d :]
+    vT = P[:, :, 2 * t : 2 * t + d, t : 2 * t].reshape(k, L, d, d, 3) - P[
+        :, :, 2 * t + d : 2 * t + 2 * d, :t
+    ].reshape(k, L, d, d, 3)
+    vD = P[:, :, 2 * t + 2 * d :, 2 * t : 3 * t].reshape(k, L, d, d, 3)
+    coef = np.empty((k, 3, L, 4, d, d))  # (w component i, body, (x_j, 1), d, e)
+    coef[:, :, :, :3] = (MT + np.swapaxes(MT, 2, 3) - MD).transpose(0, 4, 1, 5, 2, 3)
+    coef[:, [0, 1, 2], :, [0, 1, 2]] += (sD - sT - np.swapaxes(sT, 2, 3))[None]
+    coef[:, :, :, 3] = (vT + np.swapaxes(vT, 2, 3) - vD).transpose(0, 4, 1, 2, 3)
+    coef = np.ascontiguousarray(np.swapaxes(coef.reshape(k, 3, 4 * L, d * d), 1, 2))
+    by_level = (k, L, 3, d, 3)
+    alpha = np.cumsum(Ca.reshape(by_level).sum(axis=2), axis=1)
+    beta = np.cumsum(
+        (C[None, :, :, None] * _cross(a, c)[:, :, None, :]).reshape(by_level).sum(axis=2), axis=1
+    )
+    Dmap = np.empty((k, L, 4, d, 3))  # (body, (x_j, 1), d, i): (alpha x x)_i = [alpha]x_ij x_j
+    Dmap[:, :, :3] = np.swapaxes(_skew(alpha), -1, -2).transpose(0, 1, 3, 2, 4)
+    Dmap[:, :, 3] = -beta
+    return Dmap.reshape(k, 4 * L, t), coef.reshape(k, 4 * L, 3 * d * d)
+
+
+def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None):
+    """``C^T d2L C`` of every fascicle (n, m, d, d) and the gravity Hessian ``C^T (nabla^2 U)
+    C`` (n, d, d) at postures ``q`` (n, 15) (or at the rows ``frames`` of q and pose), from
+    the per-body maps of :func:`_body_maps`: per segment ``l_ps = (d_p . d_s - (w . d_p)
+    (w . d_s)) / l + w . d_ps`` (module docstring) with ``d = D(x_hi) - D(x_lo)``, the stretch
+    as ``Y Y^T``, ``Y = (I - w w^T) d / sqrt(l)``."""
     pose = chain_pose(model, q) if pose is None else pose
-    x_all = body_points(model, pose, model.point_body, model.point_S)  # (n, P, 3)
+    idx = np.arange(q.shape[0]) if frames is None else np.asarray(frames)
+    n, d, m = idx.size, C.shape[1], model.n_muscles
     s0, s1, owner = _segments(model)
-    n, d = q.shape[0], C.shape[1]
-    first = np.searchsorted(owner, np.arange(model.n_muscles))  # segments are owner-sorted
-    out = np.empty((n, model.n_muscles, d, d))
-    moves = (_LEVEL_OF[None, :] < model.point_body[:, None])[..., None]  # (P, 15, 1)
-    CC = C[:, :, None] * C[:, None, :]  # (15, d, d)
-    for lo in range(0, n, _CHUNK):  # frames in chunks: the point arrays are (k, P, 15, d, 3)
-        f = slice(lo, min(n, lo + _CHUNK))
-        a = pose.axes_S[f].reshape(-1, N_CHAIN_DOF, 3)  # (k, 15, 3)
-        c = pose.centre_S[f][:, _LEVEL_OF]
-        x = x_all[f]
-        d1 = _cross(a[:, None], x[:, :, None, :] - c[:, None]) * moves  # (k, P, 15, 3)
-        cum = np.cumsum(C[None, :, :, None] * a[:, :, None, :], axis=1)  # (k, 15, d, 3)
-        # u x v = [u]x v: T and D are linear maps of d1 (k, P, (s, b)) -> (k, P, (d, e, a)).
-        Wt = np.einsum("ksdab,se->ksbdea", _skew(cum), C)
-        Wd = np.einsum("ksab,sde->ksbdea", _skew(a), CC)
-        W = (Wt + np.swapaxes(Wt, 3, 4) - Wd).reshape(a.shape[0], 3 * N_CHAIN_DOF, 3 * d * d)
-        # Both maps are linear, so they act on the segments' differences of d1 directly.
-        dd1 = d1[:, s1] - d1[:, s0]  # (k, S, 15, 3)
-        dpp = np.matmul(dd1.reshape(a.shape[0], -1, 3 * N_CHAIN_DOF), W)
-        seg_d = x[:, s1] - x[:, s0]
-        l = np.linalg.norm(seg_d, axis=2)
-        w = seg_d / l[..., None]
-        dpp = np.einsum("ksa,ksdea->ksde", w, dpp.reshape(a.shape[0], -1, d, d, 3))
-        dp = np.tensordot(dd1, C, axes=([2], [0])).transpose(0, 1, 3, 2)  # (k, S, d, 3)
-        wp = np.einsum("ksa,ksda->ksd", w, dp)
-        seg = (np.matmul(dp, np.swapaxes(dp, 2, 3)) - wp[..., :, None] * wp[..., None, :]) / l[
-            ..., None, None
-        ] + dpp
-        out[f] = np.add.reduceat(seg, first, axis=1)
-    return out
-
-
-_CHUNK = 16
+    f_hi, f_lo = _mode_layout(model)
+    first = np.searchsorted(owner, np.arange(m))  # segments are owner-sorted
+    n_pts, n_seg = model.point_body.size, s0.size
+    bodies = np.arange(1, N_LEVELS + 1)
+    weight = -GRAVITY * GRAVITY_DIRECTION_S  # U = sum_b m_b weight . x_b
+    out = np.empty((n, m, d, d))
+    grav = np.empty((n, d, d))
+    for lo in range(0, n, _MODE_CHUNK):
+        rows = idx[lo : lo + _MODE_CHUNK]
+        sub = ChainPose(
+            R=pose.R[rows], centre_S=pose.centre_S[rows], axes_S=pose.axes_S[rows], E=pose.E[rows]
+        )
+        a = sub.axes_S.reshape(-1, N_CHAIN_DOF, 3)
+        k = a.shape[0]
+        Dmap, coef = _body_maps(a, sub.centre_S[:, _LEVEL_OF], C)
+        X4 = np.zeros((k, n_pts + 1, 4))  # homogeneous coordinates, a zero row last
+        X4[:, :n_pts, :3] = body_points(model, sub, model.point_body, model.point_S)
+        X4[:, :n_pts, 3] = 1.0
+        flat = X4.reshape(k, -1)
+        fs = (np.take(flat, f_hi, axis=1) - np.take(flat, f_lo, axis=1)).reshape(k, n_seg, -1)
+        seg = X4[:, s1, :3] - X4[:, s0, :3]
+        length = np.sqrt(np.einsum("ksi,ksi->ks", seg, seg))
+        w = seg / length[..., None]
+        D = np.matmul(fs, Dmap).reshape(k, n_seg, d, 3)
+        wD = np.einsum("ksdi,ksi->ksd", D, w)
+        Y = (D - wD[..., None] * w[:, :, None, :]) / np.sqrt(length)[..., None, None]
+        total = Y[..., :, None, 0] * Y[..., None, :, 0]
+        for i in (1, 2):
+            total += Y[..., :, None, i] * Y[..., None, :, i]
+        total = total.reshape(k, n_seg, d * d)
+        curv = np.matmul(fs, coef).reshape(k, n_seg, 3, d * d)
+        for i in range(3):
+            total += w[:, :, i, None] * curv[:, :, i]
+        out[lo : lo + k] = np.add.reduceat(total, first, axis=1).reshape(k, m, d, d)
+        # Gravity: the same maps at the centres of mass, sum_b m_b weight . Q(x_b).
+        com = body_points(model, sub, bodies, model.com_S)  # (k, 5, 3)
+        fg = np.concatenate([com, np.ones((k, N_LEVELS, 1))], axis=2) * model.mass[:, None]
+        cg = np.matmul(fg.reshape(k, 1, -1), coef).reshape(k, 3, d * d)
+        grav[lo : lo + k] = np.einsum("i,kie->ke", weight, cg).reshape(k, d, d)
+    return out, grav
 
 
 def _skew(u):
@@ -386,37 +479,38 @@ def chain_stiffness_terms(
     bergmark_q: float,
     C: np.ndarray | None = None,
     geometry: ChainGeometry | None = None,
+    frames=None,
 ) -> ChainStiffnessTerms:
     """:func:`chain_stiffness` split into its parts affine in the activations
     (:class:`ChainStiffnessTerms`), at postures ``q`` (n, 15) with the active force per
     unit activation and the passive force (n, m) [N] of every fascicle (e.g. the
     ``MuscleState`` of :func:`spinestab.mechanics.chain_problem.chain_problems`, whose
-    ``geometry`` at the same ``q`` may be passed to save its recomputation)."""
+    ``geometry`` at the same ``q`` may be passed to save its recomputation). ``frames``
+    (indices into the n frames): the terms of those frames only, in that order.
+
+    The length and gravity Hessians come in the mode's coordinates from the per-body maps
+    of :func:`_mode_hessians` (C = I with independent levels); :func:`length_hessian` and
+    :func:`gravity_hessian` are their references in the tests.
+    """
     q = as_chain_frames(q)
     f = np.atleast_2d(np.asarray(active_per_activation, dtype=float))
     P = np.atleast_2d(np.asarray(passive_force, dtype=float))
     geom = chain_geometry(model, q) if geometry is None else geometry
+    rows = np.arange(q.shape[0]) if frames is None else np.asarray(frames, dtype=np.int64)
+    f, P = np.broadcast_to(f, (q.shape[0], model.n_muscles))[rows], P[rows]
+    Cm = np.eye(N_CHAIN_DOF) if C is None else np.asarray(C, dtype=float)
     if model.passive is None:
-        passive = np.diag(model.passive_stiffness.reshape(-1))
+        K = model.passive_stiffness.reshape(-1)
+        passive = (Cm.T * K) @ Cm
     else:  # the curves' tangent -dQ/dq at q (diagonal)
-        passive = np.einsum("nk,kl->nkl", passive_tangent_stiffness(model, q), np.eye(N_CHAIN_DOF))
-    if C is None or np.array_equal(C, np.eye(N_CHAIN_DOF)):
-        g = geom.moment_arm
-        h = length_hessian(model, q)
-        fixed = gravity_hessian(model, q) + passive
-    else:
-        Cm = np.asarray(C, dtype=float)
-        g = geom.moment_arm @ Cm
-        h = reduced_length_hessian(model, q, Cm, pose=geom.pose)
-        fixed = np.einsum(
-            "pd,npq,qe->nde",
-            Cm,
-            gravity_hessian(model, q) + passive,
-            Cm,
-        )
-    h += (bergmark_q / geom.length)[..., None, None] * g[..., :, None] * g[..., None, :]
-    h = 0.5 * (h + np.swapaxes(h, -1, -2))
-    H0 = np.einsum("nm,nmpq->npq", P, h) + fixed
+        K = passive_tangent_stiffness(model, q[rows])
+        passive = np.einsum("pd,np,pe->nde", Cm, K, Cm)
+    h, grav = _mode_hessians(model, q, Cm, geom.pose, rows)
+    g = geom.moment_arm[rows] @ Cm
+    h += (bergmark_q / geom.length[rows])[..., None, None] * g[..., :, None] * g[..., None, :]
+    h += np.swapaxes(h, -1, -2)
+    h *= 0.5
+    H0 = np.einsum("nm,nmpq->npq", P, h) + grav + passive
     H0 = 0.5 * (H0 + np.swapaxes(H0, 1, 2))
     return ChainStiffnessTerms(H0=H0, H=f[..., None, None] * h, per_tension=h)
 
