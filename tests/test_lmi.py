@@ -441,3 +441,30 @@ def test_known_stall_on_a_synthetic_frame_is_reported_not_hidden():
     assert res.duality_gap[2] > TOL * (1 + res.objective[2])
     # The property the solver aims for (and misses here): near-optimal when it stops.
     assert res.duality_gap[2] <= RTOL_GAP_NOT_CONVERGED * (1 + res.objective[2])
+
+
+def test_large_lmi_newton_system_is_the_dense_one():
+    """The per-frame system of LMIs above 3 x 3 (free rows, upper triangle, Cholesky) solves
+    the same equations as the batched dense path of the 3 x 3 ones."""
+    from spinestab.optimize.lmi import _large_newton_solve, _skron
+
+    rng = np.random.default_rng(2)
+    n, m, k_eq, d = 3, 40, 5, 6
+    ns = d * (d + 1) // 2
+    p = k_eq + 2 * ns
+    G = rng.normal(size=(n, m, p))
+    free = rng.random((n, m)) < 0.4
+    inverses = []
+    for _ in range(2):
+        X = rng.normal(size=(n, d, d))
+        inverses.append(X @ np.swapaxes(X, 1, 2) + d * np.eye(d))
+    tau = rng.uniform(0.1, 1.0, n)
+    rhs = rng.normal(size=(n, p, 2))
+    H = 0.5 * np.einsum("nmp,nm,nmq->npq", G, free.astype(float), G)
+    for k, Zi in enumerate(inverses):
+        blk = slice(k_eq + ns * k, k_eq + ns * (k + 1))
+        H[:, blk, blk] += tau[:, None, None] * _skron(Zi)
+    ridge = 1e-12 * (1.0 + np.trace(H, axis1=1, axis2=2) / p)
+    ref = np.linalg.solve(H + ridge[:, None, None] * np.eye(p), rhs)
+    got = _large_newton_solve(G, free, inverses, tau, rhs, (k_eq, d, ns))
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())

@@ -93,6 +93,8 @@ import functools
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.blas
+import scipy.linalg.lapack
 import scipy.optimize
 
 from spinestab.status import STATUS_DTYPE, Status
@@ -231,18 +233,27 @@ def _dual_eval(G, h, lo, hi, y):
 
 @functools.cache
 def _kr(d: int):
-    """Index grids for the symmetric Kronecker product in svec coordinates (d x d)."""
+    """Flat index grids (into a d x d matrix) for the symmetric Kronecker product in svec
+    coordinates, s x s with s = d(d+1)/2 each, and its weights."""
     I, J, W, _, _ = _sv(d)
     KI, KK = np.meshgrid(I, I, indexing="ij")
     KJ, KL = np.meshgrid(J, J, indexing="ij")
-    return KI, KK, KJ, KL, 0.5 * np.outer(W, W)
+    return d * KI + KK, d * KJ + KL, d * KI + KL, d * KJ + KK, 0.5 * np.outer(W, W)
 
 
 def _skron(Zi):
     """Matrix of X -> Zi X Zi in svec coordinates, (n, s, s) with s = d(d+1)/2: the log-det
-    Hessian."""
-    KI, KK, KJ, KL, KW = _kr(Zi.shape[-1])
-    return KW * (Zi[:, KI, KK] * Zi[:, KJ, KL] + Zi[:, KI, KL] * Zi[:, KJ, KK])
+    Hessian (one flat gather per factor: indexing the two trailing axes at once is several
+    times slower on 15 x 15 blocks)."""
+    n, d = Zi.shape[0], Zi.shape[-1]
+    ik, jl, il, jk, KW = _kr(d)
+    flat = Zi.reshape(n, d * d)
+    s = ik.shape[0]
+
+    def take(idx):
+        return np.take(flat, idx.ravel(), axis=1).reshape(n, s, s)
+
+    return KW * (take(ik) * take(jl) + take(il) * take(jk))
 
 
 def _det3(v):
@@ -270,9 +281,11 @@ def _newton_direction(Gr, c, lor, hir, yr, taur, grad, n_blocks, tau_min, dims):
     """
     r, _, p = Gr.shape
     k_eq, d_lmi, n_sv = dims
-    free = ((0.5 * c > lor) & (0.5 * c < hir)).astype(float)
-    H = 0.5 * np.matmul((Gr * free[:, :, None]).transpose(0, 2, 1), Gr)
-    roots = []
+    large = d_lmi > _SMALL_LMI
+    if not large:
+        free = ((0.5 * c > lor) & (0.5 * c < hir)).astype(float)
+        H = 0.5 * np.matmul((Gr * free[:, :, None]).transpose(0, 2, 1), Gr)
+    roots, inverses = [], []
     zrhs = np.zeros((r, p))
     for k in range(n_blocks):
         blk = slice(k_eq + n_sv * k, k_eq + n_sv * (k + 1))
@@ -280,12 +293,17 @@ def _newton_direction(Gr, c, lor, hir, yr, taur, grad, n_blocks, tau_min, dims):
         roots.append(U / np.sqrt(w)[:, None, :])
         Zi = np.matmul(U / w[:, None, :], U.transpose(0, 2, 1))
         zrhs[:, blk] = _svec(Zi)
-        H[:, blk, blk] += taur[:, None, None] * _skron(Zi)
+        inverses.append(Zi)
+        if not large:
+            H[:, blk, blk] += taur[:, None, None] * _skron(Zi)
     grad = grad + taur[:, None] * zrhs
-    # Tiny ridge: directions of zero curvature (all muscles clipped) must stay solvable.
-    ridge = 1e-12 * (1.0 + np.trace(H, axis1=1, axis2=2) / p)
     rhs = np.stack([grad, zrhs], axis=2)
-    sol = np.linalg.solve(H + ridge[:, None, None] * np.eye(p), rhs)
+    if large:
+        sol = _large_newton_solve(Gr, (0.5 * c > lor) & (0.5 * c < hir), inverses, taur, rhs, dims)
+    else:
+        # Tiny ridge: directions of zero curvature (all muscles clipped) must stay solvable.
+        ridge = 1e-12 * (1.0 + np.trace(H, axis1=1, axis2=2) / p)
+        sol = np.linalg.solve(H + ridge[:, None, None] * np.eye(p), rhs)
     d, e = sol[:, :, 0], sol[:, :, 1]
     dec = np.einsum("np,np->n", grad, d)
     tau = taur
@@ -299,6 +317,60 @@ def _newton_direction(Gr, c, lor, hir, yr, taur, grad, n_blocks, tau_min, dims):
         dZ = _smat(d[:, k_eq + n_sv * k : k_eq + n_sv * (k + 1)])
         mu[:, k] = np.linalg.eigvalsh(np.matmul(np.matmul(R.transpose(0, 2, 1), dZ), R))
     return d, dec, tau, mu
+
+
+#: LMIs up to this size (the single joint's 3 x 3) take the batched dense Newton system;
+#: larger ones (the chain's 15 x 15) :func:`_large_newton_solve`.
+_SMALL_LMI = 3
+
+
+@functools.cache
+def _skron_upper(d: int, p: int, offsets: tuple[int, ...]):
+    """For :func:`_large_newton_solve`: the upper triangle (a <= b) of the svec Kronecker
+    grids of :func:`_kr` (flat indices into Z^-1, weights) and, per LMI block starting at
+    ``offsets[k]`` of the dual vector, the flat positions of those entries in a p x p matrix
+    stored by columns (Fortran order, row + p col)."""
+    ik, jl, il, jk, KW = _kr(d)
+    a, b = np.triu_indices(ik.shape[0])
+    grids = tuple(g[a, b] for g in (ik, jl, il, jk, KW))
+    return grids, tuple((o + a) + p * (o + b) for o in offsets)
+
+
+def _large_newton_solve(Gr, free, inverses, tau, rhs, dims):
+    """The Newton system of :func:`_newton_direction` for large LMIs, frame by frame:
+    ``(G^T diag(free) G / 2 + tau sum_k Z_k^-1 (x)_s Z_k^-1 + ridge I) x = rhs``.
+
+    Only the rows of the free muscles enter (a quarter of the chain's fascicles on its
+    barrier path) and only the upper triangle is formed (BLAS dsyrk, then the upper halves of
+    the symmetric Kronecker blocks), which the Cholesky solve (LAPACK dposv) reads; a frame
+    whose factorisation fails (numerically not positive definite) falls back to the LU solve
+    of the full matrix. The same matrix and ridge as the dense path, summed in another order.
+    """
+    r, _, p = Gr.shape
+    k_eq, d_lmi, n_sv = dims
+    (ik, jl, il, jk, kw), where = _skron_upper(
+        d_lmi, p, tuple(k_eq + n_sv * k for k in range(len(inverses)))
+    )
+    diag = np.arange(p) * (p + 1)
+    out = np.empty_like(rhs)
+    for f in range(r):
+        Gf = Gr[f][free[f]]
+        H = np.asfortranarray(_syrk(0.5, Gf.T)) if Gf.shape[0] else np.zeros((p, p), order="F")
+        flat = H.T.reshape(-1)  # a view: H[i, j] at i + p j
+        for Zi, pos in zip(inverses, where):
+            z = Zi[f].reshape(-1)
+            flat[pos] += tau[f] * (kw * (z[ik] * z[jl] + z[il] * z[jk]))
+        flat[diag] += 1e-12 * (1.0 + flat[diag].sum() / p)  # the ridge of the dense path
+        _, x, info = scipy.linalg.lapack.dposv(H, rhs[f], lower=0)
+        if info != 0:
+            x = np.linalg.solve(np.triu(H) + np.triu(H, 1).T, rhs[f])
+        out[f] = x
+    return out
+
+
+def _syrk(alpha, A):
+    """Upper triangle of ``alpha A A^T`` (BLAS dsyrk; the strict lower triangle is zero)."""
+    return scipy.linalg.blas.dsyrk(alpha, A)
 
 
 def _line_search(c, cd, g, hy, hd, lo, hi, mu, tau, dec, *, iterations=12):
