@@ -104,6 +104,43 @@ def test_terms_of_chosen_frames_are_those_of_every_frame(chain, mode):
         np.testing.assert_allclose(getattr(some, name), ref, rtol=0, atol=1e-13 * np.abs(ref).max())
 
 
+@pytest.mark.parametrize("mode", ["rhythm", "independent"])
+def test_mode_hessian_is_chain_stiffness(chain, mode):
+    """The summed Hessian of the per-body maps against chain_stiffness (tension_hessian,
+    the 15 x 15 gravity Hessian, projected)."""
+    from spinestab.mechanics.chain_stability import mode_hessian
+
+    rng = np.random.default_rng(12)
+    q = np.stack([rhythm_posture(chain, x, 0.3 * x) for x in np.linspace(0.0, 60.0, 35)])
+    C = mode_matrix(chain, mode)
+    muscle = chain_problems(chain, q, mode=mode).muscle
+    force = rng.uniform(0, 1, muscle.passive.shape) * muscle.active_per_activation + muscle.passive
+    ref = chain_stiffness(chain, q, force, bergmark_q=6.0, C=C).hessian
+    got = mode_hessian(chain, q, force, bergmark_q=6.0, C=C)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+
+
+def test_terms_built_where_needed_give_the_same_optimum(chain):
+    """With independent levels the whole call builds the terms only where the plain
+    recruitment misses the margin; on prebuilt terms of every frame the optimum is the same,
+    and the result's terms are those of every frame."""
+    from spinestab.optimize.chain_lmi import solve_chain_stability
+
+    q = np.stack([rhythm_posture(chain, x) for x in np.linspace(0.0, 40.0, 9)])
+    res = chain_stability_optimization(chain, q, bergmark_q=10.0, margin=5.0)
+    assert 0 < np.sum(res.plain_min_eigenvalue < 5.0) < q.shape[0]
+    p = res.problems
+    terms = chain_stiffness_terms(
+        chain, q, p.muscle.active_per_activation, p.muscle.passive, bergmark_q=10.0
+    )
+    ref = solve_chain_stability(chain, p, terms, bergmark_q=10.0, margin=5.0)
+    np.testing.assert_array_equal(res.status, ref.status)
+    np.testing.assert_allclose(res.activation, ref.activation, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.dual_bound, ref.dual_bound, rtol=1e-12)
+    np.testing.assert_allclose(res.min_eigenvalue, ref.min_eigenvalue, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.terms.H, terms.H, rtol=0, atol=1e-13 * np.abs(terms.H).max())
+
+
 def test_affine_hessian_matches_second_differences_of_the_potential(chain):
     from test_chain_stability import second_differences
 

@@ -297,12 +297,14 @@ def _body_maps(a, c, C):
     return Dmap.reshape(k, 4 * L, t), coef.reshape(k, 4 * L, 3 * d * d)
 
 
-def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None):
+def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None, tension=None):
     """``C^T d2L C`` of every fascicle (n, m, d, d) and the gravity Hessian ``C^T (nabla^2 U)
     C`` (n, d, d) at postures ``q`` (n, 15) (or at the rows ``frames`` of q and pose), from
     the per-body maps of :func:`_body_maps`: per segment ``l_ps = (d_p . d_s - (w . d_p)
     (w . d_s)) / l + w . d_ps`` (module docstring) with ``d = D(x_hi) - D(x_lo)``, the stretch
-    as ``Y Y^T``, ``Y = (I - w w^T) d / sqrt(l)``."""
+    as ``Y Y^T``, ``Y = (I - w w^T) d / sqrt(l)``. With ``tension`` (n, m) [N] (rows as q)
+    the first output is instead ``sum_i F_i C^T d2L_i C`` (n, d, d), summed over the
+    segments before any per-fascicle matrix is formed."""
     pose = chain_pose(model, q) if pose is None else pose
     idx = np.arange(q.shape[0]) if frames is None else np.asarray(frames)
     n, d, m = idx.size, C.shape[1], model.n_muscles
@@ -312,7 +314,7 @@ def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None):
     n_pts, n_seg = model.point_body.size, s0.size
     bodies = np.arange(1, N_LEVELS + 1)
     weight = -GRAVITY * GRAVITY_DIRECTION_S  # U = sum_b m_b weight . x_b
-    out = np.empty((n, m, d, d))
+    out = np.empty((n, m, d, d) if tension is None else (n, d, d))
     grav = np.empty((n, d, d))
     for lo in range(0, n, _MODE_CHUNK):
         rows = idx[lo : lo + _MODE_CHUNK]
@@ -333,14 +335,22 @@ def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None):
         D = np.matmul(fs, Dmap).reshape(k, n_seg, d, 3)
         wD = np.einsum("ksdi,ksi->ksd", D, w)
         Y = (D - wD[..., None] * w[:, :, None, :]) / np.sqrt(length)[..., None, None]
-        total = Y[..., :, None, 0] * Y[..., None, :, 0]
-        for i in (1, 2):
-            total += Y[..., :, None, i] * Y[..., None, :, i]
-        total = total.reshape(k, n_seg, d * d)
-        curv = np.matmul(fs, coef).reshape(k, n_seg, 3, d * d)
-        for i in range(3):
-            total += w[:, :, i, None] * curv[:, :, i]
-        out[lo : lo + k] = np.add.reduceat(total, first, axis=1).reshape(k, m, d, d)
+        if tension is not None:  # sum_s F_s (Y_s Y_s^T + sum_i w_si (f_s coef)_i)
+            F = tension[rows][:, owner]  # (k, S)
+            Yt = np.swapaxes(Y, 1, 2).reshape(k, d, 3 * n_seg)
+            FY = np.swapaxes(Y * F[..., None, None], 1, 2).reshape(k, d, 3 * n_seg)
+            phi = np.einsum("ks,ksi,ksf->kfi", F, w, fs).reshape(k, 1, -1)
+            curv = np.matmul(phi, coef.reshape(k, -1, d * d)).reshape(k, d, d)
+            out[lo : lo + k] = np.matmul(FY, np.swapaxes(Yt, 1, 2)) + curv
+        else:
+            total = Y[..., :, None, 0] * Y[..., None, :, 0]
+            for i in (1, 2):
+                total += Y[..., :, None, i] * Y[..., None, :, i]
+            total = total.reshape(k, n_seg, d * d)
+            curv = np.matmul(fs, coef).reshape(k, n_seg, 3, d * d)
+            for i in range(3):
+                total += w[:, :, i, None] * curv[:, :, i]
+            out[lo : lo + k] = np.add.reduceat(total, first, axis=1).reshape(k, m, d, d)
         # Gravity: the same maps at the centres of mass, sum_b m_b weight . Q(x_b).
         com = body_points(model, sub, bodies, model.com_S)  # (k, 5, 3)
         fg = np.concatenate([com, np.ones((k, N_LEVELS, 1))], axis=2) * model.mass[:, None]
@@ -499,12 +509,7 @@ def chain_stiffness_terms(
     rows = np.arange(q.shape[0]) if frames is None else np.asarray(frames, dtype=np.int64)
     f, P = np.broadcast_to(f, (q.shape[0], model.n_muscles))[rows], P[rows]
     Cm = np.eye(N_CHAIN_DOF) if C is None else np.asarray(C, dtype=float)
-    if model.passive is None:
-        K = model.passive_stiffness.reshape(-1)
-        passive = (Cm.T * K) @ Cm
-    else:  # the curves' tangent -dQ/dq at q (diagonal)
-        K = passive_tangent_stiffness(model, q[rows])
-        passive = np.einsum("pd,np,pe->nde", Cm, K, Cm)
+    passive = _mode_passive(model, q[rows], Cm)
     h, grav = _mode_hessians(model, q, Cm, geom.pose, rows)
     g = geom.moment_arm[rows] @ Cm
     h += (bergmark_q / geom.length[rows])[..., None, None] * g[..., :, None] * g[..., None, :]
@@ -513,6 +518,39 @@ def chain_stiffness_terms(
     H0 = np.einsum("nm,nmpq->npq", P, h) + grav + passive
     H0 = 0.5 * (H0 + np.swapaxes(H0, 1, 2))
     return ChainStiffnessTerms(H0=H0, H=f[..., None, None] * h, per_tension=h)
+
+
+def mode_hessian(
+    model: ChainModel,
+    q,
+    force,
+    *,
+    bergmark_q: float,
+    C: np.ndarray | None = None,
+    geometry: ChainGeometry | None = None,
+) -> np.ndarray:
+    """``hessian`` of :func:`chain_stiffness` (n, d, d) alone, at postures ``q`` (n, 15)
+    with tensions ``force`` (n, m) [N], in the mode's coordinates: the per-body maps of
+    :func:`_mode_hessians` summed over the segments with the tensions as weights (no
+    per-fascicle Hessian, no 15 x 15 one in a reduced mode). ``geometry``: the chain's at
+    ``q``, if known. [N·m/rad]"""
+    q = as_chain_frames(q)
+    force = np.broadcast_to(np.asarray(force, dtype=float), (q.shape[0], model.n_muscles))
+    geom = chain_geometry(model, q) if geometry is None else geometry
+    Cm = np.eye(N_CHAIN_DOF) if C is None else np.asarray(C, dtype=float)
+    curv, grav = _mode_hessians(model, q, Cm, geom.pose, tension=force)
+    g = geom.moment_arm @ Cm
+    k = bergmark_q * force / geom.length
+    total = curv + grav + np.einsum("nm,nmd,nme->nde", k, g, g) + _mode_passive(model, q, Cm)
+    return 0.5 * (total + np.swapaxes(total, 1, 2))
+
+
+def _mode_passive(model: ChainModel, q, C) -> np.ndarray:
+    """``C^T diag(K) C`` of the passive joints, (d, d) or, with curves, (n, d, d) at ``q``
+    (their tangent ``-dQ/dq``, diagonal)."""
+    if model.passive is None:
+        return (C.T * model.passive_stiffness.reshape(-1)) @ C
+    return np.einsum("pd,np,pe->nde", C, passive_tangent_stiffness(model, q), C)
 
 
 def chain_potential(model: ChainModel, q, q_ref, force, *, bergmark_q: float) -> np.ndarray:

@@ -36,7 +36,8 @@ allow, and the activations achieving it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -44,8 +45,12 @@ from spinestab.errors import InputError
 from spinestab.mechanics.chain import MODES, N_CHAIN_DOF, ChainModel, mode_matrix
 from spinestab.mechanics.chain_dynamics import LevelLoads, level_loads
 from spinestab.mechanics.chain_problem import ChainProblems, chain_problems
-from spinestab.mechanics.chain_stability import ChainStiffnessTerms, chain_stiffness_terms
-from spinestab.optimize.lmi import LMIQPResult, solve_lmi_qp
+from spinestab.mechanics.chain_stability import (
+    ChainStiffnessTerms,
+    chain_stiffness_terms,
+    mode_hessian,
+)
+from spinestab.optimize.lmi import LMIMultipliers, LMIQPResult, solve_lmi_qp
 from spinestab.optimize.qp import BoxQPResult, solve_box_qp
 from spinestab.status import Status
 
@@ -61,9 +66,14 @@ class ChainStabilityResult:
     margin : float  required smallest eigenvalue of the (reduced) Hessian. [N·m/rad]
     bergmark_q : float  Bergmark's dimensionless muscle stiffness.
     problems : ChainProblems  the per-frame equations.
-    terms : ChainStiffnessTerms  ``K(a) = H0 + sum_i a_i H_i`` in the mode's coordinates.
+    terms : ChainStiffnessTerms  ``K(a) = H0 + sum_i a_i H_i`` in the mode's coordinates, of
+        every frame (with independent levels built on first access: the optimisation
+        needs them only on the frames whose plain recruitment misses the margin).
     plain : BoxQPResult  the unconstrained min sum a^2 recruitment (the same equations).
-    solution : LMIQPResult  the solver's outcome (multipliers, iterations, best margins).
+    solution : LMIQPResult  the solver's outcome (multipliers, iterations, best margins) on
+        the frames whose plain recruitment misses the margin (or is not OPTIMAL); on the
+        others the plain recruitment itself, with ``Z = 0``, its QP multipliers, dual
+        value and iterations.
     activation : (n, m)  [-]; on INFEASIBLE frames the activations of ``best_margin``.
     status : (n,)  :class:`~spinestab.status.Status` per frame: OPTIMAL (the certificate
         holds at ``tol``: duality gap, equation residual and margin, as in
@@ -92,7 +102,7 @@ class ChainStabilityResult:
     margin: float
     bergmark_q: float
     problems: ChainProblems
-    terms: ChainStiffnessTerms
+    _terms: object = field(repr=False, compare=False)  # the terms, or a builder of them
     plain: BoxQPResult
     solution: LMIQPResult
     activation: np.ndarray
@@ -108,6 +118,12 @@ class ChainStabilityResult:
     equality_residual: np.ndarray
     force: np.ndarray
     loads: LevelLoads
+
+    @functools.cached_property
+    def terms(self) -> ChainStiffnessTerms:
+        """The Hessian terms of every frame (class docstring)."""
+        t = self._terms
+        return t if isinstance(t, ChainStiffnessTerms) else t()  # type: ignore[operator]
 
     @property
     def multipliers(self):
@@ -201,20 +217,31 @@ def chain_stability_optimization(
     """
     q = _check_inputs(model, q, mode, margin, bergmark_q, tol)
     problems = chain_problems(model, q, qd, qdd, mode=mode, external_moment_S=external_moment_S)
-    C = mode_matrix(model, mode)
-    terms = chain_stiffness_terms(
+    C = None if mode == "independent" else mode_matrix(model, mode)
+    muscle = problems.muscle
+    build = functools.partial(
+        chain_stiffness_terms,
         model,
         q,
-        problems.muscle.active_per_activation,
-        problems.muscle.passive,
+        muscle.active_per_activation,
+        muscle.passive,
         bergmark_q=float(bergmark_q),
-        C=None if mode == "independent" else C,
+        C=C,
         geometry=problems.geometry,
     )
-    return solve_chain_stability(
+    # With independent levels the 15 x 15 terms of every fascicle cost more than the LMI
+    # solve: the plain recruitment is checked with the summed Hessian and the terms are built
+    # only where it misses the margin. Along a reduced mode all are built at once (cheaper).
+    hessian_at = None
+    if C is None:
+        hessian_at = functools.partial(
+            mode_hessian, model, q, bergmark_q=float(bergmark_q), geometry=problems.geometry
+        )
+    return _optimize(
         model,
         problems,
-        terms,
+        build if C is None else build(),
+        hessian_at,
         bergmark_q=float(bergmark_q),
         margin=float(margin),
         consecutive=consecutive,
@@ -236,44 +263,93 @@ def solve_chain_stability(
 ) -> ChainStabilityResult:
     """The optimisation of :func:`chain_stability_optimization` on equations and Hessian
     terms already built (e.g. to time the solver alone)."""
-    A, b = problems.A_eq, problems.b_eq
-    plain = solve_box_qp(A, b, lower=0.0, upper=1.0, tol=1e-9, max_iter=max_iter)
-    sol = solve_lmi_qp(
-        A,
-        b,
-        terms.H0,
-        terms.H,
+    return _optimize(
+        model,
+        problems,
+        terms,
+        None,
+        bergmark_q=bergmark_q,
         margin=margin,
-        equality_multipliers=plain.multipliers,
-        chain=consecutive,
-        check=False,  # built from the model: finite, symmetrised
+        consecutive=consecutive,
         tol=tol,
         max_iter=max_iter,
     )
-    a = np.array(sol.a)
-    n, m = a.shape
-    lam, Z = sol.multipliers.equality, sol.multipliers.stiffness
-    # The dual function at the returned multipliers (module docstring), from the terms.
-    c = np.einsum("nkm,nk->nm", A, lam) + np.einsum("nde,nmde->nm", Z, terms.H)
-    a_min = np.clip(0.5 * c, 0.0, 1.0)
-    d = terms.H0.shape[-1]
-    dual = (
-        np.einsum("nm,nm->n", a_min, a_min - c)
-        + np.einsum("nk,nk->n", lam, b)
-        - np.einsum("nde,nde->n", Z, terms.H0 - margin * np.eye(d))
+
+
+def _terms_rows(terms: ChainStiffnessTerms, rows: np.ndarray) -> ChainStiffnessTerms:
+    return ChainStiffnessTerms(
+        H0=terms.H0[rows], H=terms.H[rows], per_tension=terms.per_tension[rows]
     )
+
+
+def _optimize(
+    model, problems, terms, hessian_at, *, bergmark_q, margin, consecutive, tol, max_iter
+) -> ChainStabilityResult:
+    """The optimisation (module docstring): the plain QP on every frame, the LMI solver on
+    the frames whose plain recruitment misses the margin, the certificates recomputed.
+    ``terms``: the Hessian terms of every frame, or (with ``hessian_at(force)``, the summed
+    Hessian at tensions) a builder ``terms(frames=...)`` of those of some frames."""
+    A, b = problems.A_eq, problems.b_eq
+    n, _, m = A.shape
+    plain = solve_box_qp(A, b, lower=0.0, upper=1.0, tol=1e-9, max_iter=max_iter)
+    a_plain = np.clip(plain.a, 0.0, 1.0)
+    muscle = problems.muscle
+    if hessian_at is None:
+        plain_eig = np.linalg.eigvalsh(terms.hessian(a_plain))[:, 0]
+    else:
+        force = a_plain * muscle.active_per_activation + muscle.passive
+        plain_eig = np.linalg.eigvalsh(hessian_at(force))[:, 0]
+    # The LMI solver on the frames the plain recruitment leaves unstable (or does not solve);
+    # elsewhere that recruitment is the optimum, with Z = 0 completing its certificate.
+    rows = np.flatnonzero(~(plain_eig >= margin) | (plain.status != Status.OPTIMAL))
+    if hessian_at is None:
+        sub = terms if rows.size == n else _terms_rows(terms, rows)
+    else:
+        sub = terms(frames=rows)
+    d = sub.H0.shape[-1]
+    lam = np.array(plain.multipliers, dtype=float)
+    Z = np.zeros((n, d, d))
+    a = np.array(plain.a, dtype=float)
+    status = np.full(n, Status.OPTIMAL, dtype=np.asarray(plain.status).dtype)
+    iterations = np.array(plain.iterations)
+    best = np.full(n, np.nan)
+    solver_dual = np.full(n, np.nan)
+    lmi_eig = plain_eig.copy()
+    if rows.size:
+        sol = solve_lmi_qp(
+            A[rows],
+            b[rows],
+            sub.H0,
+            sub.H,
+            margin=margin,
+            equality_multipliers=plain.multipliers[rows],
+            chain=consecutive,
+            check=False,  # built from the model: finite, symmetrised
+            tol=tol,
+            max_iter=max_iter,
+        )
+        a[rows], lam[rows], Z[rows] = sol.a, sol.multipliers.equality, sol.multipliers.stiffness
+        status[rows], iterations[rows], best[rows] = sol.status, sol.iterations, sol.best_margin
+        solver_dual[rows], lmi_eig[rows] = sol.dual_objective, sol.lmi_min_eigenvalue
+    # The dual function at the returned multipliers (module docstring), from the terms.
+    c = np.einsum("nkm,nk->nm", A, lam)
+    c[rows] += np.einsum("nde,nmde->nm", Z[rows], sub.H)
+    a_min = np.clip(0.5 * c, 0.0, 1.0)
+    dual = np.einsum("nm,nm->n", a_min, a_min - c) + np.einsum("nk,nk->n", lam, b)
+    dual[rows] -= np.einsum("nde,nde->n", Z[rows], sub.H0 - margin * np.eye(d))
     z_min = np.linalg.eigvalsh(0.5 * (Z + np.swapaxes(Z, 1, 2)))[:, 0]
     z_scale = 1.0 + np.abs(Z).max(axis=(1, 2))
     psd = z_min >= -1e-12 * z_scale
     objective = np.sum(a**2, axis=1)
     residual = np.einsum("nkm,nm->nk", A, a) - b
-    min_eig = np.linalg.eigvalsh(terms.hessian(a))[:, 0]
-    status = np.array(sol.status)
+    min_eig = plain_eig.copy()
+    min_eig[rows] = np.linalg.eigvalsh(sub.hessian(a[rows]))[:, 0]
     # The solver stops when its iterate meets the certificate a hundred times more tightly
     # than ``tol``; on 15 x 15 frames whose optimum makes the Hessian singular in several
     # directions its Newton steps can stall between the two. Such a frame is OPTIMAL when the
     # certificate of solve_lmi_qp holds at ``tol``, recomputed here from the terms.
-    h_scale = np.sqrt(np.sum(terms.H**2, axis=(2, 3))).max(axis=1)
+    h_scale = np.zeros(n)
+    h_scale[rows] = np.sqrt(np.sum(sub.H**2, axis=(2, 3))).max(axis=1, initial=0.0)
     met = (
         psd
         & (objective - dual <= tol * (1.0 + objective))
@@ -283,22 +359,39 @@ def solve_chain_stability(
         )
         & (min_eig >= margin - tol * h_scale)
     )
+    solver_status = status.copy()
     status[(status == Status.NOT_CONVERGED) & met] = Status.OPTIMAL
     feasible = (status == Status.OPTIMAL) | (status == Status.NOT_CONVERGED)
     certified = (status == Status.INFEASIBLE) & psd & (dual > m)
-    plain_eig = np.linalg.eigvalsh(terms.hessian(np.clip(plain.a, 0.0, 1.0)))[:, 0]
-    force = a * problems.muscle.active_per_activation + problems.muscle.passive
+    force = a * muscle.active_per_activation + muscle.passive
     loads = level_loads(
         problems.dynamics, np.einsum("nm,nmjk->njk", force, problems.geometry.level_pull)
+    )
+    plain_rows = np.ones(n, dtype=bool)
+    plain_rows[rows] = False
+    solver_dual[plain_rows] = dual[plain_rows]  # the QP's dual value (Z = 0)
+    solution = LMIQPResult(
+        a=a,
+        status=solver_status,
+        objective=objective,
+        dual_objective=solver_dual,
+        duality_gap=objective - solver_dual,
+        equality_residual=residual,
+        lmi_min_eigenvalue=lmi_eig,
+        damping_min_eigenvalue=None,
+        multipliers=LMIMultipliers(equality=lam, stiffness=Z, damping=None),
+        iterations=iterations,
+        best_margin=best,
+        best_damping_margin=None,
     )
     return ChainStabilityResult(
         mode=problems.mode,
         margin=margin,
         bergmark_q=bergmark_q,
         problems=problems,
-        terms=terms,
+        _terms=terms,
         plain=plain,
-        solution=sol,
+        solution=solution,
         activation=a,
         status=status,
         objective=objective,
@@ -308,7 +401,7 @@ def solve_chain_stability(
         certified_infeasible=certified,
         min_eigenvalue=min_eig,
         plain_min_eigenvalue=plain_eig,
-        best_margin=np.where(status == Status.INFEASIBLE, sol.best_margin, np.nan),
+        best_margin=np.where(status == Status.INFEASIBLE, best, np.nan),
         equality_residual=residual,
         force=force,
         loads=loads,
