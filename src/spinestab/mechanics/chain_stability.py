@@ -286,15 +286,55 @@ def _body_maps(a, c, C):
     coef[:, [0, 1, 2], :, [0, 1, 2]] += (sD - sT - np.swapaxes(sT, 2, 3))[None]
     coef[:, :, :, 3] = (vT + np.swapaxes(vT, 2, 3) - vD).transpose(0, 4, 1, 2, 3)
     coef = np.ascontiguousarray(np.swapaxes(coef.reshape(k, 3, 4 * L, d * d), 1, 2))
-    by_level = (k, L, 3, d, 3)
+    return _first_maps(a, c, C), coef.reshape(k, 4 * L, 3 * d * d)
+
+
+def _first_maps(a, c, C):
+    """``Dmap`` of :func:`_body_maps` alone (k, 20, 3d)."""
+    k, d = a.shape[0], C.shape[1]
+    by_level = (k, N_LEVELS, 3, d, 3)
+    Ca = C[None, :, :, None] * a[:, :, None, :]
     alpha = np.cumsum(Ca.reshape(by_level).sum(axis=2), axis=1)
     beta = np.cumsum(
         (C[None, :, :, None] * _cross(a, c)[:, :, None, :]).reshape(by_level).sum(axis=2), axis=1
     )
-    Dmap = np.empty((k, L, 4, d, 3))  # (body, (x_j, 1), d, i): (alpha x x)_i = [alpha]x_ij x_j
-    Dmap[:, :, :3] = np.swapaxes(_skew(alpha), -1, -2).transpose(0, 1, 3, 2, 4)
+    Dmap = np.empty((k, N_LEVELS, 4, d, 3))  # (body, (x_j, 1), d, i): (alpha x x)_i
+    Dmap[:, :, :3] = np.swapaxes(_skew(alpha), -1, -2).transpose(0, 1, 3, 2, 4)  # [alpha]x_ij
     Dmap[:, :, 3] = -beta
-    return Dmap.reshape(k, 4 * L, t), coef.reshape(k, 4 * L, 3 * d * d)
+    return Dmap.reshape(k, 4 * N_LEVELS, 3 * d)
+
+
+def _contracted_curvature(a, c, C, phi):
+    r"""``sum_b sum_ij phi_b[i, j] coef_b[j, i]`` (k, d, d) for weights ``phi`` (k, 5, 3, 4)
+    per moving body (w component i, homogeneous coordinate j) without the coefficients of
+    :func:`_body_maps`: every one of their sums over s < 3b is linear in the per-coordinate
+    rows, so the weights are summed over the bodies a coordinate moves first,
+    ``Phi_s = sum_{b > level(s)} phi_b``, and the whole curvature is
+    ``E^T C + C^T E - C^T diag(delta) C`` with
+    ``E_sd = a_s . (Phi_s^x cum_sd) - tr(Phi_s^x) (cum_sd . a_s)
+    + (Phi_s^1 . c_s)(cum_sd . a_s) - (Phi_s^1 . a_s)(cum_sd . c_s)`` and
+    ``delta_s = a_s . Phi_s^x a_s - tr(Phi_s^x)(a_s . a_s) + Phi_s^1 . z_s``
+    (``Phi^x`` its 3 x 3 part, ``Phi^1`` its last column, ``z_s`` as in :func:`_body_maps`).
+    """
+    suffix = np.cumsum(phi[:, ::-1], axis=1)[:, ::-1]  # sum over the bodies b >= l + 1
+    Phi = suffix[:, _LEVEL_OF]  # (k, 15, 3, 4)
+    Px, P1 = Phi[..., :3], Phi[..., 3]
+    cum = np.cumsum(C[None, :, :, None] * a[:, :, None, :], axis=1)  # (k, 15, d, 3)
+    aa = np.einsum("ksi,ksi->ks", a, a)
+    ac = np.einsum("ksi,ksi->ks", a, c)
+    ca = np.einsum("ksdi,ksi->ksd", cum, a)
+    cc = np.einsum("ksdi,ksi->ksd", cum, c)
+    tr = np.trace(Px, axis1=2, axis2=3)
+    aP = np.einsum("ksi,ksij->ksj", a, Px)  # a_s^T Phi^x
+    E = (
+        np.einsum("ksj,ksdj->ksd", aP, cum)
+        + (np.einsum("ksi,ksi->ks", P1, c) - tr)[..., None] * ca
+        - np.einsum("ksi,ksi->ks", P1, a)[..., None] * cc
+    )
+    z = aa[..., None] * c - ac[..., None] * a
+    delta = np.einsum("ksj,ksj->ks", aP, a) - tr * aa + np.einsum("ksi,ksi->ks", P1, z)
+    ECt = np.einsum("ksd,se->kde", E, C)
+    return ECt + np.swapaxes(ECt, 1, 2) - np.einsum("sd,ks,se->kde", C, delta, C)
 
 
 def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None, tension=None):
@@ -323,7 +363,11 @@ def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None, tension=None
         )
         a = sub.axes_S.reshape(-1, N_CHAIN_DOF, 3)
         k = a.shape[0]
-        Dmap, coef = _body_maps(a, sub.centre_S[:, _LEVEL_OF], C)
+        c = sub.centre_S[:, _LEVEL_OF]
+        if tension is None:
+            Dmap, coef = _body_maps(a, c, C)
+        else:
+            Dmap = _first_maps(a, c, C)
         X4 = np.zeros((k, n_pts + 1, 4))  # homogeneous coordinates, a zero row last
         X4[:, :n_pts, :3] = body_points(model, sub, model.point_body, model.point_S)
         X4[:, :n_pts, 3] = 1.0
@@ -332,17 +376,25 @@ def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None, tension=None
         seg = X4[:, s1, :3] - X4[:, s0, :3]
         length = np.sqrt(np.einsum("ksi,ksi->ks", seg, seg))
         w = seg / length[..., None]
-        D = np.matmul(fs, Dmap).reshape(k, n_seg, d, 3)
-        wD = np.einsum("ksdi,ksi->ksd", D, w)
-        Y = (D - wD[..., None] * w[:, :, None, :]) / np.sqrt(length)[..., None, None]
-        if tension is not None:  # sum_s F_s (Y_s Y_s^T + sum_i w_si (f_s coef)_i)
+        if tension is not None:  # sum_s F_s (stretch_s + sum_i w_si (f_s coef)_i)
             F = tension[rows][:, owner]  # (k, S)
-            Yt = np.swapaxes(Y, 1, 2).reshape(k, d, 3 * n_seg)
-            FY = np.swapaxes(Y * F[..., None, None], 1, 2).reshape(k, d, 3 * n_seg)
-            phi = np.einsum("ks,ksi,ksf->kfi", F, w, fs).reshape(k, 1, -1)
-            curv = np.matmul(phi, coef.reshape(k, -1, d * d)).reshape(k, d, d)
-            out[lo : lo + k] = np.matmul(FY, np.swapaxes(Yt, 1, 2)) + curv
+            # d_s by columns (k, (d, i), S): the stretch sum is two weighted Gram products,
+            # sum_s F_s / l_s (d_s d_s^T - (d_s w_s)(d_s w_s)^T).
+            Dt = np.matmul(np.swapaxes(Dmap, 1, 2), np.swapaxes(fs, 1, 2)).reshape(k, d, 3, n_seg)
+            wD = Dt[:, :, 0] * w[:, None, :, 0]
+            for i in (1, 2):
+                wD += Dt[:, :, i] * w[:, None, :, i]
+            g = (F / length)[:, None, :]
+            flat_D = Dt.reshape(k, d, 3 * n_seg)
+            stretch = np.matmul((Dt * g[:, :, None]).reshape(k, d, -1), np.swapaxes(flat_D, 1, 2))
+            stretch -= np.matmul(wD * g, np.swapaxes(wD, 1, 2))
+            phi = np.einsum("ks,ksi,ksf->kif", F, w, fs).reshape(k, 3, N_LEVELS, 4)
+            curv = _contracted_curvature(a, c, C, np.swapaxes(phi, 1, 2))
+            out[lo : lo + k] = stretch + curv
         else:
+            D = np.matmul(fs, Dmap).reshape(k, n_seg, d, 3)
+            wDs = np.einsum("ksdi,ksi->ksd", D, w)
+            Y = (D - wDs[..., None] * w[:, :, None, :]) / np.sqrt(length)[..., None, None]
             total = Y[..., :, None, 0] * Y[..., None, :, 0]
             for i in (1, 2):
                 total += Y[..., :, None, i] * Y[..., None, :, i]
@@ -354,8 +406,8 @@ def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None, tension=None
         # Gravity: the same maps at the centres of mass, sum_b m_b weight . Q(x_b).
         com = body_points(model, sub, bodies, model.com_S)  # (k, 5, 3)
         fg = np.concatenate([com, np.ones((k, N_LEVELS, 1))], axis=2) * model.mass[:, None]
-        cg = np.matmul(fg.reshape(k, 1, -1), coef).reshape(k, 3, d * d)
-        grav[lo : lo + k] = np.einsum("i,kie->ke", weight, cg).reshape(k, d, d)
+        phi_g = weight[None, None, :, None] * fg[:, :, None, :]  # (k, 5, 3, 4)
+        grav[lo : lo + k] = _contracted_curvature(a, c, C, phi_g)
     return out, grav
 
 
