@@ -7,14 +7,18 @@ lumbar rhythm, Bergmark q = 10, margin 0. Measured in one process with
 
 - the reference: the unconstrained chain QP (min sum a^2 with the same equations,
   :func:`spinestab.optimize.qp.solve_box_qp`);
-- the constrained solve (plain QP, then the LMI solver, then the certificate recomputed:
-  :func:`spinestab.optimize.chain_lmi.solve_chain_stability`), with the rhythm (3 equations,
-  3 x 3 LMI) and with independent levels (15, 15 x 15) on the same postures;
-- building the equations (``chain_problems``) and the affine Hessian terms
-  (``chain_stiffness_terms``), which the whole call adds.
+- the whole call :func:`spinestab.optimize.chain_lmi.chain_stability_optimization`, with the
+  rhythm (3 equations, 3 x 3 LMI) and with independent levels (15, 15 x 15) on the same
+  postures;
+- its parts: building the equations (``chain_problems``), the affine Hessian terms of every
+  frame (``chain_stiffness_terms``), the summed Hessian at the plain recruitment
+  (``mode_hessian``, with which the whole call checks the plain recruitment and builds the
+  terms only on the frames that miss the margin, independent levels) and the constrained
+  solve on prebuilt terms (plain QP, the LMI solver, the certificate recomputed:
+  :func:`spinestab.optimize.chain_lmi.solve_chain_stability`).
 
-The target is 2 ms per frame with the rhythm. BLAS threads are pinned to one (environment
-variables set before numpy is imported).
+The target is 2 ms per frame for the whole call with the rhythm. BLAS threads are pinned to
+one (environment variables set before numpy is imported).
 """
 
 import os
@@ -31,9 +35,15 @@ from spinestab.conventions import from_clinical_deg  # noqa: E402
 from spinestab.io.christophy import load_christophy_chain  # noqa: E402
 from spinestab.mechanics.chain import mode_matrix  # noqa: E402
 from spinestab.mechanics.chain_problem import chain_problems  # noqa: E402
-from spinestab.mechanics.chain_stability import chain_stiffness_terms  # noqa: E402
+from spinestab.mechanics.chain_stability import (  # noqa: E402
+    chain_stiffness_terms,
+    mode_hessian,
+)
 from spinestab.mechanics.motion import point_to_point  # noqa: E402
-from spinestab.optimize.chain_lmi import solve_chain_stability  # noqa: E402
+from spinestab.optimize.chain_lmi import (  # noqa: E402
+    chain_stability_optimization,
+    solve_chain_stability,
+)
 from spinestab.optimize.qp import solve_box_qp  # noqa: E402
 from spinestab.status import Status  # noqa: E402
 
@@ -55,48 +65,51 @@ def main() -> None:
     chain = load_christophy_chain().model
     C = mode_matrix(chain, "rhythm")
     q, qd, qdd = (x @ C.T for x in (motion.q, motion.qd, motion.qdd))
+    ms = 1e3 / N_FRAMES
     for mode in ("rhythm", "independent"):
-        t_build, p = best_of(lambda mode=mode: chain_problems(chain, q, qd, qdd, mode=mode), 1)
+        Cm = None if mode == "independent" else C
+        t_build, p = best_of(lambda mode=mode: chain_problems(chain, q, qd, qdd, mode=mode))
+        f, P = p.muscle.active_per_activation, p.muscle.passive
         t_terms, terms = best_of(
-            lambda p=p, mode=mode: chain_stiffness_terms(
-                chain,
-                q,
-                p.muscle.active_per_activation,
-                p.muscle.passive,
-                bergmark_q=BERGMARK_Q,
-                C=None if mode == "independent" else C,
-                geometry=p.geometry,
-            ),
-            1 if mode == "independent" else REPEATS,
+            lambda p=p, Cm=Cm, f=f, P=P: chain_stiffness_terms(
+                chain, q, f, P, bergmark_q=BERGMARK_Q, C=Cm, geometry=p.geometry
+            )
         )
-        t_ref, _ = best_of(lambda p=p: solve_box_qp(p.A_eq, p.b_eq, tol=1e-9, max_iter=200))
+        t_ref, plain = best_of(lambda p=p: solve_box_qp(p.A_eq, p.b_eq, tol=1e-9, max_iter=200))
+        t_sum, _ = best_of(
+            lambda p=p, Cm=Cm, f=f, P=P, a=plain.a: mode_hessian(
+                chain, q, a * f + P, bergmark_q=BERGMARK_Q, C=Cm, geometry=p.geometry
+            )
+        )
         t_lmi, res = best_of(
             lambda p=p, terms=terms: solve_chain_stability(
                 chain, p, terms, bergmark_q=BERGMARK_Q, margin=0.0, consecutive=True
-            ),
-            REPEATS if mode == "rhythm" else 1,
+            )
         )
-        ms = 1e3 / N_FRAMES
+        t_all, whole = best_of(
+            lambda mode=mode: chain_stability_optimization(
+                chain, q, qd, qdd, bergmark_q=BERGMARK_Q, mode=mode, consecutive=True
+            )
+        )
+        assert np.array_equal(whole.status, res.status)
         counts = {
             Status(s).name: int(c) for s, c in zip(*np.unique(res.status, return_counts=True))
         }
-        active = int(np.sum(res.plain_min_eigenvalue < 0.0))
+        active = res.plain_min_eigenvalue < 0.0
         it = res.solution.iterations
+        d = terms.H0.shape[1]
         print(
-            f"{mode:11s} ({p.A_eq.shape[1]:2d} equations, {terms.H0.shape[1]:2d}x"
-            f"{terms.H0.shape[1]:<2d} LMI): QP {t_ref * ms:7.3f} ms/frame (reference); "
-            f"constrained {t_lmi * ms:7.3f} ms/frame = {t_lmi / t_ref:6.1f} x QP; "
-            f"equations {t_build * ms:.2f} ms/frame, Hessian terms {t_terms * ms:.2f} ms/frame; "
-            f"LMI active on {active}/{N_FRAMES} frames, Newton iterations on those: median "
-            f"{np.median(it[res.plain_min_eigenvalue < 0]):.0f}, max {it.max()}; {counts}"
+            f"{mode:11s} ({p.A_eq.shape[1]:2d} equations, {d:2d}x{d:<2d} LMI): QP "
+            f"{t_ref * ms:6.3f} ms/frame (reference); whole call {t_all * ms:6.3f} ms/frame = "
+            f"{t_all / t_ref:5.1f} x QP; parts: equations {t_build * ms:.3f}, Hessian terms "
+            f"(every frame) {t_terms * ms:.3f}, summed Hessian {t_sum * ms:.3f}, solve on "
+            f"prebuilt terms {t_lmi * ms:.3f} ms/frame; LMI active on {int(active.sum())}/"
+            f"{N_FRAMES} frames, Newton iterations on those: median "
+            f"{np.median(it[active]):.0f}, max {it[active].max()}; {counts}"
         )
         if mode == "rhythm":
-            verdict = "meets" if t_lmi * ms <= TARGET_MS else "misses"
-            total = (t_lmi + t_terms + t_build) * ms
-            print(
-                f"  target {TARGET_MS:g} ms/frame for the solve: {verdict} it; the whole call "
-                f"(equations + terms + solve) {total:.2f} ms/frame"
-            )
+            verdict = "meets" if t_all * ms <= TARGET_MS else "misses"
+            print(f"  target {TARGET_MS:g} ms/frame for the whole call: {verdict} it")
 
 
 if __name__ == "__main__":

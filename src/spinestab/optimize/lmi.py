@@ -325,15 +325,15 @@ _SMALL_LMI = 3
 
 
 @functools.cache
-def _skron_upper(d: int, p: int, offsets: tuple[int, ...]):
-    """For :func:`_large_newton_solve`: the upper triangle (a <= b) of the svec Kronecker
-    grids of :func:`_kr` (flat indices into Z^-1, weights) and, per LMI block starting at
-    ``offsets[k]`` of the dual vector, the flat positions of those entries in a p x p matrix
-    stored by columns (Fortran order, row + p col)."""
+def _skron_lower(d: int, p: int, offsets: tuple[int, ...]):
+    """For :func:`_large_newton_solve`: the lower triangle (a >= b) of the svec Kronecker
+    grids of :func:`_kr` (flat indices into Z^-1, weights) and the flat positions of those
+    entries in a p x p matrix (C order), for the LMI blocks starting at ``offsets`` of the
+    dual vector, concatenated."""
     ik, jl, il, jk, KW = _kr(d)
-    a, b = np.triu_indices(ik.shape[0])
+    a, b = np.tril_indices(ik.shape[0])
     grids = tuple(g[a, b] for g in (ik, jl, il, jk, KW))
-    return grids, tuple((o + a) + p * (o + b) for o in offsets)
+    return grids, np.concatenate([(o + a) * p + (o + b) for o in offsets])
 
 
 def _large_newton_solve(Gr, free, inverses, tau, rhs, dims):
@@ -341,36 +341,37 @@ def _large_newton_solve(Gr, free, inverses, tau, rhs, dims):
     ``(G^T diag(free) G / 2 + tau sum_k Z_k^-1 (x)_s Z_k^-1 + ridge I) x = rhs``.
 
     Only the rows of the free muscles enter (a quarter of the chain's fascicles on its
-    barrier path) and only the upper triangle is formed (BLAS dsyrk, then the upper halves of
-    the symmetric Kronecker blocks), which the Cholesky solve (LAPACK dposv) reads; a frame
-    whose factorisation fails (numerically not positive definite) falls back to the LU solve
-    of the full matrix. The same matrix and ridge as the dense path, summed in another order.
+    barrier path) and only one triangle is formed: the symmetric Kronecker blocks for every
+    frame at once, then per frame BLAS dsyrk adds the muscles' part and LAPACK dposv
+    (Cholesky) solves, both on the transposed (Fortran-order) view; a frame whose
+    factorisation fails (numerically not positive definite) falls back to the LU solve of the
+    full matrix. The same matrix and ridge as the dense path, summed in another order.
     """
     r, _, p = Gr.shape
     k_eq, d_lmi, n_sv = dims
-    (ik, jl, il, jk, kw), where = _skron_upper(
+    (ik, jl, il, jk, kw), where = _skron_lower(
         d_lmi, p, tuple(k_eq + n_sv * k for k in range(len(inverses)))
     )
-    diag = np.arange(p) * (p + 1)
+    H = np.zeros((r, p, p))
+    if inverses:
+        vals = [
+            tau[:, None] * kw * (z[:, ik] * z[:, jl] + z[:, il] * z[:, jk])
+            for z in (Zi.reshape(r, -1) for Zi in inverses)
+        ]
+        H.reshape(r, p * p)[:, where] = np.concatenate(vals, axis=1)
+    diag = np.arange(p)
     out = np.empty_like(rhs)
     for f in range(r):
+        Hf = H[f].T  # Fortran order: its upper triangle is the lower one filled above
         Gf = Gr[f][free[f]]
-        H = np.asfortranarray(_syrk(0.5, Gf.T)) if Gf.shape[0] else np.zeros((p, p), order="F")
-        flat = H.T.reshape(-1)  # a view: H[i, j] at i + p j
-        for Zi, pos in zip(inverses, where):
-            z = Zi[f].reshape(-1)
-            flat[pos] += tau[f] * (kw * (z[ik] * z[jl] + z[il] * z[jk]))
-        flat[diag] += 1e-12 * (1.0 + flat[diag].sum() / p)  # the ridge of the dense path
-        _, x, info = scipy.linalg.lapack.dposv(H, rhs[f], lower=0)
+        if Gf.shape[0]:
+            Hf = scipy.linalg.blas.dsyrk(0.5, Gf.T, beta=1.0, c=Hf, overwrite_c=1)
+        Hf[diag, diag] += 1e-12 * (1.0 + np.trace(Hf) / p)  # the ridge of the dense path
+        _, x, info = scipy.linalg.lapack.dposv(Hf, rhs[f], lower=0)
         if info != 0:
-            x = np.linalg.solve(np.triu(H) + np.triu(H, 1).T, rhs[f])
+            x = np.linalg.solve(np.triu(Hf) + np.triu(Hf, 1).T, rhs[f])
         out[f] = x
     return out
-
-
-def _syrk(alpha, A):
-    """Upper triangle of ``alpha A A^T`` (BLAS dsyrk; the strict lower triangle is zero)."""
-    return scipy.linalg.blas.dsyrk(alpha, A)
 
 
 def _line_search(c, cd, g, hy, hd, lo, hi, mu, tau, dec, *, iterations=12):
