@@ -222,16 +222,20 @@ _MODE_CHUNK = 32  # frames per pass of _mode_hessians (bounds its (frames, segme
 
 
 def _mode_layout(model: ChainModel):
-    """Flat gather indices of :func:`_mode_hessians`: for every segment and moving body
-    b = 1..5 the homogeneous coordinates ``(x, 1)`` of its upper point if that point is on b,
-    minus those of its lower point if it is, from a (P + 1, 4) array whose last row is zero."""
-    s0, s1, _ = _segments(model)
+    """The segments of :func:`_mode_hessians`, those between two bodies (a segment within one
+    body keeps its length: its second derivatives vanish), as (start, end, fascicle), and
+    their flat gather indices: for every such segment and moving body b = 1..5 the
+    homogeneous coordinates ``(x, 1)`` of its upper point if that point is on b, minus those
+    of its lower point if it is, from a (P + 1, 4) array whose last row is zero."""
+    s0, s1, owner = _segments(model)
     body = model.point_body
+    keep = body[s0] != body[s1]  # every fascicle crosses a level (ChainModel checks it)
+    s0, s1, owner = s0[keep], s1[keep], owner[keep]
     slot = np.arange(1, N_LEVELS + 1)
     hi = np.where(body[s1][:, None] == slot, s1[:, None], body.size)
     lo = np.where(body[s0][:, None] == slot, s0[:, None], body.size)
     four = np.arange(4)
-    return (hi[..., None] * 4 + four).ravel(), (lo[..., None] * 4 + four).ravel()
+    return (s0, s1, owner), (hi[..., None] * 4 + four).ravel(), (lo[..., None] * 4 + four).ravel()
 
 
 def _body_maps(a, c, C):
@@ -348,8 +352,7 @@ def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None, tension=None
     pose = chain_pose(model, q) if pose is None else pose
     idx = np.arange(q.shape[0]) if frames is None else np.asarray(frames)
     n, d, m = idx.size, C.shape[1], model.n_muscles
-    s0, s1, owner = _segments(model)
-    f_hi, f_lo = _mode_layout(model)
+    (s0, s1, owner), f_hi, f_lo = _mode_layout(model)
     first = np.searchsorted(owner, np.arange(m))  # segments are owner-sorted
     n_pts, n_seg = model.point_body.size, s0.size
     bodies = np.arange(1, N_LEVELS + 1)
@@ -398,10 +401,10 @@ def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None, tension=None
             total = Y[..., :, None, 0] * Y[..., None, :, 0]
             for i in (1, 2):
                 total += Y[..., :, None, i] * Y[..., None, :, i]
-            total = total.reshape(k, n_seg, d * d)
-            curv = np.matmul(fs, coef).reshape(k, n_seg, 3, d * d)
-            for i in range(3):
-                total += w[:, :, i, None] * curv[:, :, i]
+            # w . Q_seg = (w (x) f_seg) . coef: one product with the features (i, body, j).
+            psi = (w[:, :, :, None] * fs[:, :, None, :]).reshape(k, n_seg, -1)
+            coef_w = np.swapaxes(coef.reshape(k, -1, 3, d * d), 1, 2).reshape(k, -1, d * d)
+            total = total.reshape(k, n_seg, d * d) + np.matmul(psi, coef_w)
             out[lo : lo + k] = np.add.reduceat(total, first, axis=1).reshape(k, m, d, d)
         # Gravity: the same maps at the centres of mass, sum_b m_b weight . Q(x_b).
         com = body_points(model, sub, bodies, model.com_S)  # (k, 5, 3)
