@@ -32,6 +32,14 @@ the optimum (weak duality; Boyd & Vandenberghe 2004, §5.2 and §5.9). An OPTIMA
 activation in the box meets both the equations and the margin. Every frame's status is
 reported; an infeasible frame carries ``best_margin``, the largest margin its equations
 allow, and the activations achieving it.
+
+Work per frame: the plain min sum a^2 recruitment is solved on every frame; where it meets
+the margin it is the optimum (``Z = 0`` completes its certificate) and the LMI solver is
+called only on the other frames. With independent levels the plain recruitment is checked
+with the summed Hessian (:func:`~spinestab.mechanics.chain_stability.mode_hessian`) and the
+15 x 15 Hessian terms of every fascicle are built only on the frames the LMI solver needs
+(the result's ``terms`` of every frame on first access); along the rhythm (3 x 3) all are
+built at once, which costs less than the check.
 """
 
 from __future__ import annotations

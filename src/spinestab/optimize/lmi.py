@@ -49,6 +49,9 @@ Sizes: the single-joint problem has 3 moment equations and 3x3 LMIs (the figures
 the solver takes any number k of equations and any LMI size d (all blocks the same size),
 e.g. the lumbar chain's 15 equations and 15x15 Hessian: the dual then has
 k + d(d+1)/2 variables per block, and the 3x3 case runs the same arithmetic as before.
+Above 3x3 the Newton system (135 x 135 for the chain) is formed frame by frame from the
+rows of the free muscles only (a quarter of the chain's fascicles on its barrier path) and
+one triangle (BLAS dsyrk), and solved by Cholesky (LAPACK dposv).
 
 The plain QP (no LMI, :math:`Z = 0`) is solved first by the same Newton iteration; when its
 solution already satisfies the LMI it is returned as it is (with :math:`Z = 0`), which is the
