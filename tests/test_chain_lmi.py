@@ -77,6 +77,70 @@ def test_reduced_length_hessian_is_the_projected_one(chain, mode):
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * (1 + np.abs(ref).max()))
 
 
+@pytest.mark.parametrize("mode", ["rhythm", "independent", "random"])
+def test_mode_gravity_hessian_is_the_projected_one(chain, mode):
+    """The gravity Hessian from the per-body maps against the 15 x 15 one, projected."""
+    from spinestab.mechanics.chain_stability import _mode_hessians, gravity_hessian
+
+    rng = np.random.default_rng(6)
+    C = rng.normal(size=(15, 4)) if mode == "random" else mode_matrix(chain, mode)
+    q = rng.normal(0.0, 0.15, (3, 15))
+    ref = np.einsum("pd,npq,qe->nde", C, gravity_hessian(chain, q), C)
+    _, got = _mode_hessians(chain, q, C)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("mode", ["rhythm", "independent"])
+def test_terms_of_chosen_frames_are_those_of_every_frame(chain, mode):
+    q = np.stack([rhythm_posture(chain, x, 0.2 * x) for x in np.linspace(0.0, 50.0, 40)])
+    muscle = chain_problems(chain, q, mode=mode).muscle
+    args = (chain, q, muscle.active_per_activation, muscle.passive)
+    C = mode_matrix(chain, mode)
+    every = chain_stiffness_terms(*args, bergmark_q=7.0, C=C)
+    rows = [37, 2, 20]  # beyond one chunk of frames, out of order
+    some = chain_stiffness_terms(*args, bergmark_q=7.0, C=C, frames=rows)
+    for name in ("H0", "H", "per_tension"):
+        ref = getattr(every, name)[rows]
+        np.testing.assert_allclose(getattr(some, name), ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("mode", ["rhythm", "independent"])
+def test_mode_hessian_is_chain_stiffness(chain, mode):
+    """The summed Hessian of the per-body maps against chain_stiffness (tension_hessian,
+    the 15 x 15 gravity Hessian, projected)."""
+    from spinestab.mechanics.chain_stability import mode_hessian
+
+    rng = np.random.default_rng(12)
+    q = np.stack([rhythm_posture(chain, x, 0.3 * x) for x in np.linspace(0.0, 60.0, 35)])
+    C = mode_matrix(chain, mode)
+    muscle = chain_problems(chain, q, mode=mode).muscle
+    force = rng.uniform(0, 1, muscle.passive.shape) * muscle.active_per_activation + muscle.passive
+    ref = chain_stiffness(chain, q, force, bergmark_q=6.0, C=C).hessian
+    got = mode_hessian(chain, q, force, bergmark_q=6.0, C=C)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+
+
+def test_terms_built_where_needed_give_the_same_optimum(chain):
+    """With independent levels the whole call builds the terms only where the plain
+    recruitment misses the margin; on prebuilt terms of every frame the optimum is the same,
+    and the result's terms are those of every frame."""
+    from spinestab.optimize.chain_lmi import solve_chain_stability
+
+    q = np.stack([rhythm_posture(chain, x) for x in np.linspace(0.0, 40.0, 9)])
+    res = chain_stability_optimization(chain, q, bergmark_q=10.0, margin=5.0)
+    assert 0 < np.sum(res.plain_min_eigenvalue < 5.0) < q.shape[0]
+    p = res.problems
+    terms = chain_stiffness_terms(
+        chain, q, p.muscle.active_per_activation, p.muscle.passive, bergmark_q=10.0
+    )
+    ref = solve_chain_stability(chain, p, terms, bergmark_q=10.0, margin=5.0)
+    np.testing.assert_array_equal(res.status, ref.status)
+    np.testing.assert_allclose(res.activation, ref.activation, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.dual_bound, ref.dual_bound, rtol=1e-12)
+    np.testing.assert_allclose(res.min_eigenvalue, ref.min_eigenvalue, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.terms.H, terms.H, rtol=0, atol=1e-13 * np.abs(terms.H).max())
+
+
 def test_affine_hessian_matches_second_differences_of_the_potential(chain):
     from test_chain_stability import second_differences
 
