@@ -468,3 +468,29 @@ def test_large_lmi_newton_system_is_the_dense_one():
     ref = np.linalg.solve(H + ridge[:, None, None] * np.eye(p), rhs)
     got = _large_newton_solve(G, free, inverses, tau, rhs, (k_eq, d, ns))
     np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+
+
+def test_large_lmi_from_a_cold_start_agrees_with_clarabel():
+    """A 5 x 5 LMI without equality multipliers to start from: the plain QP phase takes
+    Newton steps (no LMI block yet), then the barrier phase the large-LMI system; every
+    frame certified and equal to the Clarabel optimum."""
+    rng = np.random.default_rng(5)
+    n, m, d = 4, 30, 5
+    A = rng.normal(size=(n, 3, m)) * 20.0
+    b = np.einsum("nkm,nm->nk", A, rng.uniform(0.0, 0.5, (n, m)))
+    R = rng.normal(size=(n, m, d))
+    S = rng.uniform(1.0, 50.0, (n, m))[..., None, None] * R[..., :, None] * R[..., None, :]
+    X = rng.normal(size=(n, d, d)) * 30.0
+    S0 = 0.5 * (X + np.swapaxes(X, 1, 2)) - 40.0 * np.eye(d)
+    res = solve_lmi_qp(A, b, S0, S, margin=10.0, tol=TOL)
+    assert_certificate(res, A, b, S, 10.0, range(n))
+    assert np.all(res.lmi_min_eigenvalue > np.linalg.eigvalsh(S0)[:, 0])  # the LMI acted
+    for f in range(n):
+        a = cp.Variable(m)
+        K = S0[f] + sum(a[i] * S[f, i] for i in range(m))
+        cons = [A[f] @ a == b[f], a >= 0, a <= 1, 0.5 * (K + K.T) >> 10.0 * np.eye(d)]
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(a)), cons)
+        prob.solve(solver=cp.CLARABEL)
+        assert prob.status == "optimal"
+        np.testing.assert_allclose(res.objective[f], prob.value, rtol=RTOL_OBJ_REF)
+        np.testing.assert_allclose(res.a[f], a.value, atol=ATOL_A_REF)

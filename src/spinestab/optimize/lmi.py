@@ -284,7 +284,8 @@ def _newton_direction(Gr, c, lor, hir, yr, taur, grad, n_blocks, tau_min, dims):
     """
     r, _, p = Gr.shape
     k_eq, d_lmi, n_sv = dims
-    large = d_lmi > _SMALL_LMI
+    # The plain QP phase (no block) keeps the batched system of its k_eq x k_eq dual.
+    large = d_lmi > _SMALL_LMI and n_blocks > 0
     if not large:
         free = ((0.5 * c > lor) & (0.5 * c < hir)).astype(float)
         H = 0.5 * np.matmul((Gr * free[:, :, None]).transpose(0, 2, 1), Gr)
@@ -397,55 +398,57 @@ def _line_search(c, cd, g, hy, hd, lo, hi, mu, tau, dec, *, iterations=12):
         amax = np.where(neg, -1.0 / np.where(neg, mu, -1.0), np.inf).min(
             axis=(1, 2), initial=np.inf
         )
-    low = np.zeros(n)
     # At most a thousand Newton steps: along a direction of unbounded ascent (an infeasible
     # frame) the dual value then passes its bound in a few iterations without overflowing.
     high = np.minimum(0.999 * amax, 1e3)
     alpha = np.minimum(1.0, 0.9 * amax)
-    best_alpha, best_gain = np.zeros(n), np.zeros(n)
-    pending = np.arange(n)
+    low, best_alpha, best_gain = np.zeros(n), np.zeros(n), np.zeros(n)
+    out = np.zeros(n)
+    # The frames still searching, compacted when some finish (every array below holds their
+    # rows only, in the same order: the same arithmetic as indexing the full arrays).
+    idx = np.arange(n)
+    w = [c, cd, lo, hi, mu, hy, hd, g, tau, dec, low, high, alpha, best_alpha, best_gain]
     # Underflow of tiny barrier terms is harmless here.
     with np.errstate(under="ignore"):
         for _ in range(iterations):
-            al = alpha[pending]
-            ca = c[pending] + al[:, None] * cd[pending]
-            a = np.minimum(np.maximum(0.5 * ca, lo[pending]), hi[pending])
-            free = (0.5 * ca > lo[pending]) & (0.5 * ca < hi[pending])
-            t = al[:, None, None] * mu[pending]
+            cw, cdw, low_b, high_b, muw, hyw, hdw, gw, tauw, decw, lo_p, hi_p, al, ba, bg = w
+            ca = cw + al[:, None] * cdw
+            a = np.minimum(np.maximum(0.5 * ca, low_b), high_b)
+            free = (0.5 * ca > low_b) & (0.5 * ca < high_b)
+            t = al[:, None, None] * muw
             den = 1.0 + t
             gain = (
                 np.einsum("nm,nm->n", a, a - ca)
-                + hy[pending]
-                + al * hd[pending]
-                - g[pending]
-                + tau[pending] * np.log(den).sum(axis=(1, 2))
+                + hyw
+                + al * hdw
+                - gw
+                + tauw * np.log(den).sum(axis=(1, 2))
             )
-            q = mu[pending] / den
-            dphi = (
-                hd[pending]
-                - np.einsum("nm,nm->n", a, cd[pending])
-                + tau[pending] * q.sum(axis=(1, 2))
-            )
-            d2 = -0.5 * np.einsum("nm,nm->n", free * cd[pending], cd[pending]) - tau[pending] * (
-                q * q
-            ).sum(axis=(1, 2))
-            better = gain > best_gain[pending]
-            best_alpha[pending[better]] = al[better]
-            best_gain[pending[better]] = gain[better]
+            q = muw / den
+            dphi = hdw - np.einsum("nm,nm->n", a, cdw) + tauw * q.sum(axis=(1, 2))
+            d2 = -0.5 * np.einsum("nm,nm->n", free * cdw, cdw) - tauw * (q * q).sum(axis=(1, 2))
+            better = gain > bg
+            ba = np.where(better, al, ba)
+            bg = np.where(better, gain, bg)
             up = dphi > 0
-            low[pending] = np.where(up, al, low[pending])
-            high[pending] = np.where(up, high[pending], al)
-            done = (np.abs(dphi) <= 0.9 * dec[pending]) & (gain >= 1e-4 * al * dec[pending])
+            lo_p = np.where(up, al, lo_p)
+            hi_p = np.where(up, hi_p, al)
+            done = (np.abs(dphi) <= 0.9 * decw) & (gain >= 1e-4 * al * decw)
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
                 nxt = al - dphi / d2
-            lo_p, hi_p = low[pending], high[pending]
             inside = np.isfinite(nxt) & (nxt > lo_p) & (nxt < hi_p)
             fallback = np.where(np.isfinite(hi_p), 0.5 * (lo_p + hi_p), 2.0 * np.maximum(lo_p, al))
-            alpha[pending] = np.where(inside, nxt, fallback)
-            pending = pending[~done]
-            if pending.size == 0:
-                break
-    return best_alpha
+            al = np.where(inside, nxt, fallback)
+            w[10:] = lo_p, hi_p, al, ba, bg
+            if done.any():
+                out[idx[done]] = ba[done]
+                keep = ~done
+                idx = idx[keep]
+                if idx.size == 0:
+                    return out
+                w = [x[keep] for x in w]
+    out[idx] = w[13]
+    return out
 
 
 _CENTRE, _SHRINK = 1.0, 0.03
