@@ -52,8 +52,17 @@ EXCLUSIVE = {
     "argparse": ("cli",),
     # Two kernels: the single joint's (its batch and sweep layout) and the lumbar chain's
     # (15 DOF, polyline fascicles), each the twin of its own numpy reference; numba stays
-    # optional for both callers, which import them under try/except ImportError.
-    "numba": ("forward.kernels", "forward.chain_kernels"),
+    # optional for both callers, which import them under try/except ImportError. The
+    # chain's static optimisation has two more, each the twin of its numpy reference and
+    # imported the same way: its per-frame geometry, muscle state and equations (numpy
+    # spends its time there on (frames, fascicles, 15) temporaries) and its per-frame QP
+    # (a frame's 15 x 218 matrix stays in cache for all of its Newton iterations).
+    "numba": (
+        "forward.kernels",
+        "forward.chain_kernels",
+        "mechanics.chain_geometry_kernels",
+        "optimize.chain_qp_kernels",
+    ),
     "opensim": ("io.osim_import",),  # optional: the moment-arm cost of an import
 }
 #: Libraries a whole package owns: only its modules may import them.

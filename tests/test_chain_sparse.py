@@ -171,19 +171,23 @@ def test_warm_started_chain_optimisation_against_a_generic_solver(chain, paper_t
     assert np.median(res.solution.iterations) < np.median(cold.iterations)
 
 
-def test_warm_starts_keep_infeasible_and_cold_frames(chain, paper_task):
+@pytest.mark.parametrize("engine", ["numpy", "numba"])
+def test_warm_starts_keep_infeasible_and_cold_frames(chain, paper_task, engine):
     # Independent axial rotation at L5-S1 in some frames: INFEASIBLE anchors, so their
     # neighbours start cold; the statuses and activations are those of the cold solve.
     q, qd, qdd = (x.copy() for x in paper_task)
     q[16:40, 2] = np.radians(2.0)
     p = chain_problems(chain, q, qd, qdd)
-    warm = solve_warm(p.A_eq, p.b_eq, tol=1e-9)
+    warm = solve_warm(p.A_eq, p.b_eq, tol=1e-9, engine=engine)
     cold = solve_box_qp(p.A_eq, p.b_eq, tol=1e-9)
     assert np.any(warm.status == Status.INFEASIBLE)
     np.testing.assert_array_equal(warm.status, cold.status)
     np.testing.assert_allclose(warm.a, cold.a, rtol=0, atol=1e-9)
-    for name in ("saturated_lower", "saturated_upper", "capacity"):
+    for name in ("saturated_lower", "saturated_upper"):
         np.testing.assert_array_equal(getattr(warm, name), getattr(cold, name))
+    # The compiled kernel sums |A| in another order than the reference.
+    rtol = 0.0 if engine == "numpy" else 1e-14
+    np.testing.assert_allclose(warm.capacity, cold.capacity, rtol=rtol, atol=0)
 
 
 def test_six_equations_against_a_generic_solver():

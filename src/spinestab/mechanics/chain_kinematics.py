@@ -20,7 +20,8 @@ finite differences of the lengths.
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -107,13 +108,42 @@ class ChainGeometry:
         frame); zero for levels the fascicle does not cross. [m]
     level_pull : (n, m, 5, 3)  force per unit tension on the bodies above each level, in
         that level's disc frame (sum over the segments that cross it). [-]
+    model : ChainModel  the model whose paths these are.
+
+    The three (n, m, 15) arrays of :func:`chain_geometry` are evaluated with the lengths; a
+    geometry of :func:`lazy_chain_geometry` evaluates them (by the same code) when one of
+    them is first read.
     """
 
     pose: ChainPose
     length: np.ndarray
-    moment_arm: np.ndarray
-    level_moment_arm: np.ndarray
-    level_pull: np.ndarray
+    model: ChainModel = field(repr=False)
+    _given: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+
+    @cached_property
+    def _dense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._given is not None:
+            return self._given
+        return _path_geometry(self.model, self.pose)[1:]
+
+    @property
+    def moment_arm(self) -> np.ndarray:
+        return self._dense[0]
+
+    @property
+    def level_moment_arm(self) -> np.ndarray:
+        return self._dense[1]
+
+    @property
+    def level_pull(self) -> np.ndarray:
+        return self._dense[2]
+
+
+def lazy_chain_geometry(model: ChainModel, pose: ChainPose, length: np.ndarray) -> ChainGeometry:
+    """The :class:`ChainGeometry` of ``pose`` with the path lengths ``length`` (n, m) already
+    known (e.g. from a compiled evaluation); its moment arms and pulls are evaluated by
+    :func:`chain_geometry`'s code when first read."""
+    return ChainGeometry(pose=pose, length=length, model=model)
 
 
 def _segments(model: ChainModel):
@@ -142,6 +172,7 @@ class _PathLayout:
     seg_hi: np.ndarray
     first: np.ndarray
     crossing: tuple[np.ndarray, ...]
+    tables: tuple[np.ndarray, ...] = ()
 
 
 _LAYOUTS: dict[int, tuple[weakref.ref, _PathLayout]] = {}
@@ -155,6 +186,7 @@ def _path_layout(model: ChainModel) -> _PathLayout:
     if hit is not None and hit[0]() is model:
         return hit[1]
     layout = _build_layout(model)
+    layout = replace(layout, tables=_tables(model, layout))
 
     def forget(_ref: weakref.ref, key: int = key) -> None:
         _LAYOUTS.pop(key, None)
@@ -195,6 +227,41 @@ def _build_layout(model: ChainModel) -> _PathLayout:
     )
 
 
+def path_tables(model: ChainModel) -> tuple[np.ndarray, ...]:
+    """The model's path layout as plain arrays, for the compiled twin of
+    :func:`chain_geometry` (:mod:`spinestab.mechanics.chain_geometry_kernels`): point
+    coordinates ``local`` (3, P) sorted by body, body b's points ``bounds[b]:bounds[b + 1]``
+    (7,), segment end points ``seg_lo``, ``seg_hi`` (S,), fascicle i's segments
+    ``first[i]:first[i + 1]`` (m + 1,), and the segments that cross level j,
+    ``level_seg[level_ptr[j]:level_ptr[j + 1]]``, with their fascicles ``level_owner``
+    (computed once per model, with its layout)."""
+    return _path_layout(model).tables
+
+
+def _tables(model: ChainModel, lay: _PathLayout) -> tuple[np.ndarray, ...]:
+    """:func:`path_tables` from the layout ``lay`` of ``model``."""
+    bounds = [sl.start for sl in lay.body_slices] + [lay.body_slices[-1].stop]
+    n_seg = lay.seg_lo.size
+    seg = [
+        np.sort(np.concatenate([c[j][c[j] < n_seg] for c in lay.crossing])) for j in range(N_LEVELS)
+    ]
+    level_seg = np.concatenate(seg)
+    as_int = np.int64
+    tables = (
+        lay.local,
+        np.asarray(bounds, dtype=as_int),
+        lay.seg_lo.astype(as_int),
+        lay.seg_hi.astype(as_int),
+        np.append(lay.first, n_seg).astype(as_int),
+        np.cumsum([0] + [s.size for s in seg]).astype(as_int),
+        level_seg.astype(as_int),
+        model.path_segments[2][level_seg].astype(as_int),
+    )
+    for t in tables:
+        t.flags.writeable = False
+    return tables
+
+
 def _by_rank(seg: np.ndarray, owner: np.ndarray) -> list[np.ndarray]:
     """``seg`` split by the rank of each segment among its fascicle's (sorted) segments."""
     rank = np.zeros(seg.size, dtype=np.int64)
@@ -220,6 +287,13 @@ def chain_geometry(model: ChainModel, q) -> ChainGeometry:
     components are ``v R_{j+1}`` and ``dL/dq_jk = a_jk . moment`` (module docstring).
     """
     pose = chain_pose(model, q)
+    length, *dense = _path_geometry(model, pose)
+    return ChainGeometry(pose=pose, length=length, model=model, _given=tuple(dense))
+
+
+def _path_geometry(model: ChainModel, pose: ChainPose):
+    """Length (n, m), dL/dq (n, m, 15), level moment arm and level pull (n, m, 5, 3) at
+    ``pose`` (:func:`chain_geometry`)."""
     n = pose.R.shape[0]
     m = model.n_muscles
     lay = _path_layout(model)
@@ -258,12 +332,11 @@ def chain_geometry(model: ChainModel, q) -> ChainGeometry:
         block = np.matmul(coords, _level_maps(pose, sl))  # (nc, 5, m, 9)
         for q_, view in enumerate(views):
             view[sl] = block[..., 3 * q_ : 3 * q_ + 3]
-    return ChainGeometry(
-        pose=pose,
-        length=length,
-        moment_arm=out[2],
-        level_moment_arm=out[0].reshape(n, m, N_LEVELS, 3),
-        level_pull=out[1].reshape(n, m, N_LEVELS, 3),
+    return (
+        length,
+        out[2],
+        out[0].reshape(n, m, N_LEVELS, 3),
+        out[1].reshape(n, m, N_LEVELS, 3),
     )
 
 

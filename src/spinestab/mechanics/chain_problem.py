@@ -18,13 +18,30 @@ Equations per kinematic mode (:func:`spinestab.mechanics.chain.mode_matrix`):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
+from spinestab.errors import InputError
 from spinestab.mechanics.chain import N_CHAIN_DOF, N_LEVELS, ChainModel, mode_matrix
 from spinestab.mechanics.chain_dynamics import LevelDynamics, level_dynamics
-from spinestab.mechanics.chain_kinematics import ChainGeometry, as_chain_frames, chain_geometry
+from spinestab.mechanics.chain_kinematics import (
+    ChainGeometry,
+    as_chain_frames,
+    chain_geometry,
+    lazy_chain_geometry,
+    path_tables,
+)
 from spinestab.mechanics.muscle import MuscleState, muscle_state
+
+_kernels: ModuleType | None
+try:
+    from spinestab.mechanics import chain_geometry_kernels as _kernels
+except ImportError:  # numba not installed: the numpy reference only
+    _kernels = None
+
+#: Engines of :func:`chain_problems`: the compiled per-frame evaluation or the numpy one.
+ENGINES = ("numba", "numpy")
 
 
 @dataclass(frozen=True)
@@ -41,6 +58,7 @@ class ChainProblems:
     A_level : (n, 15, m)  moment per unit activation about every level, disc frames. [N·m]
     b_level : (n, 15)  required muscle moment minus the passive muscle moment. [N·m]
     A_eq, b_eq : the equations of ``mode`` (module docstring), (n, k, m) and (n, k).
+    engine : ``numba`` or ``numpy``, the evaluation that built them (:func:`chain_problems`).
     """
 
     mode: str
@@ -52,35 +70,71 @@ class ChainProblems:
     b_level: np.ndarray
     A_eq: np.ndarray
     b_eq: np.ndarray
+    engine: str = "numpy"
 
 
 def chain_problems(
-    model: ChainModel, q, qd=None, qdd=None, *, mode: str = "independent", external_moment_S=None
+    model: ChainModel,
+    q,
+    qd=None,
+    qdd=None,
+    *,
+    mode: str = "independent",
+    external_moment_S=None,
+    engine: str | None = None,
 ) -> ChainProblems:
     """Build the equations of ``mode`` at the postures ``q`` (n, 15) (velocities and
     accelerations default to zero). In the reduced modes ``q`` should lie in the mode's
-    range, ``q = C r`` (:func:`spinestab.mechanics.chain.mode_matrix`)."""
+    range, ``q = C r`` (:func:`spinestab.mechanics.chain.mode_matrix`).
+
+    ``engine``: ``"numba"`` evaluates the geometry, muscle state and equations frame by
+    frame with :mod:`spinestab.mechanics.chain_geometry_kernels` (the dense moment arms
+    and pulls of ``geometry`` are then evaluated by the reference when first read),
+    ``"numpy"`` by the reference alone; None (default) the compiled one when numba is
+    installed. Both give the same values to rounding.
+    """
+    if engine is not None and engine not in ENGINES:
+        raise InputError(f"chain_problems: engine must be one of {ENGINES} or None, got {engine!r}")
+    if engine == "numba" and _kernels is None:
+        raise InputError("chain_problems: engine 'numba' needs numba (pip install numba)")
     q = as_chain_frames(q)
     qd = np.zeros_like(q) if qd is None else as_chain_frames(qd)
     qdd = np.zeros_like(q) if qdd is None else as_chain_frames(qdd)
     C = mode_matrix(model, mode)
     n = q.shape[0]
-    geom = chain_geometry(model, q)
-    velocity = np.matmul(geom.moment_arm, qd[:, :, None])[..., 0]
-    state = muscle_state(
-        geom.length,
-        velocity,
-        f_max=model.f_max,
-        optimal_length=model.optimal_length,
-        passive_slack_length=model.passive_slack_length,
-        params=model.params,
-    )
-    dyn = level_dynamics(model, q, qd, qdd, external_moment_S=external_moment_S)
-    r = geom.level_moment_arm.reshape(n, model.n_muscles, N_CHAIN_DOF)
-    # A_level[:, k, i] = r[:, i, k] f_i, written level-major in one pass.
-    A_level = np.empty((n, N_CHAIN_DOF, model.n_muscles))
-    np.multiply(np.swapaxes(r, 1, 2), state.active_per_activation[:, None, :], out=A_level)
-    passive = np.matmul(state.passive[:, None, :], r)[:, 0]
+    if engine != "numpy" and _kernels is not None:
+        dyn = level_dynamics(model, q, qd, qdd, external_moment_S=external_moment_S)
+        pose = dyn.pose
+        length, velocity, terms, A_level, passive = _kernels.frames_equations(
+            pose.R,
+            pose.centre_S,
+            pose.axes_S,
+            np.ascontiguousarray(qd),
+            *path_tables(model),
+            np.stack([model.f_max, model.optimal_length, model.passive_slack_length]),
+            _curve_constants(model),
+        )
+        geom = lazy_chain_geometry(model, pose, length)
+        state = MuscleState(*terms)
+        engine = "numba"
+    else:
+        geom = chain_geometry(model, q)
+        velocity = np.matmul(geom.moment_arm, qd[:, :, None])[..., 0]
+        state = muscle_state(
+            geom.length,
+            velocity,
+            f_max=model.f_max,
+            optimal_length=model.optimal_length,
+            passive_slack_length=model.passive_slack_length,
+            params=model.params,
+        )
+        dyn = level_dynamics(model, q, qd, qdd, external_moment_S=external_moment_S)
+        r = geom.level_moment_arm.reshape(n, model.n_muscles, N_CHAIN_DOF)
+        # A_level[:, k, i] = r[:, i, k] f_i, written level-major in one pass.
+        A_level = np.empty((n, N_CHAIN_DOF, model.n_muscles))
+        np.multiply(np.swapaxes(r, 1, 2), state.active_per_activation[:, None, :], out=A_level)
+        passive = np.matmul(state.passive[:, None, :], r)[:, 0]
+        engine = "numpy"
     b_level = dyn.required_muscle.reshape(n, N_CHAIN_DOF) - passive
     if mode == "independent":
         A_eq, b_eq = A_level, b_level
@@ -105,4 +159,30 @@ def chain_problems(
         b_level=b_level,
         A_eq=np.ascontiguousarray(A_eq),
         b_eq=np.ascontiguousarray(b_eq),
+        engine=engine,
     )
+
+
+def _curve_constants(model: ChainModel) -> np.ndarray:
+    """The Thelen constants in the order of the compiled kernel."""
+    p = model.params
+    return np.array(
+        [p.active_shape, p.passive_shape, p.passive_strain, p.max_velocity, p.af, p.flen]
+    )
+
+
+def level_tension_sums(problems: ChainProblems, force) -> tuple[np.ndarray, np.ndarray]:
+    """The moment ``sum_i F_i r_ij`` and the force ``sum_i F_i p_ij`` (n, 5, 3) of the
+    tensions ``force`` (n, m) on the bodies above every level, disc frames (level moment
+    arms ``r`` and pulls ``p`` of ``problems.geometry``), by the engine that built
+    ``problems``. [N·m], [N]"""
+    force = np.ascontiguousarray(force, dtype=float)
+    geom = problems.geometry
+    if problems.engine == "numba" and _kernels is not None:
+        local, bounds, seg_lo, seg_hi, _, *levels = path_tables(geom.model)
+        pose = geom.pose
+        return _kernels.level_sums(
+            pose.R, pose.centre_S, local, bounds, seg_lo, seg_hi, *levels, force
+        )
+    moment = np.einsum("nm,nmjk->njk", force, geom.level_moment_arm)
+    return moment, np.einsum("nm,nmjk->njk", force, geom.level_pull)

@@ -11,14 +11,22 @@ fascicles at their upper bound.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
+from spinestab.errors import InputError
 from spinestab.mechanics.chain import LEVELS, N_LEVELS, ChainModel
 from spinestab.mechanics.chain_dynamics import LevelLoads, level_loads
-from spinestab.mechanics.chain_problem import ChainProblems, chain_problems
-from spinestab.optimize.qp import BoxQPResult, solve_box_qp
-from spinestab.status import Status
+from spinestab.mechanics.chain_problem import ChainProblems, chain_problems, level_tension_sums
+from spinestab.optimize.qp import _SATURATION_RTOL, BoxQPResult, solve_box_qp
+from spinestab.status import STATUS_DTYPE, Status
+
+_qp_kernels: ModuleType | None
+try:
+    from spinestab.optimize import chain_qp_kernels as _qp_kernels
+except ImportError:  # numba not installed: the numpy reference only
+    _qp_kernels = None
 
 
 @dataclass(frozen=True)
@@ -80,6 +88,7 @@ def chain_static_optimization(
     mode: str = "independent",
     external_moment_S=None,
     tol: float = 1e-9,
+    engine: str | None = None,
 ) -> ChainStaticResult:
     """Minimum sum-of-squared-activation recruitment of the chain at the postures ``q``.
 
@@ -90,9 +99,14 @@ def chain_static_optimization(
     mode : ``independent`` | ``rhythm`` | ``l5s1`` (:mod:`spinestab.mechanics.chain_problem`).
     external_moment_S : (n, 3) or (3,), optional  pure moment on the torso, S. [N·m]
     tol : solver tolerance on the moment residual, relative to the moment capacity.
+    engine : ``"numba"`` (compiled equations and QP), ``"numpy"`` (the reference), or None
+        (default: compiled when numba is installed); :func:`chain_problems` and
+        :func:`solve_warm`. The results agree to rounding.
     """
-    problems = chain_problems(model, q, qd, qdd, mode=mode, external_moment_S=external_moment_S)
-    solution = solve_warm(problems.A_eq, problems.b_eq, tol=tol)
+    problems = chain_problems(
+        model, q, qd, qdd, mode=mode, external_moment_S=external_moment_S, engine=engine
+    )
+    solution = solve_warm(problems.A_eq, problems.b_eq, tol=tol, engine=engine)
     return assemble(model, problems, solution)
 
 
@@ -106,7 +120,9 @@ _ANCHOR_STRIDE = 8
 _WARM_TOL_FACTOR = 1e-3
 
 
-def solve_warm(A: np.ndarray, b: np.ndarray, *, tol: float) -> BoxQPResult:
+def solve_warm(
+    A: np.ndarray, b: np.ndarray, *, tol: float, engine: str | None = None
+) -> BoxQPResult:
     """:func:`~spinestab.optimize.qp.solve_box_qp` (bounds 0 and 1) of every frame, more
     than three equations warm started from neighbouring frames.
 
@@ -119,12 +135,27 @@ def solve_warm(A: np.ndarray, b: np.ndarray, *, tol: float) -> BoxQPResult:
     solved to ``_WARM_TOL_FACTOR * tol`` (and cold if they do not converge). The
     minimiser is unique (strictly convex objective), so the start changes the path, not
     the solution.
+
+    ``engine``: ``"numba"`` solves frame by frame with the compiled twin of the reference
+    (:mod:`spinestab.optimize.chain_qp_kernels`; frames whose Newton matrix is singular,
+    that are infeasible or do not converge are handed to the reference), ``"numpy"`` with
+    the reference alone, None (default) the compiled one when numba is installed.
     """
-    n, k = b.shape
+    if engine is not None and engine not in ENGINES:
+        raise InputError(f"solve_warm: engine must be one of {ENGINES} or None, got {engine!r}")
+    if engine == "numba" and _qp_kernels is None:
+        raise InputError("solve_warm: engine 'numba' needs numba (pip install numba)")
+    n, k = np.shape(b)
     if n <= _ANCHOR_STRIDE or k <= 3:  # three equations converge in about one step cold
         return solve_box_qp(A, b, lower=0.0, upper=1.0, tol=tol)
+    solve = _solve_numpy
+    if engine != "numpy" and _qp_kernels is not None:
+        A = np.ascontiguousarray(A, dtype=float)
+        b = np.ascontiguousarray(b, dtype=float)
+        if A.ndim == 3 and A.shape[:2] == (n, k) and np.all(np.isfinite(b)):
+            solve = _solve_compiled
     anchors = np.arange(0, n, _ANCHOR_STRIDE)
-    first = solve_box_qp(A[anchors], b[anchors], lower=0.0, upper=1.0, tol=tol)
+    first = solve(A, b, anchors, None, tol)
     rest = np.flatnonzero(np.arange(n) % _ANCHOR_STRIDE)
     near = np.minimum(np.rint(rest / _ANCHOR_STRIDE).astype(np.int64), anchors.size - 1)
     usable = first.status[near] == Status.OPTIMAL
@@ -133,14 +164,62 @@ def solve_warm(A: np.ndarray, b: np.ndarray, *, tol: float) -> BoxQPResult:
     if usable.any():
         warm = rest[usable]
         start = first.multipliers[near[usable]]
-        tight = tol * _WARM_TOL_FACTOR
-        second = solve_box_qp(A[warm], b[warm], tol=tight, start=start)
+        second = solve(A, b, warm, start, tol * _WARM_TOL_FACTOR)
         ok = second.status == Status.OPTIMAL
         parts.append((warm[ok], _rows(second, ok)))
         cold = np.sort(np.concatenate([cold, warm[~ok]]))
     if cold.size:
-        parts.append((cold, solve_box_qp(A[cold], b[cold], tol=tol)))
+        parts.append((cold, solve(A, b, cold, None, tol)))
     return _merged(n, parts)
+
+
+#: Engines of :func:`solve_warm`.
+ENGINES = ("numba", "numpy")
+#: The reference's defaults of :func:`~spinestab.optimize.qp.solve_box_qp`, which
+#: :func:`solve_warm` uses.
+_FEAS_TOL, _MAX_ITER = 1e-8, 50
+
+
+def _solve_numpy(A, b, frames, start, tol) -> BoxQPResult:
+    """The frames ``frames`` by the reference, from ``start`` (or the least-norm start)."""
+    return solve_box_qp(A[frames], b[frames], lower=0.0, upper=1.0, tol=tol, start=start)
+
+
+def _solve_compiled(A, b, frames, start, tol) -> BoxQPResult:
+    """The frames ``frames`` by the compiled kernel; those it hands back by the reference
+    (from the same start). The kernel checks no input: a non-finite ``A`` shows as a
+    non-finite capacity and goes to the reference, which reports it."""
+    assert _qp_kernels is not None
+    warm = start is not None
+    lam, a, grad, code, iters, capacity, kkt = _qp_kernels.solve_frames(
+        A,
+        b,
+        frames,
+        start if warm else np.zeros((frames.size, b.shape[1])),
+        warm,
+        tol,
+        _FEAS_TOL,
+        _MAX_ITER,
+    )
+    back = (code != _qp_kernels.CONVERGED) | ~np.isfinite(capacity)
+    span = _SATURATION_RTOL  # times (upper - lower) = 1
+    done = BoxQPResult(
+        a=a,
+        multipliers=lam,
+        status=np.full(frames.size, Status.OPTIMAL, dtype=STATUS_DTYPE),
+        residual=np.negative(grad),
+        kkt_residual=kkt,
+        iterations=iters,
+        missing_moment=np.zeros_like(grad),
+        saturated_lower=a <= span,
+        saturated_upper=a >= 1.0 - span,
+        capacity=capacity,
+    )
+    if not back.any():
+        return done
+    ref = _solve_numpy(A, b, frames[back], start[back] if warm else None, tol)
+    keep = np.flatnonzero(~back)
+    return _merged(frames.size, [(keep, _rows(done, keep)), (np.flatnonzero(back), ref)])
 
 
 def _rows(result: BoxQPResult, keep: np.ndarray) -> BoxQPResult:
@@ -165,8 +244,7 @@ def assemble(model: ChainModel, problems: ChainProblems, solution: BoxQPResult):
     a = np.clip(solution.a, 0.0, 1.0)
     n = a.shape[0]
     force = a * problems.muscle.active_per_activation + problems.muscle.passive
-    geom = problems.geometry
-    muscle_moment = np.einsum("nm,nmjk->njk", force, geom.level_moment_arm)
+    muscle_moment, pull = level_tension_sums(problems, force)
     residual = problems.dynamics.required_muscle - muscle_moment
     infeasible = solution.status == Status.INFEASIBLE
     deficit = np.zeros((n, N_LEVELS, 3))
@@ -174,7 +252,7 @@ def assemble(model: ChainModel, problems: ChainProblems, solution: BoxQPResult):
         deficit[infeasible] = residual[infeasible]
     elif problems.mode == "l5s1":
         deficit[infeasible, 0] = residual[infeasible, 0]
-    loads = level_loads(problems.dynamics, np.einsum("nm,nmjk->njk", force, geom.level_pull))
+    loads = level_loads(problems.dynamics, pull)
     return ChainStaticResult(
         model=model,
         problems=problems,

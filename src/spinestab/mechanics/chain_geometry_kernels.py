@@ -1,0 +1,241 @@
+"""Compiled (numba) per-frame geometry, muscle state and equations of the chain's static
+optimisation, the twin of the numpy reference in :mod:`spinestab.mechanics.chain_kinematics`
+(:func:`~spinestab.mechanics.chain_kinematics.chain_geometry`) and
+:mod:`spinestab.mechanics.muscle` (:func:`~spinestab.mechanics.muscle.muscle_state`).
+
+Per frame, from the pose (numpy, :func:`~spinestab.mechanics.chain_kinematics.chain_pose`)
+and the model's path layout: the path points ``x = c_{b-1} + R_b (x° - c°_{b-1})``; every
+segment's length and unit vector ``w`` (lower to higher body) and its moment
+``x_hi x w``; for every level ``j`` and fascicle crossing it, ``v = (x_hi - c_j) x w`` of
+the crossing segment(s), which gives the level moment arm ``-R_{j+1}^T v``, the
+lengthening ``dL/dq_jk = a_jk . v`` and so the velocity ``sum_jk dL/dq_jk qd_jk``; then
+the Thelen (2003) curves of :mod:`spinestab.mechanics.muscle` (the same formulas, with
+their derivatives) and the equations ``A_level = r f`` and ``sum_i P_i r_i``. Nothing of
+size (frames, fascicles, 15) is written but ``A_level``. :func:`level_sums` gives the
+tension-weighted sums of a solution, ``sum_i F_i r_ij`` and ``sum_i F_i (-R_{j+1}^T w)``,
+from the segments' sums ``sum F x_hi x w`` and ``sum F w`` per level (Featherstone 2008,
+*Rigid Body Dynamics Algorithms*, §2: a force's moment about another point).
+
+The formulas are those of the reference, evaluated in another order: results agree to
+rounding (``tests/test_chain_geometry_kernels.py``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+N_LEVELS = 5
+
+
+@njit(error_model="numpy", inline="always")
+def _segments(R, centre, local, bounds, seg_lo, seg_hi, x, w, mom, seg_len):
+    """Points ``x`` (P, 3) of one frame (body b's points are ``bounds[b]:bounds[b + 1]``), and
+    per segment its length, unit vector ``w`` and moment ``x_hi x w`` about the origin."""
+    for p in range(bounds[0], bounds[1]):  # body 0 is fixed: x = x°
+        for a in range(3):
+            x[p, a] = local[a, p]
+    for bb in range(1, N_LEVELS + 1):
+        c0, c1, c2 = centre[bb - 1, 0], centre[bb - 1, 1], centre[bb - 1, 2]
+        for p in range(bounds[bb], bounds[bb + 1]):
+            l0, l1, l2 = local[0, p], local[1, p], local[2, p]
+            x[p, 0] = R[bb, 0, 0] * l0 + R[bb, 0, 1] * l1 + R[bb, 0, 2] * l2 + c0
+            x[p, 1] = R[bb, 1, 0] * l0 + R[bb, 1, 1] * l1 + R[bb, 1, 2] * l2 + c1
+            x[p, 2] = R[bb, 2, 0] * l0 + R[bb, 2, 1] * l1 + R[bb, 2, 2] * l2 + c2
+    for s in range(seg_lo.shape[0]):
+        lo, hi = seg_lo[s], seg_hi[s]
+        h0, h1, h2 = x[hi, 0], x[hi, 1], x[hi, 2]
+        d0, d1, d2 = h0 - x[lo, 0], h1 - x[lo, 1], h2 - x[lo, 2]
+        ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        w0, w1, w2 = d0 / ln, d1 / ln, d2 / ln
+        seg_len[s] = ln
+        w[s, 0], w[s, 1], w[s, 2] = w0, w1, w2
+        mom[s, 0] = h1 * w2 - h2 * w1
+        mom[s, 1] = h2 * w0 - h0 * w2
+        mom[s, 2] = h0 * w1 - h1 * w0
+
+
+@njit(error_model="numpy")
+def frames_equations(
+    R,
+    centre,
+    axes,
+    qd,
+    local,
+    bounds,
+    seg_lo,
+    seg_hi,
+    first,
+    level_ptr,
+    level_seg,
+    level_owner,
+    muscle,
+    curve,
+):
+    """Everything :func:`spinestab.mechanics.chain_problem.chain_problems` needs per frame.
+
+    ``R`` (n, 6, 3, 3), ``centre`` (n, 5, 3), ``axes`` (n, 5, 3, 3) the pose; ``qd`` (n, 15);
+    the layout (:func:`spinestab.mechanics.chain_kinematics.path_tables`); ``muscle``
+    (3, m): f_max, optimal length, passive slack length; ``curve`` (6,): the Thelen
+    constants gamma, k_PE, eps0, v_max, A_f, F_len.
+
+    Returns length, velocity, the five muscle-state arrays (5, n, m) of
+    :class:`~spinestab.mechanics.muscle.MuscleState`, ``A_level`` (n, 15, m) and the passive
+    moment ``sum_i P_i r_i`` (n, 15).
+    """
+    n = R.shape[0]
+    m = first.shape[0] - 1
+    n_seg = seg_lo.shape[0]
+    length = np.empty((n, m))
+    velocity = np.empty((n, m))
+    state = np.empty((5, n, m))
+    A_level = np.empty((n, 3 * N_LEVELS, m))  # every entry written below
+    passive_moment = np.zeros((n, 3 * N_LEVELS))
+    x = np.empty((local.shape[1], 3))
+    w = np.empty((n_seg, 3))
+    mom = np.empty((n_seg, 3))
+    seg_len = np.empty(n_seg)
+    V = np.zeros((N_LEVELS, m, 3))  # (x_hi - c_j) x w summed over the segments crossing j
+    r_fr = np.empty((N_LEVELS, m, 3))  # level moment arms of one frame
+    crossed = np.zeros((N_LEVELS, m), dtype=np.bool_)
+    for j in range(N_LEVELS):
+        for e in range(level_ptr[j], level_ptr[j + 1]):
+            crossed[j, level_owner[e]] = True
+    gamma, k_pe, eps0, v_max, af, flen = curve[0], curve[1], curve[2], curve[3], curve[4], curve[5]
+    c_len = (2.0 + 2.0 / af) / (flen - 1.0)
+    p_scale = k_pe / eps0
+    p_denom = math.expm1(k_pe)
+    for f in range(n):
+        Rf, cf = R[f], centre[f]
+        _segments(Rf, cf, local, bounds, seg_lo, seg_hi, x, w, mom, seg_len)
+        for i in range(m):
+            ln = 0.0
+            for s in range(first[i], first[i + 1]):
+                ln += seg_len[s]
+            length[f, i] = ln
+            velocity[f, i] = 0.0
+        for j in range(N_LEVELS):
+            c0, c1, c2 = cf[j, 0], cf[j, 1], cf[j, 2]
+            for e in range(level_ptr[j], level_ptr[j + 1]):
+                V[j, level_owner[e], 0] = 0.0
+                V[j, level_owner[e], 1] = 0.0
+                V[j, level_owner[e], 2] = 0.0
+            for e in range(level_ptr[j], level_ptr[j + 1]):
+                s, i = level_seg[e], level_owner[e]
+                w0, w1, w2 = w[s, 0], w[s, 1], w[s, 2]
+                V[j, i, 0] += mom[s, 0] - (c1 * w2 - c2 * w1)
+                V[j, i, 1] += mom[s, 1] - (c2 * w0 - c0 * w2)
+                V[j, i, 2] += mom[s, 2] - (c0 * w1 - c1 * w0)
+            # u_j = sum_k qd_jk a_jk: the velocity is sum_j V_ij . u_j
+            u0 = qd[f, 3 * j] * axes[f, j, 0, 0] + qd[f, 3 * j + 1] * axes[f, j, 1, 0]
+            u0 += qd[f, 3 * j + 2] * axes[f, j, 2, 0]
+            u1 = qd[f, 3 * j] * axes[f, j, 0, 1] + qd[f, 3 * j + 1] * axes[f, j, 1, 1]
+            u1 += qd[f, 3 * j + 2] * axes[f, j, 2, 1]
+            u2 = qd[f, 3 * j] * axes[f, j, 0, 2] + qd[f, 3 * j + 1] * axes[f, j, 1, 2]
+            u2 += qd[f, 3 * j + 2] * axes[f, j, 2, 2]
+            Ru = Rf[j + 1]
+            for i in range(m):
+                if crossed[j, i]:
+                    v0, v1, v2 = V[j, i, 0], V[j, i, 1], V[j, i, 2]
+                    for a in range(3):
+                        r_fr[j, i, a] = -(v0 * Ru[0, a] + v1 * Ru[1, a] + v2 * Ru[2, a])
+                    velocity[f, i] += v0 * u0 + v1 * u1 + v2 * u2
+        for i in range(m):
+            # Thelen (2003) curves, as spinestab.mechanics.muscle.muscle_state.
+            ln, vel = length[f, i], velocity[f, i]
+            f_max, l_opt, slack = muscle[0, i], muscle[1, i], muscle[2, i]
+            xl = ln / l_opt - 1.0
+            fl = math.exp(-xl * xl / gamma)
+            dfl = -2.0 * xl / gamma * fl
+            strain = (ln - slack) / l_opt
+            if strain > 0.0:
+                e_p = math.exp(p_scale * strain)
+                fp, dfp = (e_p - 1.0) / p_denom, p_scale * e_p / p_denom
+            else:
+                fp, dfp = 0.0, 0.0
+            vscale = v_max * l_opt
+            vn = vel / vscale
+            if vn > 0.0:
+                den = 1.0 + c_len * vn
+                fv = (1.0 + c_len * flen * vn) / den
+                dfv = c_len * (flen - 1.0) / (den * den)
+            else:
+                vs = max(vn, -1.0)
+                den = 1.0 - vs / af
+                fv = (1.0 + vs) / den
+                dfv = (1.0 + 1.0 / af) / (den * den) if vn > -1.0 else 0.0
+            active = f_max * fl * fv
+            passive = f_max * fp
+            state[0, f, i] = active
+            state[1, f, i] = passive
+            state[2, f, i] = f_max * fv * dfl / l_opt
+            state[3, f, i] = f_max * dfp / l_opt
+            state[4, f, i] = f_max * fl * dfv / vscale
+            for j in range(N_LEVELS):
+                if crossed[j, i]:
+                    for a in range(3):
+                        r = r_fr[j, i, a]
+                        A_level[f, 3 * j + a, i] = r * active
+                        passive_moment[f, 3 * j + a] += passive * r
+                else:
+                    for a in range(3):
+                        A_level[f, 3 * j + a, i] = 0.0
+    return length, velocity, state, A_level, passive_moment
+
+
+@njit(error_model="numpy")
+def level_sums(R, centre, local, bounds, seg_lo, seg_hi, level_ptr, level_seg, level_owner, force):
+    """``sum_i F_i r_ij`` and ``sum_i F_i p_ij`` (n, 5, 3), disc frames: the moment and the
+    force of the tensions ``force`` (n, m) on the bodies above every level."""
+    n = force.shape[0]
+    n_seg = seg_lo.shape[0]
+    moment = np.empty((n, N_LEVELS, 3))
+    pull = np.empty((n, N_LEVELS, 3))
+    x = np.empty((local.shape[1], 3))
+    w = np.empty((n_seg, 3))
+    mom = np.empty((n_seg, 3))
+    seg_len = np.empty(n_seg)
+    for f in range(n):
+        Rf, cf = R[f], centre[f]
+        _segments(Rf, cf, local, bounds, seg_lo, seg_hi, x, w, mom, seg_len)
+        for j in range(N_LEVELS):
+            sm0 = sm1 = sm2 = sw0 = sw1 = sw2 = 0.0
+            for e in range(level_ptr[j], level_ptr[j + 1]):
+                s, F = level_seg[e], force[f, level_owner[e]]
+                sm0 += F * mom[s, 0]
+                sm1 += F * mom[s, 1]
+                sm2 += F * mom[s, 2]
+                sw0 += F * w[s, 0]
+                sw1 += F * w[s, 1]
+                sw2 += F * w[s, 2]
+            c0, c1, c2 = cf[j, 0], cf[j, 1], cf[j, 2]
+            v0 = sm0 - (c1 * sw2 - c2 * sw1)
+            v1 = sm1 - (c2 * sw0 - c0 * sw2)
+            v2 = sm2 - (c0 * sw1 - c1 * sw0)
+            for a in range(3):
+                Ra0, Ra1, Ra2 = Rf[j + 1, 0, a], Rf[j + 1, 1, a], Rf[j + 1, 2, a]
+                moment[f, j, a] = -(v0 * Ra0 + v1 * Ra1 + v2 * Ra2)
+                pull[f, j, a] = -(sw0 * Ra0 + sw1 * Ra1 + sw2 * Ra2)
+    return moment, pull
+
+
+KERNELS = (_segments, frames_equations, level_sums)
+
+
+def enable_disk_cache(kernels) -> str | None:
+    """Cache the compiled ``kernels`` on disk where numba finds a writable place (next to
+    their file, in ``NUMBA_CACHE_DIR`` or the user's cache folder); None on success, else
+    why not (they are then compiled once per process). Decided here rather than by
+    ``cache=True``, which raises at import where no place is writable."""
+    for kernel in kernels:
+        try:
+            kernel.enable_caching()
+        except RuntimeError as exc:
+            return str(exc)
+    return None
+
+
+#: Why the kernels are not cached on disk, or None when they are.
+CACHE_PROBLEM = enable_disk_cache(KERNELS)
