@@ -49,12 +49,24 @@ def _segments(R, centre, local, bounds, seg_lo, seg_hi, x, w, mom, seg_len):
         h0, h1, h2 = x[hi, 0], x[hi, 1], x[hi, 2]
         d0, d1, d2 = h0 - x[lo, 0], h1 - x[lo, 1], h2 - x[lo, 2]
         ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        w0, w1, w2 = d0 / ln, d1 / ln, d2 / ln
+        inv = 1.0 / ln  # one division, not three (within an ulp of d / ln)
+        w0, w1, w2 = d0 * inv, d1 * inv, d2 * inv
         seg_len[s] = ln
         w[s, 0], w[s, 1], w[s, 2] = w0, w1, w2
         mom[s, 0] = h1 * w2 - h2 * w1
         mom[s, 1] = h2 * w0 - h0 * w2
         mom[s, 2] = h0 * w1 - h1 * w0
+
+
+@njit(error_model="numpy", fastmath={"reassoc", "contract"})
+def _scaled_rows(r, active, passive, A, pm):
+    """``A[row] = r[row] * active`` (15, m) and ``pm[row] = sum_i passive_i r[row, i]``."""
+    for row in range(r.shape[0]):
+        s = 0.0
+        for i in range(r.shape[1]):
+            A[row, i] = r[row, i] * active[i]
+            s += passive[i] * r[row, i]
+        pm[row] = s
 
 
 @njit(error_model="numpy")
@@ -88,21 +100,25 @@ def frames_equations(
     n = R.shape[0]
     m = first.shape[0] - 1
     n_seg = seg_lo.shape[0]
+    n_cross = level_seg.shape[0]
     length = np.empty((n, m))
     velocity = np.empty((n, m))
     state = np.empty((5, n, m))
-    A_level = np.empty((n, 3 * N_LEVELS, m))  # every entry written below
-    passive_moment = np.zeros((n, 3 * N_LEVELS))
+    A_level = np.empty((n, 3 * N_LEVELS, m))
+    passive_moment = np.empty((n, 3 * N_LEVELS))
     x = np.empty((local.shape[1], 3))
     w = np.empty((n_seg, 3))
     mom = np.empty((n_seg, 3))
     seg_len = np.empty(n_seg)
-    V = np.zeros((N_LEVELS, m, 3))  # (x_hi - c_j) x w summed over the segments crossing j
-    r_fr = np.empty((N_LEVELS, m, 3))  # level moment arms of one frame
-    crossed = np.zeros((N_LEVELS, m), dtype=np.bool_)
+    # Level moment arms of one frame, level-major rows (15, m); zero where no crossing
+    # (those entries are never written).
+    r_fr = np.zeros((3 * N_LEVELS, m))
+    # A crossing entry closes its (level, fascicle) pair when the next entry is another's
+    # (a path's segments are consecutive, so the entries of one pair are adjacent).
+    closes = np.empty(n_cross, dtype=np.bool_)
     for j in range(N_LEVELS):
         for e in range(level_ptr[j], level_ptr[j + 1]):
-            crossed[j, level_owner[e]] = True
+            closes[e] = e + 1 == level_ptr[j + 1] or level_owner[e + 1] != level_owner[e]
     gamma, k_pe, eps0, v_max, af, flen = curve[0], curve[1], curve[2], curve[3], curve[4], curve[5]
     c_len = (2.0 + 2.0 / af) / (flen - 1.0)
     p_scale = k_pe / eps0
@@ -110,41 +126,40 @@ def frames_equations(
     for f in range(n):
         Rf, cf = R[f], centre[f]
         _segments(Rf, cf, local, bounds, seg_lo, seg_hi, x, w, mom, seg_len)
+        vel_f = velocity[f]
         for i in range(m):
             ln = 0.0
             for s in range(first[i], first[i + 1]):
                 ln += seg_len[s]
             length[f, i] = ln
-            velocity[f, i] = 0.0
+            vel_f[i] = 0.0
         for j in range(N_LEVELS):
             c0, c1, c2 = cf[j, 0], cf[j, 1], cf[j, 2]
-            for e in range(level_ptr[j], level_ptr[j + 1]):
-                V[j, level_owner[e], 0] = 0.0
-                V[j, level_owner[e], 1] = 0.0
-                V[j, level_owner[e], 2] = 0.0
-            for e in range(level_ptr[j], level_ptr[j + 1]):
-                s, i = level_seg[e], level_owner[e]
-                w0, w1, w2 = w[s, 0], w[s, 1], w[s, 2]
-                V[j, i, 0] += mom[s, 0] - (c1 * w2 - c2 * w1)
-                V[j, i, 1] += mom[s, 1] - (c2 * w0 - c0 * w2)
-                V[j, i, 2] += mom[s, 2] - (c0 * w1 - c1 * w0)
-            # u_j = sum_k qd_jk a_jk: the velocity is sum_j V_ij . u_j
-            u0 = qd[f, 3 * j] * axes[f, j, 0, 0] + qd[f, 3 * j + 1] * axes[f, j, 1, 0]
-            u0 += qd[f, 3 * j + 2] * axes[f, j, 2, 0]
-            u1 = qd[f, 3 * j] * axes[f, j, 0, 1] + qd[f, 3 * j + 1] * axes[f, j, 1, 1]
-            u1 += qd[f, 3 * j + 2] * axes[f, j, 2, 1]
-            u2 = qd[f, 3 * j] * axes[f, j, 0, 2] + qd[f, 3 * j + 1] * axes[f, j, 1, 2]
-            u2 += qd[f, 3 * j + 2] * axes[f, j, 2, 2]
+            # u_j = sum_k qd_jk a_jk: the velocity is sum_j v_ij . u_j
+            q0, q1, q2 = qd[f, 3 * j], qd[f, 3 * j + 1], qd[f, 3 * j + 2]
+            ax = axes[f, j]
+            u0 = q0 * ax[0, 0] + q1 * ax[1, 0] + q2 * ax[2, 0]
+            u1 = q0 * ax[0, 1] + q1 * ax[1, 1] + q2 * ax[2, 1]
+            u2 = q0 * ax[0, 2] + q1 * ax[1, 2] + q2 * ax[2, 2]
             Ru = Rf[j + 1]
-            for i in range(m):
-                if crossed[j, i]:
-                    v0, v1, v2 = V[j, i, 0], V[j, i, 1], V[j, i, 2]
+            v0 = v1 = v2 = 0.0
+            for e in range(level_ptr[j], level_ptr[j + 1]):
+                s = level_seg[e]
+                w0, w1, w2 = w[s, 0], w[s, 1], w[s, 2]
+                # v = (x_hi - c_j) x w = x_hi x w - c_j x w, summed over the pair's segments
+                v0 += mom[s, 0] - (c1 * w2 - c2 * w1)
+                v1 += mom[s, 1] - (c2 * w0 - c0 * w2)
+                v2 += mom[s, 2] - (c0 * w1 - c1 * w0)
+                if closes[e]:
+                    i = level_owner[e]
                     for a in range(3):
-                        r_fr[j, i, a] = -(v0 * Ru[0, a] + v1 * Ru[1, a] + v2 * Ru[2, a])
-                    velocity[f, i] += v0 * u0 + v1 * u1 + v2 * u2
+                        r_fr[3 * j + a, i] = -(v0 * Ru[0, a] + v1 * Ru[1, a] + v2 * Ru[2, a])
+                    vel_f[i] += v0 * u0 + v1 * u1 + v2 * u2
+                    v0 = v1 = v2 = 0.0
+        active_f, passive_f = state[0, f], state[1, f]
         for i in range(m):
             # Thelen (2003) curves, as spinestab.mechanics.muscle.muscle_state.
-            ln, vel = length[f, i], velocity[f, i]
+            ln, vel = length[f, i], vel_f[i]
             f_max, l_opt, slack = muscle[0, i], muscle[1, i], muscle[2, i]
             xl = ln / l_opt - 1.0
             fl = math.exp(-xl * xl / gamma)
@@ -166,22 +181,12 @@ def frames_equations(
                 den = 1.0 - vs / af
                 fv = (1.0 + vs) / den
                 dfv = (1.0 + 1.0 / af) / (den * den) if vn > -1.0 else 0.0
-            active = f_max * fl * fv
-            passive = f_max * fp
-            state[0, f, i] = active
-            state[1, f, i] = passive
+            active_f[i] = f_max * fl * fv
+            passive_f[i] = f_max * fp
             state[2, f, i] = f_max * fv * dfl / l_opt
             state[3, f, i] = f_max * dfp / l_opt
             state[4, f, i] = f_max * fl * dfv / vscale
-            for j in range(N_LEVELS):
-                if crossed[j, i]:
-                    for a in range(3):
-                        r = r_fr[j, i, a]
-                        A_level[f, 3 * j + a, i] = r * active
-                        passive_moment[f, 3 * j + a] += passive * r
-                else:
-                    for a in range(3):
-                        A_level[f, 3 * j + a, i] = 0.0
+        _scaled_rows(r_fr, active_f, passive_f, A_level[f], passive_moment[f])
     return length, velocity, state, A_level, passive_moment
 
 
@@ -221,7 +226,7 @@ def level_sums(R, centre, local, bounds, seg_lo, seg_hi, level_ptr, level_seg, l
     return moment, pull
 
 
-KERNELS = (_segments, frames_equations, level_sums)
+KERNELS = (_segments, _scaled_rows, frames_equations, level_sums)
 
 
 def enable_disk_cache(kernels) -> str | None:

@@ -62,21 +62,22 @@ def chain_pose(model: ChainModel, q) -> ChainPose:
     """Forward kinematics of the chain (module docstring)."""
     q = as_chain_frames(q)
     n = q.shape[0]
+    # The per-level maps of all levels at once (elementwise in the frames): (n, 5, 3, 3).
+    q_levels = q.reshape(n * N_LEVELS, 3)
+    rel = kinematics.rotation(q_levels).reshape(n, N_LEVELS, 3, 3)
+    local_axes = kinematics.spatial_axes(q_levels).reshape(n, N_LEVELS, 3, 3)
+    E = kinematics.angular_velocity_map(q_levels).reshape(n, N_LEVELS, 3, 3)
     R = np.empty((n, N_LEVELS + 1, 3, 3))
     R[:, 0] = np.eye(3)
     centre = np.empty((n, N_LEVELS, 3))
-    axes = np.empty((n, N_LEVELS, 3, 3))
-    E = np.empty((n, N_LEVELS, 3, 3))
     c0 = model.joint_centre_S
     for j in range(N_LEVELS):
-        qj = q[:, 3 * j : 3 * j + 3]
         if j == 0:
             centre[:, 0] = c0[0]
         else:
             centre[:, j] = centre[:, j - 1] + R[:, j] @ (c0[j] - c0[j - 1])
-        axes[:, j] = np.einsum("nab,nkb->nka", R[:, j], kinematics.spatial_axes(qj))
-        R[:, j + 1] = R[:, j] @ kinematics.rotation(qj)
-        E[:, j] = kinematics.angular_velocity_map(qj)
+        R[:, j + 1] = R[:, j] @ rel[:, j]
+    axes = np.einsum("njab,njkb->njka", R[:, :N_LEVELS], local_axes)
     return ChainPose(R=R, centre_S=centre, axes_S=axes, E=E)
 
 
@@ -395,29 +396,38 @@ def chain_motion_state(model: ChainModel, pose: ChainPose, q, qd, qdd) -> ChainM
     w_prev = np.zeros((n, 3))
     a_prev = np.zeros((n, 3))
     origin_acc = np.zeros((n, 3))  # acceleration of the centre of level j (origin of body j+1)
-    c0 = model.joint_centre_S
+    # The levels' relative rates in the frames of the bodies above them, all levels at once:
+    # R_{j+1} of E_j qdot_j and of Edot_j qdot_j + E_j qddot_j.
+    qd_l, qdd_l = qd.reshape(n, N_LEVELS, 3, 1), qdd.reshape(n, N_LEVELS, 3, 1)
+    Ed = kinematics.angular_velocity_map_rate(
+        q.reshape(n * N_LEVELS, 3), qd.reshape(n * N_LEVELS, 3)
+    ).reshape(n, N_LEVELS, 3, 3)
+    R_up = pose.R[:, 1:]
+    rel_all = np.matmul(R_up, np.matmul(pose.E, qd_l))[..., 0]
+    acc_all = np.matmul(R_up, np.matmul(Ed, qd_l) + np.matmul(pose.E, qdd_l))[..., 0]
+    r_com_all = np.matmul(R_up, (model.com_S - model.joint_centre_S)[None, :, :, None])[..., 0]
     for j in range(N_LEVELS):
-        sl = slice(3 * j, 3 * j + 3)
         if j > 0:
             r = pose.centre_S[:, j] - pose.centre_S[:, j - 1]
-            origin_acc = origin_acc + np.cross(a_prev, r) + np.cross(w_prev, np.cross(w_prev, r))
-        Rb = pose.R[:, j + 1]
-        rel = np.einsum("nab,nb->na", Rb, np.einsum("nab,nb->na", pose.E[:, j], qd[:, sl]))
-        Ed = kinematics.angular_velocity_map_rate(q[:, sl], qd[:, sl])
+            origin_acc = origin_acc + _cross(a_prev, r) + _cross(w_prev, _cross(w_prev, r))
+        rel = rel_all[:, j]
         w = w_prev + rel
-        a = (
-            a_prev
-            + np.cross(w, rel)
-            + np.einsum(
-                "nab,nb->na",
-                Rb,
-                np.einsum("nab,nb->na", Ed, qd[:, sl])
-                + np.einsum("nab,nb->na", pose.E[:, j], qdd[:, sl]),
-            )
-        )
-        r_com = np.einsum("nab,b->na", Rb, model.com_S[j] - c0[j])
+        a = a_prev + _cross(w, rel) + acc_all[:, j]
+        r_com = r_com_all[:, j]
         com[:, j] = pose.centre_S[:, j] + r_com
-        com_acc[:, j] = origin_acc + np.cross(a, r_com) + np.cross(w, np.cross(w, r_com))
+        com_acc[:, j] = origin_acc + _cross(a, r_com) + _cross(w, _cross(w, r_com))
         omega[:, j], alpha[:, j] = w, a
         w_prev, a_prev = w, a
     return ChainMotionState(omega_S=omega, alpha_S=alpha, com_S=com, com_acc_S=com_acc)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` of stacks of 3-vectors (n, 3): :func:`numpy.cross`'s arithmetic without its
+    axis handling, which costs more than the products on arrays this small."""
+    out = np.empty(a.shape)
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    np.subtract(a1 * b2, a2 * b1, out=out[:, 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[:, 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[:, 2])
+    return out
