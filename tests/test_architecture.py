@@ -60,7 +60,7 @@ EXCLUSIVE = {
     "numba": (
         "forward.kernels",
         "forward.chain_kernels",
-        "mechanics.chain_geometry_kernels",
+        "mechanics.chain_problem_kernels",
         "optimize.chain_qp_kernels",
     ),
     "opensim": ("io.osim_import",),  # optional: the moment-arm cost of an import

@@ -230,7 +230,7 @@ def _build_layout(model: ChainModel) -> _PathLayout:
 
 def path_tables(model: ChainModel) -> tuple[np.ndarray, ...]:
     """The model's path layout as plain arrays, for the compiled twin of
-    :func:`chain_geometry` (:mod:`spinestab.mechanics.chain_geometry_kernels`): point
+    :func:`chain_geometry` (:mod:`spinestab.mechanics.chain_problem_kernels`): point
     coordinates ``local`` (3, P) sorted by body, body b's points ``bounds[b]:bounds[b + 1]``
     (7,), segment end points ``seg_lo``, ``seg_hi`` (S,), fascicle i's segments
     ``first[i]:first[i + 1]`` (m + 1,), and the segments that cross level j,

@@ -22,13 +22,20 @@ from types import ModuleType
 
 import numpy as np
 
+from spinestab.conventions import GRAVITY, GRAVITY_DIRECTION_S
 from spinestab.errors import InputError
 from spinestab.mechanics.chain import N_CHAIN_DOF, N_LEVELS, ChainModel, mode_matrix
-from spinestab.mechanics.chain_dynamics import LevelDynamics, level_dynamics
+from spinestab.mechanics.chain_dynamics import (
+    LevelDynamics,
+    level_dynamics,
+    passive_generalised_force,
+)
 from spinestab.mechanics.chain_kinematics import (
     ChainGeometry,
     as_chain_frames,
     chain_geometry,
+    chain_motion_state,
+    chain_pose,
     lazy_chain_geometry,
     path_tables,
 )
@@ -36,7 +43,7 @@ from spinestab.mechanics.muscle import MuscleState, muscle_state
 
 _kernels: ModuleType | None
 try:
-    from spinestab.mechanics import chain_geometry_kernels as _kernels
+    from spinestab.mechanics import chain_problem_kernels as _kernels
 except ImportError:  # numba not installed: the numpy reference only
     _kernels = None
 
@@ -88,7 +95,7 @@ def chain_problems(
     range, ``q = C r`` (:func:`spinestab.mechanics.chain.mode_matrix`).
 
     ``engine``: ``"numba"`` evaluates the geometry, muscle state and equations frame by
-    frame with :mod:`spinestab.mechanics.chain_geometry_kernels` (the dense moment arms
+    frame with :mod:`spinestab.mechanics.chain_problem_kernels` (the dense moment arms
     and pulls of ``geometry`` are then evaluated by the reference when first read),
     ``"numpy"`` by the reference alone; None (default) the compiled one when numba is
     installed. Both give the same values to rounding.
@@ -103,8 +110,8 @@ def chain_problems(
     C = mode_matrix(model, mode)
     n = q.shape[0]
     if engine != "numpy" and _kernels is not None:
-        dyn = level_dynamics(model, q, qd, qdd, external_moment_S=external_moment_S)
-        pose = dyn.pose
+        pose = chain_pose(model, q)
+        dyn = _level_dynamics_compiled(model, pose, q, qd, qdd, external_moment_S)
         length, velocity, terms, A_level, passive = _kernels.frames_equations(
             pose.R,
             pose.centre_S,
@@ -160,6 +167,40 @@ def chain_problems(
         A_eq=np.ascontiguousarray(A_eq),
         b_eq=np.ascontiguousarray(b_eq),
         engine=engine,
+    )
+
+
+def _level_dynamics_compiled(model: ChainModel, pose, q, qd, qdd, external_moment_S):
+    """:func:`~spinestab.mechanics.chain_dynamics.level_dynamics` at ``pose`` by the compiled
+    kernel (the motion state and the passive generalised force by the reference)."""
+    assert _kernels is not None
+    n = q.shape[0]
+    st = chain_motion_state(model, pose, q, qd, qdd)
+    ext = np.zeros((n, 3)) if external_moment_S is None else external_moment_S
+    ext = np.ascontiguousarray(np.broadcast_to(np.asarray(ext, dtype=float), (n, 3)))
+    out = _kernels.level_dynamics_frames(
+        pose.R,
+        pose.centre_S,
+        pose.E,
+        st.omega_S,
+        st.alpha_S,
+        st.com_S,
+        st.com_acc_S,
+        np.ascontiguousarray(passive_generalised_force(model, q)),
+        ext,
+        model.mass,
+        np.ascontiguousarray(model.inertia_S),
+        GRAVITY * GRAVITY_DIRECTION_S,
+    )
+    return LevelDynamics(
+        pose=pose,
+        inertial=out[0],
+        gravity=out[1],
+        passive=out[2],
+        external=out[3],
+        required_muscle=out[4],
+        inertial_force_S=out[5],
+        weight_S=out[6],
     )
 
 

@@ -22,7 +22,7 @@ import math
 import numpy as np
 from numba import njit
 
-from spinestab.mechanics.chain_geometry_kernels import enable_disk_cache
+from spinestab.mechanics.chain_problem_kernels import enable_disk_cache
 
 #: Outcome codes: the frame converged (OPTIMAL), or is left to the numpy reference.
 CONVERGED, HANDED_BACK = 0, 1
@@ -71,13 +71,28 @@ def _gram(A, w, H, Aw):
             for p in range(k):
                 Aw[p, nf] = A[p, i]
             nf += 1
-    for p in range(k):
-        for q in range(p + 1):
-            s = 0.0
+    # Two rows at a time (each column of the other factor loaded once for both).
+    for p in range(0, k - 1, 2):
+        for q in range(p + 2):
+            s0 = 0.0
+            s1 = 0.0
             for j in range(nf):
-                s += Aw[p, j] * Aw[q, j]
-            H[p, q] = 0.5 * s
-            H[q, p] = 0.5 * s
+                aq = Aw[q, j]
+                s0 += Aw[p, j] * aq
+                s1 += Aw[p + 1, j] * aq
+            if q <= p:
+                H[p, q] = 0.5 * s0
+                H[q, p] = 0.5 * s0
+            H[p + 1, q] = 0.5 * s1
+            H[q, p + 1] = 0.5 * s1
+    if k % 2:
+        p = k - 1
+        for q in range(k):
+            s0 = 0.0
+            for j in range(nf):
+                s0 += Aw[p, j] * Aw[q, j]
+            H[p, q] = 0.5 * s0
+            H[q, p] = 0.5 * s0
 
 
 @njit(error_model="numpy")
@@ -224,36 +239,79 @@ def _frame(A, b, start, warm, tol, feas_tol, max_iter, lam, a, grad, Hw, Mw, Kw)
 
 
 @njit(fastmath=_FAST, error_model="numpy")
-def solve_frames(A, b, frames, start, warm, tol, feas_tol, max_iter):
+def solve_frames(
+    A,
+    b,
+    frames,
+    start_row,
+    tol,
+    warm_tol,
+    feas_tol,
+    max_iter,
+    lam,
+    a,
+    grad,
+    code,
+    iters,
+    capacity,
+    kkt,
+):
     """Solve the frames ``frames`` of ``A`` (n, k, m), ``b`` (n, k) with bounds 0 and 1,
-    from ``start`` (len(frames), k) where ``warm``, else from the least-norm start.
+    writing rows of the outputs (n, ...): multipliers ``lam``, activations ``a``,
+    ``grad = b - A a``, codes, iterations, capacities and the natural KKT residual
+    ``max_i |a_i - clip(t_i / 2)|`` with ``t = A^T lam`` recomputed from the multipliers (as
+    the reference reports it).
 
-    Returns multipliers (f, k), activations (f, m), ``b - A a`` (f, k), codes, iterations,
-    capacities and the natural KKT residual ``max_i |a_i - clip(t_i / 2)|`` (f,) with
-    ``t = A^T lam`` recomputed from the multipliers, as the reference reports it."""
-    nf = frames.shape[0]
+    A frame f with ``start_row[f] >= 0`` is warm started from ``lam[start_row[f]]`` and
+    solved to ``warm_tol``, and from the least-norm start to ``tol`` if that does not
+    converge; the others from the least-norm start to ``tol``. Frames left with code
+    :data:`HANDED_BACK` are for the reference."""
     k, m = A.shape[1], A.shape[2]
-    lam = np.empty((nf, k))
-    a = np.empty((nf, m))
-    grad = np.empty((nf, k))
-    code = np.empty(nf, dtype=np.int8)
-    iters = np.empty(nf, dtype=np.int64)
-    capacity = np.empty(nf)
-    kkt = np.empty(nf)
     Hw, Mw, Kw = np.empty((2, k, k)), np.empty((k + 5, m)), np.empty((4, k))
     t = Mw[k]
-    for f in range(nf):
-        n = frames[f]
-        c, it, cap = _frame(
-            A[n], b[n], start[f], warm, tol, feas_tol, max_iter, lam[f], a[f], grad[f], Hw, Mw, Kw
-        )
+    for e in range(frames.shape[0]):
+        f = frames[e]
+        c = HANDED_BACK
+        it = 0
+        cap = 0.0
+        if start_row[f] >= 0:
+            c, it, cap = _frame(
+                A[f],
+                b[f],
+                lam[start_row[f]],
+                True,
+                warm_tol,
+                feas_tol,
+                max_iter,
+                lam[f],
+                a[f],
+                grad[f],
+                Hw,
+                Mw,
+                Kw,
+            )
+        if c != CONVERGED:
+            c, it, cap = _frame(
+                A[f],
+                b[f],
+                lam[f],
+                False,
+                tol,
+                feas_tol,
+                max_iter,
+                lam[f],
+                a[f],
+                grad[f],
+                Hw,
+                Mw,
+                Kw,
+            )
         code[f], iters[f], capacity[f] = c, it, cap
-        _at(A[n], lam[f], t)
+        _at(A[f], lam[f], t)
         worst = 0.0
         for i in range(m):
             worst = max(worst, abs(a[f, i] - min(max(0.5 * t[i], 0.0), 1.0)))
         kkt[f] = worst
-    return lam, a, grad, code, iters, capacity, kkt
 
 
 KERNELS = (_at, _residual, _gram, _solve, _dual, _frame, solve_frames)

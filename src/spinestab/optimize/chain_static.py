@@ -130,16 +130,17 @@ def solve_warm(
     fascicles at their bounds: started from a solved neighbour's multipliers, most frames
     converge in one Newton step (the step lands on the optimum once the free set is right)
     instead of four from the least-norm start (with three equations, one from either, and
-    the least-norm start is kept). Anchor frames (every ``_ANCHOR_STRIDE``-th) are
-    solved first; a frame whose nearest anchor is not OPTIMAL starts cold, the others are
-    solved to ``_WARM_TOL_FACTOR * tol`` (and cold if they do not converge). The
-    minimiser is unique (strictly convex objective), so the start changes the path, not
-    the solution.
+    the least-norm start is kept). Warm-started frames are solved to
+    ``_WARM_TOL_FACTOR * tol``, and cold if they do not converge. The minimiser is unique
+    (strictly convex objective), so the start changes the path, not the solution.
+    Anchor frames (every ``_ANCHOR_STRIDE``-th) are solved first; a frame whose nearest
+    anchor is not OPTIMAL starts cold.
 
     ``engine``: ``"numba"`` solves frame by frame with the compiled twin of the reference
-    (:mod:`spinestab.optimize.chain_qp_kernels`; frames whose Newton matrix is singular,
-    that are infeasible or do not converge are handed to the reference), ``"numpy"`` with
-    the reference alone, None (default) the compiled one when numba is installed.
+    (:mod:`spinestab.optimize.chain_qp_kernels`, the same starts and steps; the frames it
+    hands back -- a singular Newton matrix, infeasible, not converged -- are solved by the
+    reference from the least-norm start), ``"numpy"`` with the reference alone (vectorised
+    over frames), None (default) the compiled one when numba is installed.
     """
     if engine is not None and engine not in ENGINES:
         raise InputError(f"solve_warm: engine must be one of {ENGINES} or None, got {engine!r}")
@@ -148,28 +149,28 @@ def solve_warm(
     n, k = np.shape(b)
     if n <= _ANCHOR_STRIDE or k <= 3:  # three equations converge in about one step cold
         return solve_box_qp(A, b, lower=0.0, upper=1.0, tol=tol)
-    solve = _solve_numpy
+    anchors = np.arange(0, n, _ANCHOR_STRIDE)
+    rest = np.flatnonzero(np.arange(n) % _ANCHOR_STRIDE)
+    near = np.minimum(np.rint(rest / _ANCHOR_STRIDE).astype(np.int64), anchors.size - 1)
     if engine != "numpy" and _qp_kernels is not None:
         A = np.ascontiguousarray(A, dtype=float)
         b = np.ascontiguousarray(b, dtype=float)
         if A.ndim == 3 and A.shape[:2] == (n, k) and np.all(np.isfinite(b)):
-            solve = _solve_compiled
-    anchors = np.arange(0, n, _ANCHOR_STRIDE)
-    first = solve(A, b, anchors, None, tol)
-    rest = np.flatnonzero(np.arange(n) % _ANCHOR_STRIDE)
-    near = np.minimum(np.rint(rest / _ANCHOR_STRIDE).astype(np.int64), anchors.size - 1)
+            return _solve_compiled(A, b, tol, anchors, rest, anchors[near])
+    first = solve_box_qp(A[anchors], b[anchors], lower=0.0, upper=1.0, tol=tol)
     usable = first.status[near] == Status.OPTIMAL
     parts = [(anchors, first)]
     cold = rest[~usable]
     if usable.any():
         warm = rest[usable]
         start = first.multipliers[near[usable]]
-        second = solve(A, b, warm, start, tol * _WARM_TOL_FACTOR)
+        tight = tol * _WARM_TOL_FACTOR
+        second = solve_box_qp(A[warm], b[warm], tol=tight, start=start)
         ok = second.status == Status.OPTIMAL
         parts.append((warm[ok], _rows(second, ok)))
         cold = np.sort(np.concatenate([cold, warm[~ok]]))
     if cold.size:
-        parts.append((cold, solve(A, b, cold, None, tol)))
+        parts.append((cold, solve_box_qp(A[cold], b[cold], tol=tol)))
     return _merged(n, parts)
 
 
@@ -180,46 +181,51 @@ ENGINES = ("numba", "numpy")
 _FEAS_TOL, _MAX_ITER = 1e-8, 50
 
 
-def _solve_numpy(A, b, frames, start, tol) -> BoxQPResult:
-    """The frames ``frames`` by the reference, from ``start`` (or the least-norm start)."""
-    return solve_box_qp(A[frames], b[frames], lower=0.0, upper=1.0, tol=tol, start=start)
-
-
-def _solve_compiled(A, b, frames, start, tol) -> BoxQPResult:
-    """The frames ``frames`` by the compiled kernel; those it hands back by the reference
-    (from the same start). The kernel checks no input: a non-finite ``A`` shows as a
-    non-finite capacity and goes to the reference, which reports it."""
+def _solve_compiled(A, b, tol, anchors, rest, nearest) -> BoxQPResult:
+    """:func:`solve_warm` by the compiled kernel: the anchors, those it hands back by the
+    reference, then the other frames from their ``nearest`` anchor where it is OPTIMAL
+    (those handed back by the reference, cold). The kernel checks no input: a non-finite
+    ``A`` shows as a non-finite capacity, and the reference reports it."""
     assert _qp_kernels is not None
-    warm = start is not None
-    lam, a, grad, code, iters, capacity, kkt = _qp_kernels.solve_frames(
-        A,
-        b,
-        frames,
-        start if warm else np.zeros((frames.size, b.shape[1])),
-        warm,
-        tol,
-        _FEAS_TOL,
-        _MAX_ITER,
-    )
-    back = (code != _qp_kernels.CONVERGED) | ~np.isfinite(capacity)
-    span = _SATURATION_RTOL  # times (upper - lower) = 1
-    done = BoxQPResult(
+    n, k, m = A.shape
+    lam, a, grad = np.empty((n, k)), np.empty((n, m)), np.empty((n, k))
+    code = np.full(n, _qp_kernels.HANDED_BACK, dtype=np.int8)
+    iters, capacity, kkt = np.zeros(n, dtype=np.int64), np.empty(n), np.empty(n)
+    status = np.full(n, Status.OPTIMAL, dtype=STATUS_DTYPE)
+    out = (lam, a, grad, code, iters, capacity, kkt)
+    start_row = np.full(n, -1, dtype=np.int64)
+    fields = dict(
         a=a,
         multipliers=lam,
-        status=np.full(frames.size, Status.OPTIMAL, dtype=STATUS_DTYPE),
-        residual=np.negative(grad),
+        status=status,
+        residual=grad,  # b - A a until the end
         kkt_residual=kkt,
         iterations=iters,
-        missing_moment=np.zeros_like(grad),
-        saturated_lower=a <= span,
-        saturated_upper=a >= 1.0 - span,
+        missing_moment=np.zeros((n, k)),
         capacity=capacity,
     )
-    if not back.any():
-        return done
-    ref = _solve_numpy(A, b, frames[back], start[back] if warm else None, tol)
-    keep = np.flatnonzero(~back)
-    return _merged(frames.size, [(keep, _rows(done, keep)), (np.flatnonzero(back), ref)])
+    warm_tol = tol * _WARM_TOL_FACTOR
+
+    def by_reference(frames: np.ndarray) -> None:
+        ref = solve_box_qp(A[frames], b[frames], lower=0.0, upper=1.0, tol=tol)
+        for name, value in fields.items():
+            value[frames] = getattr(ref, name) if name != "residual" else -ref.residual
+        code[frames] = np.where(ref.status == Status.OPTIMAL, _qp_kernels.CONVERGED, -1)
+
+    kernel_args = (tol, warm_tol, _FEAS_TOL, _MAX_ITER, *out)
+    _qp_kernels.solve_frames(A, b, anchors, start_row, *kernel_args)
+    back = anchors[(code[anchors] != _qp_kernels.CONVERGED) | ~np.isfinite(capacity[anchors])]
+    if back.size:
+        by_reference(back)
+    usable = code[nearest] == _qp_kernels.CONVERGED
+    start_row[rest[usable]] = nearest[usable]
+    _qp_kernels.solve_frames(A, b, rest, start_row, *kernel_args)
+    back = rest[(code[rest] != _qp_kernels.CONVERGED) | ~np.isfinite(capacity[rest])]
+    if back.size:
+        by_reference(back)
+    np.negative(grad, out=grad)
+    span = _SATURATION_RTOL  # times (upper - lower) = 1
+    return BoxQPResult(**fields, saturated_lower=a <= span, saturated_upper=a >= 1.0 - span)
 
 
 def _rows(result: BoxQPResult, keep: np.ndarray) -> BoxQPResult:

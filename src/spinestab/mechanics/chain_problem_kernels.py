@@ -1,7 +1,10 @@
-"""Compiled (numba) per-frame geometry, muscle state and equations of the chain's static
-optimisation, the twin of the numpy reference in :mod:`spinestab.mechanics.chain_kinematics`
-(:func:`~spinestab.mechanics.chain_kinematics.chain_geometry`) and
-:mod:`spinestab.mechanics.muscle` (:func:`~spinestab.mechanics.muscle.muscle_state`).
+"""Compiled (numba) per-frame geometry, muscle state, inverse dynamics and equations of the
+chain's static optimisation, the twin of the numpy reference in
+:mod:`spinestab.mechanics.chain_kinematics`
+(:func:`~spinestab.mechanics.chain_kinematics.chain_geometry`),
+:mod:`spinestab.mechanics.muscle` (:func:`~spinestab.mechanics.muscle.muscle_state`) and
+:mod:`spinestab.mechanics.chain_dynamics`
+(:func:`~spinestab.mechanics.chain_dynamics.level_dynamics`, :func:`level_dynamics_frames`).
 
 Per frame, from the pose (numpy, :func:`~spinestab.mechanics.chain_kinematics.chain_pose`)
 and the model's path layout: the path points ``x = c_{b-1} + R_b (x° - c°_{b-1})``; every
@@ -17,7 +20,7 @@ from the segments' sums ``sum F x_hi x w`` and ``sum F w`` per level (Feathersto
 *Rigid Body Dynamics Algorithms*, §2: a force's moment about another point).
 
 The formulas are those of the reference, evaluated in another order: results agree to
-rounding (``tests/test_chain_geometry_kernels.py``).
+rounding (``tests/test_chain_problem_kernels.py``).
 """
 
 from __future__ import annotations
@@ -226,7 +229,132 @@ def level_sums(R, centre, local, bounds, seg_lo, seg_hi, level_ptr, level_seg, l
     return moment, pull
 
 
-KERNELS = (_segments, _scaled_rows, frames_equations, level_sums)
+@njit(error_model="numpy")
+def _solve3(M, r, out):
+    """``out = M^-1 r`` for one 3 x 3 ``M`` by Gaussian elimination with partial pivoting."""
+    a = np.empty((3, 4))
+    for p in range(3):
+        for q in range(3):
+            a[p, q] = M[p, q]
+        a[p, 3] = r[p]
+    for c in range(3):
+        piv = c
+        for p in range(c + 1, 3):
+            if abs(a[p, c]) > abs(a[piv, c]):
+                piv = p
+        if piv != c:
+            for q in range(4):
+                a[c, q], a[piv, q] = a[piv, q], a[c, q]
+        for p in range(c + 1, 3):
+            f = a[p, c] / a[c, c]
+            for q in range(c, 4):
+                a[p, q] -= f * a[c, q]
+    for p in range(2, -1, -1):
+        s = a[p, 3]
+        for q in range(p + 1, 3):
+            s -= a[p, q] * out[q]
+        out[p] = s / a[p, p]
+
+
+@njit(error_model="numpy")
+def level_dynamics_frames(R, centre, E, omega, alpha, com, com_acc, Q, ext_S, mass, inertia, g_S):
+    """The moments and forces of :func:`spinestab.mechanics.chain_dynamics.level_dynamics`
+    from the pose (``R`` (n, 6, 3, 3), ``centre`` (n, 5, 3), ``E`` (n, 5, 3, 3)), the motion
+    state (n, 5, 3) of :func:`spinestab.mechanics.chain_kinematics.chain_motion_state`, the
+    passive generalised force ``Q`` (n, 15), the external moment ``ext_S`` (n, 3), the
+    bodies' masses (5,) and inertias about their centres of mass at the reference pose
+    (5, 3, 3), and gravity ``g_S`` (3,).
+
+    For every level j, over the bodies b above it, in S: inertial
+    ``sum (x_b x m_b x_b'' + I_b alpha_b + omega_b x I_b omega_b) - c_j x sum m_b x_b''``
+    with ``I_b = R_b I°_b R_b^T``, gravity ``sum x_b x m_b g - c_j x sum m_b g``; in the disc
+    frame (``R_{j+1}^T``); the passive moment ``E_j^-T Q_j``; the external moment.
+
+    Returns inertial, gravity, passive, external, required muscle moment (n, 5, 3, disc
+    frames) and ``sum m x''``, ``sum m g`` of the bodies above each level (n, 5, 3, S).
+    """
+    n = R.shape[0]
+    out = np.empty((7, n, N_LEVELS, 3))
+    IS = np.empty((3, 3))
+    Iw = np.empty(3)
+    Et = np.empty((3, 3))
+    tmp = np.empty(3)
+    sol = np.empty(3)
+    for f in range(n):
+        # Suffix sums over the bodies above each level, from the top body down.
+        fi0 = fi1 = fi2 = li0 = li1 = li2 = 0.0  # sum x x m x'' + spin; sum m x''
+        fg0 = fg1 = fg2 = 0.0  # sum x x m g (the sum of m g is the weights' running total)
+        wt = 0.0
+        for b in range(N_LEVELS - 1, -1, -1):
+            Rb = R[f, b + 1]
+            for p in range(3):  # I_S = R I R^T
+                for q in range(3):
+                    s = 0.0
+                    for c in range(3):
+                        for d in range(3):
+                            s += Rb[p, c] * inertia[b, c, d] * Rb[q, d]
+                    IS[p, q] = s
+            w0, w1, w2 = omega[f, b, 0], omega[f, b, 1], omega[f, b, 2]
+            for p in range(3):
+                Iw[p] = IS[p, 0] * w0 + IS[p, 1] * w1 + IS[p, 2] * w2
+            sp0 = IS[0, 0] * alpha[f, b, 0] + IS[0, 1] * alpha[f, b, 1] + IS[0, 2] * alpha[f, b, 2]
+            sp1 = IS[1, 0] * alpha[f, b, 0] + IS[1, 1] * alpha[f, b, 1] + IS[1, 2] * alpha[f, b, 2]
+            sp2 = IS[2, 0] * alpha[f, b, 0] + IS[2, 1] * alpha[f, b, 1] + IS[2, 2] * alpha[f, b, 2]
+            sp0 += w1 * Iw[2] - w2 * Iw[1]
+            sp1 += w2 * Iw[0] - w0 * Iw[2]
+            sp2 += w0 * Iw[1] - w1 * Iw[0]
+            m = mass[b]
+            l0, l1, l2 = m * com_acc[f, b, 0], m * com_acc[f, b, 1], m * com_acc[f, b, 2]
+            g0, g1, g2 = m * g_S[0], m * g_S[1], m * g_S[2]
+            x0, x1, x2 = com[f, b, 0], com[f, b, 1], com[f, b, 2]
+            fi0 += (x1 * l2 - x2 * l1) + sp0
+            fi1 += (x2 * l0 - x0 * l2) + sp1
+            fi2 += (x0 * l1 - x1 * l0) + sp2
+            li0 += l0
+            li1 += l1
+            li2 += l2
+            fg0 += x1 * g2 - x2 * g1
+            fg1 += x2 * g0 - x0 * g2
+            fg2 += x0 * g1 - x1 * g0
+            wt += m
+            j = b  # level j: the bodies j + 1 ... 5, whose sums are complete here
+            c0, c1, c2 = centre[f, j, 0], centre[f, j, 1], centre[f, j, 2]
+            W0, W1, W2 = wt * g_S[0], wt * g_S[1], wt * g_S[2]
+            in0 = fi0 - (c1 * li2 - c2 * li1)
+            in1 = fi1 - (c2 * li0 - c0 * li2)
+            in2 = fi2 - (c0 * li1 - c1 * li0)
+            gr0 = fg0 - (c1 * W2 - c2 * W1)
+            gr1 = fg1 - (c2 * W0 - c0 * W2)
+            gr2 = fg2 - (c0 * W1 - c1 * W0)
+            Ru = R[f, j + 1]
+            for p in range(3):
+                for q in range(3):
+                    Et[p, q] = E[f, j, q, p]
+                tmp[p] = Q[f, 3 * j + p]
+            _solve3(Et, tmp, sol)
+            e0, e1, e2 = ext_S[f, 0], ext_S[f, 1], ext_S[f, 2]
+            for a in range(3):
+                inertial = in0 * Ru[0, a] + in1 * Ru[1, a] + in2 * Ru[2, a]
+                gravity = gr0 * Ru[0, a] + gr1 * Ru[1, a] + gr2 * Ru[2, a]
+                external = e0 * Ru[0, a] + e1 * Ru[1, a] + e2 * Ru[2, a]
+                out[0, f, j, a] = inertial
+                out[1, f, j, a] = gravity
+                out[2, f, j, a] = sol[a]
+                out[3, f, j, a] = external
+                out[4, f, j, a] = inertial - gravity - sol[a] - external
+            out[5, f, j, 0], out[5, f, j, 1], out[5, f, j, 2] = li0, li1, li2
+            out[6, f, j, 0], out[6, f, j, 1], out[6, f, j, 2] = W0, W1, W2
+    return out
+
+
+KERNELS = (
+    _segments,
+    _scaled_rows,
+    frames_equations,
+    level_sums,
+    _solve3,
+    level_dynamics_frames,
+)
 
 
 def enable_disk_cache(kernels) -> str | None:
