@@ -160,11 +160,15 @@ def _frame(A, b, start, warm, tol, feas_tol, max_iter, lam, a, grad, Hw, Mw, Kw)
     t, s, t_new, a_new, free = Mw[k], Mw[k + 1], Mw[k + 2], Mw[k + 3], Mw[k + 4]
     d, r, sc, y = Kw[0], Kw[1], Kw[2], Kw[3]
     capacity = 0.0  # max_j sum_i |A_ji| (bounds 0 and 1)
+    finite = True
     for p in range(k):
         c = 0.0
         for i in range(m):
             c += abs(A[p, i])
+        finite &= c < math.inf  # False for NaN too
         capacity = max(capacity, c)
+    if not finite:  # a non-finite A: for the reference, which reports it
+        return HANDED_BACK, 0, math.nan
     stop, certify = tol * capacity, feas_tol * capacity
     if warm:
         for p in range(k):
