@@ -7,9 +7,13 @@ the rhythm (3). Per frame: building the equations (geometry, muscle state, inver
 :func:`chain_problems`), the QP (:func:`solve_warm`), and the whole
 :func:`chain_static_optimization` call; measured in the same process, the single-joint QP
 of the bundled 48-line model on the same movement (the reference) and, from the git
-revision ``REV`` (default :data:`BASELINE`, the layout before the segment layout and the
-warm starts), the same three figures of that revision's code. Best of ``REPEATS`` in CPU
-time (``time.process_time``). The target for the whole independent call is 50 µs per frame.
+revision ``REV`` (default :data:`BASELINE`, the numpy implementation before the compiled
+kernels), the same three figures of that revision's code and the largest differences of
+the results (activations, net and muscle moments, joint loads). Today's code runs with
+its default engine (compiled when numba is installed; ``--engine numpy`` for the numpy
+reference). Best of ``REPEATS`` in CPU time (``time.process_time``; the compiled kernels
+are loaded from numba's disk cache, or compiled, before timing). The target for the whole
+independent call is 50 µs per frame.
 
 BLAS threads are pinned to one (environment variables set before numpy is imported).
 """
@@ -41,13 +45,15 @@ from spinestab.optimize.qp import solve_box_qp  # noqa: E402
 from spinestab.status import Status  # noqa: E402
 
 N_FRAMES = 1001
-REPEATS = 3
+REPEATS = 5
 TARGET_US = 50.0
-#: The revision of the dense (frames x fascicles x levels) layout and cold-started QP.
-BASELINE = "cb15756"
+#: The revision of the numpy implementation (segment layout, warm starts), before the
+#: compiled kernels.
+BASELINE = "7d1b1d3"
 #: Modules of the chain's static optimisation, in import order (each imports the former).
 _MODULES = (
     "mechanics/chain_kinematics",
+    "mechanics/chain_dynamics",
     "mechanics/chain_problem",
     "optimize/qp",
     "optimize/chain_static",
@@ -57,10 +63,30 @@ _MODULES = (
 def best_of(fn):
     best, out = np.inf, None
     for _ in range(REPEATS):
+        out = None  # the previous result's memory is free for the next call
         t = time.process_time()
         out = fn()
         best = min(best, time.process_time() - t)
     return 1e6 * best / N_FRAMES, out
+
+
+def largest_differences(res, old) -> str:
+    """Largest differences of ``res`` from ``old``: activations, net moments (the required
+    muscle moment), muscle moments, joint loads (compression, both shears)."""
+
+    def diff(a, b):
+        return float(np.abs(np.asarray(a) - np.asarray(b)).max())
+
+    loads = max(
+        diff(getattr(res.loads, name), getattr(old.loads, name))
+        for name in ("compression", "shear_anterior", "shear_right")
+    )
+    return (
+        f"activations {diff(res.activation, old.activation):.1e}, net moments "
+        f"{diff(res.problems.dynamics.required_muscle, old.problems.dynamics.required_muscle):.1e}"
+        f" N·m, muscle moments {diff(res.muscle_moment, old.muscle_moment):.1e} N·m, joint "
+        f"loads {loads:.1e} N (peak compression {np.abs(old.loads.compression).max():.0f} N)"
+    )
 
 
 def baseline_modules(rev: str):
@@ -97,7 +123,9 @@ def baseline_modules(rev: str):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", default=BASELINE, help="git revision to compare with")
+    parser.add_argument("--engine", default=None, choices=("numba", "numpy"), help="today's engine")
     args = parser.parse_args()
+    engine = args.engine
     motion = point_to_point(
         np.zeros(3), from_clinical_deg([60.0, 0.0, 0.0]), duration=1.0, rate_hz=N_FRAMES - 1
     )
@@ -108,14 +136,20 @@ def main() -> None:
     chain = load_christophy_chain().model
     C = mode_matrix(chain, "rhythm")
     q, qd, qdd = (x @ C.T for x in (motion.q, motion.qd, motion.qdd))
+    t = time.perf_counter()
+    for mode in ("independent", "rhythm"):  # load (or compile) the kernels before timing
+        chain_static_optimization(chain, q[:20], qd[:20], qdd[:20], mode=mode, engine=engine)
+    print(f"kernels loaded or compiled in {time.perf_counter() - t:.1f} s (wall clock)")
     old = baseline_modules(args.baseline)
     if old is None:
         print(f"  (revision {args.baseline!r} not available from git: no baseline figures)")
     for mode in ("independent", "rhythm"):
-        build_us, p = best_of(lambda mode=mode: chain_problems(chain, q, qd, qdd, mode=mode))
-        qp_us, sol = best_of(lambda p=p: solve_warm(p.A_eq, p.b_eq, tol=1e-9))
+        build_us, p = best_of(
+            lambda mode=mode: chain_problems(chain, q, qd, qdd, mode=mode, engine=engine)
+        )
+        qp_us, sol = best_of(lambda p=p: solve_warm(p.A_eq, p.b_eq, tol=1e-9, engine=engine))
         call_us, res = best_of(
-            lambda mode=mode: chain_static_optimization(chain, q, qd, qdd, mode=mode)
+            lambda mode=mode: chain_static_optimization(chain, q, qd, qdd, mode=mode, engine=engine)
         )
         counts = {
             Status(s).name: int(c) for s, c in zip(*np.unique(res.status, return_counts=True))
@@ -134,21 +168,19 @@ def main() -> None:
                 )
             )
             oq_us, osol = best_of(
-                lambda op=op: old["optimize/qp"].solve_box_qp(op.A_eq, op.b_eq, tol=1e-9)
+                lambda op=op: old["optimize/chain_static"].solve_warm(op.A_eq, op.b_eq, tol=1e-9)
             )
             oc_us, ores = best_of(
                 lambda mode=mode: old["optimize/chain_static"].chain_static_optimization(
                     chain, q, qd, qdd, mode=mode
                 )
             )
-            scale = np.abs(ores.activation).max()
-            diff = np.abs(res.activation - ores.activation).max() / scale
             same = "equal" if np.array_equal(res.status, ores.status) else "DIFFER"
             print(
                 f"  {args.baseline}: equations {ob_us:6.1f}, QP {oq_us:6.1f}, whole call "
                 f"{oc_us:6.1f} µs/frame ({oc_us / call_us:.1f} x today); iterations median "
-                f"{np.median(osol.iterations):.0f}; activations differ by {diff:.1e} "
-                f"(relative), statuses {same}"
+                f"{np.median(osol.iterations):.0f}; statuses {same}\n  largest differences: "
+                + largest_differences(res, ores)
             )
         if mode == "independent":
             verdict = "meets" if call_us <= TARGET_US else "misses"

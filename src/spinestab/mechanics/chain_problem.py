@@ -149,12 +149,10 @@ def chain_problems(
         A_eq, b_eq = A_level[:, :3], b_level[:, :3]
     else:
         # Generalised equations E_j^T (per level), then C^T.
-        E = geom.pose.E
-        A_gen = np.einsum("njab,njam->njbm", E, A_level.reshape(n, N_LEVELS, 3, -1)).reshape(
-            n, N_CHAIN_DOF, -1
-        )
-        b_gen = np.einsum("njab,nja->njb", E, b_level.reshape(n, N_LEVELS, 3)).reshape(n, -1)
-        A_eq = np.einsum("kd,nkm->ndm", C, A_gen)
+        Et = np.swapaxes(geom.pose.E, -1, -2)
+        A_gen = np.matmul(Et, A_level.reshape(n, N_LEVELS, 3, -1)).reshape(n, N_CHAIN_DOF, -1)
+        b_gen = np.matmul(Et, b_level.reshape(n, N_LEVELS, 3, 1)).reshape(n, -1)
+        A_eq = np.matmul(C.T, A_gen)
         b_eq = b_gen @ C
     return ChainProblems(
         mode=mode,
