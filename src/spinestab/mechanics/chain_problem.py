@@ -13,6 +13,13 @@ Equations per kinematic mode (:func:`spinestab.mechanics.chain.mode_matrix`):
   15 generalised ones (``E_j^T`` of each level's moment equations): the rhythm balances
   the virtual work of the whole lumbar spine, not each level. The per-level moment the
   muscles leave is reported as the residual that the rhythm leaves to passive tissue.
+
+Evaluation: with numba installed, geometry, muscle state, inverse dynamics and ``A_level``
+are evaluated frame by frame by :mod:`spinestab.mechanics.chain_problem_kernels` (the
+pose, motion state and passive generalised forces by the numpy reference), without the
+(frames, fascicles, 15) moment arms and pulls, which ``geometry`` evaluates by
+:func:`~spinestab.mechanics.chain_kinematics.chain_geometry`'s code when first read;
+``engine="numpy"`` evaluates everything by the numpy reference. Both agree to rounding.
 """
 
 from __future__ import annotations

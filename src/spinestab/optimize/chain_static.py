@@ -1,11 +1,14 @@
 """Static optimisation of the lumbar chain: min sum a^2 with every level's moment equations.
 
 The equations of the kinematic mode (:mod:`spinestab.mechanics.chain_problem`) are solved
-for all frames at once by the frame-vectorised box QP of :mod:`spinestab.optimize.qp`
-(15 equations per frame with independent levels), the frames between anchor frames warm
-started from their nearest anchor (:func:`solve_warm`). Infeasible frames get the bounded
-least-squares activations; their missing moment is reported per level and axis, with the
-fascicles at their upper bound.
+by the box QP of :mod:`spinestab.optimize.qp` (15 equations per frame with independent
+levels), the frames between anchor frames warm started from their nearest anchor
+(:func:`solve_warm`): with numba installed, frame by frame by its compiled twin
+(:mod:`spinestab.optimize.chain_qp_kernels`), else vectorised over frames by the
+reference itself (``engine=``). Infeasible frames get the bounded least-squares
+activations; their missing moment is reported per level and axis, with the fascicles at
+their upper bound. The muscle moments and pulls of the solution are summed per level by
+:func:`spinestab.mechanics.chain_problem.level_tension_sums`.
 """
 
 from __future__ import annotations
