@@ -39,10 +39,9 @@ from spinestab.mechanics.chain_dynamics import (
 )
 from spinestab.mechanics.chain_kinematics import (
     ChainGeometry,
+    ChainPose,
     as_chain_frames,
     chain_geometry,
-    chain_motion_state,
-    chain_pose,
     lazy_chain_geometry,
     path_tables,
 )
@@ -117,8 +116,8 @@ def chain_problems(
     C = mode_matrix(model, mode)
     n = q.shape[0]
     if engine != "numpy" and _kernels is not None:
-        pose = chain_pose(model, q)
-        dyn = _level_dynamics_compiled(model, pose, q, qd, qdd, external_moment_S)
+        dyn = _level_dynamics_compiled(model, q, qd, qdd, external_moment_S)
+        pose = dyn.pose
         length, velocity, terms, A_level, passive = _kernels.frames_equations(
             pose.R,
             pose.centre_S,
@@ -155,12 +154,12 @@ def chain_problems(
     elif mode == "l5s1":
         A_eq, b_eq = A_level[:, :3], b_level[:, :3]
     else:
-        # Generalised equations E_j^T (per level), then C^T.
-        Et = np.swapaxes(geom.pose.E, -1, -2)
-        A_gen = np.matmul(Et, A_level.reshape(n, N_LEVELS, 3, -1)).reshape(n, N_CHAIN_DOF, -1)
-        b_gen = np.matmul(Et, b_level.reshape(n, N_LEVELS, 3, 1)).reshape(n, -1)
-        A_eq = np.matmul(C.T, A_gen)
-        b_eq = b_gen @ C
+        # Generalised equations E_j^T (per level), then C^T, as one (3, 15) map per frame:
+        # W[d, (j, a)] = sum_b C[(j, b), d] E_j[a, b].
+        W = np.einsum("njab,jbd->ndja", geom.pose.E, C.reshape(N_LEVELS, 3, -1))
+        W = W.reshape(n, -1, N_CHAIN_DOF)
+        A_eq = np.matmul(W, A_level)
+        b_eq = np.matmul(W, b_level[:, :, None])[:, :, 0]
     return ChainProblems(
         mode=mode,
         geometry=geom,
@@ -175,22 +174,28 @@ def chain_problems(
     )
 
 
-def _level_dynamics_compiled(model: ChainModel, pose, q, qd, qdd, external_moment_S):
-    """:func:`~spinestab.mechanics.chain_dynamics.level_dynamics` at ``pose`` by the compiled
-    kernel (the motion state and the passive generalised force by the reference)."""
+def _level_dynamics_compiled(model: ChainModel, q, qd, qdd, external_moment_S):
+    """:func:`~spinestab.mechanics.chain_dynamics.level_dynamics` by the compiled kernels
+    (pose, motion state and the levels' moments; the passive generalised force by the
+    reference)."""
     assert _kernels is not None
     n = q.shape[0]
-    st = chain_motion_state(model, pose, q, qd, qdd)
+    c0 = np.ascontiguousarray(model.joint_centre_S)
+    R, centre, axes, E, motion = _kernels.pose_and_motion(
+        np.ascontiguousarray(q),
+        np.ascontiguousarray(qd),
+        np.ascontiguousarray(qdd),
+        c0,
+        np.ascontiguousarray(model.com_S - c0),
+    )
+    pose = ChainPose(R=R, centre_S=centre, axes_S=axes, E=E)
     ext = np.zeros((n, 3)) if external_moment_S is None else external_moment_S
     ext = np.ascontiguousarray(np.broadcast_to(np.asarray(ext, dtype=float), (n, 3)))
     out = _kernels.level_dynamics_frames(
-        pose.R,
-        pose.centre_S,
-        pose.E,
-        st.omega_S,
-        st.alpha_S,
-        st.com_S,
-        st.com_acc_S,
+        R,
+        centre,
+        E,
+        *motion,
         np.ascontiguousarray(passive_generalised_force(model, q)),
         ext,
         model.mass,

@@ -229,31 +229,154 @@ def level_sums(R, centre, local, bounds, seg_lo, seg_hi, level_ptr, level_seg, l
     return moment, pull
 
 
+@njit(error_model="numpy", inline="always")
+def _cross_into(a0, a1, a2, b0, b1, b2, out):
+    out[0] = a1 * b2 - a2 * b1
+    out[1] = a2 * b0 - a0 * b2
+    out[2] = a0 * b1 - a1 * b0
+
+
 @njit(error_model="numpy")
-def _solve3(M, r, out):
-    """``out = M^-1 r`` for one 3 x 3 ``M`` by Gaussian elimination with partial pivoting."""
-    a = np.empty((3, 4))
-    for p in range(3):
-        for q in range(3):
-            a[p, q] = M[p, q]
-        a[p, 3] = r[p]
-    for c in range(3):
-        piv = c
-        for p in range(c + 1, 3):
-            if abs(a[p, c]) > abs(a[piv, c]):
-                piv = p
-        if piv != c:
-            for q in range(4):
-                a[c, q], a[piv, q] = a[piv, q], a[c, q]
-        for p in range(c + 1, 3):
-            f = a[p, c] / a[c, c]
-            for q in range(c, 4):
-                a[p, q] -= f * a[c, q]
-    for p in range(2, -1, -1):
-        s = a[p, 3]
-        for q in range(p + 1, 3):
-            s -= a[p, q] * out[q]
-        out[p] = s / a[p, p]
+def pose_and_motion(q, qd, qdd, c0, com_rel):
+    """:func:`spinestab.mechanics.chain_kinematics.chain_pose` and
+    :func:`~spinestab.mechanics.chain_kinematics.chain_motion_state` (its formulas: the
+    closed-form Z-X-Y rotation, spatial axes, E and dE/dt of
+    :mod:`spinestab.mechanics.kinematics`; the outward recursion of Featherstone 2008,
+    ch. 3) for ``q``, ``qd``, ``qdd`` (n, 15), the reference level centres ``c0`` (5, 3)
+    and the bodies' centres of mass relative to their origins ``com_rel`` (5, 3).
+
+    Returns R (n, 6, 3, 3), centres (n, 5, 3), axes and E (n, 5, 3, 3), and omega, alpha,
+    centre of mass, its acceleration (n, 5, 3)."""
+    n = q.shape[0]
+    R = np.empty((n, N_LEVELS + 1, 3, 3))
+    centre = np.empty((n, N_LEVELS, 3))
+    axes = np.empty((n, N_LEVELS, 3, 3))
+    E = np.zeros((n, N_LEVELS, 3, 3))
+    motion = np.empty((4, n, N_LEVELS, 3))
+    Rl = np.empty((3, 3))
+    Ed = np.zeros((3, 3))
+    cr = np.empty(3)
+    cr2 = np.empty(3)
+    rel = np.empty(3)
+    acc = np.empty(3)
+    w = np.zeros(3)
+    al = np.zeros(3)
+    oa = np.zeros(3)
+    for f in range(n):
+        for a in range(3):
+            for b in range(3):
+                R[f, 0, a, b] = 1.0 if a == b else 0.0
+            w[a] = 0.0
+            al[a] = 0.0
+            oa[a] = 0.0
+        for j in range(N_LEVELS):
+            Rj = R[f, j]
+            if j == 0:
+                for a in range(3):
+                    centre[f, 0, a] = c0[0, a]
+            else:
+                d0, d1, d2 = (
+                    c0[j, 0] - c0[j - 1, 0],
+                    c0[j, 1] - c0[j - 1, 1],
+                    c0[j, 2] - c0[j - 1, 2],
+                )
+                for a in range(3):
+                    centre[f, j, a] = centre[f, j - 1, a] + (
+                        Rj[a, 0] * d0 + Rj[a, 1] * d1 + Rj[a, 2] * d2
+                    )
+            q0, q1, q2 = q[f, 3 * j], q[f, 3 * j + 1], q[f, 3 * j + 2]
+            co0, si0 = math.cos(q0), math.sin(q0)
+            co1, si1 = math.cos(q1), math.sin(q1)
+            co2, si2 = math.cos(q2), math.sin(q2)
+            s0s1, c0s1 = si0 * si1, co0 * si1
+            Rl[0, 0] = co0 * co2 - s0s1 * si2
+            Rl[0, 1] = -si0 * co1
+            Rl[0, 2] = co0 * si2 + s0s1 * co2
+            Rl[1, 0] = si0 * co2 + c0s1 * si2
+            Rl[1, 1] = co0 * co1
+            Rl[1, 2] = si0 * si2 - c0s1 * co2
+            Rl[2, 0] = -co1 * si2
+            Rl[2, 1] = si1
+            Rl[2, 2] = co1 * co2
+            # Spatial axes (rows): e_z, Rz e_x, Rz Rx e_y, in the frame of body j; then S.
+            for a in range(3):
+                axes[f, j, 0, a] = Rj[a, 2]
+                axes[f, j, 1, a] = Rj[a, 0] * co0 + Rj[a, 1] * si0
+                axes[f, j, 2, a] = Rj[a, 0] * (-si0 * co1) + Rj[a, 1] * (co0 * co1) + Rj[a, 2] * si1
+            for a in range(3):
+                for b in range(3):
+                    R[f, j + 1, a, b] = (
+                        Rj[a, 0] * Rl[0, b] + Rj[a, 1] * Rl[1, b] + Rj[a, 2] * Rl[2, b]
+                    )
+            Ej = E[f, j]
+            Ej[0, 0], Ej[1, 0], Ej[2, 0] = -si2 * co1, si1, co1 * co2
+            Ej[0, 1], Ej[2, 1] = co2, si2
+            Ej[1, 2] = 1.0
+            v0, v1, v2 = qd[f, 3 * j], qd[f, 3 * j + 1], qd[f, 3 * j + 2]
+            Ed[0, 0] = si2 * si1 * v1 - co2 * co1 * v2
+            Ed[1, 0] = co1 * v1
+            Ed[2, 0] = -si1 * co2 * v1 - co1 * si2 * v2
+            Ed[0, 1] = -si2 * v2
+            Ed[2, 1] = co2 * v2
+            # Outward recursion (chain_motion_state).
+            if j > 0:
+                r0 = centre[f, j, 0] - centre[f, j - 1, 0]
+                r1 = centre[f, j, 1] - centre[f, j - 1, 1]
+                r2 = centre[f, j, 2] - centre[f, j - 1, 2]
+                _cross_into(w[0], w[1], w[2], r0, r1, r2, cr)
+                _cross_into(w[0], w[1], w[2], cr[0], cr[1], cr[2], cr2)
+                _cross_into(al[0], al[1], al[2], r0, r1, r2, cr)
+                for a in range(3):
+                    oa[a] = oa[a] + cr[a] + cr2[a]
+            Ru = R[f, j + 1]
+            a0, a1, a2 = qdd[f, 3 * j], qdd[f, 3 * j + 1], qdd[f, 3 * j + 2]
+            for a in range(3):
+                rel[a] = Ej[a, 0] * v0 + Ej[a, 1] * v1 + Ej[a, 2] * v2
+                acc[a] = (Ed[a, 0] * v0 + Ed[a, 1] * v1 + Ed[a, 2] * v2) + (
+                    Ej[a, 0] * a0 + Ej[a, 1] * a1 + Ej[a, 2] * a2
+                )
+            e0 = Ru[0, 0] * rel[0] + Ru[0, 1] * rel[1] + Ru[0, 2] * rel[2]
+            e1 = Ru[1, 0] * rel[0] + Ru[1, 1] * rel[1] + Ru[1, 2] * rel[2]
+            e2 = Ru[2, 0] * rel[0] + Ru[2, 1] * rel[1] + Ru[2, 2] * rel[2]
+            w[0], w[1], w[2] = w[0] + e0, w[1] + e1, w[2] + e2
+            _cross_into(w[0], w[1], w[2], e0, e1, e2, cr)
+            for a in range(3):
+                al[a] = al[a] + cr[a] + (Ru[a, 0] * acc[0] + Ru[a, 1] * acc[1] + Ru[a, 2] * acc[2])
+            m0, m1, m2 = com_rel[j, 0], com_rel[j, 1], com_rel[j, 2]
+            rc0 = Ru[0, 0] * m0 + Ru[0, 1] * m1 + Ru[0, 2] * m2
+            rc1 = Ru[1, 0] * m0 + Ru[1, 1] * m1 + Ru[1, 2] * m2
+            rc2 = Ru[2, 0] * m0 + Ru[2, 1] * m1 + Ru[2, 2] * m2
+            _cross_into(w[0], w[1], w[2], rc0, rc1, rc2, cr)
+            _cross_into(w[0], w[1], w[2], cr[0], cr[1], cr[2], cr2)
+            _cross_into(al[0], al[1], al[2], rc0, rc1, rc2, cr)
+            motion[2, f, j, 0] = centre[f, j, 0] + rc0
+            motion[2, f, j, 1] = centre[f, j, 1] + rc1
+            motion[2, f, j, 2] = centre[f, j, 2] + rc2
+            for a in range(3):
+                motion[0, f, j, a] = w[a]
+                motion[1, f, j, a] = al[a]
+                motion[3, f, j, a] = oa[a] + cr[a] + cr2[a]
+    return R, centre, axes, E, motion
+
+
+@njit(error_model="numpy")
+def _transposed_solve(M, r, out):
+    """``out = M^-T r`` for one 3 x 3 ``M`` by the cofactors (``M`` is a level's ``E``, far
+    from singular: it is singular only at 90 degrees of lateral bending)."""
+    # x = C r / det with C the cofactor matrix of M ((M^-1)^T = C / det).
+    c00 = M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]
+    c01 = M[1, 2] * M[2, 0] - M[1, 0] * M[2, 2]
+    c02 = M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]
+    c10 = M[0, 2] * M[2, 1] - M[0, 1] * M[2, 2]
+    c11 = M[0, 0] * M[2, 2] - M[0, 2] * M[2, 0]
+    c12 = M[0, 1] * M[2, 0] - M[0, 0] * M[2, 1]
+    c20 = M[0, 1] * M[1, 2] - M[0, 2] * M[1, 1]
+    c21 = M[0, 2] * M[1, 0] - M[0, 0] * M[1, 2]
+    c22 = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    det = M[0, 0] * c00 + M[0, 1] * c01 + M[0, 2] * c02
+    out[0] = (c00 * r[0] + c01 * r[1] + c02 * r[2]) / det
+    out[1] = (c10 * r[0] + c11 * r[1] + c12 * r[2]) / det
+    out[2] = (c20 * r[0] + c21 * r[1] + c22 * r[2]) / det
 
 
 @njit(error_model="numpy")
@@ -277,7 +400,6 @@ def level_dynamics_frames(R, centre, E, omega, alpha, com, com_acc, Q, ext_S, ma
     out = np.empty((7, n, N_LEVELS, 3))
     IS = np.empty((3, 3))
     Iw = np.empty(3)
-    Et = np.empty((3, 3))
     tmp = np.empty(3)
     sol = np.empty(3)
     for f in range(n):
@@ -328,10 +450,8 @@ def level_dynamics_frames(R, centre, E, omega, alpha, com, com_acc, Q, ext_S, ma
             gr2 = fg2 - (c0 * W1 - c1 * W0)
             Ru = R[f, j + 1]
             for p in range(3):
-                for q in range(3):
-                    Et[p, q] = E[f, j, q, p]
                 tmp[p] = Q[f, 3 * j + p]
-            _solve3(Et, tmp, sol)
+            _transposed_solve(E[f, j], tmp, sol)
             e0, e1, e2 = ext_S[f, 0], ext_S[f, 1], ext_S[f, 2]
             for a in range(3):
                 inertial = in0 * Ru[0, a] + in1 * Ru[1, a] + in2 * Ru[2, a]
@@ -352,8 +472,10 @@ KERNELS = (
     _scaled_rows,
     frames_equations,
     level_sums,
-    _solve3,
+    _transposed_solve,
     level_dynamics_frames,
+    _cross_into,
+    pose_and_motion,
 )
 
 

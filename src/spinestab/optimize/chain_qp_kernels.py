@@ -275,32 +275,17 @@ def solve_frames(
     t = Mw[k]
     for e in range(frames.shape[0]):
         f = frames[e]
-        c = HANDED_BACK
-        it = 0
-        cap = 0.0
-        if start_row[f] >= 0:
+        c, it, cap = HANDED_BACK, 0, 0.0
+        for attempt in range(2):  # warm (where a start is given), then cold
+            warm = attempt == 0
+            if c == CONVERGED or (warm and start_row[f] < 0):
+                continue
             c, it, cap = _frame(
                 A[f],
                 b[f],
-                lam[start_row[f]],
-                True,
-                warm_tol,
-                feas_tol,
-                max_iter,
-                lam[f],
-                a[f],
-                grad[f],
-                Hw,
-                Mw,
-                Kw,
-            )
-        if c != CONVERGED:
-            c, it, cap = _frame(
-                A[f],
-                b[f],
-                lam[f],
-                False,
-                tol,
+                lam[start_row[f]] if warm else lam[f],
+                warm,
+                warm_tol if warm else tol,
                 feas_tol,
                 max_iter,
                 lam[f],
