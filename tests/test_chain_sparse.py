@@ -407,6 +407,12 @@ def test_a_non_finite_matrix_is_reported_as_by_the_reference():
         solve_warm(A, b, tol=1e-9, engine="numba")
     with pytest.raises(ValueError, match="A must be finite"):
         solve_box_qp(A, b)
+    # Tolerances and right-hand sides are checked as by the reference.
+    with pytest.raises(ValueError, match="tol"):
+        solve_warm(np.nan_to_num(A), b, tol=1e-6, engine="numba")
+    b[3, 1] = np.inf
+    with pytest.raises(ValueError, match="b must be finite"):
+        solve_warm(np.nan_to_num(A), b, tol=1e-9, engine="numba")
 
 
 def test_unknown_engines_are_refused(chain):

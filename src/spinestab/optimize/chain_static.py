@@ -158,7 +158,8 @@ def solve_warm(
     if engine != "numpy" and _qp_kernels is not None:
         A = np.ascontiguousarray(A, dtype=float)
         b = np.ascontiguousarray(b, dtype=float)
-        if A.ndim == 3 and A.shape[:2] == (n, k) and np.all(np.isfinite(b)):
+        valid = 0.0 < tol <= _FEAS_TOL and np.all(np.isfinite(b))  # else the reference says why
+        if valid and A.ndim == 3 and A.shape[:2] == (n, k):
             return _solve_compiled(A, b, tol, anchors, rest, anchors[near])
     first = solve_box_qp(A[anchors], b[anchors], lower=0.0, upper=1.0, tol=tol)
     usable = first.status[near] == Status.OPTIMAL
