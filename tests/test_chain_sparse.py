@@ -335,6 +335,11 @@ def test_level_sums_match_the_dense_products(chain, paper_task):
 def test_static_optimisation_matches_the_reference(chain, paper_task, mode):
     fast = chain_static_optimization(chain, *paper_task, mode=mode, engine="numba")
     slow = chain_static_optimization(chain, *paper_task, mode=mode, engine="numpy")
+    # The compiled path evaluates no dense (frames, fascicles, 15) geometry; its arrays are
+    # evaluated when first read.
+    assert "_dense" not in vars(fast.problems.geometry)
+    close(fast.problems.geometry.level_pull, slow.problems.geometry.level_pull)
+    assert "_dense" in vars(fast.problems.geometry)
     np.testing.assert_array_equal(fast.status, slow.status)
     np.testing.assert_array_equal(fast.solution.iterations, slow.solution.iterations)
     for name in ("activation", "force", "muscle_moment"):
