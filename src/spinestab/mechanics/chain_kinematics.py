@@ -20,7 +20,8 @@ finite differences of the lengths.
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -61,21 +62,22 @@ def chain_pose(model: ChainModel, q) -> ChainPose:
     """Forward kinematics of the chain (module docstring)."""
     q = as_chain_frames(q)
     n = q.shape[0]
+    # The per-level maps of all levels at once (elementwise in the frames): (n, 5, 3, 3).
+    q_levels = q.reshape(n * N_LEVELS, 3)
+    rel = kinematics.rotation(q_levels).reshape(n, N_LEVELS, 3, 3)
+    local_axes = kinematics.spatial_axes(q_levels).reshape(n, N_LEVELS, 3, 3)
+    E = kinematics.angular_velocity_map(q_levels).reshape(n, N_LEVELS, 3, 3)
     R = np.empty((n, N_LEVELS + 1, 3, 3))
     R[:, 0] = np.eye(3)
     centre = np.empty((n, N_LEVELS, 3))
-    axes = np.empty((n, N_LEVELS, 3, 3))
-    E = np.empty((n, N_LEVELS, 3, 3))
     c0 = model.joint_centre_S
     for j in range(N_LEVELS):
-        qj = q[:, 3 * j : 3 * j + 3]
         if j == 0:
             centre[:, 0] = c0[0]
         else:
             centre[:, j] = centre[:, j - 1] + R[:, j] @ (c0[j] - c0[j - 1])
-        axes[:, j] = np.einsum("nab,nkb->nka", R[:, j], kinematics.spatial_axes(qj))
-        R[:, j + 1] = R[:, j] @ kinematics.rotation(qj)
-        E[:, j] = kinematics.angular_velocity_map(qj)
+        R[:, j + 1] = R[:, j] @ rel[:, j]
+    axes = np.einsum("njab,njkb->njka", R[:, :N_LEVELS], local_axes)
     return ChainPose(R=R, centre_S=centre, axes_S=axes, E=E)
 
 
@@ -107,13 +109,42 @@ class ChainGeometry:
         frame); zero for levels the fascicle does not cross. [m]
     level_pull : (n, m, 5, 3)  force per unit tension on the bodies above each level, in
         that level's disc frame (sum over the segments that cross it). [-]
+    model : ChainModel  the model whose paths these are.
+
+    The three (n, m, 15) arrays of :func:`chain_geometry` are evaluated with the lengths; a
+    geometry of :func:`lazy_chain_geometry` evaluates them (by the same code) when one of
+    them is first read.
     """
 
     pose: ChainPose
     length: np.ndarray
-    moment_arm: np.ndarray
-    level_moment_arm: np.ndarray
-    level_pull: np.ndarray
+    model: ChainModel = field(repr=False)
+    _given: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+
+    @cached_property
+    def _dense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._given is not None:
+            return self._given
+        return _path_geometry(self.model, self.pose)[1:]
+
+    @property
+    def moment_arm(self) -> np.ndarray:
+        return self._dense[0]
+
+    @property
+    def level_moment_arm(self) -> np.ndarray:
+        return self._dense[1]
+
+    @property
+    def level_pull(self) -> np.ndarray:
+        return self._dense[2]
+
+
+def lazy_chain_geometry(model: ChainModel, pose: ChainPose, length: np.ndarray) -> ChainGeometry:
+    """The :class:`ChainGeometry` of ``pose`` with the path lengths ``length`` (n, m) already
+    known (e.g. from a compiled evaluation); its moment arms and pulls are evaluated by
+    :func:`chain_geometry`'s code when first read."""
+    return ChainGeometry(pose=pose, length=length, model=model)
 
 
 def _segments(model: ChainModel):
@@ -142,6 +173,7 @@ class _PathLayout:
     seg_hi: np.ndarray
     first: np.ndarray
     crossing: tuple[np.ndarray, ...]
+    tables: tuple[np.ndarray, ...] = ()
 
 
 _LAYOUTS: dict[int, tuple[weakref.ref, _PathLayout]] = {}
@@ -155,6 +187,7 @@ def _path_layout(model: ChainModel) -> _PathLayout:
     if hit is not None and hit[0]() is model:
         return hit[1]
     layout = _build_layout(model)
+    layout = replace(layout, tables=_tables(model, layout))
 
     def forget(_ref: weakref.ref, key: int = key) -> None:
         _LAYOUTS.pop(key, None)
@@ -195,6 +228,41 @@ def _build_layout(model: ChainModel) -> _PathLayout:
     )
 
 
+def path_tables(model: ChainModel) -> tuple[np.ndarray, ...]:
+    """The model's path layout as plain arrays, for the compiled twin of
+    :func:`chain_geometry` (:mod:`spinestab.mechanics.chain_problem_kernels`): point
+    coordinates ``local`` (3, P) sorted by body, body b's points ``bounds[b]:bounds[b + 1]``
+    (7,), segment end points ``seg_lo``, ``seg_hi`` (S,), fascicle i's segments
+    ``first[i]:first[i + 1]`` (m + 1,), and the segments that cross level j,
+    ``level_seg[level_ptr[j]:level_ptr[j + 1]]``, with their fascicles ``level_owner``
+    (computed once per model, with its layout)."""
+    return _path_layout(model).tables
+
+
+def _tables(model: ChainModel, lay: _PathLayout) -> tuple[np.ndarray, ...]:
+    """:func:`path_tables` from the layout ``lay`` of ``model``."""
+    bounds = [sl.start for sl in lay.body_slices] + [lay.body_slices[-1].stop]
+    n_seg = lay.seg_lo.size
+    seg = [
+        np.sort(np.concatenate([c[j][c[j] < n_seg] for c in lay.crossing])) for j in range(N_LEVELS)
+    ]
+    level_seg = np.concatenate(seg)
+    as_int = np.int64
+    tables = (
+        lay.local,
+        np.asarray(bounds, dtype=as_int),
+        lay.seg_lo.astype(as_int),
+        lay.seg_hi.astype(as_int),
+        np.append(lay.first, n_seg).astype(as_int),
+        np.cumsum([0] + [s.size for s in seg]).astype(as_int),
+        level_seg.astype(as_int),
+        model.path_segments[2][level_seg].astype(as_int),
+    )
+    for t in tables:
+        t.flags.writeable = False
+    return tables
+
+
 def _by_rank(seg: np.ndarray, owner: np.ndarray) -> list[np.ndarray]:
     """``seg`` split by the rank of each segment among its fascicle's (sorted) segments."""
     rank = np.zeros(seg.size, dtype=np.int64)
@@ -220,6 +288,13 @@ def chain_geometry(model: ChainModel, q) -> ChainGeometry:
     components are ``v R_{j+1}`` and ``dL/dq_jk = a_jk . moment`` (module docstring).
     """
     pose = chain_pose(model, q)
+    length, *dense = _path_geometry(model, pose)
+    return ChainGeometry(pose=pose, length=length, model=model, _given=tuple(dense))
+
+
+def _path_geometry(model: ChainModel, pose: ChainPose):
+    """Length (n, m), dL/dq (n, m, 15), level moment arm and level pull (n, m, 5, 3) at
+    ``pose`` (:func:`chain_geometry`)."""
     n = pose.R.shape[0]
     m = model.n_muscles
     lay = _path_layout(model)
@@ -258,12 +333,11 @@ def chain_geometry(model: ChainModel, q) -> ChainGeometry:
         block = np.matmul(coords, _level_maps(pose, sl))  # (nc, 5, m, 9)
         for q_, view in enumerate(views):
             view[sl] = block[..., 3 * q_ : 3 * q_ + 3]
-    return ChainGeometry(
-        pose=pose,
-        length=length,
-        moment_arm=out[2],
-        level_moment_arm=out[0].reshape(n, m, N_LEVELS, 3),
-        level_pull=out[1].reshape(n, m, N_LEVELS, 3),
+    return (
+        length,
+        out[2],
+        out[0].reshape(n, m, N_LEVELS, 3),
+        out[1].reshape(n, m, N_LEVELS, 3),
     )
 
 
@@ -322,29 +396,38 @@ def chain_motion_state(model: ChainModel, pose: ChainPose, q, qd, qdd) -> ChainM
     w_prev = np.zeros((n, 3))
     a_prev = np.zeros((n, 3))
     origin_acc = np.zeros((n, 3))  # acceleration of the centre of level j (origin of body j+1)
-    c0 = model.joint_centre_S
+    # The levels' relative rates in the frames of the bodies above them, all levels at once:
+    # R_{j+1} of E_j qdot_j and of Edot_j qdot_j + E_j qddot_j.
+    qd_l, qdd_l = qd.reshape(n, N_LEVELS, 3, 1), qdd.reshape(n, N_LEVELS, 3, 1)
+    Ed = kinematics.angular_velocity_map_rate(
+        q.reshape(n * N_LEVELS, 3), qd.reshape(n * N_LEVELS, 3)
+    ).reshape(n, N_LEVELS, 3, 3)
+    R_up = pose.R[:, 1:]
+    rel_all = np.matmul(R_up, np.matmul(pose.E, qd_l))[..., 0]
+    acc_all = np.matmul(R_up, np.matmul(Ed, qd_l) + np.matmul(pose.E, qdd_l))[..., 0]
+    r_com_all = np.matmul(R_up, (model.com_S - model.joint_centre_S)[None, :, :, None])[..., 0]
     for j in range(N_LEVELS):
-        sl = slice(3 * j, 3 * j + 3)
         if j > 0:
             r = pose.centre_S[:, j] - pose.centre_S[:, j - 1]
-            origin_acc = origin_acc + np.cross(a_prev, r) + np.cross(w_prev, np.cross(w_prev, r))
-        Rb = pose.R[:, j + 1]
-        rel = np.einsum("nab,nb->na", Rb, np.einsum("nab,nb->na", pose.E[:, j], qd[:, sl]))
-        Ed = kinematics.angular_velocity_map_rate(q[:, sl], qd[:, sl])
+            origin_acc = origin_acc + _cross(a_prev, r) + _cross(w_prev, _cross(w_prev, r))
+        rel = rel_all[:, j]
         w = w_prev + rel
-        a = (
-            a_prev
-            + np.cross(w, rel)
-            + np.einsum(
-                "nab,nb->na",
-                Rb,
-                np.einsum("nab,nb->na", Ed, qd[:, sl])
-                + np.einsum("nab,nb->na", pose.E[:, j], qdd[:, sl]),
-            )
-        )
-        r_com = np.einsum("nab,b->na", Rb, model.com_S[j] - c0[j])
+        a = a_prev + _cross(w, rel) + acc_all[:, j]
+        r_com = r_com_all[:, j]
         com[:, j] = pose.centre_S[:, j] + r_com
-        com_acc[:, j] = origin_acc + np.cross(a, r_com) + np.cross(w, np.cross(w, r_com))
+        com_acc[:, j] = origin_acc + _cross(a, r_com) + _cross(w, _cross(w, r_com))
         omega[:, j], alpha[:, j] = w, a
         w_prev, a_prev = w, a
     return ChainMotionState(omega_S=omega, alpha_S=alpha, com_S=com, com_acc_S=com_acc)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` of stacks of 3-vectors (n, 3): :func:`numpy.cross`'s arithmetic without its
+    axis handling, which costs more than the products on arrays this small."""
+    out = np.empty(a.shape)
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    np.subtract(a1 * b2, a2 * b1, out=out[:, 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[:, 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[:, 2])
+    return out

@@ -1,24 +1,35 @@
 """Static optimisation of the lumbar chain: min sum a^2 with every level's moment equations.
 
 The equations of the kinematic mode (:mod:`spinestab.mechanics.chain_problem`) are solved
-for all frames at once by the frame-vectorised box QP of :mod:`spinestab.optimize.qp`
-(15 equations per frame with independent levels), the frames between anchor frames warm
-started from their nearest anchor (:func:`solve_warm`). Infeasible frames get the bounded
-least-squares activations; their missing moment is reported per level and axis, with the
-fascicles at their upper bound.
+by the box QP of :mod:`spinestab.optimize.qp` (15 equations per frame with independent
+levels), the frames between anchor frames warm started from their nearest anchor
+(:func:`solve_warm`): with numba installed, frame by frame by its compiled twin
+(:mod:`spinestab.optimize.chain_qp_kernels`), else vectorised over frames by the
+reference itself (``engine=``). Infeasible frames get the bounded least-squares
+activations; their missing moment is reported per level and axis, with the fascicles at
+their upper bound. The muscle moments and pulls of the solution are summed per level by
+:func:`spinestab.mechanics.chain_problem.level_tension_sums`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
+from spinestab.errors import InputError
 from spinestab.mechanics.chain import LEVELS, N_LEVELS, ChainModel
 from spinestab.mechanics.chain_dynamics import LevelLoads, level_loads
-from spinestab.mechanics.chain_problem import ChainProblems, chain_problems
-from spinestab.optimize.qp import BoxQPResult, solve_box_qp
-from spinestab.status import Status
+from spinestab.mechanics.chain_problem import ChainProblems, chain_problems, level_tension_sums
+from spinestab.optimize.qp import _SATURATION_RTOL, BoxQPResult, solve_box_qp
+from spinestab.status import STATUS_DTYPE, Status
+
+_qp_kernels: ModuleType | None
+try:
+    from spinestab.optimize import chain_qp_kernels as _qp_kernels
+except ImportError:  # numba not installed: the numpy reference only
+    _qp_kernels = None
 
 
 @dataclass(frozen=True)
@@ -80,6 +91,7 @@ def chain_static_optimization(
     mode: str = "independent",
     external_moment_S=None,
     tol: float = 1e-9,
+    engine: str | None = None,
 ) -> ChainStaticResult:
     """Minimum sum-of-squared-activation recruitment of the chain at the postures ``q``.
 
@@ -90,9 +102,14 @@ def chain_static_optimization(
     mode : ``independent`` | ``rhythm`` | ``l5s1`` (:mod:`spinestab.mechanics.chain_problem`).
     external_moment_S : (n, 3) or (3,), optional  pure moment on the torso, S. [N·m]
     tol : solver tolerance on the moment residual, relative to the moment capacity.
+    engine : ``"numba"`` (compiled equations and QP), ``"numpy"`` (the reference), or None
+        (default: compiled when numba is installed); :func:`chain_problems` and
+        :func:`solve_warm`. The results agree to rounding.
     """
-    problems = chain_problems(model, q, qd, qdd, mode=mode, external_moment_S=external_moment_S)
-    solution = solve_warm(problems.A_eq, problems.b_eq, tol=tol)
+    problems = chain_problems(
+        model, q, qd, qdd, mode=mode, external_moment_S=external_moment_S, engine=engine
+    )
+    solution = solve_warm(problems.A_eq, problems.b_eq, tol=tol, engine=engine)
     return assemble(model, problems, solution)
 
 
@@ -106,7 +123,9 @@ _ANCHOR_STRIDE = 8
 _WARM_TOL_FACTOR = 1e-3
 
 
-def solve_warm(A: np.ndarray, b: np.ndarray, *, tol: float) -> BoxQPResult:
+def solve_warm(
+    A: np.ndarray, b: np.ndarray, *, tol: float, engine: str | None = None
+) -> BoxQPResult:
     """:func:`~spinestab.optimize.qp.solve_box_qp` (bounds 0 and 1) of every frame, more
     than three equations warm started from neighbouring frames.
 
@@ -114,19 +133,35 @@ def solve_warm(A: np.ndarray, b: np.ndarray, *, tol: float) -> BoxQPResult:
     fascicles at their bounds: started from a solved neighbour's multipliers, most frames
     converge in one Newton step (the step lands on the optimum once the free set is right)
     instead of four from the least-norm start (with three equations, one from either, and
-    the least-norm start is kept). Anchor frames (every ``_ANCHOR_STRIDE``-th) are
-    solved first; a frame whose nearest anchor is not OPTIMAL starts cold, the others are
-    solved to ``_WARM_TOL_FACTOR * tol`` (and cold if they do not converge). The
-    minimiser is unique (strictly convex objective), so the start changes the path, not
-    the solution.
+    the least-norm start is kept). Warm-started frames are solved to
+    ``_WARM_TOL_FACTOR * tol``, and cold if they do not converge. The minimiser is unique
+    (strictly convex objective), so the start changes the path, not the solution.
+    Anchor frames (every ``_ANCHOR_STRIDE``-th) are solved first; a frame whose nearest
+    anchor is not OPTIMAL starts cold.
+
+    ``engine``: ``"numba"`` solves frame by frame with the compiled twin of the reference
+    (:mod:`spinestab.optimize.chain_qp_kernels`, the same starts and steps; the frames it
+    hands back -- a singular Newton matrix, infeasible, not converged -- are solved by the
+    reference from the least-norm start), ``"numpy"`` with the reference alone (vectorised
+    over frames), None (default) the compiled one when numba is installed.
     """
-    n, k = b.shape
+    if engine is not None and engine not in ENGINES:
+        raise InputError(f"solve_warm: engine must be one of {ENGINES} or None, got {engine!r}")
+    if engine == "numba" and _qp_kernels is None:
+        raise InputError("solve_warm: engine 'numba' needs numba (pip install numba)")
+    n, k = np.shape(b)
     if n <= _ANCHOR_STRIDE or k <= 3:  # three equations converge in about one step cold
         return solve_box_qp(A, b, lower=0.0, upper=1.0, tol=tol)
     anchors = np.arange(0, n, _ANCHOR_STRIDE)
-    first = solve_box_qp(A[anchors], b[anchors], lower=0.0, upper=1.0, tol=tol)
     rest = np.flatnonzero(np.arange(n) % _ANCHOR_STRIDE)
     near = np.minimum(np.rint(rest / _ANCHOR_STRIDE).astype(np.int64), anchors.size - 1)
+    if engine != "numpy" and _qp_kernels is not None:
+        A = np.ascontiguousarray(A, dtype=float)
+        b = np.ascontiguousarray(b, dtype=float)
+        valid = 0.0 < tol <= _FEAS_TOL and np.all(np.isfinite(b))  # else the reference says why
+        if valid and A.ndim == 3 and A.shape[:2] == (n, k):
+            return _solve_compiled(A, b, tol, anchors, rest, anchors[near])
+    first = solve_box_qp(A[anchors], b[anchors], lower=0.0, upper=1.0, tol=tol)
     usable = first.status[near] == Status.OPTIMAL
     parts = [(anchors, first)]
     cold = rest[~usable]
@@ -141,6 +176,60 @@ def solve_warm(A: np.ndarray, b: np.ndarray, *, tol: float) -> BoxQPResult:
     if cold.size:
         parts.append((cold, solve_box_qp(A[cold], b[cold], tol=tol)))
     return _merged(n, parts)
+
+
+#: Engines of :func:`solve_warm`.
+ENGINES = ("numba", "numpy")
+#: The reference's defaults of :func:`~spinestab.optimize.qp.solve_box_qp`, which
+#: :func:`solve_warm` uses.
+_FEAS_TOL, _MAX_ITER = 1e-8, 50
+
+
+def _solve_compiled(A, b, tol, anchors, rest, nearest) -> BoxQPResult:
+    """:func:`solve_warm` by the compiled kernel: the anchors, those it hands back by the
+    reference, then the other frames from their ``nearest`` anchor where it is OPTIMAL
+    (those handed back by the reference, cold). The kernel checks no input: a non-finite
+    ``A`` shows as a non-finite capacity, and the reference reports it."""
+    assert _qp_kernels is not None
+    n, k, m = A.shape
+    lam, a, grad = np.empty((n, k)), np.empty((n, m)), np.empty((n, k))
+    code = np.full(n, _qp_kernels.HANDED_BACK, dtype=np.int8)
+    iters, capacity, kkt = np.zeros(n, dtype=np.int64), np.empty(n), np.empty(n)
+    status = np.full(n, Status.OPTIMAL, dtype=STATUS_DTYPE)
+    out = (lam, a, grad, code, iters, capacity, kkt)
+    start_row = np.full(n, -1, dtype=np.int64)
+    fields = dict(
+        a=a,
+        multipliers=lam,
+        status=status,
+        residual=grad,  # b - A a until the end
+        kkt_residual=kkt,
+        iterations=iters,
+        missing_moment=np.zeros((n, k)),
+        capacity=capacity,
+    )
+    warm_tol = tol * _WARM_TOL_FACTOR
+
+    def by_reference(frames: np.ndarray) -> None:
+        ref = solve_box_qp(A[frames], b[frames], lower=0.0, upper=1.0, tol=tol)
+        for name, value in fields.items():
+            value[frames] = getattr(ref, name) if name != "residual" else -ref.residual
+        code[frames] = np.where(ref.status == Status.OPTIMAL, _qp_kernels.CONVERGED, -1)
+
+    kernel_args = (tol, warm_tol, _FEAS_TOL, _MAX_ITER, *out)
+    _qp_kernels.solve_frames(A, b, anchors, start_row, *kernel_args)
+    back = anchors[(code[anchors] != _qp_kernels.CONVERGED) | ~np.isfinite(capacity[anchors])]
+    if back.size:
+        by_reference(back)
+    usable = code[nearest] == _qp_kernels.CONVERGED
+    start_row[rest[usable]] = nearest[usable]
+    _qp_kernels.solve_frames(A, b, rest, start_row, *kernel_args)
+    back = rest[(code[rest] != _qp_kernels.CONVERGED) | ~np.isfinite(capacity[rest])]
+    if back.size:
+        by_reference(back)
+    np.negative(grad, out=grad)
+    span = _SATURATION_RTOL  # times (upper - lower) = 1
+    return BoxQPResult(**fields, saturated_lower=a <= span, saturated_upper=a >= 1.0 - span)
 
 
 def _rows(result: BoxQPResult, keep: np.ndarray) -> BoxQPResult:
@@ -165,8 +254,7 @@ def assemble(model: ChainModel, problems: ChainProblems, solution: BoxQPResult):
     a = np.clip(solution.a, 0.0, 1.0)
     n = a.shape[0]
     force = a * problems.muscle.active_per_activation + problems.muscle.passive
-    geom = problems.geometry
-    muscle_moment = np.einsum("nm,nmjk->njk", force, geom.level_moment_arm)
+    muscle_moment, pull = level_tension_sums(problems, force)
     residual = problems.dynamics.required_muscle - muscle_moment
     infeasible = solution.status == Status.INFEASIBLE
     deficit = np.zeros((n, N_LEVELS, 3))
@@ -174,7 +262,7 @@ def assemble(model: ChainModel, problems: ChainProblems, solution: BoxQPResult):
         deficit[infeasible] = residual[infeasible]
     elif problems.mode == "l5s1":
         deficit[infeasible, 0] = residual[infeasible, 0]
-    loads = level_loads(problems.dynamics, np.einsum("nm,nmjk->njk", force, geom.level_pull))
+    loads = level_loads(problems.dynamics, pull)
     return ChainStaticResult(
         model=model,
         problems=problems,
