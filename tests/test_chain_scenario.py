@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -285,6 +287,8 @@ def test_scenarios_lists_the_chain_ones(capsys):
 
 
 def test_chain_run_in_a_real_subprocess(tmp_path):
+    """A real process with an empty kernel cache (the first run after installation): the
+    compile of the chain's kernels is its own announced phase, not silence."""
     exe = Path(sys.executable).with_name("spinestab")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab.cli"]
     s = _write(tmp_path, SMALL.format(mode="rhythm"))
@@ -294,8 +298,11 @@ def test_chain_run_in_a_real_subprocess(tmp_path):
         capture_output=True,
         text=True,
         timeout=300,
+        env=dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba-cache")),
     )
     assert proc.returncode == 0, proc.stderr
+    if importlib.util.find_spec("numba") is not None:
+        assert "compiling the chain kernels (once after installation) ..." in proc.stderr
     assert "L5-S1: peak compression" in proc.stdout
     assert (out / "meta.json").is_file()
 

@@ -19,7 +19,7 @@ from types import ModuleType
 import numpy as np
 
 from spinestab.errors import InputError
-from spinestab.mechanics.chain import LEVELS, N_LEVELS, ChainModel
+from spinestab.mechanics.chain import LEVELS, N_CHAIN_DOF, N_LEVELS, ChainModel
 from spinestab.mechanics.chain_dynamics import LevelLoads, level_loads
 from spinestab.mechanics.chain_problem import ChainProblems, chain_problems, level_tension_sums
 from spinestab.optimize.qp import _SATURATION_RTOL, BoxQPResult, solve_box_qp
@@ -111,6 +111,17 @@ def chain_static_optimization(
     )
     solution = solve_warm(problems.A_eq, problems.b_eq, tol=tol, engine=engine)
     return assemble(model, problems, solution)
+
+
+def compile_chain_kernels(model: ChainModel, mode: str = "independent") -> None:
+    """Compile the kernels of :func:`chain_static_optimization` for ``mode`` (or load them
+    from numba's disk cache: quick); nothing without numba. A caller that announces phases
+    runs this as its own one, so that the compile after installation (about ten seconds)
+    is not silent inside the optimisation."""
+    if _qp_kernels is None:
+        return
+    # Two frames: an anchor and a frame warm started from it, the two paths of solve_warm.
+    chain_static_optimization(model, np.zeros((2, N_CHAIN_DOF)), mode=mode)
 
 
 #: Every ``_ANCHOR_STRIDE``-th frame is solved from the QP's own (least-norm) start; each

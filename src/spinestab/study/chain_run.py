@@ -33,7 +33,11 @@ from spinestab.optimize.chain_stability import (
     floored_recruitment,
     minimum_stabilising_coactivation,
 )
-from spinestab.optimize.chain_static import ChainStaticResult, chain_static_optimization
+from spinestab.optimize.chain_static import (
+    ChainStaticResult,
+    chain_static_optimization,
+    compile_chain_kernels,
+)
 from spinestab.progress import Reporter, phase
 from spinestab.scenario.chain import ChainScenario, ChainTask, build_chain_task
 from spinestab.scenario.document import scenario_to_toml
@@ -147,6 +151,10 @@ def run_chain_scenario(
     is :func:`~spinestab.scenario.chain.build_chain_task` of it when the caller has it."""
     task = build_chain_task(scenario) if task is None else task
     model, mode = task.model, scenario.chain.mode
+    with phase(report, "compiling the chain kernels (once after installation)"):
+        # From numba's cache when it is there: quick, and a phase shorter than a second is
+        # not announced.
+        compile_chain_kernels(model, mode)
     with phase(report, "static optimisation of the chain"):
         result = chain_static_optimization(model, task.q, task.qd, task.qdd, mode=mode)
     with phase(report, "stability of the chain"):
