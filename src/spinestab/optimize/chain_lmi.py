@@ -52,7 +52,7 @@ import numpy as np
 from spinestab.errors import InputError
 from spinestab.mechanics.chain import MODES, N_CHAIN_DOF, ChainModel, mode_matrix
 from spinestab.mechanics.chain_dynamics import LevelLoads, level_loads
-from spinestab.mechanics.chain_problem import ChainProblems, chain_problems
+from spinestab.mechanics.chain_problem import ChainProblems, chain_problems, level_tension_sums
 from spinestab.mechanics.chain_stability import (
     ChainStiffnessTerms,
     chain_stiffness_terms,
@@ -372,9 +372,7 @@ def _optimize(
     feasible = (status == Status.OPTIMAL) | (status == Status.NOT_CONVERGED)
     certified = (status == Status.INFEASIBLE) & psd & (dual > m)
     force = a * muscle.active_per_activation + muscle.passive
-    loads = level_loads(
-        problems.dynamics, np.einsum("nm,nmjk->njk", force, problems.geometry.level_pull)
-    )
+    loads = level_loads(problems.dynamics, level_tension_sums(problems, force)[1])
     plain_rows = np.ones(n, dtype=bool)
     plain_rows[rows] = False
     solver_dual[plain_rows] = dual[plain_rows]  # the QP's dual value (Z = 0)
