@@ -48,10 +48,33 @@ import math
 import numpy as np
 from numba import njit
 
-from spinestab.forward.kernels import _TINY, _exp, _pow, enable_disk_cache
+from spinestab.forward.kernels import MIN_ROW_STRIDE, _TINY, _exp, _pow, enable_disk_cache
 
 N_LEVELS = 5
 N_DOF = 15
+
+#: Row stride of the flat segment array (at least the number of segments spanning a level;
+#: an odd number of cache lines, as the single-joint kernel's rows). A compile-time stride
+#: lets the compiler prove that rows do not overlap and vectorise the segment loop.
+MAX_SPANNING_SEGMENTS = MIN_ROW_STRIDE
+_SP = MAX_SPANNING_SEGMENTS
+# Rows of the flat segment array: end-point offsets of the lower and upper end (constant),
+# then per stage the length, lengthening velocity, unit vector w, x_hi x w, and the tension
+# of the segment's fascicle.
+_PX, _PY, _PZ, _UX, _UY, _UZ, _SL, _SLD, _SWX, _SWY, _SWZ, _SMX, _SMY, _SMZ, _SF = range(15)
+_NSR = 15
+#: Row stride of the flat muscle array (at least the number of fascicles).
+MAX_FASCICLES = MIN_ROW_STRIDE
+_MP = MAX_FASCICLES
+# Rows of the flat muscle array: constants (f_max, 1 / l0, slack length, 1 / v_max l0,
+# spindle gain, activation per rate), then per stage the length, lengthening velocity,
+# f_L (its exponent first), the passive law's exp (its exponent first), Ldot^exponent,
+# spindle rate, feedback, activation, active, passive and total tension.
+(
+    _FMAX, _INV_L0, _SLACK, _INV_VS, _GAIN, _RATE_TO_ACT,
+    _L, _LD, _FL, _EP, _POW, _RATE, _FB, _ACT, _ACTIVE, _PASSIVE, _F,
+) = range(17)  # fmt: skip
+_NMR = 17
 
 
 @njit(error_model="numpy")
@@ -127,23 +150,21 @@ def _pose(q, qd, c0, R, cen, ax, adot, omega, V):
 
 
 @njit(error_model="numpy")
-def _segment_ends(pt_rel, seg_lo, seg_hi):
-    """The offsets of every segment's two end points from their bodies' proximal level
-    centres (3, n_seg) each: contiguous copies of the point table."""
-    n_seg = seg_lo.shape[0]
-    rel_lo = np.empty((3, n_seg))
-    rel_hi = np.empty((3, n_seg))
-    for sg in range(n_seg):
-        for a in range(3):
-            rel_lo[a, sg] = pt_rel[a, seg_lo[sg]]
-            rel_hi[a, sg] = pt_rel[a, seg_hi[sg]]
-    return rel_lo, rel_hi
+def _segment_table(rel):
+    """The flat segment array (rows of :data:`_SP`): the spanning segments' end-point
+    offsets ``rel`` (6, n) in rows ``_PX.._UZ``, the per-stage rows zero."""
+    SG = np.zeros(_NSR * _SP)
+    for r in range(6):
+        for sg in range(rel.shape[1]):
+            SG[r * _SP + sg] = rel[r, sg]
+    return SG
 
 
 @njit(error_model="numpy")
-def path_lengths(q, c0, pt_body, pt_rel, seg_lo, seg_hi, seg_lo_b, seg_hi_b, seg_owner, n_m):
+def path_lengths(q, c0, rel, groups, owner, fixed):
     """Path lengths (n, m) of the fascicles at the postures ``q`` (n, 15). [m]"""
     n = q.shape[0]
+    n_m = fixed.shape[0]
     out = np.empty((n, n_m))
     R = np.empty((N_LEVELS + 1, 3, 3))
     cen = np.empty((N_LEVELS, 3))
@@ -151,19 +172,14 @@ def path_lengths(q, c0, pt_body, pt_rel, seg_lo, seg_hi, seg_lo_b, seg_hi_b, seg
     adot = np.empty((N_LEVELS, 3, 3))
     omega = np.empty((N_LEVELS + 1, 3))
     V = np.empty((N_LEVELS + 1, 3))
-    groups = _segment_groups(seg_lo_b, seg_hi_b)
-    rel_lo, rel_hi = _segment_ends(pt_rel, seg_lo, seg_hi)
-    n_seg = seg_lo.shape[0]
-    seg_len, seg_ld = np.empty(n_seg), np.empty(n_seg)
-    seg_w, seg_m = np.empty((3, n_seg)), np.empty((3, n_seg))
-    Ld = np.empty(n_m)
+    SG = _segment_table(rel)
+    MU = np.zeros(_NMR * _MP)
     qd = np.zeros(N_DOF)
     for f in range(n):
         _pose(q[f], qd, c0, R, cen, ax, adot, omega, V)
-        _segments(
-            seg_owner, groups, rel_lo, rel_hi, R, cen, omega, V, out[f], Ld, seg_len, seg_ld,
-            seg_w, seg_m, False,
-        )  # fmt: skip
+        _segments(groups, owner, fixed, R, cen, omega, V, SG, MU)
+        for i in range(n_m):
+            out[f, i] = MU[_L * _MP + i]
     return out
 
 
@@ -196,14 +212,15 @@ def _expand(C, rows, count, r, out):
 
 @njit(error_model="numpy")
 def _muscle_pass(
-    L, Ld, a_ff, k, theta_i, first, f_max, l0, slack, vscale, curve, l_d, gain, rate_to_act,
-    tap_off, tap_w, buf, continuous, spindle_exponent, static_factor, e_fl, e_fp, bits, bits2,
-    inv_l0, inv_vs, F, out_rate, out_fb, out_act, out_active, out_passive,
+    MU, m, a_ff, k, theta_i, first, same_activation, curve, l_d, tap_off, tap_w, buf,
+    continuous, spindle_exponent, static_factor, bits, bits2,
 ):  # fmt: skip
     """Spindle rate (stored on ``first``), delayed feedback, activation and the Thelen (2003)
-    tensions of :mod:`spinestab.mechanics.muscle` (the same formulas), into ``F``; the
-    exponentials by the vectorised :func:`spinestab.forward.kernels._exp` (about 1 ulp)."""
-    m = L.shape[0]
+    tensions of :mod:`spinestab.mechanics.muscle` (the same formulas) on the rows of the
+    flat muscle array ``MU`` (lengths and lengthening velocities in, tensions out); the
+    exponentials by the vectorised :func:`spinestab.forward.kernels._exp` (about 1 ulp).
+    ``same_activation``: the feedback and activation of the previous evaluation hold (the
+    second mid-step stage reads the same delayed rates and feed-forward as the first)."""
     N = buf.shape[0]
     kN = k % N
     active_shape, passive_shape, passive_strain = curve[0], curve[1], curve[2]
@@ -212,131 +229,133 @@ def _muscle_pass(
     if first:
         # v ** exponent by the vectorised _pow of forward.kernels (a few ulp; libm below
         # the smallest normal double).
-        _pow(Ld, spindle_exponent, e_fl, bits, bits2)
+        _pow(MU[_LD * _MP : _LD * _MP + m], spindle_exponent, MU[_POW * _MP : _POW * _MP + m],
+             bits, bits2)  # fmt: skip
         for i in range(m):
-            stretch = L[i] - l_d[k, i]
-            v = Ld[i]
+            stretch = MU[_L * _MP + i] - l_d[k, i]
+            v = MU[_LD * _MP + i]
             if v > 0.0:
-                fac = e_fl[i] if v >= _TINY else math.pow(v, spindle_exponent)
+                fac = MU[_POW * _MP + i] if v >= _TINY else math.pow(v, spindle_exponent)
                 if continuous and fac < static_factor:
                     fac = static_factor
             else:
                 fac = static_factor
-            rate = gain[i] * (stretch if stretch > 0.0 else 0.0) * fac
+            rate = MU[_GAIN * _MP + i] * (stretch if stretch > 0.0 else 0.0) * fac
             buf[kN, i] = rate
-            out_rate[i] = rate
+            MU[_RATE * _MP + i] = rate
     # Reciprocals instead of divisions (the same formulas to about 1 ulp).
     inv_shape = 1.0 / active_shape
     k_p = passive_shape / passive_strain
     inv_expm1 = 1.0 / expm1_k
     inv_af = 1.0 / af
     for i in range(m):
-        xl = L[i] * inv_l0[i] - 1.0
-        e_fl[i] = -xl * xl * inv_shape
-        eps = (L[i] - slack[i]) * inv_l0[i]
-        e_fp[i] = k_p * eps if eps > 0.0 else 0.0
-    _exp(e_fl, bits)
-    _exp(e_fp, bits)
+        Li = MU[_L * _MP + i]
+        xl = Li * MU[_INV_L0 * _MP + i] - 1.0
+        MU[_FL * _MP + i] = -xl * xl * inv_shape
+        eps = (Li - MU[_SLACK * _MP + i]) * MU[_INV_L0 * _MP + i]
+        MU[_EP * _MP + i] = k_p * eps if eps > 0.0 else 0.0
+    _exp(MU[_FL * _MP : _FL * _MP + m], bits)
+    _exp(MU[_EP * _MP : _EP * _MP + m], bits)
+    if not same_activation:
+        for i in range(m):
+            # buf slot (k + j0) % N and the next one, j0 = tap_off > -N.
+            j0 = kN + tap_off[theta_i, i]
+            j0 = j0 + N if j0 < 0 else (j0 - N if j0 >= N else j0)
+            j1 = j0 + 1 if j0 + 1 < N else 0
+            w = tap_w[theta_i, i]
+            delayed = (1.0 - w) * buf[j0, i] + w * buf[j1, i]
+            fb = MU[_RATE_TO_ACT * _MP + i] * delayed
+            act = a_ff[i] + fb
+            MU[_FB * _MP + i] = fb
+            MU[_ACT * _MP + i] = 0.0 if act < 0.0 else (1.0 if act > 1.0 else act)
     for i in range(m):
-        # buf slot (k + j0) % N and the next one, j0 = tap_off > -N.
-        j0 = kN + tap_off[theta_i, i]
-        j0 = j0 + N if j0 < 0 else (j0 - N if j0 >= N else j0)
-        j1 = j0 + 1 if j0 + 1 < N else 0
-        w = tap_w[theta_i, i]
-        delayed = (1.0 - w) * buf[j0, i] + w * buf[j1, i]
-        fb = rate_to_act[i] * delayed
-        act = a_ff[i] + fb
-        act = 0.0 if act < 0.0 else (1.0 if act > 1.0 else act)
-        vn = Ld[i] * inv_vs[i]
-        if vn > 0.0:
-            fv = (1.0 + cfv * flen * vn) / (1.0 + cfv * vn)
-        else:
-            vs = vn if vn > -1.0 else -1.0
-            fv = (1.0 + vs) / (1.0 - vs * inv_af)
-        fp = (e_fp[i] - 1.0) * inv_expm1 if (L[i] - slack[i]) * inv_l0[i] > 0.0 else 0.0
-        active = act * f_max[i] * e_fl[i] * fv
-        passive = f_max[i] * fp
-        out_fb[i] = fb
-        out_act[i] = act
-        out_active[i] = active
-        out_passive[i] = passive
-        F[i] = active + passive
+        vn = MU[_LD * _MP + i] * MU[_INV_VS * _MP + i]
+        vs = vn if vn > -1.0 else -1.0
+        num = 1.0 + cfv * flen * vn if vn > 0.0 else 1.0 + vs
+        den = 1.0 + cfv * vn if vn > 0.0 else 1.0 - vs * inv_af
+        fv = num / den
+        on = (MU[_L * _MP + i] - MU[_SLACK * _MP + i]) * MU[_INV_L0 * _MP + i] > 0.0
+        fp = (MU[_EP * _MP + i] - 1.0) * inv_expm1 if on else 0.0
+        f_max = MU[_FMAX * _MP + i]
+        active = MU[_ACT * _MP + i] * f_max * MU[_FL * _MP + i] * fv
+        passive = f_max * fp
+        MU[_ACTIVE * _MP + i] = active
+        MU[_PASSIVE * _MP + i] = passive
+        MU[_F * _MP + i] = active + passive
 
 
 @njit(error_model="numpy")
-def _segments(
-    seg_owner, groups, rel_lo, rel_hi, R, cen, omega, V, L, Ld, seg_len, seg_ld, seg_w, seg_m,
-    full,
-):  # fmt: skip
-    """Path lengths ``L`` and (``full``) lengthening velocities ``Ld`` and, per segment
-    spanning a level, its unit vector ``w`` and ``x_hi x w``, group by group of segments
-    joining the same bodies (flat loops over contiguous per-segment arrays).
+def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU):
+    """Path lengths and lengthening velocities (rows ``_L``, ``_LD`` of ``MU``) and, per spanning segment, its
+    length, lengthening velocity, unit vector ``w`` and ``x_hi x w`` (rows of ``SG``), group
+    by group of segments joining the same bodies ``b_lo < b_hi``.
 
-    Each segment's end points ``x = c_{b-1} + R_b p`` (``p = rel_lo, rel_hi`` from the end's
-    body b; on the pelvis ``x = p``). A segment from x_lo (body b_lo) to x_hi (body
-    b_hi > b_lo) lengthens at ``w . sum_{b_lo <= j < b_hi} w_j x (x_hi - c_j) =
-    w . ((omega_hi - omega_lo) x x_hi - (V_hi - V_lo))`` (``V`` of :func:`_pose`)."""
+    Each end point is ``x = c_{b-1} + R_b p`` (``p`` its offset from its body b's proximal
+    level centre; on the pelvis ``R_0 = I``, ``c_{-1} = 0``). A segment from x_lo to x_hi
+    lengthens at ``w . sum_{b_lo <= j < b_hi} w_j x (x_hi - c_j) =
+    w . ((omega_hi - omega_lo) x x_hi - (V_hi - V_lo))`` (``V`` of :func:`_pose`). The
+    segments with both ends on one body keep their length (``fixed``, per fascicle).
+
+    The flat array with compile-time row offsets lets the compiler vectorise the segment
+    loop (row views or a run-time stride keep it scalar, about 4 times slower)."""
     for g in range(groups.shape[0]):
-        g0, g1, bl, bh = groups[g, 0], groups[g, 1], groups[g, 2], groups[g, 3]
+        # (non-negative start: no negative-index wrap-around in the loop, which vectorises)
+        g0, g1 = max(groups[g, 0], 0), groups[g, 1]
+        bl, bh = groups[g, 2], groups[g, 3]
         A00, A01, A02 = R[bl, 0, 0], R[bl, 0, 1], R[bl, 0, 2]
         A10, A11, A12 = R[bl, 1, 0], R[bl, 1, 1], R[bl, 1, 2]
         A20, A21, A22 = R[bl, 2, 0], R[bl, 2, 1], R[bl, 2, 2]
         B00, B01, B02 = R[bh, 0, 0], R[bh, 0, 1], R[bh, 0, 2]
         B10, B11, B12 = R[bh, 1, 0], R[bh, 1, 1], R[bh, 1, 2]
         B20, B21, B22 = R[bh, 2, 0], R[bh, 2, 1], R[bh, 2, 2]
-        a0 = a1 = a2 = b0 = b1 = b2 = 0.0
+        a0 = a1 = a2 = 0.0
         if bl > 0:
             a0, a1, a2 = cen[bl - 1, 0], cen[bl - 1, 1], cen[bl - 1, 2]
-        if bh > 0:
-            b0, b1, b2 = cen[bh - 1, 0], cen[bh - 1, 1], cen[bh - 1, 2]
+        b0, b1, b2 = cen[bh - 1, 0], cen[bh - 1, 1], cen[bh - 1, 2]
         o0 = omega[bh, 0] - omega[bl, 0]
         o1 = omega[bh, 1] - omega[bl, 1]
         o2 = omega[bh, 2] - omega[bl, 2]
         V0 = V[bh, 0] - V[bl, 0]
         V1 = V[bh, 1] - V[bl, 1]
         V2 = V[bh, 2] - V[bl, 2]
-        spans = full and bh > bl
-        for sg in range(g0, g1):
-            p0, p1, p2 = rel_lo[0, sg], rel_lo[1, sg], rel_lo[2, sg]
-            if bl > 0:  # (on the pelvis R_0 = I and the offset is 0: x = p exactly)
-                p0, p1, p2 = (
-                    a0 + (A00 * p0 + A01 * p1 + A02 * p2),
-                    a1 + (A10 * p0 + A11 * p1 + A12 * p2),
-                    a2 + (A20 * p0 + A21 * p1 + A22 * p2),
-                )
-            u0, u1, u2 = rel_hi[0, sg], rel_hi[1, sg], rel_hi[2, sg]
+        for i in range(g1 - g0):
+            sg = g0 + i
+            p0, p1, p2 = SG[_PX * _SP + sg], SG[_PY * _SP + sg], SG[_PZ * _SP + sg]
+            x0 = a0 + (A00 * p0 + A01 * p1 + A02 * p2)
+            x1 = a1 + (A10 * p0 + A11 * p1 + A12 * p2)
+            x2 = a2 + (A20 * p0 + A21 * p1 + A22 * p2)
+            u0, u1, u2 = SG[_UX * _SP + sg], SG[_UY * _SP + sg], SG[_UZ * _SP + sg]
             X0 = b0 + (B00 * u0 + B01 * u1 + B02 * u2)
             X1 = b1 + (B10 * u0 + B11 * u1 + B12 * u2)
             X2 = b2 + (B20 * u0 + B21 * u1 + B22 * u2)
-            d0 = X0 - p0
-            d1 = X1 - p1
-            d2 = X2 - p2
+            d0 = X0 - x0
+            d1 = X1 - x1
+            d2 = X2 - x2
             ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            seg_len[sg] = ln
-            if spans:
-                inv = 1.0 / ln
-                w0, w1, w2 = d0 * inv, d1 * inv, d2 * inv
-                seg_w[0, sg], seg_w[1, sg], seg_w[2, sg] = w0, w1, w2
-                seg_m[0, sg] = X1 * w2 - X2 * w1
-                seg_m[1, sg] = X2 * w0 - X0 * w2
-                seg_m[2, sg] = X0 * w1 - X1 * w0
-                v0 = o1 * X2 - o2 * X1 - V0
-                v1 = o2 * X0 - o0 * X2 - V1
-                v2 = o0 * X1 - o1 * X0 - V2
-                seg_ld[sg] = w0 * v0 + w1 * v1 + w2 * v2
-            else:
-                seg_ld[sg] = 0.0
-    for i in range(L.shape[0]):
-        L[i] = 0.0
-        Ld[i] = 0.0
-    for sg in range(seg_owner.shape[0]):
-        i = seg_owner[sg]
-        L[i] += seg_len[sg]
-        Ld[i] += seg_ld[sg]
+            inv = 1.0 / ln
+            w0, w1, w2 = d0 * inv, d1 * inv, d2 * inv
+            SG[_SL * _SP + sg] = ln
+            SG[_SWX * _SP + sg] = w0
+            SG[_SWY * _SP + sg] = w1
+            SG[_SWZ * _SP + sg] = w2
+            SG[_SMX * _SP + sg] = X1 * w2 - X2 * w1
+            SG[_SMY * _SP + sg] = X2 * w0 - X0 * w2
+            SG[_SMZ * _SP + sg] = X0 * w1 - X1 * w0
+            v0 = o1 * X2 - o2 * X1 - V0
+            v1 = o2 * X0 - o0 * X2 - V1
+            v2 = o0 * X1 - o1 * X0 - V2
+            SG[_SLD * _SP + sg] = w0 * v0 + w1 * v1 + w2 * v2
+    for i in range(fixed.shape[0]):
+        MU[_L * _MP + i] = fixed[i]
+        MU[_LD * _MP + i] = 0.0
+    for sg in range(owner.shape[0]):
+        i = owner[sg]
+        MU[_L * _MP + i] += SG[_SL * _SP + sg]
+        MU[_LD * _MP + i] += SG[_SLD * _SP + sg]
 
 
 @njit(error_model="numpy")
-def _level_moments(groups, seg_owner, seg_w, seg_m, F, cen, ax, lev_n, lev_f, Q):
+def _level_moments(groups, owner, SG, MU, cen, ax, lev_n, lev_f, Q):
     """The tensions' generalised forces ``Q`` and their resultant ``lev_f`` per level:
     ``Q_jk = -a_jk . sum_s F (x_hi - c_j) x w = -a_jk . (lev_n_j - c_j x lev_f_j)`` over the
     segments spanning level j, summed per group of segments joining the same two bodies
@@ -345,18 +364,18 @@ def _level_moments(groups, seg_owner, seg_w, seg_m, F, cen, ax, lev_n, lev_f, Q)
         for c in range(3):
             lev_n[j, c] = 0.0
             lev_f[j, c] = 0.0
+    for sg in range(owner.shape[0]):  # the tension of each segment's fascicle
+        SG[_SF * _SP + sg] = MU[_F * _MP + owner[sg]]
     for g in range(groups.shape[0]):
-        if groups[g, 3] == groups[g, 2]:
-            continue
         n0 = n1 = n2 = f0 = f1 = f2 = 0.0
-        for sg in range(groups[g, 0], groups[g, 1]):
-            Fi = F[seg_owner[sg]]
-            n0 += Fi * seg_m[0, sg]
-            n1 += Fi * seg_m[1, sg]
-            n2 += Fi * seg_m[2, sg]
-            f0 += Fi * seg_w[0, sg]
-            f1 += Fi * seg_w[1, sg]
-            f2 += Fi * seg_w[2, sg]
+        for sg in range(max(groups[g, 0], 0), groups[g, 1]):
+            Fi = SG[_SF * _SP + sg]
+            n0 += Fi * SG[_SMX * _SP + sg]
+            n1 += Fi * SG[_SMY * _SP + sg]
+            n2 += Fi * SG[_SMZ * _SP + sg]
+            f0 += Fi * SG[_SWX * _SP + sg]
+            f1 += Fi * SG[_SWY * _SP + sg]
+            f2 += Fi * SG[_SWZ * _SP + sg]
         for j in range(groups[g, 2], groups[g, 3]):
             lev_n[j, 0] += n0
             lev_n[j, 1] += n1
@@ -560,20 +579,19 @@ def _reduced_solve(C, C_rows, C_count, M, Q, tau, MC, A, rhs, Lc, Dinv, y, rdd):
 @njit(error_model="numpy")
 def _eval(
     q, qd, a_ff, ext_S, pulse_k, direction, body_frame, pm_S, k, theta_i, first,
-    geometry, bodies, muscles, reflex, l_d, work, C_rows, C_count,
-    out_rate, out_fb, out_act, out_active, out_passive, out_qdd, out_pull, out_reaction, rdd,
+    same_activation, geometry, bodies, muscles, reflex, l_d, work, C_rows, C_count,
+    out_qdd, out_pull, out_reaction, rdd,
 ):  # fmt: skip
     """One evaluation of the equations of motion (module docstring) into ``rdd``. On
     ``first`` (a step point) the spindle rate is stored in ``buf`` slot ``k % N``, and the
-    pull of the fascicles and the levels' reactions are written."""
-    c0, pt_body, pt_rel, seg_lo, seg_hi, seg_lo_b, seg_hi_b, seg_owner = geometry
+    pull of the fascicles and the levels' reactions are written; the muscle states are
+    left in the rows of the flat muscle array (``work``)."""
+    c0, rel, groups, owner, fixed = geometry
     mass, com_rel, inertia, stiffness, g_S, C = bodies
-    f_max, l0, slack, vscale, curve = muscles
+    curve = muscles[4]
     gain, rate_to_act, tap_off, tap_w, buf, continuous, spindle_exponent, static_factor = reflex
     (
-        R, cen, ax, adot, omega, V, rel_lo, rel_hi, groups, seg_len, seg_ld, seg_w, seg_m, L, Ld,
-        F, e_fl, e_fp,
-        bits, bits2, inv_l0, inv_vs, lev_n, lev_f,
+        R, cen, ax, adot, omega, V, SG, MU, bits, bits2, lev_n, lev_f,
         Q, Jv, xb, IS, Ic, Ica, vc, accb, M, tau, MC, A, rhs, Lc, Dinv, y,
     ) = work  # fmt: skip
     _pose(q, qd, c0, R, cen, ax, adot, omega, V)
@@ -587,16 +605,12 @@ def _eval(
             )
         else:
             pm_S[a] = pulse_k * direction[a]
-    _segments(
-        seg_owner, groups, rel_lo, rel_hi, R, cen, omega, V, L, Ld, seg_len, seg_ld, seg_w,
-        seg_m, True,
-    )  # fmt: skip
+    _segments(groups, owner, fixed, R, cen, omega, V, SG, MU)
     _muscle_pass(
-        L, Ld, a_ff, k, theta_i, first, f_max, l0, slack, vscale, curve, l_d, gain,
-        rate_to_act, tap_off, tap_w, buf, continuous, spindle_exponent, static_factor, e_fl,
-        e_fp, bits, bits2, inv_l0, inv_vs, F, out_rate, out_fb, out_act, out_active, out_passive,
+        MU, fixed.shape[0], a_ff, k, theta_i, first, same_activation, curve, l_d, tap_off,
+        tap_w, buf, continuous, spindle_exponent, static_factor, bits, bits2,
     )  # fmt: skip
-    _level_moments(groups, seg_owner, seg_w, seg_m, F, cen, ax, lev_n, lev_f, Q)
+    _level_moments(groups, owner, SG, MU, cen, ax, lev_n, lev_f, Q)
     if first:  # pull on the bodies above each level, -sum F w, in the disc frames R_{j+1}^T
         for j in range(N_LEVELS):
             for c in range(3):
@@ -632,28 +646,25 @@ def _eval(
 
 
 @njit(error_model="numpy")
-def _segment_groups(seg_lo_b, seg_hi_b):
-    """The runs of segments joining the same two bodies ``b_lo <= b_hi`` (segments ordered by
-    that pair): (n, 4) first and end segment, b_lo, b_hi."""
-    n_seg = seg_lo_b.shape[0]
-    groups = np.zeros((n_seg, 4), dtype=np.int64)
-    n = 0
-    for sg in range(n_seg):
-        bl, bh = seg_lo_b[sg], seg_hi_b[sg]
-        if n > 0 and groups[n - 1, 2] == bl and groups[n - 1, 3] == bh:
-            groups[n - 1, 1] = sg + 1
-        else:
-            groups[n, 0], groups[n, 1], groups[n, 2], groups[n, 3] = sg, sg + 1, bl, bh
-            n += 1
-    return groups[:n].copy()
+def _muscle_table(muscles, reflex):
+    """The flat muscle array (rows of :data:`_MP`) with its constant rows filled."""
+    f_max, l0, slack, vscale = muscles[0], muscles[1], muscles[2], muscles[3]
+    gain, rate_to_act = reflex[0], reflex[1]
+    MU = np.zeros(_NMR * _MP)
+    for i in range(f_max.shape[0]):
+        MU[_FMAX * _MP + i] = f_max[i]
+        MU[_INV_L0 * _MP + i] = 1.0 / l0[i]
+        MU[_SLACK * _MP + i] = slack[i]
+        MU[_INV_VS * _MP + i] = 1.0 / vscale[i]
+        MU[_GAIN * _MP + i] = gain[i]
+        MU[_RATE_TO_ACT * _MP + i] = rate_to_act[i]
+    return MU
 
 
 @njit(error_model="numpy")
-def _work(pt_rel, seg_lo, seg_hi, l0, vscale, d, seg_lo_b, seg_hi_b):
+def _work(rel, muscles, reflex, d):
     """The work arrays of :func:`_eval`, allocated once per run."""
-    m = l0.shape[0]
-    n_seg = seg_lo_b.shape[0]
-    rel_lo, rel_hi = _segment_ends(pt_rel, seg_lo, seg_hi)
+    m = muscles[0].shape[0]
     return (
         np.empty((N_LEVELS + 1, 3, 3)),  # R
         np.empty((N_LEVELS, 3)),  # cen
@@ -661,22 +672,10 @@ def _work(pt_rel, seg_lo, seg_hi, l0, vscale, d, seg_lo_b, seg_hi_b):
         np.empty((N_LEVELS, 3, 3)),  # adot
         np.empty((N_LEVELS + 1, 3)),  # omega
         np.empty((N_LEVELS + 1, 3)),  # V
-        rel_lo,
-        rel_hi,
-        _segment_groups(seg_lo_b, seg_hi_b),
-        np.empty(n_seg),  # seg_len
-        np.empty(n_seg),  # seg_ld
-        np.zeros((3, n_seg)),  # seg_w
-        np.zeros((3, n_seg)),  # seg_m
-        np.empty(m),  # L
-        np.empty(m),  # Ld
-        np.empty(m),  # F
-        np.empty(m),  # exponent of f_L, then f_L
-        np.empty(m),  # exponent of f_P, then its exp
+        _segment_table(rel),  # SG
+        _muscle_table(muscles, reflex),  # MU
         np.empty(m, dtype=np.int64),  # bits for _exp and _pow
         np.empty(m, dtype=np.int64),  # bits for _pow
-        1.0 / l0,
-        1.0 / vscale,
         np.empty((N_LEVELS, 3)),  # lev_n
         np.empty((N_LEVELS, 3)),  # lev_f
         np.empty(N_DOF),  # Q
@@ -710,24 +709,19 @@ def run_chain(
     """RK4 of one run over every step (the loop of the numpy reference). The tuples are
     those :func:`spinestab.forward.chain_simulate` builds (``_kernel_inputs``). Every work
     array is allocated here, once per run."""
-    c0, pt_body, pt_rel, seg_lo, seg_hi, seg_lo_b, seg_hi_b, seg_owner = geometry
     C = bodies[5]
     (h, stride, a_pts, a_mid, e_pts, e_mid, l_d, pulse, direction, body_frame, r0, rd0) = schedule
     o_q, o_qd, o_qdd, o_pert, o_rate, o_fb, o_act, o_active, o_passive, o_reaction = out
     m = muscles[0].shape[0]
     K = a_mid.shape[0]
     d = C.shape[1]
-    work = _work(pt_rel, seg_lo, seg_hi, muscles[1], muscles[3], d, seg_lo_b, seg_hi_b)
+    work = _work(geometry[1], muscles, reflex, d)
+    MU = work[7]
     C_rows, C_count = _sparse_columns(C)
     pull = np.empty((N_LEVELS, 3))
     reaction = np.empty((N_LEVELS, 3))
     qs = np.empty(N_DOF)
     qds = np.empty(N_DOF)
-    rate = np.zeros(m)
-    fb = np.empty(m)
-    act = np.empty(m)
-    active = np.empty(m)
-    passive = np.empty(m)
     qdd = np.empty(N_DOF)
     pm = np.zeros(3)
     r = r0.copy()
@@ -737,7 +731,7 @@ def run_chain(
     acc = np.empty((4, d))
     vel = np.empty((4, d))
 
-    def evaluate(k, theta_i, rs, rds, a_f, ext, first, rdd):
+    def evaluate(k, theta_i, rs, rds, a_f, ext, first, same_activation, rdd):
         _expand(C, C_rows, C_count, rs, qs)
         _expand(C, C_rows, C_count, rds, qds)
         pulse_k = 0.0
@@ -745,13 +739,13 @@ def run_chain(
             pulse_k = pulse[k]
         _eval(
             qs, qds, a_f, ext, pulse_k, direction, body_frame, pm, k, theta_i, first,
-            geometry, bodies, muscles, reflex, l_d, work, C_rows, C_count,
-            rate, fb, act, active, passive, qdd, pull, reaction, rdd,
+            same_activation, geometry, bodies, muscles, reflex, l_d, work, C_rows, C_count,
+            qdd, pull, reaction, rdd,
         )  # fmt: skip
 
     for k in range(K + 1):
         last = k == K
-        evaluate(k, 0, r, rd, a_pts[k], e_pts[k], True, acc[0])
+        evaluate(k, 0, r, rd, a_pts[k], e_pts[k], True, False, acc[0])
         if k % stride == 0:
             i = k // stride
             _expand(C, C_rows, C_count, r, qs)
@@ -763,11 +757,11 @@ def run_chain(
                 o_pert[i, p] = pm[p]
             o_reaction[i] = reaction
             for j in range(m):
-                o_rate[i, j] = rate[j]
-                o_fb[i, j] = fb[j]
-                o_act[i, j] = act[j]
-                o_active[i, j] = active[j]
-                o_passive[i, j] = passive[j]
+                o_rate[i, j] = MU[_RATE * _MP + j]
+                o_fb[i, j] = MU[_FB * _MP + j]
+                o_act[i, j] = MU[_ACT * _MP + j]
+                o_active[i, j] = MU[_ACTIVE * _MP + j]
+                o_passive[i, j] = MU[_PASSIVE * _MP + j]
         if last:
             break
         for i in range(d):
@@ -778,10 +772,10 @@ def run_chain(
                 rs[i] = r[i] + fac * vel[s - 1, i]
                 rds[i] = rd[i] + fac * acc[s - 1, i]
                 vel[s, i] = rds[i]
-            if s < 3:
-                evaluate(k, 1, rs, rds, a_mid[k], e_mid[k], False, acc[s])
+            if s < 3:  # the second mid-step stage: the same feedback and activation
+                evaluate(k, 1, rs, rds, a_mid[k], e_mid[k], False, s == 2, acc[s])
             else:
-                evaluate(k, 2, rs, rds, a_pts[k + 1], e_pts[k + 1], False, acc[s])
+                evaluate(k, 2, rs, rds, a_pts[k + 1], e_pts[k + 1], False, False, acc[s])
         for i in range(d):
             r[i] = r[i] + (h / 6.0) * (vel[0, i] + 2.0 * vel[1, i] + 2.0 * vel[2, i] + vel[3, i])
             rd[i] = rd[i] + (h / 6.0) * (acc[0, i] + 2.0 * acc[1, i] + 2.0 * acc[2, i] + acc[3, i])
@@ -791,7 +785,7 @@ def run_chain(
 #: :func:`spinestab.forward.kernels.enable_disk_cache`), or None when it is.
 CACHE_PROBLEM = enable_disk_cache(
     (
-        _pose, _segment_ends, _segment_groups, path_lengths,
+        _pose, _segment_table, _muscle_table, path_lengths,
         _sparse_columns, _expand, _muscle_pass, _segments, _level_moments, _dynamics,
         _reduced_solve, _eval, _work, run_chain,
     )

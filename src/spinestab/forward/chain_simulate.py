@@ -382,8 +382,10 @@ def simulate_chain(
     reflex : :func:`spinestab.forward.reflex.reflex_gains` of the chain, or None (open loop).
     perturbation : :class:`~spinestab.forward.perturbation.Perturbation` on the top body.
     options : :class:`~spinestab.forward.engine.IntegratorOptions` (substeps, interpolation).
-    engine : ``"numba"`` (the compiled kernel of :mod:`spinestab.forward.chain_kernels`),
-        ``"numpy"`` (the reference) or None: numba when it is installed.
+    engine : ``"numba"`` (the compiled kernel of :mod:`spinestab.forward.chain_kernels`,
+        for chains of up to ``MAX_FASCICLES`` fascicles and ``MAX_SPANNING_SEGMENTS`` path
+        segments spanning a level), ``"numpy"`` (the reference) or None: numba when it is
+        installed and takes the chain.
 
     Returns
     -------
@@ -422,7 +424,10 @@ def simulate_chain(
         raise InputError(f"simulate_chain: engine must be one of {ENGINES} or None, got {engine!r}")
     if engine == "numba" and _chain_kernels is None:
         raise InputError("simulate_chain: engine 'numba' needs numba (pip install numba)")
-    use_kernel = engine != "numpy" and _chain_kernels is not None
+    too_big = _kernel_limit(model)
+    if engine == "numba" and too_big:
+        raise InputError(f"simulate_chain: engine 'numba' {too_big}; use engine 'numpy'")
+    use_kernel = engine != "numpy" and _chain_kernels is not None and not too_big
     substeps = options.substeps
     h = options.step(dt)
     m = model.n_muscles
@@ -437,7 +442,7 @@ def simulate_chain(
         l_d = chain_geometry(model, q_fine).length  # (K + 1, m)
     else:
         assert _chain_kernels is not None
-        l_d = _chain_kernels.path_lengths(np.ascontiguousarray(q_fine), *tables[0], m)
+        l_d = _chain_kernels.path_lengths(np.ascontiguousarray(q_fine), *tables[0])
 
     # Delay taps (a fascicle without feedback has no delay to honour, as the single joint).
     delay = np.where(reflex.gain == 0.0, np.maximum(reflex.delay, h), reflex.delay)
@@ -558,32 +563,60 @@ def _run_numpy(
     stage(K, 0, r, rd, a_pts[K], e_pts[K], first=True)
 
 
+def _kernel_limit(model: ChainModel) -> str:
+    """Why the compiled kernel cannot run this chain (the strides of its flat arrays), or
+    "" when it can."""
+    if _chain_kernels is None:
+        return ""
+    seg_lo_pt, seg_hi_pt, _ = model.path_segments
+    n_span = int(np.sum(model.point_body[seg_lo_pt] != model.point_body[seg_hi_pt]))
+    if n_span > _chain_kernels.MAX_SPANNING_SEGMENTS:
+        return (
+            f"takes at most {_chain_kernels.MAX_SPANNING_SEGMENTS} path segments spanning a "
+            f"level, this chain has {n_span}"
+        )
+    if model.n_muscles > _chain_kernels.MAX_FASCICLES:
+        return (
+            f"takes at most {_chain_kernels.MAX_FASCICLES} fascicles, this chain has "
+            f"{model.n_muscles}"
+        )
+    return ""
+
+
 def _kernel_tables(model: ChainModel, C: np.ndarray):
     """The chain's constant tables for :mod:`spinestab.forward.chain_kernels`: (geometry,
-    bodies, muscles), C-contiguous float64 and int64 arrays. For the kernel's flat loops the
-    path points' offsets from their body's proximal level centre are rows x, y, z, and the
-    segments are ordered by the pair of bodies they join, every segment naming its
-    proximal point first."""
+    bodies, muscles), C-contiguous float64 and int64 arrays. For the kernel's flat loops
+    only the segments that span a level are tabulated, ordered by the pair of bodies they
+    join (every segment naming its proximal point first), with their end points' offsets
+    from their bodies' proximal level centres as rows x, y, z of the lower then the upper
+    end, the runs of segments joining the same two bodies (first and end segment, the two
+    bodies), and each segment's fascicle. A segment with both ends on one body keeps its
+    length: the sum of those per fascicle is a constant of the model."""
     seg_lo_pt, seg_hi_pt, owner = model.path_segments
     b0, b1 = model.point_body[seg_lo_pt], model.point_body[seg_hi_pt]
     flip = b0 > b1
     lo = np.where(flip, seg_hi_pt, seg_lo_pt)
     hi = np.where(flip, seg_lo_pt, seg_hi_pt)
     b_lo, b_hi = np.minimum(b0, b1), np.maximum(b0, b1)
-    seg = np.lexsort((b_hi, b_lo))  # stable: by b_lo, then b_hi
     body = model.point_body
     origin = np.where((body > 0)[:, None], model.joint_centre_S[np.maximum(body - 1, 0)], 0.0)
     rel = (model.point_S - origin).T
+    same = b_lo == b_hi
+    fixed = np.zeros(model.n_muscles)
+    np.add.at(fixed, owner[same], np.sqrt(((rel[:, hi[same]] - rel[:, lo[same]]) ** 2).sum(0)))
+    span = np.flatnonzero(~same)
+    seg = span[np.lexsort((b_hi[span], b_lo[span]))]  # stable: by b_lo, then b_hi
+    pair = np.stack([b_lo[seg], b_hi[seg]], axis=1)
+    starts = np.flatnonzero(np.r_[True, np.any(pair[1:] != pair[:-1], axis=1)])
+    ends = np.r_[starts[1:], seg.size]
+    groups = np.column_stack([starts, ends, pair[starts]])
     par = model.params
     geometry = (
         _f64(model.joint_centre_S),
-        _i64(body),
-        _f64(rel),
-        _i64(lo[seg]),
-        _i64(hi[seg]),
-        _i64(b_lo[seg]),
-        _i64(b_hi[seg]),
+        _f64(np.vstack([rel[:, lo[seg]], rel[:, hi[seg]]])),
+        _i64(groups),
         _i64(owner[seg]),
+        _f64(fixed),
     )
     bodies = (
         _f64(model.mass),
