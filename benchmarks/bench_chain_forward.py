@@ -1,15 +1,26 @@
 """Benchmark: forward simulation of the five-level lumbar chain (15 DOF, 218 fascicles).
 
-Run ``python benchmarks/bench_chain_forward.py [seconds]``. The paper's movement (0 -> 60
-deg flexion in 1 s, sinusoidal acceleration) spread over the levels by the source's
-lumbar rhythm, at 1 kHz with one RK4 step per sample, the min sum a^2 feed-forward of the
-independent levels, spindle reflexes (g = 300) and the paper's 30 N·m flexion pulse at
-0.15 s. The numpy reference integrates the first ``seconds`` of it (default 0.1 s; ``1``
-for the whole run), its time scaled to ms per 1-s run (the cost per step is uniform); the
-numba kernel integrates the whole second (after a first run that compiles it). In
-the same process, as the reference: the single-joint forward run of the bundled 48-line
-model on the same 1-s task, numpy engine and numba kernel. The target for the chain is
-20 ms per 1-s run. CPU time (``time.process_time``); BLAS threads pinned to one.
+Run ``python benchmarks/bench_chain_forward.py [seconds] [repeats]``. The paper's movement
+(0 -> 60 deg flexion in 1 s, sinusoidal acceleration) spread over the levels by the
+source's lumbar rhythm, at 1 kHz with one RK4 step per sample, the min sum a^2 feed-forward
+of the independent levels (and of the rhythm), spindle reflexes (g = 300) and the paper's
+30 N·m flexion pulse at 0.15 s.
+
+Printed per mode, in ms of CPU time per 1-s run, against the target of 20 ms:
+
+* the compiled kernel alone (``chain_kernels.run_chain`` on the inputs that
+  ``simulate_chain`` prepared, recorded during a first call, which also compiles it or
+  loads it from the disk cache);
+* the whole public call ``simulate_chain(..., engine="numba")`` (input checks, the tables,
+  the desired lengths, the kernel and the result);
+* the numpy reference over the first ``seconds`` (default 0.1 s; ``1`` for the whole run),
+  scaled to a 1-s run (the cost per step is uniform).
+
+In the same process, as the reference: the single-joint forward run of the bundled 48-line
+model on the same 1-s task (numba kernel, and numpy engine once). The kernel, the call and
+the single joint are timed in turn ``repeats`` times (default 5) and the minimum is
+printed: the machine is shared, the minimum is the least disturbed run. CPU time
+(``time.process_time``); BLAS threads pinned to one.
 """
 
 import os
@@ -17,12 +28,14 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
+import copy  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from spinestab.conventions import from_clinical_deg  # noqa: E402
+from spinestab.forward import chain_simulate  # noqa: E402
 from spinestab.forward.chain_simulate import simulate_chain  # noqa: E402
 from spinestab.forward.engine import compile_kernels  # noqa: E402
 from spinestab.forward.perturbation import Perturbation  # noqa: E402
@@ -45,8 +58,28 @@ def cpu(fn):
     return time.process_time() - t, out
 
 
+def recorded_kernel_inputs(run):
+    """The arguments ``simulate_chain`` passes to the compiled kernel during ``run()``."""
+    kernels = chain_simulate._chain_kernels
+    assert kernels is not None, "numba is not installed"
+    kernel = kernels.run_chain
+    seen = []
+
+    def record(*args):
+        seen.append(copy.deepcopy(args))
+        return kernel(*args)
+
+    kernels.run_chain = record
+    try:
+        run()
+    finally:
+        kernels.run_chain = kernel
+    return kernel, seen[-1]
+
+
 def main() -> None:
     seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 0.1
+    repeats = int(sys.argv[2]) if len(sys.argv) > 2 else 5
     motion = point_to_point(
         np.zeros(3), from_clinical_deg([60.0, 0.0, 0.0]), duration=1.0, rate_hz=RATE_HZ
     )
@@ -56,9 +89,12 @@ def main() -> None:
     so = static_optimization(model, motion)
     kw = dict(reflex=reflex_gains(model, gain=300.0), perturbation=pert)
     compile_kernels(model)
-    t_numba, _ = cpu(lambda: simulate(model, so, engine="numba", **kw))
+
+    def single():
+        return simulate(model, so, engine="numba", **kw)
+
+    single()
     t_numpy, _ = cpu(lambda: simulate(model, so, engine="numpy", **kw))
-    print(f"single joint, 48 lines, numba kernel: {1e3 * t_numba:9.1f} ms per 1-s run")
     print(f"single joint, 48 lines, numpy engine: {1e3 * t_numpy:9.1f} ms per 1-s run")
 
     chain = load_christophy_chain().model
@@ -83,13 +119,21 @@ def main() -> None:
                 chain, full, motion.time, q1, qd1, reflex=reflex, perturbation=pert, engine="numba"
             )
 
-        run()  # compile, or load from the disk cache
-        t_k, res_k = cpu(run)
-        numba_ms = 1e3 * t_k
+        kernel, args = recorded_kernel_inputs(run)  # compiles, or loads from the disk cache
+        t_kernel, t_call, t_single = [], [], []
+        for _ in range(repeats):
+            inputs = copy.deepcopy(args)  # the kernel writes its history and records
+            t_kernel.append(cpu(lambda inputs=inputs: kernel(*inputs))[0])
+            t_c, res_k = cpu(run)
+            t_call.append(t_c)
+            t_single.append(cpu(single)[0])
+        kernel_ms, call_ms, single_ms = (1e3 * min(x) for x in (t_kernel, t_call, t_single))
         print(
-            f"chain, {chain.n_muscles} fascicles, {mode:11s}: numpy {numpy_ms:9.1f} ms per 1-s "
-            f"run (measured over {seconds:g} s), numba {numba_ms:7.1f} ms "
-            f"({numpy_ms / numba_ms:.0f} x faster; target {TARGET_MS:g} ms); peak L5-S1 "
+            f"chain, {chain.n_muscles} fascicles, {mode:11s}: kernel {kernel_ms:6.1f} ms, "
+            f"simulate_chain {call_ms:6.1f} ms per 1-s run (target {TARGET_MS:g} ms); "
+            f"single joint in the same loop {single_ms:5.1f} ms (kernel {kernel_ms / single_ms:.1f} "
+            f"x, call {call_ms / single_ms:.1f} x); numpy {numpy_ms:8.1f} ms per 1-s run "
+            f"(measured over {seconds:g} s, {numpy_ms / call_ms:.0f} x the call); peak L5-S1 "
             f"compression {res_k.loads.compression[:, 0].max():.0f} N"
         )
 

@@ -48,7 +48,7 @@ import math
 import numpy as np
 from numba import njit
 
-from spinestab.forward.kernels import MIN_ROW_STRIDE, _TINY, _exp, _pow, enable_disk_cache
+from spinestab.forward.kernels import _TINY, MIN_ROW_STRIDE, _exp, _pow, enable_disk_cache
 
 N_LEVELS = 5
 N_DOF = 15
@@ -177,7 +177,7 @@ def path_lengths(q, c0, rel, groups, owner, fixed):
     qd = np.zeros(N_DOF)
     for f in range(n):
         _pose(q[f], qd, c0, R, cen, ax, adot, omega, V)
-        _segments(groups, owner, fixed, R, cen, omega, V, SG, MU)
+        _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, False)
         for i in range(n_m):
             out[f, i] = MU[_L * _MP + i]
     return out
@@ -228,21 +228,31 @@ def _muscle_pass(
     cfv = (2.0 + 2.0 / af) / (flen - 1.0)
     if first:
         # v ** exponent by the vectorised _pow of forward.kernels (a few ulp; libm below
-        # the smallest normal double).
-        _pow(MU[_LD * _MP : _LD * _MP + m], spindle_exponent, MU[_POW * _MP : _POW * _MP + m],
-             bits, bits2)  # fmt: skip
+        # the smallest normal double), only for the stretched, lengthening fascicles (a
+        # fascicle not stretched has rate gain * 0 * factor), packed in _POW.
+        n_pow = 0
         for i in range(m):
-            stretch = MU[_L * _MP + i] - l_d[k, i]
             v = MU[_LD * _MP + i]
-            if v > 0.0:
-                fac = MU[_POW * _MP + i] if v >= _TINY else math.pow(v, spindle_exponent)
-                if continuous and fac < static_factor:
-                    fac = static_factor
-            else:
+            if v > 0.0 and MU[_L * _MP + i] - l_d[k, i] > 0.0:
+                MU[_RATE * _MP + n_pow] = v
+                bits2[n_pow] = i
+                n_pow += 1
+        _pow(MU[_RATE * _MP : _RATE * _MP + n_pow], spindle_exponent,
+             MU[_POW * _MP : _POW * _MP + n_pow], bits, bits2[m:])  # fmt: skip
+        for i in range(m):  # shortening or isometric: the static branch
+            stretch = MU[_L * _MP + i] - l_d[k, i]
+            stretch = stretch if stretch > 0.0 else 0.0
+            fac = static_factor if MU[_LD * _MP + i] <= 0.0 else 0.0
+            MU[_RATE * _MP + i] = MU[_GAIN * _MP + i] * stretch * fac
+        for n in range(n_pow):
+            i = bits2[n]
+            v = MU[_LD * _MP + i]
+            fac = MU[_POW * _MP + n] if v >= _TINY else math.pow(v, spindle_exponent)
+            if continuous and fac < static_factor:
                 fac = static_factor
-            rate = MU[_GAIN * _MP + i] * (stretch if stretch > 0.0 else 0.0) * fac
-            buf[kN, i] = rate
-            MU[_RATE * _MP + i] = rate
+            MU[_RATE * _MP + i] = MU[_GAIN * _MP + i] * (MU[_L * _MP + i] - l_d[k, i]) * fac
+        for i in range(m):
+            buf[kN, i] = MU[_RATE * _MP + i]
     # Reciprocals instead of divisions (the same formulas to about 1 ulp).
     inv_shape = 1.0 / active_shape
     k_p = passive_shape / passive_strain
@@ -285,16 +295,17 @@ def _muscle_pass(
 
 
 @njit(error_model="numpy")
-def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU):
-    """Path lengths and lengthening velocities (rows ``_L``, ``_LD`` of ``MU``) and, per spanning segment, its
-    length, lengthening velocity, unit vector ``w`` and ``x_hi x w`` (rows of ``SG``), group
-    by group of segments joining the same bodies ``b_lo < b_hi``.
+def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, full):
+    """Path lengths and lengthening velocities (rows ``_L``, ``_LD`` of ``MU``) and, per
+    spanning segment, its length, lengthening velocity, unit vector ``w`` and ``x_hi x w``
+    (rows of ``SG``), group by group of segments joining the same bodies ``b_lo < b_hi``.
 
     Each end point is ``x = c_{b-1} + R_b p`` (``p`` its offset from its body b's proximal
     level centre; on the pelvis ``R_0 = I``, ``c_{-1} = 0``). A segment from x_lo to x_hi
     lengthens at ``w . sum_{b_lo <= j < b_hi} w_j x (x_hi - c_j) =
     w . ((omega_hi - omega_lo) x x_hi - (V_hi - V_lo))`` (``V`` of :func:`_pose`). The
-    segments with both ends on one body keep their length (``fixed``, per fascicle).
+    segments with both ends on one body keep their length (``fixed``, per fascicle). Not
+    ``full``: the lengths only.
 
     The flat array with compile-time row offsets lets the compiler vectorise the segment
     loop (row views or a run-time stride keep it scalar, about 4 times slower)."""
@@ -318,7 +329,15 @@ def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU):
         V0 = V[bh, 0] - V[bl, 0]
         V1 = V[bh, 1] - V[bl, 1]
         V2 = V[bh, 2] - V[bl, 2]
-        for i in range(g1 - g0):
+        for i in range(g1 - g0 if not full else 0):  # lengths only (the same sums)
+            sg = g0 + i
+            p0, p1, p2 = SG[_PX * _SP + sg], SG[_PY * _SP + sg], SG[_PZ * _SP + sg]
+            u0, u1, u2 = SG[_UX * _SP + sg], SG[_UY * _SP + sg], SG[_UZ * _SP + sg]
+            d0 = (b0 + (B00 * u0 + B01 * u1 + B02 * u2)) - (a0 + (A00 * p0 + A01 * p1 + A02 * p2))
+            d1 = (b1 + (B10 * u0 + B11 * u1 + B12 * u2)) - (a1 + (A10 * p0 + A11 * p1 + A12 * p2))
+            d2 = (b2 + (B20 * u0 + B21 * u1 + B22 * u2)) - (a2 + (A20 * p0 + A21 * p1 + A22 * p2))
+            SG[_SL * _SP + sg] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        for i in range(g1 - g0 if full else 0):
             sg = g0 + i
             p0, p1, p2 = SG[_PX * _SP + sg], SG[_PY * _SP + sg], SG[_PZ * _SP + sg]
             x0 = a0 + (A00 * p0 + A01 * p1 + A02 * p2)
@@ -349,9 +368,9 @@ def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU):
         MU[_L * _MP + i] = fixed[i]
         MU[_LD * _MP + i] = 0.0
     for sg in range(owner.shape[0]):
-        i = owner[sg]
-        MU[_L * _MP + i] += SG[_SL * _SP + sg]
-        MU[_LD * _MP + i] += SG[_SLD * _SP + sg]
+        MU[_L * _MP + owner[sg]] += SG[_SL * _SP + sg]
+    for sg in range(owner.shape[0] if full else 0):
+        MU[_LD * _MP + owner[sg]] += SG[_SLD * _SP + sg]
 
 
 @njit(error_model="numpy")
@@ -402,18 +421,21 @@ def _dynamics(
     external moments) by the bodies' Jacobians ``Jv`` (velocity-product accelerations of the
     centres of mass: ``accb``)."""
     # --- dynamics by Jacobians (bodies above each level only) ---
+    # Coordinate p = 3 j + k is level j's axis k: ax[j, k] = axis[p], adot likewise.
+    axis = ax.reshape((N_DOF, 3))
+    axis_dot = adot.reshape((N_DOF, 3))
     for j in range(N_LEVELS):  # velocity of each level centre
         for a in range(3):
             vc[j, a] = 0.0
-        for p in range(3 * j):
-            jj = p // 3
+        for jj in range(j):
             r0 = cen[j, 0] - cen[jj, 0]
             r1 = cen[j, 1] - cen[jj, 1]
             r2 = cen[j, 2] - cen[jj, 2]
-            a0, a1, a2 = ax[jj, p % 3, 0], ax[jj, p % 3, 1], ax[jj, p % 3, 2]
-            vc[j, 0] += (a1 * r2 - a2 * r1) * qd[p]
-            vc[j, 1] += (a2 * r0 - a0 * r2) * qd[p]
-            vc[j, 2] += (a0 * r1 - a1 * r0) * qd[p]
+            for p in range(3 * jj, 3 * jj + 3):
+                a0, a1, a2 = axis[p, 0], axis[p, 1], axis[p, 2]
+                vc[j, 0] += (a1 * r2 - a2 * r1) * qd[p]
+                vc[j, 1] += (a2 * r0 - a0 * r2) * qd[p]
+                vc[j, 2] += (a0 * r1 - a1 * r0) * qd[p]
     for p in range(N_DOF):
         tau[p] = 0.0
         for p2 in range(p + 1):
@@ -435,40 +457,41 @@ def _dynamics(
             for c in range(3):
                 IS[b, a, c] = t0 * R[b + 1, c, 0] + t1 * R[b + 1, c, 1] + t2 * R[b + 1, c, 2]
         n_p = 3 * (b + 1)
+        x0, x1, x2 = xb[b, 0], xb[b, 1], xb[b, 2]
         vb0 = vb1 = vb2 = 0.0
-        for p in range(n_p):
-            jj = p // 3
-            a0, a1, a2 = ax[jj, p % 3, 0], ax[jj, p % 3, 1], ax[jj, p % 3, 2]
-            r0 = xb[b, 0] - cen[jj, 0]
-            r1 = xb[b, 1] - cen[jj, 1]
-            r2 = xb[b, 2] - cen[jj, 2]
-            J0 = a1 * r2 - a2 * r1
-            J1 = a2 * r0 - a0 * r2
-            J2 = a0 * r1 - a1 * r0
-            Jv[b, p, 0], Jv[b, p, 1], Jv[b, p, 2] = J0, J1, J2
-            vb0 += J0 * qd[p]
-            vb1 += J1 * qd[p]
-            vb2 += J2 * qd[p]
+        for jj in range(b + 1):
+            r0 = x0 - cen[jj, 0]
+            r1 = x1 - cen[jj, 1]
+            r2 = x2 - cen[jj, 2]
+            for p in range(3 * jj, 3 * jj + 3):
+                a0, a1, a2 = axis[p, 0], axis[p, 1], axis[p, 2]
+                J0 = a1 * r2 - a2 * r1
+                J1 = a2 * r0 - a0 * r2
+                J2 = a0 * r1 - a1 * r0
+                Jv[b, p, 0], Jv[b, p, 1], Jv[b, p, 2] = J0, J1, J2
+                vb0 += J0 * qd[p]
+                vb1 += J1 * qd[p]
+                vb2 += J2 * qd[p]
         # Velocity-product accelerations (qdd = 0) of the centre of mass and the body.
         c0_ = c1_ = c2_ = 0.0
         al0 = al1 = al2 = 0.0
-        for p in range(n_p):
-            jj = p // 3
-            a0, a1, a2 = ax[jj, p % 3, 0], ax[jj, p % 3, 1], ax[jj, p % 3, 2]
-            e0, e1, e2 = adot[jj, p % 3, 0], adot[jj, p % 3, 1], adot[jj, p % 3, 2]
-            r0 = xb[b, 0] - cen[jj, 0]
-            r1 = xb[b, 1] - cen[jj, 1]
-            r2 = xb[b, 2] - cen[jj, 2]
+        for jj in range(b + 1):
+            r0 = x0 - cen[jj, 0]
+            r1 = x1 - cen[jj, 1]
+            r2 = x2 - cen[jj, 2]
             u0 = vb0 - vc[jj, 0]
             u1 = vb1 - vc[jj, 1]
             u2 = vb2 - vc[jj, 2]
-            qp = qd[p]
-            c0_ += (e1 * r2 - e2 * r1 + a1 * u2 - a2 * u1) * qp
-            c1_ += (e2 * r0 - e0 * r2 + a2 * u0 - a0 * u2) * qp
-            c2_ += (e0 * r1 - e1 * r0 + a0 * u1 - a1 * u0) * qp
-            al0 += e0 * qp
-            al1 += e1 * qp
-            al2 += e2 * qp
+            for p in range(3 * jj, 3 * jj + 3):
+                a0, a1, a2 = axis[p, 0], axis[p, 1], axis[p, 2]
+                e0, e1, e2 = axis_dot[p, 0], axis_dot[p, 1], axis_dot[p, 2]
+                qp = qd[p]
+                c0_ += (e1 * r2 - e2 * r1 + a1 * u2 - a2 * u1) * qp
+                c1_ += (e2 * r0 - e0 * r2 + a2 * u0 - a0 * u2) * qp
+                c2_ += (e0 * r1 - e1 * r0 + a0 * u1 - a1 * u0) * qp
+                al0 += e0 * qp
+                al1 += e1 * qp
+                al2 += e2 * qp
         accb[b, 0], accb[b, 1], accb[b, 2] = c0_, c1_, c2_
         w0, w1, w2 = omega[b + 1, 0], omega[b + 1, 1], omega[b + 1, 2]
         Iw0 = IS[b, 0, 0] * w0 + IS[b, 0, 1] * w1 + IS[b, 0, 2] * w2
@@ -485,36 +508,33 @@ def _dynamics(
             spin0 -= ext_S[0] + pm_S[0]
             spin1 -= ext_S[1] + pm_S[1]
             spin2 -= ext_S[2] + pm_S[2]
+        Jb = Jv[b]
         for p in range(n_p):
-            jj = p // 3
-            J0, J1, J2 = Jv[b, p, 0], Jv[b, p, 1], Jv[b, p, 2]
+            J0, J1, J2 = Jb[p, 0], Jb[p, 1], Jb[p, 2]
             tau[p] += (
                 J0 * f0
                 + J1 * f1
                 + J2 * f2
-                + ax[jj, p % 3, 0] * spin0
-                + ax[jj, p % 3, 1] * spin1
-                + ax[jj, p % 3, 2] * spin2
+                + axis[p, 0] * spin0
+                + axis[p, 1] * spin1
+                + axis[p, 2] * spin2
             )
             for p2 in range(p + 1):  # m J^T J
-                M[p, p2] += mb * (J0 * Jv[b, p2, 0] + J1 * Jv[b, p2, 1] + J2 * Jv[b, p2, 2])
+                M[p, p2] += mb * (J0 * Jb[p2, 0] + J1 * Jb[p2, 1] + J2 * Jb[p2, 2])
     # G^T I G: a_p . (sum_{b >= j(p)} I_b) a_p2 for p2 <= p, the composite inertias.
     for j in range(N_LEVELS - 1, -1, -1):
         for a in range(3):
             for c in range(3):
                 Ic[j, a, c] = IS[j, a, c] if j == N_LEVELS - 1 else Ic[j + 1, a, c] + IS[j, a, c]
-    for p in range(N_DOF):
-        jj = p // 3
-        a0, a1, a2 = ax[jj, p % 3, 0], ax[jj, p % 3, 1], ax[jj, p % 3, 2]
-        for a in range(3):
-            Ica[p, a] = Ic[jj, a, 0] * a0 + Ic[jj, a, 1] * a1 + Ic[jj, a, 2] * a2
-        for p2 in range(p + 1):
-            j2 = p2 // 3
-            M[p, p2] += (
-                ax[j2, p2 % 3, 0] * Ica[p, 0]
-                + ax[j2, p2 % 3, 1] * Ica[p, 1]
-                + ax[j2, p2 % 3, 2] * Ica[p, 2]
-            )
+    for jj in range(N_LEVELS):
+        for p in range(3 * jj, 3 * jj + 3):
+            a0, a1, a2 = axis[p, 0], axis[p, 1], axis[p, 2]
+            for a in range(3):
+                Ica[p, a] = Ic[jj, a, 0] * a0 + Ic[jj, a, 1] * a1 + Ic[jj, a, 2] * a2
+            for p2 in range(p + 1):
+                M[p, p2] += (
+                    axis[p2, 0] * Ica[p, 0] + axis[p2, 1] * Ica[p, 1] + axis[p2, 2] * Ica[p, 2]
+                )
     for p in range(N_DOF):
         tau[p] += stiffness[p] * q[p]
         for p2 in range(p):
@@ -605,7 +625,7 @@ def _eval(
             )
         else:
             pm_S[a] = pulse_k * direction[a]
-    _segments(groups, owner, fixed, R, cen, omega, V, SG, MU)
+    _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, True)
     _muscle_pass(
         MU, fixed.shape[0], a_ff, k, theta_i, first, same_activation, curve, l_d, tap_off,
         tap_w, buf, continuous, spindle_exponent, static_factor, bits, bits2,
@@ -675,7 +695,7 @@ def _work(rel, muscles, reflex, d):
         _segment_table(rel),  # SG
         _muscle_table(muscles, reflex),  # MU
         np.empty(m, dtype=np.int64),  # bits for _exp and _pow
-        np.empty(m, dtype=np.int64),  # bits for _pow
+        np.empty(2 * m, dtype=np.int64),  # fascicles needing the power; bits for _pow
         np.empty((N_LEVELS, 3)),  # lev_n
         np.empty((N_LEVELS, 3)),  # lev_f
         np.empty(N_DOF),  # Q
@@ -698,6 +718,19 @@ def _work(rel, muscles, reflex, d):
 
 
 @njit(error_model="numpy")
+def _interpolate(samples, i, w, hold, out):
+    """``out`` = the samples (n, c) at sample ``i`` held (``hold``) or interpolated linearly
+    towards sample ``i + 1`` with weight ``w``: the formulas of
+    :func:`spinestab.forward.engine.resample`."""
+    if hold:
+        for j in range(out.shape[0]):
+            out[j] = samples[i, j]
+    else:
+        for j in range(out.shape[0]):
+            out[j] = (1.0 - w) * samples[i, j] + w * samples[i + 1, j]
+
+
+@njit(error_model="numpy")
 def run_chain(
     geometry,
     bodies,
@@ -710,10 +743,13 @@ def run_chain(
     those :func:`spinestab.forward.chain_simulate` builds (``_kernel_inputs``). Every work
     array is allocated here, once per run."""
     C = bodies[5]
-    (h, stride, a_pts, a_mid, e_pts, e_mid, l_d, pulse, direction, body_frame, r0, rd0) = schedule
-    o_q, o_qd, o_qdd, o_pert, o_rate, o_fb, o_act, o_active, o_passive, o_reaction = out
+    (
+        h, stride, a_s, e_s, i_pts, w_pts, i_mid, w_mid, hold, l_d, pulse, direction,
+        body_frame, r0, rd0,
+    ) = schedule  # fmt: skip
+    o_q, o_qd, o_qdd, o_pert, o_rate, o_fb, o_act, o_active, o_passive, o_force, o_reaction = out
     m = muscles[0].shape[0]
-    K = a_mid.shape[0]
+    K = i_mid.shape[0]
     d = C.shape[1]
     work = _work(geometry[1], muscles, reflex, d)
     MU = work[7]
@@ -730,6 +766,12 @@ def run_chain(
     rds = np.empty(d)
     acc = np.empty((4, d))
     vel = np.empty((4, d))
+    # Feed-forward activation and planned external moment at the step point, mid-step and
+    # next step point.
+    a_now, a_half, a_next = np.empty(m), np.empty(m), np.empty(m)
+    e_now, e_half, e_next = np.empty(3), np.empty(3), np.empty(3)
+    _interpolate(a_s, i_pts[0], w_pts[0], hold, a_next)
+    _interpolate(e_s, i_pts[0], w_pts[0], hold, e_next)
 
     def evaluate(k, theta_i, rs, rds, a_f, ext, first, same_activation, rdd):
         _expand(C, C_rows, C_count, rs, qs)
@@ -745,7 +787,9 @@ def run_chain(
 
     for k in range(K + 1):
         last = k == K
-        evaluate(k, 0, r, rd, a_pts[k], e_pts[k], True, False, acc[0])
+        a_now, a_next = a_next, a_now
+        e_now, e_next = e_next, e_now
+        evaluate(k, 0, r, rd, a_now, e_now, True, False, acc[0])
         if k % stride == 0:
             i = k // stride
             _expand(C, C_rows, C_count, r, qs)
@@ -762,10 +806,15 @@ def run_chain(
                 o_act[i, j] = MU[_ACT * _MP + j]
                 o_active[i, j] = MU[_ACTIVE * _MP + j]
                 o_passive[i, j] = MU[_PASSIVE * _MP + j]
+                o_force[i, j] = MU[_F * _MP + j]
         if last:
             break
         for i in range(d):
             vel[0, i] = rd[i]
+        _interpolate(a_s, i_mid[k], w_mid[k], hold, a_half)
+        _interpolate(e_s, i_mid[k], w_mid[k], hold, e_half)
+        _interpolate(a_s, i_pts[k + 1], w_pts[k + 1], hold, a_next)
+        _interpolate(e_s, i_pts[k + 1], w_pts[k + 1], hold, e_next)
         for s in range(1, 4):  # the stages at k + h/2, k + h/2 and k + h
             fac = h if s == 3 else 0.5 * h
             for i in range(d):
@@ -773,9 +822,9 @@ def run_chain(
                 rds[i] = rd[i] + fac * acc[s - 1, i]
                 vel[s, i] = rds[i]
             if s < 3:  # the second mid-step stage: the same feedback and activation
-                evaluate(k, 1, rs, rds, a_mid[k], e_mid[k], False, s == 2, acc[s])
+                evaluate(k, 1, rs, rds, a_half, e_half, False, s == 2, acc[s])
             else:
-                evaluate(k, 2, rs, rds, a_pts[k + 1], e_pts[k + 1], False, False, acc[s])
+                evaluate(k, 2, rs, rds, a_next, e_next, False, False, acc[s])
         for i in range(d):
             r[i] = r[i] + (h / 6.0) * (vel[0, i] + 2.0 * vel[1, i] + 2.0 * vel[2, i] + vel[3, i])
             rd[i] = rd[i] + (h / 6.0) * (acc[0, i] + 2.0 * acc[1, i] + 2.0 * acc[2, i] + acc[3, i])
@@ -787,6 +836,6 @@ CACHE_PROBLEM = enable_disk_cache(
     (
         _pose, _segment_table, _muscle_table, path_lengths,
         _sparse_columns, _expand, _muscle_pass, _segments, _level_moments, _dynamics,
-        _reduced_solve, _eval, _work, run_chain,
+        _reduced_solve, _eval, _work, _interpolate, run_chain,
     )
 )  # fmt: skip

@@ -58,6 +58,7 @@ by the bodies' Jacobians and agrees with the reference to about 1e-12 (relative)
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, fields
 from types import ModuleType
 
@@ -71,6 +72,7 @@ from spinestab.forward.engine import (
     _hermite_positions,
     _tap_reader,
     resample,
+    resample_points,
     uniform_step,
 )
 from spinestab.forward.measures import ErrorMeasures, error_measures
@@ -277,15 +279,17 @@ def _frames(name: str, x, n: int, width: int, what: str) -> np.ndarray:
         raise InputError(
             f"simulate_chain: {name} must have shape ({n}, {width}) ({what}), got {x.shape}"
         )
-    bad = np.argwhere(~np.isfinite(x))
-    if bad.size:
-        i, j = (int(v) for v in bad[0])
+    if not np.isfinite(x).all():
+        i, j = (int(v) for v in np.argwhere(~np.isfinite(x))[0])
         raise InputError(f"simulate_chain: {name}[{i}, {j}] must be finite, got {x[i, j]!r}")
     return x
 
 
 def _check_range(name: str, x: np.ndarray, C: np.ndarray, mode: str) -> None:
-    """``x`` (n, 15) must lie in the range of ``C`` (q = C r)."""
+    """``x`` (n, 15) must lie in the range of ``C`` (q = C r; every posture when C has full
+    rank 15)."""
+    if C.shape[1] == N_CHAIN_DOF:
+        return
     off = x - (x @ np.linalg.pinv(C).T) @ C.T
     worst = np.abs(off).max(axis=1)
     i = int(np.argmax(worst))
@@ -433,17 +437,7 @@ def simulate_chain(
     m = model.n_muscles
     K = (n - 1) * substeps
 
-    # Inputs on the fine grid.
-    a_pts, a_mid = resample(a_ff, substeps, options.interpolation)
-    e_pts, e_mid = resample(ext, substeps, options.interpolation)
     q_fine = q if substeps == 1 else _hermite_positions(q, qd, dt, substeps)
-    tables = _kernel_tables(model, C) if use_kernel else None
-    if tables is None:
-        l_d = chain_geometry(model, q_fine).length  # (K + 1, m)
-    else:
-        assert _chain_kernels is not None
-        l_d = _chain_kernels.path_lengths(np.ascontiguousarray(q_fine), *tables[0])
-
     # Delay taps (a fascicle without feedback has no delay to honour, as the single joint).
     delay = np.where(reflex.gain == 0.0, np.maximum(reflex.delay, h), reflex.delay)
     try:
@@ -455,39 +449,39 @@ def simulate_chain(
     p = Perturbation(magnitude=0.0) if perturbation is None else perturbation
     t_grid = time[0] + np.arange(K + 1) * h
     pulse = p.magnitude * step_average(p.shape, p.onset, p.duration, t_grid[:-1], t_grid[1:])
-
-    r0, rd0 = np.linalg.pinv(C) @ q[0], np.linalg.pinv(C) @ qd[0]
-    rec = [np.zeros((n, N_CHAIN_DOF)) for _ in range(3)]  # q, qd, qdd
-    rec += [np.zeros((n, 3))]  # perturbation
-    rec += [np.zeros((n, m)) for _ in range(5)]  # rate, feedback, activation, forces
-    # The fascicles' pull on the bodies above each level (numpy) or the levels' reaction
-    # (kernel), disc frames.
-    rec += [np.zeros((n, N_LEVELS, 3))]
-    tap_off = np.stack([t.offset for t in taps]).astype(np.int64)
-    tap_w = np.stack([t.weight for t in taps])
-    if tables is not None:
-        _run_kernel(
-            tables, a_pts, a_mid, e_pts, e_mid, l_d, pulse, p, reflex, tap_off, tap_w, N,
-            h, substeps, r0, rd0, rec,
+    pinv = np.linalg.pinv(C)
+    r0, rd0 = pinv @ q[0], pinv @ qd[0]
+    if use_kernel:
+        rec = _run_kernel(
+            _kernel_tables(model), C, a_ff, ext, q_fine, pulse, p, reflex, taps, N, h,
+            substeps, options.interpolation, r0, rd0,
         )  # fmt: skip
+        out_q, out_qd, out_qdd, out_pert, rate, feedback, activation, active, passive = rec[:9]
+        force, last = rec[9:]
+        # The kernel's reactions (``last``): the same force balance, at the step points.
+        loads = LevelLoads(
+            compression=last[..., 1], shear_anterior=-last[..., 0], shear_right=-last[..., 2]
+        )
     else:
+        # Inputs on the fine grid.
+        a_pts, a_mid = resample(a_ff, substeps, options.interpolation)
+        e_pts, e_mid = resample(ext, substeps, options.interpolation)
+        l_d = chain_geometry(model, q_fine).length  # (K + 1, m)
+        rec = [np.zeros((n, N_CHAIN_DOF)) for _ in range(3)]  # q, qd, qdd
+        rec += [np.zeros((n, 3))]  # perturbation
+        rec += [np.zeros((n, m)) for _ in range(5)]  # rate, feedback, activation, forces
+        rec += [np.zeros((n, N_LEVELS, 3))]  # the fascicles' pull on the bodies above each level
         _run_numpy(
             model, C, a_pts, a_mid, e_pts, e_mid, l_d, pulse, p, reflex, taps, N, h,
             substeps, r0, rd0, rec,
         )  # fmt: skip
-    out_q, out_qd, out_qdd, out_pert, rate, feedback, activation, active, passive, last = rec
-    force = active + passive
-    if tables is None:
+        out_q, out_qd, out_qdd, out_pert, rate, feedback, activation, active, passive, last = rec
+        force = active + passive
         # Joint loads along the actual motion: inverse dynamics at the recorded states with
         # the fascicles' pull on the bodies above each level (``last``, disc frames).
         ext_rec = e_pts[::substeps] + out_pert
         dyn = level_dynamics(model, out_q, out_qd, out_qdd, external_moment_S=ext_rec)
         loads = level_loads(dyn, last)
-    else:
-        # The kernel's reactions (``last``): the same force balance, at the step points.
-        loads = LevelLoads(
-            compression=last[..., 1], shear_anterior=-last[..., 0], shear_right=-last[..., 2]
-        )
     return ChainSimulationResult(
         model=model,
         mode=mode,
@@ -583,9 +577,30 @@ def _kernel_limit(model: ChainModel) -> str:
     return ""
 
 
-def _kernel_tables(model: ChainModel, C: np.ndarray):
+#: The kernel tables of the chains seen, by ``id(model)``: (a weak reference to the model,
+#: its tables); an entry leaves with its model.
+_TABLES: dict[int, tuple[weakref.ref, tuple]] = {}
+
+
+def _kernel_tables(model: ChainModel) -> tuple:
+    """:func:`_build_kernel_tables` of ``model``, built on the first run of each model."""
+    key = id(model)
+    hit = _TABLES.get(key)
+    if hit is not None and hit[0]() is model:
+        return hit[1]
+    tables = _build_kernel_tables(model)
+
+    def forget(_: weakref.ref) -> None:
+        _TABLES.pop(key, None)
+
+    _TABLES[key] = (weakref.ref(model, forget), tables)
+    return tables
+
+
+def _build_kernel_tables(model: ChainModel):
     """The chain's constant tables for :mod:`spinestab.forward.chain_kernels`: (geometry,
-    bodies, muscles), C-contiguous float64 and int64 arrays. For the kernel's flat loops
+    bodies without the mode matrix, muscles), C-contiguous float64 and int64 arrays, built
+    once per model (:data:`_TABLES`; the model is immutable). For the kernel's flat loops
     only the segments that span a level are tabulated, ordered by the pair of bodies they
     join (every segment naming its proximal point first), with their end points' offsets
     from their bodies' proximal level centres as rows x, y, z of the lower then the upper
@@ -624,7 +639,6 @@ def _kernel_tables(model: ChainModel, C: np.ndarray):
         _f64(model.inertia_S),
         _f64(model.passive_stiffness.reshape(-1)),
         _f64(GRAVITY * GRAVITY_DIRECTION_S),
-        _f64(C),
     )
     curve = [par.active_shape, par.passive_shape, par.passive_strain, par.af, par.flen]
     muscles = (
@@ -646,20 +660,27 @@ def _i64(x) -> np.ndarray:
 
 
 def _run_kernel(
-    tables, a_pts, a_mid, e_pts, e_mid, l_d, pulse, p, reflex, tap_off, tap_w, N, h,
-    substeps, r0, rd0, rec,
-) -> None:  # fmt: skip
+    tables, C, a_ff, ext, q_fine, pulse, p, reflex, taps, N, h, substeps, interpolation, r0,
+    rd0,
+):  # fmt: skip
     """The compiled kernel (:func:`spinestab.forward.chain_kernels.run_chain`) on the
-    chain's ``tables`` (:func:`_kernel_tables`), filling ``rec`` at the samples."""
+    chain's ``tables`` (:func:`_kernel_tables`): the records at the samples, q, qd, qdd,
+    perturbation, spindle rate, feedback, activation, active, passive and total tension,
+    the levels' reactions (disc frames). The feed-forward and the planned moment are
+    interpolated inside the kernel at the points of :func:`~spinestab.forward.engine.
+    resample`, and the desired lengths are the kernel's own path lengths."""
     assert _chain_kernels is not None
     geometry, bodies, muscles = tables
     f, i64 = _f64, _i64
+    n, m = a_ff.shape
+    i_pts, w_pts, i_mid, w_mid = resample_points(n, substeps, interpolation)
+    l_d = _chain_kernels.path_lengths(f(q_fine), *geometry)
     reflex_t = (
         f(reflex.gain),
         f(reflex.activation_per_rate),
-        i64(tap_off),
-        f(tap_w),
-        np.zeros((N, tap_w.shape[1])),
+        i64(np.stack([t.offset for t in taps])),
+        f(np.stack([t.weight for t in taps])),
+        np.zeros((N, m)),
         bool(reflex.continuous),
         float(SPINDLE_EXPONENT),
         float(STATIC_BRANCH_FACTOR),
@@ -667,15 +688,24 @@ def _run_kernel(
     schedule = (
         float(h),
         int(substeps),
-        f(a_pts),
-        f(a_mid),
-        f(e_pts),
-        f(e_mid),
-        f(l_d),
+        f(a_ff),
+        f(ext),
+        i64(i_pts),
+        f(w_pts),
+        i64(i_mid),
+        f(w_mid),
+        interpolation == "zoh",
+        l_d,
         f(pulse),
         f(p.direction),
         p.frame == "body",
         f(r0),
         f(rd0),
     )
-    _chain_kernels.run_chain(geometry, bodies, muscles, reflex_t, schedule, tuple(rec))
+    # Every record row is written by the kernel (each sample is a step point).
+    rec = tuple(np.empty((n, N_CHAIN_DOF)) for _ in range(3))  # q, qd, qdd
+    rec += (np.empty((n, 3)),)  # perturbation
+    rec += tuple(np.empty((n, m)) for _ in range(6))  # rate, feedback, activation, forces
+    rec += (np.empty((n, N_LEVELS, 3)),)  # the levels' reactions
+    _chain_kernels.run_chain(geometry, (*bodies, f(C)), muscles, reflex_t, schedule, rec)
+    return rec

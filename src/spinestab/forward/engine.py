@@ -215,21 +215,34 @@ def uniform_step(time: np.ndarray) -> float:
     return float(dt[0])
 
 
-def resample(samples: np.ndarray, substeps: int, interpolation: str):
-    """Values at the fine step points (K + 1) and mid-steps (K) from samples (n, ...)."""
-    n = samples.shape[0]
+def resample_points(n: int, substeps: int, interpolation: str):
+    """Where :func:`resample` reads n samples: for the fine step points (K + 1) and the
+    mid-steps (K), the sample index i and the weight w of sample i + 1 (the value is
+    ``(1 - w) x_i + w x_{i+1}``; ``"zoh"``: ``x_i``, w = 0)."""
     x_pts = np.arange((n - 1) * substeps + 1) / substeps  # sample units
     x_mid = (np.arange((n - 1) * substeps) + 0.5) / substeps
 
     def at(x):
         i = np.minimum(np.floor(x + 1e-12).astype(int), n - 1)
         if interpolation == "zoh":
-            return samples[i]
+            return i, np.zeros(x.shape)
         i = np.minimum(i, n - 2)
-        w = (x - i).reshape((-1,) + (1,) * (samples.ndim - 1))
+        return i, x - i
+
+    return (*at(x_pts), *at(x_mid))
+
+
+def resample(samples: np.ndarray, substeps: int, interpolation: str):
+    """Values at the fine step points (K + 1) and mid-steps (K) from samples (n, ...)."""
+    i_pts, w_pts, i_mid, w_mid = resample_points(samples.shape[0], substeps, interpolation)
+
+    def at(i, w):
+        if interpolation == "zoh":
+            return samples[i]
+        w = w.reshape((-1,) + (1,) * (samples.ndim - 1))
         return (1.0 - w) * samples[i] + w * samples[i + 1]
 
-    return at(x_pts), at(x_mid)
+    return at(i_pts, w_pts), at(i_mid, w_mid)
 
 
 def _hermite_positions(q, qd, dt: float, substeps: int) -> np.ndarray:
