@@ -123,7 +123,7 @@ def main() -> None:
         t_kernel, t_call, t_single = [], [], []
         for _ in range(repeats):
             inputs = copy.deepcopy(args)  # the kernel writes its history and records
-            t_kernel.append(cpu(lambda inputs=inputs: kernel(*inputs))[0])
+            t_kernel.append(cpu(lambda k=kernel, inputs=inputs: k(*inputs))[0])
             t_c, res_k = cpu(run)
             t_call.append(t_c)
             t_single.append(cpu(single)[0])
@@ -131,8 +131,9 @@ def main() -> None:
         print(
             f"chain, {chain.n_muscles} fascicles, {mode:11s}: kernel {kernel_ms:6.1f} ms, "
             f"simulate_chain {call_ms:6.1f} ms per 1-s run (target {TARGET_MS:g} ms); "
-            f"single joint in the same loop {single_ms:5.1f} ms (kernel {kernel_ms / single_ms:.1f} "
-            f"x, call {call_ms / single_ms:.1f} x); numpy {numpy_ms:8.1f} ms per 1-s run "
+            f"single joint in the same loop {single_ms:5.1f} ms (kernel "
+            f"{kernel_ms / single_ms:.1f} x, call {call_ms / single_ms:.1f} x); "
+            f"numpy {numpy_ms:8.1f} ms per 1-s run "
             f"(measured over {seconds:g} s, {numpy_ms / call_ms:.0f} x the call); peak L5-S1 "
             f"compression {res_k.loads.compression[:, 0].max():.0f} N"
         )

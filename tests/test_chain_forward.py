@@ -274,7 +274,8 @@ def test_bad_input_is_rejected(chain, upright):
 # --- the compiled kernel -----------------------------------------------------------------
 
 #: numba kernel vs numpy reference, relative to the largest value of each output: the same
-#: equations by Jacobians instead of the recursion, in another order; measured <= 1.4e-12.
+#: equations by Jacobians instead of the recursion, in another order; measured <= 1.4e-12
+#: (independent/body 1.2e-12 in qdd, rhythm/pelvis 2.0e-13, l5s1/body 1.4e-12).
 RTOL_ENGINE = 1e-10
 
 
@@ -312,3 +313,21 @@ def test_kernel_agrees_with_the_numpy_reference(chain, mode, frame):
         a, b = getattr(ref, name), getattr(fast, name)
         np.testing.assert_allclose(b, a, rtol=0, atol=RTOL_ENGINE * np.abs(a).max(), err_msg=name)
     np.testing.assert_allclose(fast.loads.compression, ref.loads.compression, rtol=RTOL_ENGINE)
+
+
+def test_kernel_tables_are_built_once_per_model(chain):
+    pytest.importorskip("numba")
+    from spinestab.forward import chain_simulate
+
+    tables = chain_simulate._kernel_tables(chain)
+    assert chain_simulate._kernel_tables(chain) is tables
+    other = chain.replace(f_max=2.0 * chain.f_max)
+    other_tables = chain_simulate._kernel_tables(other)
+    assert other_tables is not tables
+    np.testing.assert_array_equal(other_tables[2][0], 2.0 * tables[2][0])  # f_max
+    # The same-body segments' constant lengths and the spanning segments make the paths.
+    geometry = tables[0]
+    lengths = chain_simulate._chain_kernels.path_lengths(np.zeros((1, N_CHAIN_DOF)), *geometry)
+    np.testing.assert_allclose(
+        lengths[0], chain_geometry(chain, np.zeros((1, N_CHAIN_DOF))).length[0], rtol=1e-14
+    )

@@ -4,7 +4,8 @@
 :func:`run_chain` integrates one run with the reference's RK4 loop, delayed spindle reflex,
 feed-forward schedules and perturbation, on plain arrays that
 :mod:`spinestab.forward.chain_simulate` prepares (the chain's geometry tables, the
-schedules on the fine grid, the delay taps). What differs is the evaluation of the
+feed-forward samples and where the fine grid reads them, the desired lengths, the delay
+taps). What differs is the evaluation of the
 equations of motion at a stage:
 
 * Geometry as :func:`spinestab.mechanics.chain_kinematics.chain_geometry`: body rotations
@@ -24,19 +25,29 @@ equations of motion at a stage:
   *Dynamics: Theory and Applications*; Featherstone 2008, *Rigid Body Dynamics
   Algorithms*, §2.13 and ch. 6): body b's centre of mass moves by
   ``J_bp = a_p x (x_b - c_j(p))`` and turns by ``G_bp = a_p`` for the coordinates below it,
-  so ``M = sum_b m_b J_b^T J_b + G_b^T I_b G_b`` (``G^T I G`` from the composite rotational
-  inertias of the bodies above each level, Featherstone 2008 §6.2) and the generalised
-  inertial, gravity, disc and external forces are ``J^T`` / ``G^T`` of the bodies' forces
-  and moments, with the velocity-product accelerations
+  and the generalised inertial, gravity, disc and external forces are ``J^T`` / ``G^T`` of
+  the bodies' forces and moments, with the velocity-product accelerations
   ``sum_p [adot_p x (x_b - c_j) + a_p x (v_b - v_cj)] qd_p``
-  (``adot_jk = omega_j x a_jk + R_j ds_k/dt``); then
+  (``adot_jk = omega_j x a_jk + R_j ds_k/dt``). The mass matrix
+  ``M = sum_b m_b J_b^T J_b + G_b^T I_b G_b`` is assembled by composite rigid bodies
+  (Featherstone 2008, §6.2): level j's coordinate p moves the bodies above j by the twist
+  ``(a_p, c_j x a_p)``, and ``M[p, p2]`` is the twist of p2 dotted with the momentum of
+  the composite of the bodies above j(p) >= j(p2) moving with the twist of p. Then
   ``C^T M C r'' = C^T (Q_mus - tau0)`` is solved by Cholesky (the products by C over its
   non-zero entries).
 
 Layout (that of :mod:`spinestab.forward.kernels`): every work array is allocated once per
-run (:func:`_work`), the per-segment tables are contiguous and ordered by the pair of bodies
-a segment joins, and a stage is a few flat loops (pose, segments, muscles, level moments,
-dynamics, solve).
+run (:func:`_work`). The per-segment and per-fascicle quantities are rows of two flat
+arrays with compile-time row strides (:data:`MAX_SPANNING_SEGMENTS`,
+:data:`MAX_FASCICLES`), so that the compiler can prove that the rows do not overlap and
+vectorise the loops over them; only the segments spanning a level are computed (a segment
+within one body keeps its length, a constant per fascicle), in groups of segments joining
+the same two bodies. A stage is a few flat loops (pose, segments, muscles, level moments,
+dynamics, solve); the second mid-step stage reuses the first's delayed feedback and
+activation (the same delayed rates and feed-forward), and the spindle power is evaluated
+only for the stretched, lengthening fascicles (the others' rate does not use it). The
+feed-forward and the planned moment are interpolated inside the run, at the points and
+with the weights of :func:`spinestab.forward.engine.resample_points`.
 
 The two formulations agree to round-off (``tests/test_chain_forward.py``).
 """
@@ -415,11 +426,11 @@ def _level_moments(groups, owner, SG, MU, cen, ax, lev_n, lev_f, Q):
 @njit(error_model="numpy")
 def _dynamics(
     q, qd, ext_S, pm_S, R, cen, ax, adot, omega, mass, com_rel, inertia, stiffness, g_S,
-    Jv, xb, IS, Ic, Ica, vc, accb, M, tau,
+    Jv, xb, IS, comp, tw, vc, accb, M, tau,
 ):  # fmt: skip
-    """Mass matrix ``M`` and the generalised bias ``tau`` (velocity products, gravity, discs,
-    external moments) by the bodies' Jacobians ``Jv`` (velocity-product accelerations of the
-    centres of mass: ``accb``)."""
+    """Mass matrix ``M`` (composite rigid bodies) and the generalised bias ``tau`` (velocity
+    products, gravity, discs, external moments) by the bodies' Jacobians ``Jv``
+    (velocity-product accelerations of the centres of mass: ``accb``)."""
     # --- dynamics by Jacobians (bodies above each level only) ---
     # Coordinate p = 3 j + k is level j's axis k: ax[j, k] = axis[p], adot likewise.
     axis = ax.reshape((N_DOF, 3))
@@ -438,8 +449,6 @@ def _dynamics(
                 vc[j, 2] += (a0 * r1 - a1 * r0) * qd[p]
     for p in range(N_DOF):
         tau[p] = 0.0
-        for p2 in range(p + 1):
-            M[p, p2] = 0.0
     for b in range(N_LEVELS):
         for a in range(3):
             xb[b, a] = cen[b, a] + (
@@ -508,9 +517,8 @@ def _dynamics(
             spin0 -= ext_S[0] + pm_S[0]
             spin1 -= ext_S[1] + pm_S[1]
             spin2 -= ext_S[2] + pm_S[2]
-        Jb = Jv[b]
         for p in range(n_p):
-            J0, J1, J2 = Jb[p, 0], Jb[p, 1], Jb[p, 2]
+            J0, J1, J2 = Jv[b, p, 0], Jv[b, p, 1], Jv[b, p, 2]
             tau[p] += (
                 J0 * f0
                 + J1 * f1
@@ -519,22 +527,54 @@ def _dynamics(
                 + axis[p, 1] * spin1
                 + axis[p, 2] * spin2
             )
-            for p2 in range(p + 1):  # m J^T J
-                M[p, p2] += mb * (J0 * Jb[p2, 0] + J1 * Jb[p2, 1] + J2 * Jb[p2, 2])
-    # G^T I G: a_p . (sum_{b >= j(p)} I_b) a_p2 for p2 <= p, the composite inertias.
+    # The mass matrix by composite rigid bodies (Featherstone 2008, §6.2) in S about its
+    # origin: level j's coordinate p moves the bodies above j by the twist (a_p, v_p =
+    # c_j x a_p); the composite of the bodies b >= j (mass m, first moment h = sum m_b x_b,
+    # rotational inertia I = sum IS_b + m_b (|x_b|^2 E - x_b x_b^T)) has the momentum
+    # (L, P) = (I a_p + h x v_p, m v_p + a_p x h) per unit rate, and
+    # M[p, p2] = a_p2 . L_p + v_p2 . P_p for the coordinates p2 of the levels <= j.
+    mc = h0 = h1 = h2 = 0.0
+    I00 = I01 = I02 = I11 = I12 = I22 = 0.0
     for j in range(N_LEVELS - 1, -1, -1):
-        for a in range(3):
-            for c in range(3):
-                Ic[j, a, c] = IS[j, a, c] if j == N_LEVELS - 1 else Ic[j + 1, a, c] + IS[j, a, c]
-    for jj in range(N_LEVELS):
-        for p in range(3 * jj, 3 * jj + 3):
+        mb = mass[j]
+        x0, x1, x2 = xb[j, 0], xb[j, 1], xb[j, 2]
+        xx = x0 * x0 + x1 * x1 + x2 * x2
+        mc += mb
+        h0 += mb * x0
+        h1 += mb * x1
+        h2 += mb * x2
+        I00 += IS[j, 0, 0] + mb * (xx - x0 * x0)
+        I01 += IS[j, 0, 1] - mb * x0 * x1
+        I02 += IS[j, 0, 2] - mb * x0 * x2
+        I11 += IS[j, 1, 1] + mb * (xx - x1 * x1)
+        I12 += IS[j, 1, 2] - mb * x1 * x2
+        I22 += IS[j, 2, 2] + mb * (xx - x2 * x2)
+        comp[j, 0], comp[j, 1], comp[j, 2] = I00, I01, I02
+        comp[j, 3], comp[j, 4], comp[j, 5] = I11, I12, I22
+        comp[j, 6], comp[j, 7], comp[j, 8], comp[j, 9] = mc, h0, h1, h2
+    for j in range(N_LEVELS):
+        c_0, c_1, c_2 = cen[j, 0], cen[j, 1], cen[j, 2]
+        I00, I01, I02 = comp[j, 0], comp[j, 1], comp[j, 2]
+        I11, I12, I22 = comp[j, 3], comp[j, 4], comp[j, 5]
+        mc, h0, h1, h2 = comp[j, 6], comp[j, 7], comp[j, 8], comp[j, 9]
+        for p in range(3 * j, 3 * j + 3):
             a0, a1, a2 = axis[p, 0], axis[p, 1], axis[p, 2]
-            for a in range(3):
-                Ica[p, a] = Ic[jj, a, 0] * a0 + Ic[jj, a, 1] * a1 + Ic[jj, a, 2] * a2
+            v0 = c_1 * a2 - c_2 * a1
+            v1 = c_2 * a0 - c_0 * a2
+            v2 = c_0 * a1 - c_1 * a0
+            tw[0, p], tw[1, p], tw[2, p] = a0, a1, a2
+            tw[3, p], tw[4, p], tw[5, p] = v0, v1, v2
+            L0 = I00 * a0 + I01 * a1 + I02 * a2 + (h1 * v2 - h2 * v1)
+            L1 = I01 * a0 + I11 * a1 + I12 * a2 + (h2 * v0 - h0 * v2)
+            L2 = I02 * a0 + I12 * a1 + I22 * a2 + (h0 * v1 - h1 * v0)
+            P0 = mc * v0 + (a1 * h2 - a2 * h1)
+            P1 = mc * v1 + (a2 * h0 - a0 * h2)
+            P2 = mc * v2 + (a0 * h1 - a1 * h0)
             for p2 in range(p + 1):
-                M[p, p2] += (
-                    axis[p2, 0] * Ica[p, 0] + axis[p2, 1] * Ica[p, 1] + axis[p2, 2] * Ica[p, 2]
-                )
+                M[p, p2] = (
+                    tw[0, p2] * L0 + tw[1, p2] * L1 + tw[2, p2] * L2
+                    + tw[3, p2] * P0 + tw[4, p2] * P1 + tw[5, p2] * P2
+                )  # fmt: skip
     for p in range(N_DOF):
         tau[p] += stiffness[p] * q[p]
         for p2 in range(p):
@@ -612,7 +652,7 @@ def _eval(
     gain, rate_to_act, tap_off, tap_w, buf, continuous, spindle_exponent, static_factor = reflex
     (
         R, cen, ax, adot, omega, V, SG, MU, bits, bits2, lev_n, lev_f,
-        Q, Jv, xb, IS, Ic, Ica, vc, accb, M, tau, MC, A, rhs, Lc, Dinv, y,
+        Q, Jv, xb, IS, comp, tw, vc, accb, M, tau, MC, A, rhs, Lc, Dinv, y,
     ) = work  # fmt: skip
     _pose(q, qd, c0, R, cen, ax, adot, omega, V)
     # --- perturbation on the top body (its direction in that body or in S) ---
@@ -641,7 +681,7 @@ def _eval(
                 )
     _dynamics(
         q, qd, ext_S, pm_S, R, cen, ax, adot, omega, mass, com_rel, inertia, stiffness, g_S,
-        Jv, xb, IS, Ic, Ica, vc, accb, M, tau,
+        Jv, xb, IS, comp, tw, vc, accb, M, tau,
     )  # fmt: skip
     _reduced_solve(C, C_rows, C_count, M, Q, tau, MC, A, rhs, Lc, Dinv, y, rdd)
     _expand(C, C_rows, C_count, rdd, out_qdd)
@@ -702,8 +742,8 @@ def _work(rel, muscles, reflex, d):
         np.zeros((N_LEVELS, N_DOF, 3)),  # Jv
         np.empty((N_LEVELS, 3)),  # xb
         np.empty((N_LEVELS, 3, 3)),  # IS
-        np.empty((N_LEVELS, 3, 3)),  # Ic
-        np.empty((N_DOF, 3)),  # Ica
+        np.empty((N_LEVELS, 10)),  # comp: composite inertia, mass, first moment per level
+        np.empty((6, N_DOF)),  # tw: the coordinates' twists (a, v), rows
         np.empty((N_LEVELS, 3)),  # vc
         np.empty((N_LEVELS, 3)),  # accb
         np.zeros((N_DOF, N_DOF)),  # M
@@ -740,7 +780,7 @@ def run_chain(
     out,
 ):
     """RK4 of one run over every step (the loop of the numpy reference). The tuples are
-    those :func:`spinestab.forward.chain_simulate` builds (``_kernel_inputs``). Every work
+    those :func:`spinestab.forward.chain_simulate` builds (``_run_kernel``). Every work
     array is allocated here, once per run."""
     C = bodies[5]
     (
