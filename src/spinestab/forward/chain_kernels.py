@@ -59,7 +59,8 @@ import math
 import numpy as np
 from numba import njit
 
-from spinestab.forward.kernels import _TINY, MIN_ROW_STRIDE, _exp, _pow, enable_disk_cache
+from spinestab.forward.kernels import _TINY, MIN_ROW_STRIDE, _exp, _pow
+from spinestab.kernel_cache import enable_disk_cache
 
 N_LEVELS = 5
 N_DOF = 15
@@ -871,7 +872,7 @@ def run_chain(
 
 
 #: Why the compiled kernel is not cached on disk (the rule of
-#: :func:`spinestab.forward.kernels.enable_disk_cache`), or None when it is.
+#: :func:`spinestab.kernel_cache.enable_disk_cache`), or None when it is.
 CACHE_PROBLEM = enable_disk_cache(
     (
         _pose, _segment_table, _muscle_table, path_lengths,

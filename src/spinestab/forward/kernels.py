@@ -59,6 +59,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from numba import config, get_num_threads, njit, prange, set_num_threads
 
+from spinestab.kernel_cache import enable_disk_cache
+
 #: Threads numba may use (``NUMBA_NUM_THREADS``, by default the number of cores). numba's
 #: config module puts its settings into its namespace at import time (``globals()[name]``),
 #: so they are not attributes a type checker can see; read the namespace.
@@ -775,24 +777,6 @@ def integrate_parallel(k0, k1, const, inp, state, out):
     """:func:`integrate_serial` with the runs spread over numba's threads."""
     for i in prange(inp.gain.shape[0]):
         _run(i, k0, k1, const, inp, state, out)
-
-
-def enable_disk_cache(kernels) -> str | None:
-    """Cache the compiled ``kernels`` on disk (next to their file, in ``NUMBA_CACHE_DIR`` or
-    in the user's cache folder, whichever numba finds writable); None on success, else why
-    not.
-
-    Decided here rather than by ``cache=True`` in the decorators, which raises at import when
-    no location is writable (a read-only install, a service account without a home): the
-    kernels are then compiled in every process instead, and :mod:`spinestab.forward.engine`
-    says so once when they are first used.
-    """
-    for kernel in kernels:
-        try:
-            kernel.enable_caching()
-        except RuntimeError as exc:
-            return str(exc)
-    return None
 
 
 #: Why the compiled kernels are not cached on disk, or None when they are.

@@ -30,6 +30,8 @@ import math
 import numpy as np
 from numba import njit
 
+from spinestab.kernel_cache import enable_disk_cache
+
 N_LEVELS = 5
 
 
@@ -477,19 +479,6 @@ KERNELS = (
     _cross_into,
     pose_and_motion,
 )
-
-
-def enable_disk_cache(kernels) -> str | None:
-    """Cache the compiled ``kernels`` on disk where numba finds a writable place (next to
-    their file, in ``NUMBA_CACHE_DIR`` or the user's cache folder); None on success, else
-    why not (they are then compiled once per process). Decided here rather than by
-    ``cache=True``, which raises at import where no place is writable."""
-    for kernel in kernels:
-        try:
-            kernel.enable_caching()
-        except RuntimeError as exc:
-            return str(exc)
-    return None
 
 
 #: Why the kernels are not cached on disk, or None when they are.

@@ -22,7 +22,7 @@ import math
 import numpy as np
 from numba import njit
 
-from spinestab.mechanics.chain_problem_kernels import enable_disk_cache
+from spinestab.kernel_cache import enable_disk_cache
 
 #: Outcome codes: the frame converged (OPTIMAL), or is left to the numpy reference.
 CONVERGED, HANDED_BACK = 0, 1
