@@ -44,6 +44,7 @@ built at once, which costs less than the check.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field
 
@@ -104,6 +105,9 @@ class ChainStabilityResult:
     equality_residual : (n, k)  ``A a - b``. [N·m]
     force : (n, m)  total tension. [N]
     loads : LevelLoads  compression and shears of every level at ``activation``. [N]
+    subspace_dim : (n,) int  the size r of the basis whose relaxation ``U^T K(a) U ⪰ margin
+        I`` gave the frame's optimum (module docstring); 0 where the plain recruitment is
+        the optimum, d where the LMI solver ran on the full d x d LMI.
     """
 
     mode: str
@@ -126,6 +130,7 @@ class ChainStabilityResult:
     equality_residual: np.ndarray
     force: np.ndarray
     loads: LevelLoads
+    subspace_dim: np.ndarray
 
     @functools.cached_property
     def terms(self) -> ChainStiffnessTerms:
@@ -207,6 +212,7 @@ def chain_stability_optimization(
     consecutive: bool = False,
     tol: float = 1e-7,
     max_iter: int = 200,
+    subspace: bool = True,
 ) -> ChainStabilityResult:
     """Minimum sum a^2 recruitment of the chain with its potential Hessian ``⪰ margin I``.
 
@@ -222,6 +228,9 @@ def chain_stability_optimization(
     consecutive : the frames are consecutive samples of one movement (warm starts).
     tol : certificate tolerance of :func:`spinestab.optimize.lmi.solve_lmi_qp`.
     max_iter : Newton iteration limit per phase.
+    subspace : with independent levels, solve the LMI first on the subspaces of the weakest
+        modes (module docstring; the same optimum and certificate); False: on the full
+        15 x 15 LMI at once.
     """
     q = _check_inputs(model, q, mode, margin, bergmark_q, tol)
     problems = chain_problems(model, q, qd, qdd, mode=mode, external_moment_S=external_moment_S)
@@ -255,6 +264,7 @@ def chain_stability_optimization(
         consecutive=consecutive,
         tol=tol,
         max_iter=max_iter,
+        subspace=subspace,
     )
 
 
@@ -268,6 +278,7 @@ def solve_chain_stability(
     consecutive: bool = False,
     tol: float = 1e-7,
     max_iter: int = 200,
+    subspace: bool = True,
 ) -> ChainStabilityResult:
     """The optimisation of :func:`chain_stability_optimization` on equations and Hessian
     terms already built (e.g. to time the solver alone)."""
@@ -281,6 +292,7 @@ def solve_chain_stability(
         consecutive=consecutive,
         tol=tol,
         max_iter=max_iter,
+        subspace=subspace,
     )
 
 
@@ -290,8 +302,90 @@ def _terms_rows(terms: ChainStiffnessTerms, rows: np.ndarray) -> ChainStiffnessT
     )
 
 
+# Basis sizes of the subspace rounds (module docstring). The chain's Hessian at the plain
+# recruitment has 1-2 negative eigenvalues, then a gap (12-18, then >= 80 N·m/rad); at the
+# optimum of the 3-mode relaxation other modes reach the margin, so each round adds the 3
+# weakest eigenvectors of the full Hessian at the previous round's optimum.
+_SUBSPACE_DIMS = (3, 6, 9)
+# The first round only finds those directions: it is solved to this looser tolerance.
+_FIRST_TOL = 1e-3
+
+
+def _store(out, f, sol, U, lmin, r) -> None:
+    """Write the LMI solver's outcome ``sol`` on the frames ``f`` into ``out``; ``U`` (f, d,
+    r): the bases of a relaxation (its multiplier embedded as U Z_r U^T), or None."""
+    a, lam, Z, status, _, best, solver_dual, lmi_eig, dim = out
+    a[f], lam[f] = sol.a, sol.multipliers.equality
+    Zr = sol.multipliers.stiffness
+    Z[f] = Zr if U is None else U @ Zr @ np.swapaxes(U, 1, 2)
+    status[f], best[f], solver_dual[f] = sol.status, sol.best_margin, sol.dual_objective
+    lmi_eig[f], dim[f] = lmin, r
+
+
+def _subspace_solve(A, b, lam0, sub, U, rows, out, *, margin, chain, tol, max_iter):
+    """The LMI on the subspaces of the weakest modes (module docstring), frames ``rows``
+    with the equations ``A``, ``b``, the plain QP's multipliers ``lam0``, the full terms
+    ``sub`` and the first bases ``U`` (rows, d, 3). Frames whose relaxed optimum meets the
+    full LMI are stored in ``out``; returns the indices (into ``rows``) of the others."""
+    iterations = out[4]
+    h_scale = np.sqrt(np.sum(sub.H**2, axis=(2, 3))).max(axis=1, initial=0.0)
+    todo = np.arange(rows.size)
+    left = []
+    for k, r in enumerate(_SUBSPACE_DIMS):
+        first = k == 0 and tol < _FIRST_TOL
+        Ut = np.swapaxes(U, 1, 2)
+        H0r = Ut @ sub.H0[todo] @ U
+        Hr = Ut[:, None] @ (sub.H[todo] @ U[:, None])  # U^T H_i U, every fascicle at once
+        sol = solve_lmi_qp(
+            A[todo],
+            b[todo],
+            0.5 * (H0r + np.swapaxes(H0r, 1, 2)),
+            0.5 * (Hr + np.swapaxes(Hr, 2, 3)),
+            margin=margin,
+            equality_multipliers=lam0[todo],
+            chain=chain,
+            check=False,  # projections of the model's symmetrised terms
+            tol=_FIRST_TOL if first else tol,
+            max_iter=max_iter,
+        )
+        iterations[rows[todo]] += sol.iterations
+        # The relaxation's optimum is the full problem's where it meets the full LMI (as
+        # strictly as the solver's own iterates: a hundredth of the certificate's tolerance).
+        w, V = np.linalg.eigh(sub.H0[todo] + np.einsum("nm,nmde->nde", sol.a, sub.H[todo]))
+        solved = sol.status == Status.OPTIMAL
+        met = solved & (w[:, 0] >= margin - 1e-2 * tol * h_scale[todo]) & (not first)
+        if met.any():
+            _store(out, rows[todo[met]], _rows_of(sol, met), U[met], w[met, 0], r)
+        left.append(todo[~solved])  # INFEASIBLE / NOT_CONVERGED: the full LMI decides
+        grow = solved & ~met
+        if k + 1 == len(_SUBSPACE_DIMS):
+            left.append(todo[grow])
+            break
+        add = _SUBSPACE_DIMS[k + 1] - r
+        U = np.linalg.qr(np.concatenate([U[grow], V[grow, :, :add]], axis=2))[0]
+        todo = todo[grow]
+        if not todo.size:
+            break
+    return np.sort(np.concatenate(left))
+
+
+def _rows_of(sol: LMIQPResult, keep: np.ndarray) -> LMIQPResult:
+    """The per-frame fields of ``sol`` on the frames ``keep`` (the ones _store reads)."""
+    m = sol.multipliers
+    return dataclasses.replace(
+        sol,
+        a=sol.a[keep],
+        status=sol.status[keep],
+        dual_objective=sol.dual_objective[keep],
+        best_margin=sol.best_margin[keep],
+        multipliers=LMIMultipliers(
+            equality=m.equality[keep], stiffness=m.stiffness[keep], damping=None
+        ),
+    )
+
+
 def _optimize(
-    model, problems, terms, hessian_at, *, bergmark_q, margin, consecutive, tol, max_iter
+    model, problems, terms, hessian_at, *, bergmark_q, margin, consecutive, tol, max_iter, subspace
 ) -> ChainStabilityResult:
     """The optimisation (module docstring): the plain QP on every frame, the LMI solver on
     the frames whose plain recruitment misses the margin, the certificates recomputed.
@@ -303,10 +397,10 @@ def _optimize(
     a_plain = np.clip(plain.a, 0.0, 1.0)
     muscle = problems.muscle
     if hessian_at is None:
-        plain_eig = np.linalg.eigvalsh(terms.hessian(a_plain))[:, 0]
+        K_plain = terms.hessian(a_plain)
     else:
-        force = a_plain * muscle.active_per_activation + muscle.passive
-        plain_eig = np.linalg.eigvalsh(hessian_at(force))[:, 0]
+        K_plain = hessian_at(a_plain * muscle.active_per_activation + muscle.passive)
+    plain_eig = np.linalg.eigvalsh(K_plain)[:, 0]
     # The LMI solver on the frames the plain recruitment leaves unstable (or does not solve);
     # elsewhere that recruitment is the optimum, with Z = 0 completing its certificate.
     rows = np.flatnonzero(~(plain_eig >= margin) | (plain.status != Status.OPTIMAL))
@@ -323,22 +417,33 @@ def _optimize(
     best = np.full(n, np.nan)
     solver_dual = np.full(n, np.nan)
     lmi_eig = plain_eig.copy()
+    dim = np.zeros(n, dtype=np.int64)
     if rows.size:
-        sol = solve_lmi_qp(
-            A[rows],
-            b[rows],
-            sub.H0,
-            sub.H,
-            margin=margin,
-            equality_multipliers=plain.multipliers[rows],
-            chain=consecutive,
-            check=False,  # built from the model: finite, symmetrised
-            tol=tol,
-            max_iter=max_iter,
-        )
-        a[rows], lam[rows], Z[rows] = sol.a, sol.multipliers.equality, sol.multipliers.stiffness
-        status[rows], iterations[rows], best[rows] = sol.status, sol.iterations, sol.best_margin
-        solver_dual[rows], lmi_eig[rows] = sol.dual_objective, sol.lmi_min_eigenvalue
+        iterations[rows] = 0  # the solver's Newton iterations (summed over its rounds)
+        opts = dict(chain=consecutive, tol=tol, max_iter=max_iter)
+        out = (a, lam, Z, status, iterations, best, solver_dual, lmi_eig, dim)
+        left = np.arange(rows.size)
+        if subspace and d > _SUBSPACE_DIMS[-1]:
+            weakest = np.linalg.eigh(K_plain[rows])[1][:, :, : _SUBSPACE_DIMS[0]]
+            left = _subspace_solve(
+                A[rows], b[rows], plain.multipliers[rows], sub, weakest, rows, out,
+                margin=margin, **opts,
+            )  # fmt: skip
+        if left.size:  # the full d x d LMI
+            f = rows[left]
+            part = sub if left.size == rows.size else _terms_rows(sub, left)
+            sol = solve_lmi_qp(
+                A[f],
+                b[f],
+                part.H0,
+                part.H,
+                margin=margin,
+                equality_multipliers=plain.multipliers[f],
+                check=False,  # built from the model: finite, symmetrised
+                **opts,
+            )
+            iterations[f] += sol.iterations
+            _store(out, f, sol, None, sol.lmi_min_eigenvalue, d)
     # The dual function at the returned multipliers (module docstring), from the terms.
     c = np.einsum("nkm,nk->nm", A, lam)
     c[rows] += np.einsum("nde,nmde->nm", Z[rows], sub.H)
@@ -411,6 +516,7 @@ def _optimize(
         equality_residual=residual,
         force=force,
         loads=loads,
+        subspace_dim=dim,
     )
 
 
