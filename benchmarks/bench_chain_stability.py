@@ -15,7 +15,10 @@ lumbar rhythm, Bergmark q = 10, margin 0. Measured in one process with
   (``mode_hessian``, with which the whole call checks the plain recruitment and builds the
   terms only on the frames that miss the margin, independent levels) and the constrained
   solve on prebuilt terms (plain QP, the LMI solver, the certificate recomputed:
-  :func:`spinestab.optimize.chain_lmi.solve_chain_stability`).
+  :func:`spinestab.optimize.chain_lmi.solve_chain_stability`);
+- with independent levels, the whole call and the solve on prebuilt terms also without the
+  subspace relaxations (``subspace=False``: the full 15 x 15 LMI at once), and the largest
+  differences of the activations and objectives between the two.
 
 The target is 2 ms per frame for the whole call with the rhythm. BLAS threads are pinned to
 one (environment variables set before numpy is imported).
@@ -92,6 +95,29 @@ def main() -> None:
             )
         )
         assert np.array_equal(whole.status, res.status)
+        if mode == "independent":
+            t_lmi_full, res_full = best_of(
+                lambda p=p, terms=terms: solve_chain_stability(
+                    chain, p, terms, bergmark_q=BERGMARK_Q, margin=0.0, consecutive=True,
+                    subspace=False,
+                )
+            )  # fmt: skip
+            t_all_full, whole_full = best_of(
+                lambda: chain_stability_optimization(
+                    chain, q, qd, qdd, bergmark_q=BERGMARK_Q, consecutive=True, subspace=False
+                )
+            )
+            assert np.array_equal(whole_full.status, whole.status)
+            dims = {
+                int(r): int(c) for r, c in zip(*np.unique(whole.subspace_dim, return_counts=True))
+            }
+            print(
+                f"independent without the subspace relaxations: whole call {t_all_full * ms:6.3f}"
+                f" ms/frame, solve on prebuilt terms {t_lmi_full * ms:.3f} ms/frame; with them: "
+                f"frames per basis size {dims}, max |da| "
+                f"{np.abs(whole.activation - whole_full.activation).max():.2g}, max |d sum a^2| "
+                f"{np.abs(whole.objective - whole_full.objective).max():.2g}"
+            )
         counts = {
             Status(s).name: int(c) for s, c in zip(*np.unique(res.status, return_counts=True))
         }

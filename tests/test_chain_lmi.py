@@ -341,3 +341,91 @@ def test_single_joint_limit_is_the_single_joint_stability_optimization(chain):
     assert np.sum(res.plain_min_eigenvalue < 1.0) > 10  # the constraint is active
     np.testing.assert_array_equal(res.status, single.status)
     np.testing.assert_allclose(res.activation, single.stable.activation, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def flexion_frames(chain):
+    """Frames 0, 10 and 30 of the paper's 0 -> 60 deg flexion in 1 s (100 Hz) along the
+    rhythm, with independent levels: the plain recruitment is unstable on all three."""
+    from spinestab.conventions import from_clinical_deg
+    from spinestab.mechanics.motion import point_to_point
+
+    motion = point_to_point(
+        np.zeros(3), from_clinical_deg([60.0, 0.0, 0.0]), duration=1.0, rate_hz=100.0
+    )
+    C = mode_matrix(chain, "rhythm")
+    rows = [0, 10, 30]
+    return tuple(x[rows] @ C.T for x in (motion.q, motion.qd, motion.qdd))
+
+
+@pytest.fixture(scope="module")
+def subspace_pair(chain, flexion_frames):
+    """The optimisation on the subspaces of the weakest modes and on the full LMI."""
+    return tuple(
+        chain_stability_optimization(*(chain, *flexion_frames), bergmark_q=10.0, subspace=s)
+        for s in (True, False)
+    )
+
+
+def test_subspace_optimum_is_the_full_one_and_clarabel(subspace_pair):
+    """The relaxation U^T K U ⪰ 0 on the weakest modes: the first basis (3 modes) never
+    gives the optimum, the enlarged ones (6, and 9 where 6 still misses the full LMI) do; it
+    is Clarabel's optimum of the full 15 x 15 SDP and the full LMI solver's."""
+    res, full = subspace_pair
+    assert np.all(res.status == Status.OPTIMAL), "\n".join(res.report())
+    np.testing.assert_array_equal(res.status, full.status)
+    assert np.all(full.subspace_dim == 15)
+    assert np.all(res.subspace_dim > 3) and np.all(res.subspace_dim < 15)
+    assert {6, 9} <= set(res.subspace_dim.tolist())  # both enlargements occur
+    np.testing.assert_allclose(res.activation, full.activation, rtol=0, atol=ATOL_A)
+    np.testing.assert_allclose(res.objective, full.objective, rtol=RTOL_OBJ)
+    for f in range(res.status.size):
+        status, value, a_ref = clarabel(res, f)
+        assert status == cp.OPTIMAL
+        assert res.objective[f] == pytest.approx(value, rel=RTOL_OBJ)
+        np.testing.assert_allclose(res.activation[f], a_ref, atol=ATOL_A)
+
+
+def test_subspace_certificate_recomputed_by_hand(chain, subspace_pair, flexion_frames):
+    """The certificate of a subspace frame from the full terms, written out: Z = U Z_r U^T
+    is PSD of rank <= r, the Lagrange dual function at (lambda, Z) is within the tolerance
+    of the objective, and the Hessian of the returned tensions (chain_stiffness, not the
+    terms) meets the full LMI as strictly as the solver's own test."""
+    res, _ = subspace_pair
+    lam, Z = res.multipliers
+    for f in range(res.status.size):
+        A, b = res.problems.A_eq[f], res.problems.b_eq[f]
+        H0, H = res.terms.H0[f], res.terms.H[f]
+        z = np.linalg.eigvalsh(Z[f])
+        scale_z = 1.0 + np.abs(Z[f]).max()
+        assert z[0] >= -1e-12 * scale_z
+        assert np.sum(z > 1e-9 * scale_z) <= res.subspace_dim[f]
+        c = A.T @ lam[f] + np.einsum("de,mde->m", Z[f], H)
+        a_min = np.clip(0.5 * c, 0.0, 1.0)
+        dual = (
+            a_min @ a_min - c @ a_min + lam[f] @ b - np.sum(Z[f] * (H0 - res.margin * np.eye(15)))
+        )
+        objective = res.activation[f] @ res.activation[f]
+        assert objective - dual <= TOL * (1.0 + objective)
+        assert dual == pytest.approx(res.dual_bound[f], rel=1e-10)
+        scale = np.sqrt(np.sum(H**2, axis=(1, 2))).max()
+        q = flexion_frames[0][f : f + 1]
+        st = chain_stiffness(chain, q, res.force[f : f + 1], bergmark_q=10.0)
+        assert st.min_eigenvalue[0] >= res.margin - 1e-2 * TOL * scale - AFFINE_ATOL
+
+
+def test_subspace_falls_back_to_the_full_lmi_where_infeasible(chain):
+    """No activation makes the upright chain this stiff with independent levels: the
+    relaxations report INFEASIBLE (their best margin is not the full one), so the full
+    15 x 15 LMI decides; the certificate and best margin are the full solver's."""
+    kw = dict(bergmark_q=5.0, margin=1e4)
+    res = chain_stability_optimization(chain, np.zeros(15), **kw)
+    full = chain_stability_optimization(chain, np.zeros(15), subspace=False, **kw)
+    assert res.status[0] == Status.INFEASIBLE, res.report()
+    assert res.subspace_dim[0] == 15
+    assert res.certified_infeasible[0]
+    assert res.dual_bound[0] > chain.n_muscles
+    assert res.best_margin[0] == full.best_margin[0]
+    np.testing.assert_array_equal(res.activation, full.activation)
+    assert res.best_margin[0] < kw["margin"]
+    assert res.min_eigenvalue[0] == pytest.approx(res.best_margin[0], rel=1e-9)
