@@ -354,6 +354,7 @@ def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None, tension=None
     n, d, m = idx.size, C.shape[1], model.n_muscles
     (s0, s1, owner), f_hi, f_lo = _mode_layout(model)
     first = np.searchsorted(owner, np.arange(m))  # segments are owner-sorted
+    count = np.bincount(owner, minlength=m)
     n_pts, n_seg = model.point_body.size, s0.size
     bodies = np.arange(1, N_LEVELS + 1)
     weight = -GRAVITY * GRAVITY_DIRECTION_S  # U = sum_b m_b weight . x_b
@@ -405,13 +406,29 @@ def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None, tension=None
             psi = (w[:, :, :, None] * fs[:, :, None, :]).reshape(k, n_seg, -1)
             coef_w = np.swapaxes(coef.reshape(k, -1, 3, d * d), 1, 2).reshape(k, -1, d * d)
             total = total.reshape(k, n_seg, d * d) + np.matmul(psi, coef_w)
-            out[lo : lo + k] = np.add.reduceat(total, first, axis=1).reshape(k, m, d, d)
+            out[lo : lo + k] = _fascicle_sums(total, first, count).reshape(k, m, d, d)
         # Gravity: the same maps at the centres of mass, sum_b m_b weight . Q(x_b).
         com = body_points(model, sub, bodies, model.com_S)  # (k, 5, 3)
         fg = np.concatenate([com, np.ones((k, N_LEVELS, 1))], axis=2) * model.mass[:, None]
         phi_g = weight[None, None, :, None] * fg[:, :, None, :]  # (k, 5, 3, 4)
         grav[lo : lo + k] = _contracted_curvature(a, c, C, phi_g)
     return out, grav
+
+
+def _fascicle_sums(total, first, count):
+    """``np.add.reduceat(total, first, axis=1)`` (k, m, ...) for the owner-sorted segments of
+    :func:`_mode_layout` (``count`` per fascicle, at least one), by gathers: one per
+    segment rank rather than reduceat's loop over the fascicles. The same additions in the
+    same order (the later segments first, then the first one), so the same rounding."""
+    out = total[:, first]
+    many = np.flatnonzero(count > 1)
+    if many.size:
+        rest = total[:, first[many] + 1]
+        for j in range(2, int(count.max())):
+            more = np.flatnonzero(count[many] > j)
+            rest[:, more] += total[:, first[many[more]] + j]
+        out[:, many] = rest + out[:, many]
+    return out
 
 
 def _skew(u):
