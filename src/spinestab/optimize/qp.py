@@ -402,8 +402,11 @@ def _dual_newton(A, b, lo, hi, capacity, *, tol, feas_tol, max_iter, start=None)
             # neighbour's optimum is not the optimum, the step lands on it.
             code[:] = -1
         if it > 0:
-            infeasible = _farkas_margin(lam, t, lb, lo, hi) > certify
-            code[(code < 0) & infeasible] = _CERTIFIED_INFEASIBLE
+            # The Farkas test of the frames still unsolved only (row by row: the same numbers).
+            open_ = np.flatnonzero(code < 0)
+            if open_.size:
+                margin = _farkas_margin(lam[open_], t[open_], lb[open_], *_rows(open_, lo, hi))
+                code[open_[margin > certify[open_]]] = _CERTIFIED_INFEASIBLE
         if it == max_iter:
             code[code < 0] = _NOT_CONVERGED
         done = (code >= 0) & live
@@ -427,9 +430,17 @@ def _dual_newton(A, b, lo, hi, capacity, *, tol, feas_tol, max_iter, start=None)
 
         # Generalised Hessian of -g: (1/2) A_F A_F^T over the strictly free muscles.
         free = (t > 2.0 * lo) & (t < 2.0 * hi)
-        H = 0.5 * np.matmul(A * free[:, None, :], A.transpose(0, 2, 1))
-        d, regularised = solve(H, grad, h_ref, gnorm / cap)
-        d[~live] = 0.0  # finished frames that are still in the working set stay put
+        if live.all():
+            H = 0.5 * np.matmul(A * free[:, None, :], A.transpose(0, 2, 1))
+            d, regularised = solve(H, grad, h_ref, gnorm / cap)
+        else:
+            # Finished frames still in the working set stay put (d = 0): the Newton system
+            # of the others only, row by row the same numbers.
+            j = np.flatnonzero(live)
+            Aj = A[j]
+            H = 0.5 * np.matmul(Aj * free[j, None, :], Aj.transpose(0, 2, 1))
+            d, regularised = np.zeros_like(grad), np.zeros(live.size, dtype=bool)
+            d[j], regularised[j] = solve(H, grad[j], h_ref[j], gnorm[j] / cap[j])
         s = np.einsum("kjm,kj->km", A, d)
         slope = np.einsum("kj,kj->k", grad, d)
         lam, t, a, g, lb = _line_search(lam, t, g, lb, d, s, slope, b, lo, hi, regularised)
