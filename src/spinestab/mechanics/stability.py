@@ -279,9 +279,8 @@ class EnergyTerms:
     H0: np.ndarray
     H: np.ndarray
 
-    def matrix(self, activation, frames=slice(None)) -> np.ndarray:
-        """H at ``activation`` (n, m) symmetrised; of the ``frames`` (index) when given."""
-        Hm = self.H0[frames] + np.einsum("nm,nmab->nab", activation, self.H[frames])
+    def matrix(self, activation) -> np.ndarray:
+        Hm = self.H0 + np.einsum("nm,nmab->nab", activation, self.H)
         return 0.5 * (Hm + np.swapaxes(Hm, 1, 2))
 
 

@@ -404,50 +404,52 @@ def _line_search(c, cd, g, hy, hd, lo, hi, mu, tau, dec, *, iterations=12):
     alpha = np.minimum(1.0, 0.9 * amax)
     low, best_alpha, best_gain = np.zeros(n), np.zeros(n), np.zeros(n)
     out = np.zeros(n)
-    # The frames still searching, compacted when some finish (every array below holds their
-    # rows only, in the same order: the same arithmetic as indexing the full arrays).
+    # The frames still searching (original indices idx): every array below holds their rows
+    # only, in order, compacted when some finish (the same arithmetic as indexing the full
+    # arrays at every trial).
     idx = np.arange(n)
-    w = [c, cd, lo, hi, mu, hy, hd, g, tau, dec, low, high, alpha, best_alpha, best_gain]
     # Underflow of tiny barrier terms is harmless here.
     with np.errstate(under="ignore"):
         for _ in range(iterations):
-            cw, cdw, low_b, high_b, muw, hyw, hdw, gw, tauw, decw, lo_p, hi_p, al, ba, bg = w
-            ca = cw + al[:, None] * cdw
-            a = np.minimum(np.maximum(0.5 * ca, low_b), high_b)
-            free = (0.5 * ca > low_b) & (0.5 * ca < high_b)
-            t = al[:, None, None] * muw
-            den = 1.0 + t
+            ca = c + alpha[:, None] * cd
+            a = np.minimum(np.maximum(0.5 * ca, lo), hi)
+            free = (0.5 * ca > lo) & (0.5 * ca < hi)
+            den = 1.0 + alpha[:, None, None] * mu
             gain = (
                 np.einsum("nm,nm->n", a, a - ca)
-                + hyw
-                + al * hdw
-                - gw
-                + tauw * np.log(den).sum(axis=(1, 2))
+                + hy
+                + alpha * hd
+                - g
+                + tau * np.log(den).sum(axis=(1, 2))
             )
-            q = muw / den
-            dphi = hdw - np.einsum("nm,nm->n", a, cdw) + tauw * q.sum(axis=(1, 2))
-            d2 = -0.5 * np.einsum("nm,nm->n", free * cdw, cdw) - tauw * (q * q).sum(axis=(1, 2))
-            better = gain > bg
-            ba = np.where(better, al, ba)
-            bg = np.where(better, gain, bg)
+            q = mu / den
+            dphi = hd - np.einsum("nm,nm->n", a, cd) + tau * q.sum(axis=(1, 2))
+            d2 = -0.5 * np.einsum("nm,nm->n", free * cd, cd) - tau * (q * q).sum(axis=(1, 2))
+            better = gain > best_gain
+            best_alpha = np.where(better, alpha, best_alpha)
+            best_gain = np.where(better, gain, best_gain)
             up = dphi > 0
-            lo_p = np.where(up, al, lo_p)
-            hi_p = np.where(up, hi_p, al)
-            done = (np.abs(dphi) <= 0.9 * decw) & (gain >= 1e-4 * al * decw)
+            low = np.where(up, alpha, low)
+            high = np.where(up, high, alpha)
+            done = (np.abs(dphi) <= 0.9 * dec) & (gain >= 1e-4 * alpha * dec)
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                nxt = al - dphi / d2
-            inside = np.isfinite(nxt) & (nxt > lo_p) & (nxt < hi_p)
-            fallback = np.where(np.isfinite(hi_p), 0.5 * (lo_p + hi_p), 2.0 * np.maximum(lo_p, al))
-            al = np.where(inside, nxt, fallback)
-            w[10:] = lo_p, hi_p, al, ba, bg
+                nxt = alpha - dphi / d2
+            inside = np.isfinite(nxt) & (nxt > low) & (nxt < high)
+            fallback = np.where(np.isfinite(high), 0.5 * (low + high), 2.0 * np.maximum(low, alpha))
+            alpha = np.where(inside, nxt, fallback)
             if done.any():
-                out[idx[done]] = ba[done]
+                out[idx[done]] = best_alpha[done]
                 keep = ~done
                 idx = idx[keep]
                 if idx.size == 0:
                     return out
-                w = [x[keep] for x in w]
-    out[idx] = w[13]
+                c, cd, lo, hi, mu, hy, hd, g, tau, dec = (
+                    x[keep] for x in (c, cd, lo, hi, mu, hy, hd, g, tau, dec)
+                )
+                low, high, alpha, best_alpha, best_gain = (
+                    x[keep] for x in (low, high, alpha, best_alpha, best_gain)
+                )
+    out[idx] = best_alpha
     return out
 
 

@@ -544,7 +544,6 @@ def stable_static_optimization(
     # The LMI solver speaks the same vocabulary: its statuses are the frames' statuses until
     # the eigenvalue criterion (if asked) revises them.
     status = np.array(sol.status, dtype=STATUS_DTYPE)
-    a = _plain_where_not_binding(np.array(sol.a), sol, plain, energy, damping, mu)
     lin_at = functools.partial(
         stability.linearize,
         model,
@@ -554,6 +553,7 @@ def stable_static_optimization(
         energy=energy,
     )
     lin_plain = lin_at(plain.activation)
+    a = _plain_where_not_binding(np.array(sol.a), sol, plain, lin_plain, damping, mu)
     # Frames where the constraint is not binding keep the plain activations: their
     # linearisation is the plain one (same terms, same activations) and is not solved again.
     known = (lin_plain, plain.activation)
@@ -575,7 +575,7 @@ def stable_static_optimization(
     )
 
 
-def _plain_where_not_binding(a, sol, plain, energy, damping, mu):
+def _plain_where_not_binding(a, sol, plain, lin_plain, damping, mu):
     """The plain optimum on the frames where the LMI solver found the constraint inactive.
 
     There the solver returns its own solution of the plain QP (multipliers Z = 0), equal to
@@ -592,7 +592,8 @@ def _plain_where_not_binding(a, sol, plain, energy, damping, mu):
     if rows.size == 0:
         return a
     a_plain = plain.activation[rows]
-    meets = np.linalg.eigvalsh(energy.matrix(a_plain, rows))[:, 0] >= mu
+    # The smallest eigenvalue of H(a_plain), symmetrised, as the LMI constrains it.
+    meets = lin_plain.energy_min_eigenvalue[rows] >= mu
     if damping:
         Vd = np.einsum("nm,nmab->nab", a_plain, damping["T"][rows])
         Vd = 0.5 * (Vd + np.swapaxes(Vd, 1, 2))
