@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+import gc
 import shutil
+import weakref
 
 import numpy as np
 import pytest
@@ -16,6 +19,7 @@ from spinestab.mechanics.chain import (
     LEVELS,
     chain_from_single_joint,
     mode_matrix,
+    per_model,
     straight_line_chain,
 )
 from spinestab.mechanics.chain_kinematics import chain_geometry
@@ -42,6 +46,28 @@ def rhythm_posture(model, deg):
 
 
 # --- the model ------------------------------------------------------------------------
+
+
+def test_per_model_values_are_built_once_and_leave_with_their_model(chain):
+    class Value:
+        pass
+
+    built = []
+
+    @per_model
+    def derived(model):
+        built.append(model)
+        return Value()
+
+    other = dataclasses.replace(chain)  # an equal model, another object
+    first = derived(other)
+    assert derived(other) is first and len(built) == 1
+    assert derived(chain) is not first and len(built) == 2
+    alive = weakref.ref(first)
+    del first, other
+    built.clear()
+    gc.collect()
+    assert alive() is None  # the cache does not keep a value past its model
 
 
 def test_source_chain(source, chain):

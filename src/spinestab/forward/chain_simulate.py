@@ -59,7 +59,6 @@ once per model.
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass, fields
 from types import ModuleType
 
@@ -86,7 +85,14 @@ from spinestab.forward.reflex import (
     delay_taps,
     spindle_rate,
 )
-from spinestab.mechanics.chain import MODES, N_CHAIN_DOF, N_LEVELS, ChainModel, mode_matrix
+from spinestab.mechanics.chain import (
+    MODES,
+    N_CHAIN_DOF,
+    N_LEVELS,
+    ChainModel,
+    mode_matrix,
+    per_model,
+)
 from spinestab.mechanics.chain_dynamics import (
     LevelLoads,
     generalised_moment,
@@ -578,24 +584,10 @@ def _kernel_limit(model: ChainModel) -> str:
     return ""
 
 
-#: The kernel tables of the chains seen, by ``id(model)``: (a weak reference to the model,
-#: its tables); an entry leaves with its model.
-_TABLES: dict[int, tuple[weakref.ref, tuple]] = {}
-
-
+@per_model
 def _kernel_tables(model: ChainModel) -> tuple:
     """:func:`_build_kernel_tables` of ``model``, built on the first run of each model."""
-    key = id(model)
-    hit = _TABLES.get(key)
-    if hit is not None and hit[0]() is model:
-        return hit[1]
-    tables = _build_kernel_tables(model)
-
-    def forget(_: weakref.ref) -> None:
-        _TABLES.pop(key, None)
-
-    _TABLES[key] = (weakref.ref(model, forget), tables)
-    return tables
+    return _build_kernel_tables(model)
 
 
 def _build_kernel_tables(model: ChainModel):

@@ -20,8 +20,12 @@ locked but L5-S1, 3 DOF: the single-joint limit).
 from __future__ import annotations
 
 import dataclasses
+import functools
+import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TypeVar
 
 import numpy as np
 
@@ -184,6 +188,35 @@ class ChainModel:
             bodies = self.point_body[a:b]
             out[i, bodies.min() : bodies.max()] = True
         return out
+
+
+_T = TypeVar("_T")
+
+
+def per_model(build: Callable[[ChainModel], _T]) -> Callable[[ChainModel], _T]:
+    """``build(model)`` computed once per model object and kept while the model lives.
+
+    Models are immutable, so a value derived from one never goes stale; they hold arrays,
+    so they are not hashable: the cache is keyed by identity, and an entry leaves with its
+    model (a weak reference's callback).
+    """
+    store: dict[int, tuple[weakref.ref, _T]] = {}
+
+    @functools.wraps(build)
+    def get(model: ChainModel) -> _T:
+        key = id(model)
+        hit = store.get(key)
+        if hit is not None and hit[0]() is model:
+            return hit[1]
+        value = build(model)
+
+        def forget(_ref: weakref.ref, key: int = key) -> None:
+            store.pop(key, None)
+
+        store[key] = (weakref.ref(model, forget), value)
+        return value
+
+    return get
 
 
 def mode_matrix(model: ChainModel, mode: str) -> np.ndarray:

@@ -19,14 +19,13 @@ finite differences of the lengths.
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
 
 from spinestab.mechanics import kinematics
-from spinestab.mechanics.chain import N_CHAIN_DOF, N_LEVELS, ChainModel
+from spinestab.mechanics.chain import N_CHAIN_DOF, N_LEVELS, ChainModel, per_model
 
 
 def as_chain_frames(q) -> np.ndarray:
@@ -176,24 +175,12 @@ class _PathLayout:
     tables: tuple[np.ndarray, ...] = ()
 
 
-_LAYOUTS: dict[int, tuple[weakref.ref, _PathLayout]] = {}
-
-
+@per_model
 def _path_layout(model: ChainModel) -> _PathLayout:
     """The :class:`_PathLayout` of ``model``, cached for the model's lifetime (models are
     immutable, so the layout never goes stale)."""
-    key = id(model)
-    hit = _LAYOUTS.get(key)
-    if hit is not None and hit[0]() is model:
-        return hit[1]
     layout = _build_layout(model)
-    layout = replace(layout, tables=_tables(model, layout))
-
-    def forget(_ref: weakref.ref, key: int = key) -> None:
-        _LAYOUTS.pop(key, None)
-
-    _LAYOUTS[key] = (weakref.ref(model, forget), layout)
-    return layout
+    return replace(layout, tables=_tables(model, layout))
 
 
 def _build_layout(model: ChainModel) -> _PathLayout:
