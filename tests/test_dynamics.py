@@ -18,7 +18,7 @@ from scipy.integrate import solve_ivp
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
-from spinestab.conventions import GRAVITY, moment_to_clinical, to_clinical
+from spinestab.conventions import GRAVITY, GRAVITY_DIRECTION_S, moment_to_clinical, to_clinical
 from spinestab.mechanics import dynamics
 from spinestab.mechanics.model import TrunkBody
 from spinestab.mechanics.motion import point_to_point
@@ -343,3 +343,37 @@ def test_cardan_forward_dynamics_matches_euler_equations(case):
         # Spatial angular momentum R J W is conserved without torque.
         h = np.einsum("nab,bc,nc->na", scipy_R(q), body.inertia_T, dynamics.body_velocity(q, qd))
         np.testing.assert_allclose(h, np.broadcast_to(h[0], h.shape), rtol=0, atol=ATOL_ROTATION)
+
+
+def test_cross_is_numpy_cross_bit_for_bit(rng):
+    a, b, c = rng.normal(size=(50, 3)), rng.normal(size=(50, 3)), rng.normal(size=3)
+    for x, y in ((a, b), (c, b), (a, c), (c, c)):
+        assert np.array_equal(dynamics.cross(x, y), np.cross(x, y))
+
+
+def test_body_kinematics_is_what_the_separate_functions_give(rng):
+    # One evaluation of E, R and Edot shared by the inverse dynamics and the joint load:
+    # the same values as each function computing its own, bit for bit.
+    q, qd, qdd = (rng.normal(scale=0.5, size=(40, 3)) for _ in range(3))
+    kin = dynamics.body_kinematics(q, qd, qdd)
+    assert np.array_equal(kin.angular_velocity_T, dynamics.body_velocity(q, qd))
+    assert np.array_equal(kin.angular_acceleration_T, dynamics.body_acceleration(q, qd, qdd))
+    body = TrunkBody(
+        mass=38.0, com_T=np.array([0.02, 0.25, -0.01]), inertia_T=np.diag([1.5, 0.6, 1.4])
+    )
+    g_moment = dynamics.gravity_moment(body, q)
+    assert np.array_equal(dynamics.gravity_moment(body, q, gravity_T=kin.gravity_T), g_moment)
+    # gravity_T is R_ST^T g_S, R_ST = Rz(q0) Rx(q1) Ry(q2) (intrinsic Z-X-Y)
+    R = Rotation.from_euler("ZXY", q).as_matrix()
+    g_S = GRAVITY * GRAVITY_DIRECTION_S
+    np.testing.assert_allclose(kin.gravity_T, np.einsum("nba,b->na", R, g_S), atol=1e-13)
+    ext = rng.normal(size=(40, 3))
+    assert np.array_equal(
+        dynamics.required_muscle_moment(body, q, qd, qdd, ext, motion=kin),
+        dynamics.required_muscle_moment(body, q, qd, qdd, ext),
+    )
+    pull = rng.normal(scale=100.0, size=(40, 3))
+    shared = dynamics.joint_load(body, q, qd, qdd, pull, motion=kin)
+    own = dynamics.joint_load(body, q, qd, qdd, pull)
+    for name in ("compression", "shear_anterior", "shear_right"):
+        assert np.array_equal(getattr(shared, name), getattr(own, name))

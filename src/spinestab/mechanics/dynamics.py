@@ -22,39 +22,97 @@ from spinestab.mechanics import kinematics
 from spinestab.mechanics.model import TrunkBody
 
 
-def gravity_moment(body: TrunkBody, q) -> np.ndarray:
-    """Moment of gravity about L5-S1 in T, shape (n, 3). [N·m]"""
+def cross(a, b) -> np.ndarray:
+    """``a x b`` over the last axis (broadcasting like :func:`numpy.cross`).
+
+    The same products and differences in the same order as :func:`numpy.cross` (so the
+    same bits) at about half its cost on (n, 3) arrays, whose per-call overhead dominates.
+    """
+    a, b = np.asarray(a), np.asarray(b)
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
+
+
+@dataclass(frozen=True)
+class BodyKinematics:
+    """What the trunk's motion implies for its dynamics, frame by frame, T components: the
+    body angular velocity ``W = E qdot`` (n, 3) [rad/s], the body angular acceleration
+    ``Wdot = E qddot + Edot qdot`` (n, 3) [rad/s^2], gravity ``R_ST^T g_S`` (n, 3) [m/s^2]
+    and the rotation ``R_ST`` (n, 3, 3) itself. None depends on the body's mass properties
+    or the muscles, so the geometry, the inverse dynamics and the joint load of any model
+    along the motion share one."""
+
+    angular_velocity_T: np.ndarray
+    angular_acceleration_T: np.ndarray
+    gravity_T: np.ndarray
+    rotation_ST: np.ndarray
+
+
+def body_kinematics(q, qd, qdd) -> BodyKinematics:
+    """:class:`BodyKinematics` along (q, qdot, qddot), each map evaluated once."""
+    E = kinematics.angular_velocity_map(q)
     R = kinematics.rotation(q)
-    g_T = np.einsum("nba,b->na", R, GRAVITY * GRAVITY_DIRECTION_S)  # R^T g_S
-    return body.mass * np.cross(body.com_T, g_T)
+    return BodyKinematics(
+        angular_velocity_T=_times(E, qd),
+        angular_acceleration_T=_acceleration(E, q, qd, qdd),
+        gravity_T=_gravity_T(R),
+        rotation_ST=R,
+    )
+
+
+def _times(E, v) -> np.ndarray:
+    """``E v`` frame by frame, (n, 3)."""
+    return np.matmul(E, np.atleast_2d(v)[..., None])[..., 0]
+
+
+def _acceleration(E, q, qd, qdd) -> np.ndarray:
+    Wd = _times(E, qdd)
+    Wd += _times(kinematics.angular_velocity_map_rate(q, qd), qd)
+    return Wd
+
+
+def _gravity_T(R) -> np.ndarray:
+    """``R^T g_S``, (n, 3). [m/s^2]"""
+    return np.einsum("nba,b->na", R, GRAVITY * GRAVITY_DIRECTION_S)
+
+
+def gravity_moment(body: TrunkBody, q, *, gravity_T=None) -> np.ndarray:
+    """Moment of gravity about L5-S1 in T, shape (n, 3). [N·m] ``gravity_T``: ``R^T g_S``
+    along ``q`` (:attr:`BodyKinematics.gravity_T`) when the caller has it."""
+    g_T = _gravity_T(kinematics.rotation(q)) if gravity_T is None else gravity_T
+    return body.mass * cross(body.com_T, g_T)
 
 
 def body_velocity(q, qd) -> np.ndarray:
     """Body angular velocity W, shape (n, 3). [rad/s]"""
-    return np.matmul(kinematics.angular_velocity_map(q), np.atleast_2d(qd)[..., None])[..., 0]
+    return _times(kinematics.angular_velocity_map(q), qd)
 
 
 def body_acceleration(q, qd, qdd) -> np.ndarray:
     """Body angular acceleration Wdot = E qddot + Edot qdot, shape (n, 3). [rad/s^2]"""
-    E = kinematics.angular_velocity_map(q)
-    Ed = kinematics.angular_velocity_map_rate(q, qd)
-    Wd = np.matmul(E, np.atleast_2d(qdd)[..., None])[..., 0]
-    Wd += np.matmul(Ed, np.atleast_2d(qd)[..., None])[..., 0]
-    return Wd
+    return _acceleration(kinematics.angular_velocity_map(q), q, qd, qdd)
 
 
-def required_muscle_moment(body: TrunkBody, q, qd, qdd, external_moment_T=0.0) -> np.ndarray:
+def required_muscle_moment(
+    body: TrunkBody, q, qd, qdd, external_moment_T=0.0, *, motion: BodyKinematics | None = None
+) -> np.ndarray:
     """Inverse dynamics: the muscle moment that produces the motion, T components (n, 3). [N·m]
 
     ``tau_m = J Wdot + W x J W - tau_g - tau_ext`` (paper eq. 1 solved for N_input).
+    ``motion``: :func:`body_kinematics` of (q, qd, qdd) when the caller has it.
     """
-    W = body_velocity(q, qd)
-    Wd = body_acceleration(q, qd, qdd)
+    kin = body_kinematics(q, qd, qdd) if motion is None else motion
+    W, Wd = kin.angular_velocity_T, kin.angular_acceleration_T
     J = body.inertia_T
     return (
         Wd @ J.T
-        + np.cross(W, W @ J.T)
-        - gravity_moment(body, q)
+        + cross(W, W @ J.T)
+        - gravity_moment(body, q, gravity_T=kin.gravity_T)
         - np.broadcast_to(external_moment_T, W.shape)
     )
 
@@ -77,7 +135,7 @@ def generalised_acceleration(body: TrunkBody, q, qd, moment) -> np.ndarray:
     q, qd = np.atleast_2d(q), np.atleast_2d(qd)
     W = body_velocity(q, qd)
     J = body.inertia_T
-    rhs = np.asarray(moment) + gravity_moment(body, q) - np.cross(W, W @ J.T)
+    rhs = np.asarray(moment) + gravity_moment(body, q) - cross(W, W @ J.T)
     Wd = np.linalg.solve(J, rhs.T).T
     Ed = kinematics.angular_velocity_map_rate(q, qd)
     E = kinematics.angular_velocity_map(q)
@@ -106,7 +164,16 @@ class JointLoad:
     shear_right: np.ndarray
 
 
-def joint_load(body: TrunkBody, q, qd, qdd, muscle_force_T, external_force_T=None) -> JointLoad:
+def joint_load(
+    body: TrunkBody,
+    q,
+    qd,
+    qdd,
+    muscle_force_T,
+    external_force_T=None,
+    *,
+    motion: BodyKinematics | None = None,
+) -> JointLoad:
     """Joint reaction from Newton's law on the trunk.
 
     The sacrum's force on the trunk is ``R_j = m a_c - m g - sum_i F_i u_i - F_ext`` with
@@ -119,14 +186,13 @@ def joint_load(body: TrunkBody, q, qd, qdd, muscle_force_T, external_force_T=Non
     external_force_T : broadcastable to (n, 3), optional
         Net external force on the trunk other than its weight (held loads, point forces;
         :attr:`spinestab.mechanics.loads.LoadFrames.force_T`), T components. [N]
+    motion : :func:`body_kinematics` of (q, qd, qdd) when the caller has it.
     """
-    W = body_velocity(q, qd)
-    Wd = body_acceleration(q, qd, qdd)
+    kin = body_kinematics(q, qd, qdd) if motion is None else motion
+    W, Wd = kin.angular_velocity_T, kin.angular_acceleration_T
     c = body.com_T
-    a_c = np.cross(Wd, c) + np.cross(W, np.cross(W, c))
-    R = kinematics.rotation(q)
-    g_T = np.einsum("nba,b->na", R, GRAVITY * GRAVITY_DIRECTION_S)
-    reaction = body.mass * (a_c - g_T) - muscle_force_T
+    a_c = cross(Wd, c) + cross(W, cross(W, c))
+    reaction = body.mass * (a_c - kin.gravity_T) - muscle_force_T
     if external_force_T is not None:
         reaction = reaction - external_force_T
     return JointLoad(

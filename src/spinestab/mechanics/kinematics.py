@@ -222,15 +222,17 @@ class MuscleGeometry:
         """Insertion points ``R p_TI`` in S, (n, m, 3). [m]"""
         return _insertion_S(rotation(self.q), self.insertion_T)
 
-    def pull_T(self, force: np.ndarray) -> np.ndarray:
+    def pull_T(self, force: np.ndarray, *, rotation_ST: np.ndarray | None = None) -> np.ndarray:
         """Sum of the muscle pulls on the trunk ``sum_i F_i u_i``, T components (n, 3). [N]
 
-        ``force`` (n, m) [N]. With ``u_i = (R^T O_i - I_i) / L_i`` the sum is
+        ``force`` (n, m) [N]; ``rotation_ST`` (n, 3, 3): :func:`rotation` of ``q`` when the
+        caller has it. With ``u_i = (R^T O_i - I_i) / L_i`` the sum is
         ``R^T (sum_i w_i O_i) - sum_i w_i I_i`` for ``w = F / L``: two products with the
         muscles' points, no per-muscle vectors.
         """
         w = force / self.length
-        return np.einsum("nji,nj->ni", rotation(self.q), w @ self.origin_S) - w @ self.insertion_T
+        R = rotation(self.q) if rotation_ST is None else rotation_ST
+        return np.einsum("nji,nj->ni", R, w @ self.origin_S) - w @ self.insertion_T
 
 
 def _line_maps(origin_S: np.ndarray, insertion_T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -257,7 +259,12 @@ def _line_maps(origin_S: np.ndarray, insertion_T: np.ndarray) -> tuple[np.ndarra
 
 
 def muscle_geometry(
-    origin_S: np.ndarray, insertion_T: np.ndarray, q, *, second_derivatives: bool = True
+    origin_S: np.ndarray,
+    insertion_T: np.ndarray,
+    q,
+    *,
+    second_derivatives: bool = True,
+    rotation_ST: np.ndarray | None = None,
 ) -> MuscleGeometry:
     """Lengths, moment arms and (optionally) second derivatives of straight-line muscles.
 
@@ -275,13 +282,14 @@ def muscle_geometry(
     origin_S : (m, 3)  pelvis-side points in S. [m]
     insertion_T : (m, 3)  trunk-side points in T. [m]
     q : (n, 3)  postures. [rad]
+    rotation_ST : (n, 3, 3)  :func:`rotation` of ``q`` when the caller has it.
     """
     q = _as_frames(q)
     n = q.shape[0]
     origin_S = np.asarray(origin_S, dtype=float)
     insertion_T = np.asarray(insertion_T, dtype=float)
     m = origin_S.shape[0]
-    R = rotation(q)
+    R = rotation(q) if rotation_ST is None else rotation_ST
     x = np.empty((n, 10))
     x[:, :9] = R.reshape(n, 9)
     x[:, 9] = 1.0

@@ -41,6 +41,9 @@ class MotionFrames:
     external_moment_T : (n, 3)  external moment applied, T components. [N·m]
     loads : :class:`~spinestab.mechanics.loads.LoadFrames` of the loads that are not part
         of the body (their moment is included in ``external_moment_T``), or None.
+    body_motion : :class:`~spinestab.mechanics.dynamics.BodyKinematics` along the motion
+        (angular velocity and acceleration, gravity in T), for the joint load and the
+        gravity terms.
     """
 
     motion: Motion
@@ -50,6 +53,7 @@ class MotionFrames:
     muscle: MuscleState
     required_moment_T: np.ndarray
     external_moment_T: np.ndarray
+    body_motion: dynamics.BodyKinematics
     loads: LoadFrames | None = None
 
     @property
@@ -85,15 +89,19 @@ def evaluate_motion(
     load_frames = None if loads is None else evaluate_loads(loads, motion.q, motion.time)
     if load_frames is not None:
         ext = ext + load_frames.moment_T
+    body_motion = dynamics.body_kinematics(motion.q, motion.qd, motion.qdd)
     geom = kinematics.muscle_geometry(
         model.muscles.origin_S,
         model.muscles.insertion_T,
         motion.q,
         second_derivatives=second_derivatives,
+        rotation_ST=body_motion.rotation_ST,
     )
-    velocity = lengthening_velocity(geom.moment_arm_T, dynamics.body_velocity(motion.q, motion.qd))
+    velocity = lengthening_velocity(geom.moment_arm_T, body_motion.angular_velocity_T)
     state = model_muscle_state(model, geom.length, velocity, derivatives=second_derivatives)
-    required = dynamics.required_muscle_moment(model.body, motion.q, motion.qd, motion.qdd, ext)
+    required = dynamics.required_muscle_moment(
+        model.body, motion.q, motion.qd, motion.qdd, ext, motion=body_motion
+    )
     return MotionFrames(
         motion=motion,
         geometry=geom,
@@ -102,6 +110,7 @@ def evaluate_motion(
         muscle=state,
         required_moment_T=required,
         external_moment_T=ext,
+        body_motion=body_motion,
         loads=load_frames,
     )
 

@@ -311,7 +311,7 @@ def energy_terms(
     dE = kinematics.angular_velocity_map_derivatives(frames.motion.q)  # (n, j, 3, 3)
     r = frames.moment_arm_T  # (n, m, 3)
     tau0 = np.einsum("nm,nmk->nk", frames.muscle.passive, r) + dynamics.gravity_moment(
-        model.body, frames.motion.q
+        model.body, frames.motion.q, gravity_T=frames.body_motion.gravity_T
     )
     if frames.loads is not None:  # the posture-dependent load moments, like gravity's
         tau0 = tau0 + posture_moment(frames.loads, frames.motion.q)

@@ -289,10 +289,15 @@ def _shared_geometry_frames(
         if external_moment_T is None
         else np.broadcast_to(np.asarray(external_moment_T, dtype=float), (n, 3)).copy()
     )
+    body_motion = dynamics.body_kinematics(motion.q, motion.qd, motion.qdd)
     geom = geometry or kinematics.muscle_geometry(
-        first.muscles.origin_S, first.muscles.insertion_T, motion.q, second_derivatives=False
+        first.muscles.origin_S,
+        first.muscles.insertion_T,
+        motion.q,
+        second_derivatives=False,
+        rotation_ST=body_motion.rotation_ST,
     )
-    velocity = lengthening_velocity(geom.moment_arm_T, dynamics.body_velocity(motion.q, motion.qd))
+    velocity = lengthening_velocity(geom.moment_arm_T, body_motion.angular_velocity_T)
     required: list[tuple[Any, np.ndarray]] = []
 
     def required_for(body) -> np.ndarray:
@@ -303,7 +308,9 @@ def _shared_geometry_frames(
                 and np.array_equal(b.inertia_T, body.inertia_T)
             ):
                 return r
-        r = dynamics.required_muscle_moment(body, motion.q, motion.qd, motion.qdd, ext)
+        r = dynamics.required_muscle_moment(
+            body, motion.q, motion.qd, motion.qdd, ext, motion=body_motion
+        )
         required.append((body, r))
         return r
 
@@ -337,6 +344,7 @@ def _shared_geometry_frames(
             muscle=st,
             required_moment_T=required_for(m.body),
             external_moment_T=ext,
+            body_motion=body_motion,
         )
         for m, st in zip(models, states)
     ]
@@ -355,8 +363,9 @@ def _assemble(
         m.q,
         m.qd,
         m.qdd,
-        frames.geometry.pull_T(force),
+        frames.geometry.pull_T(force, rotation_ST=frames.body_motion.rotation_ST),
         frames.external_force_T,
+        motion=frames.body_motion,
     )
     return StaticOptimizationResult(
         model=model,
