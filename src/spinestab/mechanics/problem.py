@@ -89,15 +89,9 @@ def evaluate_motion(
     load_frames = None if loads is None else evaluate_loads(loads, motion.q, motion.time)
     if load_frames is not None:
         ext = ext + load_frames.moment_T
-    body_motion = dynamics.body_kinematics(motion.q, motion.qd, motion.qdd)
-    geom = kinematics.muscle_geometry(
-        model.muscles.origin_S,
-        model.muscles.insertion_T,
-        motion.q,
-        second_derivatives=second_derivatives,
-        rotation_ST=body_motion.rotation_ST,
+    body_motion, geom, velocity = motion_geometry(
+        model.muscles, motion, second_derivatives=second_derivatives
     )
-    velocity = lengthening_velocity(geom.moment_arm_T, body_motion.angular_velocity_T)
     state = model_muscle_state(model, geom.length, velocity, derivatives=second_derivatives)
     required = dynamics.required_muscle_moment(
         model.body, motion.q, motion.qd, motion.qdd, ext, motion=body_motion
@@ -112,6 +106,28 @@ def evaluate_motion(
         external_moment_T=ext,
         body_motion=body_motion,
         loads=load_frames,
+    )
+
+
+def motion_geometry(
+    muscles, motion: Motion, *, second_derivatives: bool, geometry=None
+) -> tuple[dynamics.BodyKinematics, kinematics.MuscleGeometry, np.ndarray]:
+    """The trunk's :func:`~spinestab.mechanics.dynamics.body_kinematics`, the muscle
+    geometry of ``muscles`` (their ``origin_S``, ``insertion_T``; ``geometry`` when the
+    caller has it) and the lengthening velocities (n, m) [m/s] along ``motion``: the
+    rotation evaluated once for both."""
+    body_motion = dynamics.body_kinematics(motion.q, motion.qd, motion.qdd)
+    geom = geometry or kinematics.muscle_geometry(
+        muscles.origin_S,
+        muscles.insertion_T,
+        motion.q,
+        second_derivatives=second_derivatives,
+        rotation_ST=body_motion.rotation_ST,
+    )
+    return (
+        body_motion,
+        geom,
+        lengthening_velocity(geom.moment_arm_T, body_motion.angular_velocity_T),
     )
 
 

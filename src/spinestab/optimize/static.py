@@ -31,8 +31,8 @@ from spinestab.mechanics.problem import (
     MotionFrames,
     evaluate_motion,
     frame_problems,
-    lengthening_velocity,
     model_muscle_state,
+    motion_geometry,
 )
 from spinestab.mechanics.stability import Linearization, StiffnessModel
 from spinestab.optimize.lmi import LMIQPResult
@@ -289,15 +289,9 @@ def _shared_geometry_frames(
         if external_moment_T is None
         else np.broadcast_to(np.asarray(external_moment_T, dtype=float), (n, 3)).copy()
     )
-    body_motion = dynamics.body_kinematics(motion.q, motion.qd, motion.qdd)
-    geom = geometry or kinematics.muscle_geometry(
-        first.muscles.origin_S,
-        first.muscles.insertion_T,
-        motion.q,
-        second_derivatives=False,
-        rotation_ST=body_motion.rotation_ST,
+    body_motion, geom, velocity = motion_geometry(
+        first.muscles, motion, second_derivatives=False, geometry=geometry
     )
-    velocity = lengthening_velocity(geom.moment_arm_T, body_motion.angular_velocity_T)
     required: list[tuple[Any, np.ndarray]] = []
 
     def required_for(body) -> np.ndarray:
