@@ -367,6 +367,14 @@ def test_a_known_linearisation_is_reused_only_where_the_activations_are_equal(tr
             getattr(reused, f.name), getattr(fresh, f.name), err_msg=f.name
         )
     assert np.all(fresh.max_real[changed] != base.max_real[changed])
+    # The known activations themselves: the known linearisation, which equals a fresh one.
+    same = stability.linearize(
+        trunk48, so.frames, so.activation.copy(), **kw, known=(base, so.activation)
+    )
+    assert same is base
+    again = stability.linearize(trunk48, so.frames, so.activation, **kw)
+    for f in dataclasses.fields(again):
+        np.testing.assert_array_equal(getattr(same, f.name), getattr(again, f.name), err_msg=f.name)
     with pytest.raises(ValueError, match="known needs"):
         stability.linearize(trunk48, so.frames, a, stiffness=stiff, known=(base, so.activation))
 

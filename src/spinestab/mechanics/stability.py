@@ -388,7 +388,8 @@ def linearize(
     ``known = (lin, activation_known)``: a linearisation of the same frames with the same
     ``terms`` and ``energy`` at ``activation_known`` (n, m); frames whose activations equal
     it exactly take its eigenvalues instead of solving again (the eigenvalue solves are
-    per matrix, so the result is the same to the bit).
+    per matrix, so the result is the same to the bit); where every frame's activations equal
+    it, ``lin`` itself is returned.
     """
     n = frames.motion.n_frames
     if known is not None and (terms is None or energy is None):
@@ -413,6 +414,11 @@ def linearize(
     terms = affine_terms(model, frames, stiffness) if terms is None else terms
     energy = energy_terms(model, frames, stiffness) if energy is None else energy
     a = np.asarray(activation, dtype=float)
+    if known is not None:
+        ref, a_ref = known
+        new = np.flatnonzero(np.any(np.broadcast_to(a, (n, model.n_muscles)) != a_ref, axis=1))
+        if new.size == 0:  # the same activations, terms and energy: the same linearisation
+            return ref
     K, V = terms.stiffness(a), terms.damping(a)
     A = state_matrix(K, V, terms.B, model.body.inertia_T)
     Et = np.swapaxes(terms.E, 1, 2)
@@ -423,14 +429,10 @@ def linearize(
         w, ev, evd = _spectra(A, Ks, Vs)
         ev_min, det = ev[:, 0], np.prod(ev, axis=1)
     else:
-        ref, a_ref = known
         w, ev_min = ref.eigenvalues.copy(), ref.energy_min_eigenvalue.copy()
         det, evd = ref.energy_determinant.copy(), ref.damping_min_eigenvalue.copy()
-        changed = np.broadcast_to(a, (n, model.n_muscles)) != a_ref
-        new = np.flatnonzero(np.any(changed, axis=1))
-        if new.size:
-            w[new], ev, evd[new] = _spectra(A[new], Ks[new], Vs[new])
-            ev_min[new], det[new] = ev[:, 0], np.prod(ev, axis=1)
+        w[new], ev, evd[new] = _spectra(A[new], Ks[new], Vs[new])
+        ev_min[new], det[new] = ev[:, 0], np.prod(ev, axis=1)
     return Linearization(
         K=K,
         V=V,

@@ -842,14 +842,19 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
     # optimize.qp) unless the caller knows better multipliers.
     y = np.zeros((n, p))
     heq = h[:, :ke].copy()
-    y[:, :ke] = (
-        2.0
-        * np.linalg.solve(
-            np.matmul(Geq.transpose(0, 2, 1), Geq) + 1e-12 * np.eye(ke), heq[:, :, None]
-        )[:, :, 0]
-    )
+    known = np.zeros(n, dtype=bool)
     if equality_multipliers is not None:
         known = np.all(np.isfinite(equality_multipliers), axis=1)
+    cold = np.flatnonzero(~known) if warm_start is None else np.arange(0)
+    if cold.size:  # each frame's solve is its own: the same numbers on any subset
+        Gc = Geq[cold]
+        y[cold, :ke] = (
+            2.0
+            * np.linalg.solve(
+                np.matmul(Gc.transpose(0, 2, 1), Gc) + 1e-12 * np.eye(ke), heq[cold, :, None]
+            )[:, :, 0]
+        )
+    if equality_multipliers is not None:
         y[known, :ke] = equality_multipliers[known] * sA[known, None]
     if warm_start is not None:
         y[:, :ke] = warm_start.multipliers.equality * sA[:, None]
