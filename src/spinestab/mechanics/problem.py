@@ -151,7 +151,8 @@ def lengthening_velocity(moment_arm_T: np.ndarray, W: np.ndarray) -> np.ndarray:
     """``dL/dt = (dL/dq) qdot = -r . W`` (n, m), ``r`` the body-frame moment arms and ``W``
     the body angular velocity (``dL/dq = -r E``, ``W = E qdot``), on component rows."""
     rows = np.swapaxes(moment_arm_T, 1, 2)  # (n, 3, m), contiguous from muscle_geometry
-    v = np.matmul(W[:, None, :], rows)[:, 0]
+    # The same three products and sums as the matmul (bit for bit), without its per-frame calls.
+    v = np.einsum("na,nam->nm", W, rows)
     return np.negative(v, out=v)
 
 
