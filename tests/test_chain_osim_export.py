@@ -242,8 +242,45 @@ def test_a_rhythm_without_an_l5s1_share_is_refused(chain):
     shares[:, 1] = [0.0, 0.25, 0.25, 0.25, 0.25]
     with pytest.raises(InputError, match="L5-S1 share of bending"):
         chain_osim_bytes(chain.replace(rhythm=shares), mode="rhythm")
-    with pytest.raises(InputError, match="allowed: independent, rhythm"):
-        chain_osim_bytes(chain, mode="l5s1")
+    with pytest.raises(InputError, match="allowed: independent, rhythm, l5s1"):
+        chain_osim_bytes(chain, mode="trunk")
+
+
+def test_the_l5s1_export_locks_every_level_above_l5s1(chain, tmp_path):
+    """Mode ``l5s1``: the twelve coordinates above L5-S1 locked at 0, so that the file moves
+    as the chain's single-joint limit ``q = C r``: path lengths and the L5-S1 moment arms
+    equal the chain's after OpenSim assembles the pose."""
+    om, state = _load(write_chain_osim(chain, tmp_path / "l5s1.osim", mode="l5s1"))
+    coords = om.getCoordinateSet()
+    locked = [coords.get(c).getLocked(state) for c in COORDINATE_NAMES]
+    assert locked == [False] * 3 + [True] * 12
+    C = mode_matrix(chain, "l5s1")
+    muscles = om.getMuscles()
+    worst_length = worst_arm = 0.0
+    for r in np.radians([[-40.0, 10.0, 8.0], [25.0, -15.0, -20.0]]):
+        for k in range(3):
+            coords.get(COORDINATE_NAMES[k]).setValue(state, float(r[k]), False)
+        om.assemble(state)
+        got = np.array([coords.get(c).getValue(state) for c in COORDINATE_NAMES])
+        q = C @ r
+        np.testing.assert_array_equal(got, q)  # the locked levels stay at 0
+        om.realizePosition(state)
+        g = chain_geometry(chain, q)
+        for i, name in enumerate(chain.names):
+            mus = muscles.get(name)
+            worst_length = max(worst_length, abs(mus.getLength(state) - g.length[0, i]))
+            for k in range(3):
+                arm = mus.computeMomentArm(state, coords.get(COORDINATE_NAMES[k]))
+                worst_arm = max(worst_arm, abs(-arm - g.moment_arm[0, i, k]))
+    print(f"l5s1 export: lengths {worst_length:.2g} m, L5-S1 moment arms {worst_arm:.2g} m")
+    assert worst_length < 1e-9 and worst_arm < 1e-9, (worst_length, worst_arm)
+    # The independent export is the same file but for the locks (and the mode's name).
+    mode_l5s1 = chain_osim_bytes(chain, mode="l5s1", name="same")
+    assert mode_l5s1.count(b"<locked>true</locked>") == 12
+    unlocked = mode_l5s1.replace(b"<locked>true</locked>", b"<locked>false</locked>")
+    assert unlocked.replace(b"l5s1 levels", b"independent levels") == chain_osim_bytes(
+        chain, name="same"
+    )
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:

@@ -131,10 +131,13 @@ def add_cardan_joint(
     child_body: str,
     coordinate_names,
     parent_translation=None,
+    *,
+    locked: bool = False,
 ) -> None:
     """A ``CustomJoint`` turning ``child_body`` relative to ``parent_body`` by
     ``Rz(q0) Rx(q1) Ry(q2)`` (body-fixed, :data:`COORDINATE_AXES`) about the point
-    ``parent_translation`` of the parent (the child's origin), no translation."""
+    ``parent_translation`` of the parent (the child's origin), no translation; with
+    ``locked`` its coordinates are locked at their default value 0."""
     joint = sub_element(joints, "CustomJoint", name=name)
     sub_element(joint, "socket_parent_frame", f"{parent_body}_offset")
     sub_element(joint, "socket_child_frame", f"{child_body}_offset")
@@ -144,7 +147,7 @@ def add_cardan_joint(
         sub_element(coord, "default_value", "0")
         sub_element(coord, "range", _vec(COORDINATE_RANGE))
         sub_element(coord, "clamped", "false")
-        sub_element(coord, "locked", "false")
+        sub_element(coord, "locked", "true" if locked else "false")
     frames = sub_element(joint, "frames")
     offset_frame(frames, f"{parent_body}_offset", f"/bodyset/{parent_body}", parent_translation)
     offset_frame(frames, f"{child_body}_offset", f"/bodyset/{child_body}")

@@ -25,7 +25,9 @@ The exported model (OpenSim 4 XML, document version 40000) is spinestab's
 * in the ``rhythm`` mode, ``CoordinateCouplerConstraint`` s: the three L5-S1 coordinates
   are independent and level j's angle k is ``rhythm[j, k] / rhythm[0, k]`` times L5-S1's
   (``q = C r`` of :func:`spinestab.mechanics.chain.mode_matrix` with
-  ``r_k = q_0k / rhythm[0, k]``, the trunk angle).
+  ``r_k = q_0k / rhythm[0, k]``, the trunk angle);
+* in the ``l5s1`` mode, the twelve coordinates above L5-S1 locked at 0 (``q = C r`` with
+  ``r`` the L5-S1 angles): the chain's single-joint limit.
 """
 
 from __future__ import annotations
@@ -62,8 +64,9 @@ JOINT_NAMES = ("L5_S1", "L4_L5", "L3_L4", "L2_L3", "L1_L2")
 AXIS_NAMES = ("extension", "bending", "rotation")
 #: The 15 coordinates in q order.
 COORDINATE_NAMES = tuple(f"{j}_{a}" for j in JOINT_NAMES for a in AXIS_NAMES)
-#: Kinematic modes the export writes (``rhythm`` adds the coupler constraints).
-EXPORT_MODES = ("independent", "rhythm")
+#: Kinematic modes the export writes (``rhythm`` adds the coupler constraints, ``l5s1`` locks
+#: the levels above L5-S1).
+EXPORT_MODES = ("independent", "rhythm", "l5s1")
 
 
 def _body_names() -> tuple[str, ...]:
@@ -134,6 +137,7 @@ def chain_osim_bytes(
             names[j + 1],
             COORDINATE_NAMES[3 * j : 3 * j + 3],
             _point_location(chain, j, chain.joint_centre_S[j]),
+            locked=mode == "l5s1" and j > 0,
         )
     if mode == "rhythm":
         _couplers(root, chain)
