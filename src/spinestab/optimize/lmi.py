@@ -100,6 +100,7 @@ import scipy.linalg.blas
 import scipy.linalg.lapack
 import scipy.optimize
 
+from spinestab.optimize.lmi_polish import POLISH_STEPS, polish_rank_one
 from spinestab.status import STATUS_DTYPE, Status
 
 __all__ = [
@@ -455,7 +456,30 @@ def _line_search(c, cd, g, hy, hd, lo, hi, mu, tau, dec, *, iterations=12):
 
 _CENTRE, _SHRINK = 1.0, 0.03
 _WARM_TAU, _WARM_Z = 1e-3, 1e-3
+#: Duality gap at which the barrier hands a 3 x 3 LMI's frames to the Newton polish.
+_POLISH_FROM = 1e-4
 _CHAIN_STRIDE = 16
+
+
+def _certified(G, h, lo, hi, y, n_blocks, dims, tol, tol_eq):
+    """The dual map at ``y`` (c, a, g), the dual gradient and where the point is certified:
+    duality gap, moment equations and LMIs within the tolerances."""
+    k_eq, _, n_sv = dims
+    c, a, g = _dual_eval(G, h, lo, hi, y)
+    grad = h - np.matmul(a[:, None, :], G)[:, 0, :]
+    # Certificate at the current dual point (a is the Lagrangian minimiser): gap = -y.grad.
+    gap = -np.einsum("np,np->n", y, grad)
+    # The moment equations and the LMIs are asked a hundred times more than the tolerance
+    # the result promises: a predictor step can end slightly off them, and a caller
+    # reading the residual or the smallest eigenvalue expects them met to rounding.
+    ok = np.all(np.abs(grad[:, :k_eq]) <= 1e-2 * tol_eq[:, None], axis=1) & (
+        gap <= tol * (1 + np.abs(g))
+    )
+    for k in range(n_blocks):
+        q = np.flatnonzero(ok)
+        slack = -_smat(grad[q, k_eq + n_sv * k : k_eq + n_sv * (k + 1)])  # K(a) - mu I
+        ok[q] = np.linalg.eigvalsh(slack)[:, 0] >= -1e-2 * tol
+    return c, a, g, grad, ok
 
 
 def _dual_newton(G, h, lo, hi, y, n_blocks, tau, *, dims, tol, tol_eq, p_ub, max_iter):
@@ -475,20 +499,7 @@ def _dual_newton(G, h, lo, hi, y, n_blocks, tau, *, dims, tol, tol_eq, p_ub, max
     r = np.arange(n)
     Gr, hr, lor, hir, yr, taur = G, h, lo, hi, y.copy(), tau.copy()
     for _ in range(max_iter):
-        c, a, g = _dual_eval(Gr, hr, lor, hir, yr)
-        grad = hr - np.matmul(a[:, None, :], Gr)[:, 0, :]
-        # Certificate at the current dual point (a is the Lagrangian minimiser): gap = -y.grad.
-        gap = -np.einsum("np,np->n", yr, grad)
-        # The moment equations and the LMIs are asked a hundred times more than the tolerance
-        # the result promises: a predictor step can end slightly off them, and a caller
-        # reading the residual or the smallest eigenvalue expects them met to rounding.
-        ok = np.all(np.abs(grad[:, :k_eq]) <= 1e-2 * tol_eq[r, None], axis=1) & (
-            gap <= tol * (1 + np.abs(g))
-        )
-        for k in range(n_blocks):
-            q = np.flatnonzero(ok)
-            slack = -_smat(grad[q, k_eq + n_sv * k : k_eq + n_sv * (k + 1)])  # K(a) - mu I
-            ok[q] = np.linalg.eigvalsh(slack)[:, 0] >= -1e-2 * tol
+        c, a, g, grad, ok = _certified(Gr, hr, lor, hir, yr, n_blocks, dims, tol, tol_eq[r])
         infeasible = g > p_ub[r]
         done = ok | infeasible
         if done.any():
@@ -833,10 +844,16 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
     G[:, :, :ke] = Geq
     h[:, :ke] = b / sA[:, None]
     scales = [np.ones(n) for _ in blocks]
-    tol_eq = tol * (1.0 + np.abs(b).max(axis=1) / sA)
+    eq_scale = 1.0 + np.abs(b).max(axis=1) / sA
+    tol_eq = tol * eq_scale
     # Any feasible a has sum(a^2) <= p_ub, so a dual value above it certifies infeasibility.
     p_ub = np.sum(np.maximum(lo**2, hi**2), axis=1) * (1 + 1e-9) + 1e-12
-    opts = dict(dims=dims, tol=tol, max_iter=max_iter)
+    opts = dict(dims=dims, max_iter=max_iter)
+    # Frames with one active LMI of the single joint's size (3 x 3: the trunk, the chain's
+    # rhythm): the barrier stops at a duality gap of _POLISH_FROM and Newton's method on the
+    # rank-one optimality conditions (optimize.lmi_polish) finishes each frame to rounding; a
+    # frame it does not finish is solved by the barrier at ``tol``.
+    polishing = d <= _SMALL_LMI and tol < _POLISH_FROM
 
     # Phase 1: the plain QP (Z = 0), from the least-norm point lambda = 2 (A A^T)^-1 b (as
     # optimize.qp) unless the caller knows better multipliers.
@@ -859,7 +876,7 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
     if warm_start is not None:
         y[:, :ke] = warm_start.multipliers.equality * sA[:, None]
     yq, st_q, iters = _dual_newton(
-        Geq, heq, lo, hi, y[:, :ke], 0, np.zeros(n), tol_eq=tol_eq, p_ub=p_ub, **opts
+        Geq, heq, lo, hi, y[:, :ke], 0, np.zeros(n), tol=tol, tol_eq=tol_eq, p_ub=p_ub, **opts
     )
     y[:, :ke] = yq
     a = np.minimum(np.maximum(0.5 * np.einsum("nmp,np->nm", Geq, yq), lo), hi)
@@ -893,9 +910,10 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         warm_start.multipliers.stiffness, warm_start.multipliers.damping
     )  # fmt: skip
 
-    def barrier(frames, ks, neighbours=None):
+    def barrier(frames, ks, neighbours=None, *, to=tol):
         """Phase 2 on ``frames`` with the LMI blocks ``ks`` only; the others keep Z = 0.
-        ``neighbours``: solved frames (one per frame) whose multipliers seed the iteration."""
+        ``neighbours``: solved frames (one per frame) whose multipliers seed the iteration;
+        ``to``: the tolerance it stops at."""
         cols = np.concatenate([np.arange(ke)] + [np.arange(p)[blk(k)] for k in ks])
         # Z0 = 0.1 I moves c by ~0.1 (unit-normalised S_i); tau0 puts the start near the path.
         zeta, tau0 = 0.1, np.full(frames.size, 1e-2)
@@ -922,7 +940,8 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
             yb[:, cols],
             len(ks),
             tau0,
-            tol_eq=tol_eq[frames],
+            tol=to,
+            tol_eq=to * eq_scale[frames],
             p_ub=p_ub[frames],
             **opts,
         )
@@ -935,30 +954,64 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
             Status.OPTIMAL,
         )
 
+    def polished(rows, k):
+        """:func:`~spinestab.optimize.lmi_polish.polish_rank_one` of ``rows`` (solved with LMI
+        k alone) from their barrier points; where it converged and its point is certified at
+        ``tol`` (the barrier's test), that point replaces the barrier's. Returns where it did."""
+        if rows.size == 0:
+            return np.ones(0, dtype=bool)
+        B0, B, req = blocks[k]
+        sA_r, sB_r = sA[rows], scales[k][rows]
+        cols = np.concatenate([np.arange(ke), np.arange(p)[blk(k)]])
+        Gr, hr, yr = G[rows][:, :, cols], h[rows][:, cols], y[rows][:, cols]
+        _, a_r, _ = _dual_eval(Gr, hr, lo[rows], hi[rows], yr)
+        Z = _smat(yr[:, ke:]) / sB_r[:, None, None]
+        new = polish_rank_one(
+            A[rows],
+            b[rows],
+            B0[rows],
+            _sym(B[rows]),
+            req[rows],
+            lo[rows],
+            hi[rows],
+            a_r,
+            yr[:, :ke] / sA_r[:, None],
+            np.trace(Z, axis1=1, axis2=2),
+        )
+        yn = np.empty_like(yr)
+        yn[:, :ke] = new.equality * sA_r[:, None]
+        vv = new.v[:, :, None] * new.v[:, None, :]
+        yn[:, ke:] = _svec((new.z * sB_r)[:, None, None] * vv)
+        *_, ok = _certified(Gr, hr, lo[rows], hi[rows], yn, 1, dims, tol, tol_eq[rows])
+        ok &= new.converged
+        y[rows[ok][:, None], cols] = yn[ok]
+        iters[rows[ok]] += POLISH_STEPS
+        return ok
+
     # Phase 2: barrier path following where the QP solution violates an LMI. An LMI that the
     # QP solution meets is left out at first (on the path its multiplier only shrinks towards
     # zero, at the cost of a larger Newton system); where the solution then violates it, the
     # frame is solved again with every LMI. Nothing is lost by leaving it out: an optimum of
     # the other constraints that meets it is the optimum of the whole problem, and Z = 0 for
     # the left-out block completes its certificate.
-    def chained(frames, ks):
+    def chained(frames, ks, to):
         """``barrier`` on every _CHAIN_STRIDE-th frame, then on the others from the nearest
         solved one: consecutive frames of a movement have nearby optima, and a start near
         the end of the path saves about a third of the iterations."""
         if not chain or frames.size < 4 * _CHAIN_STRIDE:
-            return barrier(frames, ks)
+            return barrier(frames, ks, to=to)
         coarse = frames[::_CHAIN_STRIDE]
-        barrier(coarse, ks)
+        barrier(coarse, ks, to=to)
         rest = np.setdiff1d(frames, coarse)
         solved = coarse[status[coarse] == Status.OPTIMAL]
         if solved.size == 0:
-            return barrier(rest, ks)
+            return barrier(rest, ks, to=to)
         right = np.clip(np.searchsorted(solved, rest), 0, solved.size - 1)
         left = np.clip(right - 1, 0, solved.size - 1)
         nearest = np.where(
             np.abs(solved[left] - rest) <= np.abs(solved[right] - rest), solved[left], solved[right]
         )
-        barrier(rest, ks, neighbours=nearest)
+        barrier(rest, ks, neighbours=nearest, to=to)
 
     need = (st_q != 1) & ~stable
     rows = np.flatnonzero(need)
@@ -970,7 +1023,18 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         h[rows, blk(k)] = -_svec((B0[rows] - req[rows, None, None] * np.eye(d)) / sB[:, None, None])
     for pattern in {tuple(row) for row in viol[need]}:
         frames = np.flatnonzero(need & np.all(viol == pattern, axis=1))
-        chained(frames, [k for k in range(nb) if pattern[k]])
+        ks = [k for k in range(nb) if pattern[k]]
+        if not (polishing and len(ks) == 1):
+            chained(frames, ks, tol)
+            continue
+        start = y[frames]
+        chained(frames, ks, _POLISH_FROM)
+        rows = frames[status[frames] == Status.OPTIMAL]
+        done = polished(rows, ks[0])
+        if not done.all():  # from the start the barrier had, to ``tol``
+            again = rows[~done]
+            y[again] = start[np.searchsorted(frames, again)]
+            barrier(again, ks)
     if nb > 1 and need.any():
         _, a_b, _ = _dual_eval(G, h, lo, hi, y)
         left_out = need & ~viol.all(axis=1) & (status == Status.OPTIMAL)
