@@ -95,7 +95,8 @@ def main() -> None:
         t_lmi = min(t_lmi, time.process_time() - t0)
     print(
         f"LMI solve alone            : {t_lmi / n * 1e3:7.3f} ms/frame (best of {REPEATS}); "
-        f"{int(np.sum(sol.iterations > 4))} frames need the LMI phase; max duality gap "
+        f"{int(np.sum(np.any(sol.multipliers.stiffness != 0.0, axis=(1, 2))))} frames with the "
+        "LMI binding; max duality gap "
         f"{np.nanmax(np.abs(sol.duality_gap)):.2e}, "
         f"max |A a - b| {np.abs(sol.equality_residual).max():.2e} N·m"
     )
