@@ -53,7 +53,8 @@ class StaticOptimizationResult:
         the constrained solution of :func:`stable_static_optimization`, the
         :class:`~spinestab.optimize.lmi.LMIQPResult` of the LMI solver.
     activation : (n, m) [-]
-    joint_load : :class:`~spinestab.mechanics.dynamics.JointLoad` at L5-S1.
+    joint_load : :class:`~spinestab.mechanics.dynamics.JointLoad` at L5-S1, computed on first
+        access and kept (a caller that needs only the recruitment does not pay for it).
     active_force, passive_force, force : (n, m) [N], computed from the activations and the
         muscle terms when asked for (not kept: a long motion would pay for them per frame).
     """
@@ -63,7 +64,20 @@ class StaticOptimizationResult:
     problems: FrameProblems
     solution: BoxQPResult | LMIQPResult
     activation: np.ndarray
-    joint_load: dynamics.JointLoad
+
+    @functools.cached_property
+    def joint_load(self) -> dynamics.JointLoad:
+        """The L5-S1 load of the solution's forces (Newton's law on the trunk)."""
+        frames, m = self.frames, self.frames.motion
+        return dynamics.joint_load(
+            self.model.body,
+            m.q,
+            m.qd,
+            m.qdd,
+            frames.geometry.pull_T(self.force, rotation_ST=frames.body_motion.rotation_ST),
+            frames.external_force_T,
+            motion=frames.body_motion,
+        )
 
     @property
     def motion(self) -> Motion:
@@ -350,24 +364,8 @@ def _assemble(
     a = solution.a if activation is None else activation
     if not (isinstance(solution, BoxQPResult) and a is solution.a):
         a = np.clip(a, 0.0, 1.0)  # the QP's own activations are within the bounds already
-    force = frames.muscle.force(a)
-    m = frames.motion
-    load = dynamics.joint_load(
-        model.body,
-        m.q,
-        m.qd,
-        m.qdd,
-        frames.geometry.pull_T(force, rotation_ST=frames.body_motion.rotation_ST),
-        frames.external_force_T,
-        motion=frames.body_motion,
-    )
     return StaticOptimizationResult(
-        model=model,
-        frames=frames,
-        problems=problems,
-        solution=solution,
-        activation=a,
-        joint_load=load,
+        model=model, frames=frames, problems=problems, solution=solution, activation=a
     )
 
 
