@@ -74,6 +74,16 @@ What keeps the barrier phase short:
 On the paper's movement (1001 frames, 447 of them in the barrier phase) this takes about 8
 Newton steps per barrier frame, from 24.
 
+Where one 3 x 3 LMI is active, the barrier stops at a duality gap of 1e-4 and
+:mod:`spinestab.optimize.lmi_polish` finishes the frame: two Newton steps on the optimality
+conditions of the rank-one face (a simple smallest eigenvalue at the margin,
+:math:`Z = z\,v v^\mathsf{T}`) reach them to rounding, so the optimum is exact rather than
+within the barrier's tolerance, in about half the barrier's steps (3 instead of 8 on the
+paper's movement). The polished point must pass the barrier's own certificate test at the
+requested tolerance; a frame that does not (two eigenvalues at the margin, a free set that
+changes on the way) is solved by the barrier at that tolerance from its start, and frames
+with two active LMIs are never polished.
+
 Infeasible frames
 -----------------
 When no activation in the box satisfies both :math:`Aa = b` and the LMI, the frame is
