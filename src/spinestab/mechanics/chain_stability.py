@@ -33,6 +33,8 @@ finite differences of the potential.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -251,22 +253,24 @@ def _body_maps(a, c, C):
     ``u x (v x r) = v (u . r) - r (u . v)`` both are affine in x,
     ``Q_de(x) = M_bde x + v_bde``, and all the sums over s are prefix sums over the levels
     of products of per-coordinate rows: one small matrix product per frame and level.
+    ``C`` (15, d), or (k, 15, d) for a basis per frame (the terms projected on it).
 
     Returns ``Dmap`` (k, 20, 3d): ``D_seg = f_seg Dmap`` with ``f_seg`` the segment's
     homogeneous coordinates per body (:func:`_mode_layout`), and ``coef`` (k, 20, 3 d^2):
     ``w . Q_seg = sum_i w_i (f_seg coef)_i``.
     """
-    k, d = a.shape[0], C.shape[1]
+    k, d = a.shape[0], C.shape[-1]
     L, t = N_LEVELS, 3 * d
-    Ca = C[None, :, :, None] * a[:, :, None, :]  # C_sd a_s (k, 15, d, 3)
+    Cf = C if C.ndim == 3 else C[None]  # (k or 1, 15, d)
+    Ca = Cf[:, :, :, None] * a[:, :, None, :]  # C_sd a_s (k, 15, d, 3)
     cum = np.cumsum(Ca, axis=1)
     aa = np.einsum("ksi,ksi->ks", a, a)
     ac = np.einsum("ksi,ksi->ks", a, c)
     ca = np.einsum("ksdi,ksi->ksd", cum, a)  # cum_sd . a_s
     cc = np.einsum("ksdi,ksi->ksd", cum, c)  # cum_sd . c_s
-    Cc = C[None, :, :, None] * c[:, :, None, :]
-    Cz = C[None, :, :, None] * (aa[..., None] * c - ac[..., None] * a)[:, :, None, :]
-    Cb = np.broadcast_to(C, (k,) + C.shape)
+    Cc = Cf[:, :, :, None] * c[:, :, None, :]
+    Cz = Cf[:, :, :, None] * (aa[..., None] * c - ac[..., None] * a)[:, :, None, :]
+    Cb = np.broadcast_to(Cf, (k,) + Cf.shape[1:])
     # Every sum over s is sum_s left_s^T right_s, by blocks of these rows.
     left = np.concatenate([cum.reshape(k, 15, t), Ca.reshape(k, 15, t), ca, cc, Cb], axis=2)
     right = np.concatenate(
@@ -295,12 +299,13 @@ def _body_maps(a, c, C):
 
 def _first_maps(a, c, C):
     """``Dmap`` of :func:`_body_maps` alone (k, 20, 3d)."""
-    k, d = a.shape[0], C.shape[1]
+    k, d = a.shape[0], C.shape[-1]
     by_level = (k, N_LEVELS, 3, d, 3)
-    Ca = C[None, :, :, None] * a[:, :, None, :]
+    Cf = C if C.ndim == 3 else C[None]
+    Ca = Cf[:, :, :, None] * a[:, :, None, :]
     alpha = np.cumsum(Ca.reshape(by_level).sum(axis=2), axis=1)
     beta = np.cumsum(
-        (C[None, :, :, None] * _cross(a, c)[:, :, None, :]).reshape(by_level).sum(axis=2), axis=1
+        (Cf[:, :, :, None] * _cross(a, c)[:, :, None, :]).reshape(by_level).sum(axis=2), axis=1
     )
     Dmap = np.empty((k, N_LEVELS, 4, d, 3))  # (body, (x_j, 1), d, i): (alpha x x)_i
     Dmap[:, :, :3] = np.swapaxes(_skew(alpha), -1, -2).transpose(0, 1, 3, 2, 4)  # [alpha]x_ij
@@ -355,16 +360,14 @@ def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None, tension=None
     (s0, s1, owner), f_hi, f_lo = _mode_layout(model)
     first = np.searchsorted(owner, np.arange(m))  # segments are owner-sorted
     count = np.bincount(owner, minlength=m)
-    n_pts, n_seg = model.point_body.size, s0.size
+    n_seg = s0.size
     bodies = np.arange(1, N_LEVELS + 1)
     weight = -GRAVITY * GRAVITY_DIRECTION_S  # U = sum_b m_b weight . x_b
     out = np.empty((n, m, d, d) if tension is None else (n, d, d))
     grav = np.empty((n, d, d))
     for lo in range(0, n, _MODE_CHUNK):
         rows = idx[lo : lo + _MODE_CHUNK]
-        sub = ChainPose(
-            R=pose.R[rows], centre_S=pose.centre_S[rows], axes_S=pose.axes_S[rows], E=pose.E[rows]
-        )
+        sub = _pose_rows(pose, rows)
         a = sub.axes_S.reshape(-1, N_CHAIN_DOF, 3)
         k = a.shape[0]
         c = sub.centre_S[:, _LEVEL_OF]
@@ -372,14 +375,7 @@ def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None, tension=None
             Dmap, coef = _body_maps(a, c, C)
         else:
             Dmap = _first_maps(a, c, C)
-        X4 = np.zeros((k, n_pts + 1, 4))  # homogeneous coordinates, a zero row last
-        X4[:, :n_pts, :3] = body_points(model, sub, model.point_body, model.point_S)
-        X4[:, :n_pts, 3] = 1.0
-        flat = X4.reshape(k, -1)
-        fs = (np.take(flat, f_hi, axis=1) - np.take(flat, f_lo, axis=1)).reshape(k, n_seg, -1)
-        seg = X4[:, s1, :3] - X4[:, s0, :3]
-        length = np.sqrt(np.einsum("ksi,ksi->ks", seg, seg))
-        w = seg / length[..., None]
+        fs, length, w = _segment_features(model, sub, (s0, s1, f_hi, f_lo))
         if tension is not None:  # sum_s F_s (stretch_s + sum_i w_si (f_s coef)_i)
             F = tension[rows][:, owner]  # (k, S)
             # d_s by columns (k, (d, i), S): the stretch sum is two weighted Gram products,
@@ -413,6 +409,30 @@ def _mode_hessians(model: ChainModel, q, C, pose=None, frames=None, tension=None
         phi_g = weight[None, None, :, None] * fg[:, :, None, :]  # (k, 5, 3, 4)
         grav[lo : lo + k] = _contracted_curvature(a, c, C, phi_g)
     return out, grav
+
+
+def _pose_rows(pose: ChainPose, rows) -> ChainPose:
+    """The pose at the frames ``rows``."""
+    return ChainPose(
+        R=pose.R[rows], centre_S=pose.centre_S[rows], axes_S=pose.axes_S[rows], E=pose.E[rows]
+    )
+
+
+def _segment_features(model: ChainModel, pose: ChainPose, layout):
+    """For the segments of :func:`_mode_layout` (``layout``: start and end points and the
+    gather indices ``f_hi``, ``f_lo``) at the frames of ``pose``: the homogeneous
+    coordinates of their end points per body (k, S, 20), their lengths (k, S) and unit
+    vectors (k, S, 3)."""
+    s0, s1, f_hi, f_lo = layout
+    k, n_pts = pose.R.shape[0], model.point_body.size
+    X4 = np.zeros((k, n_pts + 1, 4))  # homogeneous coordinates, a zero row last
+    X4[:, :n_pts, :3] = body_points(model, pose, model.point_body, model.point_S)
+    X4[:, :n_pts, 3] = 1.0
+    flat = X4.reshape(k, -1)
+    fs = (np.take(flat, f_hi, axis=1) - np.take(flat, f_lo, axis=1)).reshape(k, s0.size, -1)
+    seg = X4[:, s1, :3] - X4[:, s0, :3]
+    length = np.sqrt(np.einsum("ksi,ksi->ks", seg, seg))
+    return fs, length, seg / length[..., None]
 
 
 def _fascicle_sums(total, first, count):
@@ -615,6 +635,175 @@ def mode_hessian(
     k = bergmark_q * force / geom.length
     total = curv + grav + np.einsum("nm,nmd,nme->nde", k, g, g) + _mode_passive(model, q, Cm)
     return 0.5 * (total + np.swapaxes(total, 1, 2))
+
+
+@dataclass(frozen=True)
+class ModeFrames:
+    """The posture-dependent parts of the chain's potential Hessian at k frames in the level
+    angles (independent levels), kept so that the summed Hessian at any activations
+    (:meth:`hessian`) and the per-fascicle terms projected on a basis per frame
+    (:meth:`projected`) need neither the geometry again nor a 15 x 15 matrix per fascicle.
+    Built by :func:`mode_frames`; S segments between two bodies (:func:`_mode_layout`).
+
+    Attributes
+    ----------
+    frames : (k,)  indices of the frames into the postures they were built from.
+    axes, centres : (k, 15, 3)  level axis and centre of every coordinate, S. [-, m]
+    features : (k, S, 20)  homogeneous coordinates of each segment's end points per body.
+    unit : (k, S, 3)  segment unit vectors; ``length`` (k, S) their lengths. [m]
+    D : (k, 15, 3, S)  ``d(x_hi - x_lo)/dq`` of every segment; ``wD`` (k, 15, S) its
+        component along the segment. [m/rad]
+    fixed : (k, 15, 15)  gravity and passive joints. [N·m/rad]
+    arm : (k, m, 15)  moment arms ``dL/dq``; ``stiffness`` (k, m) ``q_B / L``. [m, 1/m]
+    active, passive : (k, m)  active force per unit activation and passive force. [N]
+    """
+
+    frames: np.ndarray
+    axes: np.ndarray
+    centres: np.ndarray
+    features: np.ndarray
+    unit: np.ndarray
+    length: np.ndarray
+    D: np.ndarray
+    wD: np.ndarray
+    fixed: np.ndarray
+    arm: np.ndarray
+    stiffness: np.ndarray
+    active: np.ndarray
+    passive: np.ndarray
+    owner: np.ndarray
+    first: np.ndarray
+    count: np.ndarray
+
+    def take(self, rows) -> ModeFrames:
+        """The same for the frames ``rows`` (indices into these k)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        per_frame = {
+            f.name: getattr(self, f.name)[rows]
+            for f in dataclasses.fields(self)
+            if f.name not in ("owner", "first", "count")
+        }
+        return ModeFrames(**per_frame, owner=self.owner, first=self.first, count=self.count)
+
+    @functools.cached_property
+    def curvature_weights(self) -> np.ndarray:
+        """(k, m, 60) per fascicle the sum over its segments of ``w (x) f_seg``: with the
+        body maps' coefficients the curvature ``w . Q`` (:meth:`projected`)."""
+        k = self.frames.size
+        psi = (self.unit[:, :, :, None] * self.features[:, :, None, :]).reshape(
+            k, self.owner.size, -1
+        )
+        return _fascicle_sums(psi, self.first, self.count)
+
+    def hessian(self, activation) -> np.ndarray:
+        """The Hessian (k, 15, 15) at activations (k, m): :func:`mode_hessian` at the
+        tensions ``a f + P``, from the kept parts. [N·m/rad]"""
+        k = self.frames.size
+        force = np.asarray(activation, dtype=float) * self.active + self.passive
+        F = force[:, self.owner]  # (k, S)
+        g = (F / self.length)[:, None, :]
+        flat_D = self.D.reshape(k, N_CHAIN_DOF, -1)
+        stretch = np.matmul(
+            (self.D * g[:, :, None]).reshape(k, N_CHAIN_DOF, -1), np.swapaxes(flat_D, 1, 2)
+        )
+        stretch -= np.matmul(self.wD * g, np.swapaxes(self.wD, 1, 2))
+        phi = np.matmul(np.swapaxes(F[..., None] * self.unit, 1, 2), self.features)  # (k, 3, 20)
+        curv = _contracted_curvature(
+            self.axes,
+            self.centres,
+            np.eye(N_CHAIN_DOF),
+            np.swapaxes(phi.reshape(k, 3, N_LEVELS, 4), 1, 2),
+        )
+        ka = self.stiffness * force
+        berg = np.matmul(np.swapaxes(self.arm * ka[..., None], 1, 2), self.arm)
+        total = stretch + curv + berg + self.fixed
+        return 0.5 * (total + np.swapaxes(total, 1, 2))
+
+    def projected(self, U) -> tuple[np.ndarray, np.ndarray]:
+        """``(U^T H0 U, U^T H_i U)`` (k, r, r), (k, m, r, r) of :func:`chain_stiffness_terms`
+        for a basis ``U`` (k, 15, r) per frame, from the body maps along ``q = U r``
+        (:func:`_body_maps`): the per-fascicle terms of the reduced mode U, ``r^2`` entries
+        per segment instead of 225. [N·m/rad]"""
+        U = np.asarray(U, dtype=float)
+        k, r = U.shape[0], U.shape[2]
+        n_seg = self.owner.size
+        Dmap, coef = _body_maps(self.axes, self.centres, U)
+        D = np.matmul(self.features, Dmap).reshape(k, n_seg, r, 3)
+        wDs = np.einsum("ksdi,ksi->ksd", D, self.unit)
+        Y = (D - wDs[..., None] * self.unit[:, :, None, :]) / np.sqrt(self.length)[..., None, None]
+        stretch = np.matmul(Y, np.swapaxes(Y, 2, 3)).reshape(k, n_seg, r * r)
+        coef_w = np.swapaxes(coef.reshape(k, -1, 3, r * r), 1, 2).reshape(k, -1, r * r)
+        h = _fascicle_sums(stretch, self.first, self.count)
+        h += np.matmul(self.curvature_weights, coef_w)
+        h = h.reshape(k, -1, r, r)
+        gU = np.matmul(self.arm, U)
+        h += self.stiffness[..., None, None] * gU[..., :, None] * gU[..., None, :]
+        h += np.swapaxes(h, -1, -2)
+        h *= 0.5
+        H0 = np.einsum("km,kmab->kab", self.passive, h) + np.swapaxes(U, 1, 2) @ self.fixed @ U
+        H0 = 0.5 * (H0 + np.swapaxes(H0, 1, 2))
+        return H0, self.active[..., None, None] * h
+
+
+def mode_frames(
+    model: ChainModel,
+    q,
+    active_per_activation,
+    passive_force,
+    *,
+    bergmark_q: float,
+    geometry: ChainGeometry | None = None,
+    frames=None,
+) -> ModeFrames:
+    """:class:`ModeFrames` at postures ``q`` (n, 15), independent levels, with the forces
+    (n, m) of :func:`chain_stiffness_terms` and, if known, the ``geometry`` at ``q``;
+    ``frames``: of those frames only (indices into the n), in that order."""
+    q = as_chain_frames(q)
+    m = model.n_muscles
+    geom = chain_geometry(model, q) if geometry is None else geometry
+    rows = np.arange(q.shape[0]) if frames is None else np.asarray(frames, dtype=np.int64)
+    n = rows.size
+    pose = _pose_rows(geom.pose, rows)
+    (s0, s1, owner), f_hi, f_lo = _mode_layout(model)
+    first = np.searchsorted(owner, np.arange(m))
+    count = np.bincount(owner, minlength=m)
+    n_seg = s0.size
+    bodies = np.arange(1, N_LEVELS + 1)
+    weight = -GRAVITY * GRAVITY_DIRECTION_S
+    eye = np.eye(N_CHAIN_DOF)
+    a = pose.axes_S.reshape(-1, N_CHAIN_DOF, 3)
+    c = pose.centre_S[:, _LEVEL_OF]
+    Dmap = _first_maps(a, c, eye)
+    fs, length, w = _segment_features(model, pose, (s0, s1, f_hi, f_lo))
+    Dt = np.matmul(np.swapaxes(Dmap, 1, 2), np.swapaxes(fs, 1, 2)).reshape(n, N_CHAIN_DOF, 3, n_seg)
+    wT = np.swapaxes(w, 1, 2)[:, None]  # (n, 1, 3, S)
+    wD = Dt[:, :, 0] * wT[:, :, 0]
+    for i in (1, 2):
+        wD += Dt[:, :, i] * wT[:, :, i]
+    com = body_points(model, pose, bodies, model.com_S)
+    fg = np.concatenate([com, np.ones((n, N_LEVELS, 1))], axis=2) * model.mass[:, None]
+    phi_g = weight[None, None, :, None] * fg[:, :, None, :]
+    fixed = _contracted_curvature(a, c, eye, phi_g) + _mode_passive(model, q[rows], eye)
+    f = np.broadcast_to(np.asarray(active_per_activation, dtype=float), (q.shape[0], m))[rows]
+    P = np.broadcast_to(np.asarray(passive_force, dtype=float), (q.shape[0], m))[rows]
+    return ModeFrames(
+        frames=rows,
+        axes=a,
+        centres=c,
+        features=fs,
+        unit=w,
+        length=length,
+        D=Dt,
+        wD=wD,
+        fixed=np.broadcast_to(fixed, (n, N_CHAIN_DOF, N_CHAIN_DOF)),
+        arm=_fascicle_sums(np.swapaxes(wD, 1, 2), first, count),  # dL/dq = sum_s w_s . D_s
+        stiffness=bergmark_q / geom.length[rows],
+        active=f,
+        passive=P,
+        owner=owner,
+        first=first,
+        count=count,
+    )
 
 
 def _mode_passive(model: ChainModel, q, C) -> np.ndarray:

@@ -73,8 +73,9 @@ from spinestab.mechanics.chain_problem import ChainProblems, chain_problems, lev
 from spinestab.mechanics.chain_stability import (
     ChainStiffnessTerms,
     chain_stiffness_terms,
-    mode_hessian,
+    mode_frames,
 )
+from spinestab.optimize.chain_static import _merged, _rows, solve_warm
 from spinestab.optimize.lmi import LMIMultipliers, LMIQPResult, solve_lmi_qp
 from spinestab.optimize.qp import BoxQPResult, solve_box_qp
 from spinestab.status import Status
@@ -265,16 +266,21 @@ def chain_stability_optimization(
     # With independent levels the 15 x 15 terms of every fascicle cost more than the LMI
     # solve: the plain recruitment is checked with the summed Hessian and the terms are built
     # only where it misses the margin. Along a reduced mode all are built at once (cheaper).
-    hessian_at = None
+    frames = None
     if C is None:
-        hessian_at = functools.partial(
-            mode_hessian, model, q, bergmark_q=float(bergmark_q), geometry=problems.geometry
+        frames = mode_frames(
+            model,
+            q,
+            muscle.active_per_activation,
+            muscle.passive,
+            bergmark_q=float(bergmark_q),
+            geometry=problems.geometry,
         )
     return _optimize(
         model,
         problems,
         build if C is None else build(),
-        hessian_at,
+        frames,
         bergmark_q=float(bergmark_q),
         margin=float(margin),
         consecutive=consecutive,
@@ -318,6 +324,27 @@ def _terms_rows(terms: ChainStiffnessTerms, rows: np.ndarray) -> ChainStiffnessT
     )
 
 
+@dataclass(frozen=True)
+class _TermsFrames:
+    """Prebuilt terms with the interface of :class:`ModeFrames` (``take``, ``hessian`` at
+    activations, ``projected`` on a basis per frame)."""
+
+    terms: ChainStiffnessTerms
+    frames: np.ndarray
+
+    def take(self, rows) -> _TermsFrames:
+        return _TermsFrames(_terms_rows(self.terms, rows), self.frames[rows])
+
+    def hessian(self, activation) -> np.ndarray:
+        return self.terms.hessian(activation)
+
+    def projected(self, U):
+        Ut = np.swapaxes(U, 1, 2)
+        H0r = Ut @ self.terms.H0 @ U
+        Hr = Ut[:, None] @ (self.terms.H @ U[:, None])  # U^T H_i U, every fascicle at once
+        return 0.5 * (H0r + np.swapaxes(H0r, 1, 2)), 0.5 * (Hr + np.swapaxes(Hr, 2, 3))
+
+
 # Basis sizes of the subspace rounds (module docstring). The chain's Hessian at the plain
 # recruitment has 1-2 negative eigenvalues, then a gap (12-18, then >= 80 N·m/rad); at the
 # optimum of the 3-mode relaxation other modes reach the margin, so each round adds the 3
@@ -327,36 +354,63 @@ _SUBSPACE_DIMS = (3, 6, 9)
 _FIRST_TOL = 1e-3
 
 
-def _store(out, f, sol, U, lmin, r) -> None:
-    """Write the LMI solver's outcome ``sol`` on the frames ``f`` into ``out``; ``U`` (f, d,
-    r): the bases of a relaxation (its multiplier embedded as U Z_r U^T), or None."""
-    a, lam, Z, status, _, best, solver_dual, lmi_eig, dim = out
-    a[f], lam[f] = sol.a, sol.multipliers.equality
-    Zr = sol.multipliers.stiffness
-    Z[f] = Zr if U is None else U @ Zr @ np.swapaxes(U, 1, 2)
-    status[f], best[f], solver_dual[f] = sol.status, sol.best_margin, sol.dual_objective
-    lmi_eig[f], dim[f] = lmin, r
+@dataclass
+class _Outcome:
+    """What the LMI rounds leave per frame (n frames), and per solved group of frames the
+    terms its certificate is recomputed from: ``(frames, H0, H, Z, h_scale)`` with the
+    terms and multiplier in the basis of the group's LMI (d x d, or r x r on a
+    relaxation; ``h_scale`` the largest ``||H_i||_F`` there)."""
+
+    a: np.ndarray
+    lam: np.ndarray
+    Z: np.ndarray
+    status: np.ndarray
+    iterations: np.ndarray
+    best: np.ndarray
+    solver_dual: np.ndarray
+    lmi_eig: np.ndarray
+    dim: np.ndarray
+    min_eig: np.ndarray
+    groups: list = field(default_factory=list)
+
+    def store(self, f, sol, H0, H, U, lmin, r) -> None:
+        """The LMI solver's outcome ``sol`` on the frames ``f`` with the terms it solved
+        (H0, H); ``U`` (f, d, r): the bases of a relaxation (its multiplier embedded as
+        U Z_r U^T), or None; ``lmin`` the smallest eigenvalue of the full Hessian at the
+        returned activations."""
+        self.a[f], self.lam[f] = sol.a, sol.multipliers.equality
+        Zr = sol.multipliers.stiffness
+        self.Z[f] = Zr if U is None else U @ Zr @ np.swapaxes(U, 1, 2)
+        self.status[f], self.best[f] = sol.status, sol.best_margin
+        self.solver_dual[f] = sol.dual_objective
+        self.lmi_eig[f], self.dim[f], self.min_eig[f] = lmin, r, lmin
+        scale = np.sqrt(np.sum(H**2, axis=(2, 3))).max(axis=1, initial=0.0)
+        self.groups.append((f, H0, H, Zr, scale))
 
 
 def _subspace_solve(A, b, lam0, sub, U, rows, out, *, margin, chain, tol, max_iter):
     """The LMI on the subspaces of the weakest modes (module docstring), frames ``rows``
-    with the equations ``A``, ``b``, the plain QP's multipliers ``lam0``, the full terms
-    ``sub`` and the first bases ``U`` (rows, d, 3). Frames whose relaxed optimum meets the
-    full LMI are stored in ``out``; returns the indices (into ``rows``) of the others."""
-    iterations = out[4]
-    h_scale = np.sqrt(np.sum(sub.H**2, axis=(2, 3))).max(axis=1, initial=0.0)
+    with the equations ``A``, ``b``, the plain QP's multipliers ``lam0``, their Hessian
+    parts ``sub`` (:class:`ModeFrames` or :class:`_TermsFrames`) and the first bases ``U``
+    (rows, d, 3). Frames whose relaxed optimum meets the full LMI are stored in ``out``;
+    returns the indices (into ``rows``) of the others.
+
+    The relaxation's terms ``U^T H_i U`` come from ``sub.projected`` (no d x d term per
+    fascicle), the full Hessian at its optimum from ``sub.hessian``. The tolerance of the
+    full LMI's test is scaled by the largest ``||U^T H_i U||_F``, at most the largest
+    ``||H_i||_F`` (a projection on orthonormal columns): the test is at least as strict
+    as the solver's own on the full terms."""
     todo = np.arange(rows.size)
     left = []
     for k, r in enumerate(_SUBSPACE_DIMS):
         first = k == 0 and tol < _FIRST_TOL
-        Ut = np.swapaxes(U, 1, 2)
-        H0r = Ut @ sub.H0[todo] @ U
-        Hr = Ut[:, None] @ (sub.H[todo] @ U[:, None])  # U^T H_i U, every fascicle at once
+        part = sub if todo.size == rows.size else sub.take(todo)
+        H0r, Hr = part.projected(U)
         sol = solve_lmi_qp(
             A[todo],
             b[todo],
-            0.5 * (H0r + np.swapaxes(H0r, 1, 2)),
-            0.5 * (Hr + np.swapaxes(Hr, 2, 3)),
+            H0r,
+            Hr,
             margin=margin,
             equality_multipliers=lam0[todo],
             chain=chain,
@@ -364,14 +418,15 @@ def _subspace_solve(A, b, lam0, sub, U, rows, out, *, margin, chain, tol, max_it
             tol=_FIRST_TOL if first else tol,
             max_iter=max_iter,
         )
-        iterations[rows[todo]] += sol.iterations
+        out.iterations[rows[todo]] += sol.iterations
         # The relaxation's optimum is the full problem's where it meets the full LMI (as
         # strictly as the solver's own iterates: a hundredth of the certificate's tolerance).
-        w, V = np.linalg.eigh(sub.H0[todo] + np.einsum("nm,nmde->nde", sol.a, sub.H[todo]))
+        w, V = np.linalg.eigh(part.hessian(sol.a))
         solved = sol.status == Status.OPTIMAL
-        met = solved & (w[:, 0] >= margin - 1e-2 * tol * h_scale[todo]) & (not first)
+        h_scale = np.sqrt(np.sum(Hr**2, axis=(2, 3))).max(axis=1, initial=0.0)
+        met = solved & (w[:, 0] >= margin - 1e-2 * tol * h_scale) & (not first)
         if met.any():
-            _store(out, rows[todo[met]], _rows_of(sol, met), U[met], w[met, 0], r)
+            out.store(rows[todo[met]], _rows_of(sol, met), H0r[met], Hr[met], U[met], w[met, 0], r)
         left.append(todo[~solved])  # INFEASIBLE / NOT_CONVERGED: the full LMI decides
         grow = solved & ~met
         if k + 1 == len(_SUBSPACE_DIMS):
@@ -386,7 +441,7 @@ def _subspace_solve(A, b, lam0, sub, U, rows, out, *, margin, chain, tol, max_it
 
 
 def _rows_of(sol: LMIQPResult, keep: np.ndarray) -> LMIQPResult:
-    """The per-frame fields of ``sol`` on the frames ``keep`` (the ones _store reads)."""
+    """The per-frame fields of ``sol`` on the frames ``keep`` (the ones _Outcome reads)."""
     m = sol.multipliers
     return dataclasses.replace(
         sol,
@@ -400,44 +455,60 @@ def _rows_of(sol: LMIQPResult, keep: np.ndarray) -> LMIQPResult:
     )
 
 
+def _plain_qp(A, b, max_iter) -> BoxQPResult:
+    """The plain min sum a^2 recruitment of every frame (tolerance 1e-9): with more than
+    three equations warm started from neighbouring frames (and compiled where numba is
+    installed) by :func:`~spinestab.optimize.chain_static.solve_warm`, the frames it
+    leaves not OPTIMAL again by :func:`~spinestab.optimize.qp.solve_box_qp` with
+    ``max_iter``; the minimiser is unique, the start changes the path, not the solution."""
+    if A.shape[1] <= 3:
+        return solve_box_qp(A, b, lower=0.0, upper=1.0, tol=1e-9, max_iter=max_iter)
+    plain = solve_warm(A, b, tol=1e-9)
+    ok = plain.status == Status.OPTIMAL
+    if ok.all():
+        return plain
+    redo = np.flatnonzero(~ok)
+    again = solve_box_qp(A[redo], b[redo], lower=0.0, upper=1.0, tol=1e-9, max_iter=max_iter)
+    return _merged(A.shape[0], [(np.flatnonzero(ok), _rows(plain, ok)), (redo, again)])
+
+
 def _optimize(
-    model, problems, terms, hessian_at, *, bergmark_q, margin, consecutive, tol, max_iter, subspace
+    model, problems, terms, frames, *, bergmark_q, margin, consecutive, tol, max_iter, subspace
 ) -> ChainStabilityResult:
     """The optimisation (module docstring): the plain QP on every frame, the LMI solver on
     the frames whose plain recruitment misses the margin, the certificates recomputed.
-    ``terms``: the Hessian terms of every frame, or (with ``hessian_at(force)``, the summed
-    Hessian at tensions) a builder ``terms(frames=...)`` of those of some frames."""
+    ``terms``: the Hessian terms of every frame, or (with ``frames``, the
+    :class:`ModeFrames` of every frame) a builder ``terms(frames=...)`` of those of some
+    frames."""
     A, b = problems.A_eq, problems.b_eq
     n, _, m = A.shape
-    plain = solve_box_qp(A, b, lower=0.0, upper=1.0, tol=1e-9, max_iter=max_iter)
+    plain = _plain_qp(A, b, max_iter)
     a_plain = np.clip(plain.a, 0.0, 1.0)
     muscle = problems.muscle
-    if hessian_at is None:
-        K_plain = terms.hessian(a_plain)
-    else:
-        K_plain = hessian_at(a_plain * muscle.active_per_activation + muscle.passive)
+    if frames is None:
+        frames = _TermsFrames(terms, np.arange(n))
+    K_plain = frames.hessian(a_plain)
     plain_eig = np.linalg.eigvalsh(K_plain)[:, 0]
     # The LMI solver on the frames the plain recruitment leaves unstable (or does not solve);
     # elsewhere that recruitment is the optimum, with Z = 0 completing its certificate.
     rows = np.flatnonzero(~(plain_eig >= margin) | (plain.status != Status.OPTIMAL))
-    if hessian_at is None:
-        sub = terms if rows.size == n else _terms_rows(terms, rows)
-    else:
-        sub = terms(frames=rows)
-    d = sub.H0.shape[-1]
-    lam = np.array(plain.multipliers, dtype=float)
-    Z = np.zeros((n, d, d))
-    a = np.array(plain.a, dtype=float)
-    status = np.full(n, Status.OPTIMAL, dtype=np.asarray(plain.status).dtype)
-    iterations = np.array(plain.iterations)
-    best = np.full(n, np.nan)
-    solver_dual = np.full(n, np.nan)
-    lmi_eig = plain_eig.copy()
-    dim = np.zeros(n, dtype=np.int64)
+    sub = frames if rows.size == n else frames.take(rows)
+    d = K_plain.shape[-1]
+    out = _Outcome(
+        a=np.array(plain.a, dtype=float),
+        lam=np.array(plain.multipliers, dtype=float),
+        Z=np.zeros((n, d, d)),
+        status=np.full(n, Status.OPTIMAL, dtype=np.asarray(plain.status).dtype),
+        iterations=np.array(plain.iterations),
+        best=np.full(n, np.nan),
+        solver_dual=np.full(n, np.nan),
+        lmi_eig=plain_eig.copy(),
+        dim=np.zeros(n, dtype=np.int64),
+        min_eig=plain_eig.copy(),
+    )
     if rows.size:
-        iterations[rows] = 0  # the solver's Newton iterations (summed over its rounds)
+        out.iterations[rows] = 0  # the solver's Newton iterations (summed over its rounds)
         opts = dict(chain=consecutive, tol=tol, max_iter=max_iter)
-        out = (a, lam, Z, status, iterations, best, solver_dual, lmi_eig, dim)
         left = np.arange(rows.size)
         if subspace and d > _SUBSPACE_DIMS[-1]:
             weakest = np.linalg.eigh(K_plain[rows])[1][:, :, : _SUBSPACE_DIMS[0]]
@@ -447,7 +518,10 @@ def _optimize(
             )  # fmt: skip
         if left.size:  # the full d x d LMI
             f = rows[left]
-            part = sub if left.size == rows.size else _terms_rows(sub, left)
+            if isinstance(sub, _TermsFrames):
+                part = sub.terms if left.size == rows.size else _terms_rows(sub.terms, left)
+            else:
+                part = terms(frames=f)
             sol = solve_lmi_qp(
                 A[f],
                 b[f],
@@ -458,27 +532,33 @@ def _optimize(
                 check=False,  # built from the model: finite, symmetrised
                 **opts,
             )
-            iterations[f] += sol.iterations
-            _store(out, f, sol, None, sol.lmi_min_eigenvalue, d)
-    # The dual function at the returned multipliers (module docstring), from the terms.
+            out.iterations[f] += sol.iterations
+            out.store(
+                f, sol, part.H0, part.H, None, np.linalg.eigvalsh(part.hessian(sol.a))[:, 0], d
+            )
+            out.lmi_eig[f] = sol.lmi_min_eigenvalue
+    a, lam, Z, status = out.a, out.lam, out.Z, out.status
+    # The dual function at the returned multipliers (module docstring), from the terms each
+    # frame was solved on: <Z, H_i> = <Z_r, U^T H_i U> for Z = U Z_r U^T.
     c = np.einsum("nkm,nk->nm", A, lam)
-    c[rows] += np.einsum("nde,nmde->nm", Z[rows], sub.H)
+    h_scale = np.zeros(n)
+    shift = np.zeros(n)
+    for f, H0g, Hg, Zg, scale in out.groups:
+        c[f] += np.einsum("nde,nmde->nm", Zg, Hg)
+        shift[f] = np.einsum("nde,nde->n", Zg, H0g - margin * np.eye(Zg.shape[-1]))
+        h_scale[f] = scale
     a_min = np.clip(0.5 * c, 0.0, 1.0)
-    dual = np.einsum("nm,nm->n", a_min, a_min - c) + np.einsum("nk,nk->n", lam, b)
-    dual[rows] -= np.einsum("nde,nde->n", Z[rows], sub.H0 - margin * np.eye(d))
+    dual = np.einsum("nm,nm->n", a_min, a_min - c) + np.einsum("nk,nk->n", lam, b) - shift
     z_min = np.linalg.eigvalsh(0.5 * (Z + np.swapaxes(Z, 1, 2)))[:, 0]
     z_scale = 1.0 + np.abs(Z).max(axis=(1, 2))
     psd = z_min >= -1e-12 * z_scale
     objective = np.sum(a**2, axis=1)
     residual = np.einsum("nkm,nm->nk", A, a) - b
-    min_eig = plain_eig.copy()
-    min_eig[rows] = np.linalg.eigvalsh(sub.hessian(a[rows]))[:, 0]
+    min_eig = out.min_eig
     # The solver stops when its iterate meets the certificate a hundred times more tightly
     # than ``tol``; on 15 x 15 frames whose optimum makes the Hessian singular in several
     # directions its Newton steps can stall between the two. Such a frame is OPTIMAL when the
     # certificate of solve_lmi_qp holds at ``tol``, recomputed here from the terms.
-    h_scale = np.zeros(n)
-    h_scale[rows] = np.sqrt(np.sum(sub.H**2, axis=(2, 3))).max(axis=1, initial=0.0)
     met = (
         psd
         & (objective - dual <= tol * (1.0 + objective))
@@ -496,6 +576,7 @@ def _optimize(
     loads = level_loads(problems.dynamics, level_tension_sums(problems, force)[1])
     plain_rows = np.ones(n, dtype=bool)
     plain_rows[rows] = False
+    solver_dual = out.solver_dual
     solver_dual[plain_rows] = dual[plain_rows]  # the QP's dual value (Z = 0)
     solution = LMIQPResult(
         a=a,
@@ -504,11 +585,11 @@ def _optimize(
         dual_objective=solver_dual,
         duality_gap=objective - solver_dual,
         equality_residual=residual,
-        lmi_min_eigenvalue=lmi_eig,
+        lmi_min_eigenvalue=out.lmi_eig,
         damping_min_eigenvalue=None,
         multipliers=LMIMultipliers(equality=lam, stiffness=Z, damping=None),
-        iterations=iterations,
-        best_margin=best,
+        iterations=out.iterations,
+        best_margin=out.best,
         best_damping_margin=None,
     )
     return ChainStabilityResult(
@@ -528,11 +609,11 @@ def _optimize(
         certified_infeasible=certified,
         min_eigenvalue=min_eig,
         plain_min_eigenvalue=plain_eig,
-        best_margin=np.where(status == Status.INFEASIBLE, best, np.nan),
+        best_margin=np.where(status == Status.INFEASIBLE, out.best, np.nan),
         equality_residual=residual,
         force=force,
         loads=loads,
-        subspace_dim=dim,
+        subspace_dim=out.dim,
     )
 
 
