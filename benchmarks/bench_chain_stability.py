@@ -12,15 +12,16 @@ lumbar rhythm, Bergmark q = 10, margin 0. Measured in one process with
   postures;
 - its parts: building the equations (``chain_problems``), the affine Hessian terms of every
   frame (``chain_stiffness_terms``), the summed Hessian at the plain recruitment
-  (``mode_hessian``, with which the whole call checks the plain recruitment and builds the
-  terms only on the frames that miss the margin, independent levels) and the constrained
-  solve on prebuilt terms (plain QP, the LMI solver, the certificate recomputed:
-  :func:`spinestab.optimize.chain_lmi.solve_chain_stability`);
+  (``mode_hessian``; with independent levels also the kept parts of every frame,
+  ``mode_frames``, and their summed Hessian, with which the whole call checks the plain
+  recruitment and builds the relaxations' terms, no 15 x 15 term per fascicle) and the
+  constrained solve on prebuilt terms (plain QP, the LMI solver, the certificate
+  recomputed: :func:`spinestab.optimize.chain_lmi.solve_chain_stability`);
 - with independent levels, the whole call and the solve on prebuilt terms also without the
   subspace relaxations (``subspace=False``: the full 15 x 15 LMI at once), and the largest
   differences of the activations and objectives between the two.
 
-The target is 2 ms per frame for the whole call with the rhythm. BLAS threads are pinned to
+The target is 2 ms per frame for the whole call, in both modes. BLAS threads are pinned to
 one (environment variables set before numpy is imported).
 """
 
@@ -40,6 +41,7 @@ from spinestab.mechanics.chain import mode_matrix  # noqa: E402
 from spinestab.mechanics.chain_problem import chain_problems  # noqa: E402
 from spinestab.mechanics.chain_stability import (  # noqa: E402
     chain_stiffness_terms,
+    mode_frames,
     mode_hessian,
 )
 from spinestab.mechanics.motion import point_to_point  # noqa: E402
@@ -84,6 +86,15 @@ def main() -> None:
                 chain, q, a * f + P, bergmark_q=BERGMARK_Q, C=Cm, geometry=p.geometry
             )
         )
+        kept = ""
+        if mode == "independent":
+            t_kept, frames = best_of(
+                lambda p=p, f=f, P=P: mode_frames(
+                    chain, q, f, P, bergmark_q=BERGMARK_Q, geometry=p.geometry
+                )
+            )
+            t_at, _ = best_of(lambda frames=frames, a=plain.a: frames.hessian(a))
+            kept = f", kept parts {t_kept * ms:.3f} + their summed Hessian {t_at * ms:.3f}"
         t_lmi, res = best_of(
             lambda p=p, terms=terms: solve_chain_stability(
                 chain, p, terms, bergmark_q=BERGMARK_Q, margin=0.0, consecutive=True
@@ -128,14 +139,13 @@ def main() -> None:
             f"{mode:11s} ({p.A_eq.shape[1]:2d} equations, {d:2d}x{d:<2d} LMI): QP "
             f"{t_ref * ms:6.3f} ms/frame (reference); whole call {t_all * ms:6.3f} ms/frame = "
             f"{t_all / t_ref:5.1f} x QP; parts: equations {t_build * ms:.3f}, Hessian terms "
-            f"(every frame) {t_terms * ms:.3f}, summed Hessian {t_sum * ms:.3f}, solve on "
+            f"(every frame) {t_terms * ms:.3f}, summed Hessian {t_sum * ms:.3f}{kept}, solve on "
             f"prebuilt terms {t_lmi * ms:.3f} ms/frame; LMI active on {int(active.sum())}/"
             f"{N_FRAMES} frames, Newton iterations on those: median "
             f"{np.median(it[active]):.0f}, max {it[active].max()}; {counts}"
         )
-        if mode == "rhythm":
-            verdict = "meets" if t_all * ms <= TARGET_MS else "misses"
-            print(f"  target {TARGET_MS:g} ms/frame for the whole call: {verdict} it")
+        verdict = "meets" if t_all * ms <= TARGET_MS else "misses"
+        print(f"  target {TARGET_MS:g} ms/frame for the whole call: {verdict} it")
 
 
 if __name__ == "__main__":

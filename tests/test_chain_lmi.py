@@ -120,6 +120,100 @@ def test_mode_hessian_is_chain_stiffness(chain, mode):
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
 
 
+def test_kept_parts_give_the_hessian_and_the_projected_terms(chain):
+    """ModeFrames (independent levels): the summed Hessian at activations equals
+    chain_stiffness at the same tensions, the moment arms those of chain_geometry, and the
+    terms projected on a basis per frame (the body maps along q = U r) the projections
+    U^T H_i U, U^T H0 U of the full terms; U = I gives the full terms; a subset of frames
+    (take, frames=) gives their rows."""
+    from spinestab.mechanics.chain_kinematics import chain_geometry
+    from spinestab.mechanics.chain_stability import mode_frames
+
+    rng = np.random.default_rng(21)
+    q = np.stack([rhythm_posture(chain, x, 0.3 * x) for x in np.linspace(0.0, 60.0, 7)])
+    q += rng.normal(0.0, 0.03, q.shape)  # off the rhythm: every level on its own
+    muscle = chain_problems(chain, q, mode="independent").muscle
+    f, P = muscle.active_per_activation, muscle.passive
+    kept = mode_frames(chain, q, f, P, bergmark_q=6.0)
+    a = rng.uniform(0.0, 1.0, f.shape)
+    ref = chain_stiffness(chain, q, a * f + P, bergmark_q=6.0).hessian
+    np.testing.assert_allclose(kept.hessian(a), ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    arm = chain_geometry(chain, q).moment_arm
+    np.testing.assert_allclose(kept.arm, arm, rtol=0, atol=1e-12 * np.abs(arm).max())
+    terms = chain_stiffness_terms(chain, q, f, P, bergmark_q=6.0)
+    n = q.shape[0]
+    for r in (3, 6, 9, 15):
+        U = (
+            np.linalg.qr(rng.normal(size=(n, 15, r)))[0]
+            if r < 15
+            else np.tile(np.eye(15), (n, 1, 1))
+        )
+        H0r, Hr = kept.projected(U)
+        Ut = np.swapaxes(U, 1, 2)
+        ref_H = Ut[:, None] @ terms.H @ U[:, None]
+        ref_H0 = Ut @ terms.H0 @ U
+        np.testing.assert_allclose(Hr, ref_H, rtol=0, atol=1e-12 * np.abs(ref_H).max())
+        np.testing.assert_allclose(H0r, ref_H0, rtol=0, atol=1e-12 * np.abs(ref_H0).max())
+        np.testing.assert_array_equal(Hr, np.swapaxes(Hr, 2, 3))
+    rows = [5, 0, 3]
+    for part in (kept.take(rows), mode_frames(chain, q, f, P, bergmark_q=6.0, frames=rows)):
+        np.testing.assert_array_equal(part.frames, rows)
+        np.testing.assert_allclose(part.hessian(a[rows]), kept.hessian(a)[rows], rtol=1e-13, atol=0)
+
+
+def test_plain_recruitment_is_the_box_qp(chain, flexion_task):
+    """The plain recruitment of the whole call (warm started from neighbouring frames,
+    independent levels) is solve_box_qp's on every frame."""
+    from spinestab.optimize.qp import solve_box_qp
+
+    res = flexion_task
+    ref = solve_box_qp(res.problems.A_eq, res.problems.b_eq, lower=0.0, upper=1.0, tol=1e-9)
+    np.testing.assert_array_equal(res.plain.status, ref.status)
+    np.testing.assert_allclose(res.plain.a, ref.a, rtol=0, atol=1e-10)
+    scale = np.abs(ref.multipliers).max()
+    np.testing.assert_allclose(res.plain.multipliers, ref.multipliers, rtol=0, atol=1e-9 * scale)
+
+
+@pytest.fixture(scope="module")
+def flexion_task(chain):
+    """The paper's 0 -> 60 deg flexion in 1 s along the rhythm (coarse, 21 frames), each
+    level on its own (independent levels), q = 10."""
+    from spinestab.conventions import from_clinical_deg
+    from spinestab.mechanics.motion import point_to_point
+
+    motion = point_to_point(
+        np.zeros(3), from_clinical_deg([60.0, 0.0, 0.0]), duration=1.0, rate_hz=20.0
+    )
+    C = mode_matrix(chain, "rhythm")
+    q, qd, qdd = (x @ C.T for x in (motion.q, motion.qd, motion.qdd))
+    return chain_stability_optimization(chain, q, qd, qdd, bergmark_q=10.0, consecutive=True)
+
+
+def test_flexion_task_certificate_from_the_full_terms(flexion_task):
+    """Independent levels over the coarse flexion: every frame OPTIMAL, and the certificate
+    recomputed from the full 15 x 15 terms of every frame (built on first access) equals the
+    reported one: the dual function at (lambda, Z) with Z = U Z_r U^T, the gap within the
+    tolerance, the full LMI at the returned activations."""
+    res = flexion_task
+    assert np.all(res.status == Status.OPTIMAL), "\n".join(res.report())
+    assert np.any(res.subspace_dim > 0) and np.all(res.subspace_dim < 15)
+    lam, Z = res.multipliers
+    A, b, H0, H = res.problems.A_eq, res.problems.b_eq, res.terms.H0, res.terms.H
+    c = np.einsum("nkm,nk->nm", A, lam) + np.einsum("nde,nmde->nm", Z, H)
+    a_min = np.clip(0.5 * c, 0.0, 1.0)
+    dual = (
+        np.einsum("nm,nm->n", a_min, a_min - c)
+        + np.einsum("nk,nk->n", lam, b)
+        - np.einsum("nde,nde->n", Z, H0 - res.margin * np.eye(15))
+    )
+    np.testing.assert_allclose(dual, res.dual_bound, rtol=1e-10, atol=1e-12)
+    assert np.all(res.objective - dual <= TOL * (1.0 + res.objective))
+    lmin = np.linalg.eigvalsh(res.terms.hessian(res.activation))[:, 0]
+    np.testing.assert_allclose(res.min_eigenvalue, lmin, rtol=0, atol=1e-9)
+    scale = np.sqrt(np.sum(H**2, axis=(2, 3))).max(axis=1)
+    assert np.all(lmin >= res.margin - 1e-2 * TOL * scale)
+
+
 def test_terms_built_where_needed_give_the_same_optimum(chain):
     """With independent levels the whole call builds the terms only where the plain
     recruitment misses the margin; on prebuilt terms of every frame the optimum is the same,

@@ -33,29 +33,38 @@ activation in the box meets both the equations and the margin. Every frame's sta
 reported; an infeasible frame carries ``best_margin``, the largest margin its equations
 allow, and the activations achieving it.
 
-Work per frame: the plain min sum a^2 recruitment is solved on every frame; where it meets
-the margin it is the optimum (``Z = 0`` completes its certificate) and the LMI solver is
-called only on the other frames. With independent levels the plain recruitment is checked
-with the summed Hessian (:func:`~spinestab.mechanics.chain_stability.mode_hessian`) and the
-15 x 15 Hessian terms of every fascicle are built only on the frames the LMI solver needs
-(the result's ``terms`` of every frame on first access); along the rhythm (3 x 3) all are
-built at once, which costs less than the check.
+Work per frame: the plain min sum a^2 recruitment is solved on every frame (with
+independent levels warm started from neighbouring frames,
+:func:`~spinestab.optimize.chain_static.solve_warm`); where it meets the margin it is the
+optimum (``Z = 0`` completes its certificate) and the LMI solver is called only on the
+other frames. With independent levels no 15 x 15 Hessian term of a fascicle is built where
+a relaxation below gives the optimum: the posture-dependent parts of the Hessian are kept
+per frame (:class:`~spinestab.mechanics.chain_stability.ModeFrames`), from which the summed
+Hessian at any activations (the plain recruitment's check, each relaxation's test) and the
+terms ``U^T K_i U`` of a relaxation (from the per-body maps along ``q = U r``) are
+evaluated; the full terms are built only on the frames solved on the full LMI (the
+result's ``terms`` of every frame on first access). Along the rhythm (3 x 3) all are built
+at once, which costs less than the check.
 
-Subspaces of the weakest modes (independent levels). For an orthonormal basis ``U``
-(15 x r) the LMI ``U^T K(a) U ⪰ mu I`` is a relaxation of ``K(a) ⪰ mu I`` (it asks the
-margin only along the columns of U). Where its optimum ``a*`` also meets the full LMI
-(smallest eigenvalue of ``K(a*)`` at least ``mu - 1e-2 tol max_i ||K_i||_F``, the LMI solver's
-own test), ``a*`` is the full problem's optimum, and ``Z = U Z_r U^T`` is a full multiplier
-with the same dual value (``<Z, K_i> = <Z_r, U^T K_i U>``), PSD of rank <= r: the certificate
-below is recomputed from the full terms unchanged. The Hessian at the plain recruitment
-has 1-2 negative eigenvalues, then a gap; the first basis is its 3 weakest eigenvectors,
-solved to a loose tolerance (1e-3: only its optimum's weak directions are used), and each
-following round enlarges the basis of the frames that miss the full LMI by the 3 weakest
-eigenvectors of ``K`` at the previous round's optimum (QR of ``[U, v1, v2, v3]``; 6, then 9
-modes). Frames that are INFEASIBLE or NOT_CONVERGED on a relaxation (its best margin is not
-the full problem's), or still miss the full LMI at 9 modes, are solved on the full 15 x 15
-LMI. A relaxation has a Newton system of 15 + r(r+1)/2 dual variables instead of 135.
-``subspace_dim`` reports the basis size that gave each frame's optimum.
+Subspaces of the weakest modes (independent levels). For an orthonormal basis ``U`` (15 x
+r) the LMI ``U^T K(a) U ⪰ mu I`` is a relaxation of ``K(a) ⪰ mu I`` (it asks the margin
+only along the columns of U). Where its optimum ``a*`` also meets the full LMI (smallest
+eigenvalue of ``K(a*)`` at least ``mu - 1e-2 tol max_i ||K_i||_F``, the LMI solver's own
+test), ``a*`` is the full problem's optimum, and ``Z = U Z_r U^T`` is a full multiplier
+with the same dual value (``<Z, K_i> = <Z_r, U^T K_i U>``), PSD of rank <= r: the
+certificate below is recomputed from the terms ``U^T K_i U`` and ``U^T K_0 U`` the frame
+was solved on, which is the same dual function as from the full terms (the tests check it
+against the full terms). The test of the full LMI scales its tolerance by the largest
+``||U^T K_i U||_F``, which is at most ``max_i ||K_i||_F``: at least as strict as with the
+full terms. The Hessian at the plain recruitment has 1-2 negative eigenvalues, then a gap;
+the first basis is its 3 weakest eigenvectors, solved to a loose tolerance (1e-3: only its
+optimum's weak directions are used), and each following round enlarges the basis of the
+frames that miss the full LMI by the 3 weakest eigenvectors of ``K`` at the previous
+round's optimum (QR of ``[U, v1, v2, v3]``; 6, then 9 modes). Frames that are INFEASIBLE
+or NOT_CONVERGED on a relaxation (its best margin is not the full problem's), or still
+miss the full LMI at 9 modes, are solved on the full 15 x 15 LMI. A relaxation has a
+Newton system of 15 + r(r+1)/2 dual variables instead of 135. ``subspace_dim`` reports the
+basis size that gave each frame's optimum.
 """
 
 from __future__ import annotations
