@@ -175,9 +175,9 @@ def test_plain_recruitment_is_the_box_qp(chain, flexion_task):
 
 
 @pytest.fixture(scope="module")
-def flexion_task(chain):
-    """The paper's 0 -> 60 deg flexion in 1 s along the rhythm (coarse, 21 frames), each
-    level on its own (independent levels), q = 10."""
+def coarse_flexion(chain):
+    """The paper's 0 -> 60 deg flexion in 1 s along the rhythm (coarse, 21 frames):
+    (q, qd, qdd) (21, 15)."""
     from spinestab.conventions import from_clinical_deg
     from spinestab.mechanics.motion import point_to_point
 
@@ -185,8 +185,26 @@ def flexion_task(chain):
         np.zeros(3), from_clinical_deg([60.0, 0.0, 0.0]), duration=1.0, rate_hz=20.0
     )
     C = mode_matrix(chain, "rhythm")
-    q, qd, qdd = (x @ C.T for x in (motion.q, motion.qd, motion.qdd))
-    return chain_stability_optimization(chain, q, qd, qdd, bergmark_q=10.0, consecutive=True)
+    return tuple(x @ C.T for x in (motion.q, motion.qd, motion.qdd))
+
+
+@pytest.fixture(scope="module")
+def flexion_task(chain, coarse_flexion):
+    """The coarse flexion, each level on its own (independent levels), q = 10."""
+    return chain_stability_optimization(chain, *coarse_flexion, bergmark_q=10.0, consecutive=True)
+
+
+def test_kept_parts_by_chunks_give_the_same_optimum(
+    chain, coarse_flexion, flexion_task, monkeypatch
+):
+    """The kept Hessian parts are built chunk by chunk and kept only on the frames the LMI
+    solver needs: chunks of 4 frames give the same result, to the bit."""
+    import spinestab.optimize.chain_lmi as chain_lmi
+
+    monkeypatch.setattr(chain_lmi, "_KEPT_CHUNK", 4)
+    res = chain_stability_optimization(chain, *coarse_flexion, bergmark_q=10.0, consecutive=True)
+    for name in ("status", "activation", "dual_bound", "min_eigenvalue", "subspace_dim"):
+        np.testing.assert_array_equal(getattr(res, name), getattr(flexion_task, name))
 
 
 def test_flexion_task_certificate_from_the_full_terms(flexion_task):

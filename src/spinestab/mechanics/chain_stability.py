@@ -685,6 +685,17 @@ class ModeFrames:
         }
         return ModeFrames(**per_frame, owner=self.owner, first=self.first, count=self.count)
 
+    @staticmethod
+    def concatenate(parts: list[ModeFrames]) -> ModeFrames:
+        """The frames of ``parts`` (of one model, at least one) in that order."""
+        shared = ("owner", "first", "count")
+        per_frame = {
+            f.name: np.concatenate([getattr(part, f.name) for part in parts])
+            for f in dataclasses.fields(ModeFrames)
+            if f.name not in shared
+        }
+        return ModeFrames(**per_frame, **{name: getattr(parts[0], name) for name in shared})
+
     @functools.cached_property
     def curvature_weights(self) -> np.ndarray:
         """(k, m, 60) per fascicle the sum over its segments of ``w (x) f_seg``: with the

@@ -81,6 +81,7 @@ from spinestab.mechanics.chain_dynamics import LevelLoads, level_loads
 from spinestab.mechanics.chain_problem import ChainProblems, chain_problems, level_tension_sums
 from spinestab.mechanics.chain_stability import (
     ChainStiffnessTerms,
+    ModeFrames,
     chain_stiffness_terms,
     mode_frames,
 )
@@ -262,29 +263,17 @@ def chain_stability_optimization(
     problems = chain_problems(model, q, qd, qdd, mode=mode, external_moment_S=external_moment_S)
     C = None if mode == "independent" else mode_matrix(model, mode)
     muscle = problems.muscle
-    build = functools.partial(
-        chain_stiffness_terms,
-        model,
-        q,
-        muscle.active_per_activation,
-        muscle.passive,
-        bergmark_q=float(bergmark_q),
-        C=C,
-        geometry=problems.geometry,
-    )
+    args = (model, q, muscle.active_per_activation, muscle.passive)
+    q_b, geometry = float(bergmark_q), problems.geometry
+    build = functools.partial(chain_stiffness_terms, *args, bergmark_q=q_b, C=C, geometry=geometry)
     # With independent levels the 15 x 15 terms of every fascicle cost more than the LMI
-    # solve: the plain recruitment is checked with the summed Hessian and the terms are built
-    # only where it misses the margin. Along a reduced mode all are built at once (cheaper).
+    # solve: the plain recruitment is checked with the summed Hessian of the kept parts, the
+    # relaxations' terms come from them, and the full terms are built only on the frames
+    # solved on the full LMI. Along a reduced mode all are built at once (cheaper).
     frames = None
     if C is None:
-        frames = mode_frames(
-            model,
-            q,
-            muscle.active_per_activation,
-            muscle.passive,
-            bergmark_q=float(bergmark_q),
-            geometry=problems.geometry,
-        )
+        kept = functools.partial(mode_frames, *args, bergmark_q=q_b, geometry=geometry)
+        frames = _KeptFrames(kept, q.shape[0])
     return _optimize(
         model,
         problems,
@@ -344,6 +333,14 @@ class _TermsFrames:
     def take(self, rows) -> _TermsFrames:
         return _TermsFrames(_terms_rows(self.terms, rows), self.frames[rows])
 
+    def check(self, activation, margin, unsolved):
+        """(the Hessian (n, d, d) and its smallest eigenvalue (n,) at ``activation``, the
+        frames that miss ``margin`` or are ``unsolved``, their parts)."""
+        K = self.hessian(activation)
+        eig = np.linalg.eigvalsh(K)[:, 0]
+        rows = np.flatnonzero(~(eig >= margin) | unsolved)
+        return K, eig, rows, self if rows.size == eig.size else self.take(rows)
+
     def hessian(self, activation) -> np.ndarray:
         return self.terms.hessian(activation)
 
@@ -352,6 +349,38 @@ class _TermsFrames:
         H0r = Ut @ self.terms.H0 @ U
         Hr = Ut[:, None] @ (self.terms.H @ U[:, None])  # U^T H_i U, every fascicle at once
         return 0.5 * (H0r + np.swapaxes(H0r, 1, 2)), 0.5 * (Hr + np.swapaxes(Hr, 2, 3))
+
+
+#: Frames per chunk of the kept Hessian parts of every frame (bounds their memory, about
+#: 0.2 MB per frame, to the frames the LMI solver needs).
+_KEPT_CHUNK = 128
+
+
+@dataclass(frozen=True)
+class _KeptFrames:
+    """The kept Hessian parts (:class:`ModeFrames`) of n frames, built ``build(frames=...)``
+    chunk by chunk: :meth:`check` keeps only those of the frames the LMI solver needs."""
+
+    build: object
+    n: int
+
+    def check(self, activation, margin, unsolved):
+        """As :meth:`_TermsFrames.check`."""
+        K = np.empty((self.n, N_CHAIN_DOF, N_CHAIN_DOF))
+        eig = np.empty(self.n)
+        keep, rows = [], []
+        for lo in range(0, self.n, _KEPT_CHUNK):
+            idx = np.arange(lo, min(self.n, lo + _KEPT_CHUNK))
+            part = self.build(frames=idx)  # type: ignore[operator]
+            K[idx] = part.hessian(activation[idx])
+            eig[idx] = np.linalg.eigvalsh(K[idx])[:, 0]
+            need = np.flatnonzero(~(eig[idx] >= margin) | unsolved[idx])
+            if need.size:
+                keep.append(part if need.size == idx.size else part.take(need))
+                rows.append(idx[need])
+        if not keep:
+            return K, eig, np.zeros(0, dtype=np.int64), None
+        return K, eig, np.concatenate(rows), ModeFrames.concatenate(keep)
 
 
 # Basis sizes of the subspace rounds (module docstring). The chain's Hessian at the plain
@@ -486,9 +515,9 @@ def _optimize(
 ) -> ChainStabilityResult:
     """The optimisation (module docstring): the plain QP on every frame, the LMI solver on
     the frames whose plain recruitment misses the margin, the certificates recomputed.
-    ``terms``: the Hessian terms of every frame, or (with ``frames``, the
-    :class:`ModeFrames` of every frame) a builder ``terms(frames=...)`` of those of some
-    frames."""
+    ``terms``: the Hessian terms of every frame, or (with ``frames``, the kept Hessian
+    parts of every frame, :class:`_KeptFrames`) a builder ``terms(frames=...)`` of those of
+    some frames."""
     A, b = problems.A_eq, problems.b_eq
     n, _, m = A.shape
     plain = _plain_qp(A, b, max_iter)
@@ -496,12 +525,9 @@ def _optimize(
     muscle = problems.muscle
     if frames is None:
         frames = _TermsFrames(terms, np.arange(n))
-    K_plain = frames.hessian(a_plain)
-    plain_eig = np.linalg.eigvalsh(K_plain)[:, 0]
     # The LMI solver on the frames the plain recruitment leaves unstable (or does not solve);
     # elsewhere that recruitment is the optimum, with Z = 0 completing its certificate.
-    rows = np.flatnonzero(~(plain_eig >= margin) | (plain.status != Status.OPTIMAL))
-    sub = frames if rows.size == n else frames.take(rows)
+    K_plain, plain_eig, rows, sub = frames.check(a_plain, margin, plain.status != Status.OPTIMAL)
     d = K_plain.shape[-1]
     out = _Outcome(
         a=np.array(plain.a, dtype=float),
