@@ -351,8 +351,9 @@ class _TermsFrames:
         return 0.5 * (H0r + np.swapaxes(H0r, 1, 2)), 0.5 * (Hr + np.swapaxes(Hr, 2, 3))
 
 
-#: Frames per chunk of the kept Hessian parts of every frame (bounds their memory, about
-#: 0.2 MB per frame, to the frames the LMI solver needs).
+#: Frames per chunk of the kept Hessian parts of every frame: their memory (about 0.25 MB
+#: per frame, 0.35 with the curvature weights of a relaxation; the full terms take 0.8) is
+#: bounded by one chunk and the frames the LMI solver needs.
 _KEPT_CHUNK = 128
 
 
