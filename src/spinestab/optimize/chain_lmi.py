@@ -33,29 +33,38 @@ activation in the box meets both the equations and the margin. Every frame's sta
 reported; an infeasible frame carries ``best_margin``, the largest margin its equations
 allow, and the activations achieving it.
 
-Work per frame: the plain min sum a^2 recruitment is solved on every frame; where it meets
-the margin it is the optimum (``Z = 0`` completes its certificate) and the LMI solver is
-called only on the other frames. With independent levels the plain recruitment is checked
-with the summed Hessian (:func:`~spinestab.mechanics.chain_stability.mode_hessian`) and the
-15 x 15 Hessian terms of every fascicle are built only on the frames the LMI solver needs
-(the result's ``terms`` of every frame on first access); along the rhythm (3 x 3) all are
-built at once, which costs less than the check.
+Work per frame: the plain min sum a^2 recruitment is solved on every frame (with
+independent levels warm started from neighbouring frames,
+:func:`~spinestab.optimize.chain_static.solve_warm`); where it meets the margin it is the
+optimum (``Z = 0`` completes its certificate) and the LMI solver is called only on the
+other frames. With independent levels no 15 x 15 Hessian term of a fascicle is built where
+a relaxation below gives the optimum: the posture-dependent parts of the Hessian are kept
+per frame (:class:`~spinestab.mechanics.chain_stability.ModeFrames`), from which the summed
+Hessian at any activations (the plain recruitment's check, each relaxation's test) and the
+terms ``U^T K_i U`` of a relaxation (from the per-body maps along ``q = U r``) are
+evaluated; the full terms are built only on the frames solved on the full LMI (the
+result's ``terms`` of every frame on first access). Along the rhythm (3 x 3) all are built
+at once, which costs less than the check.
 
-Subspaces of the weakest modes (independent levels). For an orthonormal basis ``U``
-(15 x r) the LMI ``U^T K(a) U ⪰ mu I`` is a relaxation of ``K(a) ⪰ mu I`` (it asks the
-margin only along the columns of U). Where its optimum ``a*`` also meets the full LMI
-(smallest eigenvalue of ``K(a*)`` at least ``mu - 1e-2 tol max_i ||K_i||_F``, the LMI solver's
-own test), ``a*`` is the full problem's optimum, and ``Z = U Z_r U^T`` is a full multiplier
-with the same dual value (``<Z, K_i> = <Z_r, U^T K_i U>``), PSD of rank <= r: the certificate
-below is recomputed from the full terms unchanged. The Hessian at the plain recruitment
-has 1-2 negative eigenvalues, then a gap; the first basis is its 3 weakest eigenvectors,
-solved to a loose tolerance (1e-3: only its optimum's weak directions are used), and each
-following round enlarges the basis of the frames that miss the full LMI by the 3 weakest
-eigenvectors of ``K`` at the previous round's optimum (QR of ``[U, v1, v2, v3]``; 6, then 9
-modes). Frames that are INFEASIBLE or NOT_CONVERGED on a relaxation (its best margin is not
-the full problem's), or still miss the full LMI at 9 modes, are solved on the full 15 x 15
-LMI. A relaxation has a Newton system of 15 + r(r+1)/2 dual variables instead of 135.
-``subspace_dim`` reports the basis size that gave each frame's optimum.
+Subspaces of the weakest modes (independent levels). For an orthonormal basis ``U`` (15 x
+r) the LMI ``U^T K(a) U ⪰ mu I`` is a relaxation of ``K(a) ⪰ mu I`` (it asks the margin
+only along the columns of U). Where its optimum ``a*`` also meets the full LMI (smallest
+eigenvalue of ``K(a*)`` at least ``mu - 1e-2 tol max_i ||K_i||_F``, the LMI solver's own
+test), ``a*`` is the full problem's optimum, and ``Z = U Z_r U^T`` is a full multiplier
+with the same dual value (``<Z, K_i> = <Z_r, U^T K_i U>``), PSD of rank <= r: the
+certificate below is recomputed from the terms ``U^T K_i U`` and ``U^T K_0 U`` the frame
+was solved on, which is the same dual function as from the full terms (the tests check it
+against the full terms). The test of the full LMI scales its tolerance by the largest
+``||U^T K_i U||_F``, which is at most ``max_i ||K_i||_F``: at least as strict as with the
+full terms. The Hessian at the plain recruitment has 1-2 negative eigenvalues, then a gap;
+the first basis is its 3 weakest eigenvectors, solved to a loose tolerance (1e-3: only its
+optimum's weak directions are used), and each following round enlarges the basis of the
+frames that miss the full LMI by the 3 weakest eigenvectors of ``K`` at the previous
+round's optimum (QR of ``[U, v1, v2, v3]``; 6, then 9 modes). Frames that are INFEASIBLE
+or NOT_CONVERGED on a relaxation (its best margin is not the full problem's), or still
+miss the full LMI at 9 modes, are solved on the full 15 x 15 LMI. A relaxation has a
+Newton system of 15 + r(r+1)/2 dual variables instead of 135. ``subspace_dim`` reports the
+basis size that gave each frame's optimum.
 """
 
 from __future__ import annotations
@@ -72,9 +81,11 @@ from spinestab.mechanics.chain_dynamics import LevelLoads, level_loads
 from spinestab.mechanics.chain_problem import ChainProblems, chain_problems, level_tension_sums
 from spinestab.mechanics.chain_stability import (
     ChainStiffnessTerms,
+    ModeFrames,
     chain_stiffness_terms,
-    mode_hessian,
+    mode_frames,
 )
+from spinestab.optimize.chain_static import _merged, _rows, solve_warm
 from spinestab.optimize.lmi import LMIMultipliers, LMIQPResult, solve_lmi_qp
 from spinestab.optimize.qp import BoxQPResult, solve_box_qp
 from spinestab.status import Status
@@ -252,29 +263,22 @@ def chain_stability_optimization(
     problems = chain_problems(model, q, qd, qdd, mode=mode, external_moment_S=external_moment_S)
     C = None if mode == "independent" else mode_matrix(model, mode)
     muscle = problems.muscle
-    build = functools.partial(
-        chain_stiffness_terms,
-        model,
-        q,
-        muscle.active_per_activation,
-        muscle.passive,
-        bergmark_q=float(bergmark_q),
-        C=C,
-        geometry=problems.geometry,
-    )
+    args = (model, q, muscle.active_per_activation, muscle.passive)
+    q_b, geometry = float(bergmark_q), problems.geometry
+    build = functools.partial(chain_stiffness_terms, *args, bergmark_q=q_b, C=C, geometry=geometry)
     # With independent levels the 15 x 15 terms of every fascicle cost more than the LMI
-    # solve: the plain recruitment is checked with the summed Hessian and the terms are built
-    # only where it misses the margin. Along a reduced mode all are built at once (cheaper).
-    hessian_at = None
+    # solve: the plain recruitment is checked with the summed Hessian of the kept parts, the
+    # relaxations' terms come from them, and the full terms are built only on the frames
+    # solved on the full LMI. Along a reduced mode all are built at once (cheaper).
+    frames = None
     if C is None:
-        hessian_at = functools.partial(
-            mode_hessian, model, q, bergmark_q=float(bergmark_q), geometry=problems.geometry
-        )
+        kept = functools.partial(mode_frames, *args, bergmark_q=q_b, geometry=geometry)
+        frames = _KeptFrames(kept, q.shape[0])
     return _optimize(
         model,
         problems,
         build if C is None else build(),
-        hessian_at,
+        frames,
         bergmark_q=float(bergmark_q),
         margin=float(margin),
         consecutive=consecutive,
@@ -318,6 +322,68 @@ def _terms_rows(terms: ChainStiffnessTerms, rows: np.ndarray) -> ChainStiffnessT
     )
 
 
+@dataclass(frozen=True)
+class _TermsFrames:
+    """Prebuilt terms with the interface of :class:`ModeFrames` (``take``, ``hessian`` at
+    activations, ``projected`` on a basis per frame)."""
+
+    terms: ChainStiffnessTerms
+    frames: np.ndarray
+
+    def take(self, rows) -> _TermsFrames:
+        return _TermsFrames(_terms_rows(self.terms, rows), self.frames[rows])
+
+    def check(self, activation, margin, unsolved):
+        """(the Hessian (n, d, d) and its smallest eigenvalue (n,) at ``activation``, the
+        frames that miss ``margin`` or are ``unsolved``, their parts)."""
+        K = self.hessian(activation)
+        eig = np.linalg.eigvalsh(K)[:, 0]
+        rows = np.flatnonzero(~(eig >= margin) | unsolved)
+        return K, eig, rows, self if rows.size == eig.size else self.take(rows)
+
+    def hessian(self, activation) -> np.ndarray:
+        return self.terms.hessian(activation)
+
+    def projected(self, U):
+        Ut = np.swapaxes(U, 1, 2)
+        H0r = Ut @ self.terms.H0 @ U
+        Hr = Ut[:, None] @ (self.terms.H @ U[:, None])  # U^T H_i U, every fascicle at once
+        return 0.5 * (H0r + np.swapaxes(H0r, 1, 2)), 0.5 * (Hr + np.swapaxes(Hr, 2, 3))
+
+
+#: Frames per chunk of the kept Hessian parts of every frame: their memory (about 0.25 MB
+#: per frame, 0.35 with the curvature weights of a relaxation; the full terms take 0.8) is
+#: bounded by one chunk and the frames the LMI solver needs.
+_KEPT_CHUNK = 128
+
+
+@dataclass(frozen=True)
+class _KeptFrames:
+    """The kept Hessian parts (:class:`ModeFrames`) of n frames, built ``build(frames=...)``
+    chunk by chunk: :meth:`check` keeps only those of the frames the LMI solver needs."""
+
+    build: object
+    n: int
+
+    def check(self, activation, margin, unsolved):
+        """As :meth:`_TermsFrames.check`."""
+        K = np.empty((self.n, N_CHAIN_DOF, N_CHAIN_DOF))
+        eig = np.empty(self.n)
+        keep, rows = [], []
+        for lo in range(0, self.n, _KEPT_CHUNK):
+            idx = np.arange(lo, min(self.n, lo + _KEPT_CHUNK))
+            part = self.build(frames=idx)  # type: ignore[operator]
+            K[idx] = part.hessian(activation[idx])
+            eig[idx] = np.linalg.eigvalsh(K[idx])[:, 0]
+            need = np.flatnonzero(~(eig[idx] >= margin) | unsolved[idx])
+            if need.size:
+                keep.append(part if need.size == idx.size else part.take(need))
+                rows.append(idx[need])
+        if not keep:
+            return K, eig, np.zeros(0, dtype=np.int64), None
+        return K, eig, np.concatenate(rows), ModeFrames.concatenate(keep)
+
+
 # Basis sizes of the subspace rounds (module docstring). The chain's Hessian at the plain
 # recruitment has 1-2 negative eigenvalues, then a gap (12-18, then >= 80 N·m/rad); at the
 # optimum of the 3-mode relaxation other modes reach the margin, so each round adds the 3
@@ -327,36 +393,63 @@ _SUBSPACE_DIMS = (3, 6, 9)
 _FIRST_TOL = 1e-3
 
 
-def _store(out, f, sol, U, lmin, r) -> None:
-    """Write the LMI solver's outcome ``sol`` on the frames ``f`` into ``out``; ``U`` (f, d,
-    r): the bases of a relaxation (its multiplier embedded as U Z_r U^T), or None."""
-    a, lam, Z, status, _, best, solver_dual, lmi_eig, dim = out
-    a[f], lam[f] = sol.a, sol.multipliers.equality
-    Zr = sol.multipliers.stiffness
-    Z[f] = Zr if U is None else U @ Zr @ np.swapaxes(U, 1, 2)
-    status[f], best[f], solver_dual[f] = sol.status, sol.best_margin, sol.dual_objective
-    lmi_eig[f], dim[f] = lmin, r
+@dataclass
+class _Outcome:
+    """What the LMI rounds leave per frame (n frames), and per solved group of frames the
+    terms its certificate is recomputed from: ``(frames, H0, H, Z, h_scale)`` with the
+    terms and multiplier in the basis of the group's LMI (d x d, or r x r on a
+    relaxation; ``h_scale`` the largest ``||H_i||_F`` there)."""
+
+    a: np.ndarray
+    lam: np.ndarray
+    Z: np.ndarray
+    status: np.ndarray
+    iterations: np.ndarray
+    best: np.ndarray
+    solver_dual: np.ndarray
+    lmi_eig: np.ndarray
+    dim: np.ndarray
+    min_eig: np.ndarray
+    groups: list = field(default_factory=list)
+
+    def store(self, f, sol, H0, H, U, lmin, r) -> None:
+        """The LMI solver's outcome ``sol`` on the frames ``f`` with the terms it solved
+        (H0, H); ``U`` (f, d, r): the bases of a relaxation (its multiplier embedded as
+        U Z_r U^T), or None; ``lmin`` the smallest eigenvalue of the full Hessian at the
+        returned activations."""
+        self.a[f], self.lam[f] = sol.a, sol.multipliers.equality
+        Zr = sol.multipliers.stiffness
+        self.Z[f] = Zr if U is None else U @ Zr @ np.swapaxes(U, 1, 2)
+        self.status[f], self.best[f] = sol.status, sol.best_margin
+        self.solver_dual[f] = sol.dual_objective
+        self.lmi_eig[f], self.dim[f], self.min_eig[f] = lmin, r, lmin
+        scale = np.sqrt(np.sum(H**2, axis=(2, 3))).max(axis=1, initial=0.0)
+        self.groups.append((f, H0, H, Zr, scale))
 
 
 def _subspace_solve(A, b, lam0, sub, U, rows, out, *, margin, chain, tol, max_iter):
     """The LMI on the subspaces of the weakest modes (module docstring), frames ``rows``
-    with the equations ``A``, ``b``, the plain QP's multipliers ``lam0``, the full terms
-    ``sub`` and the first bases ``U`` (rows, d, 3). Frames whose relaxed optimum meets the
-    full LMI are stored in ``out``; returns the indices (into ``rows``) of the others."""
-    iterations = out[4]
-    h_scale = np.sqrt(np.sum(sub.H**2, axis=(2, 3))).max(axis=1, initial=0.0)
+    with the equations ``A``, ``b``, the plain QP's multipliers ``lam0``, their Hessian
+    parts ``sub`` (:class:`ModeFrames` or :class:`_TermsFrames`) and the first bases ``U``
+    (rows, d, 3). Frames whose relaxed optimum meets the full LMI are stored in ``out``;
+    returns the indices (into ``rows``) of the others.
+
+    The relaxation's terms ``U^T H_i U`` come from ``sub.projected`` (no d x d term per
+    fascicle), the full Hessian at its optimum from ``sub.hessian``. The tolerance of the
+    full LMI's test is scaled by the largest ``||U^T H_i U||_F``, at most the largest
+    ``||H_i||_F`` (a projection on orthonormal columns): the test is at least as strict
+    as the solver's own on the full terms."""
     todo = np.arange(rows.size)
     left = []
     for k, r in enumerate(_SUBSPACE_DIMS):
         first = k == 0 and tol < _FIRST_TOL
-        Ut = np.swapaxes(U, 1, 2)
-        H0r = Ut @ sub.H0[todo] @ U
-        Hr = Ut[:, None] @ (sub.H[todo] @ U[:, None])  # U^T H_i U, every fascicle at once
+        part = sub if todo.size == rows.size else sub.take(todo)
+        H0r, Hr = part.projected(U)
         sol = solve_lmi_qp(
             A[todo],
             b[todo],
-            0.5 * (H0r + np.swapaxes(H0r, 1, 2)),
-            0.5 * (Hr + np.swapaxes(Hr, 2, 3)),
+            H0r,
+            Hr,
             margin=margin,
             equality_multipliers=lam0[todo],
             chain=chain,
@@ -364,14 +457,15 @@ def _subspace_solve(A, b, lam0, sub, U, rows, out, *, margin, chain, tol, max_it
             tol=_FIRST_TOL if first else tol,
             max_iter=max_iter,
         )
-        iterations[rows[todo]] += sol.iterations
+        out.iterations[rows[todo]] += sol.iterations
         # The relaxation's optimum is the full problem's where it meets the full LMI (as
         # strictly as the solver's own iterates: a hundredth of the certificate's tolerance).
-        w, V = np.linalg.eigh(sub.H0[todo] + np.einsum("nm,nmde->nde", sol.a, sub.H[todo]))
+        w, V = np.linalg.eigh(part.hessian(sol.a))
         solved = sol.status == Status.OPTIMAL
-        met = solved & (w[:, 0] >= margin - 1e-2 * tol * h_scale[todo]) & (not first)
+        h_scale = np.sqrt(np.sum(Hr**2, axis=(2, 3))).max(axis=1, initial=0.0)
+        met = solved & (w[:, 0] >= margin - 1e-2 * tol * h_scale) & (not first)
         if met.any():
-            _store(out, rows[todo[met]], _rows_of(sol, met), U[met], w[met, 0], r)
+            out.store(rows[todo[met]], _rows_of(sol, met), H0r[met], Hr[met], U[met], w[met, 0], r)
         left.append(todo[~solved])  # INFEASIBLE / NOT_CONVERGED: the full LMI decides
         grow = solved & ~met
         if k + 1 == len(_SUBSPACE_DIMS):
@@ -386,7 +480,7 @@ def _subspace_solve(A, b, lam0, sub, U, rows, out, *, margin, chain, tol, max_it
 
 
 def _rows_of(sol: LMIQPResult, keep: np.ndarray) -> LMIQPResult:
-    """The per-frame fields of ``sol`` on the frames ``keep`` (the ones _store reads)."""
+    """The per-frame fields of ``sol`` on the frames ``keep`` (the ones _Outcome reads)."""
     m = sol.multipliers
     return dataclasses.replace(
         sol,
@@ -400,44 +494,57 @@ def _rows_of(sol: LMIQPResult, keep: np.ndarray) -> LMIQPResult:
     )
 
 
+def _plain_qp(A, b, max_iter) -> BoxQPResult:
+    """The plain min sum a^2 recruitment of every frame (tolerance 1e-9): with more than
+    three equations warm started from neighbouring frames (and compiled where numba is
+    installed) by :func:`~spinestab.optimize.chain_static.solve_warm`, the frames it
+    leaves not OPTIMAL again by :func:`~spinestab.optimize.qp.solve_box_qp` with
+    ``max_iter``; the minimiser is unique, the start changes the path, not the solution."""
+    if A.shape[1] <= 3:
+        return solve_box_qp(A, b, lower=0.0, upper=1.0, tol=1e-9, max_iter=max_iter)
+    plain = solve_warm(A, b, tol=1e-9)
+    ok = plain.status == Status.OPTIMAL
+    if ok.all():
+        return plain
+    redo = np.flatnonzero(~ok)
+    again = solve_box_qp(A[redo], b[redo], lower=0.0, upper=1.0, tol=1e-9, max_iter=max_iter)
+    return _merged(A.shape[0], [(np.flatnonzero(ok), _rows(plain, ok)), (redo, again)])
+
+
 def _optimize(
-    model, problems, terms, hessian_at, *, bergmark_q, margin, consecutive, tol, max_iter, subspace
+    model, problems, terms, frames, *, bergmark_q, margin, consecutive, tol, max_iter, subspace
 ) -> ChainStabilityResult:
     """The optimisation (module docstring): the plain QP on every frame, the LMI solver on
     the frames whose plain recruitment misses the margin, the certificates recomputed.
-    ``terms``: the Hessian terms of every frame, or (with ``hessian_at(force)``, the summed
-    Hessian at tensions) a builder ``terms(frames=...)`` of those of some frames."""
+    ``terms``: the Hessian terms of every frame, or (with ``frames``, the kept Hessian
+    parts of every frame, :class:`_KeptFrames`) a builder ``terms(frames=...)`` of those of
+    some frames."""
     A, b = problems.A_eq, problems.b_eq
     n, _, m = A.shape
-    plain = solve_box_qp(A, b, lower=0.0, upper=1.0, tol=1e-9, max_iter=max_iter)
+    plain = _plain_qp(A, b, max_iter)
     a_plain = np.clip(plain.a, 0.0, 1.0)
     muscle = problems.muscle
-    if hessian_at is None:
-        K_plain = terms.hessian(a_plain)
-    else:
-        K_plain = hessian_at(a_plain * muscle.active_per_activation + muscle.passive)
-    plain_eig = np.linalg.eigvalsh(K_plain)[:, 0]
+    if frames is None:
+        frames = _TermsFrames(terms, np.arange(n))
     # The LMI solver on the frames the plain recruitment leaves unstable (or does not solve);
     # elsewhere that recruitment is the optimum, with Z = 0 completing its certificate.
-    rows = np.flatnonzero(~(plain_eig >= margin) | (plain.status != Status.OPTIMAL))
-    if hessian_at is None:
-        sub = terms if rows.size == n else _terms_rows(terms, rows)
-    else:
-        sub = terms(frames=rows)
-    d = sub.H0.shape[-1]
-    lam = np.array(plain.multipliers, dtype=float)
-    Z = np.zeros((n, d, d))
-    a = np.array(plain.a, dtype=float)
-    status = np.full(n, Status.OPTIMAL, dtype=np.asarray(plain.status).dtype)
-    iterations = np.array(plain.iterations)
-    best = np.full(n, np.nan)
-    solver_dual = np.full(n, np.nan)
-    lmi_eig = plain_eig.copy()
-    dim = np.zeros(n, dtype=np.int64)
+    K_plain, plain_eig, rows, sub = frames.check(a_plain, margin, plain.status != Status.OPTIMAL)
+    d = K_plain.shape[-1]
+    out = _Outcome(
+        a=np.array(plain.a, dtype=float),
+        lam=np.array(plain.multipliers, dtype=float),
+        Z=np.zeros((n, d, d)),
+        status=np.full(n, Status.OPTIMAL, dtype=np.asarray(plain.status).dtype),
+        iterations=np.array(plain.iterations),
+        best=np.full(n, np.nan),
+        solver_dual=np.full(n, np.nan),
+        lmi_eig=plain_eig.copy(),
+        dim=np.zeros(n, dtype=np.int64),
+        min_eig=plain_eig.copy(),
+    )
     if rows.size:
-        iterations[rows] = 0  # the solver's Newton iterations (summed over its rounds)
+        out.iterations[rows] = 0  # the solver's Newton iterations (summed over its rounds)
         opts = dict(chain=consecutive, tol=tol, max_iter=max_iter)
-        out = (a, lam, Z, status, iterations, best, solver_dual, lmi_eig, dim)
         left = np.arange(rows.size)
         if subspace and d > _SUBSPACE_DIMS[-1]:
             weakest = np.linalg.eigh(K_plain[rows])[1][:, :, : _SUBSPACE_DIMS[0]]
@@ -447,7 +554,10 @@ def _optimize(
             )  # fmt: skip
         if left.size:  # the full d x d LMI
             f = rows[left]
-            part = sub if left.size == rows.size else _terms_rows(sub, left)
+            if isinstance(sub, _TermsFrames):
+                part = sub.terms if left.size == rows.size else _terms_rows(sub.terms, left)
+            else:
+                part = terms(frames=f)
             sol = solve_lmi_qp(
                 A[f],
                 b[f],
@@ -458,27 +568,33 @@ def _optimize(
                 check=False,  # built from the model: finite, symmetrised
                 **opts,
             )
-            iterations[f] += sol.iterations
-            _store(out, f, sol, None, sol.lmi_min_eigenvalue, d)
-    # The dual function at the returned multipliers (module docstring), from the terms.
+            out.iterations[f] += sol.iterations
+            out.store(
+                f, sol, part.H0, part.H, None, np.linalg.eigvalsh(part.hessian(sol.a))[:, 0], d
+            )
+            out.lmi_eig[f] = sol.lmi_min_eigenvalue
+    a, lam, Z, status = out.a, out.lam, out.Z, out.status
+    # The dual function at the returned multipliers (module docstring), from the terms each
+    # frame was solved on: <Z, H_i> = <Z_r, U^T H_i U> for Z = U Z_r U^T.
     c = np.einsum("nkm,nk->nm", A, lam)
-    c[rows] += np.einsum("nde,nmde->nm", Z[rows], sub.H)
+    h_scale = np.zeros(n)
+    shift = np.zeros(n)
+    for f, H0g, Hg, Zg, scale in out.groups:
+        c[f] += np.einsum("nde,nmde->nm", Zg, Hg)
+        shift[f] = np.einsum("nde,nde->n", Zg, H0g - margin * np.eye(Zg.shape[-1]))
+        h_scale[f] = scale
     a_min = np.clip(0.5 * c, 0.0, 1.0)
-    dual = np.einsum("nm,nm->n", a_min, a_min - c) + np.einsum("nk,nk->n", lam, b)
-    dual[rows] -= np.einsum("nde,nde->n", Z[rows], sub.H0 - margin * np.eye(d))
+    dual = np.einsum("nm,nm->n", a_min, a_min - c) + np.einsum("nk,nk->n", lam, b) - shift
     z_min = np.linalg.eigvalsh(0.5 * (Z + np.swapaxes(Z, 1, 2)))[:, 0]
     z_scale = 1.0 + np.abs(Z).max(axis=(1, 2))
     psd = z_min >= -1e-12 * z_scale
     objective = np.sum(a**2, axis=1)
     residual = np.einsum("nkm,nm->nk", A, a) - b
-    min_eig = plain_eig.copy()
-    min_eig[rows] = np.linalg.eigvalsh(sub.hessian(a[rows]))[:, 0]
+    min_eig = out.min_eig
     # The solver stops when its iterate meets the certificate a hundred times more tightly
     # than ``tol``; on 15 x 15 frames whose optimum makes the Hessian singular in several
     # directions its Newton steps can stall between the two. Such a frame is OPTIMAL when the
     # certificate of solve_lmi_qp holds at ``tol``, recomputed here from the terms.
-    h_scale = np.zeros(n)
-    h_scale[rows] = np.sqrt(np.sum(sub.H**2, axis=(2, 3))).max(axis=1, initial=0.0)
     met = (
         psd
         & (objective - dual <= tol * (1.0 + objective))
@@ -496,6 +612,7 @@ def _optimize(
     loads = level_loads(problems.dynamics, level_tension_sums(problems, force)[1])
     plain_rows = np.ones(n, dtype=bool)
     plain_rows[rows] = False
+    solver_dual = out.solver_dual
     solver_dual[plain_rows] = dual[plain_rows]  # the QP's dual value (Z = 0)
     solution = LMIQPResult(
         a=a,
@@ -504,11 +621,11 @@ def _optimize(
         dual_objective=solver_dual,
         duality_gap=objective - solver_dual,
         equality_residual=residual,
-        lmi_min_eigenvalue=lmi_eig,
+        lmi_min_eigenvalue=out.lmi_eig,
         damping_min_eigenvalue=None,
         multipliers=LMIMultipliers(equality=lam, stiffness=Z, damping=None),
-        iterations=iterations,
-        best_margin=best,
+        iterations=out.iterations,
+        best_margin=out.best,
         best_damping_margin=None,
     )
     return ChainStabilityResult(
@@ -528,11 +645,11 @@ def _optimize(
         certified_infeasible=certified,
         min_eigenvalue=min_eig,
         plain_min_eigenvalue=plain_eig,
-        best_margin=np.where(status == Status.INFEASIBLE, best, np.nan),
+        best_margin=np.where(status == Status.INFEASIBLE, out.best, np.nan),
         equality_residual=residual,
         force=force,
         loads=loads,
-        subspace_dim=dim,
+        subspace_dim=out.dim,
     )
 
 
