@@ -85,7 +85,7 @@ from spinestab.mechanics.chain_stability import (
     chain_stiffness_terms,
     mode_frames,
 )
-from spinestab.optimize.chain_static import _merged, _rows, solve_warm
+from spinestab.optimize.chain_static import solve_warm
 from spinestab.optimize.lmi import LMIMultipliers, LMIQPResult, solve_lmi_qp
 from spinestab.optimize.qp import BoxQPResult, solve_box_qp
 from spinestab.status import Status
@@ -508,7 +508,7 @@ def _plain_qp(A, b, max_iter) -> BoxQPResult:
         return plain
     redo = np.flatnonzero(~ok)
     again = solve_box_qp(A[redo], b[redo], lower=0.0, upper=1.0, tol=1e-9, max_iter=max_iter)
-    return _merged(A.shape[0], [(np.flatnonzero(ok), _rows(plain, ok)), (redo, again)])
+    return BoxQPResult.merged(A.shape[0], [(np.flatnonzero(ok), plain.take(ok)), (redo, again)])
 
 
 def _optimize(

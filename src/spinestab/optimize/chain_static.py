@@ -182,11 +182,11 @@ def solve_warm(
         tight = tol * _WARM_TOL_FACTOR
         second = solve_box_qp(A[warm], b[warm], tol=tight, start=start)
         ok = second.status == Status.OPTIMAL
-        parts.append((warm[ok], _rows(second, ok)))
+        parts.append((warm[ok], second.take(ok)))
         cold = np.sort(np.concatenate([cold, warm[~ok]]))
     if cold.size:
         parts.append((cold, solve_box_qp(A[cold], b[cold], tol=tol)))
-    return _merged(n, parts)
+    return BoxQPResult.merged(n, parts)
 
 
 #: Engines of :func:`solve_warm`.
@@ -241,23 +241,6 @@ def _solve_compiled(A, b, tol, anchors, rest, nearest) -> BoxQPResult:
     np.negative(grad, out=grad)
     span = _SATURATION_RTOL  # times (upper - lower) = 1
     return BoxQPResult(**fields, saturated_lower=a <= span, saturated_upper=a >= 1.0 - span)
-
-
-def _rows(result: BoxQPResult, keep: np.ndarray) -> BoxQPResult:
-    """The frames ``keep`` of ``result``."""
-    return BoxQPResult(**{name: value[keep] for name, value in vars(result).items()})
-
-
-def _merged(n: int, parts: list[tuple[np.ndarray, BoxQPResult]]) -> BoxQPResult:
-    """One :class:`BoxQPResult` of ``n`` frames from results of the frames ``index``."""
-    fields = {}
-    for name in vars(parts[0][1]):
-        sample = getattr(parts[0][1], name)
-        out = np.empty((n,) + sample.shape[1:], dtype=sample.dtype)
-        for index, part in parts:
-            out[index] = getattr(part, name)
-        fields[name] = out
-    return BoxQPResult(**fields)
 
 
 def assemble(model: ChainModel, problems: ChainProblems, solution: BoxQPResult):

@@ -195,6 +195,23 @@ class BoxQPResult:
         """Indices of the INFEASIBLE frames, shape (n_infeasible,)."""
         return np.flatnonzero(self.status == Status.INFEASIBLE)
 
+    def take(self, rows) -> BoxQPResult:
+        """The frames ``rows`` (indices or a mask) of this result."""
+        return BoxQPResult(**{name: value[rows] for name, value in vars(self).items()})
+
+    @classmethod
+    def merged(cls, n: int, parts) -> BoxQPResult:
+        """One result of ``n`` frames from ``parts``, pairs ``(frame indices, result of
+        those frames)`` that cover every frame once."""
+        fields = {}
+        for name in vars(parts[0][1]):
+            sample = getattr(parts[0][1], name)
+            out = np.empty((n,) + sample.shape[1:], dtype=sample.dtype)
+            for index, part in parts:
+                out[index] = getattr(part, name)
+            fields[name] = out
+        return cls(**fields)
+
 
 def solve_box_qp(
     A: np.ndarray,
