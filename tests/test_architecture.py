@@ -34,7 +34,10 @@ PACKAGE = Path(__file__).resolve().parents[1] / "src" / "spinestab"
 
 #: Layers from the bottom up: a module may import from its own layer and the ones below.
 LAYERS = (
-    ("root", ("conventions", "errors", "kernel_cache", "progress", "status", "version")),
+    (
+        "root",
+        ("allocator", "conventions", "errors", "kernel_cache", "progress", "status", "version"),
+    ),
     ("mechanics", ("mechanics",)),
     ("io", ("io",)),
     ("optimize", ("optimize",)),

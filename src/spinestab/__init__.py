@@ -9,6 +9,8 @@ The public API in a notebook::
     so = ss.static_optimization(model, task)
 """
 
+# First: sets the C allocator's top pad (spinestab.allocator; glibc only, the same results).
+import spinestab.allocator  # noqa: F401  (isort: first)
 from spinestab.analysis.loop import DelayedLoop, delayed_loop
 from spinestab.analysis.maps import abscissa_map, critical_gains
 from spinestab.analysis.spectrum import DelaySystem, rightmost_roots
