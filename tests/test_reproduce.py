@@ -4,6 +4,8 @@ keys, stage failures, and the feedback recomputed from a sweep's trajectories.""
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
 import re
 from pathlib import Path
 
@@ -181,6 +183,43 @@ def test_sweep_feedback_equals_the_integrators(tmp_path, row, gain):
             group_mean_activation(sim.model, sim.feedback_activation, (g,)),
             atol=ATOL_FEEDBACK,
         )
+
+
+def _write_niceness(target, folder: Path) -> None:
+    """A figure writer that records the niceness it runs at."""
+    folder.mkdir(parents=True)
+    (folder / "niceness.txt").write_text(str(os.nice(0)))
+
+
+def test_figures_drawn_beside_a_background_compile_leave_it_the_cores(tmp_path, monkeypatch):
+    # A figure process started while a compile child is at work runs at FIGURE_NICENESS
+    # above this process; one started after the child has ended at this process's own. The
+    # compile child here is a process that waits until it is told to end (a real compile
+    # may end before the figure starts, with a warm cache).
+    from spinestab.forward import engine
+
+    drawing = reproduce._Figures()
+    if drawing._ctx is None:
+        pytest.skip("without fork the figures are drawn in this process")
+    fork = multiprocessing.get_context("fork")
+    recv, send = fork.Pipe(duplex=False)
+    compiling = fork.Process(target=recv.recv, daemon=True)
+    compiling.start()
+    monkeypatch.setitem(engine._BACKGROUND, -1, compiling)
+    own = os.nice(0)
+    try:
+        drawing.defer(_write_niceness)(None, None)
+        drawing.start("during", tmp_path / "during")
+    finally:
+        send.send("end")
+        compiling.join()
+    drawing.defer(_write_niceness)(None, None)
+    drawing.start("after", tmp_path / "after")
+    drawing.finish()
+    assert drawing.failures == {}
+    during = int((tmp_path / "during" / "niceness.txt").read_text())
+    assert during == min(own + reproduce.FIGURE_NICENESS, 19) > own
+    assert int((tmp_path / "after" / "niceness.txt").read_text()) == own
 
 
 def test_quantity_difference():

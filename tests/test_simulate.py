@@ -553,6 +553,23 @@ def test_a_background_compile_is_waited_for_once(trunk48, monkeypatch):
     assert not engine.compile_kernels_in_background(trunk48)  # one child per kernel
     engine.compile_kernels(trunk48)
     assert engine._BACKGROUND == {} and child.exitcode == 0
+    assert not engine.compiling_in_background()
+
+
+def test_a_background_compile_is_reported_while_its_child_runs(trunk48, monkeypatch):
+    # The child loads the session's kernels from the cache and then exits: reported as at
+    # work until it has ended, and not once compile_kernels has waited for it.
+    pytest.importorskip("spinestab.forward.kernels")
+    from spinestab.forward import engine
+
+    assert not engine.compiling_in_background()
+    monkeypatch.setattr(engine, "_COMPILED", set())  # as in a new process
+    assert engine.compile_kernels_in_background(trunk48)
+    child = next(iter(engine._BACKGROUND.values()))
+    child.join()
+    assert not engine.compiling_in_background()  # ended: nothing to make room for
+    engine.compile_kernels(trunk48)
+    assert not engine.compiling_in_background() and engine._BACKGROUND == {}
 
 
 @pytest.mark.slow

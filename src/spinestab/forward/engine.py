@@ -55,6 +55,8 @@ __all__ = [
     "Schedule",
     "Trajectories",
     "compile_kernels",
+    "compile_kernels_in_background",
+    "compiling_in_background",
     "integrate",
     "resample",
     "resolve_engine",
@@ -881,3 +883,9 @@ def compile_kernels_in_background(model: Model) -> bool:
     child.start()
     _BACKGROUND[stride] = child
     return True
+
+
+def compiling_in_background() -> bool:
+    """Whether a child of :func:`compile_kernels_in_background` is still at work (its
+    callers can then keep other children of theirs from competing with it for the cores)."""
+    return any(child.is_alive() for child in _BACKGROUND.values())

@@ -104,6 +104,16 @@ _HALF_BITS = 0x3FE0000000000000  # 0.5
 _SQRT2_MANTISSA = 0x6A09E667F3BCD  # mantissa bits of sqrt(2)
 _TINY = 2.2250738585072014e-308  # smallest normal double
 
+#: Compile options (numba's, which its type stubs do not list): no function here is called
+#: through a C pointer, so none gets the wrapper for it (:data:`_CALLED_FROM_PYTHON`), and the
+#: functions that only compiled code calls get no wrapper to call them from Python either
+#: (:data:`_INTERNAL`). A wrapper is code that numba writes and LLVM compiles at every first
+#: compile: 12 to 19 % of the compile time of the serial kernel (measured), mostly the Python
+#: wrapper of :func:`_run`, which would unpack every array of the four records. The tests
+#: call :func:`_exp` and :func:`_pow` from Python.
+_CALLED_FROM_PYTHON: dict[str, Any] = {"no_cfunc_wrapper": True}
+_INTERNAL: dict[str, Any] = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
+
 
 #: The row stride of the per-muscle table and scratch of every model of up to this many
 #: muscles (one layout, one compiled and cached kernel). A compile-time stride lets the
@@ -152,8 +162,35 @@ _NP = 10
 ) = range(18)
 _NS = 18
 
+#: The row offsets at the stride ``_MP`` (row r at ``r * _MP``) that the kernels index by:
+#: a constant per access rather than a product, which numba would type and lower at every
+#: access (the machine code is the same; :func:`kernels_for` scales them to another stride).
+_I0_AT, _I1_AT, _I2_AT, _O0_AT, _O1_AT, _O2_AT, _INV_L0_AT, _INV_VS_AT, _SLACK_AT, _FMAX_AT = (
+    r * _MP for r in range(_NP)
+)
+(
+    _NX_AT,
+    _NY_AT,
+    _NZ_AT,
+    _PX_AT,
+    _PY_AT,
+    _PZ_AT,
+    _L_AT,
+    _LD_AT,
+    _FV_AT,
+    _FL_AT,
+    _EP_AT,
+    _ON_AT,
+    _FB_AT,
+    _ACT_AT,
+    _ACTIVE_AT,
+    _PASSIVE_AT,
+    _F_AT,
+    _POW_AT,
+) = (r * _MP for r in range(_NS))
 
-@njit(error_model="numpy")
+
+@njit(error_model="numpy", **_CALLED_FROM_PYTHON)
 def _exp(x, bits):
     """x = exp(x) in place (a 1-D view), within about 1 ulp of libm.
 
@@ -191,7 +228,7 @@ def _exp(x, bits):
         x[j] = x[j] * scale[j]
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **_CALLED_FROM_PYTHON)
 def _pow(x, e, out, bits, mbits):
     """out = x ** e where x is at least the smallest normal double (else 1), as
     exp(e log x): a few ulp. x and out: 1-D views of one size.
@@ -224,19 +261,19 @@ def _pow(x, e, out, bits, mbits):
     _exp(out, bits)
 
 
-@njit(error_model="numpy", fastmath={"reassoc", "nsz"})
+@njit(error_model="numpy", fastmath={"reassoc", "nsz"}, **_INTERNAL)
 def _moment(S, n):
     """sum_j n_j F_j, (3,): reassociation lets the compiler sum in vector lanes."""
     t0 = t1 = t2 = 0.0
     for j in range(n):
-        F = S[_F * _MP + j]
-        t0 += S[_NX * _MP + j] * F
-        t1 += S[_NY * _MP + j] * F
-        t2 += S[_NZ * _MP + j] * F
+        F = S[_F_AT + j]
+        t0 += S[_NX_AT + j] * F
+        t1 += S[_NY_AT + j] * F
+        t2 += S[_NZ_AT + j] * F
     return t0, t1, t2
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **_INTERNAL)
 def _pull(S, P, n):
     """sum_j F_j (O_j - p_j) / L_j, (3,) in S: the muscles' pull on the trunk for the running
     load peaks (the recorded pull keeps the reference's order).
@@ -251,34 +288,34 @@ def _pull(S, P, n):
     c0 = c1 = c2 = c3 = 0.0
     n4 = n - n % 4
     for j in range(0, n4, 4):
-        w0 = S[_F * _MP + j] / S[_L * _MP + j]
-        w1 = S[_F * _MP + j + 1] / S[_L * _MP + j + 1]
-        w2 = S[_F * _MP + j + 2] / S[_L * _MP + j + 2]
-        w3 = S[_F * _MP + j + 3] / S[_L * _MP + j + 3]
-        a0 += (P[_O0 * _MP + j] - S[_PX * _MP + j]) * w0
-        a1 += (P[_O0 * _MP + j + 1] - S[_PX * _MP + j + 1]) * w1
-        a2 += (P[_O0 * _MP + j + 2] - S[_PX * _MP + j + 2]) * w2
-        a3 += (P[_O0 * _MP + j + 3] - S[_PX * _MP + j + 3]) * w3
-        b0 += (P[_O1 * _MP + j] - S[_PY * _MP + j]) * w0
-        b1 += (P[_O1 * _MP + j + 1] - S[_PY * _MP + j + 1]) * w1
-        b2 += (P[_O1 * _MP + j + 2] - S[_PY * _MP + j + 2]) * w2
-        b3 += (P[_O1 * _MP + j + 3] - S[_PY * _MP + j + 3]) * w3
-        c0 += (P[_O2 * _MP + j] - S[_PZ * _MP + j]) * w0
-        c1 += (P[_O2 * _MP + j + 1] - S[_PZ * _MP + j + 1]) * w1
-        c2 += (P[_O2 * _MP + j + 2] - S[_PZ * _MP + j + 2]) * w2
-        c3 += (P[_O2 * _MP + j + 3] - S[_PZ * _MP + j + 3]) * w3
+        w0 = S[_F_AT + j] / S[_L_AT + j]
+        w1 = S[_F_AT + j + 1] / S[_L_AT + j + 1]
+        w2 = S[_F_AT + j + 2] / S[_L_AT + j + 2]
+        w3 = S[_F_AT + j + 3] / S[_L_AT + j + 3]
+        a0 += (P[_O0_AT + j] - S[_PX_AT + j]) * w0
+        a1 += (P[_O0_AT + j + 1] - S[_PX_AT + j + 1]) * w1
+        a2 += (P[_O0_AT + j + 2] - S[_PX_AT + j + 2]) * w2
+        a3 += (P[_O0_AT + j + 3] - S[_PX_AT + j + 3]) * w3
+        b0 += (P[_O1_AT + j] - S[_PY_AT + j]) * w0
+        b1 += (P[_O1_AT + j + 1] - S[_PY_AT + j + 1]) * w1
+        b2 += (P[_O1_AT + j + 2] - S[_PY_AT + j + 2]) * w2
+        b3 += (P[_O1_AT + j + 3] - S[_PY_AT + j + 3]) * w3
+        c0 += (P[_O2_AT + j] - S[_PZ_AT + j]) * w0
+        c1 += (P[_O2_AT + j + 1] - S[_PZ_AT + j + 1]) * w1
+        c2 += (P[_O2_AT + j + 2] - S[_PZ_AT + j + 2]) * w2
+        c3 += (P[_O2_AT + j + 3] - S[_PZ_AT + j + 3]) * w3
     t0 = (a0 + a1) + (a2 + a3)
     t1 = (b0 + b1) + (b2 + b3)
     t2 = (c0 + c1) + (c2 + c3)
     for j in range(n4, n):
-        w = S[_F * _MP + j] / S[_L * _MP + j]
-        t0 += (P[_O0 * _MP + j] - S[_PX * _MP + j]) * w
-        t1 += (P[_O1 * _MP + j] - S[_PY * _MP + j]) * w
-        t2 += (P[_O2 * _MP + j] - S[_PZ * _MP + j]) * w
+        w = S[_F_AT + j] / S[_L_AT + j]
+        t0 += (P[_O0_AT + j] - S[_PX_AT + j]) * w
+        t1 += (P[_O1_AT + j] - S[_PY_AT + j]) * w
+        t2 += (P[_O2_AT + j] - S[_PZ_AT + j]) * w
     return t0, t1, t2
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **_INTERNAL)
 def _solve3(A, b, x, M):
     """x = A^-1 b for a 3x3 A by Gaussian elimination with partial pivoting (M: (3, 4) scratch)."""
     for i in range(3):
@@ -304,7 +341,7 @@ def _solve3(A, b, x, M):
         x[i] = s / M[i, i]
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **_INTERNAL)
 def _uniform_taps(tap_offset, tap_weight, t, i, m):
     """True when every muscle of run i has the same tap at stage position t."""
     for j in range(1, m):
@@ -423,7 +460,7 @@ def _body_rates(c1, c2, s1, s2, qd0, qd1, qd2):
     return -s2 * c1 * qd0 + c2 * qd1, s1 * qd0 + 1.0 * qd2, c1 * c2 * qd0 + s2 * qd1
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **_INTERNAL)
 def _run(i, k0, k1, const, inp, state, out):
     """Steps k0 <= k < k1 of run i (and the last sample when k1 = K).
 
@@ -551,8 +588,8 @@ def _run(i, k0, k1, const, inp, state, out):
             w1 = s0 * qd1 + c0 * c1 * qd2
             w2 = qd0 + s1 * qd2
             for j in range(m):
-                I0, I1, I2 = P[_I0 * _MP + j], P[_I1 * _MP + j], P[_I2 * _MP + j]
-                O0, O1, O2 = P[_O0 * _MP + j], P[_O1 * _MP + j], P[_O2 * _MP + j]
+                I0, I1, I2 = P[_I0_AT + j], P[_I1_AT + j], P[_I2_AT + j]
+                O0, O1, O2 = P[_O0_AT + j], P[_O1_AT + j], P[_O2_AT + j]
                 p0 = R00 * I0 + R01 * I1 + R02 * I2
                 p1 = R10 * I0 + R11 * I1 + R12 * I2
                 p2 = R20 * I0 + R21 * I1 + R22 * I2
@@ -562,25 +599,25 @@ def _run(i, k0, k1, const, inp, state, out):
                 n0 = (p1 * O2 - p2 * O1) * inv_L
                 n1 = (p2 * O0 - p0 * O2) * inv_L
                 n2 = (p0 * O1 - p1 * O0) * inv_L
-                S[_NX * _MP + j], S[_NY * _MP + j], S[_NZ * _MP + j] = n0, n1, n2
-                S[_PX * _MP + j], S[_PY * _MP + j], S[_PZ * _MP + j] = p0, p1, p2
-                S[_L * _MP + j] = Lj
-                S[_LD * _MP + j] = -(n0 * w0 + n1 * w1 + n2 * w2)
+                S[_NX_AT + j], S[_NY_AT + j], S[_NZ_AT + j] = n0, n1, n2
+                S[_PX_AT + j], S[_PY_AT + j], S[_PZ_AT + j] = p0, p1, p2
+                S[_L_AT + j] = Lj
+                S[_LD_AT + j] = -(n0 * w0 + n1 * w1 + n2 * w2)
 
             # -- spindle (reflex.spindle_rate, paper eq. 3), at step points: the rate of
             #    every muscle into the history slot of step k.
             if first:
                 _pow(
-                    S[_LD * _MP : _LD * _MP + m],
+                    S[_LD_AT : _LD_AT + m],
                     exponent,
-                    S[_POW * _MP : _POW * _MP + m],
+                    S[_POW_AT : _POW_AT + m],
                     ibits,
                     mbits,
                 )
                 for j in range(m):
-                    stretch = S[_L * _MP + j] - l_d[k, j]
-                    Ldot = S[_LD * _MP + j]
-                    f = S[_POW * _MP + j] if Ldot >= _TINY else 0.0  # below: < 1e-92
+                    stretch = S[_L_AT + j] - l_d[k, j]
+                    Ldot = S[_LD_AT + j]
+                    f = S[_POW_AT + j] if Ldot >= _TINY else 0.0  # below: < 1e-92
                     f = max(f, static) if continuous else f
                     f = f if Ldot > 0.0 else static
                     buf[i, now, j] = gain[i, j] * stretch * f if stretch > 0.0 else 0.0
@@ -597,8 +634,8 @@ def _run(i, k0, k1, const, inp, state, out):
                         b0 = buf[i, slot, j]
                         delayed = b0 if wt == 0.0 else (1.0 - wt) * b0 + wt * buf[i, nxt, j]
                         a_fb = rate_to_act[i, j] * delayed
-                        S[_FB * _MP + j] = a_fb
-                        S[_ACT * _MP + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
+                        S[_FB_AT + j] = a_fb
+                        S[_ACT_AT + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
                 else:
                     for j in range(m):
                         slot = now + tap_offset[t, i, j]
@@ -608,12 +645,12 @@ def _run(i, k0, k1, const, inp, state, out):
                         b0 = buf[i, slot, j]
                         delayed = b0 if wt == 0.0 else (1.0 - wt) * b0 + wt * buf[i, nxt, j]
                         a_fb = rate_to_act[i, j] * delayed
-                        S[_FB * _MP + j] = a_fb
-                        S[_ACT * _MP + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
+                        S[_FB_AT + j] = a_fb
+                        S[_ACT_AT + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
             if first:  # running peak of the feedback, as np.maximum: NaN propagates
                 for j in range(m):
                     pk = peak[i, j]
-                    a_fb = S[_FB * _MP + j]
+                    a_fb = S[_FB_AT + j]
                     peak[i, j] = pk if (pk >= a_fb or pk != pk) else a_fb
 
             # -- forces (engine._forces, paper eq. 2): the curves of
@@ -621,30 +658,30 @@ def _run(i, k0, k1, const, inp, state, out):
             #    reciprocals, a 1-ulp change), their exponentials in two vector passes, and
             #    the active, passive and total tensions.
             for j in range(m):
-                inv_l0 = P[_INV_L0 * _MP + j]
-                Lj = S[_L * _MP + j]
+                inv_l0 = P[_INV_L0_AT + j]
+                Lj = S[_L_AT + j]
                 x = Lj * inv_l0 - 1.0
-                v = S[_LD * _MP + j] * P[_INV_VS * _MP + j]
+                v = S[_LD_AT + j] * P[_INV_VS_AT + j]
                 vs = min(max(v, -1.0), 0.0)
                 lengthening = v > 0.0  # one division for either branch
                 num = 1.0 + fv_cf * v if lengthening else 1.0 + vs
                 den = 1.0 + fv_c * v if lengthening else 1.0 - vs * inv_af
-                strain = (Lj - P[_SLACK * _MP + j]) * inv_l0
-                S[_FV * _MP + j] = num / den
-                S[_FL * _MP + j] = -x * x * inv_gamma
-                S[_EP * _MP + j] = pe_scale * max(strain, 0.0)
-                S[_ON * _MP + j] = 1.0 if strain > 0.0 else 0.0
-            _exp(S[_FL * _MP : _FL * _MP + m], ibits)  # f_L
-            _exp(S[_EP * _MP : _EP * _MP + m], ibits)  # exp(k_PE eps / eps0)
+                strain = (Lj - P[_SLACK_AT + j]) * inv_l0
+                S[_FV_AT + j] = num / den
+                S[_FL_AT + j] = -x * x * inv_gamma
+                S[_EP_AT + j] = pe_scale * max(strain, 0.0)
+                S[_ON_AT + j] = 1.0 if strain > 0.0 else 0.0
+            _exp(S[_FL_AT : _FL_AT + m], ibits)  # f_L
+            _exp(S[_EP_AT : _EP_AT + m], ibits)  # exp(k_PE eps / eps0)
             for j in range(m):
-                f_max = P[_FMAX * _MP + j]
-                fp = (S[_EP * _MP + j] - 1.0) / pe_denom
-                fp = fp if S[_ON * _MP + j] != 0.0 else 0.0
-                a_j = S[_ACT * _MP + j] * (f_max * S[_FL * _MP + j] * S[_FV * _MP + j])
+                f_max = P[_FMAX_AT + j]
+                fp = (S[_EP_AT + j] - 1.0) / pe_denom
+                fp = fp if S[_ON_AT + j] != 0.0 else 0.0
+                a_j = S[_ACT_AT + j] * (f_max * S[_FL_AT + j] * S[_FV_AT + j])
                 p_j = f_max * fp
-                S[_ACTIVE * _MP + j] = a_j
-                S[_PASSIVE * _MP + j] = p_j
-                S[_F * _MP + j] = a_j + p_j
+                S[_ACTIVE_AT + j] = a_j
+                S[_PASSIVE_AT + j] = p_j
+                S[_F_AT + j] = a_j + p_j
 
             # -- perturbation (the reference's pert_T): the moment over step k, T.
             pm0 = pm1 = pm2 = 0.0
@@ -734,21 +771,21 @@ def _run(i, k0, k1, const, inp, state, out):
             for g in range(n_groups):  # group means of the feedback activation
                 mean = 0.0
                 for j in range(m):
-                    mean += group_weights[j, g] * S[_FB * _MP + j]
+                    mean += group_weights[j, g] * S[_FB_AT + j]
                 rec_group[i, r, g] = mean
             if not record:
                 continue
             pull0 = pull1 = pull2 = 0.0  # muscle pull, S, in the reference's order
             for j in range(m):
                 rec_r[i, r, j] = buf[i, now, j]
-                rec_fb[i, r, j] = S[_FB * _MP + j]
-                rec_a[i, r, j] = S[_ACT * _MP + j]
-                rec_active[i, r, j] = S[_ACTIVE * _MP + j]
-                rec_passive[i, r, j] = S[_PASSIVE * _MP + j]
-                Lj, F = S[_L * _MP + j], S[_F * _MP + j]
-                pull0 += (P[_O0 * _MP + j] - S[_PX * _MP + j]) / Lj * F
-                pull1 += (P[_O1 * _MP + j] - S[_PY * _MP + j]) / Lj * F
-                pull2 += (P[_O2 * _MP + j] - S[_PZ * _MP + j]) / Lj * F
+                rec_fb[i, r, j] = S[_FB_AT + j]
+                rec_a[i, r, j] = S[_ACT_AT + j]
+                rec_active[i, r, j] = S[_ACTIVE_AT + j]
+                rec_passive[i, r, j] = S[_PASSIVE_AT + j]
+                Lj, F = S[_L_AT + j], S[_F_AT + j]
+                pull0 += (P[_O0_AT + j] - S[_PX_AT + j]) / Lj * F
+                pull1 += (P[_O1_AT + j] - S[_PY_AT + j]) / Lj * F
+                pull2 += (P[_O2_AT + j] - S[_PZ_AT + j]) / Lj * F
             u0, u1, u2 = _to_T(R, pull0, pull1, pull2)
             rec_pull[i, r, 0], rec_pull[i, r, 1], rec_pull[i, r, 2] = u0, u1, u2
             rec_load[i, r, 0] = mass * (ac0 - g0) - u0
@@ -765,14 +802,14 @@ def _run(i, k0, k1, const, inp, state, out):
         qd[i, a_] = y[0, 3 + a_]
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **_CALLED_FROM_PYTHON)
 def integrate_serial(k0, k1, const, inp, state, out):
     """Steps ``[k0, k1)`` of every run, one run after another (records: module docstring)."""
     for i in range(inp.gain.shape[0]):
         _run(i, k0, k1, const, inp, state, out)
 
 
-@njit(parallel=True, error_model="numpy")
+@njit(parallel=True, error_model="numpy", **_CALLED_FROM_PYTHON)
 def integrate_parallel(k0, k1, const, inp, state, out):
     """:func:`integrate_serial` with the runs spread over numba's threads."""
     for i in prange(inp.gain.shape[0]):
@@ -819,6 +856,11 @@ def kernels_for(n_muscles: int) -> Kernels:
         return Kernels(integrate_serial, integrate_parallel)
     if stride not in _BY_STRIDE:
         namespace = dict(globals(), _MP=stride)
+        namespace.update(
+            (name, value // _MP * stride)
+            for name, value in globals().items()
+            if name.endswith("_AT")
+        )
         source = "\n\n".join(
             textwrap.dedent(inspect.getsource(f))
             for f in (

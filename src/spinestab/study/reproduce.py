@@ -38,7 +38,7 @@ import traceback
 from collections.abc import Callable
 from pathlib import Path
 
-from spinestab.forward.engine import compile_kernels_in_background
+from spinestab.forward.engine import compile_kernels_in_background, compiling_in_background
 from spinestab.io.folders import atomic_directory
 from spinestab.optimize.static import StableOptimizationResult
 from spinestab.progress import Reporter
@@ -57,6 +57,9 @@ from spinestab.study.run import ScenarioRun, run_scenario, same_feedforward
 
 #: Rate of the q study's motion (see the module docstring). [Hz]
 QSTUDY_RATE_HZ = 100.0
+#: Niceness of a figure process started while the forward kernels compile in the background
+#: (see :class:`_Figures`).
+FIGURE_NICENESS = 10
 #: Stages of :func:`reproduce`, in order: (folder, bundled scenario).
 STAGES = (
     ("case1", "case1"),
@@ -114,9 +117,11 @@ def _failure(exc: BaseException) -> str:
     return problem
 
 
-def _draw(conn, writer, args, kwargs) -> None:
+def _draw(conn, writer, args, kwargs, niceness: int) -> None:
     """A figure job in a child process: run the writer, send back "" or the failure."""
     try:
+        if niceness:
+            os.nice(niceness)
         writer(*args, **kwargs)
         conn.send("")
     except BaseException as exc:  # reported as the stage's failure by the parent
@@ -133,6 +138,12 @@ class _Figures:
     forked child (which inherits the results, so nothing is pickled) while the next stage
     computes, at most one child per core at a time. Elsewhere the writers run in turn. The
     figures are the same either way; a failure of a writer fails its stage.
+
+    A child started while the forward kernels compile in the background (the first run
+    after installation) runs at :data:`FIGURE_NICENESS`: Case 2 waits for the compile and
+    for no figure, so the compile gets the core and the figures the time left over (they
+    are drawn meanwhile, while this process waits for the compile, or after it). With a
+    warm kernel cache the compile child has ended before the first figure starts.
     """
 
     def __init__(self):
@@ -171,7 +182,10 @@ class _Figures:
         sys.stdout.flush()  # the child must not write the parent's buffers again
         sys.stderr.flush()
         recv, send = self._ctx.Pipe(duplex=False)
-        proc = self._ctx.Process(target=_draw, args=(send, writer, args, kwargs), daemon=True)
+        niceness = FIGURE_NICENESS if compiling_in_background() else 0
+        proc = self._ctx.Process(
+            target=_draw, args=(send, writer, args, kwargs, niceness), daemon=True
+        )
         proc.start()
         send.close()
         self._jobs.append((stage, proc, recv))
