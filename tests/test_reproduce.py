@@ -185,17 +185,20 @@ def test_sweep_feedback_equals_the_integrators(tmp_path, row, gain):
         )
 
 
-def _write_niceness(target, folder: Path) -> None:
-    """A figure writer that records the niceness it runs at."""
+def _write_niceness(told, folder: Path) -> None:
+    """A figure writer that records the niceness it runs at, then waits until it is told to
+    end (``told``: the receiving end of a pipe)."""
     folder.mkdir(parents=True)
     (folder / "niceness.txt").write_text(str(os.nice(0)))
+    told.recv()
 
 
 def test_figures_drawn_beside_a_background_compile_leave_it_the_cores(tmp_path, monkeypatch):
     # A figure process started while a compile child is at work runs at FIGURE_NICENESS
-    # above this process; one started after the child has ended at this process's own. The
-    # compile child here is a process that waits until it is told to end (a real compile
-    # may end before the figure starts, with a warm cache).
+    # above this process and takes no slot; one started after the child has ended runs at
+    # this process's own niceness and takes one. The compile child here is a process that
+    # waits until it is told to end (a real compile may end before the figure starts, with
+    # a warm cache).
     from spinestab.forward import engine
 
     drawing = reproduce._Figures()
@@ -207,14 +210,20 @@ def test_figures_drawn_beside_a_background_compile_leave_it_the_cores(tmp_path, 
     compiling.start()
     monkeypatch.setitem(engine._BACKGROUND, -1, compiling)
     own = os.nice(0)
+    told, tell = fork.Pipe(duplex=False)
     try:
-        drawing.defer(_write_niceness)(None, None)
+        drawing.defer(_write_niceness)(told, None)
         drawing.start("during", tmp_path / "during")
+        (yielding,) = (p for _, p, _ in drawing._jobs)
+        assert yielding.is_alive() and drawing._busy() == []
     finally:
         send.send("end")
         compiling.join()
-    drawing.defer(_write_niceness)(None, None)
+    drawing.defer(_write_niceness)(told, None)
     drawing.start("after", tmp_path / "after")
+    assert drawing._busy() == [drawing._jobs[1][1]]
+    tell.send("end")
+    tell.send("end")
     drawing.finish()
     assert drawing.failures == {}
     during = int((tmp_path / "during" / "niceness.txt").read_text())

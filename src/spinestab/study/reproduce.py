@@ -140,10 +140,11 @@ class _Figures:
     figures are the same either way; a failure of a writer fails its stage.
 
     A child started while the forward kernels compile in the background (the first run
-    after installation) runs at :data:`FIGURE_NICENESS`: Case 2 waits for the compile and
-    for no figure, so the compile gets the core and the figures the time left over (they
-    are drawn meanwhile, while this process waits for the compile, or after it). With a
-    warm kernel cache the compile child has ended before the first figure starts.
+    after installation) runs at :data:`FIGURE_NICENESS` and takes no slot: Case 2 waits for
+    the compile and for no figure, so the compile gets the core and the figures the time
+    left over (they are drawn meanwhile, while this process waits for the compile, or after
+    it), and no stage waits for a slot that such a child holds. With a warm kernel cache
+    the compile child has ended before the first figure starts.
     """
 
     def __init__(self):
@@ -152,6 +153,7 @@ class _Figures:
         self._slots = max(1, os.cpu_count() or 1)
         self._pending = None
         self._jobs = []  # (stage, process, connection)
+        self._yielding: set = set()  # children started at FIGURE_NICENESS
         self.failures: dict[str, str] = {}
 
     def defer(self, writer):
@@ -177,8 +179,8 @@ class _Figures:
             except Exception as exc:
                 self.failures[stage] = _failure(exc)
             return
-        while sum(p.is_alive() for _, p, _ in self._jobs) >= self._slots:
-            multiprocessing.connection.wait([p.sentinel for _, p, _ in self._jobs if p.is_alive()])
+        while len(busy := [p.sentinel for p in self._busy()]) >= self._slots:
+            multiprocessing.connection.wait(busy)
         sys.stdout.flush()  # the child must not write the parent's buffers again
         sys.stderr.flush()
         recv, send = self._ctx.Pipe(duplex=False)
@@ -189,6 +191,14 @@ class _Figures:
         proc.start()
         send.close()
         self._jobs.append((stage, proc, recv))
+        if niceness:
+            self._yielding.add(proc)
+
+    def _busy(self) -> list:
+        """The children that take a slot: those running and not yielding to the compile (a
+        child at a lower priority does not hold up the stages behind it: it runs when a core
+        is free, or after the compile)."""
+        return [p for _, p, _ in self._jobs if p.is_alive() and p not in self._yielding]
 
     def discard(self) -> None:
         self._pending = None
