@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-import os
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -185,20 +185,30 @@ def test_sweep_feedback_equals_the_integrators(tmp_path, row, gain):
         )
 
 
-def _write_niceness(told, folder: Path) -> None:
-    """A figure writer that records the niceness it runs at, then waits until it is told to
-    end (``told``: the receiving end of a pipe)."""
+def _note_drawing(told, folder: Path) -> None:
+    """A figure writer that notes that it draws, then waits until it is told to end
+    (``told``: the receiving end of a pipe)."""
     folder.mkdir(parents=True)
-    (folder / "niceness.txt").write_text(str(os.nice(0)))
+    (folder / "drawn.txt").write_text("drawn")
     told.recv()
 
 
-def test_figures_drawn_beside_a_background_compile_leave_it_the_cores(tmp_path, monkeypatch):
-    # A figure process started while a compile child is at work runs at FIGURE_NICENESS
-    # above this process and takes no slot; one started after the child has ended runs at
-    # this process's own niceness and takes one. The compile child here is a process that
-    # waits until it is told to end (a real compile may end before the figure starts, with
-    # a warm cache).
+def _drawing(tmp_path: Path, stages, at_least: int, timeout: float = 30.0) -> int:
+    """How many of ``stages`` have started drawing, once at least ``at_least`` have or
+    ``timeout`` seconds have passed."""
+    end = time.monotonic() + timeout
+    while True:
+        n = sum((tmp_path / s / "drawn.txt").is_file() for s in stages)
+        if n >= at_least or time.monotonic() > end:
+            return n
+        time.sleep(0.01)
+
+
+def test_figures_wait_for_the_background_compile_then_draw_one_at_a_time(tmp_path, monkeypatch):
+    # While the kernels compile in a child, a figure started during the stages before
+    # Case 2 waits (taking no slot) until this process yields its core to wait for the
+    # compile; the held figures then draw one at a time, and all of them once the compile
+    # has ended. The compile child here is a process that waits until it is told to end.
     from spinestab.forward import engine
 
     drawing = reproduce._Figures()
@@ -209,26 +219,29 @@ def test_figures_drawn_beside_a_background_compile_leave_it_the_cores(tmp_path, 
     compiling = fork.Process(target=recv.recv, daemon=True)
     compiling.start()
     monkeypatch.setitem(engine._BACKGROUND, -1, compiling)
-    own = os.nice(0)
     told, tell = fork.Pipe(duplex=False)
     try:
-        drawing.defer(_write_niceness)(told, None)
-        drawing.start("during", tmp_path / "during")
-        (yielding,) = (p for _, p, _ in drawing._jobs)
-        assert yielding.is_alive() and drawing._busy() == []
+        drawing.hold()
+        for stage in ("one", "two", "three"):
+            drawing.defer(_note_drawing)(told, None)
+            drawing.start(stage, tmp_path / stage)
+        held = ("one", "two", "three")
+        assert drawing._busy() == []  # held: no slot taken
+        assert _drawing(tmp_path, held, at_least=1, timeout=0.5) == 0
+        drawing.yield_core()
+        assert _drawing(tmp_path, held, at_least=1) == 1
+        assert _drawing(tmp_path, held, at_least=2, timeout=0.5) == 1  # one at a time
     finally:
         send.send("end")
         compiling.join()
-    drawing.defer(_write_niceness)(told, None)
-    drawing.start("after", tmp_path / "after")
-    assert drawing._busy() == [drawing._jobs[1][1]]
-    tell.send("end")
-    tell.send("end")
+    drawing.defer(_note_drawing)(told, None)
+    drawing.start("after", tmp_path / "after")  # the compile has ended: the gate opens
+    assert _drawing(tmp_path, (*held, "after"), at_least=4) == 4
+    assert len(drawing._busy()) == 1  # only the one started after the compile takes a slot
+    for _ in range(4):
+        tell.send("end")
     drawing.finish()
     assert drawing.failures == {}
-    during = int((tmp_path / "during" / "niceness.txt").read_text())
-    assert during == min(own + reproduce.FIGURE_NICENESS, 19) > own
-    assert int((tmp_path / "after" / "niceness.txt").read_text()) == own
 
 
 def test_quantity_difference():

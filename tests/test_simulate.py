@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import gc
 import importlib
 from pathlib import Path
 
@@ -570,6 +571,22 @@ def test_a_background_compile_is_reported_while_its_child_runs(trunk48, monkeypa
     assert not engine.compiling_in_background()  # ended: nothing to make room for
     engine.compile_kernels(trunk48)
     assert not engine.compiling_in_background() and engine._BACKGROUND == {}
+    assert gc.isenabled()  # off only while compiling
+
+
+def test_compiling_leaves_the_garbage_collector_as_it_was(trunk48, monkeypatch):
+    pytest.importorskip("spinestab.forward.kernels")
+    from spinestab.forward import engine
+
+    monkeypatch.setattr(engine, "_COMPILED", set())
+    gc.disable()
+    try:
+        engine.compile_kernels(trunk48)
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
+    engine.compile_kernels(trunk48)
+    assert gc.isenabled()
 
 
 @pytest.mark.slow

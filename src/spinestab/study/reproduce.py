@@ -57,9 +57,6 @@ from spinestab.study.run import ScenarioRun, run_scenario, same_feedforward
 
 #: Rate of the q study's motion (see the module docstring). [Hz]
 QSTUDY_RATE_HZ = 100.0
-#: Niceness of a figure process started while the forward kernels compile in the background
-#: (see :class:`_Figures`).
-FIGURE_NICENESS = 10
 #: Stages of :func:`reproduce`, in order: (folder, bundled scenario).
 STAGES = (
     ("case1", "case1"),
@@ -117,12 +114,15 @@ def _failure(exc: BaseException) -> str:
     return problem
 
 
-def _draw(conn, writer, args, kwargs, niceness: int) -> None:
-    """A figure job in a child process: run the writer, send back "" or the failure."""
+def _draw(conn, writer, args, kwargs, gate) -> None:
+    """A figure job in a child process: run the writer, send back "" or the failure. With a
+    ``gate`` (a semaphore), draw only while holding one of its tokens."""
     try:
-        if niceness:
-            os.nice(niceness)
-        writer(*args, **kwargs)
+        if gate is None:
+            writer(*args, **kwargs)
+        else:
+            with gate:
+                writer(*args, **kwargs)
         conn.send("")
     except BaseException as exc:  # reported as the stage's failure by the parent
         conn.send(_failure(exc))
@@ -139,12 +139,14 @@ class _Figures:
     computes, at most one child per core at a time. Elsewhere the writers run in turn. The
     figures are the same either way; a failure of a writer fails its stage.
 
-    A child started while the forward kernels compile in the background (the first run
-    after installation) runs at :data:`FIGURE_NICENESS` and takes no slot: Case 2 waits for
-    the compile and for no figure, so the compile gets the core and the figures the time
-    left over (they are drawn meanwhile, while this process waits for the compile, or after
-    it), and no stage waits for a slot that such a child holds. With a warm kernel cache
-    the compile child has ended before the first figure starts.
+    While the forward kernels compile in a child of their own (the first run after
+    installation, :meth:`hold`), Case 2 waits for the compile and for no figure: a figure
+    child started then waits, taking no slot, for a token of a gate (a semaphore) before it
+    draws. This process holds the only token while it computes the stages before Case 2, so
+    that it and the compile have a core each; it gives the token up when it comes to wait
+    for the compile (:meth:`yield_core`: the figures are then drawn one at a time beside the
+    compile), and opens the gate once the compile has ended (:meth:`open`). With a warm
+    kernel cache the compile child has ended before the first figure starts.
     """
 
     def __init__(self):
@@ -153,7 +155,9 @@ class _Figures:
         self._slots = max(1, os.cpu_count() or 1)
         self._pending = None
         self._jobs = []  # (stage, process, connection)
-        self._yielding: set = set()  # children started at FIGURE_NICENESS
+        self._gate = None  # while the kernels compile: a semaphore, or None
+        self._gated: set = set()  # children started behind the gate
+        self._yielded = False
         self.failures: dict[str, str] = {}
 
     def defer(self, writer):
@@ -184,27 +188,49 @@ class _Figures:
         sys.stdout.flush()  # the child must not write the parent's buffers again
         sys.stderr.flush()
         recv, send = self._ctx.Pipe(duplex=False)
-        niceness = FIGURE_NICENESS if compiling_in_background() else 0
-        proc = self._ctx.Process(
-            target=_draw, args=(send, writer, args, kwargs, niceness), daemon=True
-        )
+        if not compiling_in_background():
+            self.open()
+        gate = self._gate
+        proc = self._ctx.Process(target=_draw, args=(send, writer, args, kwargs, gate), daemon=True)
         proc.start()
         send.close()
         self._jobs.append((stage, proc, recv))
-        if niceness:
-            self._yielding.add(proc)
+        if gate is not None:
+            self._gated.add(proc)
 
     def _busy(self) -> list:
-        """The children that take a slot: those running and not yielding to the compile (a
-        child at a lower priority does not hold up the stages behind it: it runs when a core
-        is free, or after the compile)."""
-        return [p for _, p, _ in self._jobs if p.is_alive() and p not in self._yielding]
+        """The children that take a slot: those running, not those started behind the gate
+        (they wait for the compile, and no stage waits for them)."""
+        return [p for _, p, _ in self._jobs if p.is_alive() and p not in self._gated]
+
+    def hold(self) -> None:
+        """The forward kernels compile in the background: hold the figures started from now
+        on until :meth:`yield_core` (nothing without fork or without a compile child)."""
+        if self._ctx is not None and compiling_in_background():
+            try:
+                self._gate = self._ctx.Semaphore(0)
+            except (ImportError, OSError):  # no working POSIX semaphores: figures as usual
+                self._gate = None
+
+    def yield_core(self) -> None:
+        """This process is to wait for the compile: one held figure at a time may draw."""
+        if self._gate is not None and not self._yielded:
+            self._yielded = True
+            self._gate.release()
+
+    def open(self) -> None:
+        """The compile has ended: every held figure may draw."""
+        gate, self._gate = self._gate, None
+        if gate is not None:
+            for _ in range(len(self._jobs) + 1):
+                gate.release()
 
     def discard(self) -> None:
         self._pending = None
 
     def finish(self) -> None:
         """Wait for every child; record the failures."""
+        self.open()
         for stage, proc, recv in self._jobs:
             message = recv.recv() if recv.poll(None) else ""
             proc.join()
@@ -217,6 +243,7 @@ class _Figures:
 
     def stop(self) -> None:
         """End the children still running (after an interruption)."""
+        self.open()
         for _, proc, recv in self._jobs:
             if proc.is_alive():
                 proc.terminate()
@@ -236,9 +263,14 @@ def _run_stages(tmp: Path, scenarios: dict, figures: dict, progress, report):
         # Compile the forward kernels beside the stages that do not need them (a child
         # process; after installation only, since it merely loads a warm cache).
         compile_kernels_in_background(build(forward[0])[0])
+        drawing.hold()
     try:
         for folder, _ in STAGES:
             scenario = scenarios[folder]
+            if not compiling_in_background():
+                drawing.open()
+            elif scenario.forward_enabled:
+                drawing.yield_core()  # this stage waits for the compile
             if progress is not None:
                 progress(f"{folder}: running at {scenario.motion.rate_hz:g} Hz")
             t0 = time.perf_counter()
