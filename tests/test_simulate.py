@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import gc
 import importlib
 from pathlib import Path
 
@@ -553,6 +554,39 @@ def test_a_background_compile_is_waited_for_once(trunk48, monkeypatch):
     assert not engine.compile_kernels_in_background(trunk48)  # one child per kernel
     engine.compile_kernels(trunk48)
     assert engine._BACKGROUND == {} and child.exitcode == 0
+    assert not engine.compiling_in_background()
+
+
+def test_a_background_compile_is_reported_while_its_child_runs(trunk48, monkeypatch):
+    # The child loads the session's kernels from the cache and then exits: reported as at
+    # work until it has ended, and not once compile_kernels has waited for it.
+    pytest.importorskip("spinestab.forward.kernels")
+    from spinestab.forward import engine
+
+    assert not engine.compiling_in_background()
+    monkeypatch.setattr(engine, "_COMPILED", set())  # as in a new process
+    assert engine.compile_kernels_in_background(trunk48)
+    child = next(iter(engine._BACKGROUND.values()))
+    child.join()
+    assert not engine.compiling_in_background()  # ended: nothing to make room for
+    engine.compile_kernels(trunk48)
+    assert not engine.compiling_in_background() and engine._BACKGROUND == {}
+    assert gc.isenabled()  # off only while compiling
+
+
+def test_compiling_leaves_the_garbage_collector_as_it_was(trunk48, monkeypatch):
+    pytest.importorskip("spinestab.forward.kernels")
+    from spinestab.forward import engine
+
+    monkeypatch.setattr(engine, "_COMPILED", set())
+    gc.disable()
+    try:
+        engine.compile_kernels(trunk48)
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
+    engine.compile_kernels(trunk48)
+    assert gc.isenabled()
 
 
 @pytest.mark.slow
