@@ -42,6 +42,7 @@ from spinestab.conventions import (
     moment_to_clinical,
 )
 from spinestab.errors import InputError, SpinestabWarning
+from spinestab.forward.engine import compile_kernels_in_background
 from spinestab.io.christophy import load_christophy_chain
 from spinestab.io.folders import check_output, write_file_atomically
 from spinestab.io.muscle_table import load_model, muscle_table_text, parse_muscle_table
@@ -418,6 +419,11 @@ def _reproduce(args) -> int:
         raise InputError(
             f"--rate-hz: expected a rate in (0, {MAX_RATE_HZ:g}] Hz, got {args.rate_hz!r}"
         )
+    check_output(args.out, overwrite=args.overwrite, need_bytes=_REPRODUCE_BYTES)
+    # The forward kernels compile in a child process from here (after installation only; it
+    # merely loads a warm cache), beside the import of the plotting and the stages that do
+    # not need them; the stages find it running.
+    compile_kernels_in_background(load_model())
     figures: dict[str, Callable[..., Any]] = (
         {}
         if args.no_figures
