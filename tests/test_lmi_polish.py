@@ -14,7 +14,7 @@ import pytest
 
 from spinestab.optimize import lmi
 from spinestab.optimize.lmi import solve_lmi_qp
-from spinestab.optimize.lmi_polish import polish_rank_one
+from spinestab.optimize.lmi_polish import eigen_curvature, eigen_terms, polish_rank_one
 from spinestab.status import Status
 from test_lmi import CLARABEL_TIGHT, realistic_frames
 
@@ -156,3 +156,26 @@ def test_frames_with_two_active_lmis_keep_the_barrier(seed):
     assert np.all(res.status == Status.OPTIMAL)
     assert np.all(res.duality_gap <= TOL * (1 + res.objective))
     assert np.all(res.damping_min_eigenvalue >= nu - 1e-6)
+
+
+def test_the_eigenvalue_derivatives_of_the_newton_step_match_finite_differences():
+    """The gradient ``u_1^T S_i u_1`` and the Hessian ``-sum_k c_k w_k w_k^T`` of the smallest
+    eigenvalue that the polish's Newton matrix is built from, against central differences
+    of the eigenvalue (``numpy.linalg.eigvalsh``) and of that gradient."""
+    rng = np.random.default_rng(7)
+    _, _, S0, S = realistic_frames(rng, 3)
+    n, m = S.shape[:2]
+    Sf = S.reshape(n, m, 9)
+    a = rng.uniform(0.0, 0.5, (n, m))
+    w, _, P = eigen_terms(S0, Sf, a)
+    hessian = -np.einsum("nk,nik,njk->nij", eigen_curvature(w), P[:, :, 1:], P[:, :, 1:])
+    h = 1e-6
+    for i in (0, 17, 40):
+        e = np.zeros(m)
+        e[i] = h
+        up, down = eigen_terms(S0, Sf, a + e), eigen_terms(S0, Sf, a - e)
+        fd_grad = (up[0][:, 0] - down[0][:, 0]) / (2 * h)
+        np.testing.assert_allclose(P[:, i, 0], fd_grad, rtol=1e-6, atol=1e-6)
+        fd_hess = (up[2][:, :, 0] - down[2][:, :, 0]) / (2 * h)
+        scale = np.abs(hessian[:, i]).max()
+        np.testing.assert_allclose(hessian[:, i], fd_hess, rtol=0, atol=1e-5 * scale)

@@ -54,6 +54,26 @@ class Polished(NamedTuple):
     converged: np.ndarray  # (n,) bool: the equations met to rounding, z > 0, simple eigenvalue
 
 
+def eigen_terms(S0, Sf, a):
+    """Eigenvalues ``w`` (n, d, ascending) and eigenvectors ``U`` (n, d, d) of
+    ``K(a) = S0 + sum_i a_i S_i`` and ``P[:, i, j] = u_1^T S_i u_j`` (n, m, d): column 0 is
+    the gradient of the smallest eigenvalue in ``a``, the others its couplings ``w_k``
+    (module docstring). ``Sf``: ``S`` (n, m, d, d) flattened to (n, m, d * d)."""
+    n, _, dd = Sf.shape
+    d = S0.shape[-1]
+    w, U = np.linalg.eigh(S0 + np.matmul(a[:, None, :], Sf)[:, 0].reshape(n, d, d))
+    # P[i, j] = v^T S_i u_j, one product with the flattened v u_j^T.
+    outer = (U[:, :, 0, None, None] * U[:, None, :, :]).reshape(n, dd, d)
+    return w, U, np.matmul(Sf, outer)
+
+
+def eigen_curvature(w, weight=1.0):
+    """``weight c_k`` with ``c_k = 2 / (lambda_k - lambda_1)`` (n, d - 1): the Hessian of a
+    simple smallest eigenvalue in ``a`` is ``-sum_k c_k w_k w_k^T`` (Magnus 1985, Theorem 4).
+    ``weight`` broadcastable to (n, d - 1) (the polish's multiplier weight ``z``)."""
+    return weight * 2.0 / (w[:, 1:] - w[:, :1])
+
+
 def polish_rank_one(A, b, S0, S, margin, lo, hi, a, equality, z, *, steps=POLISH_STEPS):
     """Newton steps on the rank-one optimality conditions (module docstring).
 
@@ -71,10 +91,7 @@ def polish_rank_one(A, b, S0, S, margin, lo, hi, a, equality, z, *, steps=POLISH
     fr = np.zeros((n, m))
     with np.errstate(all="ignore"):  # a degenerate frame gives non-finite values: rejected
         for step in range(steps + 1):
-            w, U = np.linalg.eigh(S0 + np.matmul(a[:, None, :], Sf)[:, 0].reshape(n, d, d))
-            # P[i, j] = v^T S_i u_j, one product with the flattened v u_j^T.
-            outer = (U[:, :, 0, None, None] * U[:, None, :, :]).reshape(n, d * d, d)
-            P = np.matmul(Sf, outer)
+            w, U, P = eigen_terms(S0, Sf, a)
             c = np.matmul(lam[:, None, :], A)[:, 0] + z[:, None] * P[:, :, 0]
             if free is None:
                 free = (c > 2.0 * lo) & (c < 2.0 * hi)
@@ -82,7 +99,7 @@ def polish_rank_one(A, b, S0, S, margin, lo, hi, a, equality, z, *, steps=POLISH
                 a = np.where(free, a, np.clip(0.5 * c, lo, hi))
             if step == steps:
                 break
-            curvature = np.sqrt(np.maximum(z[:, None] * 2.0 / (w[:, 1:] - w[:, :1]), 0.0))
+            curvature = np.sqrt(np.maximum(eigen_curvature(w, z[:, None]), 0.0))
             Y[:, :k] = A * fr[:, None, :]
             Y[:, k] = P[:, :, 0] * fr
             Y[:, k + 1 : k + d] = np.swapaxes(P[:, :, 1:], 1, 2) * (
