@@ -201,8 +201,8 @@ class BoxQPResult:
 
     @classmethod
     def merged(cls, n: int, parts) -> BoxQPResult:
-        """One result of ``n`` frames from ``parts``, pairs ``(frame indices, result of
-        those frames)`` that cover every frame once."""
+        """One result of ``n`` frames from ``parts``, pairs ``(frame indices or slice,
+        result of those frames)`` that cover every frame once."""
         fields = {}
         for name in vars(parts[0][1]):
             sample = getattr(parts[0][1], name)

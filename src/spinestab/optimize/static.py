@@ -212,13 +212,9 @@ def _solve_in_chunks(problems: FrameProblems, tol: float) -> BoxQPResult:
     for start in range(0, n, QP_FRAMES_PER_CHUNK):
         stop = min(n, start + QP_FRAMES_PER_CHUNK)
         A = problems.A_eq_frames(start, stop)
-        parts.append(solve_box_qp(A, problems.b_eq[start:stop], lower=0.0, upper=1.0, tol=tol))
-    return BoxQPResult(
-        **{
-            f.name: np.concatenate([getattr(part, f.name) for part in parts])
-            for f in dataclasses.fields(BoxQPResult)
-        }
-    )
+        part = solve_box_qp(A, problems.b_eq[start:stop], lower=0.0, upper=1.0, tol=tol)
+        parts.append((slice(start, stop), part))
+    return BoxQPResult.merged(n, parts)
 
 
 def static_optimizations(
@@ -280,13 +276,7 @@ def static_optimizations(
     n = motion.n_frames
     out = []
     for k, (m, f, p) in enumerate(zip(models, frames, problems)):
-        part = BoxQPResult(
-            **{
-                fl.name: getattr(solution, fl.name)[k * n : (k + 1) * n]
-                for fl in dataclasses.fields(BoxQPResult)
-            }
-        )
-        out.append(_assemble(m, f, p, part))
+        out.append(_assemble(m, f, p, solution.take(slice(k * n, (k + 1) * n))))
     return out
 
 
