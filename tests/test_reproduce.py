@@ -187,7 +187,8 @@ def test_sweep_feedback_equals_the_integrators(tmp_path, row, gain):
 
 def _note_drawing(told, folder: Path) -> None:
     """A figure writer that notes that it draws, then waits until it is told to end
-    (``told``: the receiving end of a pipe)."""
+    (``told``: the receiving end of a pipe of its own; several processes reading one pipe
+    at once can interleave its bytes)."""
     folder.mkdir(parents=True)
     (folder / "drawn.txt").write_text("drawn")
     told.recv()
@@ -219,11 +220,11 @@ def test_figures_wait_for_the_background_compile_then_draw_one_at_a_time(tmp_pat
     compiling = fork.Process(target=recv.recv, daemon=True)
     compiling.start()
     monkeypatch.setitem(engine._BACKGROUND, -1, compiling)
-    told, tell = fork.Pipe(duplex=False)
+    pipes = {s: fork.Pipe(duplex=False) for s in ("one", "two", "three", "after")}
     try:
         drawing.hold()
         for stage in ("one", "two", "three"):
-            drawing.defer(_note_drawing)(told, None)
+            drawing.defer(_note_drawing)(pipes[stage][0], None)
             drawing.start(stage, tmp_path / stage)
         held = ("one", "two", "three")
         assert drawing._busy() == []  # held: no slot taken
@@ -234,11 +235,11 @@ def test_figures_wait_for_the_background_compile_then_draw_one_at_a_time(tmp_pat
     finally:
         send.send("end")
         compiling.join()
-    drawing.defer(_note_drawing)(told, None)
+    drawing.defer(_note_drawing)(pipes["after"][0], None)
     drawing.start("after", tmp_path / "after")  # the compile has ended: the gate opens
     assert _drawing(tmp_path, (*held, "after"), at_least=4) == 4
     assert len(drawing._busy()) == 1  # only the one started after the compile takes a slot
-    for _ in range(4):
+    for _, tell in pipes.values():
         tell.send("end")
     drawing.finish()
     assert drawing.failures == {}
