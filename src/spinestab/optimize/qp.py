@@ -67,7 +67,8 @@ iteration cap: a unit direction ``d`` with
 
 is a Farkas-type certificate (the left side is a lower bound on the distance from ``b`` to
 the achievable set; Nocedal & Wright 2006, Lemma 12.4). It is checked along the current
-``lambda`` at every iteration. Such frames, and frames that reach ``max_iter``, are then
+``lambda`` from the second iteration on (by then the multipliers of an infeasible frame
+diverge along the separating direction; most feasible frames are solved). Such frames, and frames that reach ``max_iter``, are then
 solved as the bounded least-squares problem :math:`\min \lVert A a - b \rVert_2` within the
 bounds (BVLS, Stark & Parker 1995, via :func:`scipy.optimize.lsq_linear`); a frame is
 INFEASIBLE when that distance exceeds :math:`\varepsilon_{feas} c_k`. Here
@@ -418,8 +419,11 @@ def _dual_newton(A, b, lo, hi, capacity, *, tol, feas_tol, max_iter, start=None)
             # A warm start takes at least one Newton step: within tolerance of a
             # neighbour's optimum is not the optimum, the step lands on it.
             code[:] = -1
-        if it > 0:
-            # The Farkas test of the frames still unsolved only (row by row: the same numbers).
+        if it > 1:
+            # The Farkas test of the frames still unsolved only (row by row: the same numbers),
+            # from the second step on: a feasible frame mostly finishes in two (the test of
+            # all of them after the first cost 15 % of the solve), and an infeasible frame's
+            # multipliers diverge along the separating direction, so its margin only grows.
             open_ = np.flatnonzero(code < 0)
             if open_.size:
                 margin = _farkas_margin(lam[open_], t[open_], lb[open_], *_rows(open_, lo, hi))
