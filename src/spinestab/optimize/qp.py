@@ -72,8 +72,8 @@ diverge along the separating direction; most feasible frames are solved). Such f
 and frames that reach ``max_iter``, are then solved as the bounded least-squares problem
 :math:`\min \lVert A a - b \rVert_2` within the bounds (BVLS, Stark & Parker 1995, via
 :func:`scipy.optimize.lsq_linear`); a frame is INFEASIBLE when that distance exceeds
-:math:`\varepsilon_{feas} c_k`. Here :math:`c_k = \max_j \sum_i |A_{k,ji}| \max(|l_i|,
-|u_i|)` is the frame's moment capacity
+:math:`\varepsilon_{feas} c_k`. Here
+:math:`c_k = \max_j \sum_i |A_{k,ji}| \max(|l_i|, |u_i|)` is the frame's moment capacity
 [N·m], the scale of every tolerance.
 
 References
