@@ -42,7 +42,6 @@ from spinestab.conventions import (
     moment_to_clinical,
 )
 from spinestab.errors import InputError, SpinestabWarning
-from spinestab.forward.engine import compile_kernels_in_background
 from spinestab.io.christophy import load_christophy_chain
 from spinestab.io.folders import check_output, write_file_atomically
 from spinestab.io.muscle_table import load_model, muscle_table_text, parse_muscle_table
@@ -59,9 +58,6 @@ from spinestab.io.osim_import import (
 from spinestab.mechanics import kinematics
 from spinestab.mechanics.model import ModelSpec, build_model
 from spinestab.mechanics.muscle import muscle_state
-from spinestab.scenario.build import build, scenario_loads
-from spinestab.scenario.chain import build_chain_task, is_chain_scenario, load_chain_scenario
-from spinestab.scenario.document import bundled_scenarios, load_scenario, with_motion_rate
 from spinestab.scenario.keys import MAX_RATE_HZ, MPA_TO_PA
 from spinestab.status import Status
 from spinestab.version import __version__
@@ -302,6 +298,9 @@ def _plot():
 
 
 def _run(args) -> int:
+    from spinestab.scenario.build import build
+    from spinestab.scenario.chain import is_chain_scenario
+    from spinestab.scenario.document import load_scenario
     from spinestab.study import reproduce, results
 
     if is_chain_scenario(args.scenario):
@@ -373,6 +372,7 @@ def _run(args) -> int:
 
 def _run_chain(args) -> int:
     """``spinestab run`` on a scenario of the multi-level lumbar chain."""
+    from spinestab.scenario.chain import build_chain_task, load_chain_scenario
     from spinestab.study import chain_run
 
     started = _dt.datetime.now(_dt.UTC)
@@ -411,7 +411,9 @@ def _run_chain(args) -> int:
 
 
 def _reproduce(args) -> int:
-    from spinestab.study import reproduce
+    # The forward kernels' module is light to import (the optimisation is not), so the
+    # compile child below starts before the rest of spinestab is imported.
+    from spinestab.forward.engine import compile_kernels_in_background
 
     if args.rate_hz is not None and not (
         np.isfinite(args.rate_hz) and 0 < args.rate_hz <= MAX_RATE_HZ
@@ -424,6 +426,8 @@ def _reproduce(args) -> int:
     # merely loads a warm cache), beside the import of the plotting and the stages that do
     # not need them; the stages find it running.
     compile_kernels_in_background(load_model())
+    from spinestab.study import reproduce
+
     figures: dict[str, Callable[..., Any]] = (
         {}
         if args.no_figures
@@ -454,6 +458,8 @@ def _reproduce(args) -> int:
 
 
 def _qstudy(args) -> int:
+    from spinestab.scenario.build import build, scenario_loads
+    from spinestab.scenario.document import load_scenario, with_motion_rate
     from spinestab.study import qstudy
 
     started = _dt.datetime.now(_dt.UTC)
@@ -560,6 +566,9 @@ def _check_model(args) -> int:
 
 
 def _scenarios(args) -> int:
+    from spinestab.scenario.chain import is_chain_scenario, load_chain_scenario
+    from spinestab.scenario.document import bundled_scenarios, load_scenario
+
     for name in bundled_scenarios():
         if is_chain_scenario(name):
             print(f"{name:<20}{load_chain_scenario(name).description} [lumbar chain]")
@@ -644,7 +653,8 @@ def _stability_map_parser(sub, debug) -> None:
 
 def _stability_map(args) -> int:
     from spinestab.optimize.static import stable_static_optimization, static_optimization
-    from spinestab.scenario.build import build_forward
+    from spinestab.scenario.build import build, build_forward
+    from spinestab.scenario.document import load_scenario
     from spinestab.study import stability_map as smap
 
     started = _dt.datetime.now(_dt.UTC)
@@ -882,6 +892,10 @@ def _import_osim(args) -> int:
 
 
 def _export_osim(args) -> int:
+    from spinestab.scenario.build import build
+    from spinestab.scenario.chain import build_chain_task, is_chain_scenario, load_chain_scenario
+    from spinestab.scenario.document import load_scenario
+
     if (
         args.chain_mode is not None
         and not args.chain
@@ -991,6 +1005,7 @@ class _StudyBar:
 
 
 def _study(args) -> int:
+    from spinestab.scenario.document import load_scenario
     from spinestab.study import engine, summary
 
     t0 = time.perf_counter()

@@ -21,6 +21,7 @@ import gc
 import warnings
 from dataclasses import dataclass
 from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -38,7 +39,9 @@ from spinestab.mechanics.kinematics import muscle_geometry
 from spinestab.mechanics.loads import posture_moment
 from spinestab.mechanics.model import Model
 from spinestab.mechanics.muscle import force_length, force_velocity, passive_force
-from spinestab.optimize.static import StaticOptimizationResult
+
+if TYPE_CHECKING:
+    from spinestab.optimize.static import StaticOptimizationResult
 
 #: The compiled kernels' module, or None.
 _forward_kernels: ModuleType | None
@@ -265,6 +268,10 @@ def schedule(
     """The inputs of a forward run on the fine time grid of ``options``: feed-forward
     activations and planned external moment at step points and mid-steps, desired lengths
     at step points, and the initial state (the motion's first sample)."""
+    # Imported here: the optimisation (and scipy.optimize with it) is not needed to
+    # compile or load the kernels, which a child of `spinestab reproduce` does first.
+    from spinestab.optimize.static import StaticOptimizationResult
+
     if not isinstance(feedforward, StaticOptimizationResult):
         hint = (
             " (for a stability-constrained result pass its .stable or .plain)"
