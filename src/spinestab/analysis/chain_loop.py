@@ -220,20 +220,35 @@ def chain_delayed_loop(
     )
     # At rest every fascicle is isometric: the static branch of eq. 3.
     kappa = branch_factor(np.zeros((n, m)), continuous=reflex.continuous)
-    saturated = a >= 1.0
-    u = muscle.active_per_activation
-    weight = np.where(saturated, 0.0, rho * kappa * u * reflex.activation_per_rate)
+    b = np.einsum("nmk,kd->nmd", problems.geometry.moment_arm, C)
     return ChainDelayedLoop(
-        A0=lin.A,
-        M=lin.M,
-        D=lin.D,
-        K=lin.K,
-        gradient=np.einsum("nmk,kd->nmd", problems.geometry.moment_arm, C),
+        **loop_fields(lin.M, lin.D, lin.K, b, muscle.active_per_activation, kappa, a, reflex, rho),
+        C=C,
+        q=q,
+    )
+
+
+def loop_fields(M, D, K, gradient, active, kappa, a, reflex: ReflexGains, rho: float) -> dict:
+    """The fields of :class:`ChainDelayedLoop` but the mode matrix and postures, from the
+    linearisation ``M``, ``D``, ``K`` (n, d, d), the gradients ``C^T dL/dq`` (n, m, d), the
+    active force per activation ``u`` (n, m), the branch factor ``kappa`` (n, m), the
+    feed-forward ``a`` (n, m), the reflex and the rectifier's slope (module docstring)."""
+    n, d = K.shape[0], K.shape[1]
+    A = np.zeros((n, 2 * d, 2 * d))
+    A[:, :d, d:] = np.eye(d)
+    A[:, d:, :d] = -np.linalg.solve(M, K)
+    A[:, d:, d:] = -np.linalg.solve(M, D)
+    saturated = a >= 1.0
+    weight = np.where(saturated, 0.0, rho * kappa * active * reflex.activation_per_rate)
+    return dict(
+        A0=A,
+        M=M,
+        D=D,
+        K=K,
+        gradient=gradient,
         weight=weight,
         saturated=saturated,
         gain=np.array(reflex.gain),
         delay=np.array(reflex.delay),
         rectification=rho,
-        C=C,
-        q=q,
     )

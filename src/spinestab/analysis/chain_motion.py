@@ -1,0 +1,431 @@
+r"""The lumbar chain's delayed reflex loop along the frames of a motion.
+
+At frame k of a motion with reference state ``(q, qdot, qddot)`` (in the range of a kinematic
+mode, ``q = C r``) and the frame's feed-forward activation ``a_ff`` frozen, the chain's
+equations of motion (:mod:`spinestab.forward.chain_simulate`)
+
+.. math::
+    C^\mathsf{T}\big[M(q)\ddot q + h(q, \dot q) - Q_g(q) - Q_{pas}(q) - Q_{ext}(q)\big]
+    = C^\mathsf{T} Q_{mus}, \qquad Q_{mus} = -\sum_i F_i(L_i, \dot L_i, a_i)\, \nabla L_i(q),
+
+linearised in ``q = q_ref + C dr`` (the frozen-time linearisation of
+:mod:`spinestab.analysis.chain_loop`, now about a moving state) read
+
+.. math::
+    M\, \ddot{dr} + D\, \dot{dr} + K\, dr = -\sum_k G_k\, dr(t - \tau_k),
+
+with (all projected on the mode, ``X -> C^T X C``; ``b_i = nabla L_i``, ``H_i = nabla^2
+L_i``, ``v_i = b_i . qdot`` the lengthening velocity):
+
+* ``M = M(q)``, the mass matrix (:func:`spinestab.mechanics.chain_stability.mass_matrix`).
+* ``D = sum_i dF_i/dLdot b_i b_i^T + d h/d qdot``: muscle damping with ``f_V'`` at the
+  actual lengthening velocity ``v_i``, and the Coriolis and gyroscopic terms.
+* ``K = K_pot + sum_i dF_i/dLdot b_i (H_i qdot)^T + d(M(q) qddot_ref + h)/dq + K_ext``:
+  the potential Hessian of :func:`~spinestab.mechanics.chain_stability.chain_linearization`
+  (``sum F_i H_i + k_i b_i b_i^T``, gravity, discs; tensions with ``f_V`` at ``v_i``), the
+  change of the lengthening velocity with the posture at fixed rates
+  (``d Ldot / dq = H qdot``), the posture dependence of the inertial forces along the
+  reference motion, and that of the planned external moment fixed in S (below). ``K`` is
+  not symmetric along a motion.
+* ``G_k`` as at rest, with the spindle on the dynamic branch: ``w_i = rho kappa_i c_i u_i``,
+  ``kappa_i = branch_factor(v_i)`` (``v_i^0.3`` when the fascicle lengthens, 0.1 otherwise;
+  :func:`spinestab.analysis.loop.branch_factor`, the single-joint loop's linearisation of
+  eq. 3: along the reference the stretch is zero, so the velocity factor enters at its
+  reference value only), ``u_i = f_max f_L f_V`` at ``(L_i, v_i)``.
+
+Material stiffness ``k_i``: Bergmark's ``q_B F_i / L_i`` (``bergmark_q``, as at rest) or,
+with ``bergmark_q=None``, the Hill model's own ``dF_i/dL`` at ``(L_i, v_i, a_ff)`` -- the
+stiffness of the forward simulation, for comparisons with it.
+
+Derivatives (Lagrange's equations; the muscle terms are those of the single-joint
+linearisation, :mod:`spinestab.mechanics.stability`, with ``dF = F_L dL + F_V dLdot``,
+``dL = b . dq``, ``dLdot = b . dqdot + (H qdot) . dq``):
+
+* The Coriolis/gyroscopic force ``h(q, qdot)`` is a quadratic form in ``qdot``, so its
+  central difference in ``qdot`` is exact for any step: ``dh/dqdot C e_j = (tau(q, qdot + s C
+  e_j, qddot) - tau(q, qdot - s C e_j, qddot)) / 2s`` with ``tau = M qddot + h`` of the
+  chain's inverse dynamics (:func:`spinestab.mechanics.chain_dynamics.level_dynamics`, the
+  equations :func:`spinestab.forward.chain_simulate.simulate_chain` integrates), ``s`` =
+  :data:`RATE_STEP` (exact to rounding; the tests vary ``s``).
+* ``d(M qddot + h)/dq``: a central difference of the same inverse dynamics in ``q``, step
+  :data:`INERTIAL_STEP`, with its truncation error estimated by Richardson's rule
+  (``|J_s - J_{s/2}| 4/3``, kept per frame as ``inertial_error``); the analytic
+  derivative of the Newton-Euler recursion in the posture is not derived.
+* The planned external moment ``m`` on the top body, fixed in S, has the generalised force
+  ``Q_ext,s = a_s . m`` (``a_s`` the axis of coordinate s, every coordinate moves the top
+  body); with ``d a_s / d q_p = a_p x a_s`` for ``p`` before ``s`` in the chain (a lower
+  level, or an earlier Cardan angle of the same level; Featherstone 2008, Rigid Body
+  Dynamics Algorithms, §4.3) and 0 otherwise, ``K_ext[s, p] = -(a_p x a_s) . m``.
+
+At rest (``qdot = qddot = 0``, no external moment) every added term is exactly zero and
+the loop is :func:`~spinestab.analysis.chain_loop.chain_delayed_loop`'s (the tests compare
+them).
+
+:func:`chain_linear_response` integrates the time-varying linearisation along consecutive
+frames (the finite-horizon response of :mod:`spinestab.analysis.horizon` for the chain), with
+the forward simulation's discretisation: RK4 at the motion's step, the matrices at a step's
+start, the mean of both ends at the half step, and the end; the delayed stretch of every
+fascicle (``kappa_i b_i . dq`` at the step points) read by the simulation's linear
+interpolation (:func:`spinestab.forward.reflex.delay_taps`, zero before the start), and
+the pulse on the top body at its exact step average. The delayed stretch uses the
+fascicle's gradient and branch factor of the delayed time, the force its ``u_i`` and
+gradient of the current time (the time-varying linearisation of eq. 3, not the frozen
+one). The tests compare it with the difference of two forward runs.
+
+Limits: those of :mod:`spinestab.analysis.chain_loop` (small signal, frozen activation,
+the rectifier as a slope ``rho``, homonymous feedback); the frozen-time roots
+(:meth:`ChainMotionLoop.system`) hold the frame's matrices fixed over the delay.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from spinestab.analysis.chain_loop import ChainDelayedLoop, _mode, loop_fields
+from spinestab.analysis.loop import (
+    DEFAULT_RECTIFICATION,
+    _check_scalar,
+    branch_factor,
+    loop_inputs,
+)
+from spinestab.errors import InputError
+from spinestab.forward.perturbation import Perturbation, step_average
+from spinestab.forward.reflex import ReflexGains, delay_taps
+from spinestab.mechanics.chain import N_CHAIN_DOF, N_LEVELS, ChainModel
+from spinestab.mechanics.chain_dynamics import generalised_moment, level_dynamics
+from spinestab.mechanics.chain_kinematics import chain_pose
+from spinestab.mechanics.chain_problem import chain_problems
+from spinestab.mechanics.chain_stability import chain_linearization, reduced_length_hessian
+
+#: Step of the central difference of the inertial forces in the posture. [rad] Truncation
+#: error O(s^2) (Richardson estimate kept per frame, measured 1e-9 relative and less on
+#: Case 1), rounding about eps |tau| / s.
+INERTIAL_STEP = 1e-4
+#: Step of the central difference of the inertial forces in the rates. [rad/s] Exact for any
+#: step (a quadratic form); rounding about eps |tau| / s.
+RATE_STEP = 1.0
+#: Frames per pass of the fascicles' length Hessians (bounds their (frames, m, d, d)).
+_HESSIAN_CHUNK = 16
+#: Largest distance of a reference state from the mode's range (q = C r). [rad, rad/s]
+_RANGE_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class ChainMotionLoop(ChainDelayedLoop):
+    """:class:`~spinestab.analysis.chain_loop.ChainDelayedLoop` at n frames of a motion
+    (module docstring); its ``system``, ``undelayed`` and ``level_shares`` are the frozen-time
+    ones, usable by :func:`~spinestab.analysis.spectrum.rightmost_roots` and
+    :func:`~spinestab.analysis.chain_maps.chain_stability_map`.
+
+    qd, qdd : (n, 15) the reference rates [rad/s] and accelerations [rad/s^2].
+    frames : (n,) the frames' indices into the motion given.
+    velocity : (n, m) reference lengthening velocities [m/s]; branch_factor : (n, m) kappa
+        [(m/s)^0.3].
+    moment_map : (n, d, 3) generalised force per N·m of moment on the top body, S
+        components [N·m per N·m]; top_rotation : (n, 3, 3) the top body's rotation to S.
+    inertial_error : (n,) Richardson estimate of the truncation error of the inertial part
+        of K, relative to the largest entry of K [-].
+    """
+
+    qd: np.ndarray
+    qdd: np.ndarray
+    frames: np.ndarray
+    velocity: np.ndarray
+    branch_factor: np.ndarray
+    moment_map: np.ndarray
+    top_rotation: np.ndarray
+    inertial_error: np.ndarray
+
+
+def _states(q, qd, qdd, activation, m: int):
+    """The checked reference states (n, 15) x 3 and the activation's row count."""
+    out = []
+    for name, x in (("q", q), ("qd", qd), ("qdd", qdd)):
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 1:
+            x = x[None, :]
+        if x.ndim != 2 or x.shape[1] != N_CHAIN_DOF:
+            raise InputError(
+                f"chain_motion_loop: {name} must have shape (n, {N_CHAIN_DOF}), got {x.shape}"
+            )
+        if not np.all(np.isfinite(x)):
+            raise InputError(f"chain_motion_loop: {name} must be finite")
+        out.append(x)
+    n = out[0].shape[0]
+    for name, x in zip(("qd", "qdd"), out[1:]):
+        if x.shape[0] != n:
+            raise InputError(
+                f"chain_motion_loop: {name} has {x.shape[0]} frames, q has {n}; allowed: equal"
+            )
+    a = np.asarray(activation, dtype=float)
+    if a.ndim != 2 or a.shape != (n, m):
+        raise InputError(
+            f"chain_motion_loop: activation must have shape ({n}, {m}) (frames, fascicles), "
+            f"got {a.shape}"
+        )
+    return out, a
+
+
+def _frame_rows(frames, n: int) -> np.ndarray:
+    if frames is None:
+        return np.arange(n)
+    rows = np.atleast_1d(np.asarray(frames))
+    if rows.ndim != 1 or rows.size == 0 or not np.issubdtype(rows.dtype, np.integer):
+        raise InputError(
+            f"chain_motion_loop: frames must be a non-empty list of integers, got {frames!r}"
+        )
+    bad = (rows < 0) | (rows >= n)
+    if bad.any():
+        raise InputError(
+            f"chain_motion_loop: frame {int(rows[bad][0])} is out of range; allowed: 0 to {n - 1}"
+        )
+    return rows.astype(np.int64)
+
+
+def _check_range(name: str, x: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """``x`` (n, 15) in mode coordinates (n, d); InputError off the mode's range."""
+    pinv = np.linalg.pinv(C)
+    r = x @ pinv.T
+    off = np.abs(x - r @ C.T).max(axis=1)
+    if off.size and off.max() > _RANGE_TOL:
+        i = int(np.argmax(off))
+        raise InputError(
+            f"chain_motion_loop: {name} at frame {i} is not in the mode's range (q = C r): off "
+            f"by {off[i]:.3g}; allowed: at most {_RANGE_TOL:g}"
+        )
+    return r
+
+
+def _inertial_force(model: ChainModel, q, qd, qdd) -> np.ndarray:
+    """``tau = M(q) qdd + h(q, qd)`` (rows, 15) of the chain's inverse dynamics."""
+    dyn = level_dynamics(model, q, qd, qdd)
+    return generalised_moment(dyn.pose, dyn.inertial)
+
+
+def inertial_jacobians(
+    model: ChainModel,
+    q,
+    qd,
+    qdd,
+    C: np.ndarray,
+    *,
+    step: float = INERTIAL_STEP,
+    rate_step: float = RATE_STEP,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``C^T d tau/dq C``, ``C^T d tau/dqd C`` (n, d, d) of ``tau = M(q) qdd + h(q, qd)`` at
+    the states (n, 15) (module docstring), central differences with steps ``step`` [rad] and
+    ``rate_step`` [rad/s], and the Richardson estimate (n, d, d) of the truncation error of
+    the first (``|J_s - J_{s/2}| 4/3``). [N·m/rad, N·m·s/rad]"""
+    n, d = q.shape[0], C.shape[1]
+    # Rows per frame: q +- s C e_j, q +- s/2 C e_j (fixed rates), qd +- RATE_STEP C e_j.
+    signs = np.array([1.0, -1.0, 0.5, -0.5])
+    dq = (signs[:, None, None] * step * C.T[None]).reshape(4 * d, N_CHAIN_DOF)
+    dqd = (np.array([1.0, -1.0])[:, None, None] * rate_step * C.T[None]).reshape(2 * d, N_CHAIN_DOF)
+    rows_q = np.concatenate([q[:, None, :] + dq[None], np.repeat(q[:, None, :], 2 * d, 1)], 1)
+    rows_qd = np.concatenate([np.repeat(qd[:, None, :], 4 * d, 1), qd[:, None, :] + dqd[None]], 1)
+    rows_qdd = np.repeat(qdd[:, None, :], 6 * d, 1)
+    tau = _inertial_force(
+        model, *(x.reshape(-1, N_CHAIN_DOF) for x in (rows_q, rows_qd, rows_qdd))
+    ).reshape(n, 6, d, N_CHAIN_DOF)
+    proj = np.einsum("pe,nkdp->nked", C, tau)  # C^T tau, (n, 6, e, d): column d
+    J = (proj[:, 0] - proj[:, 1]) / (2.0 * step)
+    J_half = (proj[:, 2] - proj[:, 3]) / step
+    Jd = (proj[:, 4] - proj[:, 5]) / (2.0 * rate_step)
+    return J, Jd, np.abs(J - J_half) * (4.0 / 3.0)
+
+
+def external_stiffness(model: ChainModel, q, moment_S, C: np.ndarray) -> np.ndarray:
+    """``-C^T dQ_ext/dq C`` (n, d, d) of a moment ``moment_S`` (n, 3) fixed in S on the top
+    body (module docstring). [N·m/rad]"""
+    pose = chain_pose(model, q)
+    a = pose.axes_S.reshape(-1, N_CHAIN_DOF, 3)
+    # dQ_s/dq_p = (a_p x a_s) . m for p < s (coordinates ordered bottom up, Cardan order).
+    cross = np.cross(a[:, :, None, :], a[:, None, :, :])  # (n, p, s, 3)
+    dQ = np.einsum("npsa,na->nsp", cross, moment_S)
+    order = np.arange(N_CHAIN_DOF)
+    dQ = np.where((order[None, :] < order[:, None])[None], dQ, 0.0)  # [s, p]: p < s
+    return -np.einsum("sd,nsp,pe->nde", C, dQ, C)
+
+
+def chain_motion_loop(
+    model: ChainModel,
+    q,
+    qd,
+    qdd,
+    activation,
+    reflex: ReflexGains,
+    *,
+    bergmark_q: float | None,
+    mode="independent",
+    external_moment_S=None,
+    frames=None,
+    rectification: float = DEFAULT_RECTIFICATION,
+) -> ChainMotionLoop:
+    """Linearise the chain's reflex loop at the frames of a motion (module docstring).
+
+    ``q``, ``qd``, ``qdd`` (n, 15) the reference motion [rad, rad/s, rad/s^2], in the range
+    of ``mode`` (a mode name or a (15, d) mode matrix); ``activation`` (n, m) the
+    feed-forward activation (e.g. of
+    :func:`~spinestab.optimize.chain_static.chain_static_optimization` of that motion);
+    ``reflex`` per fascicle (:func:`~spinestab.analysis.chain_loop.chain_reflex_gains`);
+    ``bergmark_q`` the Bergmark coefficient of the material stiffness, or None for the
+    Hill model's ``dF/dL``; ``external_moment_S`` (n, 3) or (3,) the planned moment on the
+    top body, fixed in S [N·m]; ``frames`` the frames to linearise (indices, default all).
+    """
+    C = _mode(model, mode)
+    m = model.n_muscles
+    (q, qd, qdd), a = _states(q, qd, qdd, activation, m)
+    n = q.shape[0]
+    rows = _frame_rows(frames, n)
+    if bergmark_q is not None:
+        bergmark_q = _check_scalar("Bergmark q", bergmark_q)
+    ext = np.zeros((n, 3)) if external_moment_S is None else np.asarray(external_moment_S, float)
+    if ext.shape == (3,):
+        ext = np.broadcast_to(ext, (n, 3))
+    if ext.shape != (n, 3) or not np.all(np.isfinite(ext)):
+        raise InputError(
+            f"chain_motion_loop: external_moment_S must be finite, shape ({n}, 3) or (3,), "
+            f"got {ext.shape}"
+        )
+    q, qd, qdd, a, ext = q[rows], qd[rows], qdd[rows], a[rows], ext[rows]
+    k = rows.size
+    a, rho = loop_inputs(a, reflex, rectification, (k, m), "the chain has {} fascicles")
+    _check_range("q", q, C)
+    rd = _check_range("qd", qd, C)
+    _check_range("qdd", qdd, C)
+    problems = chain_problems(model, q, qd, qdd)  # geometry and muscle state at (L, Ldot)
+    muscle, geom = problems.muscle, problems.geometry
+    force, damping = muscle.force(a), muscle.dforce_dvelocity(a)
+    lin = chain_linearization(
+        model, q, force, damping, bergmark_q=0.0 if bergmark_q is None else bergmark_q, C=C
+    )
+    b = np.einsum("nmk,kd->nmd", geom.moment_arm, C)  # C^T dL/dq
+    K, D = lin.K.copy(), lin.D.copy()
+    if bergmark_q is None:  # the Hill model's material stiffness dF/dL
+        K += np.einsum("nm,nmd,nme->nde", muscle.dforce_dlength(a), b, b)
+    moving = np.flatnonzero(np.any(qd != 0.0, axis=1))
+    for lo in range(0, moving.size, _HESSIAN_CHUNK):  # d Ldot / dq = H qdot at fixed rates
+        sl = moving[lo : lo + _HESSIAN_CHUNK]
+        Hr = np.einsum("nmde,ne->nmd", reduced_length_hessian(model, q[sl], C), rd[sl])
+        K[sl] += np.einsum("nm,nmd,nme->nde", damping[sl], b[sl], Hr)
+    error = np.zeros(k)
+    inertial = np.flatnonzero(np.any(qd != 0.0, axis=1) | np.any(qdd != 0.0, axis=1))
+    if inertial.size:
+        Jq, Jqd, err = inertial_jacobians(model, q[inertial], qd[inertial], qdd[inertial], C)
+        K[inertial] += Jq
+        D[inertial] += Jqd
+        error[inertial] = err.max(axis=(1, 2))
+    loaded = np.flatnonzero(np.any(ext != 0.0, axis=1))
+    if loaded.size:
+        K[loaded] += external_stiffness(model, q[loaded], ext[loaded], C)
+    error /= np.abs(K).max(axis=(1, 2))
+    kappa = branch_factor(problems.velocity, continuous=reflex.continuous)
+    axes = geom.pose.axes_S.reshape(k, N_CHAIN_DOF, 3)
+    return ChainMotionLoop(
+        **loop_fields(lin.M, D, K, b, muscle.active_per_activation, kappa, a, reflex, rho),
+        C=C,
+        q=q,
+        qd=qd,
+        qdd=qdd,
+        frames=rows,
+        velocity=np.array(problems.velocity),
+        branch_factor=kappa,
+        moment_map=np.einsum("pd,npa->nda", C, axes),
+        top_rotation=np.array(geom.pose.R[:, N_LEVELS]),
+        inertial_error=error,
+    )
+
+
+@dataclass(frozen=True)
+class ChainLinearResponse:
+    """The linearised response of the chain to a pulse along n consecutive frames.
+
+    time : (n,) [s]; dr, drd : (n, d) mode coordinates and rates [rad, rad/s];
+    dq, dqd : (n, 15) the level angles' deviations ``C dr`` and their rates.
+    """
+
+    time: np.ndarray
+    dr: np.ndarray
+    drd: np.ndarray
+    dq: np.ndarray
+    dqd: np.ndarray
+
+
+def chain_linear_response(
+    loop: ChainMotionLoop, perturbation: Perturbation, time, *, gain_scale: float = 1.0
+) -> ChainLinearResponse:
+    """Integrate the time-varying linearised loop along its frames (module docstring).
+
+    ``loop`` of consecutive frames of a motion sampled at ``time`` (n,) (uniform; the frames'
+    own times); ``perturbation`` on the top body as :func:`~spinestab.forward.chain_simulate.
+    simulate_chain` applies it; every gain times ``gain_scale``. The state starts at zero.
+    """
+    if not isinstance(loop, ChainMotionLoop):
+        raise InputError(
+            f"chain_linear_response: loop must be a ChainMotionLoop, got {type(loop).__name__}"
+        )
+    if not isinstance(perturbation, Perturbation):
+        raise InputError(
+            "chain_linear_response: perturbation must be a Perturbation, got "
+            f"{type(perturbation).__name__}"
+        )
+    n, d = loop.n_frames, loop.dimension
+    if n < 2 or np.any(np.diff(loop.frames) != 1):
+        raise InputError("chain_linear_response: the loop's frames must be consecutive (>= 2)")
+    t = np.asarray(time, dtype=float)
+    if t.shape != (n,):
+        raise InputError(f"chain_linear_response: time must have shape ({n},), got {t.shape}")
+    h = float(t[1] - t[0])
+    if not (h > 0 and np.allclose(np.diff(t), h, rtol=1e-9, atol=0.0)):
+        raise InputError("chain_linear_response: time must increase uniformly")
+    g = _check_scalar("gain scale", gain_scale) * loop.gain
+    # Per frame: the delayed stretch per unit dr (without g), S (n, m, d); the acceleration
+    # per unit delayed stretch, P (n, d, m); the acceleration per unit pulse, U (n, d).
+    S = loop.branch_factor[..., None] * loop.gradient
+    per_stretch = np.where(loop.branch_factor > 0, loop.weight / loop.branch_factor, 0.0)
+    P = -np.linalg.solve(loop.M, np.swapaxes(loop.gradient, 1, 2) * (g * per_stretch)[:, None, :])
+    direction = perturbation.direction
+    if perturbation.frame == "body":
+        moment = np.einsum("nab,b->na", loop.top_rotation, direction)
+    else:
+        moment = np.broadcast_to(direction, (n, 3))
+    U = np.linalg.solve(loop.M, np.einsum("nda,na->nd", loop.moment_map, moment)[..., None])[..., 0]
+    pulse = perturbation.magnitude * step_average(
+        perturbation.shape, perturbation.onset, perturbation.duration, t[:-1], t[1:]
+    )
+    # A fascicle without feedback has no delay to honour (as the forward simulation).
+    delay = np.where(g == 0.0, np.maximum(loop.delay, h), loop.delay)
+    try:
+        taps = [delay_taps(delay, h, theta) for theta in (0.0, 0.5, 1.0)]
+    except ValueError as exc:
+        raise InputError(f"chain_linear_response: {exc}") from None
+    m = g.size
+    pad = int(np.max(-taps[0].offset)) + 1
+    hist = np.zeros((n + pad, m))  # stretch at the step points, zero before the start
+    cols = np.arange(m)
+
+    def delayed(k: int, i: int) -> np.ndarray:
+        j, w = taps[i].offset + k + pad, taps[i].weight
+        return (1.0 - w) * hist[j, cols] + w * hist[np.minimum(j + 1, n + pad - 1), cols]
+
+    A0 = loop.A0
+    x = np.zeros((n, 2 * d))
+
+    def rhs(A, Pk, Uk, xs, sig, uk):
+        dx = A @ xs
+        dx[d:] += Pk @ sig + uk * Uk
+        return dx
+
+    for k in range(n - 1):
+        hist[k + pad] = S[k] @ x[k, :d]
+        A_mid, P_mid, U_mid = (0.5 * (X[k] + X[k + 1]) for X in (A0, P, U))
+        xk, uk = x[k], pulse[k]
+        k1 = rhs(A0[k], P[k], U[k], xk, delayed(k, 0), uk)
+        k2 = rhs(A_mid, P_mid, U_mid, xk + 0.5 * h * k1, delayed(k, 1), uk)
+        k3 = rhs(A_mid, P_mid, U_mid, xk + 0.5 * h * k2, delayed(k, 1), uk)
+        k4 = rhs(A0[k + 1], P[k + 1], U[k + 1], xk + h * k3, delayed(k, 2), uk)
+        x[k + 1] = xk + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    dr, drd = x[:, :d], x[:, d:]
+    return ChainLinearResponse(time=t, dr=dr, drd=drd, dq=dr @ loop.C.T, dqd=drd @ loop.C.T)

@@ -1,0 +1,359 @@
+"""The lumbar chain's delayed loop along a motion: the rest limit, central differences of
+the equations of motion and of the reflex law, the inertial differences' truncation error,
+the linear response against two forward runs (second order in the pulse), the frozen-time
+roots, and bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from spinestab.analysis.chain_loop import chain_delayed_loop, chain_reflex_gains
+from spinestab.analysis.chain_maps import chain_stability_map
+from spinestab.analysis.chain_motion import (
+    chain_linear_response,
+    chain_motion_loop,
+    inertial_jacobians,
+)
+from spinestab.analysis.spectrum import rightmost_roots
+from spinestab.conventions import from_clinical_deg
+from spinestab.errors import InputError
+from spinestab.forward.chain_simulate import chain_acceleration, simulate_chain
+from spinestab.forward.perturbation import Perturbation
+from spinestab.forward.reflex import spindle_rate
+from spinestab.io.christophy import load_christophy_chain
+from spinestab.mechanics.chain import mode_matrix
+from spinestab.mechanics.chain_kinematics import chain_geometry
+from spinestab.mechanics.motion import point_to_point
+from spinestab.mechanics.muscle import muscle_state
+from spinestab.optimize.chain_static import chain_static_optimization
+
+
+@pytest.fixture(scope="module")
+def chain():
+    return load_christophy_chain().model
+
+
+def case1(chain, n: int):
+    """The first n frames of the paper's Case 1 (0 -> 60 deg flexion in 1 s, 1 kHz) spread
+    over the levels by the rhythm: (time, q, qd, qdd)."""
+    motion = point_to_point(
+        np.zeros(3), from_clinical_deg([60.0, 0.0, 0.0]), duration=1.0, rate_hz=1000.0
+    )
+    C = mode_matrix(chain, "rhythm")
+    return (motion.time[:n], *(x[:n] @ C.T for x in (motion.q, motion.qd, motion.qdd)))
+
+
+@pytest.fixture(scope="module")
+def rhythm_run(chain):
+    """Case 1's first 0.25 s in the rhythm, its feed-forward, and the open-loop forward run
+    (the reference motion: a solution of the chain's equations)."""
+    time, q, qd, qdd = case1(chain, 251)
+    ff = chain_static_optimization(chain, q, qd, qdd, mode="rhythm")
+    assert ff.feasible
+    base = simulate_chain(chain, ff, time, q, qd, reflex=chain_reflex_gains(chain, gain=0.0))
+    return time, ff, base
+
+
+def _moving_state(chain, mode, seed):
+    """A flexed, bent posture of ``mode`` with random rates, a random activation and an
+    external moment, and the acceleration the chain's equations give there."""
+    rng = np.random.default_rng(seed)
+    C = mode_matrix(chain, mode)
+    r = np.linalg.pinv(C) @ (mode_matrix(chain, "rhythm") @ np.radians([-30.0, 5.0, 3.0]))
+    rd = rng.normal(0.0, 0.8, C.shape[1])
+    a = rng.uniform(0.0, 0.2, chain.n_muscles)
+    ext = np.array([5.0, -3.0, 8.0])
+    return C, r, rd, a, ext, _acceleration(chain, mode, C, r, rd, a, ext)
+
+
+def _acceleration(chain, mode, C, r, rd, a, ext):
+    """``r''`` of the chain's equations of motion (the numpy reference of the forward
+    simulation) with the Hill tensions at the frozen activation ``a``."""
+    q, qd = C @ r, C @ rd
+    geom = chain_geometry(chain, q[None])
+    state = muscle_state(
+        geom.length[0],
+        geom.moment_arm[0] @ qd,
+        f_max=chain.f_max,
+        optimal_length=chain.optimal_length,
+        passive_slack_length=chain.passive_slack_length,
+        params=chain.params,
+        derivatives=False,
+    )
+    force = a * state.active_per_activation + state.passive
+    qdd = chain_acceleration(chain, q, qd, force, mode=mode, external_moment_S=ext)
+    return np.linalg.pinv(C) @ qdd
+
+
+# --- the rest limit and the linearisation ------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["rhythm", "independent"])
+def test_at_rest_the_motion_loop_is_the_static_loop(chain, mode):
+    q = (mode_matrix(chain, "rhythm") @ np.radians([-25.0, 8.0, 0.0]))[None]
+    a = chain_static_optimization(chain, q, mode=mode).activation
+    reflex = chain_reflex_gains(chain, gain=300.0, groups={chain.groups[0]: {"delay": 0.035}})
+    rest = chain_delayed_loop(chain, q, a, reflex, bergmark_q=10.0, mode=mode)
+    zero = np.zeros_like(q)
+    moving = chain_motion_loop(chain, q, zero, zero, a, reflex, bergmark_q=10.0, mode=mode)
+    for name in ("A0", "M", "D", "K", "gradient", "weight", "saturated", "delay"):
+        x, y = getattr(rest, name), getattr(moving, name)
+        np.testing.assert_allclose(y, x, rtol=0.0, atol=1e-12 * max(np.abs(x).max(), 1.0))
+    s0, s1 = rest.system(0), moving.system(0)
+    np.testing.assert_array_equal(s0.delays, s1.delays)
+    np.testing.assert_allclose(s1.A, s0.A, rtol=0.0, atol=1e-12 * np.abs(s0.A).max())
+
+
+@pytest.mark.parametrize("mode", ["rhythm", "independent"])
+def test_state_matrix_is_the_central_difference_of_the_equations_of_motion(chain, mode):
+    """With the Hill stiffness, A0 at a moving state (random rates, an external moment, the
+    acceleration of the equations there) equals the central difference of the chain's own
+    equations of motion in (r, rdot): every velocity, inertial and external term."""
+    C, r, rd, a, ext, rdd = _moving_state(chain, mode, 1)
+    loop = chain_motion_loop(
+        chain,
+        C @ r,
+        C @ rd,
+        C @ rdd,
+        a[None],
+        chain_reflex_gains(chain, gain=0.0),
+        bergmark_q=None,
+        mode=mode,
+        external_moment_S=ext,
+    )
+    d, h = C.shape[1], 1e-5
+    J = np.zeros((d, 2 * d))
+    for j in range(2 * d):
+        e = np.zeros(2 * d)
+        e[j] = h
+        plus = _acceleration(chain, mode, C, r + e[:d], rd + e[d:], a, ext)
+        minus = _acceleration(chain, mode, C, r - e[:d], rd - e[d:], a, ext)
+        J[:, j] = (plus - minus) / (2.0 * h)
+    A = loop.A0[0, d:]
+    # Measured 7e-11 (rhythm) and 4e-9 (independent) relative.
+    np.testing.assert_allclose(A[:, :d], J[:, :d], rtol=0, atol=1e-7 * np.abs(A[:, :d]).max())
+    np.testing.assert_allclose(A[:, d:], J[:, d:], rtol=0, atol=1e-7 * np.abs(A[:, d:]).max())
+    # The added terms matter: the rest linearisation at the same posture differs.
+    rest = chain_motion_loop(
+        chain, C @ r, 0 * r @ C.T, 0 * r @ C.T, a[None], chain_reflex_gains(chain, gain=0.0),
+        bergmark_q=None, mode=mode,
+    )  # fmt: skip
+    assert np.abs(rest.A0[0, d:] - A).max() > 1e-3 * np.abs(A).max()
+
+
+def test_rate_difference_is_exact_and_the_posture_difference_meets_its_richardson_bound(chain):
+    C, r, rd, _, _, rdd = _moving_state(chain, "rhythm", 2)
+    q, qd, qdd = (C @ x for x in (r, rd, rdd))
+    _, Jd1, _ = inertial_jacobians(chain, q[None], qd[None], qdd[None], C, rate_step=1.0)
+    _, Jd2, _ = inertial_jacobians(chain, q[None], qd[None], qdd[None], C, rate_step=1e-2)
+    # A quadratic form: the central difference is exact for any step (to rounding).
+    np.testing.assert_allclose(Jd1, Jd2, rtol=0, atol=1e-9 * np.abs(Jd1).max())
+    coarse, _, estimate = inertial_jacobians(chain, q[None], qd[None], qdd[None], C, step=2e-2)
+    fine = [
+        inertial_jacobians(chain, q[None], qd[None], qdd[None], C, step=s)[0] for s in (2e-3, 1e-3)
+    ]
+    exact = (4.0 * fine[1] - fine[0]) / 3.0  # Richardson on the fine steps
+    true_error = np.abs(coarse - exact).max()
+    assert 0.5 < estimate.max() / true_error < 2.0, (estimate.max(), true_error)
+    J, _, est_default = inertial_jacobians(chain, q[None], qd[None], qdd[None], C)
+    assert est_default.max() < 1e-7 * np.abs(J).max()
+    np.testing.assert_allclose(J, exact, rtol=0, atol=1e-7 * np.abs(J).max())
+
+
+@pytest.mark.parametrize("continuous", [False, True], ids=["paper-law", "continuous"])
+def test_reflex_gain_is_the_central_difference_of_eq3_on_the_dynamic_branch(
+    chain, rhythm_run, continuous
+):
+    """At a frame of Case 1 (flexing at its peak rate, many fascicles lengthening), the
+    generalised force of eq. 3 at the reference lengthening velocity, clipped activation
+    and -dL/dq F, differenced centrally in the delayed posture, is -sum g w b b^T with the
+    mean slope rho = 0.5 of the rectifier and kappa = ldot^0.3 of the dynamic branch."""
+    time, ff, base = rhythm_run
+    k = 200
+    reflex = chain_reflex_gains(chain, gain=300.0, continuous=continuous)
+    loop = chain_motion_loop(
+        chain, base.q, base.qd, base.qdd, ff.activation, reflex, bergmark_q=10.0,
+        mode="rhythm", frames=[k],
+    )  # fmt: skip
+    lengthening = loop.velocity[0] > 0.0
+    assert lengthening.sum() > 20
+    assert np.all(loop.branch_factor[0][lengthening] > 0.1 * (not continuous))
+    C = loop.C
+    geom = chain_geometry(chain, base.q[k][None])
+    state = muscle_state(
+        geom.length[0], loop.velocity[0], f_max=chain.f_max,
+        optimal_length=chain.optimal_length, passive_slack_length=chain.passive_slack_length,
+        params=chain.params, derivatives=False,
+    )  # fmt: skip
+
+    def generalised(dr):
+        L = chain_geometry(chain, (base.q[k] + C @ dr)[None]).length[0]
+        rate = spindle_rate(L, loop.velocity[0], geom.length[0], reflex.gain, continuous=continuous)
+        a = np.clip(ff.activation[k] + reflex.activation_per_rate * rate, 0.0, 1.0)
+        return -C.T @ (geom.moment_arm[0].T @ (a * state.active_per_activation))
+
+    h = 1e-7
+    J = np.stack(
+        [(generalised(h * e) - generalised(-h * e)) / (2 * h) for e in np.eye(C.shape[1])], 1
+    )
+    G = loop.feedback_stiffness(0)
+    np.testing.assert_allclose(-J, G, rtol=0, atol=1e-5 * np.abs(G).max())
+
+
+# --- the linear response against the forward simulation --------------------------------
+
+
+def _relative_discrepancies(chain, ff, time, ref, loop, reflex, magnitudes, onset, duration):
+    out = []
+    base = simulate_chain(chain, ff, time, ref.q, ref.qd, reflex=reflex)
+    for magnitude in magnitudes:
+        p = Perturbation(magnitude=magnitude, onset=onset, duration=duration)
+        run = simulate_chain(chain, ff, time, ref.q, ref.qd, reflex=reflex, perturbation=p)
+        dq = run.q - base.q
+        lin = chain_linear_response(loop, p, time)
+        out.append(np.abs(lin.dq - dq).max() / np.abs(dq).max())
+    return np.array(out), base
+
+
+def test_open_loop_response_matches_two_forward_runs_to_second_order(chain, rhythm_run):
+    """Case 1's first 0.25 s, rhythm, open loop, a 50 ms flexion pulse at 0.1 s: the linear
+    response along the reference matches the difference of the forward runs with and
+    without the pulse, and halving the pulse halves the relative discrepancy."""
+    time, ff, base = rhythm_run
+    off = chain_reflex_gains(chain, gain=0.0)
+    loop = chain_motion_loop(
+        chain, base.q, base.qd, base.qdd, ff.activation, off, bergmark_q=None, mode="rhythm"
+    )
+    rel, _ = _relative_discrepancies(chain, ff, time, base, loop, off, (2.0, 1.0), 0.1, 0.05)
+    # Measured 5.8e-5 and 2.9e-5 (peak deviation 3.4 and 1.7 mrad).
+    assert rel[0] < 3e-4
+    assert 1.8 < rel[0] / rel[1] < 2.2, rel
+
+
+def test_closed_loop_response_matches_two_forward_runs_to_second_order(chain, rhythm_run):
+    """The same with the reflex at g = 300 (20 ms) on the fascicles the pulse stretches
+    (the rectifier is then on its slope-1 side, rho = 1). The desired motion of the runs
+    is the reference itself, so the unperturbed run has no stretch and no feedback."""
+    time, ff, base = rhythm_run
+    off = chain_reflex_gains(chain, gain=0.0)
+    open_loop = chain_motion_loop(
+        chain, base.q, base.qd, base.qdd, ff.activation, off, bergmark_q=None, mode="rhythm"
+    )
+    p = Perturbation(magnitude=1.0, onset=0.1, duration=0.05)
+    stretch = np.einsum(
+        "nmd,nd->nm", open_loop.gradient, chain_linear_response(open_loop, p, time).dr
+    )
+    after = time >= 0.1
+    on = np.all(stretch[after] >= 0.0, axis=0) & (stretch.max(axis=0) > 0.2 * stretch.max())
+    assert on.sum() > 50
+    reflex = dataclasses.replace(
+        chain_reflex_gains(chain, gain=300.0, delay=0.02), gain=np.where(on, 300.0, 0.0)
+    )
+    loop = chain_motion_loop(
+        chain, base.q, base.qd, base.qdd, ff.activation, reflex, bergmark_q=None,
+        mode="rhythm", rectification=1.0,
+    )  # fmt: skip
+    rel, closed = _relative_discrepancies(
+        chain, ff, time, base, loop, reflex, (2.0, 1.0), 0.1, 0.05
+    )
+    assert np.abs(closed.feedback_activation).max() == 0.0  # the reference: no stretch
+    # Every fed-back fascicle stays stretched in the perturbed run (rho = 1 holds).
+    run = simulate_chain(chain, ff, time, base.q, base.qd, reflex=reflex, perturbation=p)
+    s = chain_geometry(chain, run.q).length - chain_geometry(chain, base.q).length
+    assert s[:, on].min() > -1e-12
+    # Measured 1.1e-2 and 5.5e-3; the open-loop response misses the reflex by 30 %.
+    assert rel[0] < 3e-2
+    assert 1.8 < rel[0] / rel[1] < 2.2, rel
+    lin_open = chain_linear_response(open_loop, p, time)
+    dq = run.q - base.q
+    assert np.abs(lin_open.dq - dq).max() > 10 * rel[1] * np.abs(dq).max()
+
+
+def test_independent_levels_response_matches_two_forward_runs(chain):
+    """Independent levels, Case 1 from 0.4 to 0.5 s (near its peak rate: no fascicle's
+    lengthening velocity changes sign under the pulse, where f_V has a kink), open loop, a
+    30 ms pulse 20 ms after the start."""
+    time, q, qd, qdd = (x[400:] for x in case1(chain, 501))
+    ff = chain_static_optimization(chain, q, qd, qdd, mode="independent")
+    assert ff.feasible
+    off = chain_reflex_gains(chain, gain=0.0)
+    base = simulate_chain(chain, ff, time, q, qd, reflex=off)
+    loop = chain_motion_loop(
+        chain, base.q, base.qd, base.qdd, ff.activation, off, bergmark_q=None,
+        mode="independent",
+    )  # fmt: skip
+    assert loop.inertial_error.max() < 1e-7
+    onset = time[0] + 0.02
+    rel, _ = _relative_discrepancies(chain, ff, time, base, loop, off, (0.5, 0.25), onset, 0.03)
+    # Measured 6.4e-3 and 3.2e-3.
+    assert rel[0] < 2e-2
+    assert 1.8 < rel[0] / rel[1] < 2.2, rel
+
+
+# --- frozen-time roots, frames and bad input ---------------------------------------------
+
+
+def test_frozen_time_roots_solve_the_characteristic_equation_of_the_moving_frame(chain, rhythm_run):
+    time, ff, base = rhythm_run
+    reflex = chain_reflex_gains(chain, gain=300.0, delay=0.02)
+    args = (chain, base.q, base.qd, base.qdd, ff.activation, reflex)
+    loop = chain_motion_loop(*args, bergmark_q=10.0, mode="rhythm", frames=[100, 200])
+    every = chain_motion_loop(*args, bergmark_q=10.0, mode="rhythm")
+    np.testing.assert_allclose(
+        loop.A0, every.A0[[100, 200]], rtol=0, atol=1e-12 * np.abs(loop.A0).max()
+    )
+    np.testing.assert_array_equal(loop.frames, [100, 200])
+    assert not np.allclose(loop.K[1], loop.K[1].T)  # not symmetric along a motion
+    for i in range(2):
+        roots = rightmost_roots(loop.system(i), count=3).roots
+        G = loop.feedback_stiffness(i)
+        for lam in roots:
+            Delta = lam**2 * loop.M[i] + lam * loop.D[i] + loop.K[i] + np.exp(-lam * 0.02) * G
+            s = np.linalg.svd(Delta, compute_uv=False)
+            assert s[-1] < 1e-9 * s[0]
+    sm = chain_stability_map(loop, 1, [0.0, 300.0], [0.02], critical_delays=[0.02])
+    assert sm.abscissa.shape == (2, 1) and np.isfinite(sm.abscissa).all()
+
+
+def test_bad_input_raises(chain, rhythm_run):
+    time, ff, base = rhythm_run
+    reflex = chain_reflex_gains(chain, gain=300.0)
+    args = (base.q, base.qd, base.qdd, ff.activation, reflex)
+    kw = dict(bergmark_q=10.0, mode="rhythm")
+    with pytest.raises(InputError, match="out of range"):
+        chain_motion_loop(chain, *args, frames=[0, base.q.shape[0]], **kw)
+    with pytest.raises(InputError, match="out of range"):
+        chain_motion_loop(chain, *args, frames=[-1], **kw)
+    with pytest.raises(InputError, match="qd has"):
+        chain_motion_loop(chain, base.q, base.qd[:-1], base.qdd, ff.activation, reflex, **kw)
+    with pytest.raises(InputError, match="activation must have shape"):
+        chain_motion_loop(chain, base.q, base.qd, base.qdd, ff.activation[:, :-1], reflex, **kw)
+    with pytest.raises(InputError, match="shape"):
+        chain_motion_loop(chain, base.q[:, :14], base.qd, base.qdd, ff.activation, reflex, **kw)
+    off = base.qd.copy()
+    off[3, 0] += 1e-3
+    with pytest.raises(InputError, match="mode's range"):
+        chain_motion_loop(chain, base.q, off, base.qdd, ff.activation, reflex, **kw)
+    with pytest.raises(InputError, match="external_moment_S"):
+        chain_motion_loop(chain, *args, external_moment_S=np.zeros((2, 3)), **kw)
+    short = dataclasses.replace(
+        reflex,
+        gain=reflex.gain[:-1],
+        activation_per_rate=reflex.activation_per_rate[:-1],
+        delay=reflex.delay[:-1],
+    )
+    with pytest.raises(InputError, match="reflex gains are for"):
+        chain_motion_loop(chain, *args[:-1], short, **kw)
+    loop = chain_motion_loop(chain, *args, frames=[3, 5], **kw)
+    p = Perturbation(magnitude=1.0)
+    with pytest.raises(InputError, match="consecutive"):
+        chain_linear_response(loop, p, time[:2])
+    loop = chain_motion_loop(chain, *args, frames=[3, 4, 5], **kw)
+    with pytest.raises(InputError, match="time must have shape"):
+        chain_linear_response(loop, p, time[:2])
+    rest = chain_delayed_loop(chain, base.q[:3], ff.activation[:3], reflex, **kw)
+    with pytest.raises(InputError, match="ChainMotionLoop"):
+        chain_linear_response(rest, p, time[:3])
