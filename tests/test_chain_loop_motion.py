@@ -228,7 +228,7 @@ def test_open_loop_response_matches_two_forward_runs_to_second_order(chain, rhyt
         chain, base.q, base.qd, base.qdd, ff.activation, off, bergmark_q=None, mode="rhythm"
     )
     rel, _ = _relative_discrepancies(chain, ff, time, base, loop, off, (2.0, 1.0), 0.1, 0.05)
-    # Measured 5.8e-5 and 2.9e-5 (peak deviation 3.4 and 1.7 mrad).
+    # Measured 1.12e-4 and 5.6e-5 (peak deviation 3.2 and 1.6 mrad).
     assert rel[0] < 3e-4
     assert 1.8 < rel[0] / rel[1] < 2.2, rel
 
@@ -264,12 +264,15 @@ def test_closed_loop_response_matches_two_forward_runs_to_second_order(chain, rh
     run = simulate_chain(chain, ff, time, base.q, base.qd, reflex=reflex, perturbation=p)
     s = chain_geometry(chain, run.q).length - chain_geometry(chain, base.q).length
     assert s[:, on].min() > -1e-12
-    # Measured 1.1e-2 and 5.5e-3; the open-loop response misses the reflex by 30 %.
+    # Measured 1.22e-2 and 6.2e-3; without the reflex the response is off by 26 %, with the
+    # static branch (kappa = 0.1 instead of ldot^0.3) by 18 %.
     assert rel[0] < 3e-2
     assert 1.8 < rel[0] / rel[1] < 2.2, rel
-    lin_open = chain_linear_response(open_loop, p, time)
     dq = run.q - base.q
-    assert np.abs(lin_open.dq - dq).max() > 10 * rel[1] * np.abs(dq).max()
+    static = dataclasses.replace(loop, weight=loop.weight * 0.1 / loop.branch_factor)
+    for other in (open_loop, static):
+        lin = chain_linear_response(other, p, time)
+        assert np.abs(lin.dq - dq).max() > 10 * rel[1] * np.abs(dq).max()
 
 
 def test_independent_levels_response_matches_two_forward_runs(chain):

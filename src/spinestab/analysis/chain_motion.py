@@ -53,9 +53,10 @@ linearisation, :mod:`spinestab.mechanics.stability`, with ``dF = F_L dL + F_V dL
   derivative of the Newton-Euler recursion in the posture is not derived.
 * The planned external moment ``m`` on the top body, fixed in S, has the generalised force
   ``Q_ext,s = a_s . m`` (``a_s`` the axis of coordinate s, every coordinate moves the top
-  body); with ``d a_s / d q_p = a_p x a_s`` for ``p`` before ``s`` in the chain (a lower
-  level, or an earlier Cardan angle of the same level; Featherstone 2008, Rigid Body
-  Dynamics Algorithms, §4.3) and 0 otherwise, ``K_ext[s, p] = -(a_p x a_s) . m``.
+  body); the axis turns rigidly with every coordinate before it in the chain (a lower
+  level, or an earlier Cardan angle of the same level: the point derivatives of
+  :mod:`spinestab.mechanics.chain_stability`), ``d a_s / d q_p = a_p x a_s`` for such
+  ``p`` and 0 otherwise, so ``K_ext[s, p] = -(a_p x a_s) . m``.
 
 At rest (``qdot = qddot = 0``, no external moment) every added term is exactly zero and
 the loop is :func:`~spinestab.analysis.chain_loop.chain_delayed_loop`'s (the tests compare
@@ -100,8 +101,8 @@ from spinestab.mechanics.chain_problem import chain_problems
 from spinestab.mechanics.chain_stability import chain_linearization, reduced_length_hessian
 
 #: Step of the central difference of the inertial forces in the posture. [rad] Truncation
-#: error O(s^2) (Richardson estimate kept per frame, measured 1e-9 relative and less on
-#: Case 1), rounding about eps |tau| / s.
+#: error O(s^2) (the Richardson estimate kept per frame: at most 7e-11 of K's largest entry
+#: along Case 1, 1.5e-9 at a random fast state), rounding about eps |tau| / s.
 INERTIAL_STEP = 1e-4
 #: Step of the central difference of the inertial forces in the rates. [rad/s] Exact for any
 #: step (a quadratic form); rounding about eps |tau| / s.
