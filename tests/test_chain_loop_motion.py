@@ -13,9 +13,11 @@ import pytest
 from spinestab.analysis.chain_loop import chain_delayed_loop, chain_reflex_gains
 from spinestab.analysis.chain_maps import chain_stability_map
 from spinestab.analysis.chain_motion import (
+    _kinematic_vectors,
     chain_linear_response,
     chain_motion_loop,
-    inertial_jacobians,
+    inertial_derivatives,
+    newton_euler_force,
 )
 from spinestab.analysis.spectrum import rightmost_roots
 from spinestab.conventions import from_clinical_deg
@@ -25,6 +27,7 @@ from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import spindle_rate
 from spinestab.io.christophy import load_christophy_chain
 from spinestab.mechanics.chain import mode_matrix
+from spinestab.mechanics.chain_dynamics import generalised_moment, level_dynamics
 from spinestab.mechanics.chain_kinematics import chain_geometry
 from spinestab.mechanics.motion import point_to_point
 from spinestab.mechanics.muscle import muscle_state
@@ -144,23 +147,50 @@ def test_state_matrix_is_the_central_difference_of_the_equations_of_motion(chain
     assert np.abs(rest.A0[0, d:] - A).max() > 1e-3 * np.abs(A).max()
 
 
-def test_rate_difference_is_exact_and_the_posture_difference_meets_its_richardson_bound(chain):
-    C, r, rd, _, _, rdd = _moving_state(chain, "rhythm", 2)
-    q, qd, qdd = (C @ x for x in (r, rd, rdd))
-    _, Jd1, _ = inertial_jacobians(chain, q[None], qd[None], qdd[None], C, rate_step=1.0)
-    _, Jd2, _ = inertial_jacobians(chain, q[None], qd[None], qdd[None], C, rate_step=1e-2)
-    # A quadratic form: the central difference is exact for any step (to rounding).
-    np.testing.assert_allclose(Jd1, Jd2, rtol=0, atol=1e-9 * np.abs(Jd1).max())
-    coarse, _, estimate = inertial_jacobians(chain, q[None], qd[None], qdd[None], C, step=2e-2)
-    fine = [
-        inertial_jacobians(chain, q[None], qd[None], qdd[None], C, step=s)[0] for s in (2e-3, 1e-3)
+def _central_differences(chain, q, qd, qdd, C, step, rate_step):
+    """``C^T d tau/dq C`` (steps ``step`` and ``step / 2``) and ``C^T d tau/dqd C`` of
+    ``tau = M qdd + h`` of the inverse dynamics (``level_dynamics``, the numpy reference),
+    central differences at one state (15,)."""
+
+    def tau(q_, qd_):
+        dyn = level_dynamics(chain, q_[None], qd_[None], qdd[None])
+        return C.T @ generalised_moment(dyn.pose, dyn.inertial)[0]
+
+    cols = C.T
+    Jq = [
+        np.stack([(tau(q + s * e, qd) - tau(q - s * e, qd)) / (2 * s) for e in cols], 1)
+        for s in (step, step / 2)
     ]
-    exact = (4.0 * fine[1] - fine[0]) / 3.0  # Richardson on the fine steps
-    true_error = np.abs(coarse - exact).max()
-    assert 0.5 < estimate.max() / true_error < 2.0, (estimate.max(), true_error)
-    J, _, est_default = inertial_jacobians(chain, q[None], qd[None], qdd[None], C)
-    assert est_default.max() < 1e-7 * np.abs(J).max()
-    np.testing.assert_allclose(J, exact, rtol=0, atol=1e-7 * np.abs(J).max())
+    s = rate_step
+    Jd = np.stack([(tau(q, qd + s * e) - tau(q, qd - s * e)) / (2 * s) for e in cols], 1)
+    return Jq[0], Jq[1], Jd
+
+
+@pytest.mark.parametrize("mode", ["rhythm", "independent"])
+def test_inertial_derivatives_are_those_of_the_inverse_dynamics(chain, mode):
+    """The Newton-Euler polynomials equal level_dynamics' inertial forces; their
+    complex-step derivatives equal central differences of level_dynamics: in the rates
+    exactly (a quadratic form, any step), in the posture within the differences' own
+    truncation error (Richardson's estimate), and the Richardson extrapolation to 1e-10."""
+    rng = np.random.default_rng(7)
+    q = rng.normal(0.0, 0.1, (3, 15))
+    qd = rng.normal(0.0, 1.0, (3, 15))
+    qdd = rng.normal(0.0, 5.0, (3, 15))
+    dyn = level_dynamics(chain, q, qd, qdd)
+    ref = generalised_moment(dyn.pose, dyn.inertial)
+    value = newton_euler_force(*_kinematic_vectors(chain, q), chain.mass, qd, qdd)
+    np.testing.assert_allclose(value, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    C = mode_matrix(chain, mode)
+    Kq, Dq = inertial_derivatives(chain, q, qd, qdd, C)
+    for i in range(q.shape[0]):
+        coarse, half, Jd = _central_differences(chain, q[i], qd[i], qdd[i], C, 1e-2, 1.0)
+        scale = np.abs(Kq[i]).max()
+        np.testing.assert_allclose(Dq[i], Jd, rtol=0, atol=1e-12 * np.abs(Jd).max())
+        estimate = np.abs(coarse - half).max() * 4.0 / 3.0
+        assert 0.5 < np.abs(coarse - Kq[i]).max() / estimate < 2.0
+        np.testing.assert_allclose(Kq[i], (4 * half - coarse) / 3, rtol=0, atol=1e-7 * scale)
+        fine, finer, _ = _central_differences(chain, q[i], qd[i], qdd[i], C, 2e-4, 1.0)
+        np.testing.assert_allclose(Kq[i], (4 * finer - fine) / 3, rtol=0, atol=1e-10 * scale)
 
 
 @pytest.mark.parametrize("continuous", [False, True], ids=["paper-law", "continuous"])
@@ -288,7 +318,6 @@ def test_independent_levels_response_matches_two_forward_runs(chain):
         chain, base.q, base.qd, base.qdd, ff.activation, off, bergmark_q=None,
         mode="independent",
     )  # fmt: skip
-    assert loop.inertial_error.max() < 1e-7
     onset = time[0] + 0.02
     rel, _ = _relative_discrepancies(chain, ff, time, base, loop, off, (0.5, 0.25), onset, 0.03)
     # Measured 6.4e-3 and 3.2e-3.

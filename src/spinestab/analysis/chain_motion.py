@@ -41,16 +41,14 @@ Derivatives (Lagrange's equations; the muscle terms are those of the single-join
 linearisation, :mod:`spinestab.mechanics.stability`, with ``dF = F_L dL + F_V dLdot``,
 ``dL = b . dq``, ``dLdot = b . dqdot + (H qdot) . dq``):
 
-* The Coriolis/gyroscopic force ``h(q, qdot)`` is a quadratic form in ``qdot``, so its
-  central difference in ``qdot`` is exact for any step: ``dh/dqdot C e_j = (tau(q, qdot + s C
-  e_j, qddot) - tau(q, qdot - s C e_j, qddot)) / 2s`` with ``tau = M qddot + h`` of the
-  chain's inverse dynamics (:func:`spinestab.mechanics.chain_dynamics.level_dynamics`, the
-  equations :func:`spinestab.forward.chain_simulate.simulate_chain` integrates), ``s`` =
-  :data:`RATE_STEP` (exact to rounding; the tests vary ``s``).
-* ``d(M qddot + h)/dq``: a central difference of the same inverse dynamics in ``q``, step
-  :data:`INERTIAL_STEP`, with its truncation error estimated by Richardson's rule
-  (``|J_s - J_{s/2}| 4/3``, kept per frame as ``inertial_error``); the analytic
-  derivative of the Newton-Euler recursion in the posture is not derived.
+* ``d(M qddot + h)/dq`` and ``dh/dqdot``: the chain's inverse dynamics written as
+  polynomials of its kinematic vectors (axes, level centres, centres of mass, inertia
+  tensors; :func:`newton_euler_force`, equal to
+  :func:`spinestab.mechanics.chain_dynamics.level_dynamics`, the equations
+  :func:`spinestab.forward.chain_simulate.simulate_chain` integrates, to rounding) and
+  differentiated along the tangents of those vectors by complex steps, exact to rounding
+  (:func:`inertial_derivatives`). The tests compare them with central differences of
+  ``level_dynamics`` (and their Richardson extrapolation).
 * The planned external moment ``m`` on the top body, fixed in S, has the generalised force
   ``Q_ext,s = a_s . m`` (``a_s`` the axis of coordinate s, every coordinate moves the top
   body); the axis turns rigidly with every coordinate before it in the chain (a lower
@@ -95,18 +93,10 @@ from spinestab.errors import InputError
 from spinestab.forward.perturbation import Perturbation, step_average
 from spinestab.forward.reflex import ReflexGains, delay_taps
 from spinestab.mechanics.chain import N_CHAIN_DOF, N_LEVELS, ChainModel
-from spinestab.mechanics.chain_dynamics import generalised_moment, level_dynamics
-from spinestab.mechanics.chain_kinematics import chain_pose
+from spinestab.mechanics.chain_kinematics import body_points, chain_pose
 from spinestab.mechanics.chain_problem import chain_problems
 from spinestab.mechanics.chain_stability import chain_linearization, reduced_length_hessian
 
-#: Step of the central difference of the inertial forces in the posture. [rad] Truncation
-#: error O(s^2) (the Richardson estimate kept per frame: at most 7e-11 of K's largest entry
-#: along Case 1, 1.5e-9 at a random fast state), rounding about eps |tau| / s.
-INERTIAL_STEP = 1e-4
-#: Step of the central difference of the inertial forces in the rates. [rad/s] Exact for any
-#: step (a quadratic form); rounding about eps |tau| / s.
-RATE_STEP = 1.0
 #: Frames per pass of the fascicles' length Hessians (bounds their (frames, m, d, d)).
 _HESSIAN_CHUNK = 16
 #: Largest distance of a reference state from the mode's range (q = C r). [rad, rad/s]
@@ -126,8 +116,6 @@ class ChainMotionLoop(ChainDelayedLoop):
         [(m/s)^0.3].
     moment_map : (n, d, 3) generalised force per N·m of moment on the top body, S
         components [N·m per N·m]; top_rotation : (n, 3, 3) the top body's rotation to S.
-    inertial_error : (n,) Richardson estimate of the truncation error of the inertial part
-        of K, relative to the largest entry of K [-].
     """
 
     qd: np.ndarray
@@ -137,7 +125,6 @@ class ChainMotionLoop(ChainDelayedLoop):
     branch_factor: np.ndarray
     moment_map: np.ndarray
     top_rotation: np.ndarray
-    inertial_error: np.ndarray
 
 
 def _states(q, qd, qdd, activation, m: int):
@@ -199,42 +186,125 @@ def _check_range(name: str, x: np.ndarray, C: np.ndarray) -> np.ndarray:
     return r
 
 
-def _inertial_force(model: ChainModel, q, qd, qdd) -> np.ndarray:
-    """``tau = M(q) qdd + h(q, qd)`` (rows, 15) of the chain's inverse dynamics."""
-    dyn = level_dynamics(model, q, qd, qdd)
-    return generalised_moment(dyn.pose, dyn.inertial)
+_LEVEL_OF = np.repeat(np.arange(N_LEVELS), 3)  # level of each of the 15 coordinates
+#: Imaginary step of the complex-step derivatives (Squire & Trapp 1998, SIAM Rev. 40:110;
+#: Martins, Sturdza & Alonso 2003, ACM TOMS 29:245): exact to rounding for any step small
+#: enough, there being no subtraction. [rad, rad/s]
+_COMPLEX_STEP = 1e-30
 
 
-def inertial_jacobians(
-    model: ChainModel,
-    q,
-    qd,
-    qdd,
-    C: np.ndarray,
-    *,
-    step: float = INERTIAL_STEP,
-    rate_step: float = RATE_STEP,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``C^T d tau/dq C``, ``C^T d tau/dqd C`` (n, d, d) of ``tau = M(q) qdd + h(q, qd)`` at
-    the states (n, 15) (module docstring), central differences with steps ``step`` [rad] and
-    ``rate_step`` [rad/s], and the Richardson estimate (n, d, d) of the truncation error of
-    the first (``|J_s - J_{s/2}| 4/3``). [N·m/rad, N·m·s/rad]"""
+def newton_euler_force(a, c, x, inertia, mass, qd, qdd) -> np.ndarray:
+    r"""``tau = M(q) qdd + h(q, qd)`` (B, 15) from the chain's kinematic vectors in S: the
+    coordinates' axes ``a`` (B, 15, 3), the level centres ``c`` (B, 5, 3), the bodies'
+    centres of mass ``x`` (B, 5, 3) and inertia tensors ``inertia`` (B, 5, 3, 3) about them,
+    masses ``mass`` (5,), rates ``qd`` and accelerations ``qdd`` (B, 15).
+
+    The sums of :func:`spinestab.mechanics.chain_dynamics.level_dynamics` written as
+    polynomials of these vectors (Featherstone 2008, Rigid Body Dynamics Algorithms, ch. 3
+    and 5; the tests compare them): with ``W_p = sum_{r<p} a_r qd_r`` the angular velocity
+    of the frame that carries axis p, ``adot_p = W_p x a_p``; body b (moved by the
+    coordinates p < 3b) has ``omega_b = sum_p a_p qd_p``, ``alpha_b = sum_p a_p qdd_p +
+    qd_p adot_p``, ``xdot_b = sum_p qd_p a_p x (x_b - c_p)``, ``xddot_b = sum_p qdd_p a_p x
+    (x_b - c_p) + qd_p (adot_p x (x_b - c_p) + a_p x (xdot_b - cdot_p))`` (``c_p`` the centre
+    of p's level, ``cdot`` its velocity by the same sum); the moment about level j's centre
+    of the bodies above it, ``N_j = sum_{b>j} (x_b - c_j) x m_b xddot_b + I_b alpha_b +
+    omega_b x I_b omega_b``; and ``tau_p = a_p . N_{level(p)}``. Real or complex inputs.
+    """
+    rate = a * qd[..., None]
+    cum = np.cumsum(rate, axis=1)
+    adot = np.cross(cum - rate, a)  # W_p x a_p
+    acc = np.cumsum(a * qdd[..., None] + adot * qd[..., None], axis=1)
+    last = 3 * np.arange(1, N_LEVELS + 1) - 1  # the last coordinate moving body b
+    omega, alpha = cum[:, last], acc[:, last]  # (B, 5, 3)
+    cp = c[:, _LEVEL_OF]  # (B, 15, 3)
+    moves = _LEVEL_OF[None, :] < np.arange(1, N_LEVELS + 1)[:, None]  # (5 bodies, 15)
+    below = _LEVEL_OF[None, :] < np.arange(N_LEVELS)[:, None]  # (5 centres, 15)
+    # Centre velocities: cdot_j = sum_{level(r) < j} qd_r a_r x (c_j - c_r).
+    cdot = np.einsum("jr,Bjra->Bja", below, np.cross(rate[:, None], c[:, :, None] - cp[:, None]))
+    rel = x[:, :, None] - cp[:, None]  # (B, 5, 15, 3): x_b - c_p
+    xdot = np.einsum("bp,Bbpa->Bba", moves, np.cross(rate[:, None], rel))
+    terms = (
+        np.cross((a * qdd[..., None])[:, None], rel)
+        + np.cross((adot * qd[..., None])[:, None], rel)
+        + np.cross(rate[:, None], xdot[:, :, None] - cdot[:, _LEVEL_OF][:, None])
+    )
+    xddot = np.einsum("bp,Bbpa->Bba", moves, terms)
+    Iw = np.einsum("Bbij,Bbj->Bbi", inertia, omega)
+    spin = np.einsum("Bbij,Bbj->Bbi", inertia, alpha) + np.cross(omega, Iw)
+    lin = mass[None, :, None] * xddot
+    # N_j = sum_{b >= j} x_b x f_b + spin_b - c_j x sum_{b >= j} f_b (body index b from 0).
+    above = np.arange(N_LEVELS)[None, :] >= np.arange(N_LEVELS)[:, None]  # (j, b)
+    N = np.einsum("jb,Bba->Bja", above, np.cross(x, lin) + spin) - np.cross(
+        c, np.einsum("jb,Bba->Bja", above, lin)
+    )
+    return np.einsum("Bpa,Bpa->Bp", a, N[:, _LEVEL_OF])
+
+
+def _kinematic_vectors(model: ChainModel, q):
+    """(a (n, 15, 3), c (n, 5, 3), x (n, 5, 3), inertia (n, 5, 3, 3)) at postures q (n, 15)."""
+    pose = chain_pose(model, q)
+    bodies = np.arange(1, N_LEVELS + 1)
+    x = body_points(model, pose, bodies, model.com_S)
+    R = pose.R[:, 1:]
+    inertia = np.einsum("nbac,bcd,nbed->nbae", R, model.inertia_S, R)
+    return pose.axes_S.reshape(-1, N_CHAIN_DOF, 3), pose.centre_S, x, inertia
+
+
+def inertial_derivatives(model: ChainModel, q, qd, qdd, C: np.ndarray):
+    """``C^T d tau/dq C`` and ``C^T d tau/dqd C`` (n, d, d) of ``tau = M(q) qdd + h(q, qd)``
+    at the states (n, 15), exact to rounding: complex-step derivatives
+    (:data:`_COMPLEX_STEP`) of :func:`newton_euler_force` along the tangents of its vectors.
+    A change ``dq = C e_k`` turns everything above coordinate s rigidly about ``(a_s,
+    c_s)`` by ``C_sk`` (the point derivatives of :mod:`spinestab.mechanics.chain_stability`):
+    the tangent of a vector v above s is ``C_sk a_s x v`` (of a point ``a_s x (x - c_s)``,
+    of an inertia tensor ``[w]x I - I [w]x``), summed over the coordinates below it.
+    [N·m/rad, N·m·s/rad]"""
     n, d = q.shape[0], C.shape[1]
-    # Rows per frame: q +- s C e_j, q +- s/2 C e_j (fixed rates), qd +- RATE_STEP C e_j.
-    signs = np.array([1.0, -1.0, 0.5, -0.5])
-    dq = (signs[:, None, None] * step * C.T[None]).reshape(4 * d, N_CHAIN_DOF)
-    dqd = (np.array([1.0, -1.0])[:, None, None] * rate_step * C.T[None]).reshape(2 * d, N_CHAIN_DOF)
-    rows_q = np.concatenate([q[:, None, :] + dq[None], np.repeat(q[:, None, :], 2 * d, 1)], 1)
-    rows_qd = np.concatenate([np.repeat(qd[:, None, :], 4 * d, 1), qd[:, None, :] + dqd[None]], 1)
-    rows_qdd = np.repeat(qdd[:, None, :], 6 * d, 1)
-    tau = _inertial_force(
-        model, *(x.reshape(-1, N_CHAIN_DOF) for x in (rows_q, rows_qd, rows_qdd))
-    ).reshape(n, 6, d, N_CHAIN_DOF)
-    proj = np.einsum("pe,nkdp->nked", C, tau)  # C^T tau, (n, 6, e, d): column d
-    J = (proj[:, 0] - proj[:, 1]) / (2.0 * step)
-    J_half = (proj[:, 2] - proj[:, 3]) / step
-    Jd = (proj[:, 4] - proj[:, 5]) / (2.0 * rate_step)
-    return J, Jd, np.abs(J - J_half) * (4.0 / 3.0)
+    a, c, x, inertia = _kinematic_vectors(model, q)
+    Ca = C.T[None, :, :, None] * a[:, None]  # (n, d, 15, 3): C_sk a_s
+    cum = np.cumsum(Ca, axis=2)
+    w_axis = cum - Ca  # sum_{s<p} C_sk a_s (axes turn with the coordinates before them)
+    ta = np.cross(w_axis, a[:, None])
+    cp = c[:, _LEVEL_OF]
+    below = _LEVEL_OF[None, :] < np.arange(N_LEVELS)[:, None]  # (5 centres, 15)
+    tc = np.einsum(
+        "js,nksja->nkja", below, np.cross(Ca[:, :, :, None], (c[:, None] - cp[:, :, None])[:, None])
+    )
+    moves = _LEVEL_OF[None, :] < np.arange(1, N_LEVELS + 1)[:, None]
+    tx = np.einsum(
+        "bs,nksba->nkba", moves, np.cross(Ca[:, :, :, None], (x[:, None] - cp[:, :, None])[:, None])
+    )
+    w_body = cum[:, :, 3 * np.arange(1, N_LEVELS + 1) - 1]  # (n, d, 5, 3)
+    W = _skew(w_body)
+    tI = W @ inertia[:, None] - inertia[:, None] @ W
+    h = _COMPLEX_STEP
+    flat = (n * d,)
+
+    def rows(v, t):
+        return (v[:, None] + 1j * h * t).reshape(flat + v.shape[1:])
+
+    def same(v):
+        return np.repeat(v[:, None], d, axis=1).reshape(flat + v.shape[1:])
+
+    tau_q = newton_euler_force(
+        rows(a, ta), rows(c, tc), rows(x, tx), rows(inertia, tI), model.mass, same(qd), same(qdd)
+    )
+    tau_qd = newton_euler_force(
+        same(a), same(c), same(x), same(inertia), model.mass,
+        rows(qd, np.broadcast_to(C.T[None], (n, d, N_CHAIN_DOF))), same(qdd),
+    )  # fmt: skip
+    Kq = np.einsum("se,nks->nek", C, tau_q.imag.reshape(n, d, N_CHAIN_DOF)) / h
+    Dq = np.einsum("se,nks->nek", C, tau_qd.imag.reshape(n, d, N_CHAIN_DOF)) / h
+    return Kq, Dq
+
+
+def _skew(w):
+    """``[w]x`` (..., 3, 3) of vectors (..., 3)."""
+    out = np.zeros(w.shape + (3,), dtype=w.dtype)
+    out[..., 0, 1], out[..., 0, 2] = -w[..., 2], w[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = w[..., 2], -w[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -w[..., 1], w[..., 0]
+    return out
 
 
 def external_stiffness(model: ChainModel, q, moment_S, C: np.ndarray) -> np.ndarray:
@@ -311,17 +381,15 @@ def chain_motion_loop(
         sl = moving[lo : lo + _HESSIAN_CHUNK]
         Hr = np.einsum("nmde,ne->nmd", reduced_length_hessian(model, q[sl], C), rd[sl])
         K[sl] += np.einsum("nm,nmd,nme->nde", damping[sl], b[sl], Hr)
-    error = np.zeros(k)
     inertial = np.flatnonzero(np.any(qd != 0.0, axis=1) | np.any(qdd != 0.0, axis=1))
-    if inertial.size:
-        Jq, Jqd, err = inertial_jacobians(model, q[inertial], qd[inertial], qdd[inertial], C)
-        K[inertial] += Jq
-        D[inertial] += Jqd
-        error[inertial] = err.max(axis=(1, 2))
+    for lo in range(0, inertial.size, _HESSIAN_CHUNK):  # Coriolis, gyroscopic, inertial
+        sl = inertial[lo : lo + _HESSIAN_CHUNK]
+        Kq, Dq = inertial_derivatives(model, q[sl], qd[sl], qdd[sl], C)
+        K[sl] += Kq
+        D[sl] += Dq
     loaded = np.flatnonzero(np.any(ext != 0.0, axis=1))
     if loaded.size:
         K[loaded] += external_stiffness(model, q[loaded], ext[loaded], C)
-    error /= np.abs(K).max(axis=(1, 2))
     kappa = branch_factor(problems.velocity, continuous=reflex.continuous)
     axes = geom.pose.axes_S.reshape(k, N_CHAIN_DOF, 3)
     return ChainMotionLoop(
@@ -335,7 +403,6 @@ def chain_motion_loop(
         branch_factor=kappa,
         moment_map=np.einsum("pd,npa->nda", C, axes),
         top_rotation=np.array(geom.pose.R[:, N_LEVELS]),
-        inertial_error=error,
     )
 
 
