@@ -367,7 +367,7 @@ def test_bad_input_raises(chain, rhythm_run):
         chain_motion_loop(chain, base.q[:, :14], base.qd, base.qdd, ff.activation, reflex, **kw)
     off = base.qd.copy()
     off[3, 0] += 1e-3
-    with pytest.raises(InputError, match="mode's range"):
+    with pytest.raises(InputError, match="qd at frame 3 is not in the mode's range"):
         chain_motion_loop(chain, base.q, off, base.qdd, ff.activation, reflex, **kw)
     with pytest.raises(InputError, match="external_moment_S"):
         chain_motion_loop(chain, *args, external_moment_S=np.zeros((2, 3)), **kw)

@@ -128,7 +128,7 @@ class ChainMotionLoop(ChainDelayedLoop):
 
 
 def _states(q, qd, qdd, activation, m: int):
-    """The checked reference states (n, 15) x 3 and the activation's row count."""
+    """The checked reference states ``[q, qd, qdd]`` (n, 15) and activation (n, m)."""
     out = []
     for name, x in (("q", q), ("qd", qd), ("qdd", qdd)):
         x = np.asarray(x, dtype=float)
@@ -157,6 +157,7 @@ def _states(q, qd, qdd, activation, m: int):
 
 
 def _frame_rows(frames, n: int) -> np.ndarray:
+    """The checked frame indices (all n when ``frames`` is None)."""
     if frames is None:
         return np.arange(n)
     rows = np.atleast_1d(np.asarray(frames))
@@ -172,16 +173,17 @@ def _frame_rows(frames, n: int) -> np.ndarray:
     return rows.astype(np.int64)
 
 
-def _check_range(name: str, x: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """``x`` (n, 15) in mode coordinates (n, d); InputError off the mode's range."""
+def _check_range(name: str, x: np.ndarray, C: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``x`` (k, 15) at the frames ``rows`` in mode coordinates (k, d); InputError off the
+    mode's range."""
     pinv = np.linalg.pinv(C)
     r = x @ pinv.T
     off = np.abs(x - r @ C.T).max(axis=1)
     if off.size and off.max() > _RANGE_TOL:
         i = int(np.argmax(off))
         raise InputError(
-            f"chain_motion_loop: {name} at frame {i} is not in the mode's range (q = C r): off "
-            f"by {off[i]:.3g}; allowed: at most {_RANGE_TOL:g}"
+            f"chain_motion_loop: {name} at frame {rows[i]} is not in the mode's range "
+            f"(q = C r): off by {off[i]:.3g}; allowed: at most {_RANGE_TOL:g}"
         )
     return r
 
@@ -363,9 +365,9 @@ def chain_motion_loop(
     q, qd, qdd, a, ext = q[rows], qd[rows], qdd[rows], a[rows], ext[rows]
     k = rows.size
     a, rho = loop_inputs(a, reflex, rectification, (k, m), "the chain has {} fascicles")
-    _check_range("q", q, C)
-    rd = _check_range("qd", qd, C)
-    _check_range("qdd", qdd, C)
+    _check_range("q", q, C, rows)
+    rd = _check_range("qd", qd, C, rows)
+    _check_range("qdd", qdd, C, rows)
     problems = chain_problems(model, q, qd, qdd)  # geometry and muscle state at (L, Ldot)
     muscle, geom = problems.muscle, problems.geometry
     force, damping = muscle.force(a), muscle.dforce_dvelocity(a)
