@@ -210,7 +210,10 @@ def test_reflex_gain_is_the_central_difference_of_eq3_on_the_dynamic_branch(
     )  # fmt: skip
     lengthening = loop.velocity[0] > 0.0
     assert lengthening.sum() > 20
-    assert np.all(loop.branch_factor[0][lengthening] > 0.1 * (not continuous))
+    dynamic = loop.velocity[0][lengthening] ** 0.3
+    expected = np.maximum(dynamic, 0.1) if continuous else dynamic
+    np.testing.assert_allclose(loop.branch_factor[0][lengthening], expected, rtol=1e-14)
+    assert dynamic.max() > 0.3  # well above the static branch's 0.1
     C = loop.C
     geom = chain_geometry(chain, base.q[k][None])
     state = muscle_state(
