@@ -615,16 +615,22 @@ def _reduced_solve(C, C_rows, C_count, M, Q, tau, MC, A, rhs, Lc, Dinv, y, rdd):
                 p = C_rows[i, n]
                 v += C[p, i] * MC[p, i2]
             A[i, i2] = v
-    for i in range(d):
-        for j in range(i + 1):
+    # Cholesky A = L L^T column by column: L_ij = (A_ij - sum_{k<j} L_ik L_jk) / L_jj, the
+    # entries of a column independent of each other (no chain of dependent dot products as
+    # row by row; the same operations in the same order, bit for bit).
+    for j in range(d):
+        v = A[j, j]
+        for kk in range(j):
+            v -= Lc[j, kk] * Lc[j, kk]
+        Ljj = math.sqrt(v)
+        Lc[j, j] = Ljj
+        dj = 1.0 / Ljj
+        Dinv[j] = dj
+        for i in range(j + 1, d):
             v = A[i, j]
             for kk in range(j):
                 v -= Lc[i, kk] * Lc[j, kk]
-            if i == j:
-                Lc[i, i] = math.sqrt(v)
-                Dinv[i] = 1.0 / Lc[i, i]
-            else:
-                Lc[i, j] = v * Dinv[j]
+            Lc[i, j] = v * dj
     for i in range(d):
         v = rhs[i]
         for kk in range(i):
@@ -763,7 +769,7 @@ def _interpolate(samples, i, w, hold, out):
     """``out`` = the samples (n, c) at sample ``i`` held (``hold``) or interpolated linearly
     towards sample ``i + 1`` with weight ``w``: the formulas of
     :func:`spinestab.forward.engine.resample`."""
-    if hold:
+    if hold or w == 0.0:  # at a sample (w = 0): (1 - 0) s_i + 0 s_{i+1} = s_i (up to the sign of 0)
         for j in range(out.shape[0]):
             out[j] = samples[i, j]
     else:
