@@ -2,15 +2,16 @@
 
 Run ``python benchmarks/bench_chain_forward.py [seconds] [repeats]``. The paper's movement
 (0 -> 60 deg flexion in 1 s, sinusoidal acceleration) spread over the levels by the
-source's lumbar rhythm, at 1 kHz with one RK4 step per sample, the min sum a^2 feed-forward
-of the independent levels (and of the rhythm), spindle reflexes (g = 300) and the paper's
-30 N·m flexion pulse at 0.15 s.
+source's lumbar rhythm (all of it at L5-S1 for the mode "l5s1"), at 1 kHz with one RK4 step
+per sample, the min sum a^2 feed-forward of the mode (independent levels, the rhythm, L5-S1
+alone), spindle reflexes (g = 300) and the paper's 30 N·m flexion pulse at 0.15 s.
 
 Printed per mode, in ms of CPU time per 1-s run, against the target of 20 ms:
 
 * the compiled kernel alone (``chain_kernels.run_chain`` on the inputs that
   ``simulate_chain`` prepared, recorded during a first call, which also compiles it or
-  loads it from the disk cache);
+  loads it from the disk cache; the same argument types as in the call, hence the same
+  compiled specialisation);
 * the whole public call ``simulate_chain(..., engine="numba")`` (input checks, the tables,
   the desired lengths, the kernel and the result);
 * the numpy reference over the first ``seconds`` (default 0.1 s; ``1`` for the whole run),
@@ -28,7 +29,6 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
-import copy  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 
@@ -43,7 +43,7 @@ from spinestab.forward.reflex import reflex_gains  # noqa: E402
 from spinestab.forward.simulate import simulate  # noqa: E402
 from spinestab.io.christophy import load_christophy_chain  # noqa: E402
 from spinestab.io.muscle_table import load_model  # noqa: E402
-from spinestab.mechanics.chain import mode_matrix  # noqa: E402
+from spinestab.mechanics.chain import N_CHAIN_DOF, mode_matrix  # noqa: E402
 from spinestab.mechanics.motion import point_to_point  # noqa: E402
 from spinestab.optimize.chain_static import chain_static_optimization  # noqa: E402
 from spinestab.optimize.static import static_optimization  # noqa: E402
@@ -59,14 +59,17 @@ def cpu(fn):
 
 
 def recorded_kernel_inputs(run):
-    """The arguments ``simulate_chain`` passes to the compiled kernel during ``run()``."""
+    """The arguments ``simulate_chain`` passes to the compiled kernel during ``run()``, as
+    passed (the cached tables stay read-only: a copy would make them writeable arrays, another
+    type, which numba compiles into another specialisation of the kernel whose speed can
+    differ from the call's by up to 40 %)."""
     kernels = chain_simulate._chain_kernels
     assert kernels is not None, "numba is not installed"
     kernel = kernels.run_chain
     seen = []
 
     def record(*args):
-        seen.append(copy.deepcopy(args))
+        seen.append(args)
         return kernel(*args)
 
     kernels.run_chain = record
@@ -75,6 +78,13 @@ def recorded_kernel_inputs(run):
     finally:
         kernels.run_chain = kernel
     return kernel, seen[-1]
+
+
+def fresh_inputs(args):
+    """``args`` with a new reflex history and new records (what the kernel writes)."""
+    geometry, bodies, muscles, reflex, schedule, out = args
+    reflex = (*reflex[:4], np.zeros_like(reflex[4]), *reflex[5:])
+    return geometry, bodies, muscles, reflex, schedule, tuple(np.empty_like(x) for x in out)
 
 
 def main() -> None:
@@ -101,20 +111,24 @@ def main() -> None:
     C = mode_matrix(chain, "rhythm")
     n = int(round(seconds * RATE_HZ)) + 1
     time_s = motion.time[:n]
-    q, qd, qdd = (x[:n] @ C.T for x in (motion.q, motion.qd, motion.qdd))
     reflex = reflex_gains(chain, gain=300.0)
-    q1, qd1, qdd1 = (x @ C.T for x in (motion.q, motion.qd, motion.qdd))
-    for mode in ("independent", "rhythm"):
+    on_l5s1 = np.zeros((3, N_CHAIN_DOF))
+    on_l5s1[:, :3] = np.eye(3)
+    for mode in ("independent", "rhythm", "l5s1"):
+        # The movement spread over the levels by the rhythm, or all of it at L5-S1.
+        P = on_l5s1.T if mode == "l5s1" else C
+        q1, qd1, qdd1 = (x @ P.T for x in (motion.q, motion.qd, motion.qdd))
+        q, qd, qdd = q1[:n], qd1[:n], qdd1[:n]
         ffm = chain_static_optimization(chain, q, qd, qdd, mode=mode)
         t, res = cpu(
-            lambda ffm=ffm: simulate_chain(
+            lambda ffm=ffm, q=q, qd=qd: simulate_chain(
                 chain, ffm, time_s, q, qd, reflex=reflex, perturbation=pert, engine="numpy"
             )
         )
         numpy_ms = 1e3 * t * (RATE_HZ / (n - 1))
         full = chain_static_optimization(chain, q1, qd1, qdd1, mode=mode)
 
-        def run(full=full):
+        def run(full=full, q1=q1, qd1=qd1):
             return simulate_chain(
                 chain, full, motion.time, q1, qd1, reflex=reflex, perturbation=pert, engine="numba"
             )
@@ -122,7 +136,7 @@ def main() -> None:
         kernel, args = recorded_kernel_inputs(run)  # compiles, or loads from the disk cache
         t_kernel, t_call, t_single = [], [], []
         for _ in range(repeats):
-            inputs = copy.deepcopy(args)  # the kernel writes its history and records
+            inputs = fresh_inputs(args)  # the kernel writes its history and records
             t_kernel.append(cpu(lambda k=kernel, inputs=inputs: k(*inputs))[0])
             t_c, res_k = cpu(run)
             t_call.append(t_c)

@@ -71,10 +71,9 @@ N_DOF = 15
 MAX_SPANNING_SEGMENTS = MIN_ROW_STRIDE
 _SP = MAX_SPANNING_SEGMENTS
 # Rows of the flat segment array: end-point offsets of the lower and upper end (constant),
-# then per stage the length, lengthening velocity, unit vector w, x_hi x w, and the tension
-# of the segment's fascicle.
-_PX, _PY, _PZ, _UX, _UY, _UZ, _SL, _SLD, _SWX, _SWY, _SWZ, _SMX, _SMY, _SMZ, _SF = range(15)
-_NSR = 15
+# then per stage the length, lengthening velocity, unit vector w and x_hi x w.
+_PX, _PY, _PZ, _UX, _UY, _UZ, _SL, _SLD, _SWX, _SWY, _SWZ, _SMX, _SMY, _SMZ = range(14)
+_NSR = 14
 #: Row stride of the flat muscle array (at least the number of fascicles).
 MAX_FASCICLES = MIN_ROW_STRIDE
 _MP = MAX_FASCICLES
@@ -395,12 +394,10 @@ def _level_moments(groups, owner, SG, MU, cen, ax, lev_n, lev_f, Q):
         for c in range(3):
             lev_n[j, c] = 0.0
             lev_f[j, c] = 0.0
-    for sg in range(owner.shape[0]):  # the tension of each segment's fascicle
-        SG[_SF * _SP + sg] = MU[_F * _MP + owner[sg]]
     for g in range(groups.shape[0]):
         n0 = n1 = n2 = f0 = f1 = f2 = 0.0
         for sg in range(max(groups[g, 0], 0), groups[g, 1]):
-            Fi = SG[_SF * _SP + sg]
+            Fi = MU[_F * _MP + owner[sg]]  # the tension of the segment's fascicle
             n0 += Fi * SG[_SMX * _SP + sg]
             n1 += Fi * SG[_SMY * _SP + sg]
             n2 += Fi * SG[_SMZ * _SP + sg]
