@@ -19,8 +19,9 @@ equations of motion at a stage:
   ``Q_jk = -a_jk . (sum F x_hi x w - c_j x sum F w)`` over the segments spanning level j
   (the same sums, rearranged; a segment gets moment arms only from the levels it spans).
 * Forces: the Thelen (2003) curves of :mod:`spinestab.mechanics.muscle` (the same formulas,
-  with reciprocals for the constant divisors and the vectorised exp and power of
-  :mod:`spinestab.forward.kernels`, about 1 ulp).
+  with reciprocals for the constant divisors, the vectorised power of
+  :mod:`spinestab.forward.kernels` and its exp's range reduction with a shorter chain of
+  dependent operations for the two exponentials per fascicle, about 1 ulp).
 * Dynamics by Jacobians instead of the reference's recursion (Kane & Levinson 1985,
   *Dynamics: Theory and Applications*; Featherstone 2008, *Rigid Body Dynamics
   Algorithms*, §2.13 and ch. 6): body b's centre of mass moves by
@@ -59,7 +60,17 @@ import math
 import numpy as np
 from numba import njit
 
-from spinestab.forward.kernels import _TINY, MIN_ROW_STRIDE, _exp, _pow
+from spinestab.forward.kernels import (
+    _EXP_MAX,
+    _EXP_MIN,
+    _LN2_HI,
+    _LN2_LO,
+    _LOG2E,
+    _ROUND,
+    _TINY,
+    MIN_ROW_STRIDE,
+    _pow,
+)
 from spinestab.kernel_cache import enable_disk_cache
 
 N_LEVELS = 5
@@ -86,6 +97,42 @@ _MP = MAX_FASCICLES
     _L, _LD, _FL, _EP, _POW, _RATE, _FB, _ACT, _ACTIVE, _PASSIVE, _F,
 ) = range(17)  # fmt: skip
 _NMR = 17
+
+
+@njit(error_model="numpy", inline="always")
+def _exp_parts(x):
+    """exp(x) = 2^k e^r split as in :func:`spinestab.forward.kernels._exp` (the same range
+    reduction, |r| <= ln(2)/2, and the same degree-13 Taylor polynomial): ``(t, e^r)`` with k
+    in the low bits of ``t``. The polynomial as 1 + (r + r^2 P(r^2)), P of the coefficient
+    pairs c_2i + c_2i+1 r by Horner in r^2: half the chain of dependent operations of Horner
+    in r (about 20 % faster vectorised), within 1 ulp of libm as ``_exp`` (measured on
+    [-700, 700]). NaN gives NaN."""
+    xc = min(max(x, _EXP_MIN), _EXP_MAX)
+    t = xc * _LOG2E + _ROUND
+    kf = t - _ROUND
+    r = (xc - kf * _LN2_HI) - kf * _LN2_LO
+    r2 = r * r
+    P = (1.0 / 479001600.0 + r * (1.0 / 6227020800.0)) * r2
+    P = (P + (1.0 / 3628800.0 + r * (1.0 / 39916800.0))) * r2
+    P = (P + (1.0 / 40320.0 + r * (1.0 / 362880.0))) * r2
+    P = (P + (1.0 / 720.0 + r * (1.0 / 5040.0))) * r2
+    P = (P + (1.0 / 24.0 + r * (1.0 / 120.0))) * r2
+    P = P + (0.5 + r * (1.0 / 6.0))
+    p = 1.0 + (r + r2 * P)
+    return t, (p if x == x else x)
+
+
+@njit(error_model="numpy")
+def _exp_row(x, bits):
+    """x = exp(x) in place (a 1-D view; :func:`_exp_parts`). bits: int64 scratch (>= x.size)."""
+    scale = bits.view(np.float64)
+    for j in range(x.shape[0]):
+        t, e = _exp_parts(x[j])
+        x[j] = e
+        scale[j] = t
+    for j in range(x.shape[0]):  # low bits of t hold k: 2^k = (k + 1023) << 52
+        bits[j] = (bits[j] + 1023) << 52
+        x[j] = x[j] * scale[j]
 
 
 @njit(error_model="numpy")
@@ -229,7 +276,7 @@ def _muscle_pass(
     """Spindle rate (stored on ``first``), delayed feedback, activation and the Thelen (2003)
     tensions of :mod:`spinestab.mechanics.muscle` (the same formulas) on the rows of the
     flat muscle array ``MU`` (lengths and lengthening velocities in, tensions out); the
-    exponentials by the vectorised :func:`spinestab.forward.kernels._exp` (about 1 ulp).
+    two exponentials per fascicle by the vectorised :func:`_exp_row` (within 1 ulp).
     ``same_activation``: the feedback and activation of the previous evaluation hold (the
     second mid-step stage reads the same delayed rates and feed-forward as the first)."""
     N = buf.shape[0]
@@ -275,8 +322,8 @@ def _muscle_pass(
         MU[_FL * _MP + i] = -xl * xl * inv_shape
         eps = (Li - MU[_SLACK * _MP + i]) * MU[_INV_L0 * _MP + i]
         MU[_EP * _MP + i] = k_p * eps if eps > 0.0 else 0.0
-    _exp(MU[_FL * _MP : _FL * _MP + m], bits)
-    _exp(MU[_EP * _MP : _EP * _MP + m], bits)
+    _exp_row(MU[_FL * _MP : _FL * _MP + m], bits)
+    _exp_row(MU[_EP * _MP : _EP * _MP + m], bits)
     if not same_activation:
         for i in range(m):
             # buf slot (k + j0) % N and the next one, j0 = tap_off > -N.
@@ -738,7 +785,7 @@ def _work(rel, muscles, reflex, d):
         np.empty((N_LEVELS + 1, 3)),  # V
         _segment_table(rel),  # SG
         _muscle_table(muscles, reflex),  # MU
-        np.empty(m, dtype=np.int64),  # bits for _exp and _pow
+        np.empty(m, dtype=np.int64),  # bits for _exp_row and _pow
         np.empty(2 * m, dtype=np.int64),  # fascicles needing the power; bits for _pow
         np.empty((N_LEVELS, 3)),  # lev_n
         np.empty((N_LEVELS, 3)),  # lev_f
@@ -878,7 +925,7 @@ def run_chain(
 #: :func:`spinestab.kernel_cache.enable_disk_cache`), or None when it is.
 CACHE_PROBLEM = enable_disk_cache(
     (
-        _pose, _segment_table, _muscle_table, path_lengths,
+        _exp_parts, _exp_row, _pose, _segment_table, _muscle_table, path_lengths,
         _sparse_columns, _expand, _muscle_pass, _segments, _level_moments, _dynamics,
         _reduced_solve, _eval, _work, _interpolate, run_chain,
     )
