@@ -701,7 +701,6 @@ def _integrate_numba(
         plant, sched, batch, record_muscles=record_muscles, group_weights=group_weights
     )
     K = inputs.a_ff_half.shape[0]
-    n_runs = inputs.gain.shape[0]
     drivers = fk.kernels_for(const.n_muscles)
     if threads > 1:
         kernel = drivers.parallel
@@ -713,7 +712,7 @@ def _integrate_numba(
         block = K if progress is None else max(1, min(K, _PROGRESS_BLOCK))
         for k0 in range(0, K, block):
             k1 = min(K, k0 + block)
-            kernel(0, n_runs, int(k0), int(k1), const, inputs, state, out)
+            kernel(int(k0), int(k1), const, inputs, state, out)
             if progress is not None:
                 progress(k1, K)
     finally:
