@@ -118,9 +118,13 @@ def _resolve(dotted: str, known: dict[str, Path]) -> str | None:
     return "" if "" in known else None
 
 
-def imports(name: str, path: Path, known: dict[str, Path]) -> tuple[list[Import], set[str]]:
-    """The spinestab modules a module imports, and the third-party top-level packages."""
-    tree = ast.parse(path.read_text(encoding="utf-8"))
+def imports(
+    name: str, path: Path, known: dict[str, Path], nodes: list[ast.AST] | None = None
+) -> tuple[list[Import], set[str]]:
+    """The spinestab modules a module imports, and the third-party top-level packages
+    (``nodes``: every node of the module's tree, when the caller has walked it already)."""
+    if nodes is None:
+        nodes = list(ast.walk(ast.parse(path.read_text(encoding="utf-8"))))
     here = package_of(name, known)
     found: list[Import] = []
     external: set[str] = set()
@@ -130,7 +134,7 @@ def imports(name: str, path: Path, known: dict[str, Path]) -> tuple[list[Import]
         if target is not None:
             found.append(Import(name, target, names, line))
 
-    for node in ast.walk(tree):
+    for node in nodes:
         if isinstance(node, ast.Import):
             for alias in node.names:
                 if alias.name == "spinestab" or alias.name.startswith("spinestab."):
@@ -174,10 +178,10 @@ def imports(name: str, path: Path, known: dict[str, Path]) -> tuple[list[Import]
     return found, external
 
 
-def _module_aliases(tree: ast.AST, name: str, known: dict[str, Path]) -> dict[str, str]:
-    """Local names bound to imported spinestab modules."""
+def _module_aliases(nodes: list[ast.AST], known: dict[str, Path]) -> dict[str, str]:
+    """Local names bound to imported spinestab modules (``nodes``: the module's tree)."""
     out = {}
-    for node in ast.walk(tree):
+    for node in nodes:
         if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("spinestab"):
             module = node.module[len("spinestab.") :] if "." in node.module else ""
             for alias in node.names:
@@ -202,7 +206,9 @@ def violations(root: Path) -> list[str]:
         if layer is None:
             out.append(f"{where}: module {name!r} belongs to no layer")
             continue
-        found, external = imports(name, path, known)
+        # One parse and one walk of each module serve every check below.
+        nodes = list(ast.walk(ast.parse(path.read_text(encoding="utf-8"))))
+        found, external = imports(name, path, known, nodes)
         for imp in found:
             graph[name].add(imp.target)
             target_layer = layer_of(imp.target)
@@ -227,9 +233,8 @@ def violations(root: Path) -> list[str]:
         for package, owner in EXCLUSIVE_PACKAGE.items():
             if package in external and not name.startswith(owner + "."):
                 out.append(f"{where}: imports {package} (only spinestab.{owner}.* may)")
-        tree = ast.parse(path.read_text(encoding="utf-8"))
-        aliases = _module_aliases(tree, name, known)
-        for node in ast.walk(tree):
+        aliases = _module_aliases(nodes, known)
+        for node in nodes:
             if (
                 isinstance(node, ast.Attribute)
                 and isinstance(node.value, ast.Name)
@@ -301,7 +306,8 @@ def test_every_import_form_is_resolved():
 def copy(tmp_path):
     dst = tmp_path / "spinestab"
     shutil.copytree(PACKAGE, dst, ignore=shutil.ignore_patterns("__pycache__", "data"))
-    assert violations(dst) == []
+    # Clean as the package is (test_the_package_keeps_its_import_contract), so what a test
+    # finds in it is what the test planted.
     return dst
 
 
