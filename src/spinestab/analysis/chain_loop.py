@@ -60,7 +60,7 @@ from spinestab.forward.reflex import ReflexGains, reflex_gains
 from spinestab.mechanics.chain import LEVELS, N_CHAIN_DOF, N_LEVELS, ChainModel, mode_matrix
 from spinestab.mechanics.chain_kinematics import as_chain_frames
 from spinestab.mechanics.chain_problem import chain_problems
-from spinestab.mechanics.chain_stability import chain_linearization
+from spinestab.mechanics.chain_stability import chain_matrices
 
 
 @dataclass(frozen=True)
@@ -215,14 +215,14 @@ def chain_delayed_loop(
     a, rho = loop_inputs(activation, reflex, rectification, (n, m), "the chain has {} fascicles")
     problems = chain_problems(model, q)  # geometry and muscle state at rest
     muscle = problems.muscle
-    lin = chain_linearization(
+    M, D, K = chain_matrices(
         model, q, muscle.force(a), muscle.dforce_dvelocity(a), bergmark_q=bergmark_q, C=C
     )
     # At rest every fascicle is isometric: the static branch of eq. 3.
     kappa = branch_factor(np.zeros((n, m)), continuous=reflex.continuous)
     b = np.einsum("nmk,kd->nmd", problems.geometry.moment_arm, C)
     return ChainDelayedLoop(
-        **loop_fields(lin.M, lin.D, lin.K, b, muscle.active_per_activation, kappa, a, reflex, rho),
+        **loop_fields(M, D, K, b, muscle.active_per_activation, kappa, a, reflex, rho),
         C=C,
         q=q,
     )

@@ -95,7 +95,7 @@ from spinestab.forward.reflex import ReflexGains, delay_taps
 from spinestab.mechanics.chain import N_CHAIN_DOF, N_LEVELS, ChainModel
 from spinestab.mechanics.chain_kinematics import body_points, chain_pose
 from spinestab.mechanics.chain_problem import chain_problems
-from spinestab.mechanics.chain_stability import chain_linearization, reduced_length_hessian
+from spinestab.mechanics.chain_stability import chain_matrices, reduced_length_hessian
 
 #: Frames per pass of the fascicles' length Hessians (bounds their (frames, m, d, d)).
 _HESSIAN_CHUNK = 16
@@ -371,11 +371,10 @@ def chain_motion_loop(
     problems = chain_problems(model, q, qd, qdd)  # geometry and muscle state at (L, Ldot)
     muscle, geom = problems.muscle, problems.geometry
     force, damping = muscle.force(a), muscle.dforce_dvelocity(a)
-    lin = chain_linearization(
+    M, D, K = chain_matrices(
         model, q, force, damping, bergmark_q=0.0 if bergmark_q is None else bergmark_q, C=C
     )
     b = np.einsum("nmk,kd->nmd", geom.moment_arm, C)  # C^T dL/dq
-    K, D = lin.K.copy(), lin.D.copy()
     if bergmark_q is None:  # the Hill model's material stiffness dF/dL
         K += np.einsum("nm,nmd,nme->nde", muscle.dforce_dlength(a), b, b)
     moving = np.flatnonzero(np.any(qd != 0.0, axis=1))
@@ -395,7 +394,7 @@ def chain_motion_loop(
     kappa = branch_factor(problems.velocity, continuous=reflex.continuous)
     axes = geom.pose.axes_S.reshape(k, N_CHAIN_DOF, 3)
     return ChainMotionLoop(
-        **loop_fields(lin.M, D, K, b, muscle.active_per_activation, kappa, a, reflex, rho),
+        **loop_fields(M, D, K, b, muscle.active_per_activation, kappa, a, reflex, rho),
         C=C,
         q=q,
         qd=qd,

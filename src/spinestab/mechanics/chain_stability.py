@@ -884,6 +884,28 @@ class ChainLinearization:
     max_real: np.ndarray
 
 
+def chain_matrices(
+    model: ChainModel,
+    q,
+    force,
+    damping,
+    *,
+    bergmark_q: float,
+    C: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The mass, damping and stiffness matrices ``M``, ``D``, ``K`` (n, d, d) of
+    :func:`chain_linearization` in the coordinates of ``C`` (15, d), without its state
+    matrix and eigenvalues (for callers that build their own, e.g. the delayed loops)."""
+    q = as_chain_frames(q)
+    Cm = np.eye(N_CHAIN_DOF) if C is None else np.asarray(C, dtype=float)
+    K = chain_stiffness(model, q, force, bergmark_q=bergmark_q, C=Cm).hessian
+    g = chain_geometry(model, q).moment_arm
+    D_full = np.einsum("nm,nmp,nmq->npq", np.atleast_2d(damping), g, g)
+    M = np.einsum("pd,npq,qe->nde", Cm, mass_matrix(model, q), Cm)
+    D = np.einsum("pd,npq,qe->nde", Cm, D_full, Cm)
+    return M, D, K
+
+
 def chain_linearization(
     model: ChainModel,
     q,
@@ -901,13 +923,8 @@ def chain_linearization(
     linearisation of Lagrange's equations (the velocity-quadratic terms vanish at rest).
     """
     q = as_chain_frames(q)
-    Cm = np.eye(N_CHAIN_DOF) if C is None else np.asarray(C, dtype=float)
-    K = chain_stiffness(model, q, force, bergmark_q=bergmark_q, C=Cm).hessian
-    g = chain_geometry(model, q).moment_arm
-    D_full = np.einsum("nm,nmp,nmq->npq", np.atleast_2d(damping), g, g)
-    M = np.einsum("pd,npq,qe->nde", Cm, mass_matrix(model, q), Cm)
-    D = np.einsum("pd,npq,qe->nde", Cm, D_full, Cm)
-    d = Cm.shape[1]
+    M, D, K = chain_matrices(model, q, force, damping, bergmark_q=bergmark_q, C=C)
+    d = M.shape[1]
     n = q.shape[0]
     A = np.zeros((n, 2 * d, 2 * d))
     A[:, :d, d:] = np.eye(d)
