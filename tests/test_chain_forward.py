@@ -331,23 +331,3 @@ def test_kernel_tables_are_built_once_per_model(chain):
     np.testing.assert_allclose(
         lengths[0], chain_geometry(chain, np.zeros((1, N_CHAIN_DOF))).length[0], rtol=1e-14
     )
-
-
-def test_kernel_exp_agrees_with_numpy():
-    # The chain kernel's exp of the muscle curves (f_L, the passive law): within ~1 ulp.
-    ck = pytest.importorskip("spinestab.forward.chain_kernels")
-    rng = np.random.default_rng(11)
-    x = np.concatenate(
-        [
-            rng.uniform(-700.0, 700.0, 4000),
-            rng.uniform(-50.0, 50.0, 4000),
-            rng.uniform(-1.0, 1.0, 4000),
-            [0.0, -0.0, 1e-300, -700.0, 700.0, np.log(2.0) / 2, -np.log(2.0) / 2],
-        ]
-    )
-    got = x.copy()
-    ck._exp_row(got, np.empty(x.size, np.int64))
-    np.testing.assert_allclose(got, np.exp(x), rtol=3e-16, atol=0.0)
-    nan = np.array([np.nan, 1.0])
-    ck._exp_row(nan, np.empty(2, np.int64))
-    assert np.isnan(nan[0]) and nan[1] == pytest.approx(np.e, rel=3e-16)

@@ -419,24 +419,35 @@ def test_forward_kernels_import_only_numpy_numba_and_modules_without_numba():
         assert not any(n.split(".")[0] == "numba" for n in _imported_modules(path)), name
 
 
-def test_kernel_exp_and_spindle_power_agree_with_numpy():
-    # The kernel's vectorised exp (f_L, f_P; within ~1 ulp) and Ldot^0.3 (spindle law; a
-    # few ulp) against numpy's.
-    fk = pytest.importorskip("spinestab.forward.kernels")
+@pytest.mark.parametrize(
+    "module, name",
+    [("spinestab.forward.kernels", "_exp"), ("spinestab.forward.chain_kernels", "_exp_row")],
+)
+def test_kernel_exp_agrees_with_numpy(module, name):
+    # The kernels' vectorised exp of the muscle curves (the single joint's f_L, f_P; the
+    # chain's, the same range reduction with the polynomial in pairs): within ~1 ulp.
+    exp = getattr(pytest.importorskip(module), name)
     rng = np.random.default_rng(7)
     x = np.concatenate(
         [
+            rng.uniform(-700.0, 700.0, 4000),
             rng.uniform(-50.0, 50.0, 4000),
             rng.uniform(-1.0, 1.0, 4000),
             [0.0, -0.0, 1e-300, -700.0, 700.0, np.log(2.0) / 2, -np.log(2.0) / 2],
         ]
     )
     got = x.copy()
-    fk._exp(got, np.empty(x.size, np.int64))
+    exp(got, np.empty(x.size, np.int64))
     np.testing.assert_allclose(got, np.exp(x), rtol=3e-16, atol=0.0)
     nan = np.array([np.nan, 1.0])
-    fk._exp(nan, np.empty(2, np.int64))
+    exp(nan, np.empty(2, np.int64))
     assert np.isnan(nan[0]) and nan[1] == pytest.approx(np.e, rel=3e-16)
+
+
+def test_kernel_spindle_power_agrees_with_numpy():
+    # The kernel's Ldot^0.3 (spindle law; a few ulp) against numpy's.
+    fk = pytest.importorskip("spinestab.forward.kernels")
+    rng = np.random.default_rng(7)
     v = np.concatenate([10.0 ** rng.uniform(-12.0, 1.0, 4000), [1.0, 2.0, np.sqrt(2.0), 1e-300]])
     out = np.empty_like(v)
     fk._pow(v, 0.3, out, np.empty(v.size, np.int64), np.empty(v.size, np.int64))
