@@ -120,15 +120,17 @@ def test_kkt_conditions_at_every_frame_of_the_paper_motion(case1):
     np.testing.assert_allclose(np.einsum("nkm,nm->nk", A, a), b, atol=1e-8)
 
 
-def test_chunked_solve_equals_one_solve_of_all_frames(case1):
-    """1001 frames go to the QP in chunks; frames are independent, so the numbers are those
-    of one solve of every frame, and the result's forces and pulls are the ones stored."""
+def test_chunked_solve_equals_one_solve_of_all_frames(case1, monkeypatch):
+    """A long motion goes to the QP in chunks (here 1001 frames in chunks of 300); frames
+    are independent, so the numbers are those of one solve of every frame, and the result's
+    forces and pulls are the ones stored."""
+    from spinestab.optimize import static
     from spinestab.optimize.qp import solve_box_qp
-    from spinestab.optimize.static import QP_FRAMES_PER_CHUNK
 
-    model, so = case1
-    n = so.motion.n_frames
-    assert n > QP_FRAMES_PER_CHUNK
+    model, whole_so = case1
+    monkeypatch.setattr(static, "QP_FRAMES_PER_CHUNK", 300)
+    so = static.static_optimization(model, whole_so.motion)
+    assert so.motion.n_frames > 3 * static.QP_FRAMES_PER_CHUNK
     whole = solve_box_qp(so.problems.A_eq, so.problems.b_eq, lower=0.0, upper=1.0, tol=1e-9)
     for name in ("a", "multipliers", "status", "residual", "iterations", "saturated_upper"):
         np.testing.assert_array_equal(getattr(so.solution, name), getattr(whole, name), name)

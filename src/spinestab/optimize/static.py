@@ -198,9 +198,13 @@ def static_optimization(
     return result
 
 
-#: Frames per QP solve: the working arrays of a chunk stay in the cache, and a long motion
-#: never holds more than one chunk's A_eq (frames are independent: the same numbers).
-QP_FRAMES_PER_CHUNK = 512
+#: Frames per QP solve: a long motion never holds more than one chunk's A_eq and working
+#: arrays (frames are independent: the same numbers). Each solve costs about 0.9 ms of
+#: fixed work (its Newton steps run until its slowest frame is done, the late ones on a few
+#: frames), so larger chunks are cheaper per frame: the paper's 1001 frames in one solve
+#: take 7 % less time than in two of 512 (8.5 against 9.2 us/frame), with the same peak
+#: memory of a 10-s motion (``benchmarks/bench_memory.py``; 4096 raised it by 7 MB).
+QP_FRAMES_PER_CHUNK = 2048
 
 
 def _solve_in_chunks(problems: FrameProblems, tol: float) -> BoxQPResult:

@@ -67,7 +67,8 @@ KERNEL_CHUNK = 250
 
 #: Runs whose plain feed-forward problems are solved together by default
 #: (:attr:`FeedforwardProblem.samples_per_solve`): 16 runs of a 1-s motion at 1 kHz are
-#: 32 QP chunks of 512 frames, with a peak of about 60 MB (measured).
+#: 16016 frames in QP chunks of :data:`~spinestab.optimize.static.QP_FRAMES_PER_CHUNK`,
+#: with a peak of about 50 MB above the process's (measured).
 FEEDFORWARD_SAMPLES = 16
 
 #: Processes in which the kernels have been compiled (or loaded from numba's cache).
