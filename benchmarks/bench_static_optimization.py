@@ -8,7 +8,8 @@ Run ``python benchmarks/bench_static_optimization.py``. Prints, for the same fra
 * µs per frame of :func:`spinestab.optimize.solve_box_qp` on all 1001 frames (best of
   several repeats),
 * µs per frame of :func:`scipy.optimize.minimize` (SLSQP, one call per frame, the same
-  problem with analytic gradients) on a subset of the frames,
+  problem with analytic gradients) on a subset of the frames, the best of three passes
+  (the same statistic as ours: the least disturbed run),
 * their ratios and the largest absolute difference of the activations on the subset,
 * OpenSim 4.6 StaticOptimization on the same model and motion, 12-17 ms per frame with
   ideal actuators, as quoted (measured once on this machine, not in this run: OpenSim's
@@ -51,6 +52,7 @@ N_FRAMES = 1001
 PEAK_FLEXION = np.deg2rad(60.0)  # [rad]
 DURATION = 1.0  # [s]
 N_SLSQP = 50  # frames solved by SLSQP (evenly spaced)
+SLSQP_PASSES = 3  # passes over them, the fastest is printed (as the best of REPEATS for ours)
 REPEATS = 20
 SPECIFIC_TENSION = 0.55e6  # [Pa], paper §II
 _REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -180,9 +182,9 @@ def main():
         static_optimization(*task)  # first call: imports and caches out of the timing
         t_whole = best_time(lambda: static_optimization(*task), REPEATS) / n
     subset = np.linspace(0, n - 1, N_SLSQP).round().astype(int)
-    t0 = time.process_time()
+    # SLSQP by the same statistic as ours, the least disturbed of several passes.
+    t_slsqp = best_time(lambda: [slsqp(A[k], b[k]) for k in subset], SLSQP_PASSES) / subset.size
     a_ref = np.array([slsqp(A[k], b[k]) for k in subset])
-    t_slsqp = (time.process_time() - t0) / subset.size
 
     print(f"frames: {source}")
     print(f"size: {n} frames x {m} muscles; max |b| = {np.abs(b).max():.1f} N·m")
@@ -191,7 +193,9 @@ def main():
     print(f"iterations: mean {result.iterations.mean():.2f}, max {result.iterations.max()}")
     print(f"max |A a - b|: {np.abs(result.residual).max():.2e} N·m")
     print(f"dual Newton : {t_ours * 1e6:9.2f} us/frame (best of {REPEATS}, all {n} frames)")
-    print(f"SLSQP loop  : {t_slsqp * 1e6:9.2f} us/frame ({subset.size} frames)")
+    print(
+        f"SLSQP loop  : {t_slsqp * 1e6:9.2f} us/frame ({subset.size} frames, best of {SLSQP_PASSES})"
+    )
     print(f"ratio       : {t_slsqp / t_ours:9.0f} x faster")
     print(f"max |a - a_SLSQP| on the subset: {np.abs(result.a[subset] - a_ref).max():.2e}")
     if t_whole is not None:
