@@ -194,7 +194,8 @@ def main():
     print(f"max |A a - b|: {np.abs(result.residual).max():.2e} N·m")
     print(f"dual Newton : {t_ours * 1e6:9.2f} us/frame (best of {REPEATS}, all {n} frames)")
     print(
-        f"SLSQP loop  : {t_slsqp * 1e6:9.2f} us/frame ({subset.size} frames, best of {SLSQP_PASSES})"
+        f"SLSQP loop  : {t_slsqp * 1e6:9.2f} us/frame "
+        f"({subset.size} frames, best of {SLSQP_PASSES})"
     )
     print(f"ratio       : {t_slsqp / t_ours:9.0f} x faster")
     print(f"max |a - a_SLSQP| on the subset: {np.abs(result.a[subset] - a_ref).max():.2e}")
