@@ -275,7 +275,7 @@ def test_bad_chain_scenarios_exit_2(tmp_path, capsys, change, match):
 
 
 def test_single_joint_commands_refuse_a_chain_scenario(capsys):
-    code, _, err = _run(capsys, "stability-map", "multilevel-upright", "--out", "unused")
+    code, _, err = _run(capsys, "study", "multilevel-upright", "--out", "unused")
     assert code == 2 and "[chain]" in err and "spinestab run" in err
 
 

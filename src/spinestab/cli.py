@@ -585,7 +585,9 @@ def _stability_map_parser(sub, debug) -> None:
         description="Linearise the closed loop with delayed spindle feedback about the "
         "scenario's feed-forward solution at chosen times, map the rightmost characteristic "
         "root over spindle gain x reflex delay, locate the critical gains against delay and "
-        "list the rightmost roots at the scenario's reflex (docs/delay-stability.md).",
+        "list the rightmost roots at the scenario's reflex (docs/delay-stability.md). For a "
+        "scenario of the lumbar chain, the loop of the chain along its motion, with the "
+        "share of each level in the rightmost mode (docs/multilevel.md).",
     )
     sm.add_argument("scenario", metavar="SCENARIO", help="scenario file or bundled name")
     sm.add_argument(
@@ -614,7 +616,12 @@ def _stability_map_parser(sub, debug) -> None:
         help="largest delay of the map [ms] (default 100)",
     )
     sm.add_argument(
-        "--resolution", metavar="N", type=int, default=50, help="values per axis (default 50)"
+        "--resolution",
+        metavar="N",
+        type=int,
+        default=None,
+        help="values per axis (default 50; 12 for a chain scenario, whose cells cost about "
+        "25 ms each with independent levels)",
     )
     sm.add_argument(
         "--rectification",
@@ -651,28 +658,38 @@ def _stability_map_parser(sub, debug) -> None:
     sm.add_argument("--no-figures", action="store_true", help="do not write figures/*.png")
 
 
-def _stability_map(args) -> int:
-    from spinestab.optimize.static import stable_static_optimization, static_optimization
-    from spinestab.scenario.build import build, build_forward
-    from spinestab.scenario.document import load_scenario
-    from spinestab.study import stability_map as smap
-
-    started = _dt.datetime.now(_dt.UTC)
-    t0 = time.perf_counter()
-    scenario = load_scenario(args.scenario)
-    out = args.out or Path("out") / f"{scenario.name}-stability-map"
-    # The folder of a 50 x 50 map at two times is about 0.3 MB with its figures.
-    check_output(out, overwrite=args.overwrite, need_bytes=2_000_000)
+def _check_map_axes(args, resolution: int) -> int:
+    """The map options shared by single-joint and chain scenarios; the resolution used."""
     for name, value, low in (
         ("--gain-max", args.gain_max, 0.0),
         ("--delay-max-ms", args.delay_max_ms, 0.0),
     ):
         if not (np.isfinite(value) and value > low):
             raise InputError(f"{name}: must be a finite number > 0, got {value!r}")
-    if not 2 <= args.resolution <= 400:
-        raise InputError(f"--resolution: must be between 2 and 400, got {args.resolution}")
+    n = resolution if args.resolution is None else args.resolution
+    if not 2 <= n <= 400:
+        raise InputError(f"--resolution: must be between 2 and 400, got {n}")
     if not (np.isfinite(args.rectification) and 0.0 <= args.rectification <= 1.0):
         raise InputError(f"--rectification: must be in [0, 1], got {args.rectification!r}")
+    return n
+
+
+def _stability_map(args) -> int:
+    from spinestab.optimize.static import stable_static_optimization, static_optimization
+    from spinestab.scenario.build import build, build_forward
+    from spinestab.scenario.chain import is_chain_scenario
+    from spinestab.scenario.document import load_scenario
+    from spinestab.study import stability_map as smap
+
+    if is_chain_scenario(args.scenario):
+        return _chain_stability_map(args)
+    started = _dt.datetime.now(_dt.UTC)
+    t0 = time.perf_counter()
+    scenario = load_scenario(args.scenario)
+    out = args.out or Path("out") / f"{scenario.name}-stability-map"
+    # The folder of a 50 x 50 map at two times is about 0.3 MB with its figures.
+    check_output(out, overwrite=args.overwrite, need_bytes=2_000_000)
+    n = _check_map_axes(args, 50)
     if (args.flexion_deg is None) != (args.lateral_bend_deg is None):
         raise InputError("--flexion-deg and --lateral-bend-deg: give both or neither")
     for name, values in (
@@ -695,7 +712,6 @@ def _stability_map(args) -> int:
         ff = static_optimization(model, motion, external_moment_T=external)
     t = motion.time
     times = args.times or [float(t[0]), float(t[0] + 0.25 * (t[-1] - t[0]))]
-    n = args.resolution
     result = smap.stability_map(
         model,
         ff,
@@ -739,24 +755,91 @@ def _stability_map(args) -> int:
         postures=postures,
         posture_figures=None if args.no_figures else _plot().save_posture_map_figure,
     )
-    for i, tk in enumerate(result.times):
-        r, c = result.roots[i], result.critical[i]
+    _print_maps(result, [""] * len(result.times))
+    print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
+    return _feedforward_exit(result.times, ff.status[result.frames])
+
+
+def _print_maps(result, notes: list[str]) -> None:
+    """Per analysed time: the rightmost root at the scenario's reflex (with ``notes``) and
+    the stable gain interval at each critical delay."""
+    for tk, r, c, note in zip(result.times, result.roots, result.critical, notes):
         print(
             f"t = {tk:.3g} s: rightmost root at the scenario's reflex {r.rightmost:.4g} 1/s "
-            f"(residual {r.residual[0]:.1e}); stable gains by delay:"
+            f"(residual {r.residual[0]:.1e}{note}); stable gains by delay:"
         )
         for d, lo, up in zip(c.delay, c.lower, c.upper):
             span = "none" if np.isnan(lo) else f"{lo:.4g} < g < {up:.4g}"
             print(f"  {1e3 * d:5.1f} ms: {span}")
-    print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
-    unsolved = ~Status.ok_mask(ff.status[result.frames])
+
+
+def _feedforward_exit(times, status) -> int:
+    """1 (with a message) when the feed-forward is not ok at an analysed time, else 0."""
+    unsolved = ~Status.ok_mask(status)
     if np.any(unsolved):
         _error(
-            f"the feed-forward solution is not ok at t = {result.times[unsolved].tolist()} s "
-            "(see 'spinestab run'); the maps there linearise it as it is"
+            f"the feed-forward solution is not ok at t = {np.asarray(times)[unsolved].tolist()} "
+            "s (see 'spinestab run'); the maps there linearise it as it is"
         )
         return 1
     return 0
+
+
+def _chain_stability_map(args) -> int:
+    from spinestab.mechanics.chain import LEVELS
+    from spinestab.progress import phase
+    from spinestab.scenario.chain import build_chain_task, load_chain_scenario
+    from spinestab.study import chain_stability_map as cmap
+    from spinestab.study.stability_map import CRITICAL_DELAYS
+
+    started = _dt.datetime.now(_dt.UTC)
+    t0 = time.perf_counter()
+    scenario = load_chain_scenario(args.scenario)
+    for name, value in (
+        ("--flexion-deg", args.flexion_deg),
+        ("--lateral-bend-deg", args.lateral_bend_deg),
+        ("--delay-margin-ms", args.delay_margin_ms),
+    ):
+        if value is not None:
+            raise InputError(
+                f"{name}: the posture map is for single-joint scenarios; "
+                f"{scenario.name} is a scenario of the lumbar chain"
+            )
+    out = args.out or Path("out") / f"{scenario.name}-stability-map"
+    # A 12 x 12 map at two times is about 0.1 MB with its figures; 400 x 400 about 20 MB.
+    check_output(out, overwrite=args.overwrite, need_bytes=25_000_000)
+    n = _check_map_axes(args, cmap.DEFAULT_CHAIN_RESOLUTION)
+    task = build_chain_task(scenario)
+    t = task.motion.time
+    times = args.times or [float(t[0]), float(t[0] + 0.25 * (t[-1] - t[0]))]
+    delay_max = 1e-3 * args.delay_max_ms
+    report = PhaseReporter()
+    with phase(report, "chain stability maps") as step:
+        result = cmap.chain_map_study(
+            scenario,
+            task,
+            times=times,
+            gains=np.linspace(0.0, args.gain_max, n),
+            delays=np.linspace(0.0, delay_max, n),
+            critical_delays=CRITICAL_DELAYS[CRITICAL_DELAYS <= delay_max],
+            rectification=args.rectification,
+            progress=step,
+        )
+    cmap.write_chain_stability_map(
+        result,
+        scenario,
+        out,
+        overwrite=args.overwrite,
+        figures=None if args.no_figures else _plot().save_chain_stability_map_figures,
+        started_utc=started,
+    )
+    notes = [
+        f"; largest share {100 * sh.max():.0f} % at {LEVELS[int(np.argmax(sh))]}"
+        for sh in result.root_shares[:, 0]
+    ]
+    _print_maps(result, notes)
+    print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
+    return _feedforward_exit(result.times, result.feedforward_status)
 
 
 # --------------------------------------------------------------- OpenSim interoperability

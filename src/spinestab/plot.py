@@ -39,7 +39,7 @@ from typing import Literal, TypeVar
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.colors import TwoSlopeNorm
+from matplotlib.colors import ListedColormap, TwoSlopeNorm
 from matplotlib.figure import Figure
 
 from spinestab.analysis.postures import PostureMap
@@ -56,6 +56,7 @@ from spinestab.mechanics.chain import LEVELS
 from spinestab.mechanics.model import Model
 from spinestab.optimize.static import StableOptimizationResult, StaticOptimizationResult
 from spinestab.study.chain_run import ChainRun
+from spinestab.study.chain_stability_map import ChainMapStudy
 from spinestab.study.qstudy import QStudyResult
 from spinestab.study.results import (
     ForwardOutput,
@@ -780,13 +781,10 @@ def save_qstudy_figures(study: QStudyResult, folder: str | os.PathLike) -> list[
 # ------------------------------------------------------------------- delay-aware stability
 
 
-def stability_map_figure(result: StabilityMap, index: int) -> Figure:
-    """Rightmost root's real part over delay x gain at one frame of a stability map, with
-    the stability boundary (the zero contour), the critical gains found by root-finding and
-    the scenario's own reflex."""
-    fig = Figure(figsize=_SIZE, dpi=_DPI, layout="constrained")
-    FigureCanvasAgg(fig)
-    ax = fig.subplots()
+def _abscissa_panel(fig: Figure, ax, result: StabilityMap | ChainMapStudy, index: int) -> None:
+    """The rightmost root's real part over delay x gain at one frame of a map, with the
+    stability boundary (the zero contour), the critical gains found by root-finding and the
+    scenario's own reflex."""
     alpha = result.abscissa[index]
     d_ms, g = 1e3 * result.delays, result.gains
     lo, hi = float(np.nanmin(alpha)), float(np.nanmax(alpha))
@@ -806,25 +804,77 @@ def stability_map_figure(result: StabilityMap, index: int) -> Figure:
     ax.set_ylim(g[0], g[-1])
     ax.set_xlabel("reflex delay [ms]")
     ax.set_ylabel("spindle gain g")
+    ax.legend(loc="upper right", fontsize=8)
+
+
+def stability_map_figure(result: StabilityMap, index: int) -> Figure:
+    """Rightmost root's real part over delay x gain at one frame of a stability map
+    (:func:`_abscissa_panel`)."""
+    fig = Figure(figsize=_SIZE, dpi=_DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    _abscissa_panel(fig, ax, result, index)
     ax.set_title(
         f"t = {result.times[index]:.3g} s: stable where max Re λ < 0 "
         f"(blue; rectification {result.rectification:g})"
     )
-    ax.legend(loc="upper right", fontsize=8)
     return fig
+
+
+def _save_per_time(figure: Callable, result, folder: str | os.PathLike) -> list[Path]:
+    """``figure(result, i)`` as ``stability_map_t<ms>.png`` for every time of a map."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    return [
+        _save(figure(result, i), folder / f"stability_map_t{int(round(1e3 * t)):04d}ms.png")
+        for i, t in enumerate(result.times)
+    ]
 
 
 def save_stability_map_figures(result: StabilityMap, folder: str | os.PathLike) -> list[Path]:
     """Write ``stability_map_t<ms>.png`` for every frame of a stability map into ``folder``."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    return [
-        _save(
-            stability_map_figure(result, i),
-            folder / f"stability_map_t{int(round(1e3 * t)):04d}ms.png",
-        )
-        for i, t in enumerate(result.times)
-    ]
+    return _save_per_time(stability_map_figure, result, folder)
+
+
+def chain_stability_map_figure(result: ChainMapStudy, index: int) -> Figure:
+    """The chain's map at one frame: the rightmost root's real part over delay x gain
+    (:func:`_abscissa_panel`) and, beside it, the level with the largest share of that
+    root's mode in each cell, with the same stability boundary."""
+    fig = Figure(figsize=(_SIZE[0] * 1.8, _SIZE[1]), dpi=_DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    left, right = fig.subplots(1, 2, sharey=True)
+    _abscissa_panel(fig, left, result, index)
+    left.set_title(f"max Re λ (blue: stable; rectification {result.rectification:g})")
+    d_ms, g = 1e3 * result.delays, result.gains
+    levels = ListedColormap(_level_colours(len(LEVELS)))
+    mesh = right.pcolormesh(
+        d_ms,
+        g,
+        result.dominant_level[index],
+        cmap=levels,
+        vmin=-0.5,
+        vmax=len(LEVELS) - 0.5,
+        shading="nearest",
+    )
+    bar = fig.colorbar(mesh, ax=right, ticks=range(len(LEVELS)))
+    bar.ax.set_yticklabels(LEVELS)
+    alpha = result.abscissa[index]
+    if np.nanmin(alpha) < 0 < np.nanmax(alpha):
+        right.contour(d_ms, g, alpha, levels=[0.0], colors="k", linewidths=1.2)
+    right.set_xlabel("reflex delay [ms]")
+    right.set_title("level with the largest share of the rightmost mode")
+    fig.suptitle(
+        f"lumbar chain ({result.mode}), t = {result.times[index]:.3g} s, "
+        f"Bergmark q = {result.bergmark_q:g}"
+    )
+    return fig
+
+
+def save_chain_stability_map_figures(
+    result: ChainMapStudy, folder: str | os.PathLike
+) -> list[Path]:
+    """Write ``stability_map_t<ms>.png`` for every frame of a chain map into ``folder``."""
+    return _save_per_time(chain_stability_map_figure, result, folder)
 
 
 def posture_map_figure(pm: PostureMap) -> Figure:

@@ -21,6 +21,7 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -31,6 +32,7 @@ from spinestab.analysis.spectrum import DEFAULT_NODES, Roots, rightmost_roots
 from spinestab.errors import InputError
 from spinestab.forward.reflex import ReflexGains, reflex_gains
 from spinestab.io.folders import atomic_directory, write_table
+from spinestab.mechanics.chain import ChainModel
 from spinestab.mechanics.model import Model
 from spinestab.mechanics.problem import frames_slice
 from spinestab.mechanics.stability import StiffnessModel
@@ -70,7 +72,20 @@ class StabilityMap:
     stiffness: StiffnessModel
 
 
-def gain_pattern(model: Model, reflex: ReflexGains | None) -> tuple[ReflexGains, float]:
+class MapFrames(Protocol):
+    """What the critical-gain and root tables read of a map (single joint or chain)."""
+
+    @property
+    def times(self) -> np.ndarray: ...
+    @property
+    def critical(self) -> tuple[CriticalGains, ...]: ...
+    @property
+    def roots(self) -> tuple[Roots, ...]: ...
+
+
+def gain_pattern(
+    model: Model | ChainModel, reflex: ReflexGains | None
+) -> tuple[ReflexGains, float]:
     """The reflex per unit of the gain axis (see the module docstring) and the axis value of
     the scenario's own reflex."""
     if reflex is None:
@@ -160,7 +175,7 @@ def map_columns(result: StabilityMap) -> dict[str, np.ndarray]:
     }
 
 
-def critical_columns(result: StabilityMap) -> dict[str, np.ndarray]:
+def critical_columns(result: MapFrames) -> dict[str, np.ndarray]:
     """``critical_gains.csv``: the stable gain interval per (time, delay)."""
     rows = [
         (t, d, lo, up, f)
@@ -177,7 +192,7 @@ def critical_columns(result: StabilityMap) -> dict[str, np.ndarray]:
     }
 
 
-def roots_columns(result: StabilityMap) -> dict[str, np.ndarray]:
+def roots_columns(result: MapFrames) -> dict[str, np.ndarray]:
     """``roots.csv``: the rightmost roots at the scenario's reflex, per time."""
     rows = [
         (t, i, lam.real, lam.imag, res, r.change, r.nodes)
