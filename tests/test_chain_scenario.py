@@ -169,6 +169,16 @@ def test_upright_scenario_writes_its_folder(tmp_path, capsys, chain):
     assert float(stable["plain_sum_a2"]) < float(stable["sum_a2"]) < floor_cost
     assert set(meta["summary"]["levels"]) == set(LEVELS)
     assert all(r["status"] == "OPTIMAL" for r in _rows(out / "status.csv"))
+    # The delay-margin analysis with the paper's g = 300 and delays up to 20 ms: the plain
+    # recruitment's loop is unstable (+0.52 1/s, docs/multilevel.md) and no reachable
+    # stiffness margin of the certified recruitment makes it stable.
+    (delayed,) = _rows(out / "coactivation_delay_margin.csv")
+    assert delayed["outcome"] == "unreachable" and delayed["delay_margin_ms"] == "20"
+    assert float(delayed["plain_worst_max_real_per_s"]) == pytest.approx(0.5229, abs=1e-3)
+    assert 0.0 < float(delayed["worst_max_real_per_s"]) < 0.5229
+    (summary,) = meta["summary"]["delay_coactivation"]
+    assert summary["outcome"] == "unreachable" and summary["bergmark_q"] == 10.0
+    assert "reflex delays up to 20 ms: unreachable" in stdout
 
 
 def test_rhythm_run_reports_residuals_and_rerun_is_identical(tmp_path, capsys):
@@ -262,6 +272,8 @@ def test_the_source_copies_themselves_run(tmp_path, capsys):
         (('mode = "independent"', 'skeleton_file = "x.osim"'), "all three"),
         (("flexion = 30.0", "flexion = 130.0"), "flexion"),
         (("[chain]", "[chian]"), "chian"),
+        (("[chain]", "[delay_coactivation]\ndelay_margin_ms = -5.0\n[chain]"), "delay_margin_ms"),
+        (("[chain]", "[delay_coactivation]\nbergmark_q = [0.0]\n[chain]"), "bergmark_q"),
     ],
 )
 def test_bad_chain_scenarios_exit_2(tmp_path, capsys, change, match):

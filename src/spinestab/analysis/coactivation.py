@@ -21,7 +21,9 @@ paper's eigenvalue criterion on A with a margin, reached through the energy LMI.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -39,8 +41,27 @@ from spinestab.status import Status
 MARGIN_TOL = 0.05
 
 
+class CoactivationOutcome:
+    """What the single joint's and the chain's least co-activations share: the activation
+    found, the plain one and the outcome."""
+
+    outcome: str
+    activation: np.ndarray
+    plain_activation: np.ndarray
+
+    @property
+    def coactivation(self) -> np.ndarray:
+        """The activation added to the plain recruitment (m,) [-]."""
+        return self.activation - self.plain_activation
+
+    @property
+    def meets(self) -> bool:
+        """The requirement holds (``"plain"`` or ``"found"``)."""
+        return self.outcome in ("plain", "found")
+
+
 @dataclass(frozen=True)
-class Coactivation:
+class Coactivation(CoactivationOutcome):
     """The least co-activation found at one posture.
 
     outcome : ``"plain"`` (the plain solution already meets the requirement), ``"found"``,
@@ -65,14 +86,6 @@ class Coactivation:
     compression: float
     plain_compression: float
     evaluations: int
-
-    @property
-    def coactivation(self) -> np.ndarray:
-        return self.activation - self.plain_activation
-
-    @property
-    def meets(self) -> bool:
-        return self.outcome in ("plain", "found")
 
 
 def worst_abscissa(
@@ -185,29 +198,76 @@ def least_coactivation(
     mu_lo = float(first.plain_stability.energy_min_eigenvalue[0])
     if alpha_plain <= -decay:
         return result("plain", mu_lo, np.nan, None, alpha_plain, alpha_plain)
+    out = bisect_margin(
+        solve,
+        alpha,
+        mu_lo,
+        decay=decay,
+        margin_tol=margin_tol,
+        max_evaluations=max_evaluations,
+        evaluations=lambda: evaluations,
+    )
+    return result(
+        out.outcome, out.margin, out.margin_failing, out.solution, out.abscissa, alpha_plain
+    )
+
+
+@dataclass(frozen=True)
+class MarginBracket:
+    """The end of :func:`bisect_margin`: ``outcome`` (``"found"`` or ``"unreachable"``), the
+    least margin found meeting the requirement (the largest tried when unreachable), the
+    largest failing one, the solution at ``margin`` and its worst abscissa [1/s]."""
+
+    outcome: str
+    margin: float
+    margin_failing: float
+    solution: object
+    abscissa: float
+
+
+def bisect_margin(
+    solve: Callable[[float], Any],
+    alpha: Callable[[Any], float],
+    mu_lo: float,
+    *,
+    decay: float,
+    margin_tol: float,
+    max_evaluations: int,
+    evaluations: Callable[[], int],
+    span: float = 1e4,
+) -> MarginBracket:
+    """The least stiffness margin ``mu`` in ``[mu_lo, reachable]`` whose recruitment
+    ``solve(mu)`` has ``alpha(solve(mu)) <= -decay`` (module docstring), for any model whose
+    certified recruitment of one frame has a ``status`` and, where the margin is infeasible,
+    the largest reachable one as ``best_margin``; ``evaluations()`` counts the solves so far.
+    The plain solution (``mu_lo``, its own smallest eigenvalue) is known to fail."""
+
+    def ok(res) -> bool:
+        return bool(Status.ok_mask(res.status)[0])
+
     # Upper end: the largest reachable margin (the LMI reports it where mu is infeasible).
-    probe = solve(max(mu_lo, 0.0) + 1e4)
+    probe = solve(max(mu_lo, 0.0) + span)
     if probe.status[0] == Status.INFEASIBLE:
         mu_hi = float(probe.best_margin[0]) - margin_tol
     else:
-        mu_hi = max(mu_lo, 0.0) + 1e4
+        mu_hi = max(mu_lo, 0.0) + span
     hi = solve(mu_hi)
     # Right at the best margin the barrier solver may stop short of a certificate: step back.
     for _ in range(4):
-        if Status.ok_mask(hi.status)[0]:
+        if ok(hi):
             break
         mu_hi = mu_lo + 0.9 * (mu_hi - mu_lo)
         hi = solve(mu_hi)
-    alpha_hi = alpha(hi) if Status.ok_mask(hi.status)[0] else np.inf
+    alpha_hi = alpha(hi) if ok(hi) else np.inf
     if alpha_hi > -decay:
-        return result("unreachable", mu_hi, mu_hi, hi, alpha_hi, alpha_plain)
+        return MarginBracket("unreachable", mu_hi, mu_hi, hi, alpha_hi)
     best, best_alpha, mu_fail = hi, alpha_hi, mu_lo
-    while mu_hi - mu_lo > margin_tol and evaluations < max_evaluations:
+    while mu_hi - mu_lo > margin_tol and evaluations() < max_evaluations:
         mid = 0.5 * (mu_lo + mu_hi)
         res = solve(mid)
-        a_mid = alpha(res) if Status.ok_mask(res.status)[0] else np.inf
+        a_mid = alpha(res) if ok(res) else np.inf
         if a_mid <= -decay:
             mu_hi, best, best_alpha = mid, res, a_mid
         else:
             mu_lo = mu_fail = mid
-    return result("found", mu_hi, mu_fail, best, best_alpha, alpha_plain)
+    return MarginBracket("found", mu_hi, mu_fail, best, best_alpha)

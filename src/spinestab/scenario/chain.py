@@ -42,6 +42,13 @@ Top level
     stabilising floor (:func:`spinestab.optimize.chain_stability.minimum_stabilising_coactivation`),
     for every Bergmark ``bergmark_q`` (default 5, 10, 20, 40); ``margin_Nm_per_rad``
     (>= 0, default 0).
+``[delay_coactivation]``
+    ``enabled`` (bool, default false): the least co-activation that keeps the chain's
+    delayed reflex loop at rest stable for every common delay from 0 to
+    ``delay_margin_ms`` (>= 0, default 20) with rightmost real part <= ``-decay_per_s``
+    (>= 0, default 0), at the postures ``at_s`` (default ``[0]``) for every ``bergmark_q``
+    (default ``[10]``) (:func:`spinestab.analysis.chain_coactivation.chain_least_coactivation`;
+    the reflex gains of ``[reflex]``, its defaults -- the paper's g = 300 -- without the table).
 """
 
 from __future__ import annotations
@@ -153,6 +160,33 @@ class CoactivationSection:
 
 
 @dataclass(frozen=True)
+class DelayCoactivationSection:
+    """``[delay_coactivation]``: the least co-activation for a reflex delay margin."""
+
+    enabled: bool = _key(False, kind="bool", doc="run the delay-margin co-activation analysis")
+    at_s: tuple = _key(
+        (0.0,), kind="float_list", unit="s", check=_NON_NEGATIVE, doc="posture times"
+    )
+    bergmark_q: tuple = _key(
+        (10.0,), kind="float_list", unit="-", check=_POSITIVE, doc="Bergmark q values"
+    )
+    delay_margin_ms: float = _key(
+        20.0,
+        kind="float",
+        unit="ms",
+        check=_NON_NEGATIVE,
+        doc="every common reflex delay from 0 to this must be stable",
+    )
+    decay_per_s: float = _key(
+        0.0,
+        kind="float",
+        unit="1/s",
+        check=_NON_NEGATIVE,
+        doc="required decay rate: rightmost real part <= -decay",
+    )
+
+
+@dataclass(frozen=True)
 class ChainStabilitySection:
     """``[stability]``: the certified stability-constrained recruitment of the chain."""
 
@@ -201,6 +235,11 @@ class ChainScenario:
         kind=CoactivationSection,
         factory=CoactivationSection,
         doc="stability against a uniform co-activation",
+    )
+    delay_coactivation: DelayCoactivationSection = _key(
+        kind=DelayCoactivationSection,
+        factory=DelayCoactivationSection,
+        doc="least co-activation for a reflex delay margin",
     )
 
     def _finish(self, where: str) -> ChainScenario:

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from spinestab.conventions import CLINICAL_ANGLE_NAMES, to_clinical_deg
+from spinestab.analysis.chain_coactivation import ChainCoactivation, chain_least_coactivation
+from spinestab.conventions import CLINICAL_ANGLE_NAMES, MS_TO_S, to_clinical_deg
 from spinestab.forward.chain_simulate import ChainSimulationResult, simulate_chain
 from spinestab.io.folders import atomic_directory
 from spinestab.mechanics.chain import LEVELS, N_LEVELS, ChainModel, mode_matrix
@@ -86,6 +87,16 @@ class PostureCoactivation:
 
 
 @dataclass(frozen=True)
+class PostureDelayCoactivation:
+    """The least co-activation for the delay margin at one posture, for one Bergmark q."""
+
+    time: float
+    frame: int
+    bergmark_q: float
+    least: ChainCoactivation
+
+
+@dataclass(frozen=True)
 class ChainRun:
     """A chain scenario's results: the task, the static optimisation, the frame-by-frame
     stiffness and the co-activation analyses (empty when not asked for)."""
@@ -97,6 +108,7 @@ class ChainRun:
     coactivation: tuple[PostureCoactivation, ...]
     stable: ChainStabilityResult | None = None
     forward: ChainSimulationResult | None = None
+    delay_coactivation: tuple[PostureDelayCoactivation, ...] = ()
 
     @property
     def model(self) -> ChainModel:
@@ -192,29 +204,56 @@ def run_chain_scenario(
                 perturbation=setup.perturbation,
                 options=setup.options,
             )
+    t = task.motion.time
     analyses: list[PostureCoactivation] = []
     sec = scenario.coactivation
     if sec.enabled:
-        t = task.motion.time
         with phase(report, "co-activation analysis") as step:
-            total = len(sec.at_s) * len(sec.bergmark_q)
-            for i, at in enumerate(sec.at_s):
-                k = int(np.argmin(np.abs(t - at)))
-                for j, qb in enumerate(sec.bergmark_q):
-                    curve = floor_curve(
-                        model,
-                        task.q[k],
-                        np.asarray(sec.floors_percent) / 100.0,
-                        bergmark_q=qb,
-                        mode=mode,
-                    )
-                    least = minimum_stabilising_coactivation(
-                        model, task.q[k], bergmark_q=qb, mode=mode, margin=sec.margin_Nm_per_rad
-                    )
-                    analyses.append(PostureCoactivation(float(t[k]), k, qb, curve, least))
-                    if step is not None:
-                        step(i * len(sec.bergmark_q) + j + 1, total)
-    return ChainRun(scenario, task, result, stiffness, tuple(analyses), stable, forward)
+            for k, qb in _postures(t, sec.at_s, sec.bergmark_q, step):
+                curve = floor_curve(
+                    model,
+                    task.q[k],
+                    np.asarray(sec.floors_percent) / 100.0,
+                    bergmark_q=qb,
+                    mode=mode,
+                )
+                least = minimum_stabilising_coactivation(
+                    model, task.q[k], bergmark_q=qb, mode=mode, margin=sec.margin_Nm_per_rad
+                )
+                analyses.append(PostureCoactivation(float(t[k]), k, qb, curve, least))
+    delayed: list[PostureDelayCoactivation] = []
+    dsec = scenario.delay_coactivation
+    if dsec.enabled:
+        gains = scenario.reflex.gains(model)
+        with phase(report, "delay-margin co-activation analysis") as step:
+            for k, qb in _postures(t, dsec.at_s, dsec.bergmark_q, step):
+                found = chain_least_coactivation(
+                    model,
+                    task.q[k],
+                    gains,
+                    dsec.delay_margin_ms * MS_TO_S,
+                    bergmark_q=qb,
+                    mode=mode,
+                    decay=dsec.decay_per_s,
+                )
+                delayed.append(PostureDelayCoactivation(float(t[k]), k, qb, found))
+    return ChainRun(
+        scenario, task, result, stiffness, tuple(analyses), stable, forward, tuple(delayed)
+    )
+
+
+def _postures(time, at_s, bergmark_q, step):
+    """(frame nearest to each time, q) for every posture time and Bergmark q, telling
+    ``step`` (a phase's progress, or None) after each."""
+    total = len(at_s) * len(bergmark_q)
+    done = 0
+    for at in at_s:
+        k = int(np.argmin(np.abs(time - at)))
+        for qb in bergmark_q:
+            yield k, qb
+            done += 1
+            if step is not None:
+                step(done, total)
 
 
 # --------------------------------------------------------------------------- writing
@@ -331,6 +370,54 @@ def _write_coactivation(folder: Path, analyses: tuple[PostureCoactivation, ...])
             *compression,
         ],
         least,
+    )
+
+
+def _write_delay_coactivation(path: Path, run: ChainRun) -> None:
+    """``coactivation_delay_margin.csv``: the least co-activation for the delay margin."""
+    sec = run.scenario.delay_coactivation
+    rows = []
+    for d in run.delay_coactivation:
+        c = d.least
+        rows.append(
+            [
+                f"{d.time:.9g}",
+                f"{d.bergmark_q:g}",
+                f"{sec.delay_margin_ms:g}",
+                f"{sec.decay_per_s:g}",
+                c.outcome,
+                f"{c.energy_margin:.6g}",
+                f"{c.energy_margin_failing:.6g}",
+                f"{np.sum(c.activation**2):.6g}",
+                f"{np.sum(c.plain_activation**2):.6g}",
+                f"{c.abscissa:.6g}",
+                f"{c.plain_abscissa:.6g}",
+                *(f"{x:.6g}" for x in c.shares),
+                *(f"{x:.6g}" for x in c.compression),
+                *(f"{x:.6g}" for x in c.plain_compression),
+                c.evaluations,
+            ]
+        )
+    _write_csv(
+        path,
+        [
+            "time_s",
+            "bergmark_q",
+            "delay_margin_ms",
+            "decay_per_s",
+            "outcome",
+            "energy_margin_Nm_per_rad",
+            "energy_margin_failing_Nm_per_rad",
+            "sum_a2",
+            "plain_sum_a2",
+            "worst_max_real_per_s",
+            "plain_worst_max_real_per_s",
+            *(f"{key}_mode_share" for key in LEVEL_KEYS),
+            *(f"{key}_compression_N" for key in LEVEL_KEYS),
+            *(f"{key}_plain_compression_N" for key in LEVEL_KEYS),
+            "evaluations",
+        ],
+        rows,
     )
 
 
@@ -514,6 +601,24 @@ def _summary(run: ChainRun) -> dict:
             }
             for a in run.coactivation
         ]
+    if run.delay_coactivation:
+        sec = run.scenario.delay_coactivation
+        out["delay_coactivation"] = [
+            {
+                "time_s": d.time,
+                "bergmark_q": d.bergmark_q,
+                "delay_margin_ms": sec.delay_margin_ms,
+                "decay_per_s": sec.decay_per_s,
+                "outcome": d.least.outcome,
+                "energy_margin_Nm_per_rad": d.least.energy_margin,
+                "sum_a2": float(np.sum(d.least.activation**2)),
+                "plain_sum_a2": float(np.sum(d.least.plain_activation**2)),
+                "worst_max_real_per_s": d.least.abscissa,
+                "plain_worst_max_real_per_s": d.least.plain_abscissa,
+                "L5-S1_compression_N": float(d.least.compression[0]),
+            }
+            for d in run.delay_coactivation
+        ]
     return out
 
 
@@ -563,6 +668,13 @@ def summary_lines(run: ChainRun) -> list[str]:
             f"{c['min_eig_without_floor_Nm_per_rad']:.1f} N·m/rad without a floor "
             f"({c['weakest_level_without_floor']}), least stabilising floor "
             f"{c['least_stabilising_floor_percent']:.2f} %"
+        )
+    for d in s.get("delay_coactivation", []):
+        lines.append(
+            f"  at {d['time_s']:.2f} s, Bergmark q {d['bergmark_q']:g}, reflex delays up to "
+            f"{d['delay_margin_ms']:g} ms: {d['outcome']}, sum a^2 {d['sum_a2']:.3g} "
+            f"(plain {d['plain_sum_a2']:.3g}), worst rightmost root "
+            f"{d['worst_max_real_per_s']:.3g} 1/s (plain {d['plain_worst_max_real_per_s']:.3g})"
         )
     return lines
 
@@ -623,6 +735,8 @@ def write_chain_run(
         )
         if run.coactivation:
             _write_coactivation(tmp, run.coactivation)
+        if run.delay_coactivation:
+            _write_delay_coactivation(tmp / "coactivation_delay_margin.csv", run)
         if run.stable is not None:
             _write_stable(tmp / "stable", run)
         if run.forward is not None:
