@@ -65,6 +65,7 @@ from spinestab.study.results import (
     group_mean_activation,
     measures_to_report,
     stability_analysis,
+    sweep_labels,
 )
 from spinestab.study.stability_map import StabilityMap
 from spinestab.study.summary import StudySummary
@@ -1254,6 +1255,36 @@ def chain_forward_figure(run: ChainRun) -> Figure:
     return fig
 
 
+def chain_sweep_figure(run: ChainRun) -> Figure:
+    """The sweep of forward runs: every level's peak position error (left) and peak
+    compression (right), one row per run (labelled by the parameters that vary; the labels
+    are left out above 60 runs, where the rows still read as a map)."""
+    sw = run.sweep
+    assert sw is not None
+    labels = sweep_labels(sw)
+    peak = sw.level_measures.in_degrees()["peak_position_error_deg"]
+    height = min(max(_SIZE[1], 0.22 * len(sw) + 1.5), 3 * _SIZE[1])
+    fig = Figure(figsize=(_SIZE[0] * 1.6, height), dpi=_DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2, sharey=True)
+    rows = np.arange(len(sw))
+    for ax, values, title, unit in (
+        (axes[0], peak, "peak position error", "deg"),
+        (axes[1], sw.peak_compression, "peak compression", "N"),
+    ):
+        mesh = ax.pcolormesh(np.arange(len(LEVELS)), rows, values, shading="nearest")
+        fig.colorbar(mesh, ax=ax, label=f"{title} [{unit}]")
+        ax.set_xticks(range(len(LEVELS)), LEVELS, fontsize=8)
+        ax.set_title(title, fontsize=9)
+    axes[0].invert_yaxis()
+    if len(sw) <= 60:
+        axes[0].set_yticks(rows, labels, fontsize=7)
+    else:
+        axes[0].set_ylabel("run")
+    fig.suptitle(f"{run.scenario.name}: sweep of {len(sw)} forward runs of the chain", fontsize=9)
+    return fig
+
+
 def save_chain_figures(run: ChainRun, folder: str | os.PathLike) -> list[Path]:
     """The figures of a chain run as ``folder/<name>.png``: ``level_loads``,
     ``level_moments``, ``stability`` and, with a co-activation analysis, ``coactivation``,
@@ -1269,4 +1300,6 @@ def save_chain_figures(run: ChainRun, folder: str | os.PathLike) -> list[Path]:
         makers["coactivation"] = chain_coactivation_figure
     if run.forward is not None:
         makers["forward"] = chain_forward_figure
+    if run.sweep is not None:
+        makers["sweep"] = chain_sweep_figure
     return _save_each(makers, run, folder)

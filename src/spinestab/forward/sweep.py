@@ -96,11 +96,7 @@ class SweepResult:
 
     def group_peak_feedback(self) -> dict[str, np.ndarray]:
         """Largest peak feedback activation over the muscles of each group, (B,) per group."""
-        groups = np.array(self.muscle_groups)
-        return {
-            g: self.peak_feedback_activation[:, groups == g].max(axis=1)
-            for g in dict.fromkeys(self.muscle_groups)
-        }
+        return group_maxima(self.peak_feedback_activation, self.muscle_groups)
 
     def table(self) -> dict[str, np.ndarray]:
         """All columns: parameters, measures, ``peak_feedback_<group>``; each (B,)."""
@@ -112,6 +108,13 @@ class SweepResult:
     def row(self, i: int) -> dict[str, float]:
         """Row ``i`` of :meth:`table` as plain floats."""
         return {k: float(v[i]) for k, v in self.table().items()}
+
+
+def group_maxima(values: np.ndarray, groups: Sequence[str]) -> dict[str, np.ndarray]:
+    """The largest of ``values`` (B, m) over the muscles of each group, (B,) per group, in
+    the groups' first-appearance order."""
+    labels = np.array(groups)
+    return {g: values[:, labels == g].max(axis=1) for g in dict.fromkeys(groups)}
 
 
 def _columns(values: dict[str, Sequence[float]], grid: bool) -> dict[str, np.ndarray]:

@@ -133,7 +133,9 @@ class ForwardSetup:
     sweep: SweepSpec | None
 
 
-def _sweep_spec(scenario: Scenario, model: Model) -> SweepSpec:
+def sweep_spec(scenario, model) -> SweepSpec:
+    """The :class:`SweepSpec` of a scenario's ``[sweep]``, ``[reflex]`` and ``[perturbation]``
+    (a single-joint or a chain scenario, with its model)."""
     sw, rx, pt = scenario.sweep, scenario.reflex, scenario.perturbation
     if sw.delay_ms is not None and rx.delay_overridden():
         raise InputError(
@@ -238,5 +240,5 @@ def build_forward(scenario: Scenario, model: Model, motion: Motion) -> ForwardSe
         if scenario.perturbation.enabled
         else None,
         options=options,
-        sweep=_sweep_spec(scenario, model) if scenario.sweep.active else None,
+        sweep=sweep_spec(scenario, model) if scenario.sweep.active else None,
     )

@@ -29,11 +29,14 @@ Top level
     (:func:`spinestab.optimize.chain_lmi.chain_stability_optimization`: min sum a^2 with the
     mode's equations and the potential Hessian ``>= margin_Nm_per_rad`` (>= 0, default 0),
     Bergmark q of ``[chain]``), written to ``stable/``.
-``[reflex]``, ``[perturbation]``, ``[simulation]``
-    as for single-joint scenarios: with either enabled, the forward run of the chain
+``[reflex]``, ``[perturbation]``, ``[simulation]``, ``[sweep]``
+    as for single-joint scenarios: with either of the first two enabled (or a ``[sweep]``
+    list), the forward run of the chain
     (:func:`spinestab.forward.chain_simulate.simulate_chain`) from the feed-forward
     activations, the reflex on every fascicle (``groups`` and ``muscles`` name the chain's
-    groups and fascicles), the pulse on the torso; written to ``forward/``.
+    groups and fascicles), the pulse on the torso; written to ``forward/``. A ``[sweep]``
+    list adds the runs over its values (:func:`spinestab.forward.chain_sweep.chain_sweep`),
+    one row each in ``sweep/sweep.csv`` (``run_files`` is for single-joint scenarios).
 ``[coactivation]``
     ``enabled`` (bool, default false): the stability-versus-co-activation analysis at
     the postures ``at_s`` (times [s] of the motion, default ``[0]``): the smallest
@@ -67,6 +70,7 @@ from spinestab.errors import InputError
 from spinestab.forward.engine import IntegratorOptions
 from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import ReflexGains
+from spinestab.forward.sweep import SweepSpec
 from spinestab.io.christophy import (
     PASSIVE_MODELS,
     ChristophyChain,
@@ -76,7 +80,7 @@ from spinestab.io.christophy import (
 from spinestab.io.text import read_text
 from spinestab.mechanics.chain import ChainModel, mode_matrix
 from spinestab.mechanics.motion import Motion
-from spinestab.scenario.build import check_forward_timing, checked_motion
+from spinestab.scenario.build import check_forward_timing, checked_motion, sweep_spec
 from spinestab.scenario.document import _MOTION_TYPES, _scenario_path
 from spinestab.scenario.forward import (
     PerturbationSection,
@@ -231,6 +235,11 @@ class ChainScenario:
     simulation: SimulationSection = _key(
         kind=SimulationSection, factory=SimulationSection, doc="forward integrator"
     )
+    sweep: SweepSection = _key(
+        kind=SweepSection,
+        factory=SweepSection,
+        doc="forward runs of the chain over gain, delay and pulse values",
+    )
     coactivation: CoactivationSection = _key(
         kind=CoactivationSection,
         factory=CoactivationSection,
@@ -244,13 +253,18 @@ class ChainScenario:
 
     def _finish(self, where: str) -> ChainScenario:
         _check_name(self.name)
+        if self.sweep.run_files:
+            raise InputError(
+                "sweep.run_files: per-run time courses are written for single-joint scenarios; "
+                "a chain sweep writes one row per run (sweep/sweep.csv)"
+            )
         return self
 
     @property
     def forward_enabled(self) -> bool:
         """True when the run includes the forward simulation (``[reflex]`` or
-        ``[perturbation]`` enabled)."""
-        return self.reflex.enabled or self.perturbation.enabled
+        ``[perturbation]`` enabled, or a ``[sweep]`` list)."""
+        return self.reflex.enabled or self.perturbation.enabled or self.sweep.active
 
 
 def is_chain_data(data: dict) -> bool:
@@ -300,6 +314,7 @@ class ChainForwardSetup:
     reflex: ReflexGains | None
     perturbation: Perturbation | None
     options: IntegratorOptions
+    sweep: SweepSpec | None = None
 
 
 @dataclass(frozen=True)
@@ -360,11 +375,12 @@ def _forward_setup(scenario: ChainScenario, model: ChainModel, motion: Motion):
     options = scenario.simulation.options()
     dt = float(motion.time[1] - motion.time[0]) if motion.n_frames > 1 else math.inf
     gains = rx.gains(model)
-    check_forward_timing(
-        rx, pt, SweepSection(), motion, list(gains.delay / MS_TO_S), options.step(dt) / MS_TO_S
-    )
+    sw = scenario.sweep
+    delays_ms = list(gains.delay / MS_TO_S) + list(sw.delay_ms or ())
+    check_forward_timing(rx, pt, sw, motion, delays_ms, options.step(dt) / MS_TO_S)
     return ChainForwardSetup(
         reflex=gains if rx.enabled else None,
         perturbation=pt.perturbation() if pt.enabled else None,
         options=options,
+        sweep=sweep_spec(scenario, model) if sw.active else None,
     )

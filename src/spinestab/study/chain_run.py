@@ -24,7 +24,8 @@ import numpy as np
 from spinestab.analysis.chain_coactivation import ChainCoactivation, chain_least_coactivation
 from spinestab.conventions import CLINICAL_ANGLE_NAMES, MS_TO_S, to_clinical_deg
 from spinestab.forward.chain_simulate import ChainSimulationResult, simulate_chain
-from spinestab.io.folders import atomic_directory
+from spinestab.forward.chain_sweep import ChainSweepResult, chain_sweep
+from spinestab.io.folders import atomic_directory, write_table
 from spinestab.mechanics.chain import LEVELS, N_LEVELS, ChainModel, mode_matrix
 from spinestab.mechanics.chain_problem import chain_problems
 from spinestab.mechanics.chain_stability import ChainStiffness, chain_stiffness
@@ -109,6 +110,7 @@ class ChainRun:
     stable: ChainStabilityResult | None = None
     forward: ChainSimulationResult | None = None
     delay_coactivation: tuple[PostureDelayCoactivation, ...] = ()
+    sweep: ChainSweepResult | None = None
 
     @property
     def model(self) -> ChainModel:
@@ -204,6 +206,20 @@ def run_chain_scenario(
                 perturbation=setup.perturbation,
                 options=setup.options,
             )
+    sweep = None
+    if task.forward is not None and task.forward.sweep is not None:
+        spec = task.forward.sweep
+        with phase(report, f"sweep of {len(spec)} forward runs of the chain") as step:
+            sweep = chain_sweep(
+                model,
+                result,
+                task.motion.time,
+                task.q,
+                task.qd,
+                spec,
+                options=task.forward.options,
+                progress=step,
+            )
     t = task.motion.time
     analyses: list[PostureCoactivation] = []
     sec = scenario.coactivation
@@ -238,7 +254,7 @@ def run_chain_scenario(
                 )
                 delayed.append(PostureDelayCoactivation(float(t[k]), k, qb, found))
     return ChainRun(
-        scenario, task, result, stiffness, tuple(analyses), stable, forward, tuple(delayed)
+        scenario, task, result, stiffness, tuple(analyses), stable, forward, tuple(delayed), sweep
     )
 
 
@@ -509,6 +525,50 @@ def _write_forward(folder: Path, run: ChainRun) -> None:
     )
 
 
+def sweep_columns(sweep: ChainSweepResult) -> dict[str, np.ndarray]:
+    """``sweep/sweep.csv``: one row per run -- its parameters with units in the names, every
+    level's error measures in degrees, peak compression per level, peak feedback activation
+    per group, finite."""
+    p = sweep.parameters
+    cols: dict[str, np.ndarray] = {
+        "run": np.arange(len(sweep), dtype=float),
+        "gain": p["gain"],
+        "delay_ms": p["delay"] / MS_TO_S,
+        "perturbation_magnitude_Nm": p["perturbation_magnitude"],
+        "perturbation_onset_s": p["perturbation_onset"],
+        "perturbation_duration_s": p["perturbation_duration"],
+    }
+    for name, values in sweep.level_measures.in_degrees().items():
+        cols.update(_level_columns(np.asarray(values), name))
+    cols.update(_level_columns(sweep.peak_compression, "peak_compression_N"))
+    cols.update(
+        {f"peak_feedback_activation_{g}": v for g, v in sweep.group_peak_feedback().items()}
+    )
+    cols["finite"] = sweep.finite.astype(float)
+    return cols
+
+
+def _sweep_summary(run: ChainRun) -> dict:
+    sw = run.sweep
+    assert sw is not None
+    peak = sw.level_measures.in_degrees()["peak_position_error_deg"]
+    worst = np.nanargmax(np.where(np.isfinite(peak), peak, -np.inf), axis=0)
+    return {
+        "runs": len(sw),
+        "finite_runs": int(np.count_nonzero(sw.finite)),
+        "largest_peak_position_error_deg": {
+            LEVELS[j]: {
+                "value": float(peak[worst[j], j]),
+                **{k: float(v[worst[j]]) for k, v in sw.parameters.items()},
+            }
+            for j in range(N_LEVELS)
+        },
+        "largest_peak_compression_N": {
+            LEVELS[j]: float(np.max(sw.peak_compression[:, j])) for j in range(N_LEVELS)
+        },
+    }
+
+
 def _forward_summary(run: ChainRun) -> dict:
     sim = run.forward
     assert sim is not None
@@ -601,6 +661,8 @@ def _summary(run: ChainRun) -> dict:
             }
             for a in run.coactivation
         ]
+    if run.sweep is not None:
+        out["sweep"] = _sweep_summary(run)
     if run.delay_coactivation:
         sec = run.scenario.delay_coactivation
         out["delay_coactivation"] = [
@@ -668,6 +730,16 @@ def summary_lines(run: ChainRun) -> list[str]:
             f"{c['min_eig_without_floor_Nm_per_rad']:.1f} N·m/rad without a floor "
             f"({c['weakest_level_without_floor']}), least stabilising floor "
             f"{c['least_stabilising_floor_percent']:.2f} %"
+        )
+    if "sweep" in s:
+        sw = s["sweep"]
+        worst = ", ".join(
+            f"{level} {v['value']:.2f}"
+            for level, v in sw["largest_peak_position_error_deg"].items()
+        )
+        lines.append(
+            f"  sweep of {sw['runs']} forward runs ({sw['finite_runs']} finite): largest peak "
+            f"position error [deg] {worst}"
         )
     for d in s.get("delay_coactivation", []):
         lines.append(
@@ -741,6 +813,9 @@ def write_chain_run(
             _write_stable(tmp / "stable", run)
         if run.forward is not None:
             _write_forward(tmp / "forward", run)
+        if run.sweep is not None:
+            (tmp / "sweep").mkdir()
+            write_table(tmp / "sweep" / "sweep.csv", sweep_columns(run.sweep))
         if figures is not None:
             with phase(report, "figures"):
                 figures(run, tmp / "figures")
@@ -805,4 +880,5 @@ _BYTES_FIXED = 3_000_000
 def estimate_bytes(task: ChainTask) -> int:
     """Upper estimate of a chain run's folder size, for the free-space check."""
     n, m = task.motion.n_frames, task.model.n_muscles
-    return int(_BYTES_FIXED + _BYTES_PER_VALUE * n * (2 * m + 120))
+    runs = 0 if task.forward is None or task.forward.sweep is None else len(task.forward.sweep)
+    return int(_BYTES_FIXED + _BYTES_PER_VALUE * (n * (2 * m + 120) + 80 * runs))

@@ -51,6 +51,7 @@ from spinestab.conventions import (
     moment_to_clinical,
     to_clinical_deg,
 )
+from spinestab.forward.chain_sweep import ChainSweepResult
 from spinestab.forward.measures import ErrorMeasures
 from spinestab.forward.simulate import SimulationResult
 from spinestab.forward.sweep import SweepResult
@@ -798,7 +799,7 @@ _SWEEP_COLUMNS = {
 }
 
 
-def sweep_labels(sweep: SweepResult) -> tuple[str, ...]:
+def sweep_labels(sweep: SweepResult | ChainSweepResult) -> tuple[str, ...]:
     """A short label per row from the parameters that vary (``g300_delay40ms``); ``run<i>``
     when none varies; made unique with the row index where values repeat."""
     short = {

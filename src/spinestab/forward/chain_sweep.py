@@ -1,0 +1,136 @@
+"""Sweeps of forward runs of the lumbar chain over reflex gain, delay and perturbation.
+
+The chain's counterpart of :mod:`spinestab.forward.sweep`: the same
+:class:`~spinestab.forward.sweep.SweepSpec` (values per parameter, grid or zipped, the
+base reflex pattern whose gains each swept ``gain`` multiplies, one common delay, the pulse
+template), every parameter set run by :func:`spinestab.forward.chain_simulate.simulate_chain`
+(one run after the other: the chain's compiled kernel integrates one run, about 50 ms for a
+1-s motion at 1 kHz), and one row of per-level results per run: the error measures of
+every level's three angles, the peak compression at every level and the peak feedback
+activation per fascicle. Only these are kept, not the runs' time courses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from spinestab.forward.chain_simulate import simulate_chain
+from spinestab.forward.engine import IntegratorOptions
+from spinestab.forward.measures import ErrorMeasures
+from spinestab.forward.reflex import ReflexGains
+from spinestab.forward.sweep import SweepSpec, group_maxima
+from spinestab.mechanics.chain import N_LEVELS, ChainModel
+
+
+@dataclass(frozen=True)
+class ChainSweepResult:
+    """A table of forward runs of the chain, one row per parameter set (B rows).
+
+    parameters : dict name -> (B,)  the columns of
+        :data:`spinestab.forward.sweep.PARAMETERS`: g [-], tau [s], pulse magnitude [N·m],
+        onset [s], duration [s].
+    level_measures : :class:`~spinestab.forward.measures.ErrorMeasures` of (B, 5) arrays,
+        every level's three angles (L5-S1 first), SI (rad, rad/s).
+    peak_compression : (B, 5)  largest compression at every level over the run. [N]
+    peak_feedback_activation : (B, m)  largest c r(t - tau) over the run, per fascicle. [-]
+    finite : (B,) bool  the run stayed finite.
+    muscle_names, muscle_groups : tuple of str, length m.
+    """
+
+    parameters: dict
+    level_measures: ErrorMeasures
+    peak_compression: np.ndarray
+    peak_feedback_activation: np.ndarray
+    finite: np.ndarray
+    muscle_names: tuple
+    muscle_groups: tuple
+
+    def __len__(self) -> int:
+        return int(self.parameters["gain"].shape[0])
+
+    def group_peak_feedback(self) -> dict[str, np.ndarray]:
+        """Largest peak feedback activation over the fascicles of each group, (B,) per group."""
+        return group_maxima(self.peak_feedback_activation, self.muscle_groups)
+
+
+def chain_sweep(
+    model: ChainModel,
+    feedforward,
+    time,
+    q,
+    qd,
+    spec: SweepSpec,
+    *,
+    options: IntegratorOptions | None = None,
+    progress: Callable[[int, int], object] | None = None,
+    engine: str | None = None,
+) -> ChainSweepResult:
+    """Forward runs of the chain for every parameter set of ``spec`` (module docstring).
+
+    ``model``, ``feedforward``, ``time``, ``q``, ``qd``, ``options`` and ``engine`` as for
+    :func:`~spinestab.forward.chain_simulate.simulate_chain`; ``spec.reflex`` the base
+    pattern of the chain's fascicles (required: the default pattern of
+    :class:`~spinestab.forward.sweep.SweepSpec` is built for a single-joint model);
+    ``progress(done, total)`` is told after each run.
+    """
+    if not isinstance(spec, SweepSpec):
+        raise TypeError(f"spec must be a SweepSpec, got {type(spec).__name__}")
+    base = spec.reflex
+    if base is None or base.gain.shape != (model.n_muscles,):
+        got = "none" if base is None else f"{base.gain.shape[0]} fascicles"
+        raise ValueError(
+            f"chain sweep: give the base reflex of the chain's {model.n_muscles} fascicles "
+            f"as spec.reflex, got {got}"
+        )
+    cols = spec.columns()
+    total = cols["gain"].size
+    m = model.n_muscles
+    measures: list[ErrorMeasures] = []
+    compression = np.empty((total, N_LEVELS))
+    feedback = np.empty((total, m))
+    finite = np.empty(total, dtype=bool)
+    for i in range(total):
+        reflex = ReflexGains(
+            gain=cols["gain"][i] * base.gain,
+            activation_per_rate=base.activation_per_rate,
+            delay=np.full(m, cols["delay"][i]),
+            continuous=base.continuous,
+        )
+        pulse = replace(
+            spec.template,
+            magnitude=float(cols["perturbation_magnitude"][i]),
+            onset=float(cols["perturbation_onset"][i]),
+            duration=float(cols["perturbation_duration"][i]),
+        )
+        run = simulate_chain(
+            model,
+            feedforward,
+            time,
+            q,
+            qd,
+            reflex=reflex,
+            perturbation=pulse,
+            options=options,
+            engine=engine,
+        )
+        measures.append(run.level_measures())
+        compression[i] = run.loads.compression.max(axis=0)
+        feedback[i] = run.feedback_activation.max(axis=0)
+        finite[i] = bool(np.all(np.isfinite(run.q)))
+        if progress is not None:
+            progress(i + 1, total)
+    stacked = ErrorMeasures(
+        **{f.name: np.array([getattr(x, f.name) for x in measures]) for f in fields(ErrorMeasures)}
+    )
+    return ChainSweepResult(
+        parameters=cols,
+        level_measures=stacked,
+        peak_compression=compression,
+        peak_feedback_activation=feedback,
+        finite=finite,
+        muscle_names=tuple(model.names),
+        muscle_groups=tuple(model.groups),
+    )

@@ -1,0 +1,153 @@
+"""Sweeps of the chain's forward runs (``forward.chain_sweep`` and ``[sweep]`` in chain
+scenarios): every row equals the run built and simulated on its own, the scenario's base
+row equals its ``forward/`` run, and bad input exits 2."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from spinestab import cli
+from spinestab.analysis.chain_loop import chain_reflex_gains
+from spinestab.conventions import from_clinical_deg
+from spinestab.forward.chain_simulate import simulate_chain
+from spinestab.forward.chain_sweep import chain_sweep
+from spinestab.forward.perturbation import Perturbation
+from spinestab.forward.sweep import SweepSpec
+from spinestab.io.christophy import load_christophy_chain
+from spinestab.mechanics.chain import LEVELS, mode_matrix
+from spinestab.mechanics.motion import point_to_point
+from spinestab.optimize.chain_static import chain_static_optimization
+
+SCENARIO = """
+name = "chain-sweep"
+[chain]
+mode = "rhythm"
+[motion]
+type = "point_to_point"
+target_deg = {{ flexion = 30.0 }}
+duration_s = 0.4
+rate_hz = 200.0
+[reflex]
+enabled = true
+[perturbation]
+enabled = true
+[sweep]
+{sweep}
+"""
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path, newline="", encoding="utf-8") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture(scope="module")
+def task():
+    chain = load_christophy_chain().model
+    motion = point_to_point(
+        np.zeros(3), from_clinical_deg([30.0, 0.0, 0.0]), duration=0.4, rate_hz=200.0
+    )
+    C = mode_matrix(chain, "rhythm")
+    q, qd, qdd = (x @ C.T for x in (motion.q, motion.qd, motion.qdd))
+    ff = chain_static_optimization(chain, q, qd, qdd, mode="rhythm")
+    return chain, motion.time, q, qd, ff
+
+
+def test_every_row_is_the_run_on_its_own(task):
+    chain, t, q, qd, ff = task
+    pattern = chain_reflex_gains(chain, gain=1.0)
+    template = Perturbation.paper()
+    spec = SweepSpec(
+        gain=[0.0, 300.0],
+        delay=[0.02, 0.04],
+        perturbation_magnitude=[10.0],
+        perturbation=template,
+        reflex=pattern,
+    )
+    seen = []
+    res = chain_sweep(chain, ff, t, q, qd, spec, progress=lambda i, n: seen.append((i, n)))
+    assert len(res) == 4 and seen[-1] == (4, 4) and res.finite.all()
+    assert res.level_measures.peak_position_error.shape == (4, 5)
+    for i in range(4):
+        g, tau = res.parameters["gain"][i], res.parameters["delay"][i]
+        alone = simulate_chain(
+            chain,
+            ff,
+            t,
+            q,
+            qd,
+            reflex=chain_reflex_gains(chain, gain=g, delay=tau),
+            perturbation=dataclasses.replace(template, magnitude=10.0),
+        )
+        measures = alone.level_measures()
+        np.testing.assert_array_equal(
+            res.level_measures.peak_position_error[i], measures.peak_position_error
+        )
+        np.testing.assert_array_equal(
+            res.level_measures.end_velocity_error[i], measures.end_velocity_error
+        )
+        np.testing.assert_array_equal(res.peak_compression[i], alone.loads.compression.max(axis=0))
+        np.testing.assert_array_equal(
+            res.peak_feedback_activation[i], alone.feedback_activation.max(axis=0)
+        )
+    # Without feedback the delay changes nothing; with it, the longer delay errs more.
+    np.testing.assert_array_equal(res.peak_compression[0], res.peak_compression[1])
+    assert np.all(res.peak_feedback_activation[:2] == 0.0)
+    peak = res.level_measures.peak_position_error
+    assert np.all(peak[2] < peak[0]) and np.all(peak[3] > peak[2])
+    groups = res.group_peak_feedback()
+    assert set(groups) == set(chain.groups) and all(v.shape == (4,) for v in groups.values())
+
+
+def test_the_base_pattern_is_required(task):
+    chain, t, q, qd, ff = task
+    with pytest.raises(ValueError, match="base reflex"):
+        chain_sweep(chain, ff, t, q, qd, SweepSpec(gain=[100.0]))
+
+
+def test_scenario_sweep_rows_and_the_forward_run(tmp_path, capsys):
+    s = tmp_path / "s.toml"
+    s.write_text(SCENARIO.format(sweep="gain = [0.0, 300.0]\ndelay_ms = [20.0]"))
+    out = tmp_path / "out"
+    code = cli.main(["run", str(s), "--out", str(out)])
+    stdout, err = capsys.readouterr()
+    assert code == 0, err
+    rows = _rows(out / "sweep" / "sweep.csv")
+    assert [float(r["gain"]) for r in rows] == [0.0, 300.0]
+    assert all(r["finite"] == "1" for r in rows)
+    keys = [name.replace("-", "_") for name in LEVELS]
+    # The [reflex] defaults (g = 300, 20 ms) and the pulse: the sweep's second row is the
+    # scenario's own forward run.
+    loads = _rows(out / "forward" / "joint_load.csv")
+    for key in keys:
+        peak = max(float(r[f"{key}_compression_N"]) for r in loads)
+        assert float(rows[1][f"{key}_peak_compression_N"]) == pytest.approx(peak, rel=1e-8)
+    summary = json.loads((out / "meta.json").read_text())["summary"]["sweep"]
+    assert summary["runs"] == 2 and summary["finite_runs"] == 2
+    assert set(summary["largest_peak_position_error_deg"]) == set(LEVELS)
+    assert (out / "figures" / "sweep.png").stat().st_size > 10_000
+    assert "sweep of 2 forward runs" in stdout
+
+
+@pytest.mark.parametrize(
+    ("sweep", "match"),
+    [
+        ("gain = [100.0]\nrun_files = true", "run_files"),
+        ("delay_ms = [2.0]", "shorter than one integration step"),
+        ("gain = [-1.0]", "gain"),
+    ],
+)
+def test_bad_sweeps_exit_2(tmp_path, capsys, sweep, match):
+    s = tmp_path / "s.toml"
+    s.write_text(SCENARIO.format(sweep=sweep))
+    out = tmp_path / "out"
+    code = cli.main(["run", str(s), "--out", str(out)])
+    _, err = capsys.readouterr()
+    assert code == 2 and match in err and "Traceback" not in err
+    assert not out.exists()
