@@ -12,9 +12,13 @@ import numpy as np
 import pytest
 
 from spinestab import cli
+from spinestab.analysis.chain_coactivation import chain_least_coactivation
 from spinestab.analysis.chain_loop import chain_delayed_loop
+from spinestab.analysis.coactivation import MARGIN_TOL
+from spinestab.analysis.postures import OUTCOMES
 from spinestab.analysis.spectrum import rightmost_roots
-from spinestab.mechanics.chain import LEVELS
+from spinestab.conventions import from_clinical_deg
+from spinestab.mechanics.chain import LEVELS, mode_matrix
 from spinestab.optimize.chain_static import chain_static_optimization
 from spinestab.scenario.chain import build_chain_task, load_chain_scenario
 
@@ -152,11 +156,45 @@ def test_stability_constrained_feedforward(tmp_path, capsys):
     assert "largest share" in stdout and "wrote" in stdout
 
 
+def test_posture_map_of_the_chain(tmp_path, capsys):
+    """--flexion-deg / --lateral-bend-deg: at each posture (the trunk angles shared by the
+    rhythm) the least co-activation without the reflex and with it for the delay margin,
+    each cell equal to chain_least_coactivation called on its own."""
+    s = _scenario(tmp_path)
+    out = tmp_path / "out"
+    code, _, err = _run(
+        capsys, "stability-map", s, "--out", out, "--resolution", "2", "--delay-max-ms", "5",
+        "--times", "0", "--flexion-deg", "0", "20", "--lateral-bend-deg", "5",
+        "--delay-margin-ms", "10",
+    )  # fmt: skip
+    assert code == 0, err
+    rows = _rows(out / "posture_map.csv")
+    assert rows["flexion_deg"].tolist() == [0.0, 20.0]
+    assert (out / "figures" / "posture_map.png").is_file()
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["posture_map"]["delay_margin_s"] == pytest.approx(0.01)
+    task = build_chain_task(load_chain_scenario(s))
+    assert task.forward is not None and task.forward.reflex is not None
+    C = mode_matrix(task.model, "rhythm")
+    for i, flexion in enumerate((0.0, 20.0)):
+        q = C @ from_clinical_deg([flexion, 5.0, 0.0])
+        ref = chain_least_coactivation(task.model, q, task.forward.reflex, 0.01, mode="rhythm")
+        assert OUTCOMES[int(rows["reflex_outcome"][i])] == ref.outcome
+        assert rows["reflex_least_sum_sq"][i] == pytest.approx(np.sum(ref.activation**2))
+        for j, key in enumerate(LEVELS):
+            column = f"reflex_{key.replace('-', '_')}_compression_N"
+            assert rows[column][i] == pytest.approx(ref.compression[j], rel=1e-8)
+        assert rows["reflex_compression_N"][i] == rows["reflex_L5_S1_compression_N"][i]
+    # Without the reflex: the energy criterion at rest, a margin of zero within tolerance.
+    assert np.all(np.abs(rows["open_energy_margin_Nm_per_rad"]) <= MARGIN_TOL)
+
+
 @pytest.mark.parametrize(
     ("extra", "match"),
     [
-        (("--flexion-deg", "10", "--lateral-bend-deg", "0"), "posture map"),
-        (("--delay-margin-ms", "20"), "posture map"),
+        (("--flexion-deg", "10"), "give both or neither"),
+        (("--flexion-deg", "100", "--lateral-bend-deg", "0"), "within +-90 deg"),
+        (("--flexion-deg", "0", "--lateral-bend-deg", "0", "--delay-margin-ms", "-1"), ">= 0"),
         (("--times", "2.0"), "--times"),
         (("--resolution", "1"), "--resolution"),
         (("--gain-max", "-5"), "--gain-max"),

@@ -674,6 +674,23 @@ def _check_map_axes(args, resolution: int) -> int:
     return n
 
 
+def _check_posture_options(args) -> float | None:
+    """The posture map's options (single-joint and chain scenarios); the delay margin asked
+    for [s], or None (the scenario's largest reflex delay)."""
+    if (args.flexion_deg is None) != (args.lateral_bend_deg is None):
+        raise InputError("--flexion-deg and --lateral-bend-deg: give both or neither")
+    for name, values in (
+        ("--flexion-deg", args.flexion_deg),
+        ("--lateral-bend-deg", args.lateral_bend_deg),
+    ):
+        if values is not None and not all(np.isfinite(v) and abs(v) <= 90 for v in values):
+            raise InputError(f"{name}: angles must be finite, within +-90 deg, got {values}")
+    ms = args.delay_margin_ms
+    if ms is not None and not (np.isfinite(ms) and ms >= 0):
+        raise InputError(f"--delay-margin-ms: must be >= 0, got {ms!r}")
+    return None if ms is None else 1e-3 * ms
+
+
 def _stability_map(args) -> int:
     from spinestab.optimize.static import stable_static_optimization, static_optimization
     from spinestab.scenario.build import build, build_forward
@@ -690,18 +707,7 @@ def _stability_map(args) -> int:
     # The folder of a 50 x 50 map at two times is about 0.3 MB with its figures.
     check_output(out, overwrite=args.overwrite, need_bytes=2_000_000)
     n = _check_map_axes(args, 50)
-    if (args.flexion_deg is None) != (args.lateral_bend_deg is None):
-        raise InputError("--flexion-deg and --lateral-bend-deg: give both or neither")
-    for name, values in (
-        ("--flexion-deg", args.flexion_deg),
-        ("--lateral-bend-deg", args.lateral_bend_deg),
-    ):
-        if values is not None and not all(np.isfinite(v) and abs(v) <= 90 for v in values):
-            raise InputError(f"{name}: angles must be finite, within +-90 deg, got {values}")
-    if args.delay_margin_ms is not None and not (
-        np.isfinite(args.delay_margin_ms) and args.delay_margin_ms >= 0
-    ):
-        raise InputError(f"--delay-margin-ms: must be >= 0, got {args.delay_margin_ms!r}")
+    _check_posture_options(args)
     model, motion, external = build(scenario)
     setup = build_forward(scenario, model, motion)
     if scenario.stability.enabled:
@@ -795,16 +801,7 @@ def _chain_stability_map(args) -> int:
     started = _dt.datetime.now(_dt.UTC)
     t0 = time.perf_counter()
     scenario = load_chain_scenario(args.scenario)
-    for name, value in (
-        ("--flexion-deg", args.flexion_deg),
-        ("--lateral-bend-deg", args.lateral_bend_deg),
-        ("--delay-margin-ms", args.delay_margin_ms),
-    ):
-        if value is not None:
-            raise InputError(
-                f"{name}: the posture map is for single-joint scenarios; "
-                f"{scenario.name} is a scenario of the lumbar chain"
-            )
+    margin = _check_posture_options(args)
     out = args.out or Path("out") / f"{scenario.name}-stability-map"
     # A 12 x 12 map at two times is about 0.1 MB with its figures; 400 x 400 about 20 MB.
     check_output(out, overwrite=args.overwrite, need_bytes=25_000_000)
@@ -825,6 +822,22 @@ def _chain_stability_map(args) -> int:
             rectification=args.rectification,
             progress=step,
         )
+    postures = None
+    if args.flexion_deg is not None:
+        from spinestab.analysis.chain_postures import chain_posture_map
+
+        reflex = result.reflex
+        with phase(report, "chain posture map"):
+            postures = chain_posture_map(
+                task.model,
+                np.deg2rad(args.flexion_deg),
+                np.deg2rad(args.lateral_bend_deg),
+                reflex,
+                float(np.max(reflex.delay)) if margin is None else margin,
+                bergmark_q=scenario.chain.bergmark_q,
+                mode=scenario.chain.mode,
+                rectification=args.rectification,
+            )
     cmap.write_chain_stability_map(
         result,
         scenario,
@@ -832,6 +845,8 @@ def _chain_stability_map(args) -> int:
         overwrite=args.overwrite,
         figures=None if args.no_figures else _plot().save_chain_stability_map_figures,
         started_utc=started,
+        postures=postures,
+        posture_figures=None if args.no_figures else _plot().save_posture_map_figure,
     )
     notes = [
         f"; largest share {100 * sh.max():.0f} % at {LEVELS[int(np.argmax(sh))]}"

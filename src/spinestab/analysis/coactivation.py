@@ -46,8 +46,11 @@ class CoactivationOutcome:
     found, the plain one and the outcome."""
 
     outcome: str
+    energy_margin: float
     activation: np.ndarray
     plain_activation: np.ndarray
+    abscissa: float
+    plain_abscissa: float
 
     @property
     def coactivation(self) -> np.ndarray:

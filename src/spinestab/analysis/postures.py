@@ -11,11 +11,13 @@ compression each costs.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from spinestab.analysis.coactivation import Coactivation, least_coactivation
+from spinestab.analysis.coactivation import CoactivationOutcome, least_coactivation
 from spinestab.analysis.loop import DEFAULT_RECTIFICATION
 from spinestab.conventions import from_clinical
 from spinestab.errors import InputError
@@ -57,14 +59,70 @@ class PostureMap:
     reflex_energy_margin: np.ndarray
 
 
-def _cells(res: Coactivation) -> tuple[float, int, float, float, float]:
+def _cells(res: CoactivationOutcome, compression: float) -> tuple[float, int, float, float, float]:
     ok = res.meets
     return (
         res.plain_abscissa,
         OUTCOMES.index(res.outcome),
         float(np.sum(res.activation**2)) if ok else np.nan,
-        res.compression if ok else np.nan,
+        compression if ok else np.nan,
         res.energy_margin if ok else np.nan,
+    )
+
+
+def checked_angles(flexion, lateral_bend) -> tuple[np.ndarray, np.ndarray]:
+    """The posture grid's clinical angles as non-empty 1-D arrays of finite values [rad]."""
+    fl = np.atleast_1d(np.asarray(flexion, dtype=float))
+    lb = np.atleast_1d(np.asarray(lateral_bend, dtype=float))
+    for name, v in (("flexion", fl), ("lateral bend", lb)):
+        if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)):
+            raise InputError(f"posture map {name}: give a non-empty list of finite angles")
+    return fl, lb
+
+
+def posture_grid(
+    flexion: np.ndarray,
+    lateral_bend: np.ndarray,
+    delay_margin: float,
+    least: Callable[[int, int, np.ndarray, bool], tuple[Any, float, float]],
+) -> PostureMap:
+    """The maps of :class:`PostureMap` for any model: ``least(i, j, q, with_reflex)``
+    gives, at the trunk angles ``q`` (3,) [rad] of cell (i, j), the least co-activation
+    without or with the reflex (a
+    :class:`~spinestab.analysis.coactivation.CoactivationOutcome`), its L5-S1 compression
+    and the plain solution's [N]."""
+    F, L = flexion.size, lateral_bend.size
+    out = {k: np.full((F, L), np.nan) for k in ("ps", "pc")}
+    for side in ("open", "reflex"):
+        for k in ("abs", "out", "ss", "comp", "mu"):
+            out[f"{side}_{k}"] = np.full((F, L), np.nan)
+    for i, f in enumerate(flexion):
+        for j, b in enumerate(lateral_bend):
+            q = from_clinical([f, b, 0.0])
+            for side in ("open", "reflex"):
+                res, compression, plain_compression = least(i, j, q, side == "reflex")
+                cells = _cells(res, compression)
+                for k, value in zip(("abs", "out", "ss", "comp", "mu"), cells):
+                    out[f"{side}_{k}"][i, j] = value
+                if res.outcome != "infeasible":
+                    out["ps"][i, j] = float(np.sum(res.plain_activation**2))
+                    out["pc"][i, j] = plain_compression
+    return PostureMap(
+        flexion=flexion,
+        lateral_bend=lateral_bend,
+        delay_margin=float(delay_margin),
+        plain_sum_sq=out["ps"],
+        plain_compression=out["pc"],
+        open_plain_abscissa=out["open_abs"],
+        open_outcome=out["open_out"].astype(int),
+        open_sum_sq=out["open_ss"],
+        open_compression=out["open_comp"],
+        open_energy_margin=out["open_mu"],
+        reflex_plain_abscissa=out["reflex_abs"],
+        reflex_outcome=out["reflex_out"].astype(int),
+        reflex_sum_sq=out["reflex_ss"],
+        reflex_compression=out["reflex_comp"],
+        reflex_energy_margin=out["reflex_mu"],
     )
 
 
@@ -82,51 +140,20 @@ def posture_map(
 ) -> PostureMap:
     """The maps of :class:`PostureMap` (angles clinical, in rad: flexion forward positive,
     lateral bend to the right positive)."""
-    fl = np.atleast_1d(np.asarray(flexion, dtype=float))
-    lb = np.atleast_1d(np.asarray(lateral_bend, dtype=float))
-    for name, v in (("flexion", fl), ("lateral bend", lb)):
-        if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)):
-            raise InputError(f"posture map {name}: give a non-empty list of finite angles")
-    F, L = fl.size, lb.size
-    out = {k: np.full((F, L), np.nan) for k in ("ps", "pc")}
-    for side in ("open", "reflex"):
-        for k in ("abs", "out", "ss", "comp", "mu"):
-            out[f"{side}_{k}"] = np.full((F, L), np.nan)
+    fl, lb = checked_angles(flexion, lateral_bend)
     off = no_reflex(model)
-    for i, f in enumerate(fl):
-        for j, b in enumerate(lb):
-            q = from_clinical([f, b, 0.0])
-            for side, rx in (("open", off), ("reflex", reflex)):
-                res = least_coactivation(
-                    model,
-                    q,
-                    rx,
-                    delay_margin,
-                    decay=decay,
-                    stiffness=stiffness,
-                    rectification=rectification,
-                    external_moment_T=external_moment_T,
-                )
-                cells = _cells(res)
-                for k, value in zip(("abs", "out", "ss", "comp", "mu"), cells):
-                    out[f"{side}_{k}"][i, j] = value
-                if res.outcome != "infeasible":
-                    out["ps"][i, j] = float(np.sum(res.plain_activation**2))
-                    out["pc"][i, j] = res.plain_compression
-    return PostureMap(
-        flexion=fl,
-        lateral_bend=lb,
-        delay_margin=float(delay_margin),
-        plain_sum_sq=out["ps"],
-        plain_compression=out["pc"],
-        open_plain_abscissa=out["open_abs"],
-        open_outcome=out["open_out"].astype(int),
-        open_sum_sq=out["open_ss"],
-        open_compression=out["open_comp"],
-        open_energy_margin=out["open_mu"],
-        reflex_plain_abscissa=out["reflex_abs"],
-        reflex_outcome=out["reflex_out"].astype(int),
-        reflex_sum_sq=out["reflex_ss"],
-        reflex_compression=out["reflex_comp"],
-        reflex_energy_margin=out["reflex_mu"],
-    )
+
+    def least(i, j, q, with_reflex):
+        res = least_coactivation(
+            model,
+            q,
+            reflex if with_reflex else off,
+            delay_margin,
+            decay=decay,
+            stiffness=stiffness,
+            rectification=rectification,
+            external_moment_T=external_moment_T,
+        )
+        return res, res.compression, res.plain_compression
+
+    return posture_grid(fl, lb, delay_margin, least)

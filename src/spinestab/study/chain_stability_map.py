@@ -29,8 +29,10 @@ import numpy as np
 
 from spinestab.analysis.chain_maps import ChainStabilityMap, chain_stability_map
 from spinestab.analysis.chain_motion import chain_motion_loop
+from spinestab.analysis.chain_postures import ChainPostureMap
 from spinestab.analysis.loop import DEFAULT_RECTIFICATION
 from spinestab.analysis.maps import CriticalGains
+from spinestab.analysis.postures import OUTCOMES, PostureMap
 from spinestab.analysis.spectrum import DEFAULT_NODES, Roots, rightmost_roots
 from spinestab.forward.reflex import ReflexGains
 from spinestab.io.folders import atomic_directory, write_table
@@ -228,10 +230,14 @@ def write_chain_stability_map(
     overwrite: bool = False,
     figures: Callable[[ChainMapStudy, Path], object] | None = None,
     started_utc: _dt.datetime | None = None,
+    postures: ChainPostureMap | None = None,
+    posture_figures: Callable[[PostureMap, Path], object] | None = None,
 ) -> Path:
     """Write the result folder atomically: ``scenario.toml``, ``abscissa_map.csv``,
     ``critical_gains.csv``, ``roots.csv``, ``meta.json`` and ``figures/`` (when
-    ``figures``, e.g. :func:`spinestab.plot.save_chain_stability_map_figures`, is given)."""
+    ``figures``, e.g. :func:`spinestab.plot.save_chain_stability_map_figures`, is given);
+    with ``postures`` also ``posture_map.csv`` (the single joint's columns, compressions at
+    L5-S1, then every level's) and its figure through ``posture_figures``."""
     started_utc = started_utc or _dt.datetime.now(_dt.UTC)
     with atomic_directory(out_dir, overwrite=overwrite) as tmp:
         (tmp / "scenario.toml").write_text(scenario_to_toml(scenario), encoding="utf-8")
@@ -240,7 +246,11 @@ def write_chain_stability_map(
         write_table(tmp / "roots.csv", roots_columns(result))
         if figures is not None:
             figures(result, tmp / "figures")
-        meta = {
+        if postures is not None:
+            write_table(tmp / "posture_map.csv", chain_posture_columns(postures))
+            if posture_figures is not None:
+                posture_figures(postures.maps, tmp / "figures")
+        meta: dict = {
             "spinestab_version": __version__,
             "numpy_version": np.__version__,
             "started_utc": started_utc.astimezone(_dt.UTC).isoformat(timespec="seconds"),
@@ -259,5 +269,24 @@ def write_chain_stability_map(
             "continuous_law": bool(result.reflex.continuous),
             "seconds_per_cell": result.seconds_per_cell.tolist(),
         }
+        if postures is not None:
+            meta["posture_map"] = {
+                "delay_margin_s": postures.maps.delay_margin,
+                "outcome_codes": list(OUTCOMES),
+            }
         (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
     return Path(out_dir)
+
+
+def chain_posture_columns(pm: ChainPostureMap) -> dict[str, np.ndarray]:
+    """``posture_map.csv`` of the chain: the single joint's columns
+    (:func:`spinestab.study.stability_map.posture_columns`) and every level's compression."""
+    cols = stability_map.posture_columns(pm.maps)
+    for side, values in (
+        ("plain", pm.plain_compression),
+        ("open", pm.open_compression),
+        ("reflex", pm.reflex_compression),
+    ):
+        for j, key in enumerate(LEVEL_KEYS):
+            cols[f"{side}_{key}_compression_N"] = values[..., j].ravel()
+    return cols
