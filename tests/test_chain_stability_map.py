@@ -225,3 +225,20 @@ def test_an_existing_folder_is_kept(tmp_path, capsys):
     code, _, err = _run(capsys, "stability-map", s, "--out", out, *few)
     assert code == 2 and "--overwrite" in err
     assert _run(capsys, "stability-map", s, "--out", out, "--overwrite", *few)[0] == 0
+
+
+def test_progress_counts_every_gain_row_of_every_map(tmp_path):
+    from spinestab.study.chain_stability_map import chain_map_study
+
+    scenario = load_chain_scenario(_scenario(tmp_path))
+    seen: list[tuple[int, int]] = []
+    chain_map_study(
+        scenario,
+        build_chain_task(scenario),
+        times=[0.0, 0.25],
+        gains=[0.0, 100.0, 200.0],
+        delays=[0.0, 0.01],
+        critical_delays=[0.0],
+        progress=lambda done, total: seen.append((done, total)),
+    )
+    assert [d for d, _ in seen] == list(range(1, 9)) and {t for _, t in seen} == {8}

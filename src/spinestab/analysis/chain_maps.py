@@ -16,6 +16,7 @@ least stabilising uniform floor of
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,9 +106,11 @@ def chain_stability_map(
     critical_delays=None,
     critical_grid=DEFAULT_GAIN_GRID,
     nodes: int = DEFAULT_NODES,
+    progress: Callable[[int, int], object] | None = None,
 ) -> ChainStabilityMap:
     """The map of ``loop`` at ``frame`` (module docstring); critical gains at
-    ``critical_delays`` (default ``delays``) on the gain grid ``critical_grid``."""
+    ``critical_delays`` (default ``delays``) on the gain grid ``critical_grid``;
+    ``progress(done, total)`` is told after every gain of the map and at the end."""
     g = _checked("gains", gains, "")
     tau = _checked("delays", delays, "s")
     alpha = np.empty((g.size, tau.size))
@@ -120,6 +123,8 @@ def chain_stability_map(
             root = rightmost_roots(system, count=1, nodes=nodes).rightmost
             alpha[i, j], freq[i, j] = root.real, abs(root.imag)
             shares[i, j] = loop.level_shares(frame, root, system)
+        if progress is not None:
+            progress(i + 1, g.size + 1)
     per_cell = (time.process_time() - t0) / alpha.size
     ct = tau if critical_delays is None else _checked("critical delays", critical_delays, "s")
     crit = critical_gains(loop, frame, ct, gains=critical_grid, nodes=nodes)
@@ -129,6 +134,8 @@ def chain_stability_map(
             system = loop.system(frame, gain_scale=gu, delay=t)
             root = rightmost_roots(system, count=1, nodes=nodes).rightmost
             upper[j] = loop.level_shares(frame, root, system)
+    if progress is not None:
+        progress(g.size + 1, g.size + 1)
     return ChainStabilityMap(
         gains=g,
         delays=tau,

@@ -108,7 +108,8 @@ def chain_map_study(
     progress: Callable[[int, int], object] | None = None,
 ) -> ChainMapStudy:
     """The maps of the chain scenario's loop at the frames nearest to ``times`` [s]
-    (module docstring); ``progress(done, total)`` is told after each frame."""
+    (module docstring); ``progress(done, total)`` is told after every gain of each map and
+    after each frame's critical gains."""
     model, mode = task.model, scenario.chain.mode
     idx = frame_indices(task.motion.time, times)
     setup = task.forward
@@ -149,17 +150,26 @@ def chain_map_study(
     roots: list[Roots] = []
     root_shares = []
     for i in range(idx.size):
+
+        def step(done, total, i=i):
+            if progress is not None:
+                progress(i * total + done, idx.size * total)
+
         maps.append(
             chain_stability_map(
-                loop, i, gains, delays, critical_delays=critical_delays, nodes=nodes
-            )
+                loop,
+                i,
+                gains,
+                delays,
+                critical_delays=critical_delays,
+                nodes=nodes,
+                progress=step,
+            )  # fmt: skip
         )
         system = loop.system(i, gain_scale=own)
         r = rightmost_roots(system, count=6, nodes=nodes, check=True)
         roots.append(r)
         root_shares.append([loop.level_shares(i, lam, system) for lam in r.roots])
-        if progress is not None:
-            progress(i + 1, idx.size)
     return ChainMapStudy(
         times=task.motion.time[idx],
         frames=idx,
