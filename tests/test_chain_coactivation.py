@@ -102,3 +102,27 @@ def test_bad_input(chain, kwargs, match):
         chain_least_coactivation(
             chain, kwargs.pop("q"), chain_reflex_gains(chain, gain=300.0), **kwargs
         )
+
+
+def test_posture_map_cells_and_progress(chain):
+    """The chain's posture map (rhythm) is the least co-activation at each posture of the
+    grid, told posture by posture; its L5-S1 compressions are the first of every level's."""
+    from spinestab.analysis.chain_postures import chain_posture_map
+
+    seen = []
+    rx = chain_reflex_gains(chain, gain=300.0)
+    pm = chain_posture_map(
+        chain,
+        np.radians([0.0, 20.0]),
+        np.radians([0.0]),
+        rx,
+        0.01,
+        mode="rhythm",
+        progress=lambda done, total: seen.append((done, total)),
+    )
+    assert seen == [(1, 2), (2, 2)]
+    upright = chain_least_coactivation(chain, UPRIGHT, rx, 0.01, mode="rhythm")
+    assert pm.maps.reflex_sum_sq[0, 0] == pytest.approx(np.sum(upright.activation**2))
+    np.testing.assert_array_equal(pm.reflex_compression[0, 0], upright.compression)
+    np.testing.assert_array_equal(pm.maps.reflex_compression, pm.reflex_compression[..., 0])
+    np.testing.assert_array_equal(pm.maps.plain_compression, pm.plain_compression[..., 0])

@@ -693,6 +693,7 @@ def _check_posture_options(args) -> float | None:
 
 def _stability_map(args) -> int:
     from spinestab.optimize.static import stable_static_optimization, static_optimization
+    from spinestab.progress import phase
     from spinestab.scenario.build import build, build_forward
     from spinestab.scenario.chain import is_chain_scenario
     from spinestab.scenario.document import load_scenario
@@ -718,17 +719,20 @@ def _stability_map(args) -> int:
         ff = static_optimization(model, motion, external_moment_T=external)
     t = motion.time
     times = args.times or [float(t[0]), float(t[0] + 0.25 * (t[-1] - t[0]))]
-    result = smap.stability_map(
-        model,
-        ff,
-        None if setup is None else setup.reflex,
-        times=times,
-        gains=np.linspace(0.0, args.gain_max, n),
-        delays=np.linspace(0.0, 1e-3 * args.delay_max_ms, n),
-        critical_delays=smap.CRITICAL_DELAYS[smap.CRITICAL_DELAYS <= 1e-3 * args.delay_max_ms],
-        stiffness=scenario.analysis.stiffness_model(),
-        rectification=args.rectification,
-    )
+    report = PhaseReporter()
+    with phase(report, "stability maps") as step:
+        result = smap.stability_map(
+            model,
+            ff,
+            None if setup is None else setup.reflex,
+            times=times,
+            gains=np.linspace(0.0, args.gain_max, n),
+            delays=np.linspace(0.0, 1e-3 * args.delay_max_ms, n),
+            critical_delays=smap.CRITICAL_DELAYS[smap.CRITICAL_DELAYS <= 1e-3 * args.delay_max_ms],
+            stiffness=scenario.analysis.stiffness_model(),
+            rectification=args.rectification,
+            progress=step,
+        )
     postures = None
     if args.flexion_deg is not None:
         from spinestab.analysis.postures import posture_map
@@ -741,16 +745,18 @@ def _stability_map(args) -> int:
             if args.delay_margin_ms is None
             else 1e-3 * args.delay_margin_ms
         )
-        postures = posture_map(
-            model,
-            np.deg2rad(args.flexion_deg),
-            np.deg2rad(args.lateral_bend_deg),
-            reflex,
-            margin,
-            stiffness=scenario.analysis.stiffness_model(),
-            rectification=args.rectification,
-            external_moment_T=external,
-        )
+        with phase(report, "posture map") as step:
+            postures = posture_map(
+                model,
+                np.deg2rad(args.flexion_deg),
+                np.deg2rad(args.lateral_bend_deg),
+                reflex,
+                margin,
+                stiffness=scenario.analysis.stiffness_model(),
+                rectification=args.rectification,
+                external_moment_T=external,
+                progress=step,
+            )
     smap.write_stability_map(
         result,
         scenario,
@@ -827,7 +833,7 @@ def _chain_stability_map(args) -> int:
         from spinestab.analysis.chain_postures import chain_posture_map
 
         reflex = result.reflex
-        with phase(report, "chain posture map"):
+        with phase(report, "chain posture map") as step:
             postures = chain_posture_map(
                 task.model,
                 np.deg2rad(args.flexion_deg),
@@ -837,6 +843,7 @@ def _chain_stability_map(args) -> int:
                 bergmark_q=scenario.chain.bergmark_q,
                 mode=scenario.chain.mode,
                 rectification=args.rectification,
+                progress=step,
             )
     cmap.write_chain_stability_map(
         result,

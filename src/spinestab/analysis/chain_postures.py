@@ -12,6 +12,7 @@ are those of L5-S1) with the compression of every level beside it.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -50,9 +51,11 @@ def chain_posture_map(
     mode: str = "independent",
     rectification: float = DEFAULT_RECTIFICATION,
     decay: float = 0.0,
+    progress: Callable[[int, int], object] | None = None,
 ) -> ChainPostureMap:
     """The maps of :class:`ChainPostureMap` (trunk angles clinical, in rad: flexion forward
-    positive, lateral bend to the right positive)."""
+    positive, lateral bend to the right positive); ``progress(done, total)`` is told after
+    each posture."""
     fl, lb = checked_angles(flexion, lateral_bend)
     C = mode_matrix(model, "rhythm")
     off = replace(reflex, gain=np.zeros_like(reflex.gain))
@@ -76,7 +79,7 @@ def chain_posture_map(
             levels["plain"][i, j] = res.plain_compression
         return res, float(res.compression[0]), float(res.plain_compression[0])
 
-    maps = posture_grid(fl, lb, delay_margin, least)
+    maps = posture_grid(fl, lb, delay_margin, least, progress)
     return ChainPostureMap(
         maps=maps,
         open_compression=levels["open"],

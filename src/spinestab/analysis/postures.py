@@ -85,12 +85,13 @@ def posture_grid(
     lateral_bend: np.ndarray,
     delay_margin: float,
     least: Callable[[int, int, np.ndarray, bool], tuple[Any, float, float]],
+    progress: Callable[[int, int], object] | None = None,
 ) -> PostureMap:
     """The maps of :class:`PostureMap` for any model: ``least(i, j, q, with_reflex)``
     gives, at the trunk angles ``q`` (3,) [rad] of cell (i, j), the least co-activation
     without or with the reflex (a
     :class:`~spinestab.analysis.coactivation.CoactivationOutcome`), its L5-S1 compression
-    and the plain solution's [N]."""
+    and the plain solution's [N]; ``progress(done, total)`` is told after each posture."""
     F, L = flexion.size, lateral_bend.size
     out = {k: np.full((F, L), np.nan) for k in ("ps", "pc")}
     for side in ("open", "reflex"):
@@ -107,6 +108,8 @@ def posture_grid(
                 if res.outcome != "infeasible":
                     out["ps"][i, j] = float(np.sum(res.plain_activation**2))
                     out["pc"][i, j] = plain_compression
+            if progress is not None:
+                progress(i * L + j + 1, F * L)
     return PostureMap(
         flexion=flexion,
         lateral_bend=lateral_bend,
@@ -137,9 +140,10 @@ def posture_map(
     rectification: float = DEFAULT_RECTIFICATION,
     decay: float = 0.0,
     external_moment_T=None,
+    progress: Callable[[int, int], object] | None = None,
 ) -> PostureMap:
     """The maps of :class:`PostureMap` (angles clinical, in rad: flexion forward positive,
-    lateral bend to the right positive)."""
+    lateral bend to the right positive); ``progress`` as for :func:`posture_grid`."""
     fl, lb = checked_angles(flexion, lateral_bend)
     off = no_reflex(model)
 
@@ -156,4 +160,4 @@ def posture_map(
         )
         return res, res.compression, res.plain_compression
 
-    return posture_grid(fl, lb, delay_margin, least)
+    return posture_grid(fl, lb, delay_margin, least, progress)

@@ -121,8 +121,10 @@ def stability_map(
     stiffness: StiffnessModel | None = None,
     rectification: float = DEFAULT_RECTIFICATION,
     nodes: int = DEFAULT_NODES,
+    progress: Callable[[int, int], object] | None = None,
 ) -> StabilityMap:
-    """Maps of the delayed loop of ``solution`` at the frames nearest to ``times``."""
+    """Maps of the delayed loop of ``solution`` at the frames nearest to ``times``;
+    ``progress(done, total)`` is told after each frame."""
     stiffness = StiffnessModel() if stiffness is None else stiffness
     frames_all = solution.frames
     idx = frame_indices(frames_all.motion.time, times)
@@ -146,6 +148,8 @@ def stability_map(
         roots.append(
             rightmost_roots(loop.system(0, gain_scale=own), count=6, nodes=nodes, check=True)
         )
+        if progress is not None:
+            progress(len(roots), idx.size)
     return StabilityMap(
         times=frames_all.motion.time[idx],
         frames=idx,
