@@ -37,8 +37,8 @@ from spinestab.analysis.spectrum import DEFAULT_NODES, Roots, rightmost_roots
 from spinestab.forward.reflex import ReflexGains
 from spinestab.io.folders import atomic_directory, write_table
 from spinestab.mechanics.chain import LEVELS, N_LEVELS
-from spinestab.optimize.chain_lmi import chain_stability_optimization
-from spinestab.optimize.chain_static import chain_static_optimization
+from spinestab.optimize.chain_lmi import ChainStabilityResult, chain_stability_optimization
+from spinestab.optimize.chain_static import ChainStaticResult, chain_static_optimization
 from spinestab.scenario.chain import ChainScenario, ChainTask
 from spinestab.scenario.document import scenario_to_toml
 from spinestab.status import Status
@@ -115,34 +115,30 @@ def chain_map_study(
     setup = task.forward
     unit, top = gain_pattern(model, None if setup is None else setup.reflex)
     bergmark_q = scenario.chain.bergmark_q
+    # The recruitment of the chosen frames only (frames are independent).
+    q, qd, qdd = task.q[idx], task.qd[idx], task.qdd[idx]
+    ff: ChainStabilityResult | ChainStaticResult
     if scenario.stability.enabled:
-        # The certified recruitment of the chosen frames only (frames are independent).
         ff = chain_stability_optimization(
             model,
-            task.q[idx],
-            task.qd[idx],
-            task.qdd[idx],
+            q,
+            qd,
+            qdd,
             bergmark_q=bergmark_q,
             mode=mode,
             margin=scenario.stability.margin_Nm_per_rad,
         )
-        activation, status = ff.activation, ff.status
-        q, qd, qdd = task.q[idx], task.qd[idx], task.qdd[idx]
-        at = np.arange(idx.size)
     else:
-        res = chain_static_optimization(model, task.q, task.qd, task.qdd, mode=mode)
-        activation, status = res.activation, res.status
-        q, qd, qdd, at = task.q, task.qd, task.qdd, idx
+        ff = chain_static_optimization(model, q, qd, qdd, mode=mode)
     loop = chain_motion_loop(
         model,
         q,
         qd,
         qdd,
-        activation,
+        ff.activation,
         unit,
         bergmark_q=bergmark_q,
         mode=mode,
-        frames=at,
         rectification=rectification,
     )
     own = 0.0 if not np.isfinite(top) else top
@@ -182,7 +178,7 @@ def chain_map_study(
         upper_shares=np.array([m.upper_shares for m in maps]),
         roots=tuple(roots),
         root_shares=np.array(root_shares).reshape(idx.size, -1, N_LEVELS),
-        feedforward_status=np.asarray(status)[at],
+        feedforward_status=np.asarray(ff.status),
         reflex=unit if setup is None or setup.reflex is None else setup.reflex,
         gain_axis=top,
         rectification=float(rectification),
