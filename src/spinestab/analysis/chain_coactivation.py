@@ -17,10 +17,11 @@ that the requirement is monotone in ``mu`` along the bracket.
 
 Without feedback (gain 0) the requirement at rest is the open loop's stability; with the
 damping positive definite that holds exactly when the potential Hessian is positive
-definite (Kelvin-Tait-Chetaev: Thomson & Tait 1879; Zajac & Gordon 1989 for muscle
-systems), so the least margin found is 0 to within the bisection tolerance -- the
-energy criterion of :func:`spinestab.optimize.chain_stability.minimum_stabilising_coactivation`
-reached through the LMI instead of a uniform floor (tested).
+definite (the Kelvin-Tait-Chetaev theorem: Thomson & Tait 1879, *Treatise on Natural
+Philosophy*; Chetaev 1961, *The Stability of Motion*), so the least margin found is 0 to
+within the bisection tolerance -- the energy criterion of
+:func:`spinestab.optimize.chain_stability.minimum_stabilising_coactivation` reached
+through the LMI instead of a uniform floor (tested).
 """
 
 from __future__ import annotations
