@@ -8,8 +8,8 @@ Run ``python benchmarks/bench_static_optimization.py``. Prints, for the same fra
 * µs per frame of :func:`spinestab.optimize.solve_box_qp` on all 1001 frames (best of
   several repeats),
 * µs per frame of :func:`scipy.optimize.minimize` (SLSQP, one call per frame, the same
-  problem with analytic gradients) on a subset of the frames, the best of three passes
-  (the same statistic as ours: the least disturbed run),
+  problem with analytic gradients) on a subset of the frames, the best of three passes,
+  each after a round of ours (the least disturbed of each side, measured in turn),
 * their ratios and the largest absolute difference of the activations on the subset,
 * OpenSim 4.6 StaticOptimization on the same model and motion, 12-17 ms per frame with
   ideal actuators, as quoted (measured once on this machine, not in this run: OpenSim's
@@ -52,8 +52,8 @@ N_FRAMES = 1001
 PEAK_FLEXION = np.deg2rad(60.0)  # [rad]
 DURATION = 1.0  # [s]
 N_SLSQP = 50  # frames solved by SLSQP (evenly spaced)
-SLSQP_PASSES = 3  # passes over them, the fastest is printed (as the best of REPEATS for ours)
-REPEATS = 20
+SLSQP_PASSES = 3  # rounds of ours and SLSQP in turn; the fastest of each is printed
+REPEATS = 21  # calls of ours, in SLSQP_PASSES rounds
 SPECIFIC_TENSION = 0.55e6  # [Pa], paper §II
 _REPO = pathlib.Path(__file__).resolve().parents[1]
 _REFERENCE_TABLES = (
@@ -174,16 +174,26 @@ def main():
     n, _, m = A.shape
 
     result = solve_box_qp(A, b)
-    t_ours = best_time(lambda: solve_box_qp(A, b), REPEATS) / n
-    t_whole = None
+    whole = None
     if task is not None:
         from spinestab.optimize.static import static_optimization
 
         static_optimization(*task)  # first call: imports and caches out of the timing
-        t_whole = best_time(lambda: static_optimization(*task), REPEATS) / n
+
+        def whole():
+            return static_optimization(*task)
+
     subset = np.linspace(0, n - 1, N_SLSQP).round().astype(int)
-    # SLSQP by the same statistic as ours, the least disturbed of several passes.
-    t_slsqp = best_time(lambda: [slsqp(A[k], b[k]) for k in subset], SLSQP_PASSES) / subset.size
+    # Ours and SLSQP in turn, SLSQP_PASSES rounds, the least disturbed of each: a
+    # disturbance of the shared machine then meets both sides, not one.
+    ours, ours_whole, theirs = [], [], []
+    for _ in range(SLSQP_PASSES):
+        ours.append(best_time(lambda: solve_box_qp(A, b), REPEATS // SLSQP_PASSES) / n)
+        if whole is not None:
+            ours_whole.append(best_time(whole, REPEATS // SLSQP_PASSES) / n)
+        theirs.append(best_time(lambda: [slsqp(A[k], b[k]) for k in subset], 1) / subset.size)
+    t_ours, t_slsqp = min(ours), min(theirs)
+    t_whole = min(ours_whole) if ours_whole else None
     a_ref = np.array([slsqp(A[k], b[k]) for k in subset])
 
     print(f"frames: {source}")
