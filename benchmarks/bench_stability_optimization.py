@@ -39,7 +39,8 @@ from spinestab.optimize.static import StabilityConstraint, stable_static_optimiz
 from spinestab.status import Status  # noqa: E402
 
 N_SLSQP = 30
-REPEATS = 5
+REPEATS = 6  # calls of the pipeline, in ROUNDS rounds
+ROUNDS = 3  # rounds of ours and SLSQP in turn
 
 
 def main() -> None:
@@ -52,13 +53,37 @@ def main() -> None:
         margin=0.0,
         stiffness=stability.StiffnessModel.paper("bergmark", 10.0),
     )
-    stable_static_optimization(model, task, constraint=constraint)  # warm-up
-    times = []
-    for _ in range(REPEATS):
-        t0 = time.process_time()
-        res = stable_static_optimization(model, task, constraint=constraint)
-        times.append(time.process_time() - t0)
+    res = stable_static_optimization(model, task, constraint=constraint)  # warm-up
     n = task.n_frames
+    # The generic competitor on a subset, built from the warm-up's frames.
+    P = res.plain.problems
+    idx = np.linspace(0, n - 1, N_SLSQP).round().astype(int)
+    body = stability.affine_terms(model, res.plain.frames, constraint.stiffness)
+    M0, M = stability.state_matrix_terms(body, model.body.inertia_T)
+
+    def competitor():
+        return solve_eigenvalue_slsqp(
+            P.A_eq[idx],
+            P.b_eq[idx],
+            M0[idx],
+            M[idx],
+            criterion="spectral_abscissa",
+            threshold=constraint.eigenvalue_strictness,
+            chain=True,
+        )
+
+    # Ours and SLSQP in turn, ROUNDS rounds, the least disturbed of each: a disturbance of
+    # the shared machine then meets both sides, not one.
+    times, slsqp_times = [], []
+    for _ in range(ROUNDS):
+        for _ in range(REPEATS // ROUNDS):
+            t0 = time.process_time()
+            res = stable_static_optimization(model, task, constraint=constraint)
+            times.append(time.process_time() - t0)
+        t0 = time.process_time()
+        ref = competitor()
+        slsqp_times.append((time.process_time() - t0) / idx.size)
+    t_slsqp = min(slsqp_times)
     print(
         f"frames: bundled model, paper Case 1 (0 -> 60 deg in 1 s), {n} frames x "
         f"{model.n_muscles} muscles"
@@ -74,7 +99,6 @@ def main() -> None:
     # The LMI solve alone, on the frames and terms the pipeline built, as the pipeline calls it.
     energy = stability.energy_terms(model, res.plain.frames, constraint.stiffness)
     V = stability.affine_terms(model, res.plain.frames, constraint.stiffness).q_form().V
-    P = res.plain.problems
     t_lmi = np.inf
     for _ in range(REPEATS):
         t0 = time.process_time()
@@ -105,26 +129,12 @@ def main() -> None:
         f"{res.stable_stability.max_real.max():+.3e} 1/s (must be < 0)"
     )
 
-    # Generic competitor on a subset.
-    idx = np.linspace(0, n - 1, N_SLSQP).round().astype(int)
-    body = stability.affine_terms(model, res.plain.frames, constraint.stiffness)
-    M0, M = stability.state_matrix_terms(body, model.body.inertia_T)
-    t0 = time.process_time()
-    ref = solve_eigenvalue_slsqp(
-        P.A_eq[idx],
-        P.b_eq[idx],
-        M0[idx],
-        M[idx],
-        criterion="spectral_abscissa",
-        threshold=constraint.eigenvalue_strictness,
-        chain=True,
-    )
-    t_slsqp = (time.process_time() - t0) / idx.size
     ours = np.sum(res.stable.activation[idx] ** 2, axis=1)
     theirs = np.sum(ref.a**2, axis=1)
     feasible = np.asarray(ref.feasible, dtype=bool)
     print(
-        f"SLSQP + eigenvalue of A    : {t_slsqp * 1e3:7.3f} ms/frame on {idx.size} frames; "
+        f"SLSQP + eigenvalue of A    : {t_slsqp * 1e3:7.3f} ms/frame on {idx.size} frames "
+        f"(best of {ROUNDS}, in turn with ours); "
         f"feasible {int(feasible.sum())}/{idx.size}"
     )
     print(
