@@ -153,6 +153,27 @@ def test_a_failed_stage_exits_1_and_is_reported(tmp_path, capsys, monkeypatch):
     assert "FAILED: FloatingPointError" in (out / "report.md").read_text()
 
 
+def test_a_failed_write_in_the_child_fails_its_stage(tmp_path, capsys, monkeypatch):
+    """Cases 2 and 3 write their folders in a forked child: a failure there fails the
+    stage, names what failed, and the others are kept."""
+    write_run = reproduce.write_run
+
+    def broken(result, scenario, folder, **kwargs):
+        if Path(folder).name == "case3":
+            raise OSError(28, "No space left on device")
+        return write_run(result, scenario, folder, **kwargs)
+
+    monkeypatch.setattr(reproduce, "write_run", broken)
+    out = tmp_path / "rep"
+    code, _, err = _run(capsys, "reproduce", "--out", out, "--rate-hz", 50, "--no-figures")
+    assert code == 1
+    assert "stage case3 failed: writing: OSError" in err and "No space left" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stages"]["case3"]["ok"] is False
+    assert summary["stages"]["case2"]["ok"] is True
+    assert (out / "case2" / "meta.json").is_file()
+
+
 def test_existing_folder_and_bad_rate_exit_2(tmp_path, capsys):
     (tmp_path / "rep").mkdir()
     (tmp_path / "rep" / "notes.txt").write_text("mine")
