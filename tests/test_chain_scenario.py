@@ -274,6 +274,14 @@ def test_the_source_copies_themselves_run(tmp_path, capsys):
         (("[chain]", "[chian]"), "chian"),
         (("[chain]", "[delay_coactivation]\ndelay_margin_ms = -5.0\n[chain]"), "delay_margin_ms"),
         (("[chain]", "[delay_coactivation]\nbergmark_q = [0.0]\n[chain]"), "bergmark_q"),
+        (
+            ("[chain]", "[delay_coactivation]\nenabled = true\nat_s = [5.0]\n[chain]"),
+            "[delay_coactivation] at_s: 5 s is outside the motion",
+        ),
+        (
+            ("[chain]", "[coactivation]\nenabled = true\nat_s = [0.1, 2.0]\n[chain]"),
+            "[coactivation] at_s: 2 s is outside the motion",
+        ),
     ],
 )
 def test_bad_chain_scenarios_exit_2(tmp_path, capsys, change, match):

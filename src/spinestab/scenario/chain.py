@@ -354,6 +354,7 @@ def build_chain_task(scenario: ChainScenario) -> ChainTask:
             passive=sec.passive,
         )
     motion = checked_motion(scenario.motion)
+    _check_posture_times(scenario, motion)
     C = mode_matrix(source.model, "rhythm")
     q, qd, qdd = (np.ascontiguousarray(x @ C.T) for x in (motion.q, motion.qd, motion.qdd))
     return ChainTask(
@@ -364,6 +365,24 @@ def build_chain_task(scenario: ChainScenario) -> ChainTask:
         qdd=qdd,
         forward=_forward_setup(scenario, source.model, motion),
     )
+
+
+def _check_posture_times(scenario: ChainScenario, motion: Motion) -> None:
+    """The posture times of the co-activation analyses must lie within the motion (a time
+    outside it would silently be its nearest end)."""
+    lo, hi = float(motion.time[0]), float(motion.time[-1])
+    for table, section in (
+        ("coactivation", scenario.coactivation),
+        ("delay_coactivation", scenario.delay_coactivation),
+    ):
+        if not section.enabled:
+            continue
+        outside = [t for t in section.at_s if not lo - 1e-12 <= t <= hi + 1e-12]
+        if outside:
+            raise InputError(
+                f"[{table}] at_s: {outside[0]:g} s is outside the motion; allowed "
+                f"{lo:g} to {hi:g} s"
+            )
 
 
 def _forward_setup(scenario: ChainScenario, model: ChainModel, motion: Motion):
