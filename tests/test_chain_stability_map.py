@@ -13,7 +13,7 @@ import pytest
 
 from spinestab import cli
 from spinestab.analysis.chain_coactivation import chain_least_coactivation
-from spinestab.analysis.chain_loop import chain_delayed_loop
+from spinestab.analysis.chain_loop import chain_delayed_loop, chain_reflex_gains
 from spinestab.analysis.coactivation import MARGIN_TOL
 from spinestab.analysis.postures import OUTCOMES
 from spinestab.analysis.spectrum import rightmost_roots
@@ -37,6 +37,7 @@ gain = 300.0
 {extra}
 """
 
+UPRIGHT_LEVELS = np.zeros(15)
 ARGS = ("--resolution", "3", "--delay-max-ms", "10", "--times", "0", "0.25")
 
 
@@ -187,6 +188,26 @@ def test_posture_map_of_the_chain(tmp_path, capsys):
         assert rows["reflex_compression_N"][i] == rows["reflex_L5_S1_compression_N"][i]
     # Without the reflex: the energy criterion at rest, a margin of zero within tolerance.
     assert np.all(np.abs(rows["open_energy_margin_Nm_per_rad"]) <= MARGIN_TOL)
+
+
+def test_posture_map_without_a_reflex_table_takes_the_papers(tmp_path, capsys):
+    """Without [reflex] the posture map's reflex is the table's defaults (g = 300), as for
+    [delay_coactivation], not the map's unit gain pattern."""
+    s = tmp_path / "plain.toml"
+    s.write_text(SCENARIO.format(extra="").replace("[reflex]\nenabled = true\ngain = 300.0\n", ""))
+    out = tmp_path / "out"
+    code, _, err = _run(
+        capsys, "stability-map", s, "--out", out, "--resolution", "2", "--delay-max-ms", "5",
+        "--times", "0", "--no-figures", "--flexion-deg", "0", "--lateral-bend-deg", "0",
+    )  # fmt: skip
+    assert code == 0, err
+    rows = _rows(out / "posture_map.csv")
+    task = build_chain_task(load_chain_scenario(s))
+    assert task.forward is None
+    paper = chain_reflex_gains(task.model, gain=300.0)
+    ref = chain_least_coactivation(task.model, UPRIGHT_LEVELS, paper, 0.02, mode="rhythm")
+    assert OUTCOMES[int(rows["reflex_outcome"][0])] == ref.outcome
+    assert rows["reflex_least_sum_sq"][0] == pytest.approx(np.sum(ref.activation**2))
 
 
 @pytest.mark.parametrize(

@@ -177,3 +177,27 @@ def test_posture_map_option_writes_the_least_coactivation_of_each_posture(
     )
     assert float(rows[0]["reflex_compression_N"]) == pytest.approx(res.compression, rel=1e-6)
     assert json.loads((out / "meta.json").read_text())["posture_map"]["delay_margin_s"] == 0.02
+
+
+def test_posture_map_without_a_reflex_table_takes_the_papers(tmp_path, capsys, trunk48):
+    """A scenario whose forward run has no reflex (only a pulse): the posture map takes the
+    [reflex] defaults, the paper's g = 300 (it stopped with an internal error before)."""
+    from spinestab.analysis.coactivation import least_coactivation
+    from spinestab.conventions import from_clinical_deg
+
+    s = tmp_path / "pulse.toml"
+    s.write_text(
+        '[motion]\ntype = "point_to_point"\ntarget_deg = { flexion = 30.0 }\n'
+        "duration_s = 0.5\nrate_hz = 100.0\n[perturbation]\nenabled = true\n"
+    )
+    out = tmp_path / "p"
+    code, _, err = _run(
+        capsys, "stability-map", s, "--out", out, "--times", 0.0, "--resolution", 2,
+        "--delay-max-ms", 5, "--no-figures", "--flexion-deg", 20, "--lateral-bend-deg", 0,
+    )  # fmt: skip
+    assert code == 0, err
+    (row,) = _rows(out / "posture_map.csv")
+    res = least_coactivation(
+        trunk48, from_clinical_deg([20.0, 0.0, 0.0]), reflex_gains(trunk48, gain=300.0), 0.02
+    )
+    assert float(row["reflex_least_sum_sq"]) == pytest.approx(np.sum(res.activation**2), rel=1e-6)

@@ -736,10 +736,10 @@ def _stability_map(args) -> int:
     postures = None
     if args.flexion_deg is not None:
         from spinestab.analysis.postures import posture_map
-        from spinestab.forward.reflex import PAPER_GAIN, reflex_gains
 
-        reflex = reflex_gains(model, gain=PAPER_GAIN) if setup is None else setup.reflex
-        assert reflex is not None
+        # The values of [reflex] whether or not the forward run uses them (without the
+        # table its defaults, the paper's g = 300).
+        reflex = scenario.reflex.gains(model)
         margin = (
             float(np.max(reflex.delay))
             if args.delay_margin_ms is None
@@ -832,7 +832,9 @@ def _chain_stability_map(args) -> int:
     if args.flexion_deg is not None:
         from spinestab.analysis.chain_postures import chain_posture_map
 
-        reflex = result.reflex
+        # The values of [reflex] whether or not the forward run uses them (without the
+        # table its defaults, the paper's g = 300), as [delay_coactivation] takes them.
+        reflex = scenario.reflex.gains(task.model)
         with phase(report, "chain posture map") as step:
             postures = chain_posture_map(
                 task.model,
