@@ -41,6 +41,10 @@ from spinestab.optimize.chain_lmi import ChainStabilityResult, chain_stability_o
 from spinestab.optimize.chain_static import chain_static_optimization
 from spinestab.status import Status
 
+#: Fraction of the span from the plain recruitment's margin to the largest reachable one by
+#: which the bisection's upper end starts below the latter.
+REACH_BACK_OFF = 0.1
+
 
 @dataclass(frozen=True)
 class ChainCoactivation(CoactivationOutcome):
@@ -195,6 +199,9 @@ def chain_least_coactivation(
         margin_tol=margin_tol,
         max_evaluations=max_evaluations,
         evaluations=lambda: evaluations,
+        # Right at the reachable margin the chain's barrier does not converge (it took 2.9 s
+        # to say so on upright independent levels, then the step back): start 10 % below.
+        back_off=REACH_BACK_OFF,
     )
     shares = shares_of.get(id(out.solution), nan)
     return result(

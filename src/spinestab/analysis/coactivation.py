@@ -238,12 +238,16 @@ def bisect_margin(
     max_evaluations: int,
     evaluations: Callable[[], int],
     span: float = 1e4,
+    back_off: float = 0.0,
 ) -> MarginBracket:
     """The least stiffness margin ``mu`` in ``[mu_lo, reachable]`` whose recruitment
     ``solve(mu)`` has ``alpha(solve(mu)) <= -decay`` (module docstring), for any model whose
     certified recruitment of one frame has a ``status`` and, where the margin is infeasible,
     the largest reachable one as ``best_margin``; ``evaluations()`` counts the solves so far.
-    The plain solution (``mu_lo``, its own smallest eigenvalue) is known to fail."""
+    The plain solution (``mu_lo``, its own smallest eigenvalue) is known to fail. The
+    upper end starts ``margin_tol`` below the largest reachable margin, or ``back_off`` of
+    the way from it towards ``mu_lo`` when larger (where the solver would stop short of a
+    certificate right at the reachable margin, as the chain's does)."""
 
     def ok(res) -> bool:
         return bool(Status.ok_mask(res.status)[0])
@@ -251,7 +255,8 @@ def bisect_margin(
     # Upper end: the largest reachable margin (the LMI reports it where mu is infeasible).
     probe = solve(max(mu_lo, 0.0) + span)
     if probe.status[0] == Status.INFEASIBLE:
-        mu_hi = float(probe.best_margin[0]) - margin_tol
+        reach = float(probe.best_margin[0])
+        mu_hi = reach - max(margin_tol, back_off * (reach - mu_lo))
     else:
         mu_hi = max(mu_lo, 0.0) + span
     hi = solve(mu_hi)
