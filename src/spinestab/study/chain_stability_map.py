@@ -19,7 +19,6 @@ stability-constrained one when ``[stability]`` is enabled. Files: ``docs/outputs
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,20 +31,17 @@ from spinestab.analysis.chain_motion import chain_motion_loop
 from spinestab.analysis.chain_postures import ChainPostureMap
 from spinestab.analysis.loop import DEFAULT_RECTIFICATION
 from spinestab.analysis.maps import CriticalGains
-from spinestab.analysis.postures import OUTCOMES, PostureMap
+from spinestab.analysis.postures import PostureMap
 from spinestab.analysis.spectrum import DEFAULT_NODES, Roots, rightmost_roots
 from spinestab.forward.reflex import ReflexGains
-from spinestab.io.folders import atomic_directory, write_table
 from spinestab.mechanics.chain import LEVELS, N_LEVELS
 from spinestab.optimize.chain_lmi import ChainStabilityResult, chain_stability_optimization
 from spinestab.optimize.chain_static import ChainStaticResult, chain_static_optimization
 from spinestab.scenario.chain import ChainScenario, ChainTask
-from spinestab.scenario.document import scenario_to_toml
 from spinestab.status import Status
 from spinestab.study import stability_map
 from spinestab.study.chain_run import LEVEL_KEYS
 from spinestab.study.stability_map import frame_indices, gain_pattern
-from spinestab.version import __version__
 
 #: Values per axis of a chain map by default: a cell costs about 25 ms with independent
 #: levels (the 270 x 270 collocation eigenvalue solve), 20 times a single-joint cell.
@@ -244,44 +240,31 @@ def write_chain_stability_map(
     ``figures``, e.g. :func:`spinestab.plot.save_chain_stability_map_figures`, is given);
     with ``postures`` also ``posture_map.csv`` (the single joint's columns, compressions at
     L5-S1, then every level's) and its figure through ``posture_figures``."""
-    started_utc = started_utc or _dt.datetime.now(_dt.UTC)
-    with atomic_directory(out_dir, overwrite=overwrite) as tmp:
-        (tmp / "scenario.toml").write_text(scenario_to_toml(scenario), encoding="utf-8")
-        write_table(tmp / "abscissa_map.csv", map_columns(result))
-        write_table(tmp / "critical_gains.csv", critical_columns(result))
-        write_table(tmp / "roots.csv", roots_columns(result))
-        if figures is not None:
-            figures(result, tmp / "figures")
-        if postures is not None:
-            write_table(tmp / "posture_map.csv", chain_posture_columns(postures))
-            if posture_figures is not None:
-                posture_figures(postures.maps, tmp / "figures")
-        meta: dict = {
-            "spinestab_version": __version__,
-            "numpy_version": np.__version__,
-            "started_utc": started_utc.astimezone(_dt.UTC).isoformat(timespec="seconds"),
-            "wall_time_s": (_dt.datetime.now(_dt.UTC) - started_utc).total_seconds(),
-            "scenario": scenario.name,
+    return stability_map.write_map_folder(
+        result,
+        scenario,
+        out_dir,
+        {
+            "abscissa_map.csv": map_columns(result),
+            "critical_gains.csv": critical_columns(result),
+            "roots.csv": roots_columns(result),
+        },
+        {
             "kind": "chain",
             "mode": result.mode,
             # The *_largest_level columns: the index of the level in this list, -1 for none.
             "largest_level_codes": list(LEVELS),
-            "times_s": result.times.tolist(),
-            "gain_axis_of_scenario": None if np.isnan(result.gain_axis) else result.gain_axis,
-            "rectification": result.rectification,
             "bergmark_q": result.bergmark_q,
             "feedforward": "stability-constrained" if result.stable_feedforward else "min sum a^2",
             "feedforward_status": [Status(int(s)).name for s in result.feedforward_status],
-            "continuous_law": bool(result.reflex.continuous),
             "seconds_per_cell": result.seconds_per_cell.tolist(),
-        }
-        if postures is not None:
-            meta["posture_map"] = {
-                "delay_margin_s": postures.maps.delay_margin,
-                "outcome_codes": list(OUTCOMES),
-            }
-        (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
-    return Path(out_dir)
+        },
+        overwrite=overwrite,
+        figures=figures,
+        started_utc=started_utc,
+        postures=None if postures is None else (postures.maps, chain_posture_columns(postures)),
+        posture_figures=posture_figures,
+    )
 
 
 def chain_posture_columns(pm: ChainPostureMap) -> dict[str, np.ndarray]:

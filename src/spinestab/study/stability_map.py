@@ -239,19 +239,61 @@ def write_stability_map(
     ``critical_gains.csv``, ``roots.csv``, ``meta.json`` and ``figures/`` (when
     ``figures``, e.g. :func:`spinestab.plot.save_stability_map_figures`, is given); with
     ``postures`` also ``posture_map.csv`` (and its figure through ``posture_figures``)."""
+    return write_map_folder(
+        result,
+        scenario,
+        out_dir,
+        {
+            "abscissa_map.csv": map_columns(result),
+            "critical_gains.csv": critical_columns(result),
+            "roots.csv": roots_columns(result),
+        },
+        {
+            "stiffness": {
+                "kind": result.stiffness.kind,
+                "q": result.stiffness.q,
+                "geometric": result.stiffness.geometric,
+                "velocity": result.stiffness.velocity,
+            },
+            "activation_per_rate": sorted(set(result.reflex.activation_per_rate.tolist())),
+        },
+        overwrite=overwrite,
+        figures=figures,
+        started_utc=started_utc,
+        postures=None if postures is None else (postures, posture_columns(postures)),
+        posture_figures=posture_figures,
+    )
+
+
+def write_map_folder(
+    result,
+    scenario,
+    out_dir: str | os.PathLike,
+    tables: dict[str, dict[str, np.ndarray]],
+    meta: dict,
+    *,
+    overwrite: bool,
+    figures: Callable | None,
+    started_utc: _dt.datetime | None,
+    postures: tuple[PostureMap, dict[str, np.ndarray]] | None,
+    posture_figures: Callable[[PostureMap, Path], object] | None,
+) -> Path:
+    """The folder of a map command (a single-joint or a chain scenario), atomically:
+    ``scenario.toml``, the ``tables``, ``figures(result, folder)``, with ``postures`` (the
+    map and its table) ``posture_map.csv`` and its figure, and ``meta.json``: versions,
+    times, the gain axis, rectification, the reflex law, then ``meta``."""
     started_utc = started_utc or _dt.datetime.now(_dt.UTC)
     with atomic_directory(out_dir, overwrite=overwrite) as tmp:
         (tmp / "scenario.toml").write_text(scenario_to_toml(scenario), encoding="utf-8")
-        write_table(tmp / "abscissa_map.csv", map_columns(result))
-        write_table(tmp / "critical_gains.csv", critical_columns(result))
-        write_table(tmp / "roots.csv", roots_columns(result))
+        for name, columns in tables.items():
+            write_table(tmp / name, columns)
         if figures is not None:
             figures(result, tmp / "figures")
         if postures is not None:
-            write_table(tmp / "posture_map.csv", posture_columns(postures))
+            write_table(tmp / "posture_map.csv", postures[1])
             if posture_figures is not None:
-                posture_figures(postures, tmp / "figures")
-        meta: dict = {
+                posture_figures(postures[0], tmp / "figures")
+        full: dict = {
             "spinestab_version": __version__,
             "numpy_version": np.__version__,
             "started_utc": started_utc.astimezone(_dt.UTC).isoformat(timespec="seconds"),
@@ -260,19 +302,13 @@ def write_stability_map(
             "times_s": result.times.tolist(),
             "gain_axis_of_scenario": None if np.isnan(result.gain_axis) else result.gain_axis,
             "rectification": result.rectification,
-            "stiffness": {
-                "kind": result.stiffness.kind,
-                "q": result.stiffness.q,
-                "geometric": result.stiffness.geometric,
-                "velocity": result.stiffness.velocity,
-            },
             "continuous_law": bool(result.reflex.continuous),
-            "activation_per_rate": sorted(set(result.reflex.activation_per_rate.tolist())),
+            **meta,
         }
         if postures is not None:
-            meta["posture_map"] = {
-                "delay_margin_s": postures.delay_margin,
+            full["posture_map"] = {
+                "delay_margin_s": postures[0].delay_margin,
                 "outcome_codes": list(OUTCOMES),
             }
-        (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+        (tmp / "meta.json").write_text(json.dumps(full, indent=2) + "\n", encoding="utf-8")
     return Path(out_dir)
