@@ -115,15 +115,15 @@ def _failure(exc: BaseException) -> str:
     return problem
 
 
-def _draw(conn, writer, args, kwargs, gate) -> None:
-    """A figure job in a child process: run the writer, send back "" or the failure. With a
+def _draw(conn, job, gate) -> None:
+    """A figure job in a child process: run ``job()``, send back "" or the failure. With a
     ``gate`` (a semaphore), draw only while holding one of its tokens."""
     try:
         if gate is None:
-            writer(*args, **kwargs)
+            job()
         else:
             with gate:
-                writer(*args, **kwargs)
+                job()
         conn.send("")
     except BaseException as exc:  # reported as the stage's failure by the parent
         conn.send(_failure(exc))
@@ -172,14 +172,18 @@ class _Figures:
             return None
 
         def record(target, folder, *args, **kwargs):
-            self._pending = (writer, target, args, kwargs)
+            # The figures go into the stage's final folder, known at start().
+            self._pending = (
+                lambda final: writer(target, final, *args, **kwargs),
+                "figures",
+            )
 
         return record
 
     def later(self, job) -> None:
         """Record a whole job (a callable without arguments) for :meth:`start`: a stage's
         result files and figures, written in the child while this process goes on."""
-        self._pending = (job, None, (), {})
+        self._pending = (lambda final: job(), "writing")
 
     def start(self, stage: str, folder: Path) -> None:
         """Run the recorded writer of ``stage`` into ``folder`` (its final figures folder),
@@ -187,11 +191,11 @@ class _Figures:
         pending, self._pending = self._pending, None
         if pending is None:
             return
-        writer, target, args, kwargs = pending
-        args = () if target is None else (target, folder) + args
+        call, what = pending
+        job = functools.partial(call, folder)
         if self._ctx is None:
             try:
-                writer(*args, **kwargs)
+                job()
             except Exception as exc:
                 self.failures[stage] = _failure(exc)
             return
@@ -203,10 +207,10 @@ class _Figures:
         if not compiling_in_background():
             self.open()
         gate = self._gate
-        proc = self._ctx.Process(target=_draw, args=(send, writer, args, kwargs, gate), daemon=True)
+        proc = self._ctx.Process(target=_draw, args=(send, job, gate), daemon=True)
         proc.start()
         send.close()
-        self._jobs.append((stage, proc, recv, "figures" if target is not None else "writing"))
+        self._jobs.append((stage, proc, recv, what))
         if gate is not None:
             self._gated.add(proc)
 
