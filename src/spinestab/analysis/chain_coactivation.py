@@ -158,10 +158,12 @@ def chain_least_coactivation(
             rectification=rectification,
         )
 
-    shares_of: dict[int, np.ndarray] = {}  # the worst root's shares, by solution
+    # Each evaluated solution with its worst root's shares (at most max_evaluations).
+    evaluated: list[tuple[ChainStabilityResult, np.ndarray]] = []
 
     def alpha(res: ChainStabilityResult) -> float:
-        value, shares_of[id(res)] = worst(res.activation[0])
+        value, shares = worst(res.activation[0])
+        evaluated.append((res, shares))
         return value
 
     plain = chain_static_optimization(model, q[None], mode=mode)
@@ -203,7 +205,7 @@ def chain_least_coactivation(
         # to say so on upright independent levels, then the step back): start 10 % below.
         back_off=REACH_BACK_OFF,
     )
-    shares = shares_of.get(id(out.solution), nan)
+    shares = next((sh for res, sh in evaluated if res is out.solution), nan)
     return result(
         out.outcome, out.margin, out.margin_failing, out.solution, out.abscissa, alpha_plain,
         shares,
