@@ -105,6 +105,41 @@ def test_every_row_is_the_run_on_its_own(task):
     assert set(groups) == set(chain.groups) and all(v.shape == (4,) for v in groups.values())
 
 
+def test_threads_give_the_same_rows_in_the_same_order(task):
+    chain, t, q, qd, ff = task
+    spec = SweepSpec(
+        gain=[50.0, 100.0, 200.0, 300.0, 400.0],
+        delay=[0.02, 0.03],
+        perturbation_magnitude=[10.0],
+        reflex=chain_reflex_gains(chain, gain=1.0),
+    )
+    serial = chain_sweep(chain, ff, t, q, qd, spec, engine="numba")
+    seen = []
+    threaded = chain_sweep(
+        chain, ff, t, q, qd, spec, engine="numba", threads=3, progress=lambda i, n: seen.append(i)
+    )
+    assert seen == list(range(1, 11))
+    for f in dataclasses.fields(serial.level_measures):
+        np.testing.assert_array_equal(
+            getattr(threaded.level_measures, f.name), getattr(serial.level_measures, f.name)
+        )
+    np.testing.assert_array_equal(threaded.peak_compression, serial.peak_compression)
+    np.testing.assert_array_equal(
+        threaded.peak_feedback_activation, serial.peak_feedback_activation
+    )
+    np.testing.assert_array_equal(threaded.finite, serial.finite)
+    # The rows differ from each other: the order is checked, not only the set.
+    assert np.unique(serial.peak_compression[:, 0]).size == 10
+
+
+@pytest.mark.parametrize("threads", [0, 1.5, "2"])
+def test_bad_thread_counts_are_refused(task, threads):
+    chain, t, q, qd, ff = task
+    spec = SweepSpec(gain=[100.0], reflex=chain_reflex_gains(chain, gain=1.0))
+    with pytest.raises(ValueError, match="threads must be an integer >= 1"):
+        chain_sweep(chain, ff, t, q, qd, spec, threads=threads)
+
+
 def test_the_base_pattern_is_required(task):
     chain, t, q, qd, ff = task
     with pytest.raises(ValueError, match="base reflex"):

@@ -218,7 +218,7 @@ def _segment_table(rel):
     return SG
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", nogil=True)
 def path_lengths(q, c0, rel, groups, owner, fixed):
     """Path lengths (n, m) of the fascicles at the postures ``q`` (n, 15). [m]"""
     n = q.shape[0]
@@ -821,7 +821,7 @@ def _interpolate(samples, i, w, hold, out):
             out[j] = (1.0 - w) * samples[i, j] + w * samples[i + 1, j]
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", nogil=True)
 def run_chain(
     geometry,
     bodies,
@@ -832,7 +832,9 @@ def run_chain(
 ):
     """RK4 of one run over every step (the loop of the numpy reference). The tuples are
     those :func:`spinestab.forward.chain_simulate` builds (``_run_kernel``). Every work
-    array is allocated here, once per run."""
+    array is allocated here, once per run, and the interpreter lock is released (nothing
+    is shared but the read-only tables): runs in threads of one process run side by side
+    (:func:`spinestab.forward.chain_sweep.chain_sweep`)."""
     C = bodies[5]
     (
         h, stride, a_s, e_s, i_pts, w_pts, i_mid, w_mid, hold, l_d, pulse, direction,

@@ -4,15 +4,18 @@ The chain's counterpart of :mod:`spinestab.forward.sweep`: the same
 :class:`~spinestab.forward.sweep.SweepSpec` (values per parameter, grid or zipped, the
 base reflex pattern whose gains each swept ``gain`` multiplies, one common delay, the pulse
 template), every parameter set run by :func:`spinestab.forward.chain_simulate.simulate_chain`
-(one run after the other: the chain's compiled kernel integrates one run, about 50 ms for a
-1-s motion at 1 kHz), and one row of per-level results per run: the error measures of
-every level's three angles, the peak compression at every level and the peak feedback
-activation per fascicle. Only these are kept, not the runs' time courses.
+(the chain's compiled kernel integrates one run, about 50 ms of one core for a 1-s motion
+at 1 kHz, without the interpreter lock: with ``threads`` > 1 the runs are spread over that
+many threads of this process), and one row of per-level results per run: the error
+measures of every level's three angles, the peak compression at every level and the peak
+feedback activation per fascicle. Only these are kept, not the runs' time courses. Each
+run is computed on its own, so the rows do not depend on the number of threads.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
@@ -67,6 +70,7 @@ def chain_sweep(
     options: IntegratorOptions | None = None,
     progress: Callable[[int, int], object] | None = None,
     engine: str | None = None,
+    threads: int = 1,
 ) -> ChainSweepResult:
     """Forward runs of the chain for every parameter set of ``spec`` (module docstring).
 
@@ -74,10 +78,14 @@ def chain_sweep(
     :func:`~spinestab.forward.chain_simulate.simulate_chain`; ``spec.reflex`` the base
     pattern of the chain's fascicles (required: the default pattern of
     :class:`~spinestab.forward.sweep.SweepSpec` is built for a single-joint model);
-    ``progress(done, total)`` is told after each run.
+    ``progress(done, total)`` is told after each run (in the order of the runs);
+    ``threads``: runs at a time, each in a thread of its own (the compiled kernel releases
+    the interpreter lock; the numpy engine mostly holds it and gains little).
     """
     if not isinstance(spec, SweepSpec):
         raise TypeError(f"spec must be a SweepSpec, got {type(spec).__name__}")
+    if not (isinstance(threads, (int, np.integer)) and threads >= 1):
+        raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
     base = spec.reflex
     if base is None or base.gain.shape != (model.n_muscles,):
         got = "none" if base is None else f"{base.gain.shape[0]} fascicles"
@@ -92,7 +100,8 @@ def chain_sweep(
     compression = np.empty((total, N_LEVELS))
     feedback = np.empty((total, m))
     finite = np.empty(total, dtype=bool)
-    for i in range(total):
+
+    def run(i: int):
         reflex = ReflexGains(
             gain=cols["gain"][i] * base.gain,
             activation_per_rate=base.activation_per_rate,
@@ -105,7 +114,7 @@ def chain_sweep(
             onset=float(cols["perturbation_onset"][i]),
             duration=float(cols["perturbation_duration"][i]),
         )
-        run = simulate_chain(
+        out = simulate_chain(
             model,
             feedforward,
             time,
@@ -116,12 +125,30 @@ def chain_sweep(
             options=options,
             engine=engine,
         )
-        measures.append(run.level_measures())
-        compression[i] = run.loads.compression.max(axis=0)
-        feedback[i] = run.feedback_activation.max(axis=0)
-        finite[i] = bool(np.all(np.isfinite(run.q)))
+        # Only the row is kept: the run's time courses go with it.
+        return (
+            out.level_measures(),
+            out.loads.compression.max(axis=0),
+            out.feedback_activation.max(axis=0),
+            bool(np.all(np.isfinite(out.q))),
+        )
+
+    def store(i: int, row) -> None:
+        measures.append(row[0])
+        compression[i], feedback[i], finite[i] = row[1:]
         if progress is not None:
             progress(i + 1, total)
+
+    if threads == 1 or total == 1:
+        for i in range(total):
+            store(i, run(i))
+    else:
+        # The first run on its own builds the model's kernel tables (and compiles the
+        # kernel) once; the others then share them, read-only.
+        store(0, run(0))
+        with ThreadPoolExecutor(max_workers=min(threads, total - 1)) as pool:
+            for i, row in enumerate(pool.map(run, range(1, total)), start=1):
+                store(i, row)
     stacked = ErrorMeasures(
         **{f.name: np.array([getattr(x, f.name) for x in measures]) for f in fields(ErrorMeasures)}
     )

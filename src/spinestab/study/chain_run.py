@@ -44,6 +44,7 @@ from spinestab.progress import Reporter, phase
 from spinestab.scenario.chain import ChainScenario, ChainTask, build_chain_task
 from spinestab.scenario.document import scenario_to_toml
 from spinestab.status import Status
+from spinestab.study.engine import machine_cores
 from spinestab.study.results import (
     _EXACT,
     FigureWriter,
@@ -219,6 +220,7 @@ def run_chain_scenario(
                 spec,
                 options=task.forward.options,
                 progress=step,
+                threads=machine_cores(),  # the rows do not depend on it
             )
     t = task.motion.time
     analyses: list[PostureCoactivation] = []

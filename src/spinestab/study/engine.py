@@ -53,7 +53,7 @@ from spinestab.study.design import (
 from spinestab.study.results import RunResult, main_solution
 from spinestab.version import __version__
 
-__all__ = ["PreparedStudy", "StudyOutcome", "prepare_study", "run_study"]
+__all__ = ["PreparedStudy", "StudyOutcome", "machine_cores", "prepare_study", "run_study"]
 
 
 @dataclass(frozen=True)
@@ -226,7 +226,8 @@ def _attrs(prep: PreparedStudy) -> dict:
     }
 
 
-def _machine_cores() -> int:
+def machine_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the system tells it)."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
@@ -311,7 +312,7 @@ def run_study(
                 step(runs_done, design.n_runs)
 
             if todo and workers == 0:
-                threads = _machine_cores()
+                threads = machine_cores()
                 for b in todo:
                     sl = design.batch(b)
                     finished(
@@ -356,7 +357,7 @@ def _run_distributed(
 
     design = prep.design
     cluster = None
-    cores = _machine_cores()
+    cores = machine_cores()
     # The nanny of a LocalCluster sets these in this process's environment for its workers
     # (distributed's pre-spawn environment); the caller's are put back at the end, so that
     # what it starts afterwards (a BLAS of its own threads) is not changed by the study.
