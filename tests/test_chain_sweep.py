@@ -7,6 +7,10 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -186,3 +190,46 @@ def test_bad_sweeps_exit_2(tmp_path, capsys, sweep, match):
     _, err = capsys.readouterr()
     assert code == 2 and match in err and "Traceback" not in err
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_an_interrupted_threaded_sweep_stops_without_running_the_rest(tmp_path):
+    """SIGINT during a threaded sweep of a thousand 1-s runs (about 20 s of work on two
+    cores): the runs not yet started are dropped, so the command ends within seconds with
+    the interruption's exit code and nothing published."""
+    gains = ", ".join(str(10.0 * k) for k in range(20))
+    delays = ", ".join(str(10.0 + 2.0 * k) for k in range(50))
+    text = SCENARIO.format(sweep=f"gain = [{gains}]\ndelay_ms = [{delays}]")
+    text = text.replace("duration_s = 0.4", "duration_s = 1.0").replace(
+        "rate_hz = 200.0", "rate_hz = 1000.0"
+    )
+    (tmp_path / "s.toml").write_text(text)
+    exe = Path(sys.executable).with_name("spinestab")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab.cli"]
+    proc = subprocess.Popen(
+        [*cmd, "run", "s.toml", "--out", "out", "--no-figures"],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stderr is not None
+    seen = []
+    for line in proc.stderr:  # the phase lines, as they start (stderr is not a terminal)
+        seen.append(line)
+        if "sweep of 1000 forward runs" in line:
+            break
+    else:
+        pytest.fail(f"the sweep never started: {''.join(seen)}")
+    time.sleep(1.0)  # some runs done, most to come
+    proc.send_signal(signal.SIGINT)
+    try:
+        rest = proc.communicate(timeout=15)[1]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        pytest.fail("the sweep went on after the interruption")
+    assert proc.returncode == 130, rest
+    assert "interrupted (SIGINT); no results were published" in rest
+    assert "Traceback" not in rest
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]

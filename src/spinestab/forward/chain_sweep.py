@@ -146,9 +146,14 @@ def chain_sweep(
         # The first run on its own builds the model's kernel tables (and compiles the
         # kernel) once; the others then share them, read-only.
         store(0, run(0))
-        with ThreadPoolExecutor(max_workers=min(threads, total - 1)) as pool:
+        pool = ThreadPoolExecutor(max_workers=min(threads, total - 1))
+        try:
             for i, row in enumerate(pool.map(run, range(1, total)), start=1):
                 store(i, row)
+        finally:
+            # On an error or an interruption the runs not yet started are dropped (the
+            # executor's own exit would run every one of them first).
+            pool.shutdown(wait=True, cancel_futures=True)
     stacked = ErrorMeasures(
         **{f.name: np.array([getattr(x, f.name) for x in measures]) for f in fields(ErrorMeasures)}
     )
