@@ -20,7 +20,12 @@ from spinestab.io import christophy
 from spinestab.io.bundled import bundled_path
 from spinestab.io.christophy import load_christophy_chain
 from spinestab.mechanics.chain import LEVELS, mode_matrix
-from spinestab.mechanics.chain_stability import chain_stiffness, length_hessian, tension_hessian
+from spinestab.mechanics.chain_stability import (
+    chain_linearization,
+    chain_stiffness,
+    length_hessian,
+    tension_hessian,
+)
 from spinestab.optimize.chain_stability import minimum_stabilising_coactivation
 from spinestab.optimize.chain_static import chain_static_optimization
 from spinestab.scenario.chain import (
@@ -102,6 +107,27 @@ def test_run_matches_the_api(chain):
     assert np.array_equal(run.result.loads.compression, ref.loads.compression)
     st = chain_stiffness(chain, m.q @ C.T, ref.force, bergmark_q=10.0, C=np.eye(15))
     assert np.allclose(run.stiffness.min_eigenvalue, st.min_eigenvalue, rtol=1e-12, atol=1e-9)
+    # The state matrix at rest: built here from scratch (its own Hessian), the run's reuses
+    # the stiffness phase's; Kelvin-Tait-Chetaev (symmetric K, positive definite damping):
+    # max Re eig(A) < 0 exactly where the Hessian is positive definite.
+    damping = ref.problems.muscle.dforce_dvelocity(ref.activation)
+    lin = chain_linearization(chain, m.q @ C.T, ref.force, damping, bergmark_q=10.0)
+    np.testing.assert_allclose(run.linearization.max_real, lin.max_real, rtol=1e-9, atol=1e-9)
+    assert np.all(np.linalg.eigvalsh(lin.D)[:, 0] > 0.0)
+    assert np.array_equal(run.linearization.max_real < 0.0, run.stiffness.min_eigenvalue > 0.0)
+
+
+def test_the_state_matrix_takes_a_known_hessian(chain):
+    q = mode_matrix(chain, "rhythm") @ np.radians([[-20.0, 5.0, 0.0], [-40.0, 0.0, 5.0]]).T
+    q = q.T
+    res = chain_static_optimization(chain, q)
+    damping = res.problems.muscle.dforce_dvelocity(res.activation)
+    K = chain_stiffness(chain, q, res.force, bergmark_q=10.0).hessian
+    fresh = chain_linearization(chain, q, res.force, damping, bergmark_q=10.0)
+    known = chain_linearization(chain, q, res.force, damping, bergmark_q=10.0, stiffness=K)
+    assert np.array_equal(fresh.A, known.A) and np.array_equal(fresh.max_real, known.max_real)
+    with pytest.raises(ValueError, match="stiffness must have shape"):
+        chain_linearization(chain, q, res.force, damping, bergmark_q=10.0, stiffness=K[:, :3, :3])
 
 
 def test_floor_curve_brackets_the_least_stabilising_floor(chain):
@@ -163,6 +189,12 @@ def test_upright_scenario_writes_its_folder(tmp_path, capsys, chain):
     # The certified stabilising recruitment: stable, cheaper than the uniform floor.
     stable = _rows(out / "stable" / "status.csv")[0]
     assert stable["status"] == "OPTIMAL" and float(stable["min_eig_Nm_per_rad"]) > -1e-6
+    # The state matrix: the plain recruitment diverges (+2.45 1/s, docs/multilevel.md), the
+    # certified one does not (margin 0: just on the stable side).
+    plain_abscissa = float(_rows(out / "stability.csv")[0]["max_real_eig_per_s"])
+    assert plain_abscissa == pytest.approx(2.454, abs=1e-3)
+    assert -1e-4 < float(stable["max_real_eig_per_s"]) < 0.0
+    assert "state matrix at rest: largest real part of its eigenvalues 2.45 1/s" in stdout
     floor = minimum_stabilising_coactivation(chain, np.zeros(15), bergmark_q=10.0)
     assert floor.result is not None
     floor_cost = float(np.sum(floor.result.activation**2))

@@ -892,13 +892,23 @@ def chain_matrices(
     *,
     bergmark_q: float,
     C: np.ndarray | None = None,
+    stiffness: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The mass, damping and stiffness matrices ``M``, ``D``, ``K`` (n, d, d) of
     :func:`chain_linearization` in the coordinates of ``C`` (15, d), without its state
-    matrix and eigenvalues (for callers that build their own, e.g. the delayed loops)."""
+    matrix and eigenvalues (for callers that build their own, e.g. the delayed loops).
+    ``stiffness``: K when the caller has it (``chain_stiffness(model, q, force,
+    bergmark_q=..., C=C).hessian``), not computed again."""
     q = as_chain_frames(q)
     Cm = np.eye(N_CHAIN_DOF) if C is None else np.asarray(C, dtype=float)
-    K = chain_stiffness(model, q, force, bergmark_q=bergmark_q, C=Cm).hessian
+    if stiffness is None:
+        K = chain_stiffness(model, q, force, bergmark_q=bergmark_q, C=Cm).hessian
+    else:
+        K = np.asarray(stiffness, dtype=float)
+        if K.shape != (q.shape[0], Cm.shape[1], Cm.shape[1]):
+            raise ValueError(
+                f"stiffness must have shape {(q.shape[0], Cm.shape[1], Cm.shape[1])}, got {K.shape}"
+            )
     g = chain_geometry(model, q).moment_arm
     D_full = np.einsum("nm,nmp,nmq->npq", np.atleast_2d(damping), g, g)
     M = np.einsum("pd,npq,qe->nde", Cm, mass_matrix(model, q), Cm)
@@ -914,6 +924,7 @@ def chain_linearization(
     *,
     bergmark_q: float,
     C: np.ndarray | None = None,
+    stiffness: np.ndarray | None = None,
 ) -> ChainLinearization:
     """The state matrix of the chain at rest at postures ``q`` (n, 15).
 
@@ -921,9 +932,12 @@ def chain_linearization(
     :meth:`spinestab.mechanics.muscle.MuscleState.dforce_dvelocity`). At a static
     equilibrium with the activations frozen, ``M qddot + D qdot + K q = 0`` is the
     linearisation of Lagrange's equations (the velocity-quadratic terms vanish at rest).
+    ``stiffness``: the Hessian K when the caller has it (:func:`chain_matrices`).
     """
     q = as_chain_frames(q)
-    M, D, K = chain_matrices(model, q, force, damping, bergmark_q=bergmark_q, C=C)
+    M, D, K = chain_matrices(
+        model, q, force, damping, bergmark_q=bergmark_q, C=C, stiffness=stiffness
+    )
     d = M.shape[1]
     n = q.shape[0]
     A = np.zeros((n, 2 * d, 2 * d))

@@ -28,7 +28,12 @@ from spinestab.forward.chain_sweep import ChainSweepResult, chain_sweep
 from spinestab.io.folders import atomic_directory, write_table
 from spinestab.mechanics.chain import LEVELS, N_LEVELS, ChainModel, mode_matrix
 from spinestab.mechanics.chain_problem import chain_problems
-from spinestab.mechanics.chain_stability import ChainStiffness, chain_stiffness
+from spinestab.mechanics.chain_stability import (
+    ChainLinearization,
+    ChainStiffness,
+    chain_linearization,
+    chain_stiffness,
+)
 from spinestab.optimize.chain_lmi import ChainStabilityResult, chain_stability_optimization
 from spinestab.optimize.chain_stability import (
     CoactivationResult,
@@ -107,8 +112,13 @@ class ChainRun:
     task: ChainTask
     result: ChainStaticResult
     stiffness: ChainStiffness
+    #: The frozen-time state matrix at rest of every frame: the Hessian ``stiffness``, the
+    #: fascicles' damping dF/dLdot and the mass matrix (:func:`chain_linearization`).
+    linearization: ChainLinearization
     coactivation: tuple[PostureCoactivation, ...]
     stable: ChainStabilityResult | None = None
+    #: With ``[stability]``: the same at the certified recruitment.
+    stable_linearization: ChainLinearization | None = None
     forward: ChainSimulationResult | None = None
     delay_coactivation: tuple[PostureDelayCoactivation, ...] = ()
     sweep: ChainSweepResult | None = None
@@ -172,15 +182,21 @@ def run_chain_scenario(
         compile_chain_kernels(model, mode)
     with phase(report, "static optimisation of the chain"):
         result = chain_static_optimization(model, task.q, task.qd, task.qdd, mode=mode)
+    C = mode_matrix(model, mode)
     with phase(report, "stability of the chain"):
         stiffness = chain_stiffness(
+            model, task.q, result.force, bergmark_q=scenario.chain.bergmark_q, C=C
+        )
+        linear = chain_linearization(
             model,
             task.q,
             result.force,
+            result.problems.muscle.dforce_dvelocity(result.activation),
             bergmark_q=scenario.chain.bergmark_q,
-            C=mode_matrix(model, mode),
+            C=C,
+            stiffness=stiffness.hessian,
         )
-    stable = None
+    stable = stable_linear = None
     if scenario.stability.enabled:
         with phase(report, "stability-constrained optimisation of the chain"):
             stable = chain_stability_optimization(
@@ -192,6 +208,14 @@ def run_chain_scenario(
                 mode=mode,
                 margin=scenario.stability.margin_Nm_per_rad,
                 consecutive=True,
+            )
+            stable_linear = chain_linearization(
+                model,
+                task.q,
+                stable.force,
+                stable.problems.muscle.dforce_dvelocity(stable.activation),
+                bergmark_q=scenario.chain.bergmark_q,
+                C=C,
             )
     forward = None
     if task.forward is not None:
@@ -256,7 +280,17 @@ def run_chain_scenario(
                 )
                 delayed.append(PostureDelayCoactivation(float(t[k]), k, qb, found))
     return ChainRun(
-        scenario, task, result, stiffness, tuple(analyses), stable, forward, tuple(delayed), sweep
+        scenario=scenario,
+        task=task,
+        result=result,
+        stiffness=stiffness,
+        linearization=linear,
+        coactivation=tuple(analyses),
+        stable=stable,
+        stable_linearization=stable_linear,
+        forward=forward,
+        delay_coactivation=tuple(delayed),
+        sweep=sweep,
     )
 
 
@@ -456,6 +490,8 @@ def _write_stable(folder: Path, run: ChainRun) -> None:
         },
     )
     plain = np.sum(np.clip(st.plain.a, 0.0, 1.0) ** 2, axis=1)
+    assert run.stable_linearization is not None
+    abscissa = run.stable_linearization.max_real
     _write_csv(
         folder / "status.csv",
         [
@@ -470,6 +506,7 @@ def _write_stable(folder: Path, run: ChainRun) -> None:
             "duality_gap",
             "certified_infeasible",
             "best_margin_Nm_per_rad",
+            "max_real_eig_per_s",
         ],
         (
             [
@@ -484,6 +521,7 @@ def _write_stable(folder: Path, run: ChainRun) -> None:
                 f"{st.duality_gap[k]:.3g}",
                 int(st.certified_infeasible[k]),
                 f"{st.best_margin[k]:.6g}",
+                f"{abscissa[k]:.6g}",
             ]
             for k in range(t.size)
         ),
@@ -593,9 +631,20 @@ def _forward_summary(run: ChainRun) -> dict:
     return out
 
 
+def _abscissa_summary(max_real: np.ndarray, t: np.ndarray) -> dict:
+    """The largest real part of the state matrix's eigenvalues over the frames, when, and on
+    how many frames it is >= 0 (the paper's criterion, eq. 9, not met)."""
+    k = int(np.argmax(max_real))
+    return {
+        "max": float(max_real[k]),
+        "at_s": float(t[k]),
+        "frames_not_stable": int(np.count_nonzero(max_real >= 0.0)),
+    }
+
+
 def _stable_summary(run: ChainRun) -> dict:
     st = run.stable
-    assert st is not None
+    assert st is not None and run.stable_linearization is not None
     plain = np.sum(np.clip(st.plain.a, 0.0, 1.0) ** 2, axis=1)
     added = st.objective - plain
     active = added > 1e-9
@@ -606,6 +655,9 @@ def _stable_summary(run: ChainRun) -> dict:
         "largest_added_sum_a2": float(np.nanmax(added, initial=0.0)),
         "largest_duality_gap": float(np.nanmax(st.duality_gap, initial=0.0)),
         "smallest_certified_eigenvalue_Nm_per_rad": float(np.nanmin(st.min_eigenvalue)),
+        "max_real_eig_per_s": _abscissa_summary(
+            run.stable_linearization.max_real, run.task.motion.time
+        ),
         "peak_compression_N": {
             LEVELS[j]: float(st.loads.compression[:, j].max()) for j in range(N_LEVELS)
         },
@@ -647,6 +699,7 @@ def _summary(run: ChainRun) -> dict:
             "weakest_level": run.stiffness.buckling_level(int(np.argmin(lam))),
             "frames_unstable": int(np.count_nonzero(lam < 0.0)),
         },
+        "max_real_eig_per_s": _abscissa_summary(run.linearization.max_real, t),
     }
     if run.stable is not None:
         out["stable"] = _stable_summary(run)
@@ -704,6 +757,11 @@ def summary_lines(run: ChainRun) -> list[str]:
         f"  smallest Hessian eigenvalue {e['min']:.1f} N·m/rad at {e['at_s']:.2f} s "
         f"(weakest level {e['weakest_level']}; {e['frames_unstable']} frames < 0)"
     )
+    r = s["max_real_eig_per_s"]
+    lines.append(
+        f"  state matrix at rest: largest real part of its eigenvalues {r['max']:.3g} 1/s at "
+        f"{r['at_s']:.2f} s ({r['frames_not_stable']} frames >= 0)"
+    )
     if "stable" in s:
         st = s["stable"]
         counts = ", ".join(f"{v} {k}" for k, v in st["frames_per_status"].items() if v)
@@ -711,7 +769,8 @@ def summary_lines(run: ChainRun) -> list[str]:
             f"  stability-constrained (margin {st['margin_Nm_per_rad']:g} N·m/rad): {counts}; "
             f"constraint active on {st['frames_constraint_active']} frames, adding at most "
             f"{st['largest_added_sum_a2']:.3g} to sum a^2; L5-S1 peak compression "
-            f"{st['peak_compression_N']['L5-S1']:.0f} N"
+            f"{st['peak_compression_N']['L5-S1']:.0f} N; state matrix at rest: largest real "
+            f"part {st['max_real_eig_per_s']['max']:.3g} 1/s"
         )
     if "forward" in s:
         f = s["forward"]
@@ -805,6 +864,7 @@ def write_chain_run(
                 "time_s": t,
                 "min_eig_Nm_per_rad": st.min_eigenvalue,
                 **_level_columns(st.level_share, "mode_share"),
+                "max_real_eig_per_s": run.linearization.max_real,
             },
         )
         if run.coactivation:
