@@ -183,19 +183,25 @@ def run_chain_scenario(
     with phase(report, "static optimisation of the chain"):
         result = chain_static_optimization(model, task.q, task.qd, task.qdd, mode=mode)
     C = mode_matrix(model, mode)
+
+    def linearized(recruitment, hessian=None) -> ChainLinearization:
+        """The state matrix at rest at a recruitment's tensions and damping."""
+        damping = recruitment.problems.muscle.dforce_dvelocity(recruitment.activation)
+        return chain_linearization(
+            model,
+            task.q,
+            recruitment.force,
+            damping,
+            bergmark_q=scenario.chain.bergmark_q,
+            C=C,
+            stiffness=hessian,
+        )
+
     with phase(report, "stability of the chain"):
         stiffness = chain_stiffness(
             model, task.q, result.force, bergmark_q=scenario.chain.bergmark_q, C=C
         )
-        linear = chain_linearization(
-            model,
-            task.q,
-            result.force,
-            result.problems.muscle.dforce_dvelocity(result.activation),
-            bergmark_q=scenario.chain.bergmark_q,
-            C=C,
-            stiffness=stiffness.hessian,
-        )
+        linear = linearized(result, stiffness.hessian)
     stable = stable_linear = None
     if scenario.stability.enabled:
         with phase(report, "stability-constrained optimisation of the chain"):
@@ -209,14 +215,7 @@ def run_chain_scenario(
                 margin=scenario.stability.margin_Nm_per_rad,
                 consecutive=True,
             )
-            stable_linear = chain_linearization(
-                model,
-                task.q,
-                stable.force,
-                stable.problems.muscle.dforce_dvelocity(stable.activation),
-                bergmark_q=scenario.chain.bergmark_q,
-                C=C,
-            )
+            stable_linear = linearized(stable)
     forward = None
     if task.forward is not None:
         setup = task.forward
