@@ -18,7 +18,7 @@ import pytest
 
 from spinestab import cli
 from spinestab.analysis.chain_loop import chain_reflex_gains
-from spinestab.conventions import from_clinical_deg
+from spinestab.conventions import CLINICAL_ANGLE_NAMES, from_clinical_deg, to_clinical_deg
 from spinestab.forward.chain_simulate import simulate_chain
 from spinestab.forward.chain_sweep import chain_sweep
 from spinestab.forward.perturbation import Perturbation
@@ -174,10 +174,51 @@ def test_scenario_sweep_rows_and_the_forward_run(tmp_path, capsys):
     assert "sweep of 2 forward runs" in stdout
 
 
+def test_run_files_hold_every_runs_time_courses(tmp_path, capsys, task):
+    chain, t, q, qd, ff = task
+    s = tmp_path / "s.toml"
+    s.write_text(SCENARIO.format(sweep="gain = [0.0, 300.0]\ndelay_ms = [20.0]\nrun_files = true"))
+    out = tmp_path / "out"
+    code = cli.main(["run", str(s), "--out", str(out), "--no-figures"])
+    _, err = capsys.readouterr()
+    assert code == 0, err
+    files = sorted(p.name for p in (out / "sweep" / "errors").glob("*.csv"))
+    assert files == ["g0.csv", "g300.csv"]
+    rows = _rows(out / "sweep" / "errors" / "g300.csv")
+    alone = simulate_chain(
+        chain,
+        ff,
+        t,
+        q,
+        qd,
+        reflex=chain_reflex_gains(chain, gain=300.0, delay=0.02),
+        perturbation=Perturbation.paper(),
+    )
+    assert len(rows) == t.size
+    # L4-L5 is coordinates 3..5, written as clinical angles.
+    err_deg = to_clinical_deg(alone.position_error[:, 3:6])
+    got = np.array(
+        [[float(r[f"L4_L5_position_error_{n}_deg"]) for n in CLINICAL_ANGLE_NAMES] for r in rows]
+    )
+    np.testing.assert_allclose(got, err_deg, rtol=1e-8, atol=1e-9)
+    weights = np.where(np.array(chain.groups) == chain.groups[0], chain.f_max, 0.0)
+    mean = alone.feedback_activation @ (weights / weights.sum())
+    got = np.array([float(r[f"feedback_activation_{chain.groups[0]}"]) for r in rows])
+    np.testing.assert_allclose(got, mean, rtol=1e-8, atol=1e-12)
+    assert float(rows[-1]["time_s"]) == pytest.approx(t[-1])
+    # Without feedback none reaches the fascicles.
+    assert all(
+        float(v) == 0.0
+        for r in _rows(out / "sweep" / "errors" / "g0.csv")
+        for k, v in r.items()
+        if k.startswith("feedback_activation_")
+    )
+
+
 @pytest.mark.parametrize(
     ("sweep", "match"),
     [
-        ("gain = [100.0]\nrun_files = true", "run_files"),
+        ("gain = [100.0]\nrun_files = 1", "run_files"),
         ("delay_ms = [2.0]", "shorter than one integration step"),
         ("gain = [-1.0]", "gain"),
     ],

@@ -8,7 +8,9 @@ template), every parameter set run by :func:`spinestab.forward.chain_simulate.si
 at 1 kHz, without the interpreter lock: with ``threads`` > 1 the runs are spread over that
 many threads of this process), and one row of per-level results per run: the error
 measures of every level's three angles, the peak compression at every level and the peak
-feedback activation per fascicle. Only these are kept, not the runs' time courses. Each
+feedback activation per fascicle. The runs' time courses are kept only when asked for
+(``keep_time_courses``: every level's angle and rate errors and each group's mean feedback
+activation at the samples, about 0.25 KB per sample and run plus 8 bytes per group). Each
 run is computed on its own, so the rows do not depend on the number of threads.
 """
 
@@ -25,7 +27,7 @@ from spinestab.forward.engine import IntegratorOptions
 from spinestab.forward.measures import ErrorMeasures
 from spinestab.forward.reflex import ReflexGains
 from spinestab.forward.sweep import SweepSpec, group_maxima
-from spinestab.mechanics.chain import N_LEVELS, ChainModel
+from spinestab.mechanics.chain import N_CHAIN_DOF, N_LEVELS, ChainModel
 
 
 @dataclass(frozen=True)
@@ -41,6 +43,12 @@ class ChainSweepResult:
     peak_feedback_activation : (B, m)  largest c r(t - tau) over the run, per fascicle. [-]
     finite : (B,) bool  the run stayed finite.
     muscle_names, muscle_groups : tuple of str, length m.
+    time : (n,)  the samples [s]; with ``keep_time_courses`` only (else None), as:
+    position_error, velocity_error : (B, n, 15)  every run's level angle and rate errors,
+        actual minus desired. [rad], [rad/s]
+    group_feedback : dict group -> (B, n)  every run's mean feedback activation
+        c r(t - tau) of the group's fascicles, weighted by their maximal forces (PCSA),
+        groups in first-appearance order. [-]
     """
 
     parameters: dict
@@ -50,6 +58,10 @@ class ChainSweepResult:
     finite: np.ndarray
     muscle_names: tuple
     muscle_groups: tuple
+    time: np.ndarray | None = None
+    position_error: np.ndarray | None = None
+    velocity_error: np.ndarray | None = None
+    group_feedback: dict | None = None
 
     def __len__(self) -> int:
         return int(self.parameters["gain"].shape[0])
@@ -71,6 +83,7 @@ def chain_sweep(
     progress: Callable[[int, int], object] | None = None,
     engine: str | None = None,
     threads: int = 1,
+    keep_time_courses: bool = False,
 ) -> ChainSweepResult:
     """Forward runs of the chain for every parameter set of ``spec`` (module docstring).
 
@@ -80,7 +93,9 @@ def chain_sweep(
     :class:`~spinestab.forward.sweep.SweepSpec` is built for a single-joint model);
     ``progress(done, total)`` is told after each run (in the order of the runs);
     ``threads``: runs at a time, each in a thread of its own (the compiled kernel releases
-    the interpreter lock; the numpy engine mostly holds it and gains little).
+    the interpreter lock; the numpy engine mostly holds it and gains little);
+    ``keep_time_courses``: also return every run's errors and group feedback at the samples
+    (:class:`ChainSweepResult`).
     """
     if not isinstance(spec, SweepSpec):
         raise TypeError(f"spec must be a SweepSpec, got {type(spec).__name__}")
@@ -100,6 +115,19 @@ def chain_sweep(
     compression = np.empty((total, N_LEVELS))
     feedback = np.empty((total, m))
     finite = np.empty(total, dtype=bool)
+    names = tuple(dict.fromkeys(model.groups))
+    courses = None
+    if keep_time_courses:
+        # The samples as simulate_chain takes them (it checks them at the first run).
+        n = np.shape(time)[0] if np.ndim(time) == 1 else 0
+        groups = np.array(model.groups)
+        weights = np.stack([np.where(groups == g, model.f_max, 0.0) for g in names], axis=1)
+        weights /= weights.sum(axis=0)
+        courses = (
+            np.empty((total, n, N_CHAIN_DOF)),
+            np.empty((total, n, N_CHAIN_DOF)),
+            np.empty((total, n, len(names))),
+        )
 
     def run(i: int):
         reflex = ReflexGains(
@@ -125,17 +153,24 @@ def chain_sweep(
             options=options,
             engine=engine,
         )
-        # Only the row is kept: the run's time courses go with it.
-        return (
+        # The row (and the time courses asked for): the run itself goes.
+        row = (
             out.level_measures(),
             out.loads.compression.max(axis=0),
             out.feedback_activation.max(axis=0),
             bool(np.all(np.isfinite(out.q))),
         )
+        if courses is None:
+            return row, None
+        return row, (out.position_error, out.velocity_error, out.feedback_activation @ weights)
 
-    def store(i: int, row) -> None:
+    def store(i: int, result) -> None:
+        row, course = result
         measures.append(row[0])
         compression[i], feedback[i], finite[i] = row[1:]
+        if courses is not None:
+            for target, value in zip(courses, course):
+                target[i] = value
         if progress is not None:
             progress(i + 1, total)
 
@@ -165,4 +200,10 @@ def chain_sweep(
         finite=finite,
         muscle_names=tuple(model.names),
         muscle_groups=tuple(model.groups),
+        time=None if courses is None else np.array(time, dtype=float),
+        position_error=None if courses is None else courses[0],
+        velocity_error=None if courses is None else courses[1],
+        group_feedback=None
+        if courses is None
+        else {g: courses[2][:, :, k] for k, g in enumerate(names)},
     )

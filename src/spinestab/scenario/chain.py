@@ -36,7 +36,8 @@ Top level
     activations, the reflex on every fascicle (``groups`` and ``muscles`` name the chain's
     groups and fascicles), the pulse on the torso; written to ``forward/``. A ``[sweep]``
     list adds the runs over its values (:func:`spinestab.forward.chain_sweep.chain_sweep`),
-    one row each in ``sweep/sweep.csv`` (``run_files`` is for single-joint scenarios).
+    one row each in ``sweep/sweep.csv``; ``run_files = true`` adds every run's time courses
+    (``sweep/errors/<run>.csv``).
 ``[coactivation]``
     ``enabled`` (bool, default false): the stability-versus-co-activation analysis at
     the postures ``at_s`` (times [s] of the motion, default ``[0]``): the smallest
@@ -253,11 +254,6 @@ class ChainScenario:
 
     def _finish(self, where: str) -> ChainScenario:
         _check_name(self.name)
-        if self.sweep.run_files:
-            raise InputError(
-                "sweep.run_files: per-run time courses are written for single-joint scenarios; "
-                "a chain sweep writes one row per run (sweep/sweep.csv)"
-            )
         return self
 
     @property

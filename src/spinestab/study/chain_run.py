@@ -57,6 +57,7 @@ from spinestab.study.results import (
     _frame_table,
     _muscle_table,
     _write_csv,
+    sweep_labels,
 )
 from spinestab.version import __version__
 
@@ -244,6 +245,7 @@ def run_chain_scenario(
                 options=task.forward.options,
                 progress=step,
                 threads=machine_cores(),  # the rows do not depend on it
+                keep_time_courses=scenario.sweep.run_files,
             )
     t = task.motion.time
     analyses: list[PostureCoactivation] = []
@@ -564,6 +566,35 @@ def _write_forward(folder: Path, run: ChainRun) -> None:
     )
 
 
+def _write_sweep(folder: Path, sweep: ChainSweepResult) -> None:
+    """``sweep/``: one row per run, and with the time courses (``run_files``) every run's
+    errors and group feedback in ``errors/<run>.csv``."""
+    folder.mkdir()
+    write_table(folder / "sweep.csv", sweep_columns(sweep))
+    if sweep.time is None or sweep.position_error is None or sweep.velocity_error is None:
+        return
+    assert sweep.group_feedback is not None
+    (folder / "errors").mkdir()
+    for i, label in enumerate(sweep_labels(sweep)):
+        cols = {"time_s": sweep.time}
+        for j, key in enumerate(LEVEL_KEYS):
+            level = slice(3 * j, 3 * j + 3)
+            for stem, x in (
+                ("position_error", sweep.position_error[i]),
+                ("velocity_error", sweep.velocity_error[i]),
+            ):
+                clinical = to_clinical_deg(x[:, level]) + 0.0
+                unit = "deg" if stem == "position_error" else "deg_per_s"
+                cols.update(
+                    {
+                        f"{key}_{stem}_{n}_{unit}": clinical[:, k]
+                        for k, n in enumerate(CLINICAL_ANGLE_NAMES)
+                    }
+                )
+        cols.update({f"feedback_activation_{g}": v[i] for g, v in sweep.group_feedback.items()})
+        _frame_table(folder / "errors" / f"{label}.csv", cols)
+
+
 def sweep_columns(sweep: ChainSweepResult) -> dict[str, np.ndarray]:
     """``sweep/sweep.csv``: one row per run -- its parameters with units in the names, every
     level's error measures in degrees, peak compression per level, peak feedback activation
@@ -875,8 +906,7 @@ def write_chain_run(
         if run.forward is not None:
             _write_forward(tmp / "forward", run)
         if run.sweep is not None:
-            (tmp / "sweep").mkdir()
-            write_table(tmp / "sweep" / "sweep.csv", sweep_columns(run.sweep))
+            _write_sweep(tmp / "sweep", run.sweep)
         if figures is not None:
             with phase(report, "figures"):
                 figures(run, tmp / "figures")
