@@ -380,7 +380,8 @@ def _run_chain(args) -> int:
     scenario = load_chain_scenario(args.scenario)
     out = args.out if args.out is not None else Path("out") / scenario.name
     task = build_chain_task(scenario)  # validates the sources and postures before any work
-    check_output(out, overwrite=args.overwrite, need_bytes=chain_run.estimate_bytes(task))
+    need = chain_run.estimate_bytes(task, run_files=scenario.sweep.run_files)
+    check_output(out, overwrite=args.overwrite, need_bytes=need)
     report = PhaseReporter()
     run = chain_run.run_chain_scenario(scenario, report=report, task=task)
     chain_run.write_chain_run(

@@ -968,8 +968,11 @@ _BYTES_PER_VALUE = 48
 _BYTES_FIXED = 3_000_000
 
 
-def estimate_bytes(task: ChainTask) -> int:
-    """Upper estimate of a chain run's folder size, for the free-space check."""
+def estimate_bytes(task: ChainTask, *, run_files: bool = False) -> int:
+    """Upper estimate of a chain run's folder size, for the free-space check; ``run_files``:
+    the sweep writes every run's time courses (``sweep/errors/``: time, 30 error columns
+    and one per group at every sample)."""
     n, m = task.motion.n_frames, task.model.n_muscles
     runs = 0 if task.forward is None or task.forward.sweep is None else len(task.forward.sweep)
-    return int(_BYTES_FIXED + _BYTES_PER_VALUE * (n * (2 * m + 120) + 80 * runs))
+    per_run = 80 + (n * (31 + len(set(task.model.groups))) if run_files else 0)
+    return int(_BYTES_FIXED + _BYTES_PER_VALUE * (n * (2 * m + 120) + per_run * runs))
