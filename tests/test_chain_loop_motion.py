@@ -18,6 +18,7 @@ from spinestab.analysis.chain_motion import (
     chain_motion_loop,
     inertial_derivatives,
     newton_euler_force,
+    open_loop_abscissa,
 )
 from spinestab.analysis.spectrum import rightmost_roots
 from spinestab.conventions import from_clinical_deg
@@ -29,6 +30,7 @@ from spinestab.io.christophy import load_christophy_chain
 from spinestab.mechanics.chain import mode_matrix
 from spinestab.mechanics.chain_dynamics import generalised_moment, level_dynamics
 from spinestab.mechanics.chain_kinematics import chain_geometry
+from spinestab.mechanics.chain_stability import chain_linearization
 from spinestab.mechanics.motion import point_to_point
 from spinestab.mechanics.muscle import muscle_state
 from spinestab.optimize.chain_static import chain_static_optimization
@@ -108,6 +110,48 @@ def test_at_rest_the_motion_loop_is_the_static_loop(chain, mode):
     s0, s1 = rest.system(0), moving.system(0)
     np.testing.assert_array_equal(s0.delays, s1.delays)
     np.testing.assert_allclose(s1.A, s0.A, rtol=0.0, atol=1e-12 * np.abs(s0.A).max())
+
+
+def test_open_loop_abscissa_along_a_motion(chain, rhythm_run):
+    """Per frame, in blocks of frames: the largest real part of A0's eigenvalues without
+    feedback; at rest that of chain_linearization's state matrix (the fascicles' damping,
+    the potential Hessian: Kelvin-Tait-Chetaev gives it the Hessian's sign)."""
+    _, ff, _ = rhythm_run
+    _, q, qd, qdd = case1(chain, 251)  # the fixture's motion
+    seen = []
+    got = open_loop_abscissa(
+        chain,
+        q,
+        qd,
+        qdd,
+        ff.activation,
+        bergmark_q=10.0,
+        mode="rhythm",
+        progress=lambda done, total: seen.append((done, total)),
+    )
+    assert seen == [(100, 251), (200, 251), (251, 251)]
+    frames = np.array([0, 99, 100, 101, 250])
+    loop = chain_motion_loop(
+        chain,
+        q,
+        qd,
+        qdd,
+        ff.activation,
+        chain_reflex_gains(chain, gain=0.0),
+        bergmark_q=10.0,
+        mode="rhythm",
+        frames=frames,
+    )
+    np.testing.assert_allclose(
+        got[frames], np.linalg.eigvals(loop.A0).real.max(axis=1), rtol=1e-12, atol=1e-12
+    )
+    assert not np.any(qd[0])  # the first frame is at rest
+    C = mode_matrix(chain, "rhythm")
+    damping = ff.problems.muscle.dforce_dvelocity(ff.activation)
+    rest = chain_linearization(chain, q[:1], ff.force[:1], damping[:1], bergmark_q=10.0, C=C)
+    assert got[0] == pytest.approx(rest.max_real[0], rel=1e-9, abs=1e-9)
+    hessian = np.linalg.eigvalsh(rest.K[0])[0]
+    assert (got[0] < 0.0) == (hessian > 0.0)
 
 
 @pytest.mark.parametrize("mode", ["rhythm", "independent"])

@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 
 from spinestab import cli
+from spinestab.analysis.chain_loop import chain_reflex_gains
+from spinestab.analysis.chain_motion import chain_motion_loop
 from spinestab.io import christophy
 from spinestab.io.bundled import bundled_path
 from spinestab.io.christophy import load_christophy_chain
@@ -107,14 +109,25 @@ def test_run_matches_the_api(chain):
     assert np.array_equal(run.result.loads.compression, ref.loads.compression)
     st = chain_stiffness(chain, m.q @ C.T, ref.force, bergmark_q=10.0, C=np.eye(15))
     assert np.allclose(run.stiffness.min_eigenvalue, st.min_eigenvalue, rtol=1e-12, atol=1e-9)
-    # The state matrix at rest: built here from scratch (its own Hessian), the run's reuses
-    # the stiffness phase's; Kelvin-Tait-Chetaev (symmetric K, positive definite damping):
-    # max Re eig(A) < 0 exactly where the Hessian is positive definite.
-    damping = ref.problems.muscle.dforce_dvelocity(ref.activation)
-    lin = chain_linearization(chain, m.q @ C.T, ref.force, damping, bergmark_q=10.0)
-    np.testing.assert_allclose(run.linearization.max_real, lin.max_real, rtol=1e-9, atol=1e-9)
-    assert np.all(np.linalg.eigvalsh(lin.D)[:, 0] > 0.0)
-    assert np.array_equal(run.linearization.max_real < 0.0, run.stiffness.min_eigenvalue > 0.0)
+    # The state matrix along the motion: the open loop of the motion's linearisation at
+    # every frame (its own tests: central differences of the equations of motion).
+    frames = np.array([0, 7, 13, m.n_frames - 1])
+    loop = chain_motion_loop(
+        chain,
+        m.q @ C.T,
+        m.qd @ C.T,
+        m.qdd @ C.T,
+        ref.activation,
+        chain_reflex_gains(chain, gain=0.0),
+        bergmark_q=10.0,
+        frames=frames,
+    )
+    np.testing.assert_allclose(
+        run.state_abscissa[frames],
+        np.linalg.eigvals(loop.A0).real.max(axis=1),
+        rtol=1e-12,
+        atol=1e-12,
+    )
 
 
 def test_the_state_matrix_takes_a_known_hessian(chain):
@@ -189,12 +202,13 @@ def test_upright_scenario_writes_its_folder(tmp_path, capsys, chain):
     # The certified stabilising recruitment: stable, cheaper than the uniform floor.
     stable = _rows(out / "stable" / "status.csv")[0]
     assert stable["status"] == "OPTIMAL" and float(stable["min_eig_Nm_per_rad"]) > -1e-6
-    # The state matrix: the plain recruitment diverges (+2.45 1/s, docs/multilevel.md), the
-    # certified one does not (margin 0: just on the stable side).
+    # The state matrix (at rest: with the fascicles' damping, the Hessian's sign by
+    # Kelvin-Tait-Chetaev): the plain recruitment diverges (+2.45 1/s,
+    # docs/multilevel.md), the certified one does not (margin 0: just on the stable side).
     plain_abscissa = float(_rows(out / "stability.csv")[0]["max_real_eig_per_s"])
     assert plain_abscissa == pytest.approx(2.454, abs=1e-3)
     assert -1e-4 < float(stable["max_real_eig_per_s"]) < 0.0
-    assert "state matrix at rest: largest real part of its eigenvalues 2.45 1/s" in stdout
+    assert "state matrix along the motion: largest real part of its eigenvalues 2.45" in stdout
     floor = minimum_stabilising_coactivation(chain, np.zeros(15), bergmark_q=10.0)
     assert floor.result is not None
     floor_cost = float(np.sum(floor.result.activation**2))

@@ -82,7 +82,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab.analysis.chain_loop import ChainDelayedLoop, _mode, loop_fields
+from spinestab.analysis.chain_loop import (
+    ChainDelayedLoop,
+    _mode,
+    chain_reflex_gains,
+    loop_fields,
+)
 from spinestab.analysis.loop import (
     DEFAULT_RECTIFICATION,
     _check_scalar,
@@ -405,6 +410,54 @@ def chain_motion_loop(
         moment_map=np.einsum("pd,npa->nda", C, axes),
         top_rotation=np.array(geom.pose.R[:, N_LEVELS]),
     )
+
+
+#: Frames per call of :func:`chain_motion_loop` in :func:`open_loop_abscissa` (its
+#: (frames, m, d, d) work stays near 100 MB with independent levels).
+_ABSCISSA_CHUNK = 100
+
+
+def open_loop_abscissa(
+    model: ChainModel,
+    q,
+    qd,
+    qdd,
+    activation,
+    *,
+    bergmark_q: float | None,
+    mode="independent",
+    external_moment_S=None,
+    progress=None,
+) -> np.ndarray:
+    """The largest real part of the eigenvalues of the chain's frozen-time state matrix
+    along a motion, without feedback, at every frame (n,) [1/s].
+
+    ``A0`` of :func:`chain_motion_loop` (every velocity-dependent term; at a frame at rest
+    the state matrix of :func:`~spinestab.mechanics.chain_stability.chain_linearization`),
+    the paper's criterion (eq. 9: stable when negative) with the activations frozen; the
+    arguments as there. ``progress(done, total)`` is told after each block of frames.
+    """
+    n = np.shape(q)[0] if np.ndim(q) == 2 else 0
+    open_loop = chain_reflex_gains(model, gain=0.0)
+    out = np.empty(n)
+    for lo in range(0, n, _ABSCISSA_CHUNK):
+        rows = np.arange(lo, min(n, lo + _ABSCISSA_CHUNK))
+        loop = chain_motion_loop(
+            model,
+            q,
+            qd,
+            qdd,
+            activation,
+            open_loop,
+            bergmark_q=bergmark_q,
+            mode=mode,
+            external_moment_S=external_moment_S,
+            frames=rows,
+        )
+        out[rows] = np.linalg.eigvals(loop.A0).real.max(axis=1)
+        if progress is not None:
+            progress(int(rows[-1]) + 1, n)
+    return out
 
 
 @dataclass(frozen=True)

@@ -22,18 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from spinestab.analysis.chain_coactivation import ChainCoactivation, chain_least_coactivation
+from spinestab.analysis.chain_motion import open_loop_abscissa
 from spinestab.conventions import CLINICAL_ANGLE_NAMES, MS_TO_S, to_clinical_deg
 from spinestab.forward.chain_simulate import ChainSimulationResult, simulate_chain
 from spinestab.forward.chain_sweep import ChainSweepResult, chain_sweep
 from spinestab.io.folders import atomic_directory, write_table
 from spinestab.mechanics.chain import LEVELS, N_LEVELS, ChainModel, mode_matrix
 from spinestab.mechanics.chain_problem import chain_problems
-from spinestab.mechanics.chain_stability import (
-    ChainLinearization,
-    ChainStiffness,
-    chain_linearization,
-    chain_stiffness,
-)
+from spinestab.mechanics.chain_stability import ChainStiffness, chain_stiffness
 from spinestab.optimize.chain_lmi import ChainStabilityResult, chain_stability_optimization
 from spinestab.optimize.chain_stability import (
     CoactivationResult,
@@ -113,13 +109,14 @@ class ChainRun:
     task: ChainTask
     result: ChainStaticResult
     stiffness: ChainStiffness
-    #: The frozen-time state matrix at rest of every frame: the Hessian ``stiffness``, the
-    #: fascicles' damping dF/dLdot and the mass matrix (:func:`chain_linearization`).
-    linearization: ChainLinearization
+    #: (n,) the largest real part of the eigenvalues of the frozen-time state matrix along
+    #: the motion, without feedback (:func:`~spinestab.analysis.chain_motion.
+    #: open_loop_abscissa`), at the min sum a^2 recruitment. [1/s]
+    state_abscissa: np.ndarray
     coactivation: tuple[PostureCoactivation, ...]
     stable: ChainStabilityResult | None = None
-    #: With ``[stability]``: the same at the certified recruitment.
-    stable_linearization: ChainLinearization | None = None
+    #: With ``[stability]``: the same at the certified recruitment. [1/s]
+    stable_state_abscissa: np.ndarray | None = None
     forward: ChainSimulationResult | None = None
     delay_coactivation: tuple[PostureDelayCoactivation, ...] = ()
     sweep: ChainSweepResult | None = None
@@ -185,27 +182,27 @@ def run_chain_scenario(
         result = chain_static_optimization(model, task.q, task.qd, task.qdd, mode=mode)
     C = mode_matrix(model, mode)
 
-    def linearized(recruitment, hessian=None) -> ChainLinearization:
-        """The state matrix at rest at a recruitment's tensions and damping."""
-        damping = recruitment.problems.muscle.dforce_dvelocity(recruitment.activation)
-        return chain_linearization(
+    def abscissa(activation, step) -> np.ndarray:
+        """max Re eig of the open-loop state matrix along the motion at ``activation``."""
+        return open_loop_abscissa(
             model,
             task.q,
-            recruitment.force,
-            damping,
+            task.qd,
+            task.qdd,
+            activation,
             bergmark_q=scenario.chain.bergmark_q,
-            C=C,
-            stiffness=hessian,
+            mode=mode,
+            progress=step,
         )
 
-    with phase(report, "stability of the chain"):
+    with phase(report, "stability of the chain") as step:
         stiffness = chain_stiffness(
             model, task.q, result.force, bergmark_q=scenario.chain.bergmark_q, C=C
         )
-        linear = linearized(result, stiffness.hessian)
-    stable = stable_linear = None
+        state_abscissa = abscissa(result.activation, step)
+    stable = stable_abscissa = None
     if scenario.stability.enabled:
-        with phase(report, "stability-constrained optimisation of the chain"):
+        with phase(report, "stability-constrained optimisation of the chain") as step:
             stable = chain_stability_optimization(
                 model,
                 task.q,
@@ -216,7 +213,7 @@ def run_chain_scenario(
                 margin=scenario.stability.margin_Nm_per_rad,
                 consecutive=True,
             )
-            stable_linear = linearized(stable)
+            stable_abscissa = abscissa(stable.activation, step)
     forward = None
     if task.forward is not None:
         setup = task.forward
@@ -285,10 +282,10 @@ def run_chain_scenario(
         task=task,
         result=result,
         stiffness=stiffness,
-        linearization=linear,
+        state_abscissa=state_abscissa,
         coactivation=tuple(analyses),
         stable=stable,
-        stable_linearization=stable_linear,
+        stable_state_abscissa=stable_abscissa,
         forward=forward,
         delay_coactivation=tuple(delayed),
         sweep=sweep,
@@ -491,8 +488,8 @@ def _write_stable(folder: Path, run: ChainRun) -> None:
         },
     )
     plain = np.sum(np.clip(st.plain.a, 0.0, 1.0) ** 2, axis=1)
-    assert run.stable_linearization is not None
-    abscissa = run.stable_linearization.max_real
+    abscissa = run.stable_state_abscissa
+    assert abscissa is not None
     _write_csv(
         folder / "status.csv",
         [
@@ -674,7 +671,7 @@ def _abscissa_summary(max_real: np.ndarray, t: np.ndarray) -> dict:
 
 def _stable_summary(run: ChainRun) -> dict:
     st = run.stable
-    assert st is not None and run.stable_linearization is not None
+    assert st is not None and run.stable_state_abscissa is not None
     plain = np.sum(np.clip(st.plain.a, 0.0, 1.0) ** 2, axis=1)
     added = st.objective - plain
     active = added > 1e-9
@@ -685,9 +682,7 @@ def _stable_summary(run: ChainRun) -> dict:
         "largest_added_sum_a2": float(np.nanmax(added, initial=0.0)),
         "largest_duality_gap": float(np.nanmax(st.duality_gap, initial=0.0)),
         "smallest_certified_eigenvalue_Nm_per_rad": float(np.nanmin(st.min_eigenvalue)),
-        "max_real_eig_per_s": _abscissa_summary(
-            run.stable_linearization.max_real, run.task.motion.time
-        ),
+        "max_real_eig_per_s": _abscissa_summary(run.stable_state_abscissa, run.task.motion.time),
         "peak_compression_N": {
             LEVELS[j]: float(st.loads.compression[:, j].max()) for j in range(N_LEVELS)
         },
@@ -729,7 +724,7 @@ def _summary(run: ChainRun) -> dict:
             "weakest_level": run.stiffness.buckling_level(int(np.argmin(lam))),
             "frames_unstable": int(np.count_nonzero(lam < 0.0)),
         },
-        "max_real_eig_per_s": _abscissa_summary(run.linearization.max_real, t),
+        "max_real_eig_per_s": _abscissa_summary(run.state_abscissa, t),
     }
     if run.stable is not None:
         out["stable"] = _stable_summary(run)
@@ -789,7 +784,8 @@ def summary_lines(run: ChainRun) -> list[str]:
     )
     r = s["max_real_eig_per_s"]
     lines.append(
-        f"  state matrix at rest: largest real part of its eigenvalues {r['max']:.3g} 1/s at "
+        f"  state matrix along the motion: largest real part of its eigenvalues {r['max']:.3g} "
+        f"1/s at "
         f"{r['at_s']:.2f} s ({r['frames_not_stable']} frames >= 0)"
     )
     if "stable" in s:
@@ -799,8 +795,8 @@ def summary_lines(run: ChainRun) -> list[str]:
             f"  stability-constrained (margin {st['margin_Nm_per_rad']:g} N·m/rad): {counts}; "
             f"constraint active on {st['frames_constraint_active']} frames, adding at most "
             f"{st['largest_added_sum_a2']:.3g} to sum a^2; L5-S1 peak compression "
-            f"{st['peak_compression_N']['L5-S1']:.0f} N; state matrix at rest: largest real "
-            f"part {st['max_real_eig_per_s']['max']:.3g} 1/s"
+            f"{st['peak_compression_N']['L5-S1']:.0f} N; state matrix: largest real part "
+            f"{st['max_real_eig_per_s']['max']:.3g} 1/s"
         )
     if "forward" in s:
         f = s["forward"]
@@ -894,7 +890,7 @@ def write_chain_run(
                 "time_s": t,
                 "min_eig_Nm_per_rad": st.min_eigenvalue,
                 **_level_columns(st.level_share, "mode_share"),
-                "max_real_eig_per_s": run.linearization.max_real,
+                "max_real_eig_per_s": run.state_abscissa,
             },
         )
         if run.coactivation:
