@@ -27,6 +27,7 @@ from spinestab.io.christophy import load_christophy_chain
 from spinestab.mechanics.chain import LEVELS, mode_matrix
 from spinestab.mechanics.motion import point_to_point
 from spinestab.optimize.chain_static import chain_static_optimization
+from spinestab.plot import sweep_grid
 
 SCENARIO = """
 name = "chain-sweep"
@@ -171,7 +172,33 @@ def test_scenario_sweep_rows_and_the_forward_run(tmp_path, capsys):
     assert summary["runs"] == 2 and summary["finite_runs"] == 2
     assert set(summary["largest_peak_position_error_deg"]) == set(LEVELS)
     assert (out / "figures" / "sweep.png").stat().st_size > 10_000
+    assert not (out / "figures" / "sweep_maps.png").exists()  # one parameter varies
     assert "sweep of 2 forward runs" in stdout
+
+
+def test_a_two_parameter_grid_gets_its_maps(tmp_path, capsys):
+    s = tmp_path / "s.toml"
+    s.write_text(SCENARIO.format(sweep="gain = [0.0, 150.0, 300.0]\ndelay_ms = [20.0, 40.0]"))
+    out = tmp_path / "out"
+    assert cli.main(["run", str(s), "--out", str(out)]) == 0, capsys.readouterr().err
+    assert (out / "figures" / "sweep_maps.png").stat().st_size > 10_000
+
+
+def test_sweep_grid_finds_the_cells_of_a_full_grid_only():
+    g = np.array([0.0, 100.0, 0.0, 100.0, 0.0, 100.0])
+    d = np.array([0.02, 0.02, 0.03, 0.03, 0.04, 0.04])
+    one = np.full(6, 10.0)
+    (names, xs, ys, rows) = sweep_grid({"gain": g, "delay": d, "perturbation_magnitude": one})
+    assert names == ("gain", "delay")
+    np.testing.assert_array_equal(xs, [0.0, 100.0])
+    np.testing.assert_array_equal(ys, [0.02, 0.03, 0.04])
+    np.testing.assert_array_equal(g[rows], np.tile(xs, (3, 1)))
+    np.testing.assert_array_equal(d[rows], np.tile(ys[:, None], (1, 2)))
+    assert sweep_grid({"gain": g, "delay": np.full(6, 0.02)}) is None  # one varies
+    zipped = {"gain": g[:2], "delay": d[1:3]}  # two runs: not the 2 x 2 cells
+    assert sweep_grid(zipped) is None
+    repeated = {"gain": np.r_[g, 0.0], "delay": np.r_[d, 0.02]}
+    assert sweep_grid(repeated) is None
 
 
 def test_run_files_hold_every_runs_time_courses(tmp_path, capsys, task):

@@ -1183,21 +1183,28 @@ def chain_moments_figure(run: ChainRun) -> Figure:
 
 
 def chain_stability_figure(run: ChainRun) -> Figure:
-    """Smallest eigenvalue of the chain's potential Hessian (top) and the share of each
-    level in its mode (bottom)."""
+    """Smallest eigenvalue of the chain's potential Hessian (top), the largest real part of
+    the eigenvalues of the state matrix along the motion (middle) and the share of each
+    level in the Hessian's weakest mode (bottom)."""
     t, st = run.task.motion.time, run.stiffness
-    fig, (top, bottom) = _figure(2)
+    fig, (top, middle, bottom) = _figure(3)
     top.plot(t, st.min_eigenvalue, color="C0", label="min Σa² recruitment")
+    middle.plot(t, run.state_abscissa, color="C0")
     if run.stable is not None:
         top.plot(t, run.stable.min_eigenvalue, color="C3", ls="--", label="stability-constrained")
         top.legend(loc="best", fontsize="small")
-    top.axhline(0.0, color="k", lw=0.5)
+        if run.stable_state_abscissa is not None:
+            middle.plot(t, run.stable_state_abscissa, color="C3", ls="--")
+    for ax in (top, middle):
+        ax.axhline(0.0, color="k", lw=0.5)
     top.set_ylabel("λ_min [N·m/rad]")
     top.set_title(
         "energy criterion of the chain (stable > 0), "
         f"Bergmark q = {run.scenario.chain.bergmark_q:g}",
         fontsize="medium",
     )
+    middle.set_ylabel("max Re eig(A) [1/s]")
+    middle.set_title("state matrix along the motion, no feedback (stable < 0)", fontsize="medium")
     bottom.stackplot(t, 100.0 * st.level_share.T, labels=LEVELS, alpha=0.8)
     bottom.set_ylim(0.0, 100.0)
     bottom.set_ylabel("share of the weakest mode [%]")
@@ -1285,10 +1292,77 @@ def chain_sweep_figure(run: ChainRun) -> Figure:
     return fig
 
 
+#: How the sweep parameters are shown on the axes of the grid maps: label, factor from SI.
+_SWEEP_AXES = {
+    "gain": ("spindle gain g [-]", 1.0),
+    "delay": ("delay [ms]", 1e3),
+    "perturbation_magnitude": ("pulse [N·m]", 1.0),
+    "perturbation_onset": ("pulse onset [ms]", 1e3),
+    "perturbation_duration": ("pulse duration [ms]", 1e3),
+}
+
+
+def sweep_grid(parameters: dict) -> tuple | None:
+    """For a sweep whose runs are a full grid of exactly two varying parameters (each
+    combination once): ``((x_name, y_name), xs, ys, rows)`` with the sorted values and
+    ``rows`` (ny, nx), the run of each cell; None otherwise."""
+    varying = [k for k, v in parameters.items() if np.unique(v).size > 1]
+    if len(varying) != 2:
+        return None
+    xn, yn = varying
+    xs, ix = np.unique(parameters[xn], return_inverse=True)
+    ys, iy = np.unique(parameters[yn], return_inverse=True)
+    if xs.size * ys.size != ix.size:
+        return None
+    rows = np.full((ys.size, xs.size), -1)
+    rows[iy, ix] = np.arange(ix.size)
+    if np.any(rows < 0):
+        return None
+    return (xn, yn), xs, ys, rows
+
+
+def chain_sweep_grid_figure(run: ChainRun) -> Figure:
+    """A two-parameter grid sweep: every level's peak position error (top row) and peak
+    compression (bottom row) over the two parameters, one colour scale per row."""
+    sw = run.sweep
+    assert sw is not None
+    grid = sweep_grid(sw.parameters)
+    assert grid is not None
+    (xn, yn), xs, ys, rows = grid
+    peak = sw.level_measures.in_degrees()["peak_position_error_deg"]
+    fig = Figure(figsize=(_SIZE[0] * 2.0, _SIZE[1] * 1.1), dpi=_DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, len(LEVELS), sharex=True, sharey=True)
+    (x_label, x_factor), (y_label, y_factor) = _SWEEP_AXES[xn], _SWEEP_AXES[yn]
+    for r, (values, label) in enumerate(
+        ((peak, "peak position error [deg]"), (sw.peak_compression, "peak compression [N]"))
+    ):
+        cells = values[rows]  # (ny, nx, 5)
+        finite = cells[np.isfinite(cells)]
+        lo, hi = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
+        for j, level in enumerate(LEVELS):
+            ax = axes[r, j]
+            mesh = ax.pcolormesh(
+                xs * x_factor, ys * y_factor, cells[:, :, j], shading="nearest", vmin=lo, vmax=hi
+            )
+            ax.set_title(level, fontsize=8)
+            if r == 1:
+                ax.set_xlabel(x_label, fontsize=8)
+        axes[r, 0].set_ylabel(y_label, fontsize=8)
+        fig.colorbar(mesh, ax=axes[r, :], label=label, shrink=0.9)
+    fig.suptitle(
+        f"{run.scenario.name}: {len(sw)} forward runs of the chain over "
+        f"{xs.size} × {ys.size} values",
+        fontsize=9,
+    )
+    return fig
+
+
 def save_chain_figures(run: ChainRun, folder: str | os.PathLike) -> list[Path]:
     """The figures of a chain run as ``folder/<name>.png``: ``level_loads``,
     ``level_moments``, ``stability`` and, with a co-activation analysis, ``coactivation``,
-    with a forward run ``forward``."""
+    with a forward run ``forward``, with a sweep ``sweep`` and, for a grid of two varying
+    parameters, ``sweep_maps``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     makers: dict[str, Callable[[ChainRun], Figure]] = {
@@ -1302,4 +1376,6 @@ def save_chain_figures(run: ChainRun, folder: str | os.PathLike) -> list[Path]:
         makers["forward"] = chain_forward_figure
     if run.sweep is not None:
         makers["sweep"] = chain_sweep_figure
+        if sweep_grid(run.sweep.parameters) is not None:
+            makers["sweep_maps"] = chain_sweep_grid_figure
     return _save_each(makers, run, folder)
