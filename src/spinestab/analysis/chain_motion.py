@@ -340,6 +340,7 @@ def chain_motion_loop(
     external_moment_S=None,
     frames=None,
     rectification: float = DEFAULT_RECTIFICATION,
+    potential_hessian=None,
 ) -> ChainMotionLoop:
     """Linearise the chain's reflex loop at the frames of a motion (module docstring).
 
@@ -350,7 +351,10 @@ def chain_motion_loop(
     ``reflex`` per fascicle (:func:`~spinestab.analysis.chain_loop.chain_reflex_gains`);
     ``bergmark_q`` the Bergmark coefficient of the material stiffness, or None for the
     Hill model's ``dF/dL``; ``external_moment_S`` (n, 3) or (3,) the planned moment on the
-    top body, fixed in S [N·m]; ``frames`` the frames to linearise (indices, default all).
+    top body, fixed in S [N·m]; ``frames`` the frames to linearise (indices, default all);
+    ``potential_hessian`` (n, d, d) the potential Hessian of every frame when the caller has
+    it (:func:`~spinestab.mechanics.chain_stability.chain_stiffness` at these tensions and
+    ``bergmark_q``), not computed again.
     """
     C = _mode(model, mode)
     m = model.n_muscles
@@ -376,8 +380,19 @@ def chain_motion_loop(
     problems = chain_problems(model, q, qd, qdd)  # geometry and muscle state at (L, Ldot)
     muscle, geom = problems.muscle, problems.geometry
     force, damping = muscle.force(a), muscle.dforce_dvelocity(a)
+    known = None
+    if potential_hessian is not None:
+        if bergmark_q is None:
+            raise InputError("chain_motion_loop: a known potential Hessian needs bergmark_q")
+        known = np.asarray(potential_hessian, dtype=float)[rows]
     M, D, K = chain_matrices(
-        model, q, force, damping, bergmark_q=0.0 if bergmark_q is None else bergmark_q, C=C
+        model,
+        q,
+        force,
+        damping,
+        bergmark_q=0.0 if bergmark_q is None else bergmark_q,
+        C=C,
+        stiffness=known,
     )
     b = np.einsum("nmk,kd->nmd", geom.moment_arm, C)  # C^T dL/dq
     if bergmark_q is None:  # the Hill model's material stiffness dF/dL
@@ -427,6 +442,7 @@ def open_loop_abscissa(
     bergmark_q: float | None,
     mode="independent",
     external_moment_S=None,
+    potential_hessian=None,
     progress=None,
 ) -> np.ndarray:
     """The largest real part of the eigenvalues of the chain's frozen-time state matrix
@@ -453,6 +469,7 @@ def open_loop_abscissa(
             mode=mode,
             external_moment_S=external_moment_S,
             frames=rows,
+            potential_hessian=potential_hessian,
         )
         out[rows] = np.linalg.eigvals(loop.A0).real.max(axis=1)
         if progress is not None:

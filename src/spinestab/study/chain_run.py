@@ -182,7 +182,7 @@ def run_chain_scenario(
         result = chain_static_optimization(model, task.q, task.qd, task.qdd, mode=mode)
     C = mode_matrix(model, mode)
 
-    def abscissa(activation, step) -> np.ndarray:
+    def abscissa(activation, step, hessian=None) -> np.ndarray:
         """max Re eig of the open-loop state matrix along the motion at ``activation``."""
         return open_loop_abscissa(
             model,
@@ -192,6 +192,7 @@ def run_chain_scenario(
             activation,
             bergmark_q=scenario.chain.bergmark_q,
             mode=mode,
+            potential_hessian=hessian,
             progress=step,
         )
 
@@ -199,7 +200,7 @@ def run_chain_scenario(
         stiffness = chain_stiffness(
             model, task.q, result.force, bergmark_q=scenario.chain.bergmark_q, C=C
         )
-        state_abscissa = abscissa(result.activation, step)
+        state_abscissa = abscissa(result.activation, step, stiffness.hessian)
     stable = stable_abscissa = None
     if scenario.stability.enabled:
         with phase(report, "stability-constrained optimisation of the chain") as step:
