@@ -31,13 +31,13 @@ from pathlib import Path
 import numpy as np
 
 from spinestab.analysis.chain_loop import chain_reflex_gains
+from spinestab.forked import machine_cores
 from spinestab.forward.chain_sweep import chain_sweep
 from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.sweep import SweepSpec
 from spinestab.optimize.chain_static import chain_static_optimization
 from spinestab.scenario.chain import build_chain_task, load_chain_scenario, parse_chain_scenario
 from spinestab.scenario.document import scenario_to_toml
-from spinestab.study.engine import machine_cores
 
 
 def timed(fn):

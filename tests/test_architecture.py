@@ -36,7 +36,16 @@ PACKAGE = Path(__file__).resolve().parents[1] / "src" / "spinestab"
 LAYERS = (
     (
         "root",
-        ("allocator", "conventions", "errors", "kernel_cache", "progress", "status", "version"),
+        (
+            "allocator",
+            "conventions",
+            "errors",
+            "forked",
+            "kernel_cache",
+            "progress",
+            "status",
+            "version",
+        ),
     ),
     ("mechanics", ("mechanics",)),
     ("io", ("io",)),

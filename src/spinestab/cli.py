@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime as _dt
+import functools
 import io
 import signal
 import sys
@@ -297,6 +298,14 @@ def _plot():
     return plot
 
 
+def _figures_on_every_core(save: Callable[..., Any]) -> Callable[..., Any]:
+    """A figure writer of ``spinestab run`` that draws its figures side by side, one forked
+    process per core (:func:`spinestab.forked.run_forked`; the same files)."""
+    from spinestab.forked import machine_cores
+
+    return functools.partial(save, processes=machine_cores())
+
+
 def _run(args) -> int:
     from spinestab.scenario.build import build
     from spinestab.scenario.chain import is_chain_scenario
@@ -335,7 +344,7 @@ def _run(args) -> int:
         scenario,
         out,
         overwrite=args.overwrite,
-        figures=None if args.no_figures else _plot().save_figures,
+        figures=None if args.no_figures else _figures_on_every_core(_plot().save_figures),
         forward=run.forward,
         started_utc=started,
         report=report,
@@ -388,7 +397,7 @@ def _run_chain(args) -> int:
         run,
         out,
         overwrite=args.overwrite,
-        figures=None if args.no_figures else _plot().save_chain_figures,
+        figures=None if args.no_figures else _figures_on_every_core(_plot().save_chain_figures),
         started_utc=started,
         report=report,
     )

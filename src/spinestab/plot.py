@@ -32,32 +32,27 @@ constraint).
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Literal, TypeVar
+from typing import TYPE_CHECKING, Literal, TypeVar
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import ListedColormap, TwoSlopeNorm
 from matplotlib.figure import Figure
 
-from spinestab.analysis.postures import PostureMap
 from spinestab.conventions import (
     CLINICAL_ANGLE_NAMES,
     MOMENT_CLINICAL_NAMES,
     moment_to_clinical,
     to_clinical_deg,
 )
-from spinestab.forward.simulate import SimulationResult
-from spinestab.forward.sweep import SweepResult
+from spinestab.forked import run_forked
 from spinestab.mechanics import dynamics
 from spinestab.mechanics.chain import LEVELS
-from spinestab.mechanics.model import Model
 from spinestab.optimize.static import StableOptimizationResult, StaticOptimizationResult
-from spinestab.study.chain_run import ChainRun
-from spinestab.study.chain_stability_map import ChainMapStudy
-from spinestab.study.qstudy import QStudyResult
 from spinestab.study.results import (
     ForwardOutput,
     RunResult,
@@ -67,8 +62,17 @@ from spinestab.study.results import (
     stability_analysis,
     sweep_labels,
 )
-from spinestab.study.stability_map import StabilityMap
-from spinestab.study.summary import StudySummary
+
+if TYPE_CHECKING:  # types of arguments only: a run's figures do not import every study
+    from spinestab.analysis.postures import PostureMap
+    from spinestab.forward.simulate import SimulationResult
+    from spinestab.forward.sweep import SweepResult
+    from spinestab.mechanics.model import Model
+    from spinestab.study.chain_run import ChainRun
+    from spinestab.study.chain_stability_map import ChainMapStudy
+    from spinestab.study.qstudy import QStudyResult
+    from spinestab.study.stability_map import StabilityMap
+    from spinestab.study.summary import StudySummary
 
 #: Flexor and extensor groups of paper Fig. 3; PL, QL and PS are added to the extensor
 #: panel when ``include_minor`` is true.
@@ -505,12 +509,35 @@ def _save(fig: Figure, path: Path) -> Path:
 _R = TypeVar("_R")
 
 
+def _make_and_save(make: Callable[[], Figure], path: Path) -> None:
+    _save(make(), path)
+
+
+def _draw(jobs: Mapping[str, Callable[[], Figure]], folder: Path, processes: int) -> list[Path]:
+    """``folder/<name>.png`` of each figure ``make()`` of ``jobs``, made and saved one after
+    another or, with ``processes`` > 1, side by side in forked children
+    (:func:`spinestab.forked.run_forked`: the same files); a figure that fails raises,
+    naming it."""
+    paths = {name: folder / f"{name}.png" for name in jobs}
+    failures = run_forked(
+        [functools.partial(_make_and_save, make, paths[name]) for name, make in jobs.items()],
+        processes,
+    )
+    bad = [f"{name}.png: {failure}" for name, failure in zip(jobs, failures) if failure]
+    if bad:
+        raise RuntimeError("figures not drawn: " + "; ".join(bad))
+    return list(paths.values())
+
+
 def _save_each(
-    makers: Mapping[str, Callable[[_R], Figure]], result: _R, folder: Path
+    makers: Mapping[str, Callable[[_R], Figure]], result: _R, folder: Path, processes: int = 1
 ) -> list[Path]:
-    """``folder/<name>.png`` of each figure ``make(result)`` of ``makers``, made and saved one
-    after another."""
-    return [_save(make(result), folder / f"{name}.png") for name, make in makers.items()]
+    """``folder/<name>.png`` of each figure ``make(result)`` of ``makers`` (:func:`_draw`)."""
+    return _draw(
+        {name: functools.partial(make, result) for name, make in makers.items()},
+        folder,
+        processes,
+    )
 
 
 def save_figures(
@@ -519,27 +546,32 @@ def save_figures(
     *,
     analysis: StabilityAnalysis | None = None,
     forward: ForwardOutput | None = None,
+    processes: int = 1,
 ) -> list[Path]:
     """Write the figures of a run as ``folder/<name>.png``; return the paths.
 
     A plain result gets :data:`FIGURES`, a stability-constrained one ``kinematics`` and
     :data:`STABLE_FIGURES`; both get ``stability`` from ``analysis`` (default:
     :func:`spinestab.study.results.stability_analysis` with curve stiffness and all terms), and
-    with ``forward`` those of :func:`save_forward_figures`.
+    with ``forward`` those of :func:`save_forward_figures`. ``processes``: figures drawn
+    side by side (:func:`_draw`).
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     analysis = stability_analysis(result) if analysis is None else analysis
+    jobs: dict[str, Callable[[], Figure]]
     if isinstance(result, StableOptimizationResult):
-        stable_makers: dict[str, Callable[[StableOptimizationResult], Figure]] = {
-            "kinematics": lambda r: kinematics_figure(r.stable),
-            **STABLE_FIGURES,
-        }
-        paths = _save_each(stable_makers, result, folder)
+        stable = result
+        jobs = {"kinematics": functools.partial(kinematics_figure, stable.stable)}
+        jobs.update(
+            {name: functools.partial(make, stable) for name, make in STABLE_FIGURES.items()}
+        )
     else:
-        paths = _save_each(FIGURES, result, folder)
-    paths.append(_save(stability_figure(analysis), folder / "stability.png"))
-    return paths + (save_forward_figures(forward, folder) if forward is not None else [])
+        jobs = {name: functools.partial(make, result) for name, make in FIGURES.items()}
+    jobs["stability"] = functools.partial(stability_figure, analysis)
+    if forward is not None:
+        jobs.update(_forward_jobs(forward))
+    return _draw(jobs, folder, processes)
 
 
 # --------------------------------------------------------------------------- forward runs
@@ -753,20 +785,27 @@ def fig7_figure(forward: ForwardOutput) -> Figure:
     return fig
 
 
-def save_forward_figures(forward: ForwardOutput, folder: str | os.PathLike) -> list[Path]:
+def _forward_jobs(forward: ForwardOutput) -> dict[str, Callable[[], Figure]]:
+    jobs: dict[str, Callable[[], Figure]] = {
+        "forward": functools.partial(forward_figure, forward.run)
+    }
+    if forward.sweep is not None:
+        jobs["fig5_errors"] = functools.partial(fig5_figure, forward)
+        jobs["fig6_feedback"] = functools.partial(fig6_figure, forward)
+    if forward.plain is not None:
+        jobs["fig7_case3"] = functools.partial(fig7_figure, forward)
+    return jobs
+
+
+def save_forward_figures(
+    forward: ForwardOutput, folder: str | os.PathLike, processes: int = 1
+) -> list[Path]:
     """Write ``forward.png`` and, as the run has them, ``fig5_errors.png``,
-    ``fig6_feedback.png`` and ``fig7_case3.png`` into ``folder``."""
+    ``fig6_feedback.png`` and ``fig7_case3.png`` into ``folder`` (``processes``:
+    :func:`_draw`)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    paths = [_save(forward_figure(forward.run), folder / "forward.png")]
-    if forward.sweep is not None:
-        paths += [
-            _save(fig5_figure(forward), folder / "fig5_errors.png"),
-            _save(fig6_figure(forward), folder / "fig6_feedback.png"),
-        ]
-    if forward.plain is not None:
-        paths.append(_save(fig7_figure(forward), folder / "fig7_case3.png"))
-    return paths
+    return _draw(_forward_jobs(forward), folder, processes)
 
 
 def save_qstudy_figures(study: QStudyResult, folder: str | os.PathLike) -> list[Path]:
@@ -1358,11 +1397,11 @@ def chain_sweep_grid_figure(run: ChainRun) -> Figure:
     return fig
 
 
-def save_chain_figures(run: ChainRun, folder: str | os.PathLike) -> list[Path]:
+def save_chain_figures(run: ChainRun, folder: str | os.PathLike, processes: int = 1) -> list[Path]:
     """The figures of a chain run as ``folder/<name>.png``: ``level_loads``,
     ``level_moments``, ``stability`` and, with a co-activation analysis, ``coactivation``,
     with a forward run ``forward``, with a sweep ``sweep`` and, for a grid of two varying
-    parameters, ``sweep_maps``."""
+    parameters, ``sweep_maps`` (``processes``: :func:`_draw`)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     makers: dict[str, Callable[[ChainRun], Figure]] = {
@@ -1378,4 +1417,4 @@ def save_chain_figures(run: ChainRun, folder: str | os.PathLike) -> list[Path]:
         makers["sweep"] = chain_sweep_figure
         if sweep_grid(run.sweep.parameters) is not None:
             makers["sweep_maps"] = chain_sweep_grid_figure
-    return _save_each(makers, run, folder)
+    return _save_each(makers, run, folder, processes)

@@ -24,6 +24,7 @@ import numpy as np
 from spinestab.analysis.chain_coactivation import ChainCoactivation, chain_least_coactivation
 from spinestab.analysis.chain_motion import open_loop_abscissa
 from spinestab.conventions import CLINICAL_ANGLE_NAMES, MS_TO_S, to_clinical_deg
+from spinestab.forked import machine_cores
 from spinestab.forward.chain_simulate import ChainSimulationResult, simulate_chain
 from spinestab.forward.chain_sweep import ChainSweepResult, chain_sweep
 from spinestab.io.folders import atomic_directory, write_table
@@ -45,7 +46,6 @@ from spinestab.progress import Reporter, phase
 from spinestab.scenario.chain import ChainScenario, ChainTask, build_chain_task
 from spinestab.scenario.document import scenario_to_toml
 from spinestab.status import Status
-from spinestab.study.engine import machine_cores
 from spinestab.study.results import (
     _EXACT,
     FigureWriter,

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from spinestab.errors import InputError
+from spinestab.forked import machine_cores
 from spinestab.forward.engine import Plant, resolve_engine, schedule
 from spinestab.mechanics.kinematics import muscle_geometry
 from spinestab.optimize.static import stable_static_optimization, static_optimization
@@ -53,7 +54,7 @@ from spinestab.study.design import (
 from spinestab.study.results import RunResult, main_solution
 from spinestab.version import __version__
 
-__all__ = ["PreparedStudy", "StudyOutcome", "machine_cores", "prepare_study", "run_study"]
+__all__ = ["PreparedStudy", "StudyOutcome", "prepare_study", "run_study"]
 
 
 @dataclass(frozen=True)
@@ -224,14 +225,6 @@ def _attrs(prep: PreparedStudy) -> dict:
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "fingerprint": prep.fingerprint(),
     }
-
-
-def machine_cores() -> int:
-    """The cores this process may run on (its CPU affinity where the system tells it)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 def _batch_task(ctx: StudyContext, names, values, threads):

@@ -35,10 +35,10 @@ import multiprocessing.connection
 import os
 import sys
 import time
-import traceback
 from collections.abc import Callable
 from pathlib import Path
 
+from spinestab.forked import failure_text
 from spinestab.forward.engine import compile_kernels_in_background, compiling_in_background
 from spinestab.io.folders import atomic_directory
 from spinestab.optimize.static import StableOptimizationResult
@@ -107,14 +107,6 @@ def _forward_only(forward_figures):
     return write
 
 
-def _failure(exc: BaseException) -> str:
-    problem = f"{type(exc).__name__}: {exc}"
-    last = traceback.extract_tb(exc.__traceback__)[-1:]
-    if last:
-        problem += f" (at {Path(last[0].filename).name}:{last[0].lineno})"
-    return problem
-
-
 def _draw(conn, job, gate) -> None:
     """A figure job in a child process: run ``job()``, send back "" or the failure. With a
     ``gate`` (a semaphore), draw only while holding one of its tokens."""
@@ -126,7 +118,7 @@ def _draw(conn, job, gate) -> None:
                 job()
         conn.send("")
     except BaseException as exc:  # reported as the stage's failure by the parent
-        conn.send(_failure(exc))
+        conn.send(failure_text(exc))
     finally:
         conn.close()
 
@@ -197,7 +189,7 @@ class _Figures:
             try:
                 job()
             except Exception as exc:
-                self.failures[stage] = _failure(exc)
+                self.failures[stage] = failure_text(exc)
             return
         while len(busy := [p.sentinel for p in self._busy()]) >= self._slots:
             multiprocessing.connection.wait(busy)
@@ -335,7 +327,7 @@ def _run_stages(tmp: Path, scenarios: dict, figures: dict, progress, report):
                 drawing.start(folder, tmp / folder / "figures")
             except Exception as exc:  # a failed stage is reported; the others still run
                 drawing.discard()
-                problem = _failure(exc)
+                problem = failure_text(exc)
             stages.append(
                 StageOutcome(
                     folder,

@@ -1,0 +1,86 @@
+"""Independent jobs side by side in forked child processes (figures of a run).
+
+A forked child inherits the parent's memory, so a job is any callable over results already
+computed: nothing is pickled. Where ``fork`` is not available (Windows, or a caller asking
+for one process) the jobs run in turn in this process, with the same results. A job's
+failure is reported back as one line (its exception and where it was raised) rather than
+as a traceback on the shared stderr; an interruption of the parent (SIGINT, SIGTERM
+raised as an exception) ends the children before it propagates, so that no child goes on
+writing into a folder its parent is removing.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import multiprocessing.connection
+import os
+import traceback
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+__all__ = ["failure_text", "machine_cores", "run_forked"]
+
+
+def machine_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the system tells it)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def failure_text(exc: BaseException) -> str:
+    """``Type: message (at file.py:line)``: an exception in one line."""
+    problem = f"{type(exc).__name__}: {exc}"
+    last = traceback.extract_tb(exc.__traceback__)[-1:]
+    if last:
+        problem += f" (at {Path(last[0].filename).name}:{last[0].lineno})"
+    return problem
+
+
+def _child(conn, job: Callable[[], object]) -> None:
+    try:
+        job()
+        conn.send("")
+    except BaseException as exc:  # the parent reports it
+        conn.send(failure_text(exc))
+    finally:
+        conn.close()
+
+
+def run_forked(jobs: Sequence[Callable[[], object]], processes: int) -> list[str]:
+    """Run every job; with ``processes`` > 1 (and ``fork``) each in a forked child, at most
+    ``processes`` at a time, else in turn here (where an exception propagates as raised).
+    Returns, per job, "" or its failure in one line."""
+    methods = multiprocessing.get_all_start_methods()
+    if processes <= 1 or len(jobs) <= 1 or "fork" not in methods:
+        for job in jobs:
+            job()
+        return [""] * len(jobs)
+    ctx = multiprocessing.get_context("fork")
+    out = [""] * len(jobs)
+    running: dict = {}  # sentinel -> (index, process, connection)
+    todo = list(range(len(jobs)))
+    try:
+        while todo or running:
+            while todo and len(running) < processes:
+                i = todo.pop(0)
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_child, args=(send, jobs[i]), daemon=True)
+                proc.start()
+                send.close()
+                running[proc.sentinel] = (i, proc, recv)
+            for sentinel in multiprocessing.connection.wait(list(running)):
+                i, proc, recv = running.pop(sentinel)
+                message = recv.recv() if recv.poll() else ""
+                proc.join()
+                recv.close()
+                if not message and proc.exitcode != 0:
+                    message = f"the process exited with code {proc.exitcode}"
+                out[i] = message
+    finally:
+        for _, proc, recv in running.values():  # only after an exception here
+            proc.terminate()
+            proc.join()
+            recv.close()
+    return out

@@ -1,0 +1,102 @@
+"""Jobs in forked children (``spinestab.forked``): real forks, a real signal, and the same
+figure files as drawn in turn."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from spinestab import forked, plot
+from spinestab.scenario.document import load_scenario
+from spinestab.study.results import stability_analysis
+from spinestab.study.run import run_scenario
+
+pytestmark = pytest.mark.skipif(
+    "fork" not in __import__("multiprocessing").get_all_start_methods(), reason="needs fork"
+)
+
+
+def _write_pid(path: Path) -> None:
+    path.write_text(str(os.getpid()))
+
+
+def _fail() -> None:
+    raise ValueError("no such figure")
+
+
+def test_jobs_run_in_children_and_failures_come_back_as_one_line(tmp_path):
+    jobs = [lambda i=i: _write_pid(tmp_path / f"{i}.txt") for i in range(5)]
+    out = forked.run_forked([*jobs[:2], _fail, *jobs[2:]], processes=2)
+    assert out[:2] == ["", ""] and out[3:] == ["", "", ""]
+    assert out[2].startswith("ValueError: no such figure (at test_forked.py:")
+    pids = {int((tmp_path / f"{i}.txt").read_text()) for i in range(5)}
+    assert os.getpid() not in pids and len(pids) == 5  # a child per job
+
+
+def test_one_process_runs_the_jobs_here_and_raises_as_raised(tmp_path):
+    assert forked.run_forked([lambda: _write_pid(tmp_path / "a.txt")], processes=4) == [""]
+    assert int((tmp_path / "a.txt").read_text()) == os.getpid()  # a single job: here
+    with pytest.raises(ValueError, match="no such figure"):
+        forked.run_forked([_fail, _fail], processes=1)
+
+
+def test_an_interruption_ends_the_children_before_it_propagates(tmp_path):
+    """SIGINT while waiting: the children are terminated and joined, none writes after."""
+
+    def slow(i: int) -> None:
+        (tmp_path / f"started{i}").write_text(str(os.getpid()))
+        time.sleep(30.0)
+        (tmp_path / f"late{i}").write_text("")
+
+    main = threading.get_ident()
+
+    def interrupt() -> None:
+        end = time.monotonic() + 30.0
+        while len(list(tmp_path.glob("started*"))) < 2 and time.monotonic() < end:
+            time.sleep(0.02)
+        signal.pthread_kill(main, signal.SIGINT)
+
+    threading.Thread(target=interrupt, daemon=True).start()
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        forked.run_forked([lambda i=i: slow(i) for i in range(4)], processes=2)
+    assert time.monotonic() - t0 < 20.0
+    pids = [int(p.read_text()) for p in tmp_path.glob("started*")]
+    assert len(pids) == 2  # the other two never started
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    assert not list(tmp_path.glob("late*"))
+
+
+def test_figures_drawn_side_by_side_are_the_files_drawn_in_turn(tmp_path):
+    scenario = load_scenario("case3")  # plain and constrained feed-forward, forward runs
+    run = run_scenario(scenario)
+    analysis = stability_analysis(run.result, scenario.analysis.stiffness_model())
+    paths = {}
+    for processes in (1, 2):
+        folder = tmp_path / f"p{processes}"
+        paths[processes] = plot.save_figures(
+            run.result, folder, analysis=analysis, forward=run.forward, processes=processes
+        )
+    assert [p.name for p in paths[1]] == [p.name for p in paths[2]]
+    assert len(paths[1]) >= 8
+    for a, b in zip(paths[1], paths[2]):
+        assert a.read_bytes() == b.read_bytes(), a.name
+
+
+def test_a_figure_that_fails_in_a_child_is_named(tmp_path, monkeypatch):
+    scenario = load_scenario("case1")
+    run = run_scenario(scenario)
+
+    def broken(result):
+        raise ValueError("bad data")
+
+    monkeypatch.setitem(plot.FIGURES, "force", broken)
+    with pytest.raises(RuntimeError, match=r"figures not drawn: force\.png: ValueError: bad data"):
+        plot.save_figures(run.result, tmp_path / "f", processes=2)
