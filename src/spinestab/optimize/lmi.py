@@ -105,10 +105,6 @@ import dataclasses
 import functools
 
 import numpy as np
-import scipy.linalg
-import scipy.linalg.blas
-import scipy.linalg.lapack
-import scipy.optimize
 
 from spinestab.optimize.lmi_polish import POLISH_STEPS, polish_rank_one
 from spinestab.status import STATUS_DTYPE, Status
@@ -374,6 +370,9 @@ def _large_newton_solve(Gr, free, inverses, tau, rhs, dims):
             for z in (Zi.reshape(r, -1) for Zi in inverses)
         ]
         H.reshape(r, p * p)[:, where] = np.concatenate(vals, axis=1)
+    import scipy.linalg.blas  # here: scipy.linalg's import is a share of every command's start
+    import scipy.linalg.lapack
+
     diag = np.arange(p)
     out = np.empty_like(rhs)
     for f in range(r):
@@ -1081,7 +1080,9 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         if status[f] == Status.INFEASIBLE:
             a[f] = a_best
     for f in np.flatnonzero(status == Status.EQUALITY_INFEASIBLE):
-        a[f] = scipy.optimize.lsq_linear(A[f], b[f], bounds=(lo[f], hi[f]), method="bvls").x
+        from scipy.optimize import lsq_linear  # rarely needed, slow to import
+
+        a[f] = lsq_linear(A[f], b[f], bounds=(lo[f], hi[f]), method="bvls").x
     feasible_frames = (status == Status.OPTIMAL) | (status == Status.NOT_CONVERGED)
     dual[~feasible_frames] = np.nan
     objective = np.sum(a**2, axis=1)

@@ -106,7 +106,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import lsq_linear
 
 from spinestab.status import STATUS_DTYPE, Status
 
@@ -637,6 +636,10 @@ def _closest_achievable(A_k, b_k, lo_k, hi_k):
 
     Muscles with ``lo == hi`` are fixed first, since BVLS needs ``lo < hi``.
     """
+    # Imported here, for the frames that need it: scipy.optimize takes about 0.35 s to
+    # import, a share of every command's start.
+    from scipy.optimize import lsq_linear
+
     a = lo_k.copy()
     movable = hi_k > lo_k
     if movable.any():
