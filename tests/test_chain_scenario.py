@@ -23,7 +23,7 @@ from spinestab.io.bundled import bundled_path
 from spinestab.io.christophy import load_christophy_chain
 from spinestab.mechanics.chain import LEVELS, mode_matrix
 from spinestab.mechanics.chain_stability import (
-    chain_linearization,
+    chain_matrices,
     chain_stiffness,
     length_hessian,
     tension_hessian,
@@ -130,17 +130,18 @@ def test_run_matches_the_api(chain):
     )
 
 
-def test_the_state_matrix_takes_a_known_hessian(chain):
+def test_the_chain_matrices_take_a_known_hessian(chain):
     q = mode_matrix(chain, "rhythm") @ np.radians([[-20.0, 5.0, 0.0], [-40.0, 0.0, 5.0]]).T
     q = q.T
     res = chain_static_optimization(chain, q)
     damping = res.problems.muscle.dforce_dvelocity(res.activation)
     K = chain_stiffness(chain, q, res.force, bergmark_q=10.0).hessian
-    fresh = chain_linearization(chain, q, res.force, damping, bergmark_q=10.0)
-    known = chain_linearization(chain, q, res.force, damping, bergmark_q=10.0, stiffness=K)
-    assert np.array_equal(fresh.A, known.A) and np.array_equal(fresh.max_real, known.max_real)
+    fresh = chain_matrices(chain, q, res.force, damping, bergmark_q=10.0)
+    known = chain_matrices(chain, q, res.force, damping, bergmark_q=10.0, stiffness=K)
+    for a, b in zip(fresh, known):
+        assert np.array_equal(a, b)
     with pytest.raises(ValueError, match="stiffness must have shape"):
-        chain_linearization(chain, q, res.force, damping, bergmark_q=10.0, stiffness=K[:, :3, :3])
+        chain_matrices(chain, q, res.force, damping, bergmark_q=10.0, stiffness=K[:, :3, :3])
 
 
 def test_floor_curve_brackets_the_least_stabilising_floor(chain):

@@ -924,7 +924,6 @@ def chain_linearization(
     *,
     bergmark_q: float,
     C: np.ndarray | None = None,
-    stiffness: np.ndarray | None = None,
 ) -> ChainLinearization:
     """The state matrix of the chain at rest at postures ``q`` (n, 15).
 
@@ -932,12 +931,9 @@ def chain_linearization(
     :meth:`spinestab.mechanics.muscle.MuscleState.dforce_dvelocity`). At a static
     equilibrium with the activations frozen, ``M qddot + D qdot + K q = 0`` is the
     linearisation of Lagrange's equations (the velocity-quadratic terms vanish at rest).
-    ``stiffness``: the Hessian K when the caller has it (:func:`chain_matrices`).
     """
     q = as_chain_frames(q)
-    M, D, K = chain_matrices(
-        model, q, force, damping, bergmark_q=bergmark_q, C=C, stiffness=stiffness
-    )
+    M, D, K = chain_matrices(model, q, force, damping, bergmark_q=bergmark_q, C=C)
     d = M.shape[1]
     n = q.shape[0]
     A = np.zeros((n, 2 * d, 2 * d))
