@@ -527,23 +527,35 @@ def _write_stable(folder: Path, run: ChainRun) -> None:
     )
 
 
+def _level_angle_columns(*named: tuple[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """(n, 15) level angles (or rates) as clinical columns in degrees, level by level, for
+    each ``(template, values)`` in turn within a level (``template`` with ``{level}`` and
+    ``{angle}``)."""
+    cols: dict[str, np.ndarray] = {}
+    for j, key in enumerate(LEVEL_KEYS):
+        for template, x in named:
+            clinical = to_clinical_deg(x[:, 3 * j : 3 * j + 3]) + 0.0
+            cols.update(
+                {
+                    template.format(level=key, angle=n): clinical[:, k]
+                    for k, n in enumerate(CLINICAL_ANGLE_NAMES)
+                }
+            )
+    return cols
+
+
 def _write_forward(folder: Path, run: ChainRun) -> None:
     """``forward/``: the forward run of the chain, sample by sample."""
     sim, names = run.forward, run.model.names
     assert sim is not None
     folder.mkdir()
     t = sim.time
-    cols = {"time_s": t}
-    for j, key in enumerate(LEVEL_KEYS):
-        level = slice(3 * j, 3 * j + 3)
-        for label, x in (("", sim.q), ("error_", sim.position_error)):
-            clinical = to_clinical_deg(x[:, level]) + 0.0
-            cols.update(
-                {
-                    f"{key}_{label}{n}_deg": clinical[:, k]
-                    for k, n in enumerate(CLINICAL_ANGLE_NAMES)
-                }
-            )
+    cols = {
+        "time_s": t,
+        **_level_angle_columns(
+            ("{level}_{angle}_deg", sim.q), ("{level}_error_{angle}_deg", sim.position_error)
+        ),
+    }
     _frame_table(folder / "kinematics.csv", cols, _EXACT, in_degrees=True)
     _muscle_table(folder / "activation.csv", t, names, sim.activation, fmt=_EXACT)
     _muscle_table(folder / "feedback_activation.csv", t, names, sim.feedback_activation)
@@ -574,21 +586,13 @@ def _write_sweep(folder: Path, sweep: ChainSweepResult) -> None:
     assert sweep.group_feedback is not None
     (folder / "errors").mkdir()
     for i, label in enumerate(sweep_labels(sweep)):
-        cols = {"time_s": sweep.time}
-        for j, key in enumerate(LEVEL_KEYS):
-            level = slice(3 * j, 3 * j + 3)
-            for stem, x in (
-                ("position_error", sweep.position_error[i]),
-                ("velocity_error", sweep.velocity_error[i]),
-            ):
-                clinical = to_clinical_deg(x[:, level]) + 0.0
-                unit = "deg" if stem == "position_error" else "deg_per_s"
-                cols.update(
-                    {
-                        f"{key}_{stem}_{n}_{unit}": clinical[:, k]
-                        for k, n in enumerate(CLINICAL_ANGLE_NAMES)
-                    }
-                )
+        cols = {
+            "time_s": sweep.time,
+            **_level_angle_columns(
+                ("{level}_position_error_{angle}_deg", sweep.position_error[i]),
+                ("{level}_velocity_error_{angle}_deg_per_s", sweep.velocity_error[i]),
+            ),
+        }
         cols.update({f"feedback_activation_{g}": v[i] for g, v in sweep.group_feedback.items()})
         _frame_table(folder / "errors" / f"{label}.csv", cols)
 
