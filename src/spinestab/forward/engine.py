@@ -701,6 +701,7 @@ def _integrate_numba(
         plant, sched, batch, record_muscles=record_muscles, group_weights=group_weights
     )
     K = inputs.a_ff_half.shape[0]
+    runs = inputs.gain.shape[0]
     drivers = fk.kernels_for(const.n_muscles)
     if threads > 1:
         kernel = drivers.parallel
@@ -712,7 +713,7 @@ def _integrate_numba(
         block = K if progress is None else max(1, min(K, _PROGRESS_BLOCK))
         for k0 in range(0, K, block):
             k1 = min(K, k0 + block)
-            kernel(int(k0), int(k1), const, inputs, state, out)
+            kernel(0, runs, int(k0), int(k1), const, inputs, state, out)
             if progress is not None:
                 progress(k1, K)
     finally:

@@ -3,20 +3,21 @@
 :func:`integrate_serial` and :func:`integrate_parallel` do the same arithmetic as the
 reference, ``spinestab.forward.engine._integrate_numpy`` (``engine="numpy"``): the RK4 loop
 with the delayed spindle reflex of :mod:`spinestab.forward.simulate`, one run after another
-or with the runs spread over threads (``prange``). Both drivers call :func:`_run` for each
-run; each run is independent, so the results do not depend on the number of threads.
+or with the runs spread over threads (``prange``, each thread calling
+:func:`integrate_serial` for one run); each run is independent, so the results do not
+depend on the number of threads.
 
-A stage of :func:`_run` takes the steps of the reference's stage in its order, each a
+A stage of :func:`integrate_serial` takes the steps of the reference's stage in its order, each a
 block headed by the reference function it mirrors, so that the two read side by side:
 geometry (``engine._geometry``), spindle (:func:`spinestab.forward.reflex.spindle_rate`, at
 step points), feedback (the delayed rate read from the history, ``c r(t - tau)`` and the
 clipped total activation), forces (``engine._forces``), perturbation, acceleration
 (``engine._acceleration``), then the record at the recorded samples. The blocks are not
-helper functions because helpers cost a fifth of the run (see :func:`_run`). Only the order
-of a few sums differs from the reference (the muscle moment is summed in vector lanes, 3x3
-systems are solved by elimination), and the exponentials and the spindle power are this
-module's own (within about 1 ulp of libm's, a few ulp for the power): a relative
-difference of about 1e-15 per step.
+helper functions because helpers cost a fifth of the run (see :func:`integrate_serial`).
+Only the order of a few sums differs from the reference (the muscle moment is summed in
+vector lanes, 3x3 systems are solved by elimination), and the exponentials and the spindle
+power are this module's own (within about 1 ulp of libm's, a few ulp for the power): a
+relative difference of about 1e-15 per step.
 
 Speed: the per-muscle work of a stage is a few loops over structure-of-arrays scratch
 (one array per quantity) without calls or branches, which the compiler vectorises; this
@@ -109,7 +110,7 @@ _TINY = 2.2250738585072014e-308  # smallest normal double
 #: functions that only compiled code calls get no wrapper to call them from Python either
 #: (:data:`_INTERNAL`). A wrapper is code that numba writes and LLVM compiles at every first
 #: compile: 12 to 19 % of the compile time of the serial kernel (measured), mostly the Python
-#: wrapper of :func:`_run`, which would unpack every array of the four records. The tests
+#: wrapper of the run loop, which unpacks every array of the four records. The tests
 #: call :func:`_exp` and :func:`_pow` from Python.
 _CALLED_FROM_PYTHON: dict[str, Any] = {"no_cfunc_wrapper": True}
 _INTERNAL: dict[str, Any] = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
@@ -460,9 +461,10 @@ def _body_rates(c1, c2, s1, s2, qd0, qd1, qd2):
     return -s2 * c1 * qd0 + c2 * qd1, s1 * qd0 + 1.0 * qd2, c1 * c2 * qd0 + s2 * qd1
 
 
-@njit(error_model="numpy", **_INTERNAL)
-def _run(i, k0, k1, const, inp, state, out):
-    """Steps k0 <= k < k1 of run i (and the last sample when k1 = K).
+@njit(error_model="numpy", **_CALLED_FROM_PYTHON)
+def integrate_serial(i0, i1, k0, k1, const, inp, state, out):
+    """Steps k0 <= k < k1 of runs i0 <= i < i1, one after another (and the last sample
+    when k1 = K).
 
     The four RK4 stages of a step are one loop (``st`` = 0..3 at theta = 0, 1/2, 1/2, 1);
     the last sample is a step of stage 0 only. A stage takes the steps of the reference's
@@ -478,6 +480,12 @@ def _run(i, k0, k1, const, inp, state, out):
     to a helper's parameter takes a reference count per stage. The records are unpacked
     here, once per call, for the same reason (an array taken from a record inside the loop
     is counted too). Helpers on scalars (:func:`_to_T`, :func:`_body_rates`) cost nothing.
+
+    Why the loop over runs is here rather than in a driver calling a run function: numba
+    compiles every function into a library of its own and optimises and emits the machine
+    code of the functions it calls again inside the caller's, so a driver around a run
+    function compiled the run twice (0.4-0.8 s of the 8-s first compile, measured in turn;
+    the results are the same bits).
     """
     P, m, curve, mass_com, inertia, gravity_S, exponent, static, group_weights = const
     (
@@ -543,277 +551,279 @@ def _run(i, k0, k1, const, inp, state, out):
     ibits = np.empty(m, np.int64)
     mbits = np.empty(m, np.int64)
     uniform = np.empty(3, np.bool_)
-    for t in range(3):
-        uniform[t] = _uniform_taps(tap_offset, tap_weight, t, i, m)
-    for a_ in range(3):
-        y[0, a_] = q[i, a_]
-        y[0, 3 + a_] = qd[i, a_]
-    hh = 0.5 * h
-    h6 = h / 6.0
-    k_end = k1 + 1 if k1 == K else k1
-    for k in range(k0, k_end):
-        now = k % N  # history slot of step k
-        n_stages = 4 if k < K else 1
-        for st in range(n_stages):
-            if st == 0:
-                t, a_src, a_row, ext_src = 0, a_ff, k, ext_T
-            elif st == 3:
-                t, a_src, a_row, ext_src = 2, a_ff, k + 1, ext_T
-            else:
-                t, a_src, a_row, ext_src = 1, a_ff_half, k, ext_half_T
-            if st > 0:  # RK4 stage state
-                c = h if st == 3 else hh
-                for a_ in range(3):
-                    y[st, a_] = y[0, a_] + c * (y[0, 3 + a_] if st == 1 else y[st - 1, 3 + a_])
-                    y[st, 3 + a_] = y[0, 3 + a_] + c * ka[st - 1, a_]
-            first = st == 0
-            q0, q1, q2 = y[st, 0], y[st, 1], y[st, 2]
-            qd0, qd1, qd2 = y[st, 3], y[st, 4], y[st, 5]
-
-            # -- geometry (engine._geometry): rotation, muscle lengths, lengthening
-            #    velocities and moment directions n_S = (p x O) / L.
-            c0, c1, c2 = np.cos(q0), np.cos(q1), np.cos(q2)
-            s0, s1, s2 = np.sin(q0), np.sin(q1), np.sin(q2)
-            R00 = c0 * c2 - s0 * s1 * s2  # R = Rz(q0) Rx(q1) Ry(q2), written out
-            R01 = -s0 * c1
-            R02 = c0 * s2 + s0 * s1 * c2
-            R10 = s0 * c2 + c0 * s1 * s2
-            R11 = c0 * c1
-            R12 = s0 * s2 - c0 * s1 * c2
-            R20 = -c1 * s2
-            R21 = s1
-            R22 = c1 * c2
-            R = (R00, R01, R02, R10, R11, R12, R20, R21, R22)
-            w0 = c0 * qd1 - s0 * c1 * qd2  # spatial angular velocity
-            w1 = s0 * qd1 + c0 * c1 * qd2
-            w2 = qd0 + s1 * qd2
-            for j in range(m):
-                I0, I1, I2 = P[_I0_AT + j], P[_I1_AT + j], P[_I2_AT + j]
-                O0, O1, O2 = P[_O0_AT + j], P[_O1_AT + j], P[_O2_AT + j]
-                p0 = R00 * I0 + R01 * I1 + R02 * I2
-                p1 = R10 * I0 + R11 * I1 + R12 * I2
-                p2 = R20 * I0 + R21 * I1 + R22 * I2
-                d0, d1, d2 = p0 - O0, p1 - O1, p2 - O2
-                Lj = np.sqrt(d0**2 + d1**2 + d2**2)
-                inv_L = 1.0 / Lj
-                n0 = (p1 * O2 - p2 * O1) * inv_L
-                n1 = (p2 * O0 - p0 * O2) * inv_L
-                n2 = (p0 * O1 - p1 * O0) * inv_L
-                S[_NX_AT + j], S[_NY_AT + j], S[_NZ_AT + j] = n0, n1, n2
-                S[_PX_AT + j], S[_PY_AT + j], S[_PZ_AT + j] = p0, p1, p2
-                S[_L_AT + j] = Lj
-                S[_LD_AT + j] = -(n0 * w0 + n1 * w1 + n2 * w2)
-
-            # -- spindle (reflex.spindle_rate, paper eq. 3), at step points: the rate of
-            #    every muscle into the history slot of step k.
-            if first:
-                _pow(
-                    S[_LD_AT : _LD_AT + m],
-                    exponent,
-                    S[_POW_AT : _POW_AT + m],
-                    ibits,
-                    mbits,
-                )
-                for j in range(m):
-                    stretch = S[_L_AT + j] - l_d[k, j]
-                    Ldot = S[_LD_AT + j]
-                    f = S[_POW_AT + j] if Ldot >= _TINY else 0.0  # below: < 1e-92
-                    f = max(f, static) if continuous else f
-                    f = f if Ldot > 0.0 else static
-                    buf[i, now, j] = gain[i, j] * stretch * f if stretch > 0.0 else 0.0
-
-            # -- feedback (the reference's tap readers): c r(t - tau) from the history and
-            #    the activation clip(a_ff + a_fb, 0, 1). Stage 2 is at the time of stage 1.
-            if st != 2:
-                if uniform[t]:  # one tap: rows of the history
-                    slot = now + tap_offset[t, i, 0]  # (k + j) mod N, as 0 >= j > -N
-                    slot = slot + N if slot < 0 else slot
-                    nxt = slot + 1 if slot + 1 < N else 0
-                    wt = tap_weight[t, i, 0]
-                    for j in range(m):
-                        b0 = buf[i, slot, j]
-                        delayed = b0 if wt == 0.0 else (1.0 - wt) * b0 + wt * buf[i, nxt, j]
-                        a_fb = rate_to_act[i, j] * delayed
-                        S[_FB_AT + j] = a_fb
-                        S[_ACT_AT + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
+    for i in range(i0, i1):
+        for t in range(3):
+            uniform[t] = _uniform_taps(tap_offset, tap_weight, t, i, m)
+        for a_ in range(3):
+            y[0, a_] = q[i, a_]
+            y[0, 3 + a_] = qd[i, a_]
+        hh = 0.5 * h
+        h6 = h / 6.0
+        k_end = k1 + 1 if k1 == K else k1
+        for k in range(k0, k_end):
+            now = k % N  # history slot of step k
+            n_stages = 4 if k < K else 1
+            for st in range(n_stages):
+                if st == 0:
+                    t, a_src, a_row, ext_src = 0, a_ff, k, ext_T
+                elif st == 3:
+                    t, a_src, a_row, ext_src = 2, a_ff, k + 1, ext_T
                 else:
+                    t, a_src, a_row, ext_src = 1, a_ff_half, k, ext_half_T
+                if st > 0:  # RK4 stage state
+                    c = h if st == 3 else hh
+                    for a_ in range(3):
+                        y[st, a_] = y[0, a_] + c * (y[0, 3 + a_] if st == 1 else y[st - 1, 3 + a_])
+                        y[st, 3 + a_] = y[0, 3 + a_] + c * ka[st - 1, a_]
+                first = st == 0
+                q0, q1, q2 = y[st, 0], y[st, 1], y[st, 2]
+                qd0, qd1, qd2 = y[st, 3], y[st, 4], y[st, 5]
+
+                # -- geometry (engine._geometry): rotation, muscle lengths, lengthening
+                #    velocities and moment directions n_S = (p x O) / L.
+                c0, c1, c2 = np.cos(q0), np.cos(q1), np.cos(q2)
+                s0, s1, s2 = np.sin(q0), np.sin(q1), np.sin(q2)
+                R00 = c0 * c2 - s0 * s1 * s2  # R = Rz(q0) Rx(q1) Ry(q2), written out
+                R01 = -s0 * c1
+                R02 = c0 * s2 + s0 * s1 * c2
+                R10 = s0 * c2 + c0 * s1 * s2
+                R11 = c0 * c1
+                R12 = s0 * s2 - c0 * s1 * c2
+                R20 = -c1 * s2
+                R21 = s1
+                R22 = c1 * c2
+                R = (R00, R01, R02, R10, R11, R12, R20, R21, R22)
+                w0 = c0 * qd1 - s0 * c1 * qd2  # spatial angular velocity
+                w1 = s0 * qd1 + c0 * c1 * qd2
+                w2 = qd0 + s1 * qd2
+                for j in range(m):
+                    I0, I1, I2 = P[_I0_AT + j], P[_I1_AT + j], P[_I2_AT + j]
+                    O0, O1, O2 = P[_O0_AT + j], P[_O1_AT + j], P[_O2_AT + j]
+                    p0 = R00 * I0 + R01 * I1 + R02 * I2
+                    p1 = R10 * I0 + R11 * I1 + R12 * I2
+                    p2 = R20 * I0 + R21 * I1 + R22 * I2
+                    d0, d1, d2 = p0 - O0, p1 - O1, p2 - O2
+                    Lj = np.sqrt(d0**2 + d1**2 + d2**2)
+                    inv_L = 1.0 / Lj
+                    n0 = (p1 * O2 - p2 * O1) * inv_L
+                    n1 = (p2 * O0 - p0 * O2) * inv_L
+                    n2 = (p0 * O1 - p1 * O0) * inv_L
+                    S[_NX_AT + j], S[_NY_AT + j], S[_NZ_AT + j] = n0, n1, n2
+                    S[_PX_AT + j], S[_PY_AT + j], S[_PZ_AT + j] = p0, p1, p2
+                    S[_L_AT + j] = Lj
+                    S[_LD_AT + j] = -(n0 * w0 + n1 * w1 + n2 * w2)
+
+                # -- spindle (reflex.spindle_rate, paper eq. 3), at step points: the rate of
+                #    every muscle into the history slot of step k.
+                if first:
+                    _pow(
+                        S[_LD_AT : _LD_AT + m],
+                        exponent,
+                        S[_POW_AT : _POW_AT + m],
+                        ibits,
+                        mbits,
+                    )
                     for j in range(m):
-                        slot = now + tap_offset[t, i, j]
+                        stretch = S[_L_AT + j] - l_d[k, j]
+                        Ldot = S[_LD_AT + j]
+                        f = S[_POW_AT + j] if Ldot >= _TINY else 0.0  # below: < 1e-92
+                        f = max(f, static) if continuous else f
+                        f = f if Ldot > 0.0 else static
+                        buf[i, now, j] = gain[i, j] * stretch * f if stretch > 0.0 else 0.0
+
+                # -- feedback (the reference's tap readers): c r(t - tau) from the history and
+                #    the activation clip(a_ff + a_fb, 0, 1). Stage 2 is at the time of stage 1.
+                if st != 2:
+                    if uniform[t]:  # one tap: rows of the history
+                        slot = now + tap_offset[t, i, 0]  # (k + j) mod N, as 0 >= j > -N
                         slot = slot + N if slot < 0 else slot
                         nxt = slot + 1 if slot + 1 < N else 0
-                        wt = tap_weight[t, i, j]
-                        b0 = buf[i, slot, j]
-                        delayed = b0 if wt == 0.0 else (1.0 - wt) * b0 + wt * buf[i, nxt, j]
-                        a_fb = rate_to_act[i, j] * delayed
-                        S[_FB_AT + j] = a_fb
-                        S[_ACT_AT + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
-            if first:  # running peak of the feedback, as np.maximum: NaN propagates
+                        wt = tap_weight[t, i, 0]
+                        for j in range(m):
+                            b0 = buf[i, slot, j]
+                            delayed = b0 if wt == 0.0 else (1.0 - wt) * b0 + wt * buf[i, nxt, j]
+                            a_fb = rate_to_act[i, j] * delayed
+                            S[_FB_AT + j] = a_fb
+                            S[_ACT_AT + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
+                    else:
+                        for j in range(m):
+                            slot = now + tap_offset[t, i, j]
+                            slot = slot + N if slot < 0 else slot
+                            nxt = slot + 1 if slot + 1 < N else 0
+                            wt = tap_weight[t, i, j]
+                            b0 = buf[i, slot, j]
+                            delayed = b0 if wt == 0.0 else (1.0 - wt) * b0 + wt * buf[i, nxt, j]
+                            a_fb = rate_to_act[i, j] * delayed
+                            S[_FB_AT + j] = a_fb
+                            S[_ACT_AT + j] = min(max(a_src[a_row, j] + a_fb, 0.0), 1.0)
+                if first:  # running peak of the feedback, as np.maximum: NaN propagates
+                    for j in range(m):
+                        pk = peak[i, j]
+                        a_fb = S[_FB_AT + j]
+                        peak[i, j] = pk if (pk >= a_fb or pk != pk) else a_fb
+
+                # -- forces (engine._forces, paper eq. 2): the curves of
+                #    spinestab.mechanics.muscle (divisions by constants as products with their
+                #    reciprocals, a 1-ulp change), their exponentials in two vector passes, and
+                #    the active, passive and total tensions.
                 for j in range(m):
-                    pk = peak[i, j]
-                    a_fb = S[_FB_AT + j]
-                    peak[i, j] = pk if (pk >= a_fb or pk != pk) else a_fb
-
-            # -- forces (engine._forces, paper eq. 2): the curves of
-            #    spinestab.mechanics.muscle (divisions by constants as products with their
-            #    reciprocals, a 1-ulp change), their exponentials in two vector passes, and
-            #    the active, passive and total tensions.
-            for j in range(m):
-                inv_l0 = P[_INV_L0_AT + j]
-                Lj = S[_L_AT + j]
-                x = Lj * inv_l0 - 1.0
-                v = S[_LD_AT + j] * P[_INV_VS_AT + j]
-                vs = min(max(v, -1.0), 0.0)
-                lengthening = v > 0.0  # one division for either branch
-                num = 1.0 + fv_cf * v if lengthening else 1.0 + vs
-                den = 1.0 + fv_c * v if lengthening else 1.0 - vs * inv_af
-                strain = (Lj - P[_SLACK_AT + j]) * inv_l0
-                S[_FV_AT + j] = num / den
-                S[_FL_AT + j] = -x * x * inv_gamma
-                S[_EP_AT + j] = pe_scale * max(strain, 0.0)
-                S[_ON_AT + j] = 1.0 if strain > 0.0 else 0.0
-            _exp(S[_FL_AT : _FL_AT + m], ibits)  # f_L
-            _exp(S[_EP_AT : _EP_AT + m], ibits)  # exp(k_PE eps / eps0)
-            for j in range(m):
-                f_max = P[_FMAX_AT + j]
-                fp = (S[_EP_AT + j] - 1.0) / pe_denom
-                fp = fp if S[_ON_AT + j] != 0.0 else 0.0
-                a_j = S[_ACT_AT + j] * (f_max * S[_FL_AT + j] * S[_FV_AT + j])
-                p_j = f_max * fp
-                S[_ACTIVE_AT + j] = a_j
-                S[_PASSIVE_AT + j] = p_j
-                S[_F_AT + j] = a_j + p_j
-
-            # -- perturbation (the reference's pert_T): the moment over step k, T.
-            pm0 = pm1 = pm2 = 0.0
-            if k < K:
-                v0 = pulse[i, k] * direction[i, 0]
-                v1 = pulse[i, k] * direction[i, 1]
-                v2 = pulse[i, k] * direction[i, 2]
-                pm0, pm1, pm2 = (v0, v1, v2) if body_frame else _to_T(R, v0, v1, v2)
-
-            # -- acceleration (engine._acceleration): the applied moment in T (muscles,
-            #    R^T tau_S; planned external; perturbation) and Euler's equation
-            #    (spinestab.mechanics.dynamics.generalised_acceleration).
-            tau0, tau1, tau2 = _moment(S, m)  # S
-            tau0, tau1, tau2 = _to_T(R, tau0, tau1, tau2)
-            mom0 = tau0 + (ext_src[a_row, 0] + pm0)
-            mom1 = tau1 + (ext_src[a_row, 1] + pm1)
-            mom2 = tau2 + (ext_src[a_row, 2] + pm2)
-            if ext_src.shape[1] > 3:
-                # Posture-dependent loads (spinestab.mechanics.loads.posture_moment):
-                # eps_abc (P R)_bc + R^T M_S, P row-major in columns 3-11, M_S in 12-14.
-                P00, P01, P02 = ext_src[a_row, 3], ext_src[a_row, 4], ext_src[a_row, 5]
-                P10, P11, P12 = ext_src[a_row, 6], ext_src[a_row, 7], ext_src[a_row, 8]
-                P20, P21, P22 = ext_src[a_row, 9], ext_src[a_row, 10], ext_src[a_row, 11]
-                gm0, gm1, gm2 = _to_T(R, ext_src[a_row, 12], ext_src[a_row, 13], ext_src[a_row, 14])
-                mom0 += (P10 * R02 + P11 * R12 + P12 * R22) - (P20 * R01 + P21 * R11 + P22 * R21)
-                mom1 += (P20 * R00 + P21 * R10 + P22 * R20) - (P00 * R02 + P01 * R12 + P02 * R22)
-                mom2 += (P00 * R01 + P01 * R11 + P02 * R21) - (P10 * R00 + P11 * R10 + P12 * R20)
-                mom0 += gm0
-                mom1 += gm1
-                mom2 += gm2
-            W0, W1, W2 = _body_rates(c1, c2, s1, s2, qd0, qd1, qd2)
-            JW0 = W0 * inertia[0, 0] + W1 * inertia[0, 1] + W2 * inertia[0, 2]
-            JW1 = W0 * inertia[1, 0] + W1 * inertia[1, 1] + W2 * inertia[1, 2]
-            JW2 = W0 * inertia[2, 0] + W1 * inertia[2, 1] + W2 * inertia[2, 2]
-            g0, g1, g2 = _to_T(R, gx, gy, gz)
-            rhs[0] = mom0 + mass * (cy * g2 - cz * g1) - (W1 * JW2 - W2 * JW1)
-            rhs[1] = mom1 + mass * (cz * g0 - cx * g2) - (W2 * JW0 - W0 * JW2)
-            rhs[2] = mom2 + mass * (cx * g1 - cy * g0) - (W0 * JW1 - W1 * JW0)
-            _solve3(inertia, rhs, Wd, M)
-            # qddot = E^-1 (Wdot - Edot qdot), E(q) the map W = E qdot.
-            rhs[0] = Wd[0] - ((s2 * s1 * qd1 - c2 * c1 * qd2) * qd0 + (-s2 * qd2) * qd1)
-            rhs[1] = Wd[1] - (c1 * qd1) * qd0
-            rhs[2] = Wd[2] - ((-s1 * c2 * qd1 - c1 * s2 * qd2) * qd0 + (c2 * qd2) * qd1)
-            E[0, 0], E[0, 1], E[0, 2] = -s2 * c1, c2, 0.0
-            E[1, 0], E[1, 1], E[1, 2] = s1, 0.0, 1.0
-            E[2, 0], E[2, 1], E[2, 2] = c1 * c2, s2, 0.0
-            _solve3(E, rhs, acc, M)
-            for a_ in range(3):
-                ka[st, a_] = acc[a_]
-
-            # -- joint load (spinestab.mechanics.dynamics.joint_load), at step points: the
-            #    muscle pull on the trunk, the reaction of the sacrum and the running peaks
-            #    of the compression and of the total shear with the loads' force.
-            if not first:
-                continue
-            u0, u1, u2 = _pull(S, P, m)  # muscle pull, S
-            u0, u1, u2 = _to_T(R, u0, u1, u2)
-            # a_c = Wdot x c + W x (W x c), body frame.
-            wc0 = W1 * cz - W2 * cy
-            wc1 = W2 * cx - W0 * cz
-            wc2 = W0 * cy - W1 * cx
-            ac0 = (Wd[1] * cz - Wd[2] * cy) + (W1 * wc2 - W2 * wc1)
-            ac1 = (Wd[2] * cx - Wd[0] * cz) + (W2 * wc0 - W0 * wc2)
-            ac2 = (Wd[0] * cy - Wd[1] * cx) + (W0 * wc1 - W1 * wc0)
-            re0 = mass * (ac0 - g0) - u0
-            re1 = mass * (ac1 - g1) - u1
-            re2 = mass * (ac2 - g2) - u2
-            fe0, fe1, fe2 = _to_T(R, load_force[k, 0], load_force[k, 1], load_force[k, 2])
-            compression = re1 - (fe1 + load_force[k, 4])
-            shear = np.hypot(re0 - (fe0 + load_force[k, 3]), re2 - (fe2 + load_force[k, 5]))
-            pk = peak_load[i, 0]  # as np.maximum: NaN propagates
-            peak_load[i, 0] = pk if (pk >= compression or pk != pk) else compression
-            pk = peak_load[i, 1]
-            peak_load[i, 1] = pk if (pk >= shear or pk != pk) else shear
-
-            # -- record: the sample's state, acceleration and perturbation and, when
-            #    recorded, the muscle quantities, the muscle pull on the trunk and the
-            #    reaction of the sacrum (spinestab.mechanics.dynamics.joint_load).
-            if k % stride != 0:
-                continue
-            r = k // stride
-            out_q[i, r, 0], out_q[i, r, 1], out_q[i, r, 2] = q0, q1, q2
-            out_qd[i, r, 0], out_qd[i, r, 1], out_qd[i, r, 2] = qd0, qd1, qd2
-            for a_ in range(3):
-                out_qdd[i, r, a_] = acc[a_]
-            out_pert[i, r, 0], out_pert[i, r, 1], out_pert[i, r, 2] = pm0, pm1, pm2
-            for g in range(n_groups):  # group means of the feedback activation
-                mean = 0.0
+                    inv_l0 = P[_INV_L0_AT + j]
+                    Lj = S[_L_AT + j]
+                    x = Lj * inv_l0 - 1.0
+                    v = S[_LD_AT + j] * P[_INV_VS_AT + j]
+                    vs = min(max(v, -1.0), 0.0)
+                    lengthening = v > 0.0  # one division for either branch
+                    num = 1.0 + fv_cf * v if lengthening else 1.0 + vs
+                    den = 1.0 + fv_c * v if lengthening else 1.0 - vs * inv_af
+                    strain = (Lj - P[_SLACK_AT + j]) * inv_l0
+                    S[_FV_AT + j] = num / den
+                    S[_FL_AT + j] = -x * x * inv_gamma
+                    S[_EP_AT + j] = pe_scale * max(strain, 0.0)
+                    S[_ON_AT + j] = 1.0 if strain > 0.0 else 0.0
+                _exp(S[_FL_AT : _FL_AT + m], ibits)  # f_L
+                _exp(S[_EP_AT : _EP_AT + m], ibits)  # exp(k_PE eps / eps0)
                 for j in range(m):
-                    mean += group_weights[j, g] * S[_FB_AT + j]
-                rec_group[i, r, g] = mean
-            if not record:
-                continue
-            pull0 = pull1 = pull2 = 0.0  # muscle pull, S, in the reference's order
-            for j in range(m):
-                rec_r[i, r, j] = buf[i, now, j]
-                rec_fb[i, r, j] = S[_FB_AT + j]
-                rec_a[i, r, j] = S[_ACT_AT + j]
-                rec_active[i, r, j] = S[_ACTIVE_AT + j]
-                rec_passive[i, r, j] = S[_PASSIVE_AT + j]
-                Lj, F = S[_L_AT + j], S[_F_AT + j]
-                pull0 += (P[_O0_AT + j] - S[_PX_AT + j]) / Lj * F
-                pull1 += (P[_O1_AT + j] - S[_PY_AT + j]) / Lj * F
-                pull2 += (P[_O2_AT + j] - S[_PZ_AT + j]) / Lj * F
-            u0, u1, u2 = _to_T(R, pull0, pull1, pull2)
-            rec_pull[i, r, 0], rec_pull[i, r, 1], rec_pull[i, r, 2] = u0, u1, u2
-            rec_load[i, r, 0] = mass * (ac0 - g0) - u0
-            rec_load[i, r, 1] = mass * (ac1 - g1) - u1
-            rec_load[i, r, 2] = mass * (ac2 - g2) - u2
-        if k < K:  # RK4 update
-            for a_ in range(3):
-                dq = y[0, 3 + a_] + 2.0 * y[1, 3 + a_] + 2.0 * y[2, 3 + a_] + y[3, 3 + a_]
-                dqd = ka[0, a_] + 2.0 * ka[1, a_] + 2.0 * ka[2, a_] + ka[3, a_]
-                y[0, a_] = y[0, a_] + h6 * dq
-                y[0, 3 + a_] = y[0, 3 + a_] + h6 * dqd
-    for a_ in range(3):
-        q[i, a_] = y[0, a_]
-        qd[i, a_] = y[0, 3 + a_]
+                    f_max = P[_FMAX_AT + j]
+                    fp = (S[_EP_AT + j] - 1.0) / pe_denom
+                    fp = fp if S[_ON_AT + j] != 0.0 else 0.0
+                    a_j = S[_ACT_AT + j] * (f_max * S[_FL_AT + j] * S[_FV_AT + j])
+                    p_j = f_max * fp
+                    S[_ACTIVE_AT + j] = a_j
+                    S[_PASSIVE_AT + j] = p_j
+                    S[_F_AT + j] = a_j + p_j
 
+                # -- perturbation (the reference's pert_T): the moment over step k, T.
+                pm0 = pm1 = pm2 = 0.0
+                if k < K:
+                    v0 = pulse[i, k] * direction[i, 0]
+                    v1 = pulse[i, k] * direction[i, 1]
+                    v2 = pulse[i, k] * direction[i, 2]
+                    pm0, pm1, pm2 = (v0, v1, v2) if body_frame else _to_T(R, v0, v1, v2)
 
-@njit(error_model="numpy", **_CALLED_FROM_PYTHON)
-def integrate_serial(k0, k1, const, inp, state, out):
-    """Steps ``[k0, k1)`` of every run, one run after another (records: module docstring)."""
-    for i in range(inp.gain.shape[0]):
-        _run(i, k0, k1, const, inp, state, out)
+                # -- acceleration (engine._acceleration): the applied moment in T (muscles,
+                #    R^T tau_S; planned external; perturbation) and Euler's equation
+                #    (spinestab.mechanics.dynamics.generalised_acceleration).
+                tau0, tau1, tau2 = _moment(S, m)  # S
+                tau0, tau1, tau2 = _to_T(R, tau0, tau1, tau2)
+                mom0 = tau0 + (ext_src[a_row, 0] + pm0)
+                mom1 = tau1 + (ext_src[a_row, 1] + pm1)
+                mom2 = tau2 + (ext_src[a_row, 2] + pm2)
+                if ext_src.shape[1] > 3:
+                    # Posture-dependent loads (spinestab.mechanics.loads.posture_moment):
+                    # eps_abc (P R)_bc + R^T M_S, P row-major in columns 3-11, M_S in 12-14.
+                    P00, P01, P02 = ext_src[a_row, 3], ext_src[a_row, 4], ext_src[a_row, 5]
+                    P10, P11, P12 = ext_src[a_row, 6], ext_src[a_row, 7], ext_src[a_row, 8]
+                    P20, P21, P22 = ext_src[a_row, 9], ext_src[a_row, 10], ext_src[a_row, 11]
+                    gm0, gm1, gm2 = _to_T(
+                        R, ext_src[a_row, 12], ext_src[a_row, 13], ext_src[a_row, 14]
+                    )
+                    mom0 += (P10 * R02 + P11 * R12 + P12 * R22) - (
+                        P20 * R01 + P21 * R11 + P22 * R21
+                    )
+                    mom1 += (P20 * R00 + P21 * R10 + P22 * R20) - (
+                        P00 * R02 + P01 * R12 + P02 * R22
+                    )
+                    mom2 += (P00 * R01 + P01 * R11 + P02 * R21) - (
+                        P10 * R00 + P11 * R10 + P12 * R20
+                    )
+                    mom0 += gm0
+                    mom1 += gm1
+                    mom2 += gm2
+                W0, W1, W2 = _body_rates(c1, c2, s1, s2, qd0, qd1, qd2)
+                JW0 = W0 * inertia[0, 0] + W1 * inertia[0, 1] + W2 * inertia[0, 2]
+                JW1 = W0 * inertia[1, 0] + W1 * inertia[1, 1] + W2 * inertia[1, 2]
+                JW2 = W0 * inertia[2, 0] + W1 * inertia[2, 1] + W2 * inertia[2, 2]
+                g0, g1, g2 = _to_T(R, gx, gy, gz)
+                rhs[0] = mom0 + mass * (cy * g2 - cz * g1) - (W1 * JW2 - W2 * JW1)
+                rhs[1] = mom1 + mass * (cz * g0 - cx * g2) - (W2 * JW0 - W0 * JW2)
+                rhs[2] = mom2 + mass * (cx * g1 - cy * g0) - (W0 * JW1 - W1 * JW0)
+                _solve3(inertia, rhs, Wd, M)
+                # qddot = E^-1 (Wdot - Edot qdot), E(q) the map W = E qdot.
+                rhs[0] = Wd[0] - ((s2 * s1 * qd1 - c2 * c1 * qd2) * qd0 + (-s2 * qd2) * qd1)
+                rhs[1] = Wd[1] - (c1 * qd1) * qd0
+                rhs[2] = Wd[2] - ((-s1 * c2 * qd1 - c1 * s2 * qd2) * qd0 + (c2 * qd2) * qd1)
+                E[0, 0], E[0, 1], E[0, 2] = -s2 * c1, c2, 0.0
+                E[1, 0], E[1, 1], E[1, 2] = s1, 0.0, 1.0
+                E[2, 0], E[2, 1], E[2, 2] = c1 * c2, s2, 0.0
+                _solve3(E, rhs, acc, M)
+                for a_ in range(3):
+                    ka[st, a_] = acc[a_]
+
+                # -- joint load (spinestab.mechanics.dynamics.joint_load), at step points: the
+                #    muscle pull on the trunk, the reaction of the sacrum and the running peaks
+                #    of the compression and of the total shear with the loads' force.
+                if not first:
+                    continue
+                u0, u1, u2 = _pull(S, P, m)  # muscle pull, S
+                u0, u1, u2 = _to_T(R, u0, u1, u2)
+                # a_c = Wdot x c + W x (W x c), body frame.
+                wc0 = W1 * cz - W2 * cy
+                wc1 = W2 * cx - W0 * cz
+                wc2 = W0 * cy - W1 * cx
+                ac0 = (Wd[1] * cz - Wd[2] * cy) + (W1 * wc2 - W2 * wc1)
+                ac1 = (Wd[2] * cx - Wd[0] * cz) + (W2 * wc0 - W0 * wc2)
+                ac2 = (Wd[0] * cy - Wd[1] * cx) + (W0 * wc1 - W1 * wc0)
+                re0 = mass * (ac0 - g0) - u0
+                re1 = mass * (ac1 - g1) - u1
+                re2 = mass * (ac2 - g2) - u2
+                fe0, fe1, fe2 = _to_T(R, load_force[k, 0], load_force[k, 1], load_force[k, 2])
+                compression = re1 - (fe1 + load_force[k, 4])
+                shear = np.hypot(re0 - (fe0 + load_force[k, 3]), re2 - (fe2 + load_force[k, 5]))
+                pk = peak_load[i, 0]  # as np.maximum: NaN propagates
+                peak_load[i, 0] = pk if (pk >= compression or pk != pk) else compression
+                pk = peak_load[i, 1]
+                peak_load[i, 1] = pk if (pk >= shear or pk != pk) else shear
+
+                # -- record: the sample's state, acceleration and perturbation and, when
+                #    recorded, the muscle quantities, the muscle pull on the trunk and the
+                #    reaction of the sacrum (spinestab.mechanics.dynamics.joint_load).
+                if k % stride != 0:
+                    continue
+                r = k // stride
+                out_q[i, r, 0], out_q[i, r, 1], out_q[i, r, 2] = q0, q1, q2
+                out_qd[i, r, 0], out_qd[i, r, 1], out_qd[i, r, 2] = qd0, qd1, qd2
+                for a_ in range(3):
+                    out_qdd[i, r, a_] = acc[a_]
+                out_pert[i, r, 0], out_pert[i, r, 1], out_pert[i, r, 2] = pm0, pm1, pm2
+                for g in range(n_groups):  # group means of the feedback activation
+                    mean = 0.0
+                    for j in range(m):
+                        mean += group_weights[j, g] * S[_FB_AT + j]
+                    rec_group[i, r, g] = mean
+                if not record:
+                    continue
+                pull0 = pull1 = pull2 = 0.0  # muscle pull, S, in the reference's order
+                for j in range(m):
+                    rec_r[i, r, j] = buf[i, now, j]
+                    rec_fb[i, r, j] = S[_FB_AT + j]
+                    rec_a[i, r, j] = S[_ACT_AT + j]
+                    rec_active[i, r, j] = S[_ACTIVE_AT + j]
+                    rec_passive[i, r, j] = S[_PASSIVE_AT + j]
+                    Lj, F = S[_L_AT + j], S[_F_AT + j]
+                    pull0 += (P[_O0_AT + j] - S[_PX_AT + j]) / Lj * F
+                    pull1 += (P[_O1_AT + j] - S[_PY_AT + j]) / Lj * F
+                    pull2 += (P[_O2_AT + j] - S[_PZ_AT + j]) / Lj * F
+                u0, u1, u2 = _to_T(R, pull0, pull1, pull2)
+                rec_pull[i, r, 0], rec_pull[i, r, 1], rec_pull[i, r, 2] = u0, u1, u2
+                rec_load[i, r, 0] = mass * (ac0 - g0) - u0
+                rec_load[i, r, 1] = mass * (ac1 - g1) - u1
+                rec_load[i, r, 2] = mass * (ac2 - g2) - u2
+            if k < K:  # RK4 update
+                for a_ in range(3):
+                    dq = y[0, 3 + a_] + 2.0 * y[1, 3 + a_] + 2.0 * y[2, 3 + a_] + y[3, 3 + a_]
+                    dqd = ka[0, a_] + 2.0 * ka[1, a_] + 2.0 * ka[2, a_] + ka[3, a_]
+                    y[0, a_] = y[0, a_] + h6 * dq
+                    y[0, 3 + a_] = y[0, 3 + a_] + h6 * dqd
+        for a_ in range(3):
+            q[i, a_] = y[0, a_]
+            qd[i, a_] = y[0, 3 + a_]
 
 
 @njit(parallel=True, error_model="numpy", **_CALLED_FROM_PYTHON)
-def integrate_parallel(k0, k1, const, inp, state, out):
+def integrate_parallel(i0, i1, k0, k1, const, inp, state, out):
     """:func:`integrate_serial` with the runs spread over numba's threads."""
-    for i in prange(inp.gain.shape[0]):
-        _run(i, k0, k1, const, inp, state, out)
+    for i in prange(i0, i1):
+        integrate_serial(i, i + 1, k0, k1, const, inp, state, out)
 
 
 #: Why the compiled kernels are not cached on disk, or None when they are.
@@ -825,7 +835,6 @@ CACHE_PROBLEM = enable_disk_cache(
         _pull,
         _solve3,
         _uniform_taps,
-        _run,
         integrate_serial,
         integrate_parallel,
     )
@@ -866,7 +875,6 @@ def kernels_for(n_muscles: int) -> Kernels:
             for f in (
                 _moment.py_func,
                 _pull.py_func,
-                _run.py_func,
                 integrate_serial.py_func,
                 integrate_parallel.py_func,
             )
