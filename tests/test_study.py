@@ -512,6 +512,37 @@ def test_summary_quantiles_are_those_of_the_store(reference, tmp_path):
     assert "Spearman" in (tmp_path / "summary.md").read_text()
 
 
+def test_a_store_without_its_measure_attributes_is_read_as_a_single_joint_study(
+    reference, tmp_path
+):
+    """Stores written before the measures were recorded in their attributes (every
+    single-joint store of earlier versions) summarise as before."""
+    import shutil
+
+    import zarr
+
+    from spinestab.study.batches import MEASURES
+    from spinestab.study.summary import summarize
+
+    _, store = reference
+    old = tmp_path / "old.zarr"
+    shutil.copytree(store, old)
+    group = zarr.open_group(str(old), mode="r+")
+    assert tuple(group.attrs["measures"]) == MEASURES
+    assert group.attrs["headline_measure"] == "end_position_error_deg"
+    for key in ("measures", "headline_measure", "figure_measures"):
+        del group.attrs[key]
+    zarr.consolidate_metadata(str(old), zarr_format=2)
+    a, b = summarize(store), summarize(old)
+    assert b.measures == a.measures == MEASURES and b.headline == a.headline
+    assert b.figure_measures == MEASURES
+    for m in MEASURES:
+        np.testing.assert_array_equal(a.quantiles[m], b.quantiles[m])
+    np.testing.assert_array_equal(a.rank_correlation, b.rank_correlation)
+    for p in a.maps:
+        np.testing.assert_array_equal(a.maps[p][3], b.maps[p][3])
+
+
 def test_figures_are_written(reference, tmp_path):
     from spinestab.plot import save_study_figures
     from spinestab.study.summary import summarize

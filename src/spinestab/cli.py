@@ -1053,7 +1053,8 @@ def _add_study_parser(sub, debug) -> None:
         parents=[debug],
         help="run a parameter study (the [study] design) into a zarr store",
         description="Run the [study] design of a scenario (its [sweep] grid or a Monte-Carlo "
-        "sample) on a Dask cluster, in batches, into DIR/study.zarr, then write "
+        "sample; of a chain scenario, over the forward run's gain, delay and pulse) on a "
+        "Dask cluster, in batches, into DIR/study.zarr, then write "
         "summary.md, summary.csv, sensitivity.csv and figures/. An interrupted study "
         "continues with --resume.",
     )
@@ -1122,21 +1123,28 @@ class _StudyBar:
 
 
 def _study(args) -> int:
+    from spinestab.scenario.chain import is_chain_scenario, load_chain_scenario
     from spinestab.scenario.document import load_scenario
     from spinestab.study import engine, summary
 
     t0 = time.perf_counter()
-    scenario = load_scenario(args.scenario)
-    out = args.out if args.out is not None else Path("out") / f"{scenario.name}-study"
     report = PhaseReporter()
-    prep = engine.prepare_study(scenario, force=args.force, report=report)
+    if is_chain_scenario(args.scenario):
+        chain = load_chain_scenario(args.scenario)
+        out = args.out if args.out is not None else Path("out") / f"{chain.name}-study"
+        prep = engine.prepare_chain_study(chain, force=args.force, report=report)
+    else:
+        scenario = load_scenario(args.scenario)
+        out = args.out if args.out is not None else Path("out") / f"{scenario.name}-study"
+        prep = engine.prepare_study(scenario, force=args.force, report=report)
+    name = prep.scenario.name
     bar = _StudyBar()
     design = prep.design
     kind = (
         f"Saltelli design of base sample {design.saltelli_n}" if design.saltelli_n else design.kind
     )
     print(
-        f"{scenario.name}: {design.n_runs} runs ({kind}, {len(design.names)} "
+        f"{name}: {design.n_runs} runs ({kind}, {len(design.names)} "
         f"parameters: {', '.join(design.names)}) in {design.n_batches} batches of "
         f"{design.batch_size}",
         file=sys.stderr,

@@ -981,9 +981,14 @@ def _label(name: str, units: Mapping[str, str]) -> str:
     return f"{name} [{u}]" if u and u != "1" else name
 
 
+def _shown(summary: StudySummary) -> tuple[str, ...]:
+    """The measures a study's figures show (its tables hold them all)."""
+    return summary.figure_measures or summary.measures
+
+
 def study_ecdf_figure(summary: StudySummary) -> Figure:
     """Empirical distribution of each measure over the finite runs."""
-    names = [m for m in summary.measures if m in summary.ecdf]
+    names = [m for m in _shown(summary) if m in summary.ecdf]
     fig, axes = _panels(max(1, len(names)))
     for ax, m in zip(axes, names):
         x, p = summary.ecdf[m]
@@ -996,7 +1001,7 @@ def study_ecdf_figure(summary: StudySummary) -> Figure:
 
 def study_histogram_figure(summary: StudySummary) -> Figure:
     """Histograms of each measure (fixed bins) over the finite runs."""
-    names = [m for m in summary.measures if m in summary.histogram]
+    names = [m for m in _shown(summary) if m in summary.histogram]
     fig, axes = _panels(max(1, len(names)))
     for ax, m in zip(axes, names):
         edges, counts = summary.histogram[m]
@@ -1008,8 +1013,9 @@ def study_histogram_figure(summary: StudySummary) -> Figure:
 
 
 def study_map_figure(summary: StudySummary) -> Figure:
-    """End position error against each parameter: density of runs (log colour) and the
-    median per parameter bin."""
+    """The headline measure (the single joint's end position error, the chain's largest
+    peak position error of any level) against each parameter: density of runs (log
+    colour) and the median per parameter bin."""
     names = list(summary.maps)
     fig, axes = _panels(max(1, len(names)))
     for ax, p in zip(axes, names):
@@ -1018,7 +1024,7 @@ def study_map_figure(summary: StudySummary) -> Figure:
         mesh = ax.pcolormesh(xe, ye, np.log10(shown), cmap="viridis", shading="flat")
         ax.plot(0.5 * (xe[1:] + xe[:-1]), med, color="r", lw=1.2, label="median")
         ax.set_xlabel(_label(p, summary.units), fontsize=8)
-        ax.set_ylabel("end position error [deg]", fontsize=8)
+        ax.set_ylabel(_label(summary.headline, summary.units), fontsize=8)
         fig.colorbar(mesh, ax=ax, label="log10 runs")
     if names:
         axes[0].legend(fontsize=7)
@@ -1029,18 +1035,17 @@ def study_map_figure(summary: StudySummary) -> Figure:
 def study_sensitivity_figure(summary: StudySummary) -> Figure:
     """Sensitivity of every measure to every parameter: Spearman rank correlation (left) and
     first-order index Var(E[Y | X]) / Var(Y) (right)."""
-    n_p, n_m = len(summary.parameters), len(summary.measures)
+    shown = _shown(summary)
+    cols = [summary.measures.index(m) for m in shown]
+    n_p, n_m = len(summary.parameters), len(shown)
     fig = Figure(figsize=(2.2 * n_m + 4.0, 0.4 * n_p + 2.8), dpi=_DPI, layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, 2, sharey=True)
     panels = (
-        (summary.rank_correlation, "RdBu_r", -1.0, "Spearman rank correlation"),
-        (summary.first_order, "Greys", 0.0, "first-order index"),
+        (summary.rank_correlation[:, cols], "RdBu_r", -1.0, "Spearman rank correlation"),
+        (summary.first_order[:, cols], "Greys", 0.0, "first-order index"),
     )
-    short = [
-        m.replace("_error", "").replace("_deg", "").replace("_per_s", "/s")
-        for m in summary.measures
-    ]
+    short = [m.replace("_error", "").replace("_deg", "").replace("_per_s", "/s") for m in shown]
     for ax, (values, cmap, lo, title) in zip(axes, panels):
         mesh = ax.imshow(values, cmap=cmap, vmin=lo, vmax=1.0, aspect="auto")
         ax.set_xticks(range(n_m), short, rotation=40, ha="right", fontsize=8)
@@ -1071,7 +1076,8 @@ def study_sobol_figure(summary: StudySummary) -> Figure:
     interval; a measure without indices says why."""
     so = summary.sobol
     assert so is not None
-    n_p, n_m = len(so.parameters), len(so.measures)
+    shown = [m for m in _shown(summary) if m in so.measures]
+    n_p, n_m = len(so.parameters), len(shown)
     cols = min(4, n_m)
     rows = -(-n_m // cols)
     fig = Figure(
@@ -1083,7 +1089,8 @@ def study_sobol_figure(summary: StudySummary) -> Figure:
     axes = np.atleast_1d(fig.subplots(rows, cols, sharey=True, squeeze=False)).ravel()
     y = np.arange(n_p)
     h = 0.38
-    for j, (ax, m) in enumerate(zip(axes, so.measures)):
+    for k, (ax, m) in enumerate(zip(axes, shown)):
+        j = so.measures.index(m)
         ax.set_title(m.replace("_error", "").replace("_per_s", "/s"), fontsize=8)
         ax.set_yticks(y, so.parameters, fontsize=7)
         ax.set_ylim(n_p - 0.5, -0.5)
@@ -1118,7 +1125,7 @@ def study_sobol_figure(summary: StudySummary) -> Figure:
             )
         ax.axvline(0.0, color="k", lw=0.5)
         ax.grid(axis="x", lw=0.3)
-        if j == 0:
+        if k == 0:
             ax.legend(fontsize=6, loc="lower right")
     for ax in axes[n_m:]:
         ax.set_visible(False)
@@ -1138,14 +1145,14 @@ def _wrap(text: str, width: int = 38) -> str:
 
 
 def study_grid_figure(summary: StudySummary) -> Figure:
-    """End position error over a two-parameter grid."""
+    """The headline measure over a two-parameter grid."""
     assert summary.grid is not None
     (xn, yn), xs, ys, e = summary.grid
     fig = Figure(figsize=_SIZE, dpi=_DPI, layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.subplots()
     mesh = ax.pcolormesh(xs, ys, e, shading="nearest", cmap="viridis")
-    fig.colorbar(mesh, ax=ax, label="end position error [deg]")
+    fig.colorbar(mesh, ax=ax, label=_label(summary.headline, summary.units))
     ax.set_xlabel(_label(xn, summary.units))
     ax.set_ylabel(_label(yn, summary.units))
     ax.set_title(summary.scenario)

@@ -96,6 +96,7 @@ from spinestab.scenario.sections import (
     PointToPointMotion,
     SampledMotion,
 )
+from spinestab.scenario.study import StudySection
 
 #: The chain's kinematic modes a scenario may ask for (``l5s1`` is the single-joint limit,
 #: for tests of the API, not a scenario's task).
@@ -250,6 +251,11 @@ class ChainScenario:
         kind=DelayCoactivationSection,
         factory=DelayCoactivationSection,
         doc="least co-activation for a reflex delay margin",
+    )
+    study: StudySection = _key(
+        kind=StudySection,
+        factory=StudySection,
+        doc="design of a parameter study of the forward run (spinestab study)",
     )
 
     def _finish(self, where: str) -> ChainScenario:

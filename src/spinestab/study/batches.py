@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -157,10 +158,30 @@ class StudyContext:
     trajectory_samples: int = 0
     feedforward: FeedforwardProblem | None = None
 
+    #: What :mod:`spinestab.study.engine` asks of a study's context (this one and
+    #: :class:`spinestab.study.chain_study.ChainStudyContext`): the per-run measures the
+    #: store holds, the one its maps draw, those its figures show, whether runs solve their
+    #: own feed-forward, the kept trajectory samples and :meth:`run`.
+    measures: ClassVar[tuple[str, ...]] = MEASURES
+    headline_measure: ClassVar[str] = "end_position_error_deg"
+    figure_measures: ClassVar[tuple[str, ...]] = MEASURES
+
+    @property
+    def solves_feedforward(self) -> bool:
+        return self.feedforward is not None
+
     def trajectory_index(self) -> np.ndarray:
         """Indices of the kept samples of the position error."""
         n = self.time.shape[0]
         return np.unique(np.linspace(0, n - 1, min(self.trajectory_samples, n)).round().astype(int))
+
+    def trajectory_time(self) -> np.ndarray | None:
+        """Times of the kept samples of the position error [s] (None when none are kept)."""
+        return self.time[self.trajectory_index()] if self.trajectory_samples > 0 else None
+
+    def run(self, names: tuple[str, ...], values: np.ndarray, threads: int) -> dict:
+        """One batch (:func:`run_batch`)."""
+        return run_batch(self, names, values, threads=threads)
 
 
 def make_batch(ctx: StudyContext, names: tuple[str, ...], values: np.ndarray) -> Batch:

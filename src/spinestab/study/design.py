@@ -34,6 +34,7 @@ from spinestab.conventions import MS_TO_S
 from spinestab.errors import InputError
 from spinestab.mechanics.model import Model
 from spinestab.mechanics.motion import Motion
+from spinestab.scenario.chain import ChainScenario
 from spinestab.scenario.document import Scenario
 from spinestab.scenario.keys import MPA_TO_PA
 from spinestab.scenario.study import ParameterDistribution
@@ -365,20 +366,24 @@ def saltelli_values(dists: list[ParameterDistribution], n: int, seed: int) -> np
 
 
 def sample_design(
-    scenario: Scenario,
-    model: Model,
+    scenario: Scenario | ChainScenario,
+    model: Model | None,
     motion: Motion,
     *,
     sweep_columns: dict[str, np.ndarray] | None = None,
     grid_shape: tuple[int, ...] | None = None,
     step_s: float,
     force: bool = False,
+    allowed: tuple[str, ...] | None = None,
 ) -> Design:
     """The design of ``scenario``'s ``[study]`` table, checked before any run.
 
-    ``sweep_columns`` are the SI columns of the scenario's ``[sweep]``
-    (:meth:`spinestab.forward.sweep.SweepSpec.columns`), needed by a sweep design;
-    ``step_s`` is the integration step (the shortest admissible delay).
+    ``scenario`` is a :class:`~spinestab.scenario.document.Scenario` or a chain scenario
+    (both have ``[sweep]`` and ``[study]``); ``sweep_columns`` are the SI columns of its
+    ``[sweep]`` (:meth:`spinestab.forward.sweep.SweepSpec.columns`), needed by a sweep
+    design; ``step_s`` is the integration step (the shortest admissible delay);
+    ``allowed`` the parameters a Monte-Carlo design may sample (default: those of the
+    single-joint ``model``, :func:`allowed_parameters`).
 
     Raises
     ------
@@ -403,7 +408,9 @@ def sample_design(
             "lists": {n: list(getattr(scenario.sweep, n)) for n in names},
         }
         return Design("sweep", names, values, st.batch_size, None, None, description, grid_shape)
-    allowed = allowed_parameters(model)
+    if allowed is None:
+        assert model is not None
+        allowed = allowed_parameters(model)
     unknown = [n for n in st.parameters if n not in allowed]
     if unknown:
         raise InputError(
@@ -411,7 +418,10 @@ def sample_design(
         )
     names = tuple(n for n in allowed if n in st.parameters)  # a fixed order
     step_ms = step_s / MS_TO_S
-    _check_central_inertia(model, [n for n in names if n in ("com_height_scale", "inertia_scale")])
+    inertial = [n for n in names if n in ("com_height_scale", "inertia_scale")]
+    if inertial:
+        assert model is not None  # only a single-joint model has these parameters
+        _check_central_inertia(model, inertial)
     for n in names:
         _check_distribution(
             n, st.parameters[n], _admissible(n, motion, step_ms), f"study.parameters.{n}"

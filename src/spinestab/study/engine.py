@@ -42,9 +42,11 @@ from spinestab.mechanics.kinematics import muscle_geometry
 from spinestab.optimize.static import stable_static_optimization, static_optimization
 from spinestab.progress import Reporter, phase
 from spinestab.scenario.build import build, build_forward
+from spinestab.scenario.chain import ChainScenario
 from spinestab.scenario.document import Scenario, scenario_to_toml
 from spinestab.study import store as store_mod
-from spinestab.study.batches import MEASURES, FeedforwardProblem, StudyContext, run_batch
+from spinestab.study.batches import FeedforwardProblem, StudyContext
+from spinestab.study.chain_study import ChainStudyContext, prepare_chain_context
 from spinestab.study.design import (
     SALTELLI_LAYOUT,
     Design,
@@ -54,16 +56,17 @@ from spinestab.study.design import (
 from spinestab.study.results import RunResult, main_solution
 from spinestab.version import __version__
 
-__all__ = ["PreparedStudy", "StudyOutcome", "prepare_study", "run_study"]
+__all__ = ["PreparedStudy", "StudyOutcome", "prepare_chain_study", "prepare_study", "run_study"]
 
 
 @dataclass(frozen=True)
 class PreparedStudy:
-    """A checked study: its scenario, design and the context every batch shares."""
+    """A checked study: its scenario, design and the context every batch shares (of the
+    single joint or of the lumbar chain, :mod:`spinestab.study.chain_study`)."""
 
-    scenario: Scenario
+    scenario: Scenario | ChainScenario
     design: Design
-    context: StudyContext
+    context: StudyContext | ChainStudyContext
 
     def fingerprint(self) -> str:
         """Design and scenario together (a resumed study must match both)."""
@@ -189,6 +192,14 @@ def prepare_study(
     return PreparedStudy(scenario, design, ctx)
 
 
+def prepare_chain_study(
+    scenario: ChainScenario, *, force: bool = False, report: Reporter | None = None
+) -> PreparedStudy:
+    """:func:`prepare_study` of a chain scenario (:mod:`spinestab.study.chain_study`)."""
+    design, context = prepare_chain_context(scenario, force=force, report=report)
+    return PreparedStudy(scenario, design, context)
+
+
 def _versions() -> dict[str, str]:
     """Versions of what computed the study (the engine's libraries by their metadata)."""
     from importlib import metadata
@@ -224,12 +235,16 @@ def _attrs(prep: PreparedStudy) -> dict:
         "engine": prep.context.engine,
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "fingerprint": prep.fingerprint(),
+        # What the summary reads and draws (spinestab.study.summary.summarize).
+        "measures": list(prep.context.measures),
+        "headline_measure": prep.context.headline_measure,
+        "figure_measures": list(prep.context.figure_measures),
     }
 
 
-def _batch_task(ctx: StudyContext, names, values, threads):
+def _batch_task(ctx: StudyContext | ChainStudyContext, names, values, threads):
     """A task: one batch (top level, so that it pickles by reference)."""
-    return run_batch(ctx, tuple(names), values, threads=threads)
+    return ctx.run(tuple(names), values, threads)
 
 
 def run_study(
@@ -270,17 +285,15 @@ def run_study(
     try:
         path = folder.store
         if not (folder.resumed and path.exists()):
-            traj_t = None
-            if prep.context.trajectory_samples > 0:
-                traj_t = prep.context.time[prep.context.trajectory_index()]
+            ctx = prep.context
             store_mod.create_store(
                 path,
                 design=design,
-                groups=prep.context.groups,
-                measures=MEASURES,
+                groups=ctx.groups,
+                measures=ctx.measures,
                 attrs=_attrs(prep),
-                trajectory_time=traj_t,
-                feedforward=prep.context.feedforward is not None,
+                trajectory_time=ctx.trajectory_time(),
+                feedforward=ctx.solves_feedforward,
             )
             (folder.path / "scenario.toml").write_text(scenario_to_toml(prep.scenario))
         done = store_mod.done_batches(path)
@@ -308,9 +321,7 @@ def run_study(
                 threads = machine_cores()
                 for b in todo:
                     sl = design.batch(b)
-                    finished(
-                        b, run_batch(prep.context, design.names, design.values[sl], threads=threads)
-                    )
+                    finished(b, prep.context.run(design.names, design.values[sl], threads))
             elif todo:
                 n_workers, dashboard = _run_distributed(
                     prep,

@@ -193,8 +193,17 @@ def sobol_from_store(store: Path) -> SobolIndices | None:
         params = tuple(ds.attrs["parameters"])
         seed = int(ds.attrs.get("seed", 0))
         finite = np.asarray(ds["finite"].values, dtype=bool)
-        y = np.column_stack([np.asarray(ds[m].values, dtype=float) for m in MEASURES])
-    return sobol_from_runs(y, n, params, MEASURES, valid=finite, seed=max(seed, 0))
+        measures = _store_measures(ds.attrs)[0]
+        y = np.column_stack([np.asarray(ds[m].values, dtype=float) for m in measures])
+    return sobol_from_runs(y, n, params, measures, valid=finite, seed=max(seed, 0))
+
+
+def _store_measures(attrs) -> tuple[tuple[str, ...], str, tuple[str, ...]]:
+    """The measures of a store, the one its maps draw and those its figures show, from its
+    attributes (a store written before they were recorded: the single joint's)."""
+    measures = tuple(attrs.get("measures", MEASURES))
+    headline = str(attrs.get("headline_measure", "end_position_error_deg"))
+    return measures, headline, tuple(attrs.get("figure_measures", measures))
 
 
 @dataclass(frozen=True)
@@ -211,12 +220,15 @@ class StudySummary:
     first_order : (n_parameters, n_measures) first-order indices (:func:`first_order_index`).
     ecdf : measure -> (x, p) the empirical distribution at :data:`_ECDF_POINTS` levels.
     histogram : measure -> (edges, counts).
-    maps : parameter -> (x edges, y edges, counts, bin medians) of end position error
-        against the parameter (medians of bins with fewer than 20 runs are NaN).
-    grid : for a grid design varying two parameters: (names, x, y, median end position
-        error (len(y), len(x))); else None.
+    maps : parameter -> (x edges, y edges, counts, bin medians) of the ``headline``
+        measure against the parameter (medians of bins with fewer than 20 runs are NaN).
+    grid : for a grid design varying two parameters: (names, x, y, the ``headline``
+        measure (len(y), len(x))); else None.
     units : variable -> unit.
     sobol : Sobol' indices of a Saltelli design (:func:`sobol_from_runs`), else None.
+    headline : the measure of ``maps`` and ``grid``.
+    figure_measures : the measures the figures show (all for a single-joint study; the
+        peak position error and compression of every level for a chain study).
     """
 
     scenario: str
@@ -237,6 +249,8 @@ class StudySummary:
     grid: tuple | None
     units: dict
     sobol: SobolIndices | None = None
+    headline: str = "end_position_error_deg"
+    figure_measures: tuple[str, ...] = ()
 
 
 def first_order_index(x: np.ndarray, y: np.ndarray, classes: int | None = None) -> float:
@@ -263,8 +277,9 @@ def summarize(store: Path) -> StudySummary:
         params = tuple(ds.attrs["parameters"])
         finite = np.asarray(ds["finite"].values, dtype=bool)
         P = {p: np.asarray(ds[p].values) for p in params}
-        M = {m: np.asarray(ds[m].values) for m in MEASURES}
-        units = {k: ds[k].attrs.get("units", "") for k in (*params, *MEASURES)}
+        measures, headline, shown = _store_measures(ds.attrs)
+        M = {m: np.asarray(ds[m].values) for m in measures}
+        units = {k: ds[k].attrs.get("units", "") for k in (*params, *measures)}
         grid_shape = tuple(ds.attrs.get("grid_shape", []))
         name = str(ds.attrs.get("title", ""))
     n = finite.size
@@ -282,16 +297,16 @@ def summarize(store: Path) -> StudySummary:
         ecdf[m] = (np.quantile(x, levels), levels)
         counts, edges = np.histogram(x, bins=_BINS)
         hist[m] = (edges, counts)
-    rho = np.full((len(params), len(MEASURES)), np.nan)
-    s1 = np.full((len(params), len(MEASURES)), np.nan)
+    rho = np.full((len(params), len(measures)), np.nan)
+    s1 = np.full((len(params), len(measures)), np.nan)
     for i, p in enumerate(params):
-        for j, m in enumerate(MEASURES):
+        for j, m in enumerate(measures):
             x, y = P[p][finite], M[m][finite]
             if x.size > 2 and np.ptp(x) > 0 and np.ptp(y) > 0:
                 rho[i, j] = stats.spearmanr(x, y).statistic
                 s1[i, j] = first_order_index(x, y)
     maps = {}
-    y_all = M["end_position_error_deg"][finite]
+    y_all = M[headline][finite]
     for p in params:
         x = P[p][finite]
         if x.size == 0 or np.ptp(x) == 0:
@@ -309,7 +324,7 @@ def summarize(store: Path) -> StudySummary:
     grid = None
     if len(grid_shape) == 2 and len(params) == 2 and n == grid_shape[0] * grid_shape[1]:
         # itertools.product order: the second list varies fastest.
-        e = M["end_position_error_deg"].reshape(grid_shape)
+        e = M[headline].reshape(grid_shape)
         xs = P[params[1]].reshape(grid_shape)[0]
         ys = P[params[0]].reshape(grid_shape)[:, 0]
         grid = ((params[1], params[0]), xs, ys, e)
@@ -318,7 +333,9 @@ def summarize(store: Path) -> StudySummary:
         n_runs=n,
         n_finite=int(finite.sum()),
         parameters=params,
-        measures=MEASURES,
+        measures=measures,
+        headline=headline,
+        figure_measures=shown,
         quantiles=quant,
         mean=mean,
         sd=sd,
@@ -375,7 +392,7 @@ def write_summary(s: StudySummary, folder: Path) -> list[Path]:
         f"# {s.scenario}",
         "",
         f"{s.n_runs} runs, {s.n_finite} finite. Measures over the finite runs "
-        "(errors in degrees, L5-S1 loads in newtons; quantiles q01 ... q99).",
+        "(errors in degrees, loads in newtons; quantiles q01 ... q99).",
         "",
         md(head, rows),
         "",

@@ -1,0 +1,290 @@
+"""Parameter studies of the lumbar chain's forward run, at scale: ``spinestab study`` on a
+chain scenario.
+
+The chain's counterpart of the single-joint study (:mod:`spinestab.study.engine`, which
+runs both): the scenario's ``[sweep]`` grid (or zipped lists) or a Monte-Carlo design of
+``[study.parameters]`` over the forward run's parameters (:data:`CHAIN_PARAMETERS`: the
+gain multiplying the ``[reflex]`` pattern, one delay for every fascicle, the pulse's
+magnitude, onset and duration; the same names, units and checks as the single-joint
+study), cut into batches that run in this process or as tasks on a Dask cluster, into the
+same ``study.zarr`` store and summaries. The feed-forward is the chain's static
+optimisation along the motion in the scenario's kinematic mode, solved once by the client
+(no chain parameter changes the model); a batch is
+:func:`~spinestab.forward.chain_sweep.chain_sweep` of its rows (in ``threads`` threads of
+the worker: the compiled chain kernel releases the interpreter lock).
+
+Measures per run (:func:`chain_measures`): every level's six error measures (the
+single-joint names prefixed by the level, ``L5_S1_end_position_error_deg`` ...; a level's
+angle error is the norm of its three angles' errors), every level's peak compression
+``<level>_peak_compression_N`` (disc frames) and ``max_level_peak_position_error_deg``,
+the largest peak position error of any level, which the maps and the grid figure draw;
+``peak_feedback`` per group and ``finite``, as for the single joint. Each run is
+integrated on its own, so the store holds the same numbers whatever the workers, threads
+or batch order.
+
+Not in a chain study: model parameters (strength, lengths, masses: each run would need its
+own chain static optimisation), per-group gains and delays, the pulse direction, and kept
+trajectories (``[study] trajectories``); the time courses of a chain sweep are written by
+``spinestab run`` with ``[sweep] run_files = true``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, fields
+from typing import ClassVar
+
+import numpy as np
+
+from spinestab.conventions import MS_TO_S
+from spinestab.errors import InputError
+from spinestab.forward.chain_sweep import ChainSweepResult, chain_sweep
+from spinestab.forward.engine import IntegratorOptions, resolve_engine
+from spinestab.forward.measures import ErrorMeasures
+from spinestab.forward.perturbation import Perturbation
+from spinestab.forward.reflex import ReflexGains
+from spinestab.forward.sweep import SweepSpec
+from spinestab.mechanics.chain import LEVELS, ChainModel
+from spinestab.optimize.chain_static import ChainStaticResult, chain_static_optimization
+from spinestab.progress import Reporter, phase
+from spinestab.scenario.chain import ChainScenario, build_chain_task
+from spinestab.study.design import sample_design
+
+__all__ = [
+    "CHAIN_PARAMETERS",
+    "ChainStudyContext",
+    "chain_measures",
+    "prepare_chain_context",
+]
+
+#: Parameters a Monte-Carlo design of a chain study may sample (file units).
+CHAIN_PARAMETERS = (
+    "gain",
+    "delay_ms",
+    "perturbation_magnitude_Nm",
+    "perturbation_onset_s",
+    "perturbation_duration_s",
+)
+#: Study parameter -> the chain sweep's SI column and the factor from file units to SI.
+_SWEEP_COLUMNS = {
+    "gain": ("gain", 1.0),
+    "delay_ms": ("delay", MS_TO_S),
+    "perturbation_magnitude_Nm": ("perturbation_magnitude", 1.0),
+    "perturbation_onset_s": ("perturbation_onset", 1.0),
+    "perturbation_duration_s": ("perturbation_duration", 1.0),
+}
+#: Level names as prefixes (``L5_S1`` ... ``L1_L2``), as in a chain run's tables.
+_LEVEL_KEYS = tuple(name.replace("-", "_") for name in LEVELS)
+#: The measure the maps and the grid figure of a chain study draw.
+HEADLINE = "max_level_peak_position_error_deg"
+
+
+def _error_names() -> tuple[str, ...]:
+    return tuple(ErrorMeasures(*([0.0] * len(fields(ErrorMeasures)))).in_degrees())
+
+
+def chain_measures() -> tuple[str, ...]:
+    """Every per-run measure of a chain study (module docstring), in store order."""
+    per_level = tuple(f"{key}_{name}" for name in _error_names() for key in _LEVEL_KEYS)
+    loads = tuple(f"{key}_peak_compression_N" for key in _LEVEL_KEYS)
+    return (*per_level, *loads, HEADLINE)
+
+
+def _figure_measures() -> tuple[str, ...]:
+    """What the study's figures show: every level's peak position error and peak
+    compression, and the headline (the tables hold every measure)."""
+    return (
+        *(f"{key}_peak_position_error_deg" for key in _LEVEL_KEYS),
+        *(f"{key}_peak_compression_N" for key in _LEVEL_KEYS),
+        HEADLINE,
+    )
+
+
+@dataclass(frozen=True)
+class ChainStudyContext:
+    """What every batch of a chain study shares (pickled once per worker).
+
+    Attributes
+    ----------
+    model : the chain.
+    solution : its static optimisation along the motion (the feed-forward of every run).
+    time, q, qd : the samples [s] and the level angles [rad] and rates [rad/s] (n, 15).
+    options : the integrator's options.
+    pattern : per-fascicle gains relative to the global gain, the activation per rate, the
+        scenario's delays and spindle law (a run's ``gain`` multiplies the pattern).
+    defaults : the values of the unsampled parameters, SI, by chain sweep column
+        (``gain``, ``delay``, ``perturbation_magnitude``, ``perturbation_onset``,
+        ``perturbation_duration``; gain and magnitude 0 when ``[reflex]`` or
+        ``[perturbation]`` is disabled).
+    template : the pulse (shape, direction, frame) whose timing and size the runs set.
+    groups : the fascicle groups, in first-appearance order.
+    engine : ``"numba"`` or ``"numpy"``.
+    """
+
+    model: ChainModel
+    solution: ChainStaticResult
+    time: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    options: IntegratorOptions
+    pattern: ReflexGains
+    defaults: dict
+    template: Perturbation
+    groups: tuple[str, ...]
+    engine: str
+
+    # The interface spinestab.study.engine uses (as spinestab.study.batches.StudyContext).
+    measures: ClassVar[tuple[str, ...]] = chain_measures()
+    headline_measure: ClassVar[str] = HEADLINE
+    figure_measures: ClassVar[tuple[str, ...]] = _figure_measures()
+    solves_feedforward: ClassVar[bool] = False
+
+    def trajectory_time(self) -> None:
+        """No trajectories are kept by a chain study."""
+        return None
+
+    def spec(self, names: tuple[str, ...], values: np.ndarray) -> SweepSpec:
+        """The chain sweep of design rows ``values`` (b, len(names)), file units."""
+        b = values.shape[0]
+        cols = {k: np.full(b, v, dtype=float) for k, v in self.defaults.items()}
+        for i, name in enumerate(names):
+            column, factor = _SWEEP_COLUMNS[name]
+            cols[column] = values[:, i] * factor
+        return SweepSpec(
+            **{k: list(v) for k, v in cols.items()},
+            perturbation=self.template,
+            reflex=self.pattern,
+            grid=False,
+        )
+
+    def run(self, names: tuple[str, ...], values: np.ndarray, threads: int) -> dict:
+        """Integrate the runs of one batch and return their measures (as
+        :func:`spinestab.study.batches.run_batch`: the measures (b,), ``peak_feedback``
+        (b, G), ``finite`` (b,) and the timings ``kernel_s`` and ``batch_s``). [s]"""
+        t0 = time.perf_counter()
+        result = chain_sweep(
+            self.model,
+            self.solution,
+            self.time,
+            self.q,
+            self.qd,
+            self.spec(tuple(names), values),
+            options=self.options,
+            engine=self.engine,
+            threads=max(1, int(threads)),
+        )
+        out = _measures(result, self.groups)
+        wall = time.perf_counter() - t0
+        # The sweep is the kernel's runs and their row reductions: one figure for both.
+        out["kernel_s"] = np.array(wall)
+        out["batch_s"] = np.array(wall)
+        return out
+
+
+def _measures(result: ChainSweepResult, groups: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """A chain sweep's rows as the store's per-run arrays."""
+    out: dict[str, np.ndarray] = {}
+    errors = result.level_measures.in_degrees()
+    for name in _error_names():
+        values = np.asarray(errors[name], dtype=float)
+        for j, key in enumerate(_LEVEL_KEYS):
+            out[f"{key}_{name}"] = values[:, j].copy()
+    for j, key in enumerate(_LEVEL_KEYS):
+        out[f"{key}_peak_compression_N"] = result.peak_compression[:, j].copy()
+    # max, not nanmax: a run with a NaN level is not finite, and its headline stays NaN.
+    out[HEADLINE] = np.max(np.asarray(errors["peak_position_error_deg"], dtype=float), axis=1)
+    peak = result.group_peak_feedback()
+    out["peak_feedback"] = np.stack([peak[g] for g in groups], axis=1)
+    out["finite"] = np.asarray(result.finite, dtype=bool)
+    return out
+
+
+def prepare_chain_context(
+    scenario: ChainScenario, *, force: bool = False, report: Reporter | None = None
+):
+    """The design and the batch context of a chain scenario's study, checked before any
+    run: ``(design, context)``.
+
+    Raises
+    ------
+    InputError
+        A scenario without a forward run, a design of parameters a chain study does not
+        vary, kept trajectories, a bad design (:func:`~spinestab.study.design.sample_design`),
+        or a feed-forward with frames that did not solve.
+    """
+    task = build_chain_task(scenario)
+    setup = task.forward
+    if setup is None:
+        raise InputError(
+            "study: a chain study varies the forward run; the scenario has none "
+            "(enable [reflex] or [perturbation], or give a [sweep] list)"
+        )
+    st = scenario.study
+    if st.trajectories:
+        raise InputError(
+            f"study.trajectories = {st.trajectories}: a chain study keeps no trajectories "
+            "(use 0; `spinestab run` with [sweep] run_files = true writes every run's level "
+            "errors)"
+        )
+    if scenario.reflex.delay_overridden():
+        raise InputError(
+            "reflex: per-group or per-muscle delay_ms cannot be used in a chain study (its "
+            "runs set one delay for every fascicle); remove them"
+        )
+    unsupported = [n for n in st.parameters if n not in CHAIN_PARAMETERS]
+    if unsupported:
+        raise InputError(
+            f"study.parameters.{unsupported[0]}: not a parameter of a chain study; allowed: "
+            f"{', '.join(CHAIN_PARAMETERS)}"
+        )
+    motion = task.motion
+    options = setup.options
+    step_s = options.step(float(motion.time[1] - motion.time[0]))
+    cols = grid = None
+    if setup.sweep is not None:
+        cols = setup.sweep.columns()
+        if scenario.sweep.grid:
+            grid = tuple(
+                len(getattr(scenario.sweep, k))
+                for k in scenario.sweep.LISTS
+                if getattr(scenario.sweep, k) is not None
+            )
+    design = sample_design(
+        scenario,
+        None,
+        motion,
+        sweep_columns=cols,
+        grid_shape=grid,
+        step_s=step_s,
+        force=force,
+        allowed=CHAIN_PARAMETERS,
+    )
+    model, mode = task.model, scenario.chain.mode
+    with phase(report, "static optimisation of the chain"):
+        solution = chain_static_optimization(model, task.q, task.qd, task.qdd, mode=mode)
+    if not solution.feasible:
+        raise InputError(
+            "the chain's feed-forward solution has frames that did not solve; a study needs a "
+            "feasible feed-forward (see spinestab run)"
+        )
+    rx, pt = scenario.reflex, scenario.perturbation
+    context = ChainStudyContext(
+        model=model,
+        solution=solution,
+        time=np.asarray(motion.time, dtype=float),
+        q=task.q,
+        qd=task.qd,
+        options=options,
+        pattern=rx.gains(model, pattern=True),
+        defaults={
+            "gain": rx.gain if rx.enabled else 0.0,
+            "delay": rx.delay_ms * MS_TO_S,  # as the scenario's own sweep
+            "perturbation_magnitude": pt.magnitude_Nm if pt.enabled else 0.0,
+            "perturbation_onset": pt.onset_s,
+            "perturbation_duration": pt.duration_s,
+        },
+        template=pt.perturbation(),
+        groups=tuple(dict.fromkeys(model.groups)),
+        engine=resolve_engine(None),
+    )
+    return design, context

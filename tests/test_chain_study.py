@@ -1,0 +1,219 @@
+"""Parameter studies of the lumbar chain (spinestab.study.chain_study through the study
+engine): a [sweep] grid run as a study equals the chain sweep of the scenario, a real Dask
+LocalCluster gives the in-process store bit for bit, the store's measures are the chain's,
+and what a chain study cannot vary is refused before any work."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from spinestab.cli import main
+from spinestab.forward.chain_sweep import chain_sweep
+from spinestab.mechanics.chain import LEVELS
+from spinestab.optimize.chain_static import chain_static_optimization
+from spinestab.scenario.chain import build_chain_task, load_chain_scenario
+from spinestab.study.chain_study import CHAIN_PARAMETERS, HEADLINE, chain_measures
+from spinestab.study.engine import prepare_chain_study, run_study
+from spinestab.study.summary import summarize
+
+xr = pytest.importorskip("xarray")
+pytest.importorskip("distributed")
+
+#: A short flexion along the rhythm (0.3 s at 1 kHz) with the pulse: about 15 ms per run.
+BASE = """
+name = "chain-mini"
+[chain]
+mode = "rhythm"
+[motion]
+type = "point_to_point"
+target_deg = {{ flexion = 30.0 }}
+duration_s = 0.3
+rate_hz = 1000.0
+[reflex]
+enabled = true
+[perturbation]
+enabled = true
+onset_s = 0.1
+duration_s = 0.05
+{extra}
+"""
+
+GRID = """
+[sweep]
+gain = [0.0, 150.0, 300.0]
+delay_ms = [10.0, 20.0]
+grid = true
+[study]
+batch_size = 4
+"""
+
+MONTE_CARLO = """
+[study]
+runs = 8
+seed = 5
+batch_size = 3
+[study.parameters.gain]
+distribution = "uniform"
+low = 0.0
+high = 600.0
+[study.parameters.delay_ms]
+distribution = "uniform"
+low = 5.0
+high = 40.0
+[study.parameters.perturbation_magnitude_Nm]
+distribution = "normal"
+mean = 30.0
+sd = 10.0
+low = 0.0
+"""
+
+LEVEL_KEYS = tuple(name.replace("-", "_") for name in LEVELS)
+
+
+def scenario_file(tmp_path: Path, extra: str, name: str = "chain.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(BASE.format(extra=extra))
+    return path
+
+
+def arrays(store: Path) -> dict[str, np.ndarray]:
+    with xr.open_zarr(store, chunks=None) as ds:
+        return {k: np.asarray(ds[k].values) for k in ds.variables}
+
+
+def test_a_chain_sweep_design_equals_the_scenarios_chain_sweep(tmp_path, capsys):
+    path = scenario_file(tmp_path, GRID)
+    out = tmp_path / "out"
+    assert main(["study", str(path), "--out", str(out), "--workers", "0"]) == 0
+    assert "6 runs (sweep, 2 parameters: gain, delay_ms) in 2 batches" in capsys.readouterr().err
+    scenario = load_chain_scenario(path)
+    task = build_chain_task(scenario)
+    assert task.forward is not None and task.forward.sweep is not None
+    spec = task.forward.sweep
+    ff = chain_static_optimization(task.model, task.q, task.qd, task.qdd, mode="rhythm")
+    ref = chain_sweep(
+        task.model, ff, task.motion.time, task.q, task.qd, spec, options=task.forward.options
+    )
+    got = arrays(out / "study.zarr")
+    np.testing.assert_array_equal(got["gain"], spec.columns()["gain"])
+    np.testing.assert_allclose(got["delay_ms"], spec.columns()["delay"] * 1e3, rtol=1e-12)
+    # The same runs as the scenario's own sweep (`spinestab run`'s sweep.csv): the same bits.
+    for name, values in ref.level_measures.in_degrees().items():
+        for j, key in enumerate(LEVEL_KEYS):
+            np.testing.assert_array_equal(got[f"{key}_{name}"], values[:, j], err_msg=name)
+    for j, key in enumerate(LEVEL_KEYS):
+        np.testing.assert_array_equal(got[f"{key}_peak_compression_N"], ref.peak_compression[:, j])
+    peak = ref.level_measures.in_degrees()["peak_position_error_deg"]
+    np.testing.assert_array_equal(got[HEADLINE], peak.max(axis=1))
+    groups = list(got["group"])
+    for g, v in ref.group_peak_feedback().items():
+        np.testing.assert_array_equal(got["peak_feedback"][:, groups.index(g)], v)
+    assert got["finite"].all()
+    # The gain that the sweep varies moves the errors (not a constant store).
+    assert np.ptp(got[HEADLINE]) > 0.1
+    for figure in ("grid.png", "end_error_maps.png", "sensitivity.png", "ecdf.png"):
+        assert (out / "figures" / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = (out / "summary.csv").read_text()
+    assert all(m in text for m in chain_measures())
+
+
+def test_a_chain_study_on_a_local_cluster_is_bit_identical(tmp_path):
+    prep = prepare_chain_study(load_chain_scenario(scenario_file(tmp_path, MONTE_CARLO)))
+    assert prep.design.names == ("gain", "delay_ms", "perturbation_magnitude_Nm")
+    serial = run_study(prep, tmp_path / "serial", workers=0).store
+    outcome = run_study(prep, tmp_path / "cluster", workers=2)
+    assert outcome.workers == 2 and outcome.batches_run == 3
+    a, b = arrays(serial), arrays(outcome.store)
+    assert sorted(a) == sorted(b)
+    for k in a:
+        if a[k].dtype.kind == "f":
+            assert np.array_equal(a[k].view(np.int64), b[k].view(np.int64)), k  # bit for bit
+        else:
+            assert np.array_equal(a[k], b[k]), k
+    assert a["finite"].all() and np.ptp(a["L5_S1_peak_compression_N"]) > 1.0
+    s = summarize(serial)
+    assert s.measures == chain_measures() and s.headline == HEADLINE
+    assert s.figure_measures[-1] == HEADLINE and len(s.figure_measures) == 11
+    assert set(s.maps) == {"gain", "delay_ms", "perturbation_magnitude_Nm"}
+
+
+def test_one_chain_study_run_is_the_scenarios_forward_run(tmp_path):
+    """A design row of the study is the scenario's own forward run with those values."""
+    from dataclasses import replace
+
+    from spinestab.forward.chain_simulate import simulate_chain
+    from spinestab.forward.reflex import ReflexGains
+
+    prep = prepare_chain_study(load_chain_scenario(scenario_file(tmp_path, MONTE_CARLO)))
+    ctx = prep.context
+    row = prep.design.values[4:5]
+    got = ctx.run(prep.design.names, row, 1)
+    gain, delay_ms, magnitude = row[0]
+    task = build_chain_task(prep.scenario)
+    assert task.forward is not None and task.forward.reflex is not None
+    base = task.forward.reflex
+    pattern = base.gain / base.gain.max()  # no per-group gains: every fascicle's is g
+    reflex = ReflexGains(
+        gain=gain * pattern,
+        activation_per_rate=base.activation_per_rate,
+        delay=np.full(task.model.n_muscles, delay_ms * 1e-3),
+        continuous=base.continuous,
+    )
+    assert task.forward.perturbation is not None
+    pulse = replace(task.forward.perturbation, magnitude=float(magnitude))
+    run = simulate_chain(
+        task.model,
+        ctx.solution,
+        task.motion.time,
+        task.q,
+        task.qd,
+        reflex=reflex,
+        perturbation=pulse,
+        options=task.forward.options,
+    )
+    measures = run.level_measures().in_degrees()
+    for j, key in enumerate(LEVEL_KEYS):
+        assert got[f"{key}_end_position_error_deg"][0] == pytest.approx(
+            measures["end_position_error_deg"][j], rel=1e-12
+        )
+        assert got[f"{key}_peak_compression_N"][0] == pytest.approx(
+            run.loads.compression[:, j].max(), rel=1e-12
+        )
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (
+            MONTE_CARLO.replace("perturbation_magnitude_Nm", "fmax_scale"),
+            "study.parameters.fmax_scale: not a parameter of a chain study; allowed: "
+            + ", ".join(CHAIN_PARAMETERS),
+        ),
+        (GRID + "trajectories = 5\n", "study.trajectories = 5: a chain study keeps no"),
+        (
+            MONTE_CARLO + "[reflex.groups.Psoas_major]\ndelay_ms = 30.0\n",
+            "reflex: per-group or per-muscle delay_ms cannot be used in a chain study",
+        ),
+    ],
+)
+def test_what_a_chain_study_cannot_vary_exits_2(tmp_path, capsys, extra, message):
+    path = scenario_file(tmp_path, extra)
+    out = tmp_path / "out"
+    assert main(["study", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_a_chain_scenario_without_a_forward_run_exits_2(tmp_path, capsys):
+    path = tmp_path / "still.toml"
+    text = BASE.format(extra="").replace("enabled = true", "enabled = false")
+    path.write_text(
+        text + "[study]\nruns = 4\n[study.parameters.gain]\n"
+        'distribution = "uniform"\nlow = 0.0\nhigh = 1.0\n'
+    )
+    assert main(["study", str(path), "--out", str(tmp_path / "out")]) == 2
+    assert "a chain study varies the forward run; the scenario has none" in capsys.readouterr().err
