@@ -341,9 +341,13 @@ def test_bad_chain_scenarios_exit_2(tmp_path, capsys, change, match):
     assert not out.exists()
 
 
-def test_single_joint_commands_refuse_a_chain_scenario(capsys):
-    code, _, err = _run(capsys, "study", "multilevel-upright", "--out", "unused")
+def test_single_joint_commands_refuse_a_chain_scenario(capsys, tmp_path):
+    code, _, err = _run(capsys, "qstudy", "multilevel-upright", "--out", str(tmp_path / "q"))
     assert code == 2 and "[chain]" in err and "spinestab run" in err
+    # A chain study varies the forward run, which quiet standing does not have.
+    code, _, err = _run(capsys, "study", "multilevel-upright", "--out", str(tmp_path / "s"))
+    assert code == 2 and "a chain study varies the forward run; the scenario has none" in err
+    assert not any(tmp_path.iterdir())
 
 
 def test_scenarios_lists_the_chain_ones(capsys):

@@ -15,6 +15,7 @@ from spinestab.forward.chain_sweep import chain_sweep
 from spinestab.mechanics.chain import LEVELS
 from spinestab.optimize.chain_static import chain_static_optimization
 from spinestab.scenario.chain import build_chain_task, load_chain_scenario
+from spinestab.scenario.study import CHAIN_BATCH_SIZE
 from spinestab.study.chain_study import CHAIN_PARAMETERS, HEADLINE, chain_measures
 from spinestab.study.engine import prepare_chain_study, run_study
 from spinestab.study.summary import summarize
@@ -123,6 +124,10 @@ def test_a_chain_sweep_design_equals_the_scenarios_chain_sweep(tmp_path, capsys)
 def test_a_chain_study_on_a_local_cluster_is_bit_identical(tmp_path):
     prep = prepare_chain_study(load_chain_scenario(scenario_file(tmp_path, MONTE_CARLO)))
     assert prep.design.names == ("gain", "delay_ms", "perturbation_magnitude_Nm")
+    assert prep.design.n_batches == 3  # 8 runs in batches of 3
+    # A chain scenario's own default: tasks of seconds (a chain run is ~20 single-joint ones).
+    default = load_chain_scenario(scenario_file(tmp_path, "", name="default.toml")).study
+    assert default.batch_size == CHAIN_BATCH_SIZE == 100
     serial = run_study(prep, tmp_path / "serial", workers=0).store
     outcome = run_study(prep, tmp_path / "cluster", workers=2)
     assert outcome.workers == 2 and outcome.batches_run == 3

@@ -96,7 +96,7 @@ from spinestab.scenario.sections import (
     PointToPointMotion,
     SampledMotion,
 )
-from spinestab.scenario.study import StudySection
+from spinestab.scenario.study import ChainStudySection
 
 #: The chain's kinematic modes a scenario may ask for (``l5s1`` is the single-joint limit,
 #: for tests of the API, not a scenario's task).
@@ -252,9 +252,9 @@ class ChainScenario:
         factory=DelayCoactivationSection,
         doc="least co-activation for a reflex delay margin",
     )
-    study: StudySection = _key(
-        kind=StudySection,
-        factory=StudySection,
+    study: ChainStudySection = _key(
+        kind=ChainStudySection,
+        factory=ChainStudySection,
         doc="design of a parameter study of the forward run (spinestab study)",
     )
 

@@ -229,3 +229,24 @@ class StudySection:
                 f"power of 2, at least {MIN_SALTELLI_RUNS} (the study runs n (d + 2)); "
                 f"use {choices}"
             )
+
+
+#: Runs per task of a chain study by default: a chain run costs about twenty single-joint
+#: runs (1 s at 1 kHz: 45 ms against 2.4 ms of one core), so that a task takes about the
+#: time of a single-joint one and a study of a few thousand runs still spreads over the
+#: workers.
+CHAIN_BATCH_SIZE = 100
+
+
+@dataclass(frozen=True)
+class ChainStudySection(StudySection):
+    """``[study]`` of a chain scenario (:mod:`spinestab.study.chain_study`): the same keys,
+    a smaller default ``batch_size``."""
+
+    batch_size: int = _key(
+        CHAIN_BATCH_SIZE,
+        kind="int",
+        check=_Range(1.0, MAX_BATCH_SIZE),
+        doc="runs per task (fixed by the design: results do not depend on the workers); "
+        "a chain run takes about twenty single-joint runs' time",
+    )

@@ -1,0 +1,129 @@
+"""Benchmark: a parameter study of the lumbar chain's forward run (``spinestab study`` on a
+chain scenario) against the chain sweep of the same runs in the same process.
+
+The task: the paper's movement (0 -> 60 deg flexion in 1 s at 1 kHz) over the rhythm's
+angles with independent levels, the paper's pulse, a Monte-Carlo design of ``RUNS`` runs
+over gain (0-400), delay (10-40 ms) and pulse magnitude (20-40 N·m), batches of
+``BATCH``. Printed, wall time (``time.perf_counter``; the machine is shared: compare the
+ratios of one run of this script):
+
+* the reference: :func:`~spinestab.forward.chain_sweep.chain_sweep` of the design's rows,
+  one thread and one thread per core;
+* the study in this process (``workers=0``: the batches in turn, each on a thread per
+  core), end to end with the store;
+* the study on an embedded Dask LocalCluster of one worker per core (the cluster's start,
+  each worker's load of the compiled kernels and the store included);
+* that every store holds the same numbers as the reference (bit for bit).
+
+Run ``python benchmarks/bench_chain_study.py [RUNS]``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+SCENARIO = """
+name = "chain-study-bench"
+[chain]
+mode = "independent"
+[motion]
+type = "point_to_point"
+target_deg = {{ flexion = 60.0 }}
+duration_s = 1.0
+rate_hz = 1000.0
+[reflex]
+enabled = true
+[perturbation]
+enabled = true
+[study]
+runs = {runs}
+seed = 1
+batch_size = {batch}
+[study.parameters.gain]
+distribution = "uniform"
+low = 0.0
+high = 400.0
+[study.parameters.delay_ms]
+distribution = "uniform"
+low = 10.0
+high = 40.0
+[study.parameters.perturbation_magnitude_Nm]
+distribution = "uniform"
+low = 20.0
+high = 40.0
+"""
+
+
+def main(runs: int) -> None:
+    import xarray as xr
+
+    from spinestab.forked import machine_cores
+    from spinestab.forward.chain_sweep import chain_sweep
+    from spinestab.scenario.chain import load_chain_scenario
+    from spinestab.study.engine import prepare_chain_study, run_study
+
+    cores = machine_cores()
+    batch = max(1, runs // 8)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "chain-study.toml"
+        path.write_text(SCENARIO.format(runs=runs, batch=batch))
+        t0 = time.perf_counter()
+        prep = prepare_chain_study(load_chain_scenario(path))
+        print(
+            f"prepare (chain static optimisation of 1001 frames, design): "
+            f"{time.perf_counter() - t0:.2f} s"
+        )
+        ctx = prep.context
+        spec = ctx.spec(prep.design.names, prep.design.values)
+        ctx.run(prep.design.names, prep.design.values[:1], 1)  # the kernels loaded first
+        ref = {}
+        for threads in (1, cores):
+            t0 = time.perf_counter()
+            ref[threads] = chain_sweep(
+                ctx.model,
+                ctx.solution,
+                ctx.time,
+                ctx.q,
+                ctx.qd,
+                spec,
+                options=ctx.options,
+                threads=threads,
+            )
+            wall = time.perf_counter() - t0
+            ref[(threads, "s")] = wall
+            print(
+                f"chain_sweep, {threads} thread(s): {wall:6.2f} s "
+                f"({1e3 * wall / runs:5.1f} ms per run)"
+            )
+        out = {}
+        for workers in (0, cores):
+            t0 = time.perf_counter()
+            outcome = run_study(prep, Path(tmp) / f"study-{workers}", workers=workers)
+            wall = time.perf_counter() - t0
+            out[workers] = outcome.store
+            where = "this process" if workers == 0 else f"LocalCluster of {workers} workers"
+            print(
+                f"study in {where}: {wall:6.2f} s end to end ({runs / wall:5.1f} runs/s; "
+                f"{wall / ref[(cores, 's')]:.2f} x chain_sweep on {cores} threads, "
+                f"{wall / ref[(1, 's')]:.2f} x on 1)"
+            )
+        expected = ref[1].level_measures.in_degrees()["end_position_error_deg"][:, 0]
+        for workers, store in out.items():
+            with xr.open_zarr(store, chunks=None) as ds:
+                got = np.asarray(ds["L5_S1_end_position_error_deg"].values)
+            same = np.array_equal(got.view(np.int64), expected.view(np.int64))
+            print(f"  workers={workers}: L5-S1 end errors the same bits as chain_sweep: {same}")
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 200)
