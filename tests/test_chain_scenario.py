@@ -21,7 +21,7 @@ from spinestab.analysis.chain_motion import chain_motion_loop
 from spinestab.io import christophy
 from spinestab.io.bundled import bundled_path
 from spinestab.io.christophy import load_christophy_chain
-from spinestab.mechanics.chain import LEVELS, mode_matrix
+from spinestab.mechanics.chain import LEVEL_KEYS, LEVELS, mode_matrix
 from spinestab.mechanics.chain_stability import (
     chain_matrices,
     chain_stiffness,
@@ -36,7 +36,7 @@ from spinestab.scenario.chain import (
     parse_chain_scenario,
 )
 from spinestab.scenario.document import bundled_scenarios, scenario_to_toml
-from spinestab.study.chain_run import LEVEL_KEYS, floor_curve, run_chain_scenario
+from spinestab.study.chain_run import floor_curve, run_chain_scenario
 
 SMALL = """
 name = "small-chain"

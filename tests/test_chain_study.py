@@ -12,7 +12,7 @@ import pytest
 
 from spinestab.cli import main
 from spinestab.forward.chain_sweep import chain_sweep
-from spinestab.mechanics.chain import LEVELS
+from spinestab.mechanics.chain import LEVEL_KEYS
 from spinestab.optimize.chain_static import chain_static_optimization
 from spinestab.scenario.chain import build_chain_task, load_chain_scenario
 from spinestab.scenario.study import CHAIN_BATCH_SIZE
@@ -70,8 +70,6 @@ mean = 30.0
 sd = 10.0
 low = 0.0
 """
-
-LEVEL_KEYS = tuple(name.replace("-", "_") for name in LEVELS)
 
 
 def scenario_file(tmp_path: Path, extra: str, name: str = "chain.toml") -> Path:

@@ -35,6 +35,8 @@ from spinestab.mechanics.model import Model, MuscleParameters, _frozen, group_ma
 #: Intervertebral levels, bottom up.
 LEVELS = ("L5-S1", "L4-L5", "L3-L4", "L2-L3", "L1-L2")
 N_LEVELS = len(LEVELS)
+#: The level names as prefixes of table columns and store variables (``L5_S1`` ... ``L1_L2``).
+LEVEL_KEYS = tuple(name.replace("-", "_") for name in LEVELS)
 #: Generalised coordinates of the chain with independent levels.
 N_CHAIN_DOF = 3 * N_LEVELS
 #: Moving bodies, bottom up (body index 1..5; 0 is the pelvis/sacrum, fixed).

@@ -28,7 +28,7 @@ from spinestab.forked import machine_cores
 from spinestab.forward.chain_simulate import ChainSimulationResult, simulate_chain
 from spinestab.forward.chain_sweep import ChainSweepResult, chain_sweep
 from spinestab.io.folders import atomic_directory, write_table
-from spinestab.mechanics.chain import LEVELS, N_LEVELS, ChainModel, mode_matrix
+from spinestab.mechanics.chain import LEVEL_KEYS, LEVELS, N_LEVELS, ChainModel, mode_matrix
 from spinestab.mechanics.chain_problem import chain_problems
 from spinestab.mechanics.chain_stability import ChainStiffness, chain_stiffness
 from spinestab.optimize.chain_lmi import ChainStabilityResult, chain_stability_optimization
@@ -56,9 +56,6 @@ from spinestab.study.results import (
     sweep_labels,
 )
 from spinestab.version import __version__
-
-#: Level names as column prefixes (``L5_S1`` ... ``L1_L2``).
-LEVEL_KEYS = tuple(name.replace("-", "_") for name in LEVELS)
 
 
 @dataclass(frozen=True)

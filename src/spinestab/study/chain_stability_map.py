@@ -34,13 +34,12 @@ from spinestab.analysis.maps import CriticalGains
 from spinestab.analysis.postures import PostureMap
 from spinestab.analysis.spectrum import DEFAULT_NODES, Roots, rightmost_roots
 from spinestab.forward.reflex import ReflexGains
-from spinestab.mechanics.chain import LEVELS, N_LEVELS
+from spinestab.mechanics.chain import LEVEL_KEYS, LEVELS, N_LEVELS
 from spinestab.optimize.chain_lmi import ChainStabilityResult, chain_stability_optimization
 from spinestab.optimize.chain_static import ChainStaticResult, chain_static_optimization
 from spinestab.scenario.chain import ChainScenario, ChainTask
 from spinestab.status import Status
 from spinestab.study import stability_map
-from spinestab.study.chain_run import LEVEL_KEYS
 from spinestab.study.stability_map import frame_indices, gain_pattern
 
 #: Values per axis of a chain map by default: a cell costs about 25 ms with independent

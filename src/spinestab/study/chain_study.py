@@ -44,7 +44,7 @@ from spinestab.forward.measures import ErrorMeasures
 from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import ReflexGains
 from spinestab.forward.sweep import SweepSpec
-from spinestab.mechanics.chain import LEVELS, ChainModel
+from spinestab.mechanics.chain import LEVEL_KEYS, ChainModel
 from spinestab.optimize.chain_static import ChainStaticResult, chain_static_optimization
 from spinestab.progress import Reporter, phase
 from spinestab.scenario.chain import ChainScenario, build_chain_task
@@ -73,8 +73,6 @@ _SWEEP_COLUMNS = {
     "perturbation_onset_s": ("perturbation_onset", 1.0),
     "perturbation_duration_s": ("perturbation_duration", 1.0),
 }
-#: Level names as prefixes (``L5_S1`` ... ``L1_L2``), as in a chain run's tables.
-_LEVEL_KEYS = tuple(name.replace("-", "_") for name in LEVELS)
 #: The measure the maps and the grid figure of a chain study draw.
 HEADLINE = "max_level_peak_position_error_deg"
 
@@ -85,8 +83,8 @@ def _error_names() -> tuple[str, ...]:
 
 def chain_measures() -> tuple[str, ...]:
     """Every per-run measure of a chain study (module docstring), in store order."""
-    per_level = tuple(f"{key}_{name}" for name in _error_names() for key in _LEVEL_KEYS)
-    loads = tuple(f"{key}_peak_compression_N" for key in _LEVEL_KEYS)
+    per_level = tuple(f"{key}_{name}" for name in _error_names() for key in LEVEL_KEYS)
+    loads = tuple(f"{key}_peak_compression_N" for key in LEVEL_KEYS)
     return (*per_level, *loads, HEADLINE)
 
 
@@ -94,8 +92,8 @@ def _figure_measures() -> tuple[str, ...]:
     """What the study's figures show: every level's peak position error and peak
     compression, and the headline (the tables hold every measure)."""
     return (
-        *(f"{key}_peak_position_error_deg" for key in _LEVEL_KEYS),
-        *(f"{key}_peak_compression_N" for key in _LEVEL_KEYS),
+        *(f"{key}_peak_position_error_deg" for key in LEVEL_KEYS),
+        *(f"{key}_peak_compression_N" for key in LEVEL_KEYS),
         HEADLINE,
     )
 
@@ -187,9 +185,9 @@ def _measures(result: ChainSweepResult, groups: tuple[str, ...]) -> dict[str, np
     errors = result.level_measures.in_degrees()
     for name in _error_names():
         values = np.asarray(errors[name], dtype=float)
-        for j, key in enumerate(_LEVEL_KEYS):
+        for j, key in enumerate(LEVEL_KEYS):
             out[f"{key}_{name}"] = values[:, j].copy()
-    for j, key in enumerate(_LEVEL_KEYS):
+    for j, key in enumerate(LEVEL_KEYS):
         out[f"{key}_peak_compression_N"] = result.peak_compression[:, j].copy()
     # max, not nanmax: a run with a NaN level is not finite, and its headline stays NaN.
     out[HEADLINE] = np.max(np.asarray(errors["peak_position_error_deg"], dtype=float), axis=1)
