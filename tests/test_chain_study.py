@@ -5,6 +5,7 @@ and what a chain study cannot vary is refused before any work."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +71,12 @@ mean = 30.0
 sd = 10.0
 low = 0.0
 """
+
+
+#: The environment this process started with, for the subprocesses: a LocalCluster started
+#: by an earlier test sets the BLAS thread variables in os.environ (restored when it
+#: closes), and the feed-forward's last bits follow the BLAS threads of the process.
+_START_ENV = dict(os.environ)
 
 
 def scenario_file(tmp_path: Path, extra: str, name: str = "chain.toml") -> Path:
@@ -220,3 +227,64 @@ def test_a_chain_scenario_without_a_forward_run_exits_2(tmp_path, capsys):
     )
     assert main(["study", str(path), "--out", str(tmp_path / "out")]) == 2
     assert "a chain study varies the forward run; the scenario has none" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_an_interrupted_chain_study_resumes_to_the_same_store(tmp_path):
+    """SIGINT to a real `spinestab study` process mid-study: exit 130, the batches written
+    kept; `--resume` runs the others, and the store equals an uninterrupted study's."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from spinestab.study import store as store_mod
+
+    design = MONTE_CARLO.replace("runs = 8", "runs = 400").replace(
+        "batch_size = 3", "batch_size = 10"
+    )
+    path = scenario_file(tmp_path, design)
+    out = tmp_path / "study"
+    cli = [sys.executable, "-m", "spinestab.cli", "study", str(path), "--out", str(out)]
+    env = dict(_START_ENV)
+    proc = subprocess.Popen(
+        [*cli, "--workers", "0", "--no-figures"],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    store = out / "study.zarr"
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            done = int(store_mod.done_batches(store).sum()) if store.exists() else 0
+        except Exception:  # metadata being written
+            done = 0
+        if done >= 2:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert "--resume" in stderr and "Traceback" not in stderr
+    written = store_mod.done_batches(store)
+    assert 0 < written.sum() < 40, written.sum()
+    assert json.loads((out / store_mod.MARKER).read_text())["status"] == "in_progress"
+    resumed = subprocess.run(
+        [*cli, "--workers", "0", "--resume", "--no-figures"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"{40 - int(written.sum())} of 40 batches run now" in resumed.stdout
+    prep = prepare_chain_study(load_chain_scenario(path))
+    ref = run_study(prep, tmp_path / "ref", workers=0).store
+    a, b = arrays(ref), arrays(store)
+    assert sorted(a) == sorted(b)
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k  # NaN nowhere: every run is finite
