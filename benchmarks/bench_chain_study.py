@@ -91,11 +91,13 @@ def main(runs: int) -> None:
             t0 = time.perf_counter()
             ref[threads] = chain_sweep(
                 ctx.model,
-                ctx.solution,
+                ctx.activation,
                 ctx.time,
                 ctx.q,
                 ctx.qd,
                 spec,
+                mode=ctx.mode,
+                external_moment_S=ctx.external_moment_S,
                 options=ctx.options,
                 threads=threads,
             )

@@ -174,9 +174,10 @@ def test_one_chain_study_run_is_the_scenarios_forward_run(tmp_path):
     )
     assert task.forward.perturbation is not None
     pulse = replace(task.forward.perturbation, magnitude=float(magnitude))
+    ff = chain_static_optimization(task.model, task.q, task.qd, task.qdd, mode="rhythm")
     run = simulate_chain(
         task.model,
-        ctx.solution,
+        ff,
         task.motion.time,
         task.q,
         task.qd,

@@ -307,6 +307,13 @@ def _check_range(name: str, x: np.ndarray, C: np.ndarray, mode: str) -> None:
         )
 
 
+def planned_moment_S(feedforward: ChainStaticResult) -> np.ndarray:
+    """The pure moment on the torso that a chain static optimisation planned for, (n, 3) in
+    S (its top level's disc frame turned back to S). [N·m]"""
+    dyn = feedforward.problems.dynamics
+    return np.einsum("nab,nb->na", dyn.pose.R[:, N_LEVELS], dyn.external[:, N_LEVELS - 1])
+
+
 def _feedforward(model: ChainModel, feedforward, n: int, mode: str | None, external_moment_S):
     """(activation (n, m), mode, planned external moment (n, 3) in S)."""
     m = model.n_muscles
@@ -327,10 +334,7 @@ def _feedforward(model: ChainModel, feedforward, n: int, mode: str | None, exter
                 "allowed: None with a ChainStaticResult"
             )
         a = _frames("feedforward activation", feedforward.activation, n, m, "samples, fascicles")
-        dyn = feedforward.problems.dynamics
-        # The planned moment on the torso back in S: disc frame of the top level -> S.
-        ext = np.einsum("nab,nb->na", dyn.pose.R[:, N_LEVELS], dyn.external[:, N_LEVELS - 1])
-        return a, ff_mode, ext
+        return a, ff_mode, planned_moment_S(feedforward)
     mode = "independent" if mode is None else mode
     if mode not in MODES:
         raise InputError(f"simulate_chain: unknown mode {mode!r}; allowed: {', '.join(MODES)}")

@@ -79,6 +79,8 @@ def chain_sweep(
     qd,
     spec: SweepSpec,
     *,
+    mode: str | None = None,
+    external_moment_S=None,
     options: IntegratorOptions | None = None,
     progress: Callable[[int, int], object] | None = None,
     engine: str | None = None,
@@ -87,9 +89,9 @@ def chain_sweep(
 ) -> ChainSweepResult:
     """Forward runs of the chain for every parameter set of ``spec`` (module docstring).
 
-    ``model``, ``feedforward``, ``time``, ``q``, ``qd``, ``options`` and ``engine`` as for
-    :func:`~spinestab.forward.chain_simulate.simulate_chain`; ``spec.reflex`` the base
-    pattern of the chain's fascicles (required: the default pattern of
+    ``model``, ``feedforward``, ``time``, ``q``, ``qd``, ``mode``, ``external_moment_S``,
+    ``options`` and ``engine`` as for :func:`~spinestab.forward.chain_simulate.simulate_chain`;
+    ``spec.reflex`` the base pattern of the chain's fascicles (required: the default pattern of
     :class:`~spinestab.forward.sweep.SweepSpec` is built for a single-joint model);
     ``progress(done, total)`` is told after each run (in the order of the runs);
     ``threads``: runs at a time, each in a thread of its own (the compiled kernel releases
@@ -150,6 +152,8 @@ def chain_sweep(
             qd,
             reflex=reflex,
             perturbation=pulse,
+            mode=mode,
+            external_moment_S=external_moment_S,
             options=options,
             engine=engine,
         )

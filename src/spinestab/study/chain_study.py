@@ -38,6 +38,7 @@ import numpy as np
 
 from spinestab.conventions import MS_TO_S
 from spinestab.errors import InputError
+from spinestab.forward.chain_simulate import planned_moment_S
 from spinestab.forward.chain_sweep import ChainSweepResult, chain_sweep
 from spinestab.forward.engine import IntegratorOptions, resolve_engine
 from spinestab.forward.measures import ErrorMeasures
@@ -45,7 +46,7 @@ from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import ReflexGains
 from spinestab.forward.sweep import SweepSpec
 from spinestab.mechanics.chain import LEVEL_KEYS, ChainModel
-from spinestab.optimize.chain_static import ChainStaticResult, chain_static_optimization
+from spinestab.optimize.chain_static import chain_static_optimization
 from spinestab.progress import Reporter, phase
 from spinestab.scenario.chain import ChainScenario, build_chain_task
 from spinestab.study.design import sample_design
@@ -105,7 +106,11 @@ class ChainStudyContext:
     Attributes
     ----------
     model : the chain.
-    solution : its static optimisation along the motion (the feed-forward of every run).
+    activation : (n, m)  the feed-forward of every run: the chain's static optimisation
+        along the motion (its activations only: the result's per-frame equations, 40 of
+        its 48 MB for the paper's movement, are not sent to the workers). [-]
+    mode : its kinematic mode.
+    external_moment_S : (n, 3)  the pure moment on the torso it planned for, S. [N·m]
     time, q, qd : the samples [s] and the level angles [rad] and rates [rad/s] (n, 15).
     options : the integrator's options.
     pattern : per-fascicle gains relative to the global gain, the activation per rate, the
@@ -120,7 +125,9 @@ class ChainStudyContext:
     """
 
     model: ChainModel
-    solution: ChainStaticResult
+    activation: np.ndarray
+    mode: str
+    external_moment_S: np.ndarray
     time: np.ndarray
     q: np.ndarray
     qd: np.ndarray
@@ -162,11 +169,13 @@ class ChainStudyContext:
         t0 = time.perf_counter()
         result = chain_sweep(
             self.model,
-            self.solution,
+            self.activation,
             self.time,
             self.q,
             self.qd,
             self.spec(tuple(names), values),
+            mode=self.mode,
+            external_moment_S=self.external_moment_S,
             options=self.options,
             engine=self.engine,
             threads=max(1, int(threads)),
@@ -268,7 +277,9 @@ def prepare_chain_context(
     rx, pt = scenario.reflex, scenario.perturbation
     context = ChainStudyContext(
         model=model,
-        solution=solution,
+        activation=solution.activation,
+        mode=mode,
+        external_moment_S=planned_moment_S(solution),
         time=np.asarray(motion.time, dtype=float),
         q=task.q,
         qd=task.qd,
