@@ -289,3 +289,22 @@ def test_an_interrupted_chain_study_resumes_to_the_same_store(tmp_path):
     assert sorted(a) == sorted(b)
     for k in a:
         assert np.array_equal(a[k], b[k]), k  # NaN nowhere: every run is finite
+
+
+def test_a_saltelli_chain_study_gives_sobol_indices_of_the_chain_measures(tmp_path):
+    from spinestab.plot import save_study_figures
+    from spinestab.study.summary import write_summary
+
+    design = MONTE_CARLO.replace("runs = 8", 'runs = 4\nsampling = "saltelli"')
+    prep = prepare_chain_study(load_chain_scenario(scenario_file(tmp_path, design)))
+    assert prep.design.n_runs == 4 * (3 + 2)
+    s = summarize(run_study(prep, tmp_path / "sobol", workers=0).store)
+    assert s.sobol is not None and s.sobol.measures == chain_measures()
+    assert s.sobol.first.shape == (3, len(chain_measures()))
+    # The pulse's magnitude drives the L5-S1 compression: the largest total index of the three.
+    j = chain_measures().index("L5_S1_peak_compression_N")
+    assert int(np.argmax(s.sobol.total[:, j])) == 2
+    write_summary(s, tmp_path / "sobol")
+    assert "L5_S1_peak_compression_N" in (tmp_path / "sobol" / "sobol.csv").read_text()
+    names = sorted(p.name for p in save_study_figures(s, tmp_path / "sobol" / "figures"))
+    assert "sobol.png" in names
