@@ -282,10 +282,19 @@ class SweepSection:
     @property
     def n_runs(self) -> int:
         """Runs of the sweep (0 when no list is given)."""
-        sizes = [len(getattr(self, k)) for k in self.LISTS if getattr(self, k) is not None]
+        sizes = self._sizes()
         if not sizes:
             return 0
         return math.prod(sizes) if self.grid else max(sizes)
+
+    @property
+    def grid_shape(self) -> tuple[int, ...] | None:
+        """The lengths of the given lists of a grid, in :data:`LISTS` order (None when the
+        lists are zipped)."""
+        return tuple(self._sizes()) if self.grid else None
+
+    def _sizes(self) -> list[int]:
+        return [len(getattr(self, k)) for k in self.LISTS if getattr(self, k) is not None]
 
     def _finish(self, where: str) -> SweepSection:
         sizes = {k: len(getattr(self, k)) for k in self.LISTS if getattr(self, k) is not None}

@@ -249,13 +249,7 @@ def prepare_chain_context(
     step_s = options.step(float(motion.time[1] - motion.time[0]))
     cols = grid = None
     if setup.sweep is not None:
-        cols = setup.sweep.columns()
-        if scenario.sweep.grid:
-            grid = tuple(
-                len(getattr(scenario.sweep, k))
-                for k in scenario.sweep.LISTS
-                if getattr(scenario.sweep, k) is not None
-            )
+        cols, grid = setup.sweep.columns(), scenario.sweep.grid_shape
     design = sample_design(
         scenario,
         None,
