@@ -17,7 +17,12 @@ from spinestab.mechanics.chain import LEVEL_KEYS
 from spinestab.optimize.chain_static import chain_static_optimization
 from spinestab.scenario.chain import build_chain_task, load_chain_scenario
 from spinestab.scenario.study import CHAIN_BATCH_SIZE
-from spinestab.study.chain_study import CHAIN_PARAMETERS, HEADLINE, chain_measures
+from spinestab.study.chain_study import (
+    HEADLINE,
+    chain_for_run,
+    chain_measures,
+    chain_parameters,
+)
 from spinestab.study.engine import prepare_chain_study, run_study
 from spinestab.study.summary import summarize
 
@@ -199,9 +204,10 @@ def test_one_chain_study_run_is_the_scenarios_forward_run(tmp_path):
     "extra, message",
     [
         (
-            MONTE_CARLO.replace("perturbation_magnitude_Nm", "fmax_scale"),
-            "study.parameters.fmax_scale: not a parameter of a chain study; allowed: "
-            + ", ".join(CHAIN_PARAMETERS),
+            MONTE_CARLO.replace("perturbation_magnitude_Nm", "lopt_scale"),
+            "study.parameters.lopt_scale: not a parameter of a chain study; allowed: gain, "
+            "delay_ms, perturbation_magnitude_Nm, perturbation_onset_s, "
+            "perturbation_duration_s, fmax_scale, fmax_scale_",
         ),
         (GRID + "trajectories = 5\n", "study.trajectories = 5: a chain study keeps no"),
         (
@@ -308,3 +314,124 @@ def test_a_saltelli_chain_study_gives_sobol_indices_of_the_chain_measures(tmp_pa
     assert "L5_S1_peak_compression_N" in (tmp_path / "sobol" / "sobol.csv").read_text()
     names = sorted(p.name for p in save_study_figures(s, tmp_path / "sobol" / "figures"))
     assert "sobol.png" in names
+
+
+def test_the_stiffness_scale_of_nonlinear_disc_curves_exits_2(tmp_path, capsys):
+    path = tmp_path / "nonlinear.toml"
+    design = MONTE_CARLO.replace("perturbation_magnitude_Nm", "passive_stiffness_scale")
+    text = BASE.format(extra=design).replace(
+        'mode = "rhythm"', 'mode = "rhythm"\npassive = "nonlinear"'
+    )
+    path.write_text(text)
+    assert main(["study", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "passive_stiffness_scale: scales the levels' linear stiffness; this chain uses" in err
+    assert not (tmp_path / "out").exists()
+
+
+#: Chain parameters: the strength of every fascicle, of the psoas, and the discs' stiffness.
+MODEL_DESIGN = """
+[study]
+runs = 4
+seed = 2
+batch_size = 2
+[study.parameters.fmax_scale]
+distribution = "uniform"
+low = 0.8
+high = 1.2
+[study.parameters.fmax_scale_Psoas_major]
+distribution = "uniform"
+low = 0.5
+high = 1.5
+[study.parameters.passive_stiffness_scale]
+distribution = "lognormal"
+median = 1.0
+sigma = 0.5
+low = 0.2
+high = 5.0
+[study.parameters.gain]
+distribution = "uniform"
+low = 100.0
+high = 400.0
+"""
+
+
+def test_chain_parameters_solve_each_runs_own_chain(tmp_path):
+    """A run with chain parameters is the scenario's forward run of its own chain after its
+    own static optimisation; a chain too weak to hold the motion is reported, not hidden."""
+    from dataclasses import replace
+
+    from spinestab.forward.chain_simulate import simulate_chain
+    from spinestab.forward.reflex import ReflexGains
+
+    prep = prepare_chain_study(load_chain_scenario(scenario_file(tmp_path, MODEL_DESIGN)))
+    ctx = prep.context
+    names = prep.design.names
+    assert names == ("gain", "fmax_scale", "fmax_scale_Psoas_major", "passive_stiffness_scale")
+    assert ctx.solves_feedforward
+    weak = prep.design.values[:1].copy()
+    weak[0, 1] = 0.01  # a hundredth of the strength: the motion cannot be held
+    rows = np.vstack([prep.design.values[1:2], weak])
+    got = ctx.run(names, rows, 2)
+    assert got["feedforward_ok"].tolist() == [True, False]
+    assert got["finite"].tolist() == [True, False]
+    assert all(np.isnan(got[m][1]) for m in chain_measures())
+    assert np.isnan(got["peak_feedback"][1]).all()
+    # The first row by hand.
+    col = dict(zip(names, rows[0]))
+    chain = chain_for_run(ctx.model, col)
+    psoas = np.array([g == "Psoas_major" for g in chain.groups])
+    np.testing.assert_allclose(
+        chain.f_max,
+        ctx.model.f_max * col["fmax_scale"] * np.where(psoas, col["fmax_scale_Psoas_major"], 1),
+        rtol=1e-15,
+    )
+    np.testing.assert_array_equal(
+        chain.passive_stiffness, ctx.model.passive_stiffness * col["passive_stiffness_scale"]
+    )
+    task = build_chain_task(prep.scenario)
+    ff = chain_static_optimization(chain, task.q, task.qd, task.qdd, mode="rhythm")
+    assert task.forward is not None and task.forward.reflex is not None
+    base = task.forward.reflex
+    reflex = ReflexGains(
+        gain=col["gain"] * base.gain / base.gain.max(),
+        activation_per_rate=base.activation_per_rate,
+        delay=base.delay,
+        continuous=base.continuous,
+    )
+    assert task.forward.perturbation is not None
+    run = simulate_chain(
+        chain,
+        ff,
+        task.motion.time,
+        task.q,
+        task.qd,
+        reflex=reflex,
+        perturbation=replace(task.forward.perturbation),
+        options=task.forward.options,
+    )
+    measures = run.level_measures().in_degrees()
+    for j, key in enumerate(LEVEL_KEYS):
+        assert got[f"{key}_peak_position_error_deg"][0] == pytest.approx(
+            measures["peak_position_error_deg"][j], rel=1e-12
+        )
+        assert got[f"{key}_peak_compression_N"][0] == pytest.approx(
+            run.loads.compression[:, j].max(), rel=1e-12
+        )
+    # The base chain gives other numbers (the parameters are applied).
+    base_run = ctx.run(("gain",), rows[:1, :1], 1)
+    assert base_run["L5_S1_peak_compression_N"][0] != got["L5_S1_peak_compression_N"][0]
+
+
+def test_chain_parameter_studies_on_a_local_cluster_are_bit_identical(tmp_path):
+    prep = prepare_chain_study(load_chain_scenario(scenario_file(tmp_path, MODEL_DESIGN)))
+    serial = run_study(prep, tmp_path / "serial", workers=0).store
+    cluster = run_study(prep, tmp_path / "cluster", workers=2).store
+    a, b = arrays(serial), arrays(cluster)
+    assert sorted(a) == sorted(b) and "feedforward_ok" in a and a["feedforward_ok"].all()
+    for k in a:
+        if a[k].dtype.kind == "f":
+            assert np.array_equal(a[k].view(np.int64), b[k].view(np.int64)), k
+        else:
+            assert np.array_equal(a[k], b[k]), k
+    assert "fmax_scale_Psoas_major" in chain_parameters(prep.context.model)

@@ -1053,7 +1053,8 @@ def _add_study_parser(sub, debug) -> None:
         parents=[debug],
         help="run a parameter study (the [study] design) into a zarr store",
         description="Run the [study] design of a scenario (its [sweep] grid or a Monte-Carlo "
-        "sample; of a chain scenario, over the forward run's gain, delay and pulse) on a "
+        "sample; of a chain scenario, over the forward run's gain, delay and pulse and the "
+        "chain's strength and disc stiffness) on a "
         "Dask cluster, in batches, into DIR/study.zarr, then write "
         "summary.md, summary.csv, sensitivity.csv and figures/. An interrupted study "
         "continues with --resume.",

@@ -3,15 +3,22 @@ chain scenario.
 
 The chain's counterpart of the single-joint study (:mod:`spinestab.study.engine`, which
 runs both): the scenario's ``[sweep]`` grid (or zipped lists) or a Monte-Carlo design of
-``[study.parameters]`` over the forward run's parameters (:data:`CHAIN_PARAMETERS`: the
-gain multiplying the ``[reflex]`` pattern, one delay for every fascicle, the pulse's
-magnitude, onset and duration; the same names, units and checks as the single-joint
-study), cut into batches that run in this process or as tasks on a Dask cluster, into the
-same ``study.zarr`` store and summaries. The feed-forward is the chain's static
-optimisation along the motion in the scenario's kinematic mode, solved once by the client
-(no chain parameter changes the model); a batch is
-:func:`~spinestab.forward.chain_sweep.chain_sweep` of its rows (in ``threads`` threads of
-the worker: the compiled chain kernel releases the interpreter lock).
+``[study.parameters]`` (:func:`chain_parameters`), cut into batches that run in this
+process or as tasks on a Dask cluster, into the same ``study.zarr`` store and summaries.
+
+Parameters: those of the forward run (:data:`FORWARD_PARAMETERS`: the gain multiplying the
+``[reflex]`` pattern, one delay for every fascicle, the pulse's magnitude, onset and
+duration; the names, units and checks of the single-joint study), and those of the chain
+(:func:`chain_for_run`): ``fmax_scale`` and ``fmax_scale_<GROUP>`` (the maximal isometric
+force of every fascicle, or of one group's; both may be given, they multiply) and
+``passive_stiffness_scale`` (the linear rotational stiffness of every level's disc and
+ligaments). Without chain parameters the feed-forward is the chain's static optimisation
+along the motion in the scenario's kinematic mode, solved once by the client, and a batch
+is :func:`~spinestab.forward.chain_sweep.chain_sweep` of its rows (in ``threads`` threads
+of the worker: the compiled chain kernel releases the interpreter lock). With them each run
+solves its own static optimisation of its own chain first (runs in ``threads`` threads);
+a run whose optimisation leaves frames unsolved is not integrated: NaN measures,
+``finite`` and ``feedforward_ok`` false.
 
 Measures per run (:func:`chain_measures`): every level's six error measures (the
 single-joint names prefixed by the level, ``L5_S1_end_position_error_deg`` ...; a level's
@@ -22,16 +29,17 @@ the largest peak position error of any level, which the maps and the grid figure
 integrated on its own, so the store holds the same numbers whatever the workers, threads
 or batch order.
 
-Not in a chain study: model parameters (strength, lengths, masses: each run would need its
-own chain static optimisation), per-group gains and delays, the pulse direction, and kept
-trajectories (``[study] trajectories``); the time courses of a chain sweep are written by
+Not in a chain study: the fascicles' lengths, the segments' masses, the nonlinear disc
+curves' scale, per-group gains and delays, the pulse direction, and kept trajectories
+(``[study] trajectories``); the time courses of a chain sweep are written by
 ``spinestab run`` with ``[sweep] run_files = true``.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, fields, replace
 from typing import ClassVar
 
 import numpy as np
@@ -52,14 +60,16 @@ from spinestab.scenario.chain import ChainScenario, build_chain_task
 from spinestab.study.design import sample_design
 
 __all__ = [
-    "CHAIN_PARAMETERS",
+    "FORWARD_PARAMETERS",
     "ChainStudyContext",
+    "chain_for_run",
     "chain_measures",
+    "chain_parameters",
     "prepare_chain_context",
 ]
 
-#: Parameters a Monte-Carlo design of a chain study may sample (file units).
-CHAIN_PARAMETERS = (
+#: Parameters of the forward run a chain study may sample (file units).
+FORWARD_PARAMETERS = (
     "gain",
     "delay_ms",
     "perturbation_magnitude_Nm",
@@ -76,6 +86,36 @@ _SWEEP_COLUMNS = {
 }
 #: The measure the maps and the grid figure of a chain study draw.
 HEADLINE = "max_level_peak_position_error_deg"
+
+
+def chain_parameters(model: ChainModel) -> tuple[str, ...]:
+    """Every parameter a Monte-Carlo design of a chain study of ``model`` may sample."""
+    groups = tuple(dict.fromkeys(model.groups))
+    return (
+        *FORWARD_PARAMETERS,
+        "fmax_scale",
+        *(f"fmax_scale_{g}" for g in groups),
+        "passive_stiffness_scale",
+    )
+
+
+def is_chain_parameter(name: str) -> bool:
+    """Whether ``name`` changes the chain, hence each run's static optimisation."""
+    return name.startswith("fmax_scale") or name == "passive_stiffness_scale"
+
+
+def chain_for_run(model: ChainModel, col: dict[str, float]) -> ChainModel:
+    """The chain of one run's values: ``fmax_scale`` times every fascicle's maximal
+    isometric force, ``fmax_scale_<GROUP>`` times its group's (the two multiply),
+    ``passive_stiffness_scale`` times every level's linear passive stiffness; the rest of
+    the chain unchanged."""
+    f_max = model.f_max * col.get("fmax_scale", 1.0)
+    groups = np.asarray(model.groups)
+    for name, value in col.items():
+        if name.startswith("fmax_scale_"):
+            f_max = np.where(groups == name[len("fmax_scale_") :], f_max * value, f_max)
+    stiffness = model.passive_stiffness * col.get("passive_stiffness_scale", 1.0)
+    return replace(model, f_max=f_max, passive_stiffness=stiffness)
 
 
 def _error_names() -> tuple[str, ...]:
@@ -122,6 +162,11 @@ class ChainStudyContext:
     template : the pulse (shape, direction, frame) whose timing and size the runs set.
     groups : the fascicle groups, in first-appearance order.
     engine : ``"numba"`` or ``"numpy"``.
+    qdd : (n, 15)  the level accelerations, for the runs that solve their own static
+        optimisation. [rad/s^2]
+    solves_feedforward : whether the design has chain parameters (:func:`chain_for_run`):
+        each run then solves its own static optimisation, and the store has
+        ``feedforward_ok``.
     """
 
     model: ChainModel
@@ -137,12 +182,13 @@ class ChainStudyContext:
     template: Perturbation
     groups: tuple[str, ...]
     engine: str
+    qdd: np.ndarray
+    solves_feedforward: bool = False
 
     # The interface spinestab.study.engine uses (as spinestab.study.batches.StudyContext).
     measures: ClassVar[tuple[str, ...]] = chain_measures()
     headline_measure: ClassVar[str] = HEADLINE
     figure_measures: ClassVar[tuple[str, ...]] = _figure_measures()
-    solves_feedforward: ClassVar[bool] = False
 
     def trajectory_time(self) -> None:
         """No trajectories are kept by a chain study."""
@@ -153,8 +199,9 @@ class ChainStudyContext:
         b = values.shape[0]
         cols = {k: np.full(b, v, dtype=float) for k, v in self.defaults.items()}
         for i, name in enumerate(names):
-            column, factor = _SWEEP_COLUMNS[name]
-            cols[column] = values[:, i] * factor
+            if name in _SWEEP_COLUMNS:
+                column, factor = _SWEEP_COLUMNS[name]
+                cols[column] = values[:, i] * factor
         return SweepSpec(
             **{k: list(v) for k, v in cols.items()},
             perturbation=self.template,
@@ -167,24 +214,70 @@ class ChainStudyContext:
         :func:`spinestab.study.batches.run_batch`: the measures (b,), ``peak_feedback``
         (b, G), ``finite`` (b,) and the timings ``kernel_s`` and ``batch_s``). [s]"""
         t0 = time.perf_counter()
-        result = chain_sweep(
-            self.model,
-            self.activation,
-            self.time,
-            self.q,
-            self.qd,
-            self.spec(tuple(names), values),
-            mode=self.mode,
-            external_moment_S=self.external_moment_S,
-            options=self.options,
-            engine=self.engine,
-            threads=max(1, int(threads)),
-        )
-        out = _measures(result, self.groups)
+        names = tuple(names)
+        if self.solves_feedforward:
+            out = self._own_chain_runs(names, values, max(1, int(threads)))
+        else:
+            result = chain_sweep(
+                self.model,
+                self.activation,
+                self.time,
+                self.q,
+                self.qd,
+                self.spec(names, values),
+                mode=self.mode,
+                external_moment_S=self.external_moment_S,
+                options=self.options,
+                engine=self.engine,
+                threads=max(1, int(threads)),
+            )
+            out = _measures(result, self.groups)
         wall = time.perf_counter() - t0
         # The sweep is the kernel's runs and their row reductions: one figure for both.
         out["kernel_s"] = np.array(wall)
         out["batch_s"] = np.array(wall)
+        return out
+
+    def _own_chain_runs(self, names: tuple[str, ...], values: np.ndarray, threads: int) -> dict:
+        """Runs with chain parameters: each its own chain, static optimisation and forward
+        run, ``threads`` runs at a time (each computed on its own: the rows do not depend on
+        the threads); NaN measures and ``feedforward_ok`` false for a run whose static
+        optimisation leaves frames unsolved."""
+
+        def one(i: int) -> dict[str, np.ndarray] | None:
+            model = chain_for_run(self.model, {n: float(v) for n, v in zip(names, values[i])})
+            ff = chain_static_optimization(model, self.q, self.qd, self.qdd, mode=self.mode)
+            if not ff.feasible:
+                return None
+            result = chain_sweep(
+                model,
+                ff.activation,
+                self.time,
+                self.q,
+                self.qd,
+                self.spec(names, values[i : i + 1]),
+                mode=self.mode,
+                external_moment_S=planned_moment_S(ff),
+                options=self.options,
+                engine=self.engine,
+            )
+            return _measures(result, self.groups)
+
+        b = values.shape[0]
+        pool = ThreadPoolExecutor(max_workers=min(threads, b))
+        try:
+            parts = list(pool.map(one, range(b)))
+        finally:
+            # An interruption drops the runs not yet started (as chain_sweep does).
+            pool.shutdown(wait=True, cancel_futures=True)
+        nan = {
+            **{m: np.full(1, np.nan) for m in self.measures},
+            "peak_feedback": np.full((1, len(self.groups)), np.nan),
+            "finite": np.zeros(1, dtype=bool),
+        }
+        rows = [nan if p is None else p for p in parts]
+        out = {k: np.concatenate([r[k] for r in rows]) for k in nan}
+        out["feedforward_ok"] = np.array([p is not None for p in parts])
         return out
 
 
@@ -238,11 +331,19 @@ def prepare_chain_context(
             "reflex: per-group or per-muscle delay_ms cannot be used in a chain study (its "
             "runs set one delay for every fascicle); remove them"
         )
-    unsupported = [n for n in st.parameters if n not in CHAIN_PARAMETERS]
+    model, mode = task.model, scenario.chain.mode
+    allowed = chain_parameters(model)
+    unsupported = [n for n in st.parameters if n not in allowed]
     if unsupported:
         raise InputError(
             f"study.parameters.{unsupported[0]}: not a parameter of a chain study; allowed: "
-            f"{', '.join(CHAIN_PARAMETERS)}"
+            f"{', '.join(allowed)}"
+        )
+    if "passive_stiffness_scale" in st.parameters and model.passive is not None:
+        raise InputError(
+            "study.parameters.passive_stiffness_scale: scales the levels' linear stiffness; "
+            "this chain uses the nonlinear disc curves ([chain] passive = 'nonlinear'): use "
+            "passive = 'linear'"
         )
     motion = task.motion
     options = setup.options
@@ -258,9 +359,8 @@ def prepare_chain_context(
         grid_shape=grid,
         step_s=step_s,
         force=force,
-        allowed=CHAIN_PARAMETERS,
+        allowed=allowed,
     )
-    model, mode = task.model, scenario.chain.mode
     with phase(report, "static optimisation of the chain"):
         solution = chain_static_optimization(model, task.q, task.qd, task.qdd, mode=mode)
     if not solution.feasible:
@@ -289,5 +389,7 @@ def prepare_chain_context(
         template=pt.perturbation(),
         groups=tuple(dict.fromkeys(model.groups)),
         engine=resolve_engine(None),
+        qdd=task.qdd,
+        solves_feedforward=any(is_chain_parameter(n) for n in design.names),
     )
     return design, context
