@@ -95,6 +95,62 @@ def arrays(store: Path) -> dict[str, np.ndarray]:
         return {k: np.asarray(ds[k].values) for k in ds.variables}
 
 
+def assert_same_store(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> None:
+    """Two stores' arrays: the same variables and the same bits."""
+    assert sorted(a) == sorted(b)
+    for k in a:
+        if a[k].dtype.kind == "f":
+            assert np.array_equal(a[k].view(np.int64), b[k].view(np.int64)), k
+        else:
+            assert np.array_equal(a[k], b[k]), k
+
+
+def forward_by_hand(prep, chain, gain: float, delay_ms=None, magnitude=None):
+    """The scenario's forward run of ``chain`` (its own static optimisation) with the
+    gain, and the delay and pulse magnitude when given, set by hand."""
+    from dataclasses import replace
+
+    from spinestab.forward.chain_simulate import simulate_chain
+    from spinestab.forward.reflex import ReflexGains
+
+    task = build_chain_task(prep.scenario)
+    assert task.forward is not None and task.forward.reflex is not None
+    assert task.forward.perturbation is not None
+    base = task.forward.reflex
+    reflex = ReflexGains(
+        gain=gain * base.gain / base.gain.max(),  # no per-group gains: every fascicle's is g
+        activation_per_rate=base.activation_per_rate,
+        delay=base.delay if delay_ms is None else np.full(chain.n_muscles, delay_ms * 1e-3),
+        continuous=base.continuous,
+    )
+    pulse = task.forward.perturbation
+    if magnitude is not None:
+        pulse = replace(pulse, magnitude=float(magnitude))
+    ff = chain_static_optimization(chain, task.q, task.qd, task.qdd, mode="rhythm")
+    return simulate_chain(
+        chain,
+        ff,
+        task.motion.time,
+        task.q,
+        task.qd,
+        reflex=reflex,
+        perturbation=pulse,
+        options=task.forward.options,
+    )
+
+
+def assert_row_is_run(got: dict[str, np.ndarray], i: int, run) -> None:
+    """Row ``i`` of a batch's measures against a forward run (1e-12)."""
+    measures = run.level_measures().in_degrees()
+    for name in ("end_position_error_deg", "peak_position_error_deg"):
+        for j, key in enumerate(LEVEL_KEYS):
+            assert got[f"{key}_{name}"][i] == pytest.approx(measures[name][j], rel=1e-12)
+    for j, key in enumerate(LEVEL_KEYS):
+        assert got[f"{key}_peak_compression_N"][i] == pytest.approx(
+            run.loads.compression[:, j].max(), rel=1e-12
+        )
+
+
 def test_a_chain_sweep_design_equals_the_scenarios_chain_sweep(tmp_path, capsys):
     path = scenario_file(tmp_path, GRID)
     out = tmp_path / "out"
@@ -141,13 +197,8 @@ def test_a_chain_study_on_a_local_cluster_is_bit_identical(tmp_path):
     serial = run_study(prep, tmp_path / "serial", workers=0).store
     outcome = run_study(prep, tmp_path / "cluster", workers=2)
     assert outcome.workers == 2 and outcome.batches_run == 3
-    a, b = arrays(serial), arrays(outcome.store)
-    assert sorted(a) == sorted(b)
-    for k in a:
-        if a[k].dtype.kind == "f":
-            assert np.array_equal(a[k].view(np.int64), b[k].view(np.int64)), k  # bit for bit
-        else:
-            assert np.array_equal(a[k], b[k]), k
+    a = arrays(serial)
+    assert_same_store(a, arrays(outcome.store))
     assert a["finite"].all() and np.ptp(a["L5_S1_peak_compression_N"]) > 1.0
     s = summarize(serial)
     assert s.measures == chain_measures() and s.headline == HEADLINE
@@ -157,47 +208,12 @@ def test_a_chain_study_on_a_local_cluster_is_bit_identical(tmp_path):
 
 def test_one_chain_study_run_is_the_scenarios_forward_run(tmp_path):
     """A design row of the study is the scenario's own forward run with those values."""
-    from dataclasses import replace
-
-    from spinestab.forward.chain_simulate import simulate_chain
-    from spinestab.forward.reflex import ReflexGains
-
     prep = prepare_chain_study(load_chain_scenario(scenario_file(tmp_path, MONTE_CARLO)))
-    ctx = prep.context
     row = prep.design.values[4:5]
-    got = ctx.run(prep.design.names, row, 1)
+    got = prep.context.run(prep.design.names, row, 1)
     gain, delay_ms, magnitude = row[0]
-    task = build_chain_task(prep.scenario)
-    assert task.forward is not None and task.forward.reflex is not None
-    base = task.forward.reflex
-    pattern = base.gain / base.gain.max()  # no per-group gains: every fascicle's is g
-    reflex = ReflexGains(
-        gain=gain * pattern,
-        activation_per_rate=base.activation_per_rate,
-        delay=np.full(task.model.n_muscles, delay_ms * 1e-3),
-        continuous=base.continuous,
-    )
-    assert task.forward.perturbation is not None
-    pulse = replace(task.forward.perturbation, magnitude=float(magnitude))
-    ff = chain_static_optimization(task.model, task.q, task.qd, task.qdd, mode="rhythm")
-    run = simulate_chain(
-        task.model,
-        ff,
-        task.motion.time,
-        task.q,
-        task.qd,
-        reflex=reflex,
-        perturbation=pulse,
-        options=task.forward.options,
-    )
-    measures = run.level_measures().in_degrees()
-    for j, key in enumerate(LEVEL_KEYS):
-        assert got[f"{key}_end_position_error_deg"][0] == pytest.approx(
-            measures["end_position_error_deg"][j], rel=1e-12
-        )
-        assert got[f"{key}_peak_compression_N"][0] == pytest.approx(
-            run.loads.compression[:, j].max(), rel=1e-12
-        )
+    run = forward_by_hand(prep, prep.context.model, gain, delay_ms, magnitude)
+    assert_row_is_run(got, 0, run)
 
 
 @pytest.mark.parametrize(
@@ -291,10 +307,7 @@ def test_an_interrupted_chain_study_resumes_to_the_same_store(tmp_path):
     assert f"{40 - int(written.sum())} of 40 batches run now" in resumed.stdout
     prep = prepare_chain_study(load_chain_scenario(path))
     ref = run_study(prep, tmp_path / "ref", workers=0).store
-    a, b = arrays(ref), arrays(store)
-    assert sorted(a) == sorted(b)
-    for k in a:
-        assert np.array_equal(a[k], b[k]), k  # NaN nowhere: every run is finite
+    assert_same_store(arrays(ref), arrays(store))
 
 
 def test_a_saltelli_chain_study_gives_sobol_indices_of_the_chain_measures(tmp_path):
@@ -359,11 +372,6 @@ high = 400.0
 def test_chain_parameters_solve_each_runs_own_chain(tmp_path):
     """A run with chain parameters is the scenario's forward run of its own chain after its
     own static optimisation; a chain too weak to hold the motion is reported, not hidden."""
-    from dataclasses import replace
-
-    from spinestab.forward.chain_simulate import simulate_chain
-    from spinestab.forward.reflex import ReflexGains
-
     prep = prepare_chain_study(load_chain_scenario(scenario_file(tmp_path, MODEL_DESIGN)))
     ctx = prep.context
     names = prep.design.names
@@ -389,35 +397,7 @@ def test_chain_parameters_solve_each_runs_own_chain(tmp_path):
     np.testing.assert_array_equal(
         chain.passive_stiffness, ctx.model.passive_stiffness * col["passive_stiffness_scale"]
     )
-    task = build_chain_task(prep.scenario)
-    ff = chain_static_optimization(chain, task.q, task.qd, task.qdd, mode="rhythm")
-    assert task.forward is not None and task.forward.reflex is not None
-    base = task.forward.reflex
-    reflex = ReflexGains(
-        gain=col["gain"] * base.gain / base.gain.max(),
-        activation_per_rate=base.activation_per_rate,
-        delay=base.delay,
-        continuous=base.continuous,
-    )
-    assert task.forward.perturbation is not None
-    run = simulate_chain(
-        chain,
-        ff,
-        task.motion.time,
-        task.q,
-        task.qd,
-        reflex=reflex,
-        perturbation=replace(task.forward.perturbation),
-        options=task.forward.options,
-    )
-    measures = run.level_measures().in_degrees()
-    for j, key in enumerate(LEVEL_KEYS):
-        assert got[f"{key}_peak_position_error_deg"][0] == pytest.approx(
-            measures["peak_position_error_deg"][j], rel=1e-12
-        )
-        assert got[f"{key}_peak_compression_N"][0] == pytest.approx(
-            run.loads.compression[:, j].max(), rel=1e-12
-        )
+    assert_row_is_run(got, 0, forward_by_hand(prep, chain, col["gain"]))
     # The base chain gives other numbers (the parameters are applied).
     base_run = ctx.run(("gain",), rows[:1, :1], 1)
     assert base_run["L5_S1_peak_compression_N"][0] != got["L5_S1_peak_compression_N"][0]
@@ -427,11 +407,7 @@ def test_chain_parameter_studies_on_a_local_cluster_are_bit_identical(tmp_path):
     prep = prepare_chain_study(load_chain_scenario(scenario_file(tmp_path, MODEL_DESIGN)))
     serial = run_study(prep, tmp_path / "serial", workers=0).store
     cluster = run_study(prep, tmp_path / "cluster", workers=2).store
-    a, b = arrays(serial), arrays(cluster)
-    assert sorted(a) == sorted(b) and "feedforward_ok" in a and a["feedforward_ok"].all()
-    for k in a:
-        if a[k].dtype.kind == "f":
-            assert np.array_equal(a[k].view(np.int64), b[k].view(np.int64)), k
-        else:
-            assert np.array_equal(a[k], b[k]), k
+    a = arrays(serial)
+    assert "feedforward_ok" in a and a["feedforward_ok"].all()
+    assert_same_store(a, arrays(cluster))
     assert "fmax_scale_Psoas_major" in chain_parameters(prep.context.model)
