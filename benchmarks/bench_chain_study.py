@@ -13,9 +13,13 @@ ratios of one run of this script):
   core), end to end with the store;
 * the study on an embedded Dask LocalCluster of one worker per core (the cluster's start,
   each worker's load of the compiled kernels and the store included);
-* that every store holds the same numbers as the reference (bit for bit).
+* that every store holds the same numbers as the reference (bit for bit);
+* a tenth of the runs with the chain's strength and disc stiffness sampled too (each run
+  its own chain and static optimisation), in this process, against the same design
+  without them.
 
-Run ``python benchmarks/bench_chain_study.py [RUNS]``.
+Run ``python benchmarks/bench_chain_study.py [RUNS]`` (``--only-chain-parameters``: only
+the last part, with ``RUNS`` runs).
 """
 
 from __future__ import annotations
@@ -125,7 +129,62 @@ def main(runs: int) -> None:
                 got = np.asarray(ds["L5_S1_end_position_error_deg"].values)
             same = np.array_equal(got.view(np.int64), expected.view(np.int64))
             print(f"  workers={workers}: L5-S1 end errors the same bits as chain_sweep: {same}")
+        chain_parameters(Path(tmp), max(2, runs // 10), cores)
+
+
+#: The chain's strength and disc stiffness sampled too: every run solves its own chain.
+#: Within these ranges every run's static optimisation solves every frame; a weaker or
+#: stiffer chain leaves frames of the paper's flexion unsolved at some level (the run is
+#: then reported with NaN measures, after the optimiser's slower path on those frames:
+#: 0.3-3.3 s per run here instead of 0.06).
+CHAIN_PARAMETERS = """
+[study.parameters.fmax_scale]
+distribution = "uniform"
+low = 1.0
+high = 1.2
+[study.parameters.passive_stiffness_scale]
+distribution = "uniform"
+low = 0.5
+high = 1.0
+"""
+
+
+def chain_parameters(tmp: Path, runs: int, cores: int) -> None:
+    """The same design with the chain's parameters, in this process: each run's static
+    optimisation of 1001 frames and forward run, against the forward runs alone."""
+    from spinestab.scenario.chain import load_chain_scenario
+    from spinestab.study.engine import prepare_chain_study, run_study
+
+    preps = {}
+    for label, extra in (("forward only", ""), ("with chain parameters", CHAIN_PARAMETERS)):
+        path = tmp / f"chain-parameters-{len(extra)}.toml"
+        path.write_text(SCENARIO.format(runs=runs, batch=max(1, runs // 2)) + extra)
+        preps[label] = prepare_chain_study(load_chain_scenario(path))
+    # The store's libraries imported and both paths' kernels loaded before the timings.
+    for prep in preps.values():
+        run_study(prep, tmp / f"warm-{id(prep)}", workers=0)
+    timings: dict[str, float] = {}
+    for repeat in range(2):  # alternated; the best of two each
+        for label, prep in preps.items():
+            t0 = time.perf_counter()
+            run_study(prep, tmp / f"study-{id(prep)}-{repeat}", workers=0)
+            timings[label] = min(timings.get(label, np.inf), time.perf_counter() - t0)
+    for label, wall in timings.items():
+        print(
+            f"{runs} runs {label} in this process ({cores} threads): {wall:6.2f} s "
+            f"({1e3 * wall / runs:5.1f} ms per run, best of 2)"
+        )
+    ratio = timings["with chain parameters"] / timings["forward only"]
+    print(f"  each run's own chain and static optimisation: {ratio:.2f} x the forward runs")
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 200)
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    n = int(args[0]) if args else 200
+    if "--only-chain-parameters" in sys.argv:
+        from spinestab.forked import machine_cores
+
+        with tempfile.TemporaryDirectory() as tmp:
+            chain_parameters(Path(tmp), n, machine_cores())
+    else:
+        main(n)
