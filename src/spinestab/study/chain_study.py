@@ -1,5 +1,5 @@
-"""Parameter studies of the lumbar chain's forward run, at scale: ``spinestab study`` on a
-chain scenario.
+"""Parameter studies of the lumbar chain, at scale: ``spinestab study`` on a chain
+scenario.
 
 The chain's counterpart of the single-joint study (:mod:`spinestab.study.engine`, which
 runs both): the scenario's ``[sweep]`` grid (or zipped lists) or a Monte-Carlo design of
@@ -212,7 +212,8 @@ class ChainStudyContext:
     def run(self, names: tuple[str, ...], values: np.ndarray, threads: int) -> dict:
         """Integrate the runs of one batch and return their measures (as
         :func:`spinestab.study.batches.run_batch`: the measures (b,), ``peak_feedback``
-        (b, G), ``finite`` (b,) and the timings ``kernel_s`` and ``batch_s``). [s]"""
+        (b, G), ``finite`` (b,), with chain parameters ``feedforward_ok`` (b,), and the
+        timings ``kernel_s`` and ``batch_s``). [s]"""
         t0 = time.perf_counter()
         names = tuple(names)
         if self.solves_feedforward:
