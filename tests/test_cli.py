@@ -377,6 +377,10 @@ def test_scenarios_lists_bundled(capsys):
     code, out, _ = _run(capsys, "scenarios")
     names = [line.split()[0] for line in out.splitlines()]
     assert code == 0 and {"case1", "case1-stable", "combined3d"} <= set(names)
+    # Every name stands apart from its description, the longest too.
+    from spinestab.scenario.document import bundled_scenarios
+
+    assert names == bundled_scenarios()
     assert "60 deg flexion" in out
 
 

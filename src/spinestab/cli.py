@@ -579,11 +579,13 @@ def _scenarios(args) -> int:
     from spinestab.scenario.chain import is_chain_scenario, load_chain_scenario
     from spinestab.scenario.document import bundled_scenarios, load_scenario
 
-    for name in bundled_scenarios():
+    names = bundled_scenarios()
+    width = max(map(len, names), default=0) + 2
+    for name in names:
         if is_chain_scenario(name):
-            print(f"{name:<20}{load_chain_scenario(name).description} [lumbar chain]")
+            print(f"{name:<{width}}{load_chain_scenario(name).description} [lumbar chain]")
         else:
-            print(f"{name:<20}{load_scenario(name).description}")
+            print(f"{name:<{width}}{load_scenario(name).description}")
     return 0
 
 
