@@ -411,3 +411,21 @@ def test_chain_parameter_studies_on_a_local_cluster_are_bit_identical(tmp_path):
     assert "feedforward_ok" in a and a["feedforward_ok"].all()
     assert_same_store(a, arrays(cluster))
     assert "fmax_scale_Psoas_major" in chain_parameters(prep.context.model)
+
+
+def test_the_bundled_chain_study_prepares_and_runs_a_row():
+    prep = prepare_chain_study(load_chain_scenario("multilevel-sensitivity"))
+    d = prep.design
+    assert d.n_runs == 512 and d.n_batches == 16
+    assert d.names == (
+        "gain",
+        "perturbation_magnitude_Nm",
+        "fmax_scale",
+        "passive_stiffness_scale",
+    )
+    assert prep.context.solves_feedforward and prep.context.mode == "independent"
+    got = prep.context.run(d.names, d.values[:1], 1)
+    assert got["feedforward_ok"].all() and got["finite"].all()
+    # The pulse folds the chain at its base (docs/study.md): L5-S1 has the largest peak error.
+    peaks = [got[f"{key}_peak_position_error_deg"][0] for key in LEVEL_KEYS]
+    assert got[HEADLINE][0] == max(peaks) == peaks[0]
