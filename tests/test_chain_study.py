@@ -429,3 +429,19 @@ def test_the_bundled_chain_study_prepares_and_runs_a_row():
     # The pulse folds the chain at its base (docs/study.md): L5-S1 has the largest peak error.
     peaks = [got[f"{key}_peak_position_error_deg"][0] for key in LEVEL_KEYS]
     assert got[HEADLINE][0] == max(peaks) == peaks[0]
+
+
+def test_the_chain_sobol_study_of_the_docs_prepares():
+    """docs/figures/multilevel-sobol/multilevel-sobol.toml, whose indices docs/study.md
+    reports: the bundled study as a Saltelli design of n = 512."""
+    path = (
+        Path(__file__).resolve().parents[1]
+        / "docs"
+        / "figures"
+        / "multilevel-sobol"
+        / "multilevel-sobol.toml"
+    )
+    prep = prepare_chain_study(load_chain_scenario(path))
+    assert prep.design.saltelli_n == 512 and prep.design.n_runs == 512 * (4 + 2)
+    bundled = prepare_chain_study(load_chain_scenario("multilevel-sensitivity"))
+    assert prep.design.names == bundled.design.names
