@@ -53,6 +53,11 @@ Top level
     (>= 0, default 0), at the postures ``at_s`` (default ``[0]``) for every ``bergmark_q``
     (default ``[10]``) (:func:`spinestab.analysis.chain_coactivation.chain_least_coactivation`;
     the reflex gains of ``[reflex]``, its defaults -- the paper's g = 300 -- without the table).
+``[study]``
+    the design of ``spinestab study`` on the chain (:mod:`spinestab.study.chain_study`):
+    the single-joint keys (:class:`~spinestab.scenario.study.ChainStudySection`; default
+    ``batch_size`` 100), over the forward run's and the chain's parameters; ``spinestab
+    run`` ignores it.
 """
 
 from __future__ import annotations
