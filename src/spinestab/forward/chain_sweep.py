@@ -27,7 +27,17 @@ from spinestab.forward.engine import IntegratorOptions
 from spinestab.forward.measures import ErrorMeasures
 from spinestab.forward.reflex import ReflexGains
 from spinestab.forward.sweep import SweepSpec, group_maxima
-from spinestab.mechanics.chain import N_CHAIN_DOF, N_LEVELS, ChainModel
+from spinestab.mechanics.chain import LEVEL_KEYS, N_CHAIN_DOF, N_LEVELS, ChainModel
+
+#: The error measures' names in degrees (``end_position_error_deg`` ... ``overshoot_deg``).
+_ERROR_NAMES = tuple(ErrorMeasures(*([0.0] * len(fields(ErrorMeasures)))).in_degrees())
+
+
+def level_column_names() -> tuple[str, ...]:
+    """``<level>_<measure>`` for every error measure in degrees, then
+    ``<level>_peak_compression_N``, every level (L5-S1 first) within each."""
+    stems = (*_ERROR_NAMES, "peak_compression_N")
+    return tuple(f"{key}_{stem}" for stem in stems for key in LEVEL_KEYS)
 
 
 @dataclass(frozen=True)
@@ -65,6 +75,16 @@ class ChainSweepResult:
 
     def __len__(self) -> int:
         return int(self.parameters["gain"].shape[0])
+
+    def level_columns(self) -> dict[str, np.ndarray]:
+        """Every level's error measures in degrees and peak compression, (B,) each, named
+        by :func:`level_column_names` (the columns of a chain sweep's table and the
+        measures of a chain study's store)."""
+        errors = self.level_measures.in_degrees()
+        values = [np.asarray(errors[name], dtype=float) for name in _ERROR_NAMES]
+        values.append(self.peak_compression)
+        names = iter(level_column_names())
+        return {next(names): v[:, j] for v in values for j in range(N_LEVELS)}
 
     def group_peak_feedback(self) -> dict[str, np.ndarray]:
         """Largest peak feedback activation over the fascicles of each group, (B,) per group."""

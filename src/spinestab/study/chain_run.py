@@ -607,9 +607,7 @@ def sweep_columns(sweep: ChainSweepResult) -> dict[str, np.ndarray]:
         "perturbation_onset_s": p["perturbation_onset"],
         "perturbation_duration_s": p["perturbation_duration"],
     }
-    for name, values in sweep.level_measures.in_degrees().items():
-        cols.update(_level_columns(np.asarray(values), name))
-    cols.update(_level_columns(sweep.peak_compression, "peak_compression_N"))
+    cols.update(sweep.level_columns())
     cols.update(
         {f"peak_feedback_activation_{g}": v for g, v in sweep.group_peak_feedback().items()}
     )

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import numpy as np
@@ -47,9 +47,8 @@ import numpy as np
 from spinestab.conventions import MS_TO_S
 from spinestab.errors import InputError
 from spinestab.forward.chain_simulate import planned_moment_S
-from spinestab.forward.chain_sweep import ChainSweepResult, chain_sweep
+from spinestab.forward.chain_sweep import ChainSweepResult, chain_sweep, level_column_names
 from spinestab.forward.engine import IntegratorOptions, resolve_engine
-from spinestab.forward.measures import ErrorMeasures
 from spinestab.forward.perturbation import Perturbation
 from spinestab.forward.reflex import ReflexGains
 from spinestab.forward.sweep import SweepSpec
@@ -118,15 +117,11 @@ def chain_for_run(model: ChainModel, col: dict[str, float]) -> ChainModel:
     return replace(model, f_max=f_max, passive_stiffness=stiffness)
 
 
-def _error_names() -> tuple[str, ...]:
-    return tuple(ErrorMeasures(*([0.0] * len(fields(ErrorMeasures)))).in_degrees())
-
-
 def chain_measures() -> tuple[str, ...]:
-    """Every per-run measure of a chain study (module docstring), in store order."""
-    per_level = tuple(f"{key}_{name}" for name in _error_names() for key in LEVEL_KEYS)
-    loads = tuple(f"{key}_peak_compression_N" for key in LEVEL_KEYS)
-    return (*per_level, *loads, HEADLINE)
+    """Every per-run measure of a chain study (module docstring), in store order: the
+    columns of a chain sweep's table (:func:`~spinestab.forward.chain_sweep.level_column_names`)
+    and the headline."""
+    return (*level_column_names(), HEADLINE)
 
 
 def _figure_measures() -> tuple[str, ...]:
@@ -284,18 +279,12 @@ class ChainStudyContext:
 
 def _measures(result: ChainSweepResult, groups: tuple[str, ...]) -> dict[str, np.ndarray]:
     """A chain sweep's rows as the store's per-run arrays."""
-    out: dict[str, np.ndarray] = {}
-    errors = result.level_measures.in_degrees()
-    for name in _error_names():
-        values = np.asarray(errors[name], dtype=float)
-        for j, key in enumerate(LEVEL_KEYS):
-            out[f"{key}_{name}"] = values[:, j].copy()
-    for j, key in enumerate(LEVEL_KEYS):
-        out[f"{key}_peak_compression_N"] = result.peak_compression[:, j].copy()
+    out = {name: v.copy() for name, v in result.level_columns().items()}
+    peak = result.level_measures.in_degrees()["peak_position_error_deg"]
     # max, not nanmax: a run with a NaN level is not finite, and its headline stays NaN.
-    out[HEADLINE] = np.max(np.asarray(errors["peak_position_error_deg"], dtype=float), axis=1)
-    peak = result.group_peak_feedback()
-    out["peak_feedback"] = np.stack([peak[g] for g in groups], axis=1)
+    out[HEADLINE] = np.max(np.asarray(peak, dtype=float), axis=1)
+    feedback = result.group_peak_feedback()
+    out["peak_feedback"] = np.stack([feedback[g] for g in groups], axis=1)
     out["finite"] = np.asarray(result.finite, dtype=bool)
     return out
 
