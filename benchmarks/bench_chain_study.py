@@ -11,6 +11,9 @@ ratios of one run of this script):
   one thread and one thread per core;
 * the study in this process (``workers=0``: the batches in turn, each on a thread per
   core), end to end with the store;
+* ``spinestab study --workers 0`` of the same scenario in a real process (the command a
+  user runs, with its summaries and figures, from the interpreter's start), its peak
+  memory, and that its store holds run_study's numbers;
 * the study on an embedded Dask LocalCluster of one worker per core (the cluster's start,
   each worker's load of the compiled kernels and the store included);
 * that every store holds the same numbers as the reference (bit for bit);
@@ -29,6 +32,7 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -112,17 +116,38 @@ def main(runs: int) -> None:
                 f"({1e3 * wall / runs:5.1f} ms per run)"
             )
         out = {}
-        for workers in (0, cores):
-            t0 = time.perf_counter()
-            outcome = run_study(prep, Path(tmp) / f"study-{workers}", workers=workers)
-            wall = time.perf_counter() - t0
-            out[workers] = outcome.store
-            where = "this process" if workers == 0 else f"LocalCluster of {workers} workers"
+
+        def report(where: str, wall: float) -> None:
             print(
-                f"study in {where}: {wall:6.2f} s end to end ({runs / wall:5.1f} runs/s; "
+                f"{where}: {wall:6.2f} s end to end ({runs / wall:5.1f} runs/s; "
                 f"{wall / ref[(cores, 's')]:.2f} x chain_sweep on {cores} threads, "
                 f"{wall / ref[(1, 's')]:.2f} x on 1)"
             )
+
+        for workers in (0, cores):
+            t0 = time.perf_counter()
+            outcome = run_study(prep, Path(tmp) / f"study-{workers}", workers=workers)
+            out[workers] = outcome.store
+            where = "this process" if workers == 0 else f"LocalCluster of {workers} workers"
+            report(f"study in {where}", time.perf_counter() - t0)
+            if workers == 0:
+                # The command a user runs: the study with the summaries and figures, from
+                # the start of the interpreter; its own peak memory (wait4's usage of it).
+                t0 = time.perf_counter()
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "spinestab.cli", "study", str(path), "--out",
+                     str(Path(tmp) / "cli"), "--workers", "0"],
+                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                )  # fmt: skip
+                _, status, usage = os.wait4(proc.pid, 0)
+                proc.returncode = os.waitstatus_to_exitcode(status)
+                assert proc.returncode == 0, proc.returncode
+                report("spinestab study --workers 0", time.perf_counter() - t0)
+                print(f"  its peak memory: {usage.ru_maxrss / 1024:.0f} MB")
+                with xr.open_zarr(Path(tmp) / "cli" / "study.zarr", chunks=None) as a:
+                    with xr.open_zarr(outcome.store, chunks=None) as b:
+                        same = all(np.array_equal(a[m].values, b[m].values) for m in ctx.measures)
+                print(f"  its store the same numbers as run_study's: {same}")
         expected = ref[1].level_measures.in_degrees()["end_position_error_deg"][:, 0]
         for workers, store in out.items():
             with xr.open_zarr(store, chunks=None) as ds:
