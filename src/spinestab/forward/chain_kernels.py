@@ -878,46 +878,58 @@ def run_chain(
             qdd, pull, reaction, rdd,
         )  # fmt: skip
 
+    # One call site of the evaluation, its stage, time and flags run-time values: each
+    # call site with constant arguments made numba compile another specialisation of
+    # _eval and of the functions below it (three of each, a third of the first compile).
     for k in range(K + 1):
         last = k == K
         a_now, a_next = a_next, a_now
         e_now, e_next = e_next, e_now
-        evaluate(k, 0, r, rd, a_now, e_now, True, False, acc[0])
-        if k % stride == 0:
-            i = k // stride
-            _expand(C, C_rows, C_count, r, qs)
-            for p in range(N_DOF):
-                o_q[i, p] = qs[p]
-                o_qdd[i, p] = qdd[p]
-            _expand(C, C_rows, C_count, rd, o_qd[i])
-            for p in range(3):
-                o_pert[i, p] = pm[p]
-            o_reaction[i] = reaction
-            for j in range(m):
-                o_rate[i, j] = MU[_RATE * _MP + j]
-                o_fb[i, j] = MU[_FB * _MP + j]
-                o_act[i, j] = MU[_ACT * _MP + j]
-                o_active[i, j] = MU[_ACTIVE * _MP + j]
-                o_passive[i, j] = MU[_PASSIVE * _MP + j]
-                o_force[i, j] = MU[_F * _MP + j]
+        if not last:
+            _interpolate(a_s, i_mid[k], w_mid[k], hold, a_half)
+            _interpolate(e_s, i_mid[k], w_mid[k], hold, e_half)
+            _interpolate(a_s, i_pts[k + 1], w_pts[k + 1], hold, a_next)
+            _interpolate(e_s, i_pts[k + 1], w_pts[k + 1], hold, e_next)
+        for s in range(4):  # the stages at k, k + h/2, k + h/2 and k + h
+            if s == 0:
+                for i in range(d):
+                    rs[i] = r[i]
+                    rds[i] = rd[i]
+                    vel[0, i] = rd[i]
+            else:
+                fac = h if s == 3 else 0.5 * h
+                for i in range(d):
+                    rs[i] = r[i] + fac * vel[s - 1, i]
+                    rds[i] = rd[i] + fac * acc[s - 1, i]
+                    vel[s, i] = rds[i]
+            theta_i = 0 if s == 0 else (2 if s == 3 else 1)
+            a_f = a_now if s == 0 else (a_next if s == 3 else a_half)
+            ext = e_now if s == 0 else (e_next if s == 3 else e_half)
+            # The second mid-step stage: the same feedback and activation as the first.
+            evaluate(k, theta_i, rs, rds, a_f, ext, s == 0, s == 2, acc[s])
+            if s > 0:
+                continue
+            if k % stride == 0:
+                i = k // stride
+                _expand(C, C_rows, C_count, r, qs)
+                for p in range(N_DOF):
+                    o_q[i, p] = qs[p]
+                    o_qdd[i, p] = qdd[p]
+                _expand(C, C_rows, C_count, rd, o_qd[i])
+                for p in range(3):
+                    o_pert[i, p] = pm[p]
+                o_reaction[i] = reaction
+                for j in range(m):
+                    o_rate[i, j] = MU[_RATE * _MP + j]
+                    o_fb[i, j] = MU[_FB * _MP + j]
+                    o_act[i, j] = MU[_ACT * _MP + j]
+                    o_active[i, j] = MU[_ACTIVE * _MP + j]
+                    o_passive[i, j] = MU[_PASSIVE * _MP + j]
+                    o_force[i, j] = MU[_F * _MP + j]
+            if last:
+                break
         if last:
             break
-        for i in range(d):
-            vel[0, i] = rd[i]
-        _interpolate(a_s, i_mid[k], w_mid[k], hold, a_half)
-        _interpolate(e_s, i_mid[k], w_mid[k], hold, e_half)
-        _interpolate(a_s, i_pts[k + 1], w_pts[k + 1], hold, a_next)
-        _interpolate(e_s, i_pts[k + 1], w_pts[k + 1], hold, e_next)
-        for s in range(1, 4):  # the stages at k + h/2, k + h/2 and k + h
-            fac = h if s == 3 else 0.5 * h
-            for i in range(d):
-                rs[i] = r[i] + fac * vel[s - 1, i]
-                rds[i] = rd[i] + fac * acc[s - 1, i]
-                vel[s, i] = rds[i]
-            if s < 3:  # the second mid-step stage: the same feedback and activation
-                evaluate(k, 1, rs, rds, a_half, e_half, False, s == 2, acc[s])
-            else:
-                evaluate(k, 2, rs, rds, a_next, e_next, False, False, acc[s])
         for i in range(d):
             r[i] = r[i] + (h / 6.0) * (vel[0, i] + 2.0 * vel[1, i] + 2.0 * vel[2, i] + vel[3, i])
             rd[i] = rd[i] + (h / 6.0) * (acc[0, i] + 2.0 * acc[1, i] + 2.0 * acc[2, i] + acc[3, i])
