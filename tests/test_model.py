@@ -181,6 +181,36 @@ def test_model_arrays_are_read_only(tiny_model):
             arr[0] = 1.0
 
 
+def model_arrays(obj, path="model"):
+    """(path, array) of every array of a model and of its parts, recursively."""
+    if dataclasses.is_dataclass(obj):
+        return [
+            found
+            for f in dataclasses.fields(obj)
+            for found in model_arrays(getattr(obj, f.name), f"{path}.{f.name}")
+        ]
+    if isinstance(obj, tuple):
+        return [found for i, x in enumerate(obj) for found in model_arrays(x, f"{path}[{i}]")]
+    return [(path, obj)] if isinstance(obj, np.ndarray) else []
+
+
+def test_a_pickled_model_arrives_with_read_only_arrays(tiny_model):
+    """Pickle does not keep numpy's write flag: a model sent to a worker or a compile child
+    must arrive immutable too (and with the numba types of the sender's)."""
+    import pickle
+
+    from spinestab.io.christophy import load_christophy_chain
+
+    chains = [load_christophy_chain(passive=p).model for p in ("linear", "nonlinear")]
+    for model in (tiny_model, *chains):
+        copy = pickle.loads(pickle.dumps(model))
+        arrays = model_arrays(copy)
+        assert len(arrays) == len(model_arrays(model)) >= 7
+        assert [p for p, a in arrays if a.flags.writeable] == []
+        for (p, a), (_, b) in zip(arrays, model_arrays(model)):
+            np.testing.assert_array_equal(a, b, err_msg=p)
+
+
 @pytest.mark.parametrize(
     "obj, attr", [("model", "body"), ("muscles", "pcsa"), ("body", "mass"), ("params", "flen")]
 )

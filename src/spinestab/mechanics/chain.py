@@ -30,7 +30,14 @@ from typing import TypeVar
 import numpy as np
 
 from spinestab.mechanics.chain_passive import PassiveCurves
-from spinestab.mechanics.model import Model, MuscleParameters, _frozen, group_mask, name_index
+from spinestab.mechanics.model import (
+    Model,
+    MuscleParameters,
+    ReadOnlyArrays,
+    _frozen,
+    group_mask,
+    name_index,
+)
 
 #: Intervertebral levels, bottom up.
 LEVELS = ("L5-S1", "L4-L5", "L3-L4", "L2-L3", "L1-L2")
@@ -46,7 +53,7 @@ MODES = ("independent", "rhythm", "l5s1")
 
 
 @dataclass(frozen=True)
-class ChainModel:
+class ChainModel(ReadOnlyArrays):
     """A validated, immutable lumbar chain (SI units, frame S at the reference pose).
 
     Attributes

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spinestab.mechanics.model import _frozen
+from spinestab.mechanics.model import ReadOnlyArrays, _frozen
 
 #: Number of level coordinates (5 levels x 3 angles); equal to chain.N_CHAIN_DOF.
 N_COORDINATES = 15
@@ -33,7 +33,7 @@ DEGREE = 3
 
 
 @dataclass(frozen=True)
-class PassiveCurves:
+class PassiveCurves(ReadOnlyArrays):
     """Per-coordinate restoring polynomials (module docstring), immutable.
 
     Attributes

@@ -44,8 +44,23 @@ def _frozen(x, shape=None, dtype=float) -> np.ndarray:
     return arr
 
 
+class ReadOnlyArrays:
+    """Base of the immutable classes that hold arrays: an unpickled instance's arrays are
+    read-only again. Pickle does not keep numpy's write flag, so without it a model sent to
+    another process (a Dask worker, a compile child) would arrive with writeable arrays:
+    mutable, and another numba type, for which the compiled kernels are compiled again
+    rather than loaded from the cache its sender wrote."""
+
+    def __setstate__(self, state: dict) -> None:
+        for value in state.values():
+            for item in value if isinstance(value, tuple) else (value,):
+                if isinstance(item, np.ndarray):
+                    item.setflags(write=False)
+        self.__dict__.update(state)
+
+
 @dataclass(frozen=True)
-class MuscleSet:
+class MuscleSet(ReadOnlyArrays):
     """Straight-line muscle fascicles; the row order is canonical.
 
     Attributes
@@ -80,7 +95,7 @@ class MuscleSet:
 
 
 @dataclass(frozen=True)
-class TrunkBody:
+class TrunkBody(ReadOnlyArrays):
     """The rigid trunk above L5-S1.
 
     Attributes
