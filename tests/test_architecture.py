@@ -38,6 +38,7 @@ LAYERS = (
         "root",
         (
             "allocator",
+            "compile_child",
             "conventions",
             "errors",
             "forked",

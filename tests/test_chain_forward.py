@@ -331,3 +331,38 @@ def test_kernel_tables_are_built_once_per_model(chain):
     np.testing.assert_allclose(
         lengths[0], chain_geometry(chain, np.zeros((1, N_CHAIN_DOF))).length[0], rtol=1e-14
     )
+
+
+def test_a_background_compile_of_the_chain_kernel_is_waited_for_once(chain, monkeypatch):
+    # The child loads the session's kernel from the cache (or compiles it) and exits; the
+    # kernel is then this process's: no second child, and the same one compiled signature.
+    pytest.importorskip("numba")
+    from spinestab.forward import chain_simulate
+
+    chain_simulate.compile_chain_forward(chain)
+    assert not chain_simulate.compile_chain_forward_in_background(chain)  # has it already
+    monkeypatch.setattr(chain_simulate, "_COMPILED", set())  # as in a new process
+    assert chain_simulate.compile_chain_forward_in_background(chain)
+    child = chain_simulate._BACKGROUND["kernel"]
+    assert not chain_simulate.compile_chain_forward_in_background(chain)  # one child
+    chain_simulate.compile_chain_forward(chain)
+    assert chain_simulate._BACKGROUND == {} and child.exitcode == 0
+    assert len(chain_simulate._chain_kernels.run_chain.signatures) == 1
+
+
+def test_a_chain_sent_to_another_process_runs_the_senders_compiled_kernel(chain):
+    # A pickled chain (a compile child's, a study worker's) has read-only arrays again, so
+    # its runs have the numba types of the sender's and use the kernel the sender's disk
+    # cache holds rather than another specialisation compiled for writeable tables.
+    import pickle
+
+    pytest.importorskip("numba")
+    from spinestab.forward import chain_simulate
+
+    kernel = chain_simulate._chain_kernels.run_chain
+    t = np.array([0.0, 1e-3])
+    z = np.zeros((2, N_CHAIN_DOF))
+    a = np.zeros((2, chain.n_muscles))
+    simulate_chain(chain, a, t, z, z, engine="numba")
+    simulate_chain(pickle.loads(pickle.dumps(chain)), a, t, z, z, engine="numba")
+    assert len(kernel.signatures) == 1

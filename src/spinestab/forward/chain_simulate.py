@@ -59,6 +59,7 @@ once per model.
 
 from __future__ import annotations
 
+import gc
 from dataclasses import dataclass, fields
 from types import ModuleType
 
@@ -110,7 +111,13 @@ try:
 except ImportError:  # numba not installed: the numpy engine only
     _chain_kernels = None
 
-__all__ = ["ChainSimulationResult", "chain_acceleration", "simulate_chain"]
+__all__ = [
+    "ChainSimulationResult",
+    "chain_acceleration",
+    "compile_chain_forward",
+    "compile_chain_forward_in_background",
+    "simulate_chain",
+]
 
 #: RK4 stage positions within a step.
 _THETAS = (0.0, 0.5, 1.0)
@@ -706,3 +713,63 @@ def _run_kernel(
     rec += (np.empty((n, N_LEVELS, 3)),)  # the levels' reactions
     _chain_kernels.run_chain(geometry, (*bodies, f(C)), muscles, reflex_t, schedule, rec)
     return rec
+
+
+# --------------------------------------------------------------------------------------
+# Compiling the kernel up front, or in a child process beside other work.
+# --------------------------------------------------------------------------------------
+
+#: The child compiling the chain kernel (:func:`compile_chain_forward_in_background`), if any.
+_BACKGROUND: dict = {}
+#: Whether this process has compiled or loaded the chain kernel ("kernel" in it).
+_COMPILED: set = set()
+
+
+def compile_chain_forward(model: ChainModel) -> None:
+    """Compile the chain's forward kernel (and the desired path lengths' kernel) or load
+    them from numba's cache, by a run of one step at rest; nothing without numba or for a
+    chain the kernel does not take. Every chain the kernel takes runs the one compiled
+    signature. A compile started by :func:`compile_chain_forward_in_background` is waited
+    for first (its result is then loaded from the cache)."""
+    if _chain_kernels is None or _kernel_limit(model):
+        return
+    child = _BACKGROUND.pop("kernel", None)
+    if child is not None:
+        child.join()
+    if "kernel" in _COMPILED:
+        return
+    zeros = np.zeros((2, N_CHAIN_DOF))
+    collecting = gc.isenabled()
+    gc.disable()  # as engine.compile_kernels: the collector's passes over the compile's objects
+    try:
+        simulate_chain(
+            model, np.zeros((2, model.n_muscles)), [0.0, 1e-3], zeros, zeros, engine="numba"
+        )
+    finally:
+        if collecting:
+            gc.enable()
+    _COMPILED.add("kernel")
+
+
+def compile_chain_forward_in_background(model: ChainModel) -> bool:
+    """Start compiling the chain's forward kernel in a child process
+    (:mod:`spinestab.compile_child`: about 26 s of one core after installation, a second
+    with a warm cache), beside this process's static optimisation of the chain; the child
+    writes numba's disk cache and :func:`compile_chain_forward` later waits for it.
+
+    Returns whether a child was started: not without numba, without a disk cache, for a
+    chain the kernel does not take, when one is already running, or when this process has
+    the kernel already.
+    """
+    from spinestab.compile_child import child_program, start_child
+
+    if _chain_kernels is None or _chain_kernels.CACHE_PROBLEM is not None:
+        return False
+    if _kernel_limit(model) or "kernel" in _BACKGROUND or "kernel" in _COMPILED:
+        return False
+    program = child_program("spinestab.forward.chain_simulate", "compile_chain_forward")
+    child = start_child(program, model)
+    if child is None:
+        return False
+    _BACKGROUND["kernel"] = child
+    return True

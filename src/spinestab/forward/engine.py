@@ -863,74 +863,13 @@ def compile_kernels(model: Model, *, parallel: bool = False) -> None:
 _BACKGROUND: dict = {}
 #: Row strides whose serial kernel this process has compiled or loaded already.
 _COMPILED: set = set()
-#: Whether :func:`_end_children` is registered to run at exit (once).
-_AT_EXIT: list = []
-
-#: The child's program: the model arrives pickled on its standard input. Its parent
-#: handles interruptions (a terminal's Ctrl-C reaches both): the child ignores SIGINT and
-#: dies quietly on SIGTERM, which the parent's exit sends it.
-_CHILD_PROGRAM = """\
-import pickle, signal, sys
-signal.signal(signal.SIGINT, signal.SIG_IGN)
-from spinestab.forward.engine import compile_kernels
-compile_kernels(pickle.load(sys.stdin.buffer))
-"""
-
-
-class _CompileChild:
-    """A compile child (a fresh interpreter), with the calls its users make of a process."""
-
-    def __init__(self, model: Model):
-        import pickle
-        import subprocess
-        import sys
-
-        self._proc = subprocess.Popen(
-            [sys.executable, "-c", _CHILD_PROGRAM],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        assert self._proc.stdin is not None
-        try:
-            self._proc.stdin.write(pickle.dumps(model))
-            self._proc.stdin.close()
-        except OSError:  # the child has already gone: this process compiles when it must
-            pass
-
-    def is_alive(self) -> bool:
-        return self._proc.poll() is None
-
-    def join(self) -> None:
-        self._proc.wait()
-
-    def terminate(self) -> None:
-        if self.is_alive():
-            self._proc.terminate()
-            self._proc.wait()
-
-    @property
-    def exitcode(self) -> int | None:
-        return self._proc.poll()
-
-
-def _end_children() -> None:
-    """At exit: a compile child still running is ended (as a daemon process would be)."""
-    for child in _BACKGROUND.values():
-        child.terminate()
 
 
 def compile_kernels_in_background(model: Model) -> bool:
-    """Start compiling the serial kernel for ``model`` in a child process, so that the
-    compile (about 8 s of one core, mostly Python code that holds the interpreter lock, so
-    a thread would not overlap it) runs beside this process's work; the child writes
-    numba's disk cache and :func:`compile_kernels` later waits for it and loads the result.
-
-    The child is a fresh interpreter (the model pickled to it), not a fork of this
-    process: a forked child copies on write every page of its parent's heap it touches,
-    and numba's compile touches many (measured: 9.6-9.9 s of wall time, 1.5-1.7 s of it in
-    the system's page faults, against 8.6-8.8 s from a fresh interpreter, its start and
-    imports included).
+    """Start compiling the serial kernel for ``model`` in a child process
+    (:mod:`spinestab.compile_child`), so that the compile (about 8 s of one core) runs
+    beside this process's work; the child writes numba's disk cache and
+    :func:`compile_kernels` later waits for it and loads the result.
 
     Returns whether a child was started: not without numba, without a disk cache, for a
     model whose kernels are not cached on disk (more than
@@ -938,7 +877,7 @@ def compile_kernels_in_background(model: Model) -> bool:
     for these kernels, or when this process has them already. A warm cache costs the
     child only its start and load (about a second).
     """
-    import atexit
+    from spinestab.compile_child import child_program, start_child
 
     fk = _forward_kernels
     if fk is None or fk.CACHE_PROBLEM is not None:
@@ -946,13 +885,9 @@ def compile_kernels_in_background(model: Model) -> bool:
     stride = fk.row_stride(model.n_muscles)
     if stride != fk.MIN_ROW_STRIDE or stride in _BACKGROUND or stride in _COMPILED:
         return False
-    try:
-        child = _CompileChild(model)
-    except OSError:  # no process could be started: this process compiles when it must
+    child = start_child(child_program("spinestab.forward.engine", "compile_kernels"), model)
+    if child is None:
         return False
-    if not _AT_EXIT:
-        atexit.register(_end_children)
-        _AT_EXIT.append(True)
     _BACKGROUND[stride] = child
     return True
 

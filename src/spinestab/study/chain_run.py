@@ -25,7 +25,12 @@ from spinestab.analysis.chain_coactivation import ChainCoactivation, chain_least
 from spinestab.analysis.chain_motion import open_loop_abscissa
 from spinestab.conventions import CLINICAL_ANGLE_NAMES, MS_TO_S, to_clinical_deg
 from spinestab.forked import machine_cores
-from spinestab.forward.chain_simulate import ChainSimulationResult, simulate_chain
+from spinestab.forward.chain_simulate import (
+    ChainSimulationResult,
+    compile_chain_forward,
+    compile_chain_forward_in_background,
+    simulate_chain,
+)
 from spinestab.forward.chain_sweep import ChainSweepResult, chain_sweep
 from spinestab.io.folders import atomic_directory, write_table
 from spinestab.mechanics.chain import LEVEL_KEYS, LEVELS, N_LEVELS, ChainModel, mode_matrix
@@ -171,6 +176,10 @@ def run_chain_scenario(
     is :func:`~spinestab.scenario.chain.build_chain_task` of it when the caller has it."""
     task = build_chain_task(scenario) if task is None else task
     model, mode = task.model, scenario.chain.mode
+    if task.forward is not None:
+        # The forward kernel compiles in a child process beside the optimisation and the
+        # stability analyses (after installation; it merely loads a warm cache).
+        compile_chain_forward_in_background(model)
     with phase(report, "compiling the chain kernels (once after installation)"):
         # From numba's cache when it is there: quick, and a phase shorter than a second is
         # not announced.
@@ -215,6 +224,8 @@ def run_chain_scenario(
     forward = None
     if task.forward is not None:
         setup = task.forward
+        with phase(report, "compiling the chain's forward kernel (once after installation)"):
+            compile_chain_forward(model)
         with phase(report, "forward run of the chain"):
             forward = simulate_chain(
                 model,

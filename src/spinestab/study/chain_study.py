@@ -46,7 +46,11 @@ import numpy as np
 
 from spinestab.conventions import MS_TO_S
 from spinestab.errors import InputError
-from spinestab.forward.chain_simulate import planned_moment_S
+from spinestab.forward.chain_simulate import (
+    compile_chain_forward,
+    compile_chain_forward_in_background,
+    planned_moment_S,
+)
 from spinestab.forward.chain_sweep import ChainSweepResult, chain_sweep, level_column_names
 from spinestab.forward.engine import IntegratorOptions, resolve_engine
 from spinestab.forward.perturbation import Perturbation
@@ -351,6 +355,11 @@ def prepare_chain_context(
         force=force,
         allowed=allowed,
     )
+    engine = resolve_engine(None)
+    if engine == "numba":
+        # The forward kernel compiles in a child process beside the static optimisation
+        # (after installation; it merely loads a warm cache).
+        compile_chain_forward_in_background(model)
     with phase(report, "static optimisation of the chain"):
         solution = chain_static_optimization(model, task.q, task.qd, task.qdd, mode=mode)
     if not solution.feasible:
@@ -358,6 +367,11 @@ def prepare_chain_context(
             "the chain's feed-forward solution has frames that did not solve; a study needs a "
             "feasible feed-forward (see spinestab run)"
         )
+    if engine == "numba":
+        # Here rather than in the first batch: announced, and the workers of a cluster on
+        # this machine load it from the disk cache instead of each compiling it.
+        with phase(report, "compiling the chain's forward kernel (once after installation)"):
+            compile_chain_forward(model)
     rx, pt = scenario.reflex, scenario.perturbation
     context = ChainStudyContext(
         model=model,
@@ -378,7 +392,7 @@ def prepare_chain_context(
         },
         template=pt.perturbation(),
         groups=tuple(dict.fromkeys(model.groups)),
-        engine=resolve_engine(None),
+        engine=engine,
         qdd=task.qdd,
         solves_feedforward=any(is_chain_parameter(n) for n in design.names),
     )
