@@ -890,7 +890,7 @@ def run_chain(
             _interpolate(e_s, i_mid[k], w_mid[k], hold, e_half)
             _interpolate(a_s, i_pts[k + 1], w_pts[k + 1], hold, a_next)
             _interpolate(e_s, i_pts[k + 1], w_pts[k + 1], hold, e_next)
-        for s in range(4):  # the stages at k, k + h/2, k + h/2 and k + h
+        for s in range(1 if last else 4):  # the stages at k, k + h/2, k + h/2 and k + h
             if s == 0:
                 for i in range(d):
                     rs[i] = r[i]
@@ -926,8 +926,6 @@ def run_chain(
                     o_active[i, j] = MU[_ACTIVE * _MP + j]
                     o_passive[i, j] = MU[_PASSIVE * _MP + j]
                     o_force[i, j] = MU[_F * _MP + j]
-            if last:
-                break
         if last:
             break
         for i in range(d):
