@@ -38,6 +38,7 @@ LAYERS = (
         "root",
         (
             "allocator",
+            "blas",
             "compile_child",
             "conventions",
             "errors",
@@ -63,6 +64,7 @@ LAYERS = (
 EXCLUSIVE = {
     "matplotlib": ("plot",),
     "argparse": ("cli",),
+    "threadpoolctl": ("blas",),
     # Two kernels: the single joint's (its batch and sweep layout) and the lumbar chain's
     # (15 DOF, polyline fascicles), each the twin of its own numpy reference; numba stays
     # optional for both callers, which import them under try/except ImportError. The

@@ -421,6 +421,27 @@ def test_help_subprocess():
     assert "qstudy" in proc.stdout
 
 
+@pytest.mark.parametrize("given", [None, "3"])
+def test_the_cli_runs_blas_on_one_thread_unless_told_otherwise(given):
+    # Set before numpy loads BLAS (which reads it once); a user's own setting wins.
+    import os
+
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    if given is not None:
+        env["OPENBLAS_NUM_THREADS"] = given
+    probe = (
+        "import os, sys\n"
+        "import spinestab.cli\n"
+        "assert 'numpy' in sys.modules\n"
+        "print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['MKL_NUM_THREADS'])\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == [given or "1", "1"]
+
+
 # --------------------------------------------------------------------------- stability
 
 STABILITY_COLUMNS = [

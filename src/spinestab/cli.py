@@ -25,6 +25,7 @@ import csv
 import datetime as _dt
 import functools
 import io
+import os
 import signal
 import sys
 import threading
@@ -33,6 +34,15 @@ import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+# BLAS on one thread unless the environment says otherwise, set before numpy loads it.
+# spinestab's matrices are small and its parallelism is its own (numba threads, figure
+# processes, study workers): on two cores threaded BLAS gave a chain run the same wall
+# time for 30 % more CPU (its threads spin), and with one core taken by another process
+# 1.2-1.3 times the wall time. The results do not depend on it (spinestab.blas).
+for _blas_threads in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS"):
+    os.environ.setdefault(_blas_threads, "1")
+# ruff: noqa: E402  (the imports below come after that setting on purpose)
 
 import numpy as np
 

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from spinestab.blas import one_blas_thread
+
 # Axis index (X=0, Y=1, Z=2) of each Cardan angle in the sequence Z-X-Y.
 _AXES = (2, 0, 1)
 
@@ -232,7 +234,9 @@ class MuscleGeometry:
         """
         w = force / self.length
         R = rotation(self.q) if rotation_ST is None else rotation_ST
-        return np.einsum("nji,nj->ni", R, w @ self.origin_S) - w @ self.insertion_T
+        with one_blas_thread():  # products over all frames (spinestab.blas)
+            at_origin, at_insertion = w @ self.origin_S, w @ self.insertion_T
+        return np.einsum("nji,nj->ni", R, at_origin) - at_insertion
 
 
 def _line_maps(origin_S: np.ndarray, insertion_T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -294,13 +298,14 @@ def muscle_geometry(
     x[:, :9] = R.reshape(n, 9)
     x[:, 9] = 1.0
     W_line, W_arm = _line_maps(origin_S, insertion_T)
-    line = (x @ W_line).reshape(n, 3, m)  # R^T O - I, component rows
+    with one_blas_thread():  # products over all frames (spinestab.blas)
+        line = (x @ W_line).reshape(n, 3, m)  # R^T O - I, component rows
+        arm = (x @ W_arm).reshape(n, 3, m)  # I x R^T O
     line *= line
     L = line[:, 0] + line[:, 1]
     L += line[:, 2]
     np.sqrt(L, out=L)
     del line
-    arm = (x @ W_arm).reshape(n, 3, m)  # I x R^T O
     arm /= L[:, None, :]  # the body-frame moment arm
     geometry = MuscleGeometry(
         length=L,
@@ -317,7 +322,9 @@ def muscle_geometry(
 def _insertion_S(R: np.ndarray, insertion_T: np.ndarray) -> np.ndarray:
     """Insertion points ``R p_TI`` in S, (n, m, 3). [m]"""
     n = R.shape[0]
-    return (R.reshape(3 * n, 3) @ insertion_T.T).reshape(n, 3, -1).transpose(0, 2, 1)
+    with one_blas_thread():  # a product over all frames (spinestab.blas)
+        p = R.reshape(3 * n, 3) @ insertion_T.T
+    return p.reshape(n, 3, -1).transpose(0, 2, 1)
 
 
 def _length_hessian(origin_S, insertion_T, q, p, J, L) -> np.ndarray:
