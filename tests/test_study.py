@@ -259,6 +259,30 @@ def test_store_layout_and_a_complete_study_needs_overwrite(reference, tmp_path, 
     assert marker["status"] == "complete"
 
 
+def test_the_kernels_compile_as_their_own_phase_before_the_runs(tmp_path):
+    # After installation the compile is the silence before the first batch: named (the CLI
+    # prints a phase still running after a second), and done before the batches rather
+    # than by each worker; a resumed study with nothing left compiles nothing.
+    prep = prepare_study(load_scenario(scenario_file(tmp_path, runs=20, batch=10)))
+    names: list[str] = []
+
+    class Recorder:
+        def __init__(self, name):
+            names.append(name)
+
+        def __call__(self, done, total):
+            pass
+
+        def close(self):
+            pass
+
+    run_study(prep, tmp_path / "out", workers=0, report=Recorder)
+    assert names == ["compiling the forward kernels (once after installation)", "study"]
+    names.clear()
+    run_study(prep, tmp_path / "out", workers=0, resume=True, report=Recorder)
+    assert names == ["study"]
+
+
 def test_one_run_matches_the_forward_simulation(reference):
     """A study run equals simulate() of the same parameters (the study adds no physics)."""
     import dataclasses

@@ -1171,7 +1171,9 @@ def _study(args) -> int:
             scheduler_file=args.scheduler_file,
             resume=args.resume,
             overwrite=args.overwrite,
-            report=lambda name: bar,
+            # The study's own bar for its runs; its other phases (the kernels' compile
+            # after installation) one line each, as before the study.
+            report=lambda name: bar if name == "study" else report(name),
             on_dashboard=lambda link: print(
                 f"  dashboard: {link}"
                 if link

@@ -161,7 +161,7 @@ class StudyContext:
     #: What :mod:`spinestab.study.engine` asks of a study's context (this one and
     #: :class:`spinestab.study.chain_study.ChainStudyContext`): the per-run measures the
     #: store holds, the one its maps draw, those its figures show, whether runs solve their
-    #: own feed-forward, the kept trajectory samples and :meth:`run`.
+    #: own feed-forward, the kept trajectory samples, :meth:`compile_kernels` and :meth:`run`.
     measures: ClassVar[tuple[str, ...]] = MEASURES
     headline_measure: ClassVar[str] = "end_position_error_deg"
     figure_measures: ClassVar[tuple[str, ...]] = MEASURES
@@ -178,6 +178,14 @@ class StudyContext:
     def trajectory_time(self) -> np.ndarray | None:
         """Times of the kept samples of the position error [s] (None when none are kept)."""
         return self.time[self.trajectory_index()] if self.trajectory_samples > 0 else None
+
+    def compile_kernels(self, threads: int) -> None:
+        """Compile the forward kernels that batches on ``threads`` threads run, or load them
+        from numba's cache (waiting for a compile child of :func:`prepare_study` first)."""
+        key = (self.model.n_muscles, threads > 1)
+        if self.engine == "numba" and key not in _compiled:
+            compile_kernels(self.model, parallel=threads > 1)
+            _compiled.add(key)
 
     def run(self, names: tuple[str, ...], values: np.ndarray, threads: int) -> dict:
         """One batch (:func:`run_batch`)."""
@@ -237,10 +245,7 @@ def run_batch(
     trajectories are kept, and the timings ``kernel_s`` and ``batch_s`` (0-d). [s]
     """
     t0 = time.perf_counter()
-    key = (ctx.model.n_muscles, threads > 1)
-    if ctx.engine == "numba" and key not in _compiled:
-        compile_kernels(ctx.model, parallel=threads > 1)  # once per process
-        _compiled.add(key)
+    ctx.compile_kernels(threads)  # once per process
     parts: list[dict[str, np.ndarray]] = []
     kernel = 0.0
     ff = ctx.feedforward

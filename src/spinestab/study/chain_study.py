@@ -193,6 +193,13 @@ class ChainStudyContext:
         """No trajectories are kept by a chain study."""
         return None
 
+    def compile_kernels(self, threads: int) -> None:
+        """Compile the chain's forward kernel or load it from numba's cache (waiting for the
+        compile child of :func:`prepare_chain_context` first); the static optimisation's
+        kernels the feed-forward has compiled already."""
+        if self.engine == "numba":
+            compile_chain_forward(self.model)
+
     def spec(self, names: tuple[str, ...], values: np.ndarray) -> SweepSpec:
         """The chain sweep of design rows ``values`` (b, len(names)), file units."""
         b = values.shape[0]
@@ -367,11 +374,6 @@ def prepare_chain_context(
             "the chain's feed-forward solution has frames that did not solve; a study needs a "
             "feasible feed-forward (see spinestab run)"
         )
-    if engine == "numba":
-        # Here rather than in the first batch: announced, and the workers of a cluster on
-        # this machine load it from the disk cache instead of each compiling it.
-        with phase(report, "compiling the chain's forward kernel (once after installation)"):
-            compile_chain_forward(model)
     rx, pt = scenario.reflex, scenario.perturbation
     context = ChainStudyContext(
         model=model,

@@ -13,8 +13,9 @@ the store and runs the batches not yet done:
   ``cores // workers`` numba threads per batch, so that numba threads x processes <=
   cores; or an existing cluster (``scheduler`` address or ``scheduler_file``), unchanged.
   The :class:`~spinestab.study.batches.StudyContext` (model and feed-forward) is
-  scattered to every worker once; each worker compiles the kernels once (or loads them
-  from numba's cache); each task is one batch of the design (10^3-10^4 runs). A worker
+  scattered to every worker once; the client compiles the forward kernels (or loads
+  them from numba's cache) before the batches, so that workers on this machine load them
+  from the cache (a worker elsewhere compiles them once); each task is one batch of the design (10^3-10^4 runs). A worker
   that dies loses only its running batch, which the scheduler runs again elsewhere; the
   client writes each finished batch's region of the store.
 
@@ -37,7 +38,12 @@ import numpy as np
 
 from spinestab.errors import InputError
 from spinestab.forked import machine_cores
-from spinestab.forward.engine import Plant, resolve_engine, schedule
+from spinestab.forward.engine import (
+    Plant,
+    compile_kernels_in_background,
+    resolve_engine,
+    schedule,
+)
 from spinestab.mechanics.kinematics import muscle_geometry
 from spinestab.optimize.static import stable_static_optimization, static_optimization
 from spinestab.progress import Reporter, phase
@@ -127,6 +133,11 @@ def prepare_study(
     design = sample_design(
         scenario, model, motion, sweep_columns=cols, grid_shape=grid, step_s=step_s, force=force
     )
+    engine = resolve_engine(None)
+    if setup is not None and engine == "numba":
+        # The forward kernel compiles in a child process beside the static optimisation
+        # (after installation; it merely loads a warm cache).
+        compile_kernels_in_background(model)
     with phase(report, "static optimisation"):
         if scenario.stability.enabled:
             ff: RunResult = stable_static_optimization(
@@ -165,7 +176,7 @@ def prepare_study(
         time=np.array(main.motion.time),
         q=np.array(main.motion.q),
         qd=np.array(main.motion.qd),
-        engine=resolve_engine(None),
+        engine=engine,
         trajectory_samples=scenario.study.trajectories,
         feedforward=FeedforwardProblem(
             model=base_model,
@@ -264,7 +275,8 @@ def run_study(
     resume : continue the study in ``out`` (same scenario and design) from the batches
         already written.
     overwrite : replace a study folder spinestab wrote.
-    report : told the phase ``"study"`` with ``(runs done, runs total)``.
+    report : told the phases: the forward kernels' compile (after installation), then
+        ``"study"`` with ``(runs done, runs total)``.
     on_dashboard : called once a cluster is up with its dashboard address, or with None
         when the dashboard is not served (distributed serves it only with bokeh).
     """
@@ -299,6 +311,11 @@ def run_study(
         kernel = task = 0.0
         dashboard = None
         n_workers = 0
+        if todo:
+            # Here rather than in the first batch: announced, and the workers of a cluster
+            # on this machine load them from the disk cache instead of each compiling them.
+            with phase(report, "compiling the forward kernels (once after installation)"):
+                prep.context.compile_kernels(machine_cores() if workers == 0 else 1)
         with phase(report, "study") as step:
             step(runs_done, design.n_runs)
 
