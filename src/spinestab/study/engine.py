@@ -15,9 +15,10 @@ the store and runs the batches not yet done:
   The :class:`~spinestab.study.batches.StudyContext` (model and feed-forward) is
   scattered to every worker once; the client compiles the forward kernels (or loads
   them from numba's cache) before the batches, so that workers on this machine load them
-  from the cache (a worker elsewhere compiles them once); each task is one batch of the design (10^3-10^4 runs). A worker
-  that dies loses only its running batch, which the scheduler runs again elsewhere; the
-  client writes each finished batch's region of the store.
+  from the cache (a worker elsewhere compiles them once); each task is one batch of the
+  design (10^3-10^4 runs). A worker that dies loses only its running batch, which the
+  scheduler runs again elsewhere; the client writes each finished batch's region of the
+  store.
 
 The batches are fixed by the design and every run is integrated independently, so the
 store holds the same numbers bit for bit whatever the engine, the number of workers or
