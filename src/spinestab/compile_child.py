@@ -22,11 +22,14 @@ the child program ignores SIGINT; children still running when the parent exits a
 from __future__ import annotations
 
 import atexit
+import gc
 import pickle
 import subprocess
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 
-__all__ = ["CompileChild", "child_program", "start_child"]
+__all__ = ["CompileChild", "child_program", "collector_paused", "start_child"]
 
 #: Children started by this process that may still run (ended at exit).
 _STARTED: list[CompileChild] = []
@@ -92,3 +95,20 @@ def start_child(program: str, payload: object) -> CompileChild | None:
     _STARTED[:] = [c for c in _STARTED if c.is_alive()]
     _STARTED.append(child)
     return child
+
+
+@contextmanager
+def collector_paused() -> Iterator[None]:
+    """The cyclic garbage collector off inside (as it was before, after): numba's compile
+    makes millions of objects, and with the imports of a `spinestab reproduce` process the
+    collector's passes over them took 0.76-0.85 s of CPU of the 10-s compile of the single
+    joint's kernel (674 collections of the youngest generation, 62 of the middle one, 5 full
+    ones); without, one pass of about 0.3 s afterwards collects the garbage left (about
+    30 MB), none in a compile child, which exits."""
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if collecting:
+            gc.enable()

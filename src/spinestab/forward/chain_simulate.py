@@ -59,7 +59,6 @@ once per model.
 
 from __future__ import annotations
 
-import gc
 from dataclasses import dataclass, fields
 from types import ModuleType
 
@@ -739,15 +738,12 @@ def compile_chain_forward(model: ChainModel) -> None:
     if "kernel" in _COMPILED:
         return
     zeros = np.zeros((2, N_CHAIN_DOF))
-    collecting = gc.isenabled()
-    gc.disable()  # as engine.compile_kernels: the collector's passes over the compile's objects
-    try:
+    from spinestab.compile_child import collector_paused
+
+    with collector_paused():
         simulate_chain(
             model, np.zeros((2, model.n_muscles)), [0.0, 1e-3], zeros, zeros, engine="numba"
         )
-    finally:
-        if collecting:
-            gc.enable()
     _COMPILED.add("kernel")
 
 

@@ -17,7 +17,6 @@ documents the discretisation, and :mod:`spinestab.forward.sweep`):
 
 from __future__ import annotations
 
-import gc
 import warnings
 from dataclasses import dataclass
 from types import ModuleType
@@ -842,20 +841,11 @@ def compile_kernels(model: Model, *, parallel: bool = False) -> None:
         pert_frame="body",
     )
     plant = Plant.from_model(model)
-    # Without the cyclic garbage collector meanwhile: numba's compile makes millions of
-    # objects, and with the imports of a `spinestab reproduce` process the collector's
-    # passes over them took 0.76-0.85 s of CPU of the 10-s compile (674 collections of the
-    # youngest generation, 62 of the middle one, 5 full ones); without, one pass of about
-    # 0.3 s afterwards collects the garbage left (about 30 MB), none in the compile child,
-    # which exits.
-    collecting = gc.isenabled()
-    gc.disable()
-    try:
+    from spinestab.compile_child import collector_paused
+
+    with collector_paused():
         for threads in (1, 2) if parallel else (1,):
             _integrate_numba(plant, sched, batch, record_muscles=True, threads=threads)
-    finally:
-        if collecting:
-            gc.enable()
     _COMPILED.add(fk.row_stride(m))
 
 
