@@ -34,7 +34,7 @@ class SLSQPResult:
         the eigenvalue constraint within ``feas_tol`` (relative to the matrix scale).
     objective : ndarray, shape (n_frames,)
         ``sum(a**2)`` [-].
-    equality_residual : ndarray, shape (n_frames, 3)
+    equality_residual : ndarray, shape (n_frames, k)
         ``A a - b``. [N·m]
     eigenvalue : ndarray, shape (n_frames,)
         ``max Re eig(M(a))`` [1/s] or ``lambda_min(M(a))`` [unit of M], per ``criterion``.
@@ -106,9 +106,10 @@ def solve_eigenvalue_slsqp(
 
     Parameters
     ----------
-    A : array_like, shape (n_frames, 3, n_muscles)
-        Moment per unit activation. [N·m]
-    b : array_like, shape (n_frames, 3)
+    A : array_like, shape (n_frames, k, n_muscles)
+        Moment per unit activation (k equations: 3 for the single joint, 15 or 3 for the
+        lumbar chain). [N·m]
+    b : array_like, shape (n_frames, k)
         Required moment. [N·m]
     M0 : array_like, shape (n_frames, k, k)
         Activation-independent part of the constrained matrix.
@@ -138,10 +139,10 @@ def solve_eigenvalue_slsqp(
             f"criterion must be 'spectral_abscissa' or 'min_eigenvalue', got {criterion!r}"
         )
     A = np.asarray(A, dtype=float)
-    if A.ndim != 3 or A.shape[1] != 3:
-        raise ValueError(f"A must have shape (n_frames, 3, n_muscles), got {A.shape}")
-    n, _, m = A.shape
-    b = _as_frames("b", b, n, (3,))
+    if A.ndim != 3:
+        raise ValueError(f"A must have shape (n_frames, k, n_muscles), got {A.shape}")
+    n, k, m = A.shape
+    b = _as_frames("b", b, n, (k,))
     M0 = np.asarray(M0, dtype=float)
     M = np.asarray(M, dtype=float)
     if M0.ndim != 3 or M0.shape[0] != n or M.shape != (n, m) + M0.shape[1:]:
