@@ -220,6 +220,23 @@ def test_a_required_decay_raises_the_cost(chain, rhythm_result):
     assert np.all(faster.objective > r.objective[frames])
 
 
+def test_frames_slsqp_cannot_finish_are_reported_with_the_lmi_point(chain):
+    """With one SLSQP iteration nothing converges: both starts (the LMI point, then a
+    neighbour's point or the plain recruitment) are tried, and the frames say so."""
+    q, qd, qdd = (x[:4] for x in case1(chain, 50.0))
+    r = chain_eigenvalue_optimization(
+        chain, q, qd, qdd, bergmark_q=10.0, mode="rhythm", consecutive=True, max_iter=1
+    )
+    np.testing.assert_array_equal(r.slsqp_frames, np.arange(4))
+    assert np.all(r.status == Status.NOT_CONVERGED) and not r.meets_criterion.any()
+    np.testing.assert_array_equal(r.activation, r.certified.activation)
+    np.testing.assert_array_equal(r.abscissa, r.lmi_abscissa)
+    assert set(r.source) == {"lmi"}
+    assert np.all(r.slsqp_iterations == 2)  # one per start
+    assert all("Iteration limit" in m for m in r.slsqp_messages)
+    assert all("NOT_CONVERGED (lmi)" in line for line in r.report())
+
+
 def test_bad_input_raises(chain):
     q = np.zeros((1, 15))
     for kwargs, match in (

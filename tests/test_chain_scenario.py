@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from spinestab import cli
+from spinestab.analysis.chain_eigenvalue import chain_eigenvalue_optimization
 from spinestab.analysis.chain_loop import chain_reflex_gains
 from spinestab.analysis.chain_motion import chain_motion_loop
 from spinestab.io import christophy
@@ -31,11 +32,13 @@ from spinestab.mechanics.chain_stability import (
 from spinestab.optimize.chain_stability import minimum_stabilising_coactivation
 from spinestab.optimize.chain_static import chain_static_optimization
 from spinestab.scenario.chain import (
+    build_chain_task,
     is_chain_scenario,
     load_chain_scenario,
     parse_chain_scenario,
 )
 from spinestab.scenario.document import bundled_scenarios, scenario_to_toml
+from spinestab.status import Status
 from spinestab.study.chain_run import floor_curve, run_chain_scenario
 
 SMALL = """
@@ -240,6 +243,49 @@ def test_rhythm_run_reports_residuals_and_rerun_is_identical(tmp_path, capsys):
     assert max(abs(float(r["L5_S1_residual_flexion_Nm"])) for r in residual) > 0.1
 
 
+def test_eigenvalue_criterion_run_writes_its_folder_and_matches_the_api(tmp_path, capsys, chain):
+    """``[stability] criterion = "eigenvalue"``: ``stable_eigenvalue/`` next to the certified
+    ``stable/``, the numbers of chain_eigenvalue_optimization on the same motion."""
+    s = _write(
+        tmp_path,
+        SMALL.format(mode="rhythm")
+        + '[stability]\nenabled = true\ncriterion = "eigenvalue"\ndecay_per_s = 0.05\n',
+    )
+    out = tmp_path / "ev"
+    code, stdout, err = _run(capsys, "run", s, "--out", out, "--no-figures")
+    assert code == 0, err
+    assert "eigenvalue criterion (max Re eig A <= -0.05 1/s)" in stdout
+    rows = _rows(out / "stable_eigenvalue" / "status.csv")
+    assert (out / "stable" / "status.csv").exists()
+    task = build_chain_task(load_chain_scenario(s))
+    api = chain_eigenvalue_optimization(
+        chain, task.q, task.qd, task.qdd, bergmark_q=10.0, mode="rhythm", decay=0.05,
+        consecutive=True,
+    )  # fmt: skip
+    assert [r["status"] for r in rows] == [Status(int(x)).name for x in api.status]
+    assert [r["source"] for r in rows] == list(api.source)
+    np.testing.assert_allclose(
+        [float(r["max_real_eig_per_s"]) for r in rows], api.abscissa, rtol=1e-5, atol=1e-9
+    )
+    assert all(float(r["max_real_eig_per_s"]) <= -0.05 + 1e-6 for r in rows)
+    assert {r["source"] for r in rows} >= {"slsqp"}
+    activation = _rows(out / "stable_eigenvalue" / "activation.csv")
+    np.testing.assert_array_equal(
+        [[float(v) for k, v in r.items() if k != "time_s"] for r in activation], api.activation
+    )
+    meta = json.loads((out / "meta.json").read_text())
+    summary = meta["summary"]["stable_eigenvalue"]
+    assert summary["threshold_per_s"] == 0.05 and meta["feasible"]
+    assert sum(summary["frames_per_source"].values()) == len(rows)
+    # The resolved scenario (criterion and decay written out) reruns the same bytes.
+    again = tmp_path / "again"
+    assert _run(capsys, "run", out / "scenario.toml", "--out", again, "--no-figures")[0] == 0
+    for name in ("status.csv", "activation.csv", "joint_load.csv"):
+        assert (again / "stable_eigenvalue" / name).read_bytes() == (
+            out / "stable_eigenvalue" / name
+        ).read_bytes()
+
+
 def test_run_draws_the_chain_figures(tmp_path, capsys):
     s = _write(
         tmp_path,
@@ -328,6 +374,12 @@ def test_the_source_copies_themselves_run(tmp_path, capsys):
         (
             ("[chain]", "[coactivation]\nenabled = true\nat_s = [0.1, 2.0]\n[chain]"),
             "[coactivation] at_s: 2 s is outside the motion",
+        ),
+        (("[chain]", '[stability]\ncriterion = "eigen"\n[chain]'), "stability.criterion"),
+        (("[chain]", "[stability]\ndecay_per_s = 0.5\n[chain]"), 'criterion = "energy"'),
+        (
+            ("[chain]", '[stability]\ncriterion = "eigenvalue"\ndecay_per_s = -1.0\n[chain]'),
+            "stability.decay_per_s",
         ),
     ],
 )

@@ -46,8 +46,10 @@ loop's ``A0`` at random activations to rounding).
    set-up, :func:`~spinestab.optimize.slsqp.solve_eigenvalue_slsqp`, with the gradient
    ``Re(u^H A_i v) / (u^H v)`` of a simple eigenvalue, Wilkinson 1965) from the LMI point
    or, where the LMI failed, from the plain recruitment: LOCAL when its result meets the
-   equations and the criterion, NOT_CONVERGED otherwise (the frame then keeps the LMI
-   point, or the plain recruitment, and says so).
+   equations and the criterion (checked by the loop itself). A frame SLSQP does not finish
+   gets a second start, a neighbouring frame's point that meets the criterion (within five
+   frames of a motion), else the plain recruitment; NOT_CONVERGED if that fails too (the
+   frame then keeps the LMI point, or the plain recruitment, and says so).
 
 Every frame's status and the largest real part at the returned activations are reported;
 nothing is hidden. The threshold is ``decay`` [1/s] (``max Re <= -decay``), or
@@ -170,6 +172,8 @@ def chain_state_matrix_terms(
 
 #: SLSQP's feasibility tolerance on the largest real part (its ``feas_tol``). [1/s]
 _FEAS_TOL = 1e-6
+#: How far (in frames) a second start for SLSQP may be taken from.
+_NEIGHBOUR = 5
 #: Frames per block of state-matrix terms in the refinement (1.6 MB each with independent
 #: levels).
 _TERMS_CHUNK = 16
@@ -200,7 +204,8 @@ class ChainEigenvalueResult:
     force : (n, m)  total tension. [N]
     loads : LevelLoads  compression and shears of every level. [N]
     slsqp_frames : (r,)  the frames SLSQP was run on; ``slsqp_iterations`` (r,) its
-        iterations there, ``slsqp_messages`` its messages.
+        iterations there (of both starts where a second was needed), ``slsqp_messages``
+        its (last) messages.
     """
 
     certified: ChainStabilityResult
@@ -333,45 +338,64 @@ def chain_eigenvalue_optimization(
     activation[no_lmi & ~use_plain] = plain_a[no_lmi & ~use_plain]
     source[no_lmi & ~use_plain] = "plain"
     result_abs = np.where(source == "plain", plain_abs, lmi_abs)
-    iterations = np.zeros(todo.size, dtype=np.int64)
-    messages: list[str] = []
-    for lo in range(0, todo.size, _TERMS_CHUNK):
-        f = todo[lo : lo + _TERMS_CHUNK]
-        terms = chain_state_matrix_terms(
-            model,
-            q,
-            qd,
-            qdd,
-            bergmark_q=bergmark_q,
-            mode=mode,
-            external_moment_S=external_moment_S,
-            frames=f,
-            problems=problems,
-        )
-        ref = solve_eigenvalue_slsqp(
-            problems.A_eq[f],
-            problems.b_eq[f],
-            terms.A0,
-            terms.A,
-            criterion="spectral_abscissa",
-            threshold=threshold,
-            warm_start=activation[f],
-            chain=False,
-            max_iter=max_iter,
-        )
-        iterations[lo : lo + f.size] = ref.iterations
-        messages.extend(ref.message)
-        # SLSQP checks its point on the terms; the loop itself decides (the two agree to
-        # rounding), strictly negative and within SLSQP's feasibility tolerance.
-        ok = np.asarray(ref.feasible, dtype=bool)
-        if ok.any():
-            value = abscissa(ref.a[ok], f[ok])
-            good = (value < 0.0) & (value <= -threshold + _FEAS_TOL)
-            keep = f[ok][good]
-            activation[keep], result_abs[keep] = ref.a[ok][good], value[good]
-            status[keep], source[keep] = Status.LOCAL, "slsqp"
-        if progress is not None:
-            progress(lo + f.size, todo.size)
+    iterations = np.zeros(n, dtype=np.int64)
+    messages = np.full(n, "", dtype=object)
+
+    def refine(frames, starts, step: bool) -> None:
+        """SLSQP on ``frames`` from ``starts``; a point the loop confirms is kept (LOCAL)."""
+        for lo in range(0, frames.size, _TERMS_CHUNK):
+            f = frames[lo : lo + _TERMS_CHUNK]
+            terms = chain_state_matrix_terms(
+                model,
+                q,
+                qd,
+                qdd,
+                bergmark_q=bergmark_q,
+                mode=mode,
+                external_moment_S=external_moment_S,
+                frames=f,
+                problems=problems,
+            )
+            ref = solve_eigenvalue_slsqp(
+                problems.A_eq[f],
+                problems.b_eq[f],
+                terms.A0,
+                terms.A,
+                criterion="spectral_abscissa",
+                threshold=threshold,
+                warm_start=starts[lo : lo + _TERMS_CHUNK],
+                chain=False,
+                max_iter=max_iter,
+            )
+            iterations[f] += ref.iterations
+            messages[f] = ref.message
+            # SLSQP checks its point on the terms; the loop itself decides (the two agree
+            # to rounding), strictly negative and within SLSQP's feasibility tolerance.
+            ok = np.asarray(ref.feasible, dtype=bool)
+            if ok.any():
+                value = abscissa(ref.a[ok], f[ok])
+                good = (value < 0.0) & (value <= -threshold + _FEAS_TOL)
+                keep = f[ok][good]
+                activation[keep], result_abs[keep] = ref.a[ok][good], value[good]
+                status[keep], source[keep] = Status.LOCAL, "slsqp"
+            if progress is not None and step:
+                progress(lo + f.size, todo.size)
+
+    refine(todo, activation[todo], True)
+    # A frame SLSQP could not finish from the LMI point (or the plain recruitment) gets a
+    # second start: a neighbouring frame's point that meets the criterion (consecutive
+    # frames of a motion), else the plain recruitment.
+    failed = todo[status[todo] == Status.NOT_CONVERGED]
+    if failed.size:
+        starts = np.array(plain_a[failed])
+        if consecutive:
+            good = np.flatnonzero(Status.ok_mask(status))
+            if good.size:
+                near = good[np.abs(good[None, :] - failed[:, None]).argmin(axis=1)]
+                starts = np.where(
+                    (np.abs(near - failed) <= _NEIGHBOUR)[:, None], activation[near], starts
+                )
+        refine(failed, starts, False)
     residual = np.einsum("nkm,nm->nk", problems.A_eq, activation) - problems.b_eq
     muscle = problems.muscle
     force = activation * muscle.active_per_activation + muscle.passive
@@ -391,8 +415,8 @@ def chain_eigenvalue_optimization(
         force=force,
         loads=loads,
         slsqp_frames=todo,
-        slsqp_iterations=iterations,
-        slsqp_messages=tuple(messages),
+        slsqp_iterations=iterations[todo],
+        slsqp_messages=tuple(messages[todo]),
     )
 
 

@@ -28,7 +28,11 @@ Top level
     ``enabled`` (bool, default false): also the certified stability-constrained recruitment
     (:func:`spinestab.optimize.chain_lmi.chain_stability_optimization`: min sum a^2 with the
     mode's equations and the potential Hessian ``>= margin_Nm_per_rad`` (>= 0, default 0),
-    Bergmark q of ``[chain]``), written to ``stable/``.
+    Bergmark q of ``[chain]``), written to ``stable/``; ``criterion`` (``"energy"``, the
+    default, or ``"eigenvalue"``: also the paper's criterion ``max Re eig A <=
+    -decay_per_s`` along the motion, :func:`spinestab.analysis.chain_eigenvalue.
+    chain_eigenvalue_optimization`, written to ``stable_eigenvalue/``; ``decay_per_s`` >= 0,
+    default 0, eigenvalue only).
 ``[reflex]``, ``[perturbation]``, ``[simulation]``, ``[sweep]``
     as for single-joint scenarios: with either of the first two enabled (or a ``[sweep]``
     list), the forward run of the chain
@@ -197,6 +201,10 @@ class DelayCoactivationSection:
     )
 
 
+#: The chain's stability criteria (:class:`ChainStabilitySection`).
+CHAIN_CRITERIA = ("energy", "eigenvalue")
+
+
 @dataclass(frozen=True)
 class ChainStabilitySection:
     """``[stability]``: the certified stability-constrained recruitment of the chain."""
@@ -209,6 +217,30 @@ class ChainStabilitySection:
         check=_NON_NEGATIVE,
         doc="required smallest eigenvalue of the potential Hessian",
     )
+    criterion: str = _key(
+        "energy",
+        kind="str",
+        choices=CHAIN_CRITERIA,
+        doc='"energy": the certified potential-Hessian constraint; "eigenvalue": also '
+        "the paper's max Re eig A <= -decay along the motion (eq. 9)",
+    )
+    decay_per_s: float | None = _key(
+        None,
+        kind="float",
+        unit="1/s",
+        check=_NON_NEGATIVE,
+        doc="eigenvalue criterion: max Re eig A <= -decay (default 0: < 0, by 1e-3)",
+    )
+
+    def _finish(self, where: str) -> ChainStabilitySection:
+        if self.criterion == "energy" and self.decay_per_s is not None:
+            raise InputError(
+                f"{where}.decay_per_s: the decay rate of the eigenvalue criterion [1/s], but "
+                'criterion = "energy"; give criterion = "eigenvalue", or leave decay_per_s out'
+            )
+        if self.criterion == "eigenvalue" and self.decay_per_s is None:
+            return dataclasses.replace(self, decay_per_s=0.0)
+        return self
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from spinestab.analysis.chain_coactivation import ChainCoactivation, chain_least_coactivation
+from spinestab.analysis.chain_eigenvalue import (
+    ChainEigenvalueResult,
+    chain_eigenvalue_optimization,
+)
 from spinestab.analysis.chain_motion import open_loop_abscissa
 from spinestab.conventions import CLINICAL_ANGLE_NAMES, MS_TO_S, to_clinical_deg
 from spinestab.forked import machine_cores
@@ -122,6 +126,9 @@ class ChainRun:
     forward: ChainSimulationResult | None = None
     delay_coactivation: tuple[PostureDelayCoactivation, ...] = ()
     sweep: ChainSweepResult | None = None
+    #: With ``[stability] criterion = "eigenvalue"``: the recruitment under the paper's
+    #: criterion along the motion (its ``certified`` is ``stable``).
+    eigenvalue: ChainEigenvalueResult | None = None
 
     @property
     def model(self) -> ChainModel:
@@ -134,10 +141,13 @@ class ChainRun:
 
     @property
     def feasible(self) -> bool:
-        """Every frame solved, and with ``[stability]`` every frame certified stable."""
-        return self.result.feasible and (
-            self.stable is None or bool(np.all(self.stable.status == Status.OPTIMAL))
-        )
+        """Every frame solved, and with ``[stability]`` every frame certified stable (with
+        the eigenvalue criterion: every frame meeting it)."""
+        if not self.result.feasible:
+            return False
+        if self.eigenvalue is not None:
+            return bool(np.all(self.eigenvalue.meets_criterion))
+        return self.stable is None or bool(np.all(self.stable.status == Status.OPTIMAL))
 
 
 def floor_curve(
@@ -207,8 +217,24 @@ def run_chain_scenario(
             model, task.q, result.force, bergmark_q=scenario.chain.bergmark_q, C=C
         )
         state_abscissa = abscissa(result.activation, step, stiffness.hessian)
-    stable = stable_abscissa = None
-    if scenario.stability.enabled:
+    stable = stable_abscissa = eigenvalue = None
+    if scenario.stability.enabled and scenario.stability.criterion == "eigenvalue":
+        title = "stability-constrained optimisation of the chain (eigenvalue criterion)"
+        with phase(report, title) as step:
+            eigenvalue = chain_eigenvalue_optimization(
+                model,
+                task.q,
+                task.qd,
+                task.qdd,
+                bergmark_q=scenario.chain.bergmark_q,
+                mode=mode,
+                decay=scenario.stability.decay_per_s or 0.0,
+                lmi_margin=scenario.stability.margin_Nm_per_rad,
+                consecutive=True,
+                progress=step,
+            )
+            stable, stable_abscissa = eigenvalue.certified, eigenvalue.lmi_abscissa
+    elif scenario.stability.enabled:
         with phase(report, "stability-constrained optimisation of the chain") as step:
             stable = chain_stability_optimization(
                 model,
@@ -298,6 +324,7 @@ def run_chain_scenario(
         forward=forward,
         delay_coactivation=tuple(delayed),
         sweep=sweep,
+        eigenvalue=eigenvalue,
     )
 
 
@@ -535,6 +562,82 @@ def _write_stable(folder: Path, run: ChainRun) -> None:
     )
 
 
+def _write_eigenvalue(folder: Path, run: ChainRun) -> None:
+    """``stable_eigenvalue/``: the recruitment under the paper's eigenvalue criterion."""
+    ev, t, names = run.eigenvalue, run.task.motion.time, run.model.names
+    assert ev is not None
+    folder.mkdir()
+    plain_a = np.clip(ev.certified.plain.a, 0.0, 1.0)
+    _muscle_table(folder / "activation.csv", t, names, ev.activation, fmt=_EXACT)
+    _muscle_table(folder / "coactivation.csv", t, names, ev.activation - plain_a, fmt=_EXACT)
+    _frame_table(
+        folder / "joint_load.csv",
+        {
+            "time_s": t,
+            **_level_columns(ev.loads.compression, "compression_N"),
+            **_level_columns(ev.loads.shear_anterior, "shear_anterior_N"),
+            **_level_columns(ev.loads.shear_right, "shear_lateral_right_N"),
+        },
+    )
+    iterations = np.zeros(t.size, dtype=np.int64)
+    iterations[ev.slsqp_frames] = ev.slsqp_iterations
+    plain = np.sum(plain_a**2, axis=1)
+    _write_csv(
+        folder / "status.csv",
+        [
+            "time_s",
+            "frame",
+            "status",
+            "source",
+            "sum_a2",
+            "plain_sum_a2",
+            "energy_lmi_sum_a2",
+            "max_real_eig_per_s",
+            "plain_max_real_eig_per_s",
+            "energy_lmi_max_real_eig_per_s",
+            "slsqp_iterations",
+        ],
+        (
+            [
+                f"{t[k]:.9g}",
+                k,
+                Status(int(ev.status[k])).name,
+                ev.source[k],
+                f"{ev.objective[k]:.9g}",
+                f"{plain[k]:.9g}",
+                f"{ev.certified.objective[k]:.9g}",
+                f"{ev.abscissa[k]:.6g}",
+                f"{ev.plain_abscissa[k]:.6g}",
+                f"{ev.lmi_abscissa[k]:.6g}",
+                int(iterations[k]),
+            ]
+            for k in range(t.size)
+        ),
+    )
+
+
+def _eigenvalue_summary(run: ChainRun) -> dict:
+    ev = run.eigenvalue
+    assert ev is not None
+    plain = np.sum(np.clip(ev.certified.plain.a, 0.0, 1.0) ** 2, axis=1)
+    return {
+        "decay_per_s": run.scenario.stability.decay_per_s,
+        "threshold_per_s": ev.threshold,
+        "energy_lmi_margin_Nm_per_rad": ev.lmi_margin,
+        "frames_per_status": Status.counts(ev.status),
+        "frames_per_source": {k: int(np.count_nonzero(ev.source == k)) for k in _SOURCES},
+        "largest_added_sum_a2": float(np.max(ev.objective - plain, initial=0.0)),
+        "max_real_eig_per_s": _abscissa_summary(ev.abscissa, run.task.motion.time),
+        "peak_compression_N": {
+            LEVELS[j]: float(ev.loads.compression[:, j].max()) for j in range(N_LEVELS)
+        },
+    }
+
+
+#: Where the activations of a frame under the eigenvalue criterion come from.
+_SOURCES = ("plain", "lmi", "slsqp")
+
+
 def _level_angle_columns(*named: tuple[str, np.ndarray]) -> dict[str, np.ndarray]:
     """(n, 15) level angles (or rates) as clinical columns in degrees, level by level, for
     each ``(template, values)`` in turn within a level (``template`` with ``{level}`` and
@@ -739,6 +842,8 @@ def _summary(run: ChainRun) -> dict:
     }
     if run.stable is not None:
         out["stable"] = _stable_summary(run)
+    if run.eigenvalue is not None:
+        out["stable_eigenvalue"] = _eigenvalue_summary(run)
     if run.forward is not None:
         out["forward"] = _forward_summary(run)
     if run.coactivation:
@@ -808,6 +913,16 @@ def summary_lines(run: ChainRun) -> list[str]:
             f"{st['largest_added_sum_a2']:.3g} to sum a^2; L5-S1 peak compression "
             f"{st['peak_compression_N']['L5-S1']:.0f} N; state matrix: largest real part "
             f"{st['max_real_eig_per_s']['max']:.3g} 1/s"
+        )
+    if "stable_eigenvalue" in s:
+        ev = s["stable_eigenvalue"]
+        counts = ", ".join(f"{v} {k}" for k, v in ev["frames_per_status"].items() if v)
+        sources = ", ".join(f"{v} {k}" for k, v in ev["frames_per_source"].items() if v)
+        lines.append(
+            f"  eigenvalue criterion (max Re eig A <= -{ev['threshold_per_s']:g} 1/s): "
+            f"{counts} (from {sources}); adding at most {ev['largest_added_sum_a2']:.3g} to "
+            f"sum a^2; largest real part {ev['max_real_eig_per_s']['max']:.3g} 1/s; L5-S1 "
+            f"peak compression {ev['peak_compression_N']['L5-S1']:.0f} N"
         )
     if "forward" in s:
         f = s["forward"]
@@ -910,6 +1025,8 @@ def write_chain_run(
             _write_delay_coactivation(tmp / "coactivation_delay_margin.csv", run)
         if run.stable is not None:
             _write_stable(tmp / "stable", run)
+        if run.eigenvalue is not None:
+            _write_eigenvalue(tmp / "stable_eigenvalue", run)
         if run.forward is not None:
             _write_forward(tmp / "forward", run)
         if run.sweep is not None:
@@ -953,7 +1070,15 @@ def infeasible_report(run: ChainRun) -> str:
     res, t = run.result, run.task.motion.time
     bad = np.flatnonzero(res.status != Status.OPTIMAL)
     lines = [f"{bad.size} of {t.size} frames not optimal"]
-    if run.stable is not None:
+    if run.eigenvalue is not None:
+        ev = run.eigenvalue
+        missed = np.flatnonzero(~ev.meets_criterion)
+        lines.append(
+            f"{missed.size} of {t.size} frames not meeting the eigenvalue criterion "
+            "(stable_eigenvalue/status.csv)"
+        )
+        lines += ["  " + line for line in ev.report(missed[:20])]
+    elif run.stable is not None:
         unstable = np.flatnonzero(run.stable.status != Status.OPTIMAL)
         lines.append(f"{unstable.size} of {t.size} frames not certified stable (stable/status.csv)")
         lines += ["  " + line for line in run.stable.report(unstable[:20])]
