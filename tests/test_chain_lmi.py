@@ -15,6 +15,7 @@ from spinestab.io.christophy import load_christophy_chain
 from spinestab.mechanics.chain import mode_matrix
 from spinestab.mechanics.chain_problem import chain_problems
 from spinestab.mechanics.chain_stability import (
+    chain_matrices,
     chain_potential,
     chain_stiffness,
     chain_stiffness_terms,
@@ -371,6 +372,87 @@ def test_infeasible_margin_has_a_certificate(chain):
     assert "INFEASIBLE" in res.report()[0]
 
 
+@pytest.mark.parametrize(("mode", "nu"), [("independent", 0.01), ("rhythm", 0.5)])
+def test_damping_lmi_agrees_with_clarabel(chain, mode, nu):
+    """Upright, with a damping margin above what the certified Hessian recruitment gives
+    (independent 0.0065, rhythm 0.28 N·m·s/rad): both LMIs, against Clarabel on the SDP, the
+    damping from chain_matrices (the state matrix's D) at the returned tensions."""
+    q = np.zeros((1, 15))
+    res = chain_stability_optimization(chain, q, mode=mode, bergmark_q=10.0, damping_margin=nu)
+    free = chain_stability_optimization(chain, q, mode=mode, bergmark_q=10.0)
+    assert free.damping_min_eigenvalue[0] < nu and free.damping_margin is None
+    assert res.status[0] == Status.OPTIMAL, res.report()
+    assert res.damping_margin == nu
+    C = mode_matrix(chain, mode)
+    muscle, geom = res.problems.muscle, res.problems.geometry
+    dv = muscle.dforce_dvelocity(np.ones(chain.n_muscles))[0]
+    b = geom.moment_arm[0] @ C
+    T = dv[:, None, None] * b[:, :, None] * b[:, None, :]
+    A, bq = res.problems.A_eq[0], res.problems.b_eq[0]
+    H0, H = res.terms.H0[0], res.terms.H[0]
+    m, d = H.shape[0], H0.shape[0]
+    a = cp.Variable(m)
+    K = H0 + cp.reshape(H.reshape(m, d * d).T @ a, (d, d), order="C")
+    D = cp.reshape(T.reshape(m, d * d).T @ a, (d, d), order="C")
+    cons = [A @ a == bq, a >= 0, a <= 1, 0.5 * (K + K.T) >> 0, 0.5 * (D + D.T) >> nu * np.eye(d)]
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(a)), cons)
+    # Clarabel at its default tolerances: at 1e-10 it reports the 15 x 15 pair inaccurate.
+    prob.solve(solver=cp.CLARABEL)
+    assert prob.status == cp.OPTIMAL
+    assert res.objective[0] == pytest.approx(prob.value, rel=RTOL_OBJ)
+    np.testing.assert_allclose(res.activation[0], a.value, atol=ATOL_A)
+    assert res.objective[0] > free.objective[0]  # the damping LMI binds
+    # Certificate: duality gap and both multipliers PSD.
+    assert res.duality_gap[0] <= TOL * (1 + res.objective[0])
+    Zd = res.solution.multipliers.damping[0]
+    assert np.linalg.eigvalsh(Zd)[0] >= -1e-12 * (1 + np.abs(Zd).max())
+    assert np.trace(Zd) > 0.0  # active
+    # Both margins at the returned activations; D as the state matrix has it.
+    scale = np.sqrt(np.sum(T**2, axis=(1, 2))).max()
+    _, D_state, _ = chain_matrices(
+        chain, q, res.force, muscle.dforce_dvelocity(res.activation), bergmark_q=10.0, C=C
+    )
+    lowest = np.linalg.eigvalsh(D_state[0])[0]
+    assert lowest == pytest.approx(res.damping_min_eigenvalue[0], rel=1e-9)
+    assert lowest >= nu - TOL * scale
+    assert res.min_eigenvalue[0] >= -TOL * np.sqrt(np.sum(H**2, axis=(1, 2))).max()
+    assert "damping min eig" in res.report()[0]
+
+
+def test_damping_margin_the_recruitment_meets_changes_only_the_solver_path(chain):
+    """Along the coarse flexion (rhythm), a damping margin below every frame's damping at
+    the certified recruitment: the same optimum (the frames are solved on the full LMIs)."""
+    from spinestab.conventions import from_clinical_deg
+    from spinestab.mechanics.motion import point_to_point
+
+    motion = point_to_point(
+        np.zeros(3), from_clinical_deg([60.0, 0.0, 0.0]), duration=1.0, rate_hz=20.0
+    )
+    C = mode_matrix(chain, "rhythm")
+    q, qd, qdd = (x @ C.T for x in (motion.q, motion.qd, motion.qdd))
+    free = chain_stability_optimization(chain, q, qd, qdd, mode="rhythm", bergmark_q=10.0)
+    nu = 0.5 * free.damping_min_eigenvalue.min()
+    res = chain_stability_optimization(
+        chain, q, qd, qdd, mode="rhythm", bergmark_q=10.0, damping_margin=nu
+    )
+    assert np.all(res.status == Status.OPTIMAL), res.report()
+    np.testing.assert_allclose(res.activation, free.activation, atol=ATOL_A)
+    np.testing.assert_allclose(res.objective, free.objective, rtol=RTOL_OBJ, atol=1e-9)
+    assert np.all(res.damping_min_eigenvalue >= nu)
+    np.testing.assert_allclose(res.plain_damping_min_eigenvalue, free.plain_damping_min_eigenvalue)
+    assert np.all(np.trace(res.solution.multipliers.damping, axis1=1, axis2=2) < 1e-6)
+
+
+def test_infeasible_damping_margin_has_a_certificate(chain):
+    res = chain_stability_optimization(
+        chain, np.zeros(15), mode="rhythm", bergmark_q=10.0, damping_margin=1e3
+    )
+    assert res.status[0] == Status.INFEASIBLE, res.report()
+    assert res.certified_infeasible[0] and res.dual_bound[0] > chain.n_muscles
+    best = res.solution.best_damping_margin[0]
+    assert 0.0 < best < 1e3
+
+
 def test_flexion_task_every_frame_certified(chain):
     """The paper's 0 -> 60 deg flexion in 1 s along the rhythm (coarse, 21 frames)."""
     from spinestab.conventions import from_clinical_deg
@@ -401,6 +483,8 @@ def test_flexion_task_every_frame_certified(chain):
         ({"bergmark_q": float("nan")}, "bergmark_q: must be"),
         ({"margin": float("inf")}, "margin: must be"),
         ({"tol": 0.0}, "tol: must be"),
+        ({"damping_margin": -1.0}, "damping_margin: must be"),
+        ({"damping_margin": float("nan")}, "damping_margin: must be"),
         ({"q": np.zeros(14)}, r"q: must have shape"),
         ({"q": np.full(15, np.nan)}, "q: frame 0 holds NaN"),
         ({"q": np.r_[0.1, np.zeros(14)], "mode": "rhythm"}, "off the 'rhythm' mode"),

@@ -286,6 +286,26 @@ def test_eigenvalue_criterion_run_writes_its_folder_and_matches_the_api(tmp_path
         ).read_bytes()
 
 
+def test_damping_margin_of_the_certified_recruitment(tmp_path, capsys):
+    """``damping_margin_Nms_per_rad``: every frame of ``stable/`` certified with the
+    fascicles' damping at least the margin (the rhythm's upright 0.28 N·m·s/rad without)."""
+    s = _write(
+        tmp_path,
+        SMALL.format(mode="rhythm")
+        + "[stability]\nenabled = true\ndamping_margin_Nms_per_rad = 0.5\n",
+    )
+    out = tmp_path / "d"
+    code, stdout, err = _run(capsys, "run", s, "--out", out, "--no-figures")
+    assert code == 0, err
+    assert "damping >= 0.5 N·m·s/rad" in stdout
+    rows = _rows(out / "stable" / "status.csv")
+    assert all(r["status"] == "OPTIMAL" for r in rows)
+    assert min(float(r["damping_min_eig_Nms_per_rad"]) for r in rows) >= 0.5 - 1e-6
+    summary = json.loads((out / "meta.json").read_text())["summary"]["stable"]
+    assert summary["damping_margin_Nms_per_rad"] == 0.5
+    assert summary["smallest_damping_eigenvalue_Nms_per_rad"] >= 0.5 - 1e-6
+
+
 def test_run_draws_the_chain_figures(tmp_path, capsys):
     s = _write(
         tmp_path,
@@ -377,6 +397,10 @@ def test_the_source_copies_themselves_run(tmp_path, capsys):
         ),
         (("[chain]", '[stability]\ncriterion = "eigen"\n[chain]'), "stability.criterion"),
         (("[chain]", "[stability]\ndecay_per_s = 0.5\n[chain]"), 'criterion = "energy"'),
+        (
+            ("[chain]", "[stability]\ndamping_margin_Nms_per_rad = -0.1\n[chain]"),
+            "stability.damping_margin_Nms_per_rad",
+        ),
         (
             ("[chain]", '[stability]\ncriterion = "eigenvalue"\ndecay_per_s = -1.0\n[chain]'),
             "stability.decay_per_s",

@@ -261,6 +261,7 @@ def chain_eigenvalue_optimization(
     mode: str = "independent",
     decay: float = 0.0,
     lmi_margin: float = 0.0,
+    damping_margin: float | None = None,
     external_moment_S=None,
     consecutive: bool = False,
     tol: float = 1e-7,
@@ -272,7 +273,7 @@ def chain_eigenvalue_optimization(
     the motion (module docstring).
 
     Parameters as :func:`~spinestab.optimize.chain_lmi.chain_stability_optimization`
-    (``lmi_margin`` its ``margin``), and
+    (``lmi_margin`` its ``margin``; ``damping_margin`` its damping LMI's), and
     decay : required decay rate of the open loop, ``max Re eig A <= -decay`` [1/s]; with 0,
         ``max Re eig A <= -strictness`` (strict, as the paper's ``< 0``).
     max_iter : SLSQP's iteration limit per frame.
@@ -294,6 +295,7 @@ def chain_eigenvalue_optimization(
         external_moment_S=external_moment_S,
         consecutive=consecutive,
         tol=tol,
+        damping_margin=damping_margin,
     )
     problems = certified.problems
     threshold = float(decay) if decay > 0 else float(strictness)

@@ -135,6 +135,11 @@ class ChainStabilityResult:
     subspace_dim : (n,) int  the size r of the basis whose relaxation ``U^T K(a) U ⪰ margin
         I`` gave the frame's optimum (module docstring); 0 where the plain recruitment is
         the optimum, d where the LMI solver ran on the full d x d LMI.
+    damping_margin : float or None  the required smallest eigenvalue of the muscle damping
+        ``D(a) = C^T (sum_i a_i f_i' b_i b_i^T) C`` (the damping LMI), or None. [N·m·s/rad]
+    damping_min_eigenvalue, plain_damping_min_eigenvalue : (n,)  its smallest eigenvalue
+        at the returned and at the plain recruitment (with or without the damping LMI).
+        [N·m·s/rad]
     """
 
     mode: str
@@ -158,6 +163,9 @@ class ChainStabilityResult:
     force: np.ndarray
     loads: LevelLoads
     subspace_dim: np.ndarray
+    damping_margin: float | None = None
+    damping_min_eigenvalue: np.ndarray | None = None
+    plain_damping_min_eigenvalue: np.ndarray | None = None
 
     @functools.cached_property
     def terms(self) -> ChainStiffnessTerms:
@@ -167,7 +175,8 @@ class ChainStabilityResult:
 
     @property
     def multipliers(self):
-        """The dual point ``(lambda (n, k), Z (n, d, d))`` of every frame."""
+        """The dual point ``(lambda (n, k), Z (n, d, d))`` of every frame (the damping LMI's
+        multiplier is ``solution.multipliers.damping``)."""
         m = self.solution.multipliers
         return m.equality, m.stiffness
 
@@ -187,6 +196,8 @@ class ChainStabilityResult:
                 f"min eig {self.min_eigenvalue[f]:+.4g} N·m/rad (plain "
                 f"{self.plain_min_eigenvalue[f]:+.4g}), dual bound {self.dual_bound[f]:.6g}"
             )
+            if self.damping_margin is not None and self.damping_min_eigenvalue is not None:
+                line += f", damping min eig {self.damping_min_eigenvalue[f]:.4g} N·m·s/rad"
             if st == Status.INFEASIBLE:
                 line += (
                     f", best margin {self.best_margin[f]:+.4g} N·m/rad, certified "
@@ -196,7 +207,7 @@ class ChainStabilityResult:
         return lines
 
 
-def _check_inputs(model, q, mode, margin, bergmark_q, tol) -> np.ndarray:
+def _check_inputs(model, q, mode, margin, bergmark_q, tol, damping_margin=None) -> np.ndarray:
     if not isinstance(model, ChainModel):
         raise InputError(f"chain: must be a ChainModel, got {type(model).__name__}")
     if mode not in MODES:
@@ -206,6 +217,14 @@ def _check_inputs(model, q, mode, margin, bergmark_q, tol) -> np.ndarray:
             raise InputError(f"{name}: must be a finite number > {low:g}, got {value!r}")
     if not (isinstance(margin, (int, float)) and np.isfinite(margin)):
         raise InputError(f"margin: must be a finite number [N·m/rad], got {margin!r}")
+    if damping_margin is not None and not (
+        isinstance(damping_margin, (int, float)) and np.isfinite(damping_margin)
+        and damping_margin >= 0
+    ):  # fmt: skip
+        raise InputError(
+            f"damping_margin: must be None or a finite number >= 0 [N·m·s/rad], "
+            f"got {damping_margin!r}"
+        )
     q = np.asarray(q, dtype=float)
     if q.ndim == 1:
         q = q[None]
@@ -240,8 +259,10 @@ def chain_stability_optimization(
     tol: float = 1e-7,
     max_iter: int = 200,
     subspace: bool = True,
+    damping_margin: float | None = None,
 ) -> ChainStabilityResult:
-    """Minimum sum a^2 recruitment of the chain with its potential Hessian ``⪰ margin I``.
+    """Minimum sum a^2 recruitment of the chain with its potential Hessian ``⪰ margin I``
+    (and, with ``damping_margin``, its muscle damping ``⪰ damping_margin I``).
 
     Parameters
     ----------
@@ -258,8 +279,16 @@ def chain_stability_optimization(
     subspace : with independent levels, solve the LMI first on the subspaces of the weakest
         modes (module docstring; the same optimum and certificate); False: on the full
         15 x 15 LMI at once.
+    damping_margin : required smallest eigenvalue of the fascicles' damping in the mode's
+        coordinates, ``D(a) = C^T (sum_i a_i f_i' b_i b_i^T) C`` (``f_i'`` the active
+        force's derivative in the lengthening velocity at the motion's velocity, per unit
+        activation), a second LMI [N·m·s/rad]; None: none. With it positive, at a frame at
+        rest the Hessian criterion is the eigenvalue criterion of the state matrix
+        (Kelvin-Tait-Chetaev), as in the single-joint optimisation
+        (:class:`spinestab.optimize.static.StabilityConstraint`). The frames that need it are
+        solved on the full LMIs (no subspace relaxation).
     """
-    q = _check_inputs(model, q, mode, margin, bergmark_q, tol)
+    q = _check_inputs(model, q, mode, margin, bergmark_q, tol, damping_margin)
     problems = chain_problems(model, q, qd, qdd, mode=mode, external_moment_S=external_moment_S)
     C = None if mode == "independent" else mode_matrix(model, mode)
     muscle = problems.muscle
@@ -285,6 +314,7 @@ def chain_stability_optimization(
         tol=tol,
         max_iter=max_iter,
         subspace=subspace,
+        damping_margin=damping_margin,
     )
 
 
@@ -411,6 +441,20 @@ class _Outcome:
     dim: np.ndarray
     min_eig: np.ndarray
     groups: list = field(default_factory=list)
+    #: With the damping LMI: its multiplier (n, d, d), the best damping margins (n,), and
+    #: per solved group ``(frames, T, Zd, t_scale)`` for the certificate.
+    Zd: np.ndarray | None = None
+    best_damping: np.ndarray | None = None
+    damping_groups: list = field(default_factory=list)
+
+    def store_damping(self, f, sol, T) -> None:
+        """The damping LMI's multiplier and best margin of the solver's outcome ``sol`` on
+        the frames ``f``, with the damping terms ``T`` it solved."""
+        assert self.Zd is not None and self.best_damping is not None
+        Zd = sol.multipliers.damping
+        self.Zd[f], self.best_damping[f] = Zd, sol.best_damping_margin
+        scale = np.sqrt(np.sum(T**2, axis=(2, 3))).max(axis=1, initial=0.0)
+        self.damping_groups.append((f, T, Zd, scale))
 
     def store(self, f, sol, H0, H, U, lmin, r) -> None:
         """The LMI solver's outcome ``sol`` on the frames ``f`` with the terms it solved
@@ -511,8 +555,45 @@ def _plain_qp(A, b, max_iter) -> BoxQPResult:
     return BoxQPResult.merged(A.shape[0], [(np.flatnonzero(ok), plain.take(ok)), (redo, again)])
 
 
+@dataclass(frozen=True)
+class _Damping:
+    """The fascicles' damping per unit activation in the mode's coordinates,
+    ``f_i' b_i b_i^T`` with ``b`` (n, m, d) the moment arms ``C^T dL/dq`` and ``fv`` (n, m)
+    ``dF/dLdot`` per unit activation at the motion's lengthening velocities."""
+
+    b: np.ndarray
+    fv: np.ndarray
+
+    @classmethod
+    def of(cls, model: ChainModel, problems: ChainProblems) -> _Damping:
+        C = mode_matrix(model, problems.mode)
+        b = np.einsum("nmk,kd->nmd", problems.geometry.moment_arm, C)
+        return cls(b=b, fv=problems.muscle.dforce_dvelocity(np.ones(model.n_muscles)))
+
+    def min_eigenvalue(self, activation) -> np.ndarray:
+        """Smallest eigenvalue of ``D(a)`` (n,) at activations (n, m). [N·m·s/rad]"""
+        w = (np.asarray(activation) * self.fv)[..., None] * self.b
+        return np.linalg.eigvalsh(np.swapaxes(w, 1, 2) @ self.b)[:, 0]
+
+    def terms(self, rows) -> np.ndarray:
+        """The per-fascicle damping (r, m, d, d) of the frames ``rows``."""
+        b = self.b[rows]
+        return self.fv[rows][..., None, None] * b[..., :, None] * b[..., None, :]
+
+
 def _optimize(
-    model, problems, terms, frames, *, bergmark_q, margin, consecutive, tol, max_iter, subspace
+    model,
+    problems,
+    terms,
+    frames,
+    *,
+    bergmark_q,
+    margin,
+    consecutive,
+    tol,
+    max_iter,
+    subspace,
+    damping_margin=None,
 ) -> ChainStabilityResult:
     """The optimisation (module docstring): the plain QP on every frame, the LMI solver on
     the frames whose plain recruitment misses the margin, the certificates recomputed.
@@ -530,6 +611,11 @@ def _optimize(
     # elsewhere that recruitment is the optimum, with Z = 0 completing its certificate.
     K_plain, plain_eig, rows, sub = frames.check(a_plain, margin, plain.status != Status.OPTIMAL)
     d = K_plain.shape[-1]
+    damping = _Damping.of(model, problems)
+    plain_damping = damping.min_eigenvalue(a_plain)
+    damped = damping_margin is not None
+    if damped:  # the frames whose plain recruitment misses the damping margin, too
+        rows = np.union1d(rows, np.flatnonzero(~(plain_damping >= damping_margin)))
     out = _Outcome(
         a=np.array(plain.a, dtype=float),
         lam=np.array(plain.multipliers, dtype=float),
@@ -541,12 +627,14 @@ def _optimize(
         lmi_eig=plain_eig.copy(),
         dim=np.zeros(n, dtype=np.int64),
         min_eig=plain_eig.copy(),
+        Zd=np.zeros((n, d, d)) if damped else None,
+        best_damping=np.full(n, np.nan) if damped else None,
     )
     if rows.size:
         out.iterations[rows] = 0  # the solver's Newton iterations (summed over its rounds)
         opts = dict(chain=consecutive, tol=tol, max_iter=max_iter)
         left = np.arange(rows.size)
-        if subspace and d > _SUBSPACE_DIMS[-1]:
+        if subspace and d > _SUBSPACE_DIMS[-1] and not damped:
             weakest = np.linalg.eigh(K_plain[rows])[1][:, :, : _SUBSPACE_DIMS[0]]
             left = _subspace_solve(
                 A[rows], b[rows], plain.multipliers[rows], sub, weakest, rows, out,
@@ -554,10 +642,17 @@ def _optimize(
             )  # fmt: skip
         if left.size:  # the full d x d LMI
             f = rows[left]
-            if isinstance(sub, _TermsFrames):
+            if damped:  # ``sub`` holds the frames that miss the stiffness margin only
+                built = isinstance(terms, ChainStiffnessTerms)
+                part = _terms_rows(terms, f) if built else terms(frames=f)
+                T = damping.terms(f)
+                extra = dict(T0=np.zeros((f.size, d, d)), T=T, damping_margin=damping_margin)
+            elif isinstance(sub, _TermsFrames):
                 part = sub.terms if left.size == rows.size else _terms_rows(sub.terms, left)
+                extra = {}
             else:
                 part = terms(frames=f)
+                extra = {}
             sol = solve_lmi_qp(
                 A[f],
                 b[f],
@@ -566,6 +661,7 @@ def _optimize(
                 margin=margin,
                 equality_multipliers=plain.multipliers[f],
                 check=False,  # built from the model: finite, symmetrised
+                **extra,
                 **opts,
             )
             out.iterations[f] += sol.iterations
@@ -573,6 +669,8 @@ def _optimize(
                 f, sol, part.H0, part.H, None, np.linalg.eigvalsh(part.hessian(sol.a))[:, 0], d
             )
             out.lmi_eig[f] = sol.lmi_min_eigenvalue
+            if damped:
+                out.store_damping(f, sol, T)
     a, lam, Z, status = out.a, out.lam, out.Z, out.status
     # The dual function at the returned multipliers (module docstring), from the terms each
     # frame was solved on: <Z, H_i> = <Z_r, U^T H_i U> for Z = U Z_r U^T.
@@ -583,14 +681,24 @@ def _optimize(
         c[f] += np.einsum("nde,nmde->nm", Zg, Hg)
         shift[f] = np.einsum("nde,nde->n", Zg, H0g - margin * np.eye(Zg.shape[-1]))
         h_scale[f] = scale
+    t_scale = np.zeros(n)
+    for f, Tg, Zg, scale in out.damping_groups:  # <Zd, T(a) - nu I>, T_0 = 0
+        c[f] += np.einsum("nde,nmde->nm", Zg, Tg)
+        shift[f] -= damping_margin * np.trace(Zg, axis1=1, axis2=2)
+        t_scale[f] = scale
     a_min = np.clip(0.5 * c, 0.0, 1.0)
     dual = np.einsum("nm,nm->n", a_min, a_min - c) + np.einsum("nk,nk->n", lam, b) - shift
     z_min = np.linalg.eigvalsh(0.5 * (Z + np.swapaxes(Z, 1, 2)))[:, 0]
     z_scale = 1.0 + np.abs(Z).max(axis=(1, 2))
     psd = z_min >= -1e-12 * z_scale
+    Zd = out.Zd
+    if Zd is not None:
+        zd_min = np.linalg.eigvalsh(0.5 * (Zd + np.swapaxes(Zd, 1, 2)))[:, 0]
+        psd &= zd_min >= -1e-12 * (1.0 + np.abs(Zd).max(axis=(1, 2)))
     objective = np.sum(a**2, axis=1)
     residual = np.einsum("nkm,nm->nk", A, a) - b
     min_eig = out.min_eig
+    damping_eig = damping.min_eigenvalue(a)
     # The solver stops when its iterate meets the certificate a hundred times more tightly
     # than ``tol``; on 15 x 15 frames whose optimum makes the Hessian singular in several
     # directions its Newton steps can stall between the two. Such a frame is OPTIMAL when the
@@ -603,6 +711,7 @@ def _optimize(
             axis=1,
         )
         & (min_eig >= margin - tol * h_scale)
+        & (not damped or (damping_eig >= damping_margin - tol * t_scale))
     )
     solver_status = status.copy()
     status[(status == Status.NOT_CONVERGED) & met] = Status.OPTIMAL
@@ -622,11 +731,11 @@ def _optimize(
         duality_gap=objective - solver_dual,
         equality_residual=residual,
         lmi_min_eigenvalue=out.lmi_eig,
-        damping_min_eigenvalue=None,
-        multipliers=LMIMultipliers(equality=lam, stiffness=Z, damping=None),
+        damping_min_eigenvalue=damping_eig if damped else None,
+        multipliers=LMIMultipliers(equality=lam, stiffness=Z, damping=Zd if damped else None),
         iterations=out.iterations,
         best_margin=out.best,
-        best_damping_margin=None,
+        best_damping_margin=out.best_damping if damped else None,
     )
     return ChainStabilityResult(
         mode=problems.mode,
@@ -650,6 +759,9 @@ def _optimize(
         force=force,
         loads=loads,
         subspace_dim=out.dim,
+        damping_margin=None if damping_margin is None else float(damping_margin),
+        damping_min_eigenvalue=damping_eig,
+        plain_damping_min_eigenvalue=plain_damping,
     )
 
 

@@ -28,7 +28,9 @@ Top level
     ``enabled`` (bool, default false): also the certified stability-constrained recruitment
     (:func:`spinestab.optimize.chain_lmi.chain_stability_optimization`: min sum a^2 with the
     mode's equations and the potential Hessian ``>= margin_Nm_per_rad`` (>= 0, default 0),
-    Bergmark q of ``[chain]``), written to ``stable/``; ``criterion`` (``"energy"``, the
+    Bergmark q of ``[chain]``), written to ``stable/``; ``damping_margin_Nms_per_rad``
+    (>= 0 or false, the default: the fascicles' damping ``>= margin`` as a second LMI);
+    ``criterion`` (``"energy"``, the
     default, or ``"eigenvalue"``: also the paper's criterion ``max Re eig A <=
     -decay_per_s`` along the motion, :func:`spinestab.analysis.chain_eigenvalue.
     chain_eigenvalue_optimization`, written to ``stable_eigenvalue/``; ``decay_per_s`` >= 0,
@@ -217,6 +219,13 @@ class ChainStabilitySection:
         check=_NON_NEGATIVE,
         doc="required smallest eigenvalue of the potential Hessian",
     )
+    damping_margin_Nms_per_rad: float | bool = _key(
+        False,
+        kind="float_or_false",
+        unit="N·m·s/rad",
+        check=_NON_NEGATIVE,
+        doc="required smallest eigenvalue of the fascicles' damping (a second LMI); false: none",
+    )
     criterion: str = _key(
         "energy",
         kind="str",
@@ -231,6 +240,12 @@ class ChainStabilitySection:
         check=_NON_NEGATIVE,
         doc="eigenvalue criterion: max Re eig A <= -decay (default 0: < 0, by 1e-3)",
     )
+
+    @property
+    def damping_margin(self) -> float | None:
+        """The damping LMI's margin, SI [N·m·s/rad], or None without one."""
+        m = self.damping_margin_Nms_per_rad
+        return None if m is False else float(m)
 
     def _finish(self, where: str) -> ChainStabilitySection:
         if self.criterion == "energy" and self.decay_per_s is not None:

@@ -230,6 +230,7 @@ def run_chain_scenario(
                 mode=mode,
                 decay=scenario.stability.decay_per_s or 0.0,
                 lmi_margin=scenario.stability.margin_Nm_per_rad,
+                damping_margin=scenario.stability.damping_margin,
                 consecutive=True,
                 progress=step,
             )
@@ -245,6 +246,7 @@ def run_chain_scenario(
                 mode=mode,
                 margin=scenario.stability.margin_Nm_per_rad,
                 consecutive=True,
+                damping_margin=scenario.stability.damping_margin,
             )
             stable_abscissa = abscissa(stable.activation, step)
     forward = None
@@ -525,7 +527,8 @@ def _write_stable(folder: Path, run: ChainRun) -> None:
     )
     plain = np.sum(np.clip(st.plain.a, 0.0, 1.0) ** 2, axis=1)
     abscissa = run.stable_state_abscissa
-    assert abscissa is not None
+    damping = st.damping_min_eigenvalue
+    assert abscissa is not None and damping is not None
     _write_csv(
         folder / "status.csv",
         [
@@ -540,6 +543,7 @@ def _write_stable(folder: Path, run: ChainRun) -> None:
             "duality_gap",
             "certified_infeasible",
             "best_margin_Nm_per_rad",
+            "damping_min_eig_Nms_per_rad",
             "max_real_eig_per_s",
         ],
         (
@@ -555,6 +559,7 @@ def _write_stable(folder: Path, run: ChainRun) -> None:
                 f"{st.duality_gap[k]:.3g}",
                 int(st.certified_infeasible[k]),
                 f"{st.best_margin[k]:.6g}",
+                f"{damping[k]:.6g}",
                 f"{abscissa[k]:.6g}",
             ]
             for k in range(t.size)
@@ -786,16 +791,20 @@ def _abscissa_summary(max_real: np.ndarray, t: np.ndarray) -> dict:
 def _stable_summary(run: ChainRun) -> dict:
     st = run.stable
     assert st is not None and run.stable_state_abscissa is not None
+    damping = st.damping_min_eigenvalue
+    assert damping is not None
     plain = np.sum(np.clip(st.plain.a, 0.0, 1.0) ** 2, axis=1)
     added = st.objective - plain
     active = added > 1e-9
     return {
         "margin_Nm_per_rad": st.margin,
+        "damping_margin_Nms_per_rad": st.damping_margin,
         "frames_per_status": Status.counts(st.status),
         "frames_constraint_active": int(np.count_nonzero(active)),
         "largest_added_sum_a2": float(np.nanmax(added, initial=0.0)),
         "largest_duality_gap": float(np.nanmax(st.duality_gap, initial=0.0)),
         "smallest_certified_eigenvalue_Nm_per_rad": float(np.nanmin(st.min_eigenvalue)),
+        "smallest_damping_eigenvalue_Nms_per_rad": float(np.min(damping)),
         "max_real_eig_per_s": _abscissa_summary(run.stable_state_abscissa, run.task.motion.time),
         "peak_compression_N": {
             LEVELS[j]: float(st.loads.compression[:, j].max()) for j in range(N_LEVELS)
@@ -907,8 +916,12 @@ def summary_lines(run: ChainRun) -> list[str]:
     if "stable" in s:
         st = s["stable"]
         counts = ", ".join(f"{v} {k}" for k, v in st["frames_per_status"].items() if v)
+        damped = st["damping_margin_Nms_per_rad"]
+        margins = f"margin {st['margin_Nm_per_rad']:g} N·m/rad" + (
+            "" if damped is None else f", damping >= {damped:g} N·m·s/rad"
+        )
         lines.append(
-            f"  stability-constrained (margin {st['margin_Nm_per_rad']:g} N·m/rad): {counts}; "
+            f"  stability-constrained ({margins}): {counts}; "
             f"constraint active on {st['frames_constraint_active']} frames, adding at most "
             f"{st['largest_added_sum_a2']:.3g} to sum a^2; L5-S1 peak compression "
             f"{st['peak_compression_N']['L5-S1']:.0f} N; state matrix: largest real part "
