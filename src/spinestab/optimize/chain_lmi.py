@@ -138,8 +138,8 @@ class ChainStabilityResult:
     damping_margin : float or None  the required smallest eigenvalue of the muscle damping
         ``D(a) = C^T (sum_i a_i f_i' b_i b_i^T) C`` (the damping LMI), or None. [N·m·s/rad]
     damping_min_eigenvalue, plain_damping_min_eigenvalue : (n,)  its smallest eigenvalue
-        at the returned and at the plain recruitment (with or without the damping LMI).
-        [N·m·s/rad]
+        at the returned and at the plain recruitment, with or without the damping LMI
+        (computed on first access). [N·m·s/rad]
     """
 
     mode: str
@@ -164,8 +164,23 @@ class ChainStabilityResult:
     loads: LevelLoads
     subspace_dim: np.ndarray
     damping_margin: float | None = None
-    damping_min_eigenvalue: np.ndarray | None = None
-    plain_damping_min_eigenvalue: np.ndarray | None = None
+    _damping: object = field(default=None, repr=False, compare=False)  # _Damping or builder
+
+    @functools.cached_property
+    def _damping_terms(self) -> _Damping:
+        d = self._damping
+        return d if isinstance(d, _Damping) else d()  # type: ignore[operator]
+
+    @functools.cached_property
+    def damping_min_eigenvalue(self) -> np.ndarray:
+        """(n,) smallest eigenvalue of the fascicles' damping at ``activation`` (class
+        docstring; computed on first access). [N·m·s/rad]"""
+        return self._damping_terms.min_eigenvalue(self.activation)
+
+    @functools.cached_property
+    def plain_damping_min_eigenvalue(self) -> np.ndarray:
+        """(n,) the same at the plain recruitment. [N·m·s/rad]"""
+        return self._damping_terms.min_eigenvalue(np.clip(self.plain.a, 0.0, 1.0))
 
     @functools.cached_property
     def terms(self) -> ChainStiffnessTerms:
@@ -196,7 +211,7 @@ class ChainStabilityResult:
                 f"min eig {self.min_eigenvalue[f]:+.4g} N·m/rad (plain "
                 f"{self.plain_min_eigenvalue[f]:+.4g}), dual bound {self.dual_bound[f]:.6g}"
             )
-            if self.damping_margin is not None and self.damping_min_eigenvalue is not None:
+            if self.damping_margin is not None:
                 line += f", damping min eig {self.damping_min_eigenvalue[f]:.4g} N·m·s/rad"
             if st == Status.INFEASIBLE:
                 line += (
@@ -611,10 +626,11 @@ def _optimize(
     # elsewhere that recruitment is the optimum, with Z = 0 completing its certificate.
     K_plain, plain_eig, rows, sub = frames.check(a_plain, margin, plain.status != Status.OPTIMAL)
     d = K_plain.shape[-1]
-    damping = _Damping.of(model, problems)
-    plain_damping = damping.min_eigenvalue(a_plain)
     damped = damping_margin is not None
-    if damped:  # the frames whose plain recruitment misses the damping margin, too
+    # The damping only where it is constrained (or, for the report, on first access).
+    damping = _Damping.of(model, problems) if damped else None
+    if damping is not None:  # the frames whose plain recruitment misses the damping margin
+        plain_damping = damping.min_eigenvalue(a_plain)
         rows = np.union1d(rows, np.flatnonzero(~(plain_damping >= damping_margin)))
     out = _Outcome(
         a=np.array(plain.a, dtype=float),
@@ -645,6 +661,7 @@ def _optimize(
             if damped:  # ``sub`` holds the frames that miss the stiffness margin only
                 built = isinstance(terms, ChainStiffnessTerms)
                 part = _terms_rows(terms, f) if built else terms(frames=f)
+                assert damping is not None
                 T = damping.terms(f)
                 extra = dict(T0=np.zeros((f.size, d, d)), T=T, damping_margin=damping_margin)
             elif isinstance(sub, _TermsFrames):
@@ -698,7 +715,7 @@ def _optimize(
     objective = np.sum(a**2, axis=1)
     residual = np.einsum("nkm,nm->nk", A, a) - b
     min_eig = out.min_eig
-    damping_eig = damping.min_eigenvalue(a)
+    damping_eig = damping.min_eigenvalue(a) if damping is not None else None
     # The solver stops when its iterate meets the certificate a hundred times more tightly
     # than ``tol``; on 15 x 15 frames whose optimum makes the Hessian singular in several
     # directions its Newton steps can stall between the two. Such a frame is OPTIMAL when the
@@ -711,7 +728,7 @@ def _optimize(
             axis=1,
         )
         & (min_eig >= margin - tol * h_scale)
-        & (not damped or (damping_eig >= damping_margin - tol * t_scale))
+        & (damping_eig is None or (damping_eig >= damping_margin - tol * t_scale))
     )
     solver_status = status.copy()
     status[(status == Status.NOT_CONVERGED) & met] = Status.OPTIMAL
@@ -731,7 +748,7 @@ def _optimize(
         duality_gap=objective - solver_dual,
         equality_residual=residual,
         lmi_min_eigenvalue=out.lmi_eig,
-        damping_min_eigenvalue=damping_eig if damped else None,
+        damping_min_eigenvalue=damping_eig,
         multipliers=LMIMultipliers(equality=lam, stiffness=Z, damping=Zd if damped else None),
         iterations=out.iterations,
         best_margin=out.best,
@@ -760,8 +777,9 @@ def _optimize(
         loads=loads,
         subspace_dim=out.dim,
         damping_margin=None if damping_margin is None else float(damping_margin),
-        damping_min_eigenvalue=damping_eig,
-        plain_damping_min_eigenvalue=plain_damping,
+        _damping=damping
+        if damping is not None
+        else functools.partial(_Damping.of, model, problems),
     )
 
 
