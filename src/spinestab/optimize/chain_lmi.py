@@ -33,6 +33,13 @@ activation in the box meets both the equations and the margin. Every frame's sta
 reported; an infeasible frame carries ``best_margin``, the largest margin its equations
 allow, and the activations achieving it.
 
+The damping LMI (``damping_margin``, off by default): ``D(a) = C^T (sum_i a_i f_i' b_i
+b_i^T) C ⪰ nu I`` on the fascicles' damping (``f_i'`` = dF/dLdot per unit activation), a
+second block of the same solver, as in the single-joint optimisation: with ``nu > 0`` the
+Hessian criterion at a frame at rest is the state matrix's eigenvalue criterion
+(Kelvin-Tait-Chetaev). Its multiplier ``Z_d`` enters the dual function as ``<Z_d, D_i>``
+per fascicle and ``-nu tr Z_d``; the frames that need it are solved on both full LMIs.
+
 Work per frame: the plain min sum a^2 recruitment is solved on every frame (with
 independent levels warm started from neighbouring frames,
 :func:`~spinestab.optimize.chain_static.solve_warm`); where it meets the margin it is the
