@@ -30,11 +30,10 @@ Top level
     mode's equations and the potential Hessian ``>= margin_Nm_per_rad`` (>= 0, default 0),
     Bergmark q of ``[chain]``), written to ``stable/``; ``damping_margin_Nms_per_rad``
     (>= 0 or false, the default: the fascicles' damping ``>= margin`` as a second LMI);
-    ``criterion`` (``"energy"``, the
-    default, or ``"eigenvalue"``: also the paper's criterion ``max Re eig A <=
-    -decay_per_s`` along the motion, :func:`spinestab.analysis.chain_eigenvalue.
-    chain_eigenvalue_optimization`, written to ``stable_eigenvalue/``; ``decay_per_s`` >= 0,
-    default 0, eigenvalue only).
+    ``criterion`` (``"energy"``, the default, or ``"eigenvalue"``: also the paper's
+    criterion ``max Re eig A <= -decay_per_s`` along the motion,
+    :func:`spinestab.analysis.chain_eigenvalue.chain_eigenvalue_optimization`, written to
+    ``stable_eigenvalue/``; ``decay_per_s`` >= 0, default 0, eigenvalue only).
 ``[reflex]``, ``[perturbation]``, ``[simulation]``, ``[sweep]``
     as for single-joint scenarios: with either of the first two enabled (or a ``[sweep]``
     list), the forward run of the chain
