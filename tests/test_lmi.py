@@ -387,6 +387,30 @@ def test_eigenvalue_gradient_matches_central_differences(criterion):
     np.testing.assert_allclose(value_grad(a)[1], fd, rtol=RTOL_FD, atol=RTOL_FD)
 
 
+@pytest.mark.parametrize("criterion", ["spectral_abscissa", "min_eigenvalue"])
+def test_eigen_constraint_keeps_only_the_last_points_decomposition(criterion):
+    """SLSQP asks for the value and then the gradient at a point: the decomposition is kept
+    between the two, never reused at another point (nor after the array is changed in
+    place), and every value and gradient is that of a fresh evaluation, bit for bit."""
+    rng = np.random.default_rng(8)
+    m, k = 7, 4
+    M0 = rng.normal(size=(k, k))
+    M = rng.normal(size=(m, k, k))
+    if criterion == "min_eigenvalue":
+        M0, M = M0 + M0.T, M + np.swapaxes(M, 1, 2)
+    kept = _eigen_constraint(M0, M, criterion)
+    a, b = rng.uniform(size=m), rng.uniform(size=m)
+    for x in (a, a, b, a):
+        fresh = _eigen_constraint(M0, M, criterion)
+        assert kept.value(x) == fresh.value(x)
+        np.testing.assert_array_equal(kept.gradient(x), fresh(x)[1])
+    x = a.copy()
+    kept.value(x)
+    x[:] = b  # the same array, another point
+    assert kept.value(x) == _eigen_constraint(M0, M, criterion).value(b)
+    np.testing.assert_array_equal(kept.gradient(x), _eigen_constraint(M0, M, criterion)(b)[1])
+
+
 def test_slsqp_spectral_abscissa_meets_its_constraint():
     rng = np.random.default_rng(6)
     n, m = 3, N_MUSCLES

@@ -52,23 +52,53 @@ class SLSQPResult:
     message: tuple
 
 
-def _eigen_constraint(M0, M, criterion):
-    """Constraint value c(a) and gradient for SLSQP (c >= 0 is feasible before the threshold)."""
+class _EigenConstraint:
+    """Value and gradient of the eigenvalue constraint for SLSQP at activations ``a``
+    (``lambda_min`` of a symmetric, or ``max Re lambda`` of a general affine matrix).
 
-    def value_grad(a):
-        Ma = M0 + np.tensordot(a, M, axes=1)
-        if criterion == "min_eigenvalue":
-            w, V = np.linalg.eigh(Ma)
-            v = V[:, 0]
-            return w[0], np.einsum("i,mij,j->m", v, M, v)  # d lambda_min/da_i = v^T S_i v
-        w, vl, vr = scipy.linalg.eig(Ma, left=True, right=True)
-        k = int(np.argmax(w.real))
-        u, v = vl[:, k], vr[:, k]
+    SLSQP asks for the value at every trial point of its line search and for the gradient
+    only at the accepted ones, usually right after their value: the decomposition of the
+    last point is kept, and the gradient (a contraction with every per-unit matrix) is
+    formed only when asked. The values are those of one decomposition per point, as before.
+    """
+
+    def __init__(self, M0, M, criterion):
+        self.M0, self.M, self.criterion = M0, M, criterion
+        self._key: bytes | None = None
+        self._parts: tuple = ()
+
+    def _decompose(self, a) -> tuple:
+        key = np.asarray(a, dtype=float).tobytes()
+        if key != self._key:
+            Ma = self.M0 + np.tensordot(a, self.M, axes=1)
+            if self.criterion == "min_eigenvalue":
+                w, V = np.linalg.eigh(Ma)
+                parts: tuple = (w[0], V[:, 0], V[:, 0], None)
+            else:
+                w, vl, vr = scipy.linalg.eig(Ma, left=True, right=True)
+                k = int(np.argmax(w.real))
+                parts = (w[k].real, vl[:, k].conj(), vr[:, k], vl[:, k].conj() @ vr[:, k])
+            self._key, self._parts = key, parts
+        return self._parts
+
+    def value(self, a) -> float:
+        return self._decompose(a)[0]
+
+    def gradient(self, a) -> np.ndarray:
+        _, u, v, norm = self._decompose(a)
+        if norm is None:  # d lambda_min / da_i = v^T S_i v
+            return np.einsum("i,mij,j->m", u, self.M, v)
         # d lambda/da_i = u^H M_i v / (u^H v) for a simple eigenvalue (Wilkinson 1965).
-        dlam = np.einsum("i,mij,j->m", u.conj(), M, v) / (u.conj() @ v)
-        return w[k].real, dlam.real
+        return (np.einsum("i,mij,j->m", u, self.M, v) / norm).real
 
-    return value_grad
+    def __call__(self, a):
+        """(value, gradient) at ``a``."""
+        return self.value(a), self.gradient(a)
+
+
+def _eigen_constraint(M0, M, criterion) -> _EigenConstraint:
+    """Constraint value c(a) and gradient for SLSQP (c >= 0 is feasible before the threshold)."""
+    return _EigenConstraint(M0, M, criterion)
 
 
 def solve_eigenvalue_slsqp(
@@ -177,8 +207,8 @@ def solve_eigenvalue_slsqp(
             {"type": "eq", "fun": lambda a, Af=Af, bf=bf: Af @ a - bf, "jac": lambda a, Af=Af: Af},
             {
                 "type": "ineq",
-                "fun": lambda a, vg=value_grad: np.array([sign * vg(a)[0] - threshold]),
-                "jac": lambda a, vg=value_grad: sign * vg(a)[1][None, :],
+                "fun": lambda a, vg=value_grad: np.array([sign * vg.value(a) - threshold]),
+                "jac": lambda a, vg=value_grad: sign * vg.gradient(a)[None, :],
             },
         ]
         with warnings.catch_warnings():
@@ -192,7 +222,7 @@ def solve_eigenvalue_slsqp(
         out_a[f] = np.clip(res.x, lo, hi)
         success[f] = res.success
         iters[f] = res.nit
-        eig[f] = value_grad(out_a[f])[0]
+        eig[f] = value_grad.value(out_a[f])
         messages.append(str(res.message))
         prev = out_a[f]
     resid = np.einsum("nim,nm->ni", A, out_a) - b
