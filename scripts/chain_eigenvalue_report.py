@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from spinestab.analysis.chain_eigenvalue import chain_eigenvalue_optimization
+from spinestab.analysis.chain_eigenvalue import SOURCES, chain_eigenvalue_optimization
 from spinestab.mechanics.chain import LEVELS
 from spinestab.scenario.chain import build_chain_task, load_chain_scenario
 from spinestab.scenario.sections import PointToPointMotion
@@ -39,7 +39,7 @@ def main(rate_hz: float) -> None:
         wall = time.perf_counter() - t0
         plain = np.sum(np.clip(r.certified.plain.a, 0.0, 1.0) ** 2, axis=1)
         counts = ", ".join(f"{v} {k}" for k, v in Status.counts(r.status).items() if v)
-        sources = ", ".join(f"{int(np.sum(r.source == s))} {s}" for s in ("plain", "lmi", "slsqp"))
+        sources = ", ".join(f"{int(np.sum(r.source == s))} {s}" for s in SOURCES)
         print(f"{mode}, {t.size} frames at {rate_hz:g} Hz: {wall:.1f} s wall")
         print(f"  statuses: {counts}; activations from {sources}")
         slsqp = r.source == "slsqp"

@@ -75,6 +75,7 @@ from spinestab.optimize.slsqp import solve_eigenvalue_slsqp
 from spinestab.status import Status
 
 __all__ = [
+    "SOURCES",
     "ChainEigenvalueResult",
     "ChainStateMatrixTerms",
     "chain_eigenvalue_optimization",
@@ -170,6 +171,8 @@ def chain_state_matrix_terms(
     return ChainStateMatrixTerms(A0=np.array(zero.A0), A=A, frames=rows)
 
 
+#: Where a frame's activations come from (:attr:`ChainEigenvalueResult.source`).
+SOURCES = ("plain", "lmi", "slsqp")
 #: SLSQP's feasibility tolerance on the largest real part (its ``feas_tol``). [1/s]
 _FEAS_TOL = 1e-6
 #: How far (in frames) a second start for SLSQP may be taken from.

@@ -23,6 +23,7 @@ import numpy as np
 
 from spinestab.analysis.chain_coactivation import ChainCoactivation, chain_least_coactivation
 from spinestab.analysis.chain_eigenvalue import (
+    SOURCES,
     ChainEigenvalueResult,
     chain_eigenvalue_optimization,
 )
@@ -630,17 +631,13 @@ def _eigenvalue_summary(run: ChainRun) -> dict:
         "threshold_per_s": ev.threshold,
         "energy_lmi_margin_Nm_per_rad": ev.lmi_margin,
         "frames_per_status": Status.counts(ev.status),
-        "frames_per_source": {k: int(np.count_nonzero(ev.source == k)) for k in _SOURCES},
+        "frames_per_source": {k: int(np.count_nonzero(ev.source == k)) for k in SOURCES},
         "largest_added_sum_a2": float(np.max(ev.objective - plain, initial=0.0)),
         "max_real_eig_per_s": _abscissa_summary(ev.abscissa, run.task.motion.time),
         "peak_compression_N": {
             LEVELS[j]: float(ev.loads.compression[:, j].max()) for j in range(N_LEVELS)
         },
     }
-
-
-#: Where the activations of a frame under the eigenvalue criterion come from.
-_SOURCES = ("plain", "lmi", "slsqp")
 
 
 def _level_angle_columns(*named: tuple[str, np.ndarray]) -> dict[str, np.ndarray]:
