@@ -346,8 +346,9 @@ def chain_eigenvalue_optimization(
     iterations = np.zeros(n, dtype=np.int64)
     messages = np.full(n, "", dtype=object)
 
-    def refine(frames, starts, step: bool) -> None:
-        """SLSQP on ``frames`` from ``starts``; a point the loop confirms is kept (LOCAL)."""
+    def refine(frames, starts, told: bool) -> None:
+        """SLSQP on ``frames`` from ``starts``; a point the loop confirms is kept (LOCAL).
+        ``told``: report progress (the first pass over every frame to refine)."""
         for lo in range(0, frames.size, _TERMS_CHUNK):
             f = frames[lo : lo + _TERMS_CHUNK]
             terms = chain_state_matrix_terms(
@@ -383,7 +384,7 @@ def chain_eigenvalue_optimization(
                 keep = f[ok][good]
                 activation[keep], result_abs[keep] = ref.a[ok][good], value[good]
                 status[keep], source[keep] = Status.LOCAL, "slsqp"
-            if progress is not None and step:
+            if progress is not None and told:
                 progress(lo + f.size, todo.size)
 
     refine(todo, activation[todo], True)
