@@ -625,3 +625,46 @@ def test_subspace_falls_back_to_the_full_lmi_where_infeasible(chain):
     np.testing.assert_array_equal(res.activation, full.activation)
     assert res.best_margin[0] < kw["margin"]
     assert res.min_eigenvalue[0] == pytest.approx(res.best_margin[0], rel=1e-9)
+
+
+def test_aligned_bases_keep_their_spans_and_follow_the_previous_frame():
+    """Each basis rotated within its span to the one before it: orthonormal, the same
+    projector, and a basis that is the previous one with columns permuted and signs
+    flipped comes back as the previous one."""
+    from spinestab.optimize.chain_lmi import _aligned
+
+    rng = np.random.default_rng(3)
+    U = np.linalg.qr(rng.standard_normal((6, 15, 6)))[0]
+    U[3] = -U[2][:, [4, 0, 5, 1, 3, 2]]
+    V = _aligned(U)
+    eye = np.broadcast_to(np.eye(6), (6, 6, 6))
+    np.testing.assert_allclose(np.swapaxes(V, 1, 2) @ V, eye, atol=1e-13)
+    np.testing.assert_allclose(V @ np.swapaxes(V, 1, 2), U @ np.swapaxes(U, 1, 2), atol=1e-13)
+    np.testing.assert_allclose(V[3], V[2], atol=1e-13)
+    np.testing.assert_array_equal(V[0], U[0])
+
+
+def test_consecutive_frames_solve_every_relaxation(chain):
+    """The first 0.12 s of the paper's flexion at 1 kHz (every frame's plain recruitment
+    unstable from the 9th on): with warm starts from neighbouring frames every relaxation
+    converges (none ends on the full LMI or at the iteration limit), at the optimum of the
+    frames solved one by one within the certificates: sum a^2 is 1-strongly convex, so a
+    feasible point with duality gap g lies within sqrt(g) of the optimum."""
+    from spinestab.conventions import from_clinical_deg
+    from spinestab.mechanics.motion import point_to_point
+
+    motion = point_to_point(
+        np.zeros(3), from_clinical_deg([60.0, 0.0, 0.0]), duration=1.0, rate_hz=1000.0
+    )
+    C = mode_matrix(chain, "rhythm")
+    q, qd, qdd = (x[:120] @ C.T for x in (motion.q, motion.qd, motion.qdd))
+    res = chain_stability_optimization(chain, q, qd, qdd, bergmark_q=10.0, consecutive=True)
+    alone = chain_stability_optimization(chain, q, qd, qdd, bergmark_q=10.0)
+    assert np.all(res.status == Status.OPTIMAL), "\n".join(res.report())
+    assert np.sum(res.subspace_dim > 0) >= 4 * 16  # enough frames for the chained solve
+    assert np.all(res.subspace_dim < 15)
+    assert res.solution.iterations.max() < 200
+    np.testing.assert_allclose(res.objective, alone.objective, rtol=RTOL_OBJ)
+    gaps = [np.sqrt(np.maximum(r.objective - r.dual_bound, 0.0)) for r in (res, alone)]
+    distance = np.linalg.norm(res.activation - alone.activation, axis=1)
+    assert np.all(distance <= gaps[0] + gaps[1] + 1e-9)

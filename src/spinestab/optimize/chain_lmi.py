@@ -67,7 +67,11 @@ full terms. The Hessian at the plain recruitment has 1-2 negative eigenvalues, t
 the first basis is its 3 weakest eigenvectors, solved to a loose tolerance (1e-3: only its
 optimum's weak directions are used), and each following round enlarges the basis of the
 frames that miss the full LMI by the 3 weakest eigenvectors of ``K`` at the previous
-round's optimum (QR of ``[U, v1, v2, v3]``; 6, then 9 modes). Frames that are INFEASIBLE
+round's optimum (QR of ``[U, v1, v2, v3]``; 6, then 9 modes). For consecutive frames
+each basis is rotated within its span to the previous frame's (orthogonal Procrustes), so
+that the chained warm starts of the LMI solver (a neighbour's multiplier) are expressed
+in matching coordinates; without it the eigenvectors' arbitrary signs and order made
+those starts stall the barrier. Frames that are INFEASIBLE
 or NOT_CONVERGED on a relaxation (its best margin is not the full problem's), or still
 miss the full LMI at 9 modes, are solved on the full 15 x 15 LMI. A relaxation has a
 Newton system of 15 + r(r+1)/2 dual variables instead of 135. ``subspace_dim`` reports the
@@ -510,6 +514,8 @@ def _subspace_solve(A, b, lam0, sub, U, rows, out, *, margin, chain, tol, max_it
     for k, r in enumerate(_SUBSPACE_DIMS):
         first = k == 0 and tol < _FIRST_TOL
         part = sub if todo.size == rows.size else sub.take(todo)
+        if chain:
+            U = _aligned(U)
         H0r, Hr = part.projected(U)
         sol = solve_lmi_qp(
             A[todo],
@@ -543,6 +549,21 @@ def _subspace_solve(A, b, lam0, sub, U, rows, out, *, margin, chain, tol, max_it
         if not todo.size:
             break
     return np.sort(np.concatenate(left))
+
+
+def _aligned(U: np.ndarray) -> np.ndarray:
+    """The bases ``U`` (k, d, r), each rotated within its span to the one before it:
+    ``U_i Q_i`` with ``Q_i`` the orthogonal factor of the polar decomposition of
+    ``U_i^T U_{i-1}`` (after its own rotation), the orthogonal Procrustes solution (Golub &
+    Van Loan 2013, §6.4.1). A relaxation depends only on the span, so its optimum is the
+    same; what changes is its multiplier's coordinates: eigenvectors come with arbitrary
+    signs and order, and a neighbouring frame's ``Z_r`` seeds a chained solve
+    (``solve_lmi_qp(chain=True)``) only where the two bases agree."""
+    U = np.array(U, dtype=float)
+    for i in range(1, U.shape[0]):
+        W, _, Vt = np.linalg.svd(U[i].T @ U[i - 1])
+        U[i] = U[i] @ (W @ Vt)
+    return U
 
 
 def _rows_of(sol: LMIQPResult, keep: np.ndarray) -> LMIQPResult:
