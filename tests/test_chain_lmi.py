@@ -79,6 +79,30 @@ def test_reduced_length_hessian_is_the_projected_one(chain, mode):
 
 
 @pytest.mark.parametrize("mode", ["rhythm", "independent", "random"])
+def test_length_hessian_along_a_vector(chain, mode):
+    """C^T d2L C v without the Hessians: the reduced Hessians applied to v, and central
+    differences of the moment arms C^T dL/dq along C v."""
+    from spinestab.mechanics.chain_kinematics import chain_geometry
+    from spinestab.mechanics.chain_stability import reduced_length_hessian_along
+
+    rng = np.random.default_rng(8)
+    C = {"independent": np.eye(15), "random": rng.normal(size=(15, 4))}.get(mode)
+    C = mode_matrix(chain, mode) if C is None else C
+    q = rng.normal(0.0, 0.15, (40, 15))  # two chunks of frames
+    v = rng.normal(size=(40, C.shape[1]))
+    got = reduced_length_hessian_along(chain, q, C, v)
+    ref = np.einsum("nmde,ne->nmd", reduced_length_hessian(chain, q, C), v)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+    h = 1e-6
+    arm = [chain_geometry(chain, q + s * h * v @ C.T).moment_arm @ C for s in (1.0, -1.0)]
+    np.testing.assert_allclose(
+        got, (arm[0] - arm[1]) / (2 * h), rtol=0, atol=1e-7 * np.abs(ref).max()
+    )
+    with pytest.raises(ValueError, match="shape"):
+        reduced_length_hessian_along(chain, q, C, v[:, :-1])
+
+
+@pytest.mark.parametrize("mode", ["rhythm", "independent", "random"])
 def test_mode_gravity_hessian_is_the_projected_one(chain, mode):
     """The gravity Hessian from the per-body maps against the 15 x 15 one, projected."""
     from spinestab.mechanics.chain_stability import _mode_hessians, gravity_hessian
@@ -107,18 +131,29 @@ def test_terms_of_chosen_frames_are_those_of_every_frame(chain, mode):
 
 @pytest.mark.parametrize("mode", ["rhythm", "independent"])
 def test_mode_hessian_is_chain_stiffness(chain, mode):
-    """The summed Hessian of the per-body maps against chain_stiffness (tension_hessian,
-    the 15 x 15 gravity Hessian, projected)."""
-    from spinestab.mechanics.chain_stability import mode_hessian
+    """The summed Hessian of the per-body maps (mode_hessian, and chain_stiffness, which
+    sums the same maps) against the references in the level angles: tension_hessian, the
+    Bergmark term, gravity_hessian and the discs, projected."""
+    from spinestab.mechanics.chain_kinematics import chain_geometry
+    from spinestab.mechanics.chain_stability import gravity_hessian, mode_hessian, tension_hessian
 
     rng = np.random.default_rng(12)
     q = np.stack([rhythm_posture(chain, x, 0.3 * x) for x in np.linspace(0.0, 60.0, 35)])
     C = mode_matrix(chain, mode)
     muscle = chain_problems(chain, q, mode=mode).muscle
     force = rng.uniform(0, 1, muscle.passive.shape) * muscle.active_per_activation + muscle.passive
-    ref = chain_stiffness(chain, q, force, bergmark_q=6.0, C=C).hessian
-    got = mode_hessian(chain, q, force, bergmark_q=6.0, C=C)
-    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    geom = chain_geometry(chain, q)
+    g = geom.moment_arm
+    berg = np.einsum("nm,nmp,nmq->npq", 6.0 * force / geom.length, g, g)
+    muscle_ref = berg + tension_hessian(chain, q, force)
+    full = muscle_ref + gravity_hessian(chain, q) + np.diag(chain.passive_stiffness.reshape(-1))
+    ref = np.einsum("pd,npq,qe->nde", C, 0.5 * (full + np.swapaxes(full, 1, 2)), C)
+    st = chain_stiffness(chain, q, force, bergmark_q=6.0, C=C)
+    for got in (mode_hessian(chain, q, force, bergmark_q=6.0, C=C), st.hessian):
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    scale = np.abs(muscle_ref).max()
+    np.testing.assert_allclose(st.muscle, muscle_ref, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(st.gravity, gravity_hessian(chain, q), rtol=0, atol=1e-12 * scale)
 
 
 def test_kept_parts_give_the_hessian_and_the_projected_terms(chain):

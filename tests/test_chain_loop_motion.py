@@ -30,7 +30,8 @@ from spinestab.io.christophy import load_christophy_chain
 from spinestab.mechanics.chain import mode_matrix
 from spinestab.mechanics.chain_dynamics import generalised_moment, level_dynamics
 from spinestab.mechanics.chain_kinematics import chain_geometry
-from spinestab.mechanics.chain_stability import chain_linearization, chain_stiffness
+from spinestab.mechanics.chain_problem import chain_problems
+from spinestab.mechanics.chain_stability import chain_linearization, chain_stiffness, mode_hessian
 from spinestab.mechanics.motion import point_to_point
 from spinestab.mechanics.muscle import muscle_state
 from spinestab.optimize.chain_static import chain_static_optimization
@@ -152,12 +153,20 @@ def test_open_loop_abscissa_along_a_motion(chain, rhythm_run):
     assert got[0] == pytest.approx(rest.max_real[0], rel=1e-9, abs=1e-9)
     hessian = np.linalg.eigvalsh(rest.K[0])[0]
     assert (got[0] < 0.0) == (hessian > 0.0)
-    # The potential Hessian of the static phase, handed over, gives the same bits.
+    # The potential Hessian handed over gives the same bits where it is the loop's own
+    # (mode_hessian at the motion's geometry), the same to rounding from chain_stiffness.
+    geometry = chain_problems(chain, q, qd, qdd).geometry
+    own = mode_hessian(chain, q, ff.force, bergmark_q=10.0, C=C, geometry=geometry)
     known = chain_stiffness(chain, q, ff.force, bergmark_q=10.0, C=C).hessian
-    again = open_loop_abscissa(
-        chain, q, qd, qdd, ff.activation, bergmark_q=10.0, mode="rhythm", potential_hessian=known
-    )
-    np.testing.assert_array_equal(again, got)
+    for hessian, exact in ((own, True), (known, False)):
+        again = open_loop_abscissa(
+            chain, q, qd, qdd, ff.activation, bergmark_q=10.0, mode="rhythm",
+            potential_hessian=hessian,
+        )  # fmt: skip
+        if exact:
+            np.testing.assert_array_equal(again, got)
+        else:
+            np.testing.assert_allclose(again, got, rtol=0, atol=1e-12)
     with pytest.raises(InputError, match="needs bergmark_q"):
         open_loop_abscissa(
             chain,

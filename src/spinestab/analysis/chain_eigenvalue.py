@@ -69,7 +69,7 @@ from spinestab.errors import InputError
 from spinestab.mechanics.chain import ChainModel, mode_matrix
 from spinestab.mechanics.chain_dynamics import LevelLoads, level_loads
 from spinestab.mechanics.chain_problem import ChainProblems, chain_problems, level_tension_sums
-from spinestab.mechanics.chain_stability import chain_stiffness_terms, reduced_length_hessian
+from spinestab.mechanics.chain_stability import chain_stiffness_terms, reduced_length_hessian_along
 from spinestab.optimize.chain_lmi import ChainStabilityResult, chain_stability_optimization
 from spinestab.optimize.slsqp import solve_eigenvalue_slsqp
 from spinestab.status import Status
@@ -161,7 +161,7 @@ def chain_state_matrix_terms(
     K = np.array(terms.H)
     moving = np.flatnonzero(np.any(qdr != 0.0, axis=1))
     if moving.size:  # d Ldot / dq = H qdot at fixed rates
-        Hr = np.einsum("nmde,ne->nmd", reduced_length_hessian(model, qr[moving], C), rd[moving])
+        Hr = reduced_length_hessian_along(model, qr[moving], C, rd[moving])
         K[moving] += fv[moving, :, None, None] * b[moving, :, :, None] * Hr[:, :, None, :]
     D = fv[..., None, None] * b[..., :, None] * b[..., None, :]
     Minv = np.linalg.inv(zero.M)

@@ -216,7 +216,13 @@ def chain_delayed_loop(
     problems = chain_problems(model, q)  # geometry and muscle state at rest
     muscle = problems.muscle
     M, D, K = chain_matrices(
-        model, q, muscle.force(a), muscle.dforce_dvelocity(a), bergmark_q=bergmark_q, C=C
+        model,
+        q,
+        muscle.force(a),
+        muscle.dforce_dvelocity(a),
+        bergmark_q=bergmark_q,
+        C=C,
+        geometry=problems.geometry,
     )
     # At rest every fascicle is isometric: the static branch of eq. 3.
     kappa = branch_factor(np.zeros((n, m)), continuous=reflex.continuous)

@@ -100,7 +100,7 @@ from spinestab.forward.reflex import ReflexGains, delay_taps
 from spinestab.mechanics.chain import N_CHAIN_DOF, N_LEVELS, ChainModel
 from spinestab.mechanics.chain_kinematics import body_points, chain_pose
 from spinestab.mechanics.chain_problem import chain_problems
-from spinestab.mechanics.chain_stability import chain_matrices, reduced_length_hessian
+from spinestab.mechanics.chain_stability import chain_matrices, reduced_length_hessian_along
 
 #: Frames per pass of the fascicles' length Hessians (bounds their (frames, m, d, d)).
 _HESSIAN_CHUNK = 16
@@ -393,6 +393,7 @@ def chain_motion_loop(
         bergmark_q=0.0 if bergmark_q is None else bergmark_q,
         C=C,
         stiffness=known,
+        geometry=geom,
     )
     b = np.einsum("nmk,kd->nmd", geom.moment_arm, C)  # C^T dL/dq
     if bergmark_q is None:  # the Hill model's material stiffness dF/dL
@@ -400,7 +401,7 @@ def chain_motion_loop(
     moving = np.flatnonzero(np.any(qd != 0.0, axis=1))
     for lo in range(0, moving.size, _HESSIAN_CHUNK):  # d Ldot / dq = H qdot at fixed rates
         sl = moving[lo : lo + _HESSIAN_CHUNK]
-        Hr = np.einsum("nmde,ne->nmd", reduced_length_hessian(model, q[sl], C), rd[sl])
+        Hr = reduced_length_hessian_along(model, q[sl], C, rd[sl])
         K[sl] += np.einsum("nm,nmd,nme->nde", damping[sl], b[sl], Hr)
     inertial = np.flatnonzero(np.any(qd != 0.0, axis=1) | np.any(qdd != 0.0, axis=1))
     for lo in range(0, inertial.size, _HESSIAN_CHUNK):  # Coriolis, gyroscopic, inertial

@@ -220,6 +220,48 @@ def reduced_length_hessian(
     return _mode_hessians(model, as_chain_frames(q), np.asarray(C, dtype=float), pose)[0]
 
 
+def reduced_length_hessian_along(
+    model: ChainModel, q, C: np.ndarray, v, pose: ChainPose | None = None
+) -> np.ndarray:
+    """``C^T (d2L/dq2) C v`` of every fascicle, shape (n, m, d): the Hessians of
+    :func:`reduced_length_hessian` applied to one vector per frame, ``v`` (n, d) in the
+    mode's coordinates (e.g. the rates, for ``d Ldot/dr`` at fixed rates), from the same
+    per-body maps without forming any d x d matrix per segment: per segment
+    ``Y (Y^T v) + (w . Q) v`` (module docstring), d times fewer products. [m/rad^2 · v]
+    """
+    q = as_chain_frames(q)
+    C = np.asarray(C, dtype=float)
+    v = np.asarray(v, dtype=float)
+    n, d, m = q.shape[0], C.shape[1], model.n_muscles
+    if v.shape != (n, d):
+        raise ValueError(f"v must have shape ({n}, {d}), got {v.shape}")
+    pose = chain_pose(model, q) if pose is None else pose
+    (s0, s1, owner), f_hi, f_lo = _mode_layout(model)
+    first = np.searchsorted(owner, np.arange(m))
+    count = np.bincount(owner, minlength=m)
+    n_seg = s0.size
+    out = np.empty((n, m, d))
+    for lo in range(0, n, _MODE_CHUNK):
+        rows = np.arange(lo, min(n, lo + _MODE_CHUNK))
+        sub = _pose_rows(pose, rows)
+        a = sub.axes_S.reshape(-1, N_CHAIN_DOF, 3)
+        k = a.shape[0]
+        Dmap, coef = _body_maps(a, sub.centre_S[:, _LEVEL_OF], C)
+        fs, length, w = _segment_features(model, sub, (s0, s1, f_hi, f_lo))
+        D = np.matmul(fs, Dmap).reshape(k, n_seg, d, 3)
+        wDs = np.einsum("ksdi,ksi->ksd", D, w)
+        Y = (D - wDs[..., None] * w[:, :, None, :]) / np.sqrt(length)[..., None, None]
+        Yv = np.einsum("ksei,ke->ksi", Y, v[rows])
+        total = np.einsum("ksdi,ksi->ksd", Y, Yv)
+        # (w . Q_seg) v = (w (x) f_seg) . (coef v): v contracted with the coefficients.
+        psi = (w[:, :, :, None] * fs[:, :, None, :]).reshape(k, n_seg, -1)
+        coef_v = np.einsum("kfide,ke->kfid", coef.reshape(k, 4 * N_LEVELS, 3, d, d), v[rows])
+        coef_v = np.swapaxes(coef_v, 1, 2).reshape(k, -1, d)
+        total += np.matmul(psi, coef_v)
+        out[lo : lo + k] = _fascicle_sums(total, first, count)
+    return out
+
+
 _MODE_CHUNK = 32  # frames per pass of _mode_hessians (bounds its (frames, segments, d*d))
 
 
@@ -514,12 +556,14 @@ def chain_stiffness(
     """The energy criterion of the chain at postures ``q`` (n, 15) with tensions ``force``
     (n, m) [N] and Bergmark's ``q_B`` (module docstring). ``C`` (15, d): reduced mode."""
     q = as_chain_frames(q)
-    force = np.atleast_2d(np.asarray(force, dtype=float))
+    force = np.broadcast_to(np.asarray(force, dtype=float), (q.shape[0], model.n_muscles))
     geom = chain_geometry(model, q)
     k = bergmark_q * force / geom.length
     g = geom.moment_arm
-    muscle = np.einsum("nm,nmp,nmq->npq", k, g, g) + tension_hessian(model, q, force)
-    grav = gravity_hessian(model, q)
+    # The tension-weighted length Hessian and the gravity Hessian from the per-body maps
+    # (tension_hessian and gravity_hessian are their references in the tests).
+    curv, grav = _mode_hessians(model, q, np.eye(N_CHAIN_DOF), geom.pose, tension=force)
+    muscle = np.einsum("nm,nmp,nmq->npq", k, g, g) + curv
     if model.passive is None:
         passive = np.broadcast_to(np.diag(model.passive_stiffness.reshape(-1)), muscle.shape)
     else:  # the curves' tangent -dQ/dq at q (diagonal)
@@ -893,15 +937,20 @@ def chain_matrices(
     bergmark_q: float,
     C: np.ndarray | None = None,
     stiffness: np.ndarray | None = None,
+    geometry: ChainGeometry | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The mass, damping and stiffness matrices ``M``, ``D``, ``K`` (n, d, d) of
     :func:`chain_linearization` in the coordinates of ``C`` (15, d), without its state
     matrix and eigenvalues (for callers that build their own, e.g. the delayed loops).
     ``stiffness``: K when the caller has it (``chain_stiffness(model, q, force,
-    bergmark_q=..., C=C).hessian``), not computed again."""
+    bergmark_q=..., C=C).hessian``), not computed again; ``geometry``: the chain's at
+    ``q``, if known (then K comes from :func:`mode_hessian`, the same matrix by the
+    per-body maps)."""
     q = as_chain_frames(q)
     Cm = np.eye(N_CHAIN_DOF) if C is None else np.asarray(C, dtype=float)
-    if stiffness is None:
+    if stiffness is None and geometry is not None:
+        K = mode_hessian(model, q, force, bergmark_q=bergmark_q, C=Cm, geometry=geometry)
+    elif stiffness is None:
         K = chain_stiffness(model, q, force, bergmark_q=bergmark_q, C=Cm).hessian
     else:
         K = np.asarray(stiffness, dtype=float)
@@ -909,7 +958,7 @@ def chain_matrices(
             raise ValueError(
                 f"stiffness must have shape {(q.shape[0], Cm.shape[1], Cm.shape[1])}, got {K.shape}"
             )
-    g = chain_geometry(model, q).moment_arm
+    g = (chain_geometry(model, q) if geometry is None else geometry).moment_arm
     D_full = np.einsum("nm,nmp,nmq->npq", np.atleast_2d(damping), g, g)
     M = np.einsum("pd,npq,qe->nde", Cm, mass_matrix(model, q), Cm)
     D = np.einsum("pd,npq,qe->nde", Cm, D_full, Cm)
