@@ -180,6 +180,34 @@ def test_open_loop_abscissa_along_a_motion(chain, rhythm_run):
         )
 
 
+def test_open_loop_abscissa_of_several_recruitments(chain, rhythm_run):
+    """A stack of recruitments of one motion: each row the same bits as its own call (the
+    motion's parts are shared, the arithmetic per recruitment is the same), with and
+    without the potential Hessians handed over; a stack of the wrong shape is refused."""
+    _, ff, _ = rhythm_run
+    _, q, qd, qdd = case1(chain, 251)
+    q, qd, qdd = q[:130], qd[:130], qdd[:130]  # two blocks of frames
+    a1 = ff.activation[:130]
+    a2 = np.clip(a1 + 0.02, 0.0, 1.0)
+    kw = dict(bergmark_q=10.0, mode="rhythm")
+    both = open_loop_abscissa(chain, q, qd, qdd, np.stack([a1, a2]), **kw)
+    assert both.shape == (2, 130)
+    for row, a in zip(both, (a1, a2)):
+        np.testing.assert_array_equal(row, open_loop_abscissa(chain, q, qd, qdd, a, **kw))
+    assert np.all(both[1] != both[0])
+    C = mode_matrix(chain, "rhythm")
+    geometry = chain_problems(chain, q, qd, qdd).geometry
+    muscle = ff.problems.muscle
+    forces = [a * muscle.active_per_activation[:130] + muscle.passive[:130] for a in (a1, a2)]
+    hess = np.stack(
+        [mode_hessian(chain, q, f, bergmark_q=10.0, C=C, geometry=geometry) for f in forces]
+    )
+    given = open_loop_abscissa(chain, q, qd, qdd, np.stack([a1, a2]), potential_hessian=hess, **kw)
+    np.testing.assert_array_equal(given, both)
+    with pytest.raises(InputError, match="activation must have shape"):
+        open_loop_abscissa(chain, q, qd, qdd, np.stack([a1[:-1], a2[:-1]]), **kw)
+
+
 @pytest.mark.parametrize("mode", ["rhythm", "independent"])
 def test_state_matrix_is_the_central_difference_of_the_equations_of_motion(chain, mode):
     """With the Hill stiffness, A0 at a moving state (random rates, an external moment, the

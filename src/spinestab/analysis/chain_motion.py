@@ -87,6 +87,7 @@ from spinestab.analysis.chain_loop import (
     _mode,
     chain_reflex_gains,
     loop_fields,
+    state_matrix,
 )
 from spinestab.analysis.loop import (
     DEFAULT_RECTIFICATION,
@@ -99,8 +100,12 @@ from spinestab.forward.perturbation import Perturbation, step_average
 from spinestab.forward.reflex import ReflexGains, delay_taps
 from spinestab.mechanics.chain import N_CHAIN_DOF, N_LEVELS, ChainModel
 from spinestab.mechanics.chain_kinematics import body_points, chain_pose
-from spinestab.mechanics.chain_problem import chain_problems
-from spinestab.mechanics.chain_stability import chain_matrices, reduced_length_hessian_along
+from spinestab.mechanics.chain_problem import ChainProblems, chain_problems
+from spinestab.mechanics.chain_stability import (
+    chain_matrices,
+    mass_matrix,
+    reduced_length_hessian_along,
+)
 
 #: Frames per pass of the fascicles' length Hessians (bounds their (frames, m, d, d)).
 _HESSIAN_CHUNK = 16
@@ -356,13 +361,65 @@ def chain_motion_loop(
     it (:func:`~spinestab.mechanics.chain_stability.chain_stiffness` at these tensions and
     ``bergmark_q``), not computed again.
     """
+    parts, a = _motion_parts(
+        model, q, qd, qdd, activation, bergmark_q, mode, external_moment_S, frames
+    )
+    a, rho = loop_inputs(a, reflex, rectification, a.shape, "the chain has {} fascicles")
+    M, D, K = _motion_matrices(model, parts, a, bergmark_q, potential_hessian)
+    problems, geom, k = parts.problems, parts.problems.geometry, parts.q.shape[0]
+    kappa = branch_factor(problems.velocity, continuous=reflex.continuous)
+    axes = geom.pose.axes_S.reshape(k, N_CHAIN_DOF, 3)
+    return ChainMotionLoop(
+        **loop_fields(
+            M, D, K, parts.b, problems.muscle.active_per_activation, kappa, a, reflex, rho
+        ),
+        C=parts.C,
+        q=parts.q,
+        qd=parts.qd,
+        qdd=parts.qdd,
+        frames=parts.frames,
+        velocity=np.array(problems.velocity),
+        branch_factor=kappa,
+        moment_map=np.einsum("pd,npa->nda", parts.C, axes),
+        top_rotation=np.array(geom.pose.R[:, N_LEVELS]),
+    )
+
+
+@dataclass(frozen=True)
+class _MotionParts:
+    """What the loop along a motion owes to the reference motion alone, whatever the
+    activations (k frames): the geometry and muscle state, the mass matrix ``M`` (k, d, d),
+    the gradients ``b = C^T dL/dq`` (k, m, d), ``H v = C^T d2L C rd`` (the fascicles'
+    ``d Ldot/dr`` at fixed rates) on the ``moving`` frames, the inertial ``Kq``, ``Dq`` on
+    the ``inertial`` ones and the external moment's stiffness on the ``loaded`` ones."""
+
+    C: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    frames: np.ndarray
+    problems: ChainProblems
+    M: np.ndarray
+    b: np.ndarray
+    moving: np.ndarray
+    Hv: np.ndarray
+    inertial: np.ndarray
+    Kq: np.ndarray
+    Dq: np.ndarray
+    loaded: np.ndarray
+    K_ext: np.ndarray
+
+
+def _motion_parts(model, q, qd, qdd, activation, bergmark_q, mode, external_moment_S, frames):
+    """The checked inputs of :func:`chain_motion_loop` at its frames: the
+    :class:`_MotionParts` and the activations (k, m) of those frames."""
     C = _mode(model, mode)
     m = model.n_muscles
     (q, qd, qdd), a = _states(q, qd, qdd, activation, m)
     n = q.shape[0]
     rows = _frame_rows(frames, n)
     if bergmark_q is not None:
-        bergmark_q = _check_scalar("Bergmark q", bergmark_q)
+        _check_scalar("Bergmark q", bergmark_q)  # a number >= 0, or InputError
     ext = np.zeros((n, 3)) if external_moment_S is None else np.asarray(external_moment_S, float)
     if ext.shape == (3,):
         ext = np.broadcast_to(ext, (n, 3))
@@ -372,60 +429,65 @@ def chain_motion_loop(
             f"got {ext.shape}"
         )
     q, qd, qdd, a, ext = q[rows], qd[rows], qdd[rows], a[rows], ext[rows]
-    k = rows.size
-    a, rho = loop_inputs(a, reflex, rectification, (k, m), "the chain has {} fascicles")
     _check_range("q", q, C, rows)
     rd = _check_range("qd", qd, C, rows)
     _check_range("qdd", qdd, C, rows)
     problems = chain_problems(model, q, qd, qdd)  # geometry and muscle state at (L, Ldot)
-    muscle, geom = problems.muscle, problems.geometry
+    geom = problems.geometry
+    M = np.einsum("pd,npq,qe->nde", C, mass_matrix(model, q), C)
+    b = np.einsum("nmk,kd->nmd", geom.moment_arm, C)  # C^T dL/dq
+    moving = np.flatnonzero(np.any(qd != 0.0, axis=1))
+    Hv = np.empty((moving.size, m, C.shape[1]))
+    for lo in range(0, moving.size, _HESSIAN_CHUNK):  # d Ldot / dq = H qdot at fixed rates
+        sl = moving[lo : lo + _HESSIAN_CHUNK]
+        Hv[lo : lo + sl.size] = reduced_length_hessian_along(model, q[sl], C, rd[sl])
+    inertial = np.flatnonzero(np.any(qd != 0.0, axis=1) | np.any(qdd != 0.0, axis=1))
+    Kq = np.empty((inertial.size,) + M.shape[1:])
+    Dq = np.empty_like(Kq)
+    for lo in range(0, inertial.size, _HESSIAN_CHUNK):  # Coriolis, gyroscopic, inertial
+        sl = inertial[lo : lo + _HESSIAN_CHUNK]
+        Kq[lo : lo + sl.size], Dq[lo : lo + sl.size] = inertial_derivatives(
+            model, q[sl], qd[sl], qdd[sl], C
+        )
+    loaded = np.flatnonzero(np.any(ext != 0.0, axis=1))
+    K_ext = external_stiffness(model, q[loaded], ext[loaded], C) if loaded.size else M[:0]
+    parts = _MotionParts(
+        C=C, q=q, qd=qd, qdd=qdd, frames=rows, problems=problems, M=M, b=b, moving=moving,
+        Hv=Hv, inertial=inertial, Kq=Kq, Dq=Dq, loaded=loaded, K_ext=K_ext,
+    )  # fmt: skip
+    return parts, a
+
+
+def _motion_matrices(model, parts: _MotionParts, a, bergmark_q, potential_hessian):
+    """``M``, ``D``, ``K`` (k, d, d) of the loop along the motion at activations ``a``
+    (k, m) of its frames (module docstring)."""
+    muscle = parts.problems.muscle
     force, damping = muscle.force(a), muscle.dforce_dvelocity(a)
     known = None
     if potential_hessian is not None:
         if bergmark_q is None:
             raise InputError("chain_motion_loop: a known potential Hessian needs bergmark_q")
-        known = np.asarray(potential_hessian, dtype=float)[rows]
+        known = np.asarray(potential_hessian, dtype=float)[parts.frames]
     M, D, K = chain_matrices(
         model,
-        q,
+        parts.q,
         force,
         damping,
         bergmark_q=0.0 if bergmark_q is None else bergmark_q,
-        C=C,
+        C=parts.C,
         stiffness=known,
-        geometry=geom,
+        geometry=parts.problems.geometry,
+        mass=parts.M,
     )
-    b = np.einsum("nmk,kd->nmd", geom.moment_arm, C)  # C^T dL/dq
+    b = parts.b
     if bergmark_q is None:  # the Hill model's material stiffness dF/dL
         K += np.einsum("nm,nmd,nme->nde", muscle.dforce_dlength(a), b, b)
-    moving = np.flatnonzero(np.any(qd != 0.0, axis=1))
-    for lo in range(0, moving.size, _HESSIAN_CHUNK):  # d Ldot / dq = H qdot at fixed rates
-        sl = moving[lo : lo + _HESSIAN_CHUNK]
-        Hr = reduced_length_hessian_along(model, q[sl], C, rd[sl])
-        K[sl] += np.einsum("nm,nmd,nme->nde", damping[sl], b[sl], Hr)
-    inertial = np.flatnonzero(np.any(qd != 0.0, axis=1) | np.any(qdd != 0.0, axis=1))
-    for lo in range(0, inertial.size, _HESSIAN_CHUNK):  # Coriolis, gyroscopic, inertial
-        sl = inertial[lo : lo + _HESSIAN_CHUNK]
-        Kq, Dq = inertial_derivatives(model, q[sl], qd[sl], qdd[sl], C)
-        K[sl] += Kq
-        D[sl] += Dq
-    loaded = np.flatnonzero(np.any(ext != 0.0, axis=1))
-    if loaded.size:
-        K[loaded] += external_stiffness(model, q[loaded], ext[loaded], C)
-    kappa = branch_factor(problems.velocity, continuous=reflex.continuous)
-    axes = geom.pose.axes_S.reshape(k, N_CHAIN_DOF, 3)
-    return ChainMotionLoop(
-        **loop_fields(M, D, K, b, muscle.active_per_activation, kappa, a, reflex, rho),
-        C=C,
-        q=q,
-        qd=qd,
-        qdd=qdd,
-        frames=rows,
-        velocity=np.array(problems.velocity),
-        branch_factor=kappa,
-        moment_map=np.einsum("pd,npa->nda", C, axes),
-        top_rotation=np.array(geom.pose.R[:, N_LEVELS]),
-    )
+    sl = parts.moving
+    K[sl] += np.einsum("nm,nmd,nme->nde", damping[sl], b[sl], parts.Hv)
+    K[parts.inertial] += parts.Kq
+    D[parts.inertial] += parts.Dq
+    K[parts.loaded] += parts.K_ext
+    return M, D, K
 
 
 #: Frames per call of :func:`chain_motion_loop` in :func:`open_loop_abscissa` (its
@@ -452,30 +514,36 @@ def open_loop_abscissa(
     ``A0`` of :func:`chain_motion_loop` (every velocity-dependent term; at a frame at rest
     the state matrix of :func:`~spinestab.mechanics.chain_stability.chain_linearization`),
     the paper's criterion (eq. 9: stable when negative) with the activations frozen; the
-    arguments as there. ``progress(done, total)`` is told after each block of frames.
+    arguments as there. ``activation`` may also be a stack (s, n, m) of recruitments of
+    the same motion (then the result is (s, n), and ``potential_hessian``, if given,
+    (s, n, d, d)): what depends on the motion alone (geometry, mass matrix, the length
+    Hessians along the rates, the inertial terms) is computed once for all of them.
+    ``progress(done, total)`` is told after each block of frames.
     """
     n = np.shape(q)[0] if np.ndim(q) == 2 else 0
+    stack = np.ndim(activation) == 3
+    acts = activation if stack else [activation]
+    hessians = potential_hessian if stack and potential_hessian is not None else None
+    if not stack:
+        hessians = None if potential_hessian is None else [potential_hessian]
     open_loop = chain_reflex_gains(model, gain=0.0)
-    out = np.empty(n)
+    out = np.empty((len(acts), n))
     for lo in range(0, n, _ABSCISSA_CHUNK):
         rows = np.arange(lo, min(n, lo + _ABSCISSA_CHUNK))
-        loop = chain_motion_loop(
-            model,
-            q,
-            qd,
-            qdd,
-            activation,
-            open_loop,
-            bergmark_q=bergmark_q,
-            mode=mode,
-            external_moment_S=external_moment_S,
-            frames=rows,
-            potential_hessian=potential_hessian,
-        )
-        out[rows] = np.linalg.eigvals(loop.A0).real.max(axis=1)
+        for s, act in enumerate(acts):
+            if s == 0:
+                parts, a = _motion_parts(
+                    model, q, qd, qdd, act, bergmark_q, mode, external_moment_S, rows
+                )
+            else:
+                a = _states(q, qd, qdd, act, model.n_muscles)[1][rows]
+            a = loop_inputs(a, open_loop, DEFAULT_RECTIFICATION, a.shape, "{} fascicles")[0]
+            hessian = None if hessians is None else hessians[s]
+            M, D, K = _motion_matrices(model, parts, a, bergmark_q, hessian)
+            out[s, rows] = np.linalg.eigvals(state_matrix(M, D, K)).real.max(axis=1)
         if progress is not None:
             progress(int(rows[-1]) + 1, n)
-    return out
+    return out if stack else out[0]
 
 
 @dataclass(frozen=True)

@@ -938,6 +938,7 @@ def chain_matrices(
     C: np.ndarray | None = None,
     stiffness: np.ndarray | None = None,
     geometry: ChainGeometry | None = None,
+    mass: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The mass, damping and stiffness matrices ``M``, ``D``, ``K`` (n, d, d) of
     :func:`chain_linearization` in the coordinates of ``C`` (15, d), without its state
@@ -945,7 +946,7 @@ def chain_matrices(
     ``stiffness``: K when the caller has it (``chain_stiffness(model, q, force,
     bergmark_q=..., C=C).hessian``), not computed again; ``geometry``: the chain's at
     ``q``, if known (then K comes from :func:`mode_hessian`, the same matrix by the
-    per-body maps)."""
+    per-body maps); ``mass``: M, if known (``C^T mass_matrix C``)."""
     q = as_chain_frames(q)
     Cm = np.eye(N_CHAIN_DOF) if C is None else np.asarray(C, dtype=float)
     if stiffness is None and geometry is not None:
@@ -960,7 +961,7 @@ def chain_matrices(
             )
     g = (chain_geometry(model, q) if geometry is None else geometry).moment_arm
     D_full = np.einsum("nm,nmp,nmq->npq", np.atleast_2d(damping), g, g)
-    M = np.einsum("pd,npq,qe->nde", Cm, mass_matrix(model, q), Cm)
+    M = np.einsum("pd,npq,qe->nde", Cm, mass_matrix(model, q), Cm) if mass is None else mass
     D = np.einsum("pd,npq,qe->nde", Cm, D_full, Cm)
     return M, D, K
 

@@ -200,7 +200,8 @@ def run_chain_scenario(
     C = mode_matrix(model, mode)
 
     def abscissa(activation, step, hessian=None) -> np.ndarray:
-        """max Re eig of the open-loop state matrix along the motion at ``activation``."""
+        """max Re eig of the open-loop state matrix along the motion at ``activation``
+        (n, m), or at each of a stack of recruitments (s, n, m)."""
         return open_loop_abscissa(
             model,
             task.q,
@@ -213,11 +214,13 @@ def run_chain_scenario(
             progress=step,
         )
 
+    certified = scenario.stability.enabled and scenario.stability.criterion == "energy"
     with phase(report, "stability of the chain") as step:
         stiffness = chain_stiffness(
             model, task.q, result.force, bergmark_q=scenario.chain.bergmark_q, C=C
         )
-        state_abscissa = abscissa(result.activation, step, stiffness.hessian)
+        if not certified:  # else with the certified recruitment's, in one pass (below)
+            state_abscissa = abscissa(result.activation, step, stiffness.hessian)
     stable = stable_abscissa = eigenvalue = None
     if scenario.stability.enabled and scenario.stability.criterion == "eigenvalue":
         title = "stability-constrained optimisation of the chain (eigenvalue criterion)"
@@ -236,7 +239,7 @@ def run_chain_scenario(
                 progress=step,
             )
             stable, stable_abscissa = eigenvalue.certified, eigenvalue.lmi_abscissa
-    elif scenario.stability.enabled:
+    elif certified:
         with phase(report, "stability-constrained optimisation of the chain") as step:
             stable = chain_stability_optimization(
                 model,
@@ -249,7 +252,8 @@ def run_chain_scenario(
                 consecutive=True,
                 damping_margin=scenario.stability.damping_margin,
             )
-            stable_abscissa = abscissa(stable.activation, step)
+            both = np.stack([result.activation, stable.activation])
+            state_abscissa, stable_abscissa = abscissa(both, step)
     forward = None
     if task.forward is not None:
         setup = task.forward
