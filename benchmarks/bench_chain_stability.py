@@ -17,6 +17,9 @@ lumbar rhythm, Bergmark q = 10, margin 0. Measured in one process with
   recruitment and builds the relaxations' terms, no 15 x 15 term per fascicle) and the
   constrained solve on prebuilt terms (plain QP, the LMI solver, the certificate
   recomputed: :func:`spinestab.optimize.chain_lmi.solve_chain_stability`);
+- the same task at 1 kHz (1001 frames, independent levels: what ``spinestab run
+  multilevel-case1`` solves), the whole call with the chained warm starts of consecutive
+  frames and with the frames solved one by one;
 - with independent levels, the whole call and the solve on prebuilt terms also without the
   subspace relaxations (``subspace=False``: the full 15 x 15 LMI at once), and the largest
   differences of the activations and objectives between the two.
@@ -146,6 +149,37 @@ def main() -> None:
         )
         verdict = "meets" if t_all * ms <= TARGET_MS else "misses"
         print(f"  target {TARGET_MS:g} ms/frame for the whole call: {verdict} it")
+    dense_task(chain, C)
+
+
+def dense_task(chain, C) -> None:
+    """The same task at 1 kHz (what ``spinestab run`` of ``multilevel-case1`` solves),
+    independent levels: the whole call with the chained warm starts of consecutive frames
+    against the frames solved one by one, and the plain QP as the reference."""
+    motion = point_to_point(
+        np.zeros(3), from_clinical_deg([60.0, 0.0, 0.0]), duration=1.0, rate_hz=1000.0
+    )
+    q, qd, qdd = (x @ C.T for x in (motion.q, motion.qd, motion.qdd))
+    ms = 1e3 / q.shape[0]
+    p = chain_problems(chain, q, qd, qdd, mode="independent")
+    t_ref, _ = best_of(lambda: solve_box_qp(p.A_eq, p.b_eq, tol=1e-9, max_iter=200))
+    times = {}
+    for chained in (True, False):
+        times[chained], res = best_of(
+            lambda chained=chained: chain_stability_optimization(
+                chain, q, qd, qdd, bergmark_q=BERGMARK_Q, consecutive=chained
+            )
+        )
+        dims = {int(r): int(c) for r, c in zip(*np.unique(res.subspace_dim, return_counts=True))}
+        counts = {
+            Status(s).name: int(c) for s, c in zip(*np.unique(res.status, return_counts=True))
+        }
+        print(
+            f"independent, {q.shape[0]} frames (1 kHz), consecutive={chained}: whole call "
+            f"{times[chained] * ms:6.3f} ms/frame = {times[chained] / t_ref:5.1f} x QP "
+            f"({t_ref * ms:.3f} ms/frame); frames per basis size {dims}; {counts}"
+        )
+    print(f"  chained / one by one: {times[True] / times[False]:.2f}")
 
 
 if __name__ == "__main__":
