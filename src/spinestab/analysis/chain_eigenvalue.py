@@ -71,7 +71,6 @@ from spinestab.mechanics.chain_dynamics import LevelLoads, level_loads
 from spinestab.mechanics.chain_problem import ChainProblems, chain_problems, level_tension_sums
 from spinestab.mechanics.chain_stability import chain_stiffness_terms, reduced_length_hessian_along
 from spinestab.optimize.chain_lmi import ChainStabilityResult, chain_stability_optimization
-from spinestab.optimize.slsqp import solve_eigenvalue_slsqp
 from spinestab.status import Status
 
 __all__ = [
@@ -349,6 +348,9 @@ def chain_eigenvalue_optimization(
     def refine(frames, starts, told: bool) -> None:
         """SLSQP on ``frames`` from ``starts``; a point the loop confirms is kept (LOCAL).
         ``told``: report progress (the first pass over every frame to refine)."""
+        # Here: scipy.optimize's import would be a share of every chain run's start.
+        from spinestab.optimize.slsqp import solve_eigenvalue_slsqp
+
         for lo in range(0, frames.size, _TERMS_CHUNK):
             f = frames[lo : lo + _TERMS_CHUNK]
             terms = chain_state_matrix_terms(
