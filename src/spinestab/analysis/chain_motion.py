@@ -224,23 +224,25 @@ def newton_euler_force(a, c, x, inertia, mass, qd, qdd) -> np.ndarray:
     """
     rate = a * qd[..., None]
     cum = np.cumsum(rate, axis=1)
-    adot = np.cross(cum - rate, a)  # W_p x a_p
-    acc = np.cumsum(a * qdd[..., None] + adot * qd[..., None], axis=1)
+    adot = np.cross(cum - rate, a)
+    g = a * qdd[..., None] + adot * qd[..., None]
+    acc = np.cumsum(g, axis=1)
     last = 3 * np.arange(1, N_LEVELS + 1) - 1  # the last coordinate moving body b
     omega, alpha = cum[:, last], acc[:, last]  # (B, 5, 3)
     cp = c[:, _LEVEL_OF]  # (B, 15, 3)
-    moves = _LEVEL_OF[None, :] < np.arange(1, N_LEVELS + 1)[:, None]  # (5 bodies, 15)
-    below = _LEVEL_OF[None, :] < np.arange(N_LEVELS)[:, None]  # (5 centres, 15)
+    # The sums over the coordinates below a body or a centre are prefix sums (coordinates
+    # ordered bottom up), and sum_p u_p x (y - c_p) = (sum_p u_p) x y - sum_p u_p x c_p: every
+    # cross product is of (B, 15, 3) or (B, 5, 3) vectors.
+    zero = np.zeros_like(omega[:, :1])
     # Centre velocities: cdot_j = sum_{level(r) < j} qd_r a_r x (c_j - c_r).
-    cdot = np.einsum("jr,Bjra->Bja", below, np.cross(rate[:, None], c[:, :, None] - cp[:, None]))
-    rel = x[:, :, None] - cp[:, None]  # (B, 5, 15, 3): x_b - c_p
-    xdot = np.einsum("bp,Bbpa->Bba", moves, np.cross(rate[:, None], rel))
-    terms = (
-        np.cross((a * qdd[..., None])[:, None], rel)
-        + np.cross((adot * qd[..., None])[:, None], rel)
-        + np.cross(rate[:, None], xdot[:, :, None] - cdot[:, _LEVEL_OF][:, None])
-    )
-    xddot = np.einsum("bp,Bbpa->Bba", moves, terms)
+    rc = np.cumsum(np.cross(rate, cp), axis=1)
+    below_rate = np.concatenate([zero, omega[:, :-1]], axis=1)
+    below_rc = np.concatenate([zero, rc[:, last[:-1]]], axis=1)
+    cdot = np.cross(below_rate, c) - below_rc
+    xdot = np.cross(omega, x) - rc[:, last]
+    gc = np.cumsum(np.cross(g, cp), axis=1)[:, last]
+    rcd = np.cumsum(np.cross(rate, cdot[:, _LEVEL_OF]), axis=1)[:, last]
+    xddot = np.cross(alpha, x) - gc + np.cross(omega, xdot) - rcd
     Iw = np.einsum("Bbij,Bbj->Bbi", inertia, omega)
     spin = np.einsum("Bbij,Bbj->Bbi", inertia, alpha) + np.cross(omega, Iw)
     lin = mass[None, :, None] * xddot
