@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from spinestab.analysis.chain_eigenvalue import SOURCES, chain_eigenvalue_optimization
+from spinestab.forked import machine_cores
 from spinestab.mechanics.chain import LEVELS
 from spinestab.scenario.chain import build_chain_task, load_chain_scenario
 from spinestab.scenario.sections import PointToPointMotion
@@ -34,7 +35,14 @@ def main(rate_hz: float) -> None:
     for mode in ("independent", "rhythm"):
         t0 = time.perf_counter()
         r = chain_eigenvalue_optimization(
-            task.model, task.q, task.qd, task.qdd, bergmark_q=10.0, mode=mode, consecutive=True
+            task.model,
+            task.q,
+            task.qd,
+            task.qdd,
+            bergmark_q=10.0,
+            mode=mode,
+            consecutive=True,
+            processes=machine_cores(),
         )
         wall = time.perf_counter() - t0
         plain = np.sum(np.clip(r.certified.plain.a, 0.0, 1.0) ** 2, axis=1)

@@ -208,6 +208,20 @@ def test_independent_levels_at_rest_cost_at_least_the_certified_energy_optimum(c
     np.testing.assert_allclose(r.abscissa, check, rtol=1e-10, atol=1e-12)
 
 
+def test_refinement_in_forked_processes_gives_the_same_bits(chain, rhythm_result):
+    """The blocks of frames SLSQP refines, side by side in two forked processes: every
+    field as refined in turn, bit for bit (each block's result depends on it alone)."""
+    (q, qd, qdd), r = rhythm_result
+    two = chain_eigenvalue_optimization(
+        chain, q, qd, qdd, bergmark_q=10.0, mode="rhythm", consecutive=True, processes=2
+    )
+    assert r.slsqp_frames.size > 8  # more than one block
+    for name in ("activation", "status", "source", "abscissa", "slsqp_frames"):
+        np.testing.assert_array_equal(getattr(two, name), getattr(r, name))
+    np.testing.assert_array_equal(two.slsqp_iterations, r.slsqp_iterations)
+    assert two.slsqp_messages == r.slsqp_messages
+
+
 def test_a_required_decay_raises_the_cost(chain, rhythm_result):
     (q, qd, qdd), r = rhythm_result
     frames = np.array([12, 33])  # energy-LMI point and plain recruitment with decay 0

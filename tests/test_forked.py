@@ -74,6 +74,43 @@ def test_an_interruption_ends_the_children_before_it_propagates(tmp_path):
     assert not list(tmp_path.glob("late*"))
 
 
+def _pid_and_data(i: int):
+    import numpy as np
+
+    return os.getpid(), np.full(20000, float(i))  # 160 kB: more than a pipe's buffer
+
+
+def test_values_come_back_from_children_whatever_their_size():
+    got = dict(forked.map_forked([lambda i=i: _pid_and_data(i) for i in range(5)], processes=2))
+    assert sorted(got) == list(range(5))
+    assert all(value[1].size == 20000 and value[1][0] == i for i, value in got.items())
+    pids = {value[0] for value in got.values()}
+    assert os.getpid() not in pids and len(pids) == 5
+    here = list(forked.map_forked([lambda i=i: _pid_and_data(i) for i in range(3)], processes=1))
+    assert [i for i, _ in here] == [0, 1, 2] and {v[0] for _, v in here} == {os.getpid()}
+
+
+def test_a_job_that_fails_in_a_child_raises_here_and_ends_the_others(tmp_path):
+    def slow() -> None:
+        (tmp_path / f"started{os.getpid()}").write_text("")
+        time.sleep(30.0)
+
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"job 1: ValueError: no such figure"):
+        for _ in forked.map_forked([slow, _fail, slow], processes=2):
+            pass
+    assert time.monotonic() - t0 < 20.0
+    for path in tmp_path.glob("started*"):
+        with pytest.raises(ProcessLookupError):
+            os.kill(int(path.name[len("started") :]), 0)
+
+    def dies() -> None:
+        os._exit(3)
+
+    with pytest.raises(RuntimeError, match="exited with code 3"):
+        list(forked.map_forked([dies, dies], processes=2))
+
+
 def test_figures_drawn_side_by_side_are_the_files_drawn_in_turn(tmp_path):
     scenario = load_scenario("case3")  # plain and constrained feed-forward, forward runs
     run = run_scenario(scenario)

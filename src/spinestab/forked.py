@@ -1,7 +1,9 @@
-"""Independent jobs side by side in forked child processes (figures of a run).
+"""Independent jobs side by side in forked child processes (figures of a run, the frames of
+a refinement).
 
 A forked child inherits the parent's memory, so a job is any callable over results already
-computed: nothing is pickled. Where ``fork`` is not available (Windows, or a caller asking
+computed: nothing is pickled on the way in (:func:`map_forked` pickles each job's return
+value on the way back). Where ``fork`` is not available (Windows, or a caller asking
 for one process) the jobs run in turn in this process, with the same results. A job's
 failure is reported back as one line (its exception and where it was raised) rather than
 as a traceback on the shared stderr; an interruption of the parent (SIGINT, SIGTERM
@@ -15,10 +17,11 @@ import multiprocessing
 import multiprocessing.connection
 import os
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import TypeVar, cast
 
-__all__ = ["failure_text", "machine_cores", "run_forked"]
+__all__ = ["failure_text", "machine_cores", "map_forked", "run_forked"]
 
 
 def machine_cores() -> int:
@@ -84,3 +87,70 @@ def run_forked(jobs: Sequence[Callable[[], object]], processes: int) -> list[str
             proc.join()
             recv.close()
     return out
+
+
+T = TypeVar("T")
+
+
+def _returning_child(conn, job: Callable[[], object]) -> None:
+    from spinestab.blas import one_blas_thread
+
+    try:
+        # The children share the cores: BLAS threads in each (OpenBLAS spins while it
+        # waits) made two children 40 times slower than one process on two cores.
+        with one_blas_thread():
+            value = job()
+        conn.send((True, value))
+    except BaseException as exc:  # the parent raises it
+        conn.send((False, failure_text(exc)))
+    finally:
+        conn.close()
+
+
+def map_forked(jobs: Sequence[Callable[[], T]], processes: int) -> Iterator[tuple[int, T]]:
+    """``(index, value)`` of every job as it finishes; with ``processes`` > 1 (and
+    ``fork``) each job in a forked child on one BLAS thread, at most ``processes`` at a
+    time, its value pickled back, else in turn here, in order. A job that raises in a child raises
+    ``RuntimeError`` here with its failure in one line (:func:`failure_text`); one that
+    dies raises ``RuntimeError`` with its exit code. Leaving the iteration early (an
+    exception, an interruption, ``close``) ends the running children."""
+    methods = multiprocessing.get_all_start_methods()
+    if processes <= 1 or len(jobs) <= 1 or "fork" not in methods:
+        for i, job in enumerate(jobs):
+            yield i, job()
+        return
+    ctx = multiprocessing.get_context("fork")
+    running: dict = {}  # connection -> (index, process)
+    todo = list(range(len(jobs)))
+    try:
+        while todo or running:
+            while todo and len(running) < processes:
+                i = todo.pop(0)
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_returning_child, args=(send, jobs[i]), daemon=True)
+                proc.start()
+                send.close()
+                running[recv] = (i, proc)
+            # Wait on the pipes, not the processes: a value larger than the pipe's buffer
+            # keeps its child from exiting until it is read.
+            for ready in multiprocessing.connection.wait(list(running)):
+                pipe = cast(multiprocessing.connection.Connection, ready)
+                i, proc = running.pop(pipe)
+                try:
+                    ok, value = pipe.recv()
+                except EOFError:
+                    ok, value = False, None
+                pipe.close()
+                proc.join()
+                if not ok:
+                    raise RuntimeError(
+                        f"job {i}: {value}"
+                        if value is not None
+                        else f"job {i}: the process exited with code {proc.exitcode}"
+                    )
+                yield i, value
+    finally:
+        for recv, (_, proc) in running.items():
+            proc.terminate()
+            proc.join()
+            recv.close()

@@ -65,7 +65,9 @@ import numpy as np
 
 from spinestab.analysis.chain_loop import chain_reflex_gains
 from spinestab.analysis.chain_motion import chain_motion_loop, open_loop_abscissa
+from spinestab.blas import one_blas_thread
 from spinestab.errors import InputError
+from spinestab.forked import map_forked
 from spinestab.mechanics.chain import ChainModel, mode_matrix
 from spinestab.mechanics.chain_dynamics import LevelLoads, level_loads
 from spinestab.mechanics.chain_problem import ChainProblems, chain_problems, level_tension_sums
@@ -269,6 +271,7 @@ def chain_eigenvalue_optimization(
     tol: float = 1e-7,
     strictness: float = 1e-3,
     max_iter: int = 200,
+    processes: int = 1,
     progress=None,
 ) -> ChainEigenvalueResult:
     """Minimum sum a^2 recruitment of the chain with ``max Re eig A(a) <= -decay`` along
@@ -279,6 +282,9 @@ def chain_eigenvalue_optimization(
     decay : required decay rate of the open loop, ``max Re eig A <= -decay`` [1/s]; with 0,
         ``max Re eig A <= -strictness`` (strict, as the paper's ``< 0``).
     max_iter : SLSQP's iteration limit per frame.
+    processes : blocks of frames refined side by side in this many forked processes
+        (:func:`spinestab.forked.map_forked`; SLSQP holds the GIL, so threads would not
+        help); the results are the same for any number.
     progress : ``progress(done, total)`` after each block of refined frames.
     """
     _check_criterion(decay, strictness, lmi_margin)
@@ -345,14 +351,15 @@ def chain_eigenvalue_optimization(
     iterations = np.zeros(n, dtype=np.int64)
     messages = np.full(n, "", dtype=object)
 
-    def refine(frames, starts, told: bool) -> None:
-        """SLSQP on ``frames`` from ``starts``; a point the loop confirms is kept (LOCAL).
-        ``told``: report progress (the first pass over every frame to refine)."""
+    def refined(f, start) -> tuple[np.ndarray, np.ndarray, list, np.ndarray, np.ndarray]:
+        """SLSQP on the frames ``f`` from ``start`` (the paper's set-up on the affine
+        terms), and the loop's own abscissa at the points SLSQP calls feasible; on one
+        BLAS thread, so that a block gives the same bits in any process and on any
+        number of cores (:mod:`spinestab.blas`)."""
         # Here: scipy.optimize's import would be a share of every chain run's start.
         from spinestab.optimize.slsqp import solve_eigenvalue_slsqp
 
-        for lo in range(0, frames.size, _TERMS_CHUNK):
-            f = frames[lo : lo + _TERMS_CHUNK]
+        with one_blas_thread():
             terms = chain_state_matrix_terms(
                 model,
                 q,
@@ -371,23 +378,38 @@ def chain_eigenvalue_optimization(
                 terms.A,
                 criterion="spectral_abscissa",
                 threshold=threshold,
-                warm_start=starts[lo : lo + _TERMS_CHUNK],
+                warm_start=start,
                 chain=False,
                 max_iter=max_iter,
             )
-            iterations[f] += ref.iterations
-            messages[f] = ref.message
+            ok = np.asarray(ref.feasible, dtype=bool)
+            value = abscissa(ref.a[ok], f[ok]) if ok.any() else np.zeros(0)
+        return ref.a, np.asarray(ref.iterations), list(ref.message), ok, value
+
+    def refine(frames, starts, told: bool) -> None:
+        """SLSQP on ``frames`` from ``starts``, blocks of frames side by side in
+        ``processes`` forked children (each block's result is the same in any process); a
+        point the loop confirms is kept (LOCAL). ``told``: report progress (the first pass
+        over every frame to refine)."""
+        blocks = [
+            (frames[lo : lo + _TERMS_CHUNK], starts[lo : lo + _TERMS_CHUNK])
+            for lo in range(0, frames.size, _TERMS_CHUNK)
+        ]
+        jobs = [lambda f=f, start=start: refined(f, start) for f, start in blocks]
+        done = 0
+        for i, (a_ref, iters, message, ok, value) in map_forked(jobs, processes):
+            f = blocks[i][0]
+            iterations[f] += iters
+            messages[f] = message
             # SLSQP checks its point on the terms; the loop itself decides (the two agree
             # to rounding), strictly negative and within SLSQP's feasibility tolerance.
-            ok = np.asarray(ref.feasible, dtype=bool)
-            if ok.any():
-                value = abscissa(ref.a[ok], f[ok])
-                good = (value < 0.0) & (value <= -threshold + _FEAS_TOL)
-                keep = f[ok][good]
-                activation[keep], result_abs[keep] = ref.a[ok][good], value[good]
-                status[keep], source[keep] = Status.LOCAL, "slsqp"
+            good = (value < 0.0) & (value <= -threshold + _FEAS_TOL)
+            keep = f[ok][good]
+            activation[keep], result_abs[keep] = a_ref[ok][good], value[good]
+            status[keep], source[keep] = Status.LOCAL, "slsqp"
+            done += f.size
             if progress is not None and told:
-                progress(lo + f.size, todo.size)
+                progress(done, todo.size)
 
     refine(todo, activation[todo], True)
     # A frame SLSQP could not finish from the LMI point (or the plain recruitment) gets a

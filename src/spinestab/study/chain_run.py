@@ -236,6 +236,7 @@ def run_chain_scenario(
                 lmi_margin=scenario.stability.margin_Nm_per_rad,
                 damping_margin=scenario.stability.damping_margin,
                 consecutive=True,
+                processes=machine_cores(),  # the same bits in any number of processes
                 progress=step,
             )
             stable, stable_abscissa = eigenvalue.certified, eigenvalue.lmi_abscissa
