@@ -215,7 +215,7 @@ def test_refinement_in_forked_processes_gives_the_same_bits(chain, rhythm_result
     two = chain_eigenvalue_optimization(
         chain, q, qd, qdd, bergmark_q=10.0, mode="rhythm", consecutive=True, processes=2
     )
-    assert r.slsqp_frames.size > 8  # more than one block
+    assert r.slsqp_frames.size > 16  # more than one block of frames
     for name in ("activation", "status", "source", "abscissa", "slsqp_frames"):
         np.testing.assert_array_equal(getattr(two, name), getattr(r, name))
     np.testing.assert_array_equal(two.slsqp_iterations, r.slsqp_iterations)
