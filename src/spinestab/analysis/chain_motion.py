@@ -224,7 +224,7 @@ def newton_euler_force(a, c, x, inertia, mass, qd, qdd) -> np.ndarray:
     """
     rate = a * qd[..., None]
     cum = np.cumsum(rate, axis=1)
-    adot = np.cross(cum - rate, a)
+    adot = np.cross(cum - rate, a)  # W_p x a_p
     g = a * qdd[..., None] + adot * qd[..., None]
     acc = np.cumsum(g, axis=1)
     last = 3 * np.arange(1, N_LEVELS + 1) - 1  # the last coordinate moving body b
@@ -525,9 +525,7 @@ def open_loop_abscissa(
     n = np.shape(q)[0] if np.ndim(q) == 2 else 0
     stack = np.ndim(activation) == 3
     acts = activation if stack else [activation]
-    hessians = potential_hessian if stack and potential_hessian is not None else None
-    if not stack:
-        hessians = None if potential_hessian is None else [potential_hessian]
+    hessians = potential_hessian if stack or potential_hessian is None else [potential_hessian]
     open_loop = chain_reflex_gains(model, gain=0.0)
     out = np.empty((len(acts), n))
     for lo in range(0, n, _ABSCISSA_CHUNK):
@@ -539,7 +537,8 @@ def open_loop_abscissa(
                 )
             else:
                 a = _states(q, qd, qdd, act, model.n_muscles)[1][rows]
-            a = loop_inputs(a, open_loop, DEFAULT_RECTIFICATION, a.shape, "{} fascicles")[0]
+            owner = "the chain has {} fascicles"
+            a = loop_inputs(a, open_loop, DEFAULT_RECTIFICATION, a.shape, owner)[0]
             hessian = None if hessians is None else hessians[s]
             M, D, K = _motion_matrices(model, parts, a, bergmark_q, hessian)
             out[s, rows] = np.linalg.eigvals(state_matrix(M, D, K)).real.max(axis=1)

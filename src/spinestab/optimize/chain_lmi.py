@@ -71,9 +71,9 @@ round's optimum (QR of ``[U, v1, v2, v3]``; 6, then 9 modes). For consecutive fr
 each basis is rotated within its span to the previous frame's (orthogonal Procrustes), so
 that the chained warm starts of the LMI solver (a neighbour's multiplier) are expressed
 in matching coordinates; without it the eigenvectors' arbitrary signs and order made
-those starts stall the barrier. Frames that are INFEASIBLE
-or NOT_CONVERGED on a relaxation (its best margin is not the full problem's), or still
-miss the full LMI at 9 modes, are solved on the full 15 x 15 LMI. A relaxation has a
+those starts stall the barrier. Frames that are INFEASIBLE or NOT_CONVERGED on a
+relaxation (its best margin is not the full problem's), or still miss the full LMI at 9
+modes, are solved on the full 15 x 15 LMI. A relaxation has a
 Newton system of 15 + r(r+1)/2 dual variables instead of 135. ``subspace_dim`` reports the
 basis size that gave each frame's optimum.
 """
