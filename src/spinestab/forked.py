@@ -51,6 +51,16 @@ def _child(conn, job: Callable[[], object]) -> None:
         conn.close()
 
 
+def _start(ctx, target, job):
+    """A started forked child running ``target(connection, job)``, and the receiving end of
+    its pipe (the sending end closed here, so that a child's death ends the pipe)."""
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=target, args=(send, job), daemon=True)
+    proc.start()
+    send.close()
+    return proc, recv
+
+
 def run_forked(jobs: Sequence[Callable[[], object]], processes: int) -> list[str]:
     """Run every job; with ``processes`` > 1 (and ``fork``) each in a forked child, at most
     ``processes`` at a time, else in turn here (where an exception propagates as raised).
@@ -68,10 +78,7 @@ def run_forked(jobs: Sequence[Callable[[], object]], processes: int) -> list[str
         while todo or running:
             while todo and len(running) < processes:
                 i = todo.pop(0)
-                recv, send = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=_child, args=(send, jobs[i]), daemon=True)
-                proc.start()
-                send.close()
+                proc, recv = _start(ctx, _child, jobs[i])
                 running[proc.sentinel] = (i, proc, recv)
             for sentinel in multiprocessing.connection.wait(list(running)):
                 i, proc, recv = running.pop(sentinel)
@@ -126,10 +133,7 @@ def map_forked(jobs: Sequence[Callable[[], T]], processes: int) -> Iterator[tupl
         while todo or running:
             while todo and len(running) < processes:
                 i = todo.pop(0)
-                recv, send = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=_returning_child, args=(send, jobs[i]), daemon=True)
-                proc.start()
-                send.close()
+                proc, recv = _start(ctx, _returning_child, jobs[i])
                 running[recv] = (i, proc)
             # Wait on the pipes, not the processes: a value larger than the pipe's buffer
             # keeps its child from exiting until it is read.
