@@ -23,6 +23,8 @@ from typing import TypeVar, cast
 
 __all__ = ["failure_text", "machine_cores", "map_forked", "run_forked"]
 
+T = TypeVar("T")
+
 
 def machine_cores() -> int:
     """The cores this process may run on (its CPU affinity where the system tells it)."""
@@ -96,9 +98,6 @@ def run_forked(jobs: Sequence[Callable[[], object]], processes: int) -> list[str
     return out
 
 
-T = TypeVar("T")
-
-
 def _returning_child(conn, job: Callable[[], object]) -> None:
     from spinestab.blas import one_blas_thread
 
@@ -117,10 +116,10 @@ def _returning_child(conn, job: Callable[[], object]) -> None:
 def map_forked(jobs: Sequence[Callable[[], T]], processes: int) -> Iterator[tuple[int, T]]:
     """``(index, value)`` of every job as it finishes; with ``processes`` > 1 (and
     ``fork``) each job in a forked child on one BLAS thread, at most ``processes`` at a
-    time, its value pickled back, else in turn here, in order. A job that raises in a child raises
-    ``RuntimeError`` here with its failure in one line (:func:`failure_text`); one that
-    dies raises ``RuntimeError`` with its exit code. Leaving the iteration early (an
-    exception, an interruption, ``close``) ends the running children."""
+    time, its value pickled back, else in turn here, in order. A job that raises in a
+    child raises ``RuntimeError`` here with its failure in one line (:func:`failure_text`);
+    one that dies raises ``RuntimeError`` with its exit code. Leaving the iteration early
+    (an exception, an interruption, ``close``) ends the running children."""
     methods = multiprocessing.get_all_start_methods()
     if processes <= 1 or len(jobs) <= 1 or "fork" not in methods:
         for i, job in enumerate(jobs):
