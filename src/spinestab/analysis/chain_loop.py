@@ -60,7 +60,7 @@ from spinestab.forward.reflex import ReflexGains, reflex_gains
 from spinestab.mechanics.chain import LEVELS, N_CHAIN_DOF, N_LEVELS, ChainModel, mode_matrix
 from spinestab.mechanics.chain_kinematics import as_chain_frames
 from spinestab.mechanics.chain_problem import chain_problems
-from spinestab.mechanics.chain_stability import chain_matrices
+from spinestab.mechanics.chain_stability import chain_matrices, chain_state_matrix
 
 
 @dataclass(frozen=True)
@@ -234,23 +234,12 @@ def chain_delayed_loop(
     )
 
 
-def state_matrix(M, D, K) -> np.ndarray:
-    """The state matrix ``[[0, I], [-M^-1 K, -M^-1 D]]`` (n, 2d, 2d) of ``M x'' + D x' + K x
-    = 0`` for M, D, K (n, d, d)."""
-    n, d = K.shape[0], K.shape[1]
-    A = np.zeros((n, 2 * d, 2 * d))
-    A[:, :d, d:] = np.eye(d)
-    A[:, d:, :d] = -np.linalg.solve(M, K)
-    A[:, d:, d:] = -np.linalg.solve(M, D)
-    return A
-
-
 def loop_fields(M, D, K, gradient, active, kappa, a, reflex: ReflexGains, rho: float) -> dict:
     """The fields of :class:`ChainDelayedLoop` but the mode matrix and postures, from the
     linearisation ``M``, ``D``, ``K`` (n, d, d), the gradients ``C^T dL/dq`` (n, m, d), the
     active force per activation ``u`` (n, m), the branch factor ``kappa`` (n, m), the
     feed-forward ``a`` (n, m), the reflex and the rectifier's slope (module docstring)."""
-    A = state_matrix(M, D, K)
+    A = chain_state_matrix(M, D, K)
     saturated = a >= 1.0
     weight = np.where(saturated, 0.0, rho * kappa * active * reflex.activation_per_rate)
     return dict(

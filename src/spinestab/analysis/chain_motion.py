@@ -87,7 +87,6 @@ from spinestab.analysis.chain_loop import (
     _mode,
     chain_reflex_gains,
     loop_fields,
-    state_matrix,
 )
 from spinestab.analysis.loop import (
     DEFAULT_RECTIFICATION,
@@ -103,6 +102,7 @@ from spinestab.mechanics.chain_kinematics import body_points, chain_pose
 from spinestab.mechanics.chain_problem import ChainProblems, chain_problems
 from spinestab.mechanics.chain_stability import (
     chain_matrices,
+    chain_state_matrix,
     mass_matrix,
     reduced_length_hessian_along,
 )
@@ -541,7 +541,7 @@ def open_loop_abscissa(
             a = loop_inputs(a, open_loop, DEFAULT_RECTIFICATION, a.shape, owner)[0]
             hessian = None if hessians is None else hessians[s]
             M, D, K = _motion_matrices(model, parts, a, bergmark_q, hessian)
-            out[s, rows] = np.linalg.eigvals(state_matrix(M, D, K)).real.max(axis=1)
+            out[s, rows] = np.linalg.eigvals(chain_state_matrix(M, D, K)).real.max(axis=1)
         if progress is not None:
             progress(int(rows[-1]) + 1, n)
     return out if stack else out[0]

@@ -966,6 +966,17 @@ def chain_matrices(
     return M, D, K
 
 
+def chain_state_matrix(M, D, K) -> np.ndarray:
+    """The state matrix ``[[0, I], [-M^-1 K, -M^-1 D]]`` (n, 2d, 2d) of ``M x'' + D x' + K x
+    = 0`` for M, D, K (n, d, d)."""
+    n, d = K.shape[0], K.shape[1]
+    A = np.zeros((n, 2 * d, 2 * d))
+    A[:, :d, d:] = np.eye(d)
+    A[:, d:, :d] = -np.linalg.solve(M, K)
+    A[:, d:, d:] = -np.linalg.solve(M, D)
+    return A
+
+
 def chain_linearization(
     model: ChainModel,
     q,
@@ -984,12 +995,7 @@ def chain_linearization(
     """
     q = as_chain_frames(q)
     M, D, K = chain_matrices(model, q, force, damping, bergmark_q=bergmark_q, C=C)
-    d = M.shape[1]
-    n = q.shape[0]
-    A = np.zeros((n, 2 * d, 2 * d))
-    A[:, :d, d:] = np.eye(d)
-    A[:, d:, :d] = -np.linalg.solve(M, K)
-    A[:, d:, d:] = -np.linalg.solve(M, D)
+    A = chain_state_matrix(M, D, K)
     raw = np.linalg.eigvals(A)
     w = np.take_along_axis(raw, np.argsort(-raw.real, axis=1), axis=1)
     return ChainLinearization(M=M, K=K, D=D, A=A, eigenvalues=w, max_real=w[:, 0].real)
