@@ -3,8 +3,9 @@ a refinement).
 
 A forked child inherits the parent's memory, so a job is any callable over results already
 computed: nothing is pickled on the way in (:func:`map_forked` pickles each job's return
-value on the way back). Where ``fork`` is not available (Windows, or a caller asking
-for one process) the jobs run in turn in this process, with the same results. A job's
+value on the way back); each child computes on one BLAS thread, the children sharing the
+cores. Where ``fork`` is not available (Windows, or a caller asking for one process) the
+jobs run in turn in this process, with the same results. A job's
 failure is reported back as one line (its exception and where it was raised) rather than
 as a traceback on the shared stderr; an interruption of the parent (SIGINT, SIGTERM
 raised as an exception) ends the children before it propagates, so that no child goes on
@@ -13,11 +14,12 @@ writing into a folder its parent is removing.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import multiprocessing.connection
 import os
 import traceback
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
 from pathlib import Path
 from typing import TypeVar, cast
 
@@ -44,61 +46,7 @@ def failure_text(exc: BaseException) -> str:
 
 
 def _child(conn, job: Callable[[], object]) -> None:
-    try:
-        job()
-        conn.send("")
-    except BaseException as exc:  # the parent reports it
-        conn.send(failure_text(exc))
-    finally:
-        conn.close()
-
-
-def _start(ctx, target, job):
-    """A started forked child running ``target(connection, job)``, and the receiving end of
-    its pipe (the sending end closed here, so that a child's death ends the pipe)."""
-    recv, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=target, args=(send, job), daemon=True)
-    proc.start()
-    send.close()
-    return proc, recv
-
-
-def run_forked(jobs: Sequence[Callable[[], object]], processes: int) -> list[str]:
-    """Run every job; with ``processes`` > 1 (and ``fork``) each in a forked child, at most
-    ``processes`` at a time, else in turn here (where an exception propagates as raised).
-    Returns, per job, "" or its failure in one line."""
-    methods = multiprocessing.get_all_start_methods()
-    if processes <= 1 or len(jobs) <= 1 or "fork" not in methods:
-        for job in jobs:
-            job()
-        return [""] * len(jobs)
-    ctx = multiprocessing.get_context("fork")
-    out = [""] * len(jobs)
-    running: dict = {}  # sentinel -> (index, process, connection)
-    todo = list(range(len(jobs)))
-    try:
-        while todo or running:
-            while todo and len(running) < processes:
-                i = todo.pop(0)
-                proc, recv = _start(ctx, _child, jobs[i])
-                running[proc.sentinel] = (i, proc, recv)
-            for sentinel in multiprocessing.connection.wait(list(running)):
-                i, proc, recv = running.pop(sentinel)
-                message = recv.recv() if recv.poll() else ""
-                proc.join()
-                recv.close()
-                if not message and proc.exitcode != 0:
-                    message = f"the process exited with code {proc.exitcode}"
-                out[i] = message
-    finally:
-        for _, proc, recv in running.values():  # only after an exception here
-            proc.terminate()
-            proc.join()
-            recv.close()
-    return out
-
-
-def _returning_child(conn, job: Callable[[], object]) -> None:
+    """Run ``job`` and send ``(True, its value)`` or ``(False, its failure in one line)``."""
     from spinestab.blas import one_blas_thread
 
     try:
@@ -107,10 +55,68 @@ def _returning_child(conn, job: Callable[[], object]) -> None:
         with one_blas_thread():
             value = job()
         conn.send((True, value))
-    except BaseException as exc:  # the parent raises it
+    except BaseException as exc:  # the parent reports or raises it
         conn.send((False, failure_text(exc)))
     finally:
         conn.close()
+
+
+def _in_children(
+    jobs: Sequence[Callable[[], object]], processes: int
+) -> Generator[tuple[int, bool, object], None, None]:
+    """``(index, ok, value or failure)`` of every job as its forked child finishes, at most
+    ``processes`` children at a time; leaving the iteration early ends the running ones."""
+    ctx = multiprocessing.get_context("fork")
+    running: dict = {}  # connection -> (index, process)
+    todo = list(range(len(jobs)))
+    try:
+        while todo or running:
+            while todo and len(running) < processes:
+                i = todo.pop(0)
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_child, args=(send, jobs[i]), daemon=True)
+                proc.start()
+                send.close()  # so that a child's death ends the pipe
+                running[recv] = (i, proc)
+            # Wait on the pipes, not the processes: a value larger than the pipe's buffer
+            # keeps its child from exiting until it is read.
+            for ready in multiprocessing.connection.wait(list(running)):
+                pipe = cast(multiprocessing.connection.Connection, ready)
+                i, proc = running.pop(pipe)
+                try:
+                    ok, value = pipe.recv()
+                except EOFError:  # it died before it could say
+                    ok, value = False, None
+                pipe.close()
+                proc.join()
+                if not ok and value is None:
+                    value = f"the process exited with code {proc.exitcode}"
+                yield i, ok, value
+    finally:
+        for pipe, (_, proc) in running.items():  # only after an exception or an early exit
+            proc.terminate()
+            proc.join()
+            pipe.close()
+
+
+def _here(processes: int, n_jobs: int) -> bool:
+    """Whether the jobs run in turn in this process (one process, one job, or no fork)."""
+    return processes <= 1 or n_jobs <= 1 or "fork" not in multiprocessing.get_all_start_methods()
+
+
+def run_forked(jobs: Sequence[Callable[[], object]], processes: int) -> list[str]:
+    """Run every job; with ``processes`` > 1 (and ``fork``) each in a forked child on one
+    BLAS thread, at most ``processes`` at a time, else in turn here (where an exception
+    propagates as raised). Returns, per job, "" or its failure in one line."""
+    if _here(processes, len(jobs)):
+        for job in jobs:
+            job()
+        return [""] * len(jobs)
+    out = [""] * len(jobs)
+    with contextlib.closing(_in_children(jobs, processes)) as results:
+        for i, ok, value in results:
+            out[i] = "" if ok else str(value)
+    return out
 
 
 def map_forked(jobs: Sequence[Callable[[], T]], processes: int) -> Iterator[tuple[int, T]]:
@@ -120,40 +126,12 @@ def map_forked(jobs: Sequence[Callable[[], T]], processes: int) -> Iterator[tupl
     child raises ``RuntimeError`` here with its failure in one line (:func:`failure_text`);
     one that dies raises ``RuntimeError`` with its exit code. Leaving the iteration early
     (an exception, an interruption, ``close``) ends the running children."""
-    methods = multiprocessing.get_all_start_methods()
-    if processes <= 1 or len(jobs) <= 1 or "fork" not in methods:
+    if _here(processes, len(jobs)):
         for i, job in enumerate(jobs):
             yield i, job()
         return
-    ctx = multiprocessing.get_context("fork")
-    running: dict = {}  # connection -> (index, process)
-    todo = list(range(len(jobs)))
-    try:
-        while todo or running:
-            while todo and len(running) < processes:
-                i = todo.pop(0)
-                proc, recv = _start(ctx, _returning_child, jobs[i])
-                running[recv] = (i, proc)
-            # Wait on the pipes, not the processes: a value larger than the pipe's buffer
-            # keeps its child from exiting until it is read.
-            for ready in multiprocessing.connection.wait(list(running)):
-                pipe = cast(multiprocessing.connection.Connection, ready)
-                i, proc = running.pop(pipe)
-                try:
-                    ok, value = pipe.recv()
-                except EOFError:
-                    ok, value = False, None
-                pipe.close()
-                proc.join()
-                if not ok:
-                    raise RuntimeError(
-                        f"job {i}: {value}"
-                        if value is not None
-                        else f"job {i}: the process exited with code {proc.exitcode}"
-                    )
-                yield i, value
-    finally:
-        for recv, (_, proc) in running.items():
-            proc.terminate()
-            proc.join()
-            recv.close()
+    with contextlib.closing(_in_children(jobs, processes)) as results:
+        for i, ok, value in results:
+            if not ok:
+                raise RuntimeError(f"job {i}: {value}")
+            yield i, cast(T, value)
