@@ -18,6 +18,7 @@ import platform
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -222,36 +223,30 @@ def run_chain_scenario(
         if not certified:  # else with the certified recruitment's, in one pass (below)
             state_abscissa = abscissa(result.activation, step, stiffness.hessian)
     stable = stable_abscissa = eigenvalue = None
+    # What both stability-constrained optimisations are given.
+    motion = (model, task.q, task.qd, task.qdd)
+    shared: dict[str, Any] = dict(
+        bergmark_q=scenario.chain.bergmark_q,
+        mode=mode,
+        damping_margin=scenario.stability.damping_margin,
+        consecutive=True,
+    )
     if scenario.stability.enabled and scenario.stability.criterion == "eigenvalue":
         title = "stability-constrained optimisation of the chain (eigenvalue criterion)"
         with phase(report, title) as step:
             eigenvalue = chain_eigenvalue_optimization(
-                model,
-                task.q,
-                task.qd,
-                task.qdd,
-                bergmark_q=scenario.chain.bergmark_q,
-                mode=mode,
+                *motion,
                 decay=scenario.stability.decay_per_s or 0.0,
                 lmi_margin=scenario.stability.margin_Nm_per_rad,
-                damping_margin=scenario.stability.damping_margin,
-                consecutive=True,
                 processes=machine_cores(),  # the same bits in any number of processes
                 progress=step,
+                **shared,
             )
             stable, stable_abscissa = eigenvalue.certified, eigenvalue.lmi_abscissa
     elif certified:
         with phase(report, "stability-constrained optimisation of the chain") as step:
             stable = chain_stability_optimization(
-                model,
-                task.q,
-                task.qd,
-                task.qdd,
-                bergmark_q=scenario.chain.bergmark_q,
-                mode=mode,
-                margin=scenario.stability.margin_Nm_per_rad,
-                consecutive=True,
-                damping_margin=scenario.stability.damping_margin,
+                *motion, margin=scenario.stability.margin_Nm_per_rad, **shared
             )
             both = np.stack([result.activation, stable.activation])
             state_abscissa, stable_abscissa = abscissa(both, step)
