@@ -23,7 +23,7 @@ from spinestab.io.christophy import load_christophy_chain
 from spinestab.mechanics.chain import mode_matrix
 from spinestab.mechanics.chain_problem import chain_problems
 from spinestab.mechanics.motion import point_to_point
-from spinestab.optimize.slsqp import _eigen_constraint
+from spinestab.optimize.slsqp import _EigenConstraint
 from spinestab.status import Status
 
 
@@ -94,7 +94,7 @@ def test_abscissa_gradient_is_the_central_difference_of_the_loops_abscissa(chain
     w = np.sort(np.linalg.eigvals(terms.state_matrix(a[None])[0]).real)[::-1]
     distinct = w[0] - w[2] if abs(w[0] - w[1]) < 1e-12 * max(1.0, abs(w[0])) else w[0] - w[1]
     assert distinct > 1e-3  # a simple rightmost eigenvalue (or one complex pair)
-    value, grad = _eigen_constraint(terms.A0[0], terms.A[0], "spectral_abscissa")(a)
+    value, grad = _EigenConstraint(terms.A0[0], terms.A[0], "spectral_abscissa")(a)
     direction = rng.normal(size=a.size)
     direction /= np.linalg.norm(direction)
     h = 1e-6

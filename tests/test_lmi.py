@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from spinestab.optimize.lmi import solve_lmi_qp
-from spinestab.optimize.slsqp import _eigen_constraint, solve_eigenvalue_slsqp
+from spinestab.optimize.slsqp import _EigenConstraint, solve_eigenvalue_slsqp
 from spinestab.status import Status
 
 N_MUSCLES = 48
@@ -376,7 +376,7 @@ def test_eigenvalue_gradient_matches_central_differences(criterion):
     M = rng.normal(size=(m, k, k))
     if criterion == "min_eigenvalue":
         M0, M = M0 + M0.T, M + np.swapaxes(M, 1, 2)
-    value_grad = _eigen_constraint(M0, M, criterion)
+    value_grad = _EigenConstraint(M0, M, criterion)
     a = rng.uniform(0.2, 0.8, m)
     fd = np.array(
         [
@@ -398,17 +398,17 @@ def test_eigen_constraint_keeps_only_the_last_points_decomposition(criterion):
     M = rng.normal(size=(m, k, k))
     if criterion == "min_eigenvalue":
         M0, M = M0 + M0.T, M + np.swapaxes(M, 1, 2)
-    kept = _eigen_constraint(M0, M, criterion)
+    kept = _EigenConstraint(M0, M, criterion)
     a, b = rng.uniform(size=m), rng.uniform(size=m)
     for x in (a, a, b, a):
-        fresh = _eigen_constraint(M0, M, criterion)
+        fresh = _EigenConstraint(M0, M, criterion)
         assert kept.value(x) == fresh.value(x)
         np.testing.assert_array_equal(kept.gradient(x), fresh(x)[1])
     x = a.copy()
     kept.value(x)
     x[:] = b  # the same array, another point
-    assert kept.value(x) == _eigen_constraint(M0, M, criterion).value(b)
-    np.testing.assert_array_equal(kept.gradient(x), _eigen_constraint(M0, M, criterion)(b)[1])
+    assert kept.value(x) == _EigenConstraint(M0, M, criterion).value(b)
+    np.testing.assert_array_equal(kept.gradient(x), _EigenConstraint(M0, M, criterion)(b)[1])
 
 
 def test_slsqp_spectral_abscissa_meets_its_constraint():

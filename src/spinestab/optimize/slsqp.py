@@ -96,11 +96,6 @@ class _EigenConstraint:
         return self.value(a), self.gradient(a)
 
 
-def _eigen_constraint(M0, M, criterion) -> _EigenConstraint:
-    """Constraint value c(a) and gradient for SLSQP (c >= 0 is feasible before the threshold)."""
-    return _EigenConstraint(M0, M, criterion)
-
-
 def solve_eigenvalue_slsqp(
     A,
     b,
@@ -202,7 +197,7 @@ def solve_eigenvalue_slsqp(
             x0 = x0_all
         else:
             x0 = np.linalg.lstsq(Af, bf, rcond=None)[0]
-        value_grad = _eigen_constraint(M0[f], M[f], criterion)
+        value_grad = _EigenConstraint(M0[f], M[f], criterion)
         cons = [
             {"type": "eq", "fun": lambda a, Af=Af, bf=bf: Af @ a - bf, "jac": lambda a, Af=Af: Af},
             {
