@@ -102,16 +102,48 @@ def test_rotation_derivatives_match_central_differences(postures):
         fd = (scipy_R(postures + H_FD1 * eye[k]) - scipy_R(postures - H_FD1 * eye[k])) / (2 * H_FD1)
         np.testing.assert_allclose(dR[:, k], fd, rtol=0, atol=ATOL_FD1, err_msg=f"dR/dq{k}")
         for j in range(3):
-            hk, hj = H_FD2 * eye[k], H_FD2 * eye[j]
-            fd2 = (
-                scipy_R(postures + hk + hj)
-                - scipy_R(postures + hk - hj)
-                - scipy_R(postures - hk + hj)
-                + scipy_R(postures - hk - hj)
-            ) / (4 * H_FD2**2)
             np.testing.assert_allclose(
-                d2R[:, k, j], fd2, rtol=0, atol=ATOL_FD2, err_msg=f"d2R/dq{k}dq{j}"
+                d2R[:, k, j],
+                second_difference(postures, k, j),
+                rtol=0,
+                atol=ATOL_FD2,
+                err_msg=f"d2R/dq{k}dq{j}",
             )
+
+
+def second_difference(postures, k, j):
+    """Central second difference of the reference rotation in q_k and q_j, (n, 3, 3)."""
+    hk, hj = H_FD2 * np.eye(3)[k], H_FD2 * np.eye(3)[j]
+    return (
+        scipy_R(postures + hk + hj)
+        - scipy_R(postures + hk - hj)
+        - scipy_R(postures - hk + hj)
+        + scipy_R(postures - hk - hj)
+    ) / (4 * H_FD2**2)
+
+
+def test_rotation_hessian_form_is_the_contracted_second_derivatives(rng, postures):
+    """u . (d2R/dq_k dq_j) v without the stack: equal to the stack contracted (rounding) and
+    to central differences of u . R v; per-frame vectors too; symmetric."""
+    u, v = rng.normal(size=3), rng.normal(size=3)
+    _, _, d2R = kinematics.rotation_derivatives(postures)
+    form = kinematics.rotation_hessian_form(postures, u, v)
+    np.testing.assert_allclose(
+        form, np.einsum("a,nkjab,b->nkj", u, d2R, v), rtol=0, atol=ATOL_EXACT
+    )
+    np.testing.assert_array_equal(form, np.swapaxes(form, 1, 2))
+    atol = ATOL_FD2 * 9 * np.abs(u).max() * np.abs(v).max()  # nine entries of d2R
+    for k in range(3):
+        for j in range(3):
+            fd2 = second_difference(postures, k, j)
+            np.testing.assert_allclose(form[:, k, j], fd2 @ v @ u, rtol=0, atol=atol)
+    U, V = rng.normal(size=(postures.shape[0], 3)), rng.normal(size=(postures.shape[0], 3))
+    np.testing.assert_allclose(
+        kinematics.rotation_hessian_form(postures, U, V),
+        np.einsum("na,nkjab,nb->nkj", U, d2R, V),
+        rtol=0,
+        atol=ATOL_EXACT,
+    )
 
 
 # ---------------------------------------------------------------- angular velocity map

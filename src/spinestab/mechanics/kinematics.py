@@ -111,6 +111,31 @@ def rotation_derivatives(q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return R, dR, d2R
 
 
+def rotation_hessian_form(q, u_S, v_T) -> np.ndarray:
+    """``u_S . (d2R_ST/dq_k dq_j) v_T`` for each frame, (n, 3 k, 3 j), symmetric.
+
+    ``u_S`` and ``v_T``: (3,) or (n, 3). The same factors as :func:`rotation_derivatives`
+    (``R = Rz(q0) Rx(q1) Ry(q2)`` differentiated factor by factor), contracted with the two
+    vectors from both ends, so that no (n, 3, 3, 3, 3) stack of second derivatives is
+    formed (a twentieth of the cost where only such a form is needed, e.g. the Hessian of
+    a potential ``-m g . R c``).
+    """
+    q = _as_frames(q)
+    n = q.shape[0]
+    u = np.broadcast_to(np.asarray(u_S, dtype=float), (n, 3))
+    v = np.broadcast_to(np.asarray(v_T, dtype=float), (n, 3))
+    E = [[_axis_rotation(ax, q[:, k], o) for o in range(3)] for k, ax in enumerate(_AXES)]
+    left = [np.einsum("na,nab->nb", u, E[0][o]) for o in range(3)]  # u^T d^o Rz
+    right = [np.einsum("nab,nb->na", E[2][o], v) for o in range(3)]  # d^o Ry v
+    H = np.empty((n, 3, 3))
+    for k in range(3):
+        for j in range(k, 3):
+            o = [(i == k) + (i == j) for i in range(3)]
+            H[:, k, j] = np.einsum("na,nab,nb->n", left[o[0]], E[1][o[1]], right[o[2]])
+            H[:, j, k] = H[:, k, j]
+    return H
+
+
 def spatial_axes(q) -> np.ndarray:
     """Rotation axes ``a_k`` of the Cardan angles in S, ``dR/dq_k = [a_k]x R``, (n, 3 k, 3).
 

@@ -118,7 +118,8 @@ class OuterTerms:
     def combine(self, activation) -> np.ndarray:
         """``sum_i a_i c_i u_i v_i^T`` per frame, (n, 3, 3)."""
         w = np.asarray(activation) * self.coefficient
-        return np.einsum("nm,nma,nmb->nab", w, self.left, self.right, optimize=True)
+        # (n, 3, m) @ (n, m, 3): one small matrix product per frame.
+        return np.matmul(np.swapaxes(w[..., None] * self.left, -1, -2), self.right)
 
 
 def _dense(x: np.ndarray | OuterTerms) -> np.ndarray:
@@ -191,9 +192,8 @@ def gravity_potential_hessian(model: Model, q) -> np.ndarray:
     Symmetric; equals ``E^T (-d tau_g/dq) - [dE_j^T tau_g]_j`` (the frame-rotation term
     removed). At upright ``-m g d`` for flexion and lateral bending.
     """
-    _, _, d2R = kinematics.rotation_derivatives(q)
     g = GRAVITY * GRAVITY_DIRECTION_S
-    return -model.body.mass * np.einsum("a,nkjab,b->nkj", g, d2R, model.body.com_T)
+    return -model.body.mass * kinematics.rotation_hessian_form(q, g, model.body.com_T)
 
 
 def affine_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) -> AffineTerms:
@@ -209,8 +209,7 @@ def affine_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) 
     B = np.linalg.inv(E)
     Bt = np.swapaxes(B, 1, 2)
     R = geom.moment_arm  # (n, m, 3)
-    BtR = np.einsum("nab,nmb->nma", Bt, R)
-    G = BtR[..., :, None] * R[..., None, :]  # B^T R_i R_i^T, as an outer product
+    BtR = np.matmul(R, B)  # rows B^T R_i
     u, p = ms.active_per_activation, ms.passive
     assert ms.dactive_dlength is not None and ms.dpassive_dlength is not None
     assert ms.dactive_dvelocity is not None  # with_force_derivatives above
@@ -232,8 +231,9 @@ def affine_terms(model: Model, frames: MotionFrames, stiffness: StiffnessModel) 
     if frames.loads is not None:
         # Loads outside the body (mechanics.loads): the same choice as for gravity.
         K_g = K_g + load_stiffness(frames.loads, q, geometric=stiffness.geometric)
-    K0 = K_g + np.einsum("nm,nmab->nab", kp, G)
+    K0 = K_g + OuterTerms(kp, BtR, R).combine(1.0)
     if stiffness.geometric:
+        G = BtR[..., :, None] * R[..., None, :]  # B^T R_i R_i^T, as an outer product
         dE = kinematics.angular_velocity_map_derivatives(q)  # (n, j, 3, 3)
         # Column j of the B-derivative term per unit tension: -B^T dE_j^T B^T R_i.
         dB_term = -np.einsum("nab,njcb,nmc->nmaj", Bt, dE, BtR)
