@@ -171,3 +171,54 @@ def test_curve_stiffness_cannot_stabilise_upright_and_says_so(coarse_task):
     assert "best reachable stiffness margin" in r.report()
     # The constrained solution (an LMI result behind it) reports its frames as a plain one.
     assert "frame 0 (t = 0 s): INFEASIBLE; missing moment: none" in r.stable.report()
+
+
+def test_frames_where_both_lmis_bind_start_from_a_solved_neighbour():
+    """The paper's task at 1 kHz with the eigenvalue criterion: at the odd frame where the
+    stiffness and the damping LMIs both bind, the solve of the consecutive frames starts
+    from the nearest frame solved before it. It must reach the same certificate as the frame
+    solved on its own from the cold start, in fewer Newton steps, and the same optimum
+    within what the two duality gaps allow (Σa² is 1-strongly convex: |a - a*|² <= gap)."""
+    from spinestab.mechanics import stability
+    from spinestab.optimize.lmi import solve_lmi_qp
+
+    model = ss.load_model()
+    task = ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000.0
+    )
+    constraint = StabilityConstraint(
+        criterion="eigenvalue", margin=0.0, stiffness=StiffnessModel.paper("bergmark", 10.0)
+    )
+    r = stable_static_optimization(model, task, constraint=constraint)
+    sol = r.stable.solution
+    Z = sol.multipliers
+    both = np.flatnonzero(
+        np.any(Z.stiffness != 0.0, axis=(1, 2)) & np.any(Z.damping != 0.0, axis=(1, 2))
+    )
+    one = np.any(Z.stiffness != 0.0, axis=(1, 2)) & ~np.any(Z.damping != 0.0, axis=(1, 2))
+    assert both.size >= 1 and np.count_nonzero(one) > 100  # the case this test is about
+
+    frames, problems = r.plain.frames, r.plain.problems
+    terms = stability.affine_terms(model, frames, constraint.stiffness)
+    q_terms = terms.q_form()
+    energy = stability.energy_terms(model, frames, constraint.stiffness, q_terms=q_terms)
+    alone = solve_lmi_qp(
+        problems.A_eq[both],
+        problems.b_eq[both],
+        energy.H0[both],
+        energy.H[both],
+        margin=constraint.lmi_margin,
+        T0=np.zeros((both.size, 3, 3)),
+        T=q_terms.V[both],
+        damping_margin=constraint.damping_margin,
+        tol=1e-7,
+        equality_multipliers=r.plain.solution.multipliers[both],
+    )
+    for res, rows in ((sol, both), (alone, np.arange(both.size))):
+        assert np.all(res.status[rows] == Status.OPTIMAL)
+        assert np.all(np.abs(res.duality_gap[rows]) <= 1e-7 * (1 + res.objective[rows]))
+        assert np.all(res.lmi_min_eigenvalue[rows] >= constraint.lmi_margin - 1e-9)
+        assert np.all(res.damping_min_eigenvalue[rows] >= constraint.damping_margin - 1e-9)
+    assert np.all(sol.iterations[both] < alone.iterations)
+    bound = np.sqrt(np.abs(sol.duality_gap[both])) + np.sqrt(np.abs(alone.duality_gap))
+    assert np.all(np.abs(sol.a[both] - alone.a).max(axis=1) <= bound)

@@ -1003,24 +1003,43 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
     # frame is solved again with every LMI. Nothing is lost by leaving it out: an optimum of
     # the other constraints that meets it is the optimum of the whole problem, and Z = 0 for
     # the left-out block completes its certificate.
+    def nearest(solved, frames):
+        """The nearest frame of ``solved`` (sorted, not empty) to each of ``frames``."""
+        right = np.clip(np.searchsorted(solved, frames), 0, solved.size - 1)
+        left = np.clip(right - 1, 0, solved.size - 1)
+        return np.where(
+            np.abs(solved[left] - frames) <= np.abs(solved[right] - frames),
+            solved[left],
+            solved[right],
+        )
+
+    # Frames the barrier has solved so far (with any set of LMIs): seeds for the few frames
+    # of a pattern solved later.
+    seeds = np.zeros(n, dtype=bool)
+
     def chained(frames, ks, to):
         """``barrier`` on every _CHAIN_STRIDE-th frame, then on the others from the nearest
         solved one: consecutive frames of a movement have nearby optima, and a start near
-        the end of the path saves about a third of the iterations."""
+        the end of the path saves about a third of the iterations. A pattern of too few
+        frames for that starts from the nearest frame solved before it, if any (e.g. the odd
+        frame where both LMIs bind, next to frames where one does: 16 Newton steps from
+        the cold start, each costing the batch's fixed overhead)."""
         if not chain or frames.size < 4 * _CHAIN_STRIDE:
-            return barrier(frames, ks, to=to)
-        coarse = frames[::_CHAIN_STRIDE]
-        barrier(coarse, ks, to=to)
-        rest = np.setdiff1d(frames, coarse)
-        solved = coarse[status[coarse] == Status.OPTIMAL]
-        if solved.size == 0:
-            return barrier(rest, ks, to=to)
-        right = np.clip(np.searchsorted(solved, rest), 0, solved.size - 1)
-        left = np.clip(right - 1, 0, solved.size - 1)
-        nearest = np.where(
-            np.abs(solved[left] - rest) <= np.abs(solved[right] - rest), solved[left], solved[right]
-        )
-        barrier(rest, ks, neighbours=nearest, to=to)
+            known = np.flatnonzero(seeds)
+            if not chain or known.size == 0:
+                barrier(frames, ks, to=to)
+            else:
+                barrier(frames, ks, neighbours=nearest(known, frames), to=to)
+        else:
+            coarse = frames[::_CHAIN_STRIDE]
+            barrier(coarse, ks, to=to)
+            rest = np.setdiff1d(frames, coarse)
+            solved = coarse[status[coarse] == Status.OPTIMAL]
+            if solved.size == 0:
+                barrier(rest, ks, to=to)
+            else:
+                barrier(rest, ks, neighbours=nearest(solved, rest), to=to)
+        seeds[frames[status[frames] == Status.OPTIMAL]] = True
 
     need = (st_q != 1) & ~stable
     rows = np.flatnonzero(need)
@@ -1030,7 +1049,8 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         scales[k][rows] = sB
         G[rows, :, blk(k)] = Bv / sB[:, None, None]
         h[rows, blk(k)] = -_svec((B0[rows] - req[rows, None, None] * np.eye(d)) / sB[:, None, None])
-    for pattern in {tuple(row) for row in viol[need]}:
+    # Patterns with fewer violated LMIs first (the most frames): they seed the others.
+    for pattern in sorted({tuple(row) for row in viol[need]}, key=lambda pat: (sum(pat), pat)):
         frames = np.flatnonzero(need & np.all(viol == pattern, axis=1))
         ks = [k for k in range(nb) if pattern[k]]
         if not (polishing and len(ks) == 1):
