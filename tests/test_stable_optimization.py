@@ -173,14 +173,11 @@ def test_curve_stiffness_cannot_stabilise_upright_and_says_so(coarse_task):
     assert "frame 0 (t = 0 s): INFEASIBLE; missing moment: none" in r.stable.report()
 
 
-def test_frames_where_both_lmis_bind_start_from_a_solved_neighbour():
-    """The paper's task at 1 kHz with the eigenvalue criterion: at the odd frame where the
-    stiffness and the damping LMIs both bind, the solve of the consecutive frames starts
-    from the nearest frame solved before it. It must reach the same certificate as the frame
-    solved on its own from the cold start, in fewer Newton steps, and the same optimum
-    within what the two duality gaps allow (Σa² is 1-strongly convex: |a - a*|² <= gap)."""
+@pytest.fixture(scope="module")
+def eigenvalue_1khz():
+    """The paper's task at 1 kHz with the eigenvalue criterion (what the benchmark times),
+    and the LMI inputs the pipeline built, to solve frames on their own."""
     from spinestab.mechanics import stability
-    from spinestab.optimize.lmi import solve_lmi_qp
 
     model = ss.load_model()
     task = ss.point_to_point(
@@ -190,35 +187,78 @@ def test_frames_where_both_lmis_bind_start_from_a_solved_neighbour():
         criterion="eigenvalue", margin=0.0, stiffness=StiffnessModel.paper("bergmark", 10.0)
     )
     r = stable_static_optimization(model, task, constraint=constraint)
-    sol = r.stable.solution
-    Z = sol.multipliers
-    both = np.flatnonzero(
-        np.any(Z.stiffness != 0.0, axis=(1, 2)) & np.any(Z.damping != 0.0, axis=(1, 2))
-    )
-    one = np.any(Z.stiffness != 0.0, axis=(1, 2)) & ~np.any(Z.damping != 0.0, axis=(1, 2))
-    assert both.size >= 1 and np.count_nonzero(one) > 100  # the case this test is about
-
-    frames, problems = r.plain.frames, r.plain.problems
-    terms = stability.affine_terms(model, frames, constraint.stiffness)
+    terms = stability.affine_terms(model, r.plain.frames, constraint.stiffness)
     q_terms = terms.q_form()
-    energy = stability.energy_terms(model, frames, constraint.stiffness, q_terms=q_terms)
-    alone = solve_lmi_qp(
-        problems.A_eq[both],
-        problems.b_eq[both],
-        energy.H0[both],
-        energy.H[both],
-        margin=constraint.lmi_margin,
-        T0=np.zeros((both.size, 3, 3)),
-        T=q_terms.V[both],
-        damping_margin=constraint.damping_margin,
-        tol=1e-7,
-        equality_multipliers=r.plain.solution.multipliers[both],
-    )
-    for res, rows in ((sol, both), (alone, np.arange(both.size))):
-        assert np.all(res.status[rows] == Status.OPTIMAL)
-        assert np.all(np.abs(res.duality_gap[rows]) <= 1e-7 * (1 + res.objective[rows]))
-        assert np.all(res.lmi_min_eigenvalue[rows] >= constraint.lmi_margin - 1e-9)
-        assert np.all(res.damping_min_eigenvalue[rows] >= constraint.damping_margin - 1e-9)
-    assert np.all(sol.iterations[both] < alone.iterations)
-    bound = np.sqrt(np.abs(sol.duality_gap[both])) + np.sqrt(np.abs(alone.duality_gap))
-    assert np.all(np.abs(sol.a[both] - alone.a).max(axis=1) <= bound)
+    energy = stability.energy_terms(model, r.plain.frames, constraint.stiffness, q_terms=q_terms)
+
+    def alone(rows):
+        """The LMI solve of ``rows`` on their own (no chaining), as the pipeline asks."""
+        from spinestab.optimize.lmi import solve_lmi_qp
+
+        return solve_lmi_qp(
+            r.plain.problems.A_eq[rows],
+            r.plain.problems.b_eq[rows],
+            energy.H0[rows],
+            energy.H[rows],
+            margin=constraint.lmi_margin,
+            T0=np.zeros((rows.size, 3, 3)),
+            T=q_terms.V[rows],
+            damping_margin=constraint.damping_margin,
+            tol=1e-7,
+            equality_multipliers=r.plain.solution.multipliers[rows],
+        )
+
+    return constraint, r, alone
+
+
+def assert_certified(res, rows, constraint):
+    assert np.all(res.status[rows] == Status.OPTIMAL)
+    assert np.all(np.abs(res.duality_gap[rows]) <= 1e-7 * (1 + res.objective[rows]))
+    assert np.all(res.lmi_min_eigenvalue[rows] >= constraint.lmi_margin - 1e-9)
+    assert np.all(res.damping_min_eigenvalue[rows] >= constraint.damping_margin - 1e-9)
+
+
+def binding(sol):
+    """Frames where the stiffness LMI binds alone, and where both LMIs bind."""
+    Z = sol.multipliers
+    stiff = np.any(Z.stiffness != 0.0, axis=(1, 2))
+    damp = np.any(Z.damping != 0.0, axis=(1, 2))
+    return np.flatnonzero(stiff & ~damp), np.flatnonzero(stiff & damp)
+
+
+def test_frames_where_one_lmi_binds_are_polished_from_a_solved_neighbour(eigenvalue_1khz):
+    """Consecutive frames where the stiffness LMI binds alone: all but every 16th go to the
+    rank-one polish straight from the nearest of those (no barrier step), and most are
+    finished by it. Each frame's certificate holds, and the optimum is the frame's own
+    (solved alone: within what the two duality gaps allow, Σa² being 1-strongly convex)."""
+    from spinestab.optimize.lmi_polish import POLISH_STEPS
+
+    constraint, r, alone = eigenvalue_1khz
+    sol = r.stable.solution
+    one, _ = binding(sol)
+    assert one.size > 300  # the case this test is about
+    ref = alone(one)
+    assert_certified(sol, one, constraint)
+    assert_certified(ref, np.arange(one.size), constraint)
+    polish_only = sol.iterations[one] == POLISH_STEPS
+    assert np.count_nonzero(polish_only) > 0.6 * one.size
+    assert not np.any(ref.iterations == POLISH_STEPS)  # alone, each frame takes the barrier
+    bound = np.sqrt(np.abs(sol.duality_gap[one])) + np.sqrt(np.abs(ref.duality_gap)) + 1e-12
+    assert np.all(np.abs(sol.a[one] - ref.a).max(axis=1) <= bound)
+
+
+def test_frames_where_both_lmis_bind_start_from_a_solved_neighbour(eigenvalue_1khz):
+    """At the odd frame where the stiffness and the damping LMIs both bind, the solve of
+    the consecutive frames starts from the nearest frame solved before it. It must reach the
+    same certificate as the frame solved on its own from the cold start, in fewer Newton
+    steps, and the same optimum within what the two duality gaps allow."""
+    constraint, r, alone = eigenvalue_1khz
+    sol = r.stable.solution
+    one, both = binding(sol)
+    assert both.size >= 1 and one.size > 100  # the case this test is about
+    ref = alone(both)
+    assert_certified(sol, both, constraint)
+    assert_certified(ref, np.arange(both.size), constraint)
+    assert np.all(sol.iterations[both] < ref.iterations)
+    bound = np.sqrt(np.abs(sol.duality_gap[both])) + np.sqrt(np.abs(ref.duality_gap))
+    assert np.all(np.abs(sol.a[both] - ref.a).max(axis=1) <= bound)

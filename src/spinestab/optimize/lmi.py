@@ -69,7 +69,10 @@ What keeps the barrier phase short:
 * the step length maximises the barrier function along the step (element-wise on the
   frames x muscles arrays, no matrix product), instead of halving from 1;
 * with ``chain=True`` (consecutive frames of a movement) every 16th frame is solved first and
-  the others start from their nearest solved frame.
+  the others start from their nearest solved frame; the patterns of violated LMIs are
+  solved in order of how many they hold, and a pattern of too few frames to chain (the
+  paper's task at 1 kHz: one frame where both LMIs bind) starts from the nearest frame
+  solved before it (8 Newton steps instead of 16).
 
 On the paper's movement (1001 frames, 447 of them in the barrier phase) this takes about 8
 Newton steps per barrier frame, from 24.
@@ -82,7 +85,12 @@ within the barrier's tolerance, in about half the barrier's steps (3 instead of 
 paper's movement). The polished point must pass the barrier's own certificate test at the
 requested tolerance; a frame that does not (two eigenvalues at the margin, a free set that
 changes on the way) is solved by the barrier at that tolerance from its start, and frames
-with two active LMIs are never polished.
+with two active LMIs are never polished. With ``chain=True`` only every 16th frame takes the
+barrier before its polish; the others go to the polish straight from the nearest of those
+(a neighbour's optimum is nearer to a frame's optimum than the barrier's point at a gap of
+1e-4), and the barrier takes the frames whose polish is rejected there (on the paper's task
+93 of 421, mostly a muscle reaching a bound between the two frames, which the polish's fixed
+free set cannot follow).
 
 Infeasible frames
 -----------------
@@ -1049,21 +1057,63 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         scales[k][rows] = sB
         G[rows, :, blk(k)] = Bv / sB[:, None, None]
         h[rows, blk(k)] = -_svec((B0[rows] - req[rows, None, None] * np.eye(d)) / sB[:, None, None])
+
+    def seeded(near, frames, k):
+        """The multipliers of the solved frames ``near`` as a start for ``frames`` (each
+        in its frames' own scaling; LMI k's block, the others zero)."""
+        ys = np.zeros((frames.size, p))
+        ys[:, :ke] = y[near, :ke] / sA[near, None] * sA[frames, None]
+        ratio = scales[k][frames] / scales[k][near]
+        ys[:, blk(k)] = y[near, blk(k)] * ratio[:, None]
+        return ys
+
+    def barrier_and_polish(frames, k, neighbours=None):
+        """LMI k alone on ``frames``: the barrier to a duality gap of _POLISH_FROM, the
+        polish, and where the polish is rejected the barrier to ``tol`` from the start."""
+        if frames.size == 0:
+            return
+        start = y[frames]
+        barrier(frames, [k], neighbours, to=_POLISH_FROM)
+        rows = frames[status[frames] == Status.OPTIMAL]
+        done = polished(rows, k)
+        if not done.all():  # from the start the barrier had, to ``tol``
+            again = rows[~done]
+            y[again] = start[np.searchsorted(frames, again)]
+            barrier(again, [k])
+        seeds[frames[status[frames] == Status.OPTIMAL]] = True
+
     # Patterns with fewer violated LMIs first (the most frames): they seed the others.
     for pattern in sorted({tuple(row) for row in viol[need]}, key=lambda pat: (sum(pat), pat)):
         frames = np.flatnonzero(need & np.all(viol == pattern, axis=1))
         ks = [k for k in range(nb) if pattern[k]]
         if not (polishing and len(ks) == 1):
             chained(frames, ks, tol)
-            continue
-        start = y[frames]
-        chained(frames, ks, _POLISH_FROM)
-        rows = frames[status[frames] == Status.OPTIMAL]
-        done = polished(rows, ks[0])
-        if not done.all():  # from the start the barrier had, to ``tol``
-            again = rows[~done]
-            y[again] = start[np.searchsorted(frames, again)]
-            barrier(again, ks)
+        elif not chain or frames.size < 4 * _CHAIN_STRIDE:
+            barrier_and_polish(frames, ks[0])
+        else:
+            # The coarse frames by the barrier and the polish; the others by the polish
+            # alone from the nearest of them (a neighbour's optimum is nearer to a frame's
+            # than the barrier's point at the polish's start), the barrier where it fails.
+            coarse = frames[::_CHAIN_STRIDE]
+            barrier_and_polish(coarse, ks[0])
+            rest = np.setdiff1d(frames, coarse)
+            solved = coarse[status[coarse] == Status.OPTIMAL]
+            if solved.size == 0:
+                barrier_and_polish(rest, ks[0])
+                continue
+            near = nearest(solved, rest)
+            start = y[rest]
+            y[rest] = seeded(near, rest, ks[0])
+            done = polished(rest, ks[0])
+            status[rest[done]] = Status.OPTIMAL
+            seeds[rest[done]] = True
+            # A rejected polish (mostly a muscle that reaches a bound between the two
+            # frames: the polish keeps the free set of its start) leaves the frame to the
+            # barrier from the same neighbour. A second round from the nearest polished
+            # frame finishes a quarter of those and costs more than it saves.
+            left = ~done
+            y[rest[left]] = start[left]
+            barrier_and_polish(rest[left], ks[0], near[left])
     if nb > 1 and need.any():
         _, a_b, _ = _dual_eval(G, h, lo, hi, y)
         left_out = need & ~viol.all(axis=1) & (status == Status.OPTIMAL)
