@@ -173,28 +173,26 @@ def test_curve_stiffness_cannot_stabilise_upright_and_says_so(coarse_task):
     assert "frame 0 (t = 0 s): INFEASIBLE; missing moment: none" in r.stable.report()
 
 
-@pytest.fixture(scope="module")
-def eigenvalue_1khz():
-    """The paper's task at 1 kHz with the eigenvalue criterion (what the benchmark times),
-    and the LMI inputs the pipeline built, to solve frames on their own."""
+def paper_pipeline(q, rate_hz):
+    """The paper's task with the eigenvalue criterion on Bergmark ``q`` at ``rate_hz``, and the
+    LMI inputs the pipeline built, to solve frames on their own."""
     from spinestab.mechanics import stability
+    from spinestab.optimize.lmi import solve_lmi_qp
 
     model = ss.load_model()
     task = ss.point_to_point(
-        [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=1000.0
+        [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=rate_hz
     )
     constraint = StabilityConstraint(
-        criterion="eigenvalue", margin=0.0, stiffness=StiffnessModel.paper("bergmark", 10.0)
+        criterion="eigenvalue", margin=0.0, stiffness=StiffnessModel.paper("bergmark", q)
     )
     r = stable_static_optimization(model, task, constraint=constraint)
     terms = stability.affine_terms(model, r.plain.frames, constraint.stiffness)
     q_terms = terms.q_form()
     energy = stability.energy_terms(model, r.plain.frames, constraint.stiffness, q_terms=q_terms)
 
-    def alone(rows):
+    def alone(rows, **options):
         """The LMI solve of ``rows`` on their own (no chaining), as the pipeline asks."""
-        from spinestab.optimize.lmi import solve_lmi_qp
-
         return solve_lmi_qp(
             r.plain.problems.A_eq[rows],
             r.plain.problems.b_eq[rows],
@@ -206,16 +204,39 @@ def eigenvalue_1khz():
             damping_margin=constraint.damping_margin,
             tol=1e-7,
             equality_multipliers=r.plain.solution.multipliers[rows],
+            **options,
         )
 
-    return constraint, r, alone
+    # The LMIs' scales in the solver's guarantee: lmi_min_eigenvalue >= margin - tol max_i
+    # ||S_i||_F per frame (likewise for the damping LMI).
+    scale = np.stack(
+        [np.sqrt(np.sum(S**2, axis=(2, 3))).max(axis=1) for S in (energy.H, q_terms.V)], axis=1
+    )
+    return constraint, r, alone, scale
 
 
-def assert_certified(res, rows, constraint):
+@pytest.fixture(scope="module")
+def eigenvalue_1khz():
+    """The paper's task at 1 kHz with the eigenvalue criterion (what the benchmark times)."""
+    return paper_pipeline(10.0, 1000.0)
+
+
+@pytest.fixture(scope="module")
+def eigenvalue_q2_100hz():
+    """The softest q of Table II at 100 Hz (the q study's sampling): the LMI binds on most
+    frames, and a solved neighbour can be eight frames (80 ms) away."""
+    return paper_pipeline(2.0, 100.0)
+
+
+def assert_certified(res, rows, constraint, scale):
+    """OPTIMAL with the certificate :func:`solve_lmi_qp` promises at tol = 1e-7 (``scale``:
+    the LMIs' scales of the frames ``rows``)."""
+    tol = 1e-7
     assert np.all(res.status[rows] == Status.OPTIMAL)
-    assert np.all(np.abs(res.duality_gap[rows]) <= 1e-7 * (1 + res.objective[rows]))
-    assert np.all(res.lmi_min_eigenvalue[rows] >= constraint.lmi_margin - 1e-9)
-    assert np.all(res.damping_min_eigenvalue[rows] >= constraint.damping_margin - 1e-9)
+    assert np.all(np.abs(res.duality_gap[rows]) <= tol * (1 + res.objective[rows]))
+    lmi, damping = res.lmi_min_eigenvalue[rows], res.damping_min_eigenvalue[rows]
+    assert np.all(lmi >= constraint.lmi_margin - tol * scale[:, 0])
+    assert np.all(damping >= constraint.damping_margin - tol * scale[:, 1])
 
 
 def binding(sol):
@@ -233,13 +254,13 @@ def test_frames_where_one_lmi_binds_are_polished_from_a_solved_neighbour(eigenva
     (solved alone: within what the two duality gaps allow, Σa² being 1-strongly convex)."""
     from spinestab.optimize.lmi_polish import POLISH_STEPS
 
-    constraint, r, alone = eigenvalue_1khz
+    constraint, r, alone, scale = eigenvalue_1khz
     sol = r.stable.solution
     one, _ = binding(sol)
     assert one.size > 300  # the case this test is about
     ref = alone(one)
-    assert_certified(sol, one, constraint)
-    assert_certified(ref, np.arange(one.size), constraint)
+    assert_certified(sol, one, constraint, scale[one])
+    assert_certified(ref, np.arange(one.size), constraint, scale[one])
     polish_only = sol.iterations[one] == POLISH_STEPS
     assert np.count_nonzero(polish_only) > 0.6 * one.size
     assert not np.any(ref.iterations == POLISH_STEPS)  # alone, each frame takes the barrier
@@ -252,13 +273,47 @@ def test_frames_where_both_lmis_bind_start_from_a_solved_neighbour(eigenvalue_1k
     the consecutive frames starts from the nearest frame solved before it. It must reach the
     same certificate as the frame solved on its own from the cold start, in fewer Newton
     steps, and the same optimum within what the two duality gaps allow."""
-    constraint, r, alone = eigenvalue_1khz
+    constraint, r, alone, scale = eigenvalue_1khz
     sol = r.stable.solution
     one, both = binding(sol)
     assert both.size >= 1 and one.size > 100  # the case this test is about
     ref = alone(both)
-    assert_certified(sol, both, constraint)
-    assert_certified(ref, np.arange(both.size), constraint)
+    assert_certified(sol, both, constraint, scale[both])
+    assert_certified(ref, np.arange(both.size), constraint, scale[both])
     assert np.all(sol.iterations[both] < ref.iterations)
     bound = np.sqrt(np.abs(sol.duality_gap[both])) + np.sqrt(np.abs(ref.duality_gap))
     assert np.all(np.abs(sol.a[both] - ref.a).max(axis=1) <= bound)
+
+
+def test_a_frame_whose_neighbour_stalls_the_barrier_is_solved_from_the_cold_start(
+    eigenvalue_q2_100hz,
+):
+    """At q = 2 and 100 Hz, frame 79 (0.79 s) is rejected by the polish from the nearest
+    coarse frame, and the barrier from that neighbour's optimum stalls at the boundary of
+    the cone. The frame must end as it does on its own from the cold start: OPTIMAL with
+    its certificate (it once ended INFEASIBLE, after a max-margin run that did not finish
+    either), within what the two duality gaps allow of the frame solved alone."""
+    constraint, r, alone, scale = eigenvalue_q2_100hz
+    sol = r.stable.solution
+    every = np.arange(r.status.size)
+    assert_certified(sol, every, constraint, scale)
+    assert np.all(r.status == Status.OPTIMAL)
+    assert np.all(r.stable_stability.max_real < 0.0)
+    rows = np.array([79])
+    ref = alone(rows)
+    assert_certified(ref, np.arange(1), constraint, scale[rows])
+    bound = np.sqrt(np.abs(sol.duality_gap[rows])) + np.sqrt(np.abs(ref.duality_gap))
+    assert np.all(np.abs(sol.a[rows] - ref.a).max(axis=1) <= bound)
+
+
+def test_a_best_margin_search_that_did_not_finish_certifies_nothing(eigenvalue_q2_100hz):
+    """A frame the barrier does not finish (here: a limit of five Newton steps on frame 79,
+    which is feasible: it is solved above) goes to the max-margin SDP, which on this frame
+    stops at its own iteration limit with a margin below the requirement. That margin is
+    only a lower bound on the best one: the frame is NOT_CONVERGED, not INFEASIBLE, and
+    the bound is reported."""
+    constraint, r, alone, scale = eigenvalue_q2_100hz
+    res = alone(np.array([79]), max_iter=5)
+    assert res.status[0] == Status.NOT_CONVERGED
+    assert res.best_margin[0] < constraint.lmi_margin  # a lower bound, below the requirement
+    assert r.status[79] == Status.OPTIMAL  # the frame is feasible

@@ -476,6 +476,11 @@ _WARM_TAU, _WARM_Z = 1e-3, 1e-3
 #: Duality gap at which the barrier hands a 3 x 3 LMI's frames to the Newton polish.
 _POLISH_FROM = 1e-4
 _CHAIN_STRIDE = 16
+#: Newton steps after which a barrier started from a neighbour's optimum is given up for
+#: the cold start: about three times what the cold start takes on the bundled tasks (up to
+#: 13 steps with a 3 x 3 LMI, 24 with the chain's), and above what a seeded start that
+#: converges has taken there (up to 8 and 66).
+_SEEDED_MAX_ITER = 80
 
 
 def _certified(G, h, lo, hi, y, n_blocks, dims, tol, tol_eq):
@@ -932,6 +937,7 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         ``neighbours``: solved frames (one per frame) whose multipliers seed the iteration;
         ``to``: the tolerance it stops at."""
         cols = np.concatenate([np.arange(ke)] + [np.arange(p)[blk(k)] for k in ks])
+        y_in = y[frames]
         # Z0 = 0.1 I moves c by ~0.1 (unit-normalised S_i); tau0 puts the start near the path.
         zeta, tau0 = 0.1, np.full(frames.size, 1e-2)
         yb = np.zeros((frames.size, p))
@@ -960,7 +966,8 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
             tol=to,
             tol_eq=to * eq_scale[frames],
             p_ub=p_ub[frames],
-            **opts,
+            dims=dims,
+            max_iter=max_iter if neighbours is None else min(max_iter, _SEEDED_MAX_ITER),
         )
         yb[:, cols] = ys
         y[frames] = yb
@@ -970,6 +977,14 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
             [Status.INFEASIBLE, Status.NOT_CONVERGED],
             Status.OPTIMAL,
         )
+        # A neighbour's optimum far from this frame's (a muscle or an eigenvector that has
+        # moved on, frames far apart in time) can start the barrier next to the cone's
+        # boundary, where its steps stall: such a frame gets the cold start it had without
+        # a neighbour.
+        stalled = st_b == 3
+        if neighbours is not None and stalled.any():
+            y[frames[stalled]] = y_in[stalled]
+            barrier(frames[stalled], ks, to=to)
 
     def polished(rows, k):
         """:func:`~spinestab.optimize.lmi_polish.polish_rank_one` of ``rows`` (solved with LMI
@@ -1136,14 +1151,17 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         a_best = None
         for k, (B0, B, req) in enumerate(blocks):
             sB, Bf = scales[k][f], _sym(B[f])
-            _t, a_k, _conv = _max_margin(
+            _t, a_k, converged = _max_margin(
                 A[f] / sA[f], b[f] / sA[f], B0[f] / sB, Bf / sB, lo[f], hi[f], tol=tol
             )
             # Report the margin the returned activations achieve: exact at convergence, and a
             # valid lower bound on the best margin if the barrier stopped early.
             t = np.linalg.eigvalsh(B0[f] + np.tensordot(a_k, Bf, axes=1))[0] / sB
             best[k][f] = t * sB
-            if t * sB < req[f] - tol * sB:
+            # Only a converged best margin below the requirement rules the frame out; a
+            # lower bound below it does not (a frame the barrier did not finish stays
+            # NOT_CONVERGED).
+            if converged and t * sB < req[f] - tol * sB:
                 status[f] = Status.INFEASIBLE
             if k == 0:
                 a_best = a_k
