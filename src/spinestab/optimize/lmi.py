@@ -90,7 +90,9 @@ barrier before its polish; the others go to the polish straight from the nearest
 (a neighbour's optimum is nearer to a frame's optimum than the barrier's point at a gap of
 1e-4), and the barrier takes the frames whose polish is rejected there (on the paper's task
 93 of 421, mostly a muscle reaching a bound between the two frames, which the polish's fixed
-free set cannot follow).
+free set cannot follow). A barrier started from a neighbour that has not converged in
+``_SEEDED_MAX_ITER`` steps (a neighbour far away in time, whose optimum lies near the
+boundary of this frame's cone) starts again from the frame's cold start.
 
 Infeasible frames
 -----------------
@@ -99,9 +101,12 @@ When no activation in the box satisfies both :math:`Aa = b` and the LMI, the fra
 l \le a \le u\}`, with the activations achieving it in ``a``. This max-margin SDP has a linear
 objective (its dual is not strongly concave), so it is solved by the primal form of the same
 machinery: a log-det/log barrier on ``(a, t)`` with infeasible-start equality-constrained
-Newton steps (Boyd & Vandenberghe 2004, §10.3 and §11.3). When even :math:`Aa = b` cannot be
-met in the box the status is ``EQUALITY_INFEASIBLE`` and ``a`` is the box-constrained
-least-squares activation (smallest moment error).
+Newton steps (Boyd & Vandenberghe 2004, §10.3 and §11.3). It also runs on a frame the
+barrier did not finish; there only a converged best margin below the requirement makes the
+frame ``INFEASIBLE``; one that stopped at its iteration limit is a lower bound (the margin
+its activations achieve), reported with the frame ``NOT_CONVERGED``. When even
+:math:`Aa = b` cannot be met in the box the status is ``EQUALITY_INFEASIBLE`` and ``a`` is
+the box-constrained least-squares activation (smallest moment error).
 
 The generic reference, SLSQP (Kraft 1988) on the eigenvalue constraint of the paper, is
 :func:`spinestab.optimize.slsqp.solve_eigenvalue_slsqp`.
@@ -216,7 +221,8 @@ class LMIQPResult:
         Newton iterations (QP phase + barrier phase).
     best_margin : ndarray, shape (n_frames,)
         For ``INFEASIBLE`` frames, the largest ``t`` with ``K(a) ⪰ t I``, ``A a = b`` in the
-        box [N·m/rad]; NaN elsewhere.
+        box [N·m/rad]; for ``NOT_CONVERGED`` frames that violated an LMI at the start, the
+        ``t`` the max-margin search reached (a lower bound on the largest); NaN elsewhere.
     best_damping_margin : ndarray, shape (n_frames,) or None
         The same for the damping LMI alone [N·m·s/rad]. If both best margins exceed the
         required ones on an ``INFEASIBLE`` frame, the two LMIs conflict with each other.
