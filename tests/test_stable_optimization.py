@@ -192,20 +192,19 @@ def paper_pipeline(q, rate_hz):
     energy = stability.energy_terms(model, r.plain.frames, constraint.stiffness, q_terms=q_terms)
 
     def alone(rows, **options):
-        """The LMI solve of ``rows`` on their own (no chaining), as the pipeline asks."""
-        return solve_lmi_qp(
-            r.plain.problems.A_eq[rows],
-            r.plain.problems.b_eq[rows],
-            energy.H0[rows],
-            energy.H[rows],
+        """The LMI solve of ``rows`` on their own (no chaining), as the pipeline asks
+        (``options`` replace or add keyword arguments)."""
+        kwargs = dict(
             margin=constraint.lmi_margin,
             T0=np.zeros((rows.size, 3, 3)),
             T=q_terms.V[rows],
             damping_margin=constraint.damping_margin,
             tol=1e-7,
             equality_multipliers=r.plain.solution.multipliers[rows],
-            **options,
         )
+        kwargs.update(options)
+        P = r.plain.problems
+        return solve_lmi_qp(P.A_eq[rows], P.b_eq[rows], energy.H0[rows], energy.H[rows], **kwargs)
 
     # The LMIs' scales in the solver's guarantee: lmi_min_eigenvalue >= margin - tol max_i
     # ||S_i||_F per frame (likewise for the damping LMI).
@@ -307,13 +306,49 @@ def test_a_frame_whose_neighbour_stalls_the_barrier_is_solved_from_the_cold_star
 
 
 def test_a_best_margin_search_that_did_not_finish_certifies_nothing(eigenvalue_q2_100hz):
-    """A frame the barrier does not finish (here: a limit of five Newton steps on frame 79,
-    which is feasible: it is solved above) goes to the max-margin SDP, which on this frame
-    stops at its own iteration limit with a margin below the requirement. That margin is
-    only a lower bound on the best one: the frame is NOT_CONVERGED, not INFEASIBLE, and
-    the bound is reported."""
-    constraint, r, alone, scale = eigenvalue_q2_100hz
-    res = alone(np.array([79]), max_iter=5)
+    """A frame the solver does not finish (frame 79, which is feasible: it is solved above;
+    here with a limit of two Newton steps and no multipliers to start from, so that not even
+    the plain QP converges) goes to the max-margin SDP. From the box centre (no QP solution
+    to start from) that search stops at its own iteration limit with a margin below the
+    requirement. Such a margin is only a lower bound on the best one: the frame is
+    NOT_CONVERGED, not INFEASIBLE, and the bound is reported."""
+    constraint, r, alone, _ = eigenvalue_q2_100hz
+    res = alone(np.array([79]), max_iter=2, equality_multipliers=None)
     assert res.status[0] == Status.NOT_CONVERGED
     assert res.best_margin[0] < constraint.lmi_margin  # a lower bound, below the requirement
     assert r.status[79] == Status.OPTIMAL  # the frame is feasible
+
+
+def test_best_margins_of_infeasible_frames_are_the_max_margin_sdp_optimum():
+    """Curve stiffness (the default) at 100 Hz: 88 frames INFEASIBLE, each with its best
+    margin max{t : sym H(a) ⪰ t I, A a = b, 0 <= a <= 1}. Near the end of the flexion
+    (0.74-0.87 s) the max-margin search from the box centre stopped at its iteration limit,
+    up to 28 N·m/rad below the optimum; from the plain QP's solution it converges. Every
+    best margin of those frames and of a few others equals Clarabel's."""
+    import cvxpy as cp
+
+    from spinestab.mechanics import stability
+
+    model = ss.load_model()
+    task = ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=100.0
+    )
+    constraint = StabilityConstraint()
+    r = stable_static_optimization(model, task, constraint=constraint)
+    assert np.count_nonzero(r.status == Status.INFEASIBLE) == 88
+    energy = stability.energy_terms(model, r.plain.frames, constraint.stiffness)
+    P = r.plain.problems
+    for f in [0, 30, 60, *range(74, 88)]:
+        assert r.status[f] == Status.INFEASIBLE
+        a, t = cp.Variable(model.n_muscles), cp.Variable()
+        H = energy.H0[f] + sum(a[i] * energy.H[f, i] for i in range(model.n_muscles))
+        problem = cp.Problem(
+            cp.Maximize(t),
+            [P.A_eq[f] @ a == P.b_eq[f], a >= 0, a <= 1, 0.5 * (H + H.T) >> t * np.eye(3)],
+        )
+        problem.solve(solver=cp.CLARABEL)
+        # The margin the returned activations reach: below the optimum by at most the
+        # search's tolerance (1e-7 of the LMI's scale max_i ||H_i||_F), never above it
+        # (beyond Clarabel's own accuracy).
+        scale = np.sqrt(np.sum(energy.H[f] ** 2, axis=(1, 2))).max()
+        assert problem.value - 1e-7 * scale <= r.best_margin[f] <= problem.value + 1e-7

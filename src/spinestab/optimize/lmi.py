@@ -101,7 +101,8 @@ When no activation in the box satisfies both :math:`Aa = b` and the LMI, the fra
 l \le a \le u\}`, with the activations achieving it in ``a``. This max-margin SDP has a linear
 objective (its dual is not strongly concave), so it is solved by the primal form of the same
 machinery: a log-det/log barrier on ``(a, t)`` with infeasible-start equality-constrained
-Newton steps (Boyd & Vandenberghe 2004, §10.3 and §11.3). It also runs on a frame the
+Newton steps (Boyd & Vandenberghe 2004, §10.3 and §11.3), started next to the plain QP's
+solution (which meets the moment equations in the box). It also runs on a frame the
 barrier did not finish; there only a converged best margin below the requirement makes the
 frame ``INFEASIBLE``; one that stopped at its iteration limit is a lower bound (the margin
 its activations achieve), reported with the frame ``NOT_CONVERGED``. When even
@@ -561,12 +562,20 @@ def _dual_newton(G, h, lo, hi, y, n_blocks, tau, *, dims, tol, tol_eq, p_ub, max
 # --------------------------------------------------------------------------------------
 
 
-def _max_margin(A, b, S0, S, lo, hi, *, tol, max_iter=200):
+def _max_margin(A, b, S0, S, lo, hi, *, tol, max_iter=200, start=None):
     """Largest t with S0 + sum a_i S_i ⪰ t I, A a = b, lo <= a <= hi (normalised inputs).
 
     Barrier ``-t + tau*phi(a, t)`` with phi = -log det(K(a) - tI) - sum log(a-lo) - sum
     log(hi-a); infeasible-start Newton on the KKT system (Boyd & Vandenberghe 2004,
     Alg. 10.2), then feasible-start path following. Muscles with lo == hi are eliminated.
+    ``start``: activations that meet ``A a = b`` in the box (the plain QP's solution),
+    clipped to a hundredth of the box's width inside it; without it the box centre, from
+    which the moment equations can take most of the iteration limit: the full Newton step
+    leaves the box, and each cut step removes a small share of the residual (on the paper's
+    task with
+    curve stiffness 28 of 176 runs stopped at the limit, up to 0.4 off in the normalised
+    margin; from the QP's solution all 176 converged, in at most 99 steps, within 5e-8 of
+    Clarabel's).
     Returns (t, a, converged).
     """
     k_eq, d_lmi = A.shape[0], S0.shape[0]
@@ -578,6 +587,9 @@ def _max_margin(A, b, S0, S, lo, hi, *, tol, max_iter=200):
     St = np.concatenate([Sf, -np.eye(d_lmi)[None]], axis=0)  # t: a "muscle" with S = -I
     Abar = np.hstack([Af, np.zeros((k_eq, 1))])
     x = np.append(0.5 * (lf + hf), 0.0)
+    if start is not None:
+        inset = _MARGIN_START_INSET * (hf - lf)
+        x[:mf] = np.clip(start[~fixed], lf + inset, hf - inset)
     x[-1] = np.linalg.eigvalsh(S0_f + np.tensordot(x[:mf], Sf, axes=1))[0] - 1.0
     nu = np.zeros(k_eq)
     theta = 2 * mf + d_lmi  # barrier parameter: duality-gap bound is theta * tau
@@ -651,6 +663,12 @@ def _max_margin(A, b, S0, S, lo, hi, *, tol, max_iter=200):
             rd = cvec + tau * pr[1] + Abar.T @ nu  # the residual for the new weight
             rnorm = np.sqrt(rd @ rd + rp @ rp)
     return x[-1], _expand(x[:mf], fixed, lo), False
+
+
+#: How far inside the box (a share of its width) the max-margin search starts from the
+#: plain QP's solution: 1e-3 and 1e-1 converged as well on the paper's task (at most 102
+#: and 96 steps against 99).
+_MARGIN_START_INSET = 1e-2
 
 
 def _expand(a_free, fixed, lo):
@@ -1158,7 +1176,14 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         for k, (B0, B, req) in enumerate(blocks):
             sB, Bf = scales[k][f], _sym(B[f])
             _t, a_k, converged = _max_margin(
-                A[f] / sA[f], b[f] / sA[f], B0[f] / sB, Bf / sB, lo[f], hi[f], tol=tol
+                A[f] / sA[f],
+                b[f] / sA[f],
+                B0[f] / sB,
+                Bf / sB,
+                lo[f],
+                hi[f],
+                tol=tol,
+                start=a_qp[f] if st_q[f] == 0 else None,
             )
             # Report the margin the returned activations achieve: exact at convergence, and a
             # valid lower bound on the best margin if the barrier stopped early.
