@@ -221,6 +221,12 @@ def eigenvalue_1khz():
 
 
 @pytest.fixture(scope="module")
+def eigenvalue_q2_1khz():
+    """The softest q of Table II at 1 kHz."""
+    return paper_pipeline(2.0, 1000.0)
+
+
+@pytest.fixture(scope="module")
 def eigenvalue_q2_100hz():
     """The softest q of Table II at 100 Hz (the q study's sampling): the LMI binds on most
     frames, and a solved neighbour can be eight frames (80 ms) away."""
@@ -284,23 +290,28 @@ def test_frames_where_both_lmis_bind_start_from_a_solved_neighbour(eigenvalue_1k
     assert np.all(np.abs(sol.a[both] - ref.a).max(axis=1) <= bound)
 
 
-def test_a_frame_whose_neighbour_stalls_the_barrier_is_solved_from_the_cold_start(
-    eigenvalue_q2_100hz,
+@pytest.mark.parametrize(
+    ("pipeline", "rows"),
+    [("eigenvalue_q2_1khz", [810, 826, 827]), ("eigenvalue_q2_100hz", [79])],
+)
+def test_frames_whose_neighbours_are_a_poor_start_end_as_from_the_cold_start(
+    request, pipeline, rows
 ):
-    """At q = 2 and 100 Hz, frame 79 (0.79 s) is rejected by the polish from the nearest
-    coarse frame, and the barrier from that neighbour's optimum stalls at the boundary of
-    the cone. The frame must end as it does on its own from the cold start: OPTIMAL with
-    its certificate (it once ended INFEASIBLE, after a max-margin run that did not finish
-    either), within what the two duality gaps allow of the frame solved alone."""
-    constraint, r, alone, scale = eigenvalue_q2_100hz
+    """At q = 2 the LMI binds on most frames and a neighbour's optimum can be a poor start.
+    At 1 kHz the barrier from it stalls next to the boundary of the cone on three frames
+    (they ended INFEASIBLE, after a max-margin search that did not finish either); at
+    100 Hz the neighbours, 80 ms apart, finish few frames by the polish (frame 79 ended
+    INFEASIBLE the same way). Every frame must end as it does from its own cold start:
+    OPTIMAL with its certificate, within what the two duality gaps allow of the frame
+    solved alone."""
+    constraint, r, alone, scale = request.getfixturevalue(pipeline)
     sol = r.stable.solution
-    every = np.arange(r.status.size)
-    assert_certified(sol, every, constraint, scale)
+    assert_certified(sol, np.arange(r.status.size), constraint, scale)
     assert np.all(r.status == Status.OPTIMAL)
     assert np.all(r.stable_stability.max_real < 0.0)
-    rows = np.array([79])
+    rows = np.array(rows)
     ref = alone(rows)
-    assert_certified(ref, np.arange(1), constraint, scale[rows])
+    assert_certified(ref, np.arange(rows.size), constraint, scale[rows])
     bound = np.sqrt(np.abs(sol.duality_gap[rows])) + np.sqrt(np.abs(ref.duality_gap))
     assert np.all(np.abs(sol.a[rows] - ref.a).max(axis=1) <= bound)
 

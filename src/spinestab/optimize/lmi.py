@@ -484,10 +484,12 @@ _WARM_TAU, _WARM_Z = 1e-3, 1e-3
 _POLISH_FROM = 1e-4
 _CHAIN_STRIDE = 16
 #: Newton steps after which a barrier started from a neighbour's optimum is given up for
-#: the cold start: about three times what the cold start takes on the bundled tasks (up to
-#: 13 steps with a 3 x 3 LMI, 24 with the chain's), and above what a seeded start that
-#: converges has taken there (up to 8 and 66).
-_SEEDED_MAX_ITER = 80
+#: the cold start: what the cold start takes at most on the bundled tasks (13 steps with
+#: a 3 x 3 LMI, 24 with the chain's), and three times what a seeded start takes there
+#: with a 3 x 3 LMI (up to 8). The chain's seeded starts beyond it (up to 66 steps, a few
+#: frames) finish from the cold start in fewer batched steps in all (528 against 616 on
+#: `bench_chain_stability.py`).
+_SEEDED_MAX_ITER = 24
 
 
 def _certified(G, h, lo, hi, y, n_blocks, dims, tol, tol_eq):
@@ -1148,11 +1150,16 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
             seeds[rest[done]] = True
             # A rejected polish (mostly a muscle that reaches a bound between the two
             # frames: the polish keeps the free set of its start) leaves the frame to the
-            # barrier from the same neighbour. A second round from the nearest polished
-            # frame finishes a quarter of those and costs more than it saves.
+            # barrier, from the same neighbour where the neighbours finished most frames
+            # (they are near: the paper's task at 1 kHz, 328 of 421), else from the cold
+            # start (frames far apart in time: at 100 Hz and q = 2, 27 of 94; there the
+            # neighbours' starts took twice the barrier's steps). A second round from the
+            # nearest polished frame finishes a quarter of those and costs more than it
+            # saves.
             left = ~done
             y[rest[left]] = start[left]
-            barrier_and_polish(rest[left], ks[0], near[left])
+            near_enough = np.count_nonzero(done) >= 0.5 * done.size
+            barrier_and_polish(rest[left], ks[0], near[left] if near_enough else None)
     if nb > 1 and need.any():
         _, a_b, _ = _dual_eval(G, h, lo, hi, y)
         left_out = need & ~viol.all(axis=1) & (status == Status.OPTIMAL)
