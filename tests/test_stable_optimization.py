@@ -363,3 +363,61 @@ def test_best_margins_of_infeasible_frames_are_the_max_margin_sdp_optimum():
         # (beyond Clarabel's own accuracy).
         scale = np.sqrt(np.sum(energy.H[f] ** 2, axis=(1, 2))).max()
         assert problem.value - 1e-7 * scale <= r.best_margin[f] <= problem.value + 1e-7
+
+
+def test_frames_whose_moment_is_just_out_of_reach_are_equality_infeasible():
+    """30° of axial rotation in 1 s (100 Hz, Bergmark q = 10, energy margin 5 N·m/rad): from
+    0.85 s the required moment is beyond what the muscles can produce. Every frame the plain
+    QP certifies INFEASIBLE (Farkas) is EQUALITY_INFEASIBLE for the constrained problem,
+    including the first, where the moment lies just outside the achievable set: there the
+    dual value of the QP phase grew too slowly to prove it and the frame ended
+    NOT_CONVERGED after its iteration limit."""
+    model = ss.load_model()
+    task = ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([0, 0, 30]), duration=1.0, rate_hz=100.0
+    )
+    constraint = StabilityConstraint(margin=5.0, stiffness=StiffnessModel.paper("bergmark", 10.0))
+    r = stable_static_optimization(model, task, constraint=constraint)
+    out_of_reach = r.plain.solution.status == Status.INFEASIBLE
+    assert np.count_nonzero(out_of_reach) == 16
+    np.testing.assert_array_equal(r.status == Status.EQUALITY_INFEASIBLE, out_of_reach)
+    assert np.all(r.status[~out_of_reach] == Status.OPTIMAL)
+
+
+def test_frames_with_a_thin_stable_set_are_solved_to_their_certificate():
+    """A combined movement (40° flexion, 20° lateral bending, 15° axial rotation in 1 s,
+    100 Hz) on the softest stiffness (q = 2) with a margin of 5 N·m/rad: on the frames
+    where the largest reachable margin is only a little above 5 the dual barrier needs more
+    than 200 Newton steps (11 frames ended NOT_CONVERGED, their activations violating the
+    LMI). Every frame is now OPTIMAL with the documented certificate or certified
+    INFEASIBLE, and the optima of the frames that took more than 200 steps are Clarabel's."""
+    import cvxpy as cp
+
+    from spinestab.mechanics import stability
+
+    model = ss.load_model()
+    task = ss.point_to_point(
+        [0, 0, 0], ss.from_clinical_deg([40, 20, 15]), duration=1.0, rate_hz=100.0
+    )
+    constraint = StabilityConstraint(margin=5.0, stiffness=StiffnessModel.paper("bergmark", 2.0))
+    r = stable_static_optimization(model, task, constraint=constraint)
+    sol = r.stable.solution
+    assert set(np.unique(r.status)) <= {Status.OPTIMAL, Status.INFEASIBLE}
+    energy = stability.energy_terms(model, r.plain.frames, constraint.stiffness)
+    scale = np.sqrt(np.sum(energy.H**2, axis=(2, 3))).max(axis=1)
+    ok = r.status == Status.OPTIMAL
+    assert np.all(np.abs(sol.duality_gap[ok]) <= 1e-7 * (1 + sol.objective[ok]))
+    assert np.all(sol.lmi_min_eigenvalue[ok] >= 5.0 - 1e-7 * scale[ok])
+    long = np.flatnonzero(ok & (sol.iterations > 200))
+    assert long.size >= 5  # the case this test is about
+    P = r.plain.problems
+    m = model.n_muscles
+    for f in long[:6]:
+        a = cp.Variable(m)
+        H = energy.H0[f] + sum(a[i] * energy.H[f, i] for i in range(m))
+        problem = cp.Problem(
+            cp.Minimize(cp.sum_squares(a)),
+            [P.A_eq[f] @ a == P.b_eq[f], a >= 0, a <= 1, 0.5 * (H + H.T) >> 5.0 * np.eye(3)],
+        )
+        problem.solve(solver=cp.CLARABEL)
+        assert abs(sol.objective[f] - problem.value) <= 1e-6 * (1 + problem.value)

@@ -483,6 +483,9 @@ _WARM_TAU, _WARM_Z = 1e-3, 1e-3
 #: Duality gap at which the barrier hands a 3 x 3 LMI's frames to the Newton polish.
 _POLISH_FROM = 1e-4
 _CHAIN_STRIDE = 16
+#: Farkas' test of the plain QP phase, relative to the moment capacity (solve_box_qp's
+#: default ``infeasibility_tol``).
+_FARKAS_TOL = 1e-8
 #: Newton steps after which a barrier started from a neighbour's optimum is given up for
 #: the cold start: what the cold start takes at most on the bundled tasks (13 steps with
 #: a 3 x 3 LMI, 24 with the chain's), and three times what a seeded start takes there
@@ -513,7 +516,9 @@ def _certified(G, h, lo, hi, y, n_blocks, dims, tol, tol_eq):
     return c, a, g, grad, ok
 
 
-def _dual_newton(G, h, lo, hi, y, n_blocks, tau, *, dims, tol, tol_eq, p_ub, max_iter):
+def _dual_newton(
+    G, h, lo, hi, y, n_blocks, tau, *, dims, tol, tol_eq, p_ub, max_iter, farkas_tol=None
+):
     """Damped Newton ascent on ``g(y) + tau * sum_k log det Z_k``, batched over frames.
 
     ``G`` (n, m, p) maps y to c = A^T lambda + sum_k s(Z_k); ``h`` (n, p) is the linear term.
@@ -521,6 +526,13 @@ def _dual_newton(G, h, lo, hi, y, n_blocks, tau, *, dims, tol, tol_eq, p_ub, max
     active set settles). Returns y, status, iterations; status codes: 0 converged,
     1 dual above ``p_ub`` (primal infeasible), 3 iteration limit. ``dims``: the number of
     equations, the LMI size d and the svec length d(d+1)/2.
+
+    ``farkas_tol`` (n,), plain QP only: a frame is also infeasible (1) where the multipliers
+    separate ``b`` from the moments the box can produce by more than it,
+    ``(lambda.b - max_{a in box} lambda.A a) / |lambda| > farkas_tol`` (Farkas' lemma; the
+    test of :func:`spinestab.optimize.qp.solve_box_qp`). Where ``b`` lies just outside
+    them the dual value grows too slowly to pass ``p_ub`` within the iteration limit,
+    while the multipliers point along the separating direction from the first steps.
     """
     k_eq, d_lmi, n_sv = dims
     n = G.shape[0]
@@ -532,6 +544,11 @@ def _dual_newton(G, h, lo, hi, y, n_blocks, tau, *, dims, tol, tol_eq, p_ub, max
     for _ in range(max_iter):
         c, a, g, grad, ok = _certified(Gr, hr, lor, hir, yr, n_blocks, dims, tol, tol_eq[r])
         infeasible = g > p_ub[r]
+        if farkas_tol is not None:
+            support = np.maximum(c * lor, c * hir).sum(axis=1)  # max over the box of c.a
+            norm = np.sqrt(np.einsum("np,np->n", yr, yr))
+            separation = np.einsum("np,np->n", hr, yr) - support
+            infeasible |= ~ok & (separation > farkas_tol[r] * norm)
         done = ok | infeasible
         if done.any():
             y[r] = yr
@@ -752,7 +769,7 @@ def solve_lmi_qp(
     chain: bool = False,
     check: bool = True,
     tol: float = 1e-8,
-    max_iter: int = 200,
+    max_iter: int = 1000,
 ) -> LMIQPResult:
     r"""Minimum-activation static optimisation with stiffness (and damping) LMI constraints.
 
@@ -802,7 +819,11 @@ def solve_lmi_qp(
         tol*(1 + objective)``, ``|A a - b| <= tol*(max|A| + max|b|)`` per axis, and
         ``lmi_min_eigenvalue >= margin - tol*max_i ||S_i||_F`` (likewise for damping).
     max_iter : int
-        Newton iteration limit per phase.
+        Newton iteration limit per phase. Most frames take under 30; where the largest
+        reachable margin is only a little above the required one the barrier can take
+        several hundred (on the bundled model's movements at the softest Bergmark
+        stiffness, q = 2: 1033 of 25319 converged runs took more than 200 steps, the
+        longest 766), and only those frames keep iterating.
 
     Returns
     -------
@@ -923,8 +944,22 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         y[known, :ke] = equality_multipliers[known] * sA[known, None]
     if warm_start is not None:
         y[:, :ke] = warm_start.multipliers.equality * sA[:, None]
+    # Farkas' test at solve_box_qp's default tolerance, relative to the moment capacity
+    # max_j sum_i |A_ji| max(|l_i|, |u_i|) (normalised as A and b).
+    capacity = np.sum(np.abs(Geq) * np.maximum(np.abs(lo), np.abs(hi))[:, :, None], axis=1)
     yq, st_q, iters = _dual_newton(
-        Geq, heq, lo, hi, y[:, :ke], 0, np.zeros(n), tol=tol, tol_eq=tol_eq, p_ub=p_ub, **opts
+        Geq,
+        heq,
+        lo,
+        hi,
+        y[:, :ke],
+        0,
+        np.zeros(n),
+        tol=tol,
+        tol_eq=tol_eq,
+        p_ub=p_ub,
+        farkas_tol=_FARKAS_TOL * capacity.max(axis=1),
+        **opts,
     )
     y[:, :ke] = yq
     a = np.minimum(np.maximum(0.5 * np.einsum("nmp,np->nm", Geq, yq), lo), hi)
