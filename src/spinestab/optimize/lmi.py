@@ -106,8 +106,10 @@ solution (which meets the moment equations in the box). It also runs on a frame 
 barrier did not finish; there only a converged best margin below the requirement makes the
 frame ``INFEASIBLE``; one that stopped at its iteration limit is a lower bound (the margin
 its activations achieve), reported with the frame ``NOT_CONVERGED``. When even
-:math:`Aa = b` cannot be met in the box the status is ``EQUALITY_INFEASIBLE`` and ``a`` is
-the box-constrained least-squares activation (smallest moment error).
+:math:`Aa = b` cannot be met in the box (proved in the plain QP phase by a dual value above
+the objective's bound or, for a moment just out of reach, by Farkas' lemma as in
+:func:`spinestab.optimize.qp.solve_box_qp`) the status is ``EQUALITY_INFEASIBLE`` and ``a``
+is the box-constrained least-squares activation (smallest moment error).
 
 The generic reference, SLSQP (Kraft 1988) on the eigenvalue constraint of the paper, is
 :func:`spinestab.optimize.slsqp.solve_eigenvalue_slsqp`.
