@@ -703,3 +703,26 @@ def test_consecutive_frames_solve_every_relaxation(chain):
     gaps = [np.sqrt(np.maximum(r.objective - r.dual_bound, 0.0)) for r in (res, alone)]
     distance = np.linalg.norm(res.activation - alone.activation, axis=1)
     assert np.all(distance <= gaps[0] + gaps[1] + 1e-9)
+
+
+def test_frames_out_of_reach_are_equality_infeasible_to_the_last(chain):
+    """30° of lateral bending in 1 s spread over the levels by the rhythm, solved with
+    independent levels (100 Hz, q = 10):
+    from 0.61 s the equations ask more than the fascicles can give. Every frame the plain QP
+    proves out of reach is EQUALITY_INFEASIBLE for the certified optimisation, including
+    the first, where the moments lie just outside the achievable set: neither Farkas' test
+    nor the dual value decides it within the iteration limit, the distance to the
+    achievable moments does (it ended NOT_CONVERGED)."""
+    from spinestab.conventions import from_clinical_deg
+    from spinestab.mechanics.motion import point_to_point
+
+    motion = point_to_point(
+        np.zeros(3), from_clinical_deg([0.0, 30.0, 0.0]), duration=1.0, rate_hz=100.0
+    )
+    C = mode_matrix(chain, "rhythm")
+    q, qd, qdd = (x @ C.T for x in (motion.q, motion.qd, motion.qdd))
+    res = chain_stability_optimization(chain, q, qd, qdd, bergmark_q=10.0, consecutive=True)
+    out_of_reach = res.plain.status == Status.INFEASIBLE
+    assert np.flatnonzero(out_of_reach)[0] == 61
+    np.testing.assert_array_equal(res.status == Status.EQUALITY_INFEASIBLE, out_of_reach)
+    assert np.all(res.status[~out_of_reach] == Status.OPTIMAL)

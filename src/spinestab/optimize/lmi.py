@@ -123,6 +123,7 @@ import functools
 import numpy as np
 
 from spinestab.optimize.lmi_polish import POLISH_STEPS, polish_rank_one
+from spinestab.optimize.qp import closest_achievable
 from spinestab.status import STATUS_DTYPE, Status
 
 __all__ = [
@@ -963,6 +964,13 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         farkas_tol=_FARKAS_TOL * capacity.max(axis=1),
         **opts,
     )
+    # A moment just out of reach can stay below Farkas' threshold for the whole iteration
+    # limit (the separation grows slowly); as in solve_box_qp, such a frame is decided by
+    # its distance from the achievable moments (bounded least squares).
+    for f in np.flatnonzero(st_q == 3):
+        a_ls = closest_achievable(Geq[f].T, heq[f], lo[f], hi[f])
+        if np.linalg.norm(Geq[f].T @ a_ls - heq[f]) > _FARKAS_TOL * capacity[f].max():
+            st_q[f] = 1
     y[:, :ke] = yq
     a = np.minimum(np.maximum(0.5 * np.einsum("nmp,np->nm", Geq, yq), lo), hi)
     status = np.select(
@@ -1243,9 +1251,7 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         if status[f] == Status.INFEASIBLE:
             a[f] = a_best
     for f in np.flatnonzero(status == Status.EQUALITY_INFEASIBLE):
-        from scipy.optimize import lsq_linear  # rarely needed, slow to import
-
-        a[f] = lsq_linear(A[f], b[f], bounds=(lo[f], hi[f]), method="bvls").x
+        a[f] = closest_achievable(A[f], b[f], lo[f], hi[f])
     feasible_frames = (status == Status.OPTIMAL) | (status == Status.NOT_CONVERGED)
     dual[~feasible_frames] = np.nan
     objective = np.sum(a**2, axis=1)

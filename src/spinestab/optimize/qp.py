@@ -109,7 +109,7 @@ import numpy as np
 
 from spinestab.status import STATUS_DTYPE, Status
 
-__all__ = ["BoxQPResult", "solve_box_qp"]
+__all__ = ["BoxQPResult", "closest_achievable", "solve_box_qp"]
 
 #: Armijo sufficient-increase constant (Nocedal & Wright 2006, sec. 3.1: "quite small").
 _ARMIJO = 1e-4
@@ -289,7 +289,7 @@ def solve_box_qp(
 
     # Unconverged frames: certify (in)feasibility by the bounded least-squares distance.
     for k in np.flatnonzero(code != _CONVERGED):
-        a_ls = _closest_achievable(A[k], b[k], lo_full[k], hi_full[k])
+        a_ls = closest_achievable(A[k], b[k], lo_full[k], hi_full[k])
         r_ls = A[k] @ a_ls - b[k]
         if np.linalg.norm(r_ls) > infeasibility_tol * capacity[k]:
             status[k] = Status.INFEASIBLE
@@ -631,7 +631,7 @@ def _farkas_margin(lam, t, lb, lo, hi):
     return np.divide(lb - support, norm, out=np.full(norm.shape, -np.inf), where=norm > 0.0)
 
 
-def _closest_achievable(A_k, b_k, lo_k, hi_k):
+def closest_achievable(A_k, b_k, lo_k, hi_k):
     """Activations within the bounds minimising ``|A_k a - b_k|`` (BVLS), shape (m,).
 
     Muscles with ``lo == hi`` are fixed first, since BVLS needs ``lo < hi``.
