@@ -726,3 +726,28 @@ def test_frames_out_of_reach_are_equality_infeasible_to_the_last(chain):
     assert np.flatnonzero(out_of_reach)[0] == 61
     np.testing.assert_array_equal(res.status == Status.EQUALITY_INFEASIBLE, out_of_reach)
     assert np.all(res.status[~out_of_reach] == Status.OPTIMAL)
+
+
+def test_frames_with_a_thin_stable_set_reach_their_certificate(chain):
+    """30° of axial rotation in 1 s (spread by the rhythm, independent levels, 100 Hz), the
+    softest stiffness (q = 2) and a margin of 20 N·m/rad: at 0.25-0.28 s the largest
+    reachable margin is only a little above 20 and the barrier needs several hundred Newton
+    steps (with a limit of 200 these frames ended NOT_CONVERGED). They are OPTIMAL, and one
+    of them is Clarabel's optimum."""
+    from spinestab.conventions import from_clinical_deg
+    from spinestab.mechanics.motion import point_to_point
+
+    motion = point_to_point(
+        np.zeros(3), from_clinical_deg([0.0, 0.0, 30.0]), duration=1.0, rate_hz=100.0
+    )
+    C = mode_matrix(chain, "rhythm")
+    q, qd, qdd = (x[25:29] @ C.T for x in (motion.q, motion.qd, motion.qdd))
+    res = chain_stability_optimization(
+        chain, q, qd, qdd, bergmark_q=2.0, margin=20.0, consecutive=True
+    )
+    assert np.all(res.status == Status.OPTIMAL), res.report()
+    assert np.all(res.solution.iterations > 200)  # the case this test is about
+    assert np.all(res.duality_gap <= TOL * (1 + res.objective))
+    status, value, _ = clarabel(res, 3)
+    assert status == cp.OPTIMAL
+    assert res.objective[3] == pytest.approx(value, rel=RTOL_OBJ)

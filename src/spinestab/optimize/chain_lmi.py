@@ -283,7 +283,7 @@ def chain_stability_optimization(
     external_moment_S=None,
     consecutive: bool = False,
     tol: float = 1e-7,
-    max_iter: int = 200,
+    max_iter: int = 1000,
     subspace: bool = True,
     damping_margin: float | None = None,
 ) -> ChainStabilityResult:
@@ -301,7 +301,10 @@ def chain_stability_optimization(
     external_moment_S : (n, 3) or (3,), optional  pure moment on the torso, S. [N·m]
     consecutive : the frames are consecutive samples of one movement (warm starts).
     tol : certificate tolerance of :func:`spinestab.optimize.lmi.solve_lmi_qp`.
-    max_iter : Newton iteration limit per phase.
+    max_iter : Newton iteration limit per phase (that of
+        :func:`~spinestab.optimize.lmi.solve_lmi_qp`: where the reachable margin is only a
+        little above the required one the barrier takes several hundred steps; at 200,
+        14 frames of three movements at q = 2 with 20 N·m/rad ended NOT_CONVERGED).
     subspace : with independent levels, solve the LMI first on the subspaces of the weakest
         modes (module docstring; the same optimum and certificate); False: on the full
         15 x 15 LMI at once.
@@ -353,7 +356,7 @@ def solve_chain_stability(
     margin: float,
     consecutive: bool = False,
     tol: float = 1e-7,
-    max_iter: int = 200,
+    max_iter: int = 1000,
     subspace: bool = True,
 ) -> ChainStabilityResult:
     """The optimisation of :func:`chain_stability_optimization` on equations and Hessian
