@@ -200,7 +200,7 @@ def _frame(A, b, start, warm, tol, feas_tol, max_iter, lam, a, grad, Hw, Mw, Kw)
             gnorm = max(gnorm, abs(grad[p]))
         if gnorm <= stop and not (warm and it == 0):  # a warm start takes one step
             return CONVERGED, it, capacity
-        if it > 1:  # the Farkas margin along lam (the reference's _farkas_margin, from step 2)
+        if it > 1:  # the Farkas margin along lam (the reference's farkas_margin, from step 2)
             support, norm = 0.0, 0.0
             for i in range(m):
                 support += max(t[i], 0.0)

@@ -123,7 +123,7 @@ import functools
 import numpy as np
 
 from spinestab.optimize.lmi_polish import POLISH_STEPS, polish_rank_one
-from spinestab.optimize.qp import closest_achievable
+from spinestab.optimize.qp import closest_achievable, farkas_margin, moment_capacity
 from spinestab.status import STATUS_DTYPE, Status
 
 __all__ = [
@@ -547,11 +547,9 @@ def _dual_newton(
     for _ in range(max_iter):
         c, a, g, grad, ok = _certified(Gr, hr, lor, hir, yr, n_blocks, dims, tol, tol_eq[r])
         infeasible = g > p_ub[r]
-        if farkas_tol is not None:
-            support = np.maximum(c * lor, c * hir).sum(axis=1)  # max over the box of c.a
-            norm = np.sqrt(np.einsum("np,np->n", yr, yr))
-            separation = np.einsum("np,np->n", hr, yr) - support
-            infeasible |= ~ok & (separation > farkas_tol[r] * norm)
+        if farkas_tol is not None:  # c = A^T lambda, h.y = lambda.b
+            margin = farkas_margin(yr, c, np.einsum("np,np->n", hr, yr), lor, hir)
+            infeasible |= ~ok & (margin > farkas_tol[r])
         done = ok | infeasible
         if done.any():
             y[r] = yr
@@ -948,8 +946,8 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
     if warm_start is not None:
         y[:, :ke] = warm_start.multipliers.equality * sA[:, None]
     # Farkas' test at solve_box_qp's default tolerance, relative to the moment capacity
-    # max_j sum_i |A_ji| max(|l_i|, |u_i|) (normalised as A and b).
-    capacity = np.sum(np.abs(Geq) * np.maximum(np.abs(lo), np.abs(hi))[:, :, None], axis=1)
+    # (normalised as A and b).
+    capacity = moment_capacity(np.swapaxes(Geq, 1, 2), lo, hi)
     yq, st_q, iters = _dual_newton(
         Geq,
         heq,
@@ -961,16 +959,17 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         tol=tol,
         tol_eq=tol_eq,
         p_ub=p_ub,
-        farkas_tol=_FARKAS_TOL * capacity.max(axis=1),
+        farkas_tol=_FARKAS_TOL * capacity,
         **opts,
     )
     # A moment just out of reach can stay below Farkas' threshold for the whole iteration
     # limit (the separation grows slowly); as in solve_box_qp, such a frame is decided by
     # its distance from the achievable moments (bounded least squares).
+    closest = {}  # the frames decided so: their closest activations, for the result
     for f in np.flatnonzero(st_q == 3):
         a_ls = closest_achievable(Geq[f].T, heq[f], lo[f], hi[f])
-        if np.linalg.norm(Geq[f].T @ a_ls - heq[f]) > _FARKAS_TOL * capacity[f].max():
-            st_q[f] = 1
+        if np.linalg.norm(Geq[f].T @ a_ls - heq[f]) > _FARKAS_TOL * capacity[f]:
+            st_q[f], closest[f] = 1, a_ls
     y[:, :ke] = yq
     a = np.minimum(np.maximum(0.5 * np.einsum("nmp,np->nm", Geq, yq), lo), hi)
     status = np.select(
@@ -1008,7 +1007,7 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         ``neighbours``: solved frames (one per frame) whose multipliers seed the iteration;
         ``to``: the tolerance it stops at."""
         cols = np.concatenate([np.arange(ke)] + [np.arange(p)[blk(k)] for k in ks])
-        y_in = y[frames]
+        y_in = None if neighbours is None else y[frames]  # the cold start, if it stalls
         # Z0 = 0.1 I moves c by ~0.1 (unit-normalised S_i); tau0 puts the start near the path.
         zeta, tau0 = 0.1, np.full(frames.size, 1e-2)
         yb = np.zeros((frames.size, p))
@@ -1053,7 +1052,7 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         # boundary, where its steps stall: such a frame gets the cold start it had without
         # a neighbour.
         stalled = st_b == 3
-        if neighbours is not None and stalled.any():
+        if y_in is not None and stalled.any():
             y[frames[stalled]] = y_in[stalled]
             barrier(frames[stalled], ks, to=to)
 
@@ -1251,7 +1250,7 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         if status[f] == Status.INFEASIBLE:
             a[f] = a_best
     for f in np.flatnonzero(status == Status.EQUALITY_INFEASIBLE):
-        a[f] = closest_achievable(A[f], b[f], lo[f], hi[f])
+        a[f] = closest[f] if f in closest else closest_achievable(A[f], b[f], lo[f], hi[f])
     feasible_frames = (status == Status.OPTIMAL) | (status == Status.NOT_CONVERGED)
     dual[~feasible_frames] = np.nan
     objective = np.sum(a**2, axis=1)

@@ -109,7 +109,7 @@ import numpy as np
 
 from spinestab.status import STATUS_DTYPE, Status
 
-__all__ = ["BoxQPResult", "closest_achievable", "solve_box_qp"]
+__all__ = ["BoxQPResult", "closest_achievable", "farkas_margin", "moment_capacity", "solve_box_qp"]
 
 #: Armijo sufficient-increase constant (Nocedal & Wright 2006, sec. 3.1: "quite small").
 _ARMIJO = 1e-4
@@ -270,7 +270,7 @@ def solve_box_qp(
         start = np.asarray(start, dtype=float)
         if start.shape != b.shape or not np.all(np.isfinite(start)):
             raise ValueError(f"start must be finite with the shape of b, {b.shape}")
-    capacity = _capacity(A, lo, hi)
+    capacity = moment_capacity(A, lo, hi)
     lam, a, grad, code, iterations = _dual_newton(
         A,
         b,
@@ -362,7 +362,7 @@ def _validated(A, b, lower, upper):
     return A, b, lo, hi
 
 
-def _capacity(A, lo, hi):
+def moment_capacity(A, lo, hi):
     """Moment capacity per frame, ``max_j sum_i |A_ji| max(|l_i|, |u_i|)``, shape (n,) [N·m]."""
     reach = np.maximum(np.abs(lo), np.abs(hi))
     if reach.size == 1:
@@ -426,7 +426,7 @@ def _dual_newton(A, b, lo, hi, capacity, *, tol, feas_tol, max_iter, start=None)
             # multipliers diverge along the separating direction, so its margin only grows.
             open_ = np.flatnonzero(code < 0)
             if open_.size:
-                margin = _farkas_margin(lam[open_], t[open_], lb[open_], *_rows(open_, lo, hi))
+                margin = farkas_margin(lam[open_], t[open_], lb[open_], *_rows(open_, lo, hi))
                 code[open_[margin > certify[open_]]] = _CERTIFIED_INFEASIBLE
         if it == max_iter:
             code[code < 0] = _NOT_CONVERGED
@@ -615,7 +615,7 @@ def _dual_at(t, s, lb, db, alpha, lo, hi):
     return t_new, a_new, np.einsum("km,km->k", a_new, diff) + lb_new, lb_new
 
 
-def _farkas_margin(lam, t, lb, lo, hi):
+def farkas_margin(lam, t, lb, lo, hi):
     """``(d.b - max_{a in box} d.A a)`` for ``d = lam / |lam|``, shape (n,) [N·m].
 
     Positive means ``b`` is strictly separated from the achievable moments; the margin is
