@@ -1,6 +1,19 @@
-"""Where numba keeps the compiled kernels: one rule for every compiled module."""
+"""How numba compiles and keeps the kernels: one rule for every compiled module."""
 
 from __future__ import annotations
+
+from typing import Any
+
+from numba.core.cpu import CPUTargetOptions
+
+#: Compiler options for the functions of a kernel's inner loop that allocate nothing:
+#: without numba's reference counts. Numba counts the references to every array a function
+#: receives, unpacks from a tuple or slices, one atomic operation on entry and one on exit of
+#: each call; in the chain's forward run they were a fifth of the time per stage. Such a
+#: function cannot allocate (numba refuses to compile it) and must not keep a reference to
+#: an array past its call. (``_nrt`` is numba's own switch for that; a numba without it
+#: compiles the functions with the counts.)
+NO_REFCOUNT: dict[str, Any] = {"_nrt": False} if hasattr(CPUTargetOptions, "_nrt") else {}
 
 
 def enable_disk_cache(kernels) -> str | None:

@@ -38,7 +38,9 @@ equations of motion at a stage:
   non-zero entries).
 
 Layout (that of :mod:`spinestab.forward.kernels`): every work array is allocated once per
-run (:func:`_work`). The per-segment and per-fascicle quantities are rows of two flat
+run (:func:`_work`), and the loop and every function of a stage are compiled without
+reference counts (:data:`spinestab.kernel_cache.NO_REFCOUNT`; the counts were a quarter
+of the run's time). The per-segment and per-fascicle quantities are rows of two flat
 arrays with compile-time row strides (:data:`MAX_SPANNING_SEGMENTS`,
 :data:`MAX_FASCICLES`), so that the compiler can prove that the rows do not overlap and
 vectorise the loops over them; only the segments spanning a level are computed (a segment
@@ -71,7 +73,7 @@ from spinestab.forward.kernels import (
     MIN_ROW_STRIDE,
     _pow,
 )
-from spinestab.kernel_cache import enable_disk_cache
+from spinestab.kernel_cache import NO_REFCOUNT, enable_disk_cache
 
 N_LEVELS = 5
 N_DOF = 15
@@ -122,7 +124,7 @@ def _exp_parts(x):
     return t, (p if x == x else x)
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **NO_REFCOUNT)
 def _exp_row(x, bits):
     """x = exp(x) in place (a 1-D view; :func:`_exp_parts`). bits: int64 scratch (>= x.size)."""
     scale = bits.view(np.float64)
@@ -135,7 +137,7 @@ def _exp_row(x, bits):
         x[j] = x[j] * scale[j]
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **NO_REFCOUNT)
 def _pose(q, qd, c0, R, cen, ax, adot, omega, V):
     """Body rotations ``R`` (6, 3, 3), level centres ``cen``, Cardan axes ``ax`` and their rates
     ``adot`` (5, 3, 3) in S, body angular velocities ``omega`` (6, 3) and the prefix sums
@@ -255,7 +257,7 @@ def _sparse_columns(C):
     return rows, count
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **NO_REFCOUNT)
 def _expand(C, rows, count, r, out):
     """``out = C r`` over the non-zero entries of ``C`` (the same sums as the dense product:
     the skipped terms are exact zeros)."""
@@ -268,7 +270,7 @@ def _expand(C, rows, count, r, out):
             out[p] += C[p, i] * ri
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **NO_REFCOUNT)
 def _muscle_pass(
     MU, m, a_ff, k, theta_i, first, same_activation, curve, l_d, tap_off, tap_w, buf,
     continuous, spindle_exponent, static_factor, bits, bits2,
@@ -352,7 +354,7 @@ def _muscle_pass(
         MU[_F * _MP + i] = active + passive
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **NO_REFCOUNT)
 def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, full):
     """Path lengths and lengthening velocities (rows ``_L``, ``_LD`` of ``MU``) and, per
     spanning segment, its length, lengthening velocity, unit vector ``w`` and ``x_hi x w``
@@ -431,7 +433,7 @@ def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, full):
         MU[_LD * _MP + owner[sg]] += SG[_SLD * _SP + sg]
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **NO_REFCOUNT)
 def _level_moments(groups, owner, SG, MU, cen, ax, lev_n, lev_f, Q):
     """The tensions' generalised forces ``Q`` and their resultant ``lev_f`` per level:
     ``Q_jk = -a_jk . sum_s F (x_hi - c_j) x w = -a_jk . (lev_n_j - c_j x lev_f_j)`` over the
@@ -468,7 +470,7 @@ def _level_moments(groups, owner, SG, MU, cen, ax, lev_n, lev_f, Q):
             Q[3 * j + kk] = -(ax[j, kk, 0] * t0 + ax[j, kk, 1] * t1 + ax[j, kk, 2] * t2)
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **NO_REFCOUNT)
 def _dynamics(
     q, qd, ext_S, pm_S, R, cen, ax, adot, omega, mass, com_rel, inertia, stiffness, g_S,
     Jv, xb, IS, comp, tw, vc, accb, M, tau,
@@ -626,7 +628,7 @@ def _dynamics(
             M[p2, p] = M[p, p2]
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **NO_REFCOUNT)
 def _reduced_solve(C, C_rows, C_count, M, Q, tau, MC, A, rhs, Lc, Dinv, y, rdd):
     """``rdd`` solving ``C^T M C rdd = C^T (Q - tau)`` (Cholesky)."""
     d = C.shape[1]
@@ -687,7 +689,7 @@ def _reduced_solve(C, C_rows, C_count, M, Q, tau, MC, A, rhs, Lc, Dinv, y, rdd):
         rdd[i] = v * Dinv[i]
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **NO_REFCOUNT)
 def _eval(
     q, qd, a_ff, ext_S, pulse_k, direction, body_frame, pm_S, k, theta_i, first,
     same_activation, geometry, bodies, muscles, reflex, l_d, work, C_rows, C_count,
@@ -808,7 +810,7 @@ def _work(rel, muscles, reflex, d):
     )
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **NO_REFCOUNT)
 def _interpolate(samples, i, w, hold, out):
     """``out`` = the samples (n, c) at sample ``i`` held (``hold``) or interpolated linearly
     towards sample ``i + 1`` with weight ``w``: the formulas of
@@ -836,33 +838,41 @@ def run_chain(
     is shared but the read-only tables): runs in threads of one process run side by side
     (:func:`spinestab.forward.chain_sweep.chain_sweep`)."""
     C = bodies[5]
+    m = muscles[0].shape[0]
+    d = C.shape[1]
+    r0, rd0 = schedule[13], schedule[14]
+    C_rows, C_count = _sparse_columns(C)
+    state = (
+        r0.copy(), rd0.copy(), np.empty(d), np.empty(d), np.empty((4, d)), np.empty((4, d)),
+        np.empty(N_DOF), np.empty(N_DOF), np.empty(N_DOF), np.zeros(3),
+        np.empty((N_LEVELS, 3)), np.empty((N_LEVELS, 3)),
+    )  # fmt: skip
+    # Feed-forward activation and planned external moment at the step point, mid-step and
+    # next step point.
+    ff = (np.empty(m), np.empty(m), np.empty(m), np.empty(3), np.empty(3), np.empty(3))
+    _steps(
+        geometry, bodies, muscles, reflex, schedule, out, _work(geometry[1], muscles, reflex, d),
+        C_rows, C_count, state, ff,
+    )  # fmt: skip
+
+
+# Without reference counts (kernel_cache.NO_REFCOUNT), as the functions it calls (but
+# forward.kernels._pow, shared with the single joint's kernel); run_chain allocates.
+@njit(error_model="numpy", **NO_REFCOUNT)
+def _steps(geometry, bodies, muscles, reflex, schedule, out, work, C_rows, C_count, state, ff):
+    """The RK4 loop of :func:`run_chain` on the arrays it allocated."""
+    C = bodies[5]
     (
         h, stride, a_s, e_s, i_pts, w_pts, i_mid, w_mid, hold, l_d, pulse, direction,
         body_frame, r0, rd0,
     ) = schedule  # fmt: skip
     o_q, o_qd, o_qdd, o_pert, o_rate, o_fb, o_act, o_active, o_passive, o_force, o_reaction = out
+    r, rd, rs, rds, acc, vel, qs, qds, qdd, pm, pull, reaction = state
+    a_now, a_half, a_next, e_now, e_half, e_next = ff
     m = muscles[0].shape[0]
     K = i_mid.shape[0]
     d = C.shape[1]
-    work = _work(geometry[1], muscles, reflex, d)
     MU = work[7]
-    C_rows, C_count = _sparse_columns(C)
-    pull = np.empty((N_LEVELS, 3))
-    reaction = np.empty((N_LEVELS, 3))
-    qs = np.empty(N_DOF)
-    qds = np.empty(N_DOF)
-    qdd = np.empty(N_DOF)
-    pm = np.zeros(3)
-    r = r0.copy()
-    rd = rd0.copy()
-    rs = np.empty(d)
-    rds = np.empty(d)
-    acc = np.empty((4, d))
-    vel = np.empty((4, d))
-    # Feed-forward activation and planned external moment at the step point, mid-step and
-    # next step point.
-    a_now, a_half, a_next = np.empty(m), np.empty(m), np.empty(m)
-    e_now, e_half, e_next = np.empty(3), np.empty(3), np.empty(3)
     _interpolate(a_s, i_pts[0], w_pts[0], hold, a_next)
     _interpolate(e_s, i_pts[0], w_pts[0], hold, e_next)
 
@@ -918,7 +928,9 @@ def run_chain(
                 _expand(C, C_rows, C_count, rd, o_qd[i])
                 for p in range(3):
                     o_pert[i, p] = pm[p]
-                o_reaction[i] = reaction
+                for j in range(N_LEVELS):
+                    for c in range(3):
+                        o_reaction[i, j, c] = reaction[j, c]
                 for j in range(m):
                     o_rate[i, j] = MU[_RATE * _MP + j]
                     o_fb[i, j] = MU[_FB * _MP + j]
@@ -939,6 +951,6 @@ CACHE_PROBLEM = enable_disk_cache(
     (
         _exp_parts, _exp_row, _pose, _segment_table, _muscle_table, path_lengths,
         _sparse_columns, _expand, _muscle_pass, _segments, _level_moments, _dynamics,
-        _reduced_solve, _eval, _work, _interpolate, run_chain,
+        _reduced_solve, _eval, _work, _interpolate, run_chain, _steps,
     )
 )  # fmt: skip
