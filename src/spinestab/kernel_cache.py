@@ -6,7 +6,16 @@ from typing import Any
 
 from numba.core.cpu import CPUTargetOptions
 
-#: Compiler options for the functions of a kernel's inner loop that allocate nothing:
+#: Compile options (numba's, which its type stubs do not list): no kernel is called through a
+#: C pointer, so none gets the wrapper for it (:data:`CALLED_FROM_PYTHON`), and the functions
+#: that only compiled code calls get no wrapper to call them from Python either
+#: (:data:`INTERNAL`). A wrapper is code that numba writes and LLVM compiles at every first
+#: compile: 12 to 19 % of the compile time of the single joint's serial kernel (measured),
+#: mostly the Python wrapper of the run loop, which unpacks every array of its records.
+CALLED_FROM_PYTHON: dict[str, Any] = {"no_cfunc_wrapper": True}
+INTERNAL: dict[str, Any] = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
+
+#: Compile options for the functions of a kernel's inner loop that allocate nothing:
 #: without numba's reference counts. Numba counts the references to every array a function
 #: receives, unpacks from a tuple or slices, one atomic operation on entry and one on exit of
 #: each call; in the chain's forward run they were a fifth of the time per stage. Such a

@@ -73,7 +73,7 @@ from spinestab.forward.kernels import (
     MIN_ROW_STRIDE,
     _pow,
 )
-from spinestab.kernel_cache import NO_REFCOUNT, enable_disk_cache
+from spinestab.kernel_cache import CALLED_FROM_PYTHON, INTERNAL, NO_REFCOUNT, enable_disk_cache
 
 N_LEVELS = 5
 N_DOF = 15
@@ -124,7 +124,7 @@ def _exp_parts(x):
     return t, (p if x == x else x)
 
 
-@njit(error_model="numpy", **NO_REFCOUNT)
+@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _exp_row(x, bits):
     """x = exp(x) in place (a 1-D view; :func:`_exp_parts`). bits: int64 scratch (>= x.size)."""
     scale = bits.view(np.float64)
@@ -137,7 +137,7 @@ def _exp_row(x, bits):
         x[j] = x[j] * scale[j]
 
 
-@njit(error_model="numpy", **NO_REFCOUNT)
+@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _pose(q, qd, c0, R, cen, ax, adot, omega, V):
     """Body rotations ``R`` (6, 3, 3), level centres ``cen``, Cardan axes ``ax`` and their rates
     ``adot`` (5, 3, 3) in S, body angular velocities ``omega`` (6, 3) and the prefix sums
@@ -209,7 +209,7 @@ def _pose(q, qd, c0, R, cen, ax, adot, omega, V):
         V[j + 1, 2] = V[j, 2] + (w0 * c_1 - w1 * c_0)
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **INTERNAL)
 def _segment_table(rel):
     """The flat segment array (rows of :data:`_SP`): the spanning segments' end-point
     offsets ``rel`` (6, n) in rows ``_PX.._UZ``, the per-stage rows zero."""
@@ -220,7 +220,7 @@ def _segment_table(rel):
     return SG
 
 
-@njit(error_model="numpy", nogil=True)
+@njit(error_model="numpy", nogil=True, **CALLED_FROM_PYTHON)
 def path_lengths(q, c0, rel, groups, owner, fixed):
     """Path lengths (n, m) of the fascicles at the postures ``q`` (n, 15). [m]"""
     n = q.shape[0]
@@ -243,7 +243,7 @@ def path_lengths(q, c0, rel, groups, owner, fixed):
     return out
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **INTERNAL)
 def _sparse_columns(C):
     """The non-zero rows of each column of ``C`` (d, n_max) and their count (d,)."""
     n, d = C.shape
@@ -257,7 +257,7 @@ def _sparse_columns(C):
     return rows, count
 
 
-@njit(error_model="numpy", **NO_REFCOUNT)
+@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _expand(C, rows, count, r, out):
     """``out = C r`` over the non-zero entries of ``C`` (the same sums as the dense product:
     the skipped terms are exact zeros)."""
@@ -270,7 +270,7 @@ def _expand(C, rows, count, r, out):
             out[p] += C[p, i] * ri
 
 
-@njit(error_model="numpy", **NO_REFCOUNT)
+@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _muscle_pass(
     MU, m, a_ff, k, theta_i, first, same_activation, curve, l_d, tap_off, tap_w, buf,
     continuous, spindle_exponent, static_factor, bits, bits2,
@@ -354,7 +354,7 @@ def _muscle_pass(
         MU[_F * _MP + i] = active + passive
 
 
-@njit(error_model="numpy", **NO_REFCOUNT)
+@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, full):
     """Path lengths and lengthening velocities (rows ``_L``, ``_LD`` of ``MU``) and, per
     spanning segment, its length, lengthening velocity, unit vector ``w`` and ``x_hi x w``
@@ -435,7 +435,7 @@ def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, full):
         MU[_LD * _MP + owner[sg]] += SG[_SLD * _SP + sg]
 
 
-@njit(error_model="numpy", **NO_REFCOUNT)
+@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _level_moments(groups, owner, SG, MU, cen, ax, lev_n, lev_f, Q):
     """The tensions' generalised forces ``Q`` and their resultant ``lev_f`` per level:
     ``Q_jk = -a_jk . sum_s F (x_hi - c_j) x w = -a_jk . (lev_n_j - c_j x lev_f_j)`` over the
@@ -472,7 +472,7 @@ def _level_moments(groups, owner, SG, MU, cen, ax, lev_n, lev_f, Q):
             Q[3 * j + kk] = -(ax[j, kk, 0] * t0 + ax[j, kk, 1] * t1 + ax[j, kk, 2] * t2)
 
 
-@njit(error_model="numpy", **NO_REFCOUNT)
+@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _dynamics(
     q, qd, ext_S, pm_S, R, cen, ax, adot, omega, mass, com_rel, inertia, stiffness, g_S,
     Jv, xb, IS, comp, tw, vc, accb, M, tau,
@@ -630,7 +630,7 @@ def _dynamics(
             M[p2, p] = M[p, p2]
 
 
-@njit(error_model="numpy", **NO_REFCOUNT)
+@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _reduced_solve(C, C_rows, C_count, M, Q, tau, MC, A, rhs, Lc, Dinv, y, rdd):
     """``rdd`` solving ``C^T M C rdd = C^T (Q - tau)`` (Cholesky)."""
     d = C.shape[1]
@@ -691,7 +691,7 @@ def _reduced_solve(C, C_rows, C_count, M, Q, tau, MC, A, rhs, Lc, Dinv, y, rdd):
         rdd[i] = v * Dinv[i]
 
 
-@njit(error_model="numpy", **NO_REFCOUNT)
+@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _eval(
     q, qd, a_ff, ext_S, pulse_k, direction, body_frame, pm_S, k, theta_i, first,
     same_activation, geometry, bodies, muscles, reflex, l_d, work, C_rows, C_count,
@@ -760,7 +760,7 @@ def _eval(
                 ) - out_pull[j, c]
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **INTERNAL)
 def _muscle_table(muscles, reflex):
     """The flat muscle array (rows of :data:`_MP`) with its constant rows filled."""
     f_max, l0, slack, vscale = muscles[0], muscles[1], muscles[2], muscles[3]
@@ -776,7 +776,7 @@ def _muscle_table(muscles, reflex):
     return MU
 
 
-@njit(error_model="numpy")
+@njit(error_model="numpy", **INTERNAL)
 def _work(rel, muscles, reflex, d):
     """The work arrays of :func:`_eval`, allocated once per run."""
     m = muscles[0].shape[0]
@@ -812,7 +812,7 @@ def _work(rel, muscles, reflex, d):
     )
 
 
-@njit(error_model="numpy", **NO_REFCOUNT)
+@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _interpolate(samples, i, w, hold, out):
     """``out`` = the samples (n, c) at sample ``i`` held (``hold``) or interpolated linearly
     towards sample ``i + 1`` with weight ``w``: the formulas of
@@ -825,7 +825,7 @@ def _interpolate(samples, i, w, hold, out):
             out[j] = (1.0 - w) * samples[i, j] + w * samples[i + 1, j]
 
 
-@njit(error_model="numpy", nogil=True)
+@njit(error_model="numpy", nogil=True, **CALLED_FROM_PYTHON)
 def run_chain(
     geometry,
     bodies,
@@ -860,7 +860,7 @@ def run_chain(
 
 # Without reference counts (kernel_cache.NO_REFCOUNT), as the functions it calls (but
 # forward.kernels._pow, shared with the single joint's kernel); run_chain allocates.
-@njit(error_model="numpy", **NO_REFCOUNT)
+@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _steps(geometry, bodies, muscles, reflex, schedule, out, work, C_rows, C_count, state, ff):
     """The RK4 loop of :func:`run_chain` on the arrays it allocated."""
     C = bodies[5]

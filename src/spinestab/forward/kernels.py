@@ -60,7 +60,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numba import config, get_num_threads, njit, prange, set_num_threads
 
-from spinestab.kernel_cache import enable_disk_cache
+from spinestab.kernel_cache import CALLED_FROM_PYTHON, INTERNAL, enable_disk_cache
 
 #: Threads numba may use (``NUMBA_NUM_THREADS``, by default the number of cores). numba's
 #: config module puts its settings into its namespace at import time (``globals()[name]``),
@@ -105,15 +105,7 @@ _HALF_BITS = 0x3FE0000000000000  # 0.5
 _SQRT2_MANTISSA = 0x6A09E667F3BCD  # mantissa bits of sqrt(2)
 _TINY = 2.2250738585072014e-308  # smallest normal double
 
-#: Compile options (numba's, which its type stubs do not list): no function here is called
-#: through a C pointer, so none gets the wrapper for it (:data:`_CALLED_FROM_PYTHON`), and the
-#: functions that only compiled code calls get no wrapper to call them from Python either
-#: (:data:`_INTERNAL`). A wrapper is code that numba writes and LLVM compiles at every first
-#: compile: 12 to 19 % of the compile time of the serial kernel (measured), mostly the Python
-#: wrapper of the run loop, which unpacks every array of the four records. The tests
-#: call :func:`_exp` and :func:`_pow` from Python.
-_CALLED_FROM_PYTHON: dict[str, Any] = {"no_cfunc_wrapper": True}
-_INTERNAL: dict[str, Any] = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
+# Compile options: spinestab.kernel_cache (the tests call _exp and _pow from Python).
 
 
 #: The row stride of the per-muscle table and scratch of every model of up to this many
@@ -191,7 +183,7 @@ _I0_AT, _I1_AT, _I2_AT, _O0_AT, _O1_AT, _O2_AT, _INV_L0_AT, _INV_VS_AT, _SLACK_A
 ) = (r * _MP for r in range(_NS))
 
 
-@njit(error_model="numpy", **_CALLED_FROM_PYTHON)
+@njit(error_model="numpy", **CALLED_FROM_PYTHON)
 def _exp(x, bits):
     """x = exp(x) in place (a 1-D view), within about 1 ulp of libm.
 
@@ -229,7 +221,7 @@ def _exp(x, bits):
         x[j] = x[j] * scale[j]
 
 
-@njit(error_model="numpy", **_CALLED_FROM_PYTHON)
+@njit(error_model="numpy", **CALLED_FROM_PYTHON)
 def _pow(x, e, out, bits, mbits):
     """out = x ** e where x is at least the smallest normal double (else 1), as
     exp(e log x): a few ulp. x and out: 1-D views of one size.
@@ -262,7 +254,7 @@ def _pow(x, e, out, bits, mbits):
     _exp(out, bits)
 
 
-@njit(error_model="numpy", fastmath={"reassoc", "nsz"}, **_INTERNAL)
+@njit(error_model="numpy", fastmath={"reassoc", "nsz"}, **INTERNAL)
 def _moment(S, n):
     """sum_j n_j F_j, (3,): reassociation lets the compiler sum in vector lanes."""
     t0 = t1 = t2 = 0.0
@@ -274,7 +266,7 @@ def _moment(S, n):
     return t0, t1, t2
 
 
-@njit(error_model="numpy", **_INTERNAL)
+@njit(error_model="numpy", **INTERNAL)
 def _pull(S, P, n):
     """sum_j F_j (O_j - p_j) / L_j, (3,) in S: the muscles' pull on the trunk for the running
     load peaks (the recorded pull keeps the reference's order).
@@ -316,7 +308,7 @@ def _pull(S, P, n):
     return t0, t1, t2
 
 
-@njit(error_model="numpy", **_INTERNAL)
+@njit(error_model="numpy", **INTERNAL)
 def _solve3(A, b, x, M):
     """x = A^-1 b for a 3x3 A by Gaussian elimination with partial pivoting (M: (3, 4) scratch)."""
     for i in range(3):
@@ -342,7 +334,7 @@ def _solve3(A, b, x, M):
         x[i] = s / M[i, i]
 
 
-@njit(error_model="numpy", **_INTERNAL)
+@njit(error_model="numpy", **INTERNAL)
 def _uniform_taps(tap_offset, tap_weight, t, i, m):
     """True when every muscle of run i has the same tap at stage position t."""
     for j in range(1, m):
@@ -461,7 +453,7 @@ def _body_rates(c1, c2, s1, s2, qd0, qd1, qd2):
     return -s2 * c1 * qd0 + c2 * qd1, s1 * qd0 + 1.0 * qd2, c1 * c2 * qd0 + s2 * qd1
 
 
-@njit(error_model="numpy", **_CALLED_FROM_PYTHON)
+@njit(error_model="numpy", **CALLED_FROM_PYTHON)
 def integrate_serial(i0, i1, k0, k1, const, inp, state, out):
     """Steps k0 <= k < k1 of runs i0 <= i < i1, one after another (and the last sample
     when k1 = K).
@@ -819,7 +811,7 @@ def integrate_serial(i0, i1, k0, k1, const, inp, state, out):
             qd[i, a_] = y[0, 3 + a_]
 
 
-@njit(parallel=True, error_model="numpy", **_CALLED_FROM_PYTHON)
+@njit(parallel=True, error_model="numpy", **CALLED_FROM_PYTHON)
 def integrate_parallel(i0, i1, k0, k1, const, inp, state, out):
     """:func:`integrate_serial` with the runs spread over numba's threads."""
     for i in prange(i0, i1):
