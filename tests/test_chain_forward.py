@@ -366,3 +366,39 @@ def test_a_chain_sent_to_another_process_runs_the_senders_compiled_kernel(chain)
     simulate_chain(chain, a, t, z, z, engine="numba")
     simulate_chain(pickle.loads(pickle.dumps(chain)), a, t, z, z, engine="numba")
     assert len(kernel.signatures) == 1
+
+
+def test_the_kernel_compile_options_are_numbas_and_a_run_frees_what_it_allocates(chain):
+    # The options of kernel_cache are numba's own (its type stubs do not list them): an
+    # upgrade that drops one fails here, not with a KeyError at the import of a kernel. The
+    # stage functions run without reference counts; every array the kernel allocates is
+    # still freed at the end of the run (numba's allocation counters balance).
+    pytest.importorskip("numba")
+    from numba.core.cpu import CPUTargetOptions
+    from numba.core.runtime import _nrt_python, rtsys
+
+    from spinestab import kernel_cache
+
+    for options in (
+        kernel_cache.CALLED_FROM_PYTHON,
+        kernel_cache.INTERNAL,
+        kernel_cache.NO_REFCOUNT,
+    ):
+        assert all(hasattr(CPUTargetOptions, name) for name in options), options
+    t = np.arange(21) * 1e-3
+    z = np.zeros((t.size, N_CHAIN_DOF))
+    a = np.full((t.size, chain.n_muscles), 0.05)
+    reflex = reflex_gains(chain, gain=300.0)
+    simulate_chain(chain, a, t, z, z, reflex=reflex, engine="numba")  # compiled or loaded
+    was_on = _nrt_python.memsys_stats_enabled()
+    _nrt_python.memsys_enable_stats()  # (NUMBA_NRT_STATS=1 at start-up)
+    try:
+        before = rtsys.get_allocation_stats()
+        res = simulate_chain(chain, a, t, z, z, reflex=reflex, engine="numba")
+        after = rtsys.get_allocation_stats()
+    finally:
+        if not was_on:
+            _nrt_python.memsys_disable_stats()
+    assert after.alloc - before.alloc > 0  # the run's work arrays
+    assert after.alloc - before.alloc == after.free - before.free
+    assert np.isfinite(res.q).all()

@@ -39,7 +39,7 @@ equations of motion at a stage:
 
 Layout (that of :mod:`spinestab.forward.kernels`): every work array is allocated once per
 run (:func:`_work`), and the loop and every function of a stage are compiled without
-reference counts (:data:`spinestab.kernel_cache.NO_REFCOUNT`; the counts were a quarter
+reference counts (:data:`spinestab.kernel_cache.NO_REFCOUNT`; the counts took 18 to 28 %
 of the run's time). The per-segment and per-fascicle quantities are rows of two flat
 arrays with compile-time row strides (:data:`MAX_SPANNING_SEGMENTS`,
 :data:`MAX_FASCICLES`), so that the compiler can prove that the rows do not overlap and
@@ -124,7 +124,7 @@ def _exp_parts(x):
     return t, (p if x == x else x)
 
 
-@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
+@njit(error_model="numpy", **CALLED_FROM_PYTHON, **NO_REFCOUNT)  # (tests call it)
 def _exp_row(x, bits):
     """x = exp(x) in place (a 1-D view; :func:`_exp_parts`). bits: int64 scratch (>= x.size)."""
     scale = bits.view(np.float64)
