@@ -858,8 +858,9 @@ def run_chain(
     )  # fmt: skip
 
 
-# Without reference counts (kernel_cache.NO_REFCOUNT), as the functions it calls (but
-# forward.kernels._pow, shared with the single joint's kernel); run_chain allocates.
+# Without reference counts (kernel_cache.NO_REFCOUNT): numba compiles a function's callees
+# with its own options, so everything a stage calls runs without them (forward.kernels._pow
+# included); run_chain allocates.
 @njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _steps(geometry, bodies, muscles, reflex, schedule, out, work, C_rows, C_count, state, ff):
     """The RK4 loop of :func:`run_chain` on the arrays it allocated."""
