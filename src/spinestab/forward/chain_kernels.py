@@ -391,11 +391,16 @@ def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, full):
         V2 = V[bh, 2] - V[bl, 2]
         for i in range(g1 - g0 if not full else 0):  # lengths only (the same sums)
             sg = g0 + i
-            p0, p1, p2 = SG[_PX * _SP + sg], SG[_PY * _SP + sg], SG[_PZ * _SP + sg]
+            x0, x1, x2 = SG[_PX * _SP + sg], SG[_PY * _SP + sg], SG[_PZ * _SP + sg]
+            if bl > 0:  # (as below)
+                p0, p1, p2 = x0, x1, x2
+                x0 = a0 + (A00 * p0 + A01 * p1 + A02 * p2)
+                x1 = a1 + (A10 * p0 + A11 * p1 + A12 * p2)
+                x2 = a2 + (A20 * p0 + A21 * p1 + A22 * p2)
             u0, u1, u2 = SG[_UX * _SP + sg], SG[_UY * _SP + sg], SG[_UZ * _SP + sg]
-            d0 = (b0 + (B00 * u0 + B01 * u1 + B02 * u2)) - (a0 + (A00 * p0 + A01 * p1 + A02 * p2))
-            d1 = (b1 + (B10 * u0 + B11 * u1 + B12 * u2)) - (a1 + (A10 * p0 + A11 * p1 + A12 * p2))
-            d2 = (b2 + (B20 * u0 + B21 * u1 + B22 * u2)) - (a2 + (A20 * p0 + A21 * p1 + A22 * p2))
+            d0 = (b0 + (B00 * u0 + B01 * u1 + B02 * u2)) - x0
+            d1 = (b1 + (B10 * u0 + B11 * u1 + B12 * u2)) - x1
+            d2 = (b2 + (B20 * u0 + B21 * u1 + B22 * u2)) - x2
             SG[_SL * _SP + sg] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         for i in range(g1 - g0 if full else 0):
             sg = g0 + i
