@@ -250,7 +250,7 @@ def test_signals_wait_for_the_swap(tmp_path):
     got = []
     previous = signal.signal(signal.SIGTERM, lambda *_: got.append("delivered"))
     try:
-        with folders._signals_deferred():
+        with folders.signals_deferred():
             os.kill(os.getpid(), signal.SIGTERM)
             got.append("still swapping")
     finally:

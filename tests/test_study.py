@@ -914,3 +914,51 @@ def test_length_inertia_and_direction_runs_on_the_cluster_are_bit_identical(tmp_
     a = run_study(prep, tmp_path / "serial", workers=0).store
     b = run_study(prep, tmp_path / "cluster", workers=2).store
     assert_identical(a, b)
+
+
+class _SignalsWhenRead:
+    """Values that send a real SIGINT to this process when they are read (in the middle of
+    a batch's write, as an interruption can)."""
+
+    ndim = 1
+
+    def __init__(self, values):
+        self.values = values
+
+    def __array__(self, dtype=None, copy=None):
+        signal.raise_signal(signal.SIGINT)
+        return np.asarray(self.values, dtype=dtype)
+
+
+def test_a_signal_during_a_batch_write_waits_until_the_batch_is_marked_done(tmp_path):
+    # Cut in the middle, zarr's writes went on in its I/O thread while the interpreter shut
+    # down, and `spinestab study` printed their failure with a traceback after Ctrl-C. The
+    # batch is now written and marked done first; the KeyboardInterrupt comes after.
+    import xarray as xr
+
+    from spinestab.study.design import Design
+
+    design = Design(
+        kind="sweep",
+        names=("gain",),
+        values=np.arange(6.0)[:, None],
+        batch_size=3,
+        seed=None,
+        sampling=None,
+        description={},
+    )
+    path = tmp_path / "study.zarr"
+    store_mod.create_store(path, design=design, groups=("ES",), measures=("rms_error",), attrs={})
+    result = {
+        "rms_error": _SignalsWhenRead([1.0, 2.0, 3.0]),
+        "peak_feedback": np.full((3, 1), 0.5),
+        "finite": np.ones(3, dtype=bool),
+        "kernel_s": 0.0,
+        "batch_s": 0.0,
+    }
+    with pytest.raises(KeyboardInterrupt):
+        store_mod.write_batch(path, 0, design.batch(0), result)
+    assert store_mod.done_batches(path).tolist() == [True, False]
+    with xr.open_zarr(path, consolidated=True) as ds:
+        np.testing.assert_array_equal(ds.rms_error.values[:3], [1.0, 2.0, 3.0])
+        assert np.isnan(ds.rms_error.values[3:]).all()

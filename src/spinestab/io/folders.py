@@ -258,9 +258,10 @@ def check_output_name(out: Path) -> None:
 
 
 @contextlib.contextmanager
-def _signals_deferred() -> Iterator[None]:
+def signals_deferred() -> Iterator[None]:
     """SIGINT and SIGTERM that arrive during the block are held and raised again when it
-    ends (to their own handlers, as if they had come then)."""
+    ends (to their own handlers, as if they had come then): for a write that must not be
+    cut in half (the swap of a published folder, a study's batch)."""
     if threading.current_thread() is not threading.main_thread():
         yield  # only the main thread can set handlers (and receives the signals)
         return
@@ -459,7 +460,7 @@ def _publish(tmp: Path, out: Path, expected: str | None) -> None:
         # The swap is two renames: Ctrl-C or SIGTERM between them would leave the old folder
         # aside and no result in place, so they wait until it is done; a failed second
         # rename puts the old folder back.
-        with _signals_deferred():
+        with signals_deferred():
             os.rename(out, aside)
             try:
                 os.rename(tmp, out)

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from spinestab.errors import InputError, OutputError
-from spinestab.io.folders import check_output_name
+from spinestab.io.folders import check_output_name, signals_deferred
 
 __all__ = ["MARKER", "STORE", "StudyFolder", "claim_folder"]
 
@@ -282,27 +282,38 @@ def done_batches(path: Path) -> np.ndarray:
 
 
 def write_batch(path: Path, b: int, sl: slice, result: dict[str, np.ndarray]) -> None:
-    """Write the region of batch ``b`` (runs ``sl``), then mark the batch done."""
+    """Write the region of batch ``b`` (runs ``sl``), then mark the batch done.
+
+    A SIGINT or SIGTERM during the write is held until the batch is marked done
+    (:func:`spinestab.io.folders.signals_deferred`): cut in the middle, zarr's writes went
+    on in its I/O thread while the interpreter shut down, and the interrupted command
+    printed their failure ("cannot schedule new futures after shutdown") with a traceback.
+    """
     import xarray as xr
 
-    data = {}
-    for name, v in result.items():
-        if name in ("kernel_s", "batch_s"):
-            continue
-        dims = (
-            ("run",) if v.ndim == 1 else ("run", "group" if name == "peak_feedback" else "sample")
+    with signals_deferred():
+        data = {}
+        for name, v in result.items():
+            if name in ("kernel_s", "batch_s"):
+                continue
+            dims = (
+                ("run",)
+                if v.ndim == 1
+                else ("run", "group" if name == "peak_feedback" else "sample")
+            )
+            data[name] = (dims, v)
+        xr.Dataset(data).to_zarr(path, region={"run": sl}, mode="r+")
+        xr.Dataset({"batch_done": (("batch",), np.array([True]))}).to_zarr(
+            path, region={"batch": slice(b, b + 1)}, mode="r+"
         )
-        data[name] = (dims, v)
-    xr.Dataset(data).to_zarr(path, region={"run": sl}, mode="r+")
-    xr.Dataset({"batch_done": (("batch",), np.array([True]))}).to_zarr(
-        path, region={"batch": slice(b, b + 1)}, mode="r+"
-    )
 
 
 def set_attrs(path: Path, attrs: dict) -> None:
-    """Update the store's attributes (timings at the end)."""
+    """Update the store's attributes (timings at the end); signals wait as in
+    :func:`write_batch`."""
     import zarr
 
-    group = zarr.open_group(str(path), mode="r+")
-    group.attrs.update(attrs)
-    zarr.consolidate_metadata(str(path), zarr_format=2)
+    with signals_deferred():
+        group = zarr.open_group(str(path), mode="r+")
+        group.attrs.update(attrs)
+        zarr.consolidate_metadata(str(path), zarr_format=2)
