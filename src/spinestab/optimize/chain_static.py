@@ -175,7 +175,9 @@ def solve_warm(
     if engine != "numpy" and _qp_kernels is not None:
         A = np.ascontiguousarray(A, dtype=float)
         b = np.ascontiguousarray(b, dtype=float)
-        valid = 0.0 < tol <= _FEAS_TOL and np.all(np.isfinite(b))  # else the reference says why
+        valid = 0.0 < tol <= INFEASIBILITY_TOL and np.all(
+            np.isfinite(b)
+        )  # else the reference says why
         if valid and A.ndim == 3 and A.shape[:2] == (n, k):
             return _solve_compiled(A, b, tol, anchors, rest, anchors[near])
     first = solve_box_qp(A[anchors], b[anchors], lower=0.0, upper=1.0, tol=tol)
@@ -197,9 +199,6 @@ def solve_warm(
 
 #: Engines of :func:`solve_warm`.
 ENGINES = ("numba", "numpy")
-#: The reference's defaults of :func:`~spinestab.optimize.qp.solve_box_qp`, which
-#: :func:`solve_warm` uses.
-_FEAS_TOL, _MAX_ITER = INFEASIBILITY_TOL, MAX_ITER
 
 
 def _solve_compiled(A, b, tol, anchors, rest, nearest) -> BoxQPResult:
@@ -233,7 +232,7 @@ def _solve_compiled(A, b, tol, anchors, rest, nearest) -> BoxQPResult:
             value[frames] = getattr(ref, name) if name != "residual" else -ref.residual
         code[frames] = np.where(ref.status == Status.OPTIMAL, _qp_kernels.CONVERGED, -1)
 
-    kernel_args = (tol, warm_tol, _FEAS_TOL, _MAX_ITER, *out)
+    kernel_args = (tol, warm_tol, INFEASIBILITY_TOL, MAX_ITER, *out)  # solve_box_qp's defaults
     _qp_kernels.solve_frames(A, b, anchors, start_row, *kernel_args)
     back = anchors[(code[anchors] != _qp_kernels.CONVERGED) | ~np.isfinite(capacity[anchors])]
     if back.size:

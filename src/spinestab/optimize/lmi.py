@@ -491,9 +491,6 @@ _WARM_TAU, _WARM_Z = 1e-3, 1e-3
 #: Duality gap at which the barrier hands a 3 x 3 LMI's frames to the Newton polish.
 _POLISH_FROM = 1e-4
 _CHAIN_STRIDE = 16
-#: Farkas' test of the plain QP phase, relative to the moment capacity (solve_box_qp's
-#: default ``infeasibility_tol``).
-_FARKAS_TOL = INFEASIBILITY_TOL
 #: Newton steps after which a barrier started from a neighbour's optimum is given up for
 #: the cold start: what the cold start takes at most on the bundled tasks (13 steps with
 #: a 3 x 3 LMI, 24 with the chain's), and three times what a seeded start takes there
@@ -964,7 +961,7 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         tol=tol,
         tol_eq=tol_eq,
         p_ub=p_ub,
-        farkas_tol=_FARKAS_TOL * capacity,
+        farkas_tol=INFEASIBILITY_TOL * capacity,  # Farkas' test as solve_box_qp's
         **opts,
     )
     # A moment just out of reach can stay below Farkas' threshold for the whole iteration
@@ -973,7 +970,7 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
     closest = {}  # the frames decided so: their closest activations, for the result
     for f in np.flatnonzero(st_q == 3):
         a_ls = closest_achievable(Geq[f].T, heq[f], lo[f], hi[f])
-        if np.linalg.norm(Geq[f].T @ a_ls - heq[f]) > _FARKAS_TOL * capacity[f]:
+        if np.linalg.norm(Geq[f].T @ a_ls - heq[f]) > INFEASIBILITY_TOL * capacity[f]:
             st_q[f], closest[f] = 1, a_ls
     y[:, :ke] = yq
     a = np.minimum(np.maximum(0.5 * np.einsum("nmp,np->nm", Geq, yq), lo), hi)
