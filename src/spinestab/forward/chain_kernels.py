@@ -847,7 +847,7 @@ def run_chain(
     C = bodies[5]
     m = muscles[0].shape[0]
     d = C.shape[1]
-    r0, rd0 = schedule[13], schedule[14]
+    r0, rd0 = schedule[-2:]  # the start (the last two entries)
     C_rows, C_count = _sparse_columns(C)
     state = (
         r0.copy(), rd0.copy(), np.empty(d), np.empty(d), np.empty((4, d)), np.empty((4, d)),
@@ -868,11 +868,12 @@ def run_chain(
 # included); run_chain allocates.
 @njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _steps(geometry, bodies, muscles, reflex, schedule, out, work, C_rows, C_count, state, ff):
-    """The RK4 loop of :func:`run_chain` on the arrays it allocated."""
+    """The RK4 loop of :func:`run_chain` on the arrays it allocated (the start is in
+    ``state``)."""
     C = bodies[5]
     (
         h, stride, a_s, e_s, i_pts, w_pts, i_mid, w_mid, hold, l_d, pulse, direction,
-        body_frame, r0, rd0,
+        body_frame, _, _,
     ) = schedule  # fmt: skip
     o_q, o_qd, o_qdd, o_pert, o_rate, o_fb, o_act, o_active, o_passive, o_force, o_reaction = out
     r, rd, rs, rds, acc, vel, qs, qds, qdd, pm, pull, reaction = state
