@@ -312,7 +312,10 @@ def test_kernel_agrees_with_the_numpy_reference(chain, mode, frame):
     ):
         a, b = getattr(ref, name), getattr(fast, name)
         np.testing.assert_allclose(b, a, rtol=0, atol=RTOL_ENGINE * np.abs(a).max(), err_msg=name)
-    np.testing.assert_allclose(fast.loads.compression, ref.loads.compression, rtol=RTOL_ENGINE)
+    for name in ("compression", "shear_anterior", "shear_right"):  # the kernel's reactions
+        a, b = getattr(ref.loads, name), getattr(fast.loads, name)
+        scale = np.abs(ref.loads.compression).max()
+        np.testing.assert_allclose(b, a, rtol=0, atol=RTOL_ENGINE * scale, err_msg=name)
 
 
 def test_kernel_tables_are_built_once_per_model(chain):

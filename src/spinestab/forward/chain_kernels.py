@@ -22,18 +22,21 @@ equations of motion at a stage:
   with reciprocals for the constant divisors, the vectorised power of
   :mod:`spinestab.forward.kernels` and its exp's range reduction with a shorter chain of
   dependent operations for the two exponentials per fascicle, about 1 ulp).
-* Dynamics by Jacobians instead of the reference's recursion (Kane & Levinson 1985,
-  *Dynamics: Theory and Applications*; Featherstone 2008, *Rigid Body Dynamics
-  Algorithms*, §2.13 and ch. 6): body b's centre of mass moves by
-  ``J_bp = a_p x (x_b - c_j(p))`` and turns by ``G_bp = a_p`` for the coordinates below it,
-  and the generalised inertial, gravity, disc and external forces are ``J^T`` / ``G^T`` of
-  the bodies' forces and moments, with the velocity-product accelerations
-  ``sum_p [adot_p x (x_b - c_j) + a_p x (v_b - v_cj)] qd_p``
-  (``adot_jk = omega_j x a_jk + R_j ds_k/dt``). The mass matrix
-  ``M = sum_b m_b J_b^T J_b + G_b^T I_b G_b`` is assembled by composite rigid bodies
+* Dynamics: the generalised bias forces (velocity products, gravity, discs, external
+  moments) by the recursive Newton-Euler algorithm (Featherstone 2008, *Rigid Body
+  Dynamics Algorithms*, §5.3) on the Cardan axes: outwards, the bodies' angular
+  accelerations ``alpha_b = alpha_{b-1} + sum_p adot_p qd_p`` (``adot_jk = omega_j x a_jk +
+  R_j ds_k/dt``) and the accelerations of the level centres and centres of mass of a rigid
+  body, ``x'' = c'' + alpha x (x - c) + omega x (omega x (x - c))``; inwards, the moment about
+  each level's centre of the bodies above it, ``N_j``, projected on the level's axes,
+  ``tau_p = a_p . N_j``. The reference's inverse dynamics sums the same free-body balance
+  over the bodies' accelerations from its own kinematics. The mass matrix
+  ``M = sum_b m_b J_b^T J_b + G_b^T I_b G_b`` (``J_bp = a_p x (x_b - c_j(p))``,
+  ``G_bp = a_p``) is assembled by composite rigid bodies
   (Featherstone 2008, §6.2): level j's coordinate p moves the bodies above j by the twist
   ``(a_p, c_j x a_p)``, and ``M[p, p2]`` is the twist of p2 dotted with the momentum of
-  the composite of the bodies above j(p) >= j(p2) moving with the twist of p. Then
+  the composite of the bodies above j(p) >= j(p2) moving with the twist of p, where the
+  reference takes M's columns from its inverse dynamics of unit accelerations. Then
   ``C^T M C r'' = C^T (Q_mus - tau0)`` is solved by Cholesky (the products by C over its
   non-zero entries).
 
@@ -478,31 +481,56 @@ def _level_moments(groups, owner, SG, MU, cen, ax, lev_n, lev_f, Q):
 
 
 @njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
+def _accelerations(cen, xb, ax, adot, omega, qd, qdd, alpha, accb):
+    """Angular accelerations ``alpha`` (5, 3) of the moving bodies and linear accelerations
+    ``accb`` (5, 3) of their centres of mass ``xb`` for the rates ``qd`` and accelerations
+    ``qdd``, outwards from the fixed pelvis (the forward pass of the recursive Newton-Euler
+    algorithm, Featherstone 2008, §5.3): ``alpha_b = alpha_{b-1} + sum_p (adot_p qd_p + a_p
+    qdd_p)`` over level b's coordinates, and a point x of body b, which turns about level b's
+    centre, accelerates by ``c_b'' + alpha_b x (x - c_b) + omega_b x (omega_b x (x - c_b))``
+    (the centre c_b a point of the body below, the pelvis's fixed)."""
+    al0 = al1 = al2 = 0.0  # the body below's angular acceleration (the pelvis: 0)
+    ac0 = ac1 = ac2 = 0.0  # the level centre's acceleration (L5-S1's: 0)
+    for b in range(N_LEVELS):
+        if b > 0:  # c_b on body b - 1 (rotation index b), from c_{b-1}
+            r0 = cen[b, 0] - cen[b - 1, 0]
+            r1 = cen[b, 1] - cen[b - 1, 1]
+            r2 = cen[b, 2] - cen[b - 1, 2]
+            w0, w1, w2 = omega[b, 0], omega[b, 1], omega[b, 2]
+            u0 = w1 * r2 - w2 * r1
+            u1 = w2 * r0 - w0 * r2
+            u2 = w0 * r1 - w1 * r0
+            ac0 += (al1 * r2 - al2 * r1) + (w1 * u2 - w2 * u1)
+            ac1 += (al2 * r0 - al0 * r2) + (w2 * u0 - w0 * u2)
+            ac2 += (al0 * r1 - al1 * r0) + (w0 * u1 - w1 * u0)
+        for kk in range(3):
+            p = 3 * b + kk
+            d, dd = qd[p], qdd[p]
+            al0 += adot[b, kk, 0] * d + ax[b, kk, 0] * dd
+            al1 += adot[b, kk, 1] * d + ax[b, kk, 1] * dd
+            al2 += adot[b, kk, 2] * d + ax[b, kk, 2] * dd
+        alpha[b, 0], alpha[b, 1], alpha[b, 2] = al0, al1, al2
+        r0 = xb[b, 0] - cen[b, 0]
+        r1 = xb[b, 1] - cen[b, 1]
+        r2 = xb[b, 2] - cen[b, 2]
+        w0, w1, w2 = omega[b + 1, 0], omega[b + 1, 1], omega[b + 1, 2]
+        u0 = w1 * r2 - w2 * r1
+        u1 = w2 * r0 - w0 * r2
+        u2 = w0 * r1 - w1 * r0
+        accb[b, 0] = ac0 + ((al1 * r2 - al2 * r1) + (w1 * u2 - w2 * u1))
+        accb[b, 1] = ac1 + ((al2 * r0 - al0 * r2) + (w2 * u0 - w0 * u2))
+        accb[b, 2] = ac2 + ((al0 * r1 - al1 * r0) + (w0 * u1 - w1 * u0))
+
+
+@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _dynamics(
     q, qd, ext_S, pm_S, R, cen, ax, adot, omega, mass, com_rel, inertia, stiffness, g_S,
-    Jv, xb, IS, comp, tw, vc, accb, M, tau,
+    alpha, xb, IS, comp, tw, no_qdd, accb, M, tau,
 ):  # fmt: skip
     """Mass matrix ``M`` (composite rigid bodies) and the generalised bias ``tau`` (velocity
-    products, gravity, discs, external moments) by the bodies' Jacobians ``Jv``
-    (velocity-product accelerations of the centres of mass: ``accb``)."""
-    # --- dynamics by Jacobians (bodies above each level only) ---
-    # Coordinate p = 3 j + k is level j's axis k: ax[j, k] = axis[p], adot likewise.
-    axis = ax.reshape((N_DOF, 3))
-    axis_dot = adot.reshape((N_DOF, 3))
-    for j in range(N_LEVELS):  # velocity of each level centre
-        for a in range(3):
-            vc[j, a] = 0.0
-        for jj in range(j):
-            r0 = cen[j, 0] - cen[jj, 0]
-            r1 = cen[j, 1] - cen[jj, 1]
-            r2 = cen[j, 2] - cen[jj, 2]
-            for p in range(3 * jj, 3 * jj + 3):
-                a0, a1, a2 = axis[p, 0], axis[p, 1], axis[p, 2]
-                vc[j, 0] += (a1 * r2 - a2 * r1) * qd[p]
-                vc[j, 1] += (a2 * r0 - a0 * r2) * qd[p]
-                vc[j, 2] += (a0 * r1 - a1 * r0) * qd[p]
-    for p in range(N_DOF):
-        tau[p] = 0.0
+    products, gravity, discs, external moments) by the recursive Newton-Euler algorithm
+    (Featherstone 2008, §5.3; ``accb``: the velocity-product accelerations of the centres of
+    mass, ``no_qdd`` zeros)."""
     for b in range(N_LEVELS):
         for a in range(3):
             xb[b, a] = cen[b, a] + (
@@ -519,74 +547,49 @@ def _dynamics(
             t2 += R[b + 1, a, 2] * inertia[b, 2, 2]
             for c in range(3):
                 IS[b, a, c] = t0 * R[b + 1, c, 0] + t1 * R[b + 1, c, 1] + t2 * R[b + 1, c, 2]
-        n_p = 3 * (b + 1)
-        x0, x1, x2 = xb[b, 0], xb[b, 1], xb[b, 2]
-        vb0 = vb1 = vb2 = 0.0
-        for jj in range(b + 1):
-            r0 = x0 - cen[jj, 0]
-            r1 = x1 - cen[jj, 1]
-            r2 = x2 - cen[jj, 2]
-            for p in range(3 * jj, 3 * jj + 3):
-                a0, a1, a2 = axis[p, 0], axis[p, 1], axis[p, 2]
-                J0 = a1 * r2 - a2 * r1
-                J1 = a2 * r0 - a0 * r2
-                J2 = a0 * r1 - a1 * r0
-                Jv[b, p, 0], Jv[b, p, 1], Jv[b, p, 2] = J0, J1, J2
-                vb0 += J0 * qd[p]
-                vb1 += J1 * qd[p]
-                vb2 += J2 * qd[p]
-        # Velocity-product accelerations (qdd = 0) of the centre of mass and the body.
-        c0_ = c1_ = c2_ = 0.0
-        al0 = al1 = al2 = 0.0
-        for jj in range(b + 1):
-            r0 = x0 - cen[jj, 0]
-            r1 = x1 - cen[jj, 1]
-            r2 = x2 - cen[jj, 2]
-            u0 = vb0 - vc[jj, 0]
-            u1 = vb1 - vc[jj, 1]
-            u2 = vb2 - vc[jj, 2]
-            for p in range(3 * jj, 3 * jj + 3):
-                a0, a1, a2 = axis[p, 0], axis[p, 1], axis[p, 2]
-                e0, e1, e2 = axis_dot[p, 0], axis_dot[p, 1], axis_dot[p, 2]
-                qp = qd[p]
-                c0_ += (e1 * r2 - e2 * r1 + a1 * u2 - a2 * u1) * qp
-                c1_ += (e2 * r0 - e0 * r2 + a2 * u0 - a0 * u2) * qp
-                c2_ += (e0 * r1 - e1 * r0 + a0 * u1 - a1 * u0) * qp
-                al0 += e0 * qp
-                al1 += e1 * qp
-                al2 += e2 * qp
-        accb[b, 0], accb[b, 1], accb[b, 2] = c0_, c1_, c2_
+    _accelerations(cen, xb, ax, adot, omega, qd, no_qdd, alpha, accb)
+    # The backward pass: the force f_b = m_b (x_b'' - g) and moment I_b alpha_b + omega_b x
+    # I_b omega_b (less the external moments on the top body) of each body, summed from the
+    # top down; the moment about level j's centre of the bodies above it, N_j = sum_b x_b x f_b
+    # + spin_b - c_j x sum_b f_b, gives tau_p = a_p . N_j for level j's coordinates.
+    F0 = F1 = F2 = S0 = S1 = S2 = 0.0
+    for b in range(N_LEVELS - 1, -1, -1):
         w0, w1, w2 = omega[b + 1, 0], omega[b + 1, 1], omega[b + 1, 2]
+        al0, al1, al2 = alpha[b, 0], alpha[b, 1], alpha[b, 2]
         Iw0 = IS[b, 0, 0] * w0 + IS[b, 0, 1] * w1 + IS[b, 0, 2] * w2
         Iw1 = IS[b, 1, 0] * w0 + IS[b, 1, 1] * w1 + IS[b, 1, 2] * w2
         Iw2 = IS[b, 2, 0] * w0 + IS[b, 2, 1] * w1 + IS[b, 2, 2] * w2
         spin0 = IS[b, 0, 0] * al0 + IS[b, 0, 1] * al1 + IS[b, 0, 2] * al2 + w1 * Iw2 - w2 * Iw1
         spin1 = IS[b, 1, 0] * al0 + IS[b, 1, 1] * al1 + IS[b, 1, 2] * al2 + w2 * Iw0 - w0 * Iw2
         spin2 = IS[b, 2, 0] * al0 + IS[b, 2, 1] * al1 + IS[b, 2, 2] * al2 + w0 * Iw1 - w1 * Iw0
-        mb = mass[b]
-        f0 = mb * (c0_ - g_S[0])
-        f1 = mb * (c1_ - g_S[1])
-        f2 = mb * (c2_ - g_S[2])
         if b == N_LEVELS - 1:
             spin0 -= ext_S[0] + pm_S[0]
             spin1 -= ext_S[1] + pm_S[1]
             spin2 -= ext_S[2] + pm_S[2]
-        for p in range(n_p):
-            J0, J1, J2 = Jv[b, p, 0], Jv[b, p, 1], Jv[b, p, 2]
-            tau[p] += (
-                J0 * f0
-                + J1 * f1
-                + J2 * f2
-                + axis[p, 0] * spin0
-                + axis[p, 1] * spin1
-                + axis[p, 2] * spin2
-            )
+        mb = mass[b]
+        f0 = mb * (accb[b, 0] - g_S[0])
+        f1 = mb * (accb[b, 1] - g_S[1])
+        f2 = mb * (accb[b, 2] - g_S[2])
+        x0, x1, x2 = xb[b, 0], xb[b, 1], xb[b, 2]
+        F0 += f0
+        F1 += f1
+        F2 += f2
+        S0 += (x1 * f2 - x2 * f1) + spin0
+        S1 += (x2 * f0 - x0 * f2) + spin1
+        S2 += (x0 * f1 - x1 * f0) + spin2
+        c_0, c_1, c_2 = cen[b, 0], cen[b, 1], cen[b, 2]
+        N0 = S0 - (c_1 * F2 - c_2 * F1)
+        N1 = S1 - (c_2 * F0 - c_0 * F2)
+        N2 = S2 - (c_0 * F1 - c_1 * F0)
+        for kk in range(3):
+            tau[3 * b + kk] = ax[b, kk, 0] * N0 + ax[b, kk, 1] * N1 + ax[b, kk, 2] * N2
     # The mass matrix by composite rigid bodies (Featherstone 2008, §6.2) in S about its
     # origin: level j's coordinate p moves the bodies above j by the twist (a_p, v_p =
     # c_j x a_p); the composite of the bodies b >= j (mass m, first moment h = sum m_b x_b,
     # rotational inertia I = sum IS_b + m_b (|x_b|^2 E - x_b x_b^T)) has the momentum
     # (L, P) = (I a_p + h x v_p, m v_p + a_p x h) per unit rate, and
     # M[p, p2] = a_p2 . L_p + v_p2 . P_p for the coordinates p2 of the levels <= j.
+    axis = ax.reshape((N_DOF, 3))  # coordinate p = 3 j + k is level j's axis k
     mc = h0 = h1 = h2 = 0.0
     I00 = I01 = I02 = I11 = I12 = I22 = 0.0
     for j in range(N_LEVELS - 1, -1, -1):
@@ -712,7 +715,7 @@ def _eval(
     gain, rate_to_act, tap_off, tap_w, buf, continuous, spindle_exponent, static_factor = reflex
     (
         R, cen, ax, adot, omega, V, SG, MU, bits, bits2, lev_n, lev_f,
-        Q, Jv, xb, IS, comp, tw, vc, accb, M, tau, MC, A, rhs, Lc, Dinv, y,
+        Q, alpha, xb, IS, comp, tw, no_qdd, accb, M, tau, MC, A, rhs, Lc, Dinv, y,
     ) = work  # fmt: skip
     _pose(q, qd, c0, R, cen, ax, adot, omega, V)
     # --- perturbation on the top body (its direction in that body or in S) ---
@@ -741,24 +744,18 @@ def _eval(
                 )
     _dynamics(
         q, qd, ext_S, pm_S, R, cen, ax, adot, omega, mass, com_rel, inertia, stiffness, g_S,
-        Jv, xb, IS, comp, tw, vc, accb, M, tau,
+        alpha, xb, IS, comp, tw, no_qdd, accb, M, tau,
     )  # fmt: skip
     _reduced_solve(C, C_rows, C_count, M, Q, tau, MC, A, rhs, Lc, Dinv, y, rdd)
     _expand(C, C_rows, C_count, rdd, out_qdd)
     if first:  # joint reactions: R_{j+1}^T sum_{b >= j} m_b (x_b'' - g) - pull, disc frames
+        _accelerations(cen, xb, ax, adot, omega, qd, out_qdd, alpha, accb)
         s0 = s1 = s2 = 0.0
         for j in range(N_LEVELS - 1, -1, -1):
             mb = mass[j]
-            v0 = accb[j, 0] - g_S[0]
-            v1 = accb[j, 1] - g_S[1]
-            v2 = accb[j, 2] - g_S[2]
-            for p in range(3 * (j + 1)):
-                v0 += Jv[j, p, 0] * out_qdd[p]
-                v1 += Jv[j, p, 1] * out_qdd[p]
-                v2 += Jv[j, p, 2] * out_qdd[p]
-            s0 += mb * v0
-            s1 += mb * v1
-            s2 += mb * v2
+            s0 += mb * (accb[j, 0] - g_S[0])
+            s1 += mb * (accb[j, 1] - g_S[1])
+            s2 += mb * (accb[j, 2] - g_S[2])
             for c in range(3):
                 out_reaction[j, c] = (
                     R[j + 1, 0, c] * s0 + R[j + 1, 1, c] * s1 + R[j + 1, 2, c] * s2
@@ -799,12 +796,12 @@ def _work(rel, muscles, reflex, d):
         np.empty((N_LEVELS, 3)),  # lev_n
         np.empty((N_LEVELS, 3)),  # lev_f
         np.empty(N_DOF),  # Q
-        np.zeros((N_LEVELS, N_DOF, 3)),  # Jv
+        np.empty((N_LEVELS, 3)),  # alpha
         np.empty((N_LEVELS, 3)),  # xb
         np.empty((N_LEVELS, 3, 3)),  # IS
         np.empty((N_LEVELS, 10)),  # comp: composite inertia, mass, first moment per level
         np.empty((6, N_DOF)),  # tw: the coordinates' twists (a, v), rows
-        np.empty((N_LEVELS, 3)),  # vc
+        np.zeros(N_DOF),  # no_qdd
         np.empty((N_LEVELS, 3)),  # accb
         np.zeros((N_DOF, N_DOF)),  # M
         np.empty(N_DOF),  # tau
@@ -960,6 +957,6 @@ CACHE_PROBLEM = enable_disk_cache(
     (
         _exp_parts, _exp_row, _pose, _segment_table, _muscle_table, path_lengths,
         _sparse_columns, _expand, _muscle_pass, _segments, _level_moments, _dynamics,
-        _reduced_solve, _eval, _work, _interpolate, run_chain, _steps,
+        _reduced_solve, _accelerations, _eval, _work, _interpolate, run_chain, _steps,
     )
 )  # fmt: skip

@@ -52,9 +52,9 @@ Engines
 ``engine="numpy"`` runs the reference below (the chain's own geometry, muscle and inverse
 dynamics functions at every stage); ``"numba"`` (the default when numba imports) runs the
 compiled loop of :mod:`spinestab.forward.chain_kernels`, which evaluates the same equations
-by the bodies' Jacobians and agrees with the reference to about 1e-12 (relative), a few
-hundred times faster (``benchmarks/bench_chain_forward.py``). Its constant tables are built
-once per model.
+(the mass matrix by composite rigid bodies, the bias by Newton-Euler) and agrees with the
+reference to about 1e-12 (relative), a few hundred times faster
+(``benchmarks/bench_chain_forward.py``). Its constant tables are built once per model.
 """
 
 from __future__ import annotations
