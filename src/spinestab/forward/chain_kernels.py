@@ -444,11 +444,24 @@ def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, full):
 
 
 @njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
-def _level_moments(groups, owner, SG, MU, cen, ax, lev_n, lev_f, Q):
+def _level_moments(groups, owner, SG, MU, ST, cen, ax, lev_n, lev_f, Q):
     """The tensions' generalised forces ``Q`` and their resultant ``lev_f`` per level:
     ``Q_jk = -a_jk . sum_s F (x_hi - c_j) x w = -a_jk . (lev_n_j - c_j x lev_f_j)`` over the
     segments spanning level j, summed per group of segments joining the same two bodies
-    (``groups``: first and end segment, b_lo, b_hi)."""
+    (``groups``: first and end segment, b_lo, b_hi).
+
+    The sums read a segment's w, x_hi x w and tension side by side (``ST``, 8 per segment,
+    copied from the rows of ``SG`` and ``MU`` first): from the rows themselves, seven loads
+    from seven rows per segment, they took twice as long (the same sums, the same bits)."""
+    for sg in range(owner.shape[0]):
+        r = 8 * sg
+        ST[r] = SG[_SWX * _SP + sg]
+        ST[r + 1] = SG[_SWY * _SP + sg]
+        ST[r + 2] = SG[_SWZ * _SP + sg]
+        ST[r + 3] = SG[_SMX * _SP + sg]
+        ST[r + 4] = SG[_SMY * _SP + sg]
+        ST[r + 5] = SG[_SMZ * _SP + sg]
+        ST[r + 6] = MU[_F * _MP + owner[sg]]  # the tension of the segment's fascicle
     for j in range(N_LEVELS):
         for c in range(3):
             lev_n[j, c] = 0.0
@@ -456,13 +469,14 @@ def _level_moments(groups, owner, SG, MU, cen, ax, lev_n, lev_f, Q):
     for g in range(groups.shape[0]):
         n0 = n1 = n2 = f0 = f1 = f2 = 0.0
         for sg in range(max(groups[g, 0], 0), groups[g, 1]):
-            Fi = MU[_F * _MP + owner[sg]]  # the tension of the segment's fascicle
-            n0 += Fi * SG[_SMX * _SP + sg]
-            n1 += Fi * SG[_SMY * _SP + sg]
-            n2 += Fi * SG[_SMZ * _SP + sg]
-            f0 += Fi * SG[_SWX * _SP + sg]
-            f1 += Fi * SG[_SWY * _SP + sg]
-            f2 += Fi * SG[_SWZ * _SP + sg]
+            r = 8 * sg
+            Fi = ST[r + 6]
+            n0 += Fi * ST[r + 3]
+            n1 += Fi * ST[r + 4]
+            n2 += Fi * ST[r + 5]
+            f0 += Fi * ST[r]
+            f1 += Fi * ST[r + 1]
+            f2 += Fi * ST[r + 2]
         for j in range(groups[g, 2], groups[g, 3]):
             lev_n[j, 0] += n0
             lev_n[j, 1] += n1
@@ -715,7 +729,7 @@ def _eval(
     gain, rate_to_act, tap_off, tap_w, buf, continuous, spindle_exponent, static_factor = reflex
     (
         R, cen, ax, adot, omega, V, SG, MU, bits, bits2, lev_n, lev_f,
-        Q, alpha, xb, IS, comp, tw, no_qdd, accb, M, tau, MC, A, rhs, Lc, Dinv, y,
+        Q, alpha, xb, IS, comp, tw, no_qdd, accb, M, tau, MC, A, rhs, Lc, Dinv, y, ST,
     ) = work  # fmt: skip
     _pose(q, qd, c0, R, cen, ax, adot, omega, V)
     # --- perturbation on the top body (its direction in that body or in S) ---
@@ -733,7 +747,7 @@ def _eval(
         MU, fixed.shape[0], a_ff, k, theta_i, first, same_activation, curve, l_d, tap_off,
         tap_w, buf, continuous, spindle_exponent, static_factor, bits, bits2,
     )  # fmt: skip
-    _level_moments(groups, owner, SG, MU, cen, ax, lev_n, lev_f, Q)
+    _level_moments(groups, owner, SG, MU, ST, cen, ax, lev_n, lev_f, Q)
     if first:  # pull on the bodies above each level, -sum F w, in the disc frames R_{j+1}^T
         for j in range(N_LEVELS):
             for c in range(3):
@@ -811,6 +825,7 @@ def _work(rel, muscles, reflex, d):
         np.zeros((d, d)),  # Lc
         np.empty(d),  # reciprocal diagonal of Lc
         np.empty(d),  # y
+        np.empty(8 * rel.shape[1]),  # ST: the level moments' table, 8 per spanning segment
     )
 
 
