@@ -289,9 +289,12 @@ def test_kernel_agrees_with_the_numpy_reference(chain, mode, frame):
         q, qd, qdd = (np.where(np.arange(N_CHAIN_DOF) < 3, x, 0.0) for x in (q, qd, qdd))
     ff = chain_static_optimization(chain, q, qd, qdd, mode=mode)
     group = chain.groups[0]
+    # A delay between step points (interpolated taps) and per-group gains; with independent
+    # levels one group's delay differs (the kernel's loop for per-fascicle taps; the others
+    # take its loop for one tap shared by every fascicle).
+    override = {"gain": 900.0} | ({"delay": 0.018} if mode == "independent" else {})
     kw = dict(
-        # A delay between step points (interpolated taps) and per-group gains.
-        reflex=reflex_gains(chain, gain=300.0, delay=0.0125, groups={group: {"gain": 900.0}}),
+        reflex=reflex_gains(chain, gain=300.0, delay=0.0125, groups={group: override}),
         perturbation=Perturbation(
             magnitude=20.0, onset=0.01, duration=0.02, frame=frame, shape="half_sine"
         ),

@@ -276,14 +276,15 @@ def _expand(C, rows, count, r, out):
 @njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
 def _muscle_pass(
     MU, m, a_ff, k, theta_i, first, same_activation, curve, l_d, tap_off, tap_w, buf,
-    continuous, spindle_exponent, static_factor, bits, bits2,
+    continuous, spindle_exponent, static_factor, bits, bits2, uniform_taps,
 ):  # fmt: skip
     """Spindle rate (stored on ``first``), delayed feedback, activation and the Thelen (2003)
     tensions of :mod:`spinestab.mechanics.muscle` (the same formulas) on the rows of the
     flat muscle array ``MU`` (lengths and lengthening velocities in, tensions out); the
     two exponentials per fascicle by the vectorised :func:`_exp_row` (within 1 ulp).
     ``same_activation``: the feedback and activation of the previous evaluation hold (the
-    second mid-step stage reads the same delayed rates and feed-forward as the first)."""
+    second mid-step stage reads the same delayed rates and feed-forward as the first).
+    ``uniform_taps[theta_i]``: every fascicle has the same delay tap (:func:`_uniform_taps`)."""
     N = buf.shape[0]
     kN = k % N
     active_shape, passive_shape, passive_strain = curve[0], curve[1], curve[2]
@@ -329,7 +330,20 @@ def _muscle_pass(
         MU[_EP * _MP + i] = k_p * eps if eps > 0.0 else 0.0
     _exp_row(MU[_FL * _MP : _FL * _MP + m], bits)
     _exp_row(MU[_EP * _MP : _EP * _MP + m], bits)
-    if not same_activation:
+    if not same_activation and uniform_taps[theta_i]:
+        # Every fascicle's delay the same (the usual case): two rows of buf, a vectorised
+        # loop (the same formulas as below; the general loop reads buf one fascicle at a time).
+        j0 = kN + tap_off[theta_i, 0]
+        j0 = j0 + N if j0 < 0 else (j0 - N if j0 >= N else j0)
+        j1 = j0 + 1 if j0 + 1 < N else 0
+        w = tap_w[theta_i, 0]
+        for i in range(m):
+            delayed = (1.0 - w) * buf[j0, i] + w * buf[j1, i]
+            fb = MU[_RATE_TO_ACT * _MP + i] * delayed
+            act = a_ff[i] + fb
+            MU[_FB * _MP + i] = fb
+            MU[_ACT * _MP + i] = 0.0 if act < 0.0 else (1.0 if act > 1.0 else act)
+    elif not same_activation:
         for i in range(m):
             # buf slot (k + j0) % N and the next one, j0 = tap_off > -N.
             j0 = kN + tap_off[theta_i, i]
@@ -730,6 +744,7 @@ def _eval(
     (
         R, cen, ax, adot, omega, V, SG, MU, bits, bits2, lev_n, lev_f,
         Q, alpha, xb, IS, comp, tw, no_qdd, accb, M, tau, MC, A, rhs, Lc, Dinv, y, ST,
+        uniform_taps,
     ) = work  # fmt: skip
     _pose(q, qd, c0, R, cen, ax, adot, omega, V)
     # --- perturbation on the top body (its direction in that body or in S) ---
@@ -746,6 +761,7 @@ def _eval(
     _muscle_pass(
         MU, fixed.shape[0], a_ff, k, theta_i, first, same_activation, curve, l_d, tap_off,
         tap_w, buf, continuous, spindle_exponent, static_factor, bits, bits2,
+        uniform_taps,
     )  # fmt: skip
     _level_moments(groups, owner, SG, MU, ST, cen, ax, lev_n, lev_f, Q)
     if first:  # pull on the bodies above each level, -sum F w, in the disc frames R_{j+1}^T
@@ -793,6 +809,20 @@ def _muscle_table(muscles, reflex):
 
 
 @njit(error_model="numpy", **INTERNAL)
+def _uniform_taps(tap_off, tap_w):
+    """Per stage position (row of the taps), 1 where every fascicle has the same delay tap
+    (offset and weight), else 0."""
+    out = np.zeros(tap_off.shape[0], dtype=np.int64)
+    for t in range(tap_off.shape[0]):
+        same = 1
+        for i in range(1, tap_off.shape[1]):
+            if tap_off[t, i] != tap_off[t, 0] or tap_w[t, i] != tap_w[t, 0]:
+                same = 0
+        out[t] = same
+    return out
+
+
+@njit(error_model="numpy", **INTERNAL)
 def _work(rel, muscles, reflex, d):
     """The work arrays of :func:`_eval`, allocated once per run."""
     m = muscles[0].shape[0]
@@ -826,6 +856,7 @@ def _work(rel, muscles, reflex, d):
         np.empty(d),  # reciprocal diagonal of Lc
         np.empty(d),  # y
         np.empty(8 * rel.shape[1]),  # ST: the level moments' table, 8 per spanning segment
+        _uniform_taps(reflex[2], reflex[3]),
     )
 
 
@@ -972,6 +1003,6 @@ CACHE_PROBLEM = enable_disk_cache(
     (
         _exp_parts, _exp_row, _pose, _segment_table, _muscle_table, path_lengths,
         _sparse_columns, _expand, _muscle_pass, _segments, _level_moments, _dynamics,
-        _reduced_solve, _accelerations, _eval, _work, _interpolate, run_chain, _steps,
+        _reduced_solve, _accelerations, _eval, _uniform_taps, _work, _interpolate, run_chain, _steps,
     )
 )  # fmt: skip
