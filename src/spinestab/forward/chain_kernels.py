@@ -1003,6 +1003,7 @@ CACHE_PROBLEM = enable_disk_cache(
     (
         _exp_parts, _exp_row, _pose, _segment_table, _muscle_table, path_lengths,
         _sparse_columns, _expand, _muscle_pass, _segments, _level_moments, _dynamics,
-        _reduced_solve, _accelerations, _eval, _uniform_taps, _work, _interpolate, run_chain, _steps,
+        _reduced_solve, _accelerations, _eval, _uniform_taps, _work, _interpolate, run_chain,
+        _steps,
     )
 )  # fmt: skip
