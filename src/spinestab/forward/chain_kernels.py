@@ -127,9 +127,13 @@ def _exp_parts(x):
     return t, (p if x == x else x)
 
 
-@njit(error_model="numpy", **CALLED_FROM_PYTHON, **NO_REFCOUNT)  # (tests call it)
+@njit(error_model="numpy", fastmath={"contract"}, **CALLED_FROM_PYTHON, **NO_REFCOUNT)
 def _exp_row(x, bits):
-    """x = exp(x) in place (a 1-D view; :func:`_exp_parts`). bits: int64 scratch (>= x.size)."""
+    """x = exp(x) in place (a 1-D view; :func:`_exp_parts`). bits: int64 scratch (>= x.size).
+
+    Compiled with fused multiply-adds (``contract``: the range reduction and the polynomial
+    in FMAs, 2-4 % of a run; within the same 1 ulp of libm, ``tests/test_simulate.py``).
+    (Tests call it: it keeps its Python wrapper.)"""
     scale = bits.view(np.float64)
     for j in range(x.shape[0]):
         t, e = _exp_parts(x[j])
