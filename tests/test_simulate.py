@@ -444,6 +444,32 @@ def test_kernel_exp_agrees_with_numpy(module, name):
     assert np.isnan(nan[0]) and nan[1] == pytest.approx(np.e, rel=3e-16)
 
 
+def test_chain_kernel_sincos_agrees_with_numpy():
+    # The chain kernel's sin and cos of the joint angles (reduction by pi/2, fdlibm's
+    # kernels): within 1 ulp of numpy's; beyond 1e5 rad, infinities and NaN by libm.
+    ck = pytest.importorskip("spinestab.forward.chain_kernels")
+    rng = np.random.default_rng(11)
+    x = np.concatenate(
+        [
+            rng.uniform(-1.6, 1.6, 20000),
+            rng.uniform(-50.0, 50.0, 20000),
+            rng.uniform(-1e5, 1e5, 5000),
+            [0.0, 1e-300, np.pi / 4, np.pi / 2, np.pi, 1.5 * np.pi, 2.0 * np.pi, 3e5, -1e9],
+        ]
+    )
+    c, s = np.empty_like(x), np.empty_like(x)
+    ck._sincos(x, c, s)
+    for got, want in ((c, np.cos(x)), (s, np.sin(x))):
+        # 1 ulp; near a zero of sin or cos an absolute 1e-20 (the reduction's dropped tail,
+        # 7e-27 at pi: relative to a value of 1e-16 that is many ulp of it).
+        tol = np.maximum(np.spacing(np.abs(want)), 1e-20)
+        assert np.all(np.abs(got - want) <= tol)
+    special = np.array([np.inf, -np.inf, np.nan])
+    c, s = np.empty(3), np.empty(3)
+    ck._sincos(special, c, s)
+    assert np.isnan(c).all() and np.isnan(s).all()
+
+
 def test_kernel_spindle_power_agrees_with_numpy():
     # The kernel's Ldot^0.3 (spindle law; a few ulp) against numpy's.
     fk = pytest.importorskip("spinestab.forward.kernels")

@@ -144,23 +144,66 @@ def _exp_row(x, bits):
         x[j] = x[j] * scale[j]
 
 
+# sin and cos of the joint angles: the reduction by pi/2 of musl's __rem_pio2 (pi/2 in a
+# 33-bit head and its tail, exact products for |x| < 2^20) and the minimax kernels of
+# fdlibm's __kernel_sin and __kernel_cos (Sun Microsystems 1993, as in musl's __sin.c and
+# __cos.c, the reduced argument's tail dropped): within 1 ulp of libm, vectorised (the 30
+# libm calls took 0.28 us per stage, nearly all of the pose).
+_INVPIO2 = 6.36619772367581382433e-01
+_PIO2_1 = 1.57079632673412561417e00
+_PIO2_1T = 6.07710050650619224932e-11
+_TOINT = 6755399441055744.0  # 1.5 * 2^52: x + _TOINT - _TOINT rounds x to an integer
+_S1, _S2, _S3 = -1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04
+_S4, _S5, _S6 = 2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10
+_C1, _C2, _C3 = 4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05
+_C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11
+_SINCOS_MAX = 1e5  # larger |x|, infinities and NaN by libm
+
+
+@njit(error_model="numpy", **CALLED_FROM_PYTHON, **NO_REFCOUNT)  # (tests call it)
+def _sincos(x, c, s):
+    """``c = cos(x)``, ``s = sin(x)`` (1-D arrays; module comment above: within 1 ulp)."""
+    for i in range(x.shape[0]):
+        xi = x[i]
+        fn = (xi * _INVPIO2 + _TOINT) - _TOINT  # the nearest multiple of pi/2, n pi/2
+        r = (xi - fn * _PIO2_1) - fn * _PIO2_1T  # |r| <= pi/4
+        z = r * r
+        w = z * z
+        rs = _S2 + z * (_S3 + z * _S4) + z * w * (_S5 + z * _S6)
+        sr = r + (z * r) * (_S1 + z * rs)
+        rc = z * (_C1 + z * (_C2 + z * _C3)) + w * w * (_C4 + z * (_C5 + z * _C6))
+        hz = 0.5 * z
+        w1 = 1.0 - hz
+        cr = w1 + (((1.0 - w1) - hz) + z * rc)
+        n = np.int64(fn) & 3  # sin x = sin r, cos r, -sin r, -cos r for n = 0 .. 3
+        sv = cr if n & 1 else sr
+        cv = sr if n & 1 else cr
+        s[i] = -sv if n & 2 else sv
+        c[i] = -cv if (n == 1 or n == 2) else cv
+    for i in range(x.shape[0]):
+        if not abs(x[i]) <= _SINCOS_MAX:
+            c[i] = math.cos(x[i])
+            s[i] = math.sin(x[i])
+
+
 @njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
-def _pose(q, qd, c0, R, cen, ax, adot, omega, V):
+def _pose(q, qd, c0, R, cen, ax, adot, omega, V, cs, sn):
     """Body rotations ``R`` (6, 3, 3), level centres ``cen``, Cardan axes ``ax`` and their rates
     ``adot`` (5, 3, 3) in S, body angular velocities ``omega`` (6, 3) and the prefix sums
     ``V_b = sum_{j < b} w_j x c_j`` of the levels' relative angular velocities ``w_j`` about
-    their centres (6, 3), for the lengthening velocities."""
+    their centres (6, 3), for the lengthening velocities. ``cs``, ``sn``: scratch (15,), the
+    angles' cosines and sines."""
+    _sincos(q, cs, sn)
     for a in range(3):
         for b in range(3):
             R[0, a, b] = 1.0 if a == b else 0.0
         omega[0, a] = 0.0
         V[0, a] = 0.0
     for j in range(N_LEVELS):
-        q0, q1, q2 = q[3 * j], q[3 * j + 1], q[3 * j + 2]
         d0, d1 = qd[3 * j], qd[3 * j + 1]
-        co0, si0 = math.cos(q0), math.sin(q0)
-        co1, si1 = math.cos(q1), math.sin(q1)
-        co2, si2 = math.cos(q2), math.sin(q2)
+        co0, si0 = cs[3 * j], sn[3 * j]
+        co1, si1 = cs[3 * j + 1], sn[3 * j + 1]
+        co2, si2 = cs[3 * j + 2], sn[3 * j + 2]
         # R(q) = Rz(q0) Rx(q1) Ry(q2), row by row.
         r00 = co0 * co2 - si0 * si1 * si2
         r01 = -si0 * co1
@@ -242,8 +285,9 @@ def path_lengths(q, c0, rel, groups, owner, fixed):
     SG = _segment_table(rel)
     MU = np.zeros(_NMR * _MP)
     qd = np.zeros(N_DOF)
+    cs, sn = np.empty(N_DOF), np.empty(N_DOF)
     for f in range(n):
-        _pose(q[f], qd, c0, R, cen, ax, adot, omega, V)
+        _pose(q[f], qd, c0, R, cen, ax, adot, omega, V, cs, sn)
         _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, False)
         for i in range(n_m):
             out[f, i] = MU[_L * _MP + i]
@@ -749,9 +793,9 @@ def _eval(
     (
         R, cen, ax, adot, omega, V, SG, MU, bits, bits2, lev_n, lev_f,
         Q, alpha, xb, IS, comp, tw, no_qdd, accb, M, tau, MC, A, rhs, Lc, Dinv, y, ST,
-        uniform_taps,
+        uniform_taps, cs, sn,
     ) = work  # fmt: skip
-    _pose(q, qd, c0, R, cen, ax, adot, omega, V)
+    _pose(q, qd, c0, R, cen, ax, adot, omega, V, cs, sn)
     # --- perturbation on the top body (its direction in that body or in S) ---
     for a in range(3):
         if body_frame:
@@ -862,6 +906,8 @@ def _work(rel, muscles, reflex, d):
         np.empty(d),  # y
         np.empty(8 * rel.shape[1]),  # ST: the level moments' table, 8 per spanning segment
         _uniform_taps(reflex[2], reflex[3]),
+        np.empty(N_DOF),  # cos of the angles
+        np.empty(N_DOF),  # sin of the angles
     )
 
 
@@ -1006,7 +1052,7 @@ def _steps(geometry, bodies, muscles, reflex, schedule, out, work, C_rows, C_cou
 #: :func:`spinestab.kernel_cache.enable_disk_cache`), or None when it is.
 CACHE_PROBLEM = enable_disk_cache(
     (
-        _exp_parts, _exp_row, _pose, _segment_table, _muscle_table, path_lengths,
+        _exp_parts, _exp_row, _sincos, _pose, _segment_table, _muscle_table, path_lengths,
         _sparse_columns, _expand, _muscle_pass, _segments, _level_moments, _dynamics,
         _reduced_solve, _accelerations, _eval, _uniform_taps, _work, _interpolate, run_chain,
         _steps,
