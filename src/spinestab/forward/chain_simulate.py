@@ -298,12 +298,12 @@ def _frames(name: str, x, n: int, width: int, what: str) -> np.ndarray:
     return x
 
 
-def _check_range(name: str, x: np.ndarray, C: np.ndarray, mode: str) -> None:
+def _check_range(name: str, x: np.ndarray, C: np.ndarray, pinv: np.ndarray, mode: str) -> None:
     """``x`` (n, 15) must lie in the range of ``C`` (q = C r; every posture when C has full
-    rank 15)."""
+    rank 15; ``pinv``: C's pseudo-inverse)."""
     if C.shape[1] == N_CHAIN_DOF:
         return
-    off = x - (x @ np.linalg.pinv(C).T) @ C.T
+    off = x - (x @ pinv.T) @ C.T
     worst = np.abs(off).max(axis=1)
     i = int(np.argmax(worst))
     if worst[i] > _RANGE_TOL:
@@ -428,8 +428,9 @@ def simulate_chain(
     qd = _frames("qd", qd, n, N_CHAIN_DOF, "samples, level rates")
     a_ff, mode, ext = _feedforward(model, feedforward, n, mode, external_moment_S)
     C = mode_matrix(model, mode)
-    _check_range("q", q, C, mode)
-    _check_range("qd", qd, C, mode)
+    pinv = np.eye(N_CHAIN_DOF) if mode == "independent" else np.linalg.pinv(C)
+    _check_range("q", q, C, pinv, mode)
+    _check_range("qd", qd, C, pinv, mode)
     reflex = checked_reflex(model, reflex)
     if perturbation is not None and not isinstance(perturbation, Perturbation):
         raise InputError(
@@ -466,7 +467,6 @@ def simulate_chain(
     p = Perturbation(magnitude=0.0) if perturbation is None else perturbation
     t_grid = time[0] + np.arange(K + 1) * h
     pulse = p.magnitude * step_average(p.shape, p.onset, p.duration, t_grid[:-1], t_grid[1:])
-    pinv = np.linalg.pinv(C)
     r0, rd0 = pinv @ q[0], pinv @ qd[0]
     if use_kernel:
         rec = _run_kernel(

@@ -211,8 +211,10 @@ def uniform_step(time: np.ndarray) -> float:
     if time.size < 2:
         raise ValueError(f"the motion needs at least 2 samples, got {time.size}")
     dt = np.diff(time)
-    if not np.allclose(dt, dt[0], rtol=1e-9, atol=1e-12):
-        k = int(np.argmax(np.abs(dt - dt[0])))
+    off = np.abs(dt - dt[0])
+    # np.allclose(dt, dt[0], rtol=1e-9, atol=1e-12) written out (23 against 3 us)
+    if not off.max() <= 1e-12 + 1e-9 * abs(dt[0]):
+        k = int(np.argmax(off))
         raise ValueError(
             f"forward simulation needs uniformly sampled motion; interval {k} is "
             f"{dt[k]!r} s, the first {dt[0]!r} s"
