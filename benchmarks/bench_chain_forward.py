@@ -21,7 +21,8 @@ In the same process, as the reference: the single-joint forward run of the bundl
 model on the same 1-s task (numba kernel, and numpy engine once). The kernel, the call and
 the single joint are timed in turn ``repeats`` times (default 5) and the minimum is
 printed: the machine is shared, the minimum is the least disturbed run. CPU time
-(``time.process_time``); BLAS threads pinned to one.
+(``time.process_time``); BLAS threads pinned to one. The modes are timed in turn within each
+repeat, so that a slow spell of the shared machine meets all of them.
 """
 
 import os
@@ -114,6 +115,7 @@ def main() -> None:
     reflex = reflex_gains(chain, gain=300.0)
     on_l5s1 = np.zeros((3, N_CHAIN_DOF))
     on_l5s1[:, :3] = np.eye(3)
+    cases = {}
     for mode in ("independent", "rhythm", "l5s1"):
         # The movement spread over the levels by the rhythm, or all of it at L5-S1.
         P = on_l5s1.T if mode == "l5s1" else C
@@ -134,14 +136,21 @@ def main() -> None:
             )
 
         kernel, args = recorded_kernel_inputs(run)  # compiles, or loads from the disk cache
-        t_kernel, t_call, t_single = [], [], []
-        for _ in range(repeats):
+        cases[mode] = (run, kernel, args, numpy_ms)
+    # The modes in turn within each repeat: a slow spell of the shared machine meets every
+    # mode, not the one measured then.
+    times = {mode: ([], [], []) for mode in cases}
+    for _ in range(repeats):
+        for mode, (run, kernel, args, _) in cases.items():
+            t_kernel, t_call, t_single = times[mode]
             inputs = fresh_inputs(args)  # the kernel writes its history and records
             t_kernel.append(cpu(lambda k=kernel, inputs=inputs: k(*inputs))[0])
             t_c, res_k = cpu(run)
             t_call.append(t_c)
             t_single.append(cpu(single)[0])
-        kernel_ms, call_ms, single_ms = (1e3 * min(x) for x in (t_kernel, t_call, t_single))
+    for mode, (run, _, _, numpy_ms) in cases.items():
+        kernel_ms, call_ms, single_ms = (1e3 * min(x) for x in times[mode])
+        res_k = run()
         print(
             f"chain, {chain.n_muscles} fascicles, {mode:11s}: kernel {kernel_ms:6.1f} ms, "
             f"simulate_chain {call_ms:6.1f} ms per 1-s run (target {TARGET_MS:g} ms); "
