@@ -9,7 +9,8 @@ taps). What differs is the evaluation of the
 equations of motion at a stage:
 
 * Geometry as :func:`spinestab.mechanics.chain_kinematics.chain_geometry`: body rotations
-  ``R_{j+1} = R_j R(q_j)``, the spatial Cardan axes ``a_jk = R_j s_k(q_j)``, and per path
+  ``R_{j+1} = R_j R(q_j)`` (the angles' sines and cosines vectorised, :func:`_sincos`,
+  within 1 ulp of libm), the spatial Cardan axes ``a_jk = R_j s_k(q_j)``, and per path
   segment its two end points, length and unit vector ``w``. The moment arms
   ``dL/dq_jk = a_jk . sum (x_hi - c_j) x w`` (segments spanning level j) are not tabulated:
   the lengthening velocity of a segment between bodies ``b_lo < b_hi`` is
@@ -21,7 +22,8 @@ equations of motion at a stage:
 * Forces: the Thelen (2003) curves of :mod:`spinestab.mechanics.muscle` (the same formulas,
   with reciprocals for the constant divisors, the vectorised power of
   :mod:`spinestab.forward.kernels` and its exp's range reduction with a shorter chain of
-  dependent operations for the two exponentials per fascicle, about 1 ulp).
+  dependent operations, in fused multiply-adds, for the two exponentials per fascicle,
+  within 1 ulp).
 * Dynamics: the generalised bias forces (velocity products, gravity, discs, external
   moments) by the recursive Newton-Euler algorithm (Featherstone 2008, *Rigid Body
   Dynamics Algorithms*, §5.3) on the Cardan axes: outwards, the bodies' angular
@@ -50,8 +52,11 @@ vectorise the loops over them; only the segments spanning a level are computed (
 within one body keeps its length, a constant per fascicle), in groups of segments joining
 the same two bodies. A stage is a few flat loops (pose, segments, muscles, level moments,
 dynamics, solve); the second mid-step stage reuses the first's delayed feedback and
-activation (the same delayed rates and feed-forward), and the spindle power is evaluated
-only for the stretched, lengthening fascicles (the others' rate does not use it). The
+activation (the same delayed rates and feed-forward), the delayed rates are read from two
+rows of the history when every fascicle has the same delay (else fascicle by fascicle),
+the level moments sum a table of each segment's w, x_hi x w and tension side by side, and
+the spindle power is evaluated only for the stretched, lengthening fascicles (the others'
+rate does not use it). The
 feed-forward and the planned moment are interpolated inside the run, at the points and
 with the weights of :func:`spinestab.forward.engine.resample_points`.
 
