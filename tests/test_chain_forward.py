@@ -408,3 +408,35 @@ def test_the_kernel_compile_options_are_numbas_and_a_run_frees_what_it_allocates
     assert after.alloc - before.alloc > 0  # the run's work arrays
     assert after.alloc - before.alloc == after.free - before.free
     assert np.isfinite(res.q).all()
+
+
+def test_the_kernel_reads_the_desired_lengths_of_the_feedforward_at_its_postures(chain):
+    # The feed-forward's problems hold the path lengths at the desired postures: the kernel
+    # takes them instead of computing them again, only when the postures are exactly
+    # those; the run agrees with one from the same activations given raw (the kernel's own
+    # lengths) to round-off.
+    pytest.importorskip("numba")
+    from spinestab.forward import chain_simulate
+    from spinestab.forward.chain_simulate import planned_moment_S
+
+    time, q, qd, qdd = rhythm_motion(chain, [10.0, 2.0, 1.0], 0.05, 1000.0)
+    ff = chain_static_optimization(chain, q, qd, qdd, mode="rhythm")
+    held = chain_simulate._desired_lengths(ff, q)
+    assert held is ff.problems.geometry.length
+    np.testing.assert_allclose(held, chain_geometry(chain, q).length, rtol=1e-13)
+    moved = q.copy()
+    moved[7, 0] += 1e-12
+    assert chain_simulate._desired_lengths(ff, moved) is None
+    assert chain_simulate._desired_lengths(np.array(ff.activation), q) is None
+    assert not ff.problems.q.flags.writeable
+    kw = dict(reflex=reflex_gains(chain, gain=300.0), perturbation=Perturbation.paper())
+    a = simulate_chain(chain, ff, time, q, qd, engine="numba", **kw)
+    raw = np.array(ff.activation)
+    b = simulate_chain(
+        chain, raw, time, q, qd, mode="rhythm", external_moment_S=planned_moment_S(ff),
+        engine="numba", **kw,
+    )  # fmt: skip
+    assert np.abs(a.spindle_rate).max() > 0.0
+    for name in ("q", "spindle_rate", "feedback_activation", "force"):
+        x, y = getattr(a, name), getattr(b, name)
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-10 * np.abs(y).max(), err_msg=name)

@@ -471,7 +471,7 @@ def simulate_chain(
     if use_kernel:
         rec = _run_kernel(
             _kernel_tables(model), C, a_ff, ext, q_fine, pulse, p, reflex, taps, N, h,
-            substeps, options.interpolation, r0, rd0,
+            substeps, options.interpolation, r0, rd0, _desired_lengths(feedforward, q_fine),
         )  # fmt: skip
         out_q, out_qd, out_qdd, out_pert, rate, feedback, activation, active, passive = rec[:9]
         force, last = rec[9:]
@@ -662,22 +662,38 @@ def _i64(x) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.int64)
 
 
+def _desired_lengths(feedforward, q_fine: np.ndarray) -> np.ndarray | None:
+    """The path lengths at the fine grid's desired postures that a feed-forward result
+    already holds (its problems were built at exactly these postures: the samples, one step
+    per sample), else None."""
+    if not isinstance(feedforward, ChainStaticResult):
+        return None
+    problems = feedforward.problems
+    if problems.q is None or not np.array_equal(problems.q, q_fine):
+        return None
+    return problems.geometry.length
+
+
 def _run_kernel(
     tables, C, a_ff, ext, q_fine, pulse, p, reflex, taps, N, h, substeps, interpolation, r0,
-    rd0,
+    rd0, l_d=None,
 ):  # fmt: skip
     """The compiled kernel (:func:`spinestab.forward.chain_kernels.run_chain`) on the
     chain's ``tables`` (:func:`_kernel_tables`): the records at the samples, q, qd, qdd,
     perturbation, spindle rate, feedback, activation, active, passive and total tension,
     the levels' reactions (disc frames). The feed-forward and the planned moment are
     interpolated inside the kernel at the points of :func:`~spinestab.forward.engine.
-    resample`, and the desired lengths are the kernel's own path lengths."""
+    resample`; the desired lengths ``l_d`` (K + 1, m) are the feed-forward's own when it
+    holds them (:func:`_desired_lengths`), else the kernel's path lengths."""
     assert _chain_kernels is not None
     geometry, bodies, muscles = tables
     f, i64 = _f64, _i64
     n, m = a_ff.shape
     i_pts, w_pts, i_mid, w_mid = resample_points(n, substeps, interpolation)
-    l_d = _chain_kernels.path_lengths(f(q_fine), *geometry)
+    if l_d is None:
+        l_d = _chain_kernels.path_lengths(f(q_fine), *geometry)
+    elif not (l_d.flags.writeable and l_d.flags.c_contiguous and l_d.dtype == np.float64):
+        l_d = np.array(l_d, dtype=np.float64)  # (a read-only array: another kernel type)
     reflex_t = (
         f(reflex.gain),
         f(reflex.activation_per_rate),

@@ -72,6 +72,7 @@ class ChainProblems:
     b_level : (n, 15)  required muscle moment minus the passive muscle moment. [N·m]
     A_eq, b_eq : the equations of ``mode`` (module docstring), (n, k, m) and (n, k).
     engine : ``numba`` or ``numpy``, the evaluation that built them (:func:`chain_problems`).
+    q : (n, 15)  the postures they were built at (read-only), or None. [rad]
     """
 
     mode: str
@@ -84,6 +85,7 @@ class ChainProblems:
     A_eq: np.ndarray
     b_eq: np.ndarray
     engine: str = "numpy"
+    q: np.ndarray | None = None
 
 
 def chain_problems(
@@ -171,7 +173,14 @@ def chain_problems(
         A_eq=np.ascontiguousarray(A_eq),
         b_eq=np.ascontiguousarray(b_eq),
         engine=engine,
+        q=_read_only(q),
     )
+
+
+def _read_only(x: np.ndarray) -> np.ndarray:
+    x = np.array(x, dtype=float)  # a copy: the caller's array may change
+    x.setflags(write=False)
+    return x
 
 
 def _level_dynamics_compiled(model: ChainModel, q, qd, qdd, external_moment_S):
