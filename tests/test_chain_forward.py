@@ -440,3 +440,31 @@ def test_the_kernel_reads_the_desired_lengths_of_the_feedforward_at_its_postures
     for name in ("q", "spindle_rate", "feedback_activation", "force"):
         x, y = getattr(a, name), getattr(b, name)
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-10 * np.abs(y).max(), err_msg=name)
+
+
+def test_desired_lengths_given_with_raw_activations_give_the_results_bits(chain):
+    # A caller holding the feed-forward's activations and its lengths (a study's workers)
+    # gets the bits of the run from the result itself; with substeps the lengths of the
+    # fine grid are computed (the given ones are at the samples); a wrong shape is refused.
+    pytest.importorskip("numba")
+    from spinestab.forward.chain_simulate import planned_moment_S
+
+    time, q, qd, qdd = rhythm_motion(chain, [10.0, 2.0, 1.0], 0.05, 1000.0)
+    ff = chain_static_optimization(chain, q, qd, qdd, mode="rhythm")
+    length = ff.problems.geometry.length
+    kw = dict(reflex=reflex_gains(chain, gain=300.0), perturbation=Perturbation.paper())
+    raw = dict(mode="rhythm", external_moment_S=planned_moment_S(ff))
+    for engine in ("numba", "numpy"):
+        a = simulate_chain(chain, ff, time, q, qd, engine=engine, **kw)
+        b = simulate_chain(
+            chain, np.array(ff.activation), time, q, qd, engine=engine, desired_length=length,
+            **raw, **kw,
+        )  # fmt: skip
+        for name in ("q", "spindle_rate", "force"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    sub = dict(options=IntegratorOptions(substeps=2), engine="numba", **raw, **kw)
+    c = simulate_chain(chain, np.array(ff.activation), time, q, qd, **sub)
+    d = simulate_chain(chain, np.array(ff.activation), time, q, qd, desired_length=length, **sub)
+    np.testing.assert_array_equal(c.spindle_rate, d.spindle_rate)
+    with pytest.raises(InputError, match="desired_length must have shape"):
+        simulate_chain(chain, ff, time, q, qd, desired_length=length[1:], **kw)

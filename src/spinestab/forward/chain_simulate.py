@@ -383,6 +383,7 @@ def simulate_chain(
     external_moment_S=None,
     options: IntegratorOptions | None = None,
     engine: str | None = None,
+    desired_length=None,
 ) -> ChainSimulationResult:
     """The forward run of the chain from feed-forward activations with delayed spindle
     reflexes (module docstring).
@@ -407,6 +408,11 @@ def simulate_chain(
         for chains of up to ``MAX_FASCICLES`` fascicles and ``MAX_SPANNING_SEGMENTS`` path
         segments spanning a level), ``"numpy"`` (the reference) or None: numba when it is
         installed and takes the chain.
+    desired_length : (n, m)  the fascicles' path lengths at the desired postures ``q``, the
+        spindles' reference [m], as a chain static optimisation at ``q`` holds them
+        (``problems.geometry.length``; a feed-forward result built at exactly ``q`` gives
+        its own without this). Used with one step per sample; with substeps, and when
+        None, the lengths on the fine grid are computed.
 
     Returns
     -------
@@ -432,6 +438,10 @@ def simulate_chain(
     _check_range("q", q, C, pinv, mode)
     _check_range("qd", qd, C, pinv, mode)
     reflex = checked_reflex(model, reflex)
+    if desired_length is not None:
+        desired_length = _frames(
+            "desired_length", desired_length, n, model.n_muscles, "samples, fascicles"
+        )
     if perturbation is not None and not isinstance(perturbation, Perturbation):
         raise InputError(
             f"simulate_chain: perturbation must be a Perturbation, got "
@@ -468,10 +478,14 @@ def simulate_chain(
     t_grid = time[0] + np.arange(K + 1) * h
     pulse = p.magnitude * step_average(p.shape, p.onset, p.duration, t_grid[:-1], t_grid[1:])
     r0, rd0 = pinv @ q[0], pinv @ qd[0]
+    # The desired lengths given or held by the feed-forward (at the samples: one step each).
+    held = None
+    if substeps == 1:
+        held = desired_length if desired_length is not None else _desired_lengths(feedforward, q)
     if use_kernel:
         rec = _run_kernel(
             _kernel_tables(model), C, a_ff, ext, q_fine, pulse, p, reflex, taps, N, h,
-            substeps, options.interpolation, r0, rd0, _desired_lengths(feedforward, q_fine),
+            substeps, options.interpolation, r0, rd0, held,
         )  # fmt: skip
         out_q, out_qd, out_qdd, out_pert, rate, feedback, activation, active, passive = rec[:9]
         force, last = rec[9:]
@@ -483,7 +497,7 @@ def simulate_chain(
         # Inputs on the fine grid.
         a_pts, a_mid = resample(a_ff, substeps, options.interpolation)
         e_pts, e_mid = resample(ext, substeps, options.interpolation)
-        l_d = chain_geometry(model, q_fine).length  # (K + 1, m)
+        l_d = chain_geometry(model, q_fine).length if held is None else held  # (K + 1, m)
         rec = [np.zeros((n, N_CHAIN_DOF)) for _ in range(3)]  # q, qd, qdd
         rec += [np.zeros((n, 3))]  # perturbation
         rec += [np.zeros((n, m)) for _ in range(5)]  # rate, feedback, activation, forces

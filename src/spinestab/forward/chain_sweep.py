@@ -106,11 +106,13 @@ def chain_sweep(
     engine: str | None = None,
     threads: int = 1,
     keep_time_courses: bool = False,
+    desired_length=None,
 ) -> ChainSweepResult:
     """Forward runs of the chain for every parameter set of ``spec`` (module docstring).
 
     ``model``, ``feedforward``, ``time``, ``q``, ``qd``, ``mode``, ``external_moment_S``,
-    ``options`` and ``engine`` as for :func:`~spinestab.forward.chain_simulate.simulate_chain`;
+    ``options``, ``engine`` and ``desired_length`` as for
+    :func:`~spinestab.forward.chain_simulate.simulate_chain`;
     ``spec.reflex`` the base pattern of the chain's fascicles (required: the default pattern of
     :class:`~spinestab.forward.sweep.SweepSpec` is built for a single-joint model);
     ``progress(done, total)`` is told after each run (in the order of the runs);
@@ -176,6 +178,7 @@ def chain_sweep(
             external_moment_S=external_moment_S,
             options=options,
             engine=engine,
+            desired_length=desired_length,
         )
         # The row (and the time courses asked for): the run itself goes.
         row = (

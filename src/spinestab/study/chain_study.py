@@ -166,6 +166,10 @@ class ChainStudyContext:
     solves_feedforward : whether the design has chain parameters (:func:`chain_for_run`):
         each run then solves its own static optimisation, and the store has
         ``feedforward_ok``.
+    desired_length : (n, m)  the fascicles' path lengths at ``q`` that the static
+        optimisation holds (the spindles' reference: the runs then need not compute them,
+        and give the bits of the scenario's own runs, which read them from the result), or
+        None. [m]
     """
 
     model: ChainModel
@@ -183,6 +187,7 @@ class ChainStudyContext:
     engine: str
     qdd: np.ndarray
     solves_feedforward: bool = False
+    desired_length: np.ndarray | None = None
 
     # The interface spinestab.study.engine uses (as spinestab.study.batches.StudyContext).
     measures: ClassVar[tuple[str, ...]] = chain_measures()
@@ -237,6 +242,7 @@ class ChainStudyContext:
                 options=self.options,
                 engine=self.engine,
                 threads=max(1, int(threads)),
+                desired_length=self.desired_length,
             )
             out = _measures(result, self.groups)
         wall = time.perf_counter() - t0
@@ -258,13 +264,11 @@ class ChainStudyContext:
                 return None
             result = chain_sweep(
                 model,
-                ff.activation,
+                ff,
                 self.time,
                 self.q,
                 self.qd,
                 self.spec(names, values[i : i + 1]),
-                mode=self.mode,
-                external_moment_S=planned_moment_S(ff),
                 options=self.options,
                 engine=self.engine,
             )
@@ -397,5 +401,6 @@ def prepare_chain_context(
         engine=engine,
         qdd=task.qdd,
         solves_feedforward=any(is_chain_parameter(n) for n in design.names),
+        desired_length=solution.problems.geometry.length,
     )
     return design, context
