@@ -528,7 +528,8 @@ def simulate_chain(
         desired_qd=qd.copy(),
         position_error=out_q - q,
         velocity_error=out_qd - qd,
-        feedforward_activation=a_ff.copy(),
+        # (a result's read-only activations are kept as they are: it does not change them)
+        feedforward_activation=a_ff if _kept(feedforward, a_ff) else a_ff.copy(),
         feedback_activation=feedback,
         activation=activation,
         spindle_rate=rate,
@@ -672,8 +673,25 @@ def _f64(x) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float64)
 
 
+def _read_only_view(x: np.ndarray) -> np.ndarray:
+    """A read-only view of ``x`` (the kernel's argument types do not depend on whether the
+    caller's array is writeable: each type is a compiled specialisation of its own)."""
+    v = x.view()
+    v.setflags(write=False)
+    return v
+
+
 def _i64(x) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.int64)
+
+
+def _kept(feedforward, a_ff: np.ndarray) -> bool:
+    """Whether ``a_ff`` is a feed-forward result's own read-only activations."""
+    return (
+        isinstance(feedforward, ChainStaticResult)
+        and a_ff is feedforward.activation
+        and not a_ff.flags.writeable
+    )
 
 
 def _desired_lengths(feedforward, q_fine: np.ndarray) -> np.ndarray | None:
@@ -721,7 +739,7 @@ def _run_kernel(
     schedule = (
         float(h),
         int(substeps),
-        f(a_ff),
+        _read_only_view(f(a_ff)),  # one array type for a result's and a caller's activations
         f(ext),
         i64(i_pts),
         f(w_pts),

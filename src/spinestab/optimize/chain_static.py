@@ -56,6 +56,8 @@ class ChainStaticResult:
     level_deficit : (n, 5, 3)  for INFEASIBLE frames in the independent mode, the moment the
         fascicles cannot supply (= ``level_residual``); zero elsewhere. [N·m]
     loads : LevelLoads  compression and shears at every level, disc frames. [N]
+
+    The arrays above are read-only.
     """
 
     model: ChainModel
@@ -67,6 +69,15 @@ class ChainStaticResult:
     level_residual: np.ndarray
     level_deficit: np.ndarray
     loads: LevelLoads
+
+    def __post_init__(self):
+        # Read-only, as the model: what keeps a result (a forward run keeps its activations
+        # as the feed-forward) sees it unchanged.
+        for x in (
+            self.activation, self.force, self.muscle_moment, self.level_residual,
+            self.level_deficit,
+        ):  # fmt: skip
+            x.setflags(write=False)
 
     @property
     def status(self) -> np.ndarray:
