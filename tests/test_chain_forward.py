@@ -5,6 +5,8 @@ delayed reflexes, and bad input."""
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 
@@ -360,7 +362,6 @@ def test_a_chain_sent_to_another_process_runs_the_senders_compiled_kernel(chain)
     # A pickled chain (a compile child's, a study worker's) has read-only arrays again, so
     # its runs have the numba types of the sender's and use the kernel the sender's disk
     # cache holds rather than another specialisation compiled for writeable tables.
-    import pickle
 
     pytest.importorskip("numba")
     from spinestab.forward import chain_simulate
@@ -421,13 +422,16 @@ def test_the_kernel_reads_the_desired_lengths_of_the_feedforward_at_its_postures
 
     time, q, qd, qdd = rhythm_motion(chain, [10.0, 2.0, 1.0], 0.05, 1000.0)
     ff = chain_static_optimization(chain, q, qd, qdd, mode="rhythm")
-    held = chain_simulate._desired_lengths(ff, q)
+    held = chain_simulate._desired_lengths(chain, ff, q)
     assert held is ff.problems.geometry.length
     np.testing.assert_allclose(held, chain_geometry(chain, q).length, rtol=1e-13)
     moved = q.copy()
     moved[7, 0] += 1e-12
-    assert chain_simulate._desired_lengths(ff, moved) is None
-    assert chain_simulate._desired_lengths(np.array(ff.activation), q) is None
+    assert chain_simulate._desired_lengths(chain, ff, moved) is None
+    assert chain_simulate._desired_lengths(chain, np.array(ff.activation), q) is None
+    # Another chain of the same fascicles (its paths may differ): its own lengths.
+    other = pickle.loads(pickle.dumps(chain))
+    assert chain_simulate._desired_lengths(other, ff, q) is None
     assert not ff.problems.q.flags.writeable
     kw = dict(reflex=reflex_gains(chain, gain=300.0), perturbation=Perturbation.paper())
     a = simulate_chain(chain, ff, time, q, qd, engine="numba", **kw)

@@ -481,7 +481,9 @@ def simulate_chain(
     # The desired lengths given or held by the feed-forward (at the samples: one step each).
     held = None
     if substeps == 1:
-        held = desired_length if desired_length is not None else _desired_lengths(feedforward, q)
+        held = desired_length
+        if held is None:
+            held = _desired_lengths(model, feedforward, q)
     if use_kernel:
         rec = _run_kernel(
             _kernel_tables(model), C, a_ff, ext, q_fine, pulse, p, reflex, taps, N, h,
@@ -694,11 +696,11 @@ def _kept(feedforward, a_ff: np.ndarray) -> bool:
     )
 
 
-def _desired_lengths(feedforward, q_fine: np.ndarray) -> np.ndarray | None:
+def _desired_lengths(model: ChainModel, feedforward, q_fine: np.ndarray) -> np.ndarray | None:
     """The path lengths at the fine grid's desired postures that a feed-forward result
-    already holds (its problems were built at exactly these postures: the samples, one step
-    per sample), else None."""
-    if not isinstance(feedforward, ChainStaticResult):
+    already holds (built for this very model, whose paths they are, at exactly these
+    postures: the samples, one step per sample), else None."""
+    if not isinstance(feedforward, ChainStaticResult) or feedforward.model is not model:
         return None
     problems = feedforward.problems
     if problems.q is None or not np.array_equal(problems.q, q_fine):
