@@ -441,6 +441,11 @@ def test_the_kernel_reads_the_desired_lengths_of_the_feedforward_at_its_postures
         engine="numba", **kw,
     )  # fmt: skip
     assert np.abs(a.spindle_rate).max() > 0.0
+    # The result's activations are read-only and kept as the run's feed-forward; a caller's
+    # array is copied (it may change).
+    assert not ff.activation.flags.writeable and a.feedforward_activation is ff.activation
+    assert b.feedforward_activation is not raw
+    np.testing.assert_array_equal(b.feedforward_activation, raw)
     for name in ("q", "spindle_rate", "feedback_activation", "force"):
         x, y = getattr(a, name), getattr(b, name)
         np.testing.assert_allclose(x, y, rtol=0, atol=1e-10 * np.abs(y).max(), err_msg=name)
