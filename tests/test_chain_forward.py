@@ -362,7 +362,6 @@ def test_a_chain_sent_to_another_process_runs_the_senders_compiled_kernel(chain)
     # A pickled chain (a compile child's, a study worker's) has read-only arrays again, so
     # its runs have the numba types of the sender's and use the kernel the sender's disk
     # cache holds rather than another specialisation compiled for writeable tables.
-
     pytest.importorskip("numba")
     from spinestab.forward import chain_simulate
 
