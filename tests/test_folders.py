@@ -274,3 +274,49 @@ def test_tables_written_in_blocks_are_the_bytes_of_one_savetxt(tmp_path, monkeyp
     assert (tmp_path / "blocks.csv").read_bytes() == (tmp_path / "one.csv").read_bytes()
     folders.write_table(tmp_path / "empty.csv", {"x": np.zeros(0)})
     assert (tmp_path / "empty.csv").read_text() == "x\n"
+
+
+def test_a_signal_whose_exception_python_dropped_still_stops_the_publish(tmp_path, monkeypatch):
+    # A signal's handler runs in whatever the main thread executes: in a weakref callback or
+    # a finalizer, the exception it raises is printed ("Exception ignored in ...") and
+    # dropped, and the run goes on. The command's handler notes the signal first, and
+    # publishing raises it again: an interrupted run publishes nothing (seen once in a real
+    # run: a SIGINT met a WeakSet's callback and the run exited 0).
+    import signal
+    import weakref
+
+    import spinestab.io.folders as folders
+    from spinestab import cli
+
+    class Obj:
+        pass
+
+    dropped: list[type] = []  # Python's own hook prints them; pytest's would raise them
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_type))
+
+    def lost_interrupt() -> None:
+        obj = Obj()
+        ref = weakref.ref(obj, lambda r: cli._on_signal(signal.SIGINT, None))
+        del obj  # the callback raises KeyboardInterrupt; Python drops it
+        assert ref() is None and dropped.pop() is KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, cli._on_signal)
+    folders.clear_signals()
+    try:
+        out = tmp_path / "run"
+        with pytest.raises(KeyboardInterrupt):
+            with folders.atomic_directory(out) as tmp:
+                (tmp / "a.csv").write_text("1\n")
+                lost_interrupt()
+                (tmp / "b.csv").write_text("2\n")  # the run went on
+        assert list(tmp_path.iterdir()) == []
+        with pytest.raises(KeyboardInterrupt):
+            lost_interrupt()
+            folders.write_file_atomically(tmp_path / "model.osim", b"<x/>", overwrite=False)
+        assert list(tmp_path.iterdir()) == []
+        # Nothing pending: the next write goes through.
+        folders.write_file_atomically(tmp_path / "model.osim", b"<x/>", overwrite=False)
+        assert [p.name for p in tmp_path.iterdir()] == ["model.osim"]
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        folders.clear_signals()

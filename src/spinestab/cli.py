@@ -13,7 +13,9 @@ traceback only with ``--debug``). A run whose forward simulation leaves the fini
 also exits with 1 (folder written). ``spinestab reproduce`` exits with 0 when every stage
 ran (whatever the numbers), 1 when a stage failed numerically (the report says which).
 Ctrl-C (SIGINT) and SIGTERM remove the run's temporary folder and exit with 130 and 143
-after one line on stderr; nothing is published. ``spinestab study`` keeps the batches
+after one line on stderr; nothing is published (also when the signal's exception met a
+finalizer or a weakref callback, where Python drops it: the signal is noted and raised
+again before anything is published). ``spinestab study`` keeps the batches
 it wrote (its folder is resumable) and says how to continue with ``--resume``; it exits
 with 1 when some run is not finite.
 """
@@ -54,7 +56,12 @@ from spinestab.conventions import (
 )
 from spinestab.errors import InputError, SpinestabWarning
 from spinestab.io.christophy import load_christophy_chain
-from spinestab.io.folders import check_output, write_file_atomically
+from spinestab.io.folders import (
+    check_output,
+    clear_signals,
+    note_signal,
+    write_file_atomically,
+)
 from spinestab.io.muscle_table import load_model, muscle_table_text, parse_muscle_table
 from spinestab.io.osim import COORDINATE_NAMES as OSIM_COORDINATES
 from spinestab.io.osim import write_osim
@@ -88,7 +95,12 @@ class _Terminated(BaseException):
     the way out runs (temporary folders are removed)."""
 
 
-def _on_sigterm(signum, frame):
+def _on_signal(signum, frame):
+    # Noted first: raised inside a finalizer or a weakref callback, the exception is dropped
+    # by Python, and the publish then raises the signal again (io.folders.note_signal).
+    note_signal(signum)
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
     raise _Terminated
 
 
@@ -1228,7 +1240,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(exc.code or 0)
     debug = getattr(args, "debug", False)
     main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
+    clear_signals()
+    signals = (signal.SIGINT, signal.SIGTERM)
+    previous = {sig: signal.signal(sig, _on_signal) for sig in signals} if main_thread else {}
     shown, warnings.showwarning = warnings.showwarning, _show_warning
     try:
         return _COMMANDS[args.command](args)
@@ -1258,8 +1272,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         warnings.showwarning = shown
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

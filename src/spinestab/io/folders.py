@@ -102,6 +102,7 @@ def write_file_atomically(path: str | os.PathLike, data: bytes, *, overwrite: bo
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+        raise_pending_signal()
         os.replace(tmp, path)
     except OSError as exc:
         with contextlib.suppress(OSError):
@@ -109,6 +110,10 @@ def write_file_atomically(path: str | os.PathLike, data: bytes, *, overwrite: bo
         raise OutputError(
             f"cannot write {str(path)!r}: {exc.strerror or exc}; nothing was written"
         ) from None
+    except BaseException:  # Ctrl-C, SIGTERM: no temporary file left behind either
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
     return path
 
 
@@ -255,6 +260,35 @@ def check_output_name(out: Path) -> None:
             f"output folder {str(out)!r} is the current folder or one of its parents; "
             "choose a new folder"
         )
+
+
+# Signals whose exception may have been lost: Python runs a signal's handler in whatever the
+# main thread is executing, and an exception raised inside a finalizer or a weakref callback
+# is printed ("Exception ignored in ...") and dropped, so the run would go on and publish.
+# The command's handlers note each signal here (:func:`note_signal`); publishing raises one
+# that is still pending (:func:`raise_pending_signal`), so an interrupted run publishes
+# nothing whichever code the signal met.
+_pending: list[int] = []
+
+
+def note_signal(signum: int) -> None:
+    """Record that ``signum`` arrived (called by a command's signal handler)."""
+    _pending.append(signum)
+
+
+def clear_signals() -> None:
+    """Forget the recorded signals (their exception was handled)."""
+    _pending.clear()
+
+
+def raise_pending_signal() -> None:
+    """Deliver again a recorded signal whose exception was lost (to its current handler,
+    which raises it here), before anything is published."""
+    if _pending and threading.current_thread() is threading.main_thread():
+        try:
+            signal.raise_signal(_pending[0])
+        finally:
+            _pending.clear()  # raised here, in plain code: it reaches the command
 
 
 @contextlib.contextmanager
@@ -420,6 +454,7 @@ def atomic_directory(
         )
     try:
         yield tmp
+        raise_pending_signal()  # one whose exception was lost on the way: nothing published
         marker.update(state="complete", files=sorted(_listing(tmp) - {MARKER}))
         _write_marker(tmp, marker)
         _publish(tmp, out, expected)
