@@ -596,3 +596,37 @@ def test_a_read_only_install_without_a_cache_folder_compiles_uncached(tmp_path):
             "to keep them"
         ]
         assert (tmp_path / "res" / "forward").is_dir()
+
+
+def test_a_signal_whose_exception_python_dropped_publishes_nothing(tmp_path, capsys, monkeypatch):
+    # Python runs a signal's handler in whatever the main thread executes; in a weakref
+    # callback (a WeakSet's, in the run where this was seen) its KeyboardInterrupt is
+    # dropped and the run goes on. The command still exits 130 with its one line, no
+    # traceback, and writes nothing.
+    import weakref
+
+    from spinestab.io import osim
+
+    class Obj:
+        pass
+
+    real = osim.write_file_atomically
+
+    def interrupted_on_the_way(*args, **kwargs):
+        obj = Obj()
+        ref = weakref.ref(obj, lambda r: cli._on_signal(signal.SIGINT, None))
+        del obj  # the SIGINT's exception raised in the callback: dropped by Python
+        assert ref() is None
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(osim, "write_file_atomically", interrupted_on_the_way)
+    out = tmp_path / "model.osim"
+    assert cli.main(["export-osim", "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == [
+        "spinestab: error: interrupted (SIGINT); no results were published"
+    ]
+    assert "Traceback" not in err and "Exception ignored" not in err
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.setattr(osim, "write_file_atomically", real)
+    assert cli.main(["export-osim", "--out", str(out)]) == 0  # nothing left pending

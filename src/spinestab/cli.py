@@ -95,6 +95,19 @@ class _Terminated(BaseException):
     the way out runs (temporary folders are removed)."""
 
 
+def _unraisable_hook(previous):
+    """A ``sys.unraisablehook`` that keeps quiet about a signal's exception Python dropped
+    (noted by :func:`_on_signal`, it is raised again before anything is published: no
+    traceback for it) and passes everything else to ``previous``."""
+
+    def hook(unraisable):
+        if unraisable.exc_type in (KeyboardInterrupt, _Terminated):
+            return
+        previous(unraisable)
+
+    return hook
+
+
 def _on_signal(signum, frame):
     # Noted first: raised inside a finalizer or a weakref callback, the exception is dropped
     # by Python, and the publish then raises the signal again (io.folders.note_signal).
@@ -1243,6 +1256,8 @@ def main(argv: list[str] | None = None) -> int:
     clear_signals()
     signals = (signal.SIGINT, signal.SIGTERM)
     previous = {sig: signal.signal(sig, _on_signal) for sig in signals} if main_thread else {}
+    hook = sys.unraisablehook
+    sys.unraisablehook = _unraisable_hook(hook)
     shown, warnings.showwarning = warnings.showwarning, _show_warning
     try:
         return _COMMANDS[args.command](args)
@@ -1272,6 +1287,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         warnings.showwarning = shown
+        sys.unraisablehook = hook
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 
