@@ -598,11 +598,22 @@ def test_a_read_only_install_without_a_cache_folder_compiles_uncached(tmp_path):
         assert (tmp_path / "res" / "forward").is_dir()
 
 
-def test_a_signal_whose_exception_python_dropped_publishes_nothing(tmp_path, capsys, monkeypatch):
+def _raise_interrupt(ref) -> None:
+    raise KeyboardInterrupt
+
+
+@pytest.mark.parametrize(
+    "callback",
+    [lambda ref: cli._on_signal(signal.SIGINT, None), _raise_interrupt],
+    ids=["the handler's", "any"],
+)
+def test_a_signal_whose_exception_python_dropped_publishes_nothing(
+    tmp_path, capsys, monkeypatch, callback
+):
     # Python runs a signal's handler in whatever the main thread executes; in a weakref
     # callback (a WeakSet's, in the run where this was seen) its KeyboardInterrupt is
     # dropped and the run goes on. The command still exits 130 with its one line, no
-    # traceback, and writes nothing.
+    # traceback, and writes nothing (a KeyboardInterrupt from anywhere else as well).
     import weakref
 
     from spinestab.io import osim
@@ -614,7 +625,7 @@ def test_a_signal_whose_exception_python_dropped_publishes_nothing(tmp_path, cap
 
     def interrupted_on_the_way(*args, **kwargs):
         obj = Obj()
-        ref = weakref.ref(obj, lambda r: cli._on_signal(signal.SIGINT, None))
+        ref = weakref.ref(obj, callback)
         del obj  # the SIGINT's exception raised in the callback: dropped by Python
         assert ref() is None
         return real(*args, **kwargs)

@@ -101,9 +101,12 @@ def _unraisable_hook(previous):
     traceback for it) and passes everything else to ``previous``."""
 
     def hook(unraisable):
-        if unraisable.exc_type in (KeyboardInterrupt, _Terminated):
-            return
-        previous(unraisable)
+        if unraisable.exc_type is KeyboardInterrupt:  # (noted again: whoever raised it)
+            note_signal(signal.SIGINT)
+        elif unraisable.exc_type is _Terminated:
+            note_signal(signal.SIGTERM)
+        else:
+            previous(unraisable)
 
     return hook
 
