@@ -443,6 +443,7 @@ def test_the_kernel_reads_the_desired_lengths_of_the_feedforward_at_its_postures
     # The result's activations are read-only and kept as the run's feed-forward; a caller's
     # array is copied (it may change).
     assert not ff.activation.flags.writeable and a.feedforward_activation is ff.activation
+    assert not pickle.loads(pickle.dumps(ff)).activation.flags.writeable  # (a worker's copy)
     assert b.feedforward_activation is not raw
     np.testing.assert_array_equal(b.feedforward_activation, raw)
     for name in ("q", "spindle_rate", "feedback_activation", "force"):

@@ -45,6 +45,7 @@ from spinestab.mechanics.chain_kinematics import (
     lazy_chain_geometry,
     path_tables,
 )
+from spinestab.mechanics.model import _frozen
 from spinestab.mechanics.muscle import MuscleState, muscle_state
 
 _kernels: ModuleType | None
@@ -173,14 +174,8 @@ def chain_problems(
         A_eq=np.ascontiguousarray(A_eq),
         b_eq=np.ascontiguousarray(b_eq),
         engine=engine,
-        q=_read_only(q),
+        q=_frozen(q),  # a read-only copy: the caller's array may change
     )
-
-
-def _read_only(x: np.ndarray) -> np.ndarray:
-    x = np.array(x, dtype=float)  # a copy: the caller's array may change
-    x.setflags(write=False)
-    return x
 
 
 def _level_dynamics_compiled(model: ChainModel, q, qd, qdd, external_moment_S):

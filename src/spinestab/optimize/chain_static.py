@@ -22,6 +22,7 @@ from spinestab.errors import InputError
 from spinestab.mechanics.chain import LEVELS, N_CHAIN_DOF, N_LEVELS, ChainModel
 from spinestab.mechanics.chain_dynamics import LevelLoads, level_loads
 from spinestab.mechanics.chain_problem import ChainProblems, chain_problems, level_tension_sums
+from spinestab.mechanics.model import ReadOnlyArrays
 from spinestab.optimize.qp import (
     _SATURATION_RTOL,
     INFEASIBILITY_TOL,
@@ -39,7 +40,7 @@ except ImportError:  # numba not installed: the numpy reference only
 
 
 @dataclass(frozen=True)
-class ChainStaticResult:
+class ChainStaticResult(ReadOnlyArrays):
     """The chain's static optimisation, per frame (n frames, m fascicles, 5 levels).
 
     Attributes
@@ -57,7 +58,7 @@ class ChainStaticResult:
         fascicles cannot supply (= ``level_residual``); zero elsewhere. [N·m]
     loads : LevelLoads  compression and shears at every level, disc frames. [N]
 
-    The arrays above are read-only.
+    The arrays above are read-only (an unpickled result's as well).
     """
 
     model: ChainModel
