@@ -60,6 +60,14 @@ rate does not use it). The
 feed-forward and the planned moment are interpolated inside the run, at the points and
 with the weights of :func:`spinestab.forward.engine.resample_points`.
 
+The pose, the segments, the accelerations and the dynamics are compiled with fused
+multiply-adds (numba's ``fastmath={"contract"}``, nothing else of fastmath: the products and
+sums keep their order, each multiply-add rounds once instead of twice; about 5 % of a
+run), as the exponentials; the muscles, the level moments and the solve are not (with
+every stage function contracted the run was slower along the rhythm). Loops over segments and fascicles
+run over whole vectors of 8 where they touch only the flat arrays (no scalar remainder
+loop; :func:`_segments`, :func:`_muscle_pass`).
+
 The two formulations agree to round-off (``tests/test_chain_forward.py``).
 """
 
@@ -191,7 +199,7 @@ def _sincos(x, c, s):
             s[i] = math.sin(x[i])
 
 
-@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
+@njit(error_model="numpy", fastmath={"contract"}, **INTERNAL, **NO_REFCOUNT)
 def _pose(q, qd, c0, R, cen, ax, adot, omega, V, cs, sn):
     """Body rotations ``R`` (6, 3, 3), level centres ``cen``, Cardan axes ``ax`` and their rates
     ``adot`` (5, 3, 3) in S, body angular velocities ``omega`` (6, 3) and the prefix sums
@@ -375,14 +383,17 @@ def _muscle_pass(
     k_p = passive_shape / passive_strain
     inv_expm1 = 1.0 / expm1_k
     inv_af = 1.0 / af
-    for i in range(m):
+    # The loops on the muscle array alone run over whole vectors of 8 (the rows' padding
+    # holds zero constants, so finite values): no scalar remainder.
+    m8 = min((m + 7) & -8, _MP)
+    for i in range(m8):
         Li = MU[_L * _MP + i]
         xl = Li * MU[_INV_L0 * _MP + i] - 1.0
         MU[_FL * _MP + i] = -xl * xl * inv_shape
         eps = (Li - MU[_SLACK * _MP + i]) * MU[_INV_L0 * _MP + i]
         MU[_EP * _MP + i] = k_p * eps if eps > 0.0 else 0.0
-    _exp_row(MU[_FL * _MP : _FL * _MP + m], bits)
-    _exp_row(MU[_EP * _MP : _EP * _MP + m], bits)
+    _exp_row(MU[_FL * _MP : _FL * _MP + m8], bits)
+    _exp_row(MU[_EP * _MP : _EP * _MP + m8], bits)
     if not same_activation and uniform_taps[theta_i]:
         # Every fascicle's delay the same (the usual case): two rows of buf, a vectorised
         # loop (the same formulas as below; the general loop reads buf one fascicle at a time).
@@ -408,7 +419,7 @@ def _muscle_pass(
             act = a_ff[i] + fb
             MU[_FB * _MP + i] = fb
             MU[_ACT * _MP + i] = 0.0 if act < 0.0 else (1.0 if act > 1.0 else act)
-    for i in range(m):
+    for i in range(m8):
         vn = MU[_LD * _MP + i] * MU[_INV_VS * _MP + i]
         vs = vn if vn > -1.0 else -1.0
         num = 1.0 + cfv * flen * vn if vn > 0.0 else 1.0 + vs
@@ -424,7 +435,7 @@ def _muscle_pass(
         MU[_F * _MP + i] = active + passive
 
 
-@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
+@njit(error_model="numpy", fastmath={"contract"}, **INTERNAL, **NO_REFCOUNT)
 def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, full):
     """Path lengths and lengthening velocities (rows ``_L``, ``_LD`` of ``MU``) and, per
     spanning segment, its length, lengthening velocity, unit vector ``w`` and ``x_hi x w``
@@ -472,7 +483,11 @@ def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, full):
             d1 = (b1 + (B10 * u0 + B11 * u1 + B12 * u2)) - x1
             d2 = (b2 + (B20 * u0 + B21 * u1 + B22 * u2)) - x2
             SG[_SL * _SP + sg] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        for i in range(g1 - g0 if full else 0):
+        # Whole vectors of 8: the run goes on into the next group's first segments (which
+        # that group computes again after) or the table's zero padding, so that no scalar
+        # remainder loop runs (its square roots and divisions cost as much as the vector loop).
+        n_run = min((g1 - g0 + 7) & -8, _SP - g0)
+        for i in range(n_run if full else 0):
             sg = g0 + i
             x0, x1, x2 = SG[_PX * _SP + sg], SG[_PY * _SP + sg], SG[_PZ * _SP + sg]
             if bl > 0:  # on the pelvis (R_0 = I, no centre below) the offset is the point
@@ -522,13 +537,13 @@ def _level_moments(groups, owner, SG, MU, ST, cen, ax, lev_n, lev_f, Q):
     from seven rows per segment, they took twice as long (the same sums, the same bits)."""
     for sg in range(owner.shape[0]):
         r = 8 * sg
+        ST[r + 6] = MU[_F * _MP + owner[sg]]  # the tension of the segment's fascicle
         ST[r] = SG[_SWX * _SP + sg]
         ST[r + 1] = SG[_SWY * _SP + sg]
         ST[r + 2] = SG[_SWZ * _SP + sg]
         ST[r + 3] = SG[_SMX * _SP + sg]
         ST[r + 4] = SG[_SMY * _SP + sg]
         ST[r + 5] = SG[_SMZ * _SP + sg]
-        ST[r + 6] = MU[_F * _MP + owner[sg]]  # the tension of the segment's fascicle
     for j in range(N_LEVELS):
         for c in range(3):
             lev_n[j, c] = 0.0
@@ -561,7 +576,7 @@ def _level_moments(groups, owner, SG, MU, ST, cen, ax, lev_n, lev_f, Q):
             Q[3 * j + kk] = -(ax[j, kk, 0] * t0 + ax[j, kk, 1] * t1 + ax[j, kk, 2] * t2)
 
 
-@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
+@njit(error_model="numpy", fastmath={"contract"}, **INTERNAL, **NO_REFCOUNT)
 def _accelerations(cen, xb, ax, adot, omega, qd, qdd, alpha, accb):
     """Angular accelerations ``alpha`` (5, 3) of the moving bodies and linear accelerations
     ``accb`` (5, 3) of their centres of mass ``xb`` for the rates ``qd`` and accelerations
@@ -603,7 +618,7 @@ def _accelerations(cen, xb, ax, adot, omega, qd, qdd, alpha, accb):
         accb[b, 2] = ac2 + ((al0 * r1 - al1 * r0) + (w0 * u1 - w1 * u0))
 
 
-@njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
+@njit(error_model="numpy", fastmath={"contract"}, **INTERNAL, **NO_REFCOUNT)
 def _dynamics(
     q, qd, ext_S, pm_S, R, cen, ax, adot, omega, mass, com_rel, inertia, stiffness, g_S,
     alpha, xb, IS, comp, tw, no_qdd, accb, M, tau,
@@ -889,7 +904,7 @@ def _work(rel, muscles, reflex, d):
         np.empty((N_LEVELS + 1, 3)),  # V
         _segment_table(rel),  # SG
         _muscle_table(muscles, reflex),  # MU
-        np.empty(m, dtype=np.int64),  # bits for _exp_row and _pow
+        np.empty(_MP, dtype=np.int64),  # bits for _exp_row (whole vectors) and _pow
         np.empty(2 * m, dtype=np.int64),  # fascicles needing the power; bits for _pow
         np.empty((N_LEVELS, 3)),  # lev_n
         np.empty((N_LEVELS, 3)),  # lev_f

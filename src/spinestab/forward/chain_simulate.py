@@ -726,8 +726,8 @@ def _run_kernel(
     i_pts, w_pts, i_mid, w_mid = resample_points(n, substeps, interpolation)
     if l_d is None:
         l_d = _chain_kernels.path_lengths(f(q_fine), *geometry)
-    elif not (l_d.flags.writeable and l_d.flags.c_contiguous and l_d.dtype == np.float64):
-        l_d = np.array(l_d, dtype=np.float64)  # (a read-only array: another kernel type)
+    # A read-only view whoever holds the lengths (one kernel type; no copy of a result's).
+    l_d = _read_only_view(f(l_d))
     reflex_t = (
         f(reflex.gain),
         f(reflex.activation_per_rate),
