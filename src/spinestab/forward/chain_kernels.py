@@ -64,8 +64,8 @@ The pose, the segments, the accelerations and the dynamics are compiled with fus
 multiply-adds (numba's ``fastmath={"contract"}``, nothing else of fastmath: the products and
 sums keep their order, each multiply-add rounds once instead of twice; about 5 % of a
 run), as the exponentials; the muscles, the level moments and the solve are not (with
-every stage function contracted the run was slower along the rhythm). Loops over segments and fascicles
-run over whole vectors of 8 where they touch only the flat arrays (no scalar remainder
+every stage function contracted the run was slower along the rhythm). Loops over segments
+and fascicles run over whole vectors of 8 where they touch only the flat arrays (no scalar remainder
 loop; :func:`_segments`, :func:`_muscle_pass`).
 
 The two formulations agree to round-off (``tests/test_chain_forward.py``).
@@ -103,9 +103,14 @@ _SP = MAX_SPANNING_SEGMENTS
 # then per stage the length, lengthening velocity, unit vector w and x_hi x w.
 _PX, _PY, _PZ, _UX, _UY, _UZ, _SL, _SLD, _SWX, _SWY, _SWZ, _SMX, _SMY, _SMZ = range(14)
 _NSR = 14
+# Rows' offsets as unsigned integers (unsigned indices skip numba's negative-index check).
+_U_SL, _U_SLD, _U_SWX, _U_SWY, _U_SWZ, _U_SMX, _U_SMY, _U_SMZ = (
+    np.uint64(r * _SP) for r in range(6, 14)
+)
 #: Row stride of the flat muscle array (at least the number of fascicles).
 MAX_FASCICLES = MIN_ROW_STRIDE
 _MP = MAX_FASCICLES
+_U_MP = np.uint64(_MP)  # one row of the flat muscle array, unsigned
 # Rows of the flat muscle array: constants (f_max, 1 / l0, slack length, 1 / v_max l0,
 # spindle gain, activation per rate), then per stage the length, lengthening velocity,
 # f_L (its exponent first), the passive law's exp (its exponent first), Ldot^exponent,
@@ -299,9 +304,10 @@ def path_lengths(q, c0, rel, groups, owner, fixed):
     MU = np.zeros(_NMR * _MP)
     qd = np.zeros(N_DOF)
     cs, sn = np.empty(N_DOF), np.empty(N_DOF)
+    l_index = _fascicle_index(owner, _L)
     for f in range(n):
         _pose(q[f], qd, c0, R, cen, ax, adot, omega, V, cs, sn)
-        _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, False)
+        _segments(groups, l_index, fixed, R, cen, omega, V, SG, MU, False)
         for i in range(n_m):
             out[f, i] = MU[_L * _MP + i]
     return out
@@ -436,7 +442,7 @@ def _muscle_pass(
 
 
 @njit(error_model="numpy", fastmath={"contract"}, **INTERNAL, **NO_REFCOUNT)
-def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, full):
+def _segments(groups, l_index, fixed, R, cen, omega, V, SG, MU, full):
     """Path lengths and lengthening velocities (rows ``_L``, ``_LD`` of ``MU``) and, per
     spanning segment, its length, lengthening velocity, unit vector ``w`` and ``x_hi x w``
     (rows of ``SG``), group by group of segments joining the same bodies ``b_lo < b_hi``.
@@ -519,46 +525,42 @@ def _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, full):
     for i in range(fixed.shape[0]):
         MU[_L * _MP + i] = fixed[i]
         MU[_LD * _MP + i] = 0.0
-    for sg in range(owner.shape[0]):
-        MU[_L * _MP + owner[sg]] += SG[_SL * _SP + sg]
-    for sg in range(owner.shape[0] if full else 0):
-        MU[_LD * _MP + owner[sg]] += SG[_SLD * _SP + sg]
+    # each segment's length and lengthening velocity added to its fascicle's (``l_index``:
+    # where the fascicle's length is, unsigned; the velocity is in the next row)
+    for sg in range(np.uint64(l_index.shape[0])):
+        MU[l_index[sg]] += SG[sg + _U_SL]
+    for sg in range(np.uint64(l_index.shape[0] if full else 0)):
+        MU[l_index[sg] + _U_MP] += SG[sg + _U_SLD]
 
 
 @njit(error_model="numpy", **INTERNAL, **NO_REFCOUNT)
-def _level_moments(groups, owner, SG, MU, ST, cen, ax, lev_n, lev_f, Q):
+def _level_moments(groups, fidx, SG, MU, ST, cen, ax, lev_n, lev_f, Q):
     """The tensions' generalised forces ``Q`` and their resultant ``lev_f`` per level:
     ``Q_jk = -a_jk . sum_s F (x_hi - c_j) x w = -a_jk . (lev_n_j - c_j x lev_f_j)`` over the
     segments spanning level j, summed per group of segments joining the same two bodies
     (``groups``: first and end segment, b_lo, b_hi).
 
-    The sums read a segment's w, x_hi x w and tension side by side (``ST``, 8 per segment,
-    copied from the rows of ``SG`` and ``MU`` first): from the rows themselves, seven loads
-    from seven rows per segment, they took twice as long (the same sums, the same bits)."""
-    for sg in range(owner.shape[0]):
-        r = 8 * sg
-        ST[r + 6] = MU[_F * _MP + owner[sg]]  # the tension of the segment's fascicle
-        ST[r] = SG[_SWX * _SP + sg]
-        ST[r + 1] = SG[_SWY * _SP + sg]
-        ST[r + 2] = SG[_SWZ * _SP + sg]
-        ST[r + 3] = SG[_SMX * _SP + sg]
-        ST[r + 4] = SG[_SMY * _SP + sg]
-        ST[r + 5] = SG[_SMZ * _SP + sg]
+    The segments' tensions are gathered first (``ST``, per segment), the sums then read
+    the rows of ``SG`` with unsigned indices (:func:`_fascicle_index`): with signed ones,
+    numba's check of each of the seven loads for a negative index took as long as the
+    sums (they were read from a table copied side by side; the same sums, the same bits)."""
+    for sg in range(fidx.shape[0]):  # each segment's tension (its fascicle's)
+        ST[sg] = MU[fidx[sg]]
     for j in range(N_LEVELS):
         for c in range(3):
             lev_n[j, c] = 0.0
             lev_f[j, c] = 0.0
     for g in range(groups.shape[0]):
         n0 = n1 = n2 = f0 = f1 = f2 = 0.0
-        for sg in range(max(groups[g, 0], 0), groups[g, 1]):
-            r = 8 * sg
-            Fi = ST[r + 6]
-            n0 += Fi * ST[r + 3]
-            n1 += Fi * ST[r + 4]
-            n2 += Fi * ST[r + 5]
-            f0 += Fi * ST[r]
-            f1 += Fi * ST[r + 1]
-            f2 += Fi * ST[r + 2]
+        # unsigned indices: no negative-index wrap-around on each of the seven loads
+        for sg in range(np.uint64(max(groups[g, 0], 0)), np.uint64(groups[g, 1])):
+            Fi = ST[sg]
+            n0 += Fi * SG[sg + _U_SMX]
+            n1 += Fi * SG[sg + _U_SMY]
+            n2 += Fi * SG[sg + _U_SMZ]
+            f0 += Fi * SG[sg + _U_SWX]
+            f1 += Fi * SG[sg + _U_SWY]
+            f2 += Fi * SG[sg + _U_SWZ]
         for j in range(groups[g, 2], groups[g, 3]):
             lev_n[j, 0] += n0
             lev_n[j, 1] += n1
@@ -806,14 +808,14 @@ def _eval(
     ``first`` (a step point) the spindle rate is stored in ``buf`` slot ``k % N``, and the
     pull of the fascicles and the levels' reactions are written; the muscle states are
     left in the rows of the flat muscle array (``work``)."""
-    c0, rel, groups, owner, fixed = geometry
+    c0, _, groups, _, fixed = geometry
     mass, com_rel, inertia, stiffness, g_S, C = bodies
     curve = muscles[4]
     gain, rate_to_act, tap_off, tap_w, buf, continuous, spindle_exponent, static_factor = reflex
     (
         R, cen, ax, adot, omega, V, SG, MU, bits, bits2, lev_n, lev_f,
         Q, alpha, xb, IS, comp, tw, no_qdd, accb, M, tau, MC, A, rhs, Lc, Dinv, y, ST,
-        uniform_taps, cs, sn,
+        uniform_taps, cs, sn, fidx, l_index,
     ) = work  # fmt: skip
     _pose(q, qd, c0, R, cen, ax, adot, omega, V, cs, sn)
     # --- perturbation on the top body (its direction in that body or in S) ---
@@ -826,13 +828,13 @@ def _eval(
             )
         else:
             pm_S[a] = pulse_k * direction[a]
-    _segments(groups, owner, fixed, R, cen, omega, V, SG, MU, True)
+    _segments(groups, l_index, fixed, R, cen, omega, V, SG, MU, True)
     _muscle_pass(
         MU, fixed.shape[0], a_ff, k, theta_i, first, same_activation, curve, l_d, tap_off,
         tap_w, buf, continuous, spindle_exponent, static_factor, bits, bits2,
         uniform_taps,
     )  # fmt: skip
-    _level_moments(groups, owner, SG, MU, ST, cen, ax, lev_n, lev_f, Q)
+    _level_moments(groups, fidx, SG, MU, ST, cen, ax, lev_n, lev_f, Q)
     if first:  # pull on the bodies above each level, -sum F w, in the disc frames R_{j+1}^T
         for j in range(N_LEVELS):
             for c in range(3):
@@ -878,6 +880,18 @@ def _muscle_table(muscles, reflex):
 
 
 @njit(error_model="numpy", **INTERNAL)
+def _fascicle_index(owner, row):
+    """Each spanning segment's fascicle's entry in row ``row`` of the flat muscle array, as
+    unsigned integers: numba checks a signed index for a negative value (and wraps it
+    around) on every access, which kept the loops reading them from vectorising and
+    their loads from issuing back to back."""
+    out = np.empty(owner.shape[0], dtype=np.uint64)
+    for sg in range(owner.shape[0]):
+        out[sg] = row * _MP + owner[sg]
+    return out
+
+
+@njit(error_model="numpy", **INTERNAL)
 def _uniform_taps(tap_off, tap_w):
     """Per stage position (row of the taps), 1 where every fascicle has the same delay tap
     (offset and weight), else 0."""
@@ -892,7 +906,7 @@ def _uniform_taps(tap_off, tap_w):
 
 
 @njit(error_model="numpy", **INTERNAL)
-def _work(rel, muscles, reflex, d):
+def _work(geometry, muscles, reflex, d):
     """The work arrays of :func:`_eval`, allocated once per run."""
     m = muscles[0].shape[0]
     return (
@@ -902,7 +916,7 @@ def _work(rel, muscles, reflex, d):
         np.empty((N_LEVELS, 3, 3)),  # adot
         np.empty((N_LEVELS + 1, 3)),  # omega
         np.empty((N_LEVELS + 1, 3)),  # V
-        _segment_table(rel),  # SG
+        _segment_table(geometry[1]),  # SG
         _muscle_table(muscles, reflex),  # MU
         np.empty(_MP, dtype=np.int64),  # bits for _exp_row (whole vectors) and _pow
         np.empty(2 * m, dtype=np.int64),  # fascicles needing the power; bits for _pow
@@ -924,10 +938,12 @@ def _work(rel, muscles, reflex, d):
         np.zeros((d, d)),  # Lc
         np.empty(d),  # reciprocal diagonal of Lc
         np.empty(d),  # y
-        np.empty(8 * rel.shape[1]),  # ST: the level moments' table, 8 per spanning segment
+        np.empty(geometry[1].shape[1]),  # ST: the spanning segments' tensions
         _uniform_taps(reflex[2], reflex[3]),
         np.empty(N_DOF),  # cos of the angles
         np.empty(N_DOF),  # sin of the angles
+        _fascicle_index(geometry[3], _F),  # where each spanning segment's tension is
+        _fascicle_index(geometry[3], _L),  # where its fascicle's length is
     )
 
 
@@ -972,7 +988,7 @@ def run_chain(
     # next step point.
     ff = (np.empty(m), np.empty(m), np.empty(m), np.empty(3), np.empty(3), np.empty(3))
     _steps(
-        geometry, bodies, muscles, reflex, schedule, out, _work(geometry[1], muscles, reflex, d),
+        geometry, bodies, muscles, reflex, schedule, out, _work(geometry, muscles, reflex, d),
         C_rows, C_count, state, ff,
     )  # fmt: skip
 
@@ -1074,7 +1090,7 @@ CACHE_PROBLEM = enable_disk_cache(
     (
         _exp_parts, _exp_row, _sincos, _pose, _segment_table, _muscle_table, path_lengths,
         _sparse_columns, _expand, _muscle_pass, _segments, _level_moments, _dynamics,
-        _reduced_solve, _accelerations, _eval, _uniform_taps, _work, _interpolate, run_chain,
-        _steps,
+        _reduced_solve, _accelerations, _eval, _uniform_taps, _fascicle_index, _work, _interpolate,
+        run_chain, _steps,
     )
 )  # fmt: skip
