@@ -54,10 +54,9 @@ the same two bodies. A stage is a few flat loops (pose, segments, muscles, level
 dynamics, solve); the second mid-step stage reuses the first's delayed feedback and
 activation (the same delayed rates and feed-forward), the delayed rates are read from two
 rows of the history when every fascicle has the same delay (else fascicle by fascicle),
-the level moments sum a table of each segment's w, x_hi x w and tension side by side, and
-the spindle power is evaluated only for the stretched, lengthening fascicles (the others'
-rate does not use it). The
-feed-forward and the planned moment are interpolated inside the run, at the points and
+the level moments and the fascicles' lengths read the segment rows with unsigned indices
+(no negative-index check per load), and the spindle power is evaluated only for the
+stretched, lengthening fascicles (the others' rate does not use it). The feed-forward and the planned moment are interpolated inside the run, at the points and
 with the weights of :func:`spinestab.forward.engine.resample_points`.
 
 The pose, the segments, the accelerations and the dynamics are compiled with fused
