@@ -56,8 +56,9 @@ activation (the same delayed rates and feed-forward), the delayed rates are read
 rows of the history when every fascicle has the same delay (else fascicle by fascicle),
 the level moments and the fascicles' lengths read the segment rows with unsigned indices
 (no negative-index check per load), and the spindle power is evaluated only for the
-stretched, lengthening fascicles (the others' rate does not use it). The feed-forward and the planned moment are interpolated inside the run, at the points and
-with the weights of :func:`spinestab.forward.engine.resample_points`.
+stretched, lengthening fascicles (the others' rate does not use it). The feed-forward and
+the planned moment are interpolated inside the run, at the points and with the weights of
+:func:`spinestab.forward.engine.resample_points`.
 
 The pose, the segments, the accelerations and the dynamics are compiled with fused
 multiply-adds (numba's ``fastmath={"contract"}``, nothing else of fastmath: the products and
