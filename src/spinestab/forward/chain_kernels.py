@@ -280,11 +280,15 @@ def _pose(q, qd, c0, R, cen, ax, adot, omega, V, cs, sn):
 @njit(error_model="numpy", **INTERNAL)
 def _segment_table(rel):
     """The flat segment array (rows of :data:`_SP`): the spanning segments' end-point
-    offsets ``rel`` (6, n) in rows ``_PX.._UZ``, the per-stage rows zero."""
+    offsets ``rel`` (6, n) in rows ``_PX.._UZ``, the per-stage rows zero. The padding
+    beyond the n segments, which the segment loop's last vector computes and nobody reads,
+    is a segment of unit length (finite values there, not 0 / 0)."""
     SG = np.zeros(_NSR * _SP)
     for r in range(6):
         for sg in range(rel.shape[1]):
             SG[r * _SP + sg] = rel[r, sg]
+    for sg in range(rel.shape[1], _SP):
+        SG[_UX * _SP + sg] = 1.0
     return SG
 
 
@@ -490,7 +494,7 @@ def _segments(groups, l_index, fixed, R, cen, omega, V, SG, MU, full):
             d2 = (b2 + (B20 * u0 + B21 * u1 + B22 * u2)) - x2
             SG[_SL * _SP + sg] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         # Whole vectors of 8: the run goes on into the next group's first segments (which
-        # that group computes again after) or the table's zero padding, so that no scalar
+        # that group computes again after) or the table's padding, so that no scalar
         # remainder loop runs (its square roots and divisions cost as much as the vector loop).
         n_run = min((g1 - g0 + 7) & -8, _SP - g0)
         for i in range(n_run if full else 0):
