@@ -19,8 +19,9 @@ Printed per mode, in ms of CPU time per 1-s run, against the target of 20 ms:
 
 In the same process, as the reference: the single-joint forward run of the bundled 48-line
 model on the same 1-s task (numba kernel, and numpy engine once). The kernel, the call and
-the single joint are timed in turn ``repeats`` times (default 5) and the minimum is
-printed: the machine is shared, the minimum is the least disturbed run. CPU time
+the single joint are timed in turn ``repeats`` times (default 30, about 4 s) and the
+minimum is printed: the machine is shared, the minimum is the least disturbed run (its slow
+spells last seconds; with 5 repeats a whole run could fall in one). CPU time
 (``time.process_time``); BLAS threads pinned to one. The modes are timed in turn within each
 repeat, so that a slow spell of the shared machine meets all of them.
 """
@@ -90,7 +91,7 @@ def fresh_inputs(args):
 
 def main() -> None:
     seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 0.1
-    repeats = int(sys.argv[2]) if len(sys.argv) > 2 else 5
+    repeats = int(sys.argv[2]) if len(sys.argv) > 2 else 30
     motion = point_to_point(
         np.zeros(3), from_clinical_deg([60.0, 0.0, 0.0]), duration=1.0, rate_hz=RATE_HZ
     )
