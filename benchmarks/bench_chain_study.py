@@ -108,6 +108,7 @@ def main(runs: int) -> None:
                 external_moment_S=ctx.external_moment_S,
                 options=ctx.options,
                 threads=threads,
+                desired_length=ctx.desired_length,  # the study's runs take the feed-forward's
             )
             wall = time.perf_counter() - t0
             ref[(threads, "s")] = wall
