@@ -65,8 +65,8 @@ multiply-adds (numba's ``fastmath={"contract"}``, nothing else of fastmath: the 
 sums keep their order, each multiply-add rounds once instead of twice; about 5 % of a
 run), as the exponentials; the muscles, the level moments and the solve are not (with
 every stage function contracted the run was slower along the rhythm). Loops over segments
-and fascicles run over whole vectors of 8 where they touch only the flat arrays (no scalar remainder
-loop; :func:`_segments`, :func:`_muscle_pass`).
+and fascicles run over whole vectors of 8 where they touch only the flat arrays (no scalar
+remainder loop; :func:`_segments`, :func:`_muscle_pass`).
 
 The two formulations agree to round-off (``tests/test_chain_forward.py``).
 """
@@ -886,9 +886,9 @@ def _muscle_table(muscles, reflex):
 @njit(error_model="numpy", **INTERNAL)
 def _fascicle_index(owner, row):
     """Each spanning segment's fascicle's entry in row ``row`` of the flat muscle array, as
-    unsigned integers: numba checks a signed index for a negative value (and wraps it
-    around) on every access, which kept the loops reading them from vectorising and
-    their loads from issuing back to back."""
+    unsigned integers: numba checks every signed index it cannot prove non-negative for a
+    negative value and wraps it around (a compare and a conditional move per access; in
+    the level sums, before each of a segment's seven loads, as long as the sums)."""
     out = np.empty(owner.shape[0], dtype=np.uint64)
     for sg in range(owner.shape[0]):
         out[sg] = row * _MP + owner[sg]
