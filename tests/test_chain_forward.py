@@ -20,7 +20,12 @@ from spinestab.forward.simulate import simulate
 from spinestab.io import christophy
 from spinestab.io.muscle_table import load_model
 from spinestab.mechanics import chain_dynamics as cd
-from spinestab.mechanics.chain import N_CHAIN_DOF, chain_from_single_joint, mode_matrix
+from spinestab.mechanics.chain import (
+    N_CHAIN_DOF,
+    chain_from_single_joint,
+    mode_matrix,
+    straight_line_chain,
+)
 from spinestab.mechanics.chain_kinematics import chain_geometry, chain_pose
 from spinestab.mechanics.chain_stability import mass_matrix
 from spinestab.mechanics.motion import point_to_point
@@ -321,6 +326,33 @@ def test_kernel_agrees_with_the_numpy_reference(chain, mode, frame):
         a, b = getattr(ref.loads, name), getattr(fast.loads, name)
         scale = np.abs(ref.loads.compression).max()
         np.testing.assert_allclose(b, a, rtol=0, atol=RTOL_ENGINE * scale, err_msg=name)
+
+
+def test_kernel_agrees_with_the_numpy_reference_on_other_runs_of_segments(chain):
+    """The kernel's segment loop runs whole vectors of 8 on into the next run's segments
+    (recomputed by that run) and the table's padding, its muscle loops over the rows'
+    padding: with straight lines instead of the via points the runs of segments joining
+    the same two bodies have other lengths, and the last one ends where no vector does."""
+    pytest.importorskip("numba")
+    from spinestab.forward import chain_simulate
+
+    straight, _ = straight_line_chain(chain)
+    groups = chain_simulate._kernel_tables(straight)[0][2]
+    sizes = groups[:, 1] - groups[:, 0]
+    assert np.any(sizes % 8 != 0) and groups[-1, 1] % 8 != 0 and straight.n_muscles % 8 != 0
+    time, q, qd, qdd = rhythm_motion(straight, [5.0, 1.0, 0.5], 0.03, 1000.0)
+    ff = chain_static_optimization(straight, q, qd, qdd, mode="independent")
+    kw = dict(
+        reflex=reflex_gains(straight, gain=300.0),
+        perturbation=Perturbation(magnitude=20.0, onset=0.005, duration=0.01),
+    )
+    ref = simulate_chain(straight, ff, time, q, qd, engine="numpy", **kw)
+    fast = simulate_chain(straight, ff, time, q, qd, engine="numba", **kw)
+    for name in ("q", "qdd", "spindle_rate", "activation", "force"):
+        a, b = getattr(ref, name), getattr(fast, name)
+        np.testing.assert_allclose(b, a, rtol=0, atol=RTOL_ENGINE * np.abs(a).max(), err_msg=name)
+    a, b = ref.loads.compression, fast.loads.compression
+    np.testing.assert_allclose(b, a, rtol=0, atol=RTOL_ENGINE * np.abs(a).max())
 
 
 def test_kernel_tables_are_built_once_per_model(chain):
