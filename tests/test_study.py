@@ -930,6 +930,39 @@ class _SignalsWhenRead:
         return np.asarray(self.values, dtype=dtype)
 
 
+class _SignalsWhenEncoded(np.ndarray):
+    """An attribute value that sends a real SIGINT to this process when the store's metadata
+    is encoded (inside the store's creation, as an interruption can come)."""
+
+    def tolist(self):
+        signal.raise_signal(signal.SIGINT)
+        return super().tolist()
+
+
+def test_a_signal_while_the_store_is_created_leaves_neither_store_nor_leftover(tmp_path):
+    # The signal waits for the write (zarr's writes are not cut) and comes right after it:
+    # the store written aside went unrenamed and stayed as a hidden leftover until the next
+    # start. Now it goes with the interruption.
+    from spinestab.study.design import Design
+
+    design = Design(
+        kind="sweep",
+        names=("gain",),
+        values=np.arange(4.0)[:, None],
+        batch_size=2,
+        seed=None,
+        sampling=None,
+        description={},
+    )
+    path = tmp_path / "study.zarr"
+    attrs = {"marker": np.arange(3.0).view(_SignalsWhenEncoded)}
+    with pytest.raises(KeyboardInterrupt):
+        store_mod.create_store(path, design=design, groups=("ES",), measures=("rms",), attrs=attrs)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    store_mod.create_store(path, design=design, groups=("ES",), measures=("rms",), attrs={})
+    assert store_mod.done_batches(path).tolist() == [False, False]
+
+
 def test_a_signal_during_a_batch_write_waits_until_the_batch_is_marked_done(tmp_path):
     # Cut in the middle, zarr's writes went on in its I/O thread while the interpreter shut
     # down, and `spinestab study` printed their failure with a traceback after Ctrl-C. The

@@ -244,15 +244,20 @@ def create_store(
     # Leftovers of interrupted creations are removed (the caller holds the folder's lock).
     for old in path.parent.glob(f".{path.name}.*.tmp"):
         shutil.rmtree(old)
-    # Signals wait as in write_batch (zarr's writes are not cut in its I/O thread).
+    # Signals wait as in write_batch (zarr's writes are not cut in its I/O thread); one that
+    # came during the write is raised when it ends, and the store written aside goes with it.
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with signals_deferred():
-        ds.to_zarr(
-            tmp, mode="w", compute=False, encoding=encoding, consolidated=True, zarr_format=2
-        )
-    if path.exists():  # a store whose creation was interrupted is replaced
-        shutil.rmtree(path)
-    os.replace(tmp, path)
+    try:
+        with signals_deferred():
+            ds.to_zarr(
+                tmp, mode="w", compute=False, encoding=encoding, consolidated=True, zarr_format=2
+            )
+        if path.exists():  # a store whose creation was interrupted is replaced
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def _measure_unit(name: str) -> str:
