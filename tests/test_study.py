@@ -930,6 +930,21 @@ class _SignalsWhenRead:
         return np.asarray(self.values, dtype=dtype)
 
 
+def _gain_sweep(n: int, *, batch_size: int):
+    """A sweep design of ``n`` gains 0, 1, ... in batches of ``batch_size``."""
+    from spinestab.study.design import Design
+
+    return Design(
+        kind="sweep",
+        names=("gain",),
+        values=np.arange(float(n))[:, None],
+        batch_size=batch_size,
+        seed=None,
+        sampling=None,
+        description={},
+    )
+
+
 class _SignalsWhenEncoded(np.ndarray):
     """An attribute value that sends a real SIGINT to this process when the store's metadata
     is encoded (inside the store's creation, as an interruption can come)."""
@@ -943,17 +958,7 @@ def test_a_signal_while_the_store_is_created_leaves_neither_store_nor_leftover(t
     # The signal waits for the write (zarr's writes are not cut) and comes right after it:
     # the store written aside went unrenamed and stayed as a hidden leftover until the next
     # start. Now it goes with the interruption.
-    from spinestab.study.design import Design
-
-    design = Design(
-        kind="sweep",
-        names=("gain",),
-        values=np.arange(4.0)[:, None],
-        batch_size=2,
-        seed=None,
-        sampling=None,
-        description={},
-    )
+    design = _gain_sweep(4, batch_size=2)
     path = tmp_path / "study.zarr"
     attrs = {"marker": np.arange(3.0).view(_SignalsWhenEncoded)}
     with pytest.raises(KeyboardInterrupt):
@@ -969,17 +974,7 @@ def test_a_signal_during_a_batch_write_waits_until_the_batch_is_marked_done(tmp_
     # batch is now written and marked done first; the KeyboardInterrupt comes after.
     import xarray as xr
 
-    from spinestab.study.design import Design
-
-    design = Design(
-        kind="sweep",
-        names=("gain",),
-        values=np.arange(6.0)[:, None],
-        batch_size=3,
-        seed=None,
-        sampling=None,
-        description={},
-    )
+    design = _gain_sweep(6, batch_size=3)
     path = tmp_path / "study.zarr"
     store_mod.create_store(path, design=design, groups=("ES",), measures=("rms_error",), attrs={})
     result = {
