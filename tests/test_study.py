@@ -930,6 +930,54 @@ class _SignalsWhenRead:
         return np.asarray(self.values, dtype=dtype)
 
 
+def _drop_an_interrupt(ref) -> None:
+    raise KeyboardInterrupt  # in a weakref callback: Python prints it and goes on
+
+
+def test_a_study_whose_interrupt_python_dropped_stops_after_its_batch(
+    tmp_path, capsys, monkeypatch
+):
+    # A Ctrl-C whose KeyboardInterrupt came while the main thread ran a weakref callback or
+    # a finalizer was dropped by Python, and the study went on to its end. The command
+    # notes it, and the study stops after the batch it was writing: exit 130, its one
+    # line, no traceback, that batch kept; --resume runs the others.
+    import weakref
+
+    class Obj:
+        pass
+
+    real = store_mod.write_batch
+    calls = []
+
+    def interrupted_on_the_way(*args, **kwargs):
+        calls.append(args[1])
+        if len(calls) == 1:
+            obj = Obj()
+            ref = weakref.ref(obj, _drop_an_interrupt)
+            del obj  # the exception raised in the callback: dropped
+            assert ref() is None
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(store_mod, "write_batch", interrupted_on_the_way)
+    scenario = scenario_file(tmp_path, runs=6, batch=2)
+    out = tmp_path / "out"
+    argv = ["study", str(scenario), "--out", str(out), "--workers", "0", "--no-figures"]
+    assert main(argv) == 130
+    err = capsys.readouterr().err
+    assert (
+        err.strip()
+        .splitlines()[-1]
+        .startswith(
+            "spinestab: error: interrupted (SIGINT); the batches written so far are kept in"
+        )
+    )
+    assert "Traceback" not in err and "Exception ignored" not in err
+    assert store_mod.done_batches(out / "study.zarr").tolist() == [True, False, False]
+    assert main([*argv, "--resume"]) == 0  # nothing left pending
+    assert store_mod.done_batches(out / "study.zarr").tolist() == [True, True, True]
+    assert calls == [0, 1, 2]
+
+
 def _gain_sweep(n: int, *, batch_size: int):
     """A sweep design of ``n`` gains 0, 1, ... in batches of ``batch_size``."""
     from spinestab.study.design import Design

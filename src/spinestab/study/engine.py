@@ -45,6 +45,7 @@ from spinestab.forward.engine import (
     resolve_engine,
     schedule,
 )
+from spinestab.io.folders import raise_pending_signal
 from spinestab.mechanics.kinematics import muscle_geometry
 from spinestab.optimize.static import stable_static_optimization, static_optimization
 from spinestab.progress import Reporter, phase
@@ -328,6 +329,9 @@ def run_study(
                 task += float(res["batch_s"])
                 runs_done += sl.stop - sl.start
                 step(runs_done, design.n_runs)
+                # A command's Ctrl-C or SIGTERM whose exception Python dropped (raised in a
+                # finalizer or weakref callback) stops the study here, its batch kept.
+                raise_pending_signal()
 
             if todo and workers == 0:
                 threads = machine_cores()
