@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import os
 import signal
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -146,6 +147,24 @@ def tree(folder) -> dict[str, bytes]:
         for f in files:
             out[str(Path(root, f).relative_to(folder))] = Path(root, f).read_bytes()
     return out
+
+
+def drop_in_weakref_callback(callback) -> None:
+    """Run ``callback(ref)`` as a weakref callback: Python prints an exception raised there
+    and drops it, as it does a signal's exception whose handler ran in one."""
+
+    class _Obj:
+        pass
+
+    obj = _Obj()
+    ref = weakref.ref(obj, callback)
+    del obj
+    assert ref() is None
+
+
+def raise_interrupt(ref) -> None:
+    """A weakref callback raising KeyboardInterrupt (as any code Ctrl-C meets can)."""
+    raise KeyboardInterrupt
 
 
 @pytest.fixture(autouse=True, scope="session")

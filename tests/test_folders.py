@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import tree
+from conftest import drop_in_weakref_callback, tree
 from spinestab.errors import InputError, OutputError
 from spinestab.io.folders import (
     MARKER,
@@ -283,22 +283,17 @@ def test_a_signal_whose_exception_python_dropped_still_stops_the_publish(tmp_pat
     # publishing raises it again: an interrupted run publishes nothing (seen once in a real
     # run: a SIGINT met a WeakSet's callback and the run exited 0).
     import signal
-    import weakref
 
     import spinestab.io.folders as folders
     from spinestab import cli
-
-    class Obj:
-        pass
 
     dropped: list[type] = []  # Python's own hook prints them; pytest's would raise them
     monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_type))
 
     def lost_interrupt() -> None:
-        obj = Obj()
-        ref = weakref.ref(obj, lambda r: cli._on_signal(signal.SIGINT, None))
-        del obj  # the callback raises KeyboardInterrupt; Python drops it
-        assert ref() is None and dropped.pop() is KeyboardInterrupt
+        # the callback raises KeyboardInterrupt; Python drops it
+        drop_in_weakref_callback(lambda r: cli._on_signal(signal.SIGINT, None))
+        assert dropped.pop() is KeyboardInterrupt
 
     previous = signal.signal(signal.SIGINT, cli._on_signal)
     folders.clear_signals()

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import tree
+from conftest import drop_in_weakref_callback, raise_interrupt, tree
 from spinestab import cli
 from spinestab.io.folders import MARKER
 from test_config import MODEL_HEADER, SMALL_MOTION, small_model_rows
@@ -598,13 +598,9 @@ def test_a_read_only_install_without_a_cache_folder_compiles_uncached(tmp_path):
         assert (tmp_path / "res" / "forward").is_dir()
 
 
-def _raise_interrupt(ref) -> None:
-    raise KeyboardInterrupt
-
-
 @pytest.mark.parametrize(
     "callback",
-    [lambda ref: cli._on_signal(signal.SIGINT, None), _raise_interrupt],
+    [lambda ref: cli._on_signal(signal.SIGINT, None), raise_interrupt],
     ids=["the handler's", "any"],
 )
 def test_a_signal_whose_exception_python_dropped_publishes_nothing(
@@ -614,20 +610,12 @@ def test_a_signal_whose_exception_python_dropped_publishes_nothing(
     # callback (a WeakSet's, in the run where this was seen) its KeyboardInterrupt is
     # dropped and the run goes on. The command still exits 130 with its one line, no
     # traceback, and writes nothing (a KeyboardInterrupt from anywhere else as well).
-    import weakref
-
     from spinestab.io import osim
-
-    class Obj:
-        pass
 
     real = osim.write_file_atomically
 
     def interrupted_on_the_way(*args, **kwargs):
-        obj = Obj()
-        ref = weakref.ref(obj, callback)
-        del obj  # the SIGINT's exception raised in the callback: dropped by Python
-        assert ref() is None
+        drop_in_weakref_callback(callback)  # the SIGINT's exception: dropped by Python
         return real(*args, **kwargs)
 
     monkeypatch.setattr(osim, "write_file_atomically", interrupted_on_the_way)

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from conftest import drop_in_weakref_callback, raise_interrupt
 from spinestab.cli import main
 from spinestab.scenario.document import load_scenario
 from spinestab.scenario.study import ParameterDistribution
@@ -930,10 +931,6 @@ class _SignalsWhenRead:
         return np.asarray(self.values, dtype=dtype)
 
 
-def _drop_an_interrupt(ref) -> None:
-    raise KeyboardInterrupt  # in a weakref callback: Python prints it and goes on
-
-
 def test_a_study_whose_interrupt_python_dropped_stops_after_its_batch(
     tmp_path, capsys, monkeypatch
 ):
@@ -941,21 +938,13 @@ def test_a_study_whose_interrupt_python_dropped_stops_after_its_batch(
     # a finalizer was dropped by Python, and the study went on to its end. The command
     # notes it, and the study stops after the batch it was writing: exit 130, its one
     # line, no traceback, that batch kept; --resume runs the others.
-    import weakref
-
-    class Obj:
-        pass
-
     real = store_mod.write_batch
     calls = []
 
     def interrupted_on_the_way(*args, **kwargs):
         calls.append(args[1])
         if len(calls) == 1:
-            obj = Obj()
-            ref = weakref.ref(obj, _drop_an_interrupt)
-            del obj  # the exception raised in the callback: dropped
-            assert ref() is None
+            drop_in_weakref_callback(raise_interrupt)  # the exception: dropped by Python
         return real(*args, **kwargs)
 
     monkeypatch.setattr(store_mod, "write_batch", interrupted_on_the_way)

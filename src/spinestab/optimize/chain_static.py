@@ -58,7 +58,8 @@ class ChainStaticResult(ReadOnlyArrays):
         fascicles cannot supply (= ``level_residual``); zero elsewhere. [N·m]
     loads : LevelLoads  compression and shears at every level, disc frames. [N]
 
-    The arrays above are read-only (an unpickled result's as well).
+    ``activation``, ``force``, ``muscle_moment``, ``level_residual`` and ``level_deficit`` are
+    read-only (an unpickled result's as well).
     """
 
     model: ChainModel
