@@ -178,9 +178,13 @@ _C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.1359
 _SINCOS_MAX = 1e5  # larger |x|, infinities and NaN by libm
 
 
-@njit(error_model="numpy", **CALLED_FROM_PYTHON, **NO_REFCOUNT)  # (tests call it)
+@njit(error_model="numpy", fastmath={"contract"}, **CALLED_FROM_PYTHON, **NO_REFCOUNT)
 def _sincos(x, c, s):
-    """``c = cos(x)``, ``s = sin(x)`` (1-D arrays; module comment above: within 1 ulp)."""
+    """``c = cos(x)``, ``s = sin(x)`` (1-D arrays; module comment above: within 1 ulp).
+
+    With fused multiply-adds, as :func:`_pose` compiles it (numba compiles a callee
+    without fastmath options of its own with its caller's): the tests call this very
+    variant. (Tests call it: it keeps its Python wrapper.)"""
     for i in range(x.shape[0]):
         xi = x[i]
         fn = (xi * _INVPIO2 + _TOINT) - _TOINT  # the nearest multiple of pi/2, n pi/2
