@@ -746,13 +746,14 @@ def _sym(X):
     return 0.5 * (X + np.swapaxes(X, -1, -2))
 
 
-def _svec_sym(X):
-    """svec of the symmetric part of X (..., d, d) (one flat gather per triangle: indexing
-    the two trailing axes at once is several times slower on big stacks)."""
+def _svec_flat(X):
+    """svec of a stack of symmetric X (..., d, d) by one flat gather (indexing the two
+    trailing axes at once is several times slower on big stacks). Of ``_sym(X)`` it is
+    the same to the bit as the svec of X's symmetric part, ``(W / 2) (X_ij + X_ji)``: the
+    halving is exact."""
     d = X.shape[-1]
-    _, _, W, flat_ij, flat_ji = _sv(d)
-    flat = X.reshape(X.shape[:-2] + (d * d,))
-    return (0.5 * W) * (np.take(flat, flat_ij, axis=-1) + np.take(flat, flat_ji, axis=-1))
+    _, _, W, flat_ij, _ = _sv(d)
+    return np.take(X.reshape(X.shape[:-2] + (d * d,)), flat_ij, axis=-1) * W
 
 
 def solve_lmi_qp(
@@ -1074,7 +1075,7 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
             A[rows],
             b[rows],
             B0[rows],
-            _sym(B[rows]),
+            sym_terms[k][at_row[rows]],
             req[rows],
             lo[rows],
             hi[rows],
@@ -1138,8 +1139,15 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
 
     need = (st_q != 1) & ~stable
     rows = np.flatnonzero(need)
+    # The symmetric parts of the LMI terms on these frames, formed once: the svec columns
+    # and every polish take them (each polish formed its frames' own before).
+    at_row = np.full(n, -1)
+    at_row[rows] = np.arange(rows.size)
+    sym_terms = []
     for k, (B0, B, req) in enumerate(blocks):
-        Bv = _svec_sym(B[rows])  # ||svec X|| = ||X||_F
+        Bs = _sym(B[rows])
+        sym_terms.append(Bs)
+        Bv = _svec_flat(Bs)  # ||svec X|| = ||X||_F
         sB = np.maximum(np.sqrt(np.sum(Bv**2, axis=2)).max(axis=1), 1e-300)
         scales[k][rows] = sB
         G[rows, :, blk(k)] = Bv / sB[:, None, None]
