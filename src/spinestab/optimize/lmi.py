@@ -909,13 +909,10 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         return slice(ke + ns * k, ke + ns * (k + 1))
 
     # Scale rows so that multipliers are O(1): max|A| -> 1, max ||S_i||_F -> 1 per block (the
-    # LMI columns are filled below, only for the frames that need them).
+    # LMI's G and h, below, exist only for the frames that need phase 2).
     sA = np.maximum(np.abs(A).max(axis=(1, 2)), 1e-300)
     Geq = np.swapaxes(A, 1, 2) / sA[:, None, None]
-    G = np.zeros((n, m, p))
-    h = np.zeros((n, p))
-    G[:, :, :ke] = Geq
-    h[:, :ke] = b / sA[:, None]
+    heq = b / sA[:, None]
     scales = [np.ones(n) for _ in blocks]
     eq_scale = 1.0 + np.abs(b).max(axis=1) / sA
     tol_eq = tol * eq_scale
@@ -931,7 +928,6 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
     # Phase 1: the plain QP (Z = 0), from the least-norm point lambda = 2 (A A^T)^-1 b (as
     # optimize.qp) unless the caller knows better multipliers.
     y = np.zeros((n, p))
-    heq = h[:, :ke].copy()
     known = np.zeros(n, dtype=bool)
     if equality_multipliers is not None:
         known = np.all(np.isfinite(equality_multipliers), axis=1)
@@ -1029,8 +1025,8 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         if warm_start is not None or neighbours is not None:
             tau0 *= _WARM_TAU
         ys, st_b, it_b = _dual_newton(
-            G[frames][:, :, cols],
-            h[frames][:, cols],
+            G[at_row[frames]][:, :, cols],
+            h[at_row[frames]][:, cols],
             lo[frames],
             hi[frames],
             yb[:, cols],
@@ -1068,7 +1064,7 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         B0, B, req = blocks[k]
         sA_r, sB_r = sA[rows], scales[k][rows]
         cols = np.concatenate([np.arange(ke), np.arange(p)[blk(k)]])
-        Gr, hr, yr = G[rows][:, :, cols], h[rows][:, cols], y[rows][:, cols]
+        Gr, hr, yr = G[at_row[rows]][:, :, cols], h[at_row[rows]][:, cols], y[rows][:, cols]
         _, a_r, _ = _dual_eval(Gr, hr, lo[rows], hi[rows], yr)
         Z = _smat(yr[:, ke:]) / sB_r[:, None, None]
         new = polish_rank_one(
@@ -1143,6 +1139,10 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
     # and every polish take them (each polish formed its frames' own before).
     at_row = np.full(n, -1)
     at_row[rows] = np.arange(rows.size)
+    G = np.zeros((rows.size, m, p))
+    h = np.zeros((rows.size, p))
+    G[:, :, :ke] = Geq[rows]
+    h[:, :ke] = heq[rows]
     sym_terms = []
     for k, (B0, B, req) in enumerate(blocks):
         Bs = _sym(B[rows])
@@ -1150,8 +1150,8 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         Bv = _svec_flat(Bs)  # ||svec X|| = ||X||_F
         sB = np.maximum(np.sqrt(np.sum(Bv**2, axis=2)).max(axis=1), 1e-300)
         scales[k][rows] = sB
-        G[rows, :, blk(k)] = Bv / sB[:, None, None]
-        h[rows, blk(k)] = -_svec((B0[rows] - req[rows, None, None] * np.eye(d)) / sB[:, None, None])
+        G[:, :, blk(k)] = Bv / sB[:, None, None]
+        h[:, blk(k)] = -_svec((B0[rows] - req[rows, None, None] * np.eye(d)) / sB[:, None, None])
 
     def seeded(near, frames, k):
         """The multipliers of the solved frames ``near`` as a start for ``frames`` (each
@@ -1215,18 +1215,22 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
             near_enough = np.count_nonzero(done) >= 0.5 * done.size
             barrier_and_polish(rest[left], ks[0], near[left] if near_enough else None)
     if nb > 1 and need.any():
-        _, a_b, _ = _dual_eval(G, h, lo, hi, y)
+        _, a_b, _ = _dual_eval(G, h, lo[rows], hi[rows], y[rows])
         left_out = need & ~viol.all(axis=1) & (status == Status.OPTIMAL)
         again = np.zeros(n, dtype=bool)
         for k in range(nb):
             check = np.flatnonzero(left_out & ~viol[:, k])
-            again[check] |= violated(a_b[check], k, check)
+            again[check] |= violated(a_b[at_row[check]], k, check)
         if again.any():
             y[again, ke:] = 0.0
             barrier(np.flatnonzero(again), list(range(nb)))
 
-    _, a, dual = _dual_eval(G, h, lo, hi, y)
-    dual = dual.copy()
+    # Frames without phase 2 keep the QP phase's activations, to the bit; the others take
+    # the dual map at their final multipliers.
+    a = a_qp.copy()
+    _, _, dual = _dual_eval(Geq, heq, lo, hi, y[:, :ke])
+    if rows.size:
+        _, a[rows], dual[rows] = _dual_eval(G, h, lo[rows], hi[rows], y[rows])
     best = [np.full(n, np.nan) for _ in blocks]
     # Frames that failed in phase 2 get the max-margin SDP: it certifies (or rules out)
     # infeasibility.
