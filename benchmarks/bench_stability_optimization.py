@@ -8,6 +8,8 @@ max Re eig(A) < 0 (margin 0) handled through the energy LMI (spinestab's
 * ours: CPU time per frame of the whole constrained pipeline (plain QP, affine stiffness and
   damping terms, LMI solve with certificate, eigenvalue check of A), and of the LMI solve
   alone; statuses; largest duality gap;
+* the pipeline's time against the number of frames (the movement at 250, 1000 and 4000
+  Hz): its fixed cost per call and its cost per frame, fitted;
 * the generic competitor: SLSQP with the eigenvalue constraint max Re eig(A(a)) <= 0 on the
   6x6 state matrix (as a MATLAB fmincon user would set it up, warm-started frame to frame)
   on a subset of 30 frames spread over the movement: time per frame and objective next to
@@ -161,6 +163,8 @@ def main() -> None:
         f"max Re eig(A) {res_ref.stable_stability.max_real.max():+.2e}"
     )
 
+    scaling(model, constraint)
+
     # Energy criterion (a convex problem for both): ours certified vs SLSQP on lambda_min.
     energy_c = StabilityConstraint(criterion="energy", margin=5.0, stiffness=constraint.stiffness)
     t0 = time.process_time()
@@ -181,6 +185,35 @@ def main() -> None:
         f"energy criterion (5 N·m/rad): ours {t_e * 1e3:.3f} ms/frame, statuses "
         f"{ {k: v for k, v in Status.counts(res_e.status).items() if v} }; "
         f"objective - SLSQP(lambda_min) on {int(ok.sum())} feasible frames: max {d.max():+.3e}"
+    )
+
+
+def scaling(model, constraint) -> None:
+    """The pipeline's time against the number of frames: the same movement sampled at 250,
+    1000 and 4000 Hz (the LMI binds on the same share of frames, 45 %), fitted by
+    ``fixed + per_frame * n`` (least squares). What is per frame does not shrink with
+    longer motions or larger batches; what is fixed (the Python and numpy calls, once per
+    Newton step) does."""
+    rates, n_frames, best = (250, 1000, 4000), [], []
+    for rate in rates:
+        task = ss.point_to_point(
+            [0, 0, 0], ss.from_clinical_deg([60, 0, 0]), duration=1.0, rate_hz=rate
+        )
+        stable_static_optimization(model, task, constraint=constraint)  # warm-up
+        t = np.inf
+        for _ in range(REPEATS):
+            t0 = time.process_time()
+            stable_static_optimization(model, task, constraint=constraint)
+            t = min(t, time.process_time() - t0)
+        n_frames.append(task.n_frames)
+        best.append(t)
+    per_frame, fixed = np.polyfit(n_frames, best, 1)
+    figures = ", ".join(f"{n} frames {t / n * 1e3:.3f}" for n, t in zip(n_frames, best))
+    print(f"pipeline against frame count: {figures} ms/frame (best of {REPEATS})")
+    print(
+        f"  fitted: {fixed * 1e3:.1f} ms per call + {per_frame * 1e6:.1f} us per frame "
+        f"(at {n_frames[1]} frames the per-frame part is "
+        f"{per_frame * n_frames[1] / (fixed + per_frame * n_frames[1]):.0%} of the call)"
     )
 
 
