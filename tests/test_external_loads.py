@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from spinestab.conventions import GRAVITY, from_clinical_deg
+from spinestab.errors import InputError
 from spinestab.forward.simulate import simulate_moment
 from spinestab.mechanics import dynamics, kinematics
 from spinestab.mechanics.loads import (
@@ -22,6 +23,7 @@ from spinestab.mechanics.loads import (
     posture_moment,
 )
 from spinestab.mechanics.motion import Motion, point_to_point
+from spinestab.mechanics.problem import evaluate_motion
 from spinestab.mechanics.stability import StiffnessModel, affine_terms, energy_terms
 from spinestab.optimize.static import static_optimization
 
@@ -94,6 +96,41 @@ def test_trunk_mass_equals_ground_mass_at_the_same_place_when_static(trunk48):
     np.testing.assert_allclose(a.joint_load.shear_right, b.joint_load.shear_right, atol=1e-6)
     assert a.model.body.mass == pytest.approx(trunk48.body.mass + 12.0)
     assert b.model.body.mass == trunk48.body.mass
+
+
+def test_a_loaded_model_given_its_loads_again_holds_each_mass_once(trunk48):
+    """The result's model holds the trunk-frame masses: passing it with the same loads to
+    the next analysis (as ``stable_static_optimization(result.model, ...)`` might) must not
+    merge them again (the trunk was 10 kg heavier for every such call), and passing it with
+    other held masses is refused, naming both."""
+    motion = static_motion([30.0, 0.0, 0.0])
+    loads = Loads(masses=(HeldMass(10.0, [0.35, 0.2, 0.0], "trunk", "box"),))
+    first = static_optimization(trunk48, motion, loads=loads)
+    again = static_optimization(first.model, motion, loads=loads)
+    assert again.model.body.mass == first.model.body.mass == pytest.approx(trunk48.body.mass + 10)
+    np.testing.assert_array_equal(again.activation, first.activation)
+    other = Loads(masses=(HeldMass(5.0, [0.35, 0.2, 0.0], "trunk", "bag"),))
+    with pytest.raises(InputError, match=r"already holds the masses 'box' \(10 kg\).*'bag'"):
+        static_optimization(first.model, motion, loads=other)
+
+
+def test_inverse_dynamics_refuses_loads_whose_masses_are_not_in_the_model(trunk48):
+    """``evaluate_motion`` takes the trunk-frame masses from the model's body; given them in
+    ``loads`` with a model that does not hold them it left them out without a word (at 30
+    deg flexion a 10 kg mass 0.35 m in front: 50.9 N·m missing). It must refuse, and take a
+    model that holds them."""
+    motion = static_motion([30.0, 0.0, 0.0])
+    loads = Loads(masses=(HeldMass(10.0, [0.35, 0.2, 0.0], "trunk", "box"),))
+    with pytest.raises(InputError, match=r"evaluate_motion: .*'box' \(10 kg\).*holds none"):
+        evaluate_motion(trunk48, motion, loads=loads)
+    frames = evaluate_motion(loaded_model(trunk48, loads), motion, loads=loads)
+    bare = evaluate_motion(trunk48, motion)
+    lever = kinematics.rotation(motion.q[:1])[0] @ np.array([0.35, 0.2, 0.0])
+    np.testing.assert_allclose(
+        np.abs(frames.required_moment_T - bare.required_moment_T)[:, 2],
+        10.0 * GRAVITY * abs(lever[0]),
+        rtol=1e-12,
+    )
 
 
 def test_loaded_body_is_the_rigid_union(rng):

@@ -47,7 +47,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-#: Standard gravity [m/s^2].
+#: Gravitational acceleration [m/s^2], rounded (standard gravity is 9.80665 m/s^2).
 GRAVITY = 9.81
 #: Gravity direction in S (pointing down, -Y).
 GRAVITY_DIRECTION_S = np.array([0.0, -1.0, 0.0])

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from spinestab.conventions import GRAVITY, GRAVITY_DIRECTION_S
+from spinestab.errors import InputError
 from spinestab.mechanics import kinematics
 from spinestab.mechanics.model import Model, TrunkBody
 
@@ -178,8 +179,28 @@ class Loads:
         return tuple(m for m in self.masses if m.frame == "ground")
 
 
+def held_record(loads: Loads | None) -> tuple:
+    """The trunk-frame held masses of ``loads`` as :attr:`TrunkBody.held` records them."""
+    if loads is None:
+        return ()
+    return tuple((m.mass, tuple(map(float, m.position)), m.name) for m in loads.trunk_masses)
+
+
 def loaded_body(body: TrunkBody, loads: Loads) -> TrunkBody:
-    """The trunk with its trunk-frame held masses merged into one rigid body."""
+    """The trunk with its trunk-frame held masses merged into one rigid body.
+
+    A body that holds these masses already (``body.held``: a loaded model passed again with
+    its loads) is returned as it is; one that holds other masses is refused, since merging
+    would count them twice.
+    """
+    record = held_record(loads)
+    if body.held:
+        if body.held == record:
+            return body
+        raise InputError(
+            f"the model's body already holds the masses {_names(body.held)}; the loads hold "
+            f"{_names(record)}: pass the model without held masses and all the loads"
+        )
     m, mc = body.mass, body.mass * np.asarray(body.com_T)
     J = np.array(body.inertia_T, dtype=float)
     for lm in loads.trunk_masses:
@@ -187,14 +208,33 @@ def loaded_body(body: TrunkBody, loads: Loads) -> TrunkBody:
         m += lm.mass
         mc = mc + lm.mass * p
         J = J + lm.mass * (p @ p * np.eye(3) - np.outer(p, p))
-    return TrunkBody(mass=m, com_T=mc / m, inertia_T=J)
+    return TrunkBody(mass=m, com_T=mc / m, inertia_T=J, held=record)
+
+
+def _names(record: tuple) -> str:
+    return ", ".join(f"{name!r} ({mass:g} kg)" for mass, _, name in record) or "none"
 
 
 def loaded_model(model: Model, loads: Loads | None) -> Model:
-    """``model`` with the trunk-frame held masses of ``loads`` in its body (a new Model)."""
+    """``model`` with the trunk-frame held masses of ``loads`` in its body (a new Model);
+    ``model`` itself when it holds them already (:func:`loaded_body`)."""
     if loads is None or not loads.trunk_masses:
         return model
-    return model.replace(body=loaded_body(model.body, loads))
+    body = loaded_body(model.body, loads)
+    return model if body is model.body else model.replace(body=body)
+
+
+def check_loaded(model: Model, loads: Loads | None, where: str) -> None:
+    """Raise :class:`InputError` unless ``model``'s body holds exactly the trunk-frame held
+    masses of ``loads`` (the inverse dynamics takes them from the body, not from the
+    loads: a model without them would leave them out)."""
+    record = held_record(loads)
+    if record and model.body.held != record:
+        raise InputError(
+            f"{where}: the loads hold the trunk-frame masses {_names(record)}, the model's "
+            f"body holds {_names(model.body.held)}; pass loaded_model(model, loads) "
+            "(static_optimization does this itself)"
+        )
 
 
 @dataclass(frozen=True)

@@ -110,11 +110,16 @@ class TrunkBody(ReadOnlyArrays):
         flexion about Z) applies de Leva's (1996) trunk radii of gyration (0.328, 0.169,
         0.306 of a 0.532 m trunk) to the 35.7 kg trunk and adds m d^2 by the parallel-axis
         theorem (de Leva P, J Biomech 29:1223-1230, 1996, doi:10.1016/0021-9290(95)00178-6).
+    held : tuple of ``(mass [kg], position_T (x, y, z) [m], name)``
+        The trunk-frame held masses merged into this body
+        (:func:`~spinestab.mechanics.loads.loaded_body`), empty for a body without: the
+        record that keeps a mass from being merged twice or left out.
     """
 
     mass: float = 350.0 / GRAVITY
     com_T: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.35, 0.0]))
     inertia_T: np.ndarray = field(default_factory=lambda: np.diag([5.5, 0.3, 5.3]))
+    held: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -291,7 +296,7 @@ def _validate_body(b: TrunkBody) -> TrunkBody:
         raise ValueError(
             f"trunk body: inertia_T must be positive definite, eigenvalues {eig.tolist()} kg m^2"
         )
-    return TrunkBody(mass=float(b.mass), com_T=com, inertia_T=inertia)
+    return TrunkBody(mass=float(b.mass), com_T=com, inertia_T=inertia, held=tuple(b.held))
 
 
 def _validate_params(p: MuscleParameters) -> MuscleParameters:

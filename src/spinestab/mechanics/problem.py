@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from spinestab.mechanics import dynamics, kinematics
-from spinestab.mechanics.loads import LoadFrames, Loads, evaluate_loads
+from spinestab.mechanics.loads import LoadFrames, Loads, check_loaded, evaluate_loads
 from spinestab.mechanics.model import Model
 from spinestab.mechanics.motion import Motion
 from spinestab.mechanics.muscle import MuscleState, muscle_state
@@ -75,11 +75,13 @@ def evaluate_motion(
     ``external_moment_T`` [N·m], T components, broadcastable to (n, 3); default none.
     ``loads``: held masses and point forces (:mod:`spinestab.mechanics.loads`); its
     trunk-frame masses must already be in ``model``'s body
-    (:func:`~spinestab.mechanics.loads.loaded_model`), the other loads are evaluated
-    along the motion and added to the external moment. ``second_derivatives=False`` leaves
-    out what only the stability analysis needs (the second derivatives of the lengths, the
-    derivatives of the muscle forces); :func:`with_second_derivatives` adds them later.
+    (:func:`~spinestab.mechanics.loads.loaded_model`; an error otherwise), the other loads
+    are evaluated along the motion and added to the external moment.
+    ``second_derivatives=False`` leaves out what only the stability analysis needs (the
+    second derivatives of the lengths, the derivatives of the muscle forces);
+    :func:`with_second_derivatives` adds them later.
     """
+    check_loaded(model, loads, "evaluate_motion")
     n = motion.n_frames
     ext = (
         np.zeros((n, 3))

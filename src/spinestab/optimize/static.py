@@ -369,12 +369,14 @@ class StabilityConstraint:
 
     Attributes
     ----------
-    criterion : ``"energy"`` -- ``lambda_min(sym(E^T K(a))) >= margin`` [N·m/rad], the
-        energy criterion of Bergmark (1989) and Cholewicki & McGill (1996), a linear matrix
-        inequality in a; or ``"eigenvalue"`` -- the paper's ``max Re eig(A(a)) <= -margin``
-        [1/s] (eq. 9), solved through the energy LMI (with ``lmi_margin``) and checked on A;
-        frames where A still misses the margin are refined by SLSQP on the eigenvalue
-        constraint, starting from the LMI solution.
+    criterion : ``"energy"`` -- ``lambda_min(H(a)) >= margin`` [N·m/rad], with H the
+        Hessian of the muscle and gravity potential in q
+        (:class:`~spinestab.mechanics.stability.EnergyTerms`): the energy criterion of
+        Bergmark (1989) and Cholewicki & McGill (1996), a linear matrix inequality in a; or
+        ``"eigenvalue"`` -- the paper's ``max Re eig(A(a)) <= -margin`` [1/s] (eq. 9), solved
+        through the energy LMI (with ``lmi_margin``) and checked on A; frames where A still
+        misses the margin are refined by SLSQP on the eigenvalue constraint, starting from
+        the LMI solution.
     margin : see ``criterion``; N·m/rad (energy, default 1) or 1/s (eigenvalue, default 0,
         i.e. the paper's strict ``max Re eig(A) < 0``).
     lmi_margin : stiffness margin of the LMI used for the eigenvalue criterion. [N·m/rad]
@@ -491,8 +493,9 @@ def stable_static_optimization(
     """Minimum sum-of-squared-activation recruitment under a stability constraint.
 
     Per frame: ``min sum(a^2)`` s.t. the moment equations, ``0 <= a <= 1``,
-    ``sym(E^T K(a)) >= mu I`` and optionally ``V'(a) >= damping_margin I``, solved to
-    global optimality with a duality-gap certificate by
+    ``H(a) >= mu I`` (H the Hessian of the muscle and gravity potential in q,
+    :class:`~spinestab.mechanics.stability.EnergyTerms`) and optionally
+    ``V'(a) >= damping_margin I``, solved to global optimality with a duality-gap certificate by
     :func:`spinestab.optimize.lmi.solve_lmi_qp` (``mu`` is ``margin`` for the energy
     criterion, ``lmi_margin`` for the eigenvalue criterion). For the eigenvalue criterion
     the state matrix A is then checked at the solution; frames where
