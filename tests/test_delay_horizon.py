@@ -110,3 +110,16 @@ def test_linear_response_rejects_bad_inputs(trunk48, case2):
         linear_response(loop, Perturbation.paper(), [1.0], delay=-0.02, inertia_T=J)
     with pytest.raises(InputError, match="body frame"):
         linear_response(loop, Perturbation(magnitude=1.0, frame="pelvis"), [1.0], inertia_T=J)
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.0005])
+def test_linear_response_refuses_delays_shorter_than_a_step(trunk48, case2, delay):
+    """A delay below the motion's step (1 ms) would have the later stages of a step read
+    the sample the step is computing, still zero: at 0.5 ms the response was 2.8 % off an
+    integration with the exact delay, at 0 by 18 %. It is refused, as by the forward
+    engine; one step exactly (a delay meant as whole steps) is taken."""
+    _, loop = case2
+    J = trunk48.body.inertia_T
+    with pytest.raises(InputError, match=r"at least one step of the motion \(0\.001 s\)"):
+        linear_response(loop, Perturbation.paper(), [1.0], delay=delay, inertia_T=J)
+    linear_response(loop, Perturbation.paper(), [1.0], delay=0.001, inertia_T=J)

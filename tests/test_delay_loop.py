@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -162,3 +164,69 @@ def test_muscles_without_feedback_add_no_delay(trunk48):
     loop = delayed_loop(trunk48, frames, np.zeros((1, 48)), reflex)
     np.testing.assert_array_equal(loop.system(0).delays, [0.02])
     assert loop.system(0, gain_scale=0.0).delays.size == 0
+
+
+@pytest.fixture(scope="module")
+def flexed_34deg(trunk48):
+    """A static posture at 34 deg flexion held 4 s (plain static optimisation), the
+    continuous law (kappa = 0.1 is then the exact small-signal slope), 20 ms: the drift of
+    the rectified loop. Returns the feed-forward, the stretch rates dL/dq and the unit
+    reflex (g = 1 on every muscle)."""
+    from spinestab.mechanics.motion import Motion
+
+    n = 4001
+    t = np.linspace(0.0, 4.0, n)
+    q = np.tile([-0.6, 0.0, 0.0], (n, 1))
+    so = ss.static_optimization(
+        trunk48, Motion(time=t, q=q, qd=np.zeros_like(q), qdd=np.zeros_like(q))
+    )
+    return so, so.frames.geometry.moment_arm[0], reflex_gains(trunk48, gain=1.0, continuous=True)
+
+
+def _simulated_flexion_growth(model, so, gain: float) -> float:
+    """Growth rate [1/s] of the flexion error from 2 to 4 s after a 0.01 N·m flexion pulse."""
+    from spinestab.forward.perturbation import Perturbation
+
+    pulse = Perturbation(magnitude=0.01, onset=0.05, duration=0.01, direction=[0.0, 0.0, -1.0])
+    sim = ss.simulate(
+        model, so, reflex=reflex_gains(model, gain=gain, continuous=True), perturbation=pulse
+    )
+    e = sim.position_error[:, 0]
+    assert e[2000] * e[4000] > 0  # a monotone drift, not an oscillation
+    return float(np.log(e[4000] / e[2000]) / 2.0)
+
+
+def test_a_flexed_posture_drifts_where_the_one_sided_loop_says(trunk48, flexed_34deg):
+    """The rectifier's drift: a flexion stretches the 30 extensor-side muscles only, and
+    the loop with the full slope on them and none on the others (the flexion drift's own
+    loop) has a real root that the nonlinear simulation's drift follows: unstable at
+    g = 600 (+1.69 1/s against +1.23 simulated: the linearisation's damping is the
+    shortening side's, the lengthening muscles' is twice it), stable at g = 1000 in both."""
+    so, R, unit = flexed_34deg
+    stretched = R @ np.array([-1.0, 0.0, 0.0]) > 0
+    assert stretched.sum() == 30
+    one_sided = delayed_loop(
+        trunk48,
+        so.frames,
+        so.activation,
+        dataclasses.replace(unit, gain=stretched.astype(float)),
+        rectification=1.0,
+    )
+    for gain, drifts in ((600.0, True), (1000.0, False)):
+        roots = rightmost_roots(one_sided.system(0, gain_scale=gain), count=6).roots
+        real = roots[np.abs(roots.imag) < 1e-9].real
+        predicted = real.max() if real.size else -np.inf
+        simulated = _simulated_flexion_growth(trunk48, so, gain)
+        assert (predicted > 0) == drifts and (simulated > 0) == drifts, (gain, predicted, simulated)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the rho = 0.5 loop averages the two one-sided drifts (docs/delay-stability.md §1)",
+)
+def test_the_loop_calls_a_drifting_posture_unstable(trunk48, flexed_34deg):
+    """At g = 600 the posture drifts (the test above); the loop of the rectifier's default
+    slope reports it stable (rightmost root -0.40 +- 4.64i 1/s)."""
+    so, _, unit = flexed_34deg
+    loop = delayed_loop(trunk48, so.frames, so.activation, unit)
+    assert rightmost_roots(loop.system(0, gain_scale=600.0), count=1).abscissa > 0

@@ -97,6 +97,16 @@ def linear_response(
         raise InputError("linear_response: the motion's time grid must be uniform")
     taus, F = _delayed_blocks(loop, delay)
     lag = taus / h
+    # As the forward engine (forward.reflex.delay_taps): a stage needs the delayed angles
+    # from samples already integrated, so no delay below one step (a delay meant as a whole
+    # number of steps is snapped first).
+    whole = np.round(lag)
+    lag = np.where(np.abs(lag - whole) < 1e-9, whole, lag)
+    if np.any(lag < 1.0 - 1e-12):
+        raise InputError(
+            f"linear_response: reflex delay must be at least one step of the motion "
+            f"({h:g} s), got min {float(taus.min()):g} s"
+        )
     n, B = t.size, g.size
     A0 = loop.A0
     Jinv = np.linalg.inv(inertia_T)
@@ -128,8 +138,7 @@ def linear_response(
         A_mid = 0.5 * (A0[k] + A0[k + 1])
         F_mid = 0.5 * (F[:, k] + F[:, k + 1])
         xk = x[:, k]
-        # The delay is at least one step for the half and full stages unless tau < h; the
-        # stage's own (not yet stored) value is then approximated by the step's start.
+        # With a delay of at least one step every stage reads samples already stored.
         k1 = rhs(A0[k], F[:, k], xk, q_at(k, 0.0), u[k])
         k2 = rhs(A_mid, F_mid, xk + 0.5 * h * k1, q_at(k, 0.5), u[k])
         k3 = rhs(A_mid, F_mid, xk + 0.5 * h * k2, q_at(k, 0.5), u[k])
