@@ -226,20 +226,28 @@ def test_bad_input_raises(chain, flexed):
 
 def test_lower_critical_gain_is_where_the_reflex_supplies_the_missing_stiffness(chain):
     """Upright, min sum a^2, independent levels: the open loop is unstable and the first
-    stabilising gain (delay-independent, a real root through 0) is the smallest g > 0 with
-    ``K + g G`` singular, solved here as a generalised eigenvalue problem."""
+    stabilising gain (delay-independent, a real root through 0) is where the last drift
+    mode (analysis.drift) is stabilised: a g > 0 with ``K + g G_S`` singular, ``G_S`` the
+    reflex stiffness of the fascicles that mode stretches at the full slope, solved here
+    as a generalised eigenvalue problem."""
     from spinestab.analysis.chain_maps import upright_loop
+    from spinestab.analysis.maps import rightmost_mode
 
     up = upright_loop(chain, chain_reflex_gains(chain, gain=1.0), mode="independent")
     loop = up.loop
     assert up.floor == 0.0
     assert rightmost_roots(loop.system(0, gain_scale=0.0)).abscissa > 0.0
-    K, G = loop.K[0], loop.feedback_stiffness(0)
-    w = np.linalg.eigvals(np.linalg.solve(G, -K))
-    expected = np.min(w.real[(np.abs(w.imag) < 1e-9) & (w.real > 0)])
     found = [c for c in crossings(loop, 0, 0.0) if c.stabilising]
     assert found and found[0].frequency == 0.0
-    assert found[0].gain == pytest.approx(expected, rel=1e-5)
+    g_star = found[0].gain
+    root, drift = rightmost_mode(loop, 0, 0.999 * g_star, 0.0)
+    assert drift is not None and 0.0 < root.real < 0.1
+    b = loop.gradient[0]
+    S = b @ drift.mode[: loop.dimension] > 0
+    G_S = (b[S] * (loop.gain * loop.full_weight[0])[S][:, None]).T @ b[S]
+    w = np.linalg.eigvals(np.linalg.solve(G_S, -loop.K[0]))
+    real = w.real[(np.abs(w.imag) < 1e-9) & (w.real > 0)]
+    assert np.min(np.abs(real - g_star)) < 1e-5 * g_star
 
 
 def test_stability_map_with_the_floor_agrees_with_its_critical_gains(chain):

@@ -15,6 +15,7 @@ from spinestab import cli
 from spinestab.analysis.chain_coactivation import chain_least_coactivation
 from spinestab.analysis.chain_loop import chain_delayed_loop, chain_reflex_gains
 from spinestab.analysis.coactivation import MARGIN_TOL
+from spinestab.analysis.maps import rightmost
 from spinestab.analysis.postures import OUTCOMES
 from spinestab.analysis.spectrum import rightmost_roots
 from spinestab.conventions import from_clinical_deg
@@ -135,8 +136,8 @@ def test_zero_gain_is_the_open_loop_and_the_critical_gain_is_a_crossing(mapped):
     g_star = float(crit["lower_gain"][row][0])  # on the axis of the largest gain (300)
     assert 0.0 < g_star < 2000.0
     for scale, sign in ((0.99, 1.0), (1.01, -1.0)):
-        system = loop.system(0, gain_scale=scale * g_star / 300.0, delay=0.0)
-        assert sign * rightmost_roots(system, count=1).rightmost.real > 0.0
+        # The rectified loop's rightmost root (drift modes included, analysis.drift).
+        assert sign * rightmost(loop, 0, scale * g_star / 300.0, 0.0).real > 0.0
 
 
 def test_stability_constrained_feedforward(tmp_path, capsys):

@@ -220,13 +220,17 @@ def test_a_flexed_posture_drifts_where_the_one_sided_loop_says(trunk48, flexed_3
         assert (predicted > 0) == drifts and (simulated > 0) == drifts, (gain, predicted, simulated)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the rho = 0.5 loop averages the two one-sided drifts (docs/delay-stability.md §1)",
-)
 def test_the_loop_calls_a_drifting_posture_unstable(trunk48, flexed_34deg):
-    """At g = 600 the posture drifts (the test above); the loop of the rectifier's default
-    slope reports it stable (rightmost root -0.40 +- 4.64i 1/s)."""
+    """At g = 600 the posture drifts (the test above): the rectified loop's rightmost root
+    is that drift mode (analysis.maps.rightmost), where the loop with the rectifier's slope
+    0.5 alone reports it stable (-0.40 +- 4.64i 1/s); its lower critical gain is the
+    flexion drift's threshold (847, between the simulated 800 and 900), not that loop's 267."""
+    from spinestab.analysis.maps import critical_gains, rightmost
+
     so, _, unit = flexed_34deg
     loop = delayed_loop(trunk48, so.frames, so.activation, unit)
-    assert rightmost_roots(loop.system(0, gain_scale=600.0), count=1).abscissa > 0
+    assert rightmost_roots(loop.system(0, gain_scale=600.0), count=1).abscissa < 0
+    root = rightmost(loop, 0, 600.0, 0.02)
+    assert root.imag == 0.0 and root.real == pytest.approx(1.69, abs=0.01)
+    lower = critical_gains(loop, 0, [0.02]).lower[0]
+    assert 800.0 < lower < 900.0

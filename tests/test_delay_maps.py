@@ -25,13 +25,28 @@ def task_loop(trunk48):
 FRAME = 25  # t = 0.25 s of the paper's flexion task
 
 
+def _one_sided_static_gains(loop, frame):
+    """Gains where a one-sided loop of a sagittal drift (full slope on the muscles a flexion,
+    or an extension, stretches; none on the others) has a root at lambda = 0, where the
+    delay drops out: det(A0 + g F_S) = 0, a generalised eigenvalue problem solved
+    independently of the drift search and of the collocation."""
+    R, U = loop.stretch[frame], loop.full_slope[frame]
+    out = []
+    for side in (-1.0, 1.0):
+        S = R @ np.array([side, 0.0, 0.0]) > 0
+        F = np.zeros((6, 6))
+        F[3:, :3] = np.einsum("ma,mb->ab", U[S] * loop.gain[S, None], R[S])
+        g = scipy.linalg.eigvals(-loop.A0[frame], F)
+        out.append(g[np.isfinite(g) & (np.abs(g.imag) < 1e-9) & (g.real > 0)].real)
+    return np.sort(np.concatenate(out))
+
+
 def test_lower_critical_gain_is_the_delay_independent_real_crossing(task_loop):
-    """At lambda = 0 the delay drops out: det(A0 + g F) = 0 with F the undelayed feedback per
-    unit gain, a generalised eigenvalue problem solved independently of the collocation."""
-    F = task_loop.undelayed(FRAME, gain_scale=1.0) - task_loop.A0[FRAME]
-    g = scipy.linalg.eigvals(-task_loop.A0[FRAME], F)
-    g = np.sort(g[np.isfinite(g) & (np.abs(g.imag) < 1e-9) & (g.real > 0)].real)
-    cg = critical_gains(task_loop, FRAME, [0.0, 0.01, 0.02])
+    """The loop is stabilised where its last drift mode (a real root of a one-sided loop,
+    analysis.drift) crosses lambda = 0: a root of the static one-sided problem, the same at
+    every delay (at 20 ms an oscillation is unstable before it: no stable gain there)."""
+    g = _one_sided_static_gains(task_loop, FRAME)
+    cg = critical_gains(task_loop, FRAME, [0.0, 0.005, 0.01])
     assert np.all(np.isfinite(cg.lower))
     np.testing.assert_allclose(cg.lower, cg.lower[0], rtol=1e-5)
     assert np.min(np.abs(g - cg.lower[0])) < 1e-4 * cg.lower[0]
@@ -41,7 +56,7 @@ def test_lower_critical_gain_is_the_delay_independent_real_crossing(task_loop):
 
 
 def test_upper_critical_gain_is_an_imaginary_root_and_falls_with_delay(task_loop):
-    cg = critical_gains(task_loop, FRAME, [0.0, 0.005, 0.01, 0.02])
+    cg = critical_gains(task_loop, FRAME, [0.0, 0.005, 0.0075, 0.01])
     assert cg.upper[0] == np.inf  # no delay: a larger gain only stiffens
     finite = cg.upper[1:]
     assert np.all(np.isfinite(finite)) and np.all(np.diff(finite) < 0)

@@ -73,7 +73,10 @@ def test_stability_map_writes_maps_that_match_the_api(tmp_path, capsys, trunk48)
         assert (r["stable"] == "1") == (expect < 0)
     crit = _rows(out / "critical_gains.csv")
     by_delay = {float(r["delay_ms"]): r for r in crit}
-    assert float(by_delay[20.0]["lower_gain"]) < float(by_delay[20.0]["upper_gain"])
+    # A stable interval at 10 ms; at 20 ms the oscillation is unstable before the last drift
+    # mode is stabilised (docs/delay-stability.md, section 3).
+    assert float(by_delay[10.0]["lower_gain"]) < float(by_delay[10.0]["upper_gain"])
+    assert by_delay[20.0]["lower_gain"] == by_delay[20.0]["upper_gain"] == "nan"
     roots = _rows(out / "roots.csv")
     assert max(float(r["residual"]) for r in roots[:2]) < 1e-12
     meta = json.loads((out / "meta.json").read_text())
@@ -183,6 +186,7 @@ def test_posture_map_without_a_reflex_table_takes_the_papers(tmp_path, capsys, t
     """A scenario whose forward run has no reflex (only a pulse): the posture map takes the
     [reflex] defaults, the paper's g = 300 (it stopped with an internal error before)."""
     from spinestab.analysis.coactivation import least_coactivation
+    from spinestab.analysis.postures import OUTCOMES
     from spinestab.conventions import from_clinical_deg
 
     s = tmp_path / "pulse.toml"
@@ -200,4 +204,9 @@ def test_posture_map_without_a_reflex_table_takes_the_papers(tmp_path, capsys, t
     res = least_coactivation(
         trunk48, from_clinical_deg([20.0, 0.0, 0.0]), reflex_gains(trunk48, gain=300.0), 0.02
     )
-    assert float(row["reflex_least_sum_sq"]) == pytest.approx(np.sum(res.activation**2), rel=1e-6)
+    assert OUTCOMES[int(float(row["reflex_outcome"]))] == res.outcome
+    if res.outcome in ("plain", "found"):
+        expect = np.sum(res.activation**2)
+        assert float(row["reflex_least_sum_sq"]) == pytest.approx(expect, rel=1e-6)
+    else:  # at 20 deg a flexion drift that no co-activation stops at g = 300 (analysis.drift)
+        assert res.outcome == "unreachable" and np.isnan(float(row["reflex_least_sum_sq"]))

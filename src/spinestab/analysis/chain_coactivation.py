@@ -33,7 +33,8 @@ import numpy as np
 from spinestab.analysis.chain_loop import chain_delayed_loop
 from spinestab.analysis.coactivation import MARGIN_TOL, CoactivationOutcome, bisect_margin
 from spinestab.analysis.loop import DEFAULT_RECTIFICATION
-from spinestab.analysis.spectrum import DEFAULT_NODES, rightmost_roots
+from spinestab.analysis.maps import rightmost_mode
+from spinestab.analysis.spectrum import DEFAULT_NODES
 from spinestab.errors import InputError
 from spinestab.forward.reflex import ReflexGains
 from spinestab.mechanics.chain import N_CHAIN_DOF, N_LEVELS, ChainModel
@@ -105,10 +106,14 @@ def chain_worst_abscissa(
     )
     worst, shares = -np.inf, np.full(N_LEVELS, np.nan)
     for tau in delays:
-        system = loop.system(0, delay=tau)
-        root = rightmost_roots(system, count=1, nodes=nodes).rightmost
+        root, drift = rightmost_mode(loop, 0, 1.0, tau, nodes=nodes)
         if root.real > worst:
-            worst, shares = root.real, loop.level_shares(0, root, system)
+            worst = root.real
+            shares = (
+                loop.mode_shares(drift.mode[: loop.dimension])
+                if drift is not None
+                else loop.level_shares(0, root, loop.system(0, delay=tau))
+            )
     return float(worst), shares
 
 

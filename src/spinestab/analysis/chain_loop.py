@@ -46,6 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from spinestab.analysis.drift import Channels
 from spinestab.analysis.loop import (
     DEFAULT_RECTIFICATION,
     _check_delay,
@@ -73,6 +74,8 @@ class ChainDelayedLoop:
         gain] (0 where saturated); saturated : (n, m) fascicles with ``a_ff >= 1``.
     gain, delay : (m,) the reflex's g and tau [-, s]; rectification : rho [-].
     C : (15, d) the mode matrix; q : (n, 15) the postures [rad].
+    full_weight : (n, m) ``w_i / rho``, the weight at the full slope (the drift analysis,
+        :meth:`drift_channels`).
     """
 
     A0: np.ndarray
@@ -85,6 +88,7 @@ class ChainDelayedLoop:
     gain: np.ndarray
     delay: np.ndarray
     rectification: float
+    full_weight: np.ndarray
     C: np.ndarray
     q: np.ndarray
 
@@ -121,6 +125,27 @@ class ChainDelayedLoop:
             A[k, d:, :d] = -np.linalg.solve(self.M[frame], G)
         return DelaySystem(A0=self.A0[frame], A=A, delays=taus)
 
+    def drift_channels(self, frame: int, *, gain_scale: float = 1.0, delay=None) -> Channels:
+        """The rectified feedback at ``frame`` as rank-one channels for
+        :mod:`spinestab.analysis.drift`: fascicle i adds ``-M^-1 b_i g_i w_i`` per metre of
+        delayed stretch ``b_i . x`` at the full slope (gains and delays as in :meth:`system`)."""
+        scale = _check_scalar("gain scale", gain_scale)
+        tau = self.delay if delay is None else _check_delay(delay, self.delay.shape)
+        gw = scale * self.gain * self.full_weight[frame]
+        on = gw > 0.0
+        b = self.gradient[frame][on]
+        return Channels(
+            A0=self.A0[frame],
+            acceleration=-np.linalg.solve(self.M[frame], (b * gw[on][:, None]).T).T,
+            stretch=b,
+            delay=tau[on],
+        )
+
+    def mode_shares(self, v) -> np.ndarray:
+        """Share of a mode with mode-coordinate part ``v`` (d,) at each level, (5,)."""
+        share = (np.abs(self.C @ np.asarray(v)) ** 2).reshape(N_LEVELS, 3).sum(axis=1)
+        return share / share.sum()
+
     def undelayed(self, frame: int, *, gain_scale: float = 1.0) -> np.ndarray:
         """The state matrix with the same feedback and no delay, (2d, 2d)."""
         d = self.dimension
@@ -138,9 +163,7 @@ class ChainDelayedLoop:
                 f"level shares: the system has dimension {system.dimension}, this loop's "
                 f"systems have {2 * self.dimension}"
             )
-        v = system.null_vector(root)[: self.dimension]
-        share = (np.abs(self.C @ v) ** 2).reshape(N_LEVELS, 3).sum(axis=1)
-        return share / share.sum()
+        return self.mode_shares(system.null_vector(root)[: self.dimension])
 
 
 def level_of_mode(shares) -> str:
@@ -242,6 +265,7 @@ def loop_fields(M, D, K, gradient, active, kappa, a, reflex: ReflexGains, rho: f
     A = chain_state_matrix(M, D, K)
     saturated = a >= 1.0
     weight = np.where(saturated, 0.0, rho * kappa * active * reflex.activation_per_rate)
+    full = np.where(saturated, 0.0, kappa * active * reflex.activation_per_rate)
     return dict(
         A0=A,
         M=M,
@@ -253,4 +277,5 @@ def loop_fields(M, D, K, gradient, active, kappa, a, reflex: ReflexGains, rho: f
         gain=np.array(reflex.gain),
         delay=np.array(reflex.delay),
         rectification=rho,
+        full_weight=full,
     )

@@ -22,8 +22,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from spinestab.analysis.chain_loop import ChainDelayedLoop, chain_delayed_loop
-from spinestab.analysis.maps import DEFAULT_GAIN_GRID, CriticalGains, _checked, critical_gains
-from spinestab.analysis.spectrum import DEFAULT_NODES, rightmost_roots
+from spinestab.analysis.maps import (
+    DEFAULT_GAIN_GRID,
+    CriticalGains,
+    _checked,
+    critical_gains,
+    rightmost_mode,
+)
+from spinestab.analysis.spectrum import DEFAULT_NODES
 from spinestab.errors import InputError
 from spinestab.forward.reflex import ReflexGains
 from spinestab.mechanics.chain import N_CHAIN_DOF, N_LEVELS, ChainModel
@@ -97,6 +103,15 @@ class ChainStabilityMap:
     seconds_per_cell: float
 
 
+def _root_and_shares(loop, frame, gain, delay, nodes) -> tuple[complex, np.ndarray]:
+    """The rectified loop's rightmost root (:func:`~spinestab.analysis.maps.rightmost_mode`)
+    and its mode's level shares."""
+    root, drift = rightmost_mode(loop, frame, gain, delay, nodes=nodes)
+    if drift is not None:
+        return root, loop.mode_shares(drift.mode[: loop.dimension])
+    return root, loop.level_shares(frame, root, loop.system(frame, gain_scale=gain, delay=delay))
+
+
 def chain_stability_map(
     loop: ChainDelayedLoop,
     frame: int,
@@ -119,10 +134,8 @@ def chain_stability_map(
     t0 = time.process_time()
     for i, gi in enumerate(g):
         for j, t in enumerate(tau):
-            system = loop.system(frame, gain_scale=gi, delay=t)
-            root = rightmost_roots(system, count=1, nodes=nodes).rightmost
+            root, shares[i, j] = _root_and_shares(loop, frame, gi, t, nodes)
             alpha[i, j], freq[i, j] = root.real, abs(root.imag)
-            shares[i, j] = loop.level_shares(frame, root, system)
         if progress is not None:
             progress(i + 1, g.size + 1)
     per_cell = (time.process_time() - t0) / alpha.size
@@ -131,9 +144,7 @@ def chain_stability_map(
     upper = np.full((ct.size, N_LEVELS), np.nan)
     for j, (t, gu) in enumerate(zip(ct, crit.upper)):
         if np.isfinite(gu):
-            system = loop.system(frame, gain_scale=gu, delay=t)
-            root = rightmost_roots(system, count=1, nodes=nodes).rightmost
-            upper[j] = loop.level_shares(frame, root, system)
+            upper[j] = _root_and_shares(loop, frame, gu, t, nodes)[1]
     if progress is not None:
         progress(g.size + 1, g.size + 1)
     return ChainStabilityMap(

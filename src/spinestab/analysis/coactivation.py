@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 
 from spinestab.analysis.loop import DEFAULT_RECTIFICATION, delayed_loop
-from spinestab.analysis.spectrum import DEFAULT_NODES, rightmost_roots
+from spinestab.analysis.maps import abscissa
+from spinestab.analysis.spectrum import DEFAULT_NODES
 from spinestab.errors import InputError
 from spinestab.forward.reflex import ReflexGains
 from spinestab.mechanics.model import Model
@@ -106,13 +107,12 @@ def worst_abscissa(
     rectification: float,
     nodes: int = DEFAULT_NODES,
 ) -> float:
-    """Largest rightmost real part of the loop at frame 0 over the common ``delays``. [1/s]"""
+    """Largest rightmost real part of the rectified loop at frame 0 over the common
+    ``delays`` (:func:`spinestab.analysis.maps.abscissa`: drift modes included). [1/s]"""
     loop = delayed_loop(
         model, frames, activation, reflex, stiffness=stiffness, rectification=rectification
     )
-    return max(
-        rightmost_roots(loop.system(0, delay=t), count=1, nodes=nodes).abscissa for t in delays
-    )
+    return max(abscissa(loop, 0, 1.0, t, nodes=nodes) for t in delays)
 
 
 def least_coactivation(

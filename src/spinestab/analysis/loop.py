@@ -62,6 +62,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from spinestab.analysis.drift import Channels
 from spinestab.analysis.spectrum import DelaySystem
 from spinestab.errors import InputError
 from spinestab.forward.reflex import SPINDLE_EXPONENT, STATIC_BRANCH_FACTOR, ReflexGains
@@ -85,6 +86,10 @@ class DelayedLoop:
     branch_factor : (n, m) kappa_i [(m/s)^0.3]; saturated : (n, m) muscles with a_ff >= 1.
     gain, delay : (m,) the reflex's g and tau [-, s]; rectification : rho [-].
     time : (n,) frame times [s].
+    stretch : (n, m, 3) ``R_i = dL_i/dq`` [m/rad]; full_slope : (n, m, 3) ``J^-1 P_i / R_i``
+        at the full slope (rho = 1) per unit gain: the angular acceleration per metre of
+        delayed stretch [1/(s^2 m)], the rank-one factors of the drift analysis
+        (:meth:`drift_channels`).
     """
 
     A0: np.ndarray
@@ -95,6 +100,8 @@ class DelayedLoop:
     delay: np.ndarray
     rectification: float
     time: np.ndarray
+    stretch: np.ndarray
+    full_slope: np.ndarray
 
     @property
     def n_frames(self) -> int:
@@ -119,6 +126,21 @@ class DelayedLoop:
         A = np.zeros((taus.size, 6, 6))
         A[:, 3:, :3] = blocks
         return DelaySystem(A0=self.A0[frame], A=A, delays=taus)
+
+    def drift_channels(self, frame: int, *, gain_scale: float = 1.0, delay=None) -> Channels:
+        """The rectified feedback at ``frame`` as rank-one channels, for
+        :mod:`spinestab.analysis.drift` (the muscles with feedback; gains and delays as in
+        :meth:`system`)."""
+        scale = _check_scalar("gain scale", gain_scale)
+        tau = self.delay if delay is None else _check_delay(delay, self.delay.shape)
+        g = scale * self.gain
+        on = (g > 0) & ~self.saturated[frame]
+        return Channels(
+            A0=self.A0[frame],
+            acceleration=g[on, None] * self.full_slope[frame][on],
+            stretch=self.stretch[frame][on],
+            delay=tau[on],
+        )
 
     def undelayed(self, frame: int, *, gain_scale: float = 1.0) -> np.ndarray:
         """The state matrix with the same feedback and no delay, (6, 6)."""
@@ -201,6 +223,7 @@ def delayed_loop(
     R = frames.geometry.moment_arm  # (n, m, 3): dL/dq
     P = weight[..., None, None] * (r_T[..., :, None] * R[..., None, :])
     Jinv = np.linalg.inv(model.body.inertia_T)
+    full = np.where(saturated, 0.0, kappa * u * reflex.activation_per_rate)
     return DelayedLoop(
         A0=lin.A,
         unit_feedback=np.einsum("ab,nmbc->nmac", Jinv, P),
@@ -210,6 +233,8 @@ def delayed_loop(
         delay=np.array(reflex.delay),
         rectification=rho,
         time=np.array(frames.motion.time),
+        stretch=np.array(R),
+        full_slope=full[..., None] * np.einsum("ab,nmb->nma", Jinv, r_T),
     )
 
 

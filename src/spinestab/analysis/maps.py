@@ -23,6 +23,7 @@ from typing import Protocol
 import numpy as np
 from scipy.optimize import brentq
 
+from spinestab.analysis.drift import DriftMode, drift_modes
 from spinestab.analysis.spectrum import DEFAULT_NODES, DelaySystem, rightmost_roots
 from spinestab.errors import InputError
 
@@ -38,13 +39,37 @@ class Loop(Protocol):
     def system(self, frame: int, *, gain_scale: float = 1.0, delay=None) -> DelaySystem: ...
 
 
+def rightmost_mode(
+    loop: Loop, frame: int, gain: float, delay: float, *, nodes: int = DEFAULT_NODES
+) -> tuple[complex, DriftMode | None]:
+    """The rightmost root of the rectified loop at ``gain`` (multiplier) and common
+    ``delay`` [1/s]: that of the loop with the rectifier's slope rho (the oscillations), or
+    a drift mode to the right of it (:mod:`spinestab.analysis.drift`, a real root; then
+    returned too) where the loop provides its rank-one channels (``drift_channels``)."""
+    root = rightmost_roots(
+        loop.system(frame, gain_scale=gain, delay=delay), count=1, nodes=nodes
+    ).rightmost
+    channels = getattr(loop, "drift_channels", None)
+    if channels is None:
+        return root, None
+    modes = drift_modes(channels(frame, gain_scale=gain, delay=delay), floor=root.real)
+    if modes and modes[0].rate > root.real:
+        return complex(modes[0].rate), modes[0]
+    return root, None
+
+
+def rightmost(
+    loop: Loop, frame: int, gain: float, delay: float, *, nodes: int = DEFAULT_NODES
+) -> complex:
+    """The rightmost root of :func:`rightmost_mode`. [1/s]"""
+    return rightmost_mode(loop, frame, gain, delay, nodes=nodes)[0]
+
+
 def abscissa(
     loop: Loop, frame: int, gain: float, delay: float, *, nodes: int = DEFAULT_NODES
 ) -> float:
-    """Real part of the rightmost root at ``gain`` (multiplier) and common ``delay``. [1/s]"""
-    return rightmost_roots(
-        loop.system(frame, gain_scale=gain, delay=delay), count=1, nodes=nodes
-    ).abscissa
+    """Real part of :func:`rightmost` at ``gain`` (multiplier) and common ``delay``. [1/s]"""
+    return rightmost(loop, frame, gain, delay, nodes=nodes).real
 
 
 def _checked(name: str, values, unit: str) -> np.ndarray:
@@ -112,8 +137,8 @@ def crossings(
             root = brentq(
                 lambda x: abscissa(loop, frame, x, tau, nodes=nodes), lo, hi, xtol=xtol * hi
             )
-        r = rightmost_roots(loop.system(frame, gain_scale=root, delay=tau), count=1, nodes=nodes)
-        out.append(Crossing(float(root), bool(alpha[i + 1] < alpha[i]), abs(r.rightmost.imag)))
+        r = rightmost(loop, frame, root, tau, nodes=nodes)
+        out.append(Crossing(float(root), bool(alpha[i + 1] < alpha[i]), abs(r.imag)))
     return out
 
 

@@ -1,0 +1,219 @@
+"""Drift modes of the rectified reflex loop: monotone modes, which stretch one side only.
+
+The spindle reflex is rectified (eq. 3: no response while a muscle is shorter than
+desired). Its delayed feedback is a sum of rank-one channels, one per muscle: the
+acceleration ``u_i max(v_i . x_q(t - tau_i), 0)`` with ``v_i`` the muscle's length change
+per unit of the delayed coordinates ``x_q`` (its stretch row, ``dL_i/dq``) and ``u_i`` the
+acceleration per unit stretch at the full slope (gain, branch factor, force per activation,
+moment arm, inverse inertia). In a monotone mode ``x(t) = v exp(lambda t)`` (lambda real)
+the delayed stretch ``v_i . v_q exp(lambda (t - tau_i))`` keeps its sign, so along it the
+rectified loop is exactly linear: the muscles with ``v_i . v_q > 0`` feed back at the full
+slope, the others not at all. A real root of the rectified loop is therefore a real root
+of a *one-sided* loop (full slope on a set S of channels, none on the others) whose own
+mode stretches exactly S. The loop of :mod:`spinestab.analysis.loop` takes one slope
+``rho`` for every muscle; with ``rho = 0.5`` its static stiffness is the mean of the two
+sides', which can call a drifting posture stable (docs/delay-stability.md, §1).
+
+Method: from the sets that the coordinate directions ``+-e_j`` stretch (and any directions
+given), each set's largest real root above a floor is found on the real axis, where
+``Delta_S(lambda) = lambda I - A0 - sum_{i in S} exp(-lambda tau_i) E_i`` is real: the sign
+of ``det Delta_S`` on a grid from the floor to twice the root bound
+``|lambda| <= ||A0|| + sum_k ||B_k|| exp(-floor tau_k)`` (``B_k`` the set's blocks summed by
+delay), geometric in the distance from the floor, the last sign change refined by Brent's
+method. The root's mode (the null vector of ``Delta_S``) gives the set it
+stretches; where that is S (either sign of the mode) the root is a drift mode of the
+rectified loop, else the search goes on from the mode's own set (at most
+:data:`MAX_SWITCHES` times). The largest self-consistent root is the drift abscissa.
+Limits: a real root of even multiplicity (no sign change) and two roots within one grid
+cell (closer than about 12 % of their distance from the floor) are not seen; sets that no
+start leads to are not searched (the coordinate directions and the modes' own sets cover
+the trunk's sagittal and coupled drifts).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import brentq
+
+from spinestab.errors import InputError
+
+#: Points of the real-axis grid on which the sign of ``det Delta_S`` is scanned.
+GRID_POINTS = 160
+#: Times the search moves on to the set a root's mode stretches, per start.
+MAX_SWITCHES = 8
+#: A channel whose stretch is below this share of the largest counts as on the boundary
+#: (neither side) when a mode's set is compared with the set it came from.
+NEUTRAL_SHARE = 1e-9
+
+
+@dataclass(frozen=True)
+class Channels:
+    """The rectified delayed feedback of a loop at one frame, c channels (muscles).
+
+    A0 : (d, d) the instantaneous state matrix; acceleration : (c, p) ``u_i``, the rate of
+    change of state rows ``d - p ..`` (the velocities) per unit stretch at the full slope;
+    stretch : (c, p) ``v_i``, the stretch per unit of the first p state components (the
+    delayed coordinates); delay : (c,) [s], >= 0.
+    """
+
+    A0: np.ndarray
+    acceleration: np.ndarray
+    stretch: np.ndarray
+    delay: np.ndarray
+
+    def __post_init__(self):
+        A0 = np.asarray(self.A0, dtype=float)
+        u = np.asarray(self.acceleration, dtype=float)
+        v = np.asarray(self.stretch, dtype=float)
+        tau = np.asarray(self.delay, dtype=float).reshape(-1)
+        d, p = A0.shape[0], v.shape[1] if v.ndim == 2 else -1
+        if A0.shape != (d, d) or 2 * p != d or u.shape != v.shape or tau.shape != (v.shape[0],):
+            raise InputError(
+                f"drift channels: need A0 (2p, 2p), acceleration and stretch (c, p), delay "
+                f"(c,); got {A0.shape}, {u.shape}, {v.shape}, {tau.shape}"
+            )
+        if not (np.all(np.isfinite(A0)) and np.all(np.isfinite(u)) and np.all(np.isfinite(v))):
+            raise InputError("drift channels: the matrices must be finite")
+        if np.any(~np.isfinite(tau) | (tau < 0)):
+            raise InputError(f"drift channels: delays must be finite and >= 0 s, got {tau}")
+        for name, value in (("A0", A0), ("acceleration", u), ("stretch", v), ("delay", tau)):
+            object.__setattr__(self, name, value)
+
+    @property
+    def coordinates(self) -> int:
+        """p, the number of delayed coordinates."""
+        return self.stretch.shape[1]
+
+    def one_sided(self, on: np.ndarray) -> OneSided:
+        """The one-sided loop of the channels ``on`` (c,) bool: their blocks summed by
+        delay."""
+        taus, group = np.unique(self.delay[on], return_inverse=True)
+        p = self.coordinates
+        blocks = np.zeros((taus.size, p, p))
+        np.add.at(blocks, group, self.acceleration[on][:, :, None] * self.stretch[on][:, None, :])
+        return OneSided(A0=self.A0, blocks=blocks, delays=taus)
+
+    def characteristic(self, lam: np.ndarray, on: np.ndarray) -> np.ndarray:
+        """``Delta_S(lambda)`` at real ``lam`` (r,) for the channels ``on`` (c,) bool,
+        (r, d, d)."""
+        return self.one_sided(on).characteristic(lam)
+
+
+@dataclass(frozen=True)
+class OneSided:
+    """A one-sided loop: ``x' = A0 x + sum_k [0; B_k x_q(t - tau_k)]``."""
+
+    A0: np.ndarray
+    blocks: np.ndarray  # (K, p, p)
+    delays: np.ndarray  # (K,)
+
+    def characteristic(self, lam: np.ndarray) -> np.ndarray:
+        """``Delta(lambda)`` at real ``lam`` (r,), (r, d, d)."""
+        lam = np.atleast_1d(np.asarray(lam, dtype=float))
+        p = self.blocks.shape[1] if self.blocks.size else self.A0.shape[0] // 2
+        D = lam[:, None, None] * np.eye(2 * p) - self.A0
+        if self.delays.size:
+            e = np.exp(-lam[:, None] * self.delays[None, :])  # (r, K)
+            D[:, p:, :p] -= (e @ self.blocks.reshape(self.delays.size, p * p)).reshape(-1, p, p)
+        return D
+
+    def bound(self, floor: float) -> float:
+        """A bound on ``|lambda|`` of the roots with real part >= ``floor``:
+        ``||A0|| + sum_k ||B_k|| exp(-floor tau_k)``."""
+        norms = np.linalg.norm(self.blocks, 2, axis=(1, 2)) if self.delays.size else np.zeros(0)
+        return float(
+            np.linalg.norm(self.A0, 2) + np.sum(norms * np.exp(-min(floor, 0.0) * self.delays))
+        )
+
+
+@dataclass(frozen=True)
+class DriftMode:
+    """A monotone mode of the rectified loop: ``x(t) = mode exp(rate t)``.
+
+    rate : the real root [1/s]; mode : (d,) unit null vector, oriented so that it stretches
+    ``stretched``; stretched : (c,) bool, the channels it stretches (full slope).
+    """
+
+    rate: float
+    mode: np.ndarray
+    stretched: np.ndarray
+
+
+def _largest_real_root(loop: OneSided, floor: float) -> float | None:
+    """The largest real root of ``loop`` above ``floor``, or None: the last sign change of
+    ``det Delta`` on a grid from the floor to the root bound, geometric in the distance from
+    the floor (fine where the trunk's drift roots lie, within tens of 1/s of it), refined
+    by Brent's method."""
+    span = max(loop.bound(floor), abs(floor)) + 1.0
+    grid = floor + np.concatenate([[0.0], np.geomspace(1e-6 * span, 2.0 * span, GRID_POINTS)])
+    sign, _ = np.linalg.slogdet(loop.characteristic(grid))
+    change = np.flatnonzero(sign[:-1] * sign[1:] < 0)
+    if change.size == 0:
+        zero = np.flatnonzero(sign == 0)  # a root exactly on a grid point
+        return float(grid[zero[-1]]) if zero.size else None
+    i = int(change[-1])
+
+    def det(x: float) -> float:
+        s, logabs = np.linalg.slogdet(loop.characteristic(np.array([x]))[0])
+        return float(s * np.exp(min(logabs, 700.0))) if np.isfinite(logabs) else 0.0
+
+    return float(brentq(det, grid[i], grid[i + 1], xtol=1e-12, rtol=1e-12))
+
+
+def _mode(loop: OneSided, rate: float) -> np.ndarray:
+    _, _, vh = np.linalg.svd(loop.characteristic(np.array([rate]))[0])
+    return vh[-1]
+
+
+def _sides(ch: Channels, mode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The channels the mode stretches, and those on the boundary (neither side)."""
+    s = ch.stretch @ mode[: ch.coordinates]
+    scale = np.abs(s).max(initial=0.0)
+    neutral = np.abs(s) <= NEUTRAL_SHARE * scale if scale > 0 else np.ones(s.size, dtype=bool)
+    return (s > 0) & ~neutral, neutral
+
+
+def drift_modes(ch: Channels, *, floor: float = 0.0, directions=None) -> list[DriftMode]:
+    """The self-consistent drift modes above ``floor`` [1/s] found from the coordinate
+    directions ``+-e_j`` and ``directions`` (k, p) (module docstring), largest first; each
+    set of stretched channels once."""
+    p = ch.coordinates
+    starts = [np.eye(p)[j] * s for j in range(p) for s in (1.0, -1.0)]
+    if directions is not None:
+        starts += [np.asarray(v, dtype=float) * s for v in directions for s in (1.0, -1.0)]
+    found: dict[bytes, DriftMode] = {}
+    tried: set[bytes] = set()
+    for v0 in starts:
+        on = ch.stretch @ v0 > 0
+        for _ in range(MAX_SWITCHES + 1):
+            key = on.tobytes()
+            if key in tried:
+                break
+            tried.add(key)
+            one_sided = ch.one_sided(on)
+            rate = _largest_real_root(one_sided, floor)
+            if rate is None:
+                break
+            mode = _mode(one_sided, rate)
+            best = None
+            for sign in (1.0, -1.0):
+                stretched, neutral = _sides(ch, sign * mode)
+                mismatch = int(np.count_nonzero((stretched != on) & ~neutral))
+                if best is None or mismatch < best[0]:
+                    best = (mismatch, sign, stretched)
+            assert best is not None
+            mismatch, sign, stretched = best
+            if mismatch == 0:
+                found[key] = DriftMode(rate=rate, mode=sign * mode, stretched=on.copy())
+                break
+            on = stretched
+    return sorted(found.values(), key=lambda m: -m.rate)
+
+
+def drift_abscissa(ch: Channels, *, floor: float = 0.0, directions=None) -> float:
+    """The largest rate of :func:`drift_modes` above ``floor``, or ``floor`` when there is
+    none (a continuous function of the loop's gains at and above the floor). [1/s]"""
+    modes = drift_modes(ch, floor=floor, directions=directions)
+    return modes[0].rate if modes else float(floor)
