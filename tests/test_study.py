@@ -1027,3 +1027,36 @@ def test_a_signal_during_a_batch_write_waits_until_the_batch_is_marked_done(tmp_
     with xr.open_zarr(path, consolidated=True) as ds:
         np.testing.assert_array_equal(ds.rms_error.values[:3], [1.0, 2.0, 3.0])
         assert np.isnan(ds.rms_error.values[3:]).all()
+
+
+@pytest.mark.parametrize(
+    ("extra", "named"),
+    [
+        ("figures/my_notes.txt", "figures/my_notes.txt"),
+        ("study.zarr/mine/keep.txt", "study.zarr/mine"),
+        (".study.zarr.backup-notes", ".study.zarr.backup-notes"),
+    ],
+)
+def test_overwrite_refuses_a_study_folder_with_a_users_file_inside(tmp_path, extra, named):
+    """--overwrite replaces a study folder only when everything in it is the study's: a
+    user's note in figures/, a folder of their own in the store, or a top-level name that
+    merely starts like the store's temporary were deleted with the old study. Now the
+    study is refused, naming the file, and nothing is touched; without it the folder is
+    replaced."""
+    from spinestab.errors import InputError
+
+    prep = prepare_study(load_scenario(scenario_file(tmp_path, runs=20, batch=10)))
+    out = tmp_path / "st"
+    run_study(prep, out, workers=0)
+    user = out / extra
+    user.parent.mkdir(parents=True, exist_ok=True)
+    user.write_text("mine")
+    with pytest.raises(InputError, match=f"did not write \\({named}\\)"):
+        run_study(prep, out, workers=0, overwrite=True)
+    assert user.read_text() == "mine"
+    assert json.loads((out / store_mod.MARKER).read_text())["status"] == "complete"
+    user.unlink()
+    if user.parent != out and not any(user.parent.iterdir()):
+        user.parent.rmdir()
+    run_study(prep, out, workers=0, overwrite=True)
+    assert json.loads((out / store_mod.MARKER).read_text())["status"] == "complete"

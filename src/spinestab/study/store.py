@@ -28,6 +28,7 @@ import datetime as _dt
 import fcntl
 import json
 import os
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,6 +55,51 @@ _OWN = (
     "figures",
     "scenario.toml",
 )
+#: The figures a study draws (:func:`spinestab.plot.save_study_figures`).
+_FIGURES = frozenset(
+    {"ecdf.png", "histograms.png", "end_error_maps.png", "sensitivity.png", "sobol.png", "grid.png"}
+)
+#: Top-level temporaries a study writes: its marker's and its store's while created.
+_OWN_TEMPORARY = re.compile(r"^(\.spinestab-study\.json\.tmp|\.study\.zarr\.\d+\.tmp)$")
+#: A chunk key of a zarr v2 array ("." between the dimensions' indices).
+_CHUNK = re.compile(r"^\d+(\.\d+)*$")
+
+
+def _foreign(out: Path) -> list[str]:
+    """Entries of a study folder that a study does not write, as paths relative to it: at
+    the top, in ``figures/`` and in the store (a consolidated zarr v2 group of arrays)."""
+    bad = [
+        p.name
+        for p in sorted(out.iterdir())
+        if p.name not in _OWN and not _OWN_TEMPORARY.match(p.name)
+    ]
+    figures = out / "figures"
+    if figures.is_dir():
+        bad += [
+            f"figures/{p.name}"
+            for p in sorted(figures.iterdir())
+            if p.name not in _FIGURES or not p.is_file()
+        ]
+    elif figures.exists():
+        bad.append("figures")
+    store = out / STORE
+    if store.is_dir():
+        for p in sorted(store.iterdir()):
+            if p.is_file() and p.name in (".zgroup", ".zattrs", ".zmetadata"):
+                continue
+            if p.is_dir() and (p / ".zarray").is_file():
+                bad += [
+                    f"{STORE}/{p.name}/{c.name}"
+                    for c in sorted(p.iterdir())
+                    if not (
+                        c.is_file() and (c.name in (".zarray", ".zattrs") or _CHUNK.match(c.name))
+                    )
+                ]
+                continue
+            bad.append(f"{STORE}/{p.name}")
+    elif store.exists():
+        bad.append(STORE)
+    return bad
 
 
 def _now() -> str:
@@ -137,8 +183,7 @@ def claim_folder(
                 f"--out {str(out)!r} exists and is not a spinestab study folder; "
                 "spinestab does not touch it: choose another folder"
             )
-        foreign = sorted(p.name for p in out.iterdir() if p.name not in _OWN)
-        foreign = [f for f in foreign if not f.startswith((f".{MARKER}", f".{STORE}."))]
+        foreign = _foreign(out)
         if foreign:
             raise InputError(
                 f"--out {str(out)!r} holds files a study did not write "
