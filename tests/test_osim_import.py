@@ -15,7 +15,7 @@ import pytest
 
 from spinestab import cli
 from spinestab.errors import InputError
-from spinestab.io.muscle_table import load_model, read_muscle_table
+from spinestab.io.muscle_table import load_model, muscle_table_text, read_muscle_table
 from spinestab.io.osim import osim_bytes
 from spinestab.io.osim_import import path_moment_arm_errors, read_osim_muscles
 
@@ -312,6 +312,49 @@ def test_import_command_exits_2_on_bad_input(tmp_path, exported, capsys):
     code = cli.main(["import-osim", str(exported), "--pelvis-bodies", "pelvis", "--out", str(out)])
     assert code == 2 and "exists" in capsys.readouterr().err
     assert out.read_text(encoding="utf-8") == "mine"
+
+
+def _import(exported, *args):
+    return cli.main(["import-osim", str(exported), "--pelvis-bodies", "pelvis", *map(str, args)])
+
+
+def test_import_never_replaces_a_file_the_user_did_not_name(tmp_path, exported, capsys):
+    """--overwrite replaces the files the user named: the default report next to --out is
+    replaced only when it is a report spinestab wrote (a user's notes of that name were
+    replaced); the input model, the other output of the command, and a report in a missing
+    folder are refused before anything is written (the table was written, then the report
+    failed)."""
+    out = tmp_path / "mine.csv"
+    notes = tmp_path / "mine.report.csv"
+    notes.write_text("my own report notes\n", encoding="utf-8")
+    assert _import(exported, "--out", out, "--overwrite") == 2
+    assert "is not a report spinestab wrote" in capsys.readouterr().err
+    assert notes.read_text(encoding="utf-8") == "my own report notes\n" and not out.exists()
+    notes.unlink()
+    assert _import(exported, "--out", out) == 0
+    assert _import(exported, "--out", out, "--overwrite") == 0  # its own report: replaced
+    capsys.readouterr()
+    copy = tmp_path / "model.osim"
+    copy.write_bytes(exported.read_bytes())
+    assert _import(copy, "--out", copy, "--overwrite") == 2
+    assert "is the input" in capsys.readouterr().err
+    assert copy.read_bytes() == exported.read_bytes()
+    same = tmp_path / "same.csv"
+    assert _import(exported, "--out", same, "--report", same, "--overwrite") == 2
+    assert "named twice" in capsys.readouterr().err and not same.exists()
+    lone = tmp_path / "lone.csv"
+    assert _import(exported, "--out", lone, "--report", tmp_path / "none" / "r.csv") == 2
+    assert "no folder" in capsys.readouterr().err and not lone.exists()
+
+
+def test_export_refuses_to_replace_its_input(tmp_path, capsys):
+    """export-osim --model X --out X --overwrite replaced the muscle table by the model."""
+    table = tmp_path / "my.csv"
+    table.write_text(muscle_table_text(load_model()), encoding="utf-8")
+    before = table.read_bytes()
+    code = cli.main(["export-osim", "--model", str(table), "--out", str(table), "--overwrite"])
+    assert code == 2 and "is the input" in capsys.readouterr().err
+    assert table.read_bytes() == before
 
 
 def _with_defaults(text: str, defaults: dict[str, float]) -> str:

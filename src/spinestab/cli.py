@@ -58,9 +58,10 @@ from spinestab.errors import InputError, SpinestabWarning
 from spinestab.io.christophy import load_christophy_chain
 from spinestab.io.folders import (
     check_output,
+    check_output_file,
     clear_signals,
     note_signal,
-    write_file_atomically,
+    write_files_atomically,
 )
 from spinestab.io.muscle_table import load_model, muscle_table_text, parse_muscle_table
 from spinestab.io.osim import COORDINATE_NAMES as OSIM_COORDINATES
@@ -998,14 +999,29 @@ def _osim_parsers(sub, debug) -> None:
     imp.add_argument("--overwrite", action="store_true", help="replace existing files")
 
 
+def _is_import_report(path: Path) -> bool:
+    """Whether ``path`` starts with the header of :func:`_import_osim`'s report."""
+    try:
+        with open(path, encoding="utf-8", newline="") as fh:
+            first = next(csv.reader(fh), None)
+    except (OSError, UnicodeDecodeError):
+        return False
+    return first == list(REPORT_COLUMNS)
+
+
 def _import_osim(args) -> int:
     tension = args.specific_tension_MPa
     if tension is not None and not (np.isfinite(tension) and tension > 0):
         raise InputError(f"--specific-tension-MPa must be > 0, got {tension!r}")
     report_path = args.report or args.out.with_name(args.out.stem + ".report.csv")
-    for path in (args.out, report_path):
-        if path.exists() and not args.overwrite:
-            raise InputError(f"output file {str(path)!r} exists; pass --overwrite to replace it")
+    check_output_file(args.out, overwrite=args.overwrite, inputs=[args.model])
+    check_output_file(report_path, overwrite=args.overwrite, inputs=[args.model], others=[args.out])
+    if args.report is None and report_path.exists() and not _is_import_report(report_path):
+        # --overwrite names the files the user gave; the default report is not one of them.
+        raise InputError(
+            f"{str(report_path)!r} (the default --report of --out {str(args.out)!r}) exists "
+            "and is not a report spinestab wrote; spinestab does not touch it: pass --report"
+        )
     result = read_osim_muscles(
         args.model,
         args.pelvis_bodies,
@@ -1033,8 +1049,10 @@ def _import_osim(args) -> int:
     writer = csv.writer(buf)
     writer.writerow(REPORT_COLUMNS)
     writer.writerows(report_rows(result, errors))
-    write_file_atomically(args.out, text.encode("utf-8"), overwrite=args.overwrite)
-    write_file_atomically(report_path, buf.getvalue().encode("utf-8"), overwrite=args.overwrite)
+    write_files_atomically(
+        [(args.out, text.encode("utf-8")), (report_path, buf.getvalue().encode("utf-8"))],
+        overwrite=args.overwrite,
+    )
     skipped = result.skipped
     wraps = sum(len(r.wrap_objects) for r in result.reports if r.imported)
     print(
@@ -1069,6 +1087,7 @@ def _export_osim(args) -> int:
         else:
             chain = load_christophy_chain().model
             mode = args.chain_mode or "independent"
+        check_output_file(args.out, overwrite=args.overwrite, inputs=[args.scenario])
         path = write_chain_osim(chain, args.out, mode=mode, overwrite=args.overwrite)
         print(
             f"wrote {path} (lumbar chain, {mode} mode: {chain.n_muscles} fascicles; "
@@ -1076,6 +1095,7 @@ def _export_osim(args) -> int:
         )
         return 0
     model = build(load_scenario(args.scenario))[0] if args.scenario else load_model(args.model)
+    check_output_file(args.out, overwrite=args.overwrite, inputs=[args.model, args.scenario])
     path = write_osim(model, args.out, overwrite=args.overwrite)
     print(
         f"wrote {path} ({model.n_muscles} muscles; coordinates "

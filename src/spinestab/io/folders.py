@@ -77,6 +77,50 @@ def write_table(path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: st
             np.savetxt(fh, block, delimiter=",", fmt=fmt)
 
 
+def _package_folder() -> Path:
+    return Path(__file__).resolve().parents[1]
+
+
+def check_output_file(path: str | os.PathLike, *, overwrite: bool, inputs=(), others=()) -> Path:
+    """Check an output file before any work: not a folder, in an existing folder, absent
+    unless ``overwrite``, not one of the command's ``inputs`` (files it reads: replacing
+    one would lose it), not inside the installed package, and not the same file as any of
+    ``others`` (the command's other outputs).
+
+    Raises
+    ------
+    InputError
+        It is an input, another output of the command, or a file of the package.
+    OutputError
+        It is a folder, its folder does not exist, or it exists without ``overwrite``.
+    """
+    path = Path(path)
+    resolved = path.resolve()
+    for given in inputs:
+        if given is not None and Path(given).exists() and Path(given).resolve() == resolved:
+            raise InputError(
+                f"output file {str(path)!r} is the input {str(given)!r}; choose another name"
+            )
+    for other in others:
+        if Path(other).resolve() == resolved:
+            raise InputError(
+                f"output file {str(path)!r} is named twice (as two of the command's outputs); "
+                "choose two names"
+            )
+    if _package_folder() in resolved.parents:
+        raise InputError(
+            f"output file {str(path)!r} is inside the spinestab package "
+            f"({_package_folder()}); choose a folder of your own"
+        )
+    if path.is_dir():
+        raise OutputError(f"output file {str(path)!r} is a folder; name a file")
+    if not path.parent.is_dir():
+        raise OutputError(f"cannot write {str(path)!r}: no folder {str(path.parent)!r}")
+    if path.exists() and not overwrite:
+        raise OutputError(f"output file {str(path)!r} exists; pass --overwrite to replace it")
+    return path
+
+
 def write_file_atomically(path: str | os.PathLike, data: bytes, *, overwrite: bool) -> Path:
     """Write one output file: into a temporary file next to it, then renamed into place, so
     a reader never sees half a file. An existing ``path`` is replaced only with
@@ -88,33 +132,62 @@ def write_file_atomically(path: str | os.PathLike, data: bytes, *, overwrite: bo
         ``path`` exists (without ``overwrite``) or is a folder, or the write failed
         (nothing is left behind).
     """
-    path = Path(path)
-    if path.is_dir():
-        raise OutputError(f"output file {str(path)!r} is a folder")
-    if path.exists() and not overwrite:
-        raise OutputError(f"output file {str(path)!r} exists; pass --overwrite to replace it")
-    parent = path.parent
-    if not parent.is_dir():
-        raise OutputError(f"cannot write {str(path)!r}: no folder {str(parent)!r}")
-    tmp = parent / f".{path.name}{_TMP_TAG}{uuid.uuid4().hex[:12]}{_TMP_SUFFIX}"
+    return write_files_atomically([(path, data)], overwrite=overwrite)[0]
+
+
+def write_files_atomically(files, *, overwrite: bool) -> list[Path]:
+    """Write the ``(path, data)`` pairs of one command as :func:`write_file_atomically`
+    does, all or none: every file into its temporary first, then the renames (with signals
+    deferred), so a failed write (a full disk, a missing folder) leaves none of them.
+
+    Raises
+    ------
+    OutputError
+        As :func:`write_file_atomically`, for the first file that cannot be written.
+    """
+    paths = [Path(p) for p, _ in files]
+    for path in paths:
+        if path.is_dir():
+            raise OutputError(f"output file {str(path)!r} is a folder; name a file")
+        if path.exists() and not overwrite:
+            raise OutputError(f"output file {str(path)!r} exists; pass --overwrite to replace it")
+        if not path.parent.is_dir():
+            raise OutputError(f"cannot write {str(path)!r}: no folder {str(path.parent)!r}")
+    temporaries: list[Path] = []
     try:
-        with open(tmp, "xb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+        for path, (_, data) in zip(paths, files):
+            tmp = path.parent / f".{path.name}{_TMP_TAG}{uuid.uuid4().hex[:12]}{_TMP_SUFFIX}"
+            try:
+                fh = open(tmp, "xb")
+            except OSError as exc:
+                raise OutputError(
+                    f"cannot write {str(path)!r}: {exc.strerror or exc}; nothing was written"
+                ) from None
+            temporaries.append(tmp)
+            try:
+                with fh:
+                    fh.write(data)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+            except OSError as exc:
+                raise OutputError(
+                    f"cannot write {str(path)!r}: {exc.strerror or exc}; nothing was written"
+                ) from None
         raise_pending_signal()
-        os.replace(tmp, path)
-    except OSError as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise OutputError(
-            f"cannot write {str(path)!r}: {exc.strerror or exc}; nothing was written"
-        ) from None
-    except BaseException:  # Ctrl-C, SIGTERM: no temporary file left behind either
-        with contextlib.suppress(OSError):
-            tmp.unlink()
+        with signals_deferred():
+            for tmp, path in zip(temporaries, paths):
+                try:
+                    os.replace(tmp, path)
+                except OSError as exc:
+                    raise OutputError(
+                        f"cannot write {str(path)!r}: {exc.strerror or exc}"
+                    ) from None
+    except BaseException:  # also Ctrl-C, SIGTERM: no temporary file left behind
+        for tmp in temporaries:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
         raise
-    return path
+    return paths
 
 
 # ---------------------------------------------------------------------------- owners
