@@ -1060,3 +1060,35 @@ def test_overwrite_refuses_a_study_folder_with_a_users_file_inside(tmp_path, ext
         user.parent.rmdir()
     run_study(prep, out, workers=0, overwrite=True)
     assert json.loads((out / store_mod.MARKER).read_text())["status"] == "complete"
+
+
+def test_a_study_interrupted_while_its_figures_are_drawn_is_finished_by_resume(
+    tmp_path, capsys, monkeypatch
+):
+    """The summaries and figures are written before the study is marked complete and while
+    its folder is held: a Ctrl-C (a real SIGINT) while the figures are drawn said "no
+    results were published" over a complete store and one figure of four, and the folder
+    was free for another process to replace mid-write. Now the study says what is kept and
+    how to go on, stays in progress, and --resume writes every figure."""
+    from spinestab import plot
+
+    real = plot.save_study_figures
+
+    def interrupted(digest, folder):
+        folder.mkdir(parents=True, exist_ok=True)
+        real(digest, folder)  # the figures, then Ctrl-C before the command reports
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(5)  # the signal's KeyboardInterrupt arrives here
+
+    monkeypatch.setattr(plot, "save_study_figures", interrupted)
+    scenario = scenario_file(tmp_path, runs=6, batch=2)
+    out = tmp_path / "out"
+    argv = ["study", str(scenario), "--out", str(out), "--workers", "0"]
+    assert main(argv) == 130
+    err = capsys.readouterr().err
+    assert "the batches written so far are kept" in err and "--resume" in err
+    assert json.loads((out / store_mod.MARKER).read_text())["status"] == "in_progress"
+    monkeypatch.setattr(plot, "save_study_figures", real)
+    assert main([*argv, "--resume"]) == 0
+    assert json.loads((out / store_mod.MARKER).read_text())["status"] == "complete"
+    assert (out / "summary.md").is_file() and (out / "figures" / "histograms.png").is_file()

@@ -1210,10 +1210,20 @@ def _study(args) -> int:
         f"{design.batch_size}",
         file=sys.stderr,
     )
+    digest = None
+
+    def finish(store: Path) -> None:
+        nonlocal digest
+        digest = summary.summarize(store)
+        summary.write_summary(digest, out)
+        if not args.no_figures:
+            _plot().save_study_figures(digest, out / "figures")
+
     try:
         outcome = engine.run_study(
             prep,
             out,
+            finish=finish,
             workers=args.workers,
             scheduler=args.scheduler,
             scheduler_file=args.scheduler_file,
@@ -1238,10 +1248,9 @@ def _study(args) -> int:
             f"continue with 'spinestab study {args.scenario} --out {out} --resume'"
         )
         return 130 if sig == "SIGINT" else 143
-    digest = summary.summarize(outcome.store)
-    summary.write_summary(digest, out)
-    if not args.no_figures:
-        _plot().save_study_figures(digest, out / "figures")
+    if digest is None:  # batches left undone: the summary of those written, as before
+        finish(outcome.store)
+    assert digest is not None
     print(
         f"wrote {out} ({outcome.n_runs} runs, {digest.n_finite} finite; "
         f"{outcome.batches_run} of {outcome.n_batches} batches run now in "

@@ -265,8 +265,11 @@ def run_study(
     overwrite: bool = False,
     report: Reporter | None = None,
     on_dashboard: Callable[[str | None], None] | None = None,
+    finish: Callable[[Path], object] | None = None,
 ) -> StudyOutcome:
-    """Run the batches of ``prep`` not yet done into ``out/study.zarr``.
+    """Run the batches of ``prep`` not yet done into ``out/study.zarr``; ``finish(store)``,
+    once every batch is done, writes what is made from the store (the command's summaries
+    and figures) before the folder is marked complete and released.
 
     Parameters
     ----------
@@ -350,6 +353,11 @@ def run_study(
                 )
         wall = time.perf_counter() - t0
         if store_mod.done_batches(path).all():
+            # The summaries and figures are written while the folder is still held and
+            # before it says complete: an interrupted or failed write leaves a study to
+            # finish with --resume, and no other process can claim the folder meanwhile.
+            if finish is not None:
+                finish(path)
             folder.complete()
         return StudyOutcome(
             store=path,
