@@ -14,8 +14,9 @@ mode stretches exactly S. The loop of :mod:`spinestab.analysis.loop` takes one s
 ``rho`` for every muscle; with ``rho = 0.5`` its static stiffness is the mean of the two
 sides', which can call a drifting posture stable (docs/delay-stability.md, §1).
 
-Method: from the sets that the coordinate directions ``+-e_j`` stretch (and any directions
-given), each set's largest real root above a floor is found on the real axis, where
+Method: from the sets that both signs of the open loop's weakest static directions (and,
+for up to three coordinates, the coordinate axes; and any directions given) stretch, each
+set's largest real root above a floor is found on the real axis, where
 ``Delta_S(lambda) = lambda I - A0 - sum_{i in S} exp(-lambda tau_i) E_i`` is real: the sign
 of ``det Delta_S`` on a grid from the floor to twice the root bound
 ``|lambda| <= ||A0|| + sum_k ||B_k|| exp(-floor tau_k)`` (``B_k`` the set's blocks summed by
@@ -175,12 +176,29 @@ def _sides(ch: Channels, mode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (s > 0) & ~neutral, neutral
 
 
-def drift_modes(ch: Channels, *, floor: float = 0.0, directions=None) -> list[DriftMode]:
-    """The self-consistent drift modes above ``floor`` [1/s] found from the coordinate
-    directions ``+-e_j`` and ``directions`` (k, p) (module docstring), largest first; each
-    set of stretched channels once."""
+#: Weakest directions of the open loop's static stiffness that start the search (and, up to
+#: three delayed coordinates, the coordinate axes too).
+START_DIRECTIONS = 4
+
+
+def _start_directions(ch: Channels) -> list[np.ndarray]:
+    """The coordinate axes (up to three coordinates) and the eigenvectors of the symmetric
+    part of the open loop's restoring matrix ``-A0[velocities, coordinates]`` with the
+    smallest eigenvalues (the directions gravity tips the trunk or chain along)."""
     p = ch.coordinates
-    starts = [np.eye(p)[j] * s for j in range(p) for s in (1.0, -1.0)]
+    K = -ch.A0[p:, :p]
+    _, U = np.linalg.eigh(0.5 * (K + K.T))
+    out = [U[:, j] for j in range(min(p, START_DIRECTIONS))]
+    if p <= 3:
+        out += [np.eye(p)[j] for j in range(p)]
+    return out
+
+
+def drift_modes(ch: Channels, *, floor: float = 0.0, directions=None) -> list[DriftMode]:
+    """The self-consistent drift modes above ``floor`` [1/s] found from both signs of the
+    start directions (:func:`_start_directions`) and of ``directions`` (k, p) (module
+    docstring), largest first; each set of stretched channels once."""
+    starts = [v * s for v in _start_directions(ch) for s in (1.0, -1.0)]
     if directions is not None:
         starts += [np.asarray(v, dtype=float) * s for v in directions for s in (1.0, -1.0)]
     found: dict[bytes, DriftMode] = {}
