@@ -14,9 +14,9 @@ mode stretches exactly S. The loop of :mod:`spinestab.analysis.loop` takes one s
 ``rho`` for every muscle; with ``rho = 0.5`` its static stiffness is the mean of the two
 sides', which can call a drifting posture stable (docs/delay-stability.md, §1).
 
-Method: from the sets that both signs of the open loop's weakest static directions (and,
-for up to three coordinates, the coordinate axes; and any directions given) stretch, each
-set's largest real root above a floor is found on the real axis, where
+Method: from the sets that both signs of the open loop's weakest static directions (and of
+any directions given) stretch, each set's largest real root above a floor is found on the
+real axis, where
 ``Delta_S(lambda) = lambda I - A0 - sum_{i in S} exp(-lambda tau_i) E_i`` is real: the sign
 of ``det Delta_S`` on a grid from the floor to twice the root bound
 ``|lambda| <= ||A0|| + sum_k ||B_k|| exp(-floor tau_k)`` (``B_k`` the set's blocks summed by
@@ -27,8 +27,8 @@ rectified loop, else the search goes on from the mode's own set (at most
 :data:`MAX_SWITCHES` times). The largest self-consistent root is the drift abscissa.
 Limits: a real root of even multiplicity (no sign change) and two roots within one grid
 cell (closer than about 12 % of their distance from the floor) are not seen; sets that no
-start leads to are not searched (the coordinate directions and the modes' own sets cover
-the trunk's sagittal and coupled drifts).
+start leads to are not searched (the weakest directions and the modes' own sets cover the
+trunk's sagittal and coupled drifts).
 """
 
 from __future__ import annotations
@@ -122,10 +122,12 @@ class OneSided:
 
     def bound(self, floor: float) -> float:
         """A bound on ``|lambda|`` of the roots with real part >= ``floor``:
-        ``||A0|| + sum_k ||B_k|| exp(-floor tau_k)``."""
-        norms = np.linalg.norm(self.blocks, 2, axis=(1, 2)) if self.delays.size else np.zeros(0)
+        ``||A0|| + sum_k ||B_k|| exp(-floor tau_k)`` (Frobenius norms, which bound the
+        spectral ones)."""
+        norms = np.sqrt(np.einsum("kab,kab->k", self.blocks, self.blocks))
         return float(
-            np.linalg.norm(self.A0, 2) + np.sum(norms * np.exp(-min(floor, 0.0) * self.delays))
+            np.sqrt(np.einsum("ab,ab->", self.A0, self.A0))
+            + np.sum(norms * np.exp(-min(floor, 0.0) * self.delays))
         )
 
 
@@ -176,22 +178,18 @@ def _sides(ch: Channels, mode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (s > 0) & ~neutral, neutral
 
 
-#: Weakest directions of the open loop's static stiffness that start the search (and, up to
-#: three delayed coordinates, the coordinate axes too).
+#: Weakest directions of the open loop's static stiffness that start the search.
 START_DIRECTIONS = 4
 
 
 def _start_directions(ch: Channels) -> list[np.ndarray]:
-    """The coordinate axes (up to three coordinates) and the eigenvectors of the symmetric
-    part of the open loop's restoring matrix ``-A0[velocities, coordinates]`` with the
-    smallest eigenvalues (the directions gravity tips the trunk or chain along)."""
+    """The eigenvectors of the symmetric part of the open loop's restoring matrix
+    ``-A0[velocities, coordinates]`` with the smallest eigenvalues (the directions gravity
+    tips the trunk or chain along), at most :data:`START_DIRECTIONS`."""
     p = ch.coordinates
     K = -ch.A0[p:, :p]
     _, U = np.linalg.eigh(0.5 * (K + K.T))
-    out = [U[:, j] for j in range(min(p, START_DIRECTIONS))]
-    if p <= 3:
-        out += [np.eye(p)[j] for j in range(p)]
-    return out
+    return [U[:, j] for j in range(min(p, START_DIRECTIONS))]
 
 
 def drift_modes(ch: Channels, *, floor: float = 0.0, directions=None) -> list[DriftMode]:
