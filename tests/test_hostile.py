@@ -9,6 +9,7 @@ process is the fault.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -629,3 +630,33 @@ def test_a_signal_whose_exception_python_dropped_publishes_nothing(
     assert list(tmp_path.iterdir()) == []
     monkeypatch.setattr(osim, "write_file_atomically", real)
     assert cli.main(["export-osim", "--out", str(out)]) == 0  # nothing left pending
+
+
+def test_an_interrupt_while_the_replaced_folder_is_removed_says_the_result_is_written(
+    tmp_path, monkeypatch, capsys
+):
+    """--overwrite publishes the new folder by two renames, then removes the old one: a
+    Ctrl-C (a real SIGINT) during that removal said "no results were published" over a
+    complete new result. It now says the result was written; the new folder is whole."""
+    from spinestab import cli
+    from spinestab.io import folders
+
+    for name, text in good(tmp_path).items():
+        (tmp_path / name).write_text(text, encoding="utf-8")
+    monkeypatch.chdir(tmp_path)
+    argv = ["run", "s.toml", "--out", "res", "--no-figures"]
+    assert cli.main(argv) == 0
+    first = json.loads((tmp_path / "res" / folders.MARKER).read_text())["run_id"]
+    real = folders.shutil.rmtree
+
+    def interrupted(path, *args, **kwargs):
+        if str(path).endswith(".old"):
+            os.kill(os.getpid(), signal.SIGINT)
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(folders.shutil, "rmtree", interrupted)
+    assert cli.main([*argv, "--overwrite"]) == 130
+    err = capsys.readouterr().err
+    assert "res had been written (complete) before it" in err and "no results" not in err
+    marker = json.loads((tmp_path / "res" / folders.MARKER).read_text())
+    assert marker["run_id"] != first and marker["state"] == "complete"

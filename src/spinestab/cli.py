@@ -61,6 +61,7 @@ from spinestab.io.folders import (
     check_output_file,
     clear_signals,
     note_signal,
+    published,
     write_files_atomically,
 )
 from spinestab.io.muscle_table import load_model, muscle_table_text, parse_muscle_table
@@ -1273,6 +1274,13 @@ _COMMANDS = {
 }
 
 
+def _what_was_published() -> str:
+    done = published()
+    if not done:
+        return "no results were published"
+    return f"{', '.join(map(str, done))} had been written (complete) before it"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``spinestab`` command; returns the exit code."""
     parser = _parser()
@@ -1296,12 +1304,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         if debug:
             raise
-        _error("interrupted (SIGINT); no results were published")
+        _error(f"interrupted (SIGINT); {_what_was_published()}")
         return 130
     except _Terminated:
         if debug:
             raise
-        _error("terminated (SIGTERM); no results were published")
+        _error(f"terminated (SIGTERM); {_what_was_published()}")
         return 143
     except (InputError, OSError) as exc:
         if debug:

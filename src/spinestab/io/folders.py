@@ -35,15 +35,17 @@ import os
 import shutil
 import signal
 import socket
+import sys
 import threading
 import uuid
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from spinestab.errors import InputError, OutputError
+from spinestab.errors import InputError, OutputError, SpinestabWarning
 
 #: Marker file of a spinestab result folder: tool, format version, run id, files written.
 MARKER = ".spinestab-result.json"
@@ -350,8 +352,28 @@ def note_signal(signum: int) -> None:
 
 
 def clear_signals() -> None:
-    """Forget the recorded signals (their exception was handled)."""
+    """Forget the recorded signals (their exception was handled) and the folders published
+    so far (a command starts)."""
     _pending.clear()
+    _published.clear()
+
+
+#: Result folders published by this command so far (:func:`published`).
+_published: list[Path] = []
+
+
+def _note_published(out: Path) -> None:
+    """Record ``out`` unless it was published inside another run's temporary folder (a
+    stage of ``reproduce``: not yet the user's)."""
+    parts = Path(os.path.abspath(out)).parent.parts
+    if not any(p.startswith(".") and _TMP_TAG in p and p.endswith(_TMP_SUFFIX) for p in parts):
+        _published.append(out)
+
+
+def published() -> tuple[Path, ...]:
+    """The result folders this command has published (an interrupt after one is not "no
+    results were published")."""
+    return tuple(_published)
 
 
 def raise_pending_signal() -> None:
@@ -547,6 +569,21 @@ def atomic_directory(
         raise
 
 
+def _remove_tree(folder: Path) -> list[str]:
+    """``shutil.rmtree`` that goes on past what it cannot remove and returns it."""
+    failed: list[str] = []
+
+    def note(_function, path, exc) -> None:
+        error = exc[1] if isinstance(exc, tuple) else exc  # onerror gets exc_info (3.11)
+        failed.append(f"{path}: {getattr(error, 'strerror', None) or error}")
+
+    if sys.version_info >= (3, 12):
+        shutil.rmtree(folder, onexc=note)
+    else:
+        shutil.rmtree(folder, onerror=note)
+    return failed
+
+
 def _publish(tmp: Path, out: Path, expected: str | None) -> None:
     with _locked(out.parent):
         taken = OutputError(
@@ -563,6 +600,7 @@ def _publish(tmp: Path, out: Path, expected: str | None) -> None:
             if out.is_dir():
                 out.rmdir()  # empty: nothing of anyone's is lost
             os.rename(tmp, out)
+            _note_published(out)
             return
         aside = out.parent / f".{out.name}{_TMP_TAG}{now}.old"
         # The swap is two renames: Ctrl-C or SIGTERM between them would leave the old folder
@@ -575,4 +613,12 @@ def _publish(tmp: Path, out: Path, expected: str | None) -> None:
             except BaseException:
                 os.rename(aside, out)
                 raise
-        shutil.rmtree(aside, ignore_errors=True)
+            _note_published(out)
+        failed = _remove_tree(aside)
+        if failed:  # e.g. a folder the user made read-only: said, not left in silence
+            warnings.warn(
+                f"{str(out)!r} was replaced, but the old folder renamed aside could not be "
+                f"removed ({failed[0]}); remove {str(aside)!r} yourself",
+                SpinestabWarning,
+                stacklevel=2,
+            )
