@@ -660,3 +660,22 @@ def test_an_interrupt_while_the_replaced_folder_is_removed_says_the_result_is_wr
     assert "res had been written (complete) before it" in err and "no results" not in err
     marker = json.loads((tmp_path / "res" / folders.MARKER).read_text())
     assert marker["run_id"] != first and marker["state"] == "complete"
+
+
+def test_qstudy_reports_the_frames_that_did_not_solve(tmp_path, capsys):
+    """A q study whose frames cannot be held (a 5000 N·m flexion moment on the small
+    model) printed its sign patterns and exited 0, its failures only counted per q in
+    status.csv. Now, as run does, it names the frames on stderr and exits 1."""
+    from spinestab import cli
+
+    files = good(tmp_path)
+    files["s.toml"] = scenario_text("[external]\nmoment_Nm = { flexion = 5000.0 }\n")
+    for name, text in files.items():
+        (tmp_path / name).write_text(text, encoding="utf-8")
+    out = tmp_path / "q"
+    argv = ["qstudy", str(tmp_path / "s.toml"), "--out", str(out), "--no-figures", "--q", "10"]
+    assert cli.main(argv) == 1
+    captured = capsys.readouterr()
+    assert "frames not solved to optimality" in captured.err and "frame 0 " in captured.err
+    assert "frame solutions not optimal or not stabilised" in captured.out
+    assert (out / "status.csv").is_file()

@@ -548,11 +548,24 @@ def _qstudy(args) -> int:
                 f"  q = {r['q']:<4g} {'with' if r['geometric'] else 'without'} geometric term: "
                 f"{r['pattern']}  paper {r['paper_pattern'] or '-'}"
             )
+    # Frames that did not solve are reported, as by run: the plain solution's, then each
+    # constrained solution's (its q named).
+    failed = 0
+    if not study.plain.feasible:
+        print(study.plain.report(), file=sys.stderr)
+        failed += int(np.count_nonzero(~Status.ok_mask(study.plain.status)))
+    for q, res in zip(study.coactivation_q, study.stable):
+        bad = int(np.count_nonzero(~res.meets_constraint))
+        if bad:
+            print(f"q = {q:g}: {res.report()}", file=sys.stderr)
+            failed += bad
     print(
         f"wrote {args.out} ({motion.n_frames} frames, {len(q_values)} q values, "
-        f"{time.perf_counter() - t0:.1f} s; see {args.out / 'table2.md'})"
+        f"{time.perf_counter() - t0:.1f} s"
+        + (f"; {failed} frame solutions not optimal or not stabilised" if failed else "")
+        + f"; see {args.out / 'table2.md'} and {args.out / 'status.csv'})"
     )
-    return 0
+    return 1 if failed else 0
 
 
 def _check_model(args) -> int:
