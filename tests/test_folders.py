@@ -315,3 +315,20 @@ def test_a_signal_whose_exception_python_dropped_still_stops_the_publish(tmp_pat
     finally:
         signal.signal(signal.SIGINT, previous)
         folders.clear_signals()
+
+
+def test_a_file_that_appears_after_the_check_is_not_replaced_without_overwrite(tmp_path):
+    """Two commands writing the same new file: both passed the existence check and the
+    second rename replaced the first's file without --overwrite. The file is now put in
+    place by a hard link, which refuses a name that exists by then."""
+    from spinestab.io.folders import _put
+
+    path = tmp_path / "model.osim"
+    path.write_text("the other process's", encoding="utf-8")  # appeared after the check
+    tmp = tmp_path / ".model.osim.spinestab-x.tmp"
+    tmp.write_text("ours", encoding="utf-8")
+    with pytest.raises(FileExistsError):
+        _put(tmp, path, overwrite=False)
+    assert path.read_text(encoding="utf-8") == "the other process's"
+    _put(tmp, path, overwrite=True)
+    assert path.read_text(encoding="utf-8") == "ours" and not tmp.exists()

@@ -152,6 +152,21 @@ def scenario_text(extra: str = "", motion: str = SMALL_MOTION) -> str:
 
 SCENARIO_CASES = [
     ("TOML syntax", "name = \n", "not valid TOML"),
+    (
+        "specific tension in Pa",
+        scenario_text("[muscle]\nspecific_tension_MPa = 550000.0\n"),
+        "specific_tension_MPa = 550000.0 MPa is outside the allowed range (0, 10]",
+    ),
+    (
+        "substeps beyond memory",
+        scenario_text("[simulation]\nsubsteps = 1000000000\n"),
+        "simulation.substeps = 1000000000 is outside the allowed range [1, 1000]",
+    ),
+    (
+        "a movement shorter than two samples",
+        scenario_text().replace("duration_s = 1.0", "duration_s = 1e-300"),
+        "holds fewer than two sample intervals",
+    ),
     ("unknown key", scenario_text("colour = 1\n"), "unknown key(s) 'colour'"),
     (
         "wrong type",

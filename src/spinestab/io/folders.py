@@ -137,6 +137,25 @@ def write_file_atomically(path: str | os.PathLike, data: bytes, *, overwrite: bo
     return write_files_atomically([(path, data)], overwrite=overwrite)[0]
 
 
+def _put(tmp: Path, path: Path, *, overwrite: bool) -> None:
+    """Move ``tmp`` to ``path``: replacing it with ``overwrite``; else by a hard link, which
+    fails if a file of that name appeared since the check (another process), where a rename
+    would replace it (a file system without hard links takes the checked rename)."""
+    if overwrite:
+        os.replace(tmp, path)
+        return
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        raise
+    except OSError:  # no hard links here (some FUSE and network file systems)
+        if path.exists():
+            raise FileExistsError(path) from None
+        os.replace(tmp, path)
+        return
+    tmp.unlink()
+
+
 def write_files_atomically(files, *, overwrite: bool) -> list[Path]:
     """Write the ``(path, data)`` pairs of one command as :func:`write_file_atomically`
     does, all or none: every file into its temporary first, then the renames (with signals
@@ -179,7 +198,12 @@ def write_files_atomically(files, *, overwrite: bool) -> list[Path]:
         with signals_deferred():
             for tmp, path in zip(temporaries, paths):
                 try:
-                    os.replace(tmp, path)
+                    _put(tmp, path, overwrite=overwrite)
+                except FileExistsError:
+                    raise OutputError(
+                        f"output file {str(path)!r} exists (written meanwhile by another "
+                        "process); pass --overwrite to replace it"
+                    ) from None
                 except OSError as exc:
                     raise OutputError(
                         f"cannot write {str(path)!r}: {exc.strerror or exc}"

@@ -18,7 +18,15 @@ from spinestab.forward import reflex as reflex_mod
 from spinestab.forward.engine import INTERPOLATIONS, IntegratorOptions
 from spinestab.mechanics.chain import ChainModel
 from spinestab.mechanics.model import Model
-from spinestab.scenario.keys import _NON_NEGATIVE, _POSITIVE, _items, _key, _Named, _Range
+from spinestab.scenario.keys import (
+    _NON_NEGATIVE,
+    _POSITIVE,
+    MAX_SUBSTEPS,
+    _items,
+    _key,
+    _Named,
+    _Range,
+)
 from spinestab.scenario.sections import _clinical_to_axes
 
 if TYPE_CHECKING:
@@ -223,7 +231,11 @@ class SimulationSection:
     (:class:`~spinestab.forward.engine.IntegratorOptions`)."""
 
     substeps: int = _key(
-        1, kind="int", unit="-", check=_Range(1.0), doc="RK4 steps per motion sample interval"
+        1,
+        kind="int",
+        unit="-",
+        check=_Range(1.0, MAX_SUBSTEPS, why="finer steps need more memory than any machine has"),
+        doc="RK4 steps per motion sample interval",
     )
     interpolation: str = _key(
         "linear", kind="str", choices=INTERPOLATIONS, doc="feed-forward activation between samples"

@@ -27,6 +27,13 @@ MAX_RATE_HZ = 1e5
 MAX_FRAMES = 200_001
 #: Shortest musculotendon path accepted along a motion: below it the line of action is
 #: undefined. [m]
+#: Largest specific tension a scenario takes [MPa]: the values used for skeletal muscle lie
+#: below about 1.5 MPa (the bundled default 0.55); far above, the number is a unit error
+#: (Pa typed as MPa), not a muscle.
+MAX_SPECIFIC_TENSION_MPA = 10.0
+#: Most RK4 steps per motion sample a scenario takes: the reflex history grows with them
+#: (10^9 asked for 745 GiB); 1000 refines a 1 kHz motion to 1 us steps.
+MAX_SUBSTEPS = 1000
 MIN_MUSCLE_LENGTH = 1e-6
 #: Valid posture range per clinical angle [deg]: beyond it the straight-line muscle paths
 #: are not trusted, and the Z-X-Y Cardan map nears its singularity at 90 deg bending.

@@ -31,6 +31,7 @@ from spinestab.scenario.keys import (
     _NON_NEGATIVE,
     _POSITIVE,
     _RATE,
+    MAX_SPECIFIC_TENSION_MPA,
     MPA_TO_PA,
     POSTURE_RANGE_DEG,
     _check_frames,
@@ -188,7 +189,12 @@ class MuscleSection:
         kind="float",
         unit="MPa",
         doc="maximum isometric stress",
-        check=_POSITIVE,
+        check=_Range(
+            0.0,
+            MAX_SPECIFIC_TENSION_MPA,
+            lo_open=True,
+            why="above any measured muscle stress: Pa typed as MPa?",
+        ),
     )
     active_shape: float = _key(
         _PARAMS.active_shape,
@@ -272,6 +278,12 @@ class PointToPointMotion:
     def _finish(self, where: str) -> PointToPointMotion:
         total = self.hold_before_s + self.duration_s + self.hold_after_s
         _check_frames(round(total * self.rate_hz) + 1, where)
+        if round(self.duration_s * self.rate_hz) < 2:
+            raise InputError(
+                f"{where}.duration_s = {self.duration_s!r} s holds fewer than two sample "
+                f"intervals at rate_hz = {self.rate_hz:g} Hz; the movement needs "
+                f"duration_s >= {2.0 / self.rate_hz:g} s"
+            )
         return self
 
     def motion(self, where: str = "motion") -> motion_mod.Motion:
