@@ -163,9 +163,9 @@ SCENARIO_CASES = [
         "simulation.substeps = 1000000000 is outside the allowed range [1, 1000]",
     ),
     (
-        "a movement shorter than two samples",
+        "a movement shorter than a sample",
         scenario_text().replace("duration_s = 1.0", "duration_s = 1e-300"),
-        "holds fewer than two sample intervals",
+        "is shorter than one sample interval",
     ),
     ("unknown key", scenario_text("colour = 1\n"), "unknown key(s) 'colour'"),
     (
@@ -694,3 +694,22 @@ def test_qstudy_reports_the_frames_that_did_not_solve(tmp_path, capsys):
     assert "frames not solved to optimality" in captured.err and "frame 0 " in captured.err
     assert "frame solutions not optimal or not stabilised" in captured.out
     assert (out / "status.csv").is_file()
+
+
+def test_overwrite_refuses_a_result_whose_file_the_user_edited(tmp_path, monkeypatch, capsys):
+    """A result file edited in place (notes added to a table) was replaced unseen by
+    --overwrite: the marker listed names only. It now keeps each file's SHA-256, and a
+    changed file stops the overwrite, named, with nothing touched."""
+    from spinestab import cli
+
+    for name, text in good(tmp_path).items():
+        (tmp_path / name).write_text(text, encoding="utf-8")
+    monkeypatch.chdir(tmp_path)
+    argv = ["run", "s.toml", "--out", "res", "--no-figures"]
+    assert cli.main(argv) == 0
+    edited = tmp_path / "res" / "status.csv"
+    edited.write_text(edited.read_text(encoding="utf-8") + "my note\n", encoding="utf-8")
+    capsys.readouterr()
+    assert cli.main([*argv, "--overwrite"]) == 2
+    assert "changed since spinestab wrote them (status.csv)" in capsys.readouterr().err
+    assert edited.read_text(encoding="utf-8").endswith("my note\n")

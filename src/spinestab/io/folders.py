@@ -6,7 +6,8 @@ folder next to it, and published under its final name only when complete:
 * **Claim** (:func:`atomic_directory` on entry): the name is checked (not ``.``, ``..``,
   the current folder or one of its parents); an existing folder may be replaced only with
   ``overwrite`` and only if spinestab wrote it (its marker :data:`MARKER` lists every file
-  spinestab put there, and the folder holds nothing else); the temporary folder is created
+  spinestab put there with its SHA-256, the folder holds nothing else, and no file was
+  changed since); the temporary folder is created
   at once, so an unwritable location or too little free space fails before any work.
 * **Write**: the caller fills the temporary folder. If the block raises (an error, Ctrl-C,
   SIGTERM turned into an exception), the temporary folder is removed and nothing is
@@ -30,6 +31,7 @@ import contextlib
 import datetime as _dt
 import errno
 import fcntl
+import hashlib
 import json
 import os
 import shutil
@@ -303,6 +305,24 @@ def _listing(folder: Path) -> set[str]:
     return out
 
 
+def _digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _digests(folder: Path, names) -> dict[str, str]:
+    """SHA-256 of each regular file among ``names`` (relative to ``folder``): the marker
+    keeps them so that a file the user edited in place is not replaced unseen."""
+    return {
+        name: _digest(folder / name)
+        for name in names
+        if (folder / name).is_file() and not (folder / name).is_symlink()
+    }
+
+
 def _named(paths) -> str:
     paths = sorted(paths)
     more = f" and {len(paths) - _NAMED} more" if len(paths) > _NAMED else ""
@@ -342,6 +362,23 @@ def _identity(out: Path, *, overwrite: bool) -> str | None:
             f"output folder {str(out)!r} holds files spinestab did not write "
             f"({_named(foreign)}); nothing was changed: move them, or choose another --out"
         )
+    recorded = marker.get("sha256")
+    if isinstance(recorded, dict):  # folders written before the digests were kept: none
+        try:
+            changed = [
+                name
+                for name, digest in recorded.items()
+                if (out / name).is_file() and _digest(out / name) != digest
+            ]
+        except OSError as exc:
+            raise InputError(
+                f"cannot read the output folder {str(out)!r}: {exc.strerror}"
+            ) from None
+        if changed:
+            raise InputError(
+                f"output folder {str(out)!r} holds files changed since spinestab wrote them "
+                f"({_named(changed)}); nothing was changed: move them, or choose another --out"
+            )
     return str(marker.get("run_id"))
 
 
@@ -574,7 +611,8 @@ def atomic_directory(
     try:
         yield tmp
         raise_pending_signal()  # one whose exception was lost on the way: nothing published
-        marker.update(state="complete", files=sorted(_listing(tmp) - {MARKER}))
+        files = sorted(_listing(tmp) - {MARKER})
+        marker.update(state="complete", files=files, sha256=_digests(tmp, files))
         _write_marker(tmp, marker)
         _publish(tmp, out, expected)
     except OSError as exc:

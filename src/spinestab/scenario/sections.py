@@ -278,11 +278,11 @@ class PointToPointMotion:
     def _finish(self, where: str) -> PointToPointMotion:
         total = self.hold_before_s + self.duration_s + self.hold_after_s
         _check_frames(round(total * self.rate_hz) + 1, where)
-        if round(self.duration_s * self.rate_hz) < 2:
+        if round(self.duration_s * self.rate_hz) < 1:
             raise InputError(
-                f"{where}.duration_s = {self.duration_s!r} s holds fewer than two sample "
-                f"intervals at rate_hz = {self.rate_hz:g} Hz; the movement needs "
-                f"duration_s >= {2.0 / self.rate_hz:g} s"
+                f"{where}.duration_s = {self.duration_s!r} s is shorter than one sample "
+                f"interval at rate_hz = {self.rate_hz:g} Hz; the movement needs "
+                f"duration_s >= {1.0 / self.rate_hz:g} s"
             )
         return self
 
