@@ -203,7 +203,8 @@ def claim_folder(
                 if status == "in_progress"
                 else "pass --overwrite to replace it"
             )
-            raise InputError(f"--out {str(out)!r} holds a {status} study; {hint}")
+            what = "a study in progress" if status == "in_progress" else f"a {status} study"
+            raise InputError(f"--out {str(out)!r} holds {what}; {hint}")
     try:
         out.mkdir(parents=True, exist_ok=True)
         lock = os.open(out, os.O_RDONLY)
