@@ -61,8 +61,12 @@ _FIGURES = frozenset(
 )
 #: Top-level temporaries a study writes: its marker's and its store's while created.
 _OWN_TEMPORARY = re.compile(r"^(\.spinestab-study\.json\.tmp|\.study\.zarr\.\d+\.tmp)$")
-#: A chunk key of a zarr v2 array ("." between the dimensions' indices).
-_CHUNK = re.compile(r"^\d+(\.\d+)*$")
+#: What zarr v2 writes in an array's folder: its metadata and chunk keys ("." between the
+#: dimensions' indices), each also as the ``<key>.<uuid hex>.partial`` a write interrupted
+#: by SIGKILL leaves (zarr writes a file aside and renames it).
+_ARRAY_ENTRY = re.compile(r"^(\.zarray|\.zattrs|\d+(\.\d+)*)(\.[0-9a-f]{32}\.partial)?$")
+#: What it writes at the top of the store.
+_STORE_ENTRY = re.compile(r"^(\.zgroup|\.zattrs|\.zmetadata)(\.[0-9a-f]{32}\.partial)?$")
 
 
 def _foreign(out: Path) -> list[str]:
@@ -85,15 +89,13 @@ def _foreign(out: Path) -> list[str]:
     store = out / STORE
     if store.is_dir():
         for p in sorted(store.iterdir()):
-            if p.is_file() and p.name in (".zgroup", ".zattrs", ".zmetadata"):
+            if p.is_file() and _STORE_ENTRY.match(p.name):
                 continue
             if p.is_dir() and (p / ".zarray").is_file():
                 bad += [
                     f"{STORE}/{p.name}/{c.name}"
                     for c in sorted(p.iterdir())
-                    if not (
-                        c.is_file() and (c.name in (".zarray", ".zattrs") or _CHUNK.match(c.name))
-                    )
+                    if not (c.is_file() and _ARRAY_ENTRY.match(c.name))
                 ]
                 continue
             bad.append(f"{STORE}/{p.name}")
