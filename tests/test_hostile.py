@@ -713,3 +713,18 @@ def test_overwrite_refuses_a_result_whose_file_the_user_edited(tmp_path, monkeyp
     assert cli.main([*argv, "--overwrite"]) == 2
     assert "changed since spinestab wrote them (status.csv)" in capsys.readouterr().err
     assert edited.read_text(encoding="utf-8").endswith("my note\n")
+
+
+def test_an_empty_folder_made_for_the_results_keeps_its_permissions(tmp_path, monkeypatch):
+    """--out an empty folder the user made private (mode 700): it was replaced by a new
+    folder with the umask's permissions, the results world-readable."""
+    from spinestab import cli
+
+    for name, text in good(tmp_path).items():
+        (tmp_path / name).write_text(text, encoding="utf-8")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "private").mkdir(mode=0o700)
+    os.chmod(tmp_path / "private", 0o700)
+    assert cli.main(["run", "s.toml", "--out", "private", "--no-figures"]) == 0
+    assert (tmp_path / "private").stat().st_mode & 0o777 == 0o700
+    assert (tmp_path / "private" / "status.csv").is_file()

@@ -37,6 +37,7 @@ import os
 import shutil
 import signal
 import socket
+import stat
 import sys
 import threading
 import uuid
@@ -659,9 +660,15 @@ def _publish(tmp: Path, out: Path, expected: str | None) -> None:
         if now != expected:
             raise taken
         if now is None:
+            mode = None
             if out.is_dir():
-                out.rmdir()  # empty: nothing of anyone's is lost
+                # Empty: nothing of anyone's is lost; its permissions (a private folder the
+                # user made for the results) are kept.
+                mode = stat.S_IMODE(out.stat().st_mode)
+                out.rmdir()
             os.rename(tmp, out)
+            if mode is not None:
+                os.chmod(out, mode)
             _note_published(out)
             return
         aside = out.parent / f".{out.name}{_TMP_TAG}{now}.old"
