@@ -357,6 +357,20 @@ def _edit(path: Path, old: str, new: str) -> None:
         ("joint", christophy.OSIM_FILE, '"L3_L4_IVDjnt"', '"L3_L4_other"', "L3_L4_IVDjnt"),
         ("segment", christophy.MUSCLE_FILE, "segment lumbar1\n", "segment femur\n", "femur"),
         ("stiffness", christophy.STIFFNESS_FILE, "L2-L3", "L9-L9", "L9-L9"),
+        (
+            "nan point",
+            christophy.MUSCLE_FILE,
+            "-0.023250000000 0.014658400000 0.022625160000 segment lumbar1",
+            "nan 0.014658400000 0.022625160000 segment lumbar1",
+            "fascicle 'Ps_L1_TP_r': path point [nan, 0.0146584, 0.02262516] is not finite",
+        ),
+        (
+            "force",
+            christophy.MUSCLE_FILE,
+            "max_force 28.000000000000",
+            "max_force -28",
+            "fascicle 'Ps_L1_TP_r': max_force must be a number > 0 N, got '-28'",
+        ),
     ],
 )
 def test_bad_source_files_exit_2_naming_what_is_wrong(
@@ -369,6 +383,18 @@ def test_bad_source_files_exit_2_naming_what_is_wrong(
     assert code == 2, err
     assert err.startswith("spinestab: error: ") and match in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_a_muscle_file_cut_inside_a_fascicle_is_refused(tmp_path, capsys):
+    """A muscle file cut short inside its last fascicle (no endmuscle) ran "all optimal"
+    with that fascicle silently missing; it is refused, naming the line."""
+    scenario = _with_sources(_sources(tmp_path))
+    path = tmp_path / christophy.MUSCLE_FILE
+    text = path.read_text()
+    path.write_text(text[: text.rindex("endmuscle")])
+    code, _, err = _run(capsys, "run", scenario, "--out", tmp_path / "out")
+    assert code == 2 and "has no endmuscle (the file is cut short?)" in err
+    assert not (tmp_path / "out").exists()
 
 
 def test_the_source_copies_themselves_run(tmp_path, capsys):

@@ -239,20 +239,49 @@ def read_fascicles(path: str | os.PathLike) -> list[SourceFascicle]:
     path = Path(path)
     text = read_text(path, "muscle file")
     out = []
-    for match in re.finditer(r"beginmuscle (\S+)\n(.*?)endmuscle", text, re.S):
+    blocks = list(re.finditer(r"beginmuscle (\S+)\n(.*?)endmuscle", text, re.S))
+    closed = {m.start() for m in blocks}
+    for start in (m.start() for m in re.finditer(r"beginmuscle\b", text)):
+        # A block without its endmuscle (a cut file) is refused, not dropped.
+        if start not in closed and not any(m.start() <= start < m.end() for m in blocks):
+            line = text.count("\n", 0, start) + 1
+            raise InputError(
+                f"{path}, line {line}: a fascicle begins here and has no endmuscle "
+                "(the file is cut short?)"
+            )
+    for match in blocks:
         name, body = match.group(1), match.group(2)
         line = text.count("\n", 0, match.start()) + 1
-        points = tuple(
-            (seg, np.array([float(x), float(y), float(z)]))
-            for x, y, z, seg in re.findall(
-                r"^\s*(\S+)\s+(\S+)\s+(\S+)\s+segment\s+(\S+)", body, re.M
+        try:
+            points = tuple(
+                (seg, np.array([float(x), float(y), float(z)]))
+                for x, y, z, seg in re.findall(
+                    r"^\s*(\S+)\s+(\S+)\s+(\S+)\s+segment\s+(\S+)", body, re.M
+                )
             )
-        )
+        except ValueError as exc:
+            raise InputError(
+                f"{path}, line {line}: fascicle {name!r}: a path point is not three numbers ({exc})"
+            ) from None
         force = re.search(r"^max_force\s+(\S+)", body, re.M)
         group = re.search(r"begingroups\s*\n\s*(\S+)", body)
         if len(points) < 2 or force is None:
             raise InputError(
                 f"{path}, line {line}: fascicle {name!r} needs two path points and a max_force"
+            )
+        bad = [p.tolist() for _, p in points if not np.all(np.isfinite(p))]
+        if bad:
+            raise InputError(
+                f"{path}, line {line}: fascicle {name!r}: path point {bad[0]} is not finite"
+            )
+        try:
+            max_force = float(force.group(1))
+        except ValueError:
+            max_force = float("nan")
+        if not (np.isfinite(max_force) and max_force > 0):
+            raise InputError(
+                f"{path}, line {line}: fascicle {name!r}: max_force must be a number > 0 N, "
+                f"got {force.group(1)!r}"
             )
         out.append(
             SourceFascicle(
@@ -260,7 +289,7 @@ def read_fascicles(path: str | os.PathLike) -> list[SourceFascicle]:
                 # The source's group, or (where it gives none) the name's prefix.
                 group=group.group(1) if group else name.split("_")[0],
                 points=points,
-                max_force=float(force.group(1)),
+                max_force=max_force,
                 wrap_objects=tuple(re.findall(r"^wrapobject\s+(\S+)", body, re.M)),
             )
         )
