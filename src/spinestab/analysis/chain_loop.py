@@ -74,8 +74,8 @@ class ChainDelayedLoop:
         gain] (0 where saturated); saturated : (n, m) fascicles with ``a_ff >= 1``.
     gain, delay : (m,) the reflex's g and tau [-, s]; rectification : rho [-].
     C : (15, d) the mode matrix; q : (n, 15) the postures [rad].
-    full_weight : (n, m) ``w_i / rho``, the weight at the full slope (the drift analysis,
-        :meth:`drift_channels`).
+    full_weight : (n, m) the weight at the full slope, ``w_i`` without rho (the drift
+        analysis, :meth:`drift_channels`).
     """
 
     A0: np.ndarray

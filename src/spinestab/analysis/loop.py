@@ -41,10 +41,11 @@ The linearisation of eq. 3
   function of a half-wave rectifier for the fundamental of a sinusoidal oscillation about
   the reference, whose other part is a bias). Default 0.5. It does not describe a
   monotone drift (a real root, the lower critical gain): that stretches one side only, so
-  the rectified loop's real modes are those of the two one-sided loops (full slope on the
-  muscles the drift stretches, none on the others), and the ρ-loop, their mean, can call
-  a drifting posture stable (docs/delay-stability.md, §1: at 34° flexion a drift threshold
-  of g = 847 against the ρ-loop's 267; not yet mended).
+  the rectified loop's real modes are those of one-sided loops (full slope on the muscles
+  the drift stretches, none on the others), which :mod:`spinestab.analysis.drift` finds
+  from :meth:`DelayedLoop.drift_channels`; :func:`spinestab.analysis.maps.rightmost` takes
+  the rightmost of both (docs/delay-stability.md, §1: at 34° flexion a drift threshold of
+  g = 847 against the ρ-loop's 267).
 * **Saturation.** A muscle with ``a_ff >= 1`` cannot add activation: ``P_i = 0``.
 
 Limits: it is a small-signal, frozen-time model. It misses the jump of the paper's law at

@@ -8,9 +8,9 @@ The rightmost root's real part ``alpha(g)`` is continuous in the gain, so a chan
 between two gains of a grid brackets a crossing, which Brent's method
 (:func:`scipy.optimize.brentq`) then locates. On the trunk the open loop near upright is
 unstable (gravity beats the intrinsic stiffness), so a reflex gain first *stabilises* the
-loop (the lower critical gain, where the length feedback supplies the missing stiffness;
-of the loop with the rectifier's slope rho, which a one-sided drift can exceed:
-:mod:`spinestab.analysis.loop`) and, with a delay, a larger gain destabilises it again
+loop (the lower critical gain, where the length feedback supplies the missing stiffness,
+the last drift mode of the rectified loop stopped: :mod:`spinestab.analysis.drift`) and,
+with a delay, a larger gain destabilises it again
 (the upper critical gain, an oscillatory crossing): the stable gains form an interval that
 shrinks as the delay grows.
 """
