@@ -1025,8 +1025,8 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         if warm_start is not None or neighbours is not None:
             tau0 *= _WARM_TAU
         ys, st_b, it_b = _dual_newton(
-            G[at_row[frames]][:, :, cols],
-            h[at_row[frames]][:, cols],
+            G[need_row(frames)][:, :, cols],
+            h[need_row(frames)][:, cols],
             lo[frames],
             hi[frames],
             yb[:, cols],
@@ -1064,14 +1064,15 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         B0, B, req = blocks[k]
         sA_r, sB_r = sA[rows], scales[k][rows]
         cols = np.concatenate([np.arange(ke), np.arange(p)[blk(k)]])
-        Gr, hr, yr = G[at_row[rows]][:, :, cols], h[at_row[rows]][:, cols], y[rows][:, cols]
+        r = need_row(rows)
+        Gr, hr, yr = G[r][:, :, cols], h[r][:, cols], y[rows][:, cols]
         _, a_r, _ = _dual_eval(Gr, hr, lo[rows], hi[rows], yr)
         Z = _smat(yr[:, ke:]) / sB_r[:, None, None]
         new = polish_rank_one(
             A[rows],
             b[rows],
             B0[rows],
-            sym_terms[k][at_row[rows]],
+            sym_terms[k][r],
             req[rows],
             lo[rows],
             hi[rows],
@@ -1139,6 +1140,14 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
     # and every polish take them (each polish formed its frames' own before).
     at_row = np.full(n, -1)
     at_row[rows] = np.arange(rows.size)
+
+    def need_row(frames):
+        """Rows of G and h (and of the symmetrised terms) of ``frames``, which phase 2 only
+        ever takes among the frames that need it (-1 would index another frame's row)."""
+        r = at_row[frames]
+        assert np.all(r >= 0), "phase 2 on a frame that does not need it"
+        return r
+
     G = np.zeros((rows.size, m, p))
     h = np.zeros((rows.size, p))
     G[:, :, :ke] = Geq[rows]
@@ -1220,7 +1229,7 @@ def _solve(A, b, blocks, lo, hi, *, warm_start, equality_multipliers, chain, tol
         again = np.zeros(n, dtype=bool)
         for k in range(nb):
             check = np.flatnonzero(left_out & ~viol[:, k])
-            again[check] |= violated(a_b[at_row[check]], k, check)
+            again[check] |= violated(a_b[need_row(check)], k, check)
         if again.any():
             y[again, ke:] = 0.0
             barrier(np.flatnonzero(again), list(range(nb)))
