@@ -275,7 +275,7 @@ BAD_SCENARIOS = [
     (
         "negative tension",
         "[muscle]\nspecific_tension_MPa = -0.5\n" + SMALL_MOTION,
-        r"muscle.specific_tension_MPa = -0.5 MPa is outside the allowed range > 0",
+        r"muscle.specific_tension_MPa = -0.5 MPa is outside the allowed range \(0, 10\]",
     ),
     (
         "negative principal inertia",
@@ -863,7 +863,7 @@ BAD_FEEDBACK = [
     (
         "zero substeps",
         "[simulation]\nsubsteps = 0\n",
-        r"simulation.substeps = 0 is outside the allowed range >= 1",
+        r"simulation.substeps = 0 is outside the allowed range \[1, 1000\]",
     ),
     (
         "float substeps",

@@ -193,7 +193,7 @@ class MuscleSection:
             0.0,
             MAX_SPECIFIC_TENSION_MPA,
             lo_open=True,
-            why="above any measured muscle stress: Pa typed as MPa?",
+            why="the stress of skeletal muscle is below about 1.5 MPa (Pa typed as MPa?)",
         ),
     )
     active_shape: float = _key(
