@@ -456,3 +456,14 @@ def test_hostile_model_files_exit_2(tmp_path, capsys, data, match):
     )
     err = capsys.readouterr().err
     assert code == 2 and "x.osim" in err and match in err, err
+
+
+def test_export_refuses_a_file_inside_the_package(tmp_path, capsys):
+    """--out inside the installed package (its bundled model and scenarios live there) is
+    refused with --overwrite too; nothing is written there."""
+    import spinestab
+
+    target = Path(spinestab.__file__).parent / "data" / "exported-by-a-test.osim"
+    code = cli.main(["export-osim", "--out", str(target), "--overwrite"])
+    assert code == 2 and "inside the spinestab package" in capsys.readouterr().err
+    assert not target.exists()
