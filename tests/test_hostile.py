@@ -675,6 +675,13 @@ def test_an_interrupt_while_the_replaced_folder_is_removed_says_the_result_is_wr
     assert "res had been written (complete) before it" in err and "no results" not in err
     marker = json.loads((tmp_path / "res" / folders.MARKER).read_text())
     assert marker["run_id"] != first and marker["state"] == "complete"
+    # The old folder renamed aside was left by the interrupt; the next run into this
+    # parent removes it (under the parent's lock: no publication can be under way).
+    left = [p for p in tmp_path.iterdir() if p.name.endswith(".old")]
+    assert len(left) == 1 and first in left[0].name
+    monkeypatch.setattr(folders.shutil, "rmtree", real)
+    assert cli.main(["run", "s.toml", "--out", "other", "--no-figures"]) == 0
+    assert not left[0].exists() and (tmp_path / "res" / "status.csv").is_file()
 
 
 def test_qstudy_reports_the_frames_that_did_not_solve(tmp_path, capsys):

@@ -56,6 +56,8 @@ MARKER = ".spinestab-result.json"
 FORMAT_VERSION = 1
 #: Suffix of temporary folders (``.<name>.spinestab-<run id>.tmp``).
 _TMP_SUFFIX = ".tmp"
+#: Suffix of a replaced result folder while it is removed (``.<name>.spinestab-<id>.old``).
+_OLD_SUFFIX = ".old"
 _TMP_TAG = ".spinestab-"
 #: At most this many offending entries are named in a message.
 _NAMED = 5
@@ -272,7 +274,8 @@ def _write_marker(folder: Path, data: dict) -> None:
 
 def remove_stale_temporaries(parent: Path) -> list[Path]:
     """Remove the temporary folders in ``parent`` left by spinestab runs that were killed
-    (owner process on this host gone); returns what was removed."""
+    (owner process on this host gone), and the replaced results whose removal was cut;
+    returns what was removed."""
     removed: list[Path] = []
     try:
         entries = list(parent.iterdir())
@@ -290,6 +293,25 @@ def remove_stale_temporaries(parent: Path) -> list[Path]:
         if _owner_gone(marker.get("owner", {})):
             shutil.rmtree(entry, ignore_errors=True)
             removed.append(entry)
+    # A replaced result renamed aside (``.<name>.spinestab-<run id>.old``) exists only while
+    # a run publishes into this folder, under its lock: one found with the lock held here
+    # is what a killed or interrupted removal left.
+    aside = [
+        e
+        for e in entries
+        if e.name.startswith(".")
+        and _TMP_TAG in e.name
+        and e.name.endswith(_OLD_SUFFIX)
+        and e.is_dir()
+        and not e.is_symlink()
+        and _read_marker(e) is not None
+    ]
+    if aside:
+        with _locked(parent):
+            for entry in aside:
+                if entry.exists():
+                    shutil.rmtree(entry, ignore_errors=True)
+                    removed.append(entry)
     return removed
 
 
@@ -671,7 +693,7 @@ def _publish(tmp: Path, out: Path, expected: str | None) -> None:
                 os.chmod(out, mode)
             _note_published(out)
             return
-        aside = out.parent / f".{out.name}{_TMP_TAG}{now}.old"
+        aside = out.parent / f".{out.name}{_TMP_TAG}{now}{_OLD_SUFFIX}"
         # The swap is two renames: Ctrl-C or SIGTERM between them would leave the old folder
         # aside and no result in place, so they wait until it is done; a failed second
         # rename puts the old folder back.
