@@ -705,8 +705,9 @@ def test_qstudy_reports_the_frames_that_did_not_solve(tmp_path, capsys):
 
 def test_overwrite_refuses_a_result_whose_file_the_user_edited(tmp_path, monkeypatch, capsys):
     """A result file edited in place (notes added to a table) was replaced unseen by
-    --overwrite: the marker listed names only. It now keeps each file's SHA-256, and a
-    changed file stops the overwrite, named, with nothing touched."""
+    --overwrite: the marker listed names only. It now keeps each file's size and
+    modification time, and a changed file stops the overwrite, named, with nothing
+    touched."""
     from spinestab import cli
 
     for name, text in good(tmp_path).items():

@@ -6,8 +6,8 @@ folder next to it, and published under its final name only when complete:
 * **Claim** (:func:`atomic_directory` on entry): the name is checked (not ``.``, ``..``,
   the current folder or one of its parents); an existing folder may be replaced only with
   ``overwrite`` and only if spinestab wrote it (its marker :data:`MARKER` lists every file
-  spinestab put there with its SHA-256, the folder holds nothing else, and no file was
-  changed since); the temporary folder is created
+  spinestab put there with its size and modification time, the folder holds nothing else,
+  and no file was changed since); the temporary folder is created
   at once, so an unwritable location or too little free space fails before any work.
 * **Write**: the caller fills the temporary folder. If the block raises (an error, Ctrl-C,
   SIGTERM turned into an exception), the temporary folder is removed and nothing is
@@ -31,7 +31,6 @@ import contextlib
 import datetime as _dt
 import errno
 import fcntl
-import hashlib
 import json
 import os
 import shutil
@@ -119,13 +118,19 @@ def check_output_file(path: str | os.PathLike, *, overwrite: bool, inputs=(), ot
             f"output file {str(path)!r} is inside the spinestab package "
             f"({_package_folder()}); choose a folder of your own"
         )
+    _check_destination(path, overwrite)
+    return path
+
+
+def _check_destination(path: Path, overwrite: bool) -> None:
+    """An output file's place: not a folder, in an existing folder, absent unless
+    ``overwrite`` (:class:`OutputError` otherwise)."""
     if path.is_dir():
         raise OutputError(f"output file {str(path)!r} is a folder; name a file")
     if not path.parent.is_dir():
         raise OutputError(f"cannot write {str(path)!r}: no folder {str(path.parent)!r}")
     if path.exists() and not overwrite:
         raise OutputError(f"output file {str(path)!r} exists; pass --overwrite to replace it")
-    return path
 
 
 def write_file_atomically(path: str | os.PathLike, data: bytes, *, overwrite: bool) -> Path:
@@ -173,12 +178,7 @@ def write_files_atomically(files, *, overwrite: bool) -> list[Path]:
     """
     paths = [Path(p) for p, _ in files]
     for path in paths:
-        if path.is_dir():
-            raise OutputError(f"output file {str(path)!r} is a folder; name a file")
-        if path.exists() and not overwrite:
-            raise OutputError(f"output file {str(path)!r} exists; pass --overwrite to replace it")
-        if not path.parent.is_dir():
-            raise OutputError(f"cannot write {str(path)!r}: no folder {str(path.parent)!r}")
+        _check_destination(path, overwrite)
     temporaries: list[Path] = []
     try:
         for path, (_, data) in zip(paths, files):
@@ -328,19 +328,19 @@ def _listing(folder: Path) -> set[str]:
     return out
 
 
-def _digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+def _stamp(path: Path) -> list[int]:
+    """Size and modification time [ns] of a file: what an edit in place changes (a rename
+    into place keeps them). A stat, where hashing the 71 MB of a reproduce folder took
+    0.6 s."""
+    st = path.stat()
+    return [st.st_size, st.st_mtime_ns]
 
 
-def _digests(folder: Path, names) -> dict[str, str]:
-    """SHA-256 of each regular file among ``names`` (relative to ``folder``): the marker
-    keeps them so that a file the user edited in place is not replaced unseen."""
+def _stamps(folder: Path, names) -> dict[str, list[int]]:
+    """:func:`_stamp` of each regular file among ``names`` (relative to ``folder``): the
+    marker keeps them so that a file the user edited in place is not replaced unseen."""
     return {
-        name: _digest(folder / name)
+        name: _stamp(folder / name)
         for name in names
         if (folder / name).is_file() and not (folder / name).is_symlink()
     }
@@ -385,13 +385,13 @@ def _identity(out: Path, *, overwrite: bool) -> str | None:
             f"output folder {str(out)!r} holds files spinestab did not write "
             f"({_named(foreign)}); nothing was changed: move them, or choose another --out"
         )
-    recorded = marker.get("sha256")
-    if isinstance(recorded, dict):  # folders written before the digests were kept: none
+    recorded = marker.get("stamps")
+    if isinstance(recorded, dict):  # folders written before the stamps were kept: none
         try:
             changed = [
                 name
-                for name, digest in recorded.items()
-                if (out / name).is_file() and _digest(out / name) != digest
+                for name, stamp in recorded.items()
+                if (out / name).is_file() and _stamp(out / name) != stamp
             ]
         except OSError as exc:
             raise InputError(
@@ -635,7 +635,7 @@ def atomic_directory(
         yield tmp
         raise_pending_signal()  # one whose exception was lost on the way: nothing published
         files = sorted(_listing(tmp) - {MARKER})
-        marker.update(state="complete", files=files, sha256=_digests(tmp, files))
+        marker.update(state="complete", files=files, stamps=_stamps(tmp, files))
         _write_marker(tmp, marker)
         _publish(tmp, out, expected)
     except OSError as exc:
