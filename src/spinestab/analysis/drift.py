@@ -96,11 +96,6 @@ class Channels:
         np.add.at(blocks, group, self.acceleration[on][:, :, None] * self.stretch[on][:, None, :])
         return OneSided(A0=self.A0, blocks=blocks, delays=taus)
 
-    def characteristic(self, lam: np.ndarray, on: np.ndarray) -> np.ndarray:
-        """``Delta_S(lambda)`` at real ``lam`` (r,) for the channels ``on`` (c,) bool,
-        (r, d, d)."""
-        return self.one_sided(on).characteristic(lam)
-
 
 @dataclass(frozen=True)
 class OneSided:
