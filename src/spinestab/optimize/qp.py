@@ -401,20 +401,27 @@ def _dual_newton(A, b, lo, hi, capacity, *, tol, feas_tol, max_iter, start=None)
     if lo.shape[0] > 1 or hi.shape[0] > 1:
         lo, hi = np.broadcast_to(lo, (n, m)), np.broadcast_to(hi, (n, m))
 
-    if start is None:
-        G = np.matmul(A, A.transpose(0, 2, 1))
-        # Mean eigenvalue of (1/2) A A^T: the unit of the regulariser [(N·m)^2]. An all-zero
-        # A gets 1 so that directions stay finite (any scale works there).
-        h_ref = np.trace(G, axis1=1, axis2=2) / (2.0 * k)
+    # One joint: the six distinct products (1/2) A_i A_j per muscle, once, so that every
+    # generalised Hessian (1/2) A_F A_F^T is one matrix-vector product with the free set
+    # (a quarter of the batched matrix product's time, which pays a call per frame).
+    P = _half_products3(A) if k == 3 else None
+    if P is not None:
+        G = np.einsum("kpm->kp", P)  # (1/2) A A^T, packed
+        h_ref = (G[:, 0] + G[:, 3] + G[:, 5]) / k
+    elif start is None:
+        G = 0.5 * np.matmul(A, A.transpose(0, 2, 1))
+        h_ref = np.trace(G, axis1=1, axis2=2) / k
     else:
         h_ref = np.einsum("kjm,kjm->k", A, A) / (2.0 * k)  # the same trace, without G
+    # h_ref: the mean eigenvalue of (1/2) A A^T, the unit of the regulariser [(N·m)^2]. An
+    # all-zero A gets 1 so that directions stay finite (any scale works there).
     h_ref[h_ref <= 0.0] = 1.0
     cap = np.where(capacity > 0.0, capacity, 1.0)
     stop, certify = tol * capacity, feas_tol * capacity
 
     if start is None:
         # Least-norm solution of A a = b without bounds, lam0 = 2 (A A^T)^-1 b.
-        lam = 2.0 * solve(0.5 * G, 0.5 * b, h_ref, np.abs(b).max(axis=1) / cap)[0]
+        lam = 2.0 * solve(G, 0.5 * b, h_ref, np.abs(b).max(axis=1) / cap)[0]
     else:
         lam = start.copy()
     t = np.einsum("kjm,kj->km", A, lam)
@@ -458,21 +465,31 @@ def _dual_newton(A, b, lo, hi, capacity, *, tol, feas_tol, max_iter, start=None)
                     x[live]
                     for x in (idx, A, b, lam, t, a, grad, g, lb, gnorm, h_ref, cap, stop, certify)
                 )
+                if P is not None:
+                    P = P[live]
                 if lo.shape[0] > 1:
                     lo, hi = lo[live], hi[live]
                 live = np.ones(idx.size, dtype=bool)
 
         # Generalised Hessian of -g: (1/2) A_F A_F^T over the strictly free muscles.
         free = (t > 2.0 * lo) & (t < 2.0 * hi)
+        if P is not None:
+            # Every frame of the working set (at least 3/4 of them live): cheaper than
+            # gathering the live frames' products. Row by row the same numbers.
+            H = np.matmul(P, free.astype(float)[:, :, None])[:, :, 0]
         if live.all():
-            H = 0.5 * np.matmul(A * free[:, None, :], A.transpose(0, 2, 1))
+            if P is None:
+                H = 0.5 * np.matmul(A * free[:, None, :], A.transpose(0, 2, 1))
             d, regularised = solve(H, grad, h_ref, gnorm / cap)
         else:
             # Finished frames still in the working set stay put (d = 0): the Newton system
             # of the others only, row by row the same numbers.
             j = np.flatnonzero(live)
-            Aj = A[j]
-            H = 0.5 * np.matmul(Aj * free[j, None, :], Aj.transpose(0, 2, 1))
+            if P is None:
+                Aj = A[j]
+                H = 0.5 * np.matmul(Aj * free[j, None, :], Aj.transpose(0, 2, 1))
+            else:
+                H = H[j]
             d, regularised = np.zeros_like(grad), np.zeros(live.size, dtype=bool)
             d[j], regularised[j] = solve(H, grad[j], h_ref[j], gnorm[j] / cap[j])
         s = np.einsum("kjm,kj->km", A, d)
@@ -482,18 +499,33 @@ def _dual_newton(A, b, lo, hi, capacity, *, tol, feas_tol, max_iter, start=None)
     return lam_out, a_out, grad_out, code_out, it_out
 
 
+def _half_products3(A):
+    """``(1/2) A_i A_j`` per frame and muscle for the six pairs ``i <= j`` of three rows, in
+    the packed order 00, 01, 02, 11, 12, 22: shape (n, 6, m)."""
+    # Gathered rows are contiguous: the products then run over whole frames, not row by row
+    # (48 muscles per row, where numpy's per-row overhead is most of the work).
+    P = np.take(A, _PAIR_ROWS3[0], axis=1)
+    P *= 0.5  # exact: a power of two
+    P *= np.take(A, _PAIR_ROWS3[1], axis=1)
+    return P
+
+
+#: The packed order of a symmetric 3x3 matrix's distinct entries: rows i and columns j.
+_PAIR_ROWS3 = (np.array([0, 0, 0, 1, 1, 2]), np.array([0, 1, 2, 1, 2, 2]))
+
+
 def _solve_sym3(H, r, h_ref, rel_grad):
     """Newton direction ``(H + mu I)^-1 r`` for stacks of symmetric PSD 3x3 matrices.
 
     Returns the directions (n, 3) and where ``mu > 0`` (n,) bool.
 
-    ``H`` (n, 3, 3), ``r`` (n, 3). Where ``H`` is well-conditioned, ``mu = 0`` (the exact
-    step) and the adjugate formula is used. Where it is singular, ``mu = h_ref * min(1e-3,
-    rel_grad)``, a regulariser that vanishes with the gradient (Li et al. 2004), and the
-    solve goes through an eigendecomposition: the adjugate would cancel catastrophically.
+    ``H`` (n, 6), packed (00, 01, 02, 11, 12, 22), ``r`` (n, 3). Where ``H`` is
+    well-conditioned, ``mu = 0`` (the exact step) and the adjugate formula is used. Where it
+    is singular, ``mu = h_ref * min(1e-3, rel_grad)``, a regulariser that vanishes with the
+    gradient (Li et al. 2004), and the solve goes through an eigendecomposition: the
+    adjugate would cancel catastrophically.
     """
-    h00, h01, h02 = H[:, 0, 0], H[:, 0, 1], H[:, 0, 2]
-    h11, h12, h22 = H[:, 1, 1], H[:, 1, 2], H[:, 2, 2]
+    h00, h01, h02, h11, h12, h22 = H.T
     c00 = h11 * h22 - h12 * h12
     c01 = h02 * h12 - h01 * h22
     c02 = h01 * h12 - h02 * h11
@@ -514,11 +546,15 @@ def _solve_sym3(H, r, h_ref, rel_grad):
     )
     if singular.any():
         j = np.flatnonzero(singular)
-        w, V = np.linalg.eigh(H[j])
+        w, V = np.linalg.eigh(H[j][:, _UNPACK3])
         mu = h_ref[j] * np.maximum(np.minimum(_MAX_REGULARISATION, rel_grad[j]), _EPS)
         coeff = np.einsum("kab,ka->kb", V, r[j]) / (np.maximum(w, 0.0) + mu[:, None])
         d[j] = np.einsum("kab,kb->ka", V, coeff)
     return d, singular
+
+
+#: Indices of the packed entries in the full symmetric 3x3 matrix.
+_UNPACK3 = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
 
 
 def _solve_sym(H, r, h_ref, rel_grad):
