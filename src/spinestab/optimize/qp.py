@@ -379,10 +379,22 @@ def moment_capacity(A, lo, hi):
     """Moment capacity per frame, ``max_j sum_i |A_ji| max(|l_i|, |u_i|)``, shape (n,) [N·m]."""
     reach = np.maximum(np.abs(lo), np.abs(hi))
     if reach.size == 1:
-        return np.einsum("kjm->kj", np.abs(A)).max(axis=1) * reach[0, 0]
-    return np.matmul(np.abs(A), np.broadcast_to(reach, (A.shape[0], A.shape[2]))[..., None])[
-        ..., 0
-    ].max(axis=1)
+        return row_max(np.einsum("kjm->kj", np.abs(A))) * reach[0, 0]
+    return row_max(
+        np.matmul(np.abs(A), np.broadcast_to(reach, (A.shape[0], A.shape[2]))[..., None])[..., 0]
+    )
+
+
+def row_max(x: np.ndarray) -> np.ndarray:
+    """``x.max(axis=1)`` of an (n, k) array, the same values (NaN propagates alike): for a
+    few columns, column by column, a tenth of the time of numpy's reduction over a short
+    last axis (which pays per row: 37 against 4.5 us for 1001 frames of three moments)."""
+    if x.shape[1] > 16 or x.shape[1] == 0:
+        return x.max(axis=1)
+    out = x[:, 0].copy()
+    for j in range(1, x.shape[1]):
+        np.maximum(out, x[:, j], out=out)
+    return out
 
 
 def _dual_newton(A, b, lo, hi, capacity, *, tol, feas_tol, max_iter, start=None):
@@ -421,7 +433,7 @@ def _dual_newton(A, b, lo, hi, capacity, *, tol, feas_tol, max_iter, start=None)
 
     if start is None:
         # Least-norm solution of A a = b without bounds, lam0 = 2 (A A^T)^-1 b.
-        lam = 2.0 * solve(G, 0.5 * b, h_ref, np.abs(b).max(axis=1) / cap)[0]
+        lam = 2.0 * solve(G, 0.5 * b, h_ref, row_max(np.abs(b)) / cap)[0]
     else:
         lam = start.copy()
     t = np.einsum("kjm,kj->km", A, lam)
@@ -433,17 +445,19 @@ def _dual_newton(A, b, lo, hi, capacity, *, tol, feas_tol, max_iter, start=None)
     idx = np.arange(n)
     live = np.ones(n, dtype=bool)  # frames of the working set still being solved
     for it in range(max_iter + 1):
-        gnorm = np.abs(grad).max(axis=1)
+        gnorm = row_max(np.abs(grad))
         code = np.where(gnorm <= stop, _CONVERGED, -1).astype(np.int8)
         if it == 0 and start is not None:
             # A warm start takes at least one Newton step: within tolerance of a
             # neighbour's optimum is not the optimum, the step lands on it.
             code[:] = -1
-        if it > 1:
+        if it > 1 and it & (it - 1) == 0:
             # The Farkas test of the frames still unsolved only (row by row: the same numbers),
-            # from the second step on: a feasible frame mostly finishes in two (the test of
-            # all of them after the first cost 15 % of the solve), and an infeasible frame's
-            # multipliers diverge along the separating direction, so its margin only grows.
+            # after steps 2, 4, 8, 16 and 32: a feasible frame mostly finishes in two (the
+            # test of all of them after the first cost 15 % of the solve) and never passes
+            # it, and an infeasible frame's multipliers diverge along the separating
+            # direction, so its margin only grows: a later test certifies it a few steps
+            # later (testing after every step cost a tenth of the paper task's solve).
             open_ = np.flatnonzero(code < 0)
             if open_.size:
                 margin = farkas_margin(lam[open_], t[open_], lb[open_], *_rows(open_, lo, hi))
