@@ -55,25 +55,11 @@ class BodyKinematics:
 
 def body_kinematics(q, qd, qdd) -> BodyKinematics:
     """:class:`BodyKinematics` along (q, qdot, qddot), each map evaluated once."""
-    E = kinematics.angular_velocity_map(q)
     R = kinematics.rotation(q)
+    W, Wd = kinematics.body_rates(q, qd, qdd)
     return BodyKinematics(
-        angular_velocity_T=_times(E, qd),
-        angular_acceleration_T=_acceleration(E, q, qd, qdd),
-        gravity_T=_gravity_T(R),
-        rotation_ST=R,
+        angular_velocity_T=W, angular_acceleration_T=Wd, gravity_T=_gravity_T(R), rotation_ST=R
     )
-
-
-def _times(E, v) -> np.ndarray:
-    """``E v`` frame by frame, (n, 3)."""
-    return np.matmul(E, np.atleast_2d(v)[..., None])[..., 0]
-
-
-def _acceleration(E, q, qd, qdd) -> np.ndarray:
-    Wd = _times(E, qdd)
-    Wd += _times(kinematics.angular_velocity_map_rate(q, qd), qd)
-    return Wd
 
 
 def _gravity_T(R) -> np.ndarray:
@@ -90,12 +76,12 @@ def gravity_moment(body: TrunkBody, q, *, gravity_T=None) -> np.ndarray:
 
 def body_velocity(q, qd) -> np.ndarray:
     """Body angular velocity W, shape (n, 3). [rad/s]"""
-    return _times(kinematics.angular_velocity_map(q), qd)
+    return kinematics.body_rates(q, qd)[0]
 
 
 def body_acceleration(q, qd, qdd) -> np.ndarray:
     """Body angular acceleration Wdot = E qddot + Edot qdot, shape (n, 3). [rad/s^2]"""
-    return _acceleration(kinematics.angular_velocity_map(q), q, qd, qdd)
+    return kinematics.body_rates(q, qd, qdd)[1]
 
 
 def required_muscle_moment(
