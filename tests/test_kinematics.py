@@ -187,6 +187,27 @@ def test_angular_velocity_map_rate_matches_central_differences(rng, postures):
     np.testing.assert_allclose(Ed, fd, rtol=0, atol=ATOL_FD1)
 
 
+def test_body_rates_are_the_maps_multiplied_out(rng, postures):
+    """W = E qdot and Wdot = E qddot + Edot qdot, the same sums in the same order as the
+    matrices' rows (so equal to the bit), and Wdot the time derivative of W along a path."""
+    qd, qdd = rng.normal(size=postures.shape), rng.normal(size=postures.shape)
+    W, Wd = kinematics.body_rates(postures, qd, qdd)
+    E = kinematics.angular_velocity_map(postures)
+    Ed = kinematics.angular_velocity_map_rate(postures, qd)
+    np.testing.assert_array_equal(W, np.einsum("nab,nb->na", E, qd))
+    np.testing.assert_array_equal(
+        Wd, np.einsum("nab,nb->na", E, qdd) + np.einsum("nab,nb->na", Ed, qd)
+    )
+    np.testing.assert_array_equal(kinematics.body_angular_velocity(postures, qd), W)
+
+    # Along q(t) = q + qd t + qdd t^2 / 2 at t = 0: dW/dt by central differences.
+    def W_at(t):
+        return kinematics.body_angular_velocity(postures + qd * t + 0.5 * qdd * t**2, qd + qdd * t)
+
+    fd = (W_at(H_FD1) - W_at(-H_FD1)) / (2 * H_FD1)
+    np.testing.assert_allclose(Wd, fd, rtol=0, atol=ATOL_FD1)
+
+
 # ---------------------------------------------------------------- muscle geometry
 
 

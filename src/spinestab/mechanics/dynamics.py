@@ -76,7 +76,7 @@ def gravity_moment(body: TrunkBody, q, *, gravity_T=None) -> np.ndarray:
 
 def body_velocity(q, qd) -> np.ndarray:
     """Body angular velocity W, shape (n, 3). [rad/s]"""
-    return kinematics.body_rates(q, qd)[0]
+    return kinematics.body_angular_velocity(q, qd)
 
 
 def body_acceleration(q, qd, qdd) -> np.ndarray:

@@ -168,13 +168,28 @@ def angular_velocity_map(q) -> np.ndarray:
     return E
 
 
-def body_rates(q, qd, qdd=None) -> tuple[np.ndarray, np.ndarray | None]:
-    """Body angular velocity ``W = E qdot`` and acceleration ``Wdot = E qddot + Edot qdot``
-    (None without ``qdd``), each (n, 3): :func:`angular_velocity_map` and
-    :func:`angular_velocity_map_rate` multiplied out, without forming the matrices (the
-    products of stacks of 3x3 matrices cost a call per frame). The compiled forward kernel
-    writes ``W`` the same way."""
-    q, qd = _as_frames(q), _as_frames(qd)
+def body_rates(q, qd, qdd) -> tuple[np.ndarray, np.ndarray]:
+    """Body angular velocity ``W = E qdot`` and acceleration ``Wdot = E qddot + Edot qdot``,
+    each (n, 3): :func:`angular_velocity_map` and :func:`angular_velocity_map_rate`
+    multiplied out, without forming the matrices (the products of stacks of 3x3 matrices
+    cost a call per frame). The compiled forward kernel writes ``W`` the same way."""
+    q, qd, qdd = _as_frames(q), _as_frames(qd), _as_frames(qdd)
+    c1, s1, c2, s2, W = _velocity(q, qd)
+    d0, d1, d2 = qd[:, 0], qd[:, 1], qd[:, 2]
+    a0, a1, a2 = qdd[:, 0], qdd[:, 1], qdd[:, 2]
+    Wd = np.empty_like(W)
+    Wd[:, 0] = (-s2 * c1 * a0 + c2 * a1) + ((s2 * s1 * d1 - c2 * c1 * d2) * d0 - s2 * d2 * d1)
+    Wd[:, 1] = (s1 * a0 + a2) + c1 * d1 * d0
+    Wd[:, 2] = (c1 * c2 * a0 + s2 * a1) + ((-s1 * c2 * d1 - c1 * s2 * d2) * d0 + c2 * d2 * d1)
+    return W, Wd
+
+
+def body_angular_velocity(q, qd) -> np.ndarray:
+    """``W = E qdot`` (n, 3), as :func:`body_rates`."""
+    return _velocity(_as_frames(q), _as_frames(qd))[4]
+
+
+def _velocity(q, qd):
     c1, s1 = np.cos(q[:, 1]), np.sin(q[:, 1])
     c2, s2 = np.cos(q[:, 2]), np.sin(q[:, 2])
     d0, d1, d2 = qd[:, 0], qd[:, 1], qd[:, 2]
@@ -182,14 +197,7 @@ def body_rates(q, qd, qdd=None) -> tuple[np.ndarray, np.ndarray | None]:
     W[:, 0] = -s2 * c1 * d0 + c2 * d1
     W[:, 1] = s1 * d0 + d2
     W[:, 2] = c1 * c2 * d0 + s2 * d1
-    if qdd is None:
-        return W, None
-    a0, a1, a2 = (_as_frames(qdd)[:, j] for j in range(3))
-    Wd = np.empty_like(W)
-    Wd[:, 0] = (-s2 * c1 * a0 + c2 * a1) + ((s2 * s1 * d1 - c2 * c1 * d2) * d0 - s2 * d2 * d1)
-    Wd[:, 1] = (s1 * a0 + a2) + c1 * d1 * d0
-    Wd[:, 2] = (c1 * c2 * a0 + s2 * a1) + ((-s1 * c2 * d1 - c1 * s2 * d2) * d0 + c2 * d2 * d1)
-    return W, Wd
+    return c1, s1, c2, s2, W
 
 
 def angular_velocity_map_derivatives(q) -> np.ndarray:
