@@ -637,6 +637,7 @@ def _line_search(lam, t, g, lb, d, s, slope, b, lo, hi, expand):
     alpha = np.ones(t.shape[0])
     slack = _ARMIJO_SLACK * (np.abs(g) + np.abs(lb))
     bad = np.flatnonzero(g_new < g + _ARMIJO * slope - slack)
+    full = bad.size == 0 and not expand.any()  # every frame takes the full step: lam + d
     for _ in range(_MAX_BACKTRACK):
         if bad.size == 0:
             break
@@ -644,7 +645,7 @@ def _line_search(lam, t, g, lb, d, s, slope, b, lo, hi, expand):
         trial = _dual_at(t[bad], s[bad], lb[bad], db[bad], alpha[bad, None], *_rows(bad, lo, hi))
         t_new[bad], a_new[bad], g_new[bad], lb_new[bad] = trial
         bad = bad[trial[2] < g[bad] + _ARMIJO * alpha[bad] * slope[bad] - slack[bad]]
-    grow = np.flatnonzero(expand & (alpha == 1.0))
+    grow = np.flatnonzero(expand & (alpha == 1.0)) if expand.any() else bad[:0]
     for _ in range(_MAX_EXPAND):
         if grow.size == 0:
             break
@@ -656,7 +657,7 @@ def _line_search(lam, t, g, lb, d, s, slope, b, lo, hi, expand):
         grow, step = grow[better], step[better]
         alpha[grow] = step
         t_new[grow], a_new[grow], g_new[grow], lb_new[grow] = (x[better] for x in trial)
-    return lam + alpha[:, None] * d, t_new, a_new, g_new, lb_new
+    return (lam + d if full else lam + alpha[:, None] * d), t_new, a_new, g_new, lb_new
 
 
 def _rows(rows, lo, hi):
@@ -669,11 +670,14 @@ def _dual_at(t, s, lb, db, alpha, lo, hi):
 
     In place where it is the same arithmetic (``t + alpha s``, ``clip(t / 2)``), so that
     each trial allocates three (frames x muscles) arrays rather than five."""
-    t_new = np.multiply(s, alpha)
-    t_new += t
+    if isinstance(alpha, float) and alpha == 1.0:  # the full step: the same sums
+        t_new, lb_new = np.add(t, s), lb + db
+    else:
+        t_new = np.multiply(s, alpha)
+        t_new += t
+        lb_new = lb + np.ravel(alpha) * db
     a_new = np.multiply(t_new, 0.5)
     np.clip(a_new, lo, hi, out=a_new)
-    lb_new = lb + np.ravel(alpha) * db
     diff = np.subtract(a_new, t_new)
     return t_new, a_new, np.einsum("km,km->k", a_new, diff) + lb_new, lb_new
 
