@@ -67,8 +67,9 @@ iteration cap: a unit direction ``d`` with
 
 is a Farkas-type certificate (the left side is a lower bound on the distance from ``b`` to
 the achievable set; Nocedal & Wright 2006, Lemma 12.4). It is checked along the current
-``lambda`` from the second iteration on (by then the multipliers of an infeasible frame
-diverge along the separating direction; most feasible frames are solved). Such frames,
+``lambda`` after iterations 2, 4, 8, 16 and 32 (by then the multipliers of an infeasible
+frame diverge along the separating direction, so its margin only grows; most feasible
+frames are solved, and a feasible frame never passes the test). Such frames,
 and frames that reach ``max_iter``, are then solved as the bounded least-squares problem
 :math:`\min \lVert A a - b \rVert_2` within the bounds (BVLS, Stark & Parker 1995, via
 :func:`scipy.optimize.lsq_linear`); a frame is INFEASIBLE when that distance exceeds
