@@ -120,6 +120,24 @@ def test_the_current_folder_by_its_full_path_is_rejected(tmp_path, monkeypatch):
         publish(tmp_path, overwrite=True)
 
 
+def test_a_name_too_long_for_the_temporary_folder_fails_before_work(tmp_path):
+    """The results are written beside the folder under a longer temporary name: a name the
+    file system could hold but not that one is refused by the up-front check, and the
+    longest accepted name publishes (replacement included)."""
+    name_max = os.pathconf(tmp_path, "PC_NAME_MAX")
+    extra = len(".x.spinestab-0000000000-000000000000.tmp") - 1
+    too_long = tmp_path / ("x" * (name_max - extra + 1))
+    for check in (lambda: check_output(too_long), lambda: publish(too_long)):
+        with pytest.raises(InputError, match=f"at most {name_max - extra} bytes"):
+            check()
+    assert tree(tmp_path) == {}
+    longest = tmp_path / ("y" * (name_max - extra))
+    publish(longest)
+    publish(longest, overwrite=True)
+    assert (longest / "a.csv").read_text() == "a.csv of run\n"
+    assert [p.name for p in tmp_path.iterdir()] == [longest.name]
+
+
 def test_a_file_in_the_way_is_named_without_suggesting_overwrite(tmp_path):
     (tmp_path / "run").write_text("a file")
     with pytest.raises(InputError, match="exists and is not a folder") as err:

@@ -419,6 +419,32 @@ def check_output_name(out: Path) -> None:
             f"output folder {str(out)!r} is the current folder or one of its parents; "
             "choose a new folder"
         )
+    _check_name_length(out)
+
+
+#: Bytes that the temporary and replaced folders' names add to the result's name:
+#: ``.<name>.spinestab-<pid>-<12 hex>.tmp`` (``.old``), with room for a 10-digit pid.
+_NAME_EXTRA = len(f".{_TMP_TAG}{'0' * 10}-{'0' * 12}{_TMP_SUFFIX}")
+
+
+def _check_name_length(out: Path) -> None:
+    """Refuse a name whose temporary sibling the file system cannot hold (it would fail only
+    when the results are written, after the computation)."""
+    existing = out.parent
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    try:
+        name_max = os.pathconf(existing, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255  # the common limit (ext4, xfs, btrfs, tmpfs, NTFS)
+    length = len(os.fsencode(out.name))
+    if length + _NAME_EXTRA > name_max:
+        raise InputError(
+            f"output folder name {out.name[:40]!r}... is {length} bytes long; spinestab "
+            f"writes the results beside it in a temporary folder whose name is "
+            f"{_NAME_EXTRA} bytes longer, and this file system allows {name_max}: choose a "
+            f"name of at most {name_max - _NAME_EXTRA} bytes"
+        )
 
 
 # Signals whose exception may have been lost: Python runs a signal's handler in whatever the
