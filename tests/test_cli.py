@@ -414,7 +414,7 @@ def test_check_model_bundled(capsys):
 
 def test_help_subprocess():
     exe = Path(sys.executable).with_name("spinestab")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab"]
     proc = subprocess.run(cmd + ["--help"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0
     assert "run" in proc.stdout and "check-model" in proc.stdout and "scenarios" in proc.stdout

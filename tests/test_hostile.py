@@ -393,7 +393,7 @@ def messages(stderr: str) -> list[str]:
 
 def spinestab_command() -> list[str]:
     exe = Path(sys.executable).with_name("spinestab")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab.cli"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab"]
 
 
 def start_reproduce(folder: Path) -> subprocess.Popen:
@@ -436,6 +436,46 @@ def test_interrupting_a_run_removes_its_temporary_folder(tmp_path, sig, code, wo
     assert "Traceback" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
     assert (tmp_path / "notes.txt").read_text() == "the user's own file"
+
+
+#: A real ``spinestab check-model`` process that sends itself ``SIG`` when it first imports
+#: ``TRIGGER`` (the command-line module's numpy: before the command's own handling) or when
+#: it parses its arguments (``parse_args``).
+SIGNAL_WHILE_STARTING = """
+import argparse, builtins, os, signal, sys
+sig, trigger = signal.{sig}, {trigger!r}
+real_import, real_parse = builtins.__import__, argparse.ArgumentParser.parse_args
+def hooked_import(name, *args, **kwargs):
+    if name == trigger:
+        builtins.__import__ = real_import
+        os.kill(os.getpid(), sig)
+    return real_import(name, *args, **kwargs)
+def hooked_parse(self, *args, **kwargs):
+    if trigger == "parse_args":
+        os.kill(os.getpid(), sig)
+    return real_parse(self, *args, **kwargs)
+builtins.__import__ = hooked_import
+argparse.ArgumentParser.parse_args = hooked_parse
+sys.argv = ["spinestab", "check-model"]
+from spinestab.__main__ import main
+sys.exit(main())
+"""
+
+
+@pytest.mark.parametrize("trigger", ["numpy", "parse_args"])
+@pytest.mark.parametrize(
+    ("sig", "code", "word"),
+    [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")],
+)
+def test_a_signal_while_the_command_starts_is_one_line(tmp_path, trigger, sig, code, word):
+    probe = SIGNAL_WHILE_STARTING.format(sig=sig.name, trigger=trigger)
+    proc = subprocess.run(
+        [sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == code, proc.stderr
+    what = "nothing was written" if trigger == "numpy" else "no results were published"
+    assert proc.stderr.splitlines() == [f"spinestab: error: {word} ({sig.name}); {what}"]
+    assert proc.stdout == "" and list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.slow
@@ -590,7 +630,7 @@ def test_a_read_only_install_without_a_cache_folder_compiles_uncached(tmp_path):
             k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "XDG_CACHE_HOME")
         }
         env.update(HOME=str(root / "home"), PYTHONPATH=str(root), PYTHONDONTWRITEBYTECODE="1")
-        command = [sys.executable, "-m", "spinestab.cli"]
+        command = [sys.executable, "-m", "spinestab"]
         version = subprocess.run(
             [*command, "--version"], env=env, capture_output=True, text=True, timeout=120
         )

@@ -1287,7 +1287,8 @@ _COMMANDS = {
 }
 
 
-def _what_was_published() -> str:
+def what_was_published() -> str:
+    """What an interrupted command had published, for its message."""
     done = published()
     if not done:
         return "no results were published"
@@ -1296,15 +1297,7 @@ def _what_was_published() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``spinestab`` command; returns the exit code."""
-    parser = _parser()
-    try:
-        args = parser.parse_args(argv)
-    except _UsageError as exc:
-        _error(str(exc))
-        return 2
-    except SystemExit as exc:  # --help and --version
-        return int(exc.code or 0)
-    debug = getattr(args, "debug", False)
+    # The handlers first, so that a signal while the arguments are parsed is reported too.
     main_thread = threading.current_thread() is threading.main_thread()
     clear_signals()
     signals = (signal.SIGINT, signal.SIGTERM)
@@ -1312,17 +1305,27 @@ def main(argv: list[str] | None = None) -> int:
     hook = sys.unraisablehook
     sys.unraisablehook = _unraisable_hook(hook)
     shown, warnings.showwarning = warnings.showwarning, _show_warning
+    debug = "--debug" in (sys.argv[1:] if argv is None else argv)
     try:
+        parser = _parser()
+        try:
+            args = parser.parse_args(argv)
+        except _UsageError as exc:
+            _error(str(exc))
+            return 2
+        except SystemExit as exc:  # --help and --version
+            return int(exc.code or 0)
+        debug = getattr(args, "debug", False)
         return _COMMANDS[args.command](args)
     except KeyboardInterrupt:
         if debug:
             raise
-        _error(f"interrupted (SIGINT); {_what_was_published()}")
+        _error(f"interrupted (SIGINT); {what_was_published()}")
         return 130
     except _Terminated:
         if debug:
             raise
-        _error(f"terminated (SIGTERM); {_what_was_published()}")
+        _error(f"terminated (SIGTERM); {what_was_published()}")
         return 143
     except (InputError, OSError) as exc:
         if debug:
