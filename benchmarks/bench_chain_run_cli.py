@@ -51,7 +51,7 @@ def timed(cmd: list[str]) -> tuple[float, float, float]:
 
 def main(argv: list[str]) -> None:
     exe = Path(sys.executable).with_name("spinestab")
-    base = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab.cli"]
+    base = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab"]
     runs = [("without [stability]", None), ("certified (energy)", "energy")]
     if "--eigenvalue" in argv:
         runs.append(("eigenvalue criterion", "eigenvalue"))

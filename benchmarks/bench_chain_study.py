@@ -136,7 +136,7 @@ def main(runs: int) -> None:
                 # the start of the interpreter; its own peak memory (wait4's usage of it).
                 t0 = time.perf_counter()
                 proc = subprocess.Popen(
-                    [sys.executable, "-m", "spinestab.cli", "study", str(path), "--out",
+                    [sys.executable, "-m", "spinestab", "study", str(path), "--out",
                      str(Path(tmp) / "cli"), "--workers", "0"],
                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                 )  # fmt: skip

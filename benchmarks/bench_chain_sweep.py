@@ -97,7 +97,7 @@ def main() -> None:
         path = Path(tmp) / "chain-sweep.toml"
         path.write_text(scenario_to_toml(parse_chain_scenario(data, base_dir=".")), "utf-8")
         exe = Path(sys.executable).with_name("spinestab")
-        cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab.cli"]
+        cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab"]
         t0 = time.perf_counter()
         subprocess.run(
             [*cmd, "run", str(path), "--out", str(Path(tmp) / "out")],

@@ -31,7 +31,7 @@ def write_table(path: Path, rows: int) -> None:
 
 def main(sizes: list[int]) -> None:
     exe = Path(sys.executable).with_name("spinestab")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab"]
     print(f"{'rows':>9} {'wall_s':>8} {'us_per_row':>11} {'peak_MB':>8}")
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:

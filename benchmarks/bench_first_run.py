@@ -36,7 +36,7 @@ def timed(cmd: list[str], env: dict) -> tuple[float, float, float]:
 
 def main(extra: list[str]) -> None:
     exe = Path(sys.executable).with_name("spinestab")
-    base = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab.cli"]
+    base = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab"]
     with tempfile.TemporaryDirectory() as tmp:
         env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba-cache"))
         cmd = [*base, "reproduce", "--out", str(Path(tmp) / "out"), "--overwrite", *extra]

@@ -35,7 +35,7 @@ def peak_rss_mb(cmd: list[str]) -> float:
 
 def main(durations: list[float]) -> None:
     exe = Path(sys.executable).with_name("spinestab")
-    base = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab.cli"]
+    base = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab"]
     frames, peaks = [], []
     with tempfile.TemporaryDirectory() as tmp:
         print(f"{'duration_s':>10} {'frames':>7} {'peak_MB':>8}")

@@ -57,7 +57,7 @@ def main() -> None:
         k = min(kernel)
         print(f"sweep of {len(setup.sweep)} runs, kernel alone (sweep()): {k:.2f} s")
         exe = Path(sys.executable).with_name("spinestab")
-        cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab.cli"]
+        cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab"]
         for extra, label in (([], "with figures"), (["--no-figures"], "without figures")):
             walls = []
             for i in range(2):
