@@ -2,8 +2,8 @@
 
 * A module's layer comes from its path: the root modules (conventions, errors, status, version),
   then ``mechanics/``, ``io/``, ``optimize/``, ``forward/``, ``scenario/``, ``study/``,
-  ``plot.py``, ``cli.py`` and, on top, the public facade ``spinestab/__init__.py``. Every
-  module belongs to a layer.
+  ``plot.py``, ``cli.py`` (with the command's entry point ``__main__.py``) and, on top,
+  the public facade ``spinestab/__init__.py``. Every module belongs to a layer.
 * A module imports only from its own layer or below. Every form of import is resolved to
   the module it loads: ``import spinestab.a.b``, ``from spinestab.a import b`` (module or
   name), ``from spinestab import X`` (a subpackage, or a name of the facade), relative
@@ -57,7 +57,7 @@ LAYERS = (
     ("scenario", ("scenario",)),
     ("study", ("study",)),
     ("plot", ("plot",)),
-    ("cli", ("cli",)),
+    ("cli", ("cli", "__main__")),  # the command and its entry point
     ("facade", ("",)),
 )
 #: Third-party packages only the named modules may import.

@@ -269,7 +269,7 @@ def test_an_interrupted_chain_study_resumes_to_the_same_store(tmp_path):
     )
     path = scenario_file(tmp_path, design)
     out = tmp_path / "study"
-    cli = [sys.executable, "-m", "spinestab.cli", "study", str(path), "--out", str(out)]
+    cli = [sys.executable, "-m", "spinestab", "study", str(path), "--out", str(out)]
     env = dict(_START_ENV)
     proc = subprocess.Popen(
         [*cli, "--workers", "0", "--no-figures"],

@@ -273,7 +273,7 @@ def test_an_interrupted_threaded_sweep_stops_without_running_the_rest(tmp_path):
     )
     (tmp_path / "s.toml").write_text(text)
     exe = Path(sys.executable).with_name("spinestab")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "spinestab"]
     proc = subprocess.Popen(
         [*cmd, "run", "s.toml", "--out", "out", "--no-figures"],
         cwd=tmp_path,
