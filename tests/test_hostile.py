@@ -153,6 +153,11 @@ def scenario_text(extra: str = "", motion: str = SMALL_MOTION) -> str:
 SCENARIO_CASES = [
     ("TOML syntax", "name = \n", "not valid TOML"),
     (
+        "a motion of 1e300 seconds",
+        scenario_text(motion=SMALL_MOTION.replace("duration_s = 1.0", "duration_s = 1e300")),
+        "motion: 2e+301 frames exceed the limit of 200001",
+    ),
+    (
         "specific tension in Pa",
         scenario_text("[muscle]\nspecific_tension_MPa = 550000.0\n"),
         "specific_tension_MPa = 550000.0 MPa is outside the allowed range (0, 10]",
@@ -287,6 +292,18 @@ CLI_CASES: list[tuple[str, Callable[[Path], dict], list, str]] = [
     ("unknown command", lambda p: {}, ["fly"], "invalid choice: 'fly'"),
     ("missing scenario", lambda p: {}, ["run", "nothing.toml"], "no scenario file 'nothing.toml'"),
     ("bundled name typo", lambda p: {}, ["run", "case9"], "bundled scenarios: "),
+    (
+        "a folder as the scenario",
+        lambda p: {"sub/notes.txt": "x"},
+        ["run", "sub"],
+        "scenario 'sub' is a folder, not a scenario file (.toml)",
+    ),
+    (
+        "negative rate for qstudy",
+        lambda p: {},
+        ["qstudy", "--out", "q", "--rate-hz", "-5"],
+        "--rate-hz: expected a rate in (0, 100000] Hz, got -5.0",
+    ),
     (
         "rate 0 for reproduce",
         lambda p: {},

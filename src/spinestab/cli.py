@@ -460,17 +460,19 @@ def _run_chain(args) -> int:
     return 0
 
 
+def _check_rate_option(rate_hz: float | None) -> None:
+    """``--rate-hz``, named as the user typed it (the scenario's own check would name
+    ``motion.rate_hz``)."""
+    if rate_hz is not None and not (np.isfinite(rate_hz) and 0 < rate_hz <= MAX_RATE_HZ):
+        raise InputError(f"--rate-hz: expected a rate in (0, {MAX_RATE_HZ:g}] Hz, got {rate_hz!r}")
+
+
 def _reproduce(args) -> int:
     # The forward kernels' module is light to import (the optimisation is not), so the
     # compile child below starts before the rest of spinestab is imported.
     from spinestab.forward.engine import compile_kernels_in_background
 
-    if args.rate_hz is not None and not (
-        np.isfinite(args.rate_hz) and 0 < args.rate_hz <= MAX_RATE_HZ
-    ):
-        raise InputError(
-            f"--rate-hz: expected a rate in (0, {MAX_RATE_HZ:g}] Hz, got {args.rate_hz!r}"
-        )
+    _check_rate_option(args.rate_hz)
     check_output(args.out, overwrite=args.overwrite, need_bytes=_REPRODUCE_BYTES)
     # The forward kernels compile in a child process from here (after installation only; it
     # merely loads a warm cache), beside the import of the plotting and the stages that do
@@ -516,6 +518,7 @@ def _qstudy(args) -> int:
     t0 = time.perf_counter()
     scenario = load_scenario(args.scenario)
     if args.rate_hz is not None:
+        _check_rate_option(args.rate_hz)
         scenario = with_motion_rate(scenario, args.rate_hz)
     check_output(args.out, overwrite=args.overwrite, need_bytes=_QSTUDY_BYTES)
     q_values = tuple(args.q) if args.q else qstudy.PAPER_Q

@@ -234,6 +234,8 @@ def _scenario_path(path_or_name: str | os.PathLike) -> Path:
         bundled = Path(str(resources.files("spinestab") / "data" / "scenarios" / f"{name}.toml"))
         if bundled.is_file():
             return bundled
+    if p.is_dir():
+        raise InputError(f"scenario {name!r} is a folder, not a scenario file (.toml)")
     raise InputError(
         f"no scenario file {name!r} (bundled scenarios: {', '.join(bundled_scenarios()) or 'none'})"
     )

@@ -136,7 +136,8 @@ def _check_name(name: str) -> None:
 def _check_frames(n: int, where: str) -> None:
     if n > MAX_FRAMES:
         raise InputError(
-            f"{where}: {n} frames exceed the limit of {MAX_FRAMES}; lower rate_hz "
+            f"{where}: {n if n < 1e15 else f'{n:.3g}'} frames exceed the limit of "
+            f"{MAX_FRAMES}; lower rate_hz "
             "or shorten the motion"
         )
 
