@@ -440,6 +440,40 @@ def test_an_import_that_would_not_load_writes_nothing(tmp_path, exported, capsys
 
 
 @pytest.mark.parametrize(
+    ("tag", "value", "allowed"),
+    [
+        ("optimal_fiber_length", "0", "(0, 10]"),
+        ("max_isometric_force", "-5", "(0, 100000]"),
+        ("tendon_slack_length", "-0.1", "[0, 10]"),
+        ("pennation_angle_at_optimal", "2", "[0, 1.5]"),
+    ],
+)
+def test_a_muscle_parameter_out_of_range_is_named(tmp_path, exported, capsys, tag, value, allowed):
+    """A zero fibre length (OpenSim itself fails inside initSystem() on it), a negative
+    force or slack length, a pennation beyond 86 deg: exit 2 naming the file, line, muscle,
+    element, value and range; nothing written."""
+    text = exported.read_text(encoding="utf-8")
+    start = text.index('<RigidTendonMuscle name="RA_r">')
+    end = text.index("</RigidTendonMuscle>", start)
+    body = text[start:end]
+    if f"<{tag}>" in body:
+        a = text.index(f"<{tag}>", start) + len(f"<{tag}>")
+        text = text[:a] + value + text[text.index(f"</{tag}>", a) :]
+    else:
+        a = start + len('<RigidTendonMuscle name="RA_r">')
+        text = text[:a] + f"<{tag}>{value}</{tag}>" + text[a:]
+    path = tmp_path / "bad.osim"
+    path.write_text(text, encoding="utf-8")
+    out = tmp_path / "m.csv"
+    code = cli.main(["import-osim", str(path), "--pelvis-bodies", "pelvis", "--out", str(out)])
+    err = capsys.readouterr().err
+    expected = f"<RigidTendonMuscle name='RA_r'>: <{tag}> {float(value):g} is outside the allowed"
+    assert code == 2 and "bad.osim, line " in err and expected in err and allowed in err, err
+    assert "internal error" not in err
+    assert not out.exists() and not out.with_name("m.report.csv").exists()
+
+
+@pytest.mark.parametrize(
     ("data", "match"),
     [
         (b"", "line 1, column 1: not well-formed XML"),

@@ -159,6 +159,20 @@ class _Reader:
             return default
         return float(self.floats(node, tag, 1, node)[0])
 
+    def bounded(
+        self, node: _Node, tag: str, lo: float, hi: float, *, low_open: bool, default=None
+    ) -> float:
+        """:meth:`number` within ``lo < x <= hi`` (``lo <= x`` unless ``low_open``)."""
+        value = self.number(node, tag, default)
+        if not ((value > lo if low_open else value >= lo) and value <= hi):
+            el = node.find(tag)
+            raise self.error(
+                node if el is None else el,
+                f"<{node.tag} name={node.name!r}>: <{tag}> {value:g} is outside the allowed "
+                f"range {'(' if low_open else '['}{lo:g}, {hi:g}]",
+            )
+        return value
+
     def text(self, node: _Node, tag: str) -> str:
         el = node.find(tag)
         return "" if el is None else el.text.strip()
@@ -748,10 +762,14 @@ def read_osim_muscles(
         origin, insertion = ground[a] - centre, ground[b] - centre
         total = sum(float(np.linalg.norm(ground[i] - ground[i - 1])) for i in range(1, len(ground)))
         rest = total - float(np.linalg.norm(ground[k] - ground[k - 1]))
-        f_max = r.number(mus, "max_isometric_force")
-        l_fo = r.number(mus, "optimal_fiber_length")
-        l_ts = r.number(mus, "tendon_slack_length", 0.0)
-        cos_a = math.cos(r.number(mus, "pennation_angle_at_optimal", 0.0))
+        # Physical ranges (OpenSim itself fails inside initSystem() on a zero fibre length):
+        # a force up to 1e5 N, fibre and tendon lengths up to 10 m, pennation below 90 deg.
+        f_max = r.bounded(mus, "max_isometric_force", 0.0, 1e5, low_open=True)
+        l_fo = r.bounded(mus, "optimal_fiber_length", 0.0, 10.0, low_open=True)
+        l_ts = r.bounded(mus, "tendon_slack_length", 0.0, 10.0, low_open=False, default=0.0)
+        cos_a = math.cos(
+            r.bounded(mus, "pennation_angle_at_optimal", 0.0, 1.5, low_open=False, default=0.0)
+        )
         x_peak, x_0 = _curve_start(r, mus)
         rows["name"].append(mus.name)
         rows["group"].append(group_of.get(mus.name, mus.name.split("_")[0]))
