@@ -187,6 +187,21 @@ def test_from_samples_rejects_bad_series(time, q, match):
         from_samples(time, q)
 
 
+def test_samples_in_the_wrong_time_unit_are_named():
+    """Times in microseconds read as seconds: a recording shorter than one output sample,
+    or steps so small that the spline fit is ill-posed (scipy's words alone named nothing)."""
+    t = np.arange(200) * 1e-8
+    q = np.column_stack([np.sin(t * 1e6), 0 * t, 0 * t])
+    with pytest.raises(
+        ValueError, match=r"span 1\.99e-06 s, less than one sample interval at 100 Hz"
+    ):
+        from_samples(t, q, rate_hz=100.0)
+    with pytest.raises(
+        ValueError, match="time steps are 1e-08 to 1e-08 s: are the times in seconds"
+    ):
+        from_samples(t, q, rate_hz=1e9)
+
+
 def test_from_samples_rejects_negative_smoothing():
     t = np.linspace(0, 1, 10)
     with pytest.raises(ValueError, match="smoothing"):

@@ -138,12 +138,25 @@ def from_samples(
         raise ValueError(f"smoothing must be >= 0, got {smoothing!r}")
     if rate_hz is not None and not (np.isfinite(rate_hz) and rate_hz > 0):
         raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
+    span = float(time[-1] - time[0])
     if rate_hz is None:
-        rate_hz = (time.size - 1) / (time[-1] - time[0])
-    n = int(round((time[-1] - time[0]) * rate_hz)) + 1
+        rate_hz = (time.size - 1) / span
+    if span * rate_hz < 1.0:
+        raise ValueError(
+            f"time series: the samples span {span:g} s, less than one sample interval at "
+            f"{rate_hz:g} Hz ({1.0 / rate_hz:g} s); are the times in seconds?"
+        )
+    n = int(round(span * rate_hz)) + 1
     t_out = time[0] + np.arange(n) / rate_hz
     t_out = t_out[t_out <= time[-1] + 1e-12]
-    cols = [make_smoothing_spline(time, q[:, k], lam=smoothing) for k in range(3)]
+    try:
+        cols = [make_smoothing_spline(time, q[:, k], lam=smoothing) for k in range(3)]
+    except ValueError as exc:  # scipy's own words ("the problem is ill-posed") name nothing
+        steps = np.diff(time)
+        raise ValueError(
+            f"time series: no smoothing spline fits the samples ({exc}); their time steps are "
+            f"{steps.min():g} to {steps.max():g} s: are the times in seconds?"
+        ) from None
     q_out = np.stack([c(t_out) for c in cols], axis=1)
     qd_out = np.stack([c.derivative(1)(t_out) for c in cols], axis=1)
     qdd_out = np.stack([c.derivative(2)(t_out) for c in cols], axis=1)
