@@ -80,6 +80,27 @@ def _pid_and_data(i: int):
     return os.getpid(), np.full(20000, float(i))  # 160 kB: more than a pipe's buffer
 
 
+def _write_to_a_full_disk(path: Path) -> None:
+    import errno
+
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+
+def test_a_file_system_error_in_a_child_is_raised_here_as_raised_there(tmp_path):
+    """A full disk in a child comes back as the OSError it was (errno, message, file), as a
+    job run here would raise it, so that the output folder's handling reports it (a
+    RuntimeError made the CLI call a full disk while figures were drawn an internal
+    error)."""
+    import errno
+
+    jobs = [lambda: _write_pid(tmp_path / "a"), lambda: _write_to_a_full_disk(tmp_path / "b")]
+    for call in (lambda: forked.run_forked(jobs, 2), lambda: list(forked.map_forked(jobs, 2))):
+        with pytest.raises(OSError) as err:
+            call()
+        assert err.value.errno == errno.ENOSPC and err.value.filename == str(tmp_path / "b")
+        assert err.value.strerror == os.strerror(errno.ENOSPC)
+
+
 def test_values_come_back_from_children_whatever_their_size():
     got = dict(forked.map_forked([lambda i=i: _pid_and_data(i) for i in range(5)], processes=2))
     assert sorted(got) == list(range(5))

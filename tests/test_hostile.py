@@ -580,6 +580,34 @@ def test_a_disk_that_fills_while_writing_leaves_nothing(tmp_path):
         assert sorted(p.name for p in point.iterdir()) == ["mine.txt"]
 
 
+def test_a_disk_that_fills_while_figures_are_drawn_is_an_output_error(tmp_path, monkeypatch):
+    """Room for the tables but not for every figure (a file system out of inodes, the
+    figures drawn side by side in forked children): exit 2, the output error of a full
+    disk, nothing left; it was an internal error (exit 1)."""
+    for rel, text in good(tmp_path).items():
+        (tmp_path / rel).write_text(text)
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["run", "s.toml", "--out", "tables", "--no-figures"]) == 0
+    entries = sum(1 for _ in (tmp_path / "tables").rglob("*"))
+    # The mount's root, the temporary folder, its tables and figures/, and one figure.
+    with mounted(tmp_path / "small", f"size=10m,nr_inodes={entries + 4}") as point:
+        (point / "mine.txt").write_text("the user's own file")
+        before = tree(point)
+        proc = subprocess.run(
+            [*spinestab_command(), "run", "s.toml", "--out", str(point / "res")],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert proc.returncode == 2, proc.stderr
+        assert proc.stderr.splitlines() == [
+            f"spinestab: error: writing the output folder {str(point / 'res')!r} failed: "
+            "No space left on device; nothing was written"
+        ]
+        assert tree(point) == before
+
+
 # ------------------------------------------------------------------ two runs at once
 
 

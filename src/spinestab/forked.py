@@ -45,6 +45,14 @@ def failure_text(exc: BaseException) -> str:
     return problem
 
 
+def _portable(exc: OSError) -> OSError:
+    """``exc`` as an OSError that pickles with its errno, message and file names (the
+    subclass follows from the errno, e.g. a full disk stays ``OSError(ENOSPC, ...)``)."""
+    if exc.errno is None:
+        return OSError(failure_text(exc))
+    return OSError(exc.errno, exc.strerror, exc.filename, None, exc.filename2)
+
+
 def _child(conn, job: Callable[[], object]) -> None:
     """Run ``job`` and send ``(True, its value)`` or ``(False, its failure in one line)``."""
     from spinestab.blas import one_blas_thread
@@ -55,6 +63,8 @@ def _child(conn, job: Callable[[], object]) -> None:
         with one_blas_thread():
             value = job()
         conn.send((True, value))
+    except OSError as exc:  # raised again in the parent, as a job run there would raise it
+        conn.send((False, _portable(exc)))
     except BaseException as exc:  # the parent reports or raises it
         conn.send((False, failure_text(exc)))
     finally:
@@ -107,7 +117,9 @@ def _here(processes: int, n_jobs: int) -> bool:
 def run_forked(jobs: Sequence[Callable[[], object]], processes: int) -> list[str]:
     """Run every job; with ``processes`` > 1 (and ``fork``) each in a forked child on one
     BLAS thread, at most ``processes`` at a time, else in turn here (where an exception
-    propagates as raised). Returns, per job, "" or its failure in one line."""
+    propagates as raised). Returns, per job, "" or its failure in one line; an OSError in a
+    child (a full disk, a read-only folder) is raised here as it was raised there, so that
+    the caller's handling of output errors sees it."""
     if _here(processes, len(jobs)):
         for job in jobs:
             job()
@@ -115,6 +127,8 @@ def run_forked(jobs: Sequence[Callable[[], object]], processes: int) -> list[str
     out = [""] * len(jobs)
     with contextlib.closing(_in_children(jobs, processes)) as results:
         for i, ok, value in results:
+            if isinstance(value, OSError):  # the file system's error, as raised in the job
+                raise value
             out[i] = "" if ok else str(value)
     return out
 
@@ -123,8 +137,9 @@ def map_forked(jobs: Sequence[Callable[[], T]], processes: int) -> Iterator[tupl
     """``(index, value)`` of every job as it finishes; with ``processes`` > 1 (and
     ``fork``) each job in a forked child on one BLAS thread, at most ``processes`` at a
     time, its value pickled back, else in turn here, in order. A job that raises in a
-    child raises ``RuntimeError`` here with its failure in one line (:func:`failure_text`);
-    one that dies raises ``RuntimeError`` with its exit code. Leaving the iteration early
+    child raises ``RuntimeError`` here with its failure in one line (:func:`failure_text`),
+    an OSError as it was raised there; one that dies raises ``RuntimeError`` with its exit
+    code. Leaving the iteration early
     (an exception, an interruption, ``close``) ends the running children."""
     if _here(processes, len(jobs)):
         for i, job in enumerate(jobs):
@@ -132,6 +147,8 @@ def map_forked(jobs: Sequence[Callable[[], T]], processes: int) -> Iterator[tupl
         return
     with contextlib.closing(_in_children(jobs, processes)) as results:
         for i, ok, value in results:
+            if not ok and isinstance(value, OSError):
+                raise value
             if not ok:
                 raise RuntimeError(f"job {i}: {value}")
             yield i, cast(T, value)
