@@ -227,12 +227,14 @@ SCENARIO_CASES = [
     (
         "reflex delay longer than the motion",
         scenario_text("[reflex]\nenabled = true\ndelay_ms = 5000.0\n"),
-        "delay of 5000 ms is not shorter than the motion (1 s): the reflex would never act",
+        "s.toml: reflex: a delay of 5000 ms is not shorter than the motion (1 s): the reflex "
+        "would never act",
     ),
     (
         "pulse after the motion",
         scenario_text("[perturbation]\nenabled = true\nonset_s = 2.0\n"),
-        "onset of 2 s is outside the motion [0, 1) s: the pulse would never act",
+        "s.toml: perturbation: an onset of 2 s is outside the motion [0, 1) s: the pulse would "
+        "never act",
     ),
     (
         "swept pulse after the motion",
@@ -240,7 +242,7 @@ SCENARIO_CASES = [
             "[reflex]\ndelay_ms = 100.0\n[perturbation]\nenabled = true\n"
             "[sweep]\nperturbation_onset_s = [0.1, 1.5]\n"
         ),
-        "onset of 1.5 s is outside the motion",
+        "s.toml: perturbation: an onset of 1.5 s is outside the motion",
     ),
 ]
 

@@ -360,6 +360,7 @@ def _run(args) -> int:
     out = args.out if args.out is not None else Path("out") / scenario.name
     built = build(scenario)  # validates the scenario before any work; reused by the run
     model, motion, _ = built
+    _forward_setup(scenario, model, motion, args.scenario, quiet=True)  # the same, its runs
     check_output(
         out,
         overwrite=args.overwrite,
@@ -458,6 +459,23 @@ def _run_chain(args) -> int:
     print(f"wrote {out} ({n} frames, all optimal, {time.perf_counter() - t0:.2f} s)")
     print(lines)
     return 0
+
+
+def _forward_setup(scenario, model, motion, source, *, quiet: bool = False):
+    """:func:`~spinestab.scenario.build.build_forward`, its input errors naming the
+    scenario's file (its reflex and perturbation timing is checked against the model and
+    the motion, after the file was read); ``quiet``: without its warnings (a check before
+    the run, which warns itself)."""
+    from spinestab.scenario.build import build_forward
+    from spinestab.scenario.document import scenario_file
+
+    try:
+        with warnings.catch_warnings():
+            if quiet:
+                warnings.simplefilter("ignore", SpinestabWarning)
+            return build_forward(scenario, model, motion)
+    except InputError as exc:
+        raise InputError(f"{scenario_file(source)}: {exc}") from None
 
 
 def _check_rate_option(rate_hz: float | None) -> None:
@@ -762,7 +780,7 @@ def _check_posture_options(args) -> float | None:
 def _stability_map(args) -> int:
     from spinestab.optimize.static import stable_static_optimization, static_optimization
     from spinestab.progress import phase
-    from spinestab.scenario.build import build, build_forward
+    from spinestab.scenario.build import build
     from spinestab.scenario.chain import is_chain_scenario
     from spinestab.scenario.document import load_scenario
     from spinestab.study import stability_map as smap
@@ -778,7 +796,7 @@ def _stability_map(args) -> int:
     n = _check_map_axes(args, 50)
     _check_posture_options(args)
     model, motion, external = build(scenario)
-    setup = build_forward(scenario, model, motion)
+    setup = _forward_setup(scenario, model, motion, args.scenario)
     if scenario.stability.enabled:
         ff = stable_static_optimization(
             model, motion, constraint=scenario.stability.constraint(), external_moment_T=external

@@ -225,6 +225,12 @@ def bundled_scenarios() -> list[str]:
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
+def scenario_file(path_or_name: str | os.PathLike) -> Path:
+    """The file :func:`load_scenario` reads for ``path_or_name`` (a bundled scenario's
+    inside the package); the same errors when there is none."""
+    return _scenario_path(path_or_name)
+
+
 def _scenario_path(path_or_name: str | os.PathLike) -> Path:
     p = Path(path_or_name)
     if p.is_file():
