@@ -284,6 +284,52 @@ def test_the_kernels_compile_as_their_own_phase_before_the_runs(tmp_path):
     assert names == ["study"]
 
 
+def test_a_study_that_runs_no_batch_leaves_no_folder(tmp_path, monkeypatch, capsys):
+    """No scheduler at the address (a real connection refused, its timeout shortened): the
+    study folder the claim made is gone; a user's empty folder given as --out stays, empty;
+    a study stopped after a finished batch is kept for --resume."""
+    import dask
+
+    from spinestab.study import store
+
+    prep = prepare_study(load_scenario(scenario_file(tmp_path, runs=20, batch=10)))
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        for out in (tmp_path / "new" / "study", mine):
+            with pytest.raises(OSError, match="127.0.0.1:1"):
+                run_study(prep, out, scheduler="tcp://127.0.0.1:1")
+        # The command: one line without a file name (a connection has none).
+        from spinestab import cli
+
+        path = scenario_file(tmp_path, runs=20, batch=10)
+        code = cli.main(
+            ["study", str(path), "--out", str(tmp_path / "c"), "--scheduler", "tcp://127.0.0.1:1"]
+        )
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and err[-1].startswith("spinestab: error: Timed out trying to connect")
+        assert not err[-1].endswith("None") and not (tmp_path / "c").exists()
+    assert not (tmp_path / "new" / "study").exists()
+    assert mine.is_dir() and list(mine.iterdir()) == []
+
+    written = []
+    real = store.write_batch
+
+    def write_then_stop(path, b, sl, res):
+        real(path, b, sl, res)
+        written.append(b)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(store, "write_batch", write_then_stop)
+    out = tmp_path / "kept"
+    with pytest.raises(KeyboardInterrupt):
+        run_study(prep, out, workers=0)
+    assert written == [0] and store.done_batches(out / store.STORE).sum() == 1
+    monkeypatch.setattr(store, "write_batch", real)
+    outcome = run_study(prep, out, workers=0, resume=True)
+    assert outcome.batches_run == 1 and store.done_batches(outcome.store).all()
+
+
 def test_one_run_matches_the_forward_simulation(reference):
     """A study run equals simulate() of the same parameters (the study adds no physics)."""
     import dataclasses

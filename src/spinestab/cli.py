@@ -1308,6 +1308,13 @@ _COMMANDS = {
 }
 
 
+def _os_error_text(exc: OSError) -> str:
+    """An OSError in one line: its message and, when it has one, the file (a failed
+    connection has none: it read ``...: None``)."""
+    text = exc.strerror or str(exc)
+    return text if exc.filename is None else f"{text}: {exc.filename}"
+
+
 def what_was_published() -> str:
     """What an interrupted command had published, for its message."""
     done = published()
@@ -1351,9 +1358,7 @@ def main(argv: list[str] | None = None) -> int:
     except (InputError, OSError) as exc:
         if debug:
             raise
-        _error(
-            str(exc) if isinstance(exc, InputError) else f"{exc.strerror or exc}: {exc.filename}"
-        )
+        _error(str(exc) if isinstance(exc, InputError) else _os_error_text(exc))
         return 2
     except Exception as exc:  # anything else is a bug: one line, traceback under --debug
         if debug:

@@ -45,7 +45,7 @@ from spinestab.forward.engine import (
     resolve_engine,
     schedule,
 )
-from spinestab.io.folders import raise_pending_signal
+from spinestab.io.folders import raise_pending_signal, signals_deferred
 from spinestab.mechanics.kinematics import muscle_geometry
 from spinestab.optimize.static import stable_static_optimization, static_optimization
 from spinestab.progress import Reporter, phase
@@ -293,8 +293,8 @@ def run_study(
     folder = store_mod.claim_folder(
         Path(out), prep.fingerprint(), resume=resume, overwrite=overwrite
     )
+    path = folder.store
     try:
-        path = folder.store
         if not (folder.resumed and path.exists()):
             ctx = prep.context
             store_mod.create_store(
@@ -370,6 +370,13 @@ def run_study(
             workers=n_workers,
             dashboard=dashboard,
         )
+    except BaseException:
+        # A new study that ends before its first batch (no cluster at the address, an
+        # interrupt, a failure) leaves no folder to resume: it has nothing to keep.
+        if not folder.resumed and not (path.exists() and store_mod.done_batches(path).any()):
+            with signals_deferred():
+                folder.abandon()
+        raise
     finally:
         folder.release()
 

@@ -126,6 +126,8 @@ class StudyFolder:
     fingerprint: str
     resumed: bool
     _lock: int
+    #: The claim made the folder (it did not exist): :meth:`abandon` removes it too.
+    created: bool = False
 
     @property
     def store(self) -> Path:
@@ -149,6 +151,18 @@ class StudyFolder:
     def complete(self) -> None:
         """Mark the study complete."""
         self._write_marker("complete")
+
+    def abandon(self) -> None:
+        """Remove what this claim wrote (the marker, the store, the scenario), and the folder
+        if the claim made it: a study that ran no batch leaves nothing behind. Call while
+        the folder is held, before :meth:`release`; only for a folder that was not resumed
+        (a resumed one holds batches of an earlier run)."""
+        if self.resumed:
+            raise RuntimeError("a resumed study folder holds earlier batches: not abandoned")
+        for p in self.path.iterdir():
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+        if self.created:
+            self.path.rmdir()
 
     def release(self) -> None:
         os.close(self._lock)
@@ -207,6 +221,7 @@ def claim_folder(
             )
             what = "a study in progress" if status == "in_progress" else f"a {status} study"
             raise InputError(f"--out {str(out)!r} holds {what}; {hint}")
+    created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
         lock = os.open(out, os.O_RDONLY)
@@ -226,7 +241,7 @@ def claim_folder(
             if p.name == MARKER:
                 continue
             shutil.rmtree(p) if p.is_dir() else p.unlink()
-    folder = StudyFolder(out, fingerprint, resumed, lock)
+    folder = StudyFolder(out, fingerprint, resumed, lock, created=created)
     if not resumed:
         folder._write_marker("in_progress")
     return folder
