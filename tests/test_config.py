@@ -424,7 +424,7 @@ def test_samples_motion_builds(tmp_path):
         ("time_s,flexion_deg\n0,1,2\n", r"line 2: expected 2 fields, got 3"),
         (
             "time_s,flexion_deg\n0,0\n1,1\n0.5,1\n1.5,2\n2,3\n",
-            r"motion.file .*time must increase strictly, sample 2",
+            r"line 4: time_s = 0.5 does not increase \(previous 1.0\)",
         ),
         ("time_s,flexion_deg\n0,0\n1,1\n", r"motion.file .*at least 5 samples"),
     ],

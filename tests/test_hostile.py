@@ -265,7 +265,7 @@ SAMPLES_CASES = [
     (
         "time not increasing",
         samples_text([0, 0.1, 0.2, 0.2, 0.4, 0.5]),
-        "time must increase strictly, sample 3 at 0.2 s follows 0.2 s",
+        "angles.csv, line 5: time_s = 0.2 does not increase (previous 0.2)",
     ),
     ("unknown column", samples_text(header="time_s,flex_deg"), "header ['time_s', 'flex_deg']"),
     ("NaN sample", samples_text().replace("0.5,10.0", "0.5,nan"), "not finite"),

@@ -53,7 +53,19 @@ def read_samples(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
                     f"{path}, line {line_no}, column {col!r}: {raw.strip()!r} is not finite"
                 )
             data[line_no - 2, allowed.index(col)] = value
+    _check_increasing(path, _SAMPLE_TIME, data[:, 0])
     return data[:, 0], data[:, 1:]
+
+
+def _check_increasing(path: Path, column: str, time: np.ndarray) -> None:
+    """Times strictly increasing, or an error naming the line (the first data line is 2)."""
+    bad = np.flatnonzero(np.diff(time) <= 0)
+    if bad.size:
+        k = int(bad[0])
+        raise InputError(
+            f"{path}, line {k + 3}: {column} = {float(time[k + 1])!r} does not increase "
+            f"(previous {float(time[k])!r})"
+        )
 
 
 _PROFILE_COLUMNS = ("time_s", "force_x_N", "force_y_N", "force_z_N")
@@ -91,11 +103,5 @@ def read_force_profile(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]
             data[line_no - 2, k] = value
     if data.shape[0] < 2:
         raise InputError(f"{path}: a force profile needs at least 2 samples, got {data.shape[0]}")
-    bad = np.flatnonzero(np.diff(data[:, 0]) <= 0)
-    if bad.size:
-        k = int(bad[0])
-        raise InputError(
-            f"{path}, line {k + 3}: time_s = {float(data[k + 1, 0])!r} does not increase "
-            f"(previous {float(data[k, 0])!r})"
-        )
+    _check_increasing(path, "time_s", data[:, 0])
     return data[:, 0], data[:, 1:]
