@@ -588,7 +588,7 @@ def test_qstudy_command(tmp_path, capsys):
     _assert_one_error_line(err, "already exists")
     code, _, err = _run(capsys, "qstudy", "--out", tmp_path / "r", "--q", 0)
     assert code == 2
-    _assert_one_error_line(err, "--q: every Bergmark coefficient must be > 0")
+    _assert_one_error_line(err, "--q: every Bergmark coefficient must be in (0, 1000]")
     code, _, err = _run(capsys, "qstudy", "--out", tmp_path / "r", "--rate-hz", -1)
     assert code == 2
     _assert_one_error_line(err, "--rate-hz: expected a rate in (0, 100000] Hz, got -1.0")

@@ -655,7 +655,7 @@ BAD_STABILITY = [
     (
         "q not positive",
         '[stability]\nstiffness = "bergmark"\nq = 0.0\n',
-        r"stability.q = 0.0 is outside the allowed range > 0",
+        r"stability.q = 0.0 is outside the allowed range \(0, 1000\]; published values are 1-50",
     ),
     (
         "negative damping margin",

@@ -153,6 +153,11 @@ def scenario_text(extra: str = "", motion: str = SMALL_MOTION) -> str:
 SCENARIO_CASES = [
     ("TOML syntax", "name = \n", "not valid TOML"),
     (
+        "Bergmark q of 1e300",
+        scenario_text('[stability]\nenabled = true\nstiffness = "bergmark"\nq = 1e300\n'),
+        "stability.q = 1e+300 is outside the allowed range (0, 1000]",
+    ),
+    (
         "a motion of 1e300 seconds",
         scenario_text(motion=SMALL_MOTION.replace("duration_s = 1.0", "duration_s = 1e300")),
         "motion: 2e+301 frames exceed the limit of 200001",
@@ -322,7 +327,14 @@ CLI_CASES: list[tuple[str, Callable[[Path], dict], list, str]] = [
         "negative q",
         good,
         ["qstudy", "s.toml", "--out", "q", "--q", "-1"],
-        "--q: every Bergmark coefficient must be > 0",
+        "--q: every Bergmark coefficient must be in (0, 1000]",
+    ),
+    (
+        "q of 1e300",
+        good,
+        ["qstudy", "s.toml", "--out", "q", "--q", "4", "1e300"],
+        "--q: every Bergmark coefficient must be in (0, 1000] (published values are 1-50), "
+        "got [4.0, 1e+300]",
     ),
     (
         "--out names a file",

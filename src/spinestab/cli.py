@@ -78,7 +78,7 @@ from spinestab.io.osim_import import (
 from spinestab.mechanics import kinematics
 from spinestab.mechanics.model import ModelSpec, build_model
 from spinestab.mechanics.muscle import muscle_state
-from spinestab.scenario.keys import MAX_RATE_HZ, MPA_TO_PA
+from spinestab.scenario.keys import MAX_BERGMARK_Q, MAX_RATE_HZ, MPA_TO_PA
 from spinestab.status import Status
 from spinestab.version import __version__
 
@@ -540,8 +540,11 @@ def _qstudy(args) -> int:
         scenario = with_motion_rate(scenario, args.rate_hz)
     check_output(args.out, overwrite=args.overwrite, need_bytes=_QSTUDY_BYTES)
     q_values = tuple(args.q) if args.q else qstudy.PAPER_Q
-    if any(not (np.isfinite(q) and q > 0) for q in q_values):
-        raise InputError(f"--q: every Bergmark coefficient must be > 0, got {list(q_values)}")
+    if any(not (np.isfinite(q) and 0 < q <= MAX_BERGMARK_Q) for q in q_values):
+        raise InputError(
+            f"--q: every Bergmark coefficient must be in (0, {MAX_BERGMARK_Q:g}] (published "
+            f"values are 1-50), got {list(q_values)}"
+        )
     model, motion, external = build(scenario)
     loads = scenario_loads(scenario, motion)
     study = qstudy.qstudy(

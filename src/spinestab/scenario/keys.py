@@ -31,6 +31,9 @@ MAX_FRAMES = 200_001
 #: below about 1.5 MPa (the bundled default 0.55); far above, the number is a unit error
 #: (Pa typed as MPa), not a muscle.
 MAX_SPECIFIC_TENSION_MPA = 10.0
+#: Largest Bergmark coefficient accepted (k = q F / L; published values 1-50, the paper's 2-10):
+#: beyond it a typing error (1e300 gave overflowing stiffness and numpy's warnings).
+MAX_BERGMARK_Q = 1000.0
 #: Most RK4 steps per motion sample a scenario takes: the reflex history grows with them
 #: (10^9 asked for 745 GiB); 1000 refines a 1 kHz motion to 1 us steps.
 MAX_SUBSTEPS = 1000
@@ -77,6 +80,7 @@ class _Range:
 _POSITIVE = _Range(0.0, lo_open=True)
 _NON_NEGATIVE = _Range(0.0)
 _RATE = _Range(0.0, MAX_RATE_HZ, lo_open=True)
+_BERGMARK_Q = _Range(0.0, MAX_BERGMARK_Q, lo_open=True, why="published values are 1-50")
 
 
 def _key(

@@ -28,6 +28,7 @@ from spinestab.mechanics.model import MuscleParameters, TrunkBody
 from spinestab.mechanics.stability import StiffnessModel
 from spinestab.optimize.static import StabilityConstraint
 from spinestab.scenario.keys import (
+    _BERGMARK_Q,
     _NON_NEGATIVE,
     _POSITIVE,
     _RATE,
@@ -516,7 +517,7 @@ class StabilitySection:
         None,
         kind="float",
         unit="-",
-        check=_POSITIVE,
+        check=_BERGMARK_Q,
         doc="Bergmark coefficient (stiffness = 'bergmark' only)",
     )
     geometric: bool | None = _key(None, kind="bool", doc="include the geometric term F d2L/dq2")
@@ -593,7 +594,7 @@ class AnalysisSection:
         None,
         kind="float",
         unit="-",
-        check=_POSITIVE,
+        check=_BERGMARK_Q,
         doc="Bergmark coefficient (stiffness = 'bergmark' only)",
     )
     geometric: bool | None = _key(None, kind="bool", doc="include the geometric term")
