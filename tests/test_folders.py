@@ -146,6 +146,22 @@ def test_a_file_in_the_way_is_named_without_suggesting_overwrite(tmp_path):
     assert (tmp_path / "run").read_text() == "a file"
 
 
+@pytest.mark.parametrize("target", ["folder", "nowhere"])
+def test_a_symbolic_link_as_the_output_is_named_as_one(tmp_path, target):
+    """A link (to an empty folder, or dangling) is refused as a link, with where it points:
+    publishing renames onto the name, which would replace the link (it said 'exists and is
+    not a folder')."""
+    if target == "folder":
+        (tmp_path / target).mkdir()
+    link = tmp_path / "out"
+    link.symlink_to(target)
+    for call in (lambda: check_output(link), lambda: publish(link, overwrite=True)):
+        with pytest.raises(InputError, match=f"is a symbolic link \\(to '{target}'\\)"):
+            call()
+    assert link.is_symlink() and os.readlink(link) == target
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted({"out", target} - {"nowhere"})
+
+
 def test_a_failure_inside_leaves_nothing(tmp_path):
     with pytest.raises(RuntimeError), atomic_directory(tmp_path / "a" / "b" / "run") as tmp:
         (tmp / "half.csv").write_text("1,2")

@@ -357,7 +357,15 @@ def _identity(out: Path, *, overwrite: bool) -> str | None:
     spinestab result folder there. Raises :class:`InputError` when it cannot be replaced."""
     if not out.exists() and not out.is_symlink():
         return None
-    if out.is_symlink() or not out.is_dir():
+    if out.is_symlink():
+        # Publishing renames a folder onto the name, which would replace the link itself.
+        target = os.readlink(out)
+        raise InputError(
+            f"output path {str(out)!r} is a symbolic link (to {target!r}); spinestab puts "
+            "the results' folder in place by renaming it onto that name, which would replace "
+            "the link: give the folder the link points to, or another --out"
+        )
+    if not out.is_dir():
         raise InputError(
             f"output path {str(out)!r} exists and is not a folder; spinestab writes a "
             "folder of results there: choose another --out"
