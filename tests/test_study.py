@@ -330,6 +330,20 @@ def test_a_study_that_runs_no_batch_leaves_no_folder(tmp_path, monkeypatch, caps
     assert outcome.batches_run == 1 and store.done_batches(outcome.store).all()
 
 
+def test_a_run_into_a_study_folder_is_refused_as_a_study(reference, capsys):
+    """``run --overwrite`` onto a study folder: refused, naming it a study and the command
+    that replaces one (it said 'was not written by spinestab'); nothing changed."""
+    from conftest import tree
+    from spinestab import cli
+
+    folder = reference[1].parent
+    before = tree(folder)
+    code = cli.main(["run", "case1", "--out", str(folder), "--overwrite", "--no-figures"])
+    err = capsys.readouterr().err
+    assert code == 2 and "holds a study of `spinestab study`" in err, err
+    assert "`spinestab study --overwrite` does" in err and tree(folder) == before
+
+
 def test_one_run_matches_the_forward_simulation(reference):
     """A study run equals simulate() of the same parameters (the study adds no physics)."""
     import dataclasses

@@ -51,6 +51,8 @@ from spinestab.errors import InputError, OutputError, SpinestabWarning
 
 #: Marker file of a spinestab result folder: tool, format version, run id, files written.
 MARKER = ".spinestab-result.json"
+#: The marker of a study folder (``spinestab study``, written in place; spinestab.study.store).
+STUDY_MARKER = ".spinestab-study.json"
 #: Version of the marker's format.
 FORMAT_VERSION = 1
 #: Suffix of temporary folders (``.<name>.spinestab-<run id>.tmp``).
@@ -377,6 +379,12 @@ def _identity(out: Path, *, overwrite: bool) -> str | None:
     if not content:
         return None
     marker = _read_marker(out)
+    if marker is None and STUDY_MARKER in content:
+        raise InputError(
+            f"output folder {str(out)!r} holds a study of `spinestab study`; this command's "
+            "results never replace one (`spinestab study --overwrite` does): choose another "
+            "--out"
+        )
     if marker is None:
         raise InputError(
             f"output folder {str(out)!r} exists and was not written by spinestab (it holds "

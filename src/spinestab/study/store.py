@@ -36,12 +36,12 @@ from pathlib import Path
 import numpy as np
 
 from spinestab.errors import InputError, OutputError
-from spinestab.io.folders import check_output_name, signals_deferred
+from spinestab.io.folders import STUDY_MARKER, check_output_name, signals_deferred
 
 __all__ = ["MARKER", "STORE", "StudyFolder", "claim_folder"]
 
 #: Marker of a study folder spinestab created.
-MARKER = ".spinestab-study.json"
+MARKER = STUDY_MARKER
 #: The zarr store inside a study folder.
 STORE = "study.zarr"
 #: Entries a study writes at the top of its folder (figures/ and the summaries).
