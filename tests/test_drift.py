@@ -48,11 +48,34 @@ def test_no_drift_where_each_side_alone_holds_and_the_floor_is_returned():
     s = np.linspace(-50.0, 0.0, 200001)
     assert np.min(s * s + C * s - A + 15.0 * np.exp(-s * TAU)) > 0  # no real root: none found
     assert drift_modes(ch, floor=-50.0) == []
-    # Its two real roots (-0.16, -0.64) are 0.5 apart: resolved from a floor of -1, not from
-    # -50 (the grid is geometric in the distance from the floor: the documented limit).
-    weak = drift_modes(pendulum(10.1, 20.0), floor=-1.0)
+    # Its two real roots (-0.16, -0.64) are 0.5 apart: within one cell of the grid from a
+    # floor of -50 (geometric in the distance from the floor), found there by the dip of
+    # |det| between them, as from -1.
     rate = brentq(lambda x: x * x + C * x - A + 10.1 * np.exp(-x * TAU), -0.4, -0.01)
-    assert weak and weak[0].rate == pytest.approx(rate, rel=1e-9) and rate < 0
+    for floor in (-1.0, -50.0):
+        weak = drift_modes(pendulum(10.1, 20.0), floor=floor)
+        assert weak and weak[0].rate == pytest.approx(rate, rel=1e-9) and rate < 0
+
+
+@pytest.mark.parametrize("split", [1e-4, 1e-7, 1e-10])
+def test_two_real_roots_closer_than_the_grid_are_found(split):
+    """Just below the gain of a double real root (f = f' = 0 for
+    ``f = l^2 + C l - A + k e^(-l tau)``, solved here), the drift's two real roots are
+    ``~sqrt(split)`` apart, inside one grid cell: the larger is found (it was missed, and the
+    drift taken for none), to the flatness of det there."""
+    from scipy.optimize import fsolve
+
+    def double(v):
+        x, k = v
+        e = np.exp(-x * TAU)
+        return [x * x + C * x - A + k * e, 2 * x + C - k * TAU * e]
+
+    x0, k0 = fsolve(double, [-0.4, 10.1], xtol=1e-14)
+    k = k0 * (1 - split)
+    larger = brentq(lambda x: x * x + C * x - A + k * np.exp(-x * TAU), x0, x0 + 1.0)
+    for floor in (-1.0, -50.0):
+        modes = drift_modes(pendulum(k, 20.0), floor=floor)
+        assert modes and modes[0].rate == pytest.approx(larger, abs=1e-9)
 
 
 def test_bad_channels_are_input_errors():

@@ -25,10 +25,13 @@ method. The root's mode (the null vector of ``Delta_S``) gives the set it
 stretches; where that is S (either sign of the mode) the root is a drift mode of the
 rectified loop, else the search goes on from the mode's own set (at most
 :data:`MAX_SWITCHES` times). The largest self-consistent root is the drift abscissa.
-Limits: a real root of even multiplicity (no sign change) and two roots within one grid
-cell (closer than about 12 % of their distance from the floor) are not seen; sets that no
-start leads to are not searched (the weakest directions and the modes' own sets cover the
-trunk's sagittal and coupled drifts).
+Two roots within one grid cell (closer than about 12 % of their distance from the floor)
+change no sign there: the grid's local minima of ``|det Delta_S|`` above the last sign
+change are searched for a sign change at the dip (Brent's bounded minimisation), which
+finds such a pair and a double root (a dip that touches zero). Limits: a pair whose dip
+the grid does not show as a local minimum (next to a sign change, or at the grid's ends)
+and sets that no start leads to are not searched (the weakest directions and the modes'
+own sets cover the trunk's sagittal and coupled drifts).
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import brentq
+from scipy.optimize import brentq, minimize_scalar
 
 from spinestab.errors import InputError
 
@@ -146,17 +149,40 @@ def _largest_real_root(loop: OneSided, floor: float) -> float | None:
     by Brent's method."""
     span = max(loop.bound(floor), abs(floor)) + 1.0
     grid = floor + np.concatenate([[0.0], np.geomspace(1e-6 * span, 2.0 * span, GRID_POINTS)])
-    sign, _ = np.linalg.slogdet(loop.characteristic(grid))
+    sign, logabs = np.linalg.slogdet(loop.characteristic(grid))
     change = np.flatnonzero(sign[:-1] * sign[1:] < 0)
-    if change.size == 0:
-        zero = np.flatnonzero(sign == 0)  # a root exactly on a grid point
-        return float(grid[zero[-1]]) if zero.size else None
-    i = int(change[-1])
 
     def det(x: float) -> float:
         s, logabs = np.linalg.slogdet(loop.characteristic(np.array([x]))[0])
         return float(s * np.exp(min(logabs, 700.0))) if np.isfinite(logabs) else 0.0
 
+    # Two roots within one cell change no sign on the grid, but |det| dips between them:
+    # the grid's local minima of |det| above the last sign change, from the top, are
+    # searched for a sign change at the dip (a close pair of real roots, or a double one
+    # where the dip touches zero). A dip without one (a complex pair near the axis) is
+    # passed over.
+    last = int(change[-1]) if change.size else -1
+    for j in range(grid.size - 2, max(last + 1, 1) - 1, -1):
+        s0 = sign[j]
+        if s0 == 0 or sign[j - 1] != s0 or sign[j + 1] != s0:
+            continue
+        if not (logabs[j] < logabs[j - 1] and logabs[j] <= logabs[j + 1]):
+            continue
+        lo, hi = float(grid[j - 1]), float(grid[j + 1])
+        dip = minimize_scalar(
+            lambda x, s0=s0: s0 * det(x),
+            bounds=(lo, hi),
+            method="bounded",
+            options={"xatol": 1e-12 * max(1.0, abs(hi))},
+        )
+        if dip.fun < 0.0:  # the larger root of the pair, between the dip and the cell's top
+            return float(brentq(det, float(dip.x), hi, xtol=1e-12, rtol=1e-12))
+        if dip.fun == 0.0:
+            return float(dip.x)
+    if change.size == 0:
+        zero = np.flatnonzero(sign == 0)  # a root exactly on a grid point
+        return float(grid[zero[-1]]) if zero.size else None
+    i = int(change[-1])
     return float(brentq(det, grid[i], grid[i + 1], xtol=1e-12, rtol=1e-12))
 
 
