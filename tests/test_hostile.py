@@ -509,6 +509,56 @@ def test_a_signal_while_the_command_starts_is_one_line(tmp_path, trigger, sig, c
     assert proc.stdout == "" and list(tmp_path.iterdir()) == []
 
 
+#: A real ``spinestab run`` process that sends itself ``SIG`` as the command hands its
+#: signal handlers back at its end, just ``WHEN`` the first is put back ("before": the
+#: command's own handler still set; "after": the entry point's).
+SIGNAL_WHILE_HANDING_BACK = """
+import os, signal, sys
+import spinestab.__main__ as entry
+sig, when, real = signal.{sig}, {when!r}, signal.signal
+def hooked(signum, handler):
+    # The entry point sets its handler for SIGINT and SIGTERM; the third setting is the
+    # command's hand-back.
+    if handler is entry._on_signal:
+        hooked.count += 1
+    if handler is entry._on_signal and hooked.count == 3:
+        if when == "before":
+            os.kill(os.getpid(), sig)
+        previous = real(signum, handler)
+        if when == "after":
+            os.kill(os.getpid(), sig)
+        return previous
+    return real(signum, handler)
+hooked.count = 0
+signal.signal = hooked
+sys.argv = ["spinestab", "run", "s.toml", "--out", "res", "--no-figures"]
+sys.exit(entry.main())
+"""
+
+
+@pytest.mark.parametrize("when", ["before", "after"])
+@pytest.mark.parametrize(
+    ("sig", "code", "word"),
+    [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")],
+)
+def test_a_signal_as_the_command_ends_is_one_line_naming_its_results(
+    tmp_path, when, sig, code, word
+):
+    """After 'wrote res': no traceback (SIGTERM exited 1 with one), the results named."""
+    for rel, text in good(tmp_path).items():
+        (tmp_path / rel).write_text(text)
+    probe = SIGNAL_WHILE_HANDING_BACK.format(sig=sig.name, when=when)
+    proc = subprocess.run(
+        [sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == code, proc.stderr
+    assert proc.stdout.startswith("wrote res")
+    assert proc.stderr.splitlines()[-1] == (
+        f"spinestab: error: {word} ({sig.name}); res had been written (complete) before it"
+    )
+    assert "Traceback" not in proc.stderr and (tmp_path / "res" / MARKER).is_file()
+
+
 @pytest.mark.slow
 def test_a_killed_runs_leftovers_are_removed_by_the_next_run(tmp_path, capsys, monkeypatch):
     proc = start_reproduce(tmp_path)

@@ -309,8 +309,23 @@ def test_a_study_that_runs_no_batch_leaves_no_folder(tmp_path, monkeypatch, caps
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and err[-1].startswith("spinestab: error: Timed out trying to connect")
         assert not err[-1].endswith("None") and not (tmp_path / "c").exists()
-    assert not (tmp_path / "new" / "study").exists()
+    assert not (tmp_path / "new").exists()  # the parent the claim made too
     assert mine.is_dir() and list(mine.iterdir()) == []
+
+    # A file the user puts into the folder while the study starts stays, with the folder.
+    real_create = store.create_store
+
+    def create_then_user_file(path, **kw):
+        real_create(path, **kw)
+        (path.parent / "notes.txt").write_text("the user's notes")
+
+    monkeypatch.setattr(store, "create_store", create_then_user_file)
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        with pytest.raises(OSError, match="127.0.0.1:1"):
+            run_study(prep, tmp_path / "noted", scheduler="tcp://127.0.0.1:1")
+    assert [p.name for p in (tmp_path / "noted").iterdir()] == ["notes.txt"]
+    assert (tmp_path / "noted" / "notes.txt").read_text() == "the user's notes"
+    monkeypatch.setattr(store, "create_store", real_create)
 
     written = []
     real = store.write_batch
@@ -1025,6 +1040,25 @@ def test_a_study_whose_interrupt_python_dropped_stops_after_its_batch(
     assert main([*argv, "--resume"]) == 0  # nothing left pending
     assert store_mod.done_batches(out / "study.zarr").tolist() == [True, True, True]
     assert calls == [0, 1, 2]
+
+
+def test_an_interrupt_before_the_first_batch_says_nothing_was_kept(tmp_path, capsys, monkeypatch):
+    """Ctrl-C before any batch was written: the new folder is gone, and the message does
+    not send the user to a --resume of it (it said the batches were kept there)."""
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(store_mod, "write_batch", interrupted)
+    out = tmp_path / "out"
+    argv = ["study", str(scenario_file(tmp_path, runs=6, batch=2)), "--out", str(out)]
+    assert main([*argv, "--workers", "0", "--no-figures"]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == (
+        "spinestab: error: interrupted (SIGINT) before the first batch was written; "
+        "nothing was kept"
+    )
+    assert not out.exists()
 
 
 def _gain_sweep(n: int, *, batch_size: int):

@@ -25,11 +25,10 @@ def _on_signal(signum, frame):
     raise _Stopped(signum)
 
 
-def _report(stop: _Stopped, what: str) -> int:
-    verb = "interrupted" if stop.signum == signal.SIGINT else "terminated"
-    name = signal.Signals(stop.signum).name
-    print(f"spinestab: error: {verb} ({name}); {what}", file=sys.stderr)
-    return 128 + stop.signum
+def _report(signum: int, what: str) -> int:
+    verb = "interrupted" if signum == signal.SIGINT else "terminated"
+    print(f"spinestab: error: {verb} ({signal.Signals(signum).name}); {what}", file=sys.stderr)
+    return 128 + signum
 
 
 def main() -> int:
@@ -38,16 +37,21 @@ def main() -> int:
     previous = {sig: signal.signal(sig, _on_signal) for sig in signals}
     try:
         try:
+            from spinestab.cli import Terminated, what_was_published
             from spinestab.cli import main as run
         except _Stopped as stop:
-            return _report(stop, "nothing was written")
+            return _report(stop.signum, "nothing was written")
         try:
             return run()
-        except _Stopped as stop:
-            # Just before the command's handlers took over or just after they handed back.
-            from spinestab.cli import what_was_published
-
-            return _report(stop, what_was_published())
+        except (_Stopped, KeyboardInterrupt, Terminated) as exc:
+            # A signal just before the command's handlers took over, or while they hand back
+            # (its own exception, raised in the command's last lines): what it published
+            # stands, and is said.
+            if isinstance(exc, _Stopped):
+                signum = exc.signum
+            else:
+                signum = signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM
+            return _report(signum, what_was_published())
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -92,7 +92,7 @@ _CM_PER_M = 100.0  # display only: moment arms are printed in cm
 _python_showwarning = warnings.showwarning
 
 
-class _Terminated(BaseException):
+class Terminated(BaseException):
     """SIGTERM, raised in the main thread so that every ``finally`` and context manager on
     the way out runs (temporary folders are removed)."""
 
@@ -105,7 +105,7 @@ def _unraisable_hook(previous):
     def hook(unraisable):
         if unraisable.exc_type is KeyboardInterrupt:  # (noted again: whoever raised it)
             note_signal(signal.SIGINT)
-        elif unraisable.exc_type is _Terminated:
+        elif unraisable.exc_type is Terminated:
             note_signal(signal.SIGTERM)
         else:
             previous(unraisable)
@@ -119,7 +119,7 @@ def _on_signal(signum, frame):
     note_signal(signum)
     if signum == signal.SIGINT:
         raise KeyboardInterrupt
-    raise _Terminated
+    raise Terminated
 
 
 class _UsageError(Exception):
@@ -1225,6 +1225,7 @@ def _study(args) -> int:
     from spinestab.scenario.chain import is_chain_scenario, load_chain_scenario
     from spinestab.scenario.document import load_scenario
     from spinestab.study import engine, summary
+    from spinestab.study import store as study_store
 
     t0 = time.perf_counter()
     report = PhaseReporter()
@@ -1277,14 +1278,18 @@ def _study(args) -> int:
                 file=sys.stderr,
             ),
         )
-    except (KeyboardInterrupt, _Terminated) as exc:
+    except (KeyboardInterrupt, Terminated) as exc:
         if args.debug if hasattr(args, "debug") else False:
             raise
         sig = "SIGINT" if isinstance(exc, KeyboardInterrupt) else "SIGTERM"
-        _error(
-            f"interrupted ({sig}); the batches written so far are kept in {out}: "
-            f"continue with 'spinestab study {args.scenario} --out {out} --resume'"
-        )
+        verb = "interrupted" if sig == "SIGINT" else "terminated"
+        if (Path(out) / study_store.STORE).is_dir():
+            _error(
+                f"{verb} ({sig}); the batches written so far are kept in {out}: "
+                f"continue with 'spinestab study {args.scenario} --out {out} --resume'"
+            )
+        else:  # stopped before its first batch: the study removed what it had begun
+            _error(f"{verb} ({sig}) before the first batch was written; nothing was kept")
         return 130 if sig == "SIGINT" else 143
     if digest is None:  # batches left undone: the summary of those written, as before
         finish(outcome.store)
@@ -1353,7 +1358,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         _error(f"interrupted (SIGINT); {what_was_published()}")
         return 130
-    except _Terminated:
+    except Terminated:
         if debug:
             raise
         _error(f"terminated (SIGTERM); {what_was_published()}")

@@ -126,8 +126,9 @@ class StudyFolder:
     fingerprint: str
     resumed: bool
     _lock: int
-    #: The claim made the folder (it did not exist): :meth:`abandon` removes it too.
-    created: bool = False
+    #: The folders the claim made (the study's and missing parents, innermost first):
+    #: :meth:`abandon` removes them too when nothing else is in them.
+    created: tuple[Path, ...] = ()
 
     @property
     def store(self) -> Path:
@@ -153,16 +154,24 @@ class StudyFolder:
         self._write_marker("complete")
 
     def abandon(self) -> None:
-        """Remove what this claim wrote (the marker, the store, the scenario), and the folder
-        if the claim made it: a study that ran no batch leaves nothing behind. Call while
-        the folder is held, before :meth:`release`; only for a folder that was not resumed
-        (a resumed one holds batches of an earlier run)."""
+        """Remove what this study wrote (its marker, store, scenario, temporaries), and the
+        folders the claim made once empty: a study that ran no batch leaves nothing behind.
+        Anything else in the folder (a file the user put there meanwhile) stays, with the
+        folder. Call while the folder is held, before :meth:`release`; only for a folder
+        that was not resumed (a resumed one holds batches of an earlier run)."""
         if self.resumed:
             raise RuntimeError("a resumed study folder holds earlier batches: not abandoned")
+        foreign = _foreign(self.path)
         for p in self.path.iterdir():
+            ours = p.name in _OWN or _OWN_TEMPORARY.match(p.name)
+            if not ours or any(f == p.name or f.startswith(f"{p.name}/") for f in foreign):
+                continue
             shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
-        if self.created:
-            self.path.rmdir()
+        for folder in self.created:
+            try:
+                folder.rmdir()  # only when empty
+            except OSError:
+                break
 
     def release(self) -> None:
         os.close(self._lock)
@@ -221,7 +230,7 @@ def claim_folder(
             )
             what = "a study in progress" if status == "in_progress" else f"a {status} study"
             raise InputError(f"--out {str(out)!r} holds {what}; {hint}")
-    created = not out.exists()
+    created = [q for q in (out, *out.parents) if not q.exists() and not q.is_symlink()]
     try:
         out.mkdir(parents=True, exist_ok=True)
         lock = os.open(out, os.O_RDONLY)
@@ -241,7 +250,7 @@ def claim_folder(
             if p.name == MARKER:
                 continue
             shutil.rmtree(p) if p.is_dir() else p.unlink()
-    folder = StudyFolder(out, fingerprint, resumed, lock, created=created)
+    folder = StudyFolder(out, fingerprint, resumed, lock, created=tuple(created))
     if not resumed:
         folder._write_marker("in_progress")
     return folder
