@@ -158,6 +158,11 @@ SCENARIO_CASES = [
         "stability.q = 1e+300 is outside the allowed range (0, 1000]",
     ),
     (
+        "a motion of 1e308 seconds (frames beyond the float range)",
+        scenario_text(motion=SMALL_MOTION.replace("duration_s = 1.0", "duration_s = 1e308")),
+        "motion: inf frames exceed the limit of 200001",
+    ),
+    (
         "a motion of 1e300 seconds",
         scenario_text(motion=SMALL_MOTION.replace("duration_s = 1.0", "duration_s = 1e300")),
         "motion: 2e+301 frames exceed the limit of 200001",

@@ -200,6 +200,10 @@ def test_samples_in_the_wrong_time_unit_are_named():
         ValueError, match="time steps are 1e-08 to 1e-08 s: are the times in seconds"
     ):
         from_samples(t, q, rate_hz=1e9)
+    # Exactly one interval, to the rounding of the times (1.2 - 1.1 is 0.0999999999999999):
+    # two samples, not an error.
+    m = from_samples(np.linspace(1.1, 1.2, 6), np.zeros((6, 3)), rate_hz=10.0)
+    np.testing.assert_allclose(m.time, [1.1, 1.2])
 
 
 def test_from_samples_rejects_negative_smoothing():

@@ -173,6 +173,20 @@ def test_curve_stiffness_cannot_stabilise_upright_and_says_so(coarse_task):
     assert "frame 0 (t = 0 s): INFEASIBLE; missing moment: none" in r.stable.report()
 
 
+@pytest.mark.parametrize("q", [1e-16, 1e-300])
+def test_a_vanishing_bergmark_stiffness_is_reported_per_frame(coarse_task, q):
+    """q -> 0: no co-activation stabilises the upright trunk, and every frame says so with
+    its best margin (the best-margin search's start lost its offset in the rounding of the
+    smallest eigenvalue and the solver crashed unpacking None)."""
+    model, task = coarse_task
+    constraint = StabilityConstraint(
+        criterion="eigenvalue", margin=0.0, stiffness=StiffnessModel.paper("bergmark", q)
+    )
+    r = stable_static_optimization(model, task, constraint=constraint)
+    assert not r.feasible and np.all(r.status != Status.OPTIMAL)
+    assert "frame 0 (t = 0 s)" in r.report()
+
+
 def paper_pipeline(q, rate_hz):
     """The paper's task with the eigenvalue criterion on Bergmark ``q`` at ``rate_hz``, and the
     LMI inputs the pipeline built, to solve frames on their own."""

@@ -141,7 +141,7 @@ def from_samples(
     span = float(time[-1] - time[0])
     if rate_hz is None:
         rate_hz = (time.size - 1) / span
-    if span * rate_hz < 1.0:
+    if span * rate_hz < 1.0 - 1e-9:  # one interval, to the rounding of the times
         raise ValueError(
             f"time series: the samples span {span:g} s, less than one sample interval at "
             f"{rate_hz:g} Hz ({1.0 / rate_hz:g} s); are the times in seconds?"

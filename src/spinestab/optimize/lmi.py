@@ -612,7 +612,10 @@ def _max_margin(A, b, S0, S, lo, hi, *, tol, max_iter=200, start=None):
     if start is not None:
         inset = _MARGIN_START_INSET * (hf - lf)
         x[:mf] = np.clip(start[~fixed], lf + inset, hf - inset)
-    x[-1] = np.linalg.eigvalsh(S0_f + np.tensordot(x[:mf], Sf, axes=1))[0] - 1.0
+    # The margin starts below the smallest eigenvalue by 1 (the inputs are normalised) or,
+    # where that is lost in its rounding, by a millionth of it.
+    lam_min = np.linalg.eigvalsh(S0_f + np.tensordot(x[:mf], Sf, axes=1))[0]
+    x[-1] = lam_min - max(1.0, 1e-6 * abs(lam_min))
     nu = np.zeros(k_eq)
     theta = 2 * mf + d_lmi  # barrier parameter: duality-gap bound is theta * tau
     tau = 1.0
@@ -655,6 +658,8 @@ def _max_margin(A, b, S0, S, lo, hi, *, tol, max_iter=200, start=None):
     KKT[: mf + 1, mf + 1 :] = Abar.T
     KKT[mf + 1 :, : mf + 1] = Abar
     pr, rnorm = residual(x, nu, tau)
+    if pr is None:  # no interior start (a degenerate frame): not certified, as at the limit
+        return x[-1], _expand(x[:mf], fixed, lo), False
     for _ in range(max_iter):
         _phi, gphi, hessian = pr
         Hphi = hessian()

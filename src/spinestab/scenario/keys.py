@@ -137,11 +137,13 @@ def _check_name(name: str) -> None:
         )
 
 
-def _check_frames(n: int, where: str) -> None:
-    if n > MAX_FRAMES:
+def _check_frames(n: float, where: str) -> None:
+    """``n`` frames (duration x rate + 1, a float: rounded only when printed, so that a
+    product beyond the float range is the same error) within :data:`MAX_FRAMES`."""
+    if not n <= MAX_FRAMES + 0.5:
+        count = f"{round(n)}" if n < 1e15 else f"{n:.3g}"
         raise InputError(
-            f"{where}: {n if n < 1e15 else f'{n:.3g}'} frames exceed the limit of "
-            f"{MAX_FRAMES}; lower rate_hz "
+            f"{where}: {count} frames exceed the limit of {MAX_FRAMES}; lower rate_hz "
             "or shorten the motion"
         )
 

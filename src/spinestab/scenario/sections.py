@@ -278,7 +278,7 @@ class PointToPointMotion:
 
     def _finish(self, where: str) -> PointToPointMotion:
         total = self.hold_before_s + self.duration_s + self.hold_after_s
-        _check_frames(round(total * self.rate_hz) + 1, where)
+        _check_frames(total * self.rate_hz + 1.0, where)
         if round(self.duration_s * self.rate_hz) < 1:
             raise InputError(
                 f"{where}.duration_s = {self.duration_s!r} s is shorter than one sample "
@@ -319,7 +319,7 @@ def _smoothed(section, time, q, where: str) -> motion_mod.Motion:
     """The spline-smoothed motion of sampled coordinates q [rad] (``[motion]`` types
     ``"samples"`` and ``"opensim"``), with the frame-count checks."""
     if section.rate_hz is not None:
-        _check_frames(round((time[-1] - time[0]) * section.rate_hz) + 1, where)
+        _check_frames((time[-1] - time[0]) * section.rate_hz + 1.0, where)
     try:
         m = motion_mod.from_samples(time, q, rate_hz=section.rate_hz, smoothing=section.smoothing)
     except ValueError as exc:
