@@ -435,7 +435,10 @@ def test_an_import_that_would_not_load_writes_nothing(tmp_path, exported, capsys
     out = tmp_path / "m.csv"
     code = cli.main(["import-osim", str(path), "--pelvis-bodies", "pelvis", "--out", str(out)])
     err = capsys.readouterr().err
-    assert code == 2 and "would not load" in err and "pcsa_cm2" in err, err
+    assert code == 2 and "would not load (muscle 'RA_r' as a table row: column 'pcsa_cm2'" in err, (
+        err
+    )
+    assert "m.csv, line" not in err
     assert not out.exists() and not out.with_name("m.report.csv").exists()
 
 
@@ -467,7 +470,7 @@ def test_a_muscle_parameter_out_of_range_is_named(tmp_path, exported, capsys, ta
     out = tmp_path / "m.csv"
     code = cli.main(["import-osim", str(path), "--pelvis-bodies", "pelvis", "--out", str(out)])
     err = capsys.readouterr().err
-    expected = f"<RigidTendonMuscle name='RA_r'>: <{tag}> {float(value):g} is outside the allowed"
+    expected = f"<RigidTendonMuscle name='RA_r'>: <{tag}> {float(value)!r} is outside the allowed"
     assert code == 2 and "bad.osim, line " in err and expected in err and allowed in err, err
     assert "internal error" not in err
     assert not out.exists() and not out.with_name("m.report.csv").exists()

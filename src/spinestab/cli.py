@@ -28,6 +28,7 @@ import datetime as _dt
 import functools
 import io
 import os
+import re
 import signal
 import sys
 import threading
@@ -1080,8 +1081,18 @@ def _import_osim(args) -> int:
     try:  # what is written must load: the table's physical ranges, not only the model's
         parse_muscle_table(text, args.out)
     except InputError as exc:
+        # Named by the muscle (row k of the table is muscle k - 2), not by a line of a
+        # table that is not written.
+        text_exc = str(exc).removeprefix(f"{args.out}, ")
+        found = re.match(r"line (\d+), (.*)", text_exc, re.DOTALL)
+        imported = result.muscles.names
+        if found and 2 <= int(found.group(1)) < 2 + len(imported):
+            row = int(found.group(1)) - 2
+            what = f"muscle {imported[row]!r} as a table row: {found.group(2)}"
+        else:
+            what = text_exc
         raise InputError(
-            f"{args.model}: the imported table would not load ({exc}); nothing was written"
+            f"{args.model}: the imported table would not load ({what}); nothing was written"
         ) from None
     buf = io.StringIO(newline="")
     writer = csv.writer(buf)

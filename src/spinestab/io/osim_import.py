@@ -168,7 +168,7 @@ class _Reader:
             el = node.find(tag)
             raise self.error(
                 node if el is None else el,
-                f"<{node.tag} name={node.name!r}>: <{tag}> {value:g} is outside the allowed "
+                f"<{node.tag} name={node.name!r}>: <{tag}> {value!r} is outside the allowed "
                 f"range {'(' if low_open else '['}{lo:g}, {hi:g}]",
             )
         return value
