@@ -290,6 +290,7 @@ def test_a_study_that_runs_no_batch_leaves_no_folder(tmp_path, monkeypatch, caps
     a study stopped after a finished batch is kept for --resume."""
     import dask
 
+    from conftest import tree
     from spinestab.study import store
 
     prep = prepare_study(load_scenario(scenario_file(tmp_path, runs=20, batch=10)))
@@ -312,17 +313,27 @@ def test_a_study_that_runs_no_batch_leaves_no_folder(tmp_path, monkeypatch, caps
     assert not (tmp_path / "new").exists()  # the parent the claim made too
     assert mine.is_dir() and list(mine.iterdir()) == []
 
-    # A file the user puts into the folder while the study starts stays, with the folder.
+    # --overwrite of a complete study with a mistyped address: the cluster is reached
+    # before the folder is claimed, so the old study is there as it was.
+    done = run_study(prep, tmp_path / "complete", workers=0)
+    before = tree(tmp_path / "complete")
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        with pytest.raises(OSError, match="127.0.0.1:1"):
+            run_study(prep, tmp_path / "complete", scheduler="tcp://127.0.0.1:1", overwrite=True)
+    assert tree(tmp_path / "complete") == before and store.done_batches(done.store).all()
+
+    # A file the user puts into the folder while the study starts stays, with the folder
+    # (here the study then fails before its first batch).
     real_create = store.create_store
 
     def create_then_user_file(path, **kw):
         real_create(path, **kw)
         (path.parent / "notes.txt").write_text("the user's notes")
+        raise RuntimeError("a failure before the first batch")
 
     monkeypatch.setattr(store, "create_store", create_then_user_file)
-    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
-        with pytest.raises(OSError, match="127.0.0.1:1"):
-            run_study(prep, tmp_path / "noted", scheduler="tcp://127.0.0.1:1")
+    with pytest.raises(RuntimeError, match="before the first batch"):
+        run_study(prep, tmp_path / "noted", workers=0)
     assert [p.name for p in (tmp_path / "noted").iterdir()] == ["notes.txt"]
     assert (tmp_path / "noted" / "notes.txt").read_text() == "the user's notes"
     monkeypatch.setattr(store, "create_store", real_create)

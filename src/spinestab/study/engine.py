@@ -289,6 +289,40 @@ def run_study(
         raise InputError(f"--workers must be >= 0, got {workers}")
     if (scheduler or scheduler_file) and workers is not None:
         raise InputError("--workers sizes the embedded cluster; it cannot be used with --scheduler")
+    # An existing cluster is reached before the folder is claimed: an address that answers
+    # nothing (a typing error) then fails with the folder as it was, an old study that
+    # --overwrite would replace included.
+    existing = _connect(scheduler, scheduler_file) if (scheduler or scheduler_file) else None
+    try:
+        return _run_in_folder(
+            prep,
+            out,
+            existing,
+            workers=workers,
+            resume=resume,
+            overwrite=overwrite,
+            report=report,
+            finish=finish,
+            on_dashboard=on_dashboard,
+        )
+    finally:
+        if existing is not None:
+            existing.close()
+
+
+def _run_in_folder(
+    prep: PreparedStudy,
+    out,
+    existing,
+    *,
+    workers,
+    resume,
+    overwrite,
+    report,
+    finish,
+    on_dashboard,
+) -> StudyOutcome:
+    """:func:`run_study` once its cluster (if an existing one) is reached."""
     design = prep.design
     folder = store_mod.claim_folder(
         Path(out), prep.fingerprint(), resume=resume, overwrite=overwrite
@@ -347,8 +381,7 @@ def run_study(
                     todo,
                     finished,
                     workers=workers,
-                    scheduler=scheduler,
-                    scheduler_file=scheduler_file,
+                    existing=existing,
                     on_dashboard=on_dashboard,
                 )
         wall = time.perf_counter() - t0
@@ -381,10 +414,16 @@ def run_study(
         folder.release()
 
 
-def _run_distributed(
-    prep: PreparedStudy, todo, finished, *, workers, scheduler, scheduler_file, on_dashboard
-):
-    """Run batches ``todo`` on a Dask cluster; ``finished(b, result)`` as each completes."""
+def _connect(scheduler: str | None, scheduler_file: str | None):
+    """A client of an existing Dask cluster (its address or scheduler file)."""
+    from distributed import Client
+
+    return Client(address=scheduler, scheduler_file=scheduler_file, set_as_default=False)
+
+
+def _run_distributed(prep: PreparedStudy, todo, finished, *, workers, existing, on_dashboard):
+    """Run batches ``todo`` on a Dask cluster, ``existing`` (a client, left open) or a
+    LocalCluster of ``workers``; ``finished(b, result)`` as each completes."""
     import logging
 
     import dask
@@ -404,8 +443,8 @@ def _run_distributed(
             "distributed.scheduler.allowed-failures": 3,
         }
     ):
-        if scheduler or scheduler_file:
-            client = Client(address=scheduler, scheduler_file=scheduler_file, set_as_default=False)
+        if existing is not None:
+            client = existing
             threads = 1
         else:
             n = workers or cores
@@ -446,7 +485,8 @@ def _run_distributed(
                     finished(futures[fut.key][0], res)
                     fut.release()
         finally:
-            client.close()
+            if existing is None:  # the caller closes a cluster it connected to
+                client.close()
             if cluster is not None:
                 cluster.close()
             for k, v in saved_env.items():
