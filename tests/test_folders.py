@@ -156,7 +156,8 @@ def test_a_symbolic_link_as_the_output_is_named_as_one(tmp_path, target):
     link = tmp_path / "out"
     link.symlink_to(target)
     for call in (lambda: check_output(link), lambda: publish(link, overwrite=True)):
-        with pytest.raises(InputError, match=f"is a symbolic link \\(to '{target}'\\)"):
+        where = os.path.realpath(tmp_path / target)
+        with pytest.raises(InputError, match=f"is a symbolic link \\(to '{where}'\\)"):
             call()
     assert link.is_symlink() and os.readlink(link) == target
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted({"out", target} - {"nowhere"})

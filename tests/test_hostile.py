@@ -564,6 +564,33 @@ def test_a_signal_as_the_command_ends_is_one_line_naming_its_results(
     assert "Traceback" not in proc.stderr and (tmp_path / "res" / MARKER).is_file()
 
 
+@pytest.mark.parametrize("argv", [["scenarios"], ["run", "s.toml", "--out", "res", "--no-figures"]])
+def test_a_reader_that_left_the_pipe_ends_the_command_as_sigpipe_would(tmp_path, argv):
+    """Standard output into a pipe whose reader has gone (``| head``): no error message
+    (it said 'Broken pipe', exit 2), the exit status of a SIGPIPE, a result that was
+    published kept."""
+    for rel, text in good(tmp_path).items():
+        (tmp_path / rel).write_text(text)
+    read, write = os.pipe()
+    os.close(read)  # the reader is gone before the command writes
+    try:
+        proc = subprocess.run(
+            [*spinestab_command(), *argv],
+            cwd=tmp_path,
+            stdout=write,
+            stderr=subprocess.PIPE,
+            text=True,
+            timeout=300,
+        )
+    finally:
+        os.close(write)
+    assert proc.returncode == 128 + signal.SIGPIPE, proc.stderr
+    assert "Broken pipe" not in proc.stderr and "Traceback" not in proc.stderr
+    assert "Exception ignored" not in proc.stderr
+    if argv[0] == "run":
+        assert (tmp_path / "res" / MARKER).is_file()
+
+
 @pytest.mark.slow
 def test_a_killed_runs_leftovers_are_removed_by_the_next_run(tmp_path, capsys, monkeypatch):
     proc = start_reproduce(tmp_path)

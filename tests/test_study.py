@@ -1053,6 +1053,16 @@ def test_a_study_whose_interrupt_python_dropped_stops_after_its_batch(
     assert calls == [0, 1, 2]
 
 
+def test_a_dangling_link_as_the_study_folder_is_named(tmp_path, capsys):
+    link = tmp_path / "out"
+    link.symlink_to("nowhere")
+    argv = ["study", str(scenario_file(tmp_path, runs=6, batch=2)), "--out", str(link)]
+    assert main([*argv, "--workers", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "is a symbolic link to" in err and "which does not exist" in err, err
+    assert link.is_symlink() and not (tmp_path / "nowhere").exists()
+
+
 def test_an_interrupt_before_the_first_batch_says_nothing_was_kept(tmp_path, capsys, monkeypatch):
     """Ctrl-C before any batch was written: the new folder is gone, and the message does
     not send the user to a --resume of it (it said the batches were kept there)."""

@@ -1327,6 +1327,15 @@ _COMMANDS = {
 }
 
 
+def _stdout_to_devnull() -> None:
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # no file descriptor behind sys.stdout (captured)
+        pass
+
+
 def _os_error_text(exc: OSError) -> str:
     """An OSError in one line: its message and, when it has one, the file (a failed
     connection has none: it read ``...: None``)."""
@@ -1374,6 +1383,12 @@ def main(argv: list[str] | None = None) -> int:
             raise
         _error(f"terminated (SIGTERM); {what_was_published()}")
         return 143
+    except BrokenPipeError:
+        # The reader of our standard output left (``| head``): what was written stands, and
+        # the exit status is a SIGPIPE's, as for any command of a pipeline; the output
+        # still buffered goes nowhere instead of failing again at exit.
+        _stdout_to_devnull()
+        return 128 + signal.SIGPIPE
     except (InputError, OSError) as exc:
         if debug:
             raise

@@ -361,7 +361,7 @@ def _identity(out: Path, *, overwrite: bool) -> str | None:
         return None
     if out.is_symlink():
         # Publishing renames a folder onto the name, which would replace the link itself.
-        target = os.readlink(out)
+        target = os.path.realpath(out)
         raise InputError(
             f"output path {str(out)!r} is a symbolic link (to {target!r}); spinestab puts "
             "the results' folder in place by renaming it onto that name, which would replace "

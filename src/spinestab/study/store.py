@@ -199,6 +199,11 @@ def claim_folder(
     """
     out = Path(out)
     check_output_name(out)
+    if out.is_symlink() and not out.exists():
+        raise InputError(
+            f"--out {str(out)!r} is a symbolic link to {os.path.realpath(out)!r}, which does "
+            "not exist: make that folder, or choose another --out"
+        )
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {str(out)!r} is a file, not a folder")
     marker = _read(out) if out.is_dir() else None
