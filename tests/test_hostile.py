@@ -676,6 +676,26 @@ def test_a_disk_that_fills_while_writing_leaves_nothing(tmp_path):
         assert sorted(p.name for p in point.iterdir()) == ["mine.txt"]
 
 
+def test_a_location_made_read_only_while_writing_names_the_temporary_left(tmp_path):
+    """Remounted read-only mid-write: the output error says the temporary folder could not
+    be removed (it said 'nothing was written' only); a run after this process (its owner)
+    has gone removes it (test_a_killed_runs_leftovers_are_removed_by_the_next_run)."""
+    from spinestab.errors import OutputError
+    from spinestab.io.folders import atomic_directory
+
+    with mounted(tmp_path / "ro", "size=1m") as point:
+        with pytest.raises(OutputError, match="could not be removed there") as err:
+            with atomic_directory(point / "res") as tmp:
+                (tmp / "a.csv").write_text("first")
+                subprocess.run(["mount", "-o", "remount,ro", str(point)], check=True)
+                (tmp / "b.csv").write_text("second")
+        assert "Read-only file system; nothing was written" in str(err.value)
+        left = [p.name for p in point.iterdir()]
+        assert len(left) == 1 and left[0].startswith(".res.spinestab-")
+        assert str(point / left[0]) in str(err.value)
+        subprocess.run(["mount", "-o", "remount,rw", str(point)], check=True)
+
+
 def test_a_disk_that_fills_while_figures_are_drawn_is_an_output_error(tmp_path, monkeypatch):
     """Room for the tables but not for every figure (a file system out of inodes, the
     figures drawn side by side in forked children): exit 2, the output error of a full

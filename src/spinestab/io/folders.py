@@ -686,9 +686,15 @@ def atomic_directory(
         inside = exc.filename is not None and str(exc.filename).startswith(str(tmp))
         if not inside and exc.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
             raise
+        left = (
+            ""
+            if not tmp.exists()
+            else f" (its temporary folder {str(tmp)!r} could not be removed there: remove it "
+            "once the location is writable again; the next run into it does)"
+        )
         raise OutputError(
             f"writing the output folder {str(out)!r} failed: {exc.strerror or exc}; "
-            "nothing was written"
+            f"nothing was written{left}"
         ) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
