@@ -127,7 +127,7 @@ def run_forked(jobs: Sequence[Callable[[], object]], processes: int) -> list[str
     out = [""] * len(jobs)
     with contextlib.closing(_in_children(jobs, processes)) as results:
         for i, ok, value in results:
-            if isinstance(value, OSError):  # the file system's error, as raised in the job
+            if not ok and isinstance(value, OSError):  # the file system's, as raised there
                 raise value
             out[i] = "" if ok else str(value)
     return out
@@ -139,8 +139,8 @@ def map_forked(jobs: Sequence[Callable[[], T]], processes: int) -> Iterator[tupl
     time, its value pickled back, else in turn here, in order. A job that raises in a
     child raises ``RuntimeError`` here with its failure in one line (:func:`failure_text`),
     an OSError as it was raised there; one that dies raises ``RuntimeError`` with its exit
-    code. Leaving the iteration early
-    (an exception, an interruption, ``close``) ends the running children."""
+    code. Leaving the iteration early (an exception, an interruption, ``close``) ends the
+    running children."""
     if _here(processes, len(jobs)):
         for i, job in enumerate(jobs):
             yield i, job()

@@ -27,6 +27,7 @@ the order in which batches finish.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import os
 import platform
@@ -407,7 +408,7 @@ def _run_in_folder(
         # A new study that ends before its first batch (no cluster at the address, an
         # interrupt, a failure) leaves no folder to resume: it has nothing to keep.
         if not folder.resumed and not (path.exists() and store_mod.done_batches(path).any()):
-            with signals_deferred():
+            with signals_deferred(), contextlib.suppress(OSError):  # the first error stands
                 folder.abandon()
         raise
     finally:
