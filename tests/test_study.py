@@ -1053,6 +1053,17 @@ def test_a_study_whose_interrupt_python_dropped_stops_after_its_batch(
     assert calls == [0, 1, 2]
 
 
+def test_a_study_whose_pulse_misses_the_motion_names_its_file(tmp_path, capsys):
+    """The forward part's checks (here a pulse onset after the motion) name the scenario
+    file, as the command's other scenario errors do."""
+    path = scenario_file(tmp_path, runs=6, batch=2)
+    path.write_text(path.read_text().replace("onset_s = 0.1", "onset_s = 5.0"))
+    code = main(["study", str(path), "--out", str(tmp_path / "out"), "--workers", "0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err[-1].startswith(f"spinestab: error: {path}: perturbation: an onset")
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_dangling_link_as_the_study_folder_is_named(tmp_path, capsys):
     link = tmp_path / "out"
     link.symlink_to("nowhere")

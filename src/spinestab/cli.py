@@ -1234,7 +1234,7 @@ class _StudyBar:
 
 def _study(args) -> int:
     from spinestab.scenario.chain import is_chain_scenario, load_chain_scenario
-    from spinestab.scenario.document import load_scenario
+    from spinestab.scenario.document import load_scenario, scenario_file
     from spinestab.study import engine, summary
     from spinestab.study import store as study_store
 
@@ -1243,11 +1243,18 @@ def _study(args) -> int:
     if is_chain_scenario(args.scenario):
         chain = load_chain_scenario(args.scenario)
         out = args.out if args.out is not None else Path("out") / f"{chain.name}-study"
-        prep = engine.prepare_chain_study(chain, force=args.force, report=report)
+        prepare = functools.partial(engine.prepare_chain_study, chain)
     else:
         scenario = load_scenario(args.scenario)
         out = args.out if args.out is not None else Path("out") / f"{scenario.name}-study"
-        prep = engine.prepare_study(scenario, force=args.force, report=report)
+        prepare = functools.partial(engine.prepare_study, scenario)
+    try:  # its checks against the model and the motion, named by the scenario's file
+        prep = prepare(force=args.force, report=report)
+    except InputError as exc:
+        source = str(scenario_file(args.scenario))
+        if str(exc).startswith(source):
+            raise
+        raise InputError(f"{source}: {exc}") from None
     name = prep.scenario.name
     bar = _StudyBar()
     design = prep.design
