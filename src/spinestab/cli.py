@@ -361,7 +361,7 @@ def _run(args) -> int:
     out = args.out if args.out is not None else Path("out") / scenario.name
     built = build(scenario)  # validates the scenario before any work; reused by the run
     model, motion, _ = built
-    _forward_setup(scenario, model, motion, args.scenario, quiet=True)  # the same, its runs
+    forward = _forward_setup(scenario, model, motion, args.scenario)  # the same, its runs
     check_output(
         out,
         overwrite=args.overwrite,
@@ -370,7 +370,7 @@ def _run(args) -> int:
         ),
     )
     report = PhaseReporter()
-    run = reproduce.run_scenario(scenario, report=report, built=built)
+    run = reproduce.run_scenario(scenario, report=report, built=built, forward=(forward,))
     result = run.result
     n = results.main_solution(result).motion.n_frames
     constrained = scenario.stability.enabled
@@ -462,19 +462,15 @@ def _run_chain(args) -> int:
     return 0
 
 
-def _forward_setup(scenario, model, motion, source, *, quiet: bool = False):
+def _forward_setup(scenario, model, motion, source):
     """:func:`~spinestab.scenario.build.build_forward`, its input errors naming the
     scenario's file (its reflex and perturbation timing is checked against the model and
-    the motion, after the file was read); ``quiet``: without its warnings (a check before
-    the run, which warns itself)."""
+    the motion, after the file was read)."""
     from spinestab.scenario.build import build_forward
     from spinestab.scenario.document import scenario_file
 
     try:
-        with warnings.catch_warnings():
-            if quiet:
-                warnings.simplefilter("ignore", SpinestabWarning)
-            return build_forward(scenario, model, motion)
+        return build_forward(scenario, model, motion)
     except InputError as exc:
         raise InputError(f"{scenario_file(source)}: {exc}") from None
 

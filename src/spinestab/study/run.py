@@ -19,7 +19,7 @@ from spinestab.optimize.static import (
     static_optimization,
 )
 from spinestab.progress import Reporter, phase
-from spinestab.scenario.build import build, build_forward, scenario_loads
+from spinestab.scenario.build import ForwardSetup, build, build_forward, scenario_loads
 from spinestab.scenario.document import Scenario
 from spinestab.study.results import (
     ForwardOutput,
@@ -69,6 +69,7 @@ def run_scenario(
     feedforward: RunResult | None = None,
     report: Reporter | None = None,
     built: tuple[Model, Motion, np.ndarray] | None = None,
+    forward: tuple[ForwardSetup | None] | None = None,
 ) -> ScenarioRun:
     """Feed-forward solution of ``scenario`` and, when it asks for them, its forward runs.
 
@@ -76,12 +77,14 @@ def run_scenario(
     :func:`same_feedforward`); otherwise it is solved here. ``report`` is told the
     phases (static optimisation, forward runs, the sweep run by run), see
     :mod:`spinestab.progress`. ``built`` is :func:`~spinestab.scenario.build.build` of
-    ``scenario`` when the caller has it already.
+    ``scenario`` when the caller has it already, ``forward`` the one-tuple of
+    :func:`~spinestab.scenario.build.build_forward` of it (its checks done, its warnings
+    given).
     """
     model, motion, external = build(scenario) if built is None else built
     loads = scenario_loads(scenario, motion)
     moment = None if loads is not None else external  # else part of the loads
-    setup = build_forward(scenario, model, motion)
+    setup = build_forward(scenario, model, motion) if forward is None else forward[0]
     if setup is not None:
         # The forward runs need the compiled kernels: compiled beside the static optimisation
         # after installation, loaded from the disk cache afterwards.
