@@ -467,12 +467,22 @@ def _forward_setup(scenario, model, motion, source):
     scenario's file (its reflex and perturbation timing is checked against the model and
     the motion, after the file was read)."""
     from spinestab.scenario.build import build_forward
+
+    return _naming_the_file(source, build_forward, scenario, model, motion)
+
+
+def _naming_the_file(source, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``, its input errors prefixed with the scenario's file (where
+    they do not name it already)."""
     from spinestab.scenario.document import scenario_file
 
     try:
-        return build_forward(scenario, model, motion)
+        return fn(*args, **kwargs)
     except InputError as exc:
-        raise InputError(f"{scenario_file(source)}: {exc}") from None
+        path = str(scenario_file(source))
+        if str(exc).startswith(path):
+            raise
+        raise InputError(f"{path}: {exc}") from None
 
 
 def _check_rate_option(rate_hz: float | None) -> None:
@@ -1230,7 +1240,7 @@ class _StudyBar:
 
 def _study(args) -> int:
     from spinestab.scenario.chain import is_chain_scenario, load_chain_scenario
-    from spinestab.scenario.document import load_scenario, scenario_file
+    from spinestab.scenario.document import load_scenario
     from spinestab.study import engine, summary
     from spinestab.study import store as study_store
 
@@ -1244,13 +1254,8 @@ def _study(args) -> int:
         scenario = load_scenario(args.scenario)
         out = args.out if args.out is not None else Path("out") / f"{scenario.name}-study"
         prepare = functools.partial(engine.prepare_study, scenario)
-    try:  # its checks against the model and the motion, named by the scenario's file
-        prep = prepare(force=args.force, report=report)
-    except InputError as exc:
-        source = str(scenario_file(args.scenario))
-        if str(exc).startswith(source):
-            raise
-        raise InputError(f"{source}: {exc}") from None
+    # Its checks against the model and the motion, named by the scenario's file.
+    prep = _naming_the_file(args.scenario, prepare, force=args.force, report=report)
     name = prep.scenario.name
     bar = _StudyBar()
     design = prep.design
