@@ -74,6 +74,53 @@ def test_an_interruption_ends_the_children_before_it_propagates(tmp_path):
     assert not list(tmp_path.glob("late*"))
 
 
+def test_a_child_dies_of_the_parents_sigterm_without_running_its_handler(tmp_path):
+    """The children do not run the parent's SIGTERM handler (the command's, which raises):
+    a child ended by the parent dies of the signal at once. It raised the command's
+    exception there, and one raised while the child reported a failure (a second figure
+    hitting the same full disk) was printed by multiprocessing as a traceback after the
+    command's one-line error."""
+
+    class Stop(BaseException):
+        pass
+
+    def raising(signum, frame):
+        raise Stop
+
+    def slow() -> None:
+        (tmp_path / "started").write_text(str(os.getpid()))
+        try:
+            time.sleep(30.0)
+        except BaseException as exc:
+            (tmp_path / "handled").write_text(type(exc).__name__)
+
+    def fail_once_started() -> None:
+        end = time.monotonic() + 30.0
+        while not (tmp_path / "started").exists() and time.monotonic() < end:
+            time.sleep(0.02)
+        _fail()
+
+    previous = signal.signal(signal.SIGTERM, raising)
+    try:
+        with pytest.raises(RuntimeError, match="no such figure"):
+            list(forked.map_forked([slow, fail_once_started], processes=2))
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert (tmp_path / "started").exists() and not (tmp_path / "handled").exists()
+
+
+def test_a_child_leaves_ctrl_c_to_its_parent(tmp_path):
+    """Ctrl-C reaches the whole process group; a child ignores it and goes on until the
+    parent, which handles it, ends the children."""
+
+    def job() -> None:
+        os.kill(os.getpid(), signal.SIGINT)  # as the terminal's Ctrl-C reaches the child
+        (tmp_path / f"went-on{os.getpid()}").write_text("")
+
+    assert forked.run_forked([job, job], processes=2) == ["", ""]
+    assert len(list(tmp_path.glob("went-on*"))) == 2
+
+
 def _pid_and_data(i: int):
     import numpy as np
 

@@ -18,6 +18,7 @@ import contextlib
 import multiprocessing
 import multiprocessing.connection
 import os
+import signal
 import traceback
 from collections.abc import Callable, Generator, Iterator, Sequence
 from pathlib import Path
@@ -54,9 +55,17 @@ def _portable(exc: OSError) -> OSError:
 
 
 def _child(conn, job: Callable[[], object]) -> None:
-    """Run ``job`` and send ``(True, its value)`` or ``(False, its failure in one line)``."""
+    """Run ``job`` and send ``(True, its value)`` or ``(False, its failure in one line)``.
+
+    The parent ends its children with SIGTERM and handles Ctrl-C itself: a child ignores
+    SIGINT (sent to the whole process group) and dies of SIGTERM at once. With the parent's
+    handlers inherited, a SIGTERM that came while the child reported a failure raised the
+    command's exception there, and multiprocessing printed its traceback on the shared
+    stderr after the command's one-line error."""
     from spinestab.blas import one_blas_thread
 
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         # The children share the cores: BLAS threads in each (OpenBLAS spins while it
         # waits) made two children 40 times slower than one process on two cores.
