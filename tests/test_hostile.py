@@ -717,10 +717,13 @@ def test_a_disk_that_fills_while_figures_are_drawn_is_an_output_error(tmp_path, 
             timeout=300,
         )
         assert proc.returncode == 2, proc.stderr
-        assert proc.stderr.splitlines() == [
+        lines = proc.stderr.splitlines()
+        assert lines[-1] == (
             f"spinestab: error: writing the output folder {str(point / 'res')!r} failed: "
             "No space left on device; nothing was written"
-        ]
+        )
+        # Before it only the phases that ran longer than a second (a loaded machine).
+        assert all(line.startswith("  ") and "Traceback" not in line for line in lines[:-1])
         assert tree(point) == before
 
 
