@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -1218,3 +1219,206 @@ def test_a_study_interrupted_while_its_figures_are_drawn_is_finished_by_resume(
     assert main([*argv, "--resume"]) == 0
     assert json.loads((out / store_mod.MARKER).read_text())["status"] == "complete"
     assert (out / "summary.md").is_file() and (out / "figures" / "histograms.png").is_file()
+
+
+# ----------------------------------------------------------- --overwrite keeps the old study
+
+
+def _complete_study(tmp_path, out, *, runs=6, batch=2, seed_text=None):
+    """A complete study in ``out`` from the CLI (figures off), and its files' bytes."""
+    from conftest import tree
+
+    scenario = scenario_file(tmp_path, runs=runs, batch=batch)
+    if seed_text is not None:
+        scenario.write_text(scenario.read_text().replace("seed = 3", seed_text))
+    argv = ["study", str(scenario), "--out", str(out), "--workers", "0", "--no-figures"]
+    assert main(argv) == 0
+    return argv, tree(out)
+
+
+def _stop_at_the_second_batch(monkeypatch):
+    """``write_batch`` interrupted (KeyboardInterrupt) at each second call, counted in the
+    list returned with the real one."""
+    real = store_mod.write_batch
+    calls: list[int] = []
+
+    def stopping(*args, **kwargs):
+        calls.append(args[1])
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(store_mod, "write_batch", stopping)
+    return real, calls
+
+
+def test_overwrite_keeps_the_complete_study_until_the_new_one_is_complete(
+    tmp_path, capsys, monkeypatch
+):
+    """The study --overwrite replaces is moved aside into .spinestab-replaced, whole, while
+    the new one runs (it was deleted as the new study started), and goes once the new
+    study is complete: the folder then holds the new study alone."""
+    from conftest import tree
+
+    out = tmp_path / "st"
+    argv, old = _complete_study(tmp_path, out)
+    seen = []
+    real = store_mod.write_batch
+
+    def looking(*args, **kwargs):
+        seen.append(tree(out / store_mod.REPLACED))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(store_mod, "write_batch", looking)
+    capsys.readouterr()
+    assert main([*argv, "--overwrite"]) == 0
+    assert len(seen) == 3 and all(kept == old for kept in seen)
+    assert not (out / store_mod.REPLACED).exists()
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(old_name for old_name in {n.split("/")[0] for n in old})
+    marker = json.loads((out / store_mod.MARKER).read_text())
+    assert marker["status"] == "complete"
+    # A fresh marker: the new study's creation time, not the replaced one's.
+    assert marker["created_utc"] >= json.loads(old[store_mod.MARKER])["updated_utc"]
+
+
+def test_an_overwrite_interrupted_before_its_first_batch_puts_the_old_study_back(
+    tmp_path, capsys, monkeypatch
+):
+    from conftest import tree
+
+    out = tmp_path / "st"
+    argv, old = _complete_study(tmp_path, out)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(store_mod, "write_batch", interrupted)
+    capsys.readouterr()
+    assert main([*argv, "--overwrite"]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == (
+        f"spinestab: error: interrupted (SIGINT) before the first batch was written; "
+        f"the study in {out} is as it was"
+    )
+    assert tree(out) == old
+
+
+def test_an_overwrite_interrupted_after_a_batch_keeps_both_until_resume_completes(
+    tmp_path, capsys, monkeypatch
+):
+    """Stopped after its first batch, the new study is resumable and the old one is still
+    whole in .spinestab-replaced (the message says where); --resume completes the new
+    study and removes the old one."""
+    from conftest import tree
+
+    out = tmp_path / "st"
+    argv, old = _complete_study(tmp_path, out, seed_text="seed = 4")
+    real, calls = _stop_at_the_second_batch(monkeypatch)
+    new_argv = list(argv)
+    new_argv[1] = str(scenario_file(tmp_path, runs=6, batch=2, name="new.toml"))
+    capsys.readouterr()
+    assert main([*new_argv, "--overwrite"]) == 130
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    kept = out / store_mod.REPLACED
+    assert f"kept in {out} (the study it replaces stays in {kept} until this one" in err
+    assert tree(kept) == old
+    assert store_mod.folder_status(out) == "in_progress"
+    monkeypatch.setattr(store_mod, "write_batch", real)
+    assert main([*new_argv, "--resume"]) == 0
+    assert not kept.exists() and store_mod.folder_status(out) == "complete"
+    assert store_mod.done_batches(out / "study.zarr").all()
+
+
+def test_overwriting_a_study_in_progress_keeps_the_complete_one_it_replaced(
+    tmp_path, capsys, monkeypatch
+):
+    """A second --overwrite while the first one's study is in progress removes that
+    partial study, not the complete study kept from before it."""
+    from conftest import tree
+
+    out = tmp_path / "st"
+    argv, old = _complete_study(tmp_path, out)
+    real, calls = _stop_at_the_second_batch(monkeypatch)
+    assert main([*argv, "--overwrite"]) == 130
+    calls.clear()
+    assert main([*argv, "--overwrite"]) == 130  # stopped after its first batch again
+    assert tree(out / store_mod.REPLACED) == old
+    first = tmp_path / "first.zarr"
+    shutil.copytree(out / store_mod.REPLACED / "study.zarr", first)
+    monkeypatch.setattr(store_mod, "write_batch", real)
+    assert main([*argv, "--overwrite"]) == 0
+    assert not (out / store_mod.REPLACED).exists()
+    assert_identical(first, out / "study.zarr")  # the same scenario and seed
+
+
+@pytest.mark.parametrize("marker_moved", [False, True])
+def test_a_move_cut_part_way_is_finished_by_the_next_claim(tmp_path, marker_moved):
+    """A SIGKILL part-way through the move into .spinestab-replaced (signals wait; a kill
+    does not) leaves some entries in the kept folder: without its marker they belong to
+    the study at the top; with it and no marker at the top the new study never began.
+    The next claim moves them back, and the study is as it was."""
+    from conftest import tree
+    from spinestab.errors import InputError
+
+    out = tmp_path / "st"
+    _, old = _complete_study(tmp_path, out)
+    kept = out / store_mod.REPLACED
+    kept.mkdir()
+    os.rename(out / "study.zarr", kept / "study.zarr")
+    if marker_moved:
+        for name in ("summary.md", "summary.csv", "sensitivity.csv", "scenario.toml"):
+            if (out / name).exists():
+                os.rename(out / name, kept / name)
+        os.rename(out / store_mod.MARKER, kept / store_mod.MARKER)
+    prep = prepare_study(load_scenario(tmp_path / "s.toml"))
+    with pytest.raises(InputError, match="holds a complete study; pass --overwrite"):
+        store_mod.claim_folder(out, prep.fingerprint())
+    assert tree(out) == old
+
+
+def test_a_users_file_in_the_kept_study_is_never_deleted(tmp_path, capsys, monkeypatch):
+    """A file the user puts into .spinestab-replaced while the new study runs stays (with
+    the kept study) when the new one completes; and a folder holding one is refused by a
+    later --overwrite, naming it."""
+    out = tmp_path / "st"
+    argv, _ = _complete_study(tmp_path, out)
+    note = out / store_mod.REPLACED / "notes.txt"
+    real = store_mod.write_batch
+
+    def adding(*args, **kwargs):
+        if not note.exists():
+            note.write_text("mine")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(store_mod, "write_batch", adding)
+    assert main([*argv, "--overwrite"]) == 0
+    assert note.read_text() == "mine"
+    assert (note.parent / store_mod.MARKER).exists()
+    capsys.readouterr()
+    assert main([*argv, "--overwrite"]) == 2
+    assert f"({store_mod.REPLACED}/notes.txt)" in capsys.readouterr().err
+    assert note.read_text() == "mine"
+
+
+def test_a_signal_while_the_folder_is_claimed_puts_the_old_study_back(tmp_path, monkeypatch):
+    """A real SIGINT while --overwrite moves the old study aside waits for the claim, then
+    puts the study back as it was and frees the folder (no half-moved study, no lock left)."""
+    from conftest import tree
+
+    out = tmp_path / "st"
+    _, old = _complete_study(tmp_path, out)
+    real = store_mod._move_study
+
+    def signalled(src, dst, *, marker_last):
+        real(src, dst, marker_last=marker_last)
+        if marker_last:  # the move aside, not the move back
+            signal.raise_signal(signal.SIGINT)
+
+    monkeypatch.setattr(store_mod, "_move_study", signalled)
+    prep = prepare_study(load_scenario(tmp_path / "s.toml"))
+    with pytest.raises(KeyboardInterrupt):
+        store_mod.claim_folder(out, prep.fingerprint(), overwrite=True)
+    assert tree(out) == old
+    monkeypatch.setattr(store_mod, "_move_study", real)
+    store_mod.claim_folder(out, prep.fingerprint(), overwrite=True).release()  # not held

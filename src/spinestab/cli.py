@@ -1199,7 +1199,10 @@ def _add_study_parser(sub, debug) -> None:
     )
     st.add_argument("--resume", action="store_true", help="continue an interrupted study in DIR")
     st.add_argument(
-        "--overwrite", action="store_true", help="replace a study folder spinestab wrote"
+        "--overwrite",
+        action="store_true",
+        help="replace a study folder spinestab wrote (a complete one is kept in "
+        "DIR/.spinestab-replaced until the new study is complete)",
     )
     st.add_argument("--force", action="store_true", help="allow more runs than the safety limit")
     st.add_argument("--no-figures", action="store_true", help="do not write figures/*.png")
@@ -1269,6 +1272,7 @@ def _study(args) -> int:
         file=sys.stderr,
     )
     digest = None
+    stopped: list[str] = []  # what a study that ends with an exception left (run_study)
 
     def finish(store: Path) -> None:
         nonlocal digest
@@ -1290,6 +1294,7 @@ def _study(args) -> int:
             # The study's own bar for its runs; its other phases (the kernels' compile
             # after installation) one line each, as before the study.
             report=lambda name: bar if name == "study" else report(name),
+            on_stop=stopped.append,
             on_dashboard=lambda link: print(
                 f"  dashboard: {link}"
                 if link
@@ -1302,13 +1307,26 @@ def _study(args) -> int:
             raise
         sig = "SIGINT" if isinstance(exc, KeyboardInterrupt) else "SIGTERM"
         verb = "interrupted" if sig == "SIGINT" else "terminated"
-        if (Path(out) / study_store.STORE).is_dir():
+        if stopped == ["restored"]:  # the study --overwrite was to replace, put back
             _error(
-                f"{verb} ({sig}); the batches written so far are kept in {out}: "
+                f"{verb} ({sig}) before the first batch was written; the study in {out} "
+                "is as it was"
+            )
+        elif stopped == ["removed"]:  # the study removed what it had begun
+            _error(f"{verb} ({sig}) before the first batch was written; nothing was kept")
+        elif not stopped:  # before its folder was claimed, or while (then put back)
+            _error(f"{verb} ({sig}) before the study began; nothing was written")
+        else:
+            kept = Path(out) / study_store.REPLACED
+            replaced = (
+                f" (the study it replaces stays in {kept} until this one is complete)"
+                if (kept / study_store.MARKER).exists()
+                else ""
+            )
+            _error(
+                f"{verb} ({sig}); the batches written so far are kept in {out}{replaced}: "
                 f"continue with 'spinestab study {args.scenario} --out {out} --resume'"
             )
-        else:  # stopped before its first batch: the study removed what it had begun
-            _error(f"{verb} ({sig}) before the first batch was written; nothing was kept")
         return 130 if sig == "SIGINT" else 143
     if digest is None:  # batches left undone: the summary of those written, as before
         finish(outcome.store)

@@ -267,6 +267,7 @@ def run_study(
     report: Reporter | None = None,
     on_dashboard: Callable[[str | None], None] | None = None,
     finish: Callable[[Path], object] | None = None,
+    on_stop: Callable[[str], None] | None = None,
 ) -> StudyOutcome:
     """Run the batches of ``prep`` not yet done into ``out/study.zarr``; ``finish(store)``,
     once every batch is done, writes what is made from the store (the command's summaries
@@ -285,6 +286,10 @@ def run_study(
         ``"study"`` with ``(runs done, runs total)``.
     on_dashboard : called once a cluster is up with its dashboard address, or with None
         when the dashboard is not served (distributed serves it only with bokeh).
+    on_stop : told, when the study ends with an exception once its folder was claimed, what
+        the folder holds: ``"kept"`` (the batches written, for ``resume``), ``"restored"``
+        (no batch was written; the study ``overwrite`` was replacing is back) or
+        ``"removed"`` (no batch was written; nothing of the study is left).
     """
     if workers is not None and workers < 0:
         raise InputError(f"--workers must be >= 0, got {workers}")
@@ -305,6 +310,7 @@ def run_study(
             report=report,
             finish=finish,
             on_dashboard=on_dashboard,
+            on_stop=on_stop,
         )
     finally:
         if existing is not None:
@@ -322,6 +328,7 @@ def _run_in_folder(
     report,
     finish,
     on_dashboard,
+    on_stop,
 ) -> StudyOutcome:
     """:func:`run_study` once its cluster (if an existing one) is reached."""
     design = prep.design
@@ -406,10 +413,15 @@ def _run_in_folder(
         )
     except BaseException:
         # A new study that ends before its first batch (no cluster at the address, an
-        # interrupt, a failure) leaves no folder to resume: it has nothing to keep.
+        # interrupt, a failure) leaves no folder to resume: it has nothing to keep, and the
+        # study it was to replace is put back.
+        left = "kept"
         if not folder.resumed and not (path.exists() and store_mod.done_batches(path).any()):
+            left = "removed" if folder.replaced is None else "restored"
             with signals_deferred(), contextlib.suppress(OSError):  # the first error stands
                 folder.abandon()
+        if on_stop is not None:
+            on_stop(left)
         raise
     finally:
         folder.release()

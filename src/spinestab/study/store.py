@@ -19,11 +19,19 @@ written in place, so that it can be continued: this is the one exception to atom
 publication. It is claimed by its marker :data:`MARKER` (``status`` ``"in_progress"`` or
 ``"complete"``); spinestab continues (``resume``) or replaces (``overwrite``) only a folder
 that carries its marker and holds nothing but what a study writes; any other folder is
-never touched. A lock on the marker keeps two processes from writing one study.
+never touched. A lock on the folder keeps two processes from writing one study.
+
+A complete study that ``overwrite`` replaces is not deleted when the new study starts: its
+entries move into :data:`REPLACED` inside the folder (renames, nothing copied), which the
+new study removes once it is complete and puts back if it ends before its first batch. An
+interruption part-way through either move (only SIGKILL or a power cut can: signals wait)
+leaves the kept folder without its marker, which means that its entries belong to the
+study whose marker is at the top; the next claim moves them back.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import fcntl
 import json
@@ -38,12 +46,15 @@ import numpy as np
 from spinestab.errors import InputError, OutputError
 from spinestab.io.folders import STUDY_MARKER, check_output_name, signals_deferred
 
-__all__ = ["MARKER", "STORE", "StudyFolder", "claim_folder"]
+__all__ = ["MARKER", "REPLACED", "STORE", "StudyFolder", "claim_folder", "folder_status"]
 
 #: Marker of a study folder spinestab created.
 MARKER = STUDY_MARKER
 #: The zarr store inside a study folder.
 STORE = "study.zarr"
+#: Inside a study folder: the complete study that ``overwrite`` replaced, kept until the
+#: new one is complete.
+REPLACED = ".spinestab-replaced"
 #: Entries a study writes at the top of its folder (figures/ and the summaries).
 _OWN = (
     MARKER,
@@ -69,14 +80,25 @@ _ARRAY_ENTRY = re.compile(r"^(\.zarray|\.zattrs|\d+(\.\d+)*)(\.[0-9a-f]{32}\.par
 _STORE_ENTRY = re.compile(r"^(\.zgroup|\.zattrs|\.zmetadata)(\.[0-9a-f]{32}\.partial)?$")
 
 
-def _foreign(out: Path) -> list[str]:
+def _own(name: str) -> bool:
+    """Whether a top-level name is one a study writes (its kept :data:`REPLACED` aside)."""
+    return name in _OWN or bool(_OWN_TEMPORARY.match(name))
+
+
+def _foreign(out: Path, *, kept: bool = True) -> list[str]:
     """Entries of a study folder that a study does not write, as paths relative to it: at
-    the top, in ``figures/`` and in the store (a consolidated zarr v2 group of arrays)."""
+    the top, in ``figures/``, in the store (a consolidated zarr v2 group of arrays) and, with
+    ``kept``, in the replaced study kept in :data:`REPLACED` (a study folder itself)."""
     bad = [
         p.name
         for p in sorted(out.iterdir())
-        if p.name not in _OWN and not _OWN_TEMPORARY.match(p.name)
+        if not _own(p.name) and not (kept and p.name == REPLACED)
     ]
+    replaced = out / REPLACED
+    if kept and replaced.is_dir() and not replaced.is_symlink():
+        bad += [f"{REPLACED}/{name}" for name in _foreign(replaced, kept=False)]
+    elif kept and replaced.is_symlink():
+        bad.append(REPLACED)
     figures = out / "figures"
     if figures.is_dir():
         bad += [
@@ -118,6 +140,55 @@ def _read(folder: Path) -> dict | None:
     return data
 
 
+def folder_status(folder: Path) -> str | None:
+    """The status of the study in ``folder`` (``"in_progress"`` or ``"complete"``), None
+    when it holds none."""
+    marker = _read(Path(folder))
+    return None if marker is None else marker.get("status")
+
+
+def _remove_own(folder: Path, *, keep: tuple[str, ...] = ()) -> None:
+    """Remove the entries a study writes at the top of ``folder``, the marker last: a removal
+    cut part-way leaves a marked study folder, which the next claim may replace (never a
+    kept study's entries that would seem to belong to the study at the top)."""
+    for p in sorted(folder.iterdir(), key=lambda p: p.name == MARKER):
+        if _own(p.name) and p.name not in keep:
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+
+
+def _move_study(src: Path, dst: Path, *, marker_last: bool) -> None:
+    """Move a study's top-level entries from ``src`` into ``dst`` by renaming them (one file
+    system: nothing is copied). The marker moves last when the entries leave the folder
+    its marker names, first when they come back, so that a folder cut part-way is always
+    the kept folder without a marker (:func:`_recover` finishes it)."""
+    names = sorted(p.name for p in src.iterdir() if _own(p.name) and p.name != MARKER)
+    order = [*names, MARKER] if marker_last else [MARKER, *names]
+    for name in order:
+        if not (src / name).exists():
+            continue
+        if (dst / name).exists() or (dst / name).is_symlink():
+            raise OutputError(
+                f"cannot move {str(src / name)!r}: {str(dst / name)!r} exists; "
+                "spinestab left both as they are"
+            )
+        os.rename(src / name, dst / name)
+
+
+def _recover(out: Path) -> None:
+    """Finish a move between ``out`` and its kept :data:`REPLACED` that was cut part-way
+    (a kept folder without its marker), or put back a kept study whose replacement never
+    wrote its own marker: in both the entries belong at the top."""
+    replaced = out / REPLACED
+    if not replaced.is_dir() or replaced.is_symlink():
+        return
+    if (replaced / MARKER).exists() and (out / MARKER).exists():
+        return  # a kept study beside the study that replaces it: as it should be
+    if _foreign(replaced, kept=False):
+        return  # not only a study's entries: left for the checks to name
+    _move_study(replaced, out, marker_last=False)
+    replaced.rmdir()
+
+
 @dataclass
 class StudyFolder:
     """A claimed study folder (held locked until :meth:`release`)."""
@@ -133,6 +204,12 @@ class StudyFolder:
     @property
     def store(self) -> Path:
         return self.path / STORE
+
+    @property
+    def replaced(self) -> Path | None:
+        """The folder holding the complete study this one replaces, while it is kept."""
+        kept = self.path / REPLACED
+        return kept if (kept / MARKER).exists() else None
 
     def _write_marker(self, status: str, **extra) -> None:
         data = _read(self.path) or {}
@@ -150,23 +227,37 @@ class StudyFolder:
         os.replace(tmp, self.path / MARKER)
 
     def complete(self) -> None:
-        """Mark the study complete."""
+        """Mark the study complete, then remove the study it replaced (if one was kept and
+        holds nothing but a study's entries; otherwise it stays, for the user to see)."""
         self._write_marker("complete")
+        kept = self.replaced
+        if kept is not None and not _foreign(kept, kept=False):
+            with signals_deferred():
+                _remove_own(kept)
+                kept.rmdir()
 
     def abandon(self) -> None:
-        """Remove what this study wrote (its marker, store, scenario, temporaries), and the
-        folders the claim made once empty: a study that ran no batch leaves nothing behind.
-        Anything else in the folder (a file the user put there meanwhile) stays, with the
-        folder. Call while the folder is held, before :meth:`release`; only for a folder
-        that was not resumed (a resumed one holds batches of an earlier run)."""
+        """Remove what this study wrote (its marker, store, scenario, temporaries), put back
+        the study it replaced, if one was kept, and remove the folders the claim made once
+        empty: a study that ran no batch leaves the folder as it found it. Anything else in
+        the folder (a file the user put there meanwhile) stays, with the folder. Call while
+        the folder is held, before :meth:`release`; only for a folder that was not resumed
+        (a resumed one holds batches of an earlier run)."""
         if self.resumed:
             raise RuntimeError("a resumed study folder holds earlier batches: not abandoned")
-        foreign = _foreign(self.path)
-        for p in self.path.iterdir():
-            ours = p.name in _OWN or _OWN_TEMPORARY.match(p.name)
-            if not ours or any(f == p.name or f.startswith(f"{p.name}/") for f in foreign):
-                continue
-            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+        foreign = _foreign(self.path, kept=False)
+        _remove_own(
+            self.path,
+            keep=tuple(
+                p.name
+                for p in self.path.iterdir()
+                if any(f == p.name or f.startswith(f"{p.name}/") for f in foreign)
+            ),
+        )
+        kept = self.replaced
+        if kept is not None:
+            _move_study(kept, self.path, marker_last=False)
+            kept.rmdir()
         for folder in self.created:
             try:
                 folder.rmdir()  # only when empty
@@ -185,8 +276,9 @@ def claim_folder(
     * absent or empty: created and marked in progress;
     * a study folder in progress: continued with ``resume`` (same design only), replaced
       with ``overwrite``, refused otherwise;
-    * a complete study folder: replaced with ``overwrite``; with ``resume`` of the same
-      design it is returned as is (nothing left to run);
+    * a complete study folder: replaced with ``overwrite`` (kept in :data:`REPLACED` until
+      the new study is complete); with ``resume`` of the same design it is returned as is
+      (nothing left to run);
     * anything else (a file, a folder spinestab did not create or holding other files, the
       current folder or one of its parents): refused, never touched.
 
@@ -206,35 +298,6 @@ def claim_folder(
         )
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {str(out)!r} is a file, not a folder")
-    marker = _read(out) if out.is_dir() else None
-    if out.is_dir() and any(out.iterdir()):
-        if marker is None:
-            raise InputError(
-                f"--out {str(out)!r} exists and is not a spinestab study folder; "
-                "spinestab does not touch it: choose another folder"
-            )
-        foreign = _foreign(out)
-        if foreign:
-            raise InputError(
-                f"--out {str(out)!r} holds files a study did not write "
-                f"({', '.join(foreign[:5])}); spinestab does not touch it"
-            )
-        same = marker.get("fingerprint") == fingerprint
-        status = marker.get("status")
-        if resume and not overwrite:
-            if not same:
-                raise InputError(
-                    f"--resume: the study in {str(out)!r} has another design or scenario "
-                    "than this one; use the same scenario file, or --overwrite to start again"
-                )
-        elif not overwrite:
-            hint = (
-                "continue it with --resume, or --overwrite to start again"
-                if status == "in_progress"
-                else "pass --overwrite to replace it"
-            )
-            what = "a study in progress" if status == "in_progress" else f"a {status} study"
-            raise InputError(f"--out {str(out)!r} holds {what}; {hint}")
     created = [q for q in (out, *out.parents) if not q.exists() and not q.is_symlink()]
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -248,17 +311,78 @@ def claim_folder(
         raise OutputError(
             f"another spinestab process is writing the study in {str(out)!r}"
         ) from exc
-    resumed = bool(marker) and resume and not overwrite
-    if marker is not None and not resumed:
-        # Replace a study spinestab wrote (checked above: nothing else is in the folder).
-        for p in out.iterdir():
-            if p.name == MARKER:
-                continue
-            shutil.rmtree(p) if p.is_dir() else p.unlink()
-    folder = StudyFolder(out, fingerprint, resumed, lock, created=tuple(created))
-    if not resumed:
-        folder._write_marker("in_progress")
+    # Checked while held, so that no other spinestab process changes the folder meanwhile;
+    # a refusal happens only for a folder that existed (nothing was created). Signals wait
+    # until the folder is claimed whole; one that came meanwhile puts it back as it was.
+    folder = None
+    try:
+        with signals_deferred():
+            _recover(out)
+            marker = _check_claim(out, fingerprint, resume=resume, overwrite=overwrite)
+            resumed = bool(marker) and resume and not overwrite
+            if marker is not None and not resumed:
+                _replace(out, complete=marker.get("status") == "complete")
+            folder = StudyFolder(out, fingerprint, resumed, lock, created=tuple(created))
+            if not resumed:
+                folder._write_marker("in_progress")
+    except BaseException:
+        if folder is not None and not folder.resumed:
+            with signals_deferred(), contextlib.suppress(OSError):  # the first error stands
+                folder.abandon()
+        os.close(lock)
+        raise
     return folder
+
+
+def _check_claim(out: Path, fingerprint: str, *, resume: bool, overwrite: bool) -> dict | None:
+    """The marker of the study in ``out`` (None for an empty folder), once the folder may
+    be used as asked; :class:`InputError` saying why not otherwise."""
+    if not any(out.iterdir()):
+        return None
+    marker = _read(out)
+    if marker is None:
+        raise InputError(
+            f"--out {str(out)!r} exists and is not a spinestab study folder; "
+            "spinestab does not touch it: choose another folder"
+        )
+    foreign = _foreign(out)
+    if foreign:
+        raise InputError(
+            f"--out {str(out)!r} holds files a study did not write "
+            f"({', '.join(foreign[:5])}); spinestab does not touch it"
+        )
+    same = marker.get("fingerprint") == fingerprint
+    status = marker.get("status")
+    if resume and not overwrite:
+        if not same:
+            raise InputError(
+                f"--resume: the study in {str(out)!r} has another design or scenario "
+                "than this one; use the same scenario file, or --overwrite to start again"
+            )
+    elif not overwrite:
+        hint = (
+            "continue it with --resume, or --overwrite to start again"
+            if status == "in_progress"
+            else "pass --overwrite to replace it"
+        )
+        what = "a study in progress" if status == "in_progress" else f"a {status} study"
+        raise InputError(f"--out {str(out)!r} holds {what}; {hint}")
+    return marker
+
+
+def _replace(out: Path, *, complete: bool) -> None:
+    """Clear ``out`` (checked: nothing but a study's entries) for a new study. A complete
+    study moves into :data:`REPLACED` (an older one kept there goes: this one is newer); a
+    study in progress is removed, and a complete one it replaced stays kept."""
+    kept = out / REPLACED
+    if complete:
+        if kept.is_dir():
+            _remove_own(kept)
+            kept.rmdir()
+        kept.mkdir()
+        _move_study(out, kept, marker_last=True)
+    else:
+        _remove_own(out)
 
 
 # ------------------------------------------------------------------------------ zarr
