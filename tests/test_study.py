@@ -1422,3 +1422,48 @@ def test_a_signal_while_the_folder_is_claimed_puts_the_old_study_back(tmp_path, 
     assert tree(out) == old
     monkeypatch.setattr(store_mod, "_move_study", real)
     store_mod.claim_folder(out, prep.fingerprint(), overwrite=True).release()  # not held
+
+
+def test_a_study_that_fails_says_what_its_folder_holds(tmp_path, capsys, monkeypatch):
+    """A full disk while a batch is written: the error, and what the folder holds now (the
+    batches kept for --resume, or the replaced study put back); it said only "No space
+    left on device"."""
+    import errno
+
+    from conftest import tree
+
+    out = tmp_path / "st"
+    argv, old = _complete_study(tmp_path, out)
+    real = store_mod.write_batch
+    calls = []
+
+    def full(*args, **kwargs):
+        calls.append(args[1])
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(out / "study.zarr"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(store_mod, "write_batch", full)
+    capsys.readouterr()
+    assert main([*argv, "--overwrite"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith(
+        f"spinestab: error: No space left on device: {out / 'study.zarr'}; the batches "
+        f"written so far are kept in {out} (the study it replaces stays in"
+    ), err
+    assert err.endswith(f"--out {out} --resume'")
+    assert tree(out / store_mod.REPLACED) == old
+    calls[:] = [0]  # the next write fails: before the first batch of this study
+    assert main([*argv, "--overwrite"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    # The study in progress it replaced is gone (as asked); the one kept before is back.
+    assert err == (
+        f"spinestab: error: No space left on device: {out / 'study.zarr'}; "
+        f"the complete study kept in {out / store_mod.REPLACED} is back in {out}"
+    )
+    assert tree(out) == old
+    calls[:] = [0]  # and when that complete study is the one replaced: as it was
+    assert main([*argv, "--overwrite"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.endswith(f"; the study in {out} is as it was")
+    assert tree(out) == old

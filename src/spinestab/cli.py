@@ -55,7 +55,7 @@ from spinestab.conventions import (
     MOMENT_CLINICAL_NAMES,
     moment_to_clinical,
 )
-from spinestab.errors import InputError, SpinestabWarning
+from spinestab.errors import InputError, OutputError, SpinestabWarning
 from spinestab.io.christophy import load_christophy_chain
 from spinestab.io.folders import (
     check_output,
@@ -1241,11 +1241,32 @@ class _StudyBar:
         pass
 
 
+def _study_left(left: str, out: Path, scenario) -> str:
+    """What a study that ended with an exception left in its folder (``on_stop``'s word)."""
+    from spinestab.study.store import MARKER, REPLACED
+
+    kept = Path(out) / REPLACED
+    if left == "restored":  # the study --overwrite was to replace, put back
+        return f"the study in {out} is as it was"
+    if left == "back":  # the study in progress it replaced is gone; the kept one is back
+        return f"the complete study kept in {kept} is back in {out}"
+    if left == "removed":  # the study removed what it had begun
+        return "nothing was kept"
+    replaced = (
+        f" (the study it replaces stays in {kept} until this one is complete)"
+        if (kept / MARKER).exists()
+        else ""
+    )
+    return (
+        f"the batches written so far are kept in {out}{replaced}: "
+        f"continue with 'spinestab study {scenario} --out {out} --resume'"
+    )
+
+
 def _study(args) -> int:
     from spinestab.scenario.chain import is_chain_scenario, load_chain_scenario
     from spinestab.scenario.document import load_scenario
     from spinestab.study import engine, summary
-    from spinestab.study import store as study_store
 
     t0 = time.perf_counter()
     report = PhaseReporter()
@@ -1302,30 +1323,25 @@ def _study(args) -> int:
                 file=sys.stderr,
             ),
         )
+    except (InputError, OSError) as exc:
+        if not stopped:  # the folder as it was: the error says it all
+            raise
+        # A full disk, a lost cluster, ...: the error, and what the folder holds now.
+        text = str(exc) if isinstance(exc, InputError) else _os_error_text(exc)
+        raise OutputError(f"{text}; {_study_left(stopped[0], out, args.scenario)}") from exc
     except (KeyboardInterrupt, Terminated) as exc:
         if args.debug if hasattr(args, "debug") else False:
             raise
         sig = "SIGINT" if isinstance(exc, KeyboardInterrupt) else "SIGTERM"
         verb = "interrupted" if sig == "SIGINT" else "terminated"
-        if stopped == ["restored"]:  # the study --overwrite was to replace, put back
-            _error(
-                f"{verb} ({sig}) before the first batch was written; the study in {out} "
-                "is as it was"
-            )
-        elif stopped == ["removed"]:  # the study removed what it had begun
-            _error(f"{verb} ({sig}) before the first batch was written; nothing was kept")
-        elif not stopped:  # before its folder was claimed, or while (then put back)
+        if not stopped:  # before its folder was claimed, or while (then put back)
             _error(f"{verb} ({sig}) before the study began; nothing was written")
+        elif stopped[0] == "kept":
+            _error(f"{verb} ({sig}); {_study_left(stopped[0], out, args.scenario)}")
         else:
-            kept = Path(out) / study_store.REPLACED
-            replaced = (
-                f" (the study it replaces stays in {kept} until this one is complete)"
-                if (kept / study_store.MARKER).exists()
-                else ""
-            )
             _error(
-                f"{verb} ({sig}); the batches written so far are kept in {out}{replaced}: "
-                f"continue with 'spinestab study {args.scenario} --out {out} --resume'"
+                f"{verb} ({sig}) before the first batch was written; "
+                f"{_study_left(stopped[0], out, args.scenario)}"
             )
         return 130 if sig == "SIGINT" else 143
     if digest is None:  # batches left undone: the summary of those written, as before

@@ -288,8 +288,10 @@ def run_study(
         when the dashboard is not served (distributed serves it only with bokeh).
     on_stop : told, when the study ends with an exception once its folder was claimed, what
         the folder holds: ``"kept"`` (the batches written, for ``resume``), ``"restored"``
-        (no batch was written; the study ``overwrite`` was replacing is back) or
-        ``"removed"`` (no batch was written; nothing of the study is left).
+        (no batch was written; the complete study ``overwrite`` was replacing is back),
+        ``"back"`` (no batch was written; the study in progress it replaced is gone, and
+        the complete study an earlier ``overwrite`` kept is back) or ``"removed"`` (no
+        batch was written; nothing of the study is left).
     """
     if workers is not None and workers < 0:
         raise InputError(f"--workers must be >= 0, got {workers}")
@@ -417,7 +419,10 @@ def _run_in_folder(
         # study it was to replace is put back.
         left = "kept"
         if not folder.resumed and not (path.exists() and store_mod.done_batches(path).any()):
-            left = "removed" if folder.replaced is None else "restored"
+            if folder.replaced is None:
+                left = "removed"
+            else:  # the claim's own move undone, or a study kept by an earlier one back
+                left = "restored" if folder.kept_here else "back"
             with signals_deferred(), contextlib.suppress(OSError):  # the first error stands
                 folder.abandon()
         if on_stop is not None:

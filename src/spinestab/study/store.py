@@ -200,6 +200,9 @@ class StudyFolder:
     #: The folders the claim made (the study's and missing parents, innermost first):
     #: :meth:`abandon` removes them too when nothing else is in them.
     created: tuple[Path, ...] = ()
+    #: Whether the claim moved the study it replaces into :data:`REPLACED` (False when a
+    #: study kept there was replaced by an earlier claim).
+    kept_here: bool = False
 
     @property
     def store(self) -> Path:
@@ -320,9 +323,17 @@ def claim_folder(
             _recover(out)
             marker = _check_claim(out, fingerprint, resume=resume, overwrite=overwrite)
             resumed = bool(marker) and resume and not overwrite
+            complete = marker is not None and marker.get("status") == "complete"
             if marker is not None and not resumed:
-                _replace(out, complete=marker.get("status") == "complete")
-            folder = StudyFolder(out, fingerprint, resumed, lock, created=tuple(created))
+                _replace(out, complete=complete)
+            folder = StudyFolder(
+                out,
+                fingerprint,
+                resumed,
+                lock,
+                created=tuple(created),
+                kept_here=complete and not resumed,
+            )
             if not resumed:
                 folder._write_marker("in_progress")
     except BaseException:
