@@ -1342,7 +1342,10 @@ def test_overwriting_a_study_in_progress_keeps_the_complete_one_it_replaced(
     real, calls = _stop_at_the_second_batch(monkeypatch)
     assert main([*argv, "--overwrite"]) == 130
     calls.clear()
+    capsys.readouterr()
     assert main([*argv, "--overwrite"]) == 130  # stopped after its first batch again
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"(the complete study an earlier --overwrite kept stays in {out}" in err, err
     assert tree(out / store_mod.REPLACED) == old
     first = tmp_path / "first.zarr"
     shutil.copytree(out / store_mod.REPLACED / "study.zarr", first)
@@ -1392,7 +1395,18 @@ def test_a_users_file_in_the_kept_study_is_never_deleted(tmp_path, capsys, monke
         return real(*args, **kwargs)
 
     monkeypatch.setattr(store_mod, "write_batch", adding)
-    assert main([*argv, "--overwrite"]) == 0
+    import warnings
+
+    from spinestab.errors import SpinestabWarning
+
+    capsys.readouterr()
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", SpinestabWarning)  # shown by the command, as run
+        assert main([*argv, "--overwrite"]) == 0
+    assert (
+        f"spinestab: warning: the study this one replaced stays in {note.parent}: it holds "
+        "files a study did not write (notes.txt); remove it when it is no longer needed"
+    ) in capsys.readouterr().err.splitlines()
     assert note.read_text() == "mine"
     assert (note.parent / store_mod.MARKER).exists()
     capsys.readouterr()
@@ -1466,4 +1480,123 @@ def test_a_study_that_fails_says_what_its_folder_holds(tmp_path, capsys, monkeyp
     assert main([*argv, "--overwrite"]) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.endswith(f"; the study in {out} is as it was")
+    assert tree(out) == old
+
+
+def test_leftovers_of_a_cut_removal_or_marker_write_are_the_studys_own(tmp_path, capsys):
+    """What a SIGKILL or a full disk leaves while a study folder is tidied, a folder being
+    removed (renamed aside first) or the marker's temporary, is the study's own: the next
+    --overwrite goes ahead and removes it. The marker's temporary was refused as a user's
+    file (its pattern had one dot, the file two), so a full disk during --overwrite left a
+    folder spinestab refused from then on."""
+    out = tmp_path / "st"
+    argv, _ = _complete_study(tmp_path, out)
+    aside = out / ".spinestab-removing.4242.17"
+    (aside / "gain").mkdir(parents=True)
+    (aside / "gain" / "0").write_bytes(b"chunk")  # a store array that lost its .zarray
+    (out / f".{store_mod.MARKER}.tmp").write_text("")
+    capsys.readouterr()
+    assert main([*argv, "--overwrite"]) == 0, capsys.readouterr().err
+    assert not aside.exists() and not (out / f".{store_mod.MARKER}.tmp").exists()
+
+
+def test_a_put_back_that_cannot_be_done_keeps_the_interrupt_and_says_where(
+    tmp_path, capsys, monkeypatch
+):
+    """A file of the user's in the new study's store (so the store stays) blocks putting
+    the old study back: the interrupt stays an interrupt (exit 130; the clash replaced it,
+    exit 2), nothing moves (the old study whole in .spinestab-replaced; half of it went up
+    before), the message says so, and the next run names what is in the way."""
+    from conftest import tree
+
+    out = tmp_path / "st"
+    argv, old = _complete_study(tmp_path, out)
+    real = store_mod.write_batch
+
+    def user_file_then_interrupt(path, *args, **kwargs):
+        (path / "mine").mkdir()
+        (path / "mine" / "keep.txt").write_text("mine")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(store_mod, "write_batch", user_file_then_interrupt)
+    capsys.readouterr()
+    assert main([*argv, "--overwrite"]) == 130
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    kept = out / store_mod.REPLACED
+    assert "before the first batch was written; the study it replaced could not be put" in err
+    assert f"it is kept in {kept}" in err and "'study.zarr'" not in err, err
+    assert tree(kept) == old
+    assert (out / "study.zarr" / "mine" / "keep.txt").read_text() == "mine"
+    monkeypatch.setattr(store_mod, "write_batch", real)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"{str(out / 'study.zarr')!r} in the way" in err, err
+    assert tree(kept) == old
+
+
+def test_an_interrupt_after_the_study_completed_says_it_is_complete(tmp_path, capsys, monkeypatch):
+    """A Ctrl-C while the complete study removes the one it replaced waits for the removal
+    and comes after the study was complete: the message says so (it sent the user to a
+    --resume of a study in progress)."""
+    out = tmp_path / "st"
+    argv, _ = _complete_study(tmp_path, out)
+    real = store_mod._remove
+
+    def signalled(entry, room):
+        real(entry, room)
+        if entry.name == store_mod.REPLACED:
+            signal.raise_signal(signal.SIGINT)
+
+    monkeypatch.setattr(store_mod, "_remove", signalled)
+    capsys.readouterr()
+    assert main([*argv, "--overwrite"]) == 130
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err == (
+        f"spinestab: error: interrupted (SIGINT); the study in {out} had been written "
+        "(complete) before it"
+    )
+    assert store_mod.folder_status(out) == "complete"
+    assert not (out / store_mod.REPLACED).exists()
+
+
+@pytest.mark.parametrize("complete", [True, False])
+def test_a_file_named_as_the_kept_study_is_the_users(tmp_path, capsys, monkeypatch, complete):
+    out = tmp_path / "st"
+    if complete:
+        argv, _ = _complete_study(tmp_path, out)
+    else:
+        _stop_at_the_second_batch(monkeypatch)
+        argv, _ = (
+            ["study", str(scenario_file(tmp_path, runs=6, batch=2)), "--out", str(out)]
+            + ["--workers", "0", "--no-figures"],
+            None,
+        )
+        assert main(argv) == 130
+    (out / store_mod.REPLACED).write_text("mine")
+    capsys.readouterr()
+    assert main([*argv, "--overwrite"]) == 2
+    assert f"did not write ({store_mod.REPLACED})" in capsys.readouterr().err
+    assert (out / store_mod.REPLACED).read_text() == "mine"
+
+
+def test_a_claim_that_fails_on_a_full_disk_puts_the_study_back_and_says_so(
+    tmp_path, capsys, monkeypatch
+):
+    import errno
+
+    from conftest import tree
+
+    out = tmp_path / "st"
+    argv, old = _complete_study(tmp_path, out)
+
+    def full(self, status, **extra):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self.path / "x.tmp"))
+
+    monkeypatch.setattr(store_mod.StudyFolder, "_write_marker", full)
+    capsys.readouterr()
+    assert main([*argv, "--overwrite"]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"spinestab: error: cannot claim the study folder {str(out)!r}: No space left on "
+        f"device: {out / 'x.tmp'}; it is as it was"
+    )
     assert tree(out) == old

@@ -1241,24 +1241,33 @@ class _StudyBar:
         pass
 
 
-def _study_left(left: str, out: Path, scenario) -> str:
-    """What a study that ended with an exception left in its folder (``on_stop``'s word)."""
+def _study_left(left: tuple[str, str], out: Path, scenario) -> str:
+    """What a study that ended with an exception left in its folder (``on_stop``'s words)."""
     from spinestab.study.store import MARKER, REPLACED
 
+    what, problem = left
     kept = Path(out) / REPLACED
-    if left == "restored":  # the study --overwrite was to replace, put back
+    if what == "complete":
+        return f"the study in {out} had been written (complete) before it"
+    if what == "restored":  # the study --overwrite was to replace, put back
         return f"the study in {out} is as it was"
-    if left == "back":  # the study in progress it replaced is gone; the kept one is back
+    if what == "back":  # the study in progress it replaced is gone; the kept one is back
         return f"the complete study kept in {kept} is back in {out}"
-    if left == "removed":  # the study removed what it had begun
+    if what == "removed":  # the study removed what it had begun
         return "nothing was kept"
-    replaced = (
-        f" (the study it replaces stays in {kept} until this one is complete)"
-        if (kept / MARKER).exists()
-        else ""
-    )
+    if what == "stuck":
+        return (
+            f"the study it replaced could not be put back ({problem}); it is kept in {kept}, "
+            f"and the next 'spinestab study' on {out} puts it back"
+        )
+    beside = {
+        "kept": f" (the study it replaces stays in {kept} until this one is complete)",
+        "kept-earlier": f" (the complete study an earlier --overwrite kept stays in {kept} "
+        "until this one is complete)",
+    }
     return (
-        f"the batches written so far are kept in {out}{replaced}: "
+        f"the batches written so far are kept in {out}"
+        f"{beside[what] if (kept / MARKER).exists() else ''}: "
         f"continue with 'spinestab study {scenario} --out {out} --resume'"
     )
 
@@ -1293,7 +1302,7 @@ def _study(args) -> int:
         file=sys.stderr,
     )
     digest = None
-    stopped: list[str] = []  # what a study that ends with an exception left (run_study)
+    stopped: list[tuple[str, str]] = []  # what a study ended by an exception left (run_study)
 
     def finish(store: Path) -> None:
         nonlocal digest
@@ -1315,7 +1324,7 @@ def _study(args) -> int:
             # The study's own bar for its runs; its other phases (the kernels' compile
             # after installation) one line each, as before the study.
             report=lambda name: bar if name == "study" else report(name),
-            on_stop=stopped.append,
+            on_stop=lambda what, problem: stopped.append((what, problem)),
             on_dashboard=lambda link: print(
                 f"  dashboard: {link}"
                 if link
@@ -1336,7 +1345,7 @@ def _study(args) -> int:
         verb = "interrupted" if sig == "SIGINT" else "terminated"
         if not stopped:  # before its folder was claimed, or while (then put back)
             _error(f"{verb} ({sig}) before the study began; nothing was written")
-        elif stopped[0] == "kept":
+        elif stopped[0][0] in ("kept", "kept-earlier", "complete"):
             _error(f"{verb} ({sig}); {_study_left(stopped[0], out, args.scenario)}")
         else:
             _error(

@@ -27,7 +27,6 @@ the order in which batches finish.
 
 from __future__ import annotations
 
-import contextlib
 import datetime as _dt
 import os
 import platform
@@ -267,7 +266,7 @@ def run_study(
     report: Reporter | None = None,
     on_dashboard: Callable[[str | None], None] | None = None,
     finish: Callable[[Path], object] | None = None,
-    on_stop: Callable[[str], None] | None = None,
+    on_stop: Callable[[str, str], None] | None = None,
 ) -> StudyOutcome:
     """Run the batches of ``prep`` not yet done into ``out/study.zarr``; ``finish(store)``,
     once every batch is done, writes what is made from the store (the command's summaries
@@ -286,12 +285,16 @@ def run_study(
         ``"study"`` with ``(runs done, runs total)``.
     on_dashboard : called once a cluster is up with its dashboard address, or with None
         when the dashboard is not served (distributed serves it only with bokeh).
-    on_stop : told, when the study ends with an exception once its folder was claimed, what
-        the folder holds: ``"kept"`` (the batches written, for ``resume``), ``"restored"``
-        (no batch was written; the complete study ``overwrite`` was replacing is back),
-        ``"back"`` (no batch was written; the study in progress it replaced is gone, and
-        the complete study an earlier ``overwrite`` kept is back) or ``"removed"`` (no
-        batch was written; nothing of the study is left).
+    on_stop : told ``(what, problem)`` when the study ends with an exception once its
+        folder was claimed, ``what`` the folder holds: ``"kept"`` (the batches written, for
+        ``resume``, and the study ``overwrite`` replaced, if one, kept beside them),
+        ``"kept-earlier"`` (the same, the study kept beside them an earlier ``overwrite``'s),
+        ``"complete"`` (the study had just been completed), ``"restored"`` (no batch was
+        written; the complete study ``overwrite`` was replacing is back), ``"back"`` (no
+        batch was written; the study in progress it replaced is gone, and the complete
+        study an earlier ``overwrite`` kept is back), ``"removed"`` (no batch was written;
+        nothing of the study is left) or ``"stuck"`` (no batch was written, and tidying up
+        failed: ``problem`` says why).
     """
     if workers is not None and workers < 0:
         raise InputError(f"--workers must be >= 0, got {workers}")
@@ -414,22 +417,40 @@ def _run_in_folder(
             dashboard=dashboard,
         )
     except BaseException:
-        # A new study that ends before its first batch (no cluster at the address, an
-        # interrupt, a failure) leaves no folder to resume: it has nothing to keep, and the
-        # study it was to replace is put back.
-        left = "kept"
-        if not folder.resumed and not (path.exists() and store_mod.done_batches(path).any()):
-            if folder.replaced is None:
-                left = "removed"
-            else:  # the claim's own move undone, or a study kept by an earlier one back
-                left = "restored" if folder.kept_here else "back"
-            with signals_deferred(), contextlib.suppress(OSError):  # the first error stands
-                folder.abandon()
+        left = _what_is_left(folder, path)  # tidies the folder too
         if on_stop is not None:
-            on_stop(left)
+            on_stop(*left)
         raise
     finally:
         folder.release()
+
+
+def _what_is_left(folder: store_mod.StudyFolder, path: Path) -> tuple[str, str]:
+    """Tidy a study folder after the study ended with an exception, and say what it holds
+    (``on_stop``'s words, with the error that kept a replaced study from being put back).
+
+    A new study that ends before its first batch (no cluster at the address, an interrupt,
+    a failure) leaves no folder to resume: it has nothing to keep, and the study it was to
+    replace is put back."""
+    if folder.completed:  # the signal came as the last step ended
+        return "complete", ""
+    if folder.resumed or (path.exists() and store_mod.done_batches(path).any()):
+        if folder.replaced is None:
+            return "kept", ""
+        return ("kept" if folder.kept_here else "kept-earlier"), ""
+    replaced = folder.replaced
+    try:
+        with signals_deferred():
+            folder.abandon()
+    except Exception as exc:  # the first error stands; this one is told with it
+        text = str(exc)
+        if isinstance(exc, OSError) and exc.strerror:
+            text = exc.strerror if exc.filename is None else f"{exc.strerror}: {exc.filename}"
+        return "stuck", text
+    if replaced is None:
+        return "removed", ""
+    # The claim's own move undone, or a study kept by an earlier one back.
+    return ("restored" if folder.kept_here else "back"), ""
 
 
 def _connect(scheduler: str | None, scheduler_file: str | None):

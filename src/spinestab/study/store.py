@@ -38,12 +38,14 @@ import json
 import os
 import re
 import shutil
+import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from spinestab.errors import InputError, OutputError
+from spinestab.errors import InputError, OutputError, SpinestabWarning
 from spinestab.io.folders import STUDY_MARKER, check_output_name, signals_deferred
 
 __all__ = ["MARKER", "REPLACED", "STORE", "StudyFolder", "claim_folder", "folder_status"]
@@ -70,8 +72,17 @@ _OWN = (
 _FIGURES = frozenset(
     {"ecdf.png", "histograms.png", "end_error_maps.png", "sensitivity.png", "sobol.png", "grid.png"}
 )
-#: Top-level temporaries a study writes: its marker's and its store's while created.
-_OWN_TEMPORARY = re.compile(r"^(\.spinestab-study\.json\.tmp|\.study\.zarr\.\d+\.tmp)$")
+#: The temporary a marker is written to before it is renamed into place.
+_MARKER_TMP = f".{MARKER}.tmp"
+#: Entries being removed: renamed to this (with the process id) first, so that a removal
+#: cut part-way leaves one name that is the study's own leftover, never a half-removed
+#: store whose remains would look like a user's files.
+_REMOVING = ".spinestab-removing"
+#: Top-level temporaries a study writes: its marker's, its store's while created, and
+#: entries being removed.
+_OWN_TEMPORARY = re.compile(
+    rf"^({re.escape(_MARKER_TMP)}|\.study\.zarr\.\d+\.tmp|{re.escape(_REMOVING)}\.\d+\.\d+)$"
+)
 #: What zarr v2 writes in an array's folder: its metadata and chunk keys ("." between the
 #: dimensions' indices), each also as the ``<key>.<uuid hex>.partial`` a write interrupted
 #: by SIGKILL leaves (zarr writes a file aside and renames it).
@@ -97,7 +108,7 @@ def _foreign(out: Path, *, kept: bool = True) -> list[str]:
     replaced = out / REPLACED
     if kept and replaced.is_dir() and not replaced.is_symlink():
         bad += [f"{REPLACED}/{name}" for name in _foreign(replaced, kept=False)]
-    elif kept and replaced.is_symlink():
+    elif kept and (replaced.is_symlink() or replaced.exists()):  # a file, a link: not ours
         bad.append(REPLACED)
     figures = out / "figures"
     if figures.is_dir():
@@ -147,13 +158,33 @@ def folder_status(folder: Path) -> str | None:
     return None if marker is None else marker.get("status")
 
 
-def _remove_own(folder: Path, *, keep: tuple[str, ...] = ()) -> None:
+def _remove(entry: Path, room: Path) -> None:
+    """Remove a file, or a folder by renaming it into ``room`` as a :data:`_REMOVING` name
+    first (one rename: a removal cut part-way leaves only that leftover, which
+    :func:`_clear_leftovers` removes at the next claim)."""
+    if entry.is_dir() and not entry.is_symlink():
+        aside = room / f"{_REMOVING}.{os.getpid()}.{time.monotonic_ns()}"
+        os.rename(entry, aside)
+        shutil.rmtree(aside)
+    else:
+        entry.unlink()
+
+
+def _clear_leftovers(out: Path) -> None:
+    """Remove what removals cut part-way left (:data:`_REMOVING` names) in ``out``."""
+    for p in out.glob(f"{_REMOVING}.*"):
+        if _OWN_TEMPORARY.match(p.name) and p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+
+
+def _remove_own(folder: Path, *, keep: tuple[str, ...] = (), room: Path | None = None) -> None:
     """Remove the entries a study writes at the top of ``folder``, the marker last: a removal
     cut part-way leaves a marked study folder, which the next claim may replace (never a
-    kept study's entries that would seem to belong to the study at the top)."""
+    kept study's entries that would seem to belong to the study at the top). Folders go
+    by way of a rename into ``room`` (default ``folder``)."""
     for p in sorted(folder.iterdir(), key=lambda p: p.name == MARKER):
         if _own(p.name) and p.name not in keep:
-            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+            _remove(p, folder if room is None else room)
 
 
 def _move_study(src: Path, dst: Path, *, marker_last: bool) -> None:
@@ -161,17 +192,33 @@ def _move_study(src: Path, dst: Path, *, marker_last: bool) -> None:
     system: nothing is copied). The marker moves last when the entries leave the folder
     its marker names, first when they come back, so that a folder cut part-way is always
     the kept folder without a marker (:func:`_recover` finishes it)."""
-    names = sorted(p.name for p in src.iterdir() if _own(p.name) and p.name != MARKER)
-    order = [*names, MARKER] if marker_last else [MARKER, *names]
+    names = sorted(
+        p.name
+        for p in src.iterdir()
+        if _own(p.name) and p.name != MARKER and not p.name.startswith(_REMOVING)
+    )
+    marker = [MARKER] if (src / MARKER).exists() else []
+    order = [*names, *marker] if marker_last else [*marker, *names]
+    clash = _clashes(src, dst)
+    if clash:  # checked before anything moves: never half a study on each side
+        raise OutputError(
+            f"cannot move the study in {str(src)!r} to {str(dst)!r}: "
+            f"{', '.join(repr(str(dst / c)) for c in clash)} in the way; spinestab left "
+            "both as they are: move that away and run the command again"
+        )
     for name in order:
-        if not (src / name).exists():
-            continue
-        if (dst / name).exists() or (dst / name).is_symlink():
-            raise OutputError(
-                f"cannot move {str(src / name)!r}: {str(dst / name)!r} exists; "
-                "spinestab left both as they are"
-            )
         os.rename(src / name, dst / name)
+
+
+def _clashes(src: Path, dst: Path) -> list[str]:
+    """The study entries of ``src`` whose names are taken in ``dst``."""
+    return sorted(
+        p.name
+        for p in src.iterdir()
+        if _own(p.name)
+        and not p.name.startswith(_REMOVING)
+        and ((dst / p.name).exists() or (dst / p.name).is_symlink())
+    )
 
 
 def _recover(out: Path) -> None:
@@ -203,6 +250,8 @@ class StudyFolder:
     #: Whether the claim moved the study it replaces into :data:`REPLACED` (False when a
     #: study kept there was replaced by an earlier claim).
     kept_here: bool = False
+    #: Set once :meth:`complete` has marked the study complete.
+    completed: bool = False
 
     @property
     def store(self) -> Path:
@@ -225,7 +274,7 @@ class StudyFolder:
             **extra,
         )
         data.setdefault("created_utc", data["updated_utc"])
-        tmp = self.path / f".{MARKER}.tmp"
+        tmp = self.path / _MARKER_TMP
         tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
         os.replace(tmp, self.path / MARKER)
 
@@ -233,11 +282,21 @@ class StudyFolder:
         """Mark the study complete, then remove the study it replaced (if one was kept and
         holds nothing but a study's entries; otherwise it stays, for the user to see)."""
         self._write_marker("complete")
+        self.completed = True
         kept = self.replaced
-        if kept is not None and not _foreign(kept, kept=False):
-            with signals_deferred():
-                _remove_own(kept)
-                kept.rmdir()
+        if kept is None:
+            return
+        foreign = _foreign(kept, kept=False)
+        if foreign:
+            warnings.warn(
+                f"the study this one replaced stays in {kept}: it holds files a study did "
+                f"not write ({', '.join(foreign[:5])}); remove it when it is no longer needed",
+                SpinestabWarning,
+                stacklevel=2,
+            )
+            return
+        with signals_deferred():
+            _remove(kept, self.path)
 
     def abandon(self) -> None:
         """Remove what this study wrote (its marker, store, scenario, temporaries), put back
@@ -320,6 +379,7 @@ def claim_folder(
     folder = None
     try:
         with signals_deferred():
+            _clear_leftovers(out)
             _recover(out)
             marker = _check_claim(out, fingerprint, resume=resume, overwrite=overwrite)
             resumed = bool(marker) and resume and not overwrite
@@ -336,11 +396,24 @@ def claim_folder(
             )
             if not resumed:
                 folder._write_marker("in_progress")
-    except BaseException:
-        if folder is not None and not folder.resumed:
-            with signals_deferred(), contextlib.suppress(OSError):  # the first error stands
+    except BaseException as exc:
+        # The first error stands; the folder goes back to what it was.
+        with signals_deferred(), contextlib.suppress(Exception):
+            if folder is not None and not folder.resumed:
                 folder.abandon()
+            elif folder is None:
+                _recover(out)  # a move aside cut by the error
+                for made in created:
+                    made.rmdir()  # only when empty
         os.close(lock)
+        if isinstance(exc, OSError):  # a full disk, a read-only folder: say where
+            text = exc.strerror or str(exc)
+            if exc.filename is not None:
+                text += f": {exc.filename}"
+            state = "nothing was written" if created else "it is as it was"
+            raise OutputError(
+                f"cannot claim the study folder {str(out)!r}: {text}; {state}"
+            ) from exc
         raise
     return folder
 
@@ -388,8 +461,7 @@ def _replace(out: Path, *, complete: bool) -> None:
     kept = out / REPLACED
     if complete:
         if kept.is_dir():
-            _remove_own(kept)
-            kept.rmdir()
+            _remove(kept, out)
         kept.mkdir()
         _move_study(out, kept, marker_last=True)
     else:
