@@ -162,12 +162,17 @@ def _largest_real_root(loop: OneSided, floor: float) -> float | None:
     # where the dip touches zero). A dip without one (a complex pair near the axis) is
     # passed over.
     last = int(change[-1]) if change.size else -1
-    for j in range(grid.size - 2, max(last + 1, 1) - 1, -1):
+    first = max(last + 1, 1)  # the dips j in [first, size - 2], from the top
+    mid, below, above = slice(first, -1), slice(first - 1, -2), slice(first + 1, None)
+    dips = (
+        (sign[mid] != 0)
+        & (sign[below] == sign[mid])
+        & (sign[above] == sign[mid])
+        & (logabs[mid] < logabs[below])
+        & (logabs[mid] <= logabs[above])
+    )
+    for j in first + np.flatnonzero(dips)[::-1]:
         s0 = sign[j]
-        if s0 == 0 or sign[j - 1] != s0 or sign[j + 1] != s0:
-            continue
-        if not (logabs[j] < logabs[j - 1] and logabs[j] <= logabs[j + 1]):
-            continue
         lo, hi = float(grid[j - 1]), float(grid[j + 1])
         dip = minimize_scalar(
             lambda x, s0=s0: s0 * det(x),
