@@ -1473,7 +1473,8 @@ def test_a_study_that_fails_says_what_its_folder_holds(tmp_path, capsys, monkeyp
     # The study in progress it replaced is gone (as asked); the one kept before is back.
     assert err == (
         f"spinestab: error: No space left on device: {out / 'study.zarr'}; "
-        f"the complete study kept in {out / store_mod.REPLACED} is back in {out}"
+        f"the complete study kept in {out / store_mod.REPLACED} is back in {out} (the study "
+        "in progress this one replaced is removed)"
     )
     assert tree(out) == old
     calls[:] = [0]  # and when that complete study is the one replaced: as it was
@@ -1600,3 +1601,149 @@ def test_a_claim_that_fails_on_a_full_disk_puts_the_study_back_and_says_so(
         f"device: {out / 'x.tmp'}; it is as it was"
     )
     assert tree(out) == old
+
+    def cannot(self):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(self.path))
+
+    monkeypatch.setattr(store_mod.StudyFolder, "abandon", cannot)  # the undo fails too
+    assert main([*argv, "--overwrite"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "; undoing it failed too: part of the study may be in" in err, err
+    assert "it is as it was" not in err
+
+
+def _interrupt_first_batch(monkeypatch):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(store_mod, "write_batch", interrupted)
+
+
+def test_a_users_file_in_the_kept_folder_stays_when_the_study_is_put_back(
+    tmp_path, capsys, monkeypatch
+):
+    """The old study goes back whole and the message says so; the user's file stays in the
+    kept folder (it said the study could not be put back: the folder was not empty)."""
+    from conftest import tree
+
+    out = tmp_path / "st"
+    argv, old = _complete_study(tmp_path, out)
+    real = store_mod.create_store
+
+    def with_a_note(path, **kwargs):
+        (path.parent / store_mod.REPLACED / "notes.txt").write_text("mine")
+        return real(path, **kwargs)
+
+    monkeypatch.setattr(store_mod, "create_store", with_a_note)
+    _interrupt_first_batch(monkeypatch)
+    capsys.readouterr()
+    assert main([*argv, "--overwrite"]) == 130
+    assert (
+        capsys.readouterr()
+        .err.strip()
+        .splitlines()[-1]
+        .endswith(f"the study in {out} is as it was")
+    )
+    left = tree(out)
+    assert left.pop(f"{store_mod.REPLACED}/notes.txt") == b"mine"
+    assert left.pop(f"{store_mod.REPLACED}/") == b"" and left == old
+
+
+def test_a_put_back_or_clean_up_that_fails_is_told_as_it_is(tmp_path, capsys, monkeypatch):
+    """When the replaced study cannot be moved back, the message says where it is, whole,
+    and how to take it back (it promised that the next run would); when a new study in a
+    new folder cannot remove its start, the message names no replaced study."""
+    import errno
+
+    from conftest import tree
+
+    out = tmp_path / "st"
+    argv, old = _complete_study(tmp_path, out)
+    real_move = store_mod._move_study
+
+    def read_only_back(src, dst, *, marker_last):
+        if not marker_last:
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(dst))
+        return real_move(src, dst, marker_last=marker_last)
+
+    monkeypatch.setattr(store_mod, "_move_study", read_only_back)
+    _interrupt_first_batch(monkeypatch)
+    capsys.readouterr()
+    assert main([*argv, "--overwrite"]) == 130
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    kept = out / store_mod.REPLACED
+    assert f"could not be put back (Read-only file system: {out}): it is kept, whole, in" in err
+    assert "puts it back" not in err and "remove this study's entries" in err, err
+    assert tree(kept) == old
+
+    monkeypatch.setattr(store_mod, "_move_study", real_move)
+
+    def cannot_remove(folder, **kwargs):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(folder))
+
+    monkeypatch.setattr(store_mod, "_remove_own", cannot_remove)
+    fresh = tmp_path / "fresh"
+    argv2 = [argv[0], argv[1], "--out", str(fresh), *argv[4:]]
+    assert main(argv2) == 130
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.endswith(
+        f"what it had begun in {fresh} could not be removed (Read-only file system: {fresh}): "
+        "a study in progress without batches"
+    ), err
+
+
+def test_a_second_interrupt_while_the_study_is_tidied_keeps_the_true_message(
+    tmp_path, capsys, monkeypatch
+):
+    """A second Ctrl-C right after the first, while the ended study looks at what it left:
+    it waits, and the message is still what the folder holds (it said "before the study
+    began; nothing was written" over a kept batch)."""
+    out = tmp_path / "st"
+    _stop_at_the_second_batch(monkeypatch)
+    real_done = store_mod.done_batches
+    signalled = []
+
+    def done_then_signal(path):
+        if signalled == [] and store_mod.folder_status(out) == "in_progress":
+            signalled.append(True)
+            signal.raise_signal(signal.SIGINT)
+        return real_done(path)
+
+    scenario = scenario_file(tmp_path, runs=6, batch=2)
+    argv = ["study", str(scenario), "--out", str(out), "--workers", "0", "--no-figures"]
+    real_stop = store_mod.write_batch
+    calls = []
+
+    def stop_then_arm(*args, **kwargs):
+        calls.append(args[1])
+        if len(calls) == 2:
+            monkeypatch.setattr(store_mod, "done_batches", done_then_signal)
+        return real_stop(*args, **kwargs)
+
+    monkeypatch.setattr(store_mod, "write_batch", stop_then_arm)
+    assert main(argv) == 130
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert signalled and "the batches written so far are kept in" in err, err
+
+
+def test_a_folder_named_like_a_study_file_is_the_users(tmp_path, capsys):
+    """A folder of the user's named like a summary file (sensitivity.csv/) was taken for
+    the study's and deleted by --overwrite; and a folder with a removal leftover's name in
+    a folder that is not a study's is never touched."""
+    out = tmp_path / "st"
+    argv, _ = _complete_study(tmp_path, out)
+    (out / "sensitivity.csv").unlink(missing_ok=True)
+    (out / "sensitivity.csv").mkdir()
+    (out / "sensitivity.csv" / "mine.txt").write_text("mine")
+    capsys.readouterr()
+    assert main([*argv, "--overwrite"]) == 2
+    assert "did not write (sensitivity.csv)" in capsys.readouterr().err
+    assert (out / "sensitivity.csv" / "mine.txt").read_text() == "mine"
+
+    other = tmp_path / "other"
+    (other / ".spinestab-removing.1.2").mkdir(parents=True)
+    (other / ".spinestab-removing.1.2" / "mine.txt").write_text("mine")
+    argv2 = [argv[0], argv[1], "--out", str(other), *argv[4:]]
+    assert main(argv2) == 2
+    assert "not a spinestab study folder" in capsys.readouterr().err
+    assert (other / ".spinestab-removing.1.2" / "mine.txt").read_text() == "mine"

@@ -1252,13 +1252,23 @@ def _study_left(left: tuple[str, str], out: Path, scenario) -> str:
     if what == "restored":  # the study --overwrite was to replace, put back
         return f"the study in {out} is as it was"
     if what == "back":  # the study in progress it replaced is gone; the kept one is back
-        return f"the complete study kept in {kept} is back in {out}"
+        return (
+            f"the complete study kept in {kept} is back in {out} (the study in progress "
+            "this one replaced is removed)"
+        )
     if what == "removed":  # the study removed what it had begun
         return "nothing was kept"
     if what == "stuck":
         return (
-            f"the study it replaced could not be put back ({problem}); it is kept in {kept}, "
-            f"and the next 'spinestab study' on {out} puts it back"
+            f"the study it replaced could not be put back ({problem}): it is kept, whole, in "
+            f"{kept}, beside this study's start without batches; to take it back, remove "
+            f"this study's entries from {out} and move those of {kept} up ('--resume' would "
+            "run this study and then remove it)"
+        )
+    if what == "unremoved":
+        return (
+            f"what it had begun in {out} could not be removed ({problem}): a study in "
+            "progress without batches"
         )
     beside = {
         "kept": f" (the study it replaces stays in {kept} until this one is complete)",

@@ -293,8 +293,9 @@ def run_study(
         written; the complete study ``overwrite`` was replacing is back), ``"back"`` (no
         batch was written; the study in progress it replaced is gone, and the complete
         study an earlier ``overwrite`` kept is back), ``"removed"`` (no batch was written;
-        nothing of the study is left) or ``"stuck"`` (no batch was written, and tidying up
-        failed: ``problem`` says why).
+        nothing of the study is left), ``"stuck"`` (no batch was written, and putting back the
+        replaced study failed: ``problem`` says why) or ``"unremoved"`` (no batch was
+        written, and removing what the study had begun failed).
     """
     if workers is not None and workers < 0:
         raise InputError(f"--workers must be >= 0, got {workers}")
@@ -417,9 +418,11 @@ def _run_in_folder(
             dashboard=dashboard,
         )
     except BaseException:
-        left = _what_is_left(folder, path)  # tidies the folder too
-        if on_stop is not None:
-            on_stop(*left)
+        # Tidied and told as one step: a second Ctrl-C meanwhile comes after both.
+        with signals_deferred():
+            left = _what_is_left(folder, path)
+            if on_stop is not None:
+                on_stop(*left)
         raise
     finally:
         folder.release()
@@ -434,19 +437,22 @@ def _what_is_left(folder: store_mod.StudyFolder, path: Path) -> tuple[str, str]:
     replace is put back."""
     if folder.completed:  # the signal came as the last step ended
         return "complete", ""
-    if folder.resumed or (path.exists() and store_mod.done_batches(path).any()):
+    try:
+        written = path.exists() and bool(store_mod.done_batches(path).any())
+    except Exception:  # a store that cannot be read: kept, never removed unseen
+        written = path.exists()
+    if folder.resumed or written:
         if folder.replaced is None:
             return "kept", ""
         return ("kept" if folder.kept_here else "kept-earlier"), ""
     replaced = folder.replaced
     try:
-        with signals_deferred():
-            folder.abandon()
+        folder.abandon()
     except Exception as exc:  # the first error stands; this one is told with it
         text = str(exc)
         if isinstance(exc, OSError) and exc.strerror:
             text = exc.strerror if exc.filename is None else f"{exc.strerror}: {exc.filename}"
-        return "stuck", text
+        return ("stuck" if replaced is not None else "unremoved"), text
     if replaced is None:
         return "removed", ""
     # The claim's own move undone, or a study kept by an earlier one back.

@@ -31,7 +31,6 @@ study whose marker is at the top; the next claim moves them back.
 
 from __future__ import annotations
 
-import contextlib
 import datetime as _dt
 import fcntl
 import json
@@ -91,9 +90,23 @@ _ARRAY_ENTRY = re.compile(r"^(\.zarray|\.zattrs|\d+(\.\d+)*)(\.[0-9a-f]{32}\.par
 _STORE_ENTRY = re.compile(r"^(\.zgroup|\.zattrs|\.zmetadata)(\.[0-9a-f]{32}\.partial)?$")
 
 
+#: Of :data:`_OWN`, the folders (the others are files).
+_OWN_FOLDERS = frozenset({STORE, "figures"})
+
+
 def _own(name: str) -> bool:
     """Whether a top-level name is one a study writes (its kept :data:`REPLACED` aside)."""
     return name in _OWN or bool(_OWN_TEMPORARY.match(name))
+
+
+def _own_entry(p: Path) -> bool:
+    """Whether ``p`` is a study's own top-level entry: its name, and its kind (a folder
+    named like a summary file is the user's; links are never a study's)."""
+    if not _own(p.name) or p.is_symlink():
+        return False
+    if p.name in _OWN:
+        return p.is_dir() if p.name in _OWN_FOLDERS else p.is_file()
+    return p.is_file() if p.name == _MARKER_TMP else p.is_dir()
 
 
 def _foreign(out: Path, *, kept: bool = True) -> list[str]:
@@ -103,7 +116,7 @@ def _foreign(out: Path, *, kept: bool = True) -> list[str]:
     bad = [
         p.name
         for p in sorted(out.iterdir())
-        if not _own(p.name) and not (kept and p.name == REPLACED)
+        if not _own_entry(p) and not (kept and p.name == REPLACED)
     ]
     replaced = out / REPLACED
     if kept and replaced.is_dir() and not replaced.is_symlink():
@@ -183,7 +196,7 @@ def _remove_own(folder: Path, *, keep: tuple[str, ...] = (), room: Path | None =
     kept study's entries that would seem to belong to the study at the top). Folders go
     by way of a rename into ``room`` (default ``folder``)."""
     for p in sorted(folder.iterdir(), key=lambda p: p.name == MARKER):
-        if _own(p.name) and p.name not in keep:
+        if _own_entry(p) and p.name not in keep:
             _remove(p, folder if room is None else room)
 
 
@@ -195,7 +208,7 @@ def _move_study(src: Path, dst: Path, *, marker_last: bool) -> None:
     names = sorted(
         p.name
         for p in src.iterdir()
-        if _own(p.name) and p.name != MARKER and not p.name.startswith(_REMOVING)
+        if _own_entry(p) and p.name != MARKER and not p.name.startswith(_REMOVING)
     )
     marker = [MARKER] if (src / MARKER).exists() else []
     order = [*names, *marker] if marker_last else [*marker, *names]
@@ -215,7 +228,7 @@ def _clashes(src: Path, dst: Path) -> list[str]:
     return sorted(
         p.name
         for p in src.iterdir()
-        if _own(p.name)
+        if _own_entry(p)
         and not p.name.startswith(_REMOVING)
         and ((dst / p.name).exists() or (dst / p.name).is_symlink())
     )
@@ -281,12 +294,15 @@ class StudyFolder:
     def complete(self) -> None:
         """Mark the study complete, then remove the study it replaced (if one was kept and
         holds nothing but a study's entries; otherwise it stays, for the user to see)."""
-        self._write_marker("complete")
-        self.completed = True
-        kept = self.replaced
-        if kept is None:
-            return
-        foreign = _foreign(kept, kept=False)
+        # One step for signals: a signal meanwhile comes once the study is complete and the
+        # study it replaced is gone (or, holding a user's file, said to stay).
+        with signals_deferred():
+            self._write_marker("complete")
+            self.completed = True
+            kept = self.replaced
+            foreign = [] if kept is None else _foreign(kept, kept=False)
+            if kept is not None and not foreign:
+                _remove(kept, self.path)
         if foreign:
             warnings.warn(
                 f"the study this one replaced stays in {kept}: it holds files a study did "
@@ -294,9 +310,6 @@ class StudyFolder:
                 SpinestabWarning,
                 stacklevel=2,
             )
-            return
-        with signals_deferred():
-            _remove(kept, self.path)
 
     def abandon(self) -> None:
         """Remove what this study wrote (its marker, store, scenario, temporaries), put back
@@ -319,7 +332,8 @@ class StudyFolder:
         kept = self.replaced
         if kept is not None:
             _move_study(kept, self.path, marker_last=False)
-            kept.rmdir()
+            if not any(kept.iterdir()):  # a user's file put there stays, with the folder
+                kept.rmdir()
         for folder in self.created:
             try:
                 folder.rmdir()  # only when empty
@@ -379,7 +393,8 @@ def claim_folder(
     folder = None
     try:
         with signals_deferred():
-            _clear_leftovers(out)
+            if _read(out) is not None or _read(out / REPLACED) is not None:
+                _clear_leftovers(out)  # a study folder's own leftovers, never another's
             _recover(out)
             marker = _check_claim(out, fingerprint, resume=resume, overwrite=overwrite)
             resumed = bool(marker) and resume and not overwrite
@@ -398,19 +413,30 @@ def claim_folder(
                 folder._write_marker("in_progress")
     except BaseException as exc:
         # The first error stands; the folder goes back to what it was.
-        with signals_deferred(), contextlib.suppress(Exception):
-            if folder is not None and not folder.resumed:
-                folder.abandon()
-            elif folder is None:
-                _recover(out)  # a move aside cut by the error
-                for made in created:
-                    made.rmdir()  # only when empty
+        undone = True
+        with signals_deferred():
+            try:
+                if folder is not None and not folder.resumed:
+                    folder.abandon()
+                elif folder is None:
+                    _recover(out)  # a move aside cut by the error
+                    for made in created:
+                        made.rmdir()  # only when empty
+            except Exception:
+                undone = False
         os.close(lock)
         if isinstance(exc, OSError):  # a full disk, a read-only folder: say where
             text = exc.strerror or str(exc)
             if exc.filename is not None:
                 text += f": {exc.filename}"
-            state = "nothing was written" if created else "it is as it was"
+            if not undone:
+                state = (
+                    f"undoing it failed too: part of the study may be in {str(out / REPLACED)!r}, "
+                    "and the next 'spinestab study' on the folder, once it can write there, "
+                    "moves it back"
+                )
+            else:
+                state = "nothing was written" if created else "it is as it was"
             raise OutputError(
                 f"cannot claim the study folder {str(out)!r}: {text}; {state}"
             ) from exc
