@@ -190,14 +190,14 @@ def _clear_leftovers(out: Path) -> None:
             shutil.rmtree(p)
 
 
-def _remove_own(folder: Path, *, keep: tuple[str, ...] = (), room: Path | None = None) -> None:
-    """Remove the entries a study writes at the top of ``folder``, the marker last: a removal
-    cut part-way leaves a marked study folder, which the next claim may replace (never a
-    kept study's entries that would seem to belong to the study at the top). Folders go
-    by way of a rename into ``room`` (default ``folder``)."""
+def _remove_own(folder: Path, *, keep: tuple[str, ...] = ()) -> None:
+    """Remove the entries a study writes at the top of ``folder`` (but ``keep``), the marker
+    last: a removal cut part-way leaves a marked study folder, which the next claim may
+    replace (never a kept study's entries that would seem to belong to the study at the
+    top)."""
     for p in sorted(folder.iterdir(), key=lambda p: p.name == MARKER):
         if _own_entry(p) and p.name not in keep:
-            _remove(p, folder if room is None else room)
+            _remove(p, folder)
 
 
 def _move_study(src: Path, dst: Path, *, marker_last: bool) -> None:
