@@ -1525,13 +1525,16 @@ def test_a_put_back_that_cannot_be_done_keeps_the_interrupt_and_says_where(
     err = capsys.readouterr().err.strip().splitlines()[-1]
     kept = out / store_mod.REPLACED
     assert "before the first batch was written; the study it replaced could not be put" in err
-    assert f"it is kept in {kept}" in err and "'study.zarr'" not in err, err
+    assert f"({str(out / 'study.zarr')!r} in the way): it is kept, whole, in {kept}" in err, err
     assert tree(kept) == old
     assert (out / "study.zarr" / "mine" / "keep.txt").read_text() == "mine"
     monkeypatch.setattr(store_mod, "write_batch", real)
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
-    assert f"{str(out / 'study.zarr')!r} in the way" in err, err
+    assert err.endswith(
+        f"cannot go back there: {str(out / 'study.zarr')!r} in the way; spinestab left both "
+        "as they are: move that away and run the command again"
+    ), err
     assert tree(kept) == old
 
 

@@ -214,11 +214,7 @@ def _move_study(src: Path, dst: Path, *, marker_last: bool) -> None:
     order = [*names, *marker] if marker_last else [*marker, *names]
     clash = _clashes(src, dst)
     if clash:  # checked before anything moves: never half a study on each side
-        raise OutputError(
-            f"cannot move the study in {str(src)!r} to {str(dst)!r}: "
-            f"{', '.join(repr(str(dst / c)) for c in clash)} in the way; spinestab left "
-            "both as they are: move that away and run the command again"
-        )
+        raise OutputError(f"{', '.join(repr(str(dst / c)) for c in clash)} in the way")
     for name in order:
         os.rename(src / name, dst / name)
 
@@ -245,7 +241,14 @@ def _recover(out: Path) -> None:
         return  # a kept study beside the study that replaces it: as it should be
     if _foreign(replaced, kept=False):
         return  # not only a study's entries: left for the checks to name
-    _move_study(replaced, out, marker_last=False)
+    try:
+        _move_study(replaced, out, marker_last=False)
+    except OutputError as exc:
+        raise OutputError(
+            f"--out {str(out)!r}: the study kept in {str(replaced)!r} belongs at the top but "
+            f"cannot go back there: {exc}; spinestab left both as they are: move that away "
+            "and run the command again"
+        ) from exc
     replaced.rmdir()
 
 
