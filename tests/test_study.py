@@ -1236,6 +1236,15 @@ def _complete_study(tmp_path, out, *, runs=6, batch=2, seed_text=None):
     return argv, tree(out)
 
 
+def _interrupt_first_batch(monkeypatch):
+    """``write_batch`` interrupted (KeyboardInterrupt) at its first call."""
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(store_mod, "write_batch", interrupted)
+
+
 def _stop_at_the_second_batch(monkeypatch):
     """``write_batch`` interrupted (KeyboardInterrupt) at each second call, counted in the
     list returned with the real one."""
@@ -1289,11 +1298,7 @@ def test_an_overwrite_interrupted_before_its_first_batch_puts_the_old_study_back
 
     out = tmp_path / "st"
     argv, old = _complete_study(tmp_path, out)
-
-    def interrupted(*args, **kwargs):
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(store_mod, "write_batch", interrupted)
+    _interrupt_first_batch(monkeypatch)
     capsys.readouterr()
     assert main([*argv, "--overwrite"]) == 130
     err = capsys.readouterr().err.strip().splitlines()
@@ -1613,13 +1618,6 @@ def test_a_claim_that_fails_on_a_full_disk_puts_the_study_back_and_says_so(
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "; undoing it failed too: part of the study may be in" in err, err
     assert "it is as it was" not in err
-
-
-def _interrupt_first_batch(monkeypatch):
-    def interrupted(*args, **kwargs):
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(store_mod, "write_batch", interrupted)
 
 
 def test_a_users_file_in_the_kept_folder_stays_when_the_study_is_put_back(

@@ -55,7 +55,7 @@ from spinestab.conventions import (
     MOMENT_CLINICAL_NAMES,
     moment_to_clinical,
 )
-from spinestab.errors import InputError, OutputError, SpinestabWarning
+from spinestab.errors import InputError, OutputError, SpinestabWarning, os_error_text
 from spinestab.io.christophy import load_christophy_chain
 from spinestab.io.folders import (
     check_output,
@@ -1346,7 +1346,7 @@ def _study(args) -> int:
         if not stopped:  # the folder as it was: the error says it all
             raise
         # A full disk, a lost cluster, ...: the error, and what the folder holds now.
-        text = str(exc) if isinstance(exc, InputError) else _os_error_text(exc)
+        text = str(exc) if isinstance(exc, InputError) else os_error_text(exc)
         raise OutputError(f"{text}; {_study_left(stopped[0], out, args.scenario)}") from exc
     except (KeyboardInterrupt, Terminated) as exc:
         if args.debug if hasattr(args, "debug") else False:
@@ -1395,13 +1395,6 @@ def _stdout_to_devnull() -> None:
         os.close(devnull)
     except (OSError, ValueError):  # no file descriptor behind sys.stdout (captured)
         pass
-
-
-def _os_error_text(exc: OSError) -> str:
-    """An OSError in one line: its message and, when it has one, the file (a failed
-    connection has none: it read ``...: None``)."""
-    text = exc.strerror or str(exc)
-    return text if exc.filename is None else f"{text}: {exc.filename}"
 
 
 def what_was_published() -> str:
@@ -1453,7 +1446,7 @@ def main(argv: list[str] | None = None) -> int:
     except (InputError, OSError) as exc:
         if debug:
             raise
-        _error(str(exc) if isinstance(exc, InputError) else _os_error_text(exc))
+        _error(str(exc) if isinstance(exc, InputError) else os_error_text(exc))
         return 2
     except Exception as exc:  # anything else is a bug: one line, traceback under --debug
         if debug:

@@ -17,6 +17,13 @@ class OutputError(InputError):
     input, the user can fix it; nothing half-written is left behind."""
 
 
+def os_error_text(exc: OSError) -> str:
+    """An OSError in one line: its message and, when it has one, the file (a failed
+    connection has none: it read ``...: None``)."""
+    text = exc.strerror or str(exc)
+    return text if exc.filename is None else f"{text}: {exc.filename}"
+
+
 class SpinestabWarning(UserWarning):
     """Something the user should know that does not stop the run (the command line prints
     it as one line ``spinestab: warning: ...``)."""

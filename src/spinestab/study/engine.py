@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spinestab.errors import InputError
+from spinestab.errors import InputError, os_error_text
 from spinestab.forked import machine_cores
 from spinestab.forward.engine import (
     Plant,
@@ -449,9 +449,7 @@ def _what_is_left(folder: store_mod.StudyFolder, path: Path) -> tuple[str, str]:
     try:
         folder.abandon()
     except Exception as exc:  # the first error stands; this one is told with it
-        text = str(exc)
-        if isinstance(exc, OSError) and exc.strerror:
-            text = exc.strerror if exc.filename is None else f"{exc.strerror}: {exc.filename}"
+        text = os_error_text(exc) if isinstance(exc, OSError) else str(exc)
         return ("stuck" if replaced is not None else "unremoved"), text
     if replaced is None:
         return "removed", ""

@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spinestab.errors import InputError, OutputError, SpinestabWarning
+from spinestab.errors import InputError, OutputError, SpinestabWarning, os_error_text
 from spinestab.io.folders import STUDY_MARKER, check_output_name, signals_deferred
 
 __all__ = ["MARKER", "REPLACED", "STORE", "StudyFolder", "claim_folder", "folder_status"]
@@ -212,22 +212,11 @@ def _move_study(src: Path, dst: Path, *, marker_last: bool) -> None:
     )
     marker = [MARKER] if (src / MARKER).exists() else []
     order = [*names, *marker] if marker_last else [*marker, *names]
-    clash = _clashes(src, dst)
+    clash = [name for name in order if (dst / name).exists() or (dst / name).is_symlink()]
     if clash:  # checked before anything moves: never half a study on each side
         raise OutputError(f"{', '.join(repr(str(dst / c)) for c in clash)} in the way")
     for name in order:
         os.rename(src / name, dst / name)
-
-
-def _clashes(src: Path, dst: Path) -> list[str]:
-    """The study entries of ``src`` whose names are taken in ``dst``."""
-    return sorted(
-        p.name
-        for p in src.iterdir()
-        if _own_entry(p)
-        and not p.name.startswith(_REMOVING)
-        and ((dst / p.name).exists() or (dst / p.name).is_symlink())
-    )
 
 
 def _recover(out: Path) -> None:
@@ -429,9 +418,7 @@ def claim_folder(
                 undone = False
         os.close(lock)
         if isinstance(exc, OSError):  # a full disk, a read-only folder: say where
-            text = exc.strerror or str(exc)
-            if exc.filename is not None:
-                text += f": {exc.filename}"
+            text = os_error_text(exc)
             if not undone:
                 state = (
                     f"undoing it failed too: part of the study may be in {str(out / REPLACED)!r}, "
